@@ -1,0 +1,275 @@
+"""An ordered set of cameras and its calibration file (anipose-compatible TOML).
+
+The file has one table per camera, ``[cam_0]``, ``[cam_1]``, ..., each with
+``name``, ``size = [width, height]``, ``matrix`` (3x3), ``distortions`` (5),
+``rotation`` (Rodrigues vector, radians; a 3x3 matrix is also read) and
+``translation`` (metres, camera-from-world), plus a ``[metadata]`` table.
+aniposelib's ``CameraGroup.load`` reads these files; it orders the tables by
+sorting their keys as text (so ``cam_10`` comes before ``cam_2``), while
+:meth:`Rig.load` orders ``cam_<n>`` tables by ``n`` and any other key as
+written.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from calib.camera import Camera
+from calib.errors import CameraModelError, RigFileError
+
+__all__ = ["Rig"]
+
+_CAM_KEY = re.compile(r"^cam_(\d+)$")
+_REQUIRED = ("name", "size", "matrix", "distortions", "rotation", "translation")
+
+
+@dataclass(frozen=True, eq=False)
+class Rig:
+    """An ordered, named set of cameras.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera
+        In rig order; names must be unique.
+    metadata : dict
+        Free-form values written to the file's ``[metadata]`` table
+        (units, date, reprojection RMS, ...).
+
+    Examples
+    --------
+    >>> from calib import Camera
+    >>> cams = [Camera.look_at(f"cam{i}", (640, 480), 500.0, (3.0 * (-1) ** i, 0.5, 2.0),
+    ...                        (0.0, 0.0, 1.0)) for i in range(2)]
+    >>> rig = Rig(cams)
+    >>> len(rig), rig["cam1"].name, rig[0].name
+    (2, 'cam1', 'cam0')
+    """
+
+    cameras: tuple[Camera, ...]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        cams = tuple(self.cameras)
+        if not cams:
+            raise CameraModelError("a rig needs at least one camera")
+        for c in cams:
+            if not isinstance(c, Camera):
+                raise CameraModelError(f"rig members must be Camera, got {type(c).__name__}")
+        names = [c.name for c in cams]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise CameraModelError(f"camera names must be unique in a rig, repeated: {dup}")
+        object.__setattr__(self, "cameras", cams)
+        object.__setattr__(self, "metadata", dict(self.metadata))
+
+    # ------------------------------------------------------------------ access
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    def __iter__(self) -> Iterator[Camera]:
+        return iter(self.cameras)
+
+    def __getitem__(self, key: int | str) -> Camera:
+        if isinstance(key, str):
+            for c in self.cameras:
+                if c.name == key:
+                    return c
+            raise KeyError(f"no camera named {key!r} in the rig (cameras: {self.names})")
+        return self.cameras[key]
+
+    def __contains__(self, name: object) -> bool:
+        return any(c.name == name for c in self.cameras)
+
+    @property
+    def names(self) -> list[str]:
+        """Camera names in rig order."""
+        return [c.name for c in self.cameras]
+
+    def index(self, name: str) -> int:
+        """Position of the camera called ``name``."""
+        for i, c in enumerate(self.cameras):
+            if c.name == name:
+                return i
+        raise KeyError(f"no camera named {name!r} in the rig (cameras: {self.names})")
+
+    def project(self, points3d: np.ndarray) -> np.ndarray:
+        """Project world points into every camera.
+
+        Parameters
+        ----------
+        points3d : (N, 3) float, metres.
+
+        Returns
+        -------
+        (n_cams, N, 2) float, px; NaN where a point is behind a camera.
+        """
+        return np.stack([c.project(points3d) for c in self.cameras])
+
+    def centers(self) -> np.ndarray:
+        """Camera centres, (n_cams, 3) float, metres, world frame."""
+        return np.stack([c.center for c in self.cameras])
+
+    # ------------------------------------------------------------------ file I/O
+    def to_dict(self) -> dict[str, Any]:
+        """The TOML document as nested dicts (plain Python types)."""
+        doc: dict[str, Any] = {}
+        for i, c in enumerate(self.cameras):
+            doc[f"cam_{i}"] = {
+                "name": c.name,
+                "size": [int(c.size[0]), int(c.size[1])],
+                "matrix": c.K.tolist(),
+                "distortions": c.dist.tolist(),
+                "rotation": c.rvec.tolist(),
+                "translation": c.t.tolist(),
+            }
+        meta = {"units": "m", "n_cameras": len(self.cameras)}
+        meta.update(_plain(self.metadata))
+        doc["metadata"] = meta
+        return doc
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the rig as anipose-compatible TOML, atomically.
+
+        The file is written under a temporary name in the same folder and
+        renamed, so a failed write never leaves a half-written file.
+
+        Returns
+        -------
+        Path
+            The path written.
+        """
+        import tomli_w
+
+        path = Path(path)
+        text = tomli_w.dumps(self.to_dict())
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Rig":
+        """Read a calibration file written by :meth:`save` or by aniposelib.
+
+        Raises
+        ------
+        FileNotFoundError
+            If the file does not exist.
+        RigFileError
+            If it is not TOML, has no camera tables, or a camera has a
+            missing or invalid field (the message names the file, the table,
+            the camera and the field).
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"calibration file not found: {path}")
+        try:
+            doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise RigFileError(f"{path}: not a valid TOML file ({e})") from None
+        return cls.from_dict(doc, source=str(path))
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "Rig":
+        """Build a rig from the parsed TOML document (see :meth:`load`)."""
+        tables = [(k, v) for k, v in doc.items() if k != "metadata"]
+        if not tables:
+            raise RigFileError(f"{source}: no camera tables (expected [cam_0], [cam_1], ...)")
+        numbered = [(k, v) for k, v in tables if _CAM_KEY.match(k)]
+        if len(numbered) == len(tables):
+            tables = sorted(tables, key=lambda kv: int(_CAM_KEY.match(kv[0]).group(1)))
+        cameras = [_camera_from_table(key, table, source) for key, table in tables]
+        meta = doc.get("metadata", {})
+        if not isinstance(meta, dict):
+            raise RigFileError(f"{source}: [metadata] must be a table")
+        try:
+            return cls(tuple(cameras), metadata=meta)
+        except CameraModelError as e:
+            raise RigFileError(f"{source}: {e}") from None
+
+
+def _camera_from_table(key: str, table: Any, source: str) -> Camera:
+    where = f"{source}: [{key}]"
+    if not isinstance(table, dict):
+        raise RigFileError(f"{where} must be a table")
+    missing = [f for f in _REQUIRED if f not in table]
+    if missing:
+        raise RigFileError(f"{where}: missing field(s) {', '.join(missing)}")
+    name = table["name"]
+    if not isinstance(name, str) or not name:
+        raise RigFileError(f"{where}: field 'name' must be a non-empty string, got {name!r}")
+    where = f"{where} (camera {name!r})"
+    size = _array(table, "size", (2,), where)
+    if np.any(size != np.round(size)):
+        raise RigFileError(f"{where}: field 'size' must be integers, got {table['size']}")
+    if np.any(size <= 0):
+        raise RigFileError(f"{where}: field 'size' must be positive, got {table['size']}")
+    K = _array(table, "matrix", (3, 3), where)
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise RigFileError(
+            f"{where}: field 'matrix' has a non-positive focal length "
+            f"(fx={K[0, 0]}, fy={K[1, 1]})"
+        )
+    dist = _array(table, "distortions", (5,), where, allow_shorter=True)
+    rot = np.asarray(table["rotation"], dtype=object)
+    if rot.shape == (3, 3):
+        R = _array(table, "rotation", (3, 3), where)
+        err = float(np.abs(R @ R.T - np.eye(3)).max())
+        if err > 1e-6 or np.linalg.det(R) < 0:
+            raise RigFileError(
+                f"{where}: field 'rotation' is not a rotation matrix "
+                f"(|R R^T - I| = {err:.3g}, det = {np.linalg.det(R):.4f})"
+            )
+    else:
+        import cv2
+
+        rvec = _array(table, "rotation", (3,), where)
+        R = cv2.Rodrigues(rvec)[0]
+    t = _array(table, "translation", (3,), where)
+    try:
+        return Camera(name=name, size=(int(size[0]), int(size[1])), K=K, dist=dist, R=R, t=t)
+    except CameraModelError as e:
+        raise RigFileError(f"{where}: {e}") from None
+
+
+def _array(table: dict, fname: str, shape: tuple[int, ...], where: str,
+           allow_shorter: bool = False) -> np.ndarray:
+    raw = table[fname]
+    try:
+        arr = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise RigFileError(f"{where}: field {fname!r} must be numbers of shape {shape}, got {raw!r}")
+    if allow_shorter and arr.ndim == 1 and 1 <= arr.shape[0] < shape[0]:
+        arr = np.concatenate([arr, np.zeros(shape[0] - arr.shape[0])])
+    if arr.shape != shape:
+        raise RigFileError(f"{where}: field {fname!r} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise RigFileError(f"{where}: field {fname!r} has non-finite values: {raw!r}")
+    return arr
+
+
+def _plain(value: Any) -> Any:
+    """Convert numpy scalars and arrays in metadata to TOML-writable types."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items() if v is not None}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

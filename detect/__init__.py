@@ -1,0 +1,1 @@
+"""detect: placeholder package; its stage is built by a later issue."""

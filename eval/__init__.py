@@ -1,0 +1,1 @@
+"""eval: placeholder package; its stage is built by a later issue."""

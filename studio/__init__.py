@@ -1,0 +1,1 @@
+"""studio: placeholder package; its stage is built by a later issue."""

@@ -1,0 +1,1 @@
+"""triangulate: placeholder package; its stage is built by a later issue."""
