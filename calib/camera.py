@@ -175,7 +175,7 @@ class Camera:
             raise CameraModelError(f"camera name must be a non-empty string, got {self.name!r}")
         try:
             size = tuple(int(v) for v in self.size)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise CameraModelError(f"{where}: size must be (width, height), got {self.size!r}")
         if len(size) != 2 or any(float(a) != b for a, b in zip(self.size, size)):
             raise CameraModelError(
@@ -307,9 +307,11 @@ class Camera:
     @property
     def rvec(self) -> np.ndarray:
         """Rodrigues vector of ``R``, (3,) float, radians."""
-        import cv2
+        # Not cv2.Rodrigues: within ~1e-5 rad of a half turn it snaps the angle
+        # to pi, losing up to 1e-5 rad; scipy's quaternion route stays ~1e-15.
+        from scipy.spatial.transform import Rotation
 
-        return cv2.Rodrigues(self.R)[0].ravel()
+        return Rotation.from_matrix(self.R).as_rotvec()
 
     @property
     def fov_deg(self) -> tuple[float, float]:

@@ -130,8 +130,8 @@ class Rig:
                 "rotation": c.rvec.tolist(),
                 "translation": c.t.tolist(),
             }
-        meta = {"units": "m", "n_cameras": len(self.cameras)}
-        meta.update(_plain(self.metadata))
+        meta = _plain(self.metadata)  # the file's own facts win over stale copies
+        meta.update({"units": "m", "n_cameras": len(self.cameras)})
         doc["metadata"] = meta
         return doc
 
@@ -152,7 +152,10 @@ class Rig:
         text = tomli_w.dumps(self.to_dict())
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        umask = os.umask(0)
+        os.umask(umask)
         try:
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0o600 would make the file private
             with os.fdopen(fd, "w", encoding="utf-8") as f:
                 f.write(text)
             os.replace(tmp, path)
@@ -206,13 +209,16 @@ def _camera_from_table(key: str, table: Any, source: str) -> Camera:
     where = f"{source}: [{key}]"
     if not isinstance(table, dict):
         raise RigFileError(f"{where} must be a table")
+    name = table.get("name")
+    if isinstance(name, str) and name:
+        where = f"{where} (camera {name!r})"
     missing = [f for f in _REQUIRED if f not in table]
     if missing:
         raise RigFileError(f"{where}: missing field(s) {', '.join(missing)}")
-    name = table["name"]
     if not isinstance(name, str) or not name:
         raise RigFileError(f"{where}: field 'name' must be a non-empty string, got {name!r}")
-    where = f"{where} (camera {name!r})"
+    if table.get("fisheye", False):
+        raise RigFileError(f"{where}: fisheye cameras are not supported (field 'fisheye')")
     size = _array(table, "size", (2,), where)
     if np.any(size != np.round(size)):
         raise RigFileError(f"{where}: field 'size' must be integers, got {table['size']}")

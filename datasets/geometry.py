@@ -212,7 +212,7 @@ class CylinderOccluder:
         for sign in (-1.0, 1.0):
             ts = np.full(len(dirs), np.inf)
             ts[ok] = (-B[ok] + sign * sq) / (2 * A[ok])
-            s = (w @ a) + ts * (dirs @ a)  # axial coordinate of the hit
+            s = (w @ a) + np.where(np.isfinite(ts), ts, 0.0) * (dirs @ a)  # axial coord. of hit
             good = np.isfinite(ts) & (ts > 0) & (s >= 0) & (s <= length)
             t = np.where(good & (ts < t), ts, t)
         # Inside the infinite cylinder's radius already: the side is not hit from outside.

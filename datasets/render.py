@@ -1,0 +1,475 @@
+"""Ray-cast images of retroreflective marker spheres.
+
+Only a region of interest (ROI) around each marker's silhouette is rendered.
+Every ROI pixel is sampled by ``samples x samples`` rays through sub-pixel
+positions; lens distortion is honoured by undistorting each pixel centre
+exactly (Newton) and mapping the sub-pixel offsets through the local inverse
+Jacobian of the distortion (error below 1e-6 px for a mild lens, see the
+tests). Each ray is intersected with the marker sphere, the other markers and
+the occluders; rays that reach the marker's surface first and do not land on
+tape return light with a brightness ``cos(theta) ** limb_exponent``, ``theta``
+the angle between the surface normal and the ray (the LED ring sits at the
+lens, so lighting and viewing directions coincide). Exposure falls with the
+square of the distance (see :class:`datasets.sensor.Sensor`). The pixel values
+are blurred by a Gaussian point-spread function, then read out by the sensor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from calib.camera import Camera, _distortion_jacobian, distort_normalized
+from datasets.geometry import SceneFrame, sphere_hit_distance
+from datasets.sensor import Sensor
+from datasets.silhouette import silhouette_boundary, silhouette_ellipse
+
+__all__ = ["Optics", "Extras", "ViewSignal", "render_signal", "render_view", "TRUTH2D_COLUMNS"]
+
+TRUTH2D_COLUMNS = [
+    "frame", "camera", "marker", "kind", "x_proj", "y_proj", "x_ellipse", "y_ellipse",
+    "semi_major_px", "semi_minor_px", "angle_deg", "depth_m", "visible_fraction",
+    "taped_fraction", "blocked_fraction", "occluded", "at_border", "peak_e", "peak_dn",
+    "saturated",
+]
+
+
+@dataclass(frozen=True)
+class Optics:
+    """Lens-side rendering settings.
+
+    Parameters
+    ----------
+    samples : int
+        Rays per pixel along each axis (``samples**2`` rays a pixel).
+    psf_sigma_px : float
+        Standard deviation of the Gaussian point-spread function, px; 0 = no blur.
+    limb_exponent : float
+        Brightness ``cos(theta) ** limb_exponent``; 1 is Lambertian, 0 uniform.
+    """
+
+    samples: int = 4
+    psf_sigma_px: float = 0.6
+    limb_exponent: float = 1.0
+
+    def __post_init__(self) -> None:
+        if int(self.samples) != self.samples or self.samples < 1:
+            raise ValueError(f"Optics.samples must be a positive integer, got {self.samples}")
+        if not (self.psf_sigma_px >= 0 and np.isfinite(self.psf_sigma_px)):
+            raise ValueError(f"Optics.psf_sigma_px must be >= 0, got {self.psf_sigma_px}")
+        if not (self.limb_exponent >= 0 and np.isfinite(self.limb_exponent)):
+            raise ValueError(f"Optics.limb_exponent must be >= 0, got {self.limb_exponent}")
+
+    @property
+    def pad_px(self) -> int:
+        """Margin added around each silhouette so the blur stays inside the ROI."""
+        return int(np.ceil(4.0 * self.psf_sigma_px)) + 1
+
+
+@dataclass(frozen=True)
+class Extras:
+    """Light that is not a marker.
+
+    Parameters
+    ----------
+    spurious_per_view : float
+        Mean number of small spurious reflections (glints) per image (Poisson).
+    spurious_sigma_px : (float, float)
+        Range of their Gaussian widths, px.
+    spurious_peak_fraction : (float, float)
+        Range of their peak signal as a fraction of the full well.
+    clutter_patches : int
+        Faint, diffuse static patches per camera (ambient infrared).
+    clutter_sigma_px : (float, float)
+        Range of their Gaussian widths, px.
+    clutter_peak_e : (float, float)
+        Range of their peaks, electrons.
+    seed : int
+        Seed of the static clutter (per camera, combined with the camera name).
+    """
+
+    spurious_per_view: float = 0.0
+    spurious_sigma_px: tuple[float, float] = (0.5, 1.2)
+    spurious_peak_fraction: tuple[float, float] = (0.3, 1.0)
+    clutter_patches: int = 0
+    clutter_sigma_px: tuple[float, float] = (4.0, 12.0)
+    clutter_peak_e: tuple[float, float] = (50.0, 300.0)
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class ViewSignal:
+    """Expected signal (electrons, before noise) of one view, kept sparse.
+
+    Attributes
+    ----------
+    shape : (int, int)
+        Image ``(height, width)``.
+    flat_index : (P,) int64
+        Flat pixel indices ``row * width + col``; a pixel may appear more than
+        once (overlapping ROIs), its values then add.
+    electrons : (P,) float64
+        Expected signal electrons, blurred.
+    truth : pandas.DataFrame
+        One row per rendered marker or glint, columns :data:`TRUTH2D_COLUMNS`
+        except ``frame`` and ``camera``.
+    """
+
+    shape: tuple[int, int]
+    flat_index: np.ndarray
+    electrons: np.ndarray
+    truth: pd.DataFrame = field(repr=False)
+
+    def dense(self) -> np.ndarray:
+        """The expected signal as a (height, width) float64 image, electrons."""
+        h, w = self.shape
+        return np.bincount(self.flat_index, weights=self.electrons, minlength=h * w).reshape(h, w)
+
+
+# ---------------------------------------------------------------------- ROI geometry
+def _rois(camera: Camera, centers_cam: np.ndarray, radius: np.ndarray, pad: int):
+    """Pixel bounding boxes (x0, y0, x1, y1 inclusive) of visible silhouettes, and which."""
+    w, h = camera.size
+    dist = np.linalg.norm(centers_cam, axis=1)
+    with np.errstate(invalid="ignore"):
+        sin_b = radius / dist
+        u_z = centers_cam[:, 2] / dist
+        # The whole cone in front of the camera plane (with margin), finite rows only.
+        ok = np.isfinite(dist) & (dist > radius * 1.001) & (u_z > sin_b + 0.02)
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return idx, np.zeros((0, 4), dtype=np.int64)
+    bnd = silhouette_boundary(centers_cam[idx], radius[idx], n_points=24)
+    m = len(idx)
+    px = camera.normalized_to_pixels(bnd.reshape(-1, 2)).reshape(m, -1, 2)
+    # Distortion far outside the field of view can fold; drop markers far off-image.
+    lo = np.nanmin(px, axis=1)
+    hi = np.nanmax(px, axis=1)
+    x0 = np.floor(lo[:, 0]).astype(np.int64) - pad
+    y0 = np.floor(lo[:, 1]).astype(np.int64) - pad
+    x1 = np.ceil(hi[:, 0]).astype(np.int64) + pad
+    y1 = np.ceil(hi[:, 1]).astype(np.int64) + pad
+    inside = (x1 >= 0) & (y1 >= 0) & (x0 <= w - 1) & (y0 <= h - 1)
+    big = (hi - lo).max(axis=1) < max(w, h)  # guard against folded distortion
+    keep = inside & big & np.all(np.isfinite(px), axis=(1, 2))
+    box = np.stack([x0, y0, x1, y1], axis=1)[keep]
+    return idx[keep], box
+
+
+def _subpixel_normalized(camera: Camera, px: np.ndarray, py: np.ndarray, n: int) -> np.ndarray:
+    """Undistorted normalised coordinates of the n x n sub-samples of each pixel.
+
+    Returns
+    -------
+    (P, n*n, 2) float
+    """
+    K = camera.K
+    fx, fy = K[0, 0], K[1, 1]
+    o = (np.arange(n) + 0.5) / n - 0.5
+    ox, oy = np.meshgrid(o, o)
+    dxd = ox.ravel() / fx  # offsets in distorted normalised units
+    dyd = oy.ravel() / fy
+    centres = camera.pixels_to_normalized(np.stack([px, py], axis=1).astype(np.float64))
+    if not np.any(camera.dist):
+        return centres[:, None, :] + np.stack([dxd, dyd], axis=-1)[None, :, :]
+    a, b, c, d = _distortion_jacobian(centres[:, 0], centres[:, 1], camera.dist)
+    det = a * d - b * c
+    # Inverse Jacobian applied to the distorted offsets.
+    ux = (d[:, None] * dxd[None, :] - b[:, None] * dyd[None, :]) / det[:, None]
+    uy = (-c[:, None] * dxd[None, :] + a[:, None] * dyd[None, :]) / det[:, None]
+    return np.stack([centres[:, 0:1] + ux, centres[:, 1:2] + uy], axis=-1)
+
+
+def _gaussian_patch(x0: float, y0: float, sigma: float, peak: float, half: int):
+    """Pixel-integrated 2D Gaussian spot: (flat pixel x, y arrays, values)."""
+    from scipy.special import ndtr
+
+    cx, cy = int(round(x0)), int(round(y0))
+    xs = np.arange(cx - half, cx + half + 1)
+    ys = np.arange(cy - half, cy + half + 1)
+    gx = ndtr((xs + 0.5 - x0) / sigma) - ndtr((xs - 0.5 - x0) / sigma)
+    gy = ndtr((ys + 0.5 - y0) / sigma) - ndtr((ys - 0.5 - y0) / sigma)
+    vals = peak * 2 * np.pi * sigma**2 * np.outer(gy, gx)
+    X, Y = np.meshgrid(xs, ys)
+    return X.ravel(), Y.ravel(), vals.ravel()
+
+
+@dataclass(frozen=True, eq=False)
+class _Cast:
+    """Per-pixel result of ray casting the cast boxes of ``m`` markers."""
+
+    mi: np.ndarray         # (P,) int: marker (row in the rendered subset) of each pixel
+    starts: np.ndarray     # (m + 1,) int: pixel ranges per marker
+    shade_sum: np.ndarray  # (P,) float: sum over the pixel's rays of lit * shading
+    n_hit: np.ndarray      # (m,) rays meeting the sphere (silhouette area, in rays)
+    n_lit: np.ndarray      # (m,) of those, lit (visible, untaped)
+    n_tape: np.ndarray     # (m,) of those, on tape
+    n_block: np.ndarray    # (m,) of those, behind another marker or an occluder
+
+
+def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R: np.ndarray,
+          box: np.ndarray, n: int, limb_exponent: float) -> _Cast:
+    m = len(idx)
+    mi, px, py, starts = _box_pixels(box)
+
+    xs = _subpixel_normalized(camera, px, py, n)  # (P, S, 2)
+    inv = 1.0 / np.sqrt(xs[..., 0] ** 2 + xs[..., 1] ** 2 + 1.0)
+    dx, dy, dz = xs[..., 0] * inv, xs[..., 1] * inv, inv  # unit rays, camera frame, (P, S)
+    cx, cy, cz = (Cc[mi, k][:, None] for k in range(3))
+    b = dx * cx + dy * cy + dz * cz
+    disc = b * b - (cx * cx + cy * cy + cz * cz - (R[mi] ** 2)[:, None])
+    hit = disc >= 0
+    t = np.where(hit, b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
+    blocked = np.zeros_like(hit)
+
+    def rays(i):
+        sl = slice(starts[i], starts[i + 1])
+        return sl, np.stack([dx[sl].ravel(), dy[sl].ravel(), dz[sl].ravel()], axis=1)
+
+    # Other markers in front: pairs of overlapping boxes (a loop over pairs, not pixels).
+    if m > 1:
+        ov = ((box[:, None, 0] <= box[None, :, 2]) & (box[None, :, 0] <= box[:, None, 2])
+              & (box[:, None, 1] <= box[None, :, 3]) & (box[None, :, 1] <= box[:, None, 3]))
+        np.fill_diagonal(ov, False)
+        for i, j in zip(*np.nonzero(ov)):
+            sl, dd = rays(i)
+            tj = sphere_hit_distance(np.zeros(3), dd, Cc[j], R[j]).reshape(t[sl].shape)
+            blocked[sl] |= tj < t[sl]
+    # Occluders: only the rays of markers whose cone meets the occluder's bounding cone.
+    if frame.occluders and m:
+        cam_c = camera.center
+        dist_m = np.linalg.norm(Cc, axis=1)
+        u = Cc / dist_m[:, None]
+        beta = np.arcsin(np.clip(R / dist_m, 0, 1))
+        for occ in frame.occluders:
+            oc, orad = occ.bounding_sphere()
+            v = camera.R @ (oc - cam_c)
+            dv = np.linalg.norm(v)
+            if dv <= orad:
+                cand = np.arange(m)
+            else:
+                ang = np.arccos(np.clip(u @ (v / dv), -1, 1))
+                cand = np.flatnonzero((ang <= beta + np.arcsin(orad / dv) + 1e-6)
+                                      & (dv - orad < dist_m + R))
+            for i in cand:
+                sl, dd = rays(i)
+                to = occ.hit_distance(cam_c, dd @ camera.R).reshape(t[sl].shape)
+                blocked[sl] |= to < t[sl]
+
+    tt = np.where(hit, t, 0.0)
+    rinv = (1.0 / R[mi])[:, None]
+    nx, ny, nz = (dx * tt - cx) * rinv, (dy * tt - cy) * rinv, (dz * tt - cz) * rinv
+    axis_c = frame.tape_axis[idx] @ camera.R.T  # tape axes in the camera frame
+    has_tape = np.any(axis_c != 0, axis=1)
+    taped = np.zeros_like(hit)
+    if np.any(has_tape):
+        ax, ay, az = (axis_c[mi, k][:, None] for k in range(3))
+        taped = hit & has_tape[mi][:, None] & (
+            nx * ax + ny * ay + nz * az > frame.tape_cos[idx][mi][:, None])
+    lit = hit & ~blocked & ~taped
+    if limb_exponent:
+        cos_theta = np.clip(-(nx * dx + ny * dy + nz * dz), 0.0, 1.0)
+        shade = np.where(lit, cos_theta**limb_exponent, 0.0)
+    else:
+        shade = lit.astype(np.float64)
+
+    def per_marker(mask):
+        return np.bincount(mi, weights=mask.sum(axis=1), minlength=m)
+
+    return _Cast(mi=mi, starts=starts, shade_sum=shade.sum(axis=1), n_hit=per_marker(hit),
+                 n_lit=per_marker(lit), n_tape=per_marker(taped),
+                 n_block=per_marker(hit & blocked & ~taped))
+
+
+def _box_pixels(box: np.ndarray):
+    """Flat pixel coordinates of a list of inclusive boxes, row-major within each box.
+
+    Returns ``(marker index, x, y, starts)``: (P,), (P,), (P,) int and (m + 1,) int.
+    """
+    bw = box[:, 2] - box[:, 0] + 1
+    bh = box[:, 3] - box[:, 1] + 1
+    npix = bw * bh
+    starts = np.concatenate([[0], np.cumsum(npix)])
+    mi = np.repeat(np.arange(len(box)), npix)
+    local = np.arange(starts[-1]) - starts[mi]
+    return mi, box[mi, 0] + local % bw[mi], box[mi, 1] + local // bw[mi], starts
+
+
+def _blur(box: np.ndarray, values: np.ndarray, starts: np.ndarray, optics: Optics,
+          size: tuple[int, int]):
+    """Blur each marker's cast box into a box padded for the PSF, clipped to the image.
+
+    Returns flat x and y (P,) int arrays and a list of per-marker value arrays.
+    """
+    w, h = size
+    pad = optics.pad_px if optics.psf_sigma_px > 0 else 0
+    big_box = np.clip(box + [-pad, -pad, pad, pad], 0, [w - 1, h - 1, w - 1, h - 1])
+    _, px, py, _ = _box_pixels(big_box)
+    vs = []
+    for i in range(len(box)):
+        x0, y0, x1, y1 = box[i]
+        bx0, by0, bx1, by1 = big_box[i]
+        big = np.zeros((by1 - by0 + 1, bx1 - bx0 + 1))
+        big[y0 - by0:y1 - by0 + 1, x0 - bx0:x1 - bx0 + 1] = (
+            values[starts[i]:starts[i + 1]].reshape(y1 - y0 + 1, x1 - x0 + 1))
+        if pad:
+            big = cv2.GaussianBlur(big, (0, 0), optics.psf_sigma_px,
+                                   borderType=cv2.BORDER_CONSTANT)
+        vs.append(big.ravel())
+    return px, py, vs
+
+
+# ---------------------------------------------------------------------- main render
+def render_signal(camera: Camera, frame: SceneFrame, optics: Optics = Optics(),
+                  sensor: Sensor = Sensor(), extras: Extras | None = None,
+                  rng: np.random.Generator | None = None) -> ViewSignal:
+    """Ray-cast the expected (noise-free) signal of one camera's view.
+
+    Parameters
+    ----------
+    camera : Camera
+    frame : SceneFrame
+        Markers, tape and occluders at this instant.
+    optics : Optics
+    sensor : Sensor
+        Only its exposure (``marker_peak_e`` at ``reference_distance_m``) is used here.
+    extras : Extras, optional
+        Spurious reflections (drawn with ``rng``) and static clutter.
+    rng : numpy.random.Generator, optional
+        Needed only when ``extras.spurious_per_view > 0``.
+
+    Returns
+    -------
+    ViewSignal
+    """
+    w, h = camera.size
+    n = int(optics.samples)
+    Cc_all = camera.to_camera(frame.positions) if frame.n_markers else np.zeros((0, 3))
+    idx, box = _rois(camera, Cc_all, frame.radius_m, 1)
+    at_border = (box[:, 0] < 0) | (box[:, 1] < 0) | (box[:, 2] > w - 1) | (box[:, 3] > h - 1)
+    box = np.clip(box, 0, [w - 1, h - 1, w - 1, h - 1])
+    m = len(idx)
+    Cc = Cc_all[idx]
+    R = frame.radius_m[idx]
+    cast = _cast(camera, frame, idx, Cc, R, box, n, optics.limb_exponent)
+    dist = np.linalg.norm(Cc, axis=1)
+    values = cast.shade_sum / n**2 * sensor.peak_e_at(dist)[cast.mi]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vis = cast.n_lit / cast.n_hit
+        tape_frac = cast.n_tape / cast.n_hit
+        block_frac = cast.n_block / cast.n_hit
+
+    px, py, values = _blur(box, values, cast.starts, optics, (w, h))
+    starts = np.concatenate([[0], np.cumsum([len(v) for v in values])])
+    values = np.concatenate(values) if m else np.zeros(0)
+    peak_sig = np.array([values[starts[i]:starts[i + 1]].max(initial=0.0) for i in range(m)])
+
+    ell = silhouette_ellipse(camera.K, Cc, R) if m else None
+    proj = camera.project(frame.positions[idx]) if m else np.zeros((0, 2))
+    if m:
+        K = camera.K
+        ideal = ell.center
+        nrm = np.stack([(ideal[:, 0] - K[0, 2]) / K[0, 0], (ideal[:, 1] - K[1, 2]) / K[1, 1]], 1)
+        ell_px = camera.normalized_to_pixels(nrm)
+    else:
+        ell_px = np.zeros((0, 2))
+    truth = {
+        "marker": frame.marker_ids[idx],
+        "kind": np.full(m, "marker", dtype=object),
+        "x_proj": proj[:, 0], "y_proj": proj[:, 1],
+        "x_ellipse": ell_px[:, 0], "y_ellipse": ell_px[:, 1],
+        "semi_major_px": ell.semi_axes[:, 0] if m else np.zeros(0),
+        "semi_minor_px": ell.semi_axes[:, 1] if m else np.zeros(0),
+        "angle_deg": np.degrees(ell.angle_rad) if m else np.zeros(0),
+        "depth_m": Cc[:, 2],
+        "visible_fraction": vis, "taped_fraction": tape_frac, "blocked_fraction": block_frac,
+        "occluded": cast.n_lit < cast.n_hit, "at_border": at_border,
+        "peak_e": peak_sig,
+    }
+    flat = [py * w + px]
+    vals = [values]
+    if extras is not None:
+        fx, vx, trows = _extras_signal(camera, sensor, extras, rng)
+        flat.append(fx)
+        vals.append(vx)
+        if trows is not None:
+            truth = {k: np.concatenate([np.asarray(v), np.asarray(trows[k])]) for k, v in truth.items()}
+    df = pd.DataFrame(truth)
+    df["peak_dn"] = sensor.expected_dn(df["peak_e"].to_numpy())
+    df["saturated"] = df["peak_dn"] >= sensor.max_dn
+    return ViewSignal(shape=(h, w), flat_index=np.concatenate(flat).astype(np.int64),
+                      electrons=np.concatenate(vals), truth=df)
+
+
+def _extras_signal(camera: Camera, sensor: Sensor, extras: Extras, rng):
+    """Static clutter and random glints: flat indices, electrons, glint truth rows."""
+    w, h = camera.size
+    xs, ys, vs = [], [], []
+    seed = np.random.SeedSequence([extras.seed, *camera.name.encode()])
+    crng = np.random.default_rng(seed)
+    for _ in range(extras.clutter_patches):
+        s = crng.uniform(*extras.clutter_sigma_px)
+        x, y, v = _gaussian_patch(crng.uniform(0, w - 1), crng.uniform(0, h - 1), s,
+                                  crng.uniform(*extras.clutter_peak_e), int(np.ceil(3 * s)))
+        xs.append(x), ys.append(y), vs.append(v)
+    rows = None
+    k = int(rng.poisson(extras.spurious_per_view)) if (rng is not None and extras.spurious_per_view > 0) else 0
+    if k:
+        gx = rng.uniform(0, w - 1, k)
+        gy = rng.uniform(0, h - 1, k)
+        gs = rng.uniform(*extras.spurious_sigma_px, k)
+        gp = rng.uniform(*extras.spurious_peak_fraction, k) * sensor.full_well_e
+        peaks = []
+        for x0, y0, s, p in zip(gx, gy, gs, gp):
+            x, y, v = _gaussian_patch(x0, y0, s, p, int(np.ceil(4 * s)) + 1)
+            xs.append(x), ys.append(y), vs.append(v)
+            peaks.append(v.max())
+        nan = np.full(k, np.nan)
+        rows = {
+            "marker": np.full(k, -1), "kind": np.full(k, "spurious", dtype=object),
+            "x_proj": gx, "y_proj": gy, "x_ellipse": gx, "y_ellipse": gy,
+            "semi_major_px": gs, "semi_minor_px": gs, "angle_deg": nan, "depth_m": nan,
+            "visible_fraction": np.ones(k), "taped_fraction": np.zeros(k),
+            "blocked_fraction": np.zeros(k), "occluded": np.zeros(k, bool),
+            "at_border": np.zeros(k, bool), "peak_e": np.array(peaks),
+        }
+    if not xs:
+        return np.zeros(0, np.int64), np.zeros(0), rows
+    x = np.concatenate(xs)
+    y = np.concatenate(ys)
+    v = np.concatenate(vs)
+    ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    return (y[ok] * w + x[ok]).astype(np.int64), v[ok], rows
+
+
+def render_view(camera: Camera, frame: SceneFrame, rng: np.random.Generator,
+                optics: Optics = Optics(), sensor: Sensor = Sensor(),
+                extras: Extras | None = None) -> tuple[np.ndarray, pd.DataFrame]:
+    """Render one camera's image of a scene frame, with noise.
+
+    Parameters
+    ----------
+    camera : Camera
+    frame : SceneFrame
+    rng : numpy.random.Generator
+        Source of all randomness (noise, glints): same seed, same image.
+    optics, sensor, extras
+        See :class:`Optics`, :class:`~datasets.sensor.Sensor`, :class:`Extras`.
+
+    Returns
+    -------
+    image : (height, width) uint8 or uint16, DN
+    truth : pandas.DataFrame
+        One row per marker (or glint) whose image reaches into the frame;
+        columns :data:`TRUTH2D_COLUMNS` without ``frame`` and ``camera``.
+    """
+    sig = render_signal(camera, frame, optics, sensor, extras, rng)
+    img = sensor.background(sig.shape, rng)
+    if len(sig.flat_index):
+        uniq, inv = np.unique(sig.flat_index, return_inverse=True)
+        e = np.bincount(inv, weights=sig.electrons, minlength=len(uniq))
+        img.flat[uniq] = sensor.digitise(e, rng)
+    return img, sig.truth

@@ -1,0 +1,158 @@
+"""Render a scene into a take on disk, and summarise a simulated take."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pandas as pd
+
+from datasets.render import TRUTH2D_COLUMNS, render_view
+from datasets.scenes import SceneTake, make_scene
+from datasets.takes import Take, write_take
+
+__all__ = ["FRAME_ARGUMENT", "render_frames", "simulate", "summarise_truth"]
+
+log = logging.getLogger(__name__)
+
+FRAME_ARGUMENT = {"study": "n_images", "bar": "n_frames", "calibration": "n_frames",
+                  "walk": "n_frames"}
+"""Which keyword of each scene's builder the command line's ``--frames`` sets."""
+
+
+def frame_rng(seed: int, frame: int, camera_index: int) -> np.random.Generator:
+    """The random generator of one image: independent of the order images are made in."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(frame), int(camera_index)]))
+
+
+def render_frames(scene: SceneTake, seed: int, truth_rows: list | None = None,
+                  frames: range | None = None) -> Iterator[tuple[int, list[np.ndarray]]]:
+    """Render every camera's image of each frame of a scene.
+
+    Parameters
+    ----------
+    scene : SceneTake
+    seed : int
+        Noise seed; image ``(frame, camera)`` uses :func:`frame_rng`.
+    truth_rows : list, optional
+        If given, each image's 2D truth (a DataFrame with ``frame`` and
+        ``camera`` columns) is appended to it.
+    frames : range, optional
+        Frame numbers to render (default all).
+
+    Yields
+    ------
+    (int, list of ndarray)
+        Frame number and one (height, width) image per rig camera.
+    """
+    for f in frames if frames is not None else range(len(scene.frames)):
+        images = []
+        for ci, cam in enumerate(scene.rig):
+            img, truth = render_view(cam, scene.frames[f], frame_rng(seed, f, ci),
+                                     scene.optics, scene.sensor, scene.extras)
+            images.append(img)
+            if truth_rows is not None:
+                truth.insert(0, "camera", cam.name)
+                truth.insert(0, "frame", f)
+                truth_rows.append(truth)
+        yield f, images
+
+
+def _concat_truth(rows: list) -> pd.DataFrame:
+    if not rows:
+        return pd.DataFrame({c: [] for c in TRUTH2D_COLUMNS})
+    df = pd.concat(rows, ignore_index=True)
+    return df[TRUTH2D_COLUMNS]
+
+
+def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = None,
+             seed: int = 0, overwrite: bool = False, progress: bool | None = None,
+             **scene_kwargs) -> Take:
+    """Simulate a scene of the studio and write it as a take folder.
+
+    Parameters
+    ----------
+    scene_name : {"study", "bar", "calibration", "walk"}
+    out : path
+        Take folder to write (written atomically).
+    frames : int, optional
+        Number of frames (for ``study``: images per set; ``bar``: frames per
+        set); default the scene's own.
+    seed : int
+        Seed of the scene and of the noise.
+    overwrite : bool
+        Replace an existing take at ``out``.
+    progress : bool or None
+        Progress bar on stderr (None: only on a terminal).
+    **scene_kwargs
+        Further arguments of the scene builder (see :mod:`datasets.scenes`).
+
+    Returns
+    -------
+    Take
+        The take as written.
+    """
+    if scene_name not in FRAME_ARGUMENT:
+        raise ValueError(f"unknown scene {scene_name!r}; choose one of {sorted(FRAME_ARGUMENT)}")
+    if frames is not None:
+        if frames < 1:
+            raise ValueError(f"frames must be at least 1, got {frames}")
+        scene_kwargs[FRAME_ARGUMENT[scene_name]] = frames
+    scene = make_scene(scene_name, seed=seed, **scene_kwargs)
+    rows: list = []
+    params = dict(scene.params, segments={k: list(v) for k, v in scene.segments.items()},
+                  optics=vars(scene.optics), sensor=scene.sensor.to_dict(),
+                  extras=None if scene.extras is None else vars(scene.extras),
+                  labels=list(scene.labels))
+    take = write_take(Path(out), scene.rig, _Sized(render_frames(scene, seed, rows), len(scene.frames)),
+                      truth3d=scene.truth3d(), truth2d=lambda: _concat_truth(rows),
+                      scene=scene.name, params=params, seed=seed, fps=scene.fps,
+                      overwrite=overwrite, progress=progress)
+    return take
+
+
+class _Sized:
+    """An iterator that knows its length (for the progress bar)."""
+
+    def __init__(self, it, n: int) -> None:
+        self._it, self._n = it, n
+
+    def __iter__(self):
+        return iter(self._it)
+
+    def __len__(self) -> int:
+        return self._n
+
+
+def summarise_truth(truth2d: pd.DataFrame, n_frames: int) -> pd.DataFrame:
+    """Per-camera summary of a simulated take's 2D truth.
+
+    Parameters
+    ----------
+    truth2d : DataFrame
+        The take's ``truth2d`` table (columns :data:`~datasets.render.TRUTH2D_COLUMNS`).
+    n_frames : int
+        Frames in the take.
+
+    Returns
+    -------
+    DataFrame
+        Index ``camera``; columns ``markers_per_image``, ``radius_px`` (median
+        semi-minor axis), ``peak_dn`` (median), ``saturated_pct``,
+        ``occluded_pct``, ``spurious_per_image``.
+    """
+    mk = truth2d[truth2d["kind"] == "marker"]
+    sp = truth2d[truth2d["kind"] == "spurious"]
+    g = mk.groupby("camera", sort=False)
+    out = pd.DataFrame({
+        "markers_per_image": g.size() / n_frames,
+        "radius_px": g["semi_minor_px"].median(),
+        "peak_dn": g["peak_dn"].median(),
+        "saturated_pct": 100 * g["saturated"].mean(),
+        "occluded_pct": 100 * g["occluded"].mean(),
+    })
+    out["spurious_per_image"] = sp.groupby("camera").size().reindex(out.index).fillna(0) / n_frames
+    return out

@@ -1,0 +1,649 @@
+"""Takes on disk: a rig, per-camera frames, optional ground truth, and a manifest.
+
+A take written by :func:`write_take` is a folder holding ``rig.toml``
+(:meth:`calib.Rig.save`), ``frames/<camera>/<frame:06d>.png`` (single-channel
+uint8 or uint16), optional ``truth.parquet`` (3D) and ``truth2d.parquet`` (2D),
+and ``manifest.json``. :func:`open_take` also reads plain image folders and
+videos, so real footage and simulated takes share the :class:`Take` interface.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from bisect import bisect_left
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from calib.camera import Camera
+from calib.rig import Rig
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Take", "TakeError", "open_take", "write_take"]
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+IMAGE_EXTENSIONS = frozenset({".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp"})
+VIDEO_EXTENSIONS = frozenset({".mp4", ".avi", ".mkv", ".mov", ".m4v", ".mpg", ".mpeg", ".webm"})
+_BIT_DEPTH = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}
+_TRUTH_FILES = {"truth3d": "truth.parquet", "truth2d": "truth2d.parquet"}
+_EXPECTED = (
+    "expected a take folder (with manifest.json), a folder of images or of per-camera "
+    f"image subfolders ({', '.join(sorted(IMAGE_EXTENSIONS))}), or video files "
+    f"({', '.join(sorted(VIDEO_EXTENSIONS))})"
+)
+
+
+class TakeError(ValueError):
+    """A take, image folder or video is invalid (the message names the input)."""
+
+
+# ---------------------------------------------------------------------- image sources
+def _to_grey(img: np.ndarray) -> np.ndarray:
+    """(H, W[, C]) BGR/BGRA/grey+alpha -> (H, W), same dtype."""
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    return img[:, :, 0] if img.ndim == 3 else img
+
+
+def _read_image(path: Path, convert_colour: bool) -> np.ndarray:
+    try:
+        data = np.fromfile(path, dtype=np.uint8)  # + imdecode: non-ASCII paths work too
+    except FileNotFoundError:
+        raise FileNotFoundError(f"image file not found: {path}") from None
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise TakeError(f"{path}: not a readable image")
+    if img.ndim != 2:
+        if not convert_colour:
+            raise TakeError(f"{path}: expected a single-channel image, got shape {img.shape}")
+        img = _to_grey(img)
+    if img.dtype not in _BIT_DEPTH:
+        raise TakeError(f"{path}: image dtype must be uint8 or uint16, got {img.dtype}")
+    return img
+
+
+@dataclass(frozen=True)
+class _ImageFiles:
+    """One image file per camera per frame."""
+
+    path_of: Callable[[str, int], Path]
+    convert_colour: bool
+
+    def read(self, camera: str, frame: int) -> np.ndarray:
+        return _read_image(self.path_of(camera, frame), self.convert_colour)
+
+    def iterate(self, cameras: list[str], frames: list[int]) -> Iterator[tuple[int, dict]]:
+        for f in frames:
+            yield f, {c: self.read(c, f) for c in cameras}
+
+
+def _open_capture(file: Path) -> cv2.VideoCapture:
+    cap = cv2.VideoCapture(str(file))
+    if not cap.isOpened():
+        cap.release()
+        raise TakeError(f"{file}: OpenCV cannot open this file as a video; {_EXPECTED}")
+    return cap
+
+
+def _decode(cap: cv2.VideoCapture, file: Path, frame: int) -> np.ndarray:
+    ok, img = cap.read()
+    if not ok or img is None:
+        raise TakeError(f"{file}: cannot decode frame {frame} (shorter than its header says?)")
+    img = _to_grey(img)
+    return img if img.dtype == np.uint8 else cv2.convertScaleAbs(img)
+
+
+@dataclass(frozen=True)
+class _Videos:
+    """One video per camera; frames are 0, 1, ... ."""
+
+    files: dict[str, Path]
+
+    def read(self, camera: str, frame: int) -> np.ndarray:
+        cap = _open_capture(self.files[camera])
+        try:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, frame)
+            return _decode(cap, self.files[camera], frame)
+        finally:
+            cap.release()
+
+    def iterate(self, cameras: list[str], frames: list[int]) -> Iterator[tuple[int, dict]]:
+        caps: dict[str, cv2.VideoCapture] = {}
+        try:
+            for c in cameras:
+                caps[c] = _open_capture(self.files[c])
+            for f in frames:  # sequential decoding, no seeking
+                yield f, {c: _decode(caps[c], self.files[c], f) for c in cameras}
+        finally:
+            for cap in caps.values():
+                cap.release()
+
+
+# ---------------------------------------------------------------------- the Take
+@dataclass(frozen=True, eq=False)
+class Take:
+    """A take: cameras, numbered frames read on demand, optional ground truth.
+
+    Made by :func:`open_take` and :func:`write_take`, not directly.
+
+    Attributes
+    ----------
+    path : Path
+        The take folder, image folder or video file.
+    rig : Rig or None
+        The calibration (``rig.toml``); None for footage without one.
+    cameras : list of str
+        Camera names, in rig order where there is a rig.
+    frames : list of int
+        Frame numbers, ascending.
+    manifest : dict
+        ``manifest.json`` of a take; a short description of other sources.
+    fps : float or None
+        Frame rate, Hz; None when unknown.
+    """
+
+    path: Path
+    rig: Rig | None
+    cameras: list[str]
+    frames: list[int]
+    manifest: dict[str, Any]
+    fps: float | None
+    _source: _ImageFiles | _Videos = field(repr=False)
+    _truth_files: dict[str, Path] = field(default_factory=dict, repr=False)
+    _truth_cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def has_truth(self) -> bool:
+        """Whether the take carries 3D or 2D ground truth."""
+        return bool(self._truth_files)
+
+    @property
+    def truth3d(self) -> pd.DataFrame | None:
+        """3D truth, one row per marker per frame (read once, shared: copy to modify)."""
+        return self._truth("truth3d")
+
+    @property
+    def truth2d(self) -> pd.DataFrame | None:
+        """2D truth, one row per marker per camera per frame (read once, shared)."""
+        return self._truth("truth2d")
+
+    def _truth(self, key: str) -> pd.DataFrame | None:
+        if key in self._truth_files and key not in self._truth_cache:
+            import pandas as pd
+
+            file = self._truth_files[key]
+            if not file.is_file():
+                raise FileNotFoundError(f"{key} file named in the manifest not found: {file}")
+            self._truth_cache[key] = pd.read_parquet(file)
+        return self._truth_cache.get(key)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __repr__(self) -> str:
+        return f"Take({str(self.path)!r}, cameras={self.cameras}, n_frames={len(self)})"
+
+    def _check_camera(self, camera: str) -> None:
+        if camera not in self.cameras:
+            raise KeyError(f"no camera {camera!r} in take {self.path} (cameras: {self.cameras})")
+
+    def image(self, camera: str, frame: int) -> np.ndarray:
+        """Read one image.
+
+        Returns
+        -------
+        (height, width) uint8 or uint16
+            The image; colour footage is converted to grey. A video frame is
+            found by seeking, which some codecs do only approximately: use
+            :meth:`iter_frames` to read in order.
+
+        Raises
+        ------
+        KeyError
+            If the camera or frame is not in the take.
+        TakeError
+            If the file cannot be decoded, or a take's PNG is not single-channel.
+        FileNotFoundError
+            If the image file is missing.
+        """
+        self._check_camera(camera)
+        i = bisect_left(self.frames, frame)
+        if i == len(self.frames) or self.frames[i] != frame:
+            raise KeyError(f"no frame {frame!r} in take {self.path} ({len(self)} frames, "
+                           f"{self.frames[0]}..{self.frames[-1]})")
+        return self._source.read(camera, int(frame))
+
+    def iter_frames(self, cameras: Iterable[str] | None = None,
+                    ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+        """Yield ``(frame, {camera: (height, width) image})`` in frame order.
+
+        Images are read as the iterator advances (videos decode sequentially).
+        ``cameras`` selects cameras (default all); an unknown name raises
+        KeyError at the call.
+        """
+        names = list(self.cameras) if cameras is None else list(cameras)
+        for c in names:
+            self._check_camera(c)
+        return self._source.iterate(names, list(self.frames))
+
+    def iter_camera(self, camera: str) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(frame, image)`` of one camera in frame order."""
+        return ((f, images[camera]) for f, images in self.iter_frames([camera]))
+
+
+# ---------------------------------------------------------------------- writing
+class _Progress:
+    """One stderr line rewritten with a carriage return, at most 10 times a second."""
+
+    def __init__(self, label: str, total: int | None, enabled: bool | None) -> None:
+        if enabled is None:
+            isatty = getattr(sys.stderr, "isatty", None)
+            enabled = bool(isatty and isatty())
+        self.enabled, self.label, self.total, self.count, self.last = enabled, label, total, 0, 0.0
+
+    def update(self) -> None:
+        self.count += 1
+        if self.enabled and time.monotonic() - self.last >= 0.1:
+            self.last = time.monotonic()
+            self.draw()
+
+    def draw(self) -> None:
+        text = f"{self.label}: {self.count} frames"
+        if self.total:
+            bar = "#" * int(20 * min(self.count / self.total, 1.0))
+            text = f"{self.label}: [{bar:<20}] {self.count}/{self.total} frames"
+        sys.stderr.write("\r" + text)
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.draw()
+            sys.stderr.write("\n")
+
+
+def _suite_version() -> str:
+    try:
+        return metadata.version("mocap-suite")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _json_plain(value: Any, where: str) -> Any:
+    """Numpy values to JSON types; reject what JSON cannot hold exactly."""
+    if isinstance(value, dict):
+        return {str(k): _json_plain(v, f"{where}[{k!r}]") for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_json_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    value = value.item() if isinstance(value, np.generic) else value
+    if isinstance(value, float) and not math.isfinite(value):
+        raise TakeError(f"{where}: non-finite value {value} cannot be stored in JSON")
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TakeError(f"{where}: a {type(value).__name__} cannot be stored in JSON")
+
+
+def _check_image(image: Any, cam: Camera, frame: int, dtype: np.dtype | None) -> np.dtype:
+    where = f"frame {frame}, camera {cam.name!r}"
+    if not isinstance(image, np.ndarray):
+        raise TakeError(f"{where}: image must be a numpy array, got {type(image).__name__}")
+    if image.dtype not in _BIT_DEPTH:
+        raise TakeError(f"{where}: image dtype must be uint8 or uint16, got {image.dtype}")
+    if dtype is not None and image.dtype != dtype:
+        raise TakeError(f"{where}: image dtype {image.dtype} differs from the take's {dtype} "
+                        "(all images of a take share one dtype)")
+    if image.shape != (cam.height, cam.width):
+        raise TakeError(f"{where}: expected a single-channel image of shape (height, width) = "
+                        f"({cam.height}, {cam.width}), got shape {image.shape}")
+    return image.dtype
+
+
+def _write_frames(folder: Path, rig: Rig, frames: Iterable, bar: _Progress) -> tuple[list, int]:
+    """Validate and write every frame; return (sorted frame numbers, bit depth)."""
+    for name in rig.names:
+        (folder / name).mkdir(parents=True)
+    seen: set[int] = set()
+    dtype = None
+    for item in frames:
+        try:
+            frame, images = item
+        except (TypeError, ValueError):
+            raise TakeError(f"frames: items must be (frame, images), got {item!r:.60}") from None
+        if isinstance(frame, (bool, np.bool_)) or not isinstance(frame, (int, np.integer)):
+            raise TakeError(f"frames: frame number must be an int, got {frame!r}")
+        if frame < 0 or frame in seen:
+            raise TakeError(f"frames: frame number {frame} is negative or given twice")
+        n = len(images) if hasattr(images, "__len__") else type(images).__name__
+        if n != len(rig):
+            raise TakeError(f"frame {frame}: expected {len(rig)} images, one per camera of "
+                            f"{rig.names} in rig order, got {n}")
+        for cam, image in zip(rig, images, strict=True):
+            dtype = _check_image(image, cam, frame, dtype)
+        for cam, image in zip(rig.names, images, strict=True):
+            ok, png = cv2.imencode(".png", image)
+            if not ok:
+                raise TakeError(f"frame {frame}, camera {cam!r}: PNG encoding failed")
+            png.tofile(folder / cam / f"{int(frame):06d}.png")
+        seen.add(int(frame))
+        bar.update()
+    if not seen:
+        raise TakeError("frames: the iterable yielded no frames")
+    return sorted(seen), _BIT_DEPTH[dtype]
+
+
+def _move_into_place(tmp: Path, path: Path) -> None:
+    """Rename ``tmp`` to ``path``; an existing ``path`` is removed only after."""
+    if not os.path.lexists(path):
+        os.replace(tmp, path)
+        return
+    aside = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+    os.replace(path, aside / "old")
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        os.replace(aside / "old", path)
+        raise
+    finally:
+        shutil.rmtree(aside, ignore_errors=True)
+
+
+def write_take(
+    path: str | os.PathLike,
+    rig: Rig,
+    frames: Iterable[tuple[int, Sequence[np.ndarray]]],
+    *,
+    truth3d: pd.DataFrame | None = None,
+    truth2d: pd.DataFrame | None = None,
+    scene: str = "",
+    params: dict[str, Any] | None = None,
+    seed: int | None = None,
+    fps: float | None = None,
+    overwrite: bool = False,
+    progress: bool | None = None,
+) -> Take:
+    """Write a take folder atomically, then open it.
+
+    Everything goes into a hidden temporary folder beside ``path``, renamed to
+    ``path`` at the end; on any error it is removed, so no half-written take
+    ever appears.
+
+    Parameters
+    ----------
+    path : path-like
+        The take folder to create.
+    rig : Rig
+        The cameras, written as ``rig.toml``.
+    frames : iterable of (int, sequence of ndarray)
+        ``(frame_number, images)``, one ``(height, width)`` uint8 or uint16
+        image per rig camera in rig order (``Camera.size`` is
+        ``(width, height)``). Consumed once, frame by frame: a generator of
+        a long take is fine. Frame numbers are unique and non-negative; all
+        images share one dtype.
+    truth3d, truth2d : DataFrame or callable, optional
+        Ground-truth tables, stored as Parquet (index and dtypes kept). A
+        zero-argument callable is called after the last frame is written, so
+        the generator of ``frames`` can fill the table as it renders.
+    scene : str
+        Scene name.
+    params : dict, optional
+        Scene parameters, JSON-serialisable (numpy values are converted;
+        NaN and infinity are rejected).
+    seed : int, optional
+        Random seed the take was made with.
+    fps : float, optional
+        Frame rate, Hz.
+    overwrite : bool
+        Replace a non-empty ``path``, once the new take is complete.
+    progress : bool or None
+        Progress line on stderr; None shows it only when stderr is a terminal.
+
+    Returns
+    -------
+    Take
+        The take, opened from disk.
+
+    Raises
+    ------
+    FileExistsError
+        If ``path`` exists, is not an empty folder, and ``overwrite`` is False.
+    TakeError
+        For an image of the wrong dtype or shape, or a wrong number of images
+        (naming the camera and frame), or invalid metadata.
+
+    Examples
+    --------
+    >>> take = write_take(folder, rig, ((f, render(f)) for f in range(100)),
+    ...                   scene="wand", seed=1, fps=100.0)  # doctest: +SKIP
+    """
+    path = Path(path)
+    if not isinstance(rig, Rig):
+        raise TakeError(f"rig must be a calib.Rig, got {type(rig).__name__}")
+    for name in rig.names:
+        if name.startswith(".") or "/" in name or "\\" in name:
+            raise TakeError(f"camera name {name!r} cannot be used as a folder name")
+    if os.path.lexists(path) and not overwrite and not (path.is_dir() and not any(path.iterdir())):
+        raise FileExistsError(f"{path} exists and is not empty (pass overwrite=True to replace it)")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+        raise TakeError(f"seed must be an int or None, got {seed!r}")
+    if fps is not None and not (isinstance(fps, (int, float, np.number)) and 0 < fps < math.inf):
+        raise TakeError(f"fps must be a positive number (Hz) or None, got {fps!r}")
+    truths = {"truth3d": truth3d, "truth2d": truth2d}
+    for key, table in truths.items():
+        if table is not None and not callable(table) and not hasattr(table, "to_parquet"):
+            raise TakeError(f"{key} must be a pandas DataFrame, got {type(table).__name__}")
+    manifest = {
+        "kind": "take",
+        "format_version": FORMAT_VERSION,
+        "scene": str(scene),
+        "params": _json_plain(dict(params or {}), "params"),
+        "seed": None if seed is None else int(seed),
+        "fps": None if fps is None else float(fps),
+        "suite_version": _suite_version(),
+        "cameras": rig.names,
+        "image_size": {c.name: [c.width, c.height] for c in rig},
+    }
+    manifest.update({k: None if t is None else _TRUTH_FILES[k] for k, t in truths.items()})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bar = _Progress(f"writing {path.name}", len(frames) if hasattr(frames, "__len__") else None,
+                    progress)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        rig.save(tmp / "rig.toml")
+        numbers, bit_depth = _write_frames(tmp / "frames", rig, frames, bar)
+        for key, table in truths.items():
+            if callable(table):  # filled while the frames were generated
+                table = table()
+            if table is not None:
+                try:
+                    table.to_parquet(tmp / _TRUTH_FILES[key])
+                except (TypeError, ValueError) as e:
+                    raise TakeError(f"{key}: cannot be stored as Parquet ({e})") from e
+        manifest.update(frames=numbers, n_frames=len(numbers), bit_depth=bit_depth)
+        text = json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n"
+        (tmp / "manifest.json").write_text(text, encoding="utf-8")
+        _move_into_place(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        bar.close()
+    log.info("wrote take %s: %d cameras, %d frames", path, len(rig), len(numbers))
+    return open_take(path)
+
+
+# ---------------------------------------------------------------------- opening
+def _open_take_folder(path: Path) -> Take:
+    file = path / "manifest.json"
+    try:
+        m = json.loads(file.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TakeError(f"{file}: not valid JSON ({e})") from None
+    if not isinstance(m, dict):
+        raise TakeError(f"{file}: must hold a JSON object")
+    missing = [k for k in ("cameras", "frames", "image_size") if k not in m]
+    if missing:
+        raise TakeError(f"{file}: missing field(s) {', '.join(missing)}")
+    if m.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
+        raise TakeError(f"{file}: unsupported format_version {m['format_version']!r}")
+    frames, fps = m["frames"], m.get("fps")
+    if (not isinstance(frames, list) or not all(type(f) is int and f >= 0 for f in frames)
+            or any(a >= b for a, b in zip(frames, frames[1:], strict=False))):
+        raise TakeError(f"{file}: 'frames' must be a list of increasing non-negative integers")
+    if fps is not None and not (type(fps) in (int, float) and 0 < fps < math.inf):
+        raise TakeError(f"{file}: 'fps' must be a positive number or null, got {fps!r}")
+    for key in _TRUTH_FILES:
+        name = m.get(key)
+        if name is not None and (not isinstance(name, str) or Path(name).name != name):
+            raise TakeError(f"{file}: {key!r} must be a file name or null, got {name!r}")
+    rig = Rig.load(path / "rig.toml")
+    if m["cameras"] != rig.names:
+        raise TakeError(f"{file}: cameras {m['cameras']!r} differ from rig.toml's {rig.names}")
+    sizes = m["image_size"]
+    for cam in rig:
+        if not isinstance(sizes, dict) or sizes.get(cam.name) != [cam.width, cam.height]:
+            raise TakeError(f"{file}: image_size of camera {cam.name!r} is not "
+                            f"{[cam.width, cam.height]} as in rig.toml")
+        if not (path / "frames" / cam.name).is_dir():
+            raise TakeError(f"{path}: folder frames/{cam.name} is missing")
+    source = _ImageFiles(lambda c, f: path / "frames" / c / f"{f:06d}.png", convert_colour=False)
+    return Take(path, rig, rig.names, frames, m, None if fps is None else float(fps), source,
+                {k: path / m[k] for k in _TRUTH_FILES if m.get(k)})
+
+
+def _number_frames(files: list[Path]) -> dict[int, Path]:
+    """Frame numbers: the last integer in each name if all have a distinct one, else 0, 1, ..."""
+    numbers = [re.findall(r"\d+", f.stem) for f in files]
+    if all(numbers) and len({int(n[-1]) for n in numbers}) == len(files):
+        return dict(sorted((int(n[-1]), f) for n, f in zip(numbers, files, strict=True)))
+    return dict(enumerate(sorted(files, key=lambda f: f.name)))
+
+
+def _by_camera(found: dict[str, Any], rig: Rig | None, where: Path) -> dict[str, Any]:
+    """Rename and order sources by the rig: names must be in it (one camera: its name)."""
+    if rig is None:
+        return found
+    if len(found) == 1 and len(rig) == 1:
+        return {rig.names[0]: next(iter(found.values()))}
+    unknown = [n for n in found if n not in rig]
+    if unknown:
+        raise TakeError(f"{where}: camera(s) {unknown} not in rig.toml (cameras: {rig.names})")
+    return {n: found[n] for n in sorted(found, key=rig.index)}
+
+
+def _common_frames(frames: dict[str, list[int]], where: Path) -> list[int]:
+    (first, ref), *rest = frames.items()
+    for cam, other in rest:
+        if other != ref:
+            raise TakeError(f"{where}: cameras disagree on frames ({first!r}: {len(ref)} frames, "
+                            f"{cam!r}: {len(other)}; every camera needs the same frame numbers)")
+    return ref
+
+
+def _open_videos(path: Path, files: dict[str, Path], rig: Rig | None) -> Take:
+    files = _by_camera(files, rig, path)
+    counts, rates = {}, set()
+    for cam, file in files.items():
+        cap = _open_capture(file)
+        try:
+            n, rate = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), cap.get(cv2.CAP_PROP_FPS)
+            if n <= 0:  # the container does not say: count by decoding
+                n = 0
+                while cap.grab():
+                    n += 1
+        finally:
+            cap.release()
+        if n == 0:
+            raise TakeError(f"{file}: the video has no frames")
+        counts[cam], rate = list(range(n)), float(rate) if rate > 0 else None
+        rates.add(rate)
+    frames = _common_frames(counts, path)
+    fps = rates.pop() if len(rates) == 1 else None
+    manifest = {"kind": "video", "cameras": list(files), "n_frames": len(frames), "fps": fps,
+                "files": {c: f.name for c, f in files.items()}}
+    return Take(path, rig, list(files), frames, manifest, fps, _Videos(files))
+
+
+def _files_in(folder: Path, exts: frozenset[str]) -> list[Path]:
+    return sorted(p for p in folder.iterdir()
+                  if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in exts)
+
+
+def open_take(path: str | os.PathLike) -> Take:
+    """Open a take folder, an image folder, a video, or a folder of videos.
+
+    Parameters
+    ----------
+    path : path-like
+        One of
+
+        - a take written by :func:`write_take` (it has ``manifest.json``);
+        - a folder of per-camera image subfolders, or a flat folder of images
+          (one camera, named after the folder). A file's frame number is the
+          last integer in its name if every name has a distinct one, else its
+          position in name order. Colour images are read as grey;
+        - a video file (one camera named after the file stem) or a folder of
+          videos (one camera per file); frames 0, 1, ... decoded to grey uint8.
+
+        In a folder, a ``rig.toml`` is loaded: its camera names must include
+        the folder's (with one camera each, the rig names it). Every camera
+        must have the same frames. Hidden files are ignored.
+
+    Returns
+    -------
+    Take
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path``, or a take's ``rig.toml``, does not exist.
+    TakeError
+        For an invalid manifest (naming the file), a folder with nothing to
+        read or a mix of kinds, a file OpenCV cannot open, or cameras whose
+        frames differ.
+    """
+    path = Path(path)
+    if not os.path.lexists(path):
+        raise FileNotFoundError(f"take not found: {path}")
+    if path.is_file():
+        if path.suffix.lower() in IMAGE_EXTENSIONS:
+            raise TakeError(f"{path}: a single image is not a take; pass the folder holding it")
+        return _open_videos(path, {path.stem: path}, rig=None)
+    if (path / "manifest.json").is_file():
+        return _open_take_folder(path)
+    images, videos = _files_in(path, IMAGE_EXTENSIONS), _files_in(path, VIDEO_EXTENSIONS)
+    subdirs = {d.name: files for d in sorted(path.iterdir())
+               if d.is_dir() and not d.name.startswith(".")
+               and (files := _files_in(d, IMAGE_EXTENSIONS))}
+    kinds = [k for k, v in [("images", images), ("camera subfolders of images", subdirs),
+                            ("videos", videos)] if v]
+    if not kinds:
+        raise TakeError(f"{path}: nothing to read; {_EXPECTED}")
+    if len(kinds) > 1:
+        raise TakeError(f"{path}: ambiguous folder, it holds both {kinds[0]} and {kinds[1]}")
+    rig = Rig.load(path / "rig.toml") if (path / "rig.toml").is_file() else None
+    if videos:
+        stems = [v.stem for v in videos]
+        if len(set(stems)) != len(stems):
+            raise TakeError(f"{path}: two videos share a file stem (camera name): {stems}")
+        return _open_videos(path, dict(zip(stems, videos, strict=True)), rig)
+    found = subdirs or {path.resolve().name or "cam0": images}
+    tables = {c: _number_frames(files) for c, files in _by_camera(found, rig, path).items()}
+    frames = _common_frames({c: list(t) for c, t in tables.items()}, path)
+    manifest = {"kind": "images", "cameras": list(tables), "n_frames": len(frames), "fps": None}
+    return Take(path, rig, list(tables), frames, manifest, None,
+                _ImageFiles(lambda c, f: tables[c][f], convert_colour=True))

@@ -1,0 +1,210 @@
+"""The renderer against geometry and physics with known answers."""
+
+import numpy as np
+import pytest
+
+from calib import Camera
+from calib.camera import undistort_normalized
+from datasets.geometry import RectOccluder, SceneFrame
+from datasets.render import Optics, _subpixel_normalized, render_signal, render_view
+from datasets.sensor import Sensor
+from datasets.silhouette import perspective_offset_px, silhouette_boundary, silhouette_ellipse
+
+# A camera at the origin looking along +z (world = camera frame), no distortion.
+CAM0 = Camera.look_at("c0", (1280, 1024), 1000.0, (0, 0, 0), (0, 0, 1.0), up=(0, -1, 0))
+UNIFORM = Optics(psf_sigma_px=0.0, limb_exponent=0.0)
+
+
+def centroid(img):
+    y, x = np.indices(img.shape)
+    return np.array([(img * x).sum(), (img * y).sum()]) / img.sum()
+
+
+def test_camera_frame_is_world_frame():
+    np.testing.assert_allclose(CAM0.R, np.eye(3), atol=1e-15)
+
+
+@pytest.mark.parametrize("pos", [(0.31, 0.17, 1.0), (-0.42, 0.28, 1.2), (0.05, -0.36, 0.9)])
+def test_centroid_converges_on_silhouette_ellipse_centre(pos):
+    fr = SceneFrame(positions=[pos], radius_m=0.04)
+    errs = []
+    for n in (1, 4, 16):
+        s = render_signal(CAM0, fr, Optics(samples=n, psf_sigma_px=0, limb_exponent=0))
+        t = s.truth.iloc[0]
+        errs.append(np.hypot(*(centroid(s.dense()) - [t.x_ellipse, t.y_ellipse])))
+    # The ellipse centre is not the projected centre: the offset is resolved.
+    offset = np.hypot(t.x_ellipse - t.x_proj, t.y_ellipse - t.y_proj)
+    assert offset > 0.3
+    # What remains at 16 x 16 rays is the pixel binning (the grey centroid of
+    # pixel areas is not the area centroid), about 1e-4 px at this size.
+    assert errs[2] < 1e-3
+    assert errs[2] < errs[0] / 4
+
+
+@pytest.mark.parametrize("pos,R", [((0.3, 0.2, 1.0), 0.05), ((-1.0, 0.4, 2.0), 0.0125),
+                                   ((0.0, 0.0, 3.0), 0.02), ((2.0, -1.5, 2.5), 0.2)])
+def test_perspective_offset_matches_analytic(pos, R):
+    K = CAM0.K
+    C = np.array([pos])
+    ell = silhouette_ellipse(K, C, R)
+    proj = CAM0.project(C)[0]
+    r_p = np.hypot(*(proj - K[:2, 2]))
+    expected = perspective_offset_px(r_p, C[0, 2], R)
+    radial = (proj - K[:2, 2]) / r_p if r_p > 0 else np.zeros(2)
+    np.testing.assert_allclose(ell.center[0] - proj, expected * radial, atol=1e-9)
+
+
+def test_ellipse_boundary_lies_on_conic_and_axes_match():
+    C = np.array([[0.6, -0.3, 1.5], [0.0, 0.0, 2.0]])
+    R = np.array([0.1, 0.05])
+    ell = silhouette_ellipse(CAM0.K, C, R)
+    bnd = silhouette_boundary(C, R, 48)  # normalised
+    px = bnd * 1000.0 + CAM0.K[:2, 2]
+    h = np.concatenate([px, np.ones(px.shape[:2] + (1,))], axis=2)
+    vals = np.einsum("nsi,nij,nsj->ns", h, ell.conic, h)
+    scale = np.abs(ell.conic).max(axis=(1, 2))[:, None]
+    assert np.abs(vals / scale).max() < 1e-9
+    # Farthest and nearest boundary points from the centre give the semi-axes.
+    r = np.linalg.norm(px - ell.center[:, None, :], axis=2)
+    np.testing.assert_allclose(r.max(axis=1), ell.semi_axes[:, 0], rtol=2e-3)
+    np.testing.assert_allclose(r.min(axis=1), ell.semi_axes[:, 1], rtol=2e-3)
+    # On-axis sphere: a circle of radius f * tan(beta).
+    beta = np.arcsin(0.05 / 2.0)
+    np.testing.assert_allclose(ell.semi_axes[1], 1000 * np.tan(beta), rtol=1e-12)
+
+
+def test_half_tape_facing_sideways_hides_half_the_disc():
+    c = np.array([0.1, 0.05, 2.0])
+    # Tape boundary plane contains the line of sight: exactly half hidden by symmetry.
+    side = np.cross(c, [0.0, 1.0, 0.0])
+    fr = SceneFrame(positions=[c], radius_m=0.03, tape_axis=[side / np.linalg.norm(side)])
+    t = render_signal(CAM0, fr, Optics(samples=8, psf_sigma_px=0)).truth.iloc[0]
+    assert t.taped_fraction == pytest.approx(0.5, abs=2e-3)
+    assert t.visible_fraction == pytest.approx(0.5, abs=2e-3)
+    assert t.occluded
+
+
+@pytest.mark.parametrize("phi_deg", [30.0, 60.0, 120.0])
+def test_tape_fraction_follows_orthographic_law_for_a_far_marker(phi_deg):
+    # Tape axis at angle phi to the direction towards the camera: the hidden
+    # part of the disc is (1 + cos phi) / 2 when the sphere is small and far.
+    c = np.array([0.0, 0.0, 20.0])
+    phi = np.radians(phi_deg)
+    axis = np.array([np.sin(phi), 0.0, -np.cos(phi)])  # -z points to the camera
+    fr = SceneFrame(positions=[c], radius_m=0.2, tape_axis=[axis])
+    t = render_signal(CAM0, fr, Optics(samples=8, psf_sigma_px=0)).truth.iloc[0]
+    assert t.taped_fraction == pytest.approx((1 + np.cos(phi)) / 2, abs=0.01)
+
+
+def test_lambertian_shading_mean_is_two_thirds_of_the_peak():
+    c = np.array([0.0, 0.0, 20.0])
+    R = 0.25
+    sensor = Sensor(marker_peak_e=1000.0, reference_distance_m=20.0)
+    lam = render_signal(CAM0, SceneFrame(positions=[c], radius_m=R),
+                        Optics(samples=8, psf_sigma_px=0), sensor)
+    flat = render_signal(CAM0, SceneFrame(positions=[c], radius_m=R), UNIFORM, sensor)
+    # Orthographic limit: the mean of cos(theta) over the disc is 2/3.
+    assert lam.electrons.sum() / flat.electrons.sum() == pytest.approx(2 / 3, abs=2e-3)
+    assert flat.dense().max() == pytest.approx(1000.0)
+
+
+def test_exposure_falls_with_distance_squared():
+    sensor = Sensor(marker_peak_e=1000.0, reference_distance_m=2.0)
+    near = render_signal(CAM0, SceneFrame(positions=[(0, 0, 2.0)], radius_m=0.05), UNIFORM, sensor)
+    far = render_signal(CAM0, SceneFrame(positions=[(0, 0, 4.0)], radius_m=0.05), UNIFORM, sensor)
+    assert near.dense().max() == pytest.approx(1000.0)
+    assert far.dense().max() == pytest.approx(250.0)
+    # Total light: area / 4 and brightness / 4.
+    assert far.electrons.sum() / near.electrons.sum() == pytest.approx(1 / 16, rel=0.01)
+
+
+def test_subpixel_rays_honour_distortion():
+    cam = Camera.look_at("d", (1280, 1024), 1100.0, (4, 0, 2.6), (0, 0, 1),
+                         dist=(-0.08, 0.03, 4e-4, -3e-4, 0.002))
+    px = np.array([3.0, 640.0, 1270.0, 100.0])
+    py = np.array([5.0, 512.0, 1000.0, 900.0])
+    n = 4
+    approx = _subpixel_normalized(cam, px, py, n)
+    o = (np.arange(n) + 0.5) / n - 0.5
+    ox, oy = np.meshgrid(o, o)
+    sub = np.stack([px[:, None] + ox.ravel(), py[:, None] + oy.ravel()], axis=-1).reshape(-1, 2)
+    exact = cam.pixels_to_normalized(sub).reshape(approx.shape)
+    err_px = np.abs(approx - exact).max() * 1100.0
+    assert err_px < 1e-4
+    # Sanity: the map is really non-trivial here.
+    lin = (sub - cam.K[:2, 2]) / 1100.0
+    assert np.abs(undistort_normalized(lin, cam.dist) - lin).max() * 1100 > 5
+
+
+def test_distorted_render_centroid_is_near_the_distorted_ellipse_centre():
+    cam = Camera.look_at("d", (1280, 1024), 1100.0, (0, 0, 0), (0, 0, 1), up=(0, -1, 0),
+                         dist=(-0.08, 0.03, 0, 0, 0))
+    fr = SceneFrame(positions=[(0.35, 0.25, 1.0)], radius_m=0.01)
+    s = render_signal(cam, fr, Optics(samples=12, psf_sigma_px=0, limb_exponent=0))
+    t = s.truth.iloc[0]
+    c = centroid(s.dense())
+    undistorted = cam.project(np.array([[0.35, 0.25, 1.0]]))[0]
+    # Under distortion the silhouette is no longer an ellipse: its light
+    # centroid departs from the distorted ellipse centre by a second-order
+    # amount (here an 11 px radius marker 470 px off-centre, k1 = -0.08).
+    assert np.hypot(*(c - [t.x_ellipse, t.y_ellipse])) < 0.03
+    assert np.hypot(*(undistorted - [t.x_proj, t.y_proj])) < 1e-9
+
+
+def test_rect_occluder_hides_half_and_markers_hide_each_other():
+    c = np.array([0.0, 0.0, 2.0])
+    # A board at z = 1 covering x > 0 (in the camera frame) hides half the disc.
+    board = RectOccluder(center=(0.5, 0.0, 1.0), half_u=(0.5, 0, 0), half_v=(0, 0.5, 0))
+    fr = SceneFrame(positions=[c], radius_m=0.03, occluders=(board,))
+    t = render_signal(CAM0, fr, Optics(samples=8, psf_sigma_px=0)).truth.iloc[0]
+    assert t.blocked_fraction == pytest.approx(0.5, abs=3e-3)
+    # Two markers in line: the far one is hidden, the near one untouched.
+    fr2 = SceneFrame(positions=[(0, 0, 1.0), (0.0, 0.0, 2.0)], radius_m=[0.02, 0.02])
+    tt = render_signal(CAM0, fr2, Optics(samples=4, psf_sigma_px=0)).truth
+    assert tt.visible_fraction.iloc[0] == 1.0 and not tt.occluded.iloc[0]
+    assert tt.visible_fraction.iloc[1] == 0.0
+
+
+def test_close_marker_saturates_and_far_marker_does_not():
+    sensor = Sensor(bit_depth=8, marker_peak_e=15_000.0, reference_distance_m=3.0)
+    rng = np.random.default_rng(0)
+    img, t = render_view(CAM0, SceneFrame(positions=[(0, 0, 3.0), (0.5, 0, 6.0)], radius_m=0.0125),
+                         rng, sensor=sensor)
+    assert img.dtype == np.uint8
+    assert img.max() == 255
+    assert t.saturated.tolist() == [True, False]
+    assert t.peak_dn.iloc[1] < 200
+
+
+def test_same_seed_same_image_and_bit_depths():
+    fr = SceneFrame(positions=[(0.1, 0.0, 2.0), (-0.2, 0.1, 3.0)], radius_m=0.0125)
+    a, _ = render_view(CAM0, fr, np.random.default_rng(7))
+    b, _ = render_view(CAM0, fr, np.random.default_rng(7))
+    c, _ = render_view(CAM0, fr, np.random.default_rng(8))
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    img12, _ = render_view(CAM0, fr, np.random.default_rng(7), sensor=Sensor(bit_depth=12))
+    assert img12.dtype == np.uint16 and img12.max() > 255 and img12.max() <= 4095
+
+
+def test_background_noise_follows_the_sensor_law():
+    sensor = Sensor(bit_depth=12, read_noise_e=30.0, background_e=400.0, black_level_dn=20.0)
+    img, _ = render_view(CAM0, SceneFrame(positions=np.zeros((0, 3)), radius_m=0.01),
+                         np.random.default_rng(1), sensor=sensor)
+    g = sensor.gain_dn_per_e
+    assert img.mean() == pytest.approx(20.0 + g * 400.0, abs=0.05)
+    expected_var = g**2 * (400.0 + 30.0**2) + 1 / 12
+    assert img.astype(float).var() == pytest.approx(expected_var, rel=0.02)
+
+
+def test_marker_signal_is_poisson_in_the_roi():
+    sensor = Sensor(bit_depth=16, full_well_e=65535.0, read_noise_e=0.0, background_e=0.0,
+                    black_level_dn=0.0, marker_peak_e=900.0, reference_distance_m=2.0)
+    fr = SceneFrame(positions=[(0, 0, 2.0)], radius_m=0.05)
+    sig = render_signal(CAM0, fr, UNIFORM, sensor)
+    inner = np.isclose(sig.dense(), 900.0)
+    assert inner.sum() > 500
+    samples = np.stack([render_view(CAM0, fr, np.random.default_rng(s), UNIFORM, sensor)[0][inner]
+                        for s in range(3)]).astype(float)
+    assert samples.mean() == pytest.approx(900.0, rel=0.01)
+    assert samples.var() == pytest.approx(900.0, rel=0.08)
