@@ -25,6 +25,7 @@ EXTRAS = {"demo": "test", "test": "test", "bench": "test,bench"}
 
 
 def run(*cmd: str | Path) -> None:
+    """Echo and run a command in the project folder; raise if it fails."""
     print("+", " ".join(str(c) for c in cmd), flush=True)
     subprocess.run([str(c) for c in cmd], check=True, cwd=ROOT)
 
@@ -45,6 +46,7 @@ def ensure_env(extras: str) -> None:
 
 
 def main(argv: list[str]) -> int:
+    """Run one task; return its exit status."""
     if not argv or argv[0] not in EXTRAS:
         print(__doc__)
         return 2

@@ -176,7 +176,8 @@ class Camera:
         try:
             size = tuple(int(v) for v in self.size)
         except (TypeError, ValueError, OverflowError):
-            raise CameraModelError(f"{where}: size must be (width, height), got {self.size!r}")
+            raise CameraModelError(
+                f"{where}: size must be (width, height), got {self.size!r}") from None
         if len(size) != 2 or any(float(a) != b for a, b in zip(self.size, size)):
             raise CameraModelError(
                 f"{where}: size must be two integers (width, height), got {self.size!r}"
@@ -188,7 +189,7 @@ class Camera:
             try:
                 value = np.asarray(getattr(self, fname), dtype=np.float64)
             except (TypeError, ValueError):
-                raise CameraModelError(f"{where}: {fname} is not numeric")
+                raise CameraModelError(f"{where}: {fname} is not numeric") from None
             if value.shape != shape:
                 raise CameraModelError(
                     f"{where}: {fname} must have shape {shape}, got {value.shape}"

@@ -258,7 +258,8 @@ def _array(table: dict, fname: str, shape: tuple[int, ...], where: str,
     try:
         arr = np.asarray(raw, dtype=np.float64)
     except (TypeError, ValueError):
-        raise RigFileError(f"{where}: field {fname!r} must be numbers of shape {shape}, got {raw!r}")
+        raise RigFileError(
+            f"{where}: field {fname!r} must be numbers of shape {shape}, got {raw!r}") from None
     if allow_shorter and arr.ndim == 1 and 1 <= arr.shape[0] < shape[0]:
         arr = np.concatenate([arr, np.zeros(shape[0] - arr.shape[0])])
     if arr.shape != shape:

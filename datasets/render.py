@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from calib.camera import Camera, _distortion_jacobian, distort_normalized
+from calib.camera import Camera, _distortion_jacobian
 from datasets.geometry import SceneFrame, sphere_hit_distance
 from datasets.sensor import Sensor
 from datasets.silhouette import silhouette_boundary, silhouette_ellipse
@@ -31,10 +31,29 @@ __all__ = ["Optics", "Extras", "ViewSignal", "render_signal", "render_view", "TR
 
 TRUTH2D_COLUMNS = [
     "frame", "camera", "marker", "kind", "x_proj", "y_proj", "x_ellipse", "y_ellipse",
-    "semi_major_px", "semi_minor_px", "angle_deg", "depth_m", "visible_fraction",
+    "x_light", "y_light", "semi_major_px", "semi_minor_px", "angle_deg", "depth_m", "visible_fraction",
     "taped_fraction", "blocked_fraction", "occluded", "at_border", "peak_e", "peak_dn",
     "saturated",
 ]
+"""Columns of the 2D truth, one row per marker (or glint) per view:
+
+- ``frame``, ``camera``, ``marker`` (id; -1 for a glint), ``kind`` ("marker" or "spurious");
+- ``x_proj, y_proj``: projection of the sphere's centre, px (what 3D needs);
+- ``x_ellipse, y_ellipse``: centre of the whole silhouette ellipse, computed in
+  ideal pixels and then distorted, px (what a perfect fit to the unoccluded
+  disc finds; radially outward of the projection under perspective);
+- ``x_light, y_light``: centroid of the marker's own light before blur, over
+  the ray sub-samples, px (the limit of a perfect grey-level centroid; moves
+  with tape and occlusion, NaN when nothing is lit);
+- ``semi_major_px, semi_minor_px, angle_deg``: the silhouette ellipse;
+- ``depth_m``: depth of the centre in the camera frame;
+- ``visible_fraction``, ``taped_fraction``, ``blocked_fraction``: shares of the
+  silhouette's rays that are lit, land on tape, or are hidden by an occluder or
+  another marker; ``occluded`` is true when any ray is not lit;
+- ``at_border``: the silhouette reaches the image border;
+- ``peak_e``, ``peak_dn``: brightest expected pixel after blur, electrons and
+  DN (unclipped); ``saturated``: ``peak_dn`` at or above full scale.
+"""
 
 
 @dataclass(frozen=True)
@@ -208,6 +227,7 @@ class _Cast:
     n_lit: np.ndarray      # (m,) of those, lit (visible, untaped)
     n_tape: np.ndarray     # (m,) of those, on tape
     n_block: np.ndarray    # (m,) of those, behind another marker or an occluder
+    lit_xy: np.ndarray     # (m, 2) px: light-weighted centroid of the lit rays (NaN if none)
 
 
 def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R: np.ndarray,
@@ -254,10 +274,12 @@ def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R:
                 ang = np.arccos(np.clip(u @ (v / dv), -1, 1))
                 cand = np.flatnonzero((ang <= beta + np.arcsin(orad / dv) + 1e-6)
                                       & (dv - orad < dist_m + R))
-            for i in cand:
-                sl, dd = rays(i)
-                to = occ.hit_distance(cam_c, dd @ camera.R).reshape(t[sl].shape)
-                blocked[sl] |= to < t[sl]
+            if len(cand) == 0:
+                continue
+            rows = _rows_of(cand, starts)
+            dd = np.stack([dx[rows].ravel(), dy[rows].ravel(), dz[rows].ravel()], axis=1)
+            to = occ.hit_distance(cam_c, dd @ camera.R).reshape(len(rows), -1)
+            blocked[rows] |= to < t[rows]
 
     tt = np.where(hit, t, 0.0)
     rinv = (1.0 / R[mi])[:, None]
@@ -279,7 +301,17 @@ def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R:
     def per_marker(mask):
         return np.bincount(mi, weights=mask.sum(axis=1), minlength=m)
 
-    return _Cast(mi=mi, starts=starts, shade_sum=shade.sum(axis=1), n_hit=per_marker(hit),
+    # First moments of the light over the sub-sample positions (distorted pixels).
+    o = (np.arange(n) + 0.5) / n - 0.5
+    ox, oy = (g.ravel() for g in np.meshgrid(o, o))
+    shade_sum = shade.sum(axis=1)
+    w_tot = np.bincount(mi, weights=shade_sum, minlength=m)
+    mx = np.bincount(mi, weights=px * shade_sum + shade @ ox, minlength=m)
+    my = np.bincount(mi, weights=py * shade_sum + shade @ oy, minlength=m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lit_xy = np.stack([mx / w_tot, my / w_tot], axis=1)
+
+    return _Cast(mi=mi, starts=starts, shade_sum=shade_sum, n_hit=per_marker(hit), lit_xy=lit_xy,
                  n_lit=per_marker(lit), n_tape=per_marker(taped),
                  n_block=per_marker(hit & blocked & ~taped))
 
@@ -296,6 +328,13 @@ def _box_pixels(box: np.ndarray):
     mi = np.repeat(np.arange(len(box)), npix)
     local = np.arange(starts[-1]) - starts[mi]
     return mi, box[mi, 0] + local % bw[mi], box[mi, 1] + local // bw[mi], starts
+
+
+def _rows_of(markers: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Pixel rows (indices into the cast arrays) of the given markers, concatenated."""
+    lengths = starts[markers + 1] - starts[markers]
+    first = np.repeat(starts[markers] - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    return first + np.arange(lengths.sum())
 
 
 def _blur(box: np.ndarray, values: np.ndarray, starts: np.ndarray, optics: Optics,
@@ -381,6 +420,7 @@ def render_signal(camera: Camera, frame: SceneFrame, optics: Optics = Optics(),
         "kind": np.full(m, "marker", dtype=object),
         "x_proj": proj[:, 0], "y_proj": proj[:, 1],
         "x_ellipse": ell_px[:, 0], "y_ellipse": ell_px[:, 1],
+        "x_light": cast.lit_xy[:, 0], "y_light": cast.lit_xy[:, 1],
         "semi_major_px": ell.semi_axes[:, 0] if m else np.zeros(0),
         "semi_minor_px": ell.semi_axes[:, 1] if m else np.zeros(0),
         "angle_deg": np.degrees(ell.angle_rad) if m else np.zeros(0),
@@ -416,7 +456,8 @@ def _extras_signal(camera: Camera, sensor: Sensor, extras: Extras, rng):
                                   crng.uniform(*extras.clutter_peak_e), int(np.ceil(3 * s)))
         xs.append(x), ys.append(y), vs.append(v)
     rows = None
-    k = int(rng.poisson(extras.spurious_per_view)) if (rng is not None and extras.spurious_per_view > 0) else 0
+    draw = rng is not None and extras.spurious_per_view > 0
+    k = int(rng.poisson(extras.spurious_per_view)) if draw else 0
     if k:
         gx = rng.uniform(0, w - 1, k)
         gy = rng.uniform(0, h - 1, k)
@@ -431,6 +472,7 @@ def _extras_signal(camera: Camera, sensor: Sensor, extras: Extras, rng):
         rows = {
             "marker": np.full(k, -1), "kind": np.full(k, "spurious", dtype=object),
             "x_proj": gx, "y_proj": gy, "x_ellipse": gx, "y_ellipse": gy,
+            "x_light": gx, "y_light": gy,
             "semi_major_px": gs, "semi_minor_px": gs, "angle_deg": nan, "depth_m": nan,
             "visible_fraction": np.ones(k), "taped_fraction": np.zeros(k),
             "blocked_fraction": np.zeros(k), "occluded": np.zeros(k, bool),

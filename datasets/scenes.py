@@ -91,20 +91,22 @@ class SceneTake:
         Columns: ``frame``, ``marker``, ``label``, ``x``, ``y``, ``z`` (m),
         ``radius_m``, ``taped``, ``segment``.
         """
-        parts = []
-        for f, fr in enumerate(self.frames):
-            ok = np.all(np.isfinite(fr.positions), axis=1)
-            ids = fr.marker_ids[ok]
-            parts.append(pd.DataFrame({
-                "frame": np.full(len(ids), f, dtype=np.int64),
-                "marker": ids,
-                "label": [self.labels[i] for i in ids],
-                "x": fr.positions[ok, 0], "y": fr.positions[ok, 1], "z": fr.positions[ok, 2],
-                "radius_m": fr.radius_m[ok],
-                "taped": fr.taped[ok],
-                "segment": self.segment_of(f),
-            }))
-        return pd.concat(parts, ignore_index=True)
+        counts = [fr.n_markers for fr in self.frames]
+        pos = np.concatenate([fr.positions for fr in self.frames])
+        frame = np.repeat(np.arange(len(self.frames), dtype=np.int64), counts)
+        ids = np.concatenate([fr.marker_ids for fr in self.frames])
+        seg = np.full(len(self.frames), "", dtype=object)
+        for name, (a, b) in self.segments.items():
+            seg[a:b] = name
+        ok = np.all(np.isfinite(pos), axis=1)
+        labels = np.asarray(self.labels, dtype=object)
+        return pd.DataFrame({
+            "frame": frame[ok], "marker": ids[ok], "label": labels[ids[ok]],
+            "x": pos[ok, 0], "y": pos[ok, 1], "z": pos[ok, 2],
+            "radius_m": np.concatenate([fr.radius_m for fr in self.frames])[ok],
+            "taped": np.concatenate([fr.taped for fr in self.frames])[ok],
+            "segment": seg[frame[ok]],
+        })
 
 
 # ---------------------------------------------------------------------- helpers
@@ -195,7 +197,9 @@ def study_scene(n_images: int = 60, seed: int = 0, marker_diameter_m: float = 0.
                 frames.append(_bar_frame(np.array([d, 0.0, STUDY_CAMERA_HEIGHT_M]), u,
                                          BAR_OFFSETS_M, r, taped))
             segments[name] = (start, len(frames))
-    sensor = Sensor(bit_depth=8, marker_peak_e=13_000.0, reference_distance_m=3.0)
+    # A 1999 CCD camera digitised by a frame grabber: noisier than a modern sensor.
+    sensor = Sensor(bit_depth=8, read_noise_e=40.0, background_e=50.0,
+                    marker_peak_e=13_000.0, reference_distance_m=3.0)
     return SceneTake(
         name="study", rig=rig, frames=tuple(frames), fps=1.0,
         labels=("bar0", "bar1", "bar2", "bar3"), segments=segments,

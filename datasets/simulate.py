@@ -140,19 +140,22 @@ def summarise_truth(truth2d: pd.DataFrame, n_frames: int) -> pd.DataFrame:
     Returns
     -------
     DataFrame
-        Index ``camera``; columns ``markers_per_image``, ``radius_px`` (median
-        semi-minor axis), ``peak_dn`` (median), ``saturated_pct``,
-        ``occluded_pct``, ``spurious_per_image``.
+        Index ``camera``; columns ``markers_per_image`` (at least partly
+        visible), ``radius_px`` (median semi-minor axis), ``peak_dn`` (median),
+        ``saturated_pct``, ``occluded_pct`` (partly hidden), ``hidden_pct``
+        (wholly hidden), ``spurious_per_image``; percentages of the markers
+        whose silhouette reaches into the image.
     """
     mk = truth2d[truth2d["kind"] == "marker"]
     sp = truth2d[truth2d["kind"] == "spurious"]
     g = mk.groupby("camera", sort=False)
     out = pd.DataFrame({
-        "markers_per_image": g.size() / n_frames,
+        "markers_per_image": g["visible_fraction"].apply(lambda v: (v > 0).sum()) / n_frames,
         "radius_px": g["semi_minor_px"].median(),
         "peak_dn": g["peak_dn"].median(),
         "saturated_pct": 100 * g["saturated"].mean(),
         "occluded_pct": 100 * g["occluded"].mean(),
+        "hidden_pct": 100 * g["visible_fraction"].apply(lambda v: (v == 0).mean()),
     })
     out["spurious_per_image"] = sp.groupby("camera").size().reindex(out.index).fillna(0) / n_frames
     return out

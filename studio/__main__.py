@@ -1,4 +1,5 @@
-from studio.cli import main
 import sys
+
+from studio.cli import main
 
 sys.exit(main())

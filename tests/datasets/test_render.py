@@ -41,6 +41,25 @@ def test_centroid_converges_on_silhouette_ellipse_centre(pos):
     assert errs[2] < errs[0] / 4
 
 
+def test_light_centroid_converges_without_the_binning_floor():
+    fr = SceneFrame(positions=[(-0.42, 0.28, 1.2)], radius_m=0.04)
+    errs = []
+    for n in (2, 16):
+        t = render_signal(CAM0, fr, Optics(samples=n, psf_sigma_px=0, limb_exponent=0)).truth.iloc[0]
+        errs.append(np.hypot(t.x_light - t.x_ellipse, t.y_light - t.y_ellipse))
+    # What is left is the regular ray grid's aliasing along the rim (~1e-4 px).
+    assert errs[1] < 5e-4 and errs[1] < errs[0] / 10
+
+
+def test_light_centroid_of_a_half_taped_disc_moves_by_4r_over_3pi():
+    c = np.array([0.0, 0.0, 30.0])
+    fr = SceneFrame(positions=[c], radius_m=0.3, tape_axis=[(1.0, 0.0, 0.0)])
+    t = render_signal(CAM0, fr, Optics(samples=8, psf_sigma_px=0, limb_exponent=0)).truth.iloc[0]
+    r_px = t.semi_minor_px
+    assert t.x_ellipse - t.x_light == pytest.approx(4 * r_px / (3 * np.pi), rel=0.01)
+    assert t.y_light == pytest.approx(t.y_ellipse, abs=1e-3)
+
+
 @pytest.mark.parametrize("pos,R", [((0.3, 0.2, 1.0), 0.05), ((-1.0, 0.4, 2.0), 0.0125),
                                    ((0.0, 0.0, 3.0), 0.02), ((2.0, -1.5, 2.5), 0.2)])
 def test_perspective_offset_matches_analytic(pos, R):
@@ -208,3 +227,20 @@ def test_marker_signal_is_poisson_in_the_roi():
                         for s in range(3)]).astype(float)
     assert samples.mean() == pytest.approx(900.0, rel=0.01)
     assert samples.var() == pytest.approx(900.0, rel=0.08)
+
+
+def test_occluders_treat_each_marker_alike_alone_or_together():
+    from datasets.geometry import CylinderOccluder, DiscOccluder
+
+    rng = np.random.default_rng(4)
+    pos = np.column_stack([rng.uniform(-0.4, 0.4, 12), rng.uniform(-0.3, 0.3, 12),
+                           rng.uniform(2.0, 3.0, 12)])
+    occ = (CylinderOccluder((-0.5, 0.0, 1.5), (0.5, 0.05, 1.5), 0.03),
+           DiscOccluder((0.1, 0.1, 1.2), (0, 0, 1), 0.08))
+    together = render_signal(CAM0, SceneFrame(positions=pos, radius_m=0.02, occluders=occ),
+                             Optics(samples=4, psf_sigma_px=0)).truth
+    alone = [render_signal(CAM0, SceneFrame(positions=pos[k:k + 1], radius_m=0.02, occluders=occ),
+                           Optics(samples=4, psf_sigma_px=0)).truth.blocked_fraction.iloc[0]
+             for k in range(len(pos))]
+    np.testing.assert_allclose(together.blocked_fraction, alone)
+    assert 0 < np.count_nonzero(together.blocked_fraction) < len(pos)

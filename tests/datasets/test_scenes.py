@@ -4,8 +4,15 @@ import numpy as np
 import pytest
 
 from datasets.rigs import STUDY_CAMERA_HEIGHT_M, default_studio, study_rig
-from datasets.scenes import (BAR_OFFSETS_M, L_FRAME_M, THREE_WAND_OFFSETS_M, bar_scene,
-                             calibration_scene, make_scene, study_scene)
+from datasets.scenes import (
+    BAR_OFFSETS_M,
+    L_FRAME_M,
+    THREE_WAND_OFFSETS_M,
+    bar_scene,
+    calibration_scene,
+    make_scene,
+    study_scene,
+)
 
 
 def test_default_studio_geometry():
