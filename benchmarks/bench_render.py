@@ -143,8 +143,8 @@ def fidelity_table(n_markers: int = 30) -> str:
                        int(round(cam.K[0, 0] * radius / depth * 256)), 1.0, -1, cv2.LINE_AA, 8)
             errs["paint"].append(np.hypot(*(_centroid(canvas) - c_ref)))
         rms = {k: np.sqrt(np.mean(np.square(v))) for k, v in errs.items()}
-        out.append(f"| {name} | {np.median(radii):.2f} | {rms[4]:.4f} | {rms[8]:.4f} | "
-                   f"{rms['paint']:.4f} | {np.max(offs):.4f} |")
+        out.append(f"| {name} | {np.median(radii):.2f} | {rms[4]:.1e} | {rms[8]:.1e} | "
+                   f"{rms['paint']:.3f} | {np.max(offs):.4f} |")
     return "\n".join(out)
 
 
@@ -152,6 +152,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=30)
     args = ap.parse_args()
+    import platform
+
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
+                if ln.startswith("model name")), platform.processor()) if os.path.exists(
+        "/proc/cpuinfo") else platform.processor()
+    print(f"Machine: {cpu}; Python {platform.python_version()}, numpy {np.__version__}, "
+          f"OpenCV {cv2.__version__}; one thread.\n")
     print("## Render speed: one 1280x1024 image of the default studio, one core\n")
     print(speed_table(args.repeat))
     print("\n## Render fidelity: centroid of a noise-free, unblurred, uniformly bright marker"

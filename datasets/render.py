@@ -56,6 +56,9 @@ TRUTH2D_COLUMNS = [
 """
 
 
+_NEGLIGIBLE_E = 1e-3
+
+
 @dataclass(frozen=True)
 class Optics:
     """Lens-side rendering settings.
@@ -178,12 +181,22 @@ def _rois(camera: Camera, centers_cam: np.ndarray, radius: np.ndarray, pad: int)
     return idx[keep], box
 
 
-def _subpixel_normalized(camera: Camera, px: np.ndarray, py: np.ndarray, n: int) -> np.ndarray:
+def _subpixel_normalized(camera: Camera, px: np.ndarray, py: np.ndarray, n: int,
+                         centres: np.ndarray | None = None):
     """Undistorted normalised coordinates of the n x n sub-samples of each pixel.
+
+    Each pixel centre is undistorted exactly (Newton); the sub-pixel offsets
+    are mapped through the inverse Jacobian of the distortion at that centre.
 
     Returns
     -------
-    (P, n*n, 2) float
+    xs : (P, n*n, 2) float
+        Undistorted normalised coordinates.
+    jac : (4, P) float
+        ``(J00, J01, J10, J11)`` of the map from distorted to ideal pixels at
+        each pixel centre (the identity without distortion).
+
+    ``centres``, if given, are the pixel centres already undistorted, (P, 2).
     """
     K = camera.K
     fx, fy = K[0, 0], K[1, 1]
@@ -191,15 +204,37 @@ def _subpixel_normalized(camera: Camera, px: np.ndarray, py: np.ndarray, n: int)
     ox, oy = np.meshgrid(o, o)
     dxd = ox.ravel() / fx  # offsets in distorted normalised units
     dyd = oy.ravel() / fy
-    centres = camera.pixels_to_normalized(np.stack([px, py], axis=1).astype(np.float64))
+    if centres is None:
+        centres = camera.pixels_to_normalized(np.stack([px, py], axis=1).astype(np.float64))
     if not np.any(camera.dist):
-        return centres[:, None, :] + np.stack([dxd, dyd], axis=-1)[None, :, :]
+        one, zero = np.ones(len(px)), np.zeros(len(px))
+        xs = centres[:, None, :] + np.stack([dxd, dyd], axis=-1)[None, :, :]
+        return xs, np.stack([one, zero, zero, one])
     a, b, c, d = _distortion_jacobian(centres[:, 0], centres[:, 1], camera.dist)
     det = a * d - b * c
     # Inverse Jacobian applied to the distorted offsets.
     ux = (d[:, None] * dxd[None, :] - b[:, None] * dyd[None, :]) / det[:, None]
     uy = (-c[:, None] * dxd[None, :] + a[:, None] * dyd[None, :]) / det[:, None]
-    return np.stack([centres[:, 0:1] + ux, centres[:, 1:2] + uy], axis=-1)
+    xs = np.stack([centres[:, 0:1] + ux, centres[:, 1:2] + uy], axis=-1)
+    return xs, np.stack([d / det, -b / det * fx / fy, -c / det * fy / fx, a / det])
+
+
+def _cell_coverage(dist: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Fraction of a ray's sub-cell inside an edge at signed distance ``dist`` (px, + inside).
+
+    The cell is a parallelogram whose extents along the edge normal are ``a``
+    and ``b`` (px); the covered fraction is the distribution function of the
+    sum of two uniform variables of those widths (a trapezoid), exact for a
+    straight edge.
+    """
+    A = np.maximum(a, b)
+    B = np.maximum(np.minimum(a, b), 1e-12)
+    lo, mid = (A + B) / 2, (A - B) / 2
+    s = np.clip(dist, -lo, lo)
+    ramp_lo = (s + lo) ** 2 / (2 * A * B)
+    ramp_hi = 1 - (lo - s) ** 2 / (2 * A * B)
+    linear = (s + A / 2) / A
+    return np.where(s <= -mid, ramp_lo, np.where(s >= mid, ramp_hi, linear))
 
 
 def _gaussian_patch(x0: float, y0: float, sigma: float, peak: float, half: int):
@@ -220,9 +255,9 @@ def _gaussian_patch(x0: float, y0: float, sigma: float, peak: float, half: int):
 class _Cast:
     """Per-pixel result of ray casting the cast boxes of ``m`` markers."""
 
-    mi: np.ndarray         # (P,) int: marker (row in the rendered subset) of each pixel
-    starts: np.ndarray     # (m + 1,) int: pixel ranges per marker
-    shade_sum: np.ndarray  # (P,) float: sum over the pixel's rays of lit * shading
+    mi: np.ndarray         # (P,) int: marker (row in the rendered subset) of each box pixel
+    starts: np.ndarray     # (m + 1,) int: ranges of each marker's box pixels
+    shade_sum: np.ndarray  # (P,) float: sum over a box pixel's rays of cover * lit * shading
     n_hit: np.ndarray      # (m,) rays meeting the sphere (silhouette area, in rays)
     n_lit: np.ndarray      # (m,) of those, lit (visible, untaped)
     n_tape: np.ndarray     # (m,) of those, on tape
@@ -233,15 +268,26 @@ class _Cast:
 def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R: np.ndarray,
           box: np.ndarray, n: int, limb_exponent: float) -> _Cast:
     m = len(idx)
-    mi, px, py, starts = _box_pixels(box)
+    mi_box, px, py, box_starts = _box_pixels(box)
+    # Drop the pixels that lie wholly outside their silhouette: the first-order
+    # distance to the rim never overstates the distance outside, and a pixel's
+    # cells reach at most ~0.75 px from its centre.
+    centres = camera.pixels_to_normalized(np.stack([px, py], axis=1).astype(np.float64))
+    conic = silhouette_ellipse(camera.K, Cc, R).conic
+    keep = np.flatnonzero(_rim_distance(camera, centres, conic[mi_box]) > -1.0)
+    mi, px, py, centres = mi_box[keep], px[keep], py[keep], centres[keep]
+    starts = np.searchsorted(mi, np.arange(m + 1))
 
-    xs = _subpixel_normalized(camera, px, py, n)  # (P, S, 2)
+    xs, jac = _subpixel_normalized(camera, px, py, n, centres)  # (P, S, 2)
     inv = 1.0 / np.sqrt(xs[..., 0] ** 2 + xs[..., 1] ** 2 + 1.0)
     dx, dy, dz = xs[..., 0] * inv, xs[..., 1] * inv, inv  # unit rays, camera frame, (P, S)
     cx, cy, cz = (Cc[mi, k][:, None] for k in range(3))
     b = dx * cx + dy * cy + dz * cz
     disc = b * b - (cx * cx + cy * cy + cz * cz - (R[mi] ** 2)[:, None])
-    hit = disc >= 0
+    # Each ray stands for a 1/n x 1/n px cell: the share of that cell inside the
+    # silhouette (an exact conic in ideal pixels) replaces a 0/1 hit at the rim.
+    cover = _silhouette_coverage(camera, xs, jac, conic[mi], n)
+    hit = cover > 0
     t = np.where(hit, b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
     blocked = np.zeros_like(hit)
 
@@ -282,8 +328,10 @@ def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R:
             blocked[rows] |= to < t[rows]
 
     tt = np.where(hit, t, 0.0)
-    rinv = (1.0 / R[mi])[:, None]
-    nx, ny, nz = (dx * tt - cx) * rinv, (dy * tt - cy) * rinv, (dz * tt - cz) * rinv
+    nx, ny, nz = dx * tt - cx, dy * tt - cy, dz * tt - cz
+    # Unit normals; for rim cells whose ray just misses, at the ray's closest point.
+    rinv = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-300)
+    nx, ny, nz = nx * rinv, ny * rinv, nz * rinv
     axis_c = frame.tape_axis[idx] @ camera.R.T  # tape axes in the camera frame
     has_tape = np.any(axis_c != 0, axis=1)
     taped = np.zeros_like(hit)
@@ -294,12 +342,12 @@ def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R:
     lit = hit & ~blocked & ~taped
     if limb_exponent:
         cos_theta = np.clip(-(nx * dx + ny * dy + nz * dz), 0.0, 1.0)
-        shade = np.where(lit, cos_theta**limb_exponent, 0.0)
+        shade = np.where(lit, cover * cos_theta**limb_exponent, 0.0)
     else:
-        shade = lit.astype(np.float64)
+        shade = np.where(lit, cover, 0.0)
 
     def per_marker(mask):
-        return np.bincount(mi, weights=mask.sum(axis=1), minlength=m)
+        return np.bincount(mi, weights=np.where(mask, cover, 0.0).sum(axis=1), minlength=m)
 
     # First moments of the light over the sub-sample positions (distorted pixels).
     o = (np.arange(n) + 0.5) / n - 0.5
@@ -311,7 +359,10 @@ def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R:
     with np.errstate(invalid="ignore", divide="ignore"):
         lit_xy = np.stack([mx / w_tot, my / w_tot], axis=1)
 
-    return _Cast(mi=mi, starts=starts, shade_sum=shade_sum, n_hit=per_marker(hit), lit_xy=lit_xy,
+    box_shade = np.zeros(len(mi_box))
+    box_shade[keep] = shade_sum
+    return _Cast(mi=mi_box, starts=box_starts, shade_sum=box_shade, n_hit=per_marker(hit),
+                 lit_xy=lit_xy,
                  n_lit=per_marker(lit), n_tape=per_marker(taped),
                  n_block=per_marker(hit & blocked & ~taped))
 
@@ -335,6 +386,43 @@ def _rows_of(markers: np.ndarray, starts: np.ndarray) -> np.ndarray:
     lengths = starts[markers + 1] - starts[markers]
     first = np.repeat(starts[markers] - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
     return first + np.arange(lengths.sum())
+
+
+def _rim_distance(camera: Camera, xy: np.ndarray, Q: np.ndarray, grad: bool = False):
+    """First-order signed distance (ideal px, + inside) of points to silhouette conics.
+
+    Parameters
+    ----------
+    xy : (P, ...) float, undistorted normalised coordinates (last axis 2).
+    Q : (P, 3, 3) float, each point's conic in ideal pixels (negative inside).
+    grad : bool
+        Also return the unit outward normal ``(ex, ey)``.
+    """
+    K = camera.K
+    u = K[0, 0] * xy[..., 0] + K[0, 2]
+    v = K[1, 1] * xy[..., 1] + K[1, 2]
+    shape = (len(Q),) + (1,) * (u.ndim - 1)
+    q00, q01, q02 = (Q[:, 0, k].reshape(shape) for k in range(3))
+    q11, q12, q22 = Q[:, 1, 1].reshape(shape), Q[:, 1, 2].reshape(shape), Q[:, 2, 2].reshape(shape)
+    gx = 2 * (q00 * u + q01 * v + q02)
+    gy = 2 * (q01 * u + q11 * v + q12)
+    q = u * (q00 * u + 2 * q01 * v + 2 * q02) + v * (q11 * v + 2 * q12) + q22
+    gn = np.maximum(np.hypot(gx, gy), 1e-300)
+    if grad:
+        return -q / gn, gx / gn, gy / gn
+    return -q / gn
+
+
+def _silhouette_coverage(camera: Camera, xs: np.ndarray, jac: np.ndarray, Q: np.ndarray,
+                         n: int) -> np.ndarray:
+    """Share of each ray's sub-cell inside its marker's silhouette, (P, S) float in [0, 1]."""
+    dist, ex, ey = _rim_distance(camera, xs, Q, grad=True)
+    j00, j01, j10, j11 = (j[:, None] for j in jac)
+    h = 1.0 / n
+    # Cell extents along the normal: the cell is J times a square of side h.
+    a = h * np.abs(j00 * ex + j10 * ey)
+    b = h * np.abs(j01 * ex + j11 * ey)
+    return _cell_coverage(dist, a, b)
 
 
 def _blur(box: np.ndarray, values: np.ndarray, starts: np.ndarray, optics: Optics,
@@ -426,7 +514,7 @@ def render_signal(camera: Camera, frame: SceneFrame, optics: Optics = Optics(),
         "angle_deg": np.degrees(ell.angle_rad) if m else np.zeros(0),
         "depth_m": Cc[:, 2],
         "visible_fraction": vis, "taped_fraction": tape_frac, "blocked_fraction": block_frac,
-        "occluded": cast.n_lit < cast.n_hit, "at_border": at_border,
+        "occluded": cast.n_lit < cast.n_hit * (1 - 1e-9), "at_border": at_border,
         "peak_e": peak_sig,
     }
     flat = [py * w + px]
@@ -510,8 +598,16 @@ def render_view(camera: Camera, frame: SceneFrame, rng: np.random.Generator,
     """
     sig = render_signal(camera, frame, optics, sensor, extras, rng)
     img = sensor.background(sig.shape, rng)
-    if len(sig.flat_index):
-        uniq, inv = np.unique(sig.flat_index, return_inverse=True)
-        e = np.bincount(inv, weights=sig.electrons, minlength=len(uniq))
-        img.flat[uniq] = sensor.digitise(e, rng)
+    # Pixels whose expected signal is below 1e-3 electrons keep their background
+    # value: the shift of their mean is a millionth of a DN.
+    lit = sig.electrons > _NEGLIGIBLE_E
+    idx, e = sig.flat_index[lit], sig.electrons[lit]
+    if len(idx):
+        order = np.argsort(idx, kind="stable")
+        idx, e = idx[order], e[order]
+        first = np.concatenate([[True], idx[1:] != idx[:-1]])
+        if not first.all():  # overlapping regions: add their signals
+            e = np.add.reduceat(e, np.flatnonzero(first))
+            idx = idx[first]
+        img.flat[idx] = sensor.digitise(e, rng)
     return img, sig.truth

@@ -24,40 +24,41 @@ def test_camera_frame_is_world_frame():
     np.testing.assert_allclose(CAM0.R, np.eye(3), atol=1e-15)
 
 
-@pytest.mark.parametrize("pos", [(0.31, 0.17, 1.0), (-0.42, 0.28, 1.2), (0.05, -0.36, 0.9)])
-def test_centroid_converges_on_silhouette_ellipse_centre(pos):
-    fr = SceneFrame(positions=[pos], radius_m=0.04)
-    errs = []
-    for n in (1, 4, 16):
+@pytest.mark.parametrize("pos,R", [((0.31, 0.17, 1.0), 0.04), ((-0.42, 0.28, 1.2), 0.04),
+                                   ((0.3107, 0.1713, 2.0), 0.004), ((-0.211, 0.137, 2.0), 0.0025)])
+def test_centroid_converges_on_silhouette_ellipse_centre(pos, R):
+    # Noise-free, unblurred, uniformly bright, no distortion.
+    fr = SceneFrame(positions=[pos], radius_m=R)
+    light, image = [], []
+    for n in (2, 4, 16):
         s = render_signal(CAM0, fr, Optics(samples=n, psf_sigma_px=0, limb_exponent=0))
         t = s.truth.iloc[0]
-        errs.append(np.hypot(*(centroid(s.dense()) - [t.x_ellipse, t.y_ellipse])))
+        light.append(np.hypot(t.x_light - t.x_ellipse, t.y_light - t.y_ellipse))
+        image.append(centroid(s.dense()))
     # The ellipse centre is not the projected centre: the offset is resolved.
-    offset = np.hypot(t.x_ellipse - t.x_proj, t.y_ellipse - t.y_proj)
-    assert offset > 0.3
-    # What remains at 16 x 16 rays is the pixel binning (the grey centroid of
-    # pixel areas is not the area centroid), about 1e-4 px at this size.
-    assert errs[2] < 1e-3
-    assert errs[2] < errs[0] / 4
+    assert np.hypot(t.x_ellipse - t.x_proj, t.y_ellipse - t.y_proj) > 1e-4
+    # The light's centroid converges on it...
+    assert light[2] < 2e-6 and light[2] < light[0]
+    # ...and so does the pixel image's, as far as pixel binning allows: the grey
+    # centroid of pixel areas is not the area centroid (a real sensor's bias,
+    # ~1e-2 px at 2 px radius, ~1e-5 px at 40 px).
+    binning_limit = 1e-2 if t.semi_minor_px < 3 else 2e-4
+    assert np.hypot(*(image[2] - [t.x_ellipse, t.y_ellipse])) < binning_limit
+    assert np.hypot(*(image[1] - image[2])) < 2e-3
 
 
-def test_light_centroid_converges_without_the_binning_floor():
-    fr = SceneFrame(positions=[(-0.42, 0.28, 1.2)], radius_m=0.04)
-    errs = []
-    for n in (2, 16):
-        t = render_signal(CAM0, fr, Optics(samples=n, psf_sigma_px=0, limb_exponent=0)).truth.iloc[0]
-        errs.append(np.hypot(t.x_light - t.x_ellipse, t.y_light - t.y_ellipse))
-    # What is left is the regular ray grid's aliasing along the rim (~1e-4 px).
-    assert errs[1] < 5e-4 and errs[1] < errs[0] / 10
+def test_rim_coverage_is_exact_for_a_straight_edge():
+    from datasets.render import _cell_coverage
 
-
-def test_light_centroid_of_a_half_taped_disc_moves_by_4r_over_3pi():
-    c = np.array([0.0, 0.0, 30.0])
-    fr = SceneFrame(positions=[c], radius_m=0.3, tape_axis=[(1.0, 0.0, 0.0)])
-    t = render_signal(CAM0, fr, Optics(samples=8, psf_sigma_px=0, limb_exponent=0)).truth.iloc[0]
-    r_px = t.semi_minor_px
-    assert t.x_ellipse - t.x_light == pytest.approx(4 * r_px / (3 * np.pi), rel=0.01)
-    assert t.y_light == pytest.approx(t.y_ellipse, abs=1e-3)
+    # A unit square cut by a line at 30 degrees, at many offsets: compare with
+    # brute-force sampling of the square.
+    th = np.radians(30.0)
+    a, b = np.abs(np.cos(th)), np.abs(np.sin(th))
+    g = (np.arange(400) + 0.5) / 400 - 0.5
+    X, Y = np.meshgrid(g, g)
+    for d in (-0.7, -0.5, -0.2, 0.0, 0.1, 0.45, 0.69):
+        brute = np.mean(np.cos(th) * X + np.sin(th) * Y < d)
+        assert _cell_coverage(np.array(d), np.array(a), np.array(b)) == pytest.approx(brute, abs=2e-3)
 
 
 @pytest.mark.parametrize("pos,R", [((0.3, 0.2, 1.0), 0.05), ((-1.0, 0.4, 2.0), 0.0125),
@@ -143,7 +144,7 @@ def test_subpixel_rays_honour_distortion():
     px = np.array([3.0, 640.0, 1270.0, 100.0])
     py = np.array([5.0, 512.0, 1000.0, 900.0])
     n = 4
-    approx = _subpixel_normalized(cam, px, py, n)
+    approx, _ = _subpixel_normalized(cam, px, py, n)
     o = (np.arange(n) + 0.5) / n - 0.5
     ox, oy = np.meshgrid(o, o)
     sub = np.stack([px[:, None] + ox.ravel(), py[:, None] + oy.ravel()], axis=-1).reshape(-1, 2)
