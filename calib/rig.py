@@ -135,6 +135,21 @@ class Rig:
         doc["metadata"] = meta
         return doc
 
+    def to_toml(self) -> str:
+        """The calibration file's text: one compact table per camera, then ``[metadata]``."""
+        import tomli_w
+
+        doc = self.to_dict()
+        meta = doc.pop("metadata")
+        blocks = []
+        for key, table in doc.items():
+            lines = [f"[{key}]"]
+            for field_name, value in table.items():
+                lines.append(f"{field_name} = {_toml_value(value)}")
+            blocks.append("\n".join(lines) + "\n")
+        blocks.append(tomli_w.dumps({"metadata": meta}))
+        return "\n".join(blocks)
+
     def save(self, path: str | os.PathLike) -> Path:
         """Write the rig as anipose-compatible TOML, atomically.
 
@@ -146,10 +161,8 @@ class Rig:
         Path
             The path written.
         """
-        import tomli_w
-
         path = Path(path)
-        text = tomli_w.dumps(self.to_dict())
+        text = self.to_toml()
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         umask = os.umask(0)
@@ -267,6 +280,24 @@ def _array(table: dict, fname: str, shape: tuple[int, ...], where: str,
     if not np.all(np.isfinite(arr)):
         raise RigFileError(f"{where}: field {fname!r} has non-finite values: {raw!r}")
     return arr
+
+
+def _toml_value(value: Any) -> str:
+    """A string, number or (nested) list of numbers as inline TOML.
+
+    Floats use Python's shortest round-trip form, so a value reads back bit-exact.
+    """
+    if isinstance(value, str):
+        import tomli_w
+
+        return tomli_w.dumps({"v": value})[4:].strip()
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    return repr(float(value))
 
 
 def _plain(value: Any) -> Any:
