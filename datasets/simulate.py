@@ -14,7 +14,8 @@ from datasets.render import TRUTH2D_COLUMNS, render_view
 from datasets.scenes import SceneTake, make_scene
 from datasets.takes import Take, write_take
 
-__all__ = ["FRAME_ARGUMENT", "render_frames", "simulate", "summarise_truth"]
+__all__ = ["FRAME_ARGUMENT", "SimulatedTake", "frame_rng", "render_frames", "simulate",
+           "simulated_take", "summarise_truth"]
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +113,104 @@ def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = No
                       scene=scene.name, params=params, seed=seed, fps=scene.fps,
                       overwrite=overwrite, progress=progress)
     return take
+
+
+class SimulatedTake:
+    """A simulated take rendered on demand, in memory: the interface of a take on disk.
+
+    Image ``(frame, camera)`` is the same as :func:`simulate` writes for the
+    same scene and seed, so stages can run on a simulated studio without
+    writing PNG files (a 2,000-frame calibration take is about 3 GB on disk).
+
+    Parameters
+    ----------
+    scene : SceneTake
+    seed : int
+        Noise seed (see :func:`frame_rng`).
+    """
+
+    path = None
+    has_truth = True
+
+    def __init__(self, scene: SceneTake, seed: int = 0) -> None:
+        self.scene = scene
+        self.seed = int(seed)
+        self.rig = scene.rig
+        self.cameras = scene.rig.names
+        self.frames = list(range(len(scene.frames)))
+        self.fps = scene.fps
+        self.manifest = {"scene": scene.name, "params": scene.params, "seed": self.seed,
+                         "fps": scene.fps, "cameras": self.cameras, "n_frames": len(self.frames),
+                         "bit_depth": scene.sensor.bit_depth, "in_memory": True}
+        self._truth2d: pd.DataFrame | None = None
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __repr__(self) -> str:
+        return (f"SimulatedTake({self.scene.name!r}, cameras={len(self.cameras)}, "
+                f"n_frames={len(self)}, seed={self.seed})")
+
+    def _check(self, camera: str, frame: int) -> int:
+        if camera not in self.rig:
+            raise KeyError(f"no camera {camera!r} in the take (cameras: {self.cameras})")
+        if not (isinstance(frame, (int, np.integer)) and 0 <= frame < len(self.frames)):
+            raise KeyError(f"no frame {frame!r} in the take (frames 0..{len(self.frames) - 1})")
+        return self.rig.index(camera)
+
+    def image(self, camera: str, frame: int) -> np.ndarray:
+        """Render one image: (height, width) uint8 or uint16."""
+        ci = self._check(camera, frame)
+        s = self.scene
+        img, _ = render_view(self.rig[ci], s.frames[frame], frame_rng(self.seed, frame, ci),
+                             s.optics, s.sensor, s.extras)
+        return img
+
+    def iter_frames(self, cameras=None) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+        """Yield ``(frame, {camera: image})`` in frame order."""
+        names = list(self.cameras if cameras is None else cameras)
+        for f in self.frames:
+            yield f, {c: self.image(c, f) for c in names}
+
+    def iter_camera(self, camera: str) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(frame, image)`` of one camera in frame order."""
+        for f in self.frames:
+            yield f, self.image(camera, f)
+
+    @property
+    def truth3d(self) -> pd.DataFrame:
+        """3D truth (see :meth:`SceneTake.truth3d`)."""
+        return self.scene.truth3d()
+
+    @property
+    def truth2d(self) -> pd.DataFrame:
+        """2D truth of every view (noise-free renders; computed once, then cached)."""
+        if self._truth2d is None:
+            from datasets.render import render_signal
+
+            rows = []
+            s = self.scene
+            for f in self.frames:
+                for ci, cam in enumerate(self.rig):
+                    t = render_signal(cam, s.frames[f], s.optics, s.sensor, s.extras,
+                                      frame_rng(self.seed, f, ci)).truth
+                    t.insert(0, "camera", cam.name)
+                    t.insert(0, "frame", f)
+                    rows.append(t)
+            self._truth2d = _concat_truth(rows)
+        return self._truth2d
+
+
+def simulated_take(scene_name: str, *, frames: int | None = None, seed: int = 0,
+                   **scene_kwargs) -> SimulatedTake:
+    """A scene as an in-memory take (arguments as :func:`simulate`, without the folder)."""
+    if scene_name not in FRAME_ARGUMENT:
+        raise ValueError(f"unknown scene {scene_name!r}; choose one of {sorted(FRAME_ARGUMENT)}")
+    if frames is not None:
+        if frames < 1:
+            raise ValueError(f"frames must be at least 1, got {frames}")
+        scene_kwargs[FRAME_ARGUMENT[scene_name]] = frames
+    return SimulatedTake(make_scene(scene_name, seed=seed, **scene_kwargs), seed)
 
 
 class _Sized:

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from calib import Camera
 from calib.camera import undistort_normalized
@@ -245,3 +247,34 @@ def test_occluders_treat_each_marker_alike_alone_or_together():
              for k in range(len(pos))]
     np.testing.assert_allclose(together.blocked_fraction, alone)
     assert 0 < np.count_nonzero(together.blocked_fraction) < len(pos)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(0, 12), bits=st.sampled_from([8, 10, 12]),
+       samples=st.integers(1, 5), sigma=st.floats(0.0, 1.5))
+def test_random_scenes_render_without_surprises(seed, n, bits, samples, sigma):
+    """Markers anywhere (behind, at the border, overlapping, inside occluders): no crash, sane truth."""
+    from datasets.geometry import CylinderOccluder, DiscOccluder
+    from datasets.render import Extras
+
+    rng = np.random.default_rng(seed)
+    cam = Camera.look_at("r", (320, 240), 300.0, (3, 0, 2), (0, 0, 1), dist=(-0.1, 0.02, 0, 0, 0))
+    pos = rng.uniform(-3, 3, (n, 3))
+    axis = np.where(rng.random((n, 1)) < 0.5, rng.standard_normal((n, 3)), 0.0)
+    occ = (CylinderOccluder(rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3) + 0.1, 0.05),
+           DiscOccluder(rng.uniform(-1, 1, 3), rng.standard_normal(3) + 1e-3, 0.2))
+    fr = SceneFrame(positions=pos, radius_m=rng.uniform(0.005, 0.2, n), tape_axis=axis,
+                    tape_cos=rng.uniform(-0.5, 0.5, n), occluders=occ)
+    img, t = render_view(cam, fr, rng, Optics(samples=samples, psf_sigma_px=sigma),
+                         Sensor(bit_depth=bits), Extras(spurious_per_view=1.0, clutter_patches=1))
+    assert img.shape == (240, 320) and img.dtype == (np.uint8 if bits == 8 else np.uint16)
+    assert img.max() <= 2**bits - 1
+    mk = t[t.kind == "marker"]
+    assert mk.marker.is_unique and set(mk.marker) <= set(range(n))
+    for col in ("visible_fraction", "taped_fraction", "blocked_fraction"):
+        assert mk[col].dropna().between(0, 1 + 1e-12).all()
+    total = mk.visible_fraction + mk.taped_fraction + mk.blocked_fraction
+    assert np.allclose(total.dropna(), 1.0)
+    assert np.all(np.isfinite(mk[["x_proj", "y_proj", "x_ellipse", "y_ellipse"]].to_numpy()))
+    # Every rendered marker is in front of the camera.
+    assert (mk.depth_m > 0).all()

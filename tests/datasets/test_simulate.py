@@ -1,11 +1,12 @@
 """Simulated takes on disk: images match the renderer, truth is consistent, seeds repeat."""
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from datasets.render import TRUTH2D_COLUMNS, render_view
 from datasets.scenes import study_scene
-from datasets.simulate import frame_rng, simulate, summarise_truth
+from datasets.simulate import frame_rng, simulate, simulated_take, summarise_truth
 
 
 @pytest.fixture(scope="module")
@@ -79,3 +80,18 @@ def test_simulate_rejects_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="frames"):
         simulate("study", tmp_path / "x", frames=0)
     assert not (tmp_path / "x").exists()
+
+
+def test_in_memory_take_matches_the_take_on_disk(study_take):
+    mem = simulated_take("study", frames=3, seed=5)
+    assert len(mem) == len(study_take) and mem.cameras == study_take.cameras
+    for f in (0, 5, 11):
+        assert np.array_equal(mem.image("study", f), study_take.image("study", f))
+    pd.testing.assert_frame_equal(mem.truth2d, study_take.truth2d)
+    pd.testing.assert_frame_equal(mem.truth3d, study_take.truth3d)
+    frames = [f for f, _ in mem.iter_camera("study")]
+    assert frames == study_take.frames
+    with pytest.raises(KeyError, match="no frame"):
+        mem.image("study", 12)
+    with pytest.raises(KeyError, match="no camera"):
+        mem.image("cam9", 0)
