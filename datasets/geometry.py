@@ -21,6 +21,8 @@ __all__ = [
     "SceneFrame",
     "SphereOccluder",
     "hemisphere_tape",
+    "segment_distances",
+    "sphere_hit_distance",
 ]
 
 _EPS = 1e-12
@@ -49,6 +51,10 @@ class Occluder(Protocol):
 
     def bounding_sphere(self) -> tuple[np.ndarray, float]:
         """Centre (3,) and radius (m) of a sphere enclosing the occluder."""
+        ...
+
+    def bounding_capsule(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """End points (3,), (3,) and radius (m) of a capsule enclosing the occluder."""
         ...
 
 
@@ -118,6 +124,11 @@ class RectOccluder:
         """See :meth:`Occluder.bounding_sphere`."""
         return self.center, float(np.hypot(np.linalg.norm(self.half_u), np.linalg.norm(self.half_v)))
 
+    def bounding_capsule(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """See :meth:`Occluder.bounding_capsule`."""
+        c, r = self.bounding_sphere()
+        return c, c, r
+
 
 @dataclass(frozen=True)
 class DiscOccluder:
@@ -149,6 +160,10 @@ class DiscOccluder:
         """See :meth:`Occluder.bounding_sphere`."""
         return self.center, self.radius_m
 
+    def bounding_capsule(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """See :meth:`Occluder.bounding_capsule`."""
+        return self.center, self.center, self.radius_m
+
 
 @dataclass(frozen=True)
 class SphereOccluder:
@@ -168,6 +183,10 @@ class SphereOccluder:
     def bounding_sphere(self) -> tuple[np.ndarray, float]:
         """See :meth:`Occluder.bounding_sphere`."""
         return self.center, self.radius_m
+
+    def bounding_capsule(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """See :meth:`Occluder.bounding_capsule`."""
+        return self.center, self.center, self.radius_m
 
 
 @dataclass(frozen=True)
@@ -231,6 +250,52 @@ class CylinderOccluder:
         """See :meth:`Occluder.bounding_sphere`."""
         half = 0.5 * np.linalg.norm(self.p1 - self.p0)
         return 0.5 * (self.p0 + self.p1), float(np.hypot(half, self.radius_m))
+
+    def bounding_capsule(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """See :meth:`Occluder.bounding_capsule`."""
+        return self.p0, self.p1, self.radius_m * np.sqrt(2.0)  # the capped ends' corners
+
+
+def segment_distances(p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Shortest distances between each segment ``p[i] q[i]`` and each segment ``a[k] b[k]``.
+
+    Parameters
+    ----------
+    p, q : (M, 3) float
+        End points of M segments, metres.
+    a, b : (K, 3) or (3,) float
+        End points of K segments (a point when ``a == b``).
+
+    Returns
+    -------
+    (M, K) float, metres; (M,) when ``a`` and ``b`` are single points.
+    """
+    single = np.ndim(a) == 1
+    a = np.atleast_2d(a)[None, :, :]
+    b = np.atleast_2d(b)[None, :, :]
+    p = np.asarray(p, dtype=np.float64)[:, None, :]
+    d1 = np.asarray(q, dtype=np.float64)[:, None, :] - p  # (M, 1, 3)
+    d2 = b - a  # (1, K, 3)
+    r = p - a  # (M, K, 3)
+    A = np.sum(d1 * d1, axis=2)  # (M, 1)
+    E = np.sum(d2 * d2, axis=2)  # (1, K)
+    F = np.sum(r * d2, axis=2)
+    C = np.sum(d1 * r, axis=2)
+    B = np.sum(d1 * d2, axis=2)
+    tiny = 1e-300
+    with np.errstate(invalid="ignore", divide="ignore"):
+        denom = A * E - B * B
+        s = np.where(denom > 1e-12 * np.maximum(A * E, tiny), (B * F - C * E) / denom, 0.0)
+        point = E <= 1e-18  # the second segment is a point
+        s = np.where(point, -C / np.maximum(A, tiny), s)
+        s = np.clip(s, 0.0, 1.0)
+        t = np.where(point, 0.0, (B * s + F) / np.maximum(E, tiny))
+        t_clip = np.clip(t, 0.0, 1.0)
+        # Where t was clamped, the best s follows from the clamped t.
+        s = np.where(t != t_clip, np.clip((t_clip * B - C) / np.maximum(A, tiny), 0.0, 1.0), s)
+    diff = r + d1 * s[..., None] - d2 * t_clip[..., None]
+    out = np.sqrt(np.sum(diff * diff, axis=2))
+    return out[:, 0] if single else out
 
 
 def sphere_hit_distance(origin: np.ndarray, dirs: np.ndarray, center: np.ndarray,

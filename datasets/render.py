@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from calib.camera import Camera, _distortion_jacobian
-from datasets.geometry import SceneFrame, sphere_hit_distance
+from datasets.geometry import SceneFrame, segment_distances, sphere_hit_distance
 from datasets.sensor import Sensor
 from datasets.silhouette import silhouette_boundary, silhouette_ellipse
 
@@ -304,28 +304,28 @@ def _cast(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R:
             sl, dd = rays(i)
             tj = sphere_hit_distance(np.zeros(3), dd, Cc[j], R[j]).reshape(t[sl].shape)
             blocked[sl] |= tj < t[sl]
-    # Occluders: only the rays of markers whose cone meets the occluder's bounding cone.
+    # Occluders: only the lit-able rays of markers whose sight line passes within
+    # reach of the occluder's bounding capsule (the marker's rays stay within R of it).
     if frame.occluders and m:
         cam_c = camera.center
-        dist_m = np.linalg.norm(Cc, axis=1)
-        u = Cc / dist_m[:, None]
-        beta = np.arcsin(np.clip(R / dist_m, 0, 1))
-        for occ in frame.occluders:
-            oc, orad = occ.bounding_sphere()
-            v = camera.R @ (oc - cam_c)
-            dv = np.linalg.norm(v)
-            if dv <= orad:
-                cand = np.arange(m)
-            else:
-                ang = np.arccos(np.clip(u @ (v / dv), -1, 1))
-                cand = np.flatnonzero((ang <= beta + np.arcsin(orad / dv) + 1e-6)
-                                      & (dv - orad < dist_m + R))
+        centres_w = frame.positions[idx]
+        caps = [occ.bounding_capsule() for occ in frame.occluders]
+        near = segment_distances(np.broadcast_to(cam_c, centres_w.shape), centres_w,
+                                 np.array([c[0] for c in caps]), np.array([c[1] for c in caps]))
+        reach = np.array([c[2] for c in caps])[None, :] + 1.01 * R[:, None] + 1e-9
+        for k, occ in enumerate(frame.occluders):
+            cand = np.flatnonzero(near[:, k] <= reach[:, k])
             if len(cand) == 0:
                 continue
             rows = _rows_of(cand, starts)
-            dd = np.stack([dx[rows].ravel(), dy[rows].ravel(), dz[rows].ravel()], axis=1)
-            to = occ.hit_distance(cam_c, dd @ camera.R).reshape(len(rows), -1)
-            blocked[rows] |= to < t[rows]
+            sub = hit[rows]
+            if not sub.any():
+                continue
+            pr, ps = np.nonzero(sub)
+            rr = rows[pr]
+            dd = np.stack([dx[rr, ps], dy[rr, ps], dz[rr, ps]], axis=1)
+            to = occ.hit_distance(cam_c, dd @ camera.R)
+            blocked[rr, ps] |= to < t[rr, ps]
 
     tt = np.where(hit, t, 0.0)
     nx, ny, nz = dx * tt - cx, dy * tt - cy, dz * tt - cz

@@ -278,3 +278,33 @@ def test_random_scenes_render_without_surprises(seed, n, bits, samples, sigma):
     assert np.all(np.isfinite(mk[["x_proj", "y_proj", "x_ellipse", "y_ellipse"]].to_numpy()))
     # Every rendered marker is in front of the camera.
     assert (mk.depth_m > 0).all()
+
+
+def test_occluder_prefilter_loses_nothing():
+    """Blocked fractions equal those of testing every ray against every occluder."""
+    from dataclasses import dataclass
+
+    from datasets.geometry import CylinderOccluder, DiscOccluder, RectOccluder, SphereOccluder
+
+    @dataclass(frozen=True)
+    class Everywhere:  # same occluder, but a bounding capsule that admits every ray
+        inner: object
+
+        def hit_distance(self, origin, dirs):
+            return self.inner.hit_distance(origin, dirs)
+
+        def bounding_capsule(self):
+            return np.zeros(3), np.zeros(3), 1e9
+
+    rng = np.random.default_rng(11)
+    cam = Camera.look_at("o", (640, 480), 500.0, (3.0, 0.5, 2.0), (0, 0, 1))
+    pos = rng.uniform(-0.5, 0.5, (40, 3)) + [0, 0, 1]
+    occ = (CylinderOccluder((1.5, -0.6, 1.2), (1.5, 0.6, 1.0), 0.04),
+           SphereOccluder((1.0, 0.1, 1.1), 0.2),
+           DiscOccluder((2.0, 0.2, 0.9), (1, 0, 0.2), 0.15),
+           RectOccluder((1.2, -0.2, 0.8), (0, 0.3, 0), (0, 0, 0.05)))
+    a = render_signal(cam, SceneFrame(positions=pos, radius_m=0.0125, occluders=occ)).truth
+    b = render_signal(cam, SceneFrame(positions=pos, radius_m=0.0125,
+                                      occluders=tuple(Everywhere(o) for o in occ))).truth
+    np.testing.assert_array_equal(a.blocked_fraction, b.blocked_fraction)
+    assert (a.blocked_fraction > 0).sum() >= 5
