@@ -14,7 +14,7 @@ from datasets.render import TRUTH2D_COLUMNS, render_view
 from datasets.scenes import SceneTake, make_scene
 from datasets.takes import Take, write_take
 
-__all__ = ["FRAME_ARGUMENT", "SimulatedTake", "frame_rng", "render_frames", "simulate",
+__all__ = ["FRAME_ARGUMENT", "SimulatedTake", "build_scene", "frame_rng", "render_frames", "simulate",
            "simulated_take", "summarise_truth"]
 
 log = logging.getLogger(__name__)
@@ -27,6 +27,23 @@ FRAME_ARGUMENT = {"study": "n_images", "bar": "n_frames", "calibration": "n_fram
 def frame_rng(seed: int, frame: int, camera_index: int) -> np.random.Generator:
     """The random generator of one image: independent of the order images are made in."""
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(frame), int(camera_index)]))
+
+
+def build_scene(scene_name: str, frames: int | None, seed: int, **scene_kwargs) -> SceneTake:
+    """Build a scene by name, with ``frames`` going to its frame-count argument.
+
+    Raises
+    ------
+    ValueError
+        For an unknown scene or fewer than one frame.
+    """
+    if scene_name not in FRAME_ARGUMENT:
+        raise ValueError(f"unknown scene {scene_name!r}; choose one of {sorted(FRAME_ARGUMENT)}")
+    if frames is not None:
+        if frames < 1:
+            raise ValueError(f"frames must be at least 1, got {frames}")
+        scene_kwargs[FRAME_ARGUMENT[scene_name]] = frames
+    return make_scene(scene_name, seed=seed, **scene_kwargs)
 
 
 def render_frames(scene: SceneTake, seed: int, truth_rows: list | None = None,
@@ -96,13 +113,7 @@ def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = No
     Take
         The take as written.
     """
-    if scene_name not in FRAME_ARGUMENT:
-        raise ValueError(f"unknown scene {scene_name!r}; choose one of {sorted(FRAME_ARGUMENT)}")
-    if frames is not None:
-        if frames < 1:
-            raise ValueError(f"frames must be at least 1, got {frames}")
-        scene_kwargs[FRAME_ARGUMENT[scene_name]] = frames
-    scene = make_scene(scene_name, seed=seed, **scene_kwargs)
+    scene = build_scene(scene_name, frames, seed, **scene_kwargs)
     rows: list = []
     params = dict(scene.params, segments={k: list(v) for k, v in scene.segments.items()},
                   optics=vars(scene.optics), sensor=scene.sensor.to_dict(),
@@ -204,13 +215,7 @@ class SimulatedTake:
 def simulated_take(scene_name: str, *, frames: int | None = None, seed: int = 0,
                    **scene_kwargs) -> SimulatedTake:
     """A scene as an in-memory take (arguments as :func:`simulate`, without the folder)."""
-    if scene_name not in FRAME_ARGUMENT:
-        raise ValueError(f"unknown scene {scene_name!r}; choose one of {sorted(FRAME_ARGUMENT)}")
-    if frames is not None:
-        if frames < 1:
-            raise ValueError(f"frames must be at least 1, got {frames}")
-        scene_kwargs[FRAME_ARGUMENT[scene_name]] = frames
-    return SimulatedTake(make_scene(scene_name, seed=seed, **scene_kwargs), seed)
+    return SimulatedTake(build_scene(scene_name, frames, seed, **scene_kwargs), seed)
 
 
 class _Sized:
