@@ -14,8 +14,8 @@ from datasets.render import TRUTH2D_COLUMNS, render_view
 from datasets.scenes import SceneTake, make_scene
 from datasets.takes import Take, write_take
 
-__all__ = ["FRAME_ARGUMENT", "SimulatedTake", "build_scene", "frame_rng", "render_frames", "simulate",
-           "simulated_take", "summarise_truth"]
+__all__ = ["FRAME_ARGUMENT", "SimulatedTake", "build_scene", "default_workers", "frame_rng",
+           "render_frames", "simulate", "simulated_take", "summarise_truth"]
 
 log = logging.getLogger(__name__)
 
@@ -86,9 +86,47 @@ def _concat_truth(rows: list) -> pd.DataFrame:
     return df[TRUTH2D_COLUMNS]
 
 
+_WORKER: dict = {}
+
+
+def _init_worker(scene: SceneTake, seed: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    _WORKER.update(scene=scene, seed=seed)
+
+
+def _render_encoded(frame: int):
+    """Worker: render one frame's images, PNG-encoded, with their truth."""
+    from datasets.takes import EncodedPNG
+
+    truths: list = []
+    (f, images), = render_frames(_WORKER["scene"], _WORKER["seed"], truths, range(frame, frame + 1))
+    return f, [EncodedPNG.encode(img) for img in images], truths
+
+
+def _frames_in_parallel(scene: SceneTake, seed: int, workers: int, rows: list):
+    """Yield ``(frame, encoded images)`` rendered by a pool of processes, in frame order."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # no fork: OpenCV's thread pool does not survive one
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(scene, seed)) as pool:
+        for f, images, truths in pool.imap(_render_encoded, range(len(scene.frames))):
+            rows.extend(truths)
+            yield f, images
+
+
+def default_workers() -> int:
+    """Processes to render with: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = None,
              seed: int = 0, overwrite: bool = False, progress: bool | None = None,
-             **scene_kwargs) -> Take:
+             workers: int | None = None, **scene_kwargs) -> Take:
     """Simulate a scene of the studio and write it as a take folder.
 
     Parameters
@@ -105,6 +143,9 @@ def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = No
         Replace an existing take at ``out``.
     progress : bool or None
         Progress bar on stderr (None: only on a terminal).
+    workers : int, optional
+        Processes that render and encode frames (default: one per core; 1
+        renders in this process). The images do not depend on it.
     **scene_kwargs
         Further arguments of the scene builder (see :mod:`datasets.scenes`).
 
@@ -119,7 +160,15 @@ def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = No
                   optics=vars(scene.optics), sensor=scene.sensor.to_dict(),
                   extras=None if scene.extras is None else vars(scene.extras),
                   labels=list(scene.labels))
-    take = write_take(Path(out), scene.rig, _Sized(render_frames(scene, seed, rows), len(scene.frames)),
+    workers = default_workers() if workers is None else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    n = len(scene.frames)
+    if workers > 1 and n > 1:
+        frames_iter = _frames_in_parallel(scene, seed, min(workers, n), rows)
+    else:
+        frames_iter = render_frames(scene, seed, rows)
+    take = write_take(Path(out), scene.rig, _Sized(frames_iter, n),
                       truth3d=scene.truth3d(), truth2d=lambda: _concat_truth(rows),
                       scene=scene.name, params=params, seed=seed, fps=scene.fps,
                       overwrite=overwrite, progress=progress)

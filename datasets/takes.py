@@ -33,7 +33,8 @@ from calib.rig import Rig
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "Take", "TakeError", "open_take", "write_take"]
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "EncodedPNG", "Take", "TakeError", "open_take",
+           "write_take"]
 
 log = logging.getLogger(__name__)
 
@@ -298,8 +299,30 @@ def _json_plain(value: Any, where: str) -> Any:
     raise TakeError(f"{where}: a {type(value).__name__} cannot be stored in JSON")
 
 
+@dataclass(frozen=True, eq=False)
+class EncodedPNG:
+    """An image already encoded as PNG (by a worker process), with its shape and dtype.
+
+    ``write_take`` accepts these in place of arrays and writes the bytes as they are.
+    """
+
+    data: bytes
+    shape: tuple[int, int]
+    dtype: np.dtype
+
+    @classmethod
+    def encode(cls, image: np.ndarray) -> "EncodedPNG":
+        """Encode a (height, width) uint8 or uint16 image."""
+        ok, png = cv2.imencode(".png", image)
+        if not ok:
+            raise TakeError("PNG encoding failed")
+        return cls(png.tobytes(), image.shape, image.dtype)
+
+
 def _check_image(image: Any, cam: Camera, frame: int, dtype: np.dtype | None) -> np.dtype:
     where = f"frame {frame}, camera {cam.name!r}"
+    if isinstance(image, EncodedPNG):
+        image = np.broadcast_to(np.zeros((), image.dtype), image.shape)  # checked like an array
     if not isinstance(image, np.ndarray):
         raise TakeError(f"{where}: image must be a numpy array, got {type(image).__name__}")
     if image.dtype not in _BIT_DEPTH:
@@ -335,10 +358,14 @@ def _write_frames(folder: Path, rig: Rig, frames: Iterable, bar: _Progress) -> t
         for cam, image in zip(rig, images, strict=True):
             dtype = _check_image(image, cam, frame, dtype)
         for cam, image in zip(rig.names, images, strict=True):
+            target = folder / cam / f"{int(frame):06d}.png"
+            if isinstance(image, EncodedPNG):
+                target.write_bytes(image.data)
+                continue
             ok, png = cv2.imencode(".png", image)
             if not ok:
                 raise TakeError(f"frame {frame}, camera {cam!r}: PNG encoding failed")
-            png.tofile(folder / cam / f"{int(frame):06d}.png")
+            png.tofile(target)
         seen.add(int(frame))
         bar.update()
     if not seen:
@@ -391,7 +418,8 @@ def write_take(
     frames : iterable of (int, sequence of ndarray)
         ``(frame_number, images)``, one ``(height, width)`` uint8 or uint16
         image per rig camera in rig order (``Camera.size`` is
-        ``(width, height)``). Consumed once, frame by frame: a generator of
+        ``(width, height)``), or an :class:`EncodedPNG` of one. Consumed
+        once, frame by frame: a generator of
         a long take is fine. Frame numbers are unique and non-negative; all
         images share one dtype.
     truth3d, truth2d : DataFrame or callable, optional

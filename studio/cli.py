@@ -48,7 +48,8 @@ def cmd_simulate(args) -> int:
 
     t0 = time.perf_counter()
     take = simulate(args.scene, args.out, frames=args.frames, seed=args.seed,
-                    overwrite=args.overwrite, progress=None if not args.quiet else False)
+                    overwrite=args.overwrite, progress=None if not args.quiet else False,
+                    workers=args.workers)
     dt = time.perf_counter() - t0
     n_img = len(take) * len(take.cameras)
     print(f"wrote {take.path}: scene {args.scene}, {len(take.cameras)} cameras, "
@@ -84,7 +85,7 @@ def cmd_demo(args) -> int:
     for scene, frames in (("calibration", args.frames), ("walk", args.frames)):
         t0 = time.perf_counter()
         take = simulate(scene, out / scene, frames=frames, seed=args.seed, overwrite=True,
-                        progress=None if not args.quiet else False)
+                        progress=None if not args.quiet else False, workers=args.workers)
         dt = time.perf_counter() - t0
         n_img = len(take) * len(take.cameras)
         results.append((scene, take, dt, n_img))
@@ -107,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--frames", type=_positive_int, default=60, help="frames per take (default 60)")
     d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--workers", type=_positive_int, default=None,
+                   help="rendering processes (default: one per core)")
     d.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("simulate", help="render a simulated take to a folder")
@@ -120,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing take")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--workers", type=_positive_int, default=None,
+                   help="rendering processes (default: one per core)")
     s.set_defaults(func=cmd_simulate)
 
     i = sub.add_parser("info", help="describe a take folder (cameras, frames, truth)")

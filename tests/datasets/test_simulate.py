@@ -11,7 +11,8 @@ from datasets.simulate import frame_rng, simulate, simulated_take, summarise_tru
 
 @pytest.fixture(scope="module")
 def study_take(tmp_path_factory):
-    return simulate("study", tmp_path_factory.mktemp("s") / "take", frames=3, seed=5, progress=False)
+    return simulate("study", tmp_path_factory.mktemp("s") / "take", frames=3, seed=5,
+                    progress=False, workers=1)
 
 
 def test_study_take_layout_and_truth(study_take):
@@ -56,7 +57,9 @@ def test_images_on_disk_are_the_renderers(study_take):
 
 
 def test_same_seed_same_take(tmp_path, study_take):
-    again = simulate("study", tmp_path / "again", frames=3, seed=5, progress=False)
+    # A pool of two rendering processes makes the same take as one process.
+    again = simulate("study", tmp_path / "again", frames=3, seed=5, progress=False, workers=2)
+    pd.testing.assert_frame_equal(again.truth2d, study_take.truth2d)
     for f in study_take.frames:
         assert np.array_equal(again.image("study", f), study_take.image("study", f))
     other = simulate("study", tmp_path / "other", frames=3, seed=6, progress=False)
@@ -79,6 +82,8 @@ def test_simulate_rejects_bad_arguments(tmp_path):
         simulate("nope", tmp_path / "x")
     with pytest.raises(ValueError, match="frames"):
         simulate("study", tmp_path / "x", frames=0)
+    with pytest.raises(ValueError, match="workers"):
+        simulate("study", tmp_path / "x", frames=1, workers=0)
     assert not (tmp_path / "x").exists()
 
 

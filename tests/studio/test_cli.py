@@ -27,7 +27,8 @@ def test_help_lists_the_subcommands():
     ("study", 1, 4, 1), ("bar", 1, 2, 8), ("calibration", 2, 12, 8), ("walk", 2, 2, 8)])
 def test_simulate_each_scene(tmp_path, capsys, scene, frames, n_frames, n_cams):
     out = tmp_path / scene
-    assert main(["simulate", scene, "--out", str(out), "--frames", str(frames), "--quiet"]) == 0
+    assert main(["simulate", scene, "--out", str(out), "--frames", str(frames), "--quiet",
+                 "--workers", "1"]) == 0
     printed = capsys.readouterr().out
     assert f"scene {scene}" in printed and "| camera |" in printed
     take = open_take(out)
@@ -39,7 +40,7 @@ def test_simulate_each_scene(tmp_path, capsys, scene, frames, n_frames, n_cams):
 
 def test_info_describes_a_take(tmp_path, capsys):
     out = tmp_path / "s"
-    assert main(["simulate", "study", "--out", str(out), "--frames", "1", "--quiet"]) == 0
+    assert main(["simulate", "study", "--out", str(out), "--frames", "1", "--quiet", "--workers", "1"]) == 0
     capsys.readouterr()
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
@@ -63,16 +64,16 @@ def test_bad_input_gives_one_line_and_status_2(args, needle):
 
 def test_existing_take_is_not_overwritten_without_the_flag(tmp_path):
     out = tmp_path / "t"
-    assert main(["simulate", "study", "--out", str(out), "--frames", "1", "--quiet"]) == 0
-    r = run_cli("simulate", "study", "--out", str(out), "--frames", "1", "--quiet")
+    assert main(["simulate", "study", "--out", str(out), "--frames", "1", "--quiet", "--workers", "1"]) == 0
+    r = run_cli("simulate", "study", "--out", str(out), "--frames", "1", "--quiet", "--workers", "1")
     assert r.returncode == 2 and "exists" in r.stderr and "Traceback" not in r.stderr
-    assert main(["simulate", "study", "--out", str(out), "--frames", "1", "--quiet",
+    assert main(["simulate", "study", "--out", str(out), "--frames", "1", "--quiet", "--workers", "1",
                  "--overwrite"]) == 0
 
 
 def test_corrupt_rig_file_is_named(tmp_path):
     out = tmp_path / "t"
-    assert main(["simulate", "study", "--out", str(out), "--frames", "1", "--quiet"]) == 0
+    assert main(["simulate", "study", "--out", str(out), "--frames", "1", "--quiet", "--workers", "1"]) == 0
     (out / "rig.toml").write_text("[cam_0]\nname = 'study'\nsize = [768, 0]\n")
     r = run_cli("info", str(out))
     assert r.returncode == 2 and "Traceback" not in r.stderr
