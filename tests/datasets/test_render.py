@@ -8,7 +8,8 @@ from hypothesis import strategies as st
 from calib import Camera
 from calib.camera import undistort_normalized
 from datasets.geometry import RectOccluder, SceneFrame
-from datasets.render import Optics, _subpixel_normalized, render_signal, render_view
+from datasets.raycast import _subpixel_normalized
+from datasets.render import Optics, render_signal, render_view
 from datasets.sensor import Sensor
 from datasets.silhouette import perspective_offset_px, silhouette_boundary, silhouette_ellipse
 
@@ -50,7 +51,7 @@ def test_centroid_converges_on_silhouette_ellipse_centre(pos, R):
 
 
 def test_rim_coverage_is_exact_for_a_straight_edge():
-    from datasets.render import _cell_coverage
+    from datasets.raycast import _cell_coverage
 
     # A unit square cut by a line at 30 degrees, at many offsets: compare with
     # brute-force sampling of the square.
