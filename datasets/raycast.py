@@ -108,20 +108,38 @@ def _cell_coverage(dist: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
 
 @dataclass(frozen=True, eq=False)
 class CastResult:
-    """Per-pixel result of ray casting the cast boxes of ``m`` markers."""
+    """Result of ray casting the boxes of ``m`` markers.
+
+    Areas are in pixels (coverage-weighted rays divided by the rays a pixel).
+    """
 
     mi: np.ndarray         # (P,) int: marker (row in the rendered subset) of each box pixel
     starts: np.ndarray     # (m + 1,) int: ranges of each marker's box pixels
-    shade_sum: np.ndarray  # (P,) float: sum over a box pixel's rays of cover * lit * shading
-    n_hit: np.ndarray      # (m,) rays meeting the sphere (silhouette area, in rays)
-    n_lit: np.ndarray      # (m,) of those, lit (visible, untaped)
-    n_tape: np.ndarray     # (m,) of those, on tape
-    n_block: np.ndarray    # (m,) of those, behind another marker or an occluder
+    light: np.ndarray      # (P,) float: lit area x shading of each box pixel, in [0, 1]
+    n_hit: np.ndarray      # (m,) silhouette area inside the image, px
+    n_lit: np.ndarray      # (m,) of that, lit (visible, untaped)
+    n_tape: np.ndarray     # (m,) of that, on tape
+    n_block: np.ndarray    # (m,) of that, behind another marker or an occluder
     lit_xy: np.ndarray     # (m, 2) px: light-weighted centroid of the lit rays (NaN if none)
 
 
+@dataclass(frozen=True, eq=False)
+class _Traced:
+    """Per-pixel sums over a pixel's rays, each divided by the rays a pixel."""
+
+    light: np.ndarray  # (P,) lit coverage x shading
+    mx: np.ndarray     # (P,) its first moment in x, px
+    my: np.ndarray     # (P,) in y
+    hit: np.ndarray    # (P,) coverage of the silhouette
+    lit: np.ndarray    # (P,) coverage lit
+    tape: np.ndarray   # (P,) coverage on tape
+    block: np.ndarray  # (P,) coverage hidden
+    edge: np.ndarray   # (P,) bool: a tape, occluder or marker edge crosses the pixel
+
+
 def cast_markers(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray,
-                 R: np.ndarray, box: np.ndarray, n: int, limb_exponent: float) -> CastResult:
+                 R: np.ndarray, box: np.ndarray, n: int, limb_exponent: float,
+                 refine: int = 4) -> CastResult:
     """Cast the boxes of ``m`` markers and sum, per pixel, the light of their rays.
 
     Parameters
@@ -140,13 +158,15 @@ def cast_markers(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndar
         Rays per pixel along each axis.
     limb_exponent : float
         Brightness ``cos(theta) ** limb_exponent``.
+    refine : int
+        Pixels crossed by the edge of tape, an occluder or another marker
+        (some of their rays lit, some hidden) are cast again with
+        ``refine * n`` rays along each axis; 1 turns this off. (The
+        silhouette's own rim needs no refinement: its coverage is exact.)
 
     Returns
     -------
     CastResult
-        Per box pixel: the sum over its rays of coverage x lit x shading (to
-        be divided by ``n**2``); per marker: coverage-weighted ray counts and
-        the light centroid.
     """
     m = len(idx)
     mi_box, px, py, box_starts = box_pixels(box)
@@ -157,8 +177,54 @@ def cast_markers(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndar
     conic = silhouette_ellipse(camera.K, Cc, R).conic
     keep = np.flatnonzero(_rim_distance(camera, centres, conic[mi_box]) > -1.0)
     mi, px, py, centres = mi_box[keep], px[keep], py[keep], centres[keep]
-    starts = np.searchsorted(mi, np.arange(m + 1))
+    args = (camera, frame, idx, Cc, R, conic, box, limb_exponent)
+    tr = _trace(*args, mi, px, py, centres, n)
+    if refine > 1 and tr.edge.any():
+        # An edge can also pass between the rays of a neighbouring pixel: refine those too.
+        e = np.flatnonzero(_dilate(tr.edge, keep, mi, px, py, box, box_starts))
+        fine = _trace(*args, mi[e], px[e], py[e], centres[e], n * refine)
+        for name in ("light", "mx", "my", "hit", "lit", "tape", "block"):
+            getattr(tr, name)[e] = getattr(fine, name)
 
+    def per_marker(v):
+        return np.bincount(mi, weights=v, minlength=m)
+
+    w_tot = per_marker(tr.light)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lit_xy = np.stack([per_marker(tr.mx) / w_tot, per_marker(tr.my) / w_tot], axis=1)
+    light = np.zeros(len(mi_box))
+    light[keep] = tr.light
+    return CastResult(mi=mi_box, starts=box_starts, light=light, n_hit=per_marker(tr.hit),
+                      n_lit=per_marker(tr.lit), n_tape=per_marker(tr.tape),
+                      n_block=per_marker(tr.block), lit_xy=lit_xy)
+
+
+def _dilate(flag: np.ndarray, keep: np.ndarray, mi: np.ndarray, px: np.ndarray, py: np.ndarray,
+            box: np.ndarray, box_starts: np.ndarray) -> np.ndarray:
+    """Flags of the kept pixels grown by one pixel (8-neighbourhood) within each marker's box."""
+    grid = np.zeros(box_starts[-1], dtype=bool)
+    grid[keep[flag]] = True
+    x0, y0 = box[mi, 0], box[mi, 1]
+    bw = box[mi, 2] - x0 + 1
+    bh = box[mi, 3] - y0 + 1
+    out = flag.copy()
+    for ddx in (-1, 0, 1):
+        for ddy in (-1, 0, 1):
+            if ddx == 0 and ddy == 0:
+                continue
+            qx, qy = px - x0 + ddx, py - y0 + ddy
+            ok = (qx >= 0) & (qx < bw) & (qy >= 0) & (qy < bh)
+            j = box_starts[mi[ok]] + qy[ok] * bw[ok] + qx[ok]
+            out[np.flatnonzero(ok)[grid[j]]] = True
+    return out
+
+
+def _trace(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R: np.ndarray,
+           conic: np.ndarray, box: np.ndarray, limb_exponent: float, mi: np.ndarray,
+           px: np.ndarray, py: np.ndarray, centres: np.ndarray, n: int) -> _Traced:
+    """Trace n x n rays through each listed pixel (``mi`` sorted by marker)."""
+    m = len(idx)
+    starts = np.searchsorted(mi, np.arange(m + 1))
     xs, jac = _subpixel_normalized(camera, px, py, n, centres)  # (P, S, 2)
     inv = 1.0 / np.sqrt(xs[..., 0] ** 2 + xs[..., 1] ** 2 + 1.0)
     dx, dy, dz = xs[..., 0] * inv, xs[..., 1] * inv, inv  # unit rays, camera frame, (P, S)
@@ -172,20 +238,19 @@ def cast_markers(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndar
     t = np.where(hit, b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
     blocked = np.zeros_like(hit)
 
-    def rays(i):
-        sl = slice(starts[i], starts[i + 1])
-        return sl, np.stack([dx[sl].ravel(), dy[sl].ravel(), dz[sl].ravel()], axis=1)
-
     # Other markers in front: pairs of overlapping boxes (a loop over pairs, not pixels).
     if m > 1:
         ov = ((box[:, None, 0] <= box[None, :, 2]) & (box[None, :, 0] <= box[:, None, 2])
               & (box[:, None, 1] <= box[None, :, 3]) & (box[None, :, 1] <= box[:, None, 3]))
         np.fill_diagonal(ov, False)
         for i, j in zip(*np.nonzero(ov)):
-            sl, dd = rays(i)
+            sl = slice(starts[i], starts[i + 1])
+            if sl.start == sl.stop:
+                continue
+            dd = np.stack([dx[sl].ravel(), dy[sl].ravel(), dz[sl].ravel()], axis=1)
             tj = sphere_hit_distance(np.zeros(3), dd, Cc[j], R[j]).reshape(t[sl].shape)
             blocked[sl] |= tj < t[sl]
-    # Occluders: only the lit-able rays of markers whose sight line passes within
+    # Occluders: only the rays that reach a marker whose sight line passes within
     # reach of the occluder's bounding capsule (the marker's rays stay within R of it).
     if frame.occluders and m:
         cam_c = camera.center
@@ -199,10 +264,9 @@ def cast_markers(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndar
             if len(cand) == 0:
                 continue
             rows = _rows_of(cand, starts)
-            sub = hit[rows]
-            if not sub.any():
+            pr, ps = np.nonzero(hit[rows])
+            if len(pr) == 0:
                 continue
-            pr, ps = np.nonzero(sub)
             rr = rows[pr]
             dd = np.stack([dx[rr, ps], dy[rr, ps], dz[rr, ps]], axis=1)
             to = occ.hit_distance(cam_c, dd @ camera.R)
@@ -226,26 +290,19 @@ def cast_markers(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndar
         shade = np.where(lit, cover * cos_theta**limb_exponent, 0.0)
     else:
         shade = np.where(lit, cover, 0.0)
+    S = n * n
 
-    def per_marker(mask):
-        return np.bincount(mi, weights=np.where(mask, cover, 0.0).sum(axis=1), minlength=m)
+    def area(mask):
+        return np.where(mask, cover, 0.0).sum(axis=1) / S
 
-    # First moments of the light over the sub-sample positions (distorted pixels).
+    hidden = hit & ~lit
     o = (np.arange(n) + 0.5) / n - 0.5
     ox, oy = (g.ravel() for g in np.meshgrid(o, o))
-    shade_sum = shade.sum(axis=1)
-    w_tot = np.bincount(mi, weights=shade_sum, minlength=m)
-    mx = np.bincount(mi, weights=px * shade_sum + shade @ ox, minlength=m)
-    my = np.bincount(mi, weights=py * shade_sum + shade @ oy, minlength=m)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        lit_xy = np.stack([mx / w_tot, my / w_tot], axis=1)
-
-    box_shade = np.zeros(len(mi_box))
-    box_shade[keep] = shade_sum
-    return CastResult(mi=mi_box, starts=box_starts, shade_sum=box_shade, n_hit=per_marker(hit),
-                 lit_xy=lit_xy,
-                 n_lit=per_marker(lit), n_tape=per_marker(taped),
-                 n_block=per_marker(hit & blocked & ~taped))
+    light = shade.sum(axis=1) / S
+    return _Traced(light=light, mx=px * light + shade @ ox / S, my=py * light + shade @ oy / S,
+                   hit=area(hit), lit=area(lit), tape=area(hit & taped),
+                   block=area(hit & blocked & ~taped),
+                   edge=np.any(lit, axis=1) & np.any(hidden, axis=1))
 
 
 def box_pixels(box: np.ndarray):

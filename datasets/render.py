@@ -73,17 +73,23 @@ class Optics:
         Standard deviation of the Gaussian point-spread function, px; 0 = no blur.
     limb_exponent : float
         Brightness ``cos(theta) ** limb_exponent``; 1 is Lambertian, 0 uniform.
+    refine : int
+        Pixels crossed by the edge of tape, an occluder or another marker are
+        cast again with ``refine * samples`` rays along each axis (1: never).
     """
 
     samples: int = 4
     psf_sigma_px: float = 0.6
     limb_exponent: float = 1.0
+    refine: int = 4
 
     def __post_init__(self) -> None:
         if int(self.samples) != self.samples or self.samples < 1:
             raise ValueError(f"Optics.samples must be a positive integer, got {self.samples}")
         if not (self.psf_sigma_px >= 0 and np.isfinite(self.psf_sigma_px)):
             raise ValueError(f"Optics.psf_sigma_px must be >= 0, got {self.psf_sigma_px}")
+        if int(self.refine) != self.refine or self.refine < 1:
+            raise ValueError(f"Optics.refine must be a positive integer, got {self.refine}")
         if not (self.limb_exponent >= 0 and np.isfinite(self.limb_exponent)):
             raise ValueError(f"Optics.limb_exponent must be >= 0, got {self.limb_exponent}")
 
@@ -223,9 +229,9 @@ def render_signal(camera: Camera, frame: SceneFrame, optics: Optics = Optics(),
     m = len(idx)
     Cc = Cc_all[idx]
     R = frame.radius_m[idx]
-    cast = cast_markers(camera, frame, idx, Cc, R, box, n, optics.limb_exponent)
+    cast = cast_markers(camera, frame, idx, Cc, R, box, n, optics.limb_exponent, optics.refine)
     dist = np.linalg.norm(Cc, axis=1)
-    values = cast.shade_sum / n**2 * sensor.peak_e_at(dist)[cast.mi]
+    values = cast.light * sensor.peak_e_at(dist)[cast.mi]
     with np.errstate(invalid="ignore", divide="ignore"):
         vis = cast.n_lit / cast.n_hit
         tape_frac = cast.n_tape / cast.n_hit

@@ -309,3 +309,25 @@ def test_occluder_prefilter_loses_nothing():
                                       occluders=tuple(Everywhere(o) for o in occ))).truth
     np.testing.assert_array_equal(a.blocked_fraction, b.blocked_fraction)
     assert (a.blocked_fraction > 0).sum() >= 5
+
+
+def test_edge_refinement_sharpens_taped_and_occluded_markers():
+    """Pixels crossed by tape or occluder edges are cast again with more rays."""
+    from datasets.geometry import CylinderOccluder
+
+    cam = Camera.look_at("e", (640, 480), 900.0, (3.0, 0.0, 1.0), (0, 0, 1))
+    rng = np.random.default_rng(2)
+    errs = {1: [], 4: []}
+    for _ in range(8):
+        p = np.array([0.0, *rng.uniform(-0.3, 0.3, 2)]) + [0, 0, 1]
+        ax = np.array([0.0, *rng.standard_normal(2)])
+        rod = CylinderOccluder(p + [1.0, 0.004, -0.2], p + [1.0, 0.004, 0.2], 0.002)
+        for fr in (SceneFrame(positions=[p], radius_m=0.01, tape_axis=[ax / np.linalg.norm(ax)]),
+                   SceneFrame(positions=[p], radius_m=0.01, occluders=(rod,))):
+            ref = centroid(render_signal(cam, fr, Optics(samples=32, psf_sigma_px=0, refine=4)).dense())
+            for r in (1, 4):
+                s = render_signal(cam, fr, Optics(samples=4, psf_sigma_px=0, refine=r))
+                errs[r].append(np.hypot(*(centroid(s.dense()) - ref)))
+    rms = {r: np.sqrt(np.mean(np.square(v))) for r, v in errs.items()}
+    assert rms[4] < 0.7 * rms[1]
+    assert rms[4] < 0.006
