@@ -148,6 +148,47 @@ def fidelity_table(n_markers: int = 30) -> str:
     return "\n".join(out)
 
 
+def edge_table(n_markers: int = 25) -> str:
+    """Centroid of half-taped and rod-occluded markers against a 32x32-ray reference.
+
+    Tape and occluder edges are not integrated analytically like the rim:
+    pixels they cross are cast again with ``refine`` times the rays.
+    """
+    from datasets.geometry import CylinderOccluder
+
+    cam = default_studio()[1]
+    rng = np.random.default_rng(5)
+    out = ["| marker | case | 4x4, no refinement, RMS (px) | 4x4, refine 4 (default), RMS (px) | "
+           "8x8, refine 4, RMS (px) |", "|---|---|---|---|---|"]
+    for name, radius in (("14 mm", 0.007), ("25 mm", 0.0125)):
+        errs: dict = {}
+        for _ in range(n_markers):
+            p = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.5, 1.8)])
+            los = cam.center - p
+            ax = rng.standard_normal(3)
+            ax -= (ax @ los) / (los @ los) * los  # tape edge through the line of sight
+            side = np.cross(los, [0, 0, 1])
+            q = p + 0.5 * los / np.linalg.norm(los) + side / np.linalg.norm(side) * 0.002
+            cases = {
+                "half taped": SceneFrame(positions=p[None], radius_m=radius,
+                                         tape_axis=(ax / np.linalg.norm(ax))[None]),
+                "6 mm rod 0.5 m in front": SceneFrame(
+                    positions=p[None], radius_m=radius,
+                    occluders=(CylinderOccluder(q - [0, 0, 0.2], q + [0, 0, 0.2], 0.003),)),
+            }
+            for case, fr in cases.items():
+                ref = _centroid(render_signal(cam, fr, Optics(samples=32, psf_sigma_px=0)).dense())
+                for key, optics in (("4/1", Optics(samples=4, psf_sigma_px=0, refine=1)),
+                                    ("4/4", Optics(samples=4, psf_sigma_px=0)),
+                                    ("8/4", Optics(samples=8, psf_sigma_px=0))):
+                    c = _centroid(render_signal(cam, fr, optics).dense())
+                    errs.setdefault(case, {}).setdefault(key, []).append(np.hypot(*(c - ref)))
+        for case, e in errs.items():
+            rms = {k: np.sqrt(np.mean(np.square(v))) for k, v in e.items()}
+            out.append(f"| {name} | {case} | {rms['4/1']:.4f} | {rms['4/4']:.4f} | {rms['8/4']:.4f} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=30)
@@ -164,6 +205,9 @@ def main() -> None:
     print("\n## Render fidelity: centroid of a noise-free, unblurred, uniformly bright marker"
           " against a 32x32-ray reference, 30 markers one at a time in cam1 (distortion on)\n")
     print(fidelity_table())
+    print("\n## Tape and occluder edges: centroid of a half-taped or rod-occluded marker (noise-free,"
+          " unblurred, Lambertian) against a 32x32-ray reference, 25 markers each in cam1\n")
+    print(edge_table())
 
 
 if __name__ == "__main__":
