@@ -1,1 +1,28 @@
-"""detect: placeholder package; its stage is built by a later issue."""
+"""Marker detection: threshold, regions, and the centre estimators of the study and beyond.
+
+>>> from detect import detect_markers, ESTIMATORS
+"""
+
+from detect import centroid as _centroid  # noqa: F401  (registers the estimators)
+from detect.centres import ESTIMATORS, Centres, get_estimator, register
+from detect.core import DETECTION_COLUMNS, detect_blobs, detect_markers, detections_table
+from detect.errors import DetectionInputError
+from detect.regions import Blobs, Patches, find_blobs
+from detect.threshold import Threshold, compute_threshold
+
+__all__ = [
+    "DETECTION_COLUMNS",
+    "ESTIMATORS",
+    "Blobs",
+    "Centres",
+    "DetectionInputError",
+    "Patches",
+    "Threshold",
+    "compute_threshold",
+    "detect_blobs",
+    "detect_markers",
+    "detections_table",
+    "find_blobs",
+    "get_estimator",
+    "register",
+]

@@ -1,0 +1,117 @@
+"""Centres of mass: the study's binary and grey-level centroids, and a background-subtracted one.
+
+- ``binary_com``: the mean of the blob's pixel coordinates (the original
+  system's estimator, the study's baseline).
+- ``grey_com``: ``sum(I x) / sum(I)`` over the blob's pixels, exactly as the
+  study defines it. Raw intensities carry the background and the threshold
+  cuts the marker's tails, so it is pulled towards the pixel grid.
+- ``grey_com_bg``: the same over a window around the blob (its pixels and
+  those within ``grow`` px, other blobs excluded) with the local background
+  (or the threshold, ``subtract="threshold"``) subtracted first, so the
+  tails count and the background does not.
+
+All three are vectorised over blobs (``numpy.bincount`` over the pixels).
+Their uncertainties follow from the pixel noise: with independent pixels of
+variance ``v_i``, ``var(x) = sum(w_i^2 (x_i - x)^2 v_i) / (sum w_i)^2``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from detect.centres import Centres, register
+from detect.errors import DetectionInputError
+from detect.regions import Blobs
+
+__all__ = ["binary_com", "grey_com", "grey_com_bg"]
+
+
+def _noise_variance(dn: np.ndarray, gain_e_per_dn: float | None, read_dn: float) -> np.ndarray:
+    """Per-pixel noise variance, DN^2: shot noise (if the gain is known) + read noise + rounding."""
+    v = np.full_like(dn, read_dn**2 + 1 / 12, dtype=np.float64)
+    if gain_e_per_dn:
+        v = v + np.maximum(dn, 0) / gain_e_per_dn
+    return v
+
+
+@register("binary_com")
+def binary_com(blobs: Blobs, **_) -> Centres:
+    """Mean of the blob's pixel coordinates.
+
+    Its uncertainty is that of the region's outline: about ``0.3 / sqrt(perimeter)``
+    px for a disc (each rim pixel in or out at random); reported as NaN.
+    """
+    if blobs.n == 0:
+        return Centres.empty()
+    a = blobs.area.astype(np.float64)
+    return Centres.simple(blobs.sums(blobs.px) / a, blobs.sums(blobs.py) / a)
+
+
+@register("grey_com")
+def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: float = 0.5,
+             **_) -> Centres:
+    """Intensity-weighted centroid of the blob's pixels, as the study defines it.
+
+    Parameters
+    ----------
+    blobs : Blobs
+    gain_e_per_dn : float, optional
+        Electrons per DN, for the shot-noise part of the uncertainty.
+    read_noise_dn : float
+        Read noise, DN RMS, for the uncertainty.
+    """
+    if blobs.n == 0:
+        return Centres.empty()
+    w = blobs.value
+    sw = blobs.sums(w)
+    x = blobs.sums(w * blobs.px) / sw
+    y = blobs.sums(w * blobs.py) / sw
+    v = _noise_variance(w, gain_e_per_dn, read_noise_dn)
+    lab = blobs.blob_of
+    var_x = blobs.sums((blobs.px - x[lab]) ** 2 * v) / sw**2
+    var_y = blobs.sums((blobs.py - y[lab]) ** 2 * v) / sw**2
+    return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y)))
+
+
+@register("grey_com_bg")
+def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int = 2,
+                gain_e_per_dn: float | None = None, read_noise_dn: float = 0.5, **_) -> Centres:
+    """Background-subtracted grey centroid over a window around each blob.
+
+    Parameters
+    ----------
+    blobs : Blobs
+    subtract : {"background", "threshold"}
+        Subtract the local background (median of the window's ring, see
+        :class:`~detect.regions.Patches`) or the threshold.
+    grow : int
+        The blob's pixels and those within ``grow`` px (a square
+        neighbourhood) take part; pixels of other blobs never do.
+    gain_e_per_dn, read_noise_dn : float
+        For the uncertainty, as :func:`grey_com`.
+    """
+    if subtract not in ("background", "threshold"):
+        raise DetectionInputError(f"subtract must be 'background' or 'threshold', got {subtract!r}")
+    if blobs.n == 0:
+        return Centres.empty()
+    import cv2
+
+    p = blobs.patches(pad=grow + 2)
+    k, s, _ = p.mask.shape
+    near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
+                      np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).reshape(k, s, s).astype(bool)
+    use = near & ~p.others & np.isfinite(p.values)
+    base = p.background if subtract == "background" else np.full(k, blobs.threshold.value)
+    w = np.where(use, p.values - base[:, None, None], 0.0)
+    xx, yy = p.grids()
+    sw = w.sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = (w * xx).sum(axis=(1, 2)) / sw
+        y = (w * yy).sum(axis=(1, 2)) / sw
+        v = np.where(use, _noise_variance(p.values, gain_e_per_dn, read_noise_dn), 0.0)
+        var_x = (((xx - x[:, None, None]) ** 2) * v).sum(axis=(1, 2)) / sw**2
+        var_y = (((yy - y[:, None, None]) ** 2) * v).sum(axis=(1, 2)) / sw**2
+    bad = ~(sw > 0)
+    x[bad] = np.nan
+    y[bad] = np.nan
+    return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y)))

@@ -1,0 +1,99 @@
+"""``detect_markers``: threshold, regions, centres; one image in, a detections table out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from detect.centres import Centres, get_estimator
+from detect.regions import Blobs, find_blobs
+from detect.threshold import Threshold, check_image, compute_threshold
+
+__all__ = ["DETECTION_COLUMNS", "detect_blobs", "detect_markers", "detections_table"]
+
+DETECTION_COLUMNS = ["frame", "camera", "x", "y", "area", "peak", "occluded", "x_alt", "y_alt",
+                     "sigma_px", "border", "merged", "threshold"]
+"""Columns of a detections table (design.md's, then ``sigma_px`` (the estimator's own
+uncertainty, px), ``border`` (the blob touches the image edge), ``merged`` (looks like two
+markers) and ``threshold`` (DN))."""
+
+_DTYPES = {"frame": "int64", "camera": "object", "x": "float64", "y": "float64", "area": "int64",
+           "peak": "float64", "occluded": "bool", "x_alt": "float64", "y_alt": "float64",
+           "sigma_px": "float64", "border": "bool", "merged": "bool", "threshold": "float64"}
+
+
+def detect_blobs(image: np.ndarray, threshold: str | float = "iterative", connectivity: int = 8,
+                 min_area: int = 1, max_area: int | None = None, labeller: str = "sparse") -> Blobs:
+    """Threshold an image and group its bright pixels into blobs (see :func:`detect_markers`)."""
+    check_image(image)
+    thr = threshold if isinstance(threshold, Threshold) else compute_threshold(image, threshold)
+    return find_blobs(image, thr, connectivity, min_area, max_area, labeller)
+
+
+def detections_table(blobs: Blobs, centres: Centres, frame: int = 0,
+                     camera: str = "") -> pd.DataFrame:
+    """The detections table of one image from its blobs and their centres."""
+    n = blobs.n
+    df = pd.DataFrame({
+        "frame": np.full(n, frame, np.int64), "camera": np.full(n, camera, dtype=object),
+        "x": centres.x, "y": centres.y, "area": blobs.area.astype(np.int64),
+        "peak": blobs.peak.astype(np.float64), "occluded": centres.occluded.astype(bool),
+        "x_alt": centres.x_alt, "y_alt": centres.y_alt, "sigma_px": centres.sigma,
+        "border": blobs.border.astype(bool), "merged": blobs.merged.astype(bool),
+        "threshold": np.full(n, blobs.threshold.value),
+    })
+    return df.astype(_DTYPES)
+
+
+def detect_markers(image: np.ndarray, estimator: str = "grey_com",
+                   threshold: str | float = "iterative", *, connectivity: int = 8,
+                   min_area: int = 1, max_area: int | None = None, labeller: str = "sparse",
+                   frame: int = 0, camera: str = "", **options) -> pd.DataFrame:
+    """Find every marker in an infrared camera image and locate its centre.
+
+    Parameters
+    ----------
+    image : (H, W) uint8 or uint16
+        One camera image, ``image[row, column]``.
+    estimator : str
+        A name in ``detect.ESTIMATORS``.
+    threshold : {"iterative", "otsu"} or float
+        How to choose the threshold, or a fixed value in DN (pixels strictly
+        above it are marker pixels). The value used is in the ``threshold`` column.
+    connectivity : {4, 6, 8}
+        Pixel neighbourhood of the regions (6: the study's left-skewed one).
+    min_area, max_area : int
+        Blobs of fewer or more pixels are dropped.
+    labeller : {"sparse", "opencv", "scipy"}
+        Region labelling implementation (same result).
+    frame : int
+        Written to the ``frame`` column.
+    camera : str
+        Written to the ``camera`` column.
+    **options
+        Passed to the estimator (for example ``expected_radius_px``).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per blob, columns :data:`DETECTION_COLUMNS`, ``x`` = column
+        and ``y`` = row in px with (0, 0) the centre of the top-left pixel. A
+        frame with no blob gives an empty table with these columns.
+
+    Raises
+    ------
+    DetectionInputError
+        For an image that is not 2-D uint8/uint16 (a colour, float or bool
+        image), an unknown estimator or threshold method, or bad options.
+
+    Examples
+    --------
+    >>> img = np.zeros((40, 40), np.uint8)
+    >>> img[10:13, 20:23] = 200
+    >>> detect_markers(img)[["x", "y", "area"]].to_numpy().tolist()
+    [[21.0, 11.0, 9.0]]
+    """
+    fn = get_estimator(estimator)
+    blobs = detect_blobs(image, threshold, connectivity, min_area, max_area, labeller)
+    centres = fn(blobs, **options) if blobs.n else Centres.empty()
+    return detections_table(blobs, centres, frame, camera)

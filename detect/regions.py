@@ -1,0 +1,369 @@
+"""Regions: the bright pixels of an image grouped into marker candidates (blobs).
+
+Labelling works on the sparse set of pixels above the threshold, as a graph:
+each bright pixel is joined to its bright neighbours (found by binary search
+in the sorted pixel indices) and the graph's connected components are the
+blobs. That costs time in proportion to the bright pixels, not the image, and
+has no loop over pixels. Three neighbourhoods:
+
+- 4: left, right, up, down;
+- 8: the 4 and the diagonals;
+- 6: the study's left-skewed neighbourhood: a pixel joins its left, upper and
+  upper-left neighbours (and so, by symmetry, right, lower and lower-right),
+  not the upper-right.
+
+OpenCV's ``connectedComponents`` (4, 8) and ``scipy.ndimage.label`` (4, 6, 8)
+give the same blobs and can be chosen with ``labeller``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from detect.errors import DetectionInputError
+from detect.threshold import Threshold
+
+__all__ = ["CONNECTIVITY", "Blobs", "Patches", "find_blobs", "label_bright_pixels"]
+
+CONNECTIVITY = (4, 6, 8)
+LABELLERS = ("sparse", "opencv", "scipy")
+_SCIPY_STRUCTURE = {
+    4: np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], bool),
+    6: np.array([[1, 1, 0], [1, 1, 1], [0, 1, 1]], bool),  # left-skewed, made symmetric
+    8: np.ones((3, 3), bool),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class Patches:
+    """Square windows of the image around blobs, stacked for vectorised estimators.
+
+    Attributes
+    ----------
+    index : (k,) int
+        Which blobs (positions in :class:`Blobs`).
+    x0, y0 : (k,) int
+        Image column and row of each window's top-left pixel.
+    values : (k, s, s) float64
+        Pixel values, DN; NaN outside the image.
+    mask : (k, s, s) bool
+        Pixels of the blob itself.
+    others : (k, s, s) bool
+        Pixels of other blobs (to keep out of the blob's estimates).
+    background : (k,) float64
+        Local background, DN: the median of the window's pixels that are at
+        least 2 px from the blob and belong to no blob (the threshold's
+        mean background if none).
+    """
+
+    index: np.ndarray
+    x0: np.ndarray
+    y0: np.ndarray
+    values: np.ndarray
+    mask: np.ndarray
+    others: np.ndarray
+    background: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """Window side, px."""
+        return self.values.shape[1]
+
+    def grids(self) -> tuple[np.ndarray, np.ndarray]:
+        """Image coordinates of every window pixel: two (k, s, s) float64 arrays (x, y)."""
+        r = np.arange(self.size, dtype=np.float64)
+        xx = self.x0[:, None, None] + r[None, None, :]
+        yy = self.y0[:, None, None] + r[None, :, None]
+        return np.broadcast_to(xx, self.values.shape), np.broadcast_to(yy, self.values.shape)
+
+
+@dataclass(frozen=True, eq=False)
+class Blobs:
+    """The blobs of one image; their pixels concatenated, grouped by blob.
+
+    Attributes
+    ----------
+    image : (H, W) uint8 or uint16
+        The image they were found in.
+    threshold : Threshold
+    starts : (n + 1,) int
+        Blob ``i`` owns pixels ``starts[i]:starts[i + 1]``.
+    px, py : (P,) int
+        Pixel columns and rows.
+    value : (P,) float64
+        Pixel values, DN.
+    area : (n,) int
+        Pixels per blob.
+    bbox : (n, 4) int
+        ``(x0, y0, x1, y1)``, inclusive.
+    peak : (n,) float64
+        Brightest pixel, DN.
+    border : (n,) bool
+        The blob touches the image border.
+    merged : (n,) bool
+        The blob looks like two merged markers: elongated (second moments
+        more than 2:1) and not convex (solidity below 0.88).
+    cov : (n, 2, 2) float64
+        Second central moments of the blob's pixel positions, px^2.
+    """
+
+    image: np.ndarray
+    threshold: Threshold
+    starts: np.ndarray
+    px: np.ndarray
+    py: np.ndarray
+    value: np.ndarray
+    area: np.ndarray
+    bbox: np.ndarray
+    peak: np.ndarray
+    border: np.ndarray
+    merged: np.ndarray
+    cov: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Number of blobs."""
+        return len(self.area)
+
+    @property
+    def blob_of(self) -> np.ndarray:
+        """(P,) int: the blob each pixel belongs to."""
+        return np.repeat(np.arange(self.n), np.diff(self.starts))
+
+    def sums(self, weights: np.ndarray) -> np.ndarray:
+        """Per-blob sums of a per-pixel quantity: (P,) -> (n,)."""
+        return np.bincount(self.blob_of, weights=weights, minlength=self.n)
+
+    def patches(self, pad: int = 2, index: np.ndarray | None = None) -> Patches:
+        """Stack square windows around blobs (the blob's bounding box plus ``pad`` px).
+
+        Parameters
+        ----------
+        pad : int
+            Margin around the largest bounding box, px.
+        index : (k,) int, optional
+            Blobs to take (default all). Windows share one size, that of the
+            largest of them: group blobs of similar size (see
+            :meth:`size_groups`) when sizes differ widely.
+        """
+        idx = np.arange(self.n) if index is None else np.asarray(index, dtype=np.int64)
+        h, w = self.image.shape
+        ext = (self.bbox[idx, 2:] - self.bbox[idx, :2] + 1).max(initial=1)
+        s = int(ext + 2 * pad)
+        cx = (self.bbox[idx, 0] + self.bbox[idx, 2]) // 2
+        cy = (self.bbox[idx, 1] + self.bbox[idx, 3]) // 2
+        x0 = cx - (s - 1) // 2
+        y0 = cy - (s - 1) // 2
+        r = np.arange(s)
+        xx = x0[:, None, None] + r[None, None, :]
+        yy = y0[:, None, None] + r[None, :, None]
+        inside = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+        flat = np.clip(yy, 0, h - 1) * w + np.clip(xx, 0, w - 1)
+        values = np.where(inside, self.image.ravel()[flat].astype(np.float64), np.nan)
+        # Which blob owns each window pixel (-1: none), from the sorted pixel indices.
+        own_flat = self.py * w + self.px
+        order = np.argsort(own_flat)
+        sorted_flat = own_flat[order]
+        pos = np.clip(np.searchsorted(sorted_flat, flat), 0, max(len(sorted_flat) - 1, 0))
+        hit = inside & (sorted_flat[pos] == flat) if len(sorted_flat) else np.zeros_like(inside)
+        owner = np.where(hit, self.blob_of[order][pos], -1)
+        mask = owner == idx[:, None, None]
+        others = (owner >= 0) & ~mask
+        near = cv2.dilate(mask.astype(np.uint8).reshape(-1, s), np.ones((5, 5), np.uint8))
+        ring = inside & ~others & ~near.reshape(mask.shape).astype(bool)
+        ring_vals = np.where(ring, values, np.nan)
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                bg = np.nanmedian(ring_vals.reshape(len(idx), -1), axis=1)
+        bg = np.where(np.isfinite(bg), bg, self.threshold.value)
+        return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=others,
+                       background=bg)
+
+    def size_groups(self, max_waste: float = 2.0) -> list[np.ndarray]:
+        """Split the blobs into groups whose bounding boxes are within ``max_waste`` in size."""
+        ext = (self.bbox[:, 2:] - self.bbox[:, :2] + 1).max(axis=1)
+        key = np.floor(np.log(np.maximum(ext, 1)) / np.log(max_waste)).astype(int)
+        return [np.flatnonzero(key == k) for k in np.unique(key)]
+
+
+def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
+                        labeller: str = "sparse") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Find and label the pixels above a threshold.
+
+    Parameters
+    ----------
+    image : (H, W) uint8 or uint16
+    value : float
+        Pixels strictly above it are bright, DN.
+    connectivity : {4, 6, 8}
+    labeller : {"sparse", "opencv", "scipy"}
+
+    Returns
+    -------
+    x, y : (P,) int
+        Bright pixels, in row-major order.
+    labels : (P,) int
+        Component of each, 0 .. n-1 numbered in order of first pixel.
+    """
+    if connectivity not in CONNECTIVITY:
+        raise DetectionInputError(f"connectivity must be one of {CONNECTIVITY}, got {connectivity}")
+    if labeller not in LABELLERS:
+        raise DetectionInputError(f"labeller must be one of {LABELLERS}, got {labeller!r}")
+    h, w = image.shape
+    top = np.iinfo(image.dtype).max
+    if value >= top:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty
+    level = int(np.floor(value)) if value >= 0 else -1
+    if level < 0:
+        mask = np.ones_like(image, dtype=np.uint8)
+    else:
+        mask = (image > level).view(np.uint8) if image.dtype != np.uint8 else \
+            cv2.threshold(image, level, 1, cv2.THRESH_BINARY)[1]
+    pts = cv2.findNonZero(mask)
+    if pts is None:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty
+    pts = pts.reshape(-1, 2)  # OpenCV 4 gives (N, 1, 2), OpenCV 5 (N, 2)
+    x = pts[:, 0].astype(np.int64)
+    y = pts[:, 1].astype(np.int64)
+    if labeller == "opencv":
+        if connectivity == 6:
+            raise DetectionInputError("OpenCV labels 4- or 8-connected regions only; "
+                                      "use labeller='sparse' or 'scipy' for 6")
+        _, lab = cv2.connectedComponents(mask, connectivity=connectivity, ltype=cv2.CV_32S)
+        return x, y, _renumber(lab[y, x] - 1)
+    if labeller == "scipy":
+        from scipy import ndimage
+
+        lab, _ = ndimage.label(mask.astype(bool), structure=_SCIPY_STRUCTURE[connectivity])
+        return x, y, _renumber(lab[y, x] - 1)
+    flat = y * w + x  # sorted: findNonZero scans row by row
+    offsets = [(1, x < w - 1), (w, None)]
+    if connectivity in (6, 8):
+        offsets.append((w + 1, x < w - 1))
+    if connectivity == 8:
+        offsets.append((w - 1, x > 0))
+    rows, cols = [], []
+    for off, ok in offsets:
+        j = np.searchsorted(flat, flat + off)
+        j = np.minimum(j, len(flat) - 1)
+        link = flat[j] == flat + off
+        if ok is not None:
+            link &= ok
+        src = np.flatnonzero(link)
+        rows.append(src)
+        cols.append(j[src])
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(len(flat), len(flat)))
+    _, lab = connected_components(graph, directed=False)
+    return x, y, _renumber(lab)
+
+
+def _renumber(lab: np.ndarray) -> np.ndarray:
+    """Relabel components 0..n-1 in order of their first pixel."""
+    uniq, first = np.unique(lab, return_index=True)
+    rank = np.empty(len(uniq), np.int64)
+    rank[np.argsort(first)] = np.arange(len(uniq))
+    return rank[np.searchsorted(uniq, lab)]
+
+
+def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
+               min_area: int = 1, max_area: int | None = None,
+               labeller: str = "sparse") -> Blobs:
+    """Group the pixels above the threshold into blobs and describe them.
+
+    Parameters
+    ----------
+    image : (H, W) uint8 or uint16
+    threshold : Threshold
+    connectivity : {4, 6, 8}
+        Pixel neighbourhood (6: the study's left-skewed one).
+    min_area, max_area : int
+        Blobs with fewer or more pixels are dropped.
+    labeller : {"sparse", "opencv", "scipy"}
+        How to label (all give the same blobs).
+
+    Returns
+    -------
+    Blobs
+        Ordered by their first pixel in raster order.
+    """
+    if min_area < 1:
+        raise DetectionInputError(f"min_area must be at least 1, got {min_area}")
+    if max_area is not None and max_area < min_area:
+        raise DetectionInputError(f"max_area ({max_area}) is below min_area ({min_area})")
+    x, y, lab = label_bright_pixels(image, threshold.value, connectivity, labeller)
+    h, w = image.shape
+    order = np.argsort(lab, kind="stable")
+    x, y, lab = x[order], y[order], lab[order]
+    n_all = int(lab.max()) + 1 if len(lab) else 0
+    area_all = np.bincount(lab, minlength=n_all)
+    keep = area_all >= min_area
+    if max_area is not None:
+        keep &= area_all <= max_area
+    sel = keep[lab]
+    x, y, lab = x[sel], y[sel], lab[sel]
+    newid = np.cumsum(keep) - 1
+    lab = newid[lab]
+    n = int(keep.sum())
+    area = np.bincount(lab, minlength=n)
+    starts = np.concatenate([[0], np.cumsum(area)])
+    value = image[y, x].astype(np.float64)
+    if n:
+        x0 = np.minimum.reduceat(x, starts[:-1])
+        x1 = np.maximum.reduceat(x, starts[:-1])
+        y0 = np.minimum.reduceat(y, starts[:-1])
+        y1 = np.maximum.reduceat(y, starts[:-1])
+        peak = np.maximum.reduceat(value, starts[:-1])
+    else:
+        x0 = x1 = y0 = y1 = np.zeros(0, np.int64)
+        peak = np.zeros(0)
+    bbox = np.stack([x0, y0, x1, y1], axis=1).astype(np.int64)
+    border = (x0 == 0) | (y0 == 0) | (x1 == w - 1) | (y1 == h - 1)
+    cov = _second_moments(x, y, lab, area)
+    merged = _looks_merged(x, y, starts, cov)
+    return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y, value=value,
+                 area=area, bbox=bbox, peak=peak, border=border, merged=merged, cov=cov)
+
+
+def _second_moments(x, y, lab, area) -> np.ndarray:
+    n = len(area)
+    if n == 0:
+        return np.zeros((0, 2, 2))
+    a = np.maximum(area, 1).astype(np.float64)
+    mx = np.bincount(lab, x, n) / a
+    my = np.bincount(lab, y, n) / a
+    dx, dy = x - mx[lab], y - my[lab]
+    sxx = np.bincount(lab, dx * dx, n) / a + 1 / 12  # + a pixel's own extent
+    syy = np.bincount(lab, dy * dy, n) / a + 1 / 12
+    sxy = np.bincount(lab, dx * dy, n) / a
+    return np.stack([np.stack([sxx, sxy], -1), np.stack([sxy, syy], -1)], -2)
+
+
+def _looks_merged(x, y, starts, cov, elongation: float = 2.0, solidity: float = 0.88) -> np.ndarray:
+    """Elongated and concave blobs (two markers touching); a half-hidden disc stays convex."""
+    n = len(cov)
+    merged = np.zeros(n, bool)
+    if n == 0:
+        return merged
+    ev = np.linalg.eigvalsh(cov)
+    cand = np.flatnonzero((ev[:, 1] > elongation**2 * ev[:, 0]) & (np.diff(starts) >= 6))
+    for i in cand:  # few: only the elongated blobs
+        sl = slice(starts[i], starts[i + 1])
+        # Pixel squares' corners: the hull of the blob's area, not of its pixel centres.
+        pts = np.stack([x[sl], y[sl]], 1).astype(np.float32)
+        corners = (pts[:, None, :] + np.array([[-.5, -.5], [.5, -.5], [.5, .5], [-.5, .5]],
+                                              np.float32)[None]).reshape(-1, 2)
+        hull = cv2.convexHull(corners)
+        merged[i] = (starts[i + 1] - starts[i]) / max(cv2.contourArea(hull), 1e-9) < solidity
+    return merged

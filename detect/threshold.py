@@ -1,0 +1,152 @@
+"""Thresholds that separate marker pixels from the background.
+
+- ``fixed``: a value given by the user (DN);
+- ``iterative``: the study's iterative threshold (Ridler and Calvard's
+  "isodata", as in Jain, Kasturi and Schunck): start at the mean intensity,
+  split the pixels at T, set T to the mean of the two groups' means, repeat
+  until T stops changing;
+- ``otsu``: Otsu's threshold (maximum between-class variance).
+
+The last two work on the image's histogram, computed exactly (every pixel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from detect.errors import DetectionInputError
+
+__all__ = ["THRESHOLDS", "Threshold", "check_image", "compute_threshold", "histogram"]
+
+THRESHOLDS = ("fixed", "iterative", "otsu")
+
+
+@dataclass(frozen=True)
+class Threshold:
+    """A threshold and how it was chosen.
+
+    Attributes
+    ----------
+    value : float
+        Pixels strictly above ``value`` (DN) are marker pixels.
+    method : str
+        ``fixed``, ``iterative`` or ``otsu``.
+    iterations : int
+        Iterations of the iterative method (0 otherwise).
+    """
+
+    value: float
+    method: str
+    iterations: int = 0
+
+
+def check_image(image: np.ndarray) -> np.ndarray:
+    """Validate a camera image: 2-D ``uint8`` or ``uint16``, non-empty.
+
+    Raises
+    ------
+    DetectionInputError
+        Naming what is wrong: not an array, wrong number of dimensions (a
+        colour image), wrong dtype (float, bool, signed), or no pixels.
+    """
+    if not isinstance(image, np.ndarray):
+        raise DetectionInputError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.ndim != 2:
+        hint = " (a colour image? convert it to grey first)" if image.ndim == 3 else ""
+        raise DetectionInputError(
+            f"image must be 2-D (rows, columns), got shape {image.shape}{hint}")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise DetectionInputError(
+            f"image dtype must be uint8 or uint16, got {image.dtype}")
+    if image.size == 0:
+        raise DetectionInputError(f"image is empty (shape {image.shape})")
+    return image
+
+
+def histogram(image: np.ndarray) -> np.ndarray:
+    """Exact histogram of a uint8 or uint16 image: (2**bits,) int64 counts."""
+    import cv2
+
+    n_bins = 256 if image.dtype == np.uint8 else 65536
+    if image.dtype == np.uint8:
+        h = cv2.calcHist([image], [0], None, [256], [0, 256]).ravel()
+        return h.astype(np.int64)
+    return np.bincount(image.ravel(), minlength=n_bins)
+
+
+def _iterative(hist: np.ndarray, tol: float = 0.5, max_iter: int = 100) -> tuple[float, int]:
+    levels = np.arange(len(hist), dtype=np.float64)
+    c = np.cumsum(hist, dtype=np.float64)
+    s = np.cumsum(hist * levels)
+    n, total = c[-1], s[-1]
+    t = total / n
+    for it in range(1, max_iter + 1):
+        k = int(np.floor(t))  # pixels <= k are "below"
+        n_lo, s_lo = c[k], s[k]
+        n_hi, s_hi = n - n_lo, total - s_lo
+        if n_lo == 0 or n_hi == 0:
+            return t, it
+        new = 0.5 * (s_lo / n_lo + s_hi / n_hi)
+        if abs(new - t) < tol:
+            return new, it
+        t = new
+    return t, max_iter
+
+
+def _otsu(hist: np.ndarray) -> float:
+    levels = np.arange(len(hist), dtype=np.float64)
+    w0 = np.cumsum(hist, dtype=np.float64)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * levels)
+    mt = m0[-1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        between = (mt * w0 / w0[-1] - m0) ** 2 / (w0 * w1)
+    between[~np.isfinite(between)] = -1
+    return float(np.argmax(between))  # pixels > k are foreground
+
+
+def compute_threshold(image: np.ndarray, threshold: str | float = "iterative") -> Threshold:
+    """Choose the marker threshold of an image.
+
+    Parameters
+    ----------
+    image : (H, W) uint8 or uint16
+    threshold : {"iterative", "otsu"} or float
+        A method, or a fixed value in DN.
+
+    Returns
+    -------
+    Threshold
+
+    Raises
+    ------
+    DetectionInputError
+        For an unknown method or a non-finite fixed value.
+
+    Examples
+    --------
+    >>> img = np.zeros((20, 20), np.uint8); img[5:8, 5:8] = 200
+    >>> compute_threshold(img, "iterative").value
+    100.0
+    """
+    check_image(image)
+    if isinstance(threshold, str):
+        if threshold == "fixed":
+            raise DetectionInputError("threshold='fixed' needs a value: pass the number itself")
+        if threshold not in THRESHOLDS:
+            raise DetectionInputError(
+                f"threshold must be a number or one of {THRESHOLDS[1:]}, got {threshold!r}")
+        hist = histogram(image)
+        if threshold == "iterative":
+            value, it = _iterative(hist)
+            return Threshold(float(value), "iterative", it)
+        return Threshold(_otsu(hist), "otsu")
+    try:
+        value = float(threshold)
+    except (TypeError, ValueError):
+        raise DetectionInputError(f"threshold must be a number or a method name, got {threshold!r}") from None
+    if not np.isfinite(value):
+        raise DetectionInputError(f"threshold must be finite, got {value}")
+    return Threshold(value, "fixed")
