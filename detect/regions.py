@@ -19,11 +19,10 @@ give the same blobs and can be chosen with ``labeller``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from detect.errors import DetectionInputError
 from detect.threshold import Threshold
@@ -130,7 +129,7 @@ class Blobs:
         """Number of blobs."""
         return len(self.area)
 
-    @property
+    @cached_property
     def blob_of(self) -> np.ndarray:
         """(P,) int: the blob each pixel belongs to."""
         return np.repeat(np.arange(self.n), np.diff(self.starts))
@@ -262,16 +261,40 @@ def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
         src = np.flatnonzero(link)
         rows.append(src)
         cols.append(j[src])
-    r = np.concatenate(rows)
-    c = np.concatenate(cols)
-    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(len(flat), len(flat)))
-    _, lab = connected_components(graph, directed=False)
+    lab = _components(len(flat), np.concatenate(rows), np.concatenate(cols))
     return x, y, _renumber(lab)
+
+
+def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Connected components of a graph of ``n`` nodes and edges ``a[k] - b[k]``.
+
+    Hook-and-compress (Shiloach-Vishkin style), vectorised over edges: every
+    edge hooks the larger of its two roots under the smaller, then pointer
+    jumping flattens the trees; rounds repeat until no edge joins two trees.
+    Returns each node's root (the smallest node of its component).
+    """
+    lab = np.arange(n)
+    while len(a):
+        la, lb = lab[a], lab[b]
+        diff = la != lb
+        if not diff.any():
+            break
+        a, b, la, lb = a[diff], b[diff], la[diff], lb[diff]
+        lo = np.minimum(la, lb)
+        np.minimum.at(lab, np.maximum(la, lb), lo)
+        while True:
+            nxt = lab[lab]
+            if np.array_equal(nxt, lab):
+                break
+            lab = nxt
+    return lab
 
 
 def _renumber(lab: np.ndarray) -> np.ndarray:
     """Relabel components 0..n-1 in order of their first pixel."""
     uniq, first = np.unique(lab, return_index=True)
+    if np.all(np.diff(first) > 0):  # already in first-pixel order (the sparse labeller's roots)
+        return np.searchsorted(uniq, lab)
     rank = np.empty(len(uniq), np.int64)
     rank[np.argsort(first)] = np.arange(len(uniq))
     return rank[np.searchsorted(uniq, lab)]

@@ -1,0 +1,108 @@
+"""Centroid estimators against rendered truth, and the invariants every estimator keeps."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from calib import Camera
+from datasets.geometry import SceneFrame
+from datasets.render import Optics, render_view
+from datasets.sensor import Sensor
+from detect import ESTIMATORS, detect_markers
+
+CAM = Camera.look_at("c", (200, 160), 800.0, (0, 0, 0), (0, 0, 1.0), up=(0, -1, 0))
+SENSOR12 = Sensor(bit_depth=12, marker_peak_e=6000.0, reference_distance_m=2.0)
+
+
+def rendered_markers(n, seed, radius_m=0.01, z=2.0, sensor=SENSOR12, taped=False):
+    """n single-marker images at random sub-pixel positions: (images, truth rows)."""
+    rng = np.random.default_rng(seed)
+    imgs, truth = [], []
+    for _ in range(n):
+        p = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), z])
+        axis = None
+        if taped:  # tape over the half facing a random direction across the line of sight
+            a = rng.uniform(0, 2 * np.pi)
+            axis = [[np.cos(a), np.sin(a), 0.0]]
+        fr = SceneFrame(positions=[p], radius_m=radius_m, tape_axis=axis)
+        img, t = render_view(CAM, fr, rng, Optics(), sensor)
+        imgs.append(img)
+        truth.append(t.iloc[0])
+    return imgs, truth
+
+
+def errors(est, imgs, truth, **kw):
+    e = []
+    for img, t in zip(imgs, truth):
+        d = detect_markers(img, est, **kw)
+        assert len(d) == 1
+        e.append([d.x.iloc[0] - t.x_ellipse, d.y.iloc[0] - t.y_ellipse])
+    return np.array(e)
+
+
+def test_grey_level_beats_binary_and_background_subtraction_removes_the_bias():
+    imgs, truth = rendered_markers(40, seed=1)
+    rms = {est: np.sqrt(np.mean(np.sum(errors(est, imgs, truth) ** 2, axis=1)))
+           for est in ("binary_com", "grey_com", "grey_com_bg")}
+    assert rms["grey_com"] < rms["binary_com"]
+    assert rms["grey_com_bg"] < 0.6 * rms["grey_com"]
+    assert rms["grey_com_bg"] < 0.05
+
+
+def test_reported_uncertainty_matches_the_scatter():
+    imgs, truth = rendered_markers(60, seed=2)
+    e = errors("grey_com_bg", imgs, truth, gain_e_per_dn=1 / SENSOR12.gain_dn_per_e,
+               read_noise_dn=SENSOR12.read_noise_e * SENSOR12.gain_dn_per_e)
+    sig = np.array([detect_markers(i, "grey_com_bg", gain_e_per_dn=1 / SENSOR12.gain_dn_per_e)
+                    .sigma_px.iloc[0] for i in imgs[:10]])
+    emp = np.sqrt(np.mean(e**2))
+    assert 0.5 < np.median(sig) / emp < 2.0
+
+
+def test_tape_pulls_the_centroid_by_a_large_fraction_of_the_radius():
+    imgs, truth = rendered_markers(20, seed=3, taped=True)
+    e = np.linalg.norm(errors("grey_com", imgs, truth), axis=1)
+    r = np.array([t.semi_minor_px for t in truth])
+    assert np.mean(e / r) > 0.25  # the visible half's centroid is ~0.42 r away
+
+
+@pytest.mark.parametrize("est", ["binary_com", "grey_com", "grey_com_bg"])
+def test_whole_pixel_shifts_shift_the_centres_exactly(est):
+    imgs, _ = rendered_markers(1, seed=4)
+    img = imgs[0]
+    shifted = np.zeros_like(img)
+    shifted[3:, 5:] = img[:-3, :-5]
+    a = detect_markers(img, est, threshold=300.0)
+    b = detect_markers(shifted, est, threshold=300.0)
+    np.testing.assert_allclose(b.x.to_numpy() - a.x.to_numpy(), 5, atol=1e-9)
+    np.testing.assert_allclose(b.y.to_numpy() - a.y.to_numpy(), 3, atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), bits=st.sampled_from([8, 16]), est=st.sampled_from(ESTIMATORS))
+def test_no_estimator_crashes_on_random_images_and_centres_stay_near_their_blob(seed, bits, est):
+    rng = np.random.default_rng(seed)
+    top = 255 if bits == 8 else 65535
+    img = (rng.random((48, 64)) ** 6 * top).astype(np.uint8 if bits == 8 else np.uint16)
+    d = detect_markers(img, est)
+    assert list(d.columns)[:9] == ["frame", "camera", "x", "y", "area", "peak", "occluded",
+                                   "x_alt", "y_alt"]
+    ok = np.isfinite(d.x) & ~d.occluded
+    b = detect_markers(img, "binary_com")
+    # Unoccluded estimates stay within a few px of the blob's own pixel mean.
+    assert np.all(np.hypot(d.x[ok] - b.x[ok], d.y[ok] - b.y[ok]) < 3 + np.sqrt(b.area[ok]))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31))
+def test_centroids_lie_inside_their_blobs_bounding_box(seed):
+    from detect import detect_blobs, get_estimator
+
+    rng = np.random.default_rng(seed)
+    img = (rng.random((40, 50)) ** 4 * 255).astype(np.uint8)
+    blobs = detect_blobs(img, "iterative")
+    for est in ("binary_com", "grey_com"):
+        c = get_estimator(est)(blobs)
+        x0, y0, x1, y1 = blobs.bbox.T
+        assert np.all((c.x >= x0) & (c.x <= x1) & (c.y >= y0) & (c.y <= y1))

@@ -1,0 +1,112 @@
+"""Thresholds and regions against hand-made images and the reference labellers."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from detect import DetectionInputError, compute_threshold, detect_blobs, detect_markers
+from detect.regions import label_bright_pixels
+from detect.threshold import _iterative
+
+
+def test_iterative_threshold_follows_the_study():
+    # Two populations: 900 pixels at 10, 100 at 210 -> T = (10 + 210) / 2 = 110.
+    img = np.full((10, 100), 10, np.uint8)
+    img[:1, :] = 210
+    t = compute_threshold(img, "iterative")
+    assert t.value == pytest.approx(110.0) and t.method == "iterative" and t.iterations >= 1
+    # Bimodal with spread: the fixed point satisfies T = (mean_low + mean_high) / 2.
+    rng = np.random.default_rng(0)
+    img = np.concatenate([rng.normal(20, 3, 9000), rng.normal(180, 10, 1000)]).clip(0, 255)
+    img = img.astype(np.uint8).reshape(100, 100)
+    t = compute_threshold(img, "iterative").value
+    lo, hi = img[img <= np.floor(t)].mean(), img[img > np.floor(t)].mean()
+    assert t == pytest.approx((lo + hi) / 2, abs=0.5)
+    # Otsu: the same value as OpenCV's, and it splits the two populations.
+    import cv2
+
+    otsu = compute_threshold(img, "otsu").value
+    assert otsu == cv2.threshold(img, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)[0]
+    assert (img > otsu).sum() == 1000
+
+
+def test_iterative_threshold_on_16_bit_images():
+    img = np.full((20, 20), 100, np.uint16)
+    img[5:8, 5:8] = 4000
+    assert compute_threshold(img, "iterative").value == pytest.approx(2050.0)
+    hist = np.bincount(img.ravel(), minlength=65536)
+    assert _iterative(hist)[0] == pytest.approx(2050.0)
+
+
+def test_fixed_threshold_and_bad_methods():
+    img = np.zeros((5, 5), np.uint8)
+    assert compute_threshold(img, 12.5).value == 12.5
+    with pytest.raises(DetectionInputError, match="threshold"):
+        compute_threshold(img, "magic")
+    with pytest.raises(DetectionInputError, match="finite"):
+        compute_threshold(img, float("nan"))
+
+
+@pytest.mark.parametrize("bad,msg", [
+    (np.zeros((4, 4, 3), np.uint8), "colour"),
+    (np.zeros((4, 4), np.float32), "dtype"),
+    (np.zeros((4, 4), bool), "dtype"),
+    (np.zeros((4, 4), np.int16), "dtype"),
+    (np.zeros((0, 4), np.uint8), "empty"),
+    (np.zeros(16, np.uint8), "2-D"),
+    ([[0, 1], [2, 3]], "numpy array"),
+])
+def test_bad_images_are_named(bad, msg):
+    with pytest.raises(DetectionInputError, match=msg):
+        detect_markers(bad)
+
+
+def test_black_and_saturated_frames_give_empty_tables():
+    for img in (np.zeros((30, 40), np.uint8), np.full((30, 40), 255, np.uint8),
+                np.full((30, 40), 65535, np.uint16)):
+        df = detect_markers(img)
+        assert len(df) == 0 and "x_alt" in df.columns
+
+
+def test_connectivity_4_6_8_on_a_hand_made_pattern():
+    img = np.zeros((8, 8), np.uint8)
+    img[1, 1] = img[2, 2] = 200  # diagonal down-right: joined in 6 and 8
+    img[1, 6] = img[2, 5] = 200  # diagonal down-left: joined in 8 only
+    img[5, 2] = img[5, 3] = 200  # side by side: joined in all
+    counts = {c: len(detect_markers(img, threshold=100, connectivity=c)) for c in (4, 6, 8)}
+    assert counts == {4: 5, 6: 4, 8: 3}
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), conn=st.sampled_from([4, 6, 8]),
+       density=st.floats(0.05, 0.6))
+def test_sparse_labeller_matches_scipy_and_opencv(seed, conn, density):
+    rng = np.random.default_rng(seed)
+    img = ((rng.random((40, 57)) < density) * 200).astype(np.uint8)
+    ref = label_bright_pixels(img, 100, conn, "scipy")
+    got = label_bright_pixels(img, 100, conn, "sparse")
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(a, b)
+    if conn != 6:
+        for a, b in zip(label_bright_pixels(img, 100, conn, "opencv"), got):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_area_filters_border_and_merged_flags():
+    img = np.zeros((60, 60), np.uint8)
+    yy, xx = np.mgrid[:60, :60]
+    img[(xx - 15) ** 2 + (yy - 15) ** 2 <= 16] = 200           # disc r=4, inside
+    img[(xx - 0) ** 2 + (yy - 40) ** 2 <= 9] = 200             # cut by the left border
+    img[((xx - 40) ** 2 + (yy - 15) ** 2 <= 16) | ((xx - 47) ** 2 + (yy - 15) ** 2 <= 16)] = 200
+    img[((yy - 45) ** 2 + (xx - 40) ** 2 <= 16) & (xx >= 40)] = 200  # a half disc: convex
+    img[50:52, 10] = 200                                       # 2 px speck
+    b = detect_blobs(img, 100, min_area=3)
+    assert b.n == 4
+    cx = (b.bbox[:, 0] + b.bbox[:, 2]) / 2
+    assert b.border.tolist() == [bool(v) for v in (cx < 3)]
+    merged = b.merged[np.argmax(b.area)]
+    assert merged and b.merged.sum() == 1
+    assert detect_blobs(img, 100, min_area=3, max_area=60).n == 3  # drops the merged pair
+    with pytest.raises(DetectionInputError, match="min_area"):
+        detect_blobs(img, 100, min_area=0)
