@@ -42,8 +42,8 @@ from datasets.sources import (
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "EncodedPNG", "Take", "TakeError", "open_take",
-           "write_take"]
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "EncodedPNG", "Progress", "Take", "TakeError",
+           "open_take", "write_take"]
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +165,7 @@ class Take:
 
 
 # ---------------------------------------------------------------------- writing
-class _Progress:
+class Progress:
     """One stderr line rewritten with a carriage return, at most 10 times a second."""
 
     def __init__(self, label: str, total: int | None, enabled: bool | None) -> None:
@@ -174,13 +174,15 @@ class _Progress:
             enabled = bool(isatty and isatty())
         self.enabled, self.label, self.total, self.count, self.last = enabled, label, total, 0, 0.0
 
-    def update(self) -> None:
-        self.count += 1
+    def update(self, count: int | None = None) -> None:
+        """Count one more item (or set the count), redrawing at most 10 times a second."""
+        self.count = self.count + 1 if count is None else count
         if self.enabled and time.monotonic() - self.last >= 0.1:
             self.last = time.monotonic()
             self.draw()
 
     def draw(self) -> None:
+        """Rewrite the line now."""
         text = f"{self.label}: {self.count} frames"
         if self.total:
             bar = "#" * int(20 * min(self.count / self.total, 1.0))
@@ -189,6 +191,7 @@ class _Progress:
         sys.stderr.flush()
 
     def close(self) -> None:
+        """Draw the final state and end the line."""
         if self.enabled:
             self.draw()
             sys.stderr.write("\n")
@@ -252,7 +255,7 @@ def _check_image(image: Any, cam: Camera, frame: int, dtype: np.dtype | None) ->
     return image.dtype
 
 
-def _write_frames(folder: Path, rig: Rig, frames: Iterable, bar: _Progress) -> tuple[list, int]:
+def _write_frames(folder: Path, rig: Rig, frames: Iterable, bar: Progress) -> tuple[list, int]:
     """Validate and write every frame; return (sorted frame numbers, bit depth)."""
     for name in rig.names:
         (folder / name).mkdir(parents=True)
@@ -403,7 +406,7 @@ def write_take(
     }
     manifest.update({k: None if t is None else _TRUTH_FILES[k] for k, t in truths.items()})
     path.parent.mkdir(parents=True, exist_ok=True)
-    bar = _Progress(f"writing {path.name}", len(frames) if hasattr(frames, "__len__") else None,
+    bar = Progress(f"writing {path.name}", len(frames) if hasattr(frames, "__len__") else None,
                     progress)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:

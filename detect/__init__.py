@@ -4,6 +4,10 @@
 """
 
 from detect import centroid as _centroid  # noqa: F401  (registers the estimators)
+from detect import circle as _circle  # noqa: F401
+from detect import ellipse as _ellipse  # noqa: F401
+from detect import model_fit as _model_fit  # noqa: F401
+from detect import occlusion as _occlusion  # noqa: F401
 from detect.centres import ESTIMATORS, Centres, get_estimator, register
 from detect.core import DETECTION_COLUMNS, detect_blobs, detect_markers, detections_table
 from detect.errors import DetectionInputError

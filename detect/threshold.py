@@ -4,7 +4,12 @@
 - ``iterative``: the study's iterative threshold (Ridler and Calvard's
   "isodata", as in Jain, Kasturi and Schunck): start at the mean intensity,
   split the pixels at T, set T to the mean of the two groups' means, repeat
-  until T stops changing;
+  until T stops changing. On a noisy background with few marker pixels the
+  mean is itself a fixed point of that rule, and the iteration settles inside
+  the background's noise (thousands of "blobs"). When it ends with more than
+  1% of the pixels above T it starts again from halfway between the mean and
+  the maximum, which converges to the fixed point between background and
+  markers; ``Threshold.restarted`` says so;
 - ``otsu``: Otsu's threshold (maximum between-class variance).
 
 The last two work on the image's histogram, computed exactly (every pixel).
@@ -21,6 +26,7 @@ from detect.errors import DetectionInputError
 __all__ = ["THRESHOLDS", "Threshold", "check_image", "compute_threshold", "histogram"]
 
 THRESHOLDS = ("fixed", "iterative", "otsu")
+_MAX_MARKER_FRACTION = 0.01  # markers never cover 1% of a motion-capture image
 
 
 @dataclass(frozen=True)
@@ -35,11 +41,15 @@ class Threshold:
         ``fixed``, ``iterative`` or ``otsu``.
     iterations : int
         Iterations of the iterative method (0 otherwise).
+    restarted : bool
+        The iterative method first settled in the background noise and was
+        started again from above (see the module's notes).
     """
 
     value: float
     method: str
     iterations: int = 0
+    restarted: bool = False
 
 
 def check_image(image: np.ndarray) -> np.ndarray:
@@ -76,12 +86,13 @@ def histogram(image: np.ndarray) -> np.ndarray:
     return np.bincount(image.ravel(), minlength=n_bins)
 
 
-def _iterative(hist: np.ndarray, tol: float = 0.5, max_iter: int = 100) -> tuple[float, int]:
+def _iterative(hist: np.ndarray, tol: float = 0.5, max_iter: int = 100,
+               start: float | None = None) -> tuple[float, int]:
     levels = np.arange(len(hist), dtype=np.float64)
     c = np.cumsum(hist, dtype=np.float64)
     s = np.cumsum(hist * levels)
     n, total = c[-1], s[-1]
-    t = total / n
+    t = total / n if start is None else start
     for it in range(1, max_iter + 1):
         k = int(np.floor(t))  # pixels <= k are "below"
         n_lo, s_lo = c[k], s[k]
@@ -141,6 +152,12 @@ def compute_threshold(image: np.ndarray, threshold: str | float = "iterative") -
         hist = histogram(image)
         if threshold == "iterative":
             value, it = _iterative(hist)
+            above = hist[int(np.floor(value)) + 1:].sum()
+            if above > _MAX_MARKER_FRACTION * image.size:
+                top = float(np.flatnonzero(hist)[-1])
+                mean = float((hist * np.arange(len(hist))).sum() / hist.sum())
+                value, it2 = _iterative(hist, start=0.5 * (mean + top))
+                return Threshold(float(value), "iterative", it + it2, restarted=True)
             return Threshold(float(value), "iterative", it)
         return Threshold(_otsu(hist), "otsu")
     try:

@@ -58,6 +58,45 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_detect(args) -> int:
+    import functools
+
+    import pandas as pd  # noqa: F401  (Parquet writing)
+
+    from datasets.takes import Progress, open_take
+    from detect.batch import detect_take
+
+    take = open_take(args.take)
+    bar = Progress(f"detect {Path(args.take).name}", len(take), None if not args.quiet else False)
+    t0 = time.perf_counter()
+    threshold = args.threshold
+    try:
+        threshold = float(threshold)
+    except ValueError:
+        pass
+    det = detect_take(take, args.estimator, threshold, workers=args.workers,
+                      opener=functools.partial(open_take, args.take),
+                      progress=lambda k, n: bar.update(k))
+    bar.close()
+    dt = time.perf_counter() - t0
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    det.to_parquet(tmp)
+    tmp.replace(out)
+    n_img = len(take) * len(take.cameras)
+    print(f"wrote {out}: {len(det)} detections in {n_img} images ({len(take.cameras)} cameras, "
+          f"{len(take)} frames), estimator {args.estimator}, {dt:.1f} s")
+    per_cam = det.groupby("camera", sort=False).agg(
+        blobs_per_image=("x", lambda v: len(v) / len(take)),
+        occluded_pct=("occluded", lambda v: 100 * v.mean()),
+        border_pct=("border", lambda v: 100 * v.mean()),
+        threshold_dn=("threshold", "median"))
+    if len(per_cam):
+        _print_table(per_cam)
+    return 0
+
+
 def cmd_info(args) -> int:
     from datasets.simulate import summarise_truth
     from datasets.takes import open_take
@@ -126,6 +165,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=_positive_int, default=None,
                    help="rendering processes (default: one per core)")
     s.set_defaults(func=cmd_simulate)
+
+    from detect import ESTIMATORS
+
+    t = sub.add_parser("detect", help="find and locate the markers in every image of a take")
+    t.add_argument("take", help="take folder, image folder or video")
+    t.add_argument("--estimator", default="grey_com_bg", choices=ESTIMATORS,
+                   help="centre estimator (default grey_com_bg)")
+    t.add_argument("--threshold", default="iterative",
+                   help="iterative (default), otsu, or a fixed value in DN")
+    t.add_argument("--out", required=True, help="detections table to write (.parquet)")
+    t.add_argument("--workers", type=_positive_int, default=None,
+                   help="processes (default: one per core)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_detect)
 
     i = sub.add_parser("info", help="describe a take folder (cameras, frames, truth)")
     i.add_argument("take", help="take folder, image folder or video")

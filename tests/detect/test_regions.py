@@ -110,3 +110,16 @@ def test_area_filters_border_and_merged_flags():
     assert detect_blobs(img, 100, min_area=3, max_area=60).n == 3  # drops the merged pair
     with pytest.raises(DetectionInputError, match="min_area"):
         detect_blobs(img, 100, min_area=0)
+
+
+def test_iterative_threshold_restarts_when_it_settles_in_the_noise():
+    rng = np.random.default_rng(1)
+    img = rng.normal(20, 3, (200, 200)).clip(0, 255).astype(np.uint8)
+    img[50:55, 50:55] = 200  # 25 marker pixels in 40,000
+    t = compute_threshold(img, "iterative")
+    assert t.restarted and 60 < t.value < 150
+    assert len(detect_markers(img)) == 1
+    # A clean background needs no restart.
+    img2 = np.full((200, 200), 20, np.uint8)
+    img2[50:55, 50:55] = 200
+    assert not compute_threshold(img2, "iterative").restarted

@@ -1,0 +1,640 @@
+"""Model-fit centre estimators: a spot model fitted to each blob's window.
+
+- ``gaussian``: a pixel-integrated circular Gaussian (the integral of a 2-D
+  Gaussian over each pixel's square, from differences of the normal
+  distribution function) on a flat background. Parameters: centre
+  ``(x0, y0)`` px, total flux ``A`` DN, background ``b`` DN, width ``s`` px.
+
+The fit is Levenberg-Marquardt on the batched ``(k, p, p)`` normal equations
+of all blobs of a size group at once, weighted by the inverse of the model's
+pixel variance, recomputed at every accepted step (iteratively reweighted
+least squares; for Poisson pixels this is the maximum-likelihood fit)::
+
+    var = read^2 + 1/12 + max(mu - black, 0) / gain_e_per_dn        (DN^2)
+
+When the read noise is not given, the variance of the background is measured
+from the windows' background pixels (a robust estimate pooled over the
+image's blobs); when the gain is not given, the shot-noise slope is estimated
+from the residuals of a first fit, pooled over the image's blobs, and the fit
+continues with it. Pixels outside the image, pixels of other blobs (and the
+two pixels around them) and saturated pixels are left out, so a saturated
+marker is fitted on its unsaturated flanks. The start is the
+background-subtracted centroid and second moments of the blob's pixels.
+
+The reported ``sigma`` is ``sqrt((C_xx + C_yy) / 2)`` with ``C`` the inverse
+of the undamped normal matrix at the solution: the model's own uncertainty,
+right when the noise model is. A fit that fails (non-finite, amplitude not
+positive, width at its bounds, centre outside its window or not converged)
+gives a NaN centre.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import lru_cache, partial
+from typing import Callable
+
+import cv2
+import numpy as np
+from scipy.interpolate import RectBivariateSpline
+from scipy.special import i0e, ndtr
+
+from detect.centres import Centres, register
+from detect.errors import DetectionInputError
+from detect.regions import Blobs, Patches
+
+__all__ = ["FitResult", "disc_psf", "disc_spot", "gaussian", "gaussian_spot"]
+
+log = logging.getLogger(__name__)
+
+_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
+_MIN_WIDTH_PX = 0.2
+_TRACE: list | None = None  # debugging: set to [] to record LM iterations
+
+
+def gaussian_spot(params: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+                  jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Pixel-integrated circular Gaussian spots on a flat background, and their Jacobian.
+
+    Parameters
+    ----------
+    params : (k, 5) float
+        ``(x0, y0, A, b, s)``: centre column and row px, total flux DN,
+        background DN, standard deviation px.
+    xs, ys : (k, S) float
+        Pixel-centre columns and rows of each window, px.
+    jacobian : bool
+        Also return the derivatives.
+
+    Returns
+    -------
+    mu : (k, S, S) float64
+        ``b + A * gx[col] * gy[row]`` with ``gx = Phi((x + 1/2 - x0) / s) -
+        Phi((x - 1/2 - x0) / s)``, DN; indexed ``[blob, row, col]``.
+    jac : (k, S, S, 5) float64 or None
+        ``d mu / d params``.
+    """
+    x0, y0, A, b, s = (params[:, j] for j in range(5))
+    inv_s = (1.0 / s)[:, None]
+
+    def axis(c, c0):
+        hi = (c + 0.5 - c0[:, None]) * inv_s
+        lo = (c - 0.5 - c0[:, None]) * inv_s
+        g = ndtr(hi) - ndtr(lo)
+        if not jacobian:
+            return g, None, None
+        p_hi = _INV_SQRT_2PI * np.exp(-0.5 * hi * hi)
+        p_lo = _INV_SQRT_2PI * np.exp(-0.5 * lo * lo)
+        return g, -(p_hi - p_lo) * inv_s, -(hi * p_hi - lo * p_lo) * inv_s
+
+    gx, dgx_dc, dgx_ds = axis(xs, x0)
+    gy, dgy_dc, dgy_ds = axis(ys, y0)
+    G = gy[:, :, None] * gx[:, None, :]
+    mu = b[:, None, None] + A[:, None, None] * G
+    if not jacobian:
+        return mu, None
+    Ab = A[:, None, None]
+    jac = np.stack([
+        Ab * gy[:, :, None] * dgx_dc[:, None, :],
+        Ab * dgy_dc[:, :, None] * gx[:, None, :],
+        G,
+        np.ones_like(G),
+        Ab * (gy[:, :, None] * dgx_ds[:, None, :] + dgy_ds[:, :, None] * gx[:, None, :]),
+    ], axis=-1)
+    return mu, jac
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """Spot fits of ``k`` windows; falsy when none succeeded.
+
+    Attributes
+    ----------
+    params : (k, p) float64
+        Fitted parameters.
+    cov : (k, p, p) float64
+        Inverse of the undamped weighted normal matrix at the solution
+        (units of the parameters squared); NaN where singular.
+    ok : (k,) bool
+        The fit converged to a valid spot.
+    iterations : (k,) int
+        Levenberg-Marquardt iterations taken.
+    chi2 : (k,) float64
+        Weighted sum of squared residuals.
+    n_used : (k,) int
+        Pixels that took part.
+    """
+
+    params: np.ndarray
+    cov: np.ndarray
+    ok: np.ndarray
+    iterations: np.ndarray
+    chi2: np.ndarray
+    n_used: np.ndarray
+
+    def __bool__(self) -> bool:
+        return bool(self.ok.any())
+
+
+_Q_RANGE = (0.01, 4.0)  # blur / radius covered by the disc table
+_TABLE_REACH = 8.0  # the table's profile reaches 1 + 8 q radii
+_TAU_NODES = np.linspace(0.0, 1.0, 384)
+
+
+_LQ_NODES = np.linspace(np.log(_Q_RANGE[0]), np.log(_Q_RANGE[1]), 48)
+
+
+@lru_cache(maxsize=8)
+def _disc_table(limb_exponent: float) -> np.ndarray:
+    """Radial profile of a limb-darkened disc blurred by a circular Gaussian, tabulated.
+
+    ``h(t; q) = int_0^1 (1 - u^2)^(e/2) (u / q^2) exp(-(t^2 + u^2) / (2 q^2)) I0(t u / q^2) du``,
+    the 2-D convolution of the unit disc's profile (1 at its centre) with a
+    Gaussian of standard deviation ``q`` (both in radii), on a grid of
+    ``(log q, tau)`` with ``tau = t / (1 + 8 q)`` in [0, 1]. Gauss-Legendre
+    quadrature in ``u = sin(phi)`` (smooth at the rim); flux is kept to 5e-5.
+    Built once per exponent (about 0.3 s).
+
+    Returns
+    -------
+    (4, n_q, n_tau) float64
+        ``h, dh/dlog q, dh/dtau, d2h/dlog q dtau`` at the nodes, of the bicubic
+        interpolating spline: a bicubic Hermite interpolation of them
+        reproduces the spline exactly.
+    """
+    tau = _TAU_NODES
+    H = np.empty((len(_LQ_NODES), len(tau)))
+    for i, q in enumerate(np.exp(_LQ_NODES)):  # a loop over the table's 48 rows
+        t = tau * (1.0 + _TABLE_REACH * q)
+        n = int(np.clip(np.ceil(np.pi / 2 / (q / 3)), 48, 480))
+        node, wt = np.polynomial.legendre.leggauss(n)
+        phi = (node + 1.0) * np.pi / 4.0
+        u = np.sin(phi)
+        wt = wt * np.pi / 4.0 * np.cos(phi) ** (limb_exponent + 1.0)
+        kern = (u / q**2)[None, :] * np.exp(-(t[:, None] - u[None, :]) ** 2 / (2 * q * q)) \
+            * i0e(t[:, None] * u[None, :] / q**2)
+        H[i] = kern @ wt
+    spl = RectBivariateSpline(_LQ_NODES, tau, H, kx=3, ky=3)
+    return np.stack([spl(_LQ_NODES, tau, dx=dx, dy=dy) for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1))])
+
+
+def _hermite_basis(x: np.ndarray, nodes: np.ndarray):
+    """Cell index, step and cubic Hermite basis (values and x-derivatives) on uniform nodes."""
+    step = nodes[1] - nodes[0]
+    i = np.clip(((x - nodes[0]) / step).astype(np.int64), 0, len(nodes) - 2)
+    u = (x - nodes[i]) / step
+    u2, u3 = u * u, u * u * u
+    val = (2 * u3 - 3 * u2 + 1, (u3 - 2 * u2 + u) * step, -2 * u3 + 3 * u2, (u3 - u2) * step)
+    der = ((6 * u2 - 6 * u) / step, 3 * u2 - 4 * u + 1, (6 * u - 6 * u2) / step, 3 * u2 - 2 * u)
+    return i, val, der
+
+
+def _profile(table: np.ndarray, lq: np.ndarray, tau: np.ndarray, derivatives: bool):
+    """The tabulated profile and its derivatives in ``tau`` and ``log q`` at each window pixel.
+
+    Bicubic Hermite interpolation of the table: first along ``log q`` for
+    each window (one row per window), then along ``tau`` for its pixels.
+
+    Parameters
+    ----------
+    table : (4, n_q, n_tau) float
+        From :func:`_disc_table`.
+    lq : (k,) float
+        ``log(q)`` of each window, within the table.
+    tau : (k, S, S) float in [0, 1]
+    derivatives : bool
+        Also return ``dh/dtau`` and ``dh/dlog q`` (else None).
+    """
+    k = len(lq)
+    iq, bq, dq = _hermite_basis(lq, _LQ_NODES)
+    T, Tq, Tt, Tqt = table
+
+    def along_q(v, dv, basis):  # (k, n_tau) rows from the values and q-derivatives
+        return ((basis[0][:, None] * v[iq] + basis[1][:, None] * dv[iq])
+                + (basis[2][:, None] * v[iq + 1] + basis[3][:, None] * dv[iq + 1]))
+
+    flat = tau.reshape(k, -1)
+    it, bt, dt = _hermite_basis(flat, _TAU_NODES)
+    off = (np.arange(k) * len(_TAU_NODES))[:, None]
+    j0, j1 = (it + off).ravel(), (it + 1 + off).ravel()
+
+    def along_t(v, dv, basis):
+        v, dv = v.ravel(), dv.ravel()
+        out = basis[0] * v[j0].reshape(flat.shape) + basis[1] * dv[j0].reshape(flat.shape) \
+            + basis[2] * v[j1].reshape(flat.shape) + basis[3] * dv[j1].reshape(flat.shape)
+        return out.reshape(tau.shape)
+
+    rows, rows_t = along_q(T, Tq, bq), along_q(Tt, Tqt, bq)
+    h = along_t(rows, rows_t, bt)
+    if not derivatives:
+        return h, None, None
+    h_tau = along_t(rows, rows_t, dt)
+    h_lq = along_t(along_q(T, Tq, dq), along_q(Tt, Tqt, dq), bt)
+    return h, h_tau, h_lq
+
+
+def disc_spot(params: np.ndarray, xs: np.ndarray, ys: np.ndarray, blur_px: float = 0.66,
+              limb_exponent: float = 1.0,
+              jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Blurred, limb-darkened discs on a flat background, and their Jacobian.
+
+    Parameters
+    ----------
+    params : (k, 5) float
+        ``(x0, y0, A, b, R)``: centre column and row px, the unblurred
+        disc's central brightness DN, background DN, disc radius px.
+    xs, ys : (k, S) float
+        Pixel-centre columns and rows of each window, px.
+    blur_px : float
+        Standard deviation of the Gaussian the disc is blurred by, px: the
+        point-spread function and the pixel's own extent together
+        (``sqrt(psf^2 + 1/12)``).
+    limb_exponent : float
+        The disc's brightness is ``(1 - rho^2 / R^2) ** (limb_exponent / 2)``:
+        ``cos(theta) ** limb_exponent`` on a sphere lit and seen from the lens.
+    jacobian : bool
+        Also return the derivatives.
+
+    Returns
+    -------
+    mu : (k, S, S) float64
+        Model DN, indexed ``[blob, row, col]``.
+    jac : (k, S, S, 5) float64 or None
+        ``d mu / d params``.
+    """
+    table = _disc_table(float(limb_exponent))
+    x0, y0, A, b, R = (params[:, j, None, None] for j in range(5))
+    dx = xs[:, None, :] - x0
+    dy = ys[:, :, None] - y0
+    r = np.sqrt(dx * dx + dy * dy)
+    q = blur_px / R
+    reach = 1.0 + _TABLE_REACH * q
+    t = r / R
+    h, h_tau, h_lq = _profile(table, np.log(np.clip(q[:, 0, 0], *_Q_RANGE)),
+                              np.minimum(t / reach, 1.0), jacobian)
+    mu = b + A * h
+    if not jacobian:
+        return mu, None
+    h_tau = np.where(t < reach, h_tau, 0.0)
+    h_t = h_tau / reach
+    h_q = h_lq / q - h_tau * _TABLE_REACH * t / reach**2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d_r = np.where(r > 1e-12, A * h_t / (R * np.maximum(r, 1e-300)), 0.0)  # d mu/dr / r
+    jac = np.stack([
+        -d_r * dx,
+        -d_r * dy,
+        np.broadcast_to(h, mu.shape),
+        np.ones_like(mu),
+        -A * (h_t * t + h_q * q) / R,
+    ], axis=-1)
+    return mu, jac
+
+
+def _variance(mu: np.ndarray, b: np.ndarray, v_bg: np.ndarray, inv_gain: float) -> np.ndarray:
+    """Model pixel variance, DN^2: background variance + shot noise of the signal above it."""
+    return v_bg[:, None, None] + inv_gain * np.maximum(mu - b[:, None, None], 0.0)
+
+
+def _lm(model: Callable, p: np.ndarray, data: np.ndarray, use: np.ndarray, xs: np.ndarray,
+        ys: np.ndarray, v_bg: np.ndarray, inv_gain: float, n_iter: int, lam: np.ndarray,
+        lower: np.ndarray, upper: np.ndarray, tol_px: float = 1e-4):
+    """Levenberg-Marquardt with reweighting, vectorised over windows.
+
+    Returns ``p, lam, done, iterations`` (``done``: the step in the centre fell below ``tol_px``).
+    """
+    k, q = p.shape
+    p = p.copy()
+    lam = lam.copy()
+    done = np.zeros(k, bool)
+    iters = np.zeros(k, np.int64)
+    act = np.arange(k)
+    mu, J = model(p, xs, ys)
+    eye = np.eye(q)
+    for _ in range(n_iter):
+        if len(act) == 0:
+            break
+        d, u = data[act], use[act]
+        w = np.where(u, 1.0 / _variance(mu, p[act, 3], v_bg[act], inv_gain), 0.0)
+        r = np.where(u, d - mu, 0.0)
+        Jf = J.reshape(len(act), -1, q)
+        JwT = Jf.transpose(0, 2, 1) * w.reshape(len(act), 1, -1)
+        H = JwT @ Jf
+        g = (JwT @ r.reshape(len(act), -1, 1))[..., 0]
+        cost = (w * r * r).sum(axis=(1, 2))
+        diag = np.maximum(np.diagonal(H, axis1=1, axis2=2), 1e-12)
+        A = H + lam[act, None, None] * diag[:, :, None] * eye
+        try:
+            delta = np.linalg.solve(A, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # a singular system in the batch: solve one by one
+            delta = np.stack([np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(A, g)])
+        pt = np.clip(p[act] + delta, lower[act], upper[act])
+        mu_t, J_t = model(pt, xs[act], ys[act])
+        rt = np.where(u, d - mu_t, 0.0)
+        cost_t = (w * rt * rt).sum(axis=(1, 2))
+        acc = np.isfinite(cost_t) & (cost_t <= cost) & np.all(np.isfinite(pt), axis=1)
+        iters[act] += 1
+        p[act[acc]] = pt[acc]
+        if acc.all():
+            mu, J = mu_t, J_t
+        else:
+            mu[acc], J[acc] = mu_t[acc], J_t[acc]
+        lam[act] = np.where(acc, np.maximum(lam[act] / 3.0, 1e-7), np.minimum(lam[act] * 5.0, 1e7))
+        step = np.hypot(delta[:, 0], delta[:, 1])
+        if _TRACE is not None:
+            _TRACE.append((p[act].copy(), step.copy(), acc.copy()))
+        fin = acc & (step < tol_px)
+        fin |= ~acc & (lam[act] >= 1e7)  # no step lowers the cost: at the minimum
+        done[act[fin]] = True
+        keep = ~fin
+        act = act[keep]
+        mu, J = mu[keep], J[keep]
+    return p, lam, done, iters
+
+
+def _normal_matrix(model: Callable, p, data, use, xs, ys, v_bg, inv_gain):
+    """Undamped weighted normal matrix, chi^2 and residuals at ``p``."""
+    mu, J = model(p, xs, ys)
+    w = np.where(use, 1.0 / _variance(mu, p[:, 3], v_bg, inv_gain), 0.0)
+    r = np.where(use, data - mu, 0.0)
+    k, q = p.shape
+    Jf = J.reshape(k, -1, q)
+    H = (Jf.transpose(0, 2, 1) * w.reshape(k, 1, -1)) @ Jf
+    return H, (w * r * r).sum(axis=(1, 2)), r, mu
+
+
+def _start(p: Patches) -> np.ndarray:
+    """Start ``(x0, y0, flux, b, width)``: background-subtracted centroid and moments of the blob."""
+    k, s, _ = p.mask.shape
+    near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
+                      np.ones((3, 3), np.uint8)).reshape(k, s, s).astype(bool)
+    near &= np.isfinite(p.values) & ~p.others
+    w = np.where(near, np.maximum(p.values - p.background[:, None, None], 0.0), 0.0)
+    xx, yy = p.grids()
+    sw = w.sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = (w * xx).sum(axis=(1, 2)) / sw
+        y = (w * yy).sum(axis=(1, 2)) / sw
+        m2 = (w * ((xx - x[:, None, None]) ** 2 + (yy - y[:, None, None]) ** 2)).sum(axis=(1, 2)) / sw
+    width = np.sqrt(np.maximum(0.5 * m2 - 1.0 / 12.0, 0.25))
+    return np.stack([x, y, sw, p.background, width], axis=1)
+
+
+class _Problem:
+    """One size group's windows prepared for fitting."""
+
+    def __init__(self, index: np.ndarray, p: Patches, saturation_dn: float) -> None:
+        k, s, _ = p.mask.shape
+        self.index, self.patches, self.size = index, p, s
+        finite = np.isfinite(p.values)
+        near_others = cv2.dilate(p.others.astype(np.uint8).reshape(-1, s),
+                                 np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
+        self.use = finite & ~(near_others & ~p.mask) & (p.values < saturation_dn)
+        self.data = np.where(finite, p.values, 0.0)
+        self.xs = (p.x0[:, None] + np.arange(s)).astype(np.float64)
+        self.ys = (p.y0[:, None] + np.arange(s)).astype(np.float64)
+        start = _start(p)
+        self.bad = ~np.all(np.isfinite(start), axis=1) | (self.use.sum(axis=(1, 2)) < 8)
+        start[self.bad] = np.nan_to_num(start[self.bad])
+        start[self.bad, 4] = 1.0
+        self.start = start
+        near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s), np.ones((7, 7), np.uint8))
+        self.ring = finite & ~p.others & ~near.reshape(k, s, s).astype(bool)
+
+
+def _pooled_background_variance(problems: list[_Problem]) -> float:
+    """Robust (MAD) variance of the windows' background pixels, pooled over groups, DN^2."""
+    dev = np.concatenate([(pr.patches.values - pr.patches.background[:, None, None])[pr.ring]
+                          for pr in problems])
+    if len(dev) < 8:
+        return float("nan")
+    mad = np.median(np.abs(dev - np.median(dev)))
+    return max(float((1.4826 * mad) ** 2), 1.0 / 12.0)  # rounding's floor
+
+
+def _gain_sums(pr: _Problem, params: np.ndarray, resid: np.ndarray, signal: np.ndarray,
+               use: np.ndarray, v_bg: np.ndarray, ring_px: float = 0.25) -> tuple[float, float]:
+    """Sums for the shot-noise slope ``1 / gain`` from a fit's residuals.
+
+    A spot model's misfit is nearly circularly symmetric, the noise is not:
+    the residuals are grouped in rings of ``ring_px`` around each fitted
+    centre and each ring's mean is removed, which takes out the misfit. Then
+    ``sum(excess variance) / sum(signal)``, with the rings' lost degree of
+    freedom accounted for, estimates ``1 / gain`` (DN^2 per DN).
+
+    Returns
+    -------
+    (num, den) : float
+        ``1 / gain = num / den``, summed over the windows (pool several groups by adding).
+    """
+    k, S, _ = use.shape
+    n_rings = int(np.ceil(S * 0.75 / ring_px)) + 1
+    rr = np.hypot(pr.xs[:, None, :] - params[:, 0, None, None], pr.ys[:, :, None] - params[:, 1, None, None])
+    ring = np.minimum(np.nan_to_num(rr / ring_px, nan=0.0).astype(np.int64), n_rings - 1)
+    ring += (np.arange(k) * n_rings)[:, None, None]
+    lab, u = ring[use], use.astype(np.float64)
+    m = np.bincount(lab, minlength=k * n_rings).astype(np.float64)
+    sr = np.bincount(lab, resid[use], k * n_rings)
+    srr = np.bincount(lab, resid[use] ** 2, k * n_rings)
+    ss = np.bincount(lab, np.maximum(signal[use], 0.0), k * n_rings)
+    vb = np.bincount(lab, np.broadcast_to(v_bg[:, None, None], u.shape)[use], k * n_rings)
+    ok = m >= 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.where(ok, (m - 1) / np.maximum(m, 1), 0.0)
+        scatter = np.where(ok, srr - sr * sr / np.maximum(m, 1), 0.0)
+    return float((scatter - c * vb)[ok].sum()), float((c * ss)[ok].sum())
+
+
+def _fit(model: Callable, pr: _Problem, p0: np.ndarray, v_bg: np.ndarray, inv_gain: float,
+         iterations: int, lower: np.ndarray, upper: np.ndarray):
+    """LM fit of one group, then the covariance and validity of each fit."""
+    pf, _, done, iters = _lm(model, p0, pr.data, pr.use, pr.xs, pr.ys, v_bg, inv_gain, iterations,
+                             np.full(len(p0), 1e-3), lower, upper)
+    H, chi2, r, mu = _normal_matrix(model, pf, pr.data, pr.use, pr.xs, pr.ys, v_bg, inv_gain)
+    cov = np.full_like(H, np.nan)
+    with np.errstate(all="ignore"):
+        inv_ok = np.all(np.isfinite(H), axis=(1, 2)) & (np.linalg.det(H) > 0)
+        if inv_ok.any():
+            cov[inv_ok] = np.linalg.inv(H[inv_ok])
+    ok = (done & inv_ok & ~pr.bad & np.all(np.isfinite(pf), axis=1)
+          & (pf[:, 0] > pr.xs[:, 0]) & (pf[:, 0] < pr.xs[:, -1])
+          & (pf[:, 1] > pr.ys[:, 0]) & (pf[:, 1] < pr.ys[:, -1])
+          & np.all(pf[:, 2:] > lower[:, 2:] + 1e-9, axis=1)
+          & np.all(pf[:, 2:] < upper[:, 2:] * 0.999, axis=1))
+    return FitResult(params=pf, cov=cov, ok=ok, iterations=iters, chi2=chi2,
+                     n_used=pr.use.sum(axis=(1, 2))), r, mu
+
+
+def _gaussian_bounds(pr: _Problem) -> tuple[np.ndarray, np.ndarray]:
+    k = len(pr.index)
+    lower = np.column_stack([pr.xs[:, 0] - 0.5, pr.ys[:, 0] - 0.5, np.full(k, 1e-9),
+                             np.full(k, -np.inf), np.full(k, _MIN_WIDTH_PX)])
+    upper = np.column_stack([pr.xs[:, -1] + 0.5, pr.ys[:, -1] + 0.5, np.full(k, np.inf),
+                             np.full(k, np.inf), np.full(k, float(pr.size))])
+    return lower, upper
+
+
+def _disc_bounds(pr: _Problem, blur_px: float) -> tuple[np.ndarray, np.ndarray]:
+    lower, upper = _gaussian_bounds(pr)
+    lower[:, 4] = max(blur_px / _Q_RANGE[1], _MIN_WIDTH_PX)
+    upper[:, 4] = min(blur_px / _Q_RANGE[0], float(pr.size))
+    return lower, upper
+
+
+def _disc_start(start: np.ndarray, psf_sigma_px: float, limb_exponent: float) -> np.ndarray:
+    """Disc parameters from the centroid start: radius from the second moments, brightness from the flux."""
+    p = start.copy()
+    e = limb_exponent
+    radius = np.sqrt(np.maximum(start[:, 4] ** 2 - psf_sigma_px**2, 0.1) * (e + 4.0))
+    p[:, 4] = radius
+    p[:, 2] = np.maximum(start[:, 2], 1e-6) / (2 * np.pi * radius**2 / (e + 2.0))
+    return p
+
+
+def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Callable,
+               gain_e_per_dn: float | None, read_noise_dn: float | None, black_level_dn: float,
+               saturation_dn: float | None, pad: int, iterations: int) -> Centres:
+    """Fit every size group of an image's blobs, sharing the noise estimates across groups."""
+    if blobs.n == 0:
+        return Centres.empty()
+    sat = float(np.iinfo(blobs.image.dtype).max) if saturation_dn is None else float(saturation_dn)
+    problems = [_Problem(g, blobs.patches(pad=pad, index=g), sat) for g in blobs.size_groups()]
+    starts = [to_params(pr.start) for pr in problems]
+    bnds = [bounds(pr) for pr in problems]
+    v_pooled = _pooled_background_variance(problems) if read_noise_dn is None else np.nan
+    if not np.isfinite(v_pooled):
+        v_pooled = 1.0
+
+    def background_variance(pr: _Problem, b: np.ndarray, inv_gain: float) -> np.ndarray:
+        if read_noise_dn is None:
+            return np.full(len(pr.index), v_pooled)
+        return read_noise_dn**2 + 1.0 / 12.0 + inv_gain * np.maximum(b - black_level_dn, 0.0)
+
+    if gain_e_per_dn is not None:
+        inv_gain = 1.0 / gain_e_per_dn
+    else:
+        # First fits with the background variance alone; then the shot-noise slope, pooled.
+        num = den = 0.0
+        for j, pr in enumerate(problems):
+            v = background_variance(pr, starts[j][:, 3], 0.0)
+            res, r, mu = _fit(model, pr, starts[j], v, 0.0, min(8, iterations), *bnds[j])
+            good = ~pr.bad
+            starts[j] = np.where(np.all(np.isfinite(res.params), axis=1)[:, None] & good[:, None],
+                                 res.params, starts[j])
+            n_, d_ = _gain_sums(pr, res.params, r, mu - res.params[:, 3, None, None],
+                                pr.use & res.ok[:, None, None], v)
+            num, den = num + n_, den + d_
+        inv_gain = max(num / den, 0.0) if den > 0 else 0.0
+    x = np.full(blobs.n, np.nan)
+    y = np.full(blobs.n, np.nan)
+    sigma = np.full(blobs.n, np.nan)
+    for j, pr in enumerate(problems):
+        v = background_variance(pr, starts[j][:, 3], inv_gain)
+        res, _, _ = _fit(model, pr, starts[j], v, inv_gain, iterations, *bnds[j])
+        g = pr.index
+        x[g] = np.where(res.ok, res.params[:, 0], np.nan)
+        y[g] = np.where(res.ok, res.params[:, 1], np.nan)
+        with np.errstate(invalid="ignore"):
+            sigma[g] = np.where(res.ok, np.sqrt(0.5 * (res.cov[:, 0, 0] + res.cov[:, 1, 1])), np.nan)
+    return Centres.simple(x, y, sigma)
+
+
+def _check_options(saturation_dn, gain_e_per_dn, read_noise_dn, pad, iterations) -> None:
+    for name, v in (("gain_e_per_dn", gain_e_per_dn), ("read_noise_dn", read_noise_dn)):
+        if v is not None and not (np.isfinite(v) and v > (0 if name == "gain_e_per_dn" else -1e-300)):
+            raise DetectionInputError(f"{name} must be a positive finite number, got {v}")
+    if saturation_dn is not None and not np.isfinite(saturation_dn):
+        raise DetectionInputError(f"saturation_dn must be finite, got {saturation_dn}")
+    if int(pad) != pad or pad < 1:
+        raise DetectionInputError(f"pad must be a positive integer, got {pad}")
+    if int(iterations) != iterations or iterations < 1:
+        raise DetectionInputError(f"iterations must be a positive integer, got {iterations}")
+
+
+@register("gaussian")
+def gaussian(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: float | None = None,
+             black_level_dn: float = 0.0, saturation_dn: float | None = None, pad: int = 3,
+             iterations: int = 50, **_) -> Centres:
+    """Centre of a pixel-integrated Gaussian fitted to each blob's window.
+
+    Parameters
+    ----------
+    blobs : Blobs
+    gain_e_per_dn : float, optional
+        Electrons per DN (for the shot noise); estimated from the data when
+        not given.
+    read_noise_dn : float, optional
+        Read noise, DN RMS; the background's noise is measured from the
+        image when not given.
+    black_level_dn : float
+        Read-out offset, DN (its DN carry no shot noise).
+    saturation_dn : float, optional
+        Pixels at or above it are left out of the fit; default
+        ``2**bits - 1`` of the image dtype (255 or 65535: give 4095 for a
+        12-bit camera stored as uint16).
+    pad : int
+        Window margin around each blob's bounding box, px.
+    iterations : int
+        Maximum Levenberg-Marquardt iterations.
+
+    Returns
+    -------
+    Centres
+        ``x, y`` px (NaN where the fit failed), ``sigma`` px.
+
+    Raises
+    ------
+    DetectionInputError
+        For an option out of range.
+    """
+    _check_options(saturation_dn, gain_e_per_dn, read_noise_dn, pad, iterations)
+    return _fit_blobs(blobs, gaussian_spot, _gaussian_bounds, lambda s: s, gain_e_per_dn,
+                      read_noise_dn, black_level_dn, saturation_dn, int(pad), int(iterations))
+
+
+@register("disc_psf")
+def disc_psf(blobs: Blobs, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
+             gain_e_per_dn: float | None = None, read_noise_dn: float | None = None,
+             black_level_dn: float = 0.0, saturation_dn: float | None = None, pad: int = 3,
+             iterations: int = 50, **_) -> Centres:
+    """Centre of a blurred, limb-darkened disc fitted to each blob's window.
+
+    The model is the image of a retroreflective sphere lit from the lens: a
+    disc of radius ``R`` whose brightness falls as ``cos(theta) **
+    limb_exponent`` towards its rim, blurred by a Gaussian point-spread
+    function of ``psf_sigma_px`` and by the pixel's extent (a Gaussian of
+    variance 1/12 px^2 stands for the pixel's square). Parameters: centre,
+    central brightness, background and radius; the blur is fixed.
+
+    Parameters
+    ----------
+    blobs : Blobs
+    psf_sigma_px : float
+        Standard deviation of the lens's point-spread function, px.
+    limb_exponent : float
+        Limb darkening of the marker (1: Lambertian, 0: a uniform disc).
+    gain_e_per_dn, read_noise_dn, black_level_dn, saturation_dn, pad, iterations
+        As :func:`gaussian`.
+
+    Returns
+    -------
+    Centres
+        ``x, y`` px (NaN where the fit failed), ``sigma`` px.
+
+    Raises
+    ------
+    DetectionInputError
+        For an option out of range.
+    """
+    _check_options(saturation_dn, gain_e_per_dn, read_noise_dn, pad, iterations)
+    if not (np.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
+        raise DetectionInputError(f"psf_sigma_px must be >= 0, got {psf_sigma_px}")
+    if not (np.isfinite(limb_exponent) and limb_exponent >= 0):
+        raise DetectionInputError(f"limb_exponent must be >= 0, got {limb_exponent}")
+    blur = float(np.sqrt(psf_sigma_px**2 + 1.0 / 12.0))
+    model = partial(disc_spot, blur_px=blur, limb_exponent=float(limb_exponent))
+    return _fit_blobs(blobs, model, partial(_disc_bounds, blur_px=blur),
+                      partial(_disc_start, psf_sigma_px=float(psf_sigma_px),
+                              limb_exponent=float(limb_exponent)),
+                      gain_e_per_dn, read_noise_dn, black_level_dn, saturation_dn, int(pad),
+                      int(iterations))

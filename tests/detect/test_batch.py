@@ -1,0 +1,47 @@
+"""Detecting whole takes: in this process and in a pool, same table."""
+
+import functools
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from datasets.simulate import simulated_take
+from detect import DETECTION_COLUMNS, DetectionInputError
+from detect.batch import detect_take
+
+
+@pytest.fixture(scope="module")
+def take():
+    return simulated_take("study", frames=2, seed=3)
+
+
+def test_detect_take_finds_the_bar_in_every_image(take):
+    det = detect_take(take, "grey_com_bg")
+    assert list(det.columns) == DETECTION_COLUMNS
+    counts = det.groupby("frame").size()
+    assert (counts.reindex([0, 1], fill_value=0) == 4).all()  # 3 m, bare: four bright markers
+    assert (counts >= 3).all()  # a taped marker turned away from the camera can be too dim
+    # Each detection is near a true marker.
+    t2 = take.truth2d
+    for f, g in det.groupby("frame"):
+        tr = t2[t2.frame == f]
+        d = np.hypot(g.x.to_numpy()[:, None] - tr.x_ellipse.to_numpy()[None],
+                     g.y.to_numpy()[:, None] - tr.y_ellipse.to_numpy()[None]).min(axis=1)
+        assert np.all(d < 1.0)
+
+
+def test_pool_gives_the_same_table(take):
+    seq = detect_take(take, "grey_com", frames=[0, 1, 4])
+    par = detect_take(take, "grey_com", frames=[0, 1, 4], workers=2,
+                      opener=functools.partial(simulated_take, "study", frames=2, seed=3))
+    pd.testing.assert_frame_equal(seq, par)
+
+
+def test_bad_requests_are_named(take):
+    with pytest.raises(DetectionInputError, match="camera"):
+        detect_take(take, cameras=["nope"])
+    with pytest.raises(DetectionInputError, match="frame"):
+        detect_take(take, frames=[99])
+    with pytest.raises(DetectionInputError, match="estimator"):
+        detect_take(take, "nope", frames=[0])
