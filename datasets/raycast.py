@@ -116,6 +116,7 @@ class CastResult:
     mi: np.ndarray         # (P,) int: marker (row in the rendered subset) of each box pixel
     starts: np.ndarray     # (m + 1,) int: ranges of each marker's box pixels
     light: np.ndarray      # (P,) float: lit area x shading of each box pixel, in [0, 1]
+    cells: np.ndarray      # (P, n*n) float: the same for each pixel's n x n cells (row-major)
     n_hit: np.ndarray      # (m,) silhouette area inside the image, px
     n_lit: np.ndarray      # (m,) of that, lit (visible, untaped)
     n_tape: np.ndarray     # (m,) of that, on tape
@@ -127,7 +128,8 @@ class CastResult:
 class _Traced:
     """Per-pixel sums over a pixel's rays, each divided by the rays a pixel."""
 
-    light: np.ndarray  # (P,) lit coverage x shading
+    cells: np.ndarray  # (P, n*n) lit coverage x shading of each 1/n x 1/n cell, row-major
+    light: np.ndarray  # (P,) lit coverage x shading (the mean of the cells)
     mx: np.ndarray     # (P,) its first moment in x, px
     my: np.ndarray     # (P,) in y
     hit: np.ndarray    # (P,) coverage of the silhouette
@@ -185,6 +187,9 @@ def cast_markers(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndar
         fine = _trace(*args, mi[e], px[e], py[e], centres[e], n * refine)
         for name in ("light", "mx", "my", "hit", "lit", "tape", "block"):
             getattr(tr, name)[e] = getattr(fine, name)
+        # The fine cells, averaged back onto the pixel's n x n cells.
+        tr.cells[e] = fine.cells.reshape(len(e), n, refine, n, refine).mean(axis=(2, 4)).reshape(
+            len(e), n * n)
 
     def per_marker(v):
         return np.bincount(mi, weights=v, minlength=m)
@@ -194,7 +199,10 @@ def cast_markers(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndar
         lit_xy = np.stack([per_marker(tr.mx) / w_tot, per_marker(tr.my) / w_tot], axis=1)
     light = np.zeros(len(mi_box))
     light[keep] = tr.light
-    return CastResult(mi=mi_box, starts=box_starts, light=light, n_hit=per_marker(tr.hit),
+    cells = np.zeros((len(mi_box), n * n))
+    cells[keep] = tr.cells
+    return CastResult(mi=mi_box, starts=box_starts, light=light, cells=cells,
+                      n_hit=per_marker(tr.hit),
                       n_lit=per_marker(tr.lit), n_tape=per_marker(tr.tape),
                       n_block=per_marker(tr.block), lit_xy=lit_xy)
 
@@ -299,7 +307,7 @@ def _trace(camera: Camera, frame: SceneFrame, idx: np.ndarray, Cc: np.ndarray, R
     o = (np.arange(n) + 0.5) / n - 0.5
     ox, oy = (g.ravel() for g in np.meshgrid(o, o))
     light = shade.sum(axis=1) / S
-    return _Traced(light=light, mx=px * light + shade @ ox / S, my=py * light + shade @ oy / S,
+    return _Traced(cells=shade, light=light, mx=px * light + shade @ ox / S, my=py * light + shade @ oy / S,
                    hit=area(hit), lit=area(lit), tape=area(hit & taped),
                    block=area(hit & blocked & ~taped),
                    edge=np.any(lit, axis=1) & np.any(hidden, axis=1))

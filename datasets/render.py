@@ -18,8 +18,8 @@ are blurred by a Gaussian point-spread function, then read out by the sensor.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
-import cv2
 import numpy as np
 import pandas as pd
 
@@ -173,27 +173,68 @@ def _gaussian_patch(x0: float, y0: float, sigma: float, peak: float, half: int):
     return X.ravel(), Y.ravel(), vals.ravel()
 
 
-def _blur(box: np.ndarray, values: np.ndarray, starts: np.ndarray, optics: Optics,
-          size: tuple[int, int]):
-    """Blur each marker's cast box into a box padded for the PSF, clipped to the image.
+def _psf_weights(p0: int, p1: int, c0: int, nc: int, n: int, sigma: float) -> np.ndarray:
+    """Share of a Gaussian PSF from each cell centre that lands in each pixel, along one axis.
 
-    Returns flat x and y (P,) int arrays and a list of per-marker value arrays.
+    Pixels ``p0..p1``; cells: ``n`` per pixel over pixels ``c0 .. c0 + nc - 1``.
+    Returns (p1 - p0 + 1, nc * n) float (cached: it depends only on the offsets).
+    """
+    return _psf_weights_rel(int(p0 - c0), int(p1 - p0 + 1), int(nc), int(n), float(sigma))
+
+
+@lru_cache(maxsize=4096)
+def _psf_weights_rel(offset: int, n_pix: int, nc: int, n: int, sigma: float) -> np.ndarray:
+    from scipy.special import ndtr
+
+    pix = (offset + np.arange(n_pix, dtype=np.float64))[:, None]
+    cell = -0.5 + (np.arange(nc * n) + 0.5)[None, :] / n
+    w = ndtr((pix + 0.5 - cell) / sigma) - ndtr((pix - 0.5 - cell) / sigma)
+    w.setflags(write=False)
+    return w
+
+
+def _blur(box: np.ndarray, cells: np.ndarray, starts: np.ndarray, scale: np.ndarray,
+          optics: Optics, size: tuple[int, int]):
+    """Blur each marker's light by the PSF on its n x n sub-pixel grid, then bin into pixels.
+
+    A lens blurs the light before the pixels collect it, so the PSF acts on the
+    fine grid of ray cells (one cell per ray), not on pixel values: blurring
+    pixel values would keep the pixel grid's sampling error (about 1e-3 px in
+    a centroid). Each cell's light is spread by the Gaussian from its centre
+    and integrated exactly over each pixel (normal distribution differences,
+    separable, so two small matrix products a marker). Without blur the pixel
+    value is the mean of its cells.
+
+    Parameters
+    ----------
+    box : (m, 4) int, the cast boxes.
+    cells : (P, n*n) float, per box pixel and cell: lit coverage x shading.
+    starts : (m + 1,) int, each marker's range of box pixels.
+    scale : (m,) float, electrons of a fully lit, head-on cell (the exposure).
+
+    Returns flat x and y (Q,) int arrays of the padded boxes (clipped to the
+    image) and a list of per-marker electron arrays.
     """
     w, h = size
+    n = int(round(np.sqrt(cells.shape[1])))
     pad = optics.pad_px if optics.psf_sigma_px > 0 else 0
     big_box = np.clip(box + [-pad, -pad, pad, pad], 0, [w - 1, h - 1, w - 1, h - 1])
     _, px, py, _ = box_pixels(big_box)
     vs = []
     for i in range(len(box)):
         x0, y0, x1, y1 = box[i]
+        bw, bh = x1 - x0 + 1, y1 - y0 + 1
+        c = cells[starts[i]:starts[i + 1]]
+        if not pad:
+            vs.append(c.mean(axis=1) * scale[i])
+            continue
         bx0, by0, bx1, by1 = big_box[i]
-        big = np.zeros((by1 - by0 + 1, bx1 - bx0 + 1))
-        big[y0 - by0:y1 - by0 + 1, x0 - bx0:x1 - bx0 + 1] = (
-            values[starts[i]:starts[i + 1]].reshape(y1 - y0 + 1, x1 - x0 + 1))
-        if pad:
-            big = cv2.GaussianBlur(big, (0, 0), optics.psf_sigma_px,
-                                   borderType=cv2.BORDER_CONSTANT)
-        vs.append(big.ravel())
+        # Separable: pixel value = sum over cells of the cell's light times the share
+        # of a Gaussian centred on the cell that falls in the pixel.
+        dy = _psf_weights(by0, by1, y0, bh, n, optics.psf_sigma_px)
+        dx = _psf_weights(bx0, bx1, x0, bw, n, optics.psf_sigma_px)
+        fine = c.reshape(bh, bw, n, n).transpose(0, 2, 1, 3).reshape(bh * n, bw * n)
+        vs.append((dy @ fine @ dx.T).ravel() * (scale[i] / n**2))
     return px, py, vs
 
 
@@ -231,13 +272,13 @@ def render_signal(camera: Camera, frame: SceneFrame, optics: Optics = Optics(),
     R = frame.radius_m[idx]
     cast = cast_markers(camera, frame, idx, Cc, R, box, n, optics.limb_exponent, optics.refine)
     dist = np.linalg.norm(Cc, axis=1)
-    values = cast.light * sensor.peak_e_at(dist)[cast.mi]
+    scale = sensor.peak_e_at(dist)
     with np.errstate(invalid="ignore", divide="ignore"):
         vis = cast.n_lit / cast.n_hit
         tape_frac = cast.n_tape / cast.n_hit
         block_frac = cast.n_block / cast.n_hit
 
-    px, py, values = _blur(box, values, cast.starts, optics, (w, h))
+    px, py, values = _blur(box, cast.cells, cast.starts, scale, optics, (w, h))
     starts = np.concatenate([[0], np.cumsum([len(v) for v in values])])
     values = np.concatenate(values) if m else np.zeros(0)
     peak_sig = np.array([values[starts[i]:starts[i + 1]].max(initial=0.0) for i in range(m)])

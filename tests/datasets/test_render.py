@@ -331,3 +331,20 @@ def test_edge_refinement_sharpens_taped_and_occluded_markers():
     rms = {r: np.sqrt(np.mean(np.square(v))) for r, v in errs.items()}
     assert rms[4] < 0.7 * rms[1]
     assert rms[4] < 0.006
+
+
+@pytest.mark.parametrize("sigma", [0.6, 1.0])
+def test_blur_acts_before_the_pixels_integrate(sigma):
+    """The PSF spreads each ray cell's light and the pixels integrate it: the image's grey
+    centroid then equals the light centroid (no pixel-grid error), and light is conserved."""
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        p = (rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), 2.0)
+        fr = SceneFrame(positions=[p], radius_m=0.005)  # about 2.5 px radius
+        blurred = render_signal(CAM0, fr, Optics(psf_sigma_px=sigma))
+        sharp = render_signal(CAM0, fr, Optics(psf_sigma_px=0.0))
+        t = blurred.truth.iloc[0]
+        assert np.hypot(*(centroid(blurred.dense()) - [t.x_light, t.y_light])) < 2e-5
+        assert blurred.electrons.sum() == pytest.approx(sharp.electrons.sum(), rel=1e-4)
+        # The unblurred image keeps the pixel-binning offset the blur removes.
+        assert np.hypot(*(centroid(sharp.dense()) - [t.x_light, t.y_light])) > 1e-4
