@@ -3,34 +3,56 @@
 - ``gaussian``: a pixel-integrated circular Gaussian (the integral of a 2-D
   Gaussian over each pixel's square, from differences of the normal
   distribution function) on a flat background. Parameters: centre
-  ``(x0, y0)`` px, total flux ``A`` DN, background ``b`` DN, width ``s`` px.
+  ``(x0, y0)`` px, total flux DN, background DN, width px.
+- ``disc_psf``: the image of a retroreflective sphere: a disc whose
+  brightness falls as ``cos(theta) ** limb_exponent`` towards its rim
+  (``(1 - rho^2 / R^2) ** (e / 2)``), blurred by a Gaussian point-spread
+  function of fixed width, with the pixel's square stood for by a Gaussian
+  of variance 1/12 px^2. Parameters: centre, central brightness DN,
+  background DN, radius px. Its radial profile is a tabulated exact
+  convolution (:func:`_disc_table`), interpolated bicubically.
 
 The fit is Levenberg-Marquardt on the batched ``(k, p, p)`` normal equations
-of all blobs of a size group at once, weighted by the inverse of the model's
-pixel variance, recomputed at every accepted step (iteratively reweighted
-least squares; for Poisson pixels this is the maximum-likelihood fit)::
+of all blobs of a size group at once (``numpy.linalg.solve``), weighted by the
+inverse of the model's pixel variance, recomputed at every accepted step
+(iteratively reweighted least squares: for Poisson pixels the score equations
+of maximum likelihood)::
 
     var = read^2 + 1/12 + max(mu - black, 0) / gain_e_per_dn        (DN^2)
 
-When the read noise is not given, the variance of the background is measured
-from the windows' background pixels (a robust estimate pooled over the
-image's blobs); when the gain is not given, the shot-noise slope is estimated
-from the residuals of a first fit, pooled over the image's blobs, and the fit
-continues with it. Pixels outside the image, pixels of other blobs (and the
-two pixels around them) and saturated pixels are left out, so a saturated
-marker is fitted on its unsaturated flanks. The start is the
-background-subtracted centroid and second moments of the blob's pixels.
+When the read noise is not given, the background's variance is measured from
+the windows' background pixels (a MAD pooled over the image's blobs). When the
+gain is not given, the shot-noise slope is estimated from the residuals of a
+first fit, pooled over the image's blobs, after removing each ring's mean
+residual around the fitted centre (a spot model's misfit is nearly circularly
+symmetric, the noise is not); the fit then continues with it. Pixels outside
+the image, pixels of other blobs (and the two pixels around them) and
+saturated pixels are left out, so a saturated marker is fitted on its
+unsaturated flanks. The start is the background-subtracted centroid and
+second moments of the blob's pixels.
 
 The reported ``sigma`` is ``sqrt((C_xx + C_yy) / 2)`` with ``C`` the inverse
 of the undamped normal matrix at the solution: the model's own uncertainty,
 right when the noise model is. A fit that fails (non-finite, amplitude not
-positive, width at its bounds, centre outside its window or not converged)
-gives a NaN centre.
+positive, width or radius at its bounds, not converged, or a centre outside
+the blob's bounding box or farther than 1 px plus its equivalent radius
+``sqrt(area / pi)`` from the blob's pixel mean) gives a NaN centre.
+
+Which to use (measured against the Cramér-Rao bound of rendered markers,
+``eval.crb``, 12-bit, peak ~1500 DN): the Gaussian's RMS error is 1.1 x the
+bound at 4 px radius, 1.4 x at 8 px and 1.6 x at 16 px (a Gaussian is not a
+disc); the disc's is 1.14 x at 4 px, 1.12 x at 8 px and 1.02 x at 16 px, and
+its own ``sigma`` equals the bound. On the simulator's images the disc
+carries a sub-pixel-phase bias of up to 0.005 px at 4 px radius (0.009 px at
+2 px): the renderer integrates over pixels before it blurs (with a kernel
+sampled on the pixel grid), so its images keep the pixel binning's aliasing,
+which a physically blurred image does not have and the disc model does not
+contain. On markers blurred before binning both models are unbiased to
+2e-4 px.
 """
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from functools import lru_cache, partial
 from typing import Callable
@@ -44,13 +66,10 @@ from detect.centres import Centres, register
 from detect.errors import DetectionInputError
 from detect.regions import Blobs, Patches
 
-__all__ = ["FitResult", "disc_psf", "disc_spot", "gaussian", "gaussian_spot"]
-
-log = logging.getLogger(__name__)
+__all__ = ["disc_psf", "disc_spot", "gaussian", "gaussian_spot"]
 
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 _MIN_WIDTH_PX = 0.2
-_TRACE: list | None = None  # debugging: set to [] to record LM iterations
 
 
 def gaussian_spot(params: np.ndarray, xs: np.ndarray, ys: np.ndarray,
@@ -301,13 +320,16 @@ def _lm(model: Callable, p: np.ndarray, data: np.ndarray, use: np.ndarray, xs: n
         lower: np.ndarray, upper: np.ndarray, tol_px: float = 1e-4):
     """Levenberg-Marquardt with reweighting, vectorised over windows.
 
-    Returns ``p, lam, done, iterations`` (``done``: the step in the centre fell below ``tol_px``).
+    Returns ``p, lam, done, iterations``. ``done``: converged (the centre's step fell
+    below ``tol_px``, or no step lowers the cost); a window whose centre or width is
+    held at its bounds three iterations running stops, not done.
     """
     k, q = p.shape
     p = p.copy()
     lam = lam.copy()
     done = np.zeros(k, bool)
     iters = np.zeros(k, np.int64)
+    pinned = np.zeros(k, np.int64)
     act = np.arange(k)
     mu, J = model(p, xs, ys)
     eye = np.eye(q)
@@ -328,7 +350,9 @@ def _lm(model: Callable, p: np.ndarray, data: np.ndarray, use: np.ndarray, xs: n
             delta = np.linalg.solve(A, g[..., None])[..., 0]
         except np.linalg.LinAlgError:  # a singular system in the batch: solve one by one
             delta = np.stack([np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(A, g)])
-        pt = np.clip(p[act] + delta, lower[act], upper[act])
+        raw = p[act] + delta
+        pt = np.clip(raw, lower[act], upper[act])
+        pinned[act] = np.where(np.any((raw != pt)[:, [0, 1, 4]], axis=1), pinned[act] + 1, 0)
         mu_t, J_t = model(pt, xs[act], ys[act])
         rt = np.where(u, d - mu_t, 0.0)
         cost_t = (w * rt * rt).sum(axis=(1, 2))
@@ -341,11 +365,10 @@ def _lm(model: Callable, p: np.ndarray, data: np.ndarray, use: np.ndarray, xs: n
             mu[acc], J[acc] = mu_t[acc], J_t[acc]
         lam[act] = np.where(acc, np.maximum(lam[act] / 3.0, 1e-7), np.minimum(lam[act] * 5.0, 1e7))
         step = np.hypot(delta[:, 0], delta[:, 1])
-        if _TRACE is not None:
-            _TRACE.append((p[act].copy(), step.copy(), acc.copy()))
         fin = acc & (step < tol_px)
         fin |= ~acc & (lam[act] >= 1e7)  # no step lowers the cost: at the minimum
         done[act[fin]] = True
+        fin |= pinned[act] >= 3  # the centre or width keeps pushing at its bounds: a failed fit
         keep = ~fin
         act = act[keep]
         mu, J = mu[keep], J[keep]
@@ -383,7 +406,7 @@ def _start(p: Patches) -> np.ndarray:
 class _Problem:
     """One size group's windows prepared for fitting."""
 
-    def __init__(self, index: np.ndarray, p: Patches, saturation_dn: float) -> None:
+    def __init__(self, blobs: Blobs, index: np.ndarray, p: Patches, saturation_dn: float) -> None:
         k, s, _ = p.mask.shape
         self.index, self.patches, self.size = index, p, s
         finite = np.isfinite(p.values)
@@ -400,6 +423,13 @@ class _Problem:
         self.start = start
         near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s), np.ones((7, 7), np.uint8))
         self.ring = finite & ~p.others & ~near.reshape(k, s, s).astype(bool)
+        # Where a centre may be: the blob's pixel squares' bounding box, and within 1 px
+        # of its equivalent radius from its pixel mean.
+        self.bbox = blobs.bbox[index].astype(np.float64) + [-0.5, -0.5, 0.5, 0.5]
+        area = blobs.area[index].astype(np.float64)
+        self.mean_xy = np.stack([blobs.sums(blobs.px)[index], blobs.sums(blobs.py)[index]], 1) \
+            / area[:, None]
+        self.reach_px = 1.0 + np.sqrt(area / np.pi)
 
 
 def _pooled_background_variance(problems: list[_Problem]) -> float:
@@ -457,8 +487,9 @@ def _fit(model: Callable, pr: _Problem, p0: np.ndarray, v_bg: np.ndarray, inv_ga
         if inv_ok.any():
             cov[inv_ok] = np.linalg.inv(H[inv_ok])
     ok = (done & inv_ok & ~pr.bad & np.all(np.isfinite(pf), axis=1)
-          & (pf[:, 0] > pr.xs[:, 0]) & (pf[:, 0] < pr.xs[:, -1])
-          & (pf[:, 1] > pr.ys[:, 0]) & (pf[:, 1] < pr.ys[:, -1])
+          & (pf[:, 0] > pr.bbox[:, 0]) & (pf[:, 0] < pr.bbox[:, 2])
+          & (pf[:, 1] > pr.bbox[:, 1]) & (pf[:, 1] < pr.bbox[:, 3])
+          & (np.hypot(pf[:, 0] - pr.mean_xy[:, 0], pf[:, 1] - pr.mean_xy[:, 1]) <= pr.reach_px)
           & np.all(pf[:, 2:] > lower[:, 2:] + 1e-9, axis=1)
           & np.all(pf[:, 2:] < upper[:, 2:] * 0.999, axis=1))
     return FitResult(params=pf, cov=cov, ok=ok, iterations=iters, chi2=chi2,
@@ -467,9 +498,9 @@ def _fit(model: Callable, pr: _Problem, p0: np.ndarray, v_bg: np.ndarray, inv_ga
 
 def _gaussian_bounds(pr: _Problem) -> tuple[np.ndarray, np.ndarray]:
     k = len(pr.index)
-    lower = np.column_stack([pr.xs[:, 0] - 0.5, pr.ys[:, 0] - 0.5, np.full(k, 1e-9),
+    lower = np.column_stack([pr.bbox[:, 0], pr.bbox[:, 1], np.full(k, 1e-9),
                              np.full(k, -np.inf), np.full(k, _MIN_WIDTH_PX)])
-    upper = np.column_stack([pr.xs[:, -1] + 0.5, pr.ys[:, -1] + 0.5, np.full(k, np.inf),
+    upper = np.column_stack([pr.bbox[:, 2], pr.bbox[:, 3], np.full(k, np.inf),
                              np.full(k, np.inf), np.full(k, float(pr.size))])
     return lower, upper
 
@@ -498,7 +529,7 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
     if blobs.n == 0:
         return Centres.empty()
     sat = float(np.iinfo(blobs.image.dtype).max) if saturation_dn is None else float(saturation_dn)
-    problems = [_Problem(g, blobs.patches(pad=pad, index=g), sat) for g in blobs.size_groups()]
+    problems = [_Problem(blobs, g, blobs.patches(pad=pad, index=g), sat) for g in blobs.size_groups()]
     starts = [to_params(pr.start) for pr in problems]
     bnds = [bounds(pr) for pr in problems]
     v_pooled = _pooled_background_variance(problems) if read_noise_dn is None else np.nan
@@ -540,9 +571,10 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
 
 
 def _check_options(saturation_dn, gain_e_per_dn, read_noise_dn, pad, iterations) -> None:
-    for name, v in (("gain_e_per_dn", gain_e_per_dn), ("read_noise_dn", read_noise_dn)):
-        if v is not None and not (np.isfinite(v) and v > (0 if name == "gain_e_per_dn" else -1e-300)):
-            raise DetectionInputError(f"{name} must be a positive finite number, got {v}")
+    if gain_e_per_dn is not None and not (np.isfinite(gain_e_per_dn) and gain_e_per_dn > 0):
+        raise DetectionInputError(f"gain_e_per_dn must be a positive finite number, got {gain_e_per_dn}")
+    if read_noise_dn is not None and not (np.isfinite(read_noise_dn) and read_noise_dn >= 0):
+        raise DetectionInputError(f"read_noise_dn must be a finite number >= 0, got {read_noise_dn}")
     if saturation_dn is not None and not np.isfinite(saturation_dn):
         raise DetectionInputError(f"saturation_dn must be finite, got {saturation_dn}")
     if int(pad) != pad or pad < 1:
@@ -604,7 +636,9 @@ def disc_psf(blobs: Blobs, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0
     limb_exponent`` towards its rim, blurred by a Gaussian point-spread
     function of ``psf_sigma_px`` and by the pixel's extent (a Gaussian of
     variance 1/12 px^2 stands for the pixel's square). Parameters: centre,
-    central brightness, background and radius; the blur is fixed.
+    central brightness, background and radius; the blur is fixed. Radii from
+    ``blur / 4`` to ``100 blur`` px are covered (``blur = sqrt(psf^2 + 1/12)``:
+    0.17 to 66 px for the default PSF); a fit outside gives NaN.
 
     Parameters
     ----------
