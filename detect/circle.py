@@ -24,11 +24,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from detect.centres import Centres, register
-from detect.ellipse import _check_points, centred_points, check_level, rim_points, segment_sums
+from detect.ellipse import (
+    MAX_RADIUS_SPREAD,
+    RIM_RATIO,
+    _check_points,
+    centred_points,
+    check_level,
+    rim_points,
+    segment_sums,
+)
 from detect.errors import DetectionInputError
 from detect.regions import Blobs
 
-__all__ = ["CircleFit", "circle_ransac", "fit_circles", "ransac_circles"]
+__all__ = ["CircleFit", "circle_ransac", "fit_circles", "in_box", "ransac_circles"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,11 +78,12 @@ class CircleFit:
 def _solve3(A: np.ndarray, b: np.ndarray, good: np.ndarray) -> np.ndarray:
     """Batched solve of (n, 3, 3) systems, the ``good`` ones only (others give NaN)."""
     eye = np.broadcast_to(np.eye(3), A.shape)
-    det = np.linalg.det(A)
-    scale = np.abs(A).max(axis=(1, 2)) ** 3
-    good = good & np.isfinite(det) & (np.abs(det) > 1e-13 * scale)
+    good = good & np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
     A = np.where(good[:, None, None], A, eye)
     b = np.where(good[:, None], b, 0.0)
+    det = np.linalg.det(A)
+    good &= np.abs(det) > 1e-13 * np.abs(A).max(axis=(1, 2)) ** 3
+    A = np.where(good[:, None, None], A, eye)
     out = np.linalg.solve(A, b[..., None])[..., 0]
     out[~good] = np.nan
     return out
@@ -88,7 +97,7 @@ def _sym3(s: np.ndarray) -> np.ndarray:
 
 def fit_circles(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: int,
                 weights: np.ndarray | None = None, radius_prior: np.ndarray | float | None = None,
-                prior_weight: np.ndarray | float = 0.0, iterations: int = 6,
+                prior_weight: np.ndarray | float = 0.0, iterations: int = 4,
                 min_points: int = 3) -> CircleFit:
     """Least-squares circles fitted to many groups of points at once.
 
@@ -120,6 +129,9 @@ def fit_circles(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: int,
     Returns
     -------
     CircleFit
+        NaN for failed groups: too few points, a singular system, or a
+        radius above :data:`detect.ellipse.MAX_RADIUS_SPREAD` times the RMS
+        distance of the points from their mean (a short arc or noise).
 
     Raises
     ------
@@ -144,7 +156,7 @@ def fit_circles(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: int,
     r0 = np.where(lam > 0, r0, 0.0)
     sw = np.bincount(group, w, n)
     good = sw >= max(float(min_points), 3.0)
-    u, v, mx, my, s = centred_points(x, y, group, n)
+    u, v, _, mx, my, s = centred_points(x, y, group, n)
     g = group
     # Kasa: u^2 + v^2 + D u + E v + F = 0 in least squares (weighted).
     z = u * u + v * v
@@ -188,7 +200,7 @@ def fit_circles(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: int,
         eye = np.broadcast_to(np.eye(3), JtJ.shape)
         inv = np.linalg.inv(np.where(good[:, None, None], JtJ, eye))
     cov = s2[:, None, None] * inv
-    good &= (r > 0) & np.isfinite(a) & np.isfinite(b)
+    good &= (r > 0) & np.isfinite(a) & np.isfinite(b) & (r <= MAX_RADIUS_SPREAD * s)
     nan = np.where(good, 0.0, np.nan)
     cov = cov + nan[:, None, None]
     return CircleFit(x=mx + a + nan, y=my + b + nan, radius=r + nan, rms_px=rms + nan, cov=cov,
@@ -219,7 +231,8 @@ def ransac_circles(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: in
     rejected. The circle with the lowest truncated squared residual
     ``sum min(d^2, threshold^2)`` wins; its inliers (``|d| < threshold``) are
     fitted by :func:`fit_circles`, the inliers recomputed from that circle
-    and fitted once more.
+    and fitted once more. The group fails if fewer than ``min_points``
+    inliers remain or the final circle is off the expected radius.
 
     Parameters
     ----------
@@ -275,16 +288,19 @@ def ransac_circles(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: in
     cx, cy = px[..., 2] - px[..., 0], py[..., 2] - py[..., 0]
     den = 2 * (bx * cy - by * cx)
     b2, c2 = bx * bx + by * by, cx * cx + cy * cy
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ux = (cy * b2 - by * c2) / den
-        uy = (bx * c2 - cx * b2) / den
+    ok = np.abs(den) > 1e-9  # not collinear (nor a repeated point)
+    den = np.where(ok, den, 1.0)
+    ux = (cy * b2 - by * c2) / den
+    uy = (bx * c2 - cx * b2) / den
     ccx, ccy = px[..., 0] + ux, py[..., 0] + uy
     rad = np.hypot(ux, uy)
-    ok = np.isfinite(rad) & (np.abs(den) > 1e-9) & (rad <= ext[:, None])
-    if expected_radius_px is not None:
-        r_exp = np.broadcast_to(np.asarray(expected_radius_px, np.float64), (n,))
+    ok &= rad <= ext[:, None]
+    r_exp = np.broadcast_to(np.nan if expected_radius_px is None
+                            else np.asarray(expected_radius_px, np.float64), (n,))
+    has_exp = np.isfinite(r_exp)
+    if has_exp.any():
         off = np.abs(rad - r_exp[:, None]) <= radius_tolerance * r_exp[:, None]
-        ok &= np.where(np.isfinite(r_exp)[:, None], off, True)
+        ok &= np.where(has_exp[:, None], off, True)
     d = np.hypot(X0[:, None, :] - ccx[..., None], Y0[:, None, :] - ccy[..., None]) - rad[..., None]
     thr2 = threshold_px * threshold_px
     cost = np.where(valid[:, None, :], np.minimum(d * d, thr2), 0.0).sum(axis=2)
@@ -298,14 +314,19 @@ def ransac_circles(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: in
     gx, gy = x - mx[group], y - my[group]
     for _ in range(2):
         wt = (inl[group, pos] & found[group]).astype(np.float64)
-        fit = fit_circles(gx, gy, group, n, weights=wt, min_points=max(min_points, 3))
+        fit = fit_circles(gx, gy, group, n, weights=wt, iterations=3, min_points=max(min_points, 3))
         dd = np.hypot(gx - fit.x[group], gy - fit.y[group]) - fit.radius[group]
         new = np.zeros_like(inl)
         new[group, pos] = np.abs(dd) < threshold_px
         inl = new
-    inlier = inl[group, pos] & fit.ok[group]
-    shift = CircleFit(x=fit.x + mx, y=fit.y + my, radius=fit.radius, rms_px=fit.rms_px,
-                      cov=fit.cov, n_points=fit.n_points, ok=fit.ok & found)
+    ok = fit.ok & found & (fit.n_points >= min_points) & (fit.radius <= ext)
+    with np.errstate(invalid="ignore"):  # the final circle must be plausible too
+        ok &= ~has_exp | (np.abs(fit.radius - r_exp) <= radius_tolerance * r_exp)
+    inlier = inl[group, pos] & ok[group]
+    nan = np.where(ok, 0.0, np.nan)
+    shift = CircleFit(x=fit.x + mx + nan, y=fit.y + my + nan, radius=fit.radius + nan,
+                      rms_px=fit.rms_px + nan, cov=fit.cov + nan[:, None, None],
+                      n_points=fit.n_points, ok=ok)
     return shift, inlier
 
 
@@ -313,7 +334,8 @@ def ransac_circles(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: in
 def circle_ransac(blobs: Blobs, level: float = 0.5, relative_to: str = "background",
                   threshold_px: float = 0.3, n_trials: int = 64, seed: int = 0,
                   expected_radius_px: np.ndarray | float | None = None,
-                  radius_tolerance: float = 0.35, min_points: int = 6, **_) -> Centres:
+                  radius_tolerance: float = 0.35, rim_ratio: float = RIM_RATIO,
+                  min_points: int = 6, **_) -> Centres:
     """Centre of a robust circle fit to the blob's level crossings.
 
     Parameters
@@ -329,17 +351,25 @@ def circle_ransac(blobs: Blobs, level: float = 0.5, relative_to: str = "backgrou
         Seed of the ``numpy.random.Generator`` drawing the triples (same
         image, same result).
     expected_radius_px : float or (n,) float, optional
-        Expected radius of the rim circle, px; circles off it by more than
-        ``radius_tolerance`` (relative) are rejected. The half-maximum rim of
-        a Lambertian marker lies at about 0.9 of its silhouette radius.
+        Expected radius of each marker's image (silhouette), px (NaN:
+        unknown); RANSAC circles whose radius is off ``rim_ratio *
+        expected_radius_px`` by more than ``radius_tolerance`` of it are
+        rejected.
     radius_tolerance : float
+        Relative tolerance on the radius.
+    rim_ratio : float
+        Radius of the level crossings over the image radius
+        (:data:`detect.ellipse.RIM_RATIO`).
     min_points : int
         Blobs with fewer crossings or inliers get NaN.
 
     Returns
     -------
     Centres
-        ``sigma`` from the least-squares covariance of the inlier fit.
+        ``sigma`` from the least-squares covariance of the inlier fit. NaN
+        where no circle is found, or where its centre lies more than 1 px
+        outside the blob's bounding box (a circle fitted to junk; the
+        centre of a marker hidden by more than half can lie outside too).
 
     Raises
     ------
@@ -352,11 +382,23 @@ def circle_ransac(blobs: Blobs, level: float = 0.5, relative_to: str = "backgrou
         raise DetectionInputError(f"threshold_px must be positive, got {threshold_px}")
     if blobs.n == 0:
         return Centres.empty()
+    if not rim_ratio > 0:
+        raise DetectionInputError(f"rim_ratio must be positive, got {rim_ratio}")
     r_exp = _expected(expected_radius_px, blobs.n)
+    r_exp = None if r_exp is None else rim_ratio * r_exp
     rim = rim_points(blobs, level, relative_to)
     fit, _ = ransac_circles(rim.x, rim.y, rim.blob, blobs.n, np.random.default_rng(seed),
                             n_trials, threshold_px, r_exp, radius_tolerance, min_points)
-    return Centres.simple(fit.x, fit.y, fit.sigma)
+    inside = in_box(fit.x, fit.y, blobs.bbox, 1.0)
+    x, y, sigma = (np.where(inside, a, np.nan) for a in (fit.x, fit.y, fit.sigma))
+    return Centres.simple(x, y, sigma)
+
+
+def in_box(x: np.ndarray, y: np.ndarray, bbox: np.ndarray, margin: np.ndarray | float) -> np.ndarray:
+    """(n,) bool: ``(x, y)`` inside the boxes ``(n, 4)`` = ``(x0, y0, x1, y1)`` grown by ``margin`` px."""
+    with np.errstate(invalid="ignore"):
+        return ((x >= bbox[:, 0] - margin) & (x <= bbox[:, 2] + margin)
+                & (y >= bbox[:, 1] - margin) & (y <= bbox[:, 3] + margin))
 
 
 def _expected(expected_radius_px, n: int) -> np.ndarray | None:

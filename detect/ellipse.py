@@ -10,9 +10,10 @@ ellipse is fitted to them by direct least squares (Fitzgibbon, Pilu and
 Fisher 1999) in the numerically stable form of Halir and Flusser (1998).
 
 Everything is vectorised over blobs: the crossings of all blobs of one size
-group at once (``numpy.nonzero`` on the stacked windows), the per-blob
-scatter matrices by segment sums (``numpy.bincount``) and the 3x3
-generalised eigen problems batched (a closed-form cubic over ``(n, 3, 3)``).
+group at once (``numpy.flatnonzero`` on the stacked windows and their
+transposes), the per-blob scatter matrices by segment sums
+(``numpy.add.reduceat``) and the 3x3 generalised eigen problems batched (a
+closed-form cubic over ``(n, 3, 3)``, checked against ``numpy.linalg.eig``).
 
 - :func:`level_crossings`: the crossings of a stack of windows;
 - :func:`rim_points`: the crossings of all blobs of an image (shared by the
@@ -32,11 +33,27 @@ from detect.centres import Centres, register
 from detect.errors import DetectionInputError
 from detect.regions import Blobs, Patches
 
-__all__ = ["EllipseFit", "RimPoints", "ellipse", "fit_ellipses", "level_crossings", "rim_points",
-           "window_groups"]
+__all__ = ["MAX_RADIUS_SPREAD", "OCCLUDED_RIM_RATIO", "RIM_RATIO", "EllipseFit", "RimPoints",
+           "ellipse", "fit_ellipses", "level_crossings", "rim_points", "window_groups"]
 
 RELATIVE_TO = ("background", "zero")
 _RIM_PAD = 2  # window margin around the blob's bounding box, px
+
+MAX_RADIUS_SPREAD = 3.0
+"""Largest semi-major axis (or radius) of a fit over the RMS distance of its points from their
+mean: 1.4 for points all round a circle, about 2 for a 130 degree arc, 2.2 for 90 degrees."""
+
+RIM_RATIO = 0.81
+"""Radius of the half-maximum rim over the radius of the marker's image (its silhouette).
+
+For a Lambertian sphere the brightness falls as ``cos(theta) = sqrt(1 - (r/R)^2)``, so
+half of the peak lies at ``0.866 R`` before blur; the renderer's 0.6 px Gaussian blur
+moves it in to 0.80-0.84 R for radii of 2.7-6.6 px (measured on rendered markers)."""
+
+OCCLUDED_RIM_RATIO = 0.85
+"""The same ratio for the visible arc of a half-hidden marker: the blur of the occluding edge
+lowers the blob's peak, so the level (half of it) is lower and the rim lies further out,
+at 0.85-0.87 R (measured on rendered half-taped markers of 2.7-6.6 px radius)."""
 
 
 def dilate3(mask: np.ndarray) -> np.ndarray:
@@ -518,7 +535,10 @@ def fit_ellipses(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: int,
     Returns
     -------
     EllipseFit
-        NaN for failed groups.
+        NaN for failed groups: too few points, collinear points, a conic
+        that is not an ellipse, or an ellipse whose semi-major axis exceeds
+        :data:`MAX_RADIUS_SPREAD` times the RMS distance of its points from
+        their mean (an arc of less than about 70 degrees, or noise).
 
     Raises
     ------
@@ -580,6 +600,8 @@ def _fit_ellipses(x: np.ndarray, y: np.ndarray, group: np.ndarray, n: int,
         cx = mx + s * u0
         cy = my + s * v0
         good &= (den > 0) & (F0 < 0) & (lam_small > 0) & np.isfinite(cx + cy + rms)
+        # An ellipse much larger than its points' spread rests on a short arc or on noise.
+        good &= semi_major <= MAX_RADIUS_SPREAD * s
     out = [np.where(good, a, np.nan) for a in (cx, cy, semi_major, semi_minor, angle, rms)]
     return EllipseFit(*out, n_points=cnt, ok=good)
 

@@ -246,23 +246,37 @@ def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
         lab, _ = ndimage.label(mask.astype(bool), structure=_SCIPY_STRUCTURE[connectivity])
         return x, y, _renumber(lab[y, x] - 1)
     flat = y * w + x  # sorted: findNonZero scans row by row
-    offsets = [(1, x < w - 1), (w, None)]
+    # Runs: maximal horizontal stretches of bright pixels. Pixels of a run are
+    # joined already; only runs in consecutive rows need linking.
+    new_run = np.ones(len(flat), bool)
+    new_run[1:] = flat[1:] != flat[:-1] + 1
+    new_run[1:] |= x[1:] == 0  # a run never wraps to the next row
+    run = np.cumsum(new_run) - 1
+    offsets = [w]
     if connectivity in (6, 8):
-        offsets.append((w + 1, x < w - 1))
+        offsets.append(w + 1)
     if connectivity == 8:
-        offsets.append((w - 1, x > 0))
-    rows, cols = [], []
-    for off, ok in offsets:
-        j = np.searchsorted(flat, flat + off)
-        j = np.minimum(j, len(flat) - 1)
+        offsets.append(w - 1)
+    ra, rb = [], []
+    for off in offsets:
+        j = np.minimum(np.searchsorted(flat, flat + off), len(flat) - 1)
         link = flat[j] == flat + off
-        if ok is not None:
-            link &= ok
+        if off == w + 1:
+            link &= x < w - 1
+        elif off == w - 1:
+            link &= x > 0
         src = np.flatnonzero(link)
-        rows.append(src)
-        cols.append(j[src])
-    lab = _components(len(flat), np.concatenate(rows), np.concatenate(cols))
-    return x, y, _renumber(lab)
+        ra.append(run[src])
+        rb.append(run[j[src]])
+    a, b = np.concatenate(ra), np.concatenate(rb)
+    keep = np.ones(len(a), bool)
+    if len(a) > 1:  # many pixel links join the same two runs: keep one
+        key = a * (run[-1] + 1) + b
+        key.sort()
+        keep[1:] = key[1:] != key[:-1]
+        a, b = np.divmod(key[keep], run[-1] + 1)
+    lab_run = _components(int(run[-1]) + 1, a, b)
+    return x, y, _renumber(lab_run[run], roots_first=True)
 
 
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -290,11 +304,15 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return lab
 
 
-def _renumber(lab: np.ndarray) -> np.ndarray:
-    """Relabel components 0..n-1 in order of their first pixel."""
+def _renumber(lab: np.ndarray, roots_first: bool = False) -> np.ndarray:
+    """Relabel components 0..n-1 in order of their first pixel.
+
+    ``roots_first``: the labels are already increasing with each component's
+    first pixel (the sparse labeller's roots), so ranking them is enough.
+    """
+    if roots_first:
+        return np.unique(lab, return_inverse=True)[1]
     uniq, first = np.unique(lab, return_index=True)
-    if np.all(np.diff(first) > 0):  # already in first-pixel order (the sparse labeller's roots)
-        return np.searchsorted(uniq, lab)
     rank = np.empty(len(uniq), np.int64)
     rank[np.argsort(first)] = np.arange(len(uniq))
     return rank[np.searchsorted(uniq, lab)]

@@ -28,7 +28,8 @@ def test_detect_take_finds_the_bar_in_every_image(take):
         tr = t2[t2.frame == f]
         d = np.hypot(g.x.to_numpy()[:, None] - tr.x_ellipse.to_numpy()[None],
                      g.y.to_numpy()[:, None] - tr.y_ellipse.to_numpy()[None]).min(axis=1)
-        assert np.all(d < 1.0)
+        bare = f in (0, 1, 4, 5)  # taped markers' centroids are pulled by ~0.4 radii
+        assert np.all(d < (0.3 if bare else 2.0))
 
 
 def test_pool_gives_the_same_table(take):
