@@ -175,13 +175,7 @@ class Blobs:
         others = (owner >= 0) & ~mask
         near = cv2.dilate(mask.astype(np.uint8).reshape(-1, s), np.ones((5, 5), np.uint8))
         ring = inside & ~others & ~near.reshape(mask.shape).astype(bool)
-        ring_vals = np.where(ring, values, np.nan)
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                bg = np.nanmedian(ring_vals.reshape(len(idx), -1), axis=1)
+        bg = _masked_median(values.reshape(len(idx), -1), ring.reshape(len(idx), -1))
         bg = np.where(np.isfinite(bg), bg, self.threshold.value)
         return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=others,
                        background=bg)
@@ -191,6 +185,21 @@ class Blobs:
         ext = (self.bbox[:, 2:] - self.bbox[:, :2] + 1).max(axis=1)
         key = np.floor(np.log(np.maximum(ext, 1)) / np.log(max_waste)).astype(int)
         return [np.flatnonzero(key == k) for k in np.unique(key)]
+
+
+def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median of each row's masked values, (k, m) -> (k,); NaN for a row with none.
+
+    Sorting with the unmasked values pushed to the end (as +inf) is several
+    times faster than ``np.nanmedian`` on many short rows.
+    """
+    v = np.sort(np.where(mask, values, np.inf), axis=1)
+    cnt = mask.sum(axis=1)
+    lo = np.maximum((cnt - 1) // 2, 0)
+    hi = np.maximum(cnt // 2, 0)
+    rows = np.arange(len(v))
+    med = 0.5 * (v[rows, lo] + v[rows, hi]) if v.shape[1] else np.full(len(v), np.nan)
+    return np.where(cnt > 0, med, np.nan)
 
 
 def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
