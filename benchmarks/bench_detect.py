@@ -86,8 +86,8 @@ def peer_photutils(img, thr, fn_name):
     fn = getattr(pc, fn_name)
     b = detect_markers(img, "binary_com", threshold=thr)
     out = []
-    for x, y in zip(b.x, b.y):
-        r = 6
+    for x, y, area in zip(b.x, b.y, b.area):
+        r = int(np.ceil(np.sqrt(area / np.pi))) + 4  # the blob's radius and its blurred rim
         x0, y0 = int(round(x)) - r, int(round(y)) - r
         cut = img[max(y0, 0):y0 + 2 * r + 1, max(x0, 0):x0 + 2 * r + 1].astype(float)
         cut = cut - np.median(img)

@@ -42,8 +42,14 @@ def detections_table(blobs: Blobs, centres: Centres, frame: int = 0,
         "border": blobs.border, "merged": blobs.merged,
         "threshold": np.full(n, blobs.threshold.value),
     }
-    # Typed arrays straight in: DataFrame.astype would cost ten times more.
-    return pd.DataFrame({k: np.asarray(v, dtype=_DTYPES[k]) for k, v in cols.items()}, copy=False)
+    arrays = [np.asarray(v, dtype=_DTYPES[k]) for k, v in cols.items()]
+    # Typed arrays straight in (DataFrame.astype would cost ten times more); pandas'
+    # _from_arrays skips the dict constructor's checks, which take half the time.
+    try:
+        return pd.DataFrame._from_arrays(arrays, columns=DETECTION_COLUMNS,
+                                         index=pd.RangeIndex(n), verify_integrity=False)
+    except (AttributeError, TypeError):  # a pandas without it
+        return pd.DataFrame(dict(zip(DETECTION_COLUMNS, arrays)), copy=False)
 
 
 def detect_markers(image: np.ndarray, estimator: str = "grey_com",

@@ -277,15 +277,14 @@ def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
         src = np.flatnonzero(link)
         ra.append(run[src])
         rb.append(run[j[src]])
-    a, b = np.concatenate(ra), np.concatenate(rb)
-    keep = np.ones(len(a), bool)
-    if len(a) > 1:  # many pixel links join the same two runs: keep one
-        key = a * (run[-1] + 1) + b
-        key.sort()
-        keep[1:] = key[1:] != key[:-1]
-        a, b = np.divmod(key[keep], run[-1] + 1)
-    lab_run = _components(int(run[-1]) + 1, a, b)
-    return x, y, _renumber(lab_run[run], roots_first=True)
+    n_runs = int(run[-1]) + 1
+    root = _components(n_runs, np.concatenate(ra), np.concatenate(rb))
+    # Roots are each component's first run, so ranking the roots numbers the
+    # components in order of their first pixel, with no sort.
+    is_root = np.zeros(n_runs, bool)
+    is_root[root] = True
+    rank = np.cumsum(is_root) - 1
+    return x, y, rank[root[run]]
 
 
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -361,12 +360,14 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
     keep = area_all >= min_area
     if max_area is not None:
         keep &= area_all <= max_area
-    sel = keep[lab]
-    x, y, lab = x[sel], y[sel], lab[sel]
-    newid = np.cumsum(keep) - 1
-    lab = newid[lab]
-    n = int(keep.sum())
-    area = np.bincount(lab, minlength=n)
+    if keep.all():
+        n, area = n_all, area_all
+    else:
+        sel = keep[lab]
+        x, y, lab = x[sel], y[sel], lab[sel]
+        lab = (np.cumsum(keep) - 1)[lab]
+        n = int(keep.sum())
+        area = np.bincount(lab, minlength=n)
     starts = np.concatenate([[0], np.cumsum(area)])
     value = image[y, x].astype(np.float64)
     if n:
@@ -391,13 +392,16 @@ def _second_moments(x, y, lab, area) -> np.ndarray:
     if n == 0:
         return np.zeros((0, 2, 2))
     a = np.maximum(area, 1).astype(np.float64)
-    mx = np.bincount(lab, x, n) / a
-    my = np.bincount(lab, y, n) / a
-    dx, dy = x - mx[lab], y - my[lab]
-    sxx = np.bincount(lab, dx * dx, n) / a + 1 / 12  # + a pixel's own extent
-    syy = np.bincount(lab, dy * dy, n) / a + 1 / 12
-    sxy = np.bincount(lab, dx * dy, n) / a
-    return np.stack([np.stack([sxx, sxy], -1), np.stack([sxy, syy], -1)], -2)
+    xf, yf = x.astype(np.float64), y.astype(np.float64)
+    mx = np.bincount(lab, xf, n) / a
+    my = np.bincount(lab, yf, n) / a
+    # + 1/12: a pixel's own extent.
+    sxx = np.bincount(lab, xf * xf, n) / a - mx * mx + 1 / 12
+    syy = np.bincount(lab, yf * yf, n) / a - my * my + 1 / 12
+    sxy = np.bincount(lab, xf * yf, n) / a - mx * my
+    cov = np.empty((n, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1], cov[:, 1, 0] = sxx, syy, sxy, sxy
+    return cov
 
 
 def _looks_merged(x, y, starts, cov, elongation: float = 2.0, solidity: float = 0.88) -> np.ndarray:
@@ -406,8 +410,10 @@ def _looks_merged(x, y, starts, cov, elongation: float = 2.0, solidity: float = 
     merged = np.zeros(n, bool)
     if n == 0:
         return merged
-    ev = np.linalg.eigvalsh(cov)
-    cand = np.flatnonzero((ev[:, 1] > elongation**2 * ev[:, 0]) & (np.diff(starts) >= 6))
+    tr = cov[:, 0, 0] + cov[:, 1, 1]
+    half = np.sqrt(0.25 * (cov[:, 0, 0] - cov[:, 1, 1]) ** 2 + cov[:, 0, 1] ** 2)
+    lo, hi = 0.5 * tr - half, 0.5 * tr + half  # eigenvalues of the 2 x 2 covariances
+    cand = np.flatnonzero((hi > elongation**2 * lo) & (np.diff(starts) >= 6))
     for i in cand:  # few: only the elongated blobs
         sl = slice(starts[i], starts[i + 1])
         # Pixel squares' corners: the hull of the blob's area, not of its pixel centres.
