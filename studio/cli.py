@@ -115,23 +115,46 @@ def cmd_info(args) -> int:
     return 0
 
 
+DEMO_ESTIMATORS = ("binary_com", "grey_com", "grey_com_bg", "ellipse", "two_hypothesis",
+                   "gaussian")
+
+
 def cmd_demo(args) -> int:
+    import functools
+
     from datasets.simulate import simulate, summarise_truth
+    from datasets.takes import open_take
+    from detect.batch import detect_take
+    from eval.matching import match_detections, summarise_errors
 
     out = Path(args.out)
     print("Simulating the default studio (8 cameras, 1280x1024, 56 deg, r = 4.5 m, h = 2.6 m)")
-    results = []
     for scene, frames in (("calibration", args.frames), ("walk", args.frames)):
         t0 = time.perf_counter()
         take = simulate(scene, out / scene, frames=frames, seed=args.seed, overwrite=True,
                         progress=None if not args.quiet else False, workers=args.workers)
         dt = time.perf_counter() - t0
         n_img = len(take) * len(take.cameras)
-        results.append((scene, take, dt, n_img))
         print(f"\n## {scene}: {take.path} ({len(take)} frames, {n_img} images, {dt:.1f} s "
               f"with PNG writing, {n_img / dt:.0f} images/s)\n")
         _print_table(summarise_truth(take.truth2d, len(take)))
-    print("\nLater stages (detection, calibration, reconstruction) are not built yet.")
+        print(f"\nDetection against the truth ({n_img} images; errors against the "
+              "silhouette-ellipse centre, radial median and 90th percentile, per-axis RMS):\n")
+        print("| estimator | markers | found | missed | spurious | unoccluded median / p90 (px) | "
+              "unoccluded RMS (px) | occluded RMS (px) | ms / image |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        opener = functools.partial(open_take, take.path)
+        for est in DEMO_ESTIMATORS:
+            t0 = time.perf_counter()
+            det = detect_take(take, est, workers=args.workers, opener=opener)
+            dt = time.perf_counter() - t0
+            s = summarise_errors(match_detections(det, take.truth2d), take.truth2d)
+            print(f"| {est} | {s['n_markers']} | {s['found']} | {s['missed']} | {s['spurious']} | "
+                  f"{s['median_px_unoccluded']:.4f} / {s['p90_px_unoccluded']:.4f} | "
+                  f"{s['rms_px_unoccluded']:.3f} | {s['rms_px_occluded']:.3f} | "
+                  f"{1e3 * dt / n_img:.1f} |")
+    print("\nTimes per image include reading the PNG; later stages (calibration, "
+          "reconstruction) are not built yet.")
     return 0
 
 

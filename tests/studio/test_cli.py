@@ -78,3 +78,18 @@ def test_corrupt_rig_file_is_named(tmp_path):
     r = run_cli("info", str(out))
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "rig.toml" in r.stderr and "missing field" in r.stderr
+
+
+def test_demo_runs_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--frames", "2", "--quiet", "--workers", "1"]) == 0
+    text = capsys.readouterr().out
+    assert (out / "calibration" / "manifest.json").is_file()
+    assert (out / "walk" / "truth2d.parquet").is_file()
+    assert text.count("| two_hypothesis |") == 2
+    # The bar's markers in the calibration take are found, with small errors.
+    row = next(ln for ln in text.splitlines() if ln.startswith("| grey_com_bg |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    n_markers, found = int(cells[1]), int(cells[2])
+    assert found >= 0.9 * n_markers
+    assert float(cells[5].split("/")[0]) < 0.05
