@@ -61,8 +61,6 @@ def cmd_simulate(args) -> int:
 def cmd_detect(args) -> int:
     import functools
 
-    import pandas as pd  # noqa: F401  (Parquet writing)
-
     from datasets.takes import Progress, open_take
     from detect.batch import detect_take
 
