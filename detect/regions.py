@@ -164,15 +164,27 @@ class Blobs:
         inside = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
         flat = np.clip(yy, 0, h - 1) * w + np.clip(xx, 0, w - 1)
         values = np.where(inside, self.image.ravel()[flat].astype(np.float64), np.nan)
-        # Which blob owns each window pixel (-1: none), from the sorted pixel indices.
-        own_flat = self.py * w + self.px
-        order = np.argsort(own_flat)
-        sorted_flat = own_flat[order]
-        pos = np.clip(np.searchsorted(sorted_flat, flat), 0, max(len(sorted_flat) - 1, 0))
-        hit = inside & (sorted_flat[pos] == flat) if len(sorted_flat) else np.zeros_like(inside)
-        owner = np.where(hit, self.blob_of[order][pos], -1)
-        mask = owner == idx[:, None, None]
-        others = (owner >= 0) & ~mask
+        # Own pixels scatter straight into their window; other blobs' pixels only
+        # into the windows they overlap (few pairs).
+        k = len(idx)
+        mask = np.zeros((k, s, s), bool)
+        others = np.zeros((k, s, s), bool)
+        lengths = self.starts[idx + 1] - self.starts[idx]
+        rows = _ranges(self.starts[idx], lengths)
+        win = np.repeat(np.arange(k), lengths)
+        mask[win, self.py[rows] - y0[win], self.px[rows] - x0[win]] = True
+        b = self.bbox
+        ov = ((b[None, :, 0] <= (x0 + s - 1)[:, None]) & (b[None, :, 2] >= x0[:, None])
+              & (b[None, :, 1] <= (y0 + s - 1)[:, None]) & (b[None, :, 3] >= y0[:, None]))
+        ov[np.arange(k), idx] = False
+        wi, bj = np.nonzero(ov)
+        if len(wi):
+            lens = self.starts[bj + 1] - self.starts[bj]
+            prow = _ranges(self.starts[bj], lens)
+            pw = np.repeat(wi, lens)
+            lx, ly = self.px[prow] - x0[pw], self.py[prow] - y0[pw]
+            ok = (lx >= 0) & (lx < s) & (ly >= 0) & (ly < s)
+            others[pw[ok], ly[ok], lx[ok]] = True
         near = cv2.dilate(mask.astype(np.uint8).reshape(-1, s), np.ones((5, 5), np.uint8))
         ring = inside & ~others & ~near.reshape(mask.shape).astype(bool)
         bg = _masked_median(values.reshape(len(idx), -1), ring.reshape(len(idx), -1))
@@ -185,6 +197,13 @@ class Blobs:
         ext = (self.bbox[:, 2:] - self.bbox[:, :2] + 1).max(axis=1)
         key = np.floor(np.log(np.maximum(ext, 1)) / np.log(max_waste)).astype(int)
         return [np.flatnonzero(key == k) for k in np.unique(key)]
+
+
+def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Concatenated ``arange(starts[i], starts[i] + lengths[i])``, vectorised."""
+    total = int(lengths.sum())
+    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    return offsets + np.arange(total)
 
 
 def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:

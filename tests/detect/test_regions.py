@@ -123,3 +123,18 @@ def test_iterative_threshold_restarts_when_it_settles_in_the_noise():
     img2 = np.full((200, 200), 20, np.uint8)
     img2[50:55, 50:55] = 200
     assert not compute_threshold(img2, "iterative").restarted
+
+
+def test_patches_know_their_blob_and_its_neighbours():
+    rng = np.random.default_rng(5)
+    img = ((rng.random((50, 70)) < 0.25) * 200).astype(np.uint8)
+    b = detect_blobs(img, 100)
+    lab = np.full(img.shape, -1)
+    lab[b.py, b.px] = b.blob_of
+    p = b.patches(pad=3)
+    xx, yy = p.grids()
+    inside = (xx >= 0) & (xx < 70) & (yy >= 0) & (yy < 50)
+    owner = np.where(inside, lab[np.clip(yy, 0, 49).astype(int), np.clip(xx, 0, 69).astype(int)], -1)
+    np.testing.assert_array_equal(p.mask, owner == p.index[:, None, None])
+    np.testing.assert_array_equal(p.others, (owner >= 0) & (owner != p.index[:, None, None]))
+    np.testing.assert_array_equal(np.isnan(p.values), ~inside)
