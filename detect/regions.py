@@ -280,19 +280,18 @@ def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
     new_run[1:] = flat[1:] != flat[:-1] + 1
     new_run[1:] |= x[1:] == 0  # a run never wraps to the next row
     run = np.cumsum(new_run) - 1
-    offsets = [w]
-    if connectivity in (6, 8):
-        offsets.append(w + 1)
-    if connectivity == 8:
-        offsets.append(w - 1)
+    # Links to the row below: the candidates (x-1, x, x+1 of row y+1) are three
+    # consecutive flat indices, so one binary search finds where they would sit
+    # and the next three entries are checked.
+    n = len(flat)
+    j0 = np.searchsorted(flat, flat + (w - 1))
+    lo = {4: 0, 6: 0, 8: -1}[connectivity]
+    hi = {4: 0, 6: 1, 8: 1}[connectivity]
     ra, rb = [], []
-    for off in offsets:
-        j = np.minimum(np.searchsorted(flat, flat + off), len(flat) - 1)
-        link = flat[j] == flat + off
-        if off == w + 1:
-            link &= x < w - 1
-        elif off == w - 1:
-            link &= x > 0
+    for d in range(3):
+        j = np.minimum(j0 + d, n - 1)
+        dx = x[j] - x
+        link = (y[j] == y + 1) & (dx >= lo) & (dx <= hi)
         src = np.flatnonzero(link)
         ra.append(run[src])
         rb.append(run[j[src]])
