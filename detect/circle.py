@@ -24,17 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from detect.centres import Centres, register
-from detect.ellipse import (
-    MAX_RADIUS_SPREAD,
-    RIM_RATIO,
-    _check_points,
-    centred_points,
-    check_level,
-    rim_points,
-    segment_sums,
-)
+from detect.ellipse import _check_points, centred_points, segment_sums
 from detect.errors import DetectionInputError
 from detect.regions import Blobs
+from detect.rim import MAX_RADIUS_SPREAD, RIM_RATIO, check_level, rim_points
 
 __all__ = ["CircleFit", "circle_ransac", "fit_circles", "in_box", "ransac_circles"]
 

@@ -21,17 +21,10 @@ import numpy as np
 
 from detect.centres import Centres, register
 from detect.circle import _expected, fit_circles, in_box
-from detect.ellipse import (
-    OCCLUDED_RIM_RATIO,
-    RIM_RATIO,
-    EllipseFit,
-    RimPoints,
-    _fit_ellipses,
-    check_level,
-    rim_points,
-)
+from detect.ellipse import EllipseFit, _fit_ellipses
 from detect.errors import DetectionInputError
 from detect.regions import Blobs
+from detect.rim import OCCLUDED_RIM_RATIO, RIM_RATIO, RimPoints, check_level, rim_points
 
 __all__ = ["ellipse_occlusion_filter", "occlusion_cues", "two_hypothesis"]
 
