@@ -93,3 +93,22 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     n_markers, found = int(cells[1]), int(cells[2])
     assert found >= 0.9 * n_markers
     assert float(cells[5].split("/")[0]) < 0.05
+
+
+def test_detect_writes_a_detections_table(tmp_path, capsys):
+    import pandas as pd
+
+    from detect import DETECTION_COLUMNS
+
+    take = tmp_path / "t"
+    assert main(["simulate", "study", "--out", str(take), "--frames", "1", "--quiet",
+                 "--workers", "1"]) == 0
+    out = tmp_path / "det" / "detections.parquet"
+    assert main(["detect", str(take), "--out", str(out), "--quiet", "--workers", "1",
+                 "--estimator", "ellipse"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    det = pd.read_parquet(out)
+    assert list(det.columns) == DETECTION_COLUMNS
+    assert sorted(det.frame.unique()) == [0, 1, 2, 3] and len(det) >= 14
+    r = run_cli("detect", str(take), "--out", str(out), "--threshold", "lots", "--workers", "1")
+    assert r.returncode == 2 and "threshold" in r.stderr and "Traceback" not in r.stderr
