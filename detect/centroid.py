@@ -94,9 +94,21 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int = 2,
         raise DetectionInputError(f"subtract must be 'background' or 'threshold', got {subtract!r}")
     if blobs.n == 0:
         return Centres.empty()
+    x = np.full(blobs.n, np.nan)
+    y = np.full(blobs.n, np.nan)
+    sigma = np.full(blobs.n, np.nan)
+    for idx in blobs.window_groups(pad=grow + 2):
+        p = blobs.patches(pad=grow + 2, index=idx)
+        x[idx], y[idx], sigma[idx] = _windowed_centroid(blobs, p, subtract, grow,
+                                                        gain_e_per_dn, read_noise_dn)
+    return Centres.simple(x, y, sigma)
+
+
+def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, gain_e_per_dn,
+                       read_noise_dn):
+    """Background-subtracted centroid of each window's blob and its surroundings: x, y, sigma."""
     import cv2
 
-    p = blobs.patches(pad=grow + 2)
     k, s, _ = p.mask.shape
     near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
                       np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).reshape(k, s, s).astype(bool)
@@ -114,4 +126,4 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int = 2,
     bad = ~(sw > 0)
     x[bad] = np.nan
     y[bad] = np.nan
-    return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y)))
+    return x, y, np.sqrt(0.5 * (var_x + var_y))

@@ -26,7 +26,7 @@ import numpy as np
 from detect.centres import Centres, register
 from detect.ellipse import _check_points, centred_points, segment_sums
 from detect.errors import DetectionInputError
-from detect.regions import Blobs
+from detect.regions import MAX_FIT_AREA_PX, Blobs
 from detect.rim import MAX_RADIUS_SPREAD, RIM_RATIO, check_level, rim_points
 
 __all__ = ["CircleFit", "circle_ransac", "fit_circles", "in_box", "ransac_circles"]
@@ -380,7 +380,9 @@ def circle_ransac(blobs: Blobs, level: float = 0.5, relative_to: str = "backgrou
     r_exp = _expected(expected_radius_px, blobs.n)
     r_exp = None if r_exp is None else rim_ratio * r_exp
     rim = rim_points(blobs, level, relative_to)
-    fit, _ = ransac_circles(rim.x, rim.y, rim.blob, blobs.n, np.random.default_rng(seed),
+    small = blobs.area[rim.blob] <= MAX_FIT_AREA_PX  # huge regions are not markers: NaN
+    rim_x, rim_y, rim_b = rim.x[small], rim.y[small], rim.blob[small]
+    fit, _ = ransac_circles(rim_x, rim_y, rim_b, blobs.n, np.random.default_rng(seed),
                             n_trials, threshold_px, r_exp, radius_tolerance, min_points)
     inside = in_box(fit.x, fit.y, blobs.bbox, 1.0)
     x, y, sigma = (np.where(inside, a, np.nan) for a in (fit.x, fit.y, fit.sigma))

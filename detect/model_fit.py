@@ -50,7 +50,7 @@ import numpy as np
 
 from detect.centres import Centres, register
 from detect.errors import DetectionInputError
-from detect.regions import Blobs, Patches
+from detect.regions import MAX_FIT_AREA_PX, Blobs, Patches
 from detect.spot_models import (  # noqa: F401  (_disc_table: re-exported for tests)
     MIN_WIDTH_PX,
     Q_RANGE,
@@ -314,7 +314,11 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
     if blobs.n == 0:
         return Centres.empty()
     sat = float(np.iinfo(blobs.image.dtype).max) if saturation_dn is None else float(saturation_dn)
-    problems = [_Problem(blobs, g, blobs.patches(pad=pad, index=g), sat) for g in blobs.size_groups()]
+    groups = [g[blobs.area[g] <= MAX_FIT_AREA_PX] for g in blobs.window_groups(pad=pad)]
+    groups = [g for g in groups if len(g)]  # huge regions are not markers: NaN
+    if not groups:
+        return Centres.simple(np.full(blobs.n, np.nan), np.full(blobs.n, np.nan))
+    problems = [_Problem(blobs, g, blobs.patches(pad=pad, index=g), sat) for g in groups]
     starts = [to_params(pr.start) for pr in problems]
     bnds = [bounds(pr) for pr in problems]
     v_pooled = _pooled_background_variance(problems) if read_noise_dn is None else np.nan

@@ -27,9 +27,12 @@ import numpy as np
 from detect.errors import DetectionInputError
 from detect.threshold import Threshold
 
-__all__ = ["CONNECTIVITY", "Blobs", "Patches", "find_blobs", "label_bright_pixels"]
+__all__ = ["CONNECTIVITY", "MAX_FIT_AREA_PX", "Blobs", "Patches", "find_blobs", "label_bright_pixels"]
 
 CONNECTIVITY = (4, 6, 8)
+MAX_FIT_AREA_PX = 10_000
+"""Blobs larger than this (a lit wall, a window, a 113 px disc) are not fitted by the
+iterative estimators (RANSAC, model fits): they get NaN centres rather than costing seconds."""
 LABELLERS = ("sparse", "opencv", "scipy")
 _SCIPY_STRUCTURE = {
     4: np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], bool),
@@ -148,7 +151,7 @@ class Blobs:
         index : (k,) int, optional
             Blobs to take (default all). Windows share one size, that of the
             largest of them: group blobs of similar size (see
-            :meth:`size_groups`) when sizes differ widely.
+            :meth:`window_groups`) when sizes differ widely.
         """
         idx = np.arange(self.n) if index is None else np.asarray(index, dtype=np.int64)
         h, w = self.image.shape
@@ -192,11 +195,39 @@ class Blobs:
         return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=others,
                        background=bg)
 
-    def size_groups(self, max_waste: float = 2.0) -> list[np.ndarray]:
-        """Split the blobs into groups whose bounding boxes are within ``max_waste`` in size."""
+    def window_groups(self, pad: int = 2, overhead_px: float = 20_000.0) -> list[np.ndarray]:
+        """Blobs grouped for stacked windows, trading wasted window pixels against calls.
+
+        Each group costs a fixed overhead (one :meth:`patches` call and the
+        vectorised passes over it, about as long as processing ``overhead_px``
+        window pixels), and each blob a window as large as the largest of its
+        group. Starting from one group of all blobs sorted by size, the largest
+        blobs are split off while that saves more than the overhead; the loop
+        runs once per group (a handful at most). One huge region (a lit wall)
+        then costs one window of its own, not one per blob.
+
+        Returns
+        -------
+        list of (k,) int
+            Blob indices of each group, smallest blobs first.
+        """
+        if self.n == 0:
+            return []
         ext = (self.bbox[:, 2:] - self.bbox[:, :2] + 1).max(axis=1)
-        key = np.floor(np.log(np.maximum(ext, 1)) / np.log(max_waste)).astype(int)
-        return [np.flatnonzero(key == k) for k in np.unique(key)]
+        order = np.argsort(ext, kind="stable")
+        side2 = (ext[order] + 2 * pad).astype(np.float64) ** 2
+        groups = []
+        end = len(order)
+        while end > 1:
+            i = np.arange(1, end)  # split [0, i) | [i, end)
+            split = i * side2[i - 1] + (end - i) * side2[end - 1] + overhead_px
+            best = int(np.argmin(split))
+            if split[best] >= end * side2[end - 1]:
+                break
+            groups.append(order[i[best]:end])
+            end = int(i[best])
+        groups.append(order[:end])
+        return [np.sort(gr) for gr in groups[::-1]]
 
 
 def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:

@@ -22,7 +22,7 @@ from detect.errors import DetectionInputError
 from detect.regions import Blobs, Patches
 
 __all__ = ["MAX_RADIUS_SPREAD", "OCCLUDED_RIM_RATIO", "RIM_RATIO", "RimPoints", "check_level",
-           "crossing_level", "dilate3", "level_crossings", "rim_points", "window_groups"]
+           "crossing_level", "dilate3", "level_crossings", "rim_points"]
 
 RELATIVE_TO = ("background", "zero")
 _RIM_PAD = 2  # window margin around the blob's bounding box, px
@@ -256,49 +256,6 @@ def _weighted_moments(p: Patches) -> tuple[np.ndarray, np.ndarray]:
     return com, cov
 
 
-def window_groups(blobs: Blobs, pad: int = _RIM_PAD,
-                  overhead_px: float = 20_000.0) -> list[np.ndarray]:
-    """Blobs grouped for stacked windows, trading wasted window pixels against calls.
-
-    Each group costs a fixed overhead (one :meth:`~detect.regions.Blobs.patches`
-    call and the vectorised passes over it, about as long as processing
-    ``overhead_px`` window pixels), and each blob a window as large as the
-    largest of its group. Starting from one group of all blobs sorted by
-    size, the largest blobs are split off while that saves more than the
-    overhead; the loop runs once per group (a handful at most).
-
-    Parameters
-    ----------
-    blobs : Blobs
-    pad : int
-        Window margin, px.
-    overhead_px : float
-        Fixed cost of a group, in window pixels.
-
-    Returns
-    -------
-    list of (k,) int
-        Blob indices of each group, smallest blobs first.
-    """
-    if blobs.n == 0:
-        return []
-    ext = (blobs.bbox[:, 2:] - blobs.bbox[:, :2] + 1).max(axis=1)
-    order = np.argsort(ext, kind="stable")
-    side2 = (ext[order] + 2 * pad).astype(np.float64) ** 2
-    groups = []
-    end = len(order)
-    while end > 1:
-        i = np.arange(1, end)  # split [0, i) | [i, end)
-        split = i * side2[i - 1] + (end - i) * side2[end - 1] + overhead_px
-        best = int(np.argmin(split))
-        if split[best] >= end * side2[end - 1]:
-            break
-        groups.append(order[i[best]:end])
-        end = int(i[best])
-    groups.append(order[:end])
-    return [np.sort(g) for g in groups[::-1]]
-
-
 def rim_points(blobs: Blobs, level: float = 0.5, relative_to: str = "background",
                moments: bool = False) -> RimPoints:
     """Level crossings of every blob of an image, by size groups of windows.
@@ -329,7 +286,7 @@ def rim_points(blobs: Blobs, level: float = 0.5, relative_to: str = "background"
     com = np.full((n, 2), np.nan) if moments else None
     cov = np.full((n, 2, 2), np.nan) if moments else None
     parts = []
-    for idx in window_groups(blobs):
+    for idx in blobs.window_groups(pad=_RIM_PAD):
         p = blobs.patches(_RIM_PAD, idx)
         bg[idx] = p.background
         lv[idx] = crossing_level(blobs.peak[idx], p.background, level, relative_to)

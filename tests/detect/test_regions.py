@@ -138,3 +138,19 @@ def test_patches_know_their_blob_and_its_neighbours():
     np.testing.assert_array_equal(p.mask, owner == p.index[:, None, None])
     np.testing.assert_array_equal(p.others, (owner >= 0) & (owner != p.index[:, None, None]))
     np.testing.assert_array_equal(np.isnan(p.values), ~inside)
+
+
+def test_huge_regions_are_not_fitted_but_markers_beside_them_are():
+    from detect.regions import MAX_FIT_AREA_PX
+
+    img = np.full((300, 300), 5, np.uint8)
+    img[:120, :120] = 200  # a lit wall: 14,400 px
+    yy, xx = np.mgrid[:300, :300]
+    img[(xx - 200.3) ** 2 + (yy - 210.6) ** 2 <= 16] = 180  # a marker
+    for est in ("gaussian", "circle_ransac", "grey_com_bg"):
+        d = detect_markers(img, est, threshold=100)
+        big = d.area > MAX_FIT_AREA_PX
+        assert big.sum() == 1 and d[~big].x.notna().all()
+        if est != "grey_com_bg":
+            assert d[big].x.isna().all()
+        assert abs(d[~big].x.iloc[0] - 200.3) < 0.3
