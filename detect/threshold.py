@@ -12,7 +12,10 @@
   markers; ``Threshold.restarted`` says so;
 - ``otsu``: Otsu's threshold (maximum between-class variance).
 
-The last two work on the image's histogram, computed exactly (every pixel).
+Both are exact (every pixel counts). Otsu works on the histogram; the
+iterative threshold of an 8-bit image needs no histogram: OpenCV sums the
+pixels above each level it visits, and once those are few (among the
+markers) their values are kept for the remaining steps.
 """
 
 from __future__ import annotations
@@ -86,17 +89,71 @@ def histogram(image: np.ndarray) -> np.ndarray:
     return np.bincount(image.ravel(), minlength=n_bins)
 
 
-def _iterative(hist: np.ndarray, tol: float = 0.5, max_iter: int = 100,
+class _HistogramTail:
+    """Counts and sums of the pixels above a level, from the exact histogram."""
+
+    def __init__(self, hist: np.ndarray) -> None:
+        levels = np.arange(len(hist), dtype=np.float64)
+        self.c = np.cumsum(hist, dtype=np.float64)
+        self.s = np.cumsum(hist * levels)
+        self.n, self.total = float(self.c[-1]), float(self.s[-1])
+        self.top = float(np.flatnonzero(hist)[-1]) if self.n else 0.0
+
+    def above(self, k: int) -> tuple[float, float]:
+        k = min(max(k, -1), len(self.c) - 1)
+        if k < 0:
+            return self.n, self.total
+        return self.n - self.c[k], self.total - self.s[k]
+
+
+class _ImageTail:
+    """The same for a uint8 image, without a histogram: OpenCV sums above each level.
+
+    Once fewer than 2% of the pixels lie above a level, their values are
+    kept, and every higher level is answered from them (the iteration's later
+    steps, among the markers, cost almost nothing).
+    """
+
+    def __init__(self, image: np.ndarray) -> None:
+        import cv2
+
+        self.image = image
+        self.n = float(image.size)
+        self.total = float(cv2.sumElems(image)[0])
+        self.top = float(cv2.minMaxLoc(image)[1])
+        self.level: int | None = None
+        self.values: np.ndarray | None = None
+
+    def above(self, k: int) -> tuple[float, float]:
+        import cv2
+
+        if k < 0:
+            return self.n, self.total
+        if self.values is not None and k >= self.level:
+            v = self.values[self.values > k]
+            return float(len(v)), float(v.sum())
+        if k >= 255:
+            return 0.0, 0.0
+        kept = cv2.threshold(self.image, k, 0, cv2.THRESH_TOZERO)[1]
+        n_hi = float(cv2.countNonZero(kept))
+        s_hi = float(cv2.sumElems(kept)[0])
+        if self.values is None and n_hi <= 0.02 * self.n:
+            pts = cv2.findNonZero(kept)
+            pts = np.zeros((0, 2), np.int32) if pts is None else pts.reshape(-1, 2)
+            self.values = kept[pts[:, 1], pts[:, 0]].astype(np.float64)
+            self.level = k
+        return n_hi, s_hi
+
+
+def _iterative(tail, tol: float = 0.5, max_iter: int = 100,
                start: float | None = None) -> tuple[float, int]:
-    levels = np.arange(len(hist), dtype=np.float64)
-    c = np.cumsum(hist, dtype=np.float64)
-    s = np.cumsum(hist * levels)
-    n, total = c[-1], s[-1]
+    """Ridler-Calvard fixed point from ``start`` (default the mean): (value, iterations)."""
+    n, total = tail.n, tail.total
     t = total / n if start is None else start
     for it in range(1, max_iter + 1):
         k = int(np.floor(t))  # pixels <= k are "below"
-        n_lo, s_lo = c[k], s[k]
-        n_hi, s_hi = n - n_lo, total - s_lo
+        n_hi, s_hi = tail.above(k)
+        n_lo, s_lo = n - n_hi, total - s_hi
         if n_lo == 0 or n_hi == 0:
             return t, it
         new = 0.5 * (s_lo / n_lo + s_hi / n_hi)
@@ -104,6 +161,14 @@ def _iterative(hist: np.ndarray, tol: float = 0.5, max_iter: int = 100,
             return new, it
         t = new
     return t, max_iter
+
+
+def _iterative_threshold(tail) -> Threshold:
+    value, it = _iterative(tail)
+    if tail.above(int(np.floor(value)))[0] > _MAX_MARKER_FRACTION * tail.n:
+        value, it2 = _iterative(tail, start=0.5 * (tail.total / tail.n + tail.top))
+        return Threshold(float(value), "iterative", it + it2, restarted=True)
+    return Threshold(float(value), "iterative", it)
 
 
 def _otsu(hist: np.ndarray) -> float:
@@ -149,17 +214,10 @@ def compute_threshold(image: np.ndarray, threshold: str | float = "iterative") -
         if threshold not in THRESHOLDS:
             raise DetectionInputError(
                 f"threshold must be a number or one of {THRESHOLDS[1:]}, got {threshold!r}")
-        hist = histogram(image)
         if threshold == "iterative":
-            value, it = _iterative(hist)
-            above = hist[int(np.floor(value)) + 1:].sum()
-            if above > _MAX_MARKER_FRACTION * image.size:
-                top = float(np.flatnonzero(hist)[-1])
-                mean = float((hist * np.arange(len(hist))).sum() / hist.sum())
-                value, it2 = _iterative(hist, start=0.5 * (mean + top))
-                return Threshold(float(value), "iterative", it + it2, restarted=True)
-            return Threshold(float(value), "iterative", it)
-        return Threshold(_otsu(hist), "otsu")
+            tail = _ImageTail(image) if image.dtype == np.uint8 else _HistogramTail(histogram(image))
+            return _iterative_threshold(tail)
+        return Threshold(_otsu(histogram(image)), "otsu")
     try:
         value = float(threshold)
     except (TypeError, ValueError):

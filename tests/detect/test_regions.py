@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from detect import DetectionInputError, compute_threshold, detect_blobs, detect_markers
 from detect.regions import label_bright_pixels
-from detect.threshold import _iterative
+from detect.threshold import _HistogramTail, _ImageTail, _iterative, _iterative_threshold
 
 
 def test_iterative_threshold_follows_the_study():
@@ -36,7 +36,7 @@ def test_iterative_threshold_on_16_bit_images():
     img[5:8, 5:8] = 4000
     assert compute_threshold(img, "iterative").value == pytest.approx(2050.0)
     hist = np.bincount(img.ravel(), minlength=65536)
-    assert _iterative(hist)[0] == pytest.approx(2050.0)
+    assert _iterative(_HistogramTail(hist))[0] == pytest.approx(2050.0)
 
 
 def test_fixed_threshold_and_bad_methods():
@@ -154,3 +154,19 @@ def test_huge_regions_are_not_fitted_but_markers_beside_them_are():
         if est != "grey_com_bg":
             assert d[big].x.isna().all()
         assert abs(d[~big].x.iloc[0] - 200.3) < 0.3
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), noise=st.floats(0.2, 6.0), n_spots=st.integers(0, 6))
+def test_iterative_threshold_without_histogram_matches_the_histogram(seed, noise, n_spots):
+    rng = np.random.default_rng(seed)
+    img = rng.normal(8, noise, (120, 160))
+    for _ in range(n_spots):
+        y, x = rng.integers(5, 115), rng.integers(5, 155)
+        img[y - 2:y + 3, x - 2:x + 3] += rng.uniform(30, 250)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    from detect.threshold import histogram
+
+    a = _iterative_threshold(_ImageTail(img))
+    b = _iterative_threshold(_HistogramTail(histogram(img)))
+    assert a == b
