@@ -146,7 +146,7 @@ def timeit(fn, repeat: int) -> float:
 def speed_table(repeat: int) -> str:
     img = studio_frame()
     thr = compute_threshold(img, "iterative").value
-    rows = [("threshold only (iterative, exact histogram)", "",
+    rows = [("threshold only (iterative, exact)", "",
              timeit(lambda: compute_threshold(img, "iterative"), repeat), None)]
     for est in ESTIMATORS:
         n = len(detect_markers(img, est, threshold=thr))
