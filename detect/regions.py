@@ -253,7 +253,8 @@ def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
-                        labeller: str = "sparse") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        labeller: str = "sparse",
+                        bright: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Find and label the pixels above a threshold.
 
     Parameters
@@ -263,6 +264,9 @@ def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
         Pixels strictly above it are bright, DN.
     connectivity : {4, 6, 8}
     labeller : {"sparse", "opencv", "scipy"}
+    bright : (x, y, level), optional
+        Pixels above ``level`` already found in row-major order (by the
+        iterative threshold); used by the sparse labeller when ``level <= value``.
 
     Returns
     -------
@@ -281,18 +285,23 @@ def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
         empty = np.zeros(0, np.int64)
         return empty, empty, empty
     level = int(np.floor(value)) if value >= 0 else -1
-    if level < 0:
-        mask = np.ones_like(image, dtype=np.uint8)
+    if labeller == "sparse" and bright is not None and 0 <= bright[2] <= level:
+        bx, by = bright[0], bright[1]
+        keep = image[by, bx] > level
+        x, y = bx[keep], by[keep]
     else:
-        mask = (image > level).view(np.uint8) if image.dtype != np.uint8 else \
-            cv2.threshold(image, level, 1, cv2.THRESH_BINARY)[1]
-    pts = cv2.findNonZero(mask)
-    if pts is None:
+        if level < 0:
+            mask = np.ones_like(image, dtype=np.uint8)
+        else:
+            mask = (image > level).view(np.uint8) if image.dtype != np.uint8 else \
+                cv2.threshold(image, level, 1, cv2.THRESH_BINARY)[1]
+        pts = cv2.findNonZero(mask)
+        pts = np.zeros((0, 2), np.int64) if pts is None else pts.reshape(-1, 2)  # (N,[1,]2)
+        x = pts[:, 0].astype(np.int64)
+        y = pts[:, 1].astype(np.int64)
+    if len(x) == 0:
         empty = np.zeros(0, np.int64)
         return empty, empty, empty
-    pts = pts.reshape(-1, 2)  # OpenCV 4 gives (N, 1, 2), OpenCV 5 (N, 2)
-    x = pts[:, 0].astype(np.int64)
-    y = pts[:, 1].astype(np.int64)
     if labeller == "opencv":
         if connectivity == 6:
             raise DetectionInputError("OpenCV labels 4- or 8-connected regions only; "
@@ -400,7 +409,8 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         raise DetectionInputError(f"min_area must be at least 1, got {min_area}")
     if max_area is not None and max_area < min_area:
         raise DetectionInputError(f"max_area ({max_area}) is below min_area ({min_area})")
-    x, y, lab = label_bright_pixels(image, threshold.value, connectivity, labeller)
+    x, y, lab = label_bright_pixels(image, threshold.value, connectivity, labeller,
+                                    threshold.bright)
     h, w = image.shape
     order = np.argsort(lab, kind="stable")
     x, y, lab = x[order], y[order], lab[order]

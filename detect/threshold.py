@@ -20,7 +20,7 @@ markers) their values are kept for the remaining steps.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -53,6 +53,9 @@ class Threshold:
     method: str
     iterations: int = 0
     restarted: bool = False
+    bright: tuple | None = field(default=None, repr=False, compare=False)
+    """Pixels above some level found on the way, ``(x, y, level)`` (x, y: (P,) int64), for
+    the region stage to reuse when ``level <= value``; None if none."""
 
 
 def check_image(image: np.ndarray) -> np.ndarray:
@@ -123,6 +126,7 @@ class _ImageTail:
         self.top = float(cv2.minMaxLoc(image)[1])
         self.level: int | None = None
         self.values: np.ndarray | None = None
+        self.points: tuple | None = None
 
     def above(self, k: int) -> tuple[float, float]:
         import cv2
@@ -142,6 +146,7 @@ class _ImageTail:
             pts = np.zeros((0, 2), np.int32) if pts is None else pts.reshape(-1, 2)
             self.values = kept[pts[:, 1], pts[:, 0]].astype(np.float64)
             self.level = k
+            self.points = (pts[:, 0].astype(np.int64), pts[:, 1].astype(np.int64))
         return n_hi, s_hi
 
 
@@ -165,10 +170,13 @@ def _iterative(tail, tol: float = 0.5, max_iter: int = 100,
 
 def _iterative_threshold(tail) -> Threshold:
     value, it = _iterative(tail)
+    restarted = False
     if tail.above(int(np.floor(value)))[0] > _MAX_MARKER_FRACTION * tail.n:
         value, it2 = _iterative(tail, start=0.5 * (tail.total / tail.n + tail.top))
-        return Threshold(float(value), "iterative", it + it2, restarted=True)
-    return Threshold(float(value), "iterative", it)
+        it, restarted = it + it2, True
+    points = getattr(tail, "points", None)
+    bright = None if points is None else (*points, tail.level)
+    return Threshold(float(value), "iterative", it, restarted, bright)
 
 
 def _otsu(hist: np.ndarray) -> float:

@@ -170,3 +170,19 @@ def test_iterative_threshold_without_histogram_matches_the_histogram(seed, noise
     a = _iterative_threshold(_ImageTail(img))
     b = _iterative_threshold(_HistogramTail(histogram(img)))
     assert a == b
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), n_spots=st.integers(0, 8))
+def test_labelling_reuses_the_thresholds_bright_pixels_exactly(seed, n_spots):
+    rng = np.random.default_rng(seed)
+    img = rng.normal(6, 1.0, (90, 120))
+    for _ in range(n_spots):
+        y, x = rng.integers(3, 87), rng.integers(3, 117)
+        img[y - 2:y + 3, x - 1:x + 2] += rng.uniform(40, 240)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    t = compute_threshold(img, "iterative")
+    fresh = label_bright_pixels(img, t.value, 8)
+    reused = label_bright_pixels(img, t.value, 8, bright=t.bright)
+    for a, b in zip(fresh, reused):
+        np.testing.assert_array_equal(a, b)
