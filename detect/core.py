@@ -17,6 +17,8 @@ DETECTION_COLUMNS = ["frame", "camera", "x", "y", "area", "peak", "occluded", "x
 uncertainty, px), ``border`` (the blob touches the image edge), ``merged`` (looks like two
 markers) and ``threshold`` (DN))."""
 
+_COLUMN_INDEX = pd.Index(DETECTION_COLUMNS)  # built once: an Index costs more than the table
+
 _DTYPES = {"frame": "int64", "camera": "object", "x": "float64", "y": "float64", "area": "int64",
            "peak": "float64", "occluded": "bool", "x_alt": "float64", "y_alt": "float64",
            "sigma_px": "float64", "border": "bool", "merged": "bool", "threshold": "float64"}
@@ -46,7 +48,7 @@ def detections_table(blobs: Blobs, centres: Centres, frame: int = 0,
     # Typed arrays straight in (DataFrame.astype would cost ten times more); pandas'
     # _from_arrays skips the dict constructor's checks, which take half the time.
     try:
-        return pd.DataFrame._from_arrays(arrays, columns=DETECTION_COLUMNS,
+        return pd.DataFrame._from_arrays(arrays, columns=_COLUMN_INDEX,
                                          index=pd.RangeIndex(n), verify_integrity=False)
     except (AttributeError, TypeError):  # a pandas without it
         return pd.DataFrame(dict(zip(DETECTION_COLUMNS, arrays)), copy=False)
