@@ -20,7 +20,6 @@ __all__ = [
     "RectOccluder",
     "SceneFrame",
     "SphereOccluder",
-    "hemisphere_tape",
     "segment_distances",
     "sphere_hit_distance",
 ]
@@ -322,12 +321,6 @@ def sphere_hit_distance(origin: np.ndarray, dirs: np.ndarray, center: np.ndarray
     tn[~(tn > 0)] = np.inf
     t[ok] = tn
     return t
-
-
-def hemisphere_tape(axis: np.ndarray) -> tuple[np.ndarray, float]:
-    """Tape over the half of a marker facing ``axis``: ``(unit axis, cos_limit=0)``."""
-    a = np.asarray(axis, dtype=np.float64)
-    return a / np.linalg.norm(a), 0.0
 
 
 @dataclass(frozen=True, eq=False)

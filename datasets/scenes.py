@@ -11,7 +11,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -77,13 +77,6 @@ class SceneTake:
     optics: Optics = Optics()
     sensor: Sensor = Sensor()
     extras: Extras | None = None
-
-    def segment_of(self, frame: int) -> str:
-        """Name of the segment holding ``frame`` ("" if none)."""
-        for name, (a, b) in self.segments.items():
-            if a <= frame < b:
-                return name
-        return ""
 
     def truth3d(self) -> pd.DataFrame:
         """3D ground truth: one row per present marker per frame.
@@ -300,8 +293,3 @@ def make_scene(name: str, **kwargs) -> SceneTake:
     if name not in SCENES:
         raise ValueError(f"unknown scene {name!r}; choose one of {sorted(SCENES)}")
     return SCENES[name](**kwargs)
-
-
-def with_settings(scene: SceneTake, **changes) -> SceneTake:
-    """A copy of ``scene`` with other optics, sensor or extras."""
-    return replace(scene, **changes)

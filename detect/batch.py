@@ -16,7 +16,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import pandas as pd
 
-from detect.core import DETECTION_COLUMNS, detect_markers
+from detect.core import detect_markers, empty_detections
 from detect.errors import DetectionInputError
 
 __all__ = ["detect_take"]
@@ -118,12 +118,6 @@ def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float =
         if progress is not None:
             progress(k, len(frs))
     if not parts:
-        return detect_markers_empty()
+        return empty_detections()
     return pd.concat(parts, ignore_index=True)
 
-
-def detect_markers_empty() -> pd.DataFrame:
-    """An empty detections table with the right columns and dtypes."""
-    import numpy as np
-
-    return detect_markers(np.zeros((1, 1), np.uint8), threshold=0.0).iloc[:0][DETECTION_COLUMNS]

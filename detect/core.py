@@ -9,7 +9,8 @@ from detect.centres import Centres, get_estimator
 from detect.regions import Blobs, find_blobs
 from detect.threshold import Threshold, check_image, compute_threshold
 
-__all__ = ["DETECTION_COLUMNS", "detect_blobs", "detect_markers", "detections_table"]
+__all__ = ["DETECTION_COLUMNS", "detect_blobs", "detect_markers", "detections_table",
+           "empty_detections"]
 
 DETECTION_COLUMNS = ["frame", "camera", "x", "y", "area", "peak", "occluded", "x_alt", "y_alt",
                      "sigma_px", "border", "merged", "threshold"]
@@ -52,6 +53,11 @@ def detections_table(blobs: Blobs, centres: Centres, frame: int = 0,
                                          index=pd.RangeIndex(n), verify_integrity=False)
     except (AttributeError, TypeError):  # a pandas without it
         return pd.DataFrame(dict(zip(DETECTION_COLUMNS, arrays)), copy=False)
+
+
+def empty_detections() -> pd.DataFrame:
+    """A detections table with no rows, the columns and dtypes of :data:`DETECTION_COLUMNS`."""
+    return pd.DataFrame({c: np.zeros(0, dtype=_DTYPES[c]) for c in DETECTION_COLUMNS})
 
 
 def detect_markers(image: np.ndarray, estimator: str = "grey_com",

@@ -370,14 +370,8 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return lab
 
 
-def _renumber(lab: np.ndarray, roots_first: bool = False) -> np.ndarray:
-    """Relabel components 0..n-1 in order of their first pixel.
-
-    ``roots_first``: the labels are already increasing with each component's
-    first pixel (the sparse labeller's roots), so ranking them is enough.
-    """
-    if roots_first:
-        return np.unique(lab, return_inverse=True)[1]
+def _renumber(lab: np.ndarray) -> np.ndarray:
+    """Relabel components 0..n-1 in order of their first pixel."""
     uniq, first = np.unique(lab, return_index=True)
     rank = np.empty(len(uniq), np.int64)
     rank[np.argsort(first)] = np.arange(len(uniq))

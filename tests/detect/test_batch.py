@@ -46,3 +46,8 @@ def test_bad_requests_are_named(take):
         detect_take(take, frames=[99])
     with pytest.raises(DetectionInputError, match="estimator"):
         detect_take(take, "nope", frames=[0])
+
+
+def test_no_frames_gives_an_empty_table_with_the_columns(take):
+    det = detect_take(take, frames=[])
+    assert len(det) == 0 and list(det.columns) == DETECTION_COLUMNS
