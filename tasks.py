@@ -36,7 +36,9 @@ def ensure_env(extras: str) -> None:
         venv.EnvBuilder(with_pip=True).create(VENV)
         run(BIN / "python", "-m", "pip", "install", "-q", "--upgrade", "pip")
     stamp = VENV / f".installed-{extras.replace(',', '-')}"
-    if not stamp.exists() or stamp.stat().st_mtime < (ROOT / "pyproject.toml").stat().st_mtime:
+    # reinstall when the package's definition or its compiled kernel changed
+    sources = [ROOT / "pyproject.toml", ROOT / "setup.py", ROOT / "detect" / "_scan.c"]
+    if not stamp.exists() or stamp.stat().st_mtime < max(p.stat().st_mtime for p in sources):
         run(BIN / "python", "-m", "pip", "install", "-q", "-e", f".[{extras}]")
         if "bench" in extras:
             # aniposelib depends on the non-headless OpenCV wheel, which would shadow

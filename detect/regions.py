@@ -12,6 +12,12 @@ has no loop over pixels. Three neighbourhoods:
   upper-left neighbours (and so, by symmetry, right, lower and lower-right),
   not the upper-right.
 
+With the compiled kernel :mod:`detect._scan` (built at install; C), the
+same labelling is done in one pass over the image: the runs of bright pixels
+of each row, skipped to eight dark pixels at a time, joined to the runs of
+the row above by union-find. Without it the numpy graph above does the work
+(same result, about three times slower).
+
 OpenCV's ``connectedComponents`` (4, 8) and ``scipy.ndimage.label`` (4, 6, 8)
 give the same blobs and can be chosen with ``labeller``.
 """
@@ -26,6 +32,11 @@ import numpy as np
 
 from detect.errors import DetectionInputError
 from detect.threshold import Threshold
+
+try:  # the compiled pass (see the module's notes); the numpy graph stands in without it
+    from detect import _scan
+except ImportError:  # pragma: no cover - exercised by forcing the fallback in the tests
+    _scan = None
 
 __all__ = ["CONNECTIVITY", "MAX_FIT_AREA_PX", "Blobs", "Patches", "find_blobs", "label_bright_pixels"]
 
@@ -285,6 +296,8 @@ def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
         empty = np.zeros(0, np.int64)
         return empty, empty, empty
     level = int(np.floor(value)) if value >= 0 else -1
+    if labeller == "sparse" and _scan is not None and level >= 0:
+        return _label_compiled(image, level, connectivity)
     if labeller == "sparse" and bright is not None and 0 <= bright[2] <= level:
         bx, by = bright[0], bright[1]
         keep = image[by, bx] > level
@@ -345,6 +358,17 @@ def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
     return x, y, rank[root[run]]
 
 
+def _label_compiled(image: np.ndarray, level: int, connectivity: int):
+    """The sparse labelling by the compiled kernel: runs and their components in one pass."""
+    image = np.ascontiguousarray(image)
+    h, w = image.shape
+    runs = np.frombuffer(_scan.runs(image, h, w, image.itemsize, level, connectivity),
+                         np.int32).reshape(-1, 4).astype(np.int64)
+    lengths = runs[:, 2] - runs[:, 1]
+    x = _ranges(runs[:, 1], lengths)
+    return x, np.repeat(runs[:, 0], lengths), np.repeat(runs[:, 3], lengths)
+
+
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Connected components of a graph of ``n`` nodes and edges ``a[k] - b[k]``.
 
@@ -403,6 +427,11 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         raise DetectionInputError(f"min_area must be at least 1, got {min_area}")
     if max_area is not None and max_area < min_area:
         raise DetectionInputError(f"max_area ({max_area}) is below min_area ({min_area})")
+    if connectivity not in CONNECTIVITY:
+        raise DetectionInputError(f"connectivity must be one of {CONNECTIVITY}, got {connectivity}")
+    if (labeller == "sparse" and _scan is not None and threshold.value >= 0
+            and threshold.value < np.iinfo(image.dtype).max):
+        return _find_blobs_compiled(image, threshold, connectivity, min_area, max_area)
     x, y, lab = label_bright_pixels(image, threshold.value, connectivity, labeller,
                                     threshold.bright)
     h, w = image.shape
@@ -438,6 +467,43 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
     merged = _looks_merged(x, y, starts, cov)
     return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y, value=value,
                  area=area, bbox=bbox, peak=peak, border=border, merged=merged, cov=cov)
+
+
+def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: int,
+                         min_area: int, max_area: int | None) -> Blobs:
+    """:func:`find_blobs` by the compiled kernel: labelling and per-blob sums in one pass."""
+    image = np.ascontiguousarray(image)
+    h, w = image.shape
+    run_bytes, stat_bytes = _scan.components(image, h, w, image.itemsize,
+                                             int(np.floor(threshold.value)), connectivity)
+    runs = np.frombuffer(run_bytes, np.int32).reshape(-1, 4).astype(np.int64)
+    stats = np.frombuffer(stat_bytes, np.float64).reshape(-1, 11)
+    area = stats[:, 0].astype(np.int64)
+    keep = area >= min_area
+    if max_area is not None:
+        keep &= area <= max_area
+    if not keep.all():
+        runs = runs[keep[runs[:, 3]]]
+        stats, area = stats[keep], area[keep]
+    lengths = runs[:, 2] - runs[:, 1]
+    x = _ranges(runs[:, 1], lengths)
+    y = np.repeat(runs[:, 0], lengths)
+    n = len(area)
+    starts = np.zeros(n + 1, np.int64)
+    np.cumsum(area, out=starts[1:])
+    bbox = stats[:, 1:5].astype(np.int64)
+    x0, y0, x1, y1 = bbox.T
+    border = (x0 == 0) | (y0 == 0) | (x1 == w - 1) | (y1 == h - 1)
+    a = np.maximum(area, 1).astype(np.float64)
+    mx, my = stats[:, 6] / a, stats[:, 7] / a
+    cov = np.empty((n, 2, 2))
+    cov[:, 0, 0] = stats[:, 8] / a - mx * mx + 1 / 12     # + 1/12: a pixel's own extent
+    cov[:, 1, 1] = stats[:, 9] / a - my * my + 1 / 12
+    cov[:, 0, 1] = cov[:, 1, 0] = stats[:, 10] / a - mx * my
+    merged = _looks_merged(x, y, starts, cov)
+    return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y,
+                 value=image[y, x].astype(np.float64), area=area, bbox=bbox, peak=stats[:, 5].copy(),
+                 border=border, merged=merged, cov=cov)
 
 
 def _second_moments(x, y, lab, area) -> np.ndarray:

@@ -13,9 +13,11 @@
 - ``otsu``: Otsu's threshold (maximum between-class variance).
 
 Both are exact (every pixel counts). Otsu works on the histogram; the
-iterative threshold of an 8-bit image needs no histogram: OpenCV sums the
-pixels above each level it visits, and once those are few (among the
-markers) their values are kept for the remaining steps.
+iterative threshold of an 8-bit image needs no histogram of the whole image:
+the pixels above each level it visits are counted and summed in one pass
+(the compiled kernel :mod:`detect._scan`, or OpenCV without it), and once
+those are few (among the markers) the histogram of just them answers the
+remaining steps.
 """
 
 from __future__ import annotations
@@ -25,6 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from detect.errors import DetectionInputError
+
+try:  # the compiled whole-image passes; the OpenCV / numpy ones stand in without them
+    from detect import _scan
+except ImportError:  # pragma: no cover - exercised by forcing the fallback in the tests
+    _scan = None
 
 __all__ = ["THRESHOLDS", "Threshold", "check_image", "compute_threshold", "histogram"]
 
@@ -110,34 +117,58 @@ class _HistogramTail:
 
 
 class _ImageTail:
-    """The same for a uint8 image, without a histogram: OpenCV sums above each level.
+    """The same for a uint8 image without its histogram: sums above each level visited.
 
-    Once fewer than 2% of the pixels lie above a level, their values are
-    kept, and every higher level is answered from them (the iteration's later
-    steps, among the markers, cost almost nothing).
+    Once at most 2% of the pixels lie above a level, the histogram of just
+    those pixels is taken (compiled kernel) or their values kept (OpenCV),
+    and every higher level is answered from it: the iteration's later steps,
+    among the markers, cost almost nothing.
     """
 
     def __init__(self, image: np.ndarray) -> None:
         import cv2
 
-        self.image = image
+        self.image = image = np.ascontiguousarray(image)
         self.n = float(image.size)
         self.total = float(cv2.sumElems(image)[0])
-        self.top = float(cv2.minMaxLoc(image)[1])
         self.level: int | None = None
         self.values: np.ndarray | None = None
+        self.tail: _HistogramTail | None = None
         self.points: tuple | None = None
+        self._top: float | None = None
+
+    @property
+    def top(self) -> float:
+        """The image's largest value."""
+        if self._top is None:
+            import cv2
+
+            self._top = float(cv2.minMaxLoc(self.image)[1])
+        return self._top
 
     def above(self, k: int) -> tuple[float, float]:
-        import cv2
-
         if k < 0:
             return self.n, self.total
-        if self.values is not None and k >= self.level:
-            v = self.values[self.values > k]
-            return float(len(v)), float(v.sum())
         if k >= 255:
             return 0.0, 0.0
+        if self.level is not None and k >= self.level:
+            if self.tail is not None:
+                return self.tail.above(k)
+            v = self.values[self.values > k]
+            return float(len(v)), float(v.sum())
+        if _scan is not None:
+            h, w = self.image.shape
+            n_hi, s_hi = _scan.tail_sums(self.image, h, w, 1, k)
+            n_hi, s_hi = float(n_hi), float(s_hi)
+            if n_hi <= 0.02 * self.n:
+                hist = np.frombuffer(_scan.tail_histogram(self.image, h, w, 1, k), np.int64)
+                self.tail, self.level = _HistogramTail(hist), k
+            return n_hi, s_hi
+        return self._above_opencv(k)
+
+    def _above_opencv(self, k: int) -> tuple[float, float]:
+        import cv2
+
         kept = cv2.threshold(self.image, k, 0, cv2.THRESH_TOZERO)[1]
         n_hi = float(cv2.countNonZero(kept))
         s_hi = float(cv2.sumElems(kept)[0])

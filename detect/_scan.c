@@ -1,0 +1,466 @@
+/*
+ * detect._scan: the two passes over a whole image that numpy cannot do in one go.
+ *
+ *   runs(image, level, connectivity) -> bytes
+ *       The runs (maximal horizontal stretches) of pixels strictly above
+ *       `level`, in raster order, each as four int32: row, first column, end
+ *       column (exclusive), component. Components are found by union-find on
+ *       the runs of consecutive rows and numbered 0..n-1 in order of their
+ *       first pixel. connectivity 4, 8, or 6 (the study's left-skewed
+ *       neighbourhood: a pixel touches (x-1, y-1) and (x+1, y+1) but not the
+ *       other diagonal).
+ *
+ *   components(image, level, connectivity) -> (bytes, bytes)
+ *       The same runs grouped by component, and each component's area,
+ *       bounding box, peak and pixel-coordinate sums up to second order
+ *       (float64), so that no per-blob statistic needs a pass in numpy.
+ *
+ *   tail_sums(image, level) -> (count, sum)
+ *       Count and sum of the pixel values strictly above `level` (every pixel
+ *       for a negative level), in one vectorised pass.
+ *
+ *   tail_histogram(image, level) -> bytes
+ *       int64 counts of the pixel values strictly above `level`, one bin per
+ *       value from 0 to the dtype's maximum (bins at or below `level` are 0).
+ *
+ * `image` is any C-contiguous buffer of uint8 or uint16 of shape (h, w),
+ * passed with its shape. Dark pixels are skipped sixteen at a time (SSE2;
+ * eight elsewhere) where none exceeds the level (uint8), so the background,
+ * nearly the whole of a motion-capture image, costs little more than reading
+ * it.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#ifdef __SSE2__
+#include <emmintrin.h>
+#endif
+
+typedef struct {
+    int32_t y, x0, x1, lab;
+} Run;
+
+typedef struct {
+    Run *v;
+    Py_ssize_t n, cap;
+} RunVec;
+
+static int push(RunVec *r, int32_t y, int32_t x0, int32_t x1) {
+    if (r->n == r->cap) {
+        Py_ssize_t cap = r->cap ? 2 * r->cap : 1024;
+        Run *v = (Run *)realloc(r->v, (size_t)cap * sizeof(Run));
+        if (!v) return -1;
+        r->v = v;
+        r->cap = cap;
+    }
+    r->v[r->n].y = y;
+    r->v[r->n].x0 = x0;
+    r->v[r->n].x1 = x1;
+    r->v[r->n].lab = (int32_t)r->n;
+    r->n++;
+    return 0;
+}
+
+#ifndef __SSE2__
+/* Any byte of w greater than t (t < 128)?  Adding 0x7f - t to each byte sets its high
+ * bit exactly when the byte exceeds t, and never carries into the next byte; bytes
+ * with the high bit already set are caught by the second term. */
+static inline int any_above_u8(uint64_t w, unsigned t) {
+    const uint64_t ones = 0x0101010101010101ULL, highs = 0x8080808080808080ULL;
+    return (((w & ~highs) + (0x7fULL - t) * ones) | w) & highs ? 1 : 0;
+}
+#endif
+
+/* The first index i >= x (and < n) from which a byte may exceed t: whole blocks of
+ * pixels at or below t are skipped, sixteen (SSE2) or eight (elsewhere) at a time. */
+static inline Py_ssize_t skip_dark_u8(const uint8_t *p, Py_ssize_t x, Py_ssize_t n, unsigned t) {
+#ifdef __SSE2__
+    const __m128i flip = _mm_set1_epi8((char)0x80), thr = _mm_set1_epi8((char)(t ^ 0x80u));
+    while (x + 16 <= n) {
+        __m128i v = _mm_loadu_si128((const __m128i *)(p + x));
+        if (_mm_movemask_epi8(_mm_cmpgt_epi8(_mm_xor_si128(v, flip), thr))) break;
+        x += 16;
+    }
+#else
+    if (t < 128) {
+        while (x + 8 <= n) {
+            uint64_t word;
+            memcpy(&word, p + x, 8);
+            if (any_above_u8(word, t)) break;
+            x += 8;
+        }
+    }
+#endif
+    return x;
+}
+
+static int scan_rows_u8(const uint8_t *img, Py_ssize_t h, Py_ssize_t w, unsigned level, RunVec *out) {
+    for (Py_ssize_t y = 0; y < h; y++) {
+        const uint8_t *row = img + y * w;
+        Py_ssize_t x = 0;
+        while (x < w) {
+            x = skip_dark_u8(row, x, w, level);
+            while (x < w && row[x] <= level) x++;
+            if (x >= w) break;
+            Py_ssize_t x0 = x;
+            while (x < w && row[x] > level) x++;
+            if (push(out, (int32_t)y, (int32_t)x0, (int32_t)x)) return -1;
+        }
+    }
+    return 0;
+}
+
+static int scan_rows_u16(const uint16_t *img, Py_ssize_t h, Py_ssize_t w, unsigned level, RunVec *out) {
+    for (Py_ssize_t y = 0; y < h; y++) {
+        const uint16_t *row = img + y * w;
+        Py_ssize_t x = 0;
+        while (x < w) {
+            while (x < w && row[x] <= level) x++;
+            if (x >= w) break;
+            Py_ssize_t x0 = x;
+            while (x < w && row[x] > level) x++;
+            if (push(out, (int32_t)y, (int32_t)x0, (int32_t)x)) return -1;
+        }
+    }
+    return 0;
+}
+
+static int32_t find(Run *r, int32_t i) {
+    while (r[i].lab != i) {
+        r[i].lab = r[r[i].lab].lab; /* path halving */
+        i = r[i].lab;
+    }
+    return i;
+}
+
+static void unite(Run *r, int32_t a, int32_t b) {
+    a = find(r, a);
+    b = find(r, b);
+    if (a == b) return;
+    if (a < b) r[b].lab = a; else r[a].lab = b; /* the root is the component's first run */
+}
+
+/* Link the runs of each row with those of the row above. Run b (row y) touches run a
+ * (row y-1) when their column ranges overlap after widening a by the neighbourhood:
+ * 4: [a.x0, a.x1); 8: [a.x0 - 1, a.x1 + 1); 6: [a.x0, a.x1 + 1) (b's pixel x touches
+ * x and x-1 above). */
+static void link_rows(Run *r, Py_ssize_t n, int connectivity) {
+    int lo = connectivity == 8 ? 1 : 0;  /* widening to the left of a */
+    int hi = connectivity == 4 ? 0 : 1;  /* and to its right */
+    Py_ssize_t prev_start = 0, prev_end = 0, i = 0;
+    while (i < n) {
+        int32_t y = r[i].y;
+        Py_ssize_t cur_start = i;
+        while (i < n && r[i].y == y) i++;
+        Py_ssize_t cur_end = i;
+        if (prev_end > prev_start && r[prev_start].y == y - 1) {
+            Py_ssize_t a = prev_start;
+            for (Py_ssize_t b = cur_start; b < cur_end; b++) {
+                /* skip runs above that end before b can touch them */
+                while (a < prev_end && r[a].x1 + hi <= r[b].x0) a++;
+                for (Py_ssize_t k = a; k < prev_end && r[k].x0 - lo < r[b].x1; k++) unite(r, (int32_t)k, (int32_t)b);
+            }
+        }
+        prev_start = cur_start;
+        prev_end = cur_end;
+    }
+}
+
+/* Number the components 0..n-1 in order of their first run (= first pixel): a root is
+ * its component's smallest run, so it is met before the rest of its component. */
+static int rank_components(Run *r, Py_ssize_t n) {
+    int32_t *comp = (int32_t *)malloc((size_t)(n ? n : 1) * sizeof(int32_t));
+    if (!comp) return -1;
+    int32_t next = 0;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        int32_t root = find(r, (int32_t)k);
+        comp[k] = root == k ? next++ : comp[root];
+    }
+    for (Py_ssize_t k = 0; k < n; k++) r[k].lab = comp[k];
+    free(comp);
+    return 0;
+}
+
+static int get_image(PyObject *obj, Py_buffer *buf, Py_ssize_t h, Py_ssize_t w, int itemsize) {
+    if (PyObject_GetBuffer(obj, buf, PyBUF_C_CONTIGUOUS) < 0) return -1;
+    if (h < 0 || w < 0 || (itemsize != 1 && itemsize != 2) || buf->len != h * w * itemsize) {
+        PyBuffer_Release(buf);
+        PyErr_SetString(PyExc_ValueError, "image buffer does not match its shape and item size");
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *py_runs(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *obj;
+    Py_ssize_t h, w;
+    int itemsize, connectivity;
+    long level;
+    if (!PyArg_ParseTuple(args, "Onnili", &obj, &h, &w, &itemsize, &level, &connectivity)) return NULL;
+    if (connectivity != 4 && connectivity != 6 && connectivity != 8) {
+        PyErr_SetString(PyExc_ValueError, "connectivity must be 4, 6 or 8");
+        return NULL;
+    }
+    if (level < 0) {
+        PyErr_SetString(PyExc_ValueError, "level must be at least 0");
+        return NULL;
+    }
+    Py_buffer buf;
+    if (get_image(obj, &buf, h, w, itemsize) < 0) return NULL;
+    RunVec runs = {NULL, 0, 0};
+    int err;
+    Py_BEGIN_ALLOW_THREADS
+    err = itemsize == 1 ? scan_rows_u8((const uint8_t *)buf.buf, h, w, (unsigned)(level > 255 ? 255 : level), &runs)
+                        : scan_rows_u16((const uint16_t *)buf.buf, h, w, (unsigned)(level > 65535 ? 65535 : level), &runs);
+    if (!err) {
+        link_rows(runs.v, runs.n, connectivity);
+        err = rank_components(runs.v, runs.n);
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&buf);
+    if (err) {
+        free(runs.v);
+        return PyErr_NoMemory();
+    }
+    PyObject *res = PyBytes_FromStringAndSize((const char *)runs.v, runs.n * (Py_ssize_t)sizeof(Run));
+    free(runs.v);
+    return res;
+}
+
+/* Components: the runs grouped by component (raster order within each), and per
+ * component its statistics as float64: area, x0, y0, x1, y1 (inclusive bounding box),
+ * peak value, and the sums of x, y, x*x, y*y, x*y over its pixels. */
+#define N_STATS 11
+
+static double sum_squares_to(double m) { return m * (m + 1.0) * (2.0 * m + 1.0) / 6.0; } /* 1..m */
+
+static PyObject *py_components(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *obj;
+    Py_ssize_t h, w;
+    int itemsize, connectivity;
+    long level;
+    if (!PyArg_ParseTuple(args, "Onnili", &obj, &h, &w, &itemsize, &level, &connectivity)) return NULL;
+    if (connectivity != 4 && connectivity != 6 && connectivity != 8) {
+        PyErr_SetString(PyExc_ValueError, "connectivity must be 4, 6 or 8");
+        return NULL;
+    }
+    if (level < 0) {
+        PyErr_SetString(PyExc_ValueError, "level must be at least 0");
+        return NULL;
+    }
+    Py_buffer buf;
+    if (get_image(obj, &buf, h, w, itemsize) < 0) return NULL;
+    RunVec runs = {NULL, 0, 0};
+    Run *grouped = NULL;
+    double *stats = NULL;
+    Py_ssize_t n_comp = 0;
+    int err;
+    Py_BEGIN_ALLOW_THREADS
+    err = itemsize == 1 ? scan_rows_u8((const uint8_t *)buf.buf, h, w, (unsigned)(level > 255 ? 255 : level), &runs)
+                        : scan_rows_u16((const uint16_t *)buf.buf, h, w, (unsigned)(level > 65535 ? 65535 : level), &runs);
+    if (!err) {
+        link_rows(runs.v, runs.n, connectivity);
+        err = rank_components(runs.v, runs.n);
+    }
+    if (!err) {
+        for (Py_ssize_t k = 0; k < runs.n; k++)
+            if (runs.v[k].lab + 1 > n_comp) n_comp = runs.v[k].lab + 1;
+        Py_ssize_t *first = (Py_ssize_t *)calloc((size_t)n_comp + 1, sizeof(Py_ssize_t));
+        grouped = (Run *)malloc((size_t)(runs.n ? runs.n : 1) * sizeof(Run));
+        stats = (double *)calloc((size_t)(n_comp ? n_comp : 1) * N_STATS, sizeof(double));
+        if (!first || !grouped || !stats) {
+            err = -1;
+        } else {
+            for (Py_ssize_t k = 0; k < runs.n; k++) first[runs.v[k].lab + 1]++;   /* counting sort */
+            for (Py_ssize_t c = 0; c < n_comp; c++) first[c + 1] += first[c];
+            for (Py_ssize_t k = 0; k < runs.n; k++) grouped[first[runs.v[k].lab]++] = runs.v[k];
+            for (Py_ssize_t c = 0; c < n_comp; c++) {
+                double *st = stats + c * N_STATS;
+                st[1] = st[2] = 1e300;
+                st[3] = st[4] = st[5] = -1e300;
+            }
+            for (Py_ssize_t k = 0; k < runs.n; k++) {
+                const Run *r = &grouped[k];
+                double *st = stats + (Py_ssize_t)r->lab * N_STATS;
+                double n = r->x1 - r->x0, y = r->y, x0 = r->x0, x1 = r->x1 - 1.0;
+                double sx = n * (x0 + x1) / 2.0;
+                st[0] += n;
+                if (x0 < st[1]) st[1] = x0;
+                if (y < st[2]) st[2] = y;
+                if (x1 > st[3]) st[3] = x1;
+                if (y > st[4]) st[4] = y;
+                double peak = st[5];
+                if (itemsize == 1) {
+                    const uint8_t *row = (const uint8_t *)buf.buf + (Py_ssize_t)r->y * w;
+                    for (int32_t x = r->x0; x < r->x1; x++) if (row[x] > peak) peak = row[x];
+                } else {
+                    const uint16_t *row = (const uint16_t *)buf.buf + (Py_ssize_t)r->y * w;
+                    for (int32_t x = r->x0; x < r->x1; x++) if (row[x] > peak) peak = row[x];
+                }
+                st[5] = peak;
+                st[6] += sx;
+                st[7] += n * y;
+                st[8] += sum_squares_to(x1) - sum_squares_to(x0 - 1.0);
+                st[9] += n * y * y;
+                st[10] += y * sx;
+            }
+        }
+        free(first);
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&buf);
+    free(runs.v);
+    if (err) {
+        free(grouped);
+        free(stats);
+        return PyErr_NoMemory();
+    }
+    PyObject *res = Py_BuildValue("y#y#", (const char *)grouped, runs.n * (Py_ssize_t)sizeof(Run),
+                                  (const char *)stats, n_comp * N_STATS * (Py_ssize_t)sizeof(double));
+    free(grouped);
+    free(stats);
+    return res;
+}
+
+static PyObject *py_tail_histogram(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *obj;
+    Py_ssize_t h, w;
+    int itemsize;
+    long level;
+    if (!PyArg_ParseTuple(args, "Onnil", &obj, &h, &w, &itemsize, &level)) return NULL;
+    Py_buffer buf;
+    if (get_image(obj, &buf, h, w, itemsize) < 0) return NULL;
+    Py_ssize_t bins = itemsize == 1 ? 256 : 65536;
+    PyObject *res = PyBytes_FromStringAndSize(NULL, bins * (Py_ssize_t)sizeof(int64_t));
+    if (!res) {
+        PyBuffer_Release(&buf);
+        return NULL;
+    }
+    int64_t *hist = (int64_t *)PyBytes_AS_STRING(res);
+    memset(hist, 0, (size_t)bins * sizeof(int64_t));
+    if (level < bins - 1) {
+        unsigned t = level < 0 ? 0 : (unsigned)level;
+        Py_ssize_t n = h * w;
+        Py_BEGIN_ALLOW_THREADS
+        if (itemsize == 1) {
+            const uint8_t *p = (const uint8_t *)buf.buf;
+            Py_ssize_t i = 0;
+            if (level < 0) {
+                for (; i < n; i++) hist[p[i]]++;
+            } else {
+                while (i < n) {
+                    i = skip_dark_u8(p, i, n, t);
+                    Py_ssize_t end = i + 16 < n ? i + 16 : n;
+                    for (; i < end; i++)
+                        if (p[i] > t) hist[p[i]]++;
+                }
+            }
+        } else {
+            const uint16_t *p = (const uint16_t *)buf.buf;
+            for (Py_ssize_t i = 0; i < n; i++)
+                if (level < 0 || p[i] > t) hist[p[i]]++;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&buf);
+    return res;
+}
+
+/* Count and sum of the pixels above t. With SSE2 (every x86-64) sixteen pixels a step:
+ * an unsigned compare as a signed one of the values with their top bit flipped, then
+ * the sums of absolute differences against zero add the masked bytes (and the mask's
+ * ones) into 64-bit lanes. Elsewhere a branch-free loop. */
+static void sums_u8(const uint8_t *p, Py_ssize_t n, unsigned t, int64_t *count, int64_t *sum) {
+    int64_t c = 0, s = 0;
+    Py_ssize_t i = 0;
+#ifdef __SSE2__
+    const __m128i flip = _mm_set1_epi8((char)0x80), thr = _mm_set1_epi8((char)(t ^ 0x80u));
+    const __m128i one = _mm_set1_epi8(1), zero = _mm_setzero_si128();
+    __m128i vs = _mm_setzero_si128(), vc = _mm_setzero_si128();
+    for (; i + 16 <= n; i += 16) {
+        __m128i v = _mm_loadu_si128((const __m128i *)(p + i));
+        __m128i m = _mm_cmpgt_epi8(_mm_xor_si128(v, flip), thr);
+        vs = _mm_add_epi64(vs, _mm_sad_epu8(_mm_and_si128(v, m), zero));
+        vc = _mm_add_epi64(vc, _mm_sad_epu8(_mm_and_si128(one, m), zero));
+    }
+    int64_t lanes[2];
+    _mm_storeu_si128((__m128i *)lanes, vs);
+    s = lanes[0] + lanes[1];
+    _mm_storeu_si128((__m128i *)lanes, vc);
+    c = lanes[0] + lanes[1];
+#endif
+    for (; i < n; i++) {
+        uint32_t v = p[i];
+        uint32_t m = v > t;
+        c += m;
+        s += v & (0u - m);
+    }
+    *count = c;
+    *sum = s;
+}
+
+static void sums_u16(const uint16_t *p, Py_ssize_t n, unsigned t, int64_t *count, int64_t *sum) {
+    int64_t c = 0, s = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        uint32_t v = p[i];
+        uint32_t m = v > t;
+        c += m;
+        s += v & (0u - m);
+    }
+    *count = c;
+    *sum = s;
+}
+
+static PyObject *py_tail_sums(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *obj;
+    Py_ssize_t h, w;
+    int itemsize;
+    long level;
+    if (!PyArg_ParseTuple(args, "Onnil", &obj, &h, &w, &itemsize, &level)) return NULL;
+    Py_buffer buf;
+    if (get_image(obj, &buf, h, w, itemsize) < 0) return NULL;
+    int64_t count = 0, sum = 0;
+    long top = itemsize == 1 ? 255 : 65535;
+    if (level < top) {
+        unsigned t = level < 0 ? 0 : (unsigned)level;
+        Py_BEGIN_ALLOW_THREADS
+        if (level < 0) {
+            /* every pixel: the values above 0 plus the zeros (which add nothing) */
+            if (itemsize == 1) sums_u8((const uint8_t *)buf.buf, h * w, 0, &count, &sum);
+            else sums_u16((const uint16_t *)buf.buf, h * w, 0, &count, &sum);
+            count = h * w;
+        } else if (itemsize == 1) {
+            sums_u8((const uint8_t *)buf.buf, h * w, t, &count, &sum);
+        } else {
+            sums_u16((const uint16_t *)buf.buf, h * w, t, &count, &sum);
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&buf);
+    return Py_BuildValue("LL", (long long)count, (long long)sum);
+}
+
+static PyMethodDef methods[] = {
+    {"components", py_components, METH_VARARGS,
+     "components(image, h, w, itemsize, level, connectivity) -> (runs grouped by component, "
+     "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},
+    {"tail_sums", py_tail_sums, METH_VARARGS,
+     "tail_sums(image, h, w, itemsize, level) -> (count, sum) of the values above level"},
+    {"runs", py_runs, METH_VARARGS,
+     "runs(image, h, w, itemsize, level, connectivity) -> bytes of int32 (row, x0, x1, label) per run"},
+    {"tail_histogram", py_tail_histogram, METH_VARARGS,
+     "tail_histogram(image, h, w, itemsize, level) -> bytes of int64 counts of values above level"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_scan",
+                                    "Whole-image passes of marker detection (see _scan.c).", -1, methods,
+                                    NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__scan(void) { return PyModule_Create(&module); }

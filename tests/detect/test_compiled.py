@@ -1,0 +1,117 @@
+"""The compiled kernel (detect._scan) gives exactly what the numpy / OpenCV paths give."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import detect.regions as regions
+import detect.threshold as threshold
+from detect import compute_threshold, detect_markers
+from detect.threshold import Threshold, _HistogramTail, _ImageTail, _iterative_threshold, histogram
+
+_scan = pytest.importorskip("detect._scan", reason="compiled kernel not built")
+
+
+@pytest.fixture
+def numpy_only(monkeypatch):
+    """Run with the kernel switched off, as on an install where it did not compile."""
+    monkeypatch.setattr(regions, "_scan", None)
+    monkeypatch.setattr(threshold, "_scan", None)
+
+
+def _image(rng, shape, density, dtype=np.uint8):
+    top = 255 if dtype == np.uint8 else 4000
+    img = (rng.random(shape) < density) * rng.integers(1, top, shape)
+    return img.astype(dtype)
+
+
+def _blobs_both_ways(img, thr, conn, min_area=1, max_area=None):
+    a = regions.find_blobs(img, thr, conn, min_area, max_area)
+    saved = regions._scan
+    regions._scan = None
+    try:
+        b = regions.find_blobs(img, thr, conn, min_area, max_area)
+    finally:
+        regions._scan = saved
+    return a, b
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), h=st.integers(1, 45), w=st.integers(1, 45),
+       density=st.floats(0.02, 0.8), conn=st.sampled_from([4, 6, 8]), wide=st.booleans())
+def test_compiled_blobs_equal_the_numpy_graph(seed, h, w, density, conn, wide):
+    rng = np.random.default_rng(seed)
+    img = _image(rng, (h, w), density, np.uint16 if wide else np.uint8)
+    thr = Threshold(float(rng.integers(0, 200)), "fixed")
+    for limits in ((1, None), (2, 12)):
+        a, b = _blobs_both_ways(img, thr, conn, *limits)
+        for name in ("starts", "px", "py", "value", "area", "bbox", "peak", "border", "merged"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        np.testing.assert_allclose(a.cov, b.cov, atol=1e-9)
+
+
+def test_compiled_labels_equal_the_reference_labellers_on_a_wide_image():
+    rng = np.random.default_rng(5)
+    img = _image(rng, (64, 1283), 0.3)              # rows not a multiple of the 16-pixel step
+    for conn in (4, 8):
+        a = regions.label_bright_pixels(img, 10, conn, "sparse")
+        b = regions.label_bright_pixels(img, 10, conn, "opencv")
+        for u, v in zip(a, b):
+            np.testing.assert_array_equal(u, v)
+
+
+def test_non_contiguous_images_are_copied_not_misread():
+    rng = np.random.default_rng(2)
+    big = _image(rng, (60, 80), 0.2)
+    view = big[::2, 1::3]
+    assert not view.flags.c_contiguous
+    a = detect_markers(view, "grey_com", 5.0)
+    b = detect_markers(np.ascontiguousarray(view), "grey_com", 5.0)
+    assert a.equals(b)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), noise=st.floats(0.2, 8.0), n_spots=st.integers(0, 6),
+       mean=st.floats(2, 120))
+def test_compiled_iterative_threshold_equals_the_histograms(seed, noise, n_spots, mean):
+    rng = np.random.default_rng(seed)
+    img = rng.normal(mean, noise, (100, 170))
+    for _ in range(n_spots):
+        y, x = rng.integers(5, 95), rng.integers(5, 165)
+        img[y - 2:y + 3, x - 2:x + 3] += rng.uniform(30, 250)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    a = _iterative_threshold(_ImageTail(img))
+    b = _iterative_threshold(_HistogramTail(histogram(img)))
+    assert (a.value, a.iterations, a.restarted) == (b.value, b.iterations, b.restarted)
+
+
+def test_kernel_passes_against_numpy():
+    rng = np.random.default_rng(9)
+    img = rng.integers(0, 256, (37, 101)).astype(np.uint8)
+    h, w = img.shape
+    for level in (-1, 0, 3, 100, 200, 254, 255):
+        n, s = _scan.tail_sums(img, h, w, 1, level)
+        sel = img[img > level] if level >= 0 else img.ravel()
+        assert (n, s) == (sel.size, int(sel.astype(np.int64).sum()))
+        hist = np.frombuffer(_scan.tail_histogram(img, h, w, 1, level), np.int64)
+        ref = np.bincount(sel, minlength=256)
+        np.testing.assert_array_equal(hist, ref)
+    with pytest.raises(ValueError, match="buffer"):
+        _scan.tail_sums(img, h + 1, w, 1, 0)
+    with pytest.raises(ValueError, match="connectivity"):
+        _scan.components(img, h, w, 1, 0, 5)
+
+
+def test_detection_is_the_same_without_the_kernel(numpy_only):
+    rng = np.random.default_rng(4)
+    img = np.clip(rng.normal(6, 2, (200, 300)), 0, 255).astype(np.uint8)
+    for x, y in ((50, 40), (120.3, 150.7), (250, 20)):
+        yy, xx = np.mgrid[:200, :300]
+        img = np.maximum(img, (200 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / 8)).astype(np.uint8))
+    slow = detect_markers(img, "ellipse")
+    regions._scan = threshold._scan = _scan           # back on (the fixture restores on exit)
+    fast = detect_markers(img, "ellipse")
+    assert len(fast) == 3
+    assert fast.equals(slow)
+    assert compute_threshold(img).value == slow.threshold.iloc[0]
