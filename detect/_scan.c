@@ -15,6 +15,11 @@
  *       bounding box, peak and pixel-coordinate sums up to second order
  *       (float64), so that no per-blob statistic needs a pass in numpy.
  *
+ *   patches(image, blobs..., index, x0, y0, side) -> 4 bytearrays
+ *       The stacked windows of detect.regions.Blobs.patches: values, the
+ *       blob's own pixels, other blobs' pixels, and the local background
+ *       (median of the ring of free pixels more than 2 px from the blob).
+ *
  *   tail_sums(image, level) -> (count, sum)
  *       Count and sum of the pixel values strictly above `level` (every pixel
  *       for a negative level), in one vectorised pass.
@@ -31,6 +36,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -326,6 +332,182 @@ static PyObject *py_components(PyObject *self, PyObject *args) {
     return res;
 }
 
+/* Windows around blobs (see detect.regions.Blobs.patches): for each of k windows of side
+ * s with top-left (x0, y0): the pixel values (float64, NaN outside the image), the blob's
+ * own pixels, other blobs' pixels, and the local background: the median of the window's
+ * pixels inside the image, in no blob, and more than 2 px (Chebyshev) from the blob's own
+ * (NaN when there are none). */
+/* The k-th smallest of a[0..n-1] (Hoare's selection; reorders a so that a[k] is in place,
+ * smaller ones before it and larger ones after). */
+static double select_kth(double *a, Py_ssize_t n, Py_ssize_t k) {
+    Py_ssize_t lo = 0, hi = n - 1;
+    while (lo < hi) {
+        double pivot = a[lo + (hi - lo) / 2];
+        Py_ssize_t i = lo, j = hi;
+        while (i <= j) {
+            while (a[i] < pivot) i++;
+            while (a[j] > pivot) j--;
+            if (i <= j) {
+                double t = a[i];
+                a[i] = a[j];
+                a[j] = t;
+                i++;
+                j--;
+            }
+        }
+        if (k <= j) hi = j;
+        else if (k >= i) lo = i;
+        else break;
+    }
+    return a[k];
+}
+
+static double median(double *a, Py_ssize_t n) {
+    Py_ssize_t lo = (n - 1) / 2, hi = n / 2;
+    double m = select_kth(a, n, lo);
+    if (hi == lo) return m;
+    double up = a[hi];                      /* the smallest of the upper part */
+    for (Py_ssize_t q = hi + 1; q < n; q++) if (a[q] < up) up = a[q];
+    return 0.5 * (m + up);
+}
+
+static PyObject *py_patches(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_img, *o_starts, *o_px, *o_py, *o_bbox, *o_idx, *o_x0, *o_y0;
+    Py_ssize_t h, w, s;
+    int itemsize;
+    if (!PyArg_ParseTuple(args, "OnniOOOOOOOn", &o_img, &h, &w, &itemsize, &o_starts, &o_px, &o_py,
+                          &o_bbox, &o_idx, &o_x0, &o_y0, &s))
+        return NULL;
+    Py_buffer img, bst, bpx, bpy, bbb, bix, bx0, by0;
+    if (get_image(o_img, &img, h, w, itemsize) < 0) return NULL;
+    Py_buffer *bufs[7] = {&bst, &bpx, &bpy, &bbb, &bix, &bx0, &by0};
+    PyObject *objs[7] = {o_starts, o_px, o_py, o_bbox, o_idx, o_x0, o_y0};
+    int got = 0;
+    for (; got < 7; got++)
+        if (PyObject_GetBuffer(objs[got], bufs[got], PyBUF_C_CONTIGUOUS) < 0) break;
+    PyObject *res = NULL, *o_values = NULL, *o_mask = NULL, *o_others = NULL, *o_bg = NULL;
+    double *ring = NULL;
+    unsigned char *near = NULL;
+    if (got < 7) goto done;
+    Py_ssize_t n = bst.len / 8 - 1, k = bix.len / 8;
+    if (n < 0 || bpx.len != bpy.len || bbb.len != n * 4 * 8 || bx0.len != k * 8 || by0.len != k * 8 || s < 1) {
+        PyErr_SetString(PyExc_ValueError, "patches: inconsistent blob arrays");
+        goto done;
+    }
+    const int64_t *starts = (const int64_t *)bst.buf, *px = (const int64_t *)bpx.buf, *py = (const int64_t *)bpy.buf;
+    const int64_t *bbox = (const int64_t *)bbb.buf, *idx = (const int64_t *)bix.buf;
+    const int64_t *x0 = (const int64_t *)bx0.buf, *y0 = (const int64_t *)by0.buf;
+    for (Py_ssize_t i = 0; i < k; i++)
+        if (idx[i] < 0 || idx[i] >= n) {
+            PyErr_SetString(PyExc_ValueError, "patches: blob index out of range");
+            goto done;
+        }
+    Py_ssize_t ss = s * s;
+    o_values = PyByteArray_FromStringAndSize(NULL, k * ss * 8);
+    o_mask = PyByteArray_FromStringAndSize(NULL, k * ss);
+    o_others = PyByteArray_FromStringAndSize(NULL, k * ss);
+    o_bg = PyByteArray_FromStringAndSize(NULL, k * 8);
+    ring = (double *)malloc((size_t)ss * sizeof(double));
+    near = (unsigned char *)malloc((size_t)ss * 2);
+    if (!o_values || !o_mask || !o_others || !o_bg || !ring || !near) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *values = (double *)PyByteArray_AS_STRING(o_values), *bg = (double *)PyByteArray_AS_STRING(o_bg);
+    unsigned char *mask = (unsigned char *)PyByteArray_AS_STRING(o_mask);
+    unsigned char *others = (unsigned char *)PyByteArray_AS_STRING(o_others);
+    memset(mask, 0, (size_t)(k * ss));
+    memset(others, 0, (size_t)(k * ss));
+    unsigned char *tmp = near + ss;
+    for (Py_ssize_t i = 0; i < k; i++) {
+        double *v = values + i * ss;
+        unsigned char *m = mask + i * ss, *o = others + i * ss;
+        int64_t X0 = x0[i], Y0 = y0[i], b = idx[i];
+        if (X0 >= 0 && Y0 >= 0 && X0 + s <= w && Y0 + s <= h && itemsize == 1) {
+            for (Py_ssize_t r = 0; r < s; r++) {   /* the usual case: wholly inside, 8-bit */
+                const uint8_t *src = (const uint8_t *)img.buf + (Y0 + r) * w + X0;
+                for (Py_ssize_t c = 0; c < s; c++) v[r * s + c] = src[c];
+            }
+        } else {
+            for (Py_ssize_t r = 0; r < s; r++) {
+                int64_t Y = Y0 + r;
+                for (Py_ssize_t c = 0; c < s; c++) {
+                    int64_t X = X0 + c;
+                    double val = NAN;
+                    if (X >= 0 && X < w && Y >= 0 && Y < h)
+                        val = itemsize == 1 ? ((const uint8_t *)img.buf)[Y * w + X]
+                                            : ((const uint16_t *)img.buf)[Y * w + X];
+                    v[r * s + c] = val;
+                }
+            }
+        }
+        for (int64_t p = starts[b]; p < starts[b + 1]; p++) {
+            int64_t lx = px[p] - X0, ly = py[p] - Y0;
+            if (lx >= 0 && lx < s && ly >= 0 && ly < s) m[ly * s + lx] = 1;
+        }
+        for (Py_ssize_t j = 0; j < n; j++) {
+            const int64_t *bb = bbox + 4 * j;
+            if (j == b || bb[0] > X0 + s - 1 || bb[2] < X0 || bb[1] > Y0 + s - 1 || bb[3] < Y0) continue;
+            for (int64_t p = starts[j]; p < starts[j + 1]; p++) {
+                int64_t lx = px[p] - X0, ly = py[p] - Y0;
+                if (lx >= 0 && lx < s && ly >= 0 && ly < s) o[ly * s + lx] = 1;
+            }
+        }
+        /* 5 x 5 dilation of the blob's mask: along rows, then along columns; with rows as
+         * bit masks when the window is at most 64 px wide (the usual case) */
+        if (s <= 64) {
+            uint64_t rows[64], wide[64];
+            for (Py_ssize_t r = 0; r < s; r++) {
+                uint64_t bits = 0;
+                for (Py_ssize_t c = 0; c < s; c++) bits |= (uint64_t)m[r * s + c] << c;
+                rows[r] = bits | bits << 1 | bits << 2 | bits >> 1 | bits >> 2;
+            }
+            for (Py_ssize_t r = 0; r < s; r++) {
+                uint64_t bits = 0;
+                for (Py_ssize_t d = r - 2; d <= r + 2; d++) if (d >= 0 && d < s) bits |= rows[d];
+                wide[r] = bits;
+            }
+            for (Py_ssize_t r = 0; r < s; r++)
+                for (Py_ssize_t c = 0; c < s; c++) near[r * s + c] = (unsigned char)((wide[r] >> c) & 1u);
+        } else {
+            for (Py_ssize_t r = 0; r < s; r++)
+                for (Py_ssize_t c = 0; c < s; c++) {
+                    unsigned char any = 0;
+                    for (Py_ssize_t d = c - 2; d <= c + 2; d++)
+                        if (d >= 0 && d < s && m[r * s + d]) any = 1;
+                    tmp[r * s + c] = any;
+                }
+            for (Py_ssize_t r = 0; r < s; r++)
+                for (Py_ssize_t c = 0; c < s; c++) {
+                    unsigned char any = 0;
+                    for (Py_ssize_t d = r - 2; d <= r + 2; d++)
+                        if (d >= 0 && d < s && tmp[d * s + c]) any = 1;
+                    near[r * s + c] = any;
+                }
+        }
+        Py_ssize_t cnt = 0;
+        for (Py_ssize_t q = 0; q < ss; q++)
+            if (!near[q] && !o[q] && !isnan(v[q])) ring[cnt++] = v[q];
+        if (cnt == 0) {
+            bg[i] = NAN;
+        } else {
+            bg[i] = median(ring, cnt);
+        }
+    }
+    res = Py_BuildValue("OOOO", o_values, o_mask, o_others, o_bg);
+done:
+    free(ring);
+    free(near);
+    Py_XDECREF(o_values);
+    Py_XDECREF(o_mask);
+    Py_XDECREF(o_others);
+    Py_XDECREF(o_bg);
+    for (int q = 0; q < got; q++) PyBuffer_Release(bufs[q]);
+    PyBuffer_Release(&img);
+    return res;
+}
+
 static PyObject *py_tail_histogram(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *obj;
@@ -447,6 +629,9 @@ static PyObject *py_tail_sums(PyObject *self, PyObject *args) {
 }
 
 static PyMethodDef methods[] = {
+    {"patches", py_patches, METH_VARARGS,
+     "patches(image, h, w, itemsize, starts, px, py, bbox, index, x0, y0, side) -> "
+     "(values float64, mask uint8, others uint8, background float64) as bytearrays"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

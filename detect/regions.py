@@ -172,6 +172,8 @@ class Blobs:
         cy = (self.bbox[idx, 1] + self.bbox[idx, 3]) // 2
         x0 = cx - (s - 1) // 2
         y0 = cy - (s - 1) // 2
+        if _scan is not None:
+            return self._patches_compiled(idx, x0, y0, s)
         r = np.arange(s)
         xx = x0[:, None, None] + r[None, None, :]
         yy = y0[:, None, None] + r[None, :, None]
@@ -205,6 +207,24 @@ class Blobs:
         bg = np.where(np.isfinite(bg), bg, self.threshold.value)
         return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=others,
                        background=bg)
+
+    def _patches_compiled(self, idx: np.ndarray, x0: np.ndarray, y0: np.ndarray, s: int) -> Patches:
+        """:meth:`patches` by the compiled kernel (same arrays, one pass per window)."""
+        image = np.ascontiguousarray(self.image)
+        h, w = image.shape
+        i64 = np.int64
+        values, mask, others, bg = _scan.patches(
+            image, h, w, image.itemsize, np.ascontiguousarray(self.starts, i64),
+            np.ascontiguousarray(self.px, i64), np.ascontiguousarray(self.py, i64),
+            np.ascontiguousarray(self.bbox, i64), np.ascontiguousarray(idx, i64),
+            np.ascontiguousarray(x0, i64), np.ascontiguousarray(y0, i64), s)
+        k = len(idx)
+        bg = np.frombuffer(bg, np.float64)
+        return Patches(index=idx, x0=x0, y0=y0,
+                       values=np.frombuffer(values, np.float64).reshape(k, s, s),
+                       mask=np.frombuffer(mask, np.bool_).reshape(k, s, s),
+                       others=np.frombuffer(others, np.bool_).reshape(k, s, s),
+                       background=np.where(np.isfinite(bg), bg, self.threshold.value))
 
     def window_groups(self, pad: int = 2, overhead_px: float = 20_000.0) -> list[np.ndarray]:
         """Blobs grouped for stacked windows, trading wasted window pixels against calls.

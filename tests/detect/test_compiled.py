@@ -115,3 +115,27 @@ def test_detection_is_the_same_without_the_kernel(numpy_only):
     assert len(fast) == 3
     assert fast.equals(slow)
     assert compute_threshold(img).value == slow.threshold.iloc[0]
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), density=st.floats(0.01, 0.3), pad=st.integers(0, 4),
+       wide=st.booleans())
+def test_compiled_patches_equal_numpy(seed, density, pad, wide):
+    rng = np.random.default_rng(seed)
+    img = _image(rng, (int(rng.integers(3, 40)), int(rng.integers(3, 40))), density,
+                 np.uint16 if wide else np.uint8)
+    blobs = regions.find_blobs(img, Threshold(0.0, "fixed"))
+    if blobs.n == 0:
+        return
+    idx = np.sort(rng.choice(blobs.n, size=int(rng.integers(1, blobs.n + 1)), replace=False))
+    a = blobs.patches(pad, idx)
+    saved = regions._scan
+    regions._scan = None
+    try:
+        b = blobs.patches(pad, idx)
+    finally:
+        regions._scan = saved
+    for name in ("index", "x0", "y0", "mask", "others"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    np.testing.assert_array_equal(a.values, b.values)        # NaN where outside, in both
+    np.testing.assert_allclose(a.background, b.background, rtol=0, atol=0)
