@@ -115,6 +115,8 @@ def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, gain_e_per_dn,
     use = near & ~p.others & np.isfinite(p.values)
     base = p.background if subtract == "background" else np.full(k, blobs.threshold.value)
     w = np.where(use, p.values - base[:, None, None], 0.0)
+    if subtract == "threshold":  # the classical form: only what rises above the threshold counts
+        w = np.maximum(w, 0.0)
     xx, yy = p.grids()
     sw = w.sum(axis=(1, 2))
     with np.errstate(invalid="ignore", divide="ignore"):
