@@ -204,6 +204,12 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="describe a take folder (cameras, frames, truth)")
     i.add_argument("take", help="take folder, image folder or video")
     i.set_defaults(func=cmd_info)
+
+    # Commands kept in modules of their own, each adding its parser.
+    from studio import cmd_config, cmd_view
+
+    for module in (cmd_config, cmd_view):
+        module.register(sub)
     return p
 
 

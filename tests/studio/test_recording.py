@@ -1,0 +1,270 @@
+"""Rerun recordings: written, read back with rerun's own reader, compared with the truth."""
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from calib import Rig
+from datasets.rigs import default_studio
+from studio.config import RecordingConfig
+from studio.recording import (
+    PIXEL_OFFSET,
+    RecordingError,
+    RecordingWriter,
+    chosen_hypotheses,
+    read_recording,
+    write_recording,
+)
+
+FPS = 120.0
+N_FRAMES = 3
+SIZE = (160, 128)
+
+
+def _rig() -> Rig:
+    cams = default_studio(n_cameras=2, size=SIZE, hfov_deg=56.0)
+    return Rig(tuple(c.replace(dist=np.zeros(5)) for c in cams))  # the pinhole has no distortion
+
+
+def _scene(rig):
+    """Known 3D points (3 tracks, track 2 missing in frame 1), their projections, images, metrics."""
+    rng = np.random.default_rng(7)
+    base = rng.uniform([-0.4, -0.4, 0.6], [0.4, 0.4, 1.4], (3, 3))
+    rows = [(f, k, *(base[k] + 0.01 * f * np.array([1.0, -0.5, 0.2]))) for f in range(N_FRAMES)
+            for k in range(3) if not (k == 2 and f == 1)]
+    points = pd.DataFrame(rows, columns=["frame", "point", "x", "y", "z"])
+    points["track"] = points["point"] + 10
+    det = []
+    for cam in rig:
+        xy = cam.project(points[["x", "y", "z"]].to_numpy())
+        det.append(pd.DataFrame({"frame": points["frame"], "camera": cam.name, "x": xy[:, 0], "y": xy[:, 1],
+                                 "occluded": False, "x_alt": np.nan, "y_alt": np.nan, "chosen_alt": False}))
+    det = pd.concat(det, ignore_index=True)
+    # one occluded blob in cam1, frame 2: alternative 3 px to the right, chosen by the 3D stage
+    i = det.index[(det.camera == "cam1") & (det.frame == 2)][0]
+    det.loc[i, ["occluded", "x_alt", "y_alt", "chosen_alt"]] = [True, det.x[i] + 3.0, det.y[i], True]
+    images = {f: {c.name: rng.integers(0, 255, (SIZE[1], SIZE[0]), dtype=np.uint8) for c in rig}
+              for f in range(N_FRAMES)}
+    metrics = pd.DataFrame({"frame": np.arange(N_FRAMES), "cross_ratio": [1.3333, np.nan, 1.3331],
+                            "reprojection_rms_px/cam0": [0.1, 0.2, 0.3],
+                            "reprojection_rms_px/cam1": [0.4, 0.5, 0.6]})
+    return points, det, images, metrics
+
+
+def _write(path, rig, scene, **kw):
+    points, det, images, metrics = scene
+    return write_recording(path, rig, fps=FPS, images=iter(images.items()), detections={"grey_com": det},
+                           points=points, bar=points[points.track < 12], metrics=metrics,
+                           report="# Report\n\n| a | b |\n|---|---|\n| 1 | 2 |\n", **kw)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    rig = _rig()
+    scene = _scene(rig)
+    path = _write(tmp_path_factory.mktemp("rec") / "take.rrd", rig, scene,
+                  options=RecordingConfig(image_format="png", track_history_frames=5))
+    return rig, scene, path, read_recording(path)
+
+
+def _cells(table, column):
+    return [np.asarray(v, dtype=np.float64) for v in table.column(column).to_pylist()]
+
+
+def test_entities_and_their_counts(written):
+    rig, (points, det, images, metrics), path, rec = written
+    for cam in rig.names:
+        for sub in ("image", "detections/grey_com"):
+            assert rec[f"/world/cams/{cam}/{sub}"].column("frame").to_pylist() == list(range(N_FRAMES))
+        n = [len(v) for v in rec[f"/world/cams/{cam}/detections/grey_com"].column("Points2D:positions")
+             .to_pylist()]
+        assert n == det[det.camera == cam].groupby("frame").size().tolist()
+    assert [len(v) for v in rec["/world/points"].column("Points3D:positions").to_pylist()] == [3, 2, 3]
+    assert rec["/world/bar"].num_rows == N_FRAMES
+    assert "/world/cams/cam0/occlusion/grey_com/hypotheses" not in rec  # no occluded blob in cam0
+    assert rec["/report"].column("TextDocument:text").to_pylist() == [[scene_report()]]
+    assert rec["/report"].column("TextDocument:media_type").to_pylist() == [["text/markdown"]]
+    assert not any("log_time" in t.column_names for t in rec.values())  # no wall clock
+
+
+def scene_report():
+    return "# Report\n\n| a | b |\n|---|---|\n| 1 | 2 |\n"
+
+
+def test_camera_intrinsics_and_pose_project_points_where_the_camera_does(written):
+    rig, (points, det, *_), path, rec = written
+    xyz = points[["x", "y", "z"]].to_numpy()
+    for cam in rig:
+        t = rec[f"/world/cams/{cam.name}"]
+        row = {c: v for r in t.to_pylist() for c, v in r.items() if v is not None}
+        K = np.asarray(row["Pinhole:image_from_camera"][0]).reshape(3, 3).T  # stored column-major
+        R = np.asarray(row["Transform3D:mat3x3"][0]).reshape(3, 3).T
+        tr = np.asarray(row["Transform3D:translation"][0])
+        assert row["Transform3D:relation"] == [2]  # ChildFromParent: X_cam = R X_world + t
+        assert row["Pinhole:camera_xyz"] == [[3, 2, 5]]  # RDF
+        assert row["Pinhole:resolution"] == [list(map(float, cam.size))]
+        np.testing.assert_allclose(K[[0, 1], [0, 1]], cam.K[[0, 1], [0, 1]], rtol=1e-6)
+        np.testing.assert_allclose(K[:2, 2], cam.K[:2, 2] + PIXEL_OFFSET, rtol=1e-6)
+        np.testing.assert_allclose(R, cam.R, atol=1e-6)
+        np.testing.assert_allclose(-R.T @ tr, cam.center, atol=1e-5)
+        pc = xyz @ R.T + tr  # the viewer's projection of the points, Rerun pixel convention
+        uv = pc[:, :2] / pc[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+        np.testing.assert_allclose(uv, cam.project(xyz) + PIXEL_OFFSET, atol=2e-3)
+        logged = np.concatenate(_cells(rec[f"/world/cams/{cam.name}/detections/grey_com"],
+                                       "Points2D:positions"))
+        np.testing.assert_allclose(logged, uv, atol=2e-3)  # detections sit on the projections
+
+
+def test_points_and_tracks(written):
+    rig, (points, *_), path, rec = written
+    pos = _cells(rec["/world/points"], "Points3D:positions")
+    labels = rec["/world/points"].column("Points3D:labels").to_pylist()
+    for f in range(N_FRAMES):
+        want = points[points.frame == f]
+        np.testing.assert_allclose(pos[f], want[["x", "y", "z"]].to_numpy(), atol=1e-6)
+        assert labels[f] == [f"track {k}" for k in want["track"]]
+    strips = rec["/world/tracks"].column("LineStrips3D:strips").to_pylist()
+    assert [len(s) for s in strips] == [0, 2, 3]  # a track needs two positions to draw
+    np.testing.assert_allclose(np.asarray(strips[2][0]), points[points.track == 10][["x", "y", "z"]],
+                               atol=1e-6)
+    assert len(strips[2][2]) == 2  # track 12 was not seen in frame 1: two positions
+    bar = rec["/world/bar"].column("LineStrips3D:strips").to_pylist()
+    np.testing.assert_allclose(np.asarray(bar[1][0]), points[(points.frame == 1) & (points.track < 12)]
+                               [["x", "y", "z"]], atol=1e-6)
+
+
+def test_occluded_blob_shows_both_hypotheses_and_the_choice(written):
+    rig, (points, det, *_), path, rec = written
+    occ = det[det.occluded].iloc[0]
+    base = "/world/cams/cam1/occlusion/grey_com"
+    hyp = _cells(rec[f"{base}/hypotheses"], "Points2D:positions")
+    assert [len(h) for h in hyp] == [0, 0, 2]
+    primary = np.array([occ.x, occ.y]) + PIXEL_OFFSET
+    alt = np.array([occ.x_alt, occ.y_alt]) + PIXEL_OFFSET
+    np.testing.assert_allclose(hyp[2], [primary, alt], atol=1e-4)
+    links = rec[f"{base}/links"].column("LineStrips2D:strips").to_pylist()
+    np.testing.assert_allclose(np.asarray(links[2][0]), [primary, alt], atol=1e-4)
+    np.testing.assert_allclose(_cells(rec[f"{base}/chosen"], "Points2D:positions")[2], [alt], atol=1e-4)
+
+
+def test_metrics_are_time_series_on_both_time_lines(written):
+    rig, (_, _, _, metrics), path, rec = written
+    t = rec["/metrics/reprojection_rms_px/cam1"]
+    assert t.column("frame").to_pylist() == [0, 1, 2]
+    ns = t.column("time").cast("int64").to_pylist()
+    np.testing.assert_allclose(ns, np.arange(3) / FPS * 1e9, atol=1)
+    assert [v[0] for v in t.column("Scalars:scalars").to_pylist()] == [0.4, 0.5, 0.6]
+    assert rec["/metrics/cross_ratio"].column("frame").to_pylist() == [0, 2]  # NaN: no value
+
+
+def test_images_round_trip(written):
+    rig, (_, _, images, _), path, rec = written
+    t = rec["/world/cams/cam1/image"]
+    blob = bytes(t.column("EncodedImage:blob").to_pylist()[1][0])
+    assert t.column("EncodedImage:media_type").to_pylist()[1] == ["image/png"]
+    back = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(back, images[1]["cam1"])
+
+
+def test_jpeg_images_and_sixteen_bit_png(tmp_path):
+    rig = _rig()
+    img8 = np.zeros((SIZE[1], SIZE[0]), np.uint8)
+    img8[40:60, 50:80] = 200
+    img16 = (img8.astype(np.uint16) * 257)
+    with RecordingWriter(tmp_path / "j.rrd", rig, fps=FPS, options=RecordingConfig(jpeg_quality=95)) as w:
+        w.log_image(0, "cam0", img8)
+        w.log_image(0, "cam1", img16)
+    rec = read_recording(tmp_path / "j.rrd")
+    blob0 = bytes(rec["/world/cams/cam0/image"].column("EncodedImage:blob").to_pylist()[0][0])
+    assert rec["/world/cams/cam0/image"].column("EncodedImage:media_type").to_pylist() == [["image/jpeg"]]
+    back = cv2.imdecode(np.frombuffer(blob0, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert np.abs(back.astype(int) - img8).mean() < 2.0
+    blob1 = bytes(rec["/world/cams/cam1/image"].column("EncodedImage:blob").to_pylist()[0][0])
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(blob1, np.uint8), cv2.IMREAD_UNCHANGED), img16)
+
+
+def test_same_input_gives_the_same_content(tmp_path, written):
+    rig, scene, path, rec = written
+    again = _write(tmp_path / "again.rrd", rig, scene,
+                   options=RecordingConfig(image_format="png", track_history_frames=5))
+    rec2 = read_recording(again)
+    assert rec2.keys() == rec.keys()
+    assert all(rec2[k].equals(rec[k]) for k in rec)
+    bp1, bp2 = read_recording(path, "blueprint"), read_recording(again, "blueprint")
+    assert bp1.keys() == bp2.keys() and all(bp1[k].equals(bp2[k]) for k in bp1)
+    assert not any("log_time" in t.column_names for t in bp1.values())
+
+
+def test_blueprint_opens_on_the_cameras_the_3d_view_and_the_plots(written):
+    rig, _, path, _ = written
+    views = []
+    for t in read_recording(path, "blueprint").values():
+        if "ViewBlueprint:space_origin" in t.column_names:
+            views += [(c[0], o[0]) for c, o in zip(t.column("ViewBlueprint:class_identifier").to_pylist(),
+                                                   t.column("ViewBlueprint:space_origin").to_pylist())]
+    assert sorted(views) == sorted([("2D", "world/cams/cam0"), ("2D", "world/cams/cam1"), ("3D", "world"),
+                                    ("TextDocument", "report"),
+                                    ("TimeSeries", "metrics/bar_length_error_mm"),
+                                    ("TimeSeries", "metrics/cross_ratio"),
+                                    ("TimeSeries", "metrics/reprojection_rms_px")])
+
+
+def test_bad_input_is_named_and_leaves_no_file(tmp_path):
+    rig = _rig()
+    out = tmp_path / "bad.rrd"
+    det = pd.DataFrame({"frame": [0], "camera": ["cam9"], "x": [1.0], "y": [2.0]})
+    with pytest.raises(RecordingError, match="cam9"):
+        write_recording(out, rig, fps=FPS, detections=det)
+    with pytest.raises(RecordingError, match=r"frame 3, camera 'cam0'.*\(128, 160\)"):
+        write_recording(out, rig, fps=FPS, images=[(3, {"cam0": np.zeros((10, 10), np.uint8)})])
+    with pytest.raises(RecordingError, match="lacks column"):
+        write_recording(out, rig, fps=FPS, points=pd.DataFrame({"frame": [0], "x": [0.0]}))
+    with pytest.raises(RecordingError, match="fps"):
+        RecordingWriter(out, rig, fps=0.0)
+    assert list(tmp_path.iterdir()) == []  # nothing half-written
+
+
+def test_a_simulated_take_with_its_detections(tmp_path):
+    from datasets.simulate import simulated_take
+    from detect.batch import detect_take
+
+    take = simulated_take("bar", frames=1, seed=3)
+    cams = take.cameras[:2]
+    rig = Rig(tuple(take.rig[c] for c in cams))
+    det = detect_take(take, "two_hypothesis", cameras=cams)
+    truth = take.truth3d.rename(columns={"marker": "point"})
+    path = write_recording(tmp_path / "bar.rrd", rig, fps=take.fps, detections=det, points=truth,
+                           images=take.iter_frames(cams))
+    rec = read_recording(path)
+    for cam in cams:
+        got = [len(v) for v in rec[f"/world/cams/{cam}/detections/detections"]
+               .column("Points2D:positions").to_pylist()]
+        want = det[det.camera == cam].groupby("frame").size().reindex(take.frames, fill_value=0)
+        assert got == want.tolist()
+        assert rec[f"/world/cams/{cam}/image"].num_rows == len(take)
+    first = truth[truth.frame == 0][["x", "y", "z"]].to_numpy()
+    np.testing.assert_allclose(_cells(rec["/world/points"], "Points3D:positions")[0], first, atol=1e-6)
+
+
+def test_chosen_hypotheses_follow_the_points_table():
+    det = pd.DataFrame({"frame": [0, 0, 0, 1], "camera": ["cam0", "cam1", "cam1", "cam0"],
+                        "x": [1.0, 2.0, 3.0, 4.0], "y": 0.0})
+    points = pd.DataFrame({"frame": [0, 1], "point": [0, 0], "x": 0.0, "y": 0.0, "z": 1.0,
+                           "blob_cam0": [0, 3], "alt_cam0": [False, True],
+                           "blob_cam1": [2, -1], "alt_cam1": [True, False]})
+    out = chosen_hypotheses(det, points)
+    assert out["chosen_alt"].tolist() == [False, False, True, True]  # row 1: no point used it
+    assert "chosen_alt" not in det.columns
+    with pytest.raises(RecordingError, match="no blob_"):
+        chosen_hypotheses(det, points[["frame", "point", "x", "y", "z"]])
+    with pytest.raises(RecordingError, match="row 9 of a 4-row"):
+        chosen_hypotheses(det, points.assign(blob_cam1=[9, -1]))
+
+
+def test_points_without_tracks_draw_no_strips(tmp_path):
+    pts = pd.DataFrame({"frame": [0, 1, 1], "point": [0, 0, 1], "x": [0.0, 0.1, np.nan], "y": 0.0,
+                        "z": 1.0})
+    rec = read_recording(write_recording(tmp_path / "p.rrd", _rig(), fps=FPS, points=pts))
+    assert "/world/tracks" not in rec
+    assert [len(v) for v in rec["/world/points"].column("Points3D:positions").to_pylist()] == [1, 1]
