@@ -141,6 +141,25 @@ def segment_sums(group: np.ndarray, columns: np.ndarray, n_groups: int) -> np.nd
     return np.bincount(key, columns.ravel(), n_groups * c).reshape(n_groups, c)
 
 
+def _segment_sums_rows(group: np.ndarray, rows: np.ndarray, n_groups: int) -> np.ndarray:
+    """Per-group sums of the rows' entries, (c, m) -> (n_groups, c).
+
+    :func:`segment_sums` for data laid out by rows (contiguous per quantity,
+    which ``reduceat`` runs faster on).
+    """
+    c, m = rows.shape
+    if m and (group[1:] >= group[:-1]).all():
+        cnt = np.bincount(group, minlength=n_groups)
+        starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        out = np.add.reduceat(rows, np.minimum(starts, m - 1), axis=1).T
+        out[cnt == 0] = 0.0
+        return out
+    return segment_sums(group, rows.T, n_groups)
+
+
+# Powers of u and v of the monomials (uuuu uuuv uuvv uvvv vvvv uuu uuv uvv vvv uu uv vv u v 1)
+_MONO_U = np.array([4, 3, 2, 1, 0, 3, 2, 1, 0, 2, 1, 0, 1, 0, 0])
+_MONO_V = np.array([0, 1, 2, 3, 4, 0, 1, 2, 3, 0, 1, 2, 0, 1, 0])
 # Columns of the monomials (uuuu uuuv uuvv uvvv vvvv uuu uuv uvv vvv uu uv vv u v 1), and
 # the monomial of each entry of D'D, D = [uu, uv, vv, u, v, 1].
 _SCATTER = np.array([[0, 1, 2, 5, 6, 9], [1, 2, 3, 6, 7, 10], [2, 3, 4, 7, 8, 11],
@@ -242,11 +261,17 @@ def _fit_ellipses(x: np.ndarray, y: np.ndarray, group: np.ndarray, n: int,
     if n == 0:
         e = np.zeros(0)
         return EllipseFit(e, e, e, e, e, e, cnt, np.zeros(0, bool))
-    D = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=1)  # (m, 6)
-    # The 15 distinct monomials of D'D (degree <= 4), then the (n, 6, 6) matrices.
-    mono = np.concatenate([D[:, :1] * D[:, :3], D[:, 2:3] * D[:, 1:3], D[:, 3:4] * D[:, :3],
-                           D[:, 4:5] * D[:, 2:3], D], axis=1)
-    S = segment_sums(group, mono, n)[:, _SCATTER]
+    # The 15 distinct monomials u^i v^j of D'D (degree <= 4), D = [uu, uv, vv, u, v, 1],
+    # from the powers of u and v, as rows; then the (n, 6, 6) matrices.
+    m = len(u)
+    up, vp = np.empty((5, m)), np.empty((5, m))
+    up[0] = vp[0] = 1.0
+    up[1], vp[1] = u, v
+    for k in range(2, 5):
+        np.multiply(up[k - 1], u, out=up[k])
+        np.multiply(vp[k - 1], v, out=vp[k])
+    mono = up[_MONO_U] * vp[_MONO_V]  # (15, m)
+    S = _segment_sums_rows(group, mono, n)[:, _SCATTER]
     S1, S2, S3 = S[:, :3, :3], S[:, :3, 3:], S[:, 3:, 3:]
     # Collinear or too few points make S3 singular: keep them out of the solve.
     good = (cnt >= max(int(min_points), 5)) & (np.linalg.det(S3) > 1e-10 * np.maximum(cnt, 1) ** 3)
@@ -272,7 +297,8 @@ def _fit_ellipses(x: np.ndarray, y: np.ndarray, group: np.ndarray, n: int,
         angle = np.where(angle > np.pi / 2, angle - np.pi, angle)
         # Sampson distance of each point: |Q(p)| / |grad Q(p)|.
         cg = conic[group]
-        q = np.einsum("mi,mi->m", D, cg)
+        q = (cg[:, 0] * mono[9] + cg[:, 1] * mono[10] + cg[:, 2] * mono[11]  # the conic at p
+             + cg[:, 3] * mono[12] + cg[:, 4] * mono[13] + cg[:, 5])
         gx = 2 * cg[:, 0] * u + cg[:, 1] * v + cg[:, 3]
         gy = cg[:, 1] * u + 2 * cg[:, 2] * v + cg[:, 4]
         rms = s * np.sqrt(np.bincount(group, q * q / (gx * gx + gy * gy), n) / np.maximum(cnt, 1))
