@@ -16,24 +16,36 @@ from typing import Any, Callable, Iterator, Sequence
 
 import pandas as pd
 
-from detect.core import detect_markers, empty_detections
+from detect.centres import Centres, get_estimator
+from detect.core import detect_blobs, detections_table, empty_detections
 from detect.errors import DetectionInputError
 
-__all__ = ["detect_take"]
+__all__ = ["detect_take", "detect_take_estimators"]
 
 log = logging.getLogger(__name__)
 
 _WORKER: dict = {}
 
 
-def _detect_frame(take: Any, frame: int, cameras: Sequence[str], kwargs: dict) -> pd.DataFrame:
-    parts = []
+_BLOB_OPTIONS = ("threshold", "connectivity", "min_area", "max_area", "labeller")
+
+
+def _detect_frame(take: Any, frame: int, cameras: Sequence[str], kwargs: dict) -> dict[str, pd.DataFrame]:
+    """One frame, every camera, every estimator of ``kwargs["estimators"]`` on the same blobs."""
+    kw = dict(kwargs)
+    estimators = kw.pop("estimators")
+    blob_kw = {k: kw.pop(k) for k in _BLOB_OPTIONS if k in kw}
+    fns = {e: get_estimator(e) for e in estimators}
+    parts: dict[str, list] = {e: [] for e in estimators}
     for cam in cameras:
         try:
-            parts.append(detect_markers(take.image(cam, frame), frame=frame, camera=cam, **kwargs))
-        except DetectionInputError as e:
-            raise DetectionInputError(f"frame {frame}, camera {cam!r}: {e}") from None
-    return pd.concat(parts, ignore_index=True)
+            blobs = detect_blobs(take.image(cam, frame), **blob_kw)
+            for e, fn in fns.items():
+                centres = fn(blobs, **kw) if blobs.n else Centres.empty()
+                parts[e].append(detections_table(blobs, centres, frame, cam))
+        except DetectionInputError as err:
+            raise DetectionInputError(f"frame {frame}, camera {cam!r}: {err}") from None
+    return {e: pd.concat(p, ignore_index=True) for e, p in parts.items()}
 
 
 def _init(opener: Callable[[], Any], cameras: Sequence[str], kwargs: dict) -> None:
@@ -43,11 +55,11 @@ def _init(opener: Callable[[], Any], cameras: Sequence[str], kwargs: dict) -> No
     _WORKER.update(take=opener(), cameras=list(cameras), kwargs=kwargs)
 
 
-def _work(frame: int) -> pd.DataFrame:
+def _work(frame: int) -> dict[str, pd.DataFrame]:
     return _detect_frame(_WORKER["take"], frame, _WORKER["cameras"], _WORKER["kwargs"])
 
 
-def _frames_in_pool(opener, frames, cameras, kwargs, workers) -> Iterator[pd.DataFrame]:
+def _frames_in_pool(opener, frames, cameras, kwargs, workers) -> Iterator[dict[str, pd.DataFrame]]:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # OpenCV's threads do not survive a fork
@@ -89,6 +101,39 @@ def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float =
     DetectionInputError
         For an unknown camera or frame, or a bad image (naming the frame and camera).
     """
+    return detect_take_estimators(take, [estimator], threshold, cameras=cameras, frames=frames,
+                                  workers=workers, opener=opener, progress=progress,
+                                  **options)[estimator]
+
+
+def detect_take_estimators(take: Any, estimators: Sequence[str], threshold: str | float = "iterative",
+                           *, cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
+                           workers: int | None = 1, opener: Callable[[], Any] | None = None,
+                           progress: Callable[[int, int], None] | None = None,
+                           **options) -> dict[str, pd.DataFrame]:
+    """Several estimators on every image of a take, each image read (or rendered) once.
+
+    The threshold and the regions are computed once per image and every
+    estimator locates the same blobs, so the tables have the same rows in the
+    same order (only the centre columns differ).
+
+    Parameters
+    ----------
+    estimators : sequence of str
+        Names in ``detect.ESTIMATORS``.
+    take, threshold, cameras, frames, workers, opener, progress, **options
+        As :func:`detect_take`.
+
+    Returns
+    -------
+    dict of str to pandas.DataFrame
+        The detections table of each estimator.
+    """
+    estimators = list(dict.fromkeys(estimators))
+    if not estimators:
+        raise DetectionInputError("no estimator given")
+    for e in estimators:
+        get_estimator(e)  # an unknown name fails here, before any work
     cams = list(take.cameras if cameras is None else cameras)
     unknown = [c for c in cams if c not in take.cameras]
     if unknown:
@@ -97,7 +142,7 @@ def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float =
     missing = sorted(set(frs) - set(take.frames))
     if missing:
         raise DetectionInputError(f"frame(s) {missing[:5]} not in the take")
-    kwargs = dict(options, estimator=estimator, threshold=threshold)
+    kwargs = dict(options, estimators=estimators, threshold=threshold)
     if workers is None:
         try:
             workers = len(os.sched_getaffinity(0))
@@ -112,12 +157,10 @@ def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float =
         results = _frames_in_pool(opener, frs, cams, kwargs, min(workers, len(frs)))
     else:
         results = (_detect_frame(take, f, cams, kwargs) for f in frs)
-    parts = []
-    for k, df in enumerate(results, 1):
-        parts.append(df)
+    parts: dict[str, list] = {e: [] for e in estimators}
+    for k, tables in enumerate(results, 1):
+        for e in estimators:
+            parts[e].append(tables[e])
         if progress is not None:
             progress(k, len(frs))
-    if not parts:
-        return empty_detections()
-    return pd.concat(parts, ignore_index=True)
-
+    return {e: pd.concat(p, ignore_index=True) if p else empty_detections() for e, p in parts.items()}

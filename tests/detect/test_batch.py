@@ -51,3 +51,18 @@ def test_bad_requests_are_named(take):
 def test_no_frames_gives_an_empty_table_with_the_columns(take):
     det = detect_take(take, frames=[])
     assert len(det) == 0 and list(det.columns) == DETECTION_COLUMNS
+
+
+def test_several_estimators_in_one_pass_equal_one_at_a_time(take):
+    from detect.batch import detect_take_estimators
+
+    names = ["grey_com", "ellipse", "two_hypothesis"]
+    many = detect_take_estimators(take, names, frames=[0, 3])
+    assert list(many) == names
+    for name in names:
+        one = detect_take(take, name, frames=[0, 3])
+        pd.testing.assert_frame_equal(many[name], one)
+    with pytest.raises(DetectionInputError, match="estimator"):
+        detect_take_estimators(take, ["nope"])
+    with pytest.raises(DetectionInputError, match="no estimator"):
+        detect_take_estimators(take, [])
