@@ -4,6 +4,15 @@ The viewer is rerun's own ``rerun`` executable: the one on ``PATH``, else the on
 the rerun-sdk wheel bundles (``rerun_cli``, what ``python -m rerun`` runs), else
 ``RERUN_CLI_PATH``. Without a display (no ``DISPLAY`` or ``WAYLAND_DISPLAY`` on
 Linux) the native viewer cannot open: ``--web`` serves the web viewer instead.
+
+The viewer collects anonymous usage data unless told not to. It runs here with
+``CI`` set (:data:`NO_ANALYTICS_ENV`): rerun 0.41's analytics pipeline
+(``re_analytics``) starts nothing when ``CI`` is set, whatever its value, unless
+``FORCE_RERUN_ANALYTICS`` forces it on, which is removed from the viewer's
+environment. ``rerun analytics disable`` turns analytics off for every use of rerun
+on the machine. With ``--web`` the viewer itself runs in the browser (WebAssembly
+served by the local ``rerun``), out of reach of the environment: rerun 0.41's web
+viewer is built with analytics and has no opt-out, so ``mocap view --web`` says so.
 """
 
 from __future__ import annotations
@@ -16,11 +25,20 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["RRD_MAGIC", "NotARecordingError", "check_rrd", "cmd_view", "find_viewer", "register",
-           "viewer_command"]
+__all__ = ["NO_ANALYTICS_ENV", "RRD_MAGIC", "NotARecordingError", "check_rrd", "cmd_view", "find_viewer",
+           "register", "viewer_command", "viewer_env"]
 
 RRD_MAGIC = b"RRF"
 """First bytes of an ``.rrd`` file (``RRF2`` for rerun 0.23 and later)."""
+
+NO_ANALYTICS_ENV = {"CI": "1"}
+"""Set in the viewer's environment: rerun 0.41 sends no analytics when ``CI`` is set."""
+
+_FORCE_ANALYTICS = "FORCE_RERUN_ANALYTICS"  # turns rerun's analytics on even with CI set
+
+WEB_ANALYTICS_NOTE = ("mocap: note: the web viewer runs in your browser, and rerun's web viewer sends "
+                      "anonymous usage data to Rerun (tel.rerun.io) with no switch to turn it off; "
+                      "use the native viewer (without --web) on a machine with a display to avoid it")
 
 INSTALL_HINT = ("install the viewer with `pip install 'rerun-sdk==0.41.*'` (it bundles the `rerun` "
                 "executable) or `cargo install rerun-cli --locked --version 0.41.0`, then run "
@@ -82,9 +100,17 @@ def viewer_command(viewer: str, path: Path, web: bool = False) -> list[str]:
     return [viewer, *(["--serve-web"] if web else []), str(path)]
 
 
+def viewer_env(base: dict[str, str] | None = None) -> dict[str, str]:
+    """The viewer's environment: ``base`` (default ``os.environ``) with rerun's analytics off."""
+    env = dict(os.environ if base is None else base)
+    env.pop(_FORCE_ANALYTICS, None)
+    env.update(NO_ANALYTICS_ENV)
+    return env
+
+
 def _launch(command: list[str]) -> int:
-    """Run the viewer until it is closed; its exit status."""
-    return subprocess.call(command)
+    """Run the viewer, without analytics, until it is closed; its exit status."""
+    return subprocess.call(command, env=viewer_env())
 
 
 def cmd_view(args: argparse.Namespace) -> int:
@@ -100,6 +126,8 @@ def cmd_view(args: argparse.Namespace) -> int:
               f"display and run `rerun {path}` there", file=sys.stderr)
         return 1
     command = viewer_command(viewer, path, args.web)
+    if args.web:
+        print(WEB_ANALYTICS_NOTE, file=sys.stderr)
     print("opening " + " ".join(command))
     return _launch(command)
 

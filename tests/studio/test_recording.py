@@ -268,3 +268,87 @@ def test_points_without_tracks_draw_no_strips(tmp_path):
     rec = read_recording(write_recording(tmp_path / "p.rrd", _rig(), fps=FPS, points=pts))
     assert "/world/tracks" not in rec
     assert [len(v) for v in rec["/world/points"].column("Points3D:positions").to_pylist()] == [1, 1]
+
+
+def _counts_per_frame(table, column="Points2D:positions"):
+    return dict(zip(table.column("frame").to_pylist(), [len(v) for v in table.column(column).to_pylist()]))
+
+
+def test_a_frame_without_detections_clears_the_camera(tmp_path):
+    # cam1 sees nothing in frame 1, no camera sees anything in frame 3 (a frame of the images only);
+    # cam1's occluded blob of frame 0 must not stay on screen in frames 1-3
+    rig = _rig()
+    det = pd.DataFrame({"frame": [0, 0, 1, 2, 2], "camera": ["cam0", "cam1", "cam0", "cam0", "cam1"],
+                        "x": [10.0, 30.0, 11.0, 12.0, 32.0], "y": [20.0, 40.0, 21.0, 22.0, 42.0],
+                        "occluded": [False, True, False, False, False],
+                        "x_alt": [np.nan, 33.0, np.nan, np.nan, np.nan],
+                        "y_alt": [np.nan, 40.0, np.nan, np.nan, np.nan]})
+    pts = pd.DataFrame({"frame": [0, 2], "point": [0, 0], "x": [0.0, 0.2], "y": 0.0, "z": 1.0, "track": 4})
+    blank = np.zeros((SIZE[1], SIZE[0]), np.uint8)
+    images = [(f, {c: blank for c in rig.names}) for f in range(4)]
+    rec = read_recording(write_recording(tmp_path / "gaps.rrd", rig, fps=FPS, images=images,
+                                         detections={"grey_com": det}, points=pts, bar=pts))
+    cam = "/world/cams/{}/detections/grey_com"
+    assert _counts_per_frame(rec[cam.format("cam0")]) == {0: 1, 1: 1, 2: 1, 3: 0}
+    assert _counts_per_frame(rec[cam.format("cam1")]) == {0: 1, 1: 0, 2: 1, 3: 0}
+    np.testing.assert_allclose(_cells(rec[cam.format("cam1")], "Points2D:positions")[2],
+                               [[32.0 + PIXEL_OFFSET, 42.0 + PIXEL_OFFSET]], atol=1e-4)
+    occ = "/world/cams/cam1/occlusion/grey_com/"
+    assert _counts_per_frame(rec[occ + "hypotheses"]) == {0: 2, 1: 0, 2: 0, 3: 0}
+    assert _counts_per_frame(rec[occ + "links"], "LineStrips2D:strips") == {0: 1, 1: 0, 2: 0, 3: 0}
+    assert _counts_per_frame(rec[occ + "chosen"]) == {0: 1, 1: 0, 2: 0, 3: 0}
+    assert "/world/cams/cam0/occlusion/grey_com/hypotheses" not in rec  # never occluded: no entity
+    assert _counts_per_frame(rec["/world/points"], "Points3D:positions") == {0: 1, 1: 0, 2: 1, 3: 0}
+    assert _counts_per_frame(rec["/world/bar"], "LineStrips3D:strips") == {0: 1, 1: 0, 2: 1, 3: 0}
+    assert all(len(set(t.column("frame").to_pylist())) == t.num_rows  # one row a frame: no ambiguity
+               for k, t in rec.items() if "frame" in t.column_names)
+
+
+def test_a_take_logged_in_pieces_clears_only_each_pieces_frames(tmp_path):
+    rig = _rig()
+    piece0 = pd.DataFrame({"frame": [0, 0], "camera": ["cam0", "cam1"], "x": [5.0, 6.0], "y": 7.0})
+    piece1 = pd.DataFrame({"frame": [1], "camera": ["cam0"], "x": [8.0], "y": 9.0})
+    with RecordingWriter(tmp_path / "pieces.rrd", rig, fps=FPS, frames=range(2)) as w:
+        w.log_detections(piece0, "grey_com", frames=[0])
+        w.log_detections(piece1, "grey_com", frames=[1])
+        with pytest.raises(RecordingError, match="frames must be a 1-D sequence of integer"):
+            w.log_detections(piece1, "grey_com", frames=[0.5])
+    rec = read_recording(tmp_path / "pieces.rrd")
+    assert _counts_per_frame(rec["/world/cams/cam1/detections/grey_com"]) == {0: 1, 1: 0}
+    assert rec["/world/cams/cam1/detections/grey_com"].num_rows == 2
+    np.testing.assert_allclose(_cells(rec["/world/cams/cam0/detections/grey_com"], "Points2D:positions")[1],
+                               [[8.0 + PIXEL_OFFSET, 9.0 + PIXEL_OFFSET]], atol=1e-4)
+    with pytest.raises(RecordingError, match="frames"):
+        RecordingWriter(tmp_path / "bad.rrd", rig, fps=FPS, frames=[[0, 1]])
+    assert not (tmp_path / "bad.rrd").exists()
+
+
+def test_the_viewer_runs_without_analytics(monkeypatch, tmp_path):
+    # rerun 0.41's analytics pipeline starts nothing when CI is set (unless FORCE_RERUN_ANALYTICS)
+    from studio import cmd_view
+
+    monkeypatch.setenv("FORCE_RERUN_ANALYTICS", "1")
+    monkeypatch.delenv("CI", raising=False)
+    seen = {}
+    monkeypatch.setattr(cmd_view.subprocess, "call", lambda command, env: seen.update(env=env) or 0)
+    assert cmd_view._launch(["rerun", str(tmp_path / "take.rrd")]) == 0
+    assert seen["env"]["CI"] == "1" and "FORCE_RERUN_ANALYTICS" not in seen["env"]
+    assert seen["env"]["PATH"] == cmd_view.os.environ["PATH"]  # the rest of the environment kept
+    assert cmd_view.viewer_env({"HOME": "/h"}) == {"HOME": "/h", "CI": "1"}
+
+
+def test_the_web_viewer_warns_that_the_browser_side_sends_usage_data(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    from studio import cmd_view
+
+    rrd = write_recording(tmp_path / "w.rrd", _rig(), fps=FPS)
+    monkeypatch.setattr(cmd_view, "find_viewer", lambda: "rerun")
+    monkeypatch.setattr(cmd_view, "_launch", lambda command: 0)
+    p = argparse.ArgumentParser()
+    cmd_view.register(p.add_subparsers())
+    for argv, warned in ((["view", str(rrd), "--web"], True), (["view", str(rrd)], False)):
+        monkeypatch.setattr(cmd_view, "has_display", lambda: True)
+        args = p.parse_args(argv)
+        assert args.func(args) == 0
+        assert ("tel.rerun.io" in capsys.readouterr().err) is warned
