@@ -1,1 +1,59 @@
-"""triangulate: placeholder package; its stage is built by a later issue."""
+"""triangulate: 2D centres of many views -> 3D points.
+
+- :func:`triangulate` / :func:`triangulate_full`: labelled points,
+  ``(n_cams, N, 2)`` px with NaN = unseen -> ``(N, 3)`` m, batched linear
+  solution and Gauss-Newton refinement, RMS, views used, covariance, an
+  optional robust choice of views.
+- :func:`reconstruct`: unlabelled blobs of one or many frames -> the 3D
+  points table, each blob used at most once, ghosts suppressed, occluded
+  blobs' two centres decided by the other views.
+- :func:`resolve_hypotheses`: labelled points whose views may offer two centres.
+- :func:`triangulate_spheres`, :func:`correct_eccentricity`: the sphere
+  image's perspective eccentricity removed.
+- :func:`track_points` (:mod:`triangulate.tracks`): 3D points linked into
+  trajectories, gaps filled, tracks labelled with :class:`MarkerSet` s.
+- :func:`write_c3d`, :func:`write_trc` (:mod:`triangulate.export`): C3D and
+  TRC files for biomechanics tools.
+"""
+
+from triangulate.correspond import POINT_COLUMNS, ReconstructOptions, match_frame, reconstruct
+from triangulate.eccentricity import correct_eccentricity, eccentricity_px, triangulate_spheres
+from triangulate.export import read_c3d, read_trc, write_c3d, write_trc
+from triangulate.hypotheses import HypothesisChoice, choose_hypotheses, resolve_hypotheses
+from triangulate.linear import (
+                                STATUS,
+                                RigArrays,
+                                Triangulation,
+                                TriangulationInputError,
+                                rig_arrays,
+                                triangulate,
+                                triangulate_full,
+)
+from triangulate.tracks import MarkerSet, TrackerConfig, track_points
+
+__all__ = [
+    "POINT_COLUMNS",
+    "STATUS",
+    "TrackerConfig",
+    "HypothesisChoice",
+    "MarkerSet",
+    "ReconstructOptions",
+    "RigArrays",
+    "Triangulation",
+    "TriangulationInputError",
+    "choose_hypotheses",
+    "correct_eccentricity",
+    "eccentricity_px",
+    "match_frame",
+    "read_c3d",
+    "read_trc",
+    "reconstruct",
+    "resolve_hypotheses",
+    "rig_arrays",
+    "triangulate",
+    "triangulate_full",
+    "track_points",
+    "triangulate_spheres",
+    "write_c3d",
+    "write_trc",
+]

@@ -1,0 +1,173 @@
+"""Unlabelled reconstruction: shuffled blobs of several views, spurious ones among them."""
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from datasets.rigs import default_studio
+from detect.core import empty_detections
+from triangulate import POINT_COLUMNS, TriangulationInputError, reconstruct
+
+RIG = default_studio()
+
+
+def _scene(rng, n_markers, n_frames, noise_px=0.05, spurious_per_view=3, hide=0.15, two_view=0):
+    """Detections of random markers (shuffled, with spurious blobs) and the truth.
+
+    Each camera misses a marker with probability ``hide``; the first
+    ``two_view`` markers of a frame are seen by two cameras only (90 or 135
+    degrees apart).
+
+    Returns the detections table (with a ``marker`` column, -1 for spurious
+    blobs) and the markers, (n_frames, n_markers, 3) m.
+    """
+    rows = []
+    X = np.empty((n_frames, n_markers, 3))
+    for f in range(n_frames):
+        r = 1.2 * np.sqrt(rng.uniform(0, 1, n_markers))
+        a = rng.uniform(0, 2 * np.pi, n_markers)
+        X[f] = np.column_stack([r * np.cos(a), r * np.sin(a), rng.uniform(0.1, 2.0, n_markers)])
+        p = RIG.project(X[f]) + rng.normal(0, noise_px, (len(RIG), n_markers, 2))
+        seen = rng.random((len(RIG), n_markers)) > hide
+        c0 = rng.integers(0, len(RIG), two_view)
+        seen[:, :two_view] = False
+        seen[c0, np.arange(two_view)] = True
+        seen[(c0 + rng.integers(2, 4, two_view)) % len(RIG), np.arange(two_view)] = True
+        for c, cam in enumerate(RIG):
+            keep = seen[c] & cam.in_image(p[c])
+            k = rng.poisson(spurious_per_view)
+            xs = rng.uniform(0, cam.width - 1, k)
+            ys = rng.uniform(0, cam.height - 1, k)
+            rows.append(pd.DataFrame({
+                "frame": f, "camera": cam.name,
+                "x": np.r_[p[c, keep, 0], xs], "y": np.r_[p[c, keep, 1], ys],
+                "marker": np.r_[np.flatnonzero(keep), np.full(k, -1)]}))
+    det = pd.concat(rows, ignore_index=True).sample(frac=1.0, random_state=int(rng.integers(1 << 30)))
+    return det.reset_index(drop=True), X
+
+
+def _truth_views(det, n_frames, n_markers):
+    """Number of cameras that saw each marker, (n_frames, n_markers)."""
+    m = det[det.marker >= 0]
+    n = np.zeros((n_frames, n_markers), dtype=int)
+    np.add.at(n, (m.frame.to_numpy(), m.marker.to_numpy()), 1)
+    return n
+
+
+def _markers_of(pts, det):
+    """Marker of each point's blobs (n_points, n_cams), -2 unused, and the point's marker."""
+    blobs = pts[[f"blob_{n}" for n in RIG.names]].to_numpy()
+    ids = np.where(blobs >= 0, det.marker.to_numpy()[np.maximum(blobs, 0)], -2)
+    first = np.array([r[r > -2][0] for r in ids], dtype=int)
+    pure = np.all((ids == first[:, None]) | (ids == -2), axis=1) & (first >= 0)
+    return blobs, first, pure
+
+
+@pytest.mark.parametrize("min_views", [2, 3])
+def test_shuffled_blobs_with_spurious_ones(min_views):
+    rng = np.random.default_rng(0)
+    n_frames, n_markers = 3, 40
+    det, X = _scene(rng, n_markers, n_frames, hide=0.3, two_view=4)
+    pts = reconstruct(RIG, det, min_views=min_views)
+    assert list(pts.columns[:7]) == POINT_COLUMNS
+    views = _truth_views(det, n_frames, n_markers)
+    blobs, first, pure = _markers_of(pts, det)
+    # Each point's blobs are one marker's (no spurious blob, no mixing), each blob used once.
+    if min_views == 3:
+        assert pure.all()
+    else:  # chance pairs of spurious blobs can make a two-view ghost: rarely
+        assert (~pure).sum() <= 1 and (pts.n_cams[~pure] == 2).all()
+    used = blobs[blobs >= 0]
+    assert len(used) == len(np.unique(used))
+    assert np.array_equal(pts.n_cams.to_numpy(), (blobs >= 0).sum(axis=1))
+    # Every marker seen by min_views or more cameras is found, once, with all its blobs.
+    got = set(zip(pts.frame[pure], first[pure]))
+    want = {(f, m) for f, m in zip(*np.nonzero(views >= min_views))}
+    assert got == want and pure.sum() == len(want)
+    assert (views == 2).sum() >= 3  # the two-view case is exercised
+    fp = pts.frame.to_numpy()[pure]
+    assert np.array_equal(pts.n_cams.to_numpy()[pure], views[fp, first[pure]])
+    # Positions within the noise: 0.05 px is about 0.2 mm at 4.5 m.
+    err = np.linalg.norm(pts[["x", "y", "z"]].to_numpy()[pure] - X[fp, first[pure]], axis=1)
+    many = pts.n_cams.to_numpy()[pure] >= 3
+    assert np.sqrt(np.mean(err[many] ** 2)) < 2e-4
+    assert err.max() < 1e-3
+    assert pts.rms_px.max() < 0.3
+    assert (pts.groupby("frame").point.apply(lambda s: list(s) == list(range(len(s))))).all()
+
+
+def test_noise_free_blobs_give_exact_points():
+    rng = np.random.default_rng(3)
+    det, X = _scene(rng, 25, 1, noise_px=0.0, spurious_per_view=0, hide=0.0)
+    pts = reconstruct(RIG, det)
+    first = det.marker.to_numpy()[pts.blob_cam0.to_numpy()]
+    assert len(pts) == 25 and (pts.n_cams == 8).all()
+    assert np.abs(pts[["x", "y", "z"]].to_numpy() - X[0, first]).max() < 1e-9
+
+
+def test_bad_input_and_empty_frames():
+    rng = np.random.default_rng(4)
+    det, _ = _scene(rng, 5, 1)
+    bad = det.copy()
+    bad.loc[0, "camera"] = "cam9"
+    with pytest.raises(TriangulationInputError, match=r"\['cam9'\].*rig does not have"):
+        reconstruct(RIG, bad)
+    with pytest.raises(TriangulationInputError, match="lack column"):
+        reconstruct(RIG, det.drop(columns="y"))
+    with pytest.raises(TriangulationInputError, match="unknown option"):
+        reconstruct(RIG, det, tolerance=1.0)
+    with pytest.raises(TriangulationInputError, match="tol_px"):
+        reconstruct(RIG, det, tol_px=-1.0)
+    # No detections at all, and the detector's own empty table.
+    for empty in (det.iloc[:0], empty_detections()):
+        out = reconstruct(RIG, empty)
+        assert len(out) == 0 and list(out.columns[:7]) == POINT_COLUMNS
+    # A frame seen by one camera only gives no point (never an invented one).
+    one = det[det.camera == "cam2"]
+    assert len(reconstruct(RIG, one)) == 0
+    # Frames without points are listed in attrs.
+    two = pd.concat([det, one.assign(frame=7)], ignore_index=True)
+    out = reconstruct(RIG, two)
+    assert set(out.frame) == {0} and out.attrs["frames"] == [0, 7]
+
+
+def test_a_rendered_walk_frame():
+    """One frame of the simulated walk, rendered and detected: every marker found, no ghost."""
+    from scipy.spatial import cKDTree
+
+    from datasets.simulate import simulated_take
+    from detect.batch import detect_take
+
+    take = simulated_take("walk", frames=1, seed=5)
+    det = detect_take(take, "two_hypothesis")
+    pts = reconstruct(take.rig, det)
+    t3 = take.truth3d
+    d, i = cKDTree(t3[["x", "y", "z"]].to_numpy()).query(pts[["x", "y", "z"]].to_numpy())
+    assert (d < 0.005).all()  # no ghost
+    found = t3.marker.to_numpy()[i]
+    assert len(set(found)) == len(found)
+    assert len(found) >= 0.97 * len(t3)  # every walker marker is seen by 3 or more cameras
+    assert np.median(d) < 1e-4 and np.sqrt(np.mean(d**2)) < 3e-4
+
+
+_ORDER_SCENE = _scene(np.random.default_rng(7), 20, 1, spurious_per_view=2, two_view=2)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_the_order_of_the_blobs_does_not_matter(seed):
+    det, _ = _ORDER_SCENE
+    ref = reconstruct(RIG, det)
+    perm = np.random.default_rng(seed).permutation(len(det))
+    out = reconstruct(RIG, det.iloc[perm].reset_index(drop=True))
+    key = [f"blob_{n}" for n in RIG.names]
+    # The same blobs make the same points (row positions mapped back through the permutation).
+    back = np.where(out[key].to_numpy() >= 0, perm[np.maximum(out[key].to_numpy(), 0)], -1)
+    a = sorted(map(tuple, ref[key].to_numpy()))
+    b = sorted(map(tuple, back))
+    assert a == b
+    xyz_ref = ref.set_index(key)[["x", "y", "z"]].sort_index().to_numpy()
+    xyz = out.assign(**dict(zip(key, back.T))).set_index(key)[["x", "y", "z"]].sort_index().to_numpy()
+    assert np.abs(xyz - xyz_ref).max() < 1e-9

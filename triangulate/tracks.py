@@ -1,0 +1,794 @@
+"""Trajectories: link 3D points frame to frame, fill short gaps, label with marker sets.
+
+The input is the 3D points table of design.md (``frame``, ``point``, ``x``,
+``y``, ``z`` in metres, ``n_cams``, ``rms_px``, and any other per-point
+columns, such as the blobs each point used). :func:`link_tracks` adds a
+``track`` column: each track follows one marker through the take, across
+brief occlusions. :func:`fill_gaps` adds interpolated rows for the frames a
+track misses (``filled = True``). :func:`label_tracks` adds a ``label``
+column from :class:`MarkerSet` s, named lists of markers with known
+inter-marker distances (a calibration wand, the study's bar, a rigid
+cluster). :func:`track_points` does all three.
+
+Linking, per frame, in tiers (each one ``scipy.optimize.linear_sum_assignment``
+on the points the previous tiers left, cost = distance to the prediction
+divided by that track's gate, pairs beyond the gate refused):
+
+1. tracks seen in the previous frame, predicted at constant velocity,
+   gate ``gate_m + accel_max_mps2 * dt**2 / 2``;
+2. confirmed tracks (``min_length`` points or more) lost for up to
+   ``max_missed`` frames, predicted at constant velocity across the gap, the
+   gate ``gate_m * k + accel_max_mps2 * (k dt)**2 / 2`` growing with the
+   ``k`` frames since last seen, so a marker hidden briefly keeps its track
+   (younger tracks may skip one frame only);
+3. tracks seen once (no velocity yet) in one of the two previous frames,
+   gate ``gate_m + speed_max_mps * k dt`` (a ghost rarely lines up twice);
+4. every point still free starts a new track.
+
+Every gate is at most ``max_gate_m``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+from scipy.interpolate import CubicSpline
+from scipy.optimize import linear_sum_assignment
+
+__all__ = [
+    "MarkerSet",
+    "TrackerConfig",
+    "TrackingError",
+    "fill_gaps",
+    "label_tracks",
+    "link_tracks",
+    "track_points",
+    "trajectories",
+    "Trajectories",
+]
+
+log = logging.getLogger(__name__)
+
+_XYZ = ["x", "y", "z"]
+_REFUSED = 1e6  # assignment cost of a pair outside its gate (finite: scipy needs a feasible matrix)
+
+
+class TrackingError(ValueError):
+    """A points table, a setting or a marker set that tracking cannot use."""
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Settings of :func:`link_tracks` and :func:`fill_gaps`.
+
+    Attributes
+    ----------
+    gate_m : float
+        Distance from the prediction always accepted, metres: covers the
+        reconstruction noise (about 1 mm) and small glitches.
+    accel_max_mps2 : float
+        Largest sustained acceleration of a marker, m/s^2: on the real
+        Qualisys walk, constant-velocity extrapolation over 25 to 100 ms
+        misses by up to what 60 to 200 m/s^2 would give (99th percentile
+        40 to 70). The gate of a track ``k`` frames after it was last seen
+        is ``gate_m * k + accel_max_mps2 * (k dt)**2 / 2``.
+    max_gate_m : float
+        Largest gate, metres, however long a track has been lost.
+    speed_max_mps : float
+        Largest speed, m/s: the gate of a track seen only once (whose
+        velocity is unknown) is ``gate_m + speed_max_mps * k dt``.
+    max_missed : int
+        Frames a track may go unseen and still take a point again.
+    min_length : int
+        Tracks with fewer measured points than this get ``track = -1``
+        (spurious points, ghosts).
+    max_gap : int
+        Longest run of missing frames :func:`fill_gaps` fills, frames.
+    fill : {"spline", "linear"}
+        Interpolation of a gap: a cubic spline through up to ``fill_context``
+        measured frames on each side, or a straight line.
+    fill_context : int
+        Measured frames used on each side of a gap by the spline.
+    """
+
+    gate_m: float = 0.02
+    accel_max_mps2: float = 100.0
+    max_gate_m: float = 0.15
+    speed_max_mps: float = 8.0
+    max_missed: int = 10
+    min_length: int = 3
+    max_gap: int = 10
+    fill: str = "spline"
+    fill_context: int = 4
+
+    def __post_init__(self) -> None:
+        for name in ("gate_m", "accel_max_mps2", "max_gate_m", "speed_max_mps"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise TrackingError(f"TrackerConfig.{name} must be a positive number, got {v!r}")
+        for name in ("max_missed", "max_gap", "min_length", "fill_context"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= (1 if name == "fill_context" else 0)):
+                raise TrackingError(f"TrackerConfig.{name} must be a non-negative int, got {v!r}")
+        if self.fill not in ("spline", "linear"):
+            raise TrackingError(f"TrackerConfig.fill must be 'spline' or 'linear', got {self.fill!r}")
+
+
+# ---------------------------------------------------------------------- input checks
+def _check_points(points: pd.DataFrame, need: Sequence[str] = ("frame", *_XYZ)) -> None:
+    if not isinstance(points, pd.DataFrame):
+        raise TrackingError(f"points must be a pandas DataFrame, got {type(points).__name__}")
+    missing = [c for c in need if c not in points.columns]
+    if missing:
+        raise TrackingError(f"points table lacks column(s) {missing}; it has {list(points.columns)}")
+    if len(points) and not np.all(np.isfinite(points[_XYZ].to_numpy(np.float64))):
+        raise TrackingError("points table has non-finite x, y or z (drop unreconstructed points first)")
+    frame = points["frame"].to_numpy()
+    if len(frame) and not (np.issubdtype(frame.dtype, np.integer)
+                           or (np.issubdtype(frame.dtype, np.floating) and np.all(frame == np.round(frame)))):
+        raise TrackingError(f"points table's frame column must hold integers, got dtype {frame.dtype}")
+
+
+def _rate(rate_hz: float) -> float:
+    try:
+        r = float(rate_hz)
+    except (TypeError, ValueError):
+        r = np.nan
+    if not (np.isfinite(r) and r > 0):
+        raise TrackingError(f"rate_hz must be positive and finite, got {rate_hz!r}")
+    return r
+
+
+# ---------------------------------------------------------------------- linking
+class _Tracks:
+    """Growing state of all tracks: last position, velocity (m/frame), last frame, count."""
+
+    def __init__(self, capacity: int = 64) -> None:
+        self.n = 0
+        self.pos = np.zeros((capacity, 3))
+        self.vel = np.zeros((capacity, 3))
+        self.last = np.zeros(capacity, dtype=np.int64)
+        self.count = np.zeros(capacity, dtype=np.int64)
+
+    def start(self, p: np.ndarray, frame: int) -> np.ndarray:
+        first, need = self.n, self.n + len(p)
+        if need > len(self.last):  # grow by doubling: amortised O(1) a track
+            cap = max(need, 2 * len(self.last))
+            for name in ("pos", "vel", "last", "count"):
+                old = getattr(self, name)
+                new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
+                new[:first] = old[:first]
+                setattr(self, name, new)
+        self.pos[first:need] = p
+        self.vel[first:need] = 0.0
+        self.last[first:need] = frame
+        self.count[first:need] = 1
+        self.n = need
+        return np.arange(first, need)
+
+    def update(self, ids: np.ndarray, p: np.ndarray, frame: int) -> None:
+        k = (frame - self.last[ids])[:, None]
+        self.vel[ids] = (p - self.pos[ids]) / k
+        self.pos[ids] = p
+        self.last[ids] = frame
+        self.count[ids] += 1
+
+
+def _assign(pred: np.ndarray, gate: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gated optimal assignment of tracks (predictions (T, 3), gates (T,)) to points (N, 3).
+
+    Returns matched track indices and point indices (both into the arguments).
+    """
+    if len(pred) == 0 or len(p) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    d2 = np.sum((pred[:, None, :] - p[None, :, :]) ** 2, axis=2)
+    near = d2 <= (gate * gate)[:, None]
+    per_track, per_point = near.sum(axis=1), near.sum(axis=0)
+    if per_track.max() <= 1 and per_point.max() <= 1:  # no conflict: the gate decides alone
+        return np.nonzero(near)
+    rows, cols = np.flatnonzero(per_track), np.flatnonzero(per_point)
+    sub_near = near[np.ix_(rows, cols)]
+    sub = np.where(sub_near, np.sqrt(d2[np.ix_(rows, cols)]) / gate[rows, None], _REFUSED)
+    r, c = linear_sum_assignment(sub)
+    ok = sub_near[r, c]
+    return rows[r[ok]], cols[c[ok]]
+
+
+def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = TrackerConfig()
+                ) -> pd.DataFrame:
+    """Link 3D points frame to frame into tracks.
+
+    Parameters
+    ----------
+    points : pandas.DataFrame
+        3D points table: ``frame`` (int) and ``x``, ``y``, ``z`` (float, m,
+        finite), one row per point, any other columns; any row order.
+    rate_hz : float
+        Frame rate, Hz (frame numbers are ``rate_hz`` per second).
+    config : TrackerConfig
+        Gates, how long a lost track waits, shortest track kept.
+
+    Returns
+    -------
+    pandas.DataFrame
+        ``points`` sorted by frame (then by its original order), with a new
+        ``track`` column (int64): the same number for the points of one
+        marker, numbered 0, 1, ... in order of first appearance; -1 for
+        points of tracks shorter than ``config.min_length``.
+
+    Raises
+    ------
+    TrackingError
+        If a column is missing, a frame is not an integer, a coordinate is
+        not finite, or ``rate_hz`` is not positive.
+
+    Examples
+    --------
+    >>> pts = pd.DataFrame({"frame": [0, 0, 1, 1], "x": [0.0, 1.0, 1.001, 0.001],
+    ...                     "y": 0.0, "z": 1.0})
+    >>> link_tracks(pts, 100.0, TrackerConfig(min_length=1))["track"].tolist()
+    [0, 1, 1, 0]
+    """
+    _check_points(points)
+    dt = 1.0 / _rate(rate_hz)
+    out = points.sort_values("frame", kind="stable").reset_index(drop=True)
+    frames = out["frame"].to_numpy(np.int64)
+    xyz = out[_XYZ].to_numpy(np.float64)
+    track = np.full(len(out), -1, dtype=np.int64)
+    state = _Tracks()
+    starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]]) if len(frames) else []
+    stops = np.r_[starts[1:], len(frames)] if len(frames) else []
+    cfg = config
+    alive = np.zeros(0, dtype=np.int64)  # tracks that may still take a point
+    confirm = max(cfg.min_length, 2)
+    for a, b in zip(starts, stops):
+        f = int(frames[a])
+        p = xyz[a:b]
+        free = np.arange(b - a)
+        k = f - state.last[alive]  # frames since each track was last seen
+        count = state.count[alive]
+        confirmed = count >= confirm
+        live = np.where(confirmed, k <= cfg.max_missed + 1, k <= 2)
+        alive, k, count, confirmed = alive[live], k[live], count[live], confirmed[live]
+        tiers = ((count >= 2) & (k == 1), (k > 1) & (confirmed | (count >= 2)), (count == 1))
+        for tier, mask in enumerate(tiers):
+            sel = np.flatnonzero(mask)
+            if len(sel) == 0 or len(free) == 0:
+                continue
+            ids, kt = alive[sel], k[sel].astype(np.float64)
+            pred = state.pos[ids] + state.vel[ids] * kt[:, None]
+            if tier < 2:
+                gate = cfg.gate_m * kt + 0.5 * cfg.accel_max_mps2 * (kt * dt) ** 2
+            else:
+                gate = cfg.gate_m + cfg.speed_max_mps * kt * dt
+            gate = np.minimum(gate, cfg.max_gate_m)
+            ti, pi = _assign(pred, gate, p[free])
+            state.update(ids[ti], p[free[pi]], f)
+            track[a + free[pi]] = ids[ti]
+            keep = np.ones(len(free), dtype=bool)
+            keep[pi] = False
+            free = free[keep]
+        if len(free):
+            new = state.start(p[free], f)
+            track[a + free] = new
+            alive = np.concatenate([alive, new])
+    # Drop short tracks, renumber the rest 0.. in order of first appearance.
+    keep = state.count[:state.n] >= max(cfg.min_length, 1)
+    ok = track >= 0
+    ok[ok] = keep[track[ok]]
+    _, first = np.unique(track[ok], return_index=True)
+    order = track[ok][np.sort(first)]
+    renum = np.full(state.n, -1, dtype=np.int64)
+    renum[order] = np.arange(len(order))
+    out["track"] = np.where(ok, renum[np.maximum(track, 0)], -1)
+    log.info("linked %d points of %d frames into %d tracks (%d points left out)", len(out),
+             len(starts), len(order), int((~ok).sum()))
+    return out
+
+
+# ---------------------------------------------------------------------- trajectories
+@dataclass(frozen=True, eq=False)
+class Trajectories:
+    """Tracks as arrays: one column per track (or label), one row per frame.
+
+    Attributes
+    ----------
+    frames : (n_frames,) int64
+        Frame numbers, consecutive from the first to the last frame of the table.
+    names : tuple of str
+        One per column: the label where the tracks are labelled, else ``"track<N>"``.
+    tracks : tuple of tuple of int
+        The track numbers merged into each column (several for a label whose
+        marker was tracked in pieces).
+    positions : (n_frames, n_markers, 3) float64
+        Metres; NaN where the marker is missing.
+    filled : (n_frames, n_markers) bool
+        True where the position was interpolated by :func:`fill_gaps`.
+    """
+
+    frames: np.ndarray
+    names: tuple[str, ...]
+    tracks: tuple[tuple[int, ...], ...]
+    positions: np.ndarray
+    filled: np.ndarray
+
+    def __post_init__(self) -> None:
+        frames = np.asarray(self.frames)
+        pos = np.asarray(self.positions, dtype=np.float64)
+        filled = np.asarray(self.filled, dtype=bool)
+        names = tuple(str(n) for n in self.names)
+        shape = (len(frames), len(names))
+        if frames.ndim != 1 or (len(frames) and not np.issubdtype(frames.dtype, np.integer)):
+            raise TrackingError(f"Trajectories.frames must be a 1-D integer array, got {frames.dtype} "
+                                f"of shape {frames.shape}")
+        if pos.shape != (*shape, 3) or filled.shape != shape or len(self.tracks) != len(names):
+            raise TrackingError(f"Trajectories: {len(frames)} frames and {len(names)} names need positions "
+                                f"{(*shape, 3)}, filled {shape} and {len(names)} track tuples; got "
+                                f"{pos.shape}, {filled.shape} and {len(self.tracks)}")
+        object.__setattr__(self, "frames", frames.astype(np.int64))
+        object.__setattr__(self, "names", names)
+        object.__setattr__(self, "positions", pos)
+        object.__setattr__(self, "filled", filled)
+
+
+def trajectories(points: pd.DataFrame, by: str = "auto", order: Sequence[str] = ()) -> Trajectories:
+    """Arrange a tracked points table as (n_frames, n_markers, 3) trajectories.
+
+    Parameters
+    ----------
+    points : pandas.DataFrame
+        Output of :func:`link_tracks` (or :func:`fill_gaps` /
+        :func:`label_tracks`); rows with ``track = -1`` are left out.
+    by : {"auto", "track", "label"}
+        One column per track, or per label (tracks of one label merged; the
+        labels ordered by their first frame, then by name; then unlabelled
+        tracks one column each, by track number); ``"auto"`` uses labels
+        when the table has a ``label`` column.
+    order : sequence of str
+        Labels to put first, in this order (for example a marker set's);
+        labels not in the table are skipped.
+
+    Returns
+    -------
+    Trajectories
+
+    Raises
+    ------
+    TrackingError
+        If the table has no ``track`` column, or two rows of one column fall
+        on the same frame.
+    """
+    _check_points(points, ("frame", "track", *_XYZ))
+    if by not in ("auto", "track", "label"):
+        raise TrackingError(f"by must be 'auto', 'track' or 'label', got {by!r}")
+    use_label = "label" in points.columns if by == "auto" else by == "label"
+    if use_label and "label" not in points.columns:
+        raise TrackingError("by='label' needs a 'label' column (see label_tracks)")
+    df = points[points["track"].to_numpy() >= 0].sort_values("frame", kind="stable")
+    trk = df["track"].to_numpy(np.int64)
+    lab = (df["label"].fillna("").astype(str).to_numpy(object) if use_label
+           else np.full(len(df), "", dtype=object))
+    is_lab = lab != ""
+    # Columns: labels by first frame (then name), then unlabelled tracks in track order.
+    lab_names, lab_first, lab_col = np.unique(lab[is_lab].astype(str), return_index=True,
+                                              return_inverse=True)
+    first_frame = df["frame"].to_numpy(np.int64)[is_lab][lab_first]
+    wanted = {str(s): i for i, s in enumerate(order)}
+    key = np.array([wanted.get(s, len(wanted)) for s in lab_names], dtype=np.int64)
+    rank = np.empty(len(lab_names), dtype=np.int64)
+    rank[np.lexsort((first_frame, key))] = np.arange(len(lab_names))  # ties: by name
+    trk_ids, trk_col = np.unique(trk[~is_lab], return_inverse=True)
+    col = np.empty(len(df), dtype=np.int64)
+    col[is_lab] = rank[lab_col]
+    col[~is_lab] = len(lab_names) + trk_col
+    names = tuple(str(s) for s in lab_names[np.argsort(rank)]) + tuple(f"track{t}" for t in trk_ids)
+    fr = df["frame"].to_numpy(np.int64)
+    lo, hi = (int(fr.min()), int(fr.max())) if len(fr) else (0, -1)
+    frames = np.arange(lo, hi + 1, dtype=np.int64)
+    pos = np.full((len(frames), len(names), 3), np.nan)
+    row = fr - lo
+    flat = row * len(names) + col
+    if len(np.unique(flat)) != len(flat):
+        raise TrackingError("two points of one trajectory fall on the same frame")
+    pos[row, col] = df[_XYZ].to_numpy(np.float64)
+    filled = np.zeros(pos.shape[:2], dtype=bool)
+    if "filled" in df.columns:
+        filled[row, col] = df["filled"].to_numpy(bool)
+    pairs = np.unique(np.column_stack([col, trk]), axis=0)  # (column, track), sorted by column
+    split = np.split(pairs[:, 1], np.flatnonzero(np.diff(pairs[:, 0])) + 1) if len(pairs) else []
+    members = tuple(tuple(int(t) for t in s) for s in split)
+    return Trajectories(frames, names, members, pos, filled)
+
+
+# ---------------------------------------------------------------------- gap filling
+def _gaps(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Interior runs of False in a (n,) bool: their starts and stops (exclusive)."""
+    edges = np.diff(valid.astype(np.int8))
+    starts, stops = np.flatnonzero(edges == -1) + 1, np.flatnonzero(edges == 1) + 1
+    if len(stops) and (len(starts) == 0 or stops[0] < starts[0]):
+        stops = stops[1:]
+    return starts[:len(stops)], stops
+
+
+def fill_gaps(points: pd.DataFrame, config: TrackerConfig = TrackerConfig()) -> pd.DataFrame:
+    """Interpolate each track across its gaps of at most ``config.max_gap`` frames.
+
+    Parameters
+    ----------
+    points : pandas.DataFrame
+        Output of :func:`link_tracks`: ``frame``, ``track``, ``x``, ``y``,
+        ``z`` (m), any other columns.
+    config : TrackerConfig
+        ``max_gap``, ``fill`` (spline or linear) and ``fill_context``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The table with a ``filled`` column (bool): False on the measured
+        rows, True on one new row per filled frame and track, sorted by
+        frame then track. New rows have ``point = -1``, ``n_cams = 0``,
+        ``rms_px = NaN``, -1 in other integer columns, NaN or missing
+        elsewhere. Gaps longer than ``max_gap`` stay gaps; tracks are never
+        extended past their first or last measured frame.
+
+    Raises
+    ------
+    TrackingError
+        If the ``track`` column is missing.
+    """
+    _check_points(points, ("frame", "track", *_XYZ))
+    df = points.copy()
+    df["filled"] = df["filled"].to_numpy(bool) if "filled" in df.columns else False
+    tr = trajectories(df, by="track")
+    new_rows = []
+    ctx = config.fill_context
+    for c, members in enumerate(tr.tracks):
+        valid = np.isfinite(tr.positions[:, c, 0])
+        starts, stops = _gaps(valid)
+        short = (stops - starts) <= config.max_gap
+        if not short.any():
+            continue
+        t_ok = np.flatnonzero(valid)
+        xyz_ok = tr.positions[t_ok, c]
+        for a, b in zip(starts[short], stops[short]):
+            t_new = np.arange(a, b)
+            if config.fill == "linear" or len(t_ok) < 4:
+                xyz = np.column_stack([np.interp(t_new, t_ok, xyz_ok[:, i]) for i in range(3)])
+            else:
+                i0 = np.searchsorted(t_ok, a)  # first measured frame after the gap
+                sel = slice(max(i0 - ctx, 0), min(i0 + ctx, len(t_ok)))
+                xyz = CubicSpline(t_ok[sel], xyz_ok[sel], axis=0)(t_new)
+            new_rows.append((tr.frames[t_new], np.full(len(t_new), members[0]), xyz))
+    if new_rows:
+        fr, trk, xyz = (np.concatenate(v) for v in zip(*new_rows))
+        add = pd.DataFrame({"frame": fr, "track": trk, "x": xyz[:, 0], "y": xyz[:, 1],
+                            "z": xyz[:, 2], "filled": True})
+        for col in df.columns:
+            if col in add.columns:
+                continue
+            dtype = df[col].dtype
+            if col == "point" or pd.api.types.is_integer_dtype(dtype):
+                add[col] = np.zeros(len(add), dtype=dtype) if col == "n_cams" else \
+                    np.full(len(add), -1, dtype=dtype)
+            elif pd.api.types.is_bool_dtype(dtype):
+                add[col] = False
+            elif pd.api.types.is_float_dtype(dtype):
+                add[col] = np.nan
+        for col in add.columns:  # keep the table's dtypes where the new rows allow it
+            if col in df.columns and add[col].dtype != df[col].dtype:
+                try:
+                    add[col] = add[col].astype(df[col].dtype)
+                except (TypeError, ValueError):
+                    pass
+        df = pd.concat([df, add[[c for c in df.columns if c in add.columns]]], ignore_index=True)
+    df = df.sort_values(["frame", "track"], kind="stable").reset_index(drop=True)
+    log.info("filled %d frames in gaps of at most %d frames", int(df["filled"].sum()), config.max_gap)
+    return df
+
+
+# ---------------------------------------------------------------------- marker sets
+@dataclass(frozen=True, eq=False)
+class MarkerSet:
+    """A named list of markers with the distances expected between them.
+
+    Attributes
+    ----------
+    name : str
+        E.g. ``"wand"``.
+    labels : tuple of str
+        One per marker, unique across the marker sets used together.
+    distances_m : (n, n) float64
+        Expected distance between markers ``i`` and ``j``, metres; symmetric,
+        NaN where the pair is not rigid (not used to label).
+    tolerance_m : float
+        Largest difference between a measured and an expected distance, metres.
+
+    Raises
+    ------
+    TrackingError
+        If the labels are not unique, the matrix is not (n, n), symmetric,
+        non-negative, or no pair has a distance.
+
+    Examples
+    --------
+    >>> wand = MarkerSet.from_offsets("wand", ("w0", "w1", "w2"), (0.0, 0.15, 0.5))
+    >>> float(wand.distances_m[0, 2])
+    0.5
+    """
+
+    name: str
+    labels: tuple[str, ...]
+    distances_m: np.ndarray
+    tolerance_m: float = 0.005
+
+    def __post_init__(self) -> None:
+        labels = tuple(str(s) for s in self.labels)
+        d = np.array(self.distances_m, dtype=np.float64)
+        n = len(labels)
+        if n < 2 or len(set(labels)) != n:
+            raise TrackingError(f"marker set {self.name!r}: needs 2 or more unique labels, got {labels}")
+        if d.shape != (n, n):
+            raise TrackingError(f"marker set {self.name!r}: distances_m must be ({n}, {n}), got {d.shape}")
+        off = ~np.eye(n, dtype=bool)
+        fin = np.isfinite(d)
+        if not np.array_equal(fin, fin.T) or not np.allclose(d[fin], d.T[fin], atol=1e-9) \
+                or np.any(d[fin & off] <= 0) or not fin[off].any():
+            raise TrackingError(f"marker set {self.name!r}: distances_m must be symmetric and positive "
+                                "off the diagonal, with at least one finite pair")
+        tol = float(self.tolerance_m)
+        if not (np.isfinite(tol) and tol > 0):
+            raise TrackingError(f"marker set {self.name!r}: tolerance_m must be positive, got {tol!r}")
+        np.fill_diagonal(d, 0.0)
+        d.setflags(write=False)
+        object.__setattr__(self, "labels", labels)
+        object.__setattr__(self, "distances_m", d)
+        object.__setattr__(self, "tolerance_m", tol)
+
+    @classmethod
+    def from_positions(cls, name: str, labels: Sequence[str], positions_m, tolerance_m: float = 0.005
+                       ) -> MarkerSet:
+        """A rigid set from marker positions in any frame: (n, 3) float, metres."""
+        p = np.asarray(positions_m, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise TrackingError(f"marker set {name!r}: positions_m must be (n, 3), got {p.shape}")
+        return cls(name, tuple(labels), np.linalg.norm(p[:, None] - p[None], axis=2), tolerance_m)
+
+    @classmethod
+    def from_offsets(cls, name: str, labels: Sequence[str], offsets_m, tolerance_m: float = 0.005
+                     ) -> MarkerSet:
+        """A collinear set (a bar, a wand) from offsets along it: (n,) float, metres."""
+        o = np.asarray(offsets_m, dtype=np.float64)
+        if o.ndim != 1:
+            raise TrackingError(f"marker set {name!r}: offsets_m must be 1-D, got shape {o.shape}")
+        return cls(name, tuple(labels), np.abs(o[:, None] - o[None]), tolerance_m)
+
+
+def _pair_stats(pos: np.ndarray, min_overlap: int, distances_m: np.ndarray, tol_m: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Median and spread (90th - 10th percentile) of every track pair's distance, metres.
+
+    pos : (F, T, 3) m, NaN = missing. Returns two (T, T) arrays, NaN where the
+    pair shares fewer than ``min_overlap`` frames (and on the diagonal).
+    First, for all pairs at once, the mean and standard deviation of the
+    distance from sums of ``d**2`` and ``d**4`` over the shared frames (matrix
+    products of the (F, T) coordinate arrays, no (F, T, T) array); then exact
+    percentiles for the pairs whose mean lies within ``2 tol_m`` of one of
+    ``distances_m`` (the others keep the moment estimates, spread = 2.56 std).
+    """
+    seen = np.all(np.isfinite(pos), axis=2)
+    m = seen.astype(np.float64)
+    centre = pos[seen].mean(axis=0) if seen.any() else np.zeros(3)
+    p = np.where(seen[..., None], pos - centre, 0.0)  # (F, T, 3), 0 where unseen
+    s = np.sum(p * p, axis=2)  # (F, T)
+    n = m.T @ m
+    q = sum(p[..., k].T @ p[..., k] for k in range(3))  # sum_t p_i . p_j
+    a = s.T @ m  # sum_t |p_i|^2 over frames j is seen
+    sum_d2 = a + a.T - 2 * q
+    b = (s * s).T @ m
+    sq = sum((s * p[..., k]).T @ p[..., k] for k in range(3))  # sum_t |p_i|^2 (p_i . p_j)
+    q2 = sum((1 if k == j else 2) * (p[..., k] * p[..., j]).T @ (p[..., k] * p[..., j])
+             for k in range(3) for j in range(k, 3))  # sum_t (p_i . p_j)^2
+    sum_d4 = b + b.T + 2 * (s.T @ s) + 4 * q2 - 4 * sq - 4 * sq.T
+    ok = n >= max(min_overlap, 1)
+    np.fill_diagonal(ok, False)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_d2 = np.where(ok, sum_d2 / n, np.nan)
+        var_d2 = np.maximum(np.where(ok, sum_d4 / n, np.nan) - mean_d2 ** 2, 0.0)
+        med = np.sqrt(np.maximum(mean_d2, 0.0))
+        spread = 2.56 * np.sqrt(var_d2) / np.maximum(2 * med, 1e-9)
+    near = np.zeros_like(ok)
+    for dist in np.unique(distances_m):
+        near |= ok & (np.abs(med - dist) <= 2 * tol_m)
+    i, j = np.nonzero(np.triu(near))
+    for lo in range(0, len(i), 256):  # exact percentiles, 256 pairs at a time
+        ii, jj = i[lo:lo + 256], j[lo:lo + 256]
+        d = np.sort(np.linalg.norm(pos[:, ii] - pos[:, jj], axis=2), axis=0)  # NaN sorts last
+        cnt = np.sum(np.isfinite(d), axis=0)
+        pick = [np.take_along_axis(d, np.round(f * (cnt - 1)).astype(np.int64)[None], 0)[0]
+                for f in (0.1, 0.5, 0.9)]
+        med[ii, jj] = med[jj, ii] = pick[1]
+        spread[ii, jj] = spread[jj, ii] = pick[2] - pick[0]
+    return med, spread
+
+
+def _best_assignment(err: np.ndarray, allowed: np.ndarray, min_markers: int, new: np.ndarray
+                     ) -> list[int] | None:
+    """Depth-first search of labels -> tracks.
+
+    err : (n, n, T, T) float: distance error of track ``i`` as label ``a`` with
+    track ``j`` as label ``b``; NaN where that pair does not fit; inf where it
+    contradicts (seen together at a wrong distance). allowed : (n, T) bool.
+    new : (T,) bool, tracks not labelled yet: the assignment must take one.
+    Every assigned pair must not contradict, and each track after the first
+    must fit one chosen before it (so tracks never seen together cannot
+    combine freely). Most labels win, then the least mean error.
+    Returns the track index per label (-1 = none), or None.
+    """
+    n = allowed.shape[0]
+    best: dict = {"choice": None, "k": 0, "err": np.inf}
+
+    def search(a: int, chosen: list[int]) -> None:
+        used = [(b, u) for b, u in enumerate(chosen) if u >= 0]
+        if a == n:
+            if len(used) < max(min_markers, 1) or not any(new[u] for _, u in used):
+                return
+            e = np.array([[err[b, c, u, v] for c, v in used] for b, u in used])
+            fits = np.isfinite(e)
+            if not fits.any(axis=1).all():
+                return  # a track joined only through pairs never seen together
+            mean = float(e[fits].mean())
+            if len(used) > best["k"] or (len(used) == best["k"] and mean < best["err"]):
+                best.update(choice=list(chosen), k=len(used), err=mean)
+            return
+        if len(used) + (n - a) < max(min_markers, best["k"]):
+            return  # cannot reach the best count any more
+        cand = allowed[a].copy()
+        if used:
+            fits_one = np.zeros_like(cand)
+            for b, u in used:
+                cand &= ~np.isinf(err[b, a, u])
+                fits_one |= np.isfinite(err[b, a, u])
+                cand[u] = False
+            cand &= fits_one  # grow connected: a new track fits one already chosen
+        for t in np.flatnonzero(cand):
+            search(a + 1, chosen + [int(t)])
+        search(a + 1, chosen + [-1])
+
+    search(0, [])
+    return best["choice"]
+
+
+def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_overlap: int = 10,
+                 min_markers: int | None = None) -> pd.DataFrame:
+    """Name tracks after the markers of marker sets, from their inter-marker distances.
+
+    For each pair of tracks, the median and the spread (10th to 90th
+    percentile) of their distance over the frames they share (at least
+    ``min_overlap``); a pair fits an expected distance when the median is
+    within the set's tolerance of it and the spread within twice that. For
+    each set, the assignment of its labels to tracks with the most labels,
+    then the smallest mean distance error, is taken, where no two chosen
+    tracks seen together contradict the set and every chosen track fits
+    another. The search repeats to label further pieces of a marker tracked
+    in pieces: a piece is fitted against the tracks already labelled and must
+    not overlap in time with the other pieces of its label.
+
+    A set with a symmetry (the study's bar, equally spaced) gets one of its
+    equivalent labellings. One instance of each set is looked for.
+
+    Parameters
+    ----------
+    points : pandas.DataFrame
+        Output of :func:`link_tracks` or :func:`fill_gaps` (filled rows are
+        not used to decide, but are labelled with their track).
+    marker_sets : sequence of MarkerSet
+    min_overlap : int
+        Frames two tracks must share for their distance to count.
+    min_markers : int, optional
+        Least number of a set's markers to label at once; default
+        ``min(3, n)`` for a set of ``n``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        ``points`` with a ``label`` column (str; ``""`` where unlabelled) and
+        ``marker_set`` (str; the set's name, ``""`` where unlabelled).
+
+    Raises
+    ------
+    TrackingError
+        If the table has no ``track`` column or labels repeat across sets.
+    """
+    _check_points(points, ("frame", "track", *_XYZ))
+    sets = list(marker_sets)
+    if not all(isinstance(s, MarkerSet) for s in sets):
+        raise TrackingError("marker_sets must be a sequence of MarkerSet")
+    all_labels = [lab for s in sets for lab in s.labels]
+    if len(set(all_labels)) != len(all_labels):
+        raise TrackingError(f"labels repeat across the marker sets: {all_labels}")
+    measured = points[~points["filled"].to_numpy(bool)] if "filled" in points.columns else points
+    tr = trajectories(measured, by="track")
+    n_tracks = len(tr.tracks)
+    track_ids = np.array([m[0] for m in tr.tracks], dtype=np.int64)
+    label_of = np.full(n_tracks, "", dtype=object)
+    set_of = np.full(n_tracks, "", dtype=object)
+    if n_tracks >= 2 and sets:
+        seen = np.isfinite(tr.positions[..., 0]).astype(np.int64)  # (F, T)
+        overlap = (seen.T @ seen) > 0
+        expected = np.concatenate([s.distances_m[np.isfinite(s.distances_m) & (s.distances_m > 0)]
+                                   for s in sets])
+        med, spread = _pair_stats(tr.positions, min_overlap, expected, max(s.tolerance_m for s in sets))
+        for ms in sets:
+            tol, n = ms.tolerance_m, len(ms.labels)
+            need = min(3, n) if min_markers is None else int(min_markers)
+            e = ms.distances_m
+            rigid = np.isfinite(e) & ~np.eye(n, dtype=bool)
+            # Candidate tracks: those with a pair fitting one of the set's distances.
+            steady = spread <= 2 * tol
+            near = np.zeros((n_tracks, n_tracks), dtype=bool)
+            for dist in np.unique(e[rigid]):
+                near |= steady & (np.abs(med - dist) <= tol)
+            cand = np.flatnonzero(near.any(axis=1))
+            if len(cand) < need:
+                continue
+            m, s = med[np.ix_(cand, cand)], spread[np.ix_(cand, cand)]
+            err = np.abs(m[None, None] - e[:, :, None, None])  # (n, n, C, C)
+            fit = (err <= tol) & (s[None, None] <= 2 * tol)
+            err = np.where(fit, err, np.where(np.isnan(m)[None, None], np.nan, np.inf))
+            err = np.where(rigid[:, :, None, None], err, np.nan)  # non-rigid pairs: no evidence
+            while True:
+                free = label_of[cand] == ""
+                allowed = np.zeros((n, len(cand)), dtype=bool)
+                for a, lab in enumerate(ms.labels):
+                    mine = label_of[cand] == lab
+                    clash = overlap[np.ix_(cand, cand)][:, mine].any(axis=1)
+                    allowed[a] = mine | (free & ~clash)
+                allowed &= np.isfinite(err).any(axis=(1, 3))  # fits some pair as this label
+                choice = _best_assignment(err, allowed, need, free)
+                if choice is None or not any(t >= 0 and free[t] for t in choice):
+                    break
+                for a, t in enumerate(choice):
+                    if t >= 0:
+                        label_of[cand[t]], set_of[cand[t]] = ms.labels[a], ms.name
+                log.info("marker set %s: labelled tracks %s", ms.name,
+                         {ms.labels[a]: int(track_ids[cand[t]]) for a, t in enumerate(choice) if t >= 0})
+    out = points.copy()
+    index = np.full(int(track_ids.max()) + 2 if n_tracks else 1, -1, dtype=np.int64)
+    index[track_ids] = np.arange(n_tracks)
+    trk = out["track"].to_numpy(np.int64)
+    row = np.where(trk >= 0, index[np.clip(trk, 0, len(index) - 1)], -1)
+    lab_ext, set_ext = np.append(label_of, ""), np.append(set_of, "")
+    out["label"] = lab_ext[row].astype(str)
+    out["marker_set"] = set_ext[row].astype(str)
+    return out
+
+
+def track_points(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = TrackerConfig(),
+                 marker_sets: Sequence[MarkerSet] = ()) -> pd.DataFrame:
+    """Link, fill gaps, and (with marker sets) label: the tracking stage in one call.
+
+    Parameters
+    ----------
+    points : pandas.DataFrame
+        3D points table (``frame``, ``x``, ``y``, ``z`` m, ...).
+    rate_hz : float
+        Frame rate, Hz.
+    config : TrackerConfig
+    marker_sets : sequence of MarkerSet
+        When given, a ``label`` and a ``marker_set`` column are added.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns of ``points`` plus ``track``, ``filled`` (and ``label``,
+        ``marker_set``); see :func:`link_tracks`, :func:`fill_gaps`,
+        :func:`label_tracks`.
+    """
+    out = fill_gaps(link_tracks(points, rate_hz, config), config)
+    if marker_sets:
+        out = label_tracks(out, marker_sets)
+    return out
