@@ -1,14 +1,40 @@
-"""Camera model, rig file, and (later) wand calibration."""
+"""Camera model, rig file, wand calibration (gtsam bundle adjustment), floor, board intrinsics."""
 
+from calib.board import BoardError, Charuco, Chessboard, calibrate_intrinsics
+from calib.bundle import BundleOptions
+from calib.calibrate import (
+    CalibrationError,
+    CalibrationOptions,
+    CalibrationReport,
+    calibrate_take,
+    calibrate_wand,
+)
 from calib.camera import Camera, distort_normalized, undistort_normalized
 from calib.errors import CameraModelError, RigFileError
+from calib.floor import FloorError, LFrame, align_to_floor
 from calib.rig import Rig
+from calib.wand import Wand, coverage
 
 __all__ = [
+    "BoardError",
+    "BundleOptions",
+    "CalibrationError",
+    "CalibrationOptions",
+    "CalibrationReport",
     "Camera",
     "CameraModelError",
+    "Charuco",
+    "Chessboard",
+    "FloorError",
+    "LFrame",
     "Rig",
     "RigFileError",
+    "Wand",
+    "align_to_floor",
+    "calibrate_intrinsics",
+    "calibrate_take",
+    "calibrate_wand",
+    "coverage",
     "distort_normalized",
     "undistort_normalized",
 ]

@@ -113,46 +113,26 @@ def cmd_info(args) -> int:
     return 0
 
 
-DEMO_ESTIMATORS = ("binary_com", "grey_com", "grey_com_bg", "ellipse", "two_hypothesis",
-                   "gaussian")
-
-
 def cmd_demo(args) -> int:
-    import functools
+    from studio.config import load_config
+    from studio.run_report import headline_table
+    from studio.session import DemoPlan, run_demo
 
-    from datasets.simulate import simulate, summarise_truth
-    from datasets.takes import open_take
-    from detect.batch import detect_take
-    from eval.matching import match_detections, summarise_errors
+    config = load_config(args.config)
+    if args.seed is not None:
+        import dataclasses
 
-    out = Path(args.out)
-    print("Simulating the default studio (8 cameras, 1280x1024, 56 deg, r = 4.5 m, h = 2.6 m)")
-    for scene, frames in (("calibration", args.frames), ("walk", args.frames)):
-        t0 = time.perf_counter()
-        take = simulate(scene, out / scene, frames=frames, seed=args.seed, overwrite=True,
-                        progress=None if not args.quiet else False, workers=args.workers)
-        dt = time.perf_counter() - t0
-        n_img = len(take) * len(take.cameras)
-        print(f"\n## {scene}: {take.path} ({len(take)} frames, {n_img} images, {dt:.1f} s "
-              f"with PNG writing, {n_img / dt:.0f} images/s)\n")
-        _print_table(summarise_truth(take.truth2d, len(take)))
-        print(f"\nDetection against the truth ({n_img} images; errors against the "
-              "silhouette-ellipse centre, radial median and 90th percentile, per-axis RMS):\n")
-        print("| estimator | markers | found | missed | spurious | unoccluded median / p90 (px) | "
-              "unoccluded RMS (px) | occluded RMS (px) | ms / image |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        opener = functools.partial(open_take, take.path)
-        for est in DEMO_ESTIMATORS:
-            t0 = time.perf_counter()
-            det = detect_take(take, est, workers=args.workers, opener=opener)
-            dt = time.perf_counter() - t0
-            s = summarise_errors(match_detections(det, take.truth2d), take.truth2d)
-            print(f"| {est} | {s['n_markers']} | {s['found']} | {s['missed']} | {s['spurious']} | "
-                  f"{s['median_px_unoccluded']:.4f} / {s['p90_px_unoccluded']:.4f} | "
-                  f"{s['rms_px_unoccluded']:.3f} | {s['rms_px_occluded']:.3f} | "
-                  f"{1e3 * dt / n_img:.1f} |")
-    print("\nTimes per image include reading the PNG; later stages (calibration, "
-          "reconstruction) are not built yet.")
+        config = dataclasses.replace(config, run=dataclasses.replace(config.run, seed=args.seed))
+    plan = DemoPlan(calibration_frames=args.calibration_frames, bar_frames=args.bar_frames,
+                    walk_frames=args.frames, workers=args.workers)
+    print("mocap demo: the default simulated studio (8 cameras, 1280 x 1024, 56 deg lenses, "
+          "r = 4.5 m, h = 2.6 m), every stage against the simulator's truth")
+    t0 = time.perf_counter()
+    result = run_demo(args.out, plan, config, say=(lambda s: None) if args.quiet else print)
+    print(f"\n{headline_table(result)}\n")
+    print(f"total {time.perf_counter() - t0:.0f} s; wrote:")
+    for name, path in result.files.items():
+        print(f"  {name}: {path}")
     return 0
 
 
@@ -165,11 +145,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="run the main job on the built-in simulated studio")
     d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    d.add_argument("--frames", type=_positive_int, default=60, help="frames per take (default 60)")
-    d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--frames", type=_positive_int, default=60,
+                   help="frames of the walking take (default 60)")
+    d.add_argument("--calibration-frames", type=_positive_int, default=600,
+                   help="wand frames of the calibration take (default 600)")
+    d.add_argument("--bar-frames", type=_positive_int, default=30,
+                   help="frames of the bar take, per set (bare, taped; default 30)")
+    d.add_argument("--config", default=None, help="run config (TOML; see mocap config --default)")
+    d.add_argument("--seed", type=int, default=None, help="random seed (default: the config's, 0)")
+    d.add_argument("--quiet", action="store_true", help="no progress lines")
     d.add_argument("--workers", type=_positive_int, default=None,
-                   help="rendering processes (default: one per core)")
+                   help="rendering and detection processes (default: one per core)")
     d.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("simulate", help="render a simulated take to a folder")
@@ -206,9 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_info)
 
     # Commands kept in modules of their own, each adding its parser.
-    from studio import cmd_config, cmd_report, cmd_triangulate, cmd_view
+    from studio import cmd_calibrate, cmd_config, cmd_report, cmd_triangulate, cmd_view
 
-    for module in (cmd_triangulate, cmd_report, cmd_config, cmd_view):
+    for module in (cmd_calibrate, cmd_triangulate, cmd_report, cmd_config, cmd_view):
         module.register(sub)
     return p
 

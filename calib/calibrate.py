@@ -1,0 +1,504 @@
+"""Wand calibration of a studio: observations -> initialisation -> bundle adjustment -> rig.
+
+:func:`calibrate_wand` works from wand observations already ordered in each
+image; :func:`calibrate_take` works from a take's raw detections: it finds the
+wand in every image (:mod:`detect.pattern`), calibrates, then finds the
+L-frame and puts the world's origin and floor where it lies.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from calib.bundle import BundleOptions, BundleResult, _groups, bundle_adjust
+from calib.camera import Camera
+from calib.initialise import (
+    initialise,
+    normalise_observations,
+    orient_by_reprojection,
+    triangulate_normalised,
+)
+from calib.rig import Rig
+from calib.wand import Coverage, Wand, coverage
+
+__all__ = ["CalibrationError", "CalibrationOptions", "CalibrationReport", "calibrate_take",
+           "calibrate_wand", "triangulate_wand"]
+
+log = logging.getLogger(__name__)
+
+
+class CalibrationError(ValueError):
+    """The calibration cannot be made, or would be wrong, from the input given."""
+
+
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """Settings of :func:`calibrate_wand`.
+
+    Attributes
+    ----------
+    min_frames_per_camera : int
+        Frames a camera must see the whole wand in (and share with the cameras
+        added before it) to be calibrated; cameras with fewer are left out
+        and named.
+    min_frames : int
+        Frames seen whole by at least two cameras below which the whole
+        calibration stops.
+    bundle : BundleOptions
+        Settings of the adjustment (fixed and shared intrinsics, robust loss).
+    plane_warning : float
+        Warn when the wand markers' spread across their thinnest direction
+        (square root of the smallest over the largest eigenvalue of their
+        covariance) is below this: the motion spanned nearly a plane or a line.
+    plane_error : float
+        Stop (rather than warn) below this spread: the calibration would be
+        wrong by centimetres. 0 accepts any motion.
+    wand_fit_warning : float
+        Warn when the rigid wand's reprojection RMS exceeds that of freely
+        triangulated markers by this factor beyond what their degrees of
+        freedom explain: the wand's geometry (offsets) is not the one given.
+    marginals : bool
+        Compute camera-centre uncertainties.
+    first_pass_frames : int
+        Frames (evenly spread) of the first adjustment, which finds the
+        distortion; the second adjusts every frame from there.
+    k3 : {"auto", "fixed", "free"}
+        The sixth-order radial term: "auto" frees it only where the data
+        support it (a likelihood-ratio test on the first pass, p < 0.001);
+        "fixed" keeps the initial value; "free" always adjusts it.
+    adaptive_loss : bool
+        Set the second pass's robust loss scale (3 sigma) and outlier
+        threshold (8 sigma) from the noise sigma of the first pass's residuals
+        (never above the values of ``bundle``).
+    """
+
+    min_frames_per_camera: int = 30
+    min_frames: int = 50
+    bundle: BundleOptions = field(default_factory=BundleOptions)
+    plane_warning: float = 0.15
+    plane_error: float = 0.02
+    wand_fit_warning: float = 1.5
+    marginals: bool = True
+    first_pass_frames: int = 400
+    k3: str = "auto"
+    adaptive_loss: bool = True
+
+    def __post_init__(self) -> None:
+        if self.k3 not in ("auto", "fixed", "free"):
+            raise CalibrationError(f"CalibrationOptions.k3 must be 'auto', 'fixed' or 'free', "
+                                   f"got {self.k3!r}")
+        if self.min_frames_per_camera < 6 or self.min_frames < 6 or self.first_pass_frames < 6:
+            raise CalibrationError("CalibrationOptions: frame counts must be at least 6")
+
+
+@dataclass(eq=False)
+class CalibrationReport:
+    """What a calibration did and how good it is.
+
+    Attributes
+    ----------
+    cameras : list of str
+        Calibrated cameras (rig order).
+    excluded : dict of str to str
+        Cameras left out, with the reason.
+    coverage : Coverage
+        Of the input observations (all cameras).
+    rms_px : dict of str to float
+        Reprojection RMS per calibrated camera, px.
+    centre_sigma_mm : dict of str to float
+        Camera-centre standard deviation from the marginals, mm.
+    outliers : dict of str to int
+        Observations over the outlier threshold per camera (left out of the
+        second adjustment).
+    wand_length_mm : (float, float, int)
+        Mean error and standard deviation of the distance between the end
+        markers triangulated independently (not from the rigid model), mm,
+        and the number of frames.
+    wand_fit_ratio : float
+        Rigid-wand RMS over free-marker RMS, divided by the ratio their
+        degrees of freedom predict (about 1 when the wand is the one given).
+    conditioning : float
+        Thinnest over widest spread of the wand markers (see
+        :attr:`CalibrationOptions.plane_warning`).
+    frames_used : int
+    iterations : int
+    time_s : dict of str to float
+        Seconds per stage.
+    warnings : list of str
+    notes : list of str
+    floor : dict or None
+        Filled by :func:`calibrate_take` (see :class:`calib.floor.FloorResult`).
+    """
+
+    cameras: list[str]
+    excluded: dict[str, str]
+    coverage: Coverage
+    rms_px: dict[str, float] = field(default_factory=dict)
+    centre_sigma_mm: dict[str, float] = field(default_factory=dict)
+    outliers: dict[str, int] = field(default_factory=dict)
+    wand_length_mm: tuple[float, float, int] = (np.nan, np.nan, 0)
+    wand_fit_ratio: float = np.nan
+    conditioning: float = np.nan
+    frames_used: int = 0
+    iterations: int = 0
+    time_s: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    floor: dict[str, Any] | None = None
+    bundle: BundleResult | None = None
+
+    def warn(self, text: str) -> None:
+        """Record a warning (and log it)."""
+        log.warning(text)
+        self.warnings.append(text)
+
+    def metadata(self) -> dict[str, Any]:
+        """The summary written to the calibration file's ``[metadata]`` table."""
+        m: dict[str, Any] = {
+            "method": "wand bundle adjustment (gtsam)",
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "rms_px": {k: float(v) for k, v in self.rms_px.items()},
+            "centre_sigma_mm": {k: float(v) for k, v in self.centre_sigma_mm.items()
+                                if np.isfinite(v)},
+            "wand_length_error_mm": float(self.wand_length_mm[0]),
+            "wand_length_std_mm": float(self.wand_length_mm[1]),
+            "frames_used": int(self.frames_used),
+            "excluded_cameras": dict(self.excluded),
+            "warnings": list(self.warnings),
+        }
+        if self.floor is not None:
+            m["floor"] = {k: v for k, v in self.floor.items() if isinstance(v, (int, float, str))}
+        return m
+
+
+def triangulate_wand(observations: np.ndarray, cameras: Sequence[Camera]) -> np.ndarray:
+    """Triangulate every wand marker independently (linear, undistorted rays).
+
+    Parameters
+    ----------
+    observations : (n_cams, n_frames, n_markers, 2) float, px, NaN = unseen.
+    cameras : sequence of Camera, calibrated.
+
+    Returns
+    -------
+    (n_frames, n_markers, 3) float, metres; NaN where fewer than two views.
+    """
+    n_c, n_f, n_m, _ = observations.shape
+    xn = normalise_observations(observations, cameras)
+    R = np.stack([c.R for c in cameras])
+    t = np.stack([c.t for c in cameras])
+    return triangulate_normalised(R, t, xn.reshape(n_c, -1, 2)).reshape(n_f, n_m, 3)
+
+
+def _validate(observations, wand: Wand, cameras) -> np.ndarray:
+    obs = np.asarray(observations, dtype=np.float64)
+    if obs.ndim != 4 or obs.shape[-1] != 2:
+        raise CalibrationError(f"observations must have shape (n_cams, n_frames, n_markers, 2), "
+                               f"got {obs.shape}")
+    if obs.shape[0] != len(cameras):
+        raise CalibrationError(f"observations has {obs.shape[0]} cameras but {len(cameras)} "
+                               "initial cameras were given")
+    if obs.shape[2] != wand.n_markers:
+        raise CalibrationError(f"observations has {obs.shape[2]} markers per wand but the wand has "
+                               f"{wand.n_markers} offsets {list(wand.offsets_m)}")
+    for c in cameras:
+        if not isinstance(c, Camera):
+            raise CalibrationError(f"cameras must be calib.Camera, got {type(c).__name__}")
+    return obs
+
+
+def _wand_fit_ratio(obs, cams, X_free, residuals_rigid) -> float:
+    """Rigid over free RMS, normalised by the ratio their degrees of freedom predict."""
+    n_f, n_m = X_free.shape[:2]
+    pred = np.stack([c.project(X_free.reshape(-1, 3)).reshape(n_f, n_m, 2) for c in cams])
+    seen = np.all(np.isfinite(obs), axis=-1)
+    free_ok = seen & np.isfinite(pred[..., 0])
+    nv = free_ok.sum(axis=0)  # views per marker
+    good = nv >= 3
+    if not good.any():
+        return np.nan
+    r_free = np.linalg.norm(obs - pred, axis=-1)[:, good]
+    ss_free = np.nansum(r_free ** 2)
+    dof_free = np.sum(2 * nv[good] - 3)
+    frames = good.all(axis=1)
+    r_rigid = np.linalg.norm(residuals_rigid, axis=-1)[:, frames]
+    ss_rigid = np.nansum(r_rigid ** 2)
+    dof_rigid = np.sum(2 * seen[:, frames].sum(axis=(0, 2)) - 5)
+    if dof_free <= 0 or dof_rigid <= 0:
+        return np.nan
+    return float(np.sqrt((ss_rigid / dof_rigid) / (ss_free / dof_free)))
+
+
+def _choose_k3(obs, wand: Wand, res: BundleResult, bundle_opt: BundleOptions,
+               report: CalibrationReport):
+    """Free k3 when a likelihood-ratio test on the first pass says the lenses need it."""
+    from scipy.stats import chi2
+
+    free = replace(bundle_opt, fixed=tuple(n for n in bundle_opt.fixed if n != "k3"))
+    res_k3 = bundle_adjust(obs, wand.offsets, res.cameras, res.world_from_wand, free,
+                           marginals=False)
+    n_groups = int(_groups(res.cameras, bundle_opt.share).max() + 1)
+    n_res = int(np.isfinite(res_k3.residuals_px).sum())
+    n_par = 6 * len(res.cameras) + 5 * int(np.isfinite(res.world_from_wand[:, 0, 0]).sum()) + (
+        9 - len(free.fixed)) * n_groups
+    var = 2 * res_k3.final_cost / max(n_res - n_par, 1)  # noise variance per residual, px^2
+    stat = 2 * max(res.final_cost - res_k3.final_cost, 0.0) / max(var, 1e-300)
+    p = float(chi2.sf(stat, n_groups))
+    if p < 1e-3:
+        report.notes.append(f"k3 adjusted: the likelihood-ratio test on the first pass gives "
+                            f"p = {p:.2g} ({n_groups} degrees of freedom)")
+        return free, res_k3
+    report.notes.append(f"k3 held at its initial value: freeing it is not supported by the data "
+                        f"(likelihood-ratio test p = {p:.2g})")
+    return bundle_opt, res
+
+
+def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], cameras: Sequence[Camera],
+                   options: CalibrationOptions | None = None,
+                   progress: Callable[[str], None] | None = None) -> tuple[Rig, CalibrationReport]:
+    """Calibrate cameras from wand observations: intrinsics and poses.
+
+    The world frame of the result is the first calibrated camera's, scaled
+    in metres by the wand (use :func:`calib.floor.align_to_floor` for the
+    floor's frame).
+
+    Parameters
+    ----------
+    observations : (n_cams, n_frames, n_markers, 2) float
+        Wand markers in each image, px, in wand order (for a symmetric wand
+        each image's order may be reversed), NaN where unseen.
+    wand : Wand or (n_markers,) float
+        The wand, or its marker offsets in metres.
+    cameras : sequence of Camera
+        Initial cameras: intrinsic guesses (focal length, principal point,
+        distortion); extrinsics ignored.
+    options : CalibrationOptions, optional
+    progress : callable, optional
+        Called with a short text as each stage starts.
+
+    Returns
+    -------
+    rig : Rig
+        The calibrated cameras (those that could be calibrated).
+    report : CalibrationReport
+
+    Raises
+    ------
+    CalibrationError
+        For inconsistent input, fewer than two calibratable cameras, too few
+        frames, wand motion confined to a plane or a line, or an
+        initialisation that fails.
+    calib.wand.WandError
+        For invalid wand offsets.
+    """
+    opt = options or CalibrationOptions()
+    wand = Wand.of(wand)
+    obs = _validate(observations, wand, cameras)
+    say = progress or (lambda text: None)
+    names = [c.name for c in cameras]
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    cov = coverage(obs, [c.size for c in cameras], names)
+    report = CalibrationReport(cameras=[], excluded={}, coverage=cov)
+    keep = []
+    for i, n in enumerate(names):
+        if cov.frames_whole[i] < opt.min_frames_per_camera:
+            report.excluded[n] = (f"sees the whole wand in {cov.frames_whole[i]} frames "
+                                  f"(needs {opt.min_frames_per_camera})")
+        else:
+            keep.append(i)
+    if len(keep) < 2:
+        raise CalibrationError(
+            "fewer than two cameras see the wand often enough to calibrate: "
+            + "; ".join(f"{k} {v}" for k, v in report.excluded.items()))
+    whole = np.all(np.isfinite(obs[keep]), axis=(2, 3)).sum(axis=0)
+    n_usable = int((whole >= 2).sum())
+    if n_usable < opt.min_frames:
+        raise CalibrationError(f"too few wand frames: {n_usable} frames are seen whole by two or "
+                               f"more cameras (needs {opt.min_frames})")
+    for n, why in report.excluded.items():
+        report.warn(f"camera {n} is not calibrated: it {why}")
+
+    say(f"initialising {len(keep)} cameras from {n_usable} frames")
+    sub = [cameras[i] for i in keep]
+    try:
+        ini = initialise(obs[keep], wand.offsets, sub, min_frames=opt.min_frames_per_camera)
+    except ValueError as e:
+        raise CalibrationError(f"initialisation failed: {e}") from None
+    report.notes.extend(ini.notes)
+    for j in ini.unregistered:
+        report.excluded[sub[j].name] = "could not be added by PnP (too few frames shared with the others)"
+        report.warn(f"camera {sub[j].name} is not calibrated: {report.excluded[sub[j].name]}")
+    reg = [j for j in range(len(sub)) if ini.cameras[j] is not None]
+    if len(reg) < 2:
+        raise CalibrationError("fewer than two cameras could be initialised")
+    cams = [ini.cameras[j] for j in reg]
+    obs_r = ini.observations[reg]
+    T = ini.world_from_wand
+    times["initialise"] = time.perf_counter() - t0
+
+    # conditioning of the wand motion
+    from calib.bundle import wand_markers
+
+    Xw = wand_markers(wand.offsets, T).reshape(-1, 3)
+    Xw = Xw[np.all(np.isfinite(Xw), axis=1)]
+    ev = np.sort(np.linalg.eigvalsh(np.cov(Xw.T)))
+    report.conditioning = float(np.sqrt(max(ev[0], 0.0) / ev[-1]))
+    if report.conditioning < opt.plane_warning:
+        shape = "a line" if np.sqrt(max(ev[1], 0.0) / ev[-1]) < opt.plane_warning else "a plane"
+        text = (f"the wand motion spans nearly {shape}: its thinnest spread is "
+                f"{report.conditioning:.4f} of its widest")
+        if report.conditioning < opt.plane_error:
+            raise CalibrationError(f"{text} (below {opt.plane_error}): the calibration would be "
+                                   "poorly determined; wave the wand through the whole volume")
+        report.warn(f"{text} (warning below {opt.plane_warning}); intrinsics and depth may be "
+                    "poorly determined")
+
+    if wand.symmetric:
+        obs_r = orient_by_reprojection(obs_r, wand.offsets, cams, T)
+    t1 = time.perf_counter()
+    say(f"bundle adjustment: {len(cams)} cameras, {int(np.isfinite(T[:, 0, 0]).sum())} frames")
+    known = np.flatnonzero(np.isfinite(T[:, 0, 0]))
+    first = np.zeros(len(T), bool)
+    first[known[np.linspace(0, len(known) - 1, min(len(known), opt.first_pass_frames)).astype(int)]] = True
+    obs_first = np.where(first[None, :, None, None], obs_r, np.nan)
+    res = bundle_adjust(obs_first, wand.offsets, cams, np.where(first[:, None, None], T, np.nan),
+                        opt.bundle, marginals=False)
+    bundle_opt = opt.bundle
+    if opt.k3 == "free" and "k3" in bundle_opt.fixed:
+        bundle_opt = replace(bundle_opt, fixed=tuple(n for n in bundle_opt.fixed if n != "k3"))
+    elif opt.k3 == "auto" and "k3" in bundle_opt.fixed:
+        bundle_opt, res = _choose_k3(obs_first, wand, res, bundle_opt, report)
+    if opt.adaptive_loss:  # the robust scale and outlier threshold from the first pass's noise
+        r = np.linalg.norm(res.residuals_px, axis=-1)
+        sigma = float(np.median(r[np.isfinite(r) & ~res.outliers]) / 1.1774)  # Rayleigh median
+        bundle_opt = replace(bundle_opt,
+                             loss_scale_px=min(bundle_opt.loss_scale_px, max(3 * sigma, 1e-3)),
+                             outlier_px=min(bundle_opt.outlier_px, max(8 * sigma, 1e-3)))
+        report.notes.append(f"noise of the first pass {sigma:.4f} px per axis: robust loss scale "
+                            f"{bundle_opt.loss_scale_px:.4f} px, outliers over "
+                            f"{bundle_opt.outlier_px:.4f} px")
+    # second pass, every frame: wand poses from the adjusted cameras, views reordered by them,
+    # the first pass's outliers left out
+    from calib.initialise import fit_wand_poses
+
+    T2, _ = fit_wand_poses(triangulate_wand(obs_r, res.cameras), wand.offsets)
+    T2 = np.where(np.isfinite(T2), T2, T)
+    T2[first] = res.world_from_wand[first]
+    obs2 = orient_by_reprojection(obs_r, wand.offsets, res.cameras, T2) if wand.symmetric else obs_r
+    obs2 = np.where(res.outliers[..., None], np.nan, obs2)
+    say("bundle adjustment: second pass")
+    res = bundle_adjust(obs2, wand.offsets, res.cameras, T2, bundle_opt, marginals=opt.marginals)
+    times["bundle"] = time.perf_counter() - t1
+    report.bundle = res
+    report.notes.extend(res.notes)
+    report.iterations = res.iterations
+    report.frames_used = int(np.isfinite(res.world_from_wand[:, 0, 0]).sum())
+    cam_names = [c.name for c in res.cameras]
+    report.cameras = cam_names
+    obs2 = np.where(res.outliers[..., None], np.nan, obs2)
+    n_out = np.isfinite(obs_r[..., 0]).sum(axis=(1, 2)) - np.isfinite(obs2[..., 0]).sum(axis=(1, 2))
+    report.rms_px = dict(zip(cam_names, map(float, res.rms_px)))
+    report.centre_sigma_mm = dict(zip(cam_names, map(float, res.centre_sigma_mm)))
+    report.outliers = dict(zip(cam_names, map(int, n_out)))
+    if n_out.sum():
+        report.notes.append(f"{int(n_out.sum())} observations over {bundle_opt.outlier_px:.3g} px are "
+                            "outliers (down-weighted by the robust loss, left out of the statistics)")
+
+    X = triangulate_wand(obs2, res.cameras)
+    L = np.linalg.norm(X[:, -1] - X[:, 0], axis=1)
+    L = L[np.isfinite(L)]
+    err = 1e3 * (L - wand.length_m)
+    report.wand_length_mm = (float(err.mean()), float(err.std(ddof=1)), int(len(L)))
+    report.wand_fit_ratio = _wand_fit_ratio(obs2, res.cameras, X,
+                                           np.where(res.outliers[..., None], np.nan, res.residuals_px))
+    if report.wand_fit_ratio > opt.wand_fit_warning:
+        report.warn(f"the wand's geometry does not fit the images: the rigid wand's residuals are "
+                    f"{report.wand_fit_ratio:.2f} times those of freely triangulated markers "
+                    f"(expected about 1): check the wand offsets {list(wand.offsets_m)} m")
+    times["total"] = time.perf_counter() - t0
+    report.time_s = times
+    rig = Rig(tuple(res.cameras), metadata=report.metadata())
+    return rig, report
+
+
+def calibrate_take(detections, wand: Wand | Sequence[float], cameras: Sequence[Camera], *,
+                   wand_frames: Sequence[int] | None = None, lframe=None,
+                   lframe_frames: Sequence[int] | None = None,
+                   options: CalibrationOptions | None = None, require_floor: bool = True,
+                   progress: Callable[[str], None] | None = None) -> tuple[Rig, CalibrationReport]:
+    """Calibrate from a take's raw detections: find the wand, calibrate, then set the floor.
+
+    Parameters
+    ----------
+    detections : pandas.DataFrame
+        The take's detections (columns ``frame``, ``camera``, ``x``, ``y``, px).
+    wand : Wand or (n_markers,) float
+    cameras : sequence of Camera
+        Initial cameras (intrinsic guesses, extrinsics ignored), named as in
+        the detections' ``camera`` column.
+    wand_frames : sequence of int, optional
+        Frames of the wand (default: every frame not in ``lframe_frames``).
+    lframe : calib.floor.LFrame, optional
+    lframe_frames : sequence of int, optional
+        Static frames of the L-frame (the wand out of the volume).
+    options : CalibrationOptions, optional
+    require_floor : bool
+        Without an L-frame, stop (True, default) or keep the first camera's
+        frame with a warning (False).
+    progress : callable, optional
+        Called with a short text as each stage starts.
+
+    Returns
+    -------
+    rig : Rig
+        In the floor's frame (origin at the L-frame's corner, z up).
+    report : CalibrationReport
+
+    Raises
+    ------
+    CalibrationError, calib.floor.FloorError
+    """
+    from calib.floor import align_to_floor
+    from calib.wand import wand_observations
+
+    say = progress or (lambda text: None)
+    wand = Wand.of(wand)
+    names = [c.name for c in cameras]
+    for col in ("frame", "camera", "x", "y"):
+        if col not in detections.columns:
+            raise CalibrationError(f"detections have no {col!r} column")
+    lset = set(int(f) for f in (lframe_frames or ()))
+    if wand_frames is None:
+        wand_frames = sorted(set(int(f) for f in detections["frame"].unique()) - lset)
+    if (lframe is None or not lset) and require_floor:
+        raise CalibrationError("no L-frame (or no L-frame frames) given: the floor and origin "
+                               "cannot be set (allow the first camera's frame explicitly to go on)")
+    say(f"finding the wand in {len(wand_frames)} frames x {len(names)} cameras")
+    t0 = time.perf_counter()
+    det = detections[detections["frame"].isin(list(wand_frames))]
+    obs, counts, _ = wand_observations(det, wand, cameras=names, frames=list(wand_frames))
+    t_find = time.perf_counter() - t0
+    rig, report = calibrate_wand(obs, wand, cameras, options, progress)
+    report.time_s = {"find wand": t_find, **report.time_s}
+    report.notes.append("wand found per camera (images found / ambiguous / none): " + ", ".join(
+        f"{n} {int(r.found)}/{int(r.ambiguous)}/{int(r.none)}" for n, r in counts.iterrows()))
+    if lframe is None or not lset:
+        report.warn("no L-frame: the world frame is the first camera's, not the floor's")
+        return rig, report
+    say(f"finding the L-frame in {len(lset)} frames")
+    lf = detections[detections["frame"].isin(sorted(lset))]
+    frames_blobs = []
+    for _, g in lf.groupby("frame"):
+        frames_blobs.append([g.loc[g["camera"] == c.name, ["x", "y"]].to_numpy(float) for c in rig])
+    rig_f, floor = align_to_floor(rig, frames_blobs, lframe)
+    report.time_s["total"] = time.perf_counter() - t0
+    for w in floor.warnings:
+        report.warn(w)
+    report.floor = floor.summary()
+    return Rig(rig_f.cameras, metadata=report.metadata()), report

@@ -1,0 +1,493 @@
+"""Initial camera poses and wand poses of a wand calibration, with no prior extrinsics.
+
+1. Every observation is undistorted with the initial intrinsics (a focal
+   guess, principal point at the image centre).
+2. The best-connected camera pair (most frames where both see the whole
+   wand) gets its relative pose from the essential matrix (OpenCV's robust
+   estimator, least median of squares: with no distortion in the guessed
+   intrinsics the residuals reach 10-20 px at the image edges, and RANSAC
+   with a threshold that loose accepted wrong poses, 0.6 rad off on a
+   300-frame take); the wand's known length fixes the scale.
+3. Further cameras are added by PnP (OpenCV, RANSAC) against the wand markers
+   triangulated so far, best-connected first; after each, the frames it
+   newly makes visible to two cameras are triangulated.
+
+A wand whose offsets are symmetric (the 4-marker bar at 0, 1/3, 2/3, 1) does
+not tell its end-to-end direction in one image, so an observation's marker
+order may be reversed. The relative pose and PnP use the image of the wand's
+centre, which does not depend on the order; each view's order is then chosen
+by epipolar (pair) or reprojection (PnP) consistency, and the observations
+are returned reordered consistently with the wand's direction in 3D.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from calib.camera import Camera
+
+__all__ = ["InitialisationError", "Initialisation", "fit_wand_poses", "initialise",
+           "is_symmetric", "normalise_observations", "orient_by_reprojection",
+           "triangulate_normalised", "wand_centre_images"]
+
+log = logging.getLogger(__name__)
+
+
+class InitialisationError(ValueError):
+    """No initial calibration can be found from the observations given."""
+
+
+@dataclass(frozen=True, eq=False)
+class Initialisation:
+    """Result of :func:`initialise`.
+
+    Attributes
+    ----------
+    cameras : tuple of Camera or None
+        Initial cameras (the input intrinsics, the found cam_from_world pose),
+        None for a camera that could not be added; the world frame is the
+        first camera of the seed pair, metres.
+    world_from_wand : (n_frames, 4, 4) float
+        Wand poses (markers at ``offset - mean offset`` along x); NaN where
+        fewer than two added cameras saw the whole wand.
+    observations : (n_cams, n_frames, n_markers, 2) float
+        The input observations, each view's marker order made consistent
+        with the wand's direction in ``world_from_wand``.
+    order : tuple of int
+        Camera indices in the order they were added (seed pair first).
+    unregistered : tuple of int
+        Cameras that could not be added (too few shared frames).
+    notes : list of str
+    """
+
+    cameras: tuple[Camera | None, ...]
+    world_from_wand: np.ndarray
+    observations: np.ndarray
+    order: tuple[int, ...]
+    unregistered: tuple[int, ...]
+    notes: list[str] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------- helpers
+def is_symmetric(offsets_m: np.ndarray, tol: float = 1e-9) -> bool:
+    """Whether the wand looks the same from both ends (so one image cannot order it)."""
+    off = np.asarray(offsets_m, dtype=np.float64)
+    return bool(np.allclose(off - off[0], (off[-1] - off)[::-1], atol=tol * max(1.0, np.ptp(off))))
+
+
+def normalise_observations(observations: np.ndarray, cameras: Sequence[Camera]) -> np.ndarray:
+    """Undistorted normalised coordinates of every observation.
+
+    Parameters
+    ----------
+    observations : (n_cams, n_frames, n_markers, 2) float, px, NaN = unseen.
+    cameras : sequence of Camera (intrinsics used).
+
+    Returns
+    -------
+    (n_cams, n_frames, n_markers, 2) float, ``(X/Z, Y/Z)``; NaN = unseen.
+    """
+    n_c, n_f, n_m, _ = observations.shape
+    out = np.full(observations.shape, np.nan)
+    for i, cam in enumerate(cameras):
+        o = observations[i].reshape(-1, 2)
+        ok = np.all(np.isfinite(o), axis=1)
+        if ok.any():
+            flat = out[i].reshape(-1, 2)
+            flat[ok] = cam.pixels_to_normalized(o[ok])
+            out[i] = flat.reshape(n_f, n_m, 2)
+    return out
+
+
+def wand_centre_images(xn: np.ndarray, offsets_m: np.ndarray) -> np.ndarray:
+    """Image of the wand point at the mean offset, from the 1D projective map of its markers.
+
+    For a symmetric wand the result does not depend on the order the
+    markers were given in.
+
+    Parameters
+    ----------
+    xn : (..., n_markers, 2) float
+        Marker images (normalised or px), NaN = unseen.
+    offsets_m : (n_markers,) float
+
+    Returns
+    -------
+    (..., 2) float; NaN where a marker is missing.
+    """
+    off = np.asarray(offsets_m, dtype=np.float64)
+    s = (off - off[0]) / (off[-1] - off[0])
+    sc = s.mean()
+    lead = xn.shape[:-2]
+    x = xn.reshape(-1, len(off), 2)
+    mean = x.mean(axis=1, keepdims=True)
+    d = x[:, -1] - x[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):  # a wand seen end-on: NaN
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    u = np.einsum("nmk,nk->nm", x - mean, d)  # position along the image line
+    # u = (a s + b) / (c s + 1)  ->  a s + b - c s u = u
+    A = np.stack([np.broadcast_to(s, u.shape), np.ones_like(u), -s * u], axis=-1)
+    AtA = np.einsum("nmi,nmj->nij", A, A)
+    Atu = np.einsum("nmi,nm->ni", A, u)
+    ok = np.all(np.isfinite(u), axis=1) & (np.abs(np.linalg.det(np.where(
+        np.isfinite(AtA), AtA, 0.0))) > 1e-300)
+    coef = np.full((len(u), 3), np.nan)
+    if ok.any():
+        coef[ok] = np.linalg.solve(AtA[ok], Atu[ok][..., None])[..., 0]
+    uc = (coef[:, 0] * sc + coef[:, 1]) / (coef[:, 2] * sc + 1.0)
+    return (mean[:, 0] + uc[:, None] * d).reshape(*lead, 2)
+
+
+def triangulate_normalised(R: np.ndarray, t: np.ndarray, xn: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation from normalised coordinates, vectorised over points.
+
+    Parameters
+    ----------
+    R : (n_cams, 3, 3) float, cam_from_world rotations.
+    t : (n_cams, 3) float, cam_from_world translations, m.
+    xn : (n_cams, N, 2) float, normalised coordinates, NaN = unseen.
+
+    Returns
+    -------
+    (N, 3) float, metres; NaN where fewer than two cameras see the point.
+    """
+    P = np.concatenate([R, t[:, :, None]], axis=2)  # (c, 3, 4)
+    ok = np.all(np.isfinite(xn), axis=-1)  # (c, N)
+    x = np.where(ok[..., None], xn, 0.0)
+    rows_x = x[..., 0, None] * P[:, None, 2] - P[:, None, 0]  # (c, N, 4)
+    rows_y = x[..., 1, None] * P[:, None, 2] - P[:, None, 1]
+    A = np.stack([rows_x, rows_y], axis=1) * ok[:, None, :, None]  # (c, 2, N, 4)
+    A = np.transpose(A, (2, 0, 1, 3)).reshape(xn.shape[1], -1, 4)
+    out = np.full((xn.shape[1], 3), np.nan)
+    good = ok.sum(axis=0) >= 2
+    if good.any():
+        _, _, vt = np.linalg.svd(A[good])
+        h = vt[:, -1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out[good] = h[:, :3] / h[:, 3:]
+    return out
+
+
+def fit_wand_poses(X: np.ndarray, offsets_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fit the rigid wand (a line with markers at the offsets) to triangulated markers.
+
+    Parameters
+    ----------
+    X : (n_frames, n_markers, 3) float, metres, NaN = missing.
+    offsets_m : (n_markers,) float.
+
+    Returns
+    -------
+    world_from_wand : (n_frames, 4, 4) float
+        Markers at ``offset - mean offset`` along the wand's x axis; NaN where
+        a marker is missing.
+    scale : (n_frames,) float
+        Fitted length per unit offset (1 when ``X`` is metric and exact).
+    """
+    off = np.asarray(offsets_m, dtype=np.float64)
+    s = off - off.mean()
+    Xbar = X.mean(axis=1)
+    d = np.einsum("m,fmk->fk", s, X - Xbar[:, None]) / np.sum(s * s)
+    scale = np.linalg.norm(d, axis=1)
+    u = d / scale[:, None]
+    helper = np.where(np.abs(u[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    v = np.cross(helper, u)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    w = np.cross(u, v)
+    T = np.zeros((len(X), 4, 4))
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2], T[:, :3, 3] = u, v, w, Xbar
+    T[:, 3, 3] = 1.0
+    T[~np.all(np.isfinite(T), axis=(1, 2))] = np.nan
+    return T, scale
+
+
+def _essential_from(R_a, t_a, R_b, t_b) -> np.ndarray:
+    """Essential matrix with x_b^T E x_a = 0 for cameras a and b (cam_from_world)."""
+    R = R_b @ R_a.T
+    t = t_b - R @ t_a
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return tx @ R
+
+
+def _epipolar_cost(E: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Sum over markers of the distance of ``xb`` to the epipolar lines of ``xa``: (N, M) -> (N,)."""
+    ha = np.concatenate([xa, np.ones(xa.shape[:-1] + (1,))], axis=-1)
+    hb = np.concatenate([xb, np.ones(xb.shape[:-1] + (1,))], axis=-1)
+    lines = ha @ E.T
+    num = np.abs(np.sum(lines * hb, axis=-1))
+    return np.sum(num / np.hypot(lines[..., 0], lines[..., 1]), axis=-1)
+
+
+def _relative_pose(pa: np.ndarray, pb: np.ndarray, name_a: str, name_b: str):
+    """Relative pose ``x_b = R x_a + t`` (unit ``t``) from normalised matches, by least median."""
+    E, mask = cv2.findEssentialMat(pa, pb, np.eye(3), method=cv2.LMEDS, prob=0.9999)
+    if E is None or E.shape[0] < 3:
+        raise InitialisationError(
+            f"no essential matrix between cameras {name_a!r} and {name_b!r} "
+            "(is the wand motion degenerate: along one line or in one plane?)")
+    n_in, R, t, _ = cv2.recoverPose(E[:3], pa, pb, np.eye(3), mask=mask)
+    if n_in < max(8, 0.3 * len(pa)):
+        raise InitialisationError(
+            f"the relative pose of cameras {name_a!r} and {name_b!r} is supported by only "
+            f"{n_in} of {len(pa)} points (is the wand motion degenerate?)")
+    return R, t.ravel(), int(n_in)
+
+
+# ---------------------------------------------------------------------- the procedure
+@dataclass
+class _State:
+    xn: np.ndarray  # (c, f, m, 2) normalised, reordered in place as flips are decided
+    full: np.ndarray  # (c, f) whole wand seen
+    R: dict
+    t: dict
+    known: np.ndarray  # (f,) wand triangulated
+    oriented: np.ndarray  # (c, f) this view's order decided
+    flips: np.ndarray  # (c, f) reversed relative to the input
+    order: list
+
+
+def _flip(state: _State, c: int, frames: np.ndarray) -> None:
+    state.xn[c, frames] = state.xn[c, frames, ::-1]
+    state.flips[c, frames] ^= True
+
+
+def _orient_and_triangulate(state: _State, offsets: np.ndarray, symmetric: bool) -> np.ndarray:
+    """Orient the views of not-yet-known frames seen whole by two added cameras; triangulate them."""
+    cams = state.order
+    F = state.full[cams]  # (k, f)
+    new = (F.sum(axis=0) >= 2) & ~state.known
+    frames = np.flatnonzero(new)
+    if frames.size == 0:
+        return frames
+    if symmetric:
+        ref = np.argmax(F[:, frames], axis=0)  # the first added camera seeing each frame
+        for a_pos, a in enumerate(cams):
+            fa = frames[ref == a_pos]
+            if fa.size == 0:
+                continue
+            state.oriented[a, fa] = True
+            for b in cams:
+                if b == a:
+                    continue
+                fb = fa[state.full[b, fa] & ~state.oriented[b, fa]]
+                if fb.size == 0:
+                    continue
+                E = _essential_from(state.R[a], state.t[a], state.R[b], state.t[b])
+                xa, xb = state.xn[a, fb], state.xn[b, fb]
+                rev = _epipolar_cost(E, xa, xb[:, ::-1]) < _epipolar_cost(E, xa, xb)
+                _flip(state, b, fb[rev])
+                state.oriented[b, fb] = True
+    R = np.stack([state.R[c] for c in cams])
+    t = np.stack([state.t[c] for c in cams])
+    x = state.xn[cams][:, frames]  # (k, n, m, 2)
+    x = np.where(state.full[cams][:, frames, None, None], x, np.nan)
+    k, n, m, _ = x.shape
+    X = triangulate_normalised(R, t, x.reshape(k, n * m, 2)).reshape(n, m, 3)
+    T, _ = fit_wand_poses(X, offsets)
+    good = np.all(np.isfinite(T), axis=(1, 2))
+    state.known[frames[good]] = True
+    return frames[good]
+
+
+def _pnp(state: _State, c: int, offsets: np.ndarray, T: np.ndarray, symmetric: bool,
+         thr: float) -> bool:
+    frames = np.flatnonzero(state.full[c] & state.known)
+    X = _markers(offsets, T[frames])  # (n, m, 3)
+    x = state.xn[c, frames]
+    if symmetric:
+        obj, img = X.mean(axis=1), wand_centre_images(x, offsets)
+    else:
+        obj, img = X.reshape(-1, 3), x.reshape(-1, 2)
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj.astype(np.float64), img.astype(np.float64),
+                                             np.eye(3), None, reprojectionError=thr,
+                                             iterationsCount=200, confidence=0.999,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None or len(inl) < 6:
+        return False
+    R = cv2.Rodrigues(rvec)[0]
+    t = tvec.ravel()
+    if symmetric:
+        err_keep = _reproj(R, t, X, x)
+        err_rev = _reproj(R, t, X, x[:, ::-1])
+        rev = err_rev < err_keep
+        _flip(state, c, frames[rev])
+        x = state.xn[c, frames]
+    state.oriented[c, frames] = True
+    err = _reproj(R, t, X, x) / X.shape[1]
+    inl = err < 3 * thr
+    if inl.sum() < 6:
+        return False
+    ok, rvec, tvec = cv2.solvePnP(X[inl].reshape(-1, 3), x[inl].reshape(-1, 2), np.eye(3), None,
+                                  rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    state.R[c] = cv2.Rodrigues(rvec)[0]
+    state.t[c] = tvec.ravel()
+    return True
+
+
+def _markers(offsets: np.ndarray, T: np.ndarray) -> np.ndarray:
+    p = np.zeros((len(offsets), 3))
+    p[:, 0] = offsets - offsets.mean()
+    return np.einsum("fij,mj->fmi", T[:, :3, :3], p) + T[:, None, :3, 3]
+
+
+def _reproj(R, t, X, x) -> np.ndarray:
+    """Sum over markers of normalised reprojection error: X (n, m, 3), x (n, m, 2) -> (n,)."""
+    Xc = X @ R.T + t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pr = Xc[..., :2] / Xc[..., 2:]
+    e = np.linalg.norm(pr - x, axis=-1)
+    e = np.where(np.isfinite(e) & (Xc[..., 2] > 0), e, np.inf)
+    return e.sum(axis=-1)
+
+
+def _retriangulate(state: _State, offsets: np.ndarray) -> np.ndarray:
+    cams = state.order
+    R = np.stack([state.R[c] for c in cams])
+    t = np.stack([state.t[c] for c in cams])
+    x = np.where(state.full[cams][..., None, None], state.xn[cams], np.nan)
+    k, n, m, _ = x.shape
+    X = triangulate_normalised(R, t, x.reshape(k, n * m, 2)).reshape(n, m, 3)
+    T, _ = fit_wand_poses(X, offsets)
+    T[~state.known] = np.nan
+    return T
+
+
+def initialise(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequence[Camera],
+               min_frames: int = 20, threshold_px: float = 8.0) -> Initialisation:
+    """Initial poses of every camera and of the wand in every frame.
+
+    Parameters
+    ----------
+    observations : (n_cams, n_frames, n_markers, 2) float
+        Wand marker images, px, NaN = unseen; for a symmetric wand a view's
+        marker order may be reversed.
+    offsets_m : (n_markers,) float
+        Marker positions along the wand, metres.
+    cameras : sequence of Camera
+        Intrinsic guesses (extrinsics ignored).
+    min_frames : int
+        Frames a camera must share (whole wand seen) with cameras already
+        added before it can be added itself.
+    threshold_px : float
+        RANSAC threshold, px (generous: the guessed intrinsics have no
+        distortion yet).
+
+    Returns
+    -------
+    Initialisation
+
+    Raises
+    ------
+    InitialisationError
+        If no camera pair shares ``min_frames`` whole-wand frames, or the
+        essential matrix or the scale cannot be found.
+    """
+    obs = np.asarray(observations, dtype=np.float64)
+    off = np.asarray(offsets_m, dtype=np.float64)
+    n_c, n_f, n_m, _ = obs.shape
+    symmetric = is_symmetric(off)
+    xn = normalise_observations(obs, cameras)
+    full = np.all(np.isfinite(xn), axis=(2, 3))
+    pair = full.astype(np.int64) @ full.T.astype(np.int64)
+    np.fill_diagonal(pair, -1)
+    a, b = np.unravel_index(np.argmax(pair), pair.shape)
+    if pair[a, b] < min_frames:
+        raise InitialisationError(
+            f"no camera pair sees the whole wand in {min_frames} common frames "
+            f"(best: cameras {cameras[a].name!r} and {cameras[b].name!r}, {max(pair[a, b], 0)})")
+    focal = np.mean([cameras[a].K[0, 0], cameras[b].K[0, 0]])
+    thr = threshold_px / focal
+    state = _State(xn=xn, full=full, R={}, t={}, known=np.zeros(n_f, bool),
+                   oriented=np.zeros((n_c, n_f), bool), flips=np.zeros((n_c, n_f), bool), order=[])
+    frames = np.flatnonzero(full[a] & full[b])
+    if symmetric:  # first from the order-free wand centres, then from every oriented marker
+        pa, pb = wand_centre_images(xn[a, frames], off), wand_centre_images(xn[b, frames], off)
+        R, t, _ = _relative_pose(pa, pb, cameras[a].name, cameras[b].name)
+        E = _essential_from(np.eye(3), np.zeros(3), R, t)
+        rev = _epipolar_cost(E, xn[a, frames], xn[b, frames, ::-1]) < _epipolar_cost(
+            E, xn[a, frames], xn[b, frames])
+        _flip(state, b, frames[rev])
+        state.oriented[a, frames] = state.oriented[b, frames] = True
+    pa, pb = state.xn[a, frames].reshape(-1, 2), state.xn[b, frames].reshape(-1, 2)
+    R, t, n_in = _relative_pose(pa, pb, cameras[a].name, cameras[b].name)
+    state.R[a], state.t[a] = np.eye(3), np.zeros(3)
+    state.R[b], state.t[b] = R, t
+    state.order = [int(a), int(b)]
+    _orient_and_triangulate(state, off, symmetric)
+    x = state.xn[[a, b]]
+    Xr = triangulate_normalised(np.stack([state.R[a], state.R[b]]),
+                                np.stack([state.t[a], state.t[b]]),
+                                np.where(full[[a, b]][..., None, None], x, np.nan).reshape(2, -1, 2))
+    _, scale = fit_wand_poses(Xr.reshape(n_f, n_m, 3), off)
+    scale = scale[state.known]
+    if scale.size < min_frames or not np.isfinite(np.median(scale)):
+        raise InitialisationError("the wand's scale could not be found from the seed pair")
+    s = 1.0 / np.median(scale)
+    state.t[b] = state.t[b] * s
+    notes = [f"seed pair {cameras[a].name}, {cameras[b].name}: {pair[a, b]} frames, "
+             f"{n_in}/{len(pa)} essential-matrix inliers"]
+    state.known[:] = False
+    _orient_and_triangulate(state, off, symmetric)
+    unregistered = []
+    remaining = [c for c in range(n_c) if c not in state.order]
+    while remaining:
+        T = _retriangulate(state, off)
+        counts = np.array([(full[c] & state.known).sum() for c in remaining])
+        added = None
+        for k in np.argsort(-counts, kind="stable"):  # best-connected first; skip a failed PnP
+            if counts[k] < min_frames:
+                break
+            if _pnp(state, remaining[k], off, T, symmetric, thr):
+                added = remaining[k]
+                break
+            notes.append(f"PnP failed for {cameras[remaining[k]].name} on {counts[k]} frames")
+        if added is None:
+            unregistered.extend(remaining)
+            notes.append(f"not added (fewer than {min_frames} usable shared frames or PnP failed): "
+                         + ", ".join(cameras[i].name for i in remaining))
+            break
+        state.order.append(added)
+        notes.append(f"added {cameras[added].name} by PnP on {counts[remaining.index(added)]} frames")
+        remaining.remove(added)
+        _orient_and_triangulate(state, off, symmetric)
+    T = _retriangulate(state, off)
+    out_cams = tuple(cam.replace(R=state.R[i], t=state.t[i]) if i in state.R else None
+                     for i, cam in enumerate(cameras))
+    xo = np.where(state.flips[..., None, None], obs[:, :, ::-1], obs)
+    return Initialisation(cameras=out_cams, world_from_wand=T, observations=xo,
+                          order=tuple(state.order), unregistered=tuple(unregistered), notes=notes)
+
+
+def orient_by_reprojection(observations: np.ndarray, offsets_m: np.ndarray,
+                           cameras: Sequence[Camera], world_from_wand: np.ndarray) -> np.ndarray:
+    """Reorder each view of a symmetric wand to match the wand poses (by reprojection error).
+
+    Works on partial views too (the missing markers move with the order).
+
+    Parameters
+    ----------
+    observations : (n_cams, n_frames, n_markers, 2) float, px, NaN = unseen.
+    offsets_m : (n_markers,) float.
+    cameras : sequence of Camera.
+    world_from_wand : (n_frames, 4, 4) float, NaN = unknown frame.
+
+    Returns
+    -------
+    (n_cams, n_frames, n_markers, 2) float, the observations reordered.
+    """
+    off = np.asarray(offsets_m, dtype=np.float64)
+    X = _markers(off, world_from_wand)
+    n_f, n_m, _ = X.shape
+    out = observations.copy()
+    for i, cam in enumerate(cameras):
+        pred = cam.project(X.reshape(-1, 3)).reshape(n_f, n_m, 2)
+        keep = np.nansum(np.linalg.norm(observations[i] - pred, axis=-1), axis=-1)
+        rev = np.nansum(np.linalg.norm(observations[i, :, ::-1] - pred, axis=-1), axis=-1)
+        flip = rev < keep
+        out[i, flip] = observations[i, flip, ::-1]
+    return out
