@@ -1,0 +1,67 @@
+"""The end-to-end run on a small simulated session: every output written and consistent."""
+
+import numpy as np
+import pytest
+
+from calib import Rig
+from studio.session import DemoPlan, run_demo
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    plan = DemoPlan(calibration_frames=200, bar_frames=3, walk_frames=6, workers=2)
+    return run_demo(out, plan, say=lambda s: None)
+
+
+def test_every_output_is_written(demo):
+    for name in ("calibration", "calibration_report", "points", "c3d", "report", "recording"):
+        assert demo.files[name].is_file(), name
+    assert not list(demo.out.glob(".*tmp*"))                       # no temporary left behind
+    report = demo.files["report"].read_text()
+    for section in ("## 1. Calibration", "## 2. Marker centres", "## 3. The bar in 3D",
+                    "## 4. Occluded markers", "## 5. The walking take", "## 6. Time per stage"):
+        assert section in report
+    assert (demo.out / "figures" / "bar_length.png").stat().st_size > 1000
+
+
+def test_calibration_is_close_to_the_true_rig(demo):
+    rig = Rig.load(demo.files["calibration"])
+    err = demo.calibration.errors
+    assert list(err.index) == rig.names
+    assert err.centre_mm.max() < 5.0 and err.rotation_deg.max() < 0.1
+    assert max(demo.calibration.report.rms_px.values()) < 0.05
+
+
+def test_reconstruction_against_the_truth(demo):
+    s = demo.walk.summary
+    assert s.reconstructed > 0.98 and s.ghosts < 0.01
+    assert s.median_mm < 0.3
+    bare = demo.bar.metrics[(demo.bar.metrics.set == "bare")
+                            & (demo.bar.metrics.estimator == "grey_com_bg")].dropna()
+    assert len(bare) >= 2
+    assert np.abs(bare.length_error_mm).max() < 1.0
+    np.testing.assert_allclose(bare.cross_ratio, 4 / 3, atol=2e-3)
+
+
+def test_recording_holds_the_rig_and_the_points(demo):
+    from studio.recording import read_recording
+
+    rec = read_recording(demo.files["recording"])
+    rig = Rig.load(demo.files["calibration"])
+    for cam in rig:
+        row = {c: v for r in rec[f"/world/cams/{cam.name}"].to_pylist() for c, v in r.items()
+               if v is not None}
+        K = np.asarray(row["Pinhole:image_from_camera"][0]).reshape(3, 3).T
+        np.testing.assert_allclose(K[0, 0], cam.K[0, 0], rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(row["Transform3D:translation"][0]), cam.t, atol=1e-6)
+    pts = rec["/world/points"]
+    frames = pts.column("frame").to_pylist()
+    f0 = int(demo.walk.points.frame.min())
+    first = np.asarray(pts.column("Points3D:positions").to_pylist()[frames.index(f0)], float)
+    want = demo.walk.points[demo.walk.points.frame == f0][["x", "y", "z"]].to_numpy()
+    assert len(first) == len(want)
+    d = np.linalg.norm(first[:, None] - want[None], axis=2).min(axis=1)
+    assert d.max() < 1e-5
+    assert "/report" in rec
+    assert any(k.startswith("/metrics/reprojection_rms_px") for k in rec)
