@@ -217,7 +217,9 @@ def _blur(box: np.ndarray, cells: np.ndarray, starts: np.ndarray, scale: np.ndar
     """
     w, h = size
     n = int(round(np.sqrt(cells.shape[1])))
-    pad = optics.pad_px if optics.psf_sigma_px > 0 else 0
+    # A blur of a millionth of a pixel moves no light between pixels (and would overflow
+    # the weights' arithmetic): treat it as none.
+    pad = optics.pad_px if optics.psf_sigma_px > 1e-6 else 0
     big_box = np.clip(box + [-pad, -pad, pad, pad], 0, [w - 1, h - 1, w - 1, h - 1])
     _, px, py, _ = box_pixels(big_box)
     vs = []
