@@ -80,19 +80,14 @@ def test_corrupt_rig_file_is_named(tmp_path):
     assert "rig.toml" in r.stderr and "missing field" in r.stderr
 
 
-def test_demo_runs_end_to_end(tmp_path, capsys):
-    out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--frames", "2", "--quiet", "--workers", "1"]) == 0
-    text = capsys.readouterr().out
-    assert (out / "calibration" / "manifest.json").is_file()
-    assert (out / "walk" / "truth2d.parquet").is_file()
-    assert text.count("| two_hypothesis |") == 2
-    # The bar's markers in the calibration take are found, with small errors.
-    row = next(ln for ln in text.splitlines() if ln.startswith("| grey_com_bg |"))
-    cells = [c.strip() for c in row.strip("|").split("|")]
-    n_markers, found = int(cells[1]), int(cells[2])
-    assert found >= 0.9 * n_markers
-    assert float(cells[5].split("/")[0]) < 0.05
+def test_demo_options_are_checked(capsys):
+    # The run itself is tested end to end in tests/studio/test_session.py.
+    with pytest.raises(SystemExit) as e:
+        main(["demo", "--calibration-frames", "0"])
+    assert e.value.code == 2
+    assert "positive integer" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["demo", "--frames", "x"])
 
 
 def test_detect_writes_a_detections_table(tmp_path, capsys):
