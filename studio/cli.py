@@ -192,9 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_info)
 
     # Commands kept in modules of their own, each adding its parser.
-    from studio import cmd_calibrate, cmd_config, cmd_report, cmd_triangulate, cmd_view
+    from studio import cmd_calibrate, cmd_config, cmd_report, cmd_run, cmd_triangulate, cmd_view
 
-    for module in (cmd_calibrate, cmd_triangulate, cmd_report, cmd_config, cmd_view):
+    for module in (cmd_run, cmd_calibrate, cmd_triangulate, cmd_report, cmd_config, cmd_view):
         module.register(sub)
     return p
 

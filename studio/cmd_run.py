@@ -1,0 +1,66 @@
+"""``mocap run TAKE --calibration FILE | --calibration-take CALTAKE``: every stage on a take on disk."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["cmd_run", "register"]
+
+
+def cmd_run(args) -> int:
+    """Run :func:`studio.run_take.run_take`; print what was written. Returns the exit status."""
+    from studio.config import load_config
+    from studio.run_take import run_take
+    from studio.run_take_report import track_statistics
+
+    config = load_config(args.config)
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    out = Path(args.out) if args.out else Path("out") / Path(args.take).name
+    run = run_take(args.take, out, calibration=args.calibration, calibration_take=args.calibration_take,
+                   config=config, detections=args.detections,
+                   calibration_detections=args.calibration_detections, workers=args.workers,
+                   progress=False if args.quiet else None, say=say)
+    pts = run.measured
+    t = track_statistics(run.points)
+    print(f"{len(run.take.frames)} frames, {len(run.rig)} cameras: "
+          f"{len(run.detections[run.estimator])} blobs -> {len(pts)} points "
+          f"({len(pts) / max(len(run.take.frames), 1):.1f} a frame) -> {t['tracks']} tracks "
+          f"({t['filled']} points filled)")
+    if run.summary is not None:
+        s = run.summary
+        print(f"against the truth: {100 * s.reconstructed:.1f}% reconstructed, "
+              f"{100 * s.ghosts:.2f}% ghosts, 3D error RMS {s.rms_mm:.3f} mm")
+    print(f"total {time.perf_counter() - t0:.1f} s; wrote:")
+    for name, path in run.files.items():
+        print(f"  {name}: {path}")
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``run`` to ``mocap``'s subparsers ``sub``."""
+    from studio.cli import _positive_int
+
+    p = sub.add_parser("run", help="detect, reconstruct, track, report and record a take on disk "
+                       "(calibrating first from a calibration take if asked)")
+    p.add_argument("take", help="take folder, image folder or video")
+    cal = p.add_mutually_exclusive_group(required=True)
+    cal.add_argument("--calibration", default=None, help="calibration file (calibration.toml)")
+    cal.add_argument("--calibration-take", default=None, dest="calibration_take",
+                     help="calibration take (wand, then L-frame) to calibrate from first")
+    p.add_argument("--config", default=None, help="run config (TOML; see mocap config --default)")
+    p.add_argument("--out", default=None, help="output folder (default out/<take name>)")
+    p.add_argument("--detections", default=None,
+                   help="detections table of the take (.parquet, as this command writes): skip detection")
+    p.add_argument("--calibration-detections", default=None, dest="calibration_detections",
+                   help="detections table of the calibration take (.parquet): skip its detection")
+    p.add_argument("--workers", type=_positive_int, default=None,
+                   help="detection processes (default: one per core)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_run)

@@ -1,0 +1,262 @@
+"""``mocap run`` on a small simulated take on disk: outputs, report, reuse of saved outputs, bad input."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calib import Rig
+from calib.errors import RigFileError
+from studio import cmd_run
+from studio.run_take import RunInputError, run_take
+from studio.run_take_report import SECTIONS
+
+NO_RECORDING = "[recording]\nenabled = false\n"
+
+
+def _parser():
+    from studio.cli import _Parser
+
+    p = _Parser(prog="mocap")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
+    cmd_run.register(sub)
+    return p
+
+
+def _cli(*argv):
+    args = _parser().parse_args(["run", *map(str, argv), "--quiet", "--workers", "1"])
+    return args.func(args)
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    from datasets.simulate import simulate
+
+    root = tmp_path_factory.mktemp("run_take")
+    take = simulate("walk", root / "walk", frames=4, seed=2, workers=1, progress=False)
+    meta = {"method": "test", "date": "2026-01-01", "frames_used": 123,
+            "rms_px": {c: 0.01 * (i + 1) for i, c in enumerate(take.rig.names)},
+            "wand_length_error_mm": 0.02, "wand_length_std_mm": 0.3}
+    cal = Rig(tuple(take.rig), metadata=meta).save(root / "calibration.toml")  # the true rig
+    (root / "norec.toml").write_text(NO_RECORDING)
+    return root, take, cal
+
+
+@pytest.fixture(scope="module")
+def run(sim):
+    root, _, cal = sim
+    return run_take(root / "walk", root / "out", calibration=cal, workers=1, progress=False)
+
+
+def test_outputs_are_written_and_agree(run, sim):
+    from triangulate.export import read_c3d
+
+    out = run.out
+    for name in ("detections.parquet", "points.parquet", "take.c3d", "recording.rrd", "report.md"):
+        assert (out / name).is_file(), name
+    assert not (out / "calibration.toml").exists()          # not calibrated here
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
+    pts = pd.read_parquet(out / "points.parquet")
+    assert len(pts) == len(run.points)
+    det = pd.read_parquet(out / "detections.parquet")
+    assert len(det) == len(run.detections[run.estimator])
+    c3d = read_c3d(out / "take.c3d")
+    tracks = sorted(run.points.loc[run.points.track >= 0, "track"].unique())
+    assert c3d.positions_m.shape[1] == len(tracks)
+    # every C3D position is a reconstructed point of that frame (metres as read back)
+    f0 = int(run.points.frame.min())
+    xyz = run.points[run.points.frame == f0][["x", "y", "z"]].to_numpy()
+    p0 = c3d.positions_m[0][np.isfinite(c3d.positions_m[0]).all(axis=1)]
+    assert c3d.rate_hz == run.fps and c3d.frames[0] == f0
+    assert len(p0) and np.linalg.norm(p0[:, None] - xyz[None], axis=2).min(axis=1).max() < 1e-3
+
+
+def test_reconstruction_matches_the_truth(run, sim):
+    s = run.summary
+    assert s is not None and s.markers > 100
+    assert s.reconstructed > 0.95 and s.ghosts < 0.02
+    assert s.median_mm < 0.5
+    # with the true rig, each camera's residual is sub-pixel and the views add up to the points' n_cams
+    from studio.run_take import reprojection_summary
+
+    rep = reprojection_summary(run.rig, run.measured, run.detections[run.estimator])
+    assert rep["views"].sum() == run.measured["n_cams"].sum()
+    assert (rep["rms_px"] < 0.5).all()
+    np.testing.assert_allclose(run.calibration_errors["centre_mm"], 0.0, atol=1e-9)
+
+
+def test_report_has_every_section(run):
+    text = (run.out / "report.md").read_text()
+    at = [text.index(s) for s in SECTIONS]
+    assert at == sorted(at)
+    assert "From the calibration file" in text and "123 wand frames" in text
+    assert "| cam7 | 0.080 | - |" in text                    # its [metadata] rms_px, no sigma
+    for est in run.detections:  # the config's compare estimators, against the 2D truth
+        assert f"| {est} |" in text
+    assert f"{100 * run.summary.reconstructed:.2f}% were reconstructed" in text
+    assert f"| 3D points per frame (mean) | {len(run.measured) / len(run.take):.1f} |" in text
+    for cam in run.rig.names:
+        assert f"| {cam} |" in text
+    n = run.detections[run.estimator].groupby("camera").size()
+    assert f"| cam0 | {n['cam0']} |" in text                # blobs per camera, as integers
+
+
+def test_recording_holds_cameras_points_and_metrics(run):
+    from studio.recording import read_recording
+
+    rec = read_recording(run.out / "recording.rrd")
+    for cam in run.rig.names:
+        assert f"/world/cams/{cam}" in rec
+    assert "/world/points" in rec and "/report" in rec
+    metrics = [k for k in rec if k.startswith("/metrics/reprojection_rms_px")]
+    assert len(metrics) == len(run.rig)
+
+
+def test_detections_are_reused_from_a_saved_table(run, sim, tmp_path):
+    root, _, cal = sim
+    out = tmp_path / "again"
+    assert _cli(root / "walk", "--calibration", cal, "--detections", run.out / "detections.parquet",
+                "--config", root / "norec.toml", "--out", out) == 0
+    again = pd.read_parquet(out / "points.parquet")
+    cols = ["frame", "x", "y", "z", "n_cams", "track"]
+    pd.testing.assert_frame_equal(again[cols], run.points[cols].reset_index(drop=True))
+    assert not (out / "recording.rrd").exists()
+    assert "| detect |" not in (out / "report.md").read_text()
+
+
+def test_calibration_take_calibrates_first(run, sim, tmp_path, monkeypatch):
+    """The calibration-take path: its detections, guesses and outputs (the solver itself is calib's)."""
+    import studio.session
+    from calib.calibrate import CalibrationReport
+    from calib.wand import coverage
+
+    root, take, _ = sim
+    seen = {}
+
+    def fake_stage(cal_take, detections, cameras, config, say=None):
+        seen.update(take=cal_take, n=len(detections), cameras=cameras)
+        obs = np.full((len(take.rig), 1, 4, 2), 100.0)
+        cov = coverage(obs, [c.size for c in take.rig], take.rig.names)
+        rep = CalibrationReport(cameras=take.rig.names, excluded={}, coverage=cov,
+                                rms_px={c: 0.0421 for c in take.rig.names},
+                                wand_length_mm=(0.01, 0.2, 1), frames_used=1)
+        return studio.session.CalibrationRun(rig=take.rig, report=rep, detections=detections)
+
+    monkeypatch.setattr(studio.session, "calibration_stage", fake_stage)
+    out = tmp_path / "calibrated"
+    det = run.out / "detections.parquet"
+    assert _cli(root / "walk", "--calibration-take", root / "walk", "--calibration-detections", det,
+                "--detections", det, "--config", root / "norec.toml", "--out", out) == 0
+    assert seen["n"] == len(run.detections[run.estimator])
+    for guess, true in zip(seen["cameras"], take.rig, strict=True):  # focal only, not the truth
+        assert guess.K[0, 0] == true.K[0, 0]
+        np.testing.assert_allclose(guess.K[:2, 2], [(true.width - 1) / 2, (true.height - 1) / 2])
+        assert not np.any(guess.dist) and np.allclose(guess.t, 0)
+    rig = Rig.load(out / "calibration.toml")
+    np.testing.assert_allclose(rig["cam3"].t, take.rig["cam3"].t)
+    for name in ("calibration_report.md", "calibration_detections.parquet", "points.parquet"):
+        assert (out / name).is_file(), name
+    text = (out / "report.md").read_text()
+    assert "Calibrated by this run" in text and "0.042" in text
+
+
+# ---------------------------------------------------------------------- bad input
+def test_a_missing_take(sim, tmp_path):
+    root, _, cal = sim
+    with pytest.raises(FileNotFoundError, match="take not found"):
+        _cli(tmp_path / "nowhere", "--calibration", cal, "--out", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_calibration_that_does_not_load(sim, tmp_path):
+    root, _, _ = sim
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[cam_0]\nname = 'cam0'\nsize = [10, 10]\n")
+    with pytest.raises(RigFileError, match="bad.toml"):
+        _cli(root / "walk", "--calibration", bad, "--out", tmp_path / "o")
+    with pytest.raises(FileNotFoundError, match="calibration file not found"):
+        _cli(root / "walk", "--calibration", tmp_path / "none.toml", "--out", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_cameras_absent_from_the_calibration(sim, tmp_path):
+    root, take, _ = sim
+    partial = Rig(tuple(c for c in take.rig if c.name != "cam5")).save(tmp_path / "seven.toml")
+    with pytest.raises(RunInputError, match=r"no camera\(s\) \['cam5'\]"):
+        _cli(root / "walk", "--calibration", partial, "--out", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_calibration_of_other_image_sizes(sim, tmp_path):
+    root, take, _ = sim
+    cams = tuple(c.replace(size=(640, 512)) if c.name == "cam2" else c for c in take.rig)
+    other = Rig(cams).save(tmp_path / "small.toml")
+    with pytest.raises(RunInputError, match=r"'cam2'.* 1280 x 1024 px .* 640 x 512"):
+        _cli(root / "walk", "--calibration", other, "--out", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_empty_take(sim, tmp_path):
+    from datasets.takes import write_take
+
+    root, take, cal = sim
+    blank = [np.zeros((c.height, c.width), np.uint8) for c in take.rig]
+    write_take(tmp_path / "dark", take.rig, [(0, blank)], fps=120.0)
+    with pytest.raises(RunInputError, match="no blobs detected"):
+        _cli(tmp_path / "dark", "--calibration", cal, "--out", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_one_calibration_is_required(sim, tmp_path):
+    root, _, cal = sim
+    with pytest.raises(SystemExit) as e:
+        _parser().parse_args(["run", str(root / "walk")])
+    assert e.value.code == 2
+    with pytest.raises(RunInputError, match="exactly one"):
+        run_take(root / "walk", tmp_path / "o", calibration=cal, calibration_take=root / "walk")
+
+
+def test_a_bad_detections_table(sim, tmp_path):
+    root, _, cal = sim
+    table = tmp_path / "det.parquet"
+    pd.DataFrame({"frame": [0], "camera": ["cam9"], "x": [1.0], "y": [2.0]}).to_parquet(table)
+    with pytest.raises(RunInputError, match="cam9"):
+        _cli(root / "walk", "--calibration", cal, "--detections", table, "--out", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_prints_a_summary(sim, run, tmp_path, capsys):
+    root, _, cal = sim
+    assert _cli(root / "walk", "--calibration", cal, "--detections", run.out / "detections.parquet",
+                "--config", root / "norec.toml", "--out", tmp_path / "p") == 0
+    out = capsys.readouterr().out
+    assert f"-> {len(run.measured)} points" in out and "report:" in out
+
+
+
+# ---------------------------------------------------------------------- report helpers
+def test_track_statistics_counts_lengths_and_gaps():
+    from studio.run_take_report import track_statistics
+
+    # track 0: frames 0-5 with frames 1 and 3-4 filled (two gaps); track 1: frames 2-3; one stray point
+    pts = pd.DataFrame({"frame": [0, 1, 2, 3, 4, 5, 2, 3, 0],
+                        "track": [0, 0, 0, 0, 0, 0, 1, 1, -1],
+                        "filled": [False, True, False, True, True, False, False, False, False]})
+    s = track_statistics(pts.sample(frac=1.0, random_state=1))  # any row order
+    assert (s["tracks"], s["length_min"], s["length_max"]) == (2, 2, 6)
+    assert (s["untracked"], s["filled"], s["gaps"]) == (1, 3, 2)
+    assert s["measured_median"] == 2.5
+
+
+def test_detection_statistics_per_camera():
+    from studio.run_take_report import detection_statistics
+
+    det = pd.DataFrame({"frame": [0, 0, 1, 1, 1], "camera": ["a", "a", "a", "b", "b"],
+                        "occluded": [False, True, False, False, False]})
+    s = detection_statistics(det, ["a", "b", "c"], n_frames=2)
+    assert s.loc["a", "blobs"] == 3 and s.loc["a", "blobs_per_image"] == 1.5
+    assert (s.loc["b", "min_per_image"], s.loc["b", "max_per_image"]) == (0, 2)
+    assert s.loc["c", "blobs"] == 0
+    np.testing.assert_allclose(s.loc["a", "occluded_pct"], 100 / 3)
+    judged = det.assign(occluded=[True, True, False, False, True])
+    s2 = detection_statistics(det, ["a", "b"], 2, judged)
+    np.testing.assert_allclose(s2["occluded_pct"], [200 / 3, 50.0])
