@@ -469,17 +469,20 @@ def _record(path: Path, result: DemoResult, walk_take, bar_take, config: RunConf
     """The walking take, then the bar take (frames after the walk's), in one recording."""
     from itertools import chain
 
-    from studio.recording import write_recording
+    from studio.recording import chosen_hypotheses, write_recording
 
     rig = result.calibration.rig
     est = "two_hypothesis"
     shift = len(walk_take.frames)
     walk_pts = result.walk.points
     bar_pts = result.bar.points[est].assign(frame=lambda d: d["frame"] + shift)
-    bar_det = result.bar.detections[est].assign(frame=lambda d: d["frame"] + shift)
-    points = pd.concat([walk_pts, bar_pts], ignore_index=True)
-    detections = pd.concat([result.walk.detections, bar_det], ignore_index=True)
     measured = walk_pts[~walk_pts["filled"]] if "filled" in walk_pts else walk_pts
+    # Which centre the 3D stage used, per take (blob rows index each take's own table).
+    walk_det = chosen_hypotheses(result.walk.detections, measured)
+    bar_det = chosen_hypotheses(result.bar.detections[est], result.bar.points[est]).assign(
+        frame=lambda d: d["frame"] + shift)
+    points = pd.concat([walk_pts, bar_pts], ignore_index=True)
+    detections = pd.concat([walk_det, bar_det], ignore_index=True)
     metrics = pd.concat([
         reprojection_by_camera(rig, measured, result.walk.detections),
         reprojection_by_camera(rig, result.bar.points[est], result.bar.detections[est]).assign(
