@@ -5,6 +5,7 @@ Usage::
     .venv/bin/python benchmarks/bench_calib.py                     # 2,000 rendered wand frames
     .venv/bin/python benchmarks/bench_calib.py --projected 0.02    # projected truth + noise (fast)
     .venv/bin/python benchmarks/bench_calib.py --detections out/cal_det.parquet  # cache detections
+    .venv/bin/python benchmarks/bench_calib.py --focal-error 0.02  # focal guesses 2% off
 
 The rendered route simulates the calibration take in memory, detects every
 image (``grey_com_bg``), finds the wand (``detect.pattern``) and the L-frame
@@ -34,11 +35,12 @@ from calib.initialise import initialise
 from datasets.scenes import BAR_OFFSETS_M, L_FRAME_BASE_M, L_FRAME_M, calibration_scene
 
 
-def guesses(rig: Rig) -> list[Camera]:
+def guesses(rig: Rig, focal_error: float = 0.0) -> list[Camera]:
+    """The nominal lens (56 degree field), off by ``focal_error``; principal point centred, no distortion."""
     cams = []
     for c in rig:
         w, h = c.size
-        f0 = (w / 2) / np.tan(np.radians(28.0))
+        f0 = (w / 2) / np.tan(np.radians(28.0)) * (1.0 + focal_error)
         cams.append(Camera(c.name, c.size, K=np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2],
                                                         [0, 0, 1]])))
     return cams
@@ -161,11 +163,13 @@ def main() -> None:
     ap.add_argument("--detections", default=None, help="cache of the rendered take's detections")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-anipose", action="store_true")
+    ap.add_argument("--focal-error", type=float, default=0.0,
+                    help="relative error of the focal-length guesses (e.g. 0.02)")
     args = ap.parse_args()
 
     scene = calibration_scene(n_frames=args.frames, seed=0)
     truth = scene.rig
-    init = guesses(truth)
+    init = guesses(truth, args.focal_error)
     off = np.array(BAR_OFFSETS_M)
     lframe = LFrame.from_xy(L_FRAME_M, L_FRAME_BASE_M + 0.0125)
     det_time = 0.0
@@ -184,7 +188,8 @@ def main() -> None:
     total = time.perf_counter() - t0
     acc = accuracy(list(rig), truth)
     mean, std, n_len = rep.wand_length_mm
-    print(f"## Wand calibration, {args.frames} frames ({source})\n")
+    print(f"## Wand calibration, {args.frames} frames ({source}; focal guesses "
+          f"{100 * args.focal_error:+.1f}% off the nominal lens)\n")
     print(f"calibration {total:.1f} s (stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in rep.time_s.items())
           + (f"; detection of the rendered take {det_time:.0f} s, not included" if det_time else "")
           + "); timings on a shared 2-core machine are noisy\n")

@@ -82,7 +82,7 @@ class BundleOptions:
     loss: str = "huber"
     loss_scale_px: float = 2.0
     outlier_px: float = 2.0
-    max_iterations: int = 50
+    max_iterations: int = 100
     relative_tolerance: float = 1e-10
     frames_per_factor: int = 8
 
@@ -127,6 +127,10 @@ class BundleResult:
     initial_cost, final_cost : float
         Robust cost (half the sum of the robust residuals), px^2.
     time_s : float
+    notes : list of str
+    converged : bool
+        Levenberg-Marquardt stopped by its tolerance, not by
+        ``max_iterations``.
     """
 
     cameras: tuple[Camera, ...]
@@ -140,6 +144,7 @@ class BundleResult:
     final_cost: float
     time_s: float
     notes: list[str] = field(default_factory=list)
+    converged: bool = True
 
 
 # ---------------------------------------------------------------------- frames (the one place)
@@ -467,7 +472,7 @@ def bundle_adjust(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequ
                         outliers=outliers, rms_px=rms, centre_sigma_mm=sigma,
                         iterations=int(iterations), initial_cost=float(initial_cost),
                         final_cost=float(final_cost), time_s=time.perf_counter() - t0,
-                        notes=notes)
+                        notes=notes, converged=bool(iterations < opt.max_iterations))
 
 
 def wand_markers(offsets_m: np.ndarray, world_from_wand: np.ndarray) -> np.ndarray:

@@ -4,6 +4,12 @@
 image; :func:`calibrate_take` works from a take's raw detections: it finds the
 wand in every image (:mod:`detect.pattern`), calibrates, then finds the
 L-frame and puts the world's origin and floor where it lies.
+
+A calibration that does not converge to its images stops with
+:class:`CalibrationError` naming the final reprojection RMS (see
+``CalibrationOptions.max_rms_px`` and ``max_outlier_fraction``); one whose
+adjustment stopped at its iteration limit carries a warning with it, also in
+the rig file's metadata.
 """
 
 from __future__ import annotations
@@ -75,6 +81,14 @@ class CalibrationOptions:
         Set the second pass's robust loss scale (3 sigma) and outlier
         threshold (8 sigma) from the noise sigma of the first pass's residuals
         (never above the values of ``bundle``).
+    max_rms_px : float
+        Stop with an error when a camera's reprojection RMS over all its
+        observations (outliers included) ends above this, px: the adjustment
+        did not converge to the images.
+    max_outlier_fraction : float
+        Stop with an error when more than this fraction of the observations
+        end as outliers (over the outlier threshold): a calibration that fits
+        only part of its data did not converge, or the data are not the wand.
     """
 
     min_frames_per_camera: int = 30
@@ -87,6 +101,8 @@ class CalibrationOptions:
     first_pass_frames: int = 400
     k3: str = "auto"
     adaptive_loss: bool = True
+    max_rms_px: float = 2.0
+    max_outlier_fraction: float = 0.05
 
     def __post_init__(self) -> None:
         if self.k3 not in ("auto", "fixed", "free"):
@@ -94,6 +110,9 @@ class CalibrationOptions:
                                    f"got {self.k3!r}")
         if self.min_frames_per_camera < 6 or self.min_frames < 6 or self.first_pass_frames < 6:
             raise CalibrationError("CalibrationOptions: frame counts must be at least 6")
+        if not self.max_rms_px > 0 or not 0 < self.max_outlier_fraction <= 1:
+            raise CalibrationError("CalibrationOptions: max_rms_px must be positive and "
+                                   "max_outlier_fraction in (0, 1]")
 
 
 @dataclass(eq=False)
@@ -258,6 +277,46 @@ def _choose_k3(obs, wand: Wand, res: BundleResult, bundle_opt: BundleOptions,
     return bundle_opt, res
 
 
+def _check_convergence(report: CalibrationReport, res: BundleResult, first_converged: bool,
+                       obs: np.ndarray, offsets: np.ndarray, bundle_opt: BundleOptions,
+                       opt: CalibrationOptions) -> None:
+    """Stop, or warn, when the adjustment did not converge to the images.
+
+    ``obs`` are all the observations (oriented; the first pass's outliers
+    included). Against the adjusted model, per camera: their RMS and the
+    fraction over the outlier threshold. Raises :class:`CalibrationError`
+    when a camera's RMS exceeds ``opt.max_rms_px`` or its outliers exceed
+    ``opt.max_outlier_fraction``; warns when Levenberg-Marquardt stopped at
+    its iteration limit. Both name the final RMS.
+    """
+    from calib.bundle import wand_residuals
+
+    names = [c.name for c in res.cameras]
+    r2 = np.sum(wand_residuals(obs, offsets, res.cameras, res.world_from_wand) ** 2, axis=-1)
+    fin = np.isfinite(r2)
+    n_obs = fin.sum(axis=(1, 2))
+    rms = np.sqrt(np.where(fin, r2, 0.0).sum(axis=(1, 2)) / np.maximum(n_obs, 1))
+    n_out = (np.where(fin, r2, 0.0) > bundle_opt.outlier_px ** 2).sum(axis=(1, 2))
+    rms_all = float(np.sqrt(r2[fin].mean())) if fin.any() else np.nan
+    frac = n_out / np.maximum(n_obs, 1)
+    worst = int(np.argmax(rms))
+    summary = (f"final reprojection RMS {rms_all:.3g} px over all {int(n_obs.sum())} observations "
+               f"(largest {rms[worst]:.3g} px, {names[worst]}), "
+               f"{100 * n_out.sum() / max(n_obs.sum(), 1):.2f}% of them over {bundle_opt.outlier_px:.3g} px")
+    bad = [n for n, v, f in zip(names, rms, frac)
+           if not (v <= opt.max_rms_px) or f > opt.max_outlier_fraction]
+    if bad:
+        raise CalibrationError(
+            f"the calibration did not converge to the images: {summary}; cameras "
+            f"{', '.join(bad)} exceed an RMS of {opt.max_rms_px:g} px or "
+            f"{100 * opt.max_outlier_fraction:g}% outliers (check the focal-length guesses, "
+            "the wand offsets and the detections)")
+    if not (res.converged and first_converged):
+        which = "second" if not res.converged else "first"
+        report.warn(f"the bundle adjustment's {which} pass stopped at its iteration limit "
+                    f"({bundle_opt.max_iterations}) before converging: {summary}")
+
+
 def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], cameras: Sequence[Camera],
                    options: CalibrationOptions | None = None,
                    progress: Callable[[str], None] | None = None) -> tuple[Rig, CalibrationReport]:
@@ -291,8 +350,10 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     ------
     CalibrationError
         For inconsistent input, fewer than two calibratable cameras, too few
-        frames, wand motion confined to a plane or a line, or an
-        initialisation that fails.
+        frames, wand motion confined to a plane or a line, an
+        initialisation that fails, or an adjustment that does not converge
+        to the images (the final RMS named; see ``max_rms_px`` and
+        ``max_outlier_fraction``).
     calib.wand.WandError
         For invalid wand offsets.
     """
@@ -369,6 +430,7 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     obs_first = np.where(first[None, :, None, None], obs_r, np.nan)
     res = bundle_adjust(obs_first, wand.offsets, cams, np.where(first[:, None, None], T, np.nan),
                         opt.bundle, marginals=False)
+    first_converged = res.converged
     bundle_opt = opt.bundle
     if opt.k3 == "free" and "k3" in bundle_opt.fixed:
         bundle_opt = replace(bundle_opt, fixed=tuple(n for n in bundle_opt.fixed if n != "k3"))
@@ -391,6 +453,7 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     T2 = np.where(np.isfinite(T2), T2, T)
     T2[first] = res.world_from_wand[first]
     obs2 = orient_by_reprojection(obs_r, wand.offsets, res.cameras, T2) if wand.symmetric else obs_r
+    obs_all = obs2
     obs2 = np.where(res.outliers[..., None], np.nan, obs2)
     say("bundle adjustment: second pass")
     res = bundle_adjust(obs2, wand.offsets, res.cameras, T2, bundle_opt, marginals=opt.marginals)
@@ -409,6 +472,7 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     if n_out.sum():
         report.notes.append(f"{int(n_out.sum())} observations over {bundle_opt.outlier_px:.3g} px are "
                             "outliers (down-weighted by the robust loss, left out of the statistics)")
+    _check_convergence(report, res, first_converged, obs_all, wand.offsets, bundle_opt, opt)
 
     X = triangulate_wand(obs2, res.cameras)
     L = np.linalg.norm(X[:, -1] - X[:, 0], axis=1)

@@ -8,9 +8,13 @@
    intrinsics the residuals reach 10-20 px at the image edges, and RANSAC
    with a threshold that loose accepted wrong poses, 0.6 rad off on a
    300-frame take); the wand's known length fixes the scale.
-3. Further cameras are added by PnP (OpenCV, RANSAC) against the wand markers
-   triangulated so far, best-connected first; after each, the frames it
-   newly makes visible to two cameras are triangulated.
+3. Further cameras are added by PnP against the wand markers triangulated
+   so far (candidates: OpenCV's SQPnP over every match, EPnP in RANSAC, and
+   for the symmetric bar the essential matrix with the best-shared camera
+   added; each refined on every marker, the best kept: EPnP's minimal
+   samples alone went 90-170 degrees wrong with focal guesses 2% off),
+   best-connected first; after each, the frames it newly makes visible to
+   two cameras are triangulated.
 
 A wand whose offsets are symmetric (the 4-marker bar at 0, 1/3, 2/3, 1) does
 not tell its end-to-end direction in one image, so an observation's marker
@@ -296,6 +300,17 @@ def _orient_and_triangulate(state: _State, offsets: np.ndarray, symmetric: bool)
 
 def _pnp(state: _State, c: int, offsets: np.ndarray, T: np.ndarray, symmetric: bool,
          thr: float) -> bool:
+    """Add camera ``c``: its pose against the wand markers triangulated so far.
+
+    Candidate poses come from :func:`_pnp_candidates` (on the wand centres
+    for a symmetric wand, whose views are not yet ordered) and, for a
+    symmetric wand, from the epipolar geometry with the best-shared camera
+    already added (:func:`_epipolar_candidate`: the centres of a short tour
+    lie near a curve, where PnP on them alone is degenerate). Each candidate
+    orders the views by reprojection, is refined by Levenberg-Marquardt on
+    every marker of its inlier frames, and is scored by its inliers (then its
+    median error); the best is kept.
+    """
     frames = np.flatnonzero(state.full[c] & state.known)
     X = _markers(offsets, T[frames])  # (n, m, 3)
     x = state.xn[c, frames]
@@ -303,30 +318,113 @@ def _pnp(state: _State, c: int, offsets: np.ndarray, T: np.ndarray, symmetric: b
         obj, img = X.mean(axis=1), wand_centre_images(x, offsets)
     else:
         obj, img = X.reshape(-1, 3), x.reshape(-1, 2)
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj.astype(np.float64), img.astype(np.float64),
-                                             np.eye(3), None, reprojectionError=thr,
+    cands = _pnp_candidates(obj.astype(np.float64), img.astype(np.float64), thr)
+    if symmetric:
+        cands += _epipolar_candidate(state, c, frames, offsets, X)
+    best, best_key = None, None
+    for R, t in cands:
+        for _ in range(2):  # order the views, refine on every marker; again with the refined pose
+            rev = _reproj(R, t, X, x[:, ::-1]) < _reproj(R, t, X, x) if symmetric else np.zeros(len(x), bool)
+            xo = np.where(rev[:, None, None], x[:, ::-1], x)
+            err = _reproj(R, t, X, xo) / X.shape[1]
+            fin = np.isfinite(err)
+            if fin.sum() < 6:
+                break
+            inl = err < max(3 * thr, 3 * float(np.median(err[fin])))
+            if inl.sum() < 6:
+                break
+            ok, rvec, tvec = cv2.solvePnP(X[inl].reshape(-1, 3), xo[inl].reshape(-1, 2), np.eye(3), None,
+                                          cv2.Rodrigues(R)[0], t.reshape(3, 1).copy(),
+                                          useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+            R, t = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        rev = _reproj(R, t, X, x[:, ::-1]) < _reproj(R, t, X, x) if symmetric else np.zeros(len(x), bool)
+        err = _reproj(R, t, X, np.where(rev[:, None, None], x[:, ::-1], x)) / X.shape[1]
+        fin = np.isfinite(err)
+        if fin.sum() < 6:
+            continue
+        key = (int(np.sum(err < 3 * thr)), -float(np.median(err[fin])))
+        if best_key is None or key > best_key:
+            best, best_key = (R, t, rev), key
+    if best is None or best_key[0] < 6:
+        return False
+    R, t, rev = best
+    _flip(state, c, frames[rev])
+    state.oriented[c, frames] = True
+    state.R[c], state.t[c] = R, t
+    return True
+
+
+def _epipolar_candidate(state: _State, c: int, frames: np.ndarray, offsets: np.ndarray,
+                        X: np.ndarray) -> list:
+    """Pose of camera ``c`` from its essential matrix with the added camera sharing most frames.
+
+    As for the seed pair: the relative pose from the wand centres, the views
+    of ``c`` ordered by epipolar consistency, the relative pose again from
+    every marker; the baseline's length from the triangulated markers ``X``
+    (n, m, 3) of ``frames`` by linear least squares. Returns ``[(R, t)]`` or
+    ``[]``.
+    """
+    shared = [(int(np.sum(state.full[a, frames])), a) for a in state.order]
+    n_sh, a = max(shared)
+    if n_sh < 8:
+        return []
+    fr = frames[state.full[a, frames]]
+    xa, xc = state.xn[a, fr], state.xn[c, fr]
+    try:
+        R, t, _ = _relative_pose(wand_centre_images(xa, offsets), wand_centre_images(xc, offsets),
+                                 "a", "c")
+        E = _essential_from(np.eye(3), np.zeros(3), R, t)
+        rev = _epipolar_cost(E, xa, xc[:, ::-1]) < _epipolar_cost(E, xa, xc)
+        xc = np.where(rev[:, None, None], xc[:, ::-1], xc)
+        R, t, _ = _relative_pose(xa.reshape(-1, 2), xc.reshape(-1, 2), "a", "c")
+    except InitialisationError:
+        return []
+    R_c = R @ state.R[a]
+    base = R @ state.t[a]  # t_c = base + s * t
+    Xs = X[np.isin(frames, fr)].reshape(-1, 3)
+    h = np.concatenate([xc.reshape(-1, 2), np.ones((len(Xs), 1))], axis=1)
+    p = Xs @ R_c.T + base
+    hq = np.cross(h, t)
+    hp = np.cross(h, p)
+    den = np.sum(hq * hq)
+    if not den > 0:
+        return []
+    s = -np.sum(hq * hp) / den
+    return [(R_c, base + s * t)]
+
+
+def _pnp_candidates(obj: np.ndarray, img: np.ndarray, thr: float) -> list:
+    """Candidate camera poses from 3D-2D matches (normalised image coordinates).
+
+    The global minimum of SQPnP over every match (no minimal sample, so a
+    focal guess a few percent off, which bends every residual, does not
+    mislead it) and EPnP in RANSAC (robust to a few gross outliers). EPnP's
+    minimal samples alone gave poses 90-120 degrees off on a rendered take
+    with the focal guess 2% off.
+
+    Parameters
+    ----------
+    obj : (n, 3) float, metres.
+    img : (n, 2) float, normalised coordinates.
+    thr : float
+        RANSAC inlier threshold, normalised units.
+
+    Returns
+    -------
+    list of (R (3, 3), t (3,)), cam_from_world; empty with fewer than 6 matches.
+    """
+    if len(obj) < 6:
+        return []
+    out = []
+    ok, rvec, tvec = cv2.solvePnP(obj, img, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+    if ok:
+        out.append((cv2.Rodrigues(rvec)[0], tvec.ravel()))
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, np.eye(3), None, reprojectionError=thr,
                                              iterationsCount=200, confidence=0.999,
                                              flags=cv2.SOLVEPNP_EPNP)
-    if not ok or inl is None or len(inl) < 6:
-        return False
-    R = cv2.Rodrigues(rvec)[0]
-    t = tvec.ravel()
-    if symmetric:
-        err_keep = _reproj(R, t, X, x)
-        err_rev = _reproj(R, t, X, x[:, ::-1])
-        rev = err_rev < err_keep
-        _flip(state, c, frames[rev])
-        x = state.xn[c, frames]
-    state.oriented[c, frames] = True
-    err = _reproj(R, t, X, x) / X.shape[1]
-    inl = err < 3 * thr
-    if inl.sum() < 6:
-        return False
-    ok, rvec, tvec = cv2.solvePnP(X[inl].reshape(-1, 3), x[inl].reshape(-1, 2), np.eye(3), None,
-                                  rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-    state.R[c] = cv2.Rodrigues(rvec)[0]
-    state.t[c] = tvec.ravel()
-    return True
+    if ok and inl is not None and len(inl) >= 6:
+        out.append((cv2.Rodrigues(rvec)[0], tvec.ravel()))
+    return out
 
 
 def _markers(offsets: np.ndarray, T: np.ndarray) -> np.ndarray:

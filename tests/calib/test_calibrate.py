@@ -302,3 +302,50 @@ def test_command_line_writes_rig_and_report(tmp_path, capsys):
     with pytest.raises(CalibrationError, match="no L-frame"):
         args.func(args)
     assert not (tmp_path / "x.toml").exists()
+
+
+def off_guesses(rig, errors):
+    """The nominal guesses with each camera's focal length off by the given fraction."""
+    return [c.replace(K=np.diag([1 + e, 1 + e, 1.0]) @ c.K) for c, e in zip(guesses(rig), errors)]
+
+
+@functools.lru_cache(maxsize=1)
+def short_take():
+    """120 consecutive frames of the tour (a short take), and its calibration from the nominal lens."""
+    obs, off, truth, _ = wand_take(120, seed=2, every=1)
+    return obs, off, truth, calibrate_wand(obs, off, guesses(truth), FAST)[0]
+
+
+@pytest.mark.parametrize("focal_error", [-0.05, -0.02, 0.02, 0.05, "mixed"])
+def test_converges_from_focal_guesses_a_few_percent_off(focal_error):
+    # the initialisation once failed here (PnP on the wand centres, 150 degrees off)
+    obs, off, truth, nominal = short_take()
+    errs = (np.random.default_rng(0).uniform(-0.05, 0.05, len(truth)) if focal_error == "mixed"
+            else np.full(len(truth), focal_error))
+    rig, rep = calibrate_wand(obs, off, off_guesses(truth, errs), FAST)
+    assert len(rig) == 8 and not rep.warnings
+    # the same minimum as from the nominal lens: the start does not matter
+    np.testing.assert_allclose(rig.centers(), nominal.centers(), atol=1e-4)
+    np.testing.assert_allclose([c.K[0, 0] for c in rig], [c.K[0, 0] for c in nominal], rtol=1e-5)
+    s, c_mm, r_deg, f_pct, dist = errors(rig, truth)  # and near the truth (120 frames: cm, not mm)
+    assert c_mm.max() < 30 and r_deg.max() < 0.5 and np.abs(f_pct).max() < 1, (c_mm, r_deg, f_pct)
+    assert np.abs(dist[:, 0]).max() < 0.02  # k1 (about -0.06) recovered, not dropped
+    assert max(rep.rms_px.values()) < 1.1 * 0.05 * np.sqrt(2)  # at the noise level
+
+
+def test_adjustment_stopped_early_says_so_with_the_rms():
+    obs, off, truth, _ = wand_take(80, seed=5)
+    opt = dataclasses.replace(FAST, bundle=BundleOptions(max_iterations=1))
+    rig, rep = calibrate_wand(obs, off, off_guesses(truth, np.full(8, 0.05)), opt)
+    text = [w for w in rep.warnings if "iteration limit" in w]
+    assert len(text) == 1 and "final reprojection RMS" in text[0]
+    assert text[0] in rig.metadata["warnings"]  # the written file says so too
+
+
+def test_calibration_that_does_not_fit_its_images_stops():
+    obs, off, truth, _ = wand_take(80, seed=5)
+    rng = np.random.default_rng(3)
+    bad = rng.uniform(size=obs.shape[1]) < 0.3  # 30% of cam3's views: a wrong blob for one marker
+    obs[3, bad, 1] += rng.normal(0, 15, (bad.sum(), 2))
+    with pytest.raises(CalibrationError, match=r"did not converge.*RMS [0-9.]+ px.*cam3"):
+        calibrate_wand(obs, off, guesses(truth), FAST)

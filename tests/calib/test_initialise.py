@@ -5,6 +5,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from calib import Camera
 from calib.initialise import (
     InitialisationError,
     fit_wand_poses,
@@ -19,13 +20,14 @@ from datasets.scenes import BAR_OFFSETS_M, THREE_WAND_OFFSETS_M, calibration_sce
 OFF = np.array(BAR_OFFSETS_M)
 
 
-def projected(n=80, wand="bar", seed=0):
-    sc = calibration_scene(n_frames=10 * n, seed=seed, wand=wand, n_lframe_frames=0)
+def projected(n=80, wand="bar", seed=0, every=10):
+    """Wand markers of n frames, one in ``every`` of a tour, projected by the true studio."""
+    sc = calibration_scene(n_frames=every * n, seed=seed, wand=wand, n_lframe_frames=0)
     tr = sc.truth3d()
     m = 4 if wand == "bar" else 3
-    X = np.full((10 * n, m, 3), np.nan)
+    X = np.full((every * n, m, 3), np.nan)
     X[tr.frame, tr.marker] = tr[["x", "y", "z"]].to_numpy()
-    X = X[::10]
+    X = X[::every]
     rig = default_studio()
     obs = np.stack([c.project(X.reshape(-1, 3)).reshape(n, m, 2) for c in rig])
     inside = np.stack([c.in_image(o.reshape(-1, 2)).reshape(n, m) for c, o in zip(rig, obs)])
@@ -98,3 +100,36 @@ def test_no_shared_frames_is_an_error():
     obs[:, :, 0] = np.nan  # no camera sees the whole wand
     with pytest.raises(InitialisationError, match="no camera pair"):
         initialise(obs, OFF, list(rig))
+
+
+@pytest.mark.parametrize("focal_error", [-0.05, -0.02, 0.02, 0.05])
+def test_initialise_from_focal_guesses_a_few_percent_off(focal_error):
+    """An operator's guess: lens focal length off, principal point at the centre, no distortion.
+
+    A short stretch of the tour (120 consecutive frames): PnP by EPnP in RANSAC on the wand
+    centres alone gave poses 150-170 degrees off here with the focal 2-5% off (and 90-120
+    degrees on the rendered 200-frame take with it 2% off).
+    """
+    obs, rig, _ = projected(120, seed=2, every=1)
+    rng = np.random.default_rng(1)
+    obs += rng.normal(0, 0.1, obs.shape)
+    flip = rng.uniform(size=obs.shape[:2]) < 0.5
+    obs[flip] = obs[flip][:, ::-1]
+    guesses = []
+    for c in rig:
+        w, h = c.size
+        f = c.K[0, 0] * (1 + focal_error)
+        guesses.append(Camera(c.name, c.size, K=np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2],
+                                                           [0, 0, 1]])))
+    ini = initialise(obs, OFF, guesses)
+    assert not ini.unregistered
+    a = ini.order[0]
+    centres = np.stack([c.center for c in ini.cameras])
+    true_centres = np.stack([rig[i].center - rig[a].center for i in range(len(rig))])
+    true_centres = true_centres @ rig[a].R.T  # in the seed camera's frame
+    scale = np.linalg.norm(centres, axis=1).sum() / np.linalg.norm(true_centres, axis=1).sum()
+    for i, c in enumerate(ini.cameras):
+        R_rel_true = rig[i].R @ rig[a].R.T
+        angle = np.degrees(np.arccos(np.clip((np.trace(c.R @ R_rel_true.T) - 1) / 2, -1, 1)))
+        assert angle < 4.0, (c.name, angle)  # close enough for the adjustment to converge
+        assert np.linalg.norm(centres[i] - scale * true_centres[i]) < 0.1 * np.linalg.norm(true_centres[2])

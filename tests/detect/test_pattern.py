@@ -9,7 +9,13 @@ from hypothesis import strategies as st
 from datasets.scenes import BAR_OFFSETS_M, THREE_WAND_OFFSETS_M
 from datasets.simulate import simulated_take
 from detect import DetectionInputError, detect_markers
-from detect.pattern import cross_ratio, find_bar, find_bar_in_detections, order_collinear
+from detect.pattern import (
+    cross_ratio,
+    find_bar,
+    find_bar_batch,
+    find_bar_in_detections,
+    order_collinear,
+)
 
 
 def _homography(rng):
@@ -175,3 +181,84 @@ def test_wand_observations_from_a_detections_table():
     assert obs.counts.found.sum() >= 16
     with pytest.raises(DetectionInputError, match="columns"):
         find_bar_in_detections(det.drop(columns="y"), THREE_WAND_OFFSETS_M)
+
+
+def _same_match(got, ref):
+    """A batched result equals find_bar's: the same blobs in the same order, the same figures."""
+    if ref is None:
+        return got is None
+    if got is None or got.ambiguous != ref.ambiguous or got.n_candidates != ref.n_candidates:
+        return False
+    np.testing.assert_array_equal(got.indices, ref.indices)
+    for name in ("cross_ratio", "line_rms_px", "spacing_error", "score"):
+        np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-12,
+                                   equal_nan=True)
+    return True
+
+
+def _random_images(rng, offsets, n_images, n_blobs):
+    """Bars (some with perspective, noise and spurious blobs), lines of equal spacing, pure noise."""
+    out = []
+    for _ in range(n_images):
+        kind = rng.integers(0, 4)
+        if kind == 0:                                                    # random blobs
+            xy = rng.uniform(0, 1280, (n_blobs, 2))
+        elif kind == 1:                                                  # equally spaced line
+            d = rng.normal(size=2)
+            xy = np.arange(n_blobs)[:, None] * 60 * d / np.linalg.norm(d) + [300, 300]
+            xy = xy + rng.normal(0, rng.choice([0.0, 0.5, 3.0]), xy.shape)
+        else:                                                            # the bar and spurious blobs
+            xy, _ = _bar_image(rng, offsets, n_spurious=n_blobs - len(offsets),
+                               length_px=rng.uniform(5, 400))
+            if kind == 3 and n_blobs > len(offsets):                     # a spurious blob on the line
+                xy[-1] = xy[0] + rng.uniform(-0.3, 1.3) * (xy[1] - xy[0])
+        out.append(xy)
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("offsets", [BAR_OFFSETS_M, THREE_WAND_OFFSETS_M])
+@pytest.mark.parametrize("extra", [0, 1, 2, 4])
+def test_batch_equals_find_bar_on_random_images(offsets, extra):
+    rng = np.random.default_rng(11 + extra)
+    xy = _random_images(rng, offsets, 150, len(offsets) + extra)
+    xy[3, 0] = np.nan                                                    # a NaN blob goes one by one
+    res = find_bar_batch(xy, offsets)
+    assert len(res) == len(xy)
+    same = [_same_match(res.match(k), find_bar(xy[k], offsets)) for k in range(len(xy))]
+    assert all(same), np.flatnonzero(~np.array(same))
+    assert 0 < res.found.sum() < len(xy)                                 # both outcomes exercised
+    tight = find_bar_batch(xy, offsets, line_tol_px=0.2, line_tol_rel=0.0, cr_tol=0.01)
+    assert all(_same_match(tight.match(k), find_bar(xy[k], offsets, line_tol_px=0.2, line_tol_rel=0.0,
+                                                    cr_tol=0.01)) for k in range(len(xy)))
+
+
+def test_batch_ambiguity_and_bad_input():
+    a = np.array([[100, 100], [200, 100], [300, 100], [400, 100]], float)
+    two = np.r_[a, a + [0, 400]][None]
+    res = find_bar_batch(two, BAR_OFFSETS_M)
+    assert res.found[0] and res.ambiguous[0] and res.n_candidates[0] == 2
+    assert _same_match(res.match(0), find_bar(two[0], BAR_OFFSETS_M))
+    assert not find_bar_batch(a[None, :3], BAR_OFFSETS_M).found.any()   # fewer blobs than markers
+    with pytest.raises(DetectionInputError, match="shape"):
+        find_bar_batch(a, BAR_OFFSETS_M)
+    with pytest.raises(DetectionInputError, match="unknown bar options"):
+        find_bar_batch(a[None], BAR_OFFSETS_M, line_tol=3.0)
+
+
+def test_detections_table_equals_image_by_image_on_rendered_take():
+    take = simulated_take("calibration", frames=2, seed=3)
+    det = pd.concat([detect_markers(take.image(c.name, f), "grey_com_bg").assign(frame=f, camera=c.name)
+                     for f in take.frames for c in take.rig], ignore_index=True)
+    rng = np.random.default_rng(0)
+    extra = det.sample(12, random_state=1).assign(x=lambda d: d.x + rng.uniform(-200, 200, len(d)))
+    det = pd.concat([det, extra], ignore_index=True)                     # some images with spurious blobs
+    off = take.scene.params["wand_offsets_m"]
+    obs = find_bar_in_detections(det, off)
+    assert obs.counts.found.sum() > 0
+    for (cam, f), g in det.groupby(["camera", "frame"]):
+        m = find_bar(g[["x", "y"]].to_numpy(float), off)
+        got = obs.xy[obs.cameras.index(cam), list(obs.frames).index(f)]
+        if m is None or m.ambiguous:
+            assert np.isnan(got).all()
+        else:
+            np.testing.assert_array_equal(got, g[["x", "y"]].to_numpy(float)[m.indices])
