@@ -132,18 +132,35 @@ def studio_frame(n: int = 50, seed: int = 1) -> np.ndarray:
     return img
 
 
-def timeit(fn, repeat: int) -> float:
+def timeit(fn, repeat: int) -> tuple[float, float]:
+    """Best of 3 runs of ``repeat`` calls: (wall s, CPU s of this thread) per call."""
     fn()
-    best = np.inf
+    best, best_cpu = np.inf, np.inf
     for _ in range(3):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for _ in range(repeat):
             fn()
         best = min(best, (time.perf_counter() - t0) / repeat)
-    return best
+        best_cpu = min(best_cpu, (time.thread_time() - c0) / repeat)
+    return best, best_cpu
+
+
+def _without_kernel(fn):
+    """Run ``fn`` with detect's compiled kernel switched off (its numpy fallback)."""
+    import detect.regions as regions
+    import detect.threshold as threshold
+
+    saved = regions._scan, threshold._scan
+    regions._scan = threshold._scan = None
+    try:
+        return fn()
+    finally:
+        regions._scan, threshold._scan = saved
 
 
 def speed_table(repeat: int) -> str:
+    import detect.regions as regions
+
     img = studio_frame()
     thr = compute_threshold(img, "iterative").value
     rows = [("threshold only (iterative, exact)", "",
@@ -152,18 +169,27 @@ def speed_table(repeat: int) -> str:
         n = len(detect_markers(img, est, threshold=thr))
         rows.append((f"`{est}`", "fixed", timeit(lambda e=est: detect_markers(img, e, threshold=thr),
                                                  repeat), n))
-        if est in ("grey_com", "ellipse", "two_hypothesis"):
+        if est in ("grey_com", "grey_com_bg", "ellipse", "two_hypothesis"):
             rows.append((f"`{est}`", "iterative",
                          timeit(lambda e=est: detect_markers(img, e), repeat), n))
+    if regions._scan is not None:
+        for est in ("grey_com", "ellipse", "two_hypothesis"):
+            rows.append((f"`{est}`, numpy path (kernel off)", "iterative",
+                         _without_kernel(lambda e=est: timeit(lambda: detect_markers(img, e), repeat)),
+                         len(detect_markers(img, est))))
     det = blob_detector(thr)
     for name, fn in available_peers().items():
         if "photutils" in name:
             continue  # per-blob cutouts after our own regions: not a detector of its own
         call = (lambda: peer_simpleblob(img, thr, det)) if "Simple" in name else (lambda f=fn: f(img, thr))
         rows.append((name, "fixed", timeit(call, max(repeat // 5, 3)), len(call())))
-    out = ["| detector | threshold | ms / frame | blobs found |", "|---|---|---|---|"]
-    for name, t, dt, n in rows:
-        out.append(f"| {name} | {t} | {dt * 1e3:.2f} | {'' if n is None else n} |")
+    kernel = "compiled kernel detect._scan in use" if regions._scan is not None else \
+        "compiled kernel NOT built: numpy path"
+    out = [f"({kernel}; best of 3 runs, wall clock and this thread's CPU time)", "",
+           "| detector | threshold | ms / frame | CPU ms / frame | blobs found |",
+           "|---|---|---|---|---|"]
+    for name, t, (dt, cpu), n in rows:
+        out.append(f"| {name} | {t} | {dt * 1e3:.2f} | {cpu * 1e3:.2f} | {'' if n is None else n} |")
     return "\n".join(out)
 
 
