@@ -131,6 +131,16 @@ class CalibrationConfig(_Section):
     marginals: bool = _f(True, "compute camera-centre uncertainties")
     plane_warning: float = _f(0.15, "warn when the wand's motion spread its thinnest way is below "
                               "this (nearly a plane)", ge=0.0)
+    plane_error: float = _f(0.02, "stop when that spread is below this (the calibration would be "
+                            "wrong by centimetres); 0 accepts any motion", ge=0.0)
+    k3: str = _f("auto", "sixth-order radial term: 'auto' (freed where a likelihood-ratio test "
+                 "supports it), 'fixed' or 'free'", choices=("auto", "fixed", "free"))
+    adaptive_loss: bool = _f(True, "set the second pass's robust scale and outlier threshold from "
+                             "the first pass's noise")
+    max_rms_px: float = _f(2.0, "stop when a camera's final reprojection RMS is above this, pixels "
+                           "(the adjustment did not converge)", gt=0.0)
+    max_outlier_fraction: float = _f(0.05, "stop when more than this fraction of the observations "
+                                     "end as outliers", ge=0.0, le=1.0)
     wand_fit_warning: float = _f(1.5, "warn when the rigid wand fits worse than free markers by "
                                  "this factor", gt=0.0)
     align_floor: bool = _f(True, "put the world's origin and floor at the L-frame")
@@ -154,7 +164,7 @@ class BundleConfig(_Section):
     loss_scale_px: float = _f(2.0, "scale of the robust loss, pixels", gt=0.0)
     outlier_px: float = _f(2.0, "residual above which an observation is reported an outlier, pixels",
                            gt=0.0)
-    max_iterations: int = _f(50, "Levenberg-Marquardt iterations at most", ge=1)
+    max_iterations: int = _f(100, "Levenberg-Marquardt iterations at most", ge=1)
     relative_tolerance: float = _f(1e-10, "stop when the cost changes by less than this fraction", gt=0.0)
     frames_per_factor: int = _f(8, "frames per gtsam factor (speed only)", ge=1)
 
@@ -170,9 +180,12 @@ class TriangulateConfig(_Section):
     min_support: int = _f(3, "fewest views of a point found by the verified search", ge=2)
     pair_tol_px: float = _f(0.5, "epipolar tolerance of a two-view point, pixels", gt=0.0)
     min_angle_deg: float = _f(2.0, "smallest angle between a seed pair's rays, degrees", ge=0.0)
-    robust_px: float = _f(2.0, "the final triangulation drops views off by more, pixels", gt=0.0)
+    robust_px: float = _f(0.3, "the final triangulation drops views off by more, pixels", gt=0.0)
     refine: bool = _f(True, "Gauss-Newton refinement of the final points")
-    sigma_px: float = _f(0.1, "2D noise per coordinate for the weights, pixels", gt=0.0)
+    sigma_px: float = _f(0.1, "2D noise per coordinate where detections give none, pixels", gt=0.0)
+    sigma_floor_px: float = _f(0.02, "added in quadrature to the detections' own sigma_px (model "
+                               "and calibration errors), pixels", ge=0.0)
+    weight_by_sigma: bool = _f(True, "weight the views by the detections' sigma_px column")
     correct_eccentricity: bool = _f(True, "correct the sphere image's eccentricity (marker radius "
                                     "from [wand])")
     max_rounds: int = _f(20, "rounds of the greedy choice per frame", ge=1)

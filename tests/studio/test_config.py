@@ -48,7 +48,9 @@ def test_defaults_match_the_rest_of_the_suite():
 
 
 @pytest.mark.parametrize("build,section,module,name,extra,key,value", [
-    ("bundle_options", "bundle", "calib.bundle", "BundleOptions", {}, "loss_scale_px", 3.0),
+    # per-camera fixes (fixed_by_camera) are set through the API, not the file
+    ("bundle_options", "bundle", "calib.bundle", "BundleOptions", {"fixed_by_camera"}, "loss_scale_px",
+     3.0),
     ("calibration_options", "calibration", "calib.calibrate", "CalibrationOptions", {"bundle"},
      "min_frames", 70),
     ("reconstruct_options", "triangulate", "triangulate", "ReconstructOptions", {"marker_radius_m"},
