@@ -26,10 +26,13 @@ def markdown_table(df: pd.DataFrame, floatfmt: str = "{:.3f}", index: bool = Tru
     """A DataFrame as a Markdown table (floats formatted, NaN as a dash)."""
     cols = ([df.index.name or ""] if index else []) + [str(c) for c in df.columns]
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    for idx, row in df.iterrows():
+    ints = {c for c in df.columns if pd.api.types.is_integer_dtype(df[c])}
+    for idx, row in zip(df.index, df.itertuples(index=False)):
         cells = [str(idx)] if index else []
-        for v in row:
-            if isinstance(v, (float, np.floating)):
+        for col, v in zip(df.columns, row):
+            if col in ints:
+                cells.append(str(int(v)))
+            elif isinstance(v, (float, np.floating)):
                 cells.append("-" if not np.isfinite(v) else floatfmt.format(v))
             else:
                 cells.append(str(v))
