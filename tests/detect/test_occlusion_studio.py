@@ -23,3 +23,18 @@ def test_two_hypothesis_on_the_taped_bar_in_the_studio():
     assert (err < 0.15).mean() >= 0.85
     # The untaped end markers are not judged occluded.
     assert not m[m.marker.isin([0, 3])].occluded.any()
+
+
+def test_half_disc_fits_bring_the_hypotheses_closer_to_the_truth():
+    take = simulated_take("bar", frames=6, seed=2)
+    frames = list(range(6, 12))
+    errors = {}
+    for refine in (False, True):
+        det = detect_take(take, "two_hypothesis", frames=frames, refine=refine)
+        m = match_detections(det, take.truth2d[take.truth2d.frame.isin(frames)], max_distance_px=6)
+        m = m[(m.kind == "marker") & (m.visible_fraction.astype(float) < 0.9) & m.occluded.astype(bool)]
+        tx, ty = m.x_ellipse.astype(float), m.y_ellipse.astype(float)
+        best = np.fmin(np.hypot(m.x - tx, m.y - ty), np.hypot(m.x_alt - tx, m.y_alt - ty))
+        errors[refine] = np.median(best)
+    assert len(m) >= 30
+    assert errors[True] < 0.8 * errors[False]

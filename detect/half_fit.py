@@ -1,0 +1,119 @@
+"""The two hypotheses of an occluded blob refined by a disc model fitted to one half.
+
+``two_hypothesis`` splits an occluded blob's rim points by the line through
+its centre of mass along the occluding edge and fits a circle to each half.
+A circle through the half-maximum crossings of half an arc is a coarse use of
+the pixels: here each hypothesis is refined by fitting the blurred,
+limb-darkened disc of ``disc_psf`` (:func:`detect.spot_models.disc_spot`) to
+the window's pixels on that hypothesis's side of the line only. If the
+occluding edge lies on the other side, every pixel used is the marker's own
+light, so the fit sees an unoccluded half of the marker and its centre is
+that of the whole marker, with the noise efficiency of a model fit; on the
+wrong side it fits half a disc cut by the edge and its residual says so.
+
+The pixels used are those of the window (the blob, its surroundings, the
+background), outside other blobs, unsaturated, whose signed distance from the
+split line is positive on the hypothesis's side (minus ``margin_px``). The
+fit is Levenberg-Marquardt weighted by the pixel variance (background
+variance from the window's ring, shot noise from the given or a pooled gain),
+from the circle's centre and a radius of the circle's over
+:data:`detect.rim.OCCLUDED_RIM_RATIO`.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import numpy as np
+
+from detect.model_fit import _disc_bounds, _fit, _pooled_background_variance, _Problem
+from detect.regions import Blobs
+from detect.rim import OCCLUDED_RIM_RATIO
+from detect.spot_models import disc_spot
+
+__all__ = ["refine_halves"]
+
+
+def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.ndarray,
+                  circles: np.ndarray, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
+                  margin_px: float = 0.0, pad: int = 3, iterations: int = 30
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refine the two circle hypotheses of occluded blobs by half-disc model fits.
+
+    Parameters
+    ----------
+    blobs : Blobs
+    index : (k,) int
+        The occluded blobs.
+    com : (k, 2) float
+        A point of each blob's split line (its weighted centre of mass), px.
+    normal : (k, 2) float
+        Unit normal of each split line; hypothesis 1 uses the pixels on the
+        side it points to, hypothesis 0 the others.
+    circles : (k, 2, 3) float
+        Each hypothesis's circle ``(x, y, radius)`` (rim, px), the start; NaN
+        where a half has none.
+    psf_sigma_px, limb_exponent
+        The disc model's blur and limb darkening (as ``disc_psf``).
+    margin_px : float
+        Pixels closer than this to the line on the hypothesis's side are left
+        out as well.
+    pad, iterations : int
+        Window margin, px, and Levenberg-Marquardt iterations.
+
+    Returns
+    -------
+    xy : (k, 2, 2) float
+        Refined centres, px; NaN where a fit failed or had no start.
+    sigma : (k, 2) float
+        Their uncertainty per axis, px.
+    chi2_per_px : (k, 2) float
+        Weighted residual per pixel used (about 1 for a good fit).
+    """
+    index = np.asarray(index, np.int64)
+    k = len(index)
+    xy = np.full((k, 2, 2), np.nan)
+    sigma = np.full((k, 2), np.nan)
+    chi2 = np.full((k, 2), np.nan)
+    if k == 0:
+        return xy, sigma, chi2
+    sat = float(np.iinfo(blobs.image.dtype).max)
+    p = blobs.patches(pad=pad, index=index)
+    base = _Problem(blobs, index, p, sat)
+    s = base.size
+    dx = base.xs[:, None, :] - com[:, 0, None, None]          # (k, 1, s)
+    dy = base.ys[:, :, None] - com[:, 1, None, None]          # (k, s, 1)
+    dist = dx * normal[:, 0, None, None] + dy * normal[:, 1, None, None]   # (k, s, s)
+    v_bg = np.full(k, _pooled_background_variance([base]))
+    if not np.isfinite(v_bg[0]):
+        v_bg[:] = 1.0
+    blur = float(np.sqrt(psf_sigma_px**2 + 1.0 / 12.0))
+    model = partial(disc_spot, blur_px=blur, limb_exponent=float(limb_exponent))
+    lower, upper = _disc_bounds(base, blur)
+    # The centre of a half-hidden marker can lie outside its visible blob: allow the window.
+    lower[:, 0], upper[:, 0] = base.xs[:, 0] - 0.5, base.xs[:, -1] + 0.5
+    lower[:, 1], upper[:, 1] = base.ys[:, 0] - 0.5, base.ys[:, -1] + 0.5
+    for h, sign in ((0, -1.0), (1, 1.0)):
+        start = circles[:, h]
+        have = np.all(np.isfinite(start), axis=1)
+        if not have.any():
+            continue
+        pr = _Problem.__new__(_Problem)
+        pr.__dict__.update(base.__dict__)
+        pr.use = base.use & (sign * dist > margin_px)
+        pr.bad = base.bad | ~have | (pr.use.sum(axis=(1, 2)) < 8)
+        # Anywhere in the window: the centre may sit on the hidden side of the blob.
+        pr.bbox = np.column_stack([lower[:, 0], lower[:, 1], upper[:, 0], upper[:, 1]])
+        pr.reach_px = np.full(k, float(s))
+        radius = np.where(have, start[:, 2], 1.0) / OCCLUDED_RIM_RATIO
+        amp = np.maximum(blobs.peak[index] - p.background, 1.0)  # the disc's central brightness
+        p0 = np.column_stack([np.where(have, start[:, 0], base.start[:, 0]),
+                              np.where(have, start[:, 1], base.start[:, 1]),
+                              amp, p.background, np.clip(radius, lower[:, 4] * 1.01, upper[:, 4] * 0.99)])
+        res, _, _ = _fit(model, pr, p0, v_bg, 0.0, iterations, lower, upper)
+        ok = res.ok & have
+        xy[ok, h] = res.params[ok, :2]
+        with np.errstate(invalid="ignore"):
+            sigma[ok, h] = np.sqrt(0.5 * (res.cov[ok, 0, 0] + res.cov[ok, 1, 1]))
+            chi2[ok, h] = res.chi2[ok] / np.maximum(res.n_used[ok] - 5, 1)
+    return xy, sigma, chi2
