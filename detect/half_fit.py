@@ -26,7 +26,7 @@ from functools import partial
 
 import numpy as np
 
-from detect.model_fit import _disc_bounds, _fit, _pooled_background_variance, _Problem
+from detect.model_fit import _disc_bounds, _fit, _gain_sums, _pooled_background_variance, _Problem
 from detect.regions import Blobs
 from detect.rim import OCCLUDED_RIM_RATIO
 from detect.spot_models import disc_spot
@@ -36,8 +36,8 @@ __all__ = ["refine_halves"]
 
 def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.ndarray,
                   circles: np.ndarray, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
-                  margin_px: float = 0.0, pad: int = 3, iterations: int = 30
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  margin_px: float = 0.0, pad: int = 3, iterations: int = 30,
+                  gain_e_per_dn: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine the two circle hypotheses of occluded blobs by half-disc model fits.
 
     Parameters
@@ -60,6 +60,9 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
         out as well.
     pad, iterations : int
         Window margin, px, and Levenberg-Marquardt iterations.
+    gain_e_per_dn : float, optional
+        Sensor gain for the shot noise of the weights; default: estimated
+        from the residuals of first, unweighted fits (pooled over the blobs).
 
     Returns
     -------
@@ -93,10 +96,13 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
     # The centre of a half-hidden marker can lie outside its visible blob: allow the window.
     lower[:, 0], upper[:, 0] = base.xs[:, 0] - 0.5, base.xs[:, -1] + 0.5
     lower[:, 1], upper[:, 1] = base.ys[:, 0] - 0.5, base.ys[:, -1] + 0.5
+    problems, starts = [], []
     for h, sign in ((0, -1.0), (1, 1.0)):
         start = circles[:, h]
         have = np.all(np.isfinite(start), axis=1)
         if not have.any():
+            problems.append(None)
+            starts.append(None)
             continue
         pr = _Problem.__new__(_Problem)
         pr.__dict__.update(base.__dict__)
@@ -110,7 +116,30 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
         p0 = np.column_stack([np.where(have, start[:, 0], base.start[:, 0]),
                               np.where(have, start[:, 1], base.start[:, 1]),
                               amp, p.background, np.clip(radius, lower[:, 4] * 1.01, upper[:, 4] * 0.99)])
-        res, _, _ = _fit(model, pr, p0, v_bg, 0.0, iterations, lower, upper)
+        problems.append((pr, have))
+        starts.append(p0)
+    # First fits with the background variance alone; the shot-noise slope from their
+    # residuals, pooled over both halves (as model_fit does); then the weighted fits.
+    inv_gain = 0.0
+    if gain_e_per_dn is not None:
+        inv_gain = 1.0 / gain_e_per_dn
+    else:
+        num = den = 0.0
+        for j, item in enumerate(problems):
+            if item is None:
+                continue
+            pr, have = item
+            res, r, mu = _fit(model, pr, starts[j], v_bg, 0.0, min(10, iterations), lower, upper)
+            n_, d_ = _gain_sums(pr, res.params, r, mu - res.params[:, 3, None, None],
+                                pr.use & res.ok[:, None, None], v_bg)
+            num, den = num + n_, den + d_
+            starts[j] = np.where((res.ok & have)[:, None], res.params, starts[j])
+        inv_gain = max(num / den, 0.0) if den > 0 else 0.0
+    for h, item in enumerate(problems):
+        if item is None:
+            continue
+        pr, have = item
+        res, _, _ = _fit(model, pr, starts[h], v_bg, inv_gain, iterations, lower, upper)
         ok = res.ok & have
         xy[ok, h] = res.params[ok, :2]
         with np.errstate(invalid="ignore"):
