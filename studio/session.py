@@ -57,7 +57,7 @@ class DemoPlan:
     bar_frames: int = 30
     walk_frames: int = 60
     workers: int | None = None
-    focal_guess_error: float = 0.0
+    focal_guess_error: float = 0.02
 
 
 class Timer:
