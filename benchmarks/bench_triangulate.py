@@ -5,12 +5,13 @@
 
 Prints Markdown tables. One core (BLAS and OpenCV threads limited to one);
 timings on a shared machine are noisy: each is the best of several runs of
-process CPU time.
+the thread's CPU time (``time.thread_time``), with the wall time of the same
+runs beside it where it matters, and the load average printed.
 
 1. Unlabelled, one frame: 50 markers at random in the volume, 8 cameras,
    0.05 px noise, 10% of views missing, 0.3 spurious blobs a view, blobs
    shuffled: ``reconstruct`` (the table out) and ``match_frame`` (the
-   correspondence alone) per frame.
+   correspondence alone) per frame; and 20 such frames in one call.
 2. Labelled: 100,000 points in the volume, 0.1 px noise, 30% of views
    missing: ``triangulate`` (linear; + Gauss-Newton) beside aniposelib's
    ``CameraGroup.triangulate`` on the same points, from the same calibration
@@ -56,20 +57,39 @@ from triangulate import (  # noqa: E402
     triangulate_full,
     triangulate_spheres,
 )
-from triangulate.correspond import _undistort_rows  # noqa: E402
+
+try:
+    from triangulate.views import undistort_rows
+except ImportError:  # before triangulate.views (to time an older tree with this script)
+    from triangulate.correspond import _undistort_rows as undistort_rows
 
 RIG = default_studio()
 
 
 def cpu_best(fn, repeat: int = 5, number: int = 1) -> float:
-    """Best over ``repeat`` runs of the process CPU time of ``number`` calls, seconds per call."""
-    best = np.inf
+    """Best over ``repeat`` runs of the thread CPU time of ``number`` calls, seconds per call."""
+    return cpu_wall_best(fn, repeat, number)[0]
+
+
+def cpu_wall_best(fn, repeat: int = 5, number: int = 1) -> tuple[float, float]:
+    """Best over ``repeat`` runs of ``number`` calls: thread CPU time and wall time, s per call."""
+    best_cpu = best_wall = np.inf
     for _ in range(repeat):
-        t = time.process_time()
+        t, w = time.thread_time(), time.perf_counter()
         for _ in range(number):
             fn()
-        best = min(best, (time.process_time() - t) / number)
-    return best
+        best_cpu = min(best_cpu, (time.thread_time() - t) / number)
+        best_wall = min(best_wall, (time.perf_counter() - w) / number)
+    return best_cpu, best_wall
+
+
+def load_note() -> str:
+    """The machine's load average, for the reader of the timings."""
+    try:
+        one, five, _ = os.getloadavg()
+    except OSError:
+        return "load average unknown"
+    return f"load average {one:.1f} (1 min), {five:.1f} (5 min) on {os.cpu_count()} cores"
 
 
 def volume_points(rng, n):
@@ -100,28 +120,39 @@ def speed_frame_table(repeat: int) -> str:
     det, X = unlabelled_frame(rng)
     cams = rig_arrays(RIG)
     pts = reconstruct(RIG, det)
-    t_full = cpu_best(lambda: reconstruct(RIG, det), repeat, 10)
+    t_full = cpu_wall_best(lambda: reconstruct(RIG, det), repeat, 10)
     # The correspondence alone, on arrays (what a real-time loop would call).
     cam = pd.Index(RIG.names).get_indexer(det.camera)
     order = np.argsort(cam, kind="stable")
-    nrm = _undistort_rows(cams, cam[order], det[["x", "y"]].to_numpy()[order])
+    cam_sorted, xy_sorted = cam[order], det[["x", "y"]].to_numpy()[order]
+    nrm = undistort_rows(cams, cam_sorted, xy_sorted)
     opts = ReconstructOptions()
     blob = np.arange(len(det))
-    t_match = cpu_best(lambda: match_frame(cams, cam[order], nrm, blob, opts), repeat, 10)
-    t_undist = cpu_best(lambda: _undistort_rows(cams, cam[order], det[["x", "y"]].to_numpy()[order]),
-                        repeat, 10)
+    t_match = cpu_wall_best(lambda: match_frame(cams, cam_sorted, nrm, blob, opts), repeat, 10)
+    t_undist = cpu_wall_best(lambda: undistort_rows(cams, cam_sorted, xy_sorted), repeat, 10)
+    # Many frames in one call: the final triangulation is batched over all of them.
+    many = pd.concat([unlabelled_frame(np.random.default_rng(100 + f))[0].assign(frame=f)
+                      for f in range(20)], ignore_index=True)
+    t_many = cpu_wall_best(lambda: reconstruct(RIG, many), max(1, repeat // 2), 1)
+    t_many = (t_many[0] / 20, t_many[1] / 20)
     m = det.marker.to_numpy()
     ids = pts[[f"blob_{c}" for c in RIG.names]].to_numpy()
     first = np.array([m[r[r >= 0][0]] for r in ids])
     err = np.linalg.norm(pts[["x", "y", "z"]].to_numpy() - X[np.maximum(first, 0)], axis=1)
-    lines = ["| step | CPU ms a frame | target |", "|---|---|---|",
+
+    def ms(t):
+        return f"{1000 * t[0]:.2f} | {1000 * t[1]:.2f}"
+
+    lines = ["| step | CPU ms a frame (thread) | wall ms a frame | target |", "|---|---|---|---|",
              f"| `reconstruct` (validation, undistortion, correspondence, hypotheses, robust "
-             f"refinement, table) | {1000 * t_full:.2f} | 2 |",
-             f"| `match_frame` (correspondence only) | {1000 * t_match:.2f} | |",
-             f"| undistortion of the {len(det)} blobs | {1000 * t_undist:.2f} | |",
+             f"refinement, table) | {ms(t_full)} | 2 |",
+             f"| `match_frame` (correspondence only) | {ms(t_match)} | |",
+             f"| undistortion of the {len(det)} blobs | {ms(t_undist)} | |",
+             f"| `reconstruct` of 20 such frames in one call, per frame | {ms(t_many)} | |",
              "", f"{len(det)} blobs ({(m < 0).sum()} spurious); {len(pts)} points of {len(X)} markers, "
              f"{(first < 0).sum()} made of spurious blobs; "
-             f"3D error RMS {1000 * np.sqrt(np.mean(err**2)):.3f} mm."]
+             f"3D error RMS {1000 * np.sqrt(np.mean(err**2)):.3f} mm. Best of {repeat} runs; "
+             f"{load_note()}."]
     return "\n".join(lines)
 
 
@@ -335,9 +366,9 @@ def walk_table(n_frames: int) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for label, kw in (("default (robust_px=0.3)", {}), ("robust_px=1.0", {"robust_px": 1.0}),
                       ("robust_px=2.0", {"robust_px": 2.0})):
-        t = time.process_time()
+        t = time.thread_time()
         pts = reconstruct(RIG, det, **kw)
-        dt = (time.process_time() - t) / n_frames
+        dt = (time.thread_time() - t) / n_frames
         mk, dist = _nearest_truth(pts, t3)
         found = {(int(f), int(m)) for f, m in zip(pts.frame, mk) if m >= 0}
         ghosts = int((mk < 0).sum())

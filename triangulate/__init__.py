@@ -6,7 +6,9 @@
   optional robust choice of views.
 - :func:`reconstruct`: unlabelled blobs of one or many frames -> the 3D
   points table, each blob used at most once, ghosts suppressed, occluded
-  blobs' two centres decided by the other views.
+  blobs' two centres decided by the other views (the one-frame search is
+  in :mod:`triangulate.matching`; the stacked rig, undistortion and
+  projection in :mod:`triangulate.views`).
 - :func:`resolve_hypotheses`: labelled points whose views may offer two centres.
 - :func:`triangulate_spheres`, :func:`correct_eccentricity`: the sphere
   image's perspective eccentricity removed.

@@ -1,58 +1,30 @@
 """``reconstruct``: unlabelled blobs of 8 views -> 3D points, which blob is which marker.
 
-Per frame, every blob (and the second centre of a blob judged occluded) is an
-*observation*: a ray from its camera. The search, vectorised over
-observations and candidates:
-
-1. **Epipolar candidates.** The distance of every observation's ray from the
-   epipolar plane of every observation of another camera (the two centres and
-   its ray), in pixels of its camera; pairs within ``tol_px`` whose rays meet
-   at more than ``min_angle_deg`` in front of both cameras are seeds. A first
-   search seeds from each camera's partner nearest 90 degrees (the best
-   baseline: about one seed a marker instead of one for every pair of its
-   views), a second from every camera pair among the blobs left.
-2. **Seed points.** Each seed pair's two rays meet (closest approach) in a 3D
-   point; it is projected into every camera and takes the nearest
-   observation within ``tol_px`` in each (the verification in the other
-   views), then is solved again from those views, dropping views off by
-   more than ``tol_px``. Seeds of one marker find the same views and are
-   merged; a seed's score is its number of views less its RMS over
-   ``tol_px``.
-3. **Each blob once.** Rounds of a parallel greedy choice: a candidate is
-   accepted when it is the best-scoring candidate of every blob it uses
-   (the best candidate overall always is); the blobs it used are removed
-   from the others, which are solved and scored again. Candidates need
-   ``min_support`` views (3: a chance alignment of two rays is common, of
-   three rare), which suppresses ghosts.
-4. **Two-view points** (``min_views=2``): among the blobs left, a pair of
-   epipolar partners within ``pair_tol_px`` that have no other such partner.
-
-Then, for all frames at once: the occlusion hypotheses of every point are
-resolved by its other views (:mod:`triangulate.hypotheses`), the point is
-triangulated (robustly, :func:`triangulate.triangulate_full`), and
-optionally corrected for the sphere's perspective eccentricity
-(:mod:`triangulate.eccentricity`).
+The detections table is read once (its columns as arrays), every centre is
+undistorted in one call, and each frame's blobs are matched across the views
+by :func:`triangulate.matching.match_frame` (epipolar seeds verified in the
+other views, each blob used once, ghosts suppressed). Then, for all frames at
+once: the occlusion hypotheses of every point are resolved by its other views
+(:mod:`triangulate.hypotheses`), the point is triangulated (robustly,
+:func:`triangulate.triangulate_full`), optionally corrected for the sphere's
+perspective eccentricity (:mod:`triangulate.eccentricity`), and the points
+table is built one block per dtype.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, fields, replace
+from functools import lru_cache
 
 import numpy as np
 import pandas as pd
 
 from calib import Rig
 from triangulate.hypotheses import choose_hypotheses
-from triangulate.linear import (
-    RigArrays,
-    TriangulationInputError,
-    _to_cameras,
-    linear_points,
-    rig_arrays,
-    triangulate_full,
-    undistort_normalized_fast,
-)
+from triangulate.linear import triangulate_full
+from triangulate.matching import _changes, match_frame
+from triangulate.views import TriangulationInputError, rig_arrays, undistort_rows
 
 __all__ = ["POINT_COLUMNS", "ReconstructOptions", "match_frame", "reconstruct"]
 
@@ -62,7 +34,6 @@ POINT_COLUMNS = ["frame", "point", "x", "y", "z", "n_cams", "rms_px"]
 """The 3D points table of design.md; ``reconstruct`` adds ``blob_<camera>`` and ``alt_<camera>``."""
 
 _REQUIRED = ("frame", "camera", "x", "y")
-_NEAR = 1.25  # epipolar neighbours searched in verification, in tol_px (the distance is approximate)
 
 
 @dataclass(frozen=True)
@@ -99,292 +70,69 @@ class ReconstructOptions:
                 f"marker_radius_m must be positive or None, got {self.marker_radius_m!r}")
 
 
-# ---------------------------------------------------------------------- one frame
-def _rays(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray) -> np.ndarray:
-    """Unit world directions of observations: (M,) camera index, (M, 2) normalised -> (M, 3)."""
-    h = np.concatenate([nrm, np.ones((len(nrm), 1))], axis=1)
-    d = np.einsum("mji,mj->mi", cams.R[cam], h)
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
-def _epipolar(cams: RigArrays, cam: np.ndarray, d: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    """Epipolar distances, (M, M) px, for observation pairs of cameras ``cam[p] < cam[q]``.
-
-    The angle of ray q from the plane of ray p and the two camera centres, times
-    q's focal length: about the distance in q's image of q from p's epipolar
-    line. inf for pairs within a camera and below the diagonal. Observations
-    are sorted by camera, camera ``b`` holding ``starts[b]:starts[b+1]``.
-    """
-    M = len(cam)
-    E = np.full((M, M), np.inf)
-    C = cams.centers
-    f = cams.focal
-    # Normals of the epipolar planes of every ray towards every camera: (M, n_cams, 3).
-    nv = np.cross(C[None, :, :] - C[cam][:, None, :], d[:, None, :])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        nv /= np.linalg.norm(nv, axis=2, keepdims=True)
-    for b in range(1, len(C)):
-        lo, hi = starts[b], starts[b + 1]
-        if lo == hi or lo == 0:
-            continue
-        E[:lo, lo:hi] = np.abs(nv[:lo, b] @ d[lo:hi].T) * f[b]
-    E[np.isnan(E)] = np.inf
-    return E
-
-
-def _seed_points(C: np.ndarray, cam: np.ndarray, d: np.ndarray, p: np.ndarray, q: np.ndarray,
-                 min_sin2: float):
-    """Closest-approach midpoints of ray pairs (p, q): (n, 3) m and a validity mask (n,)."""
-    dp, dq = d[p], d[q]
-    cp, cq = C[cam[p]], C[cam[q]]
-    w = cp - cq
-    b = (dp * dq).sum(axis=1)
-    e1 = (dp * w).sum(axis=1)
-    e2 = (dq * w).sum(axis=1)
-    den = 1.0 - b * b
-    ok = den > min_sin2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = (b * e2 - e1) / den
-        u = (e2 - b * e1) / den
-    ok &= (s > 0) & (u > 0)
-    X = 0.5 * (cp + s[:, None] * dp + cq + u[:, None] * dq)
-    return X, ok
-
-
-class _Frame:
-    """The observations of one frame, grouped by camera, and the search's working arrays."""
-
-    def __init__(self, cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndarray):
-        self.cams = cams
-        self.cam, self.nrm, self.blob = cam, nrm, blob
-        n_cams = len(cams.names)
-        self.starts = np.searchsorted(cam, np.arange(n_cams + 1))
-        self.f2 = cams.focal[:, None, None] ** 2
-
-    def verify(self, p: np.ndarray, q: np.ndarray, X: np.ndarray, near: np.ndarray,
-               used_blob: np.ndarray, tol_px: float) -> np.ndarray:
-        """The views of seed points: the nearest observation within ``tol_px`` in each camera.
-
-        Parameters
-        ----------
-        p, q : (n,) int
-            The seed pairs' observations.
-        X : (n, 3) float, m
-            Their points.
-        near : (M, M) bool
-            Epipolar neighbours: only observations near the epipolar lines of
-            both seeds are projected against (the others cannot be within
-            ``tol_px`` of the point's image).
-        used_blob : (n_blobs,) bool
-            Blobs already taken (not offered).
-
-        Returns
-        -------
-        (n, n_cams) int
-            Observation per camera, -1 none; the seed's own two included.
-        """
-        n = len(p)
-        h, r = np.nonzero(near[p] & near[q])
-        free = ~used_blob[self.blob[r]]
-        h, r = h[free], r[free]
-        c = self.cam[r]
-        Xc = np.einsum("nij,nj->ni", self.cams.R[c], X[h]) + self.cams.t[c]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            e = Xc[:, :2] / Xc[:, 2:3] - self.nrm[r]
-        d2 = (e**2).sum(axis=1) * self.f2[c, 0, 0]
-        good = (d2 <= tol_px**2) & (Xc[:, 2] > 0)
-        h, r, c, d2 = h[good], r[good], c[good], d2[good]
-        order = np.lexsort((d2, c, h))  # nearest first within each (seed, camera)
-        h, r, c = h[order], r[order], c[order]
-        first = np.r_[True, (h[1:] != h[:-1]) | (c[1:] != c[:-1])][:len(h)]
-        S = np.full((n, len(self.cams.names)), -1)
-        S[h[first], c[first]] = r[first]
-        S[np.arange(n), self.cam[p]] = p
-        S[np.arange(n), self.cam[q]] = q
-        return S
-
-    def solve(self, S: np.ndarray, tol_px: float):
-        """Solve candidates from their views, drop views off by more than ``tol_px``, score them.
-
-        ``S`` : (n, n_cams) observation per camera (-1 none). Returns the
-        cleaned ``S``, the points (n, 3), their RMS (n,) px and views (n,).
-        """
-        for _ in range(2):
-            nrm = np.where((S >= 0).T[..., None], self.nrm[np.maximum(S, 0)].transpose(1, 0, 2), np.nan)
-            X, ok = linear_points(self.cams, nrm)
-            Xc = _to_cameras(self.cams, np.where(np.isnan(X), 0.0, X))
-            with np.errstate(invalid="ignore", divide="ignore"):
-                xn = Xc[..., :2] / Xc[..., 2:3]
-            e2 = ((xn - nrm) ** 2).sum(axis=2) * self.f2[:, :, 0]  # (n_cams, n)
-            good = (e2 <= tol_px**2) & (Xc[..., 2] > 0) & ok[None]
-            S = np.where(good.T, S, -1)
-        nv = (S >= 0).sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            rms = np.sqrt(np.where(good, e2, 0.0).sum(axis=0) / nv)
-        return S, X, rms, nv
-
-
-def _unique_rows(S: np.ndarray) -> np.ndarray:
-    """Index of the first of each distinct row of an int array (n, k), in sorted row order."""
-    if len(S) < 2:
-        return np.arange(len(S))
-    order = np.lexsort(S.T[::-1])
-    Ss = S[order]
-    new = np.r_[True, (Ss[1:] != Ss[:-1]).any(axis=1)]
-    return order[new]
-
-
-def _seed_camera_pairs(cams: RigArrays) -> np.ndarray:
-    """The camera pairs that seed the first search: each camera's partner nearest 90 degrees.
-
-    Returns (n_cams, n_cams) bool, symmetric. The second search seeds from
-    every pair, among the blobs the first one left.
-    """
-    axis = cams.R[:, 2, :]  # optical axes, world frame
-    cos = np.abs(axis @ axis.T)
-    np.fill_diagonal(cos, np.inf)
-    best = np.argmin(cos, axis=1)
-    pair = np.zeros(cos.shape, dtype=bool)
-    pair[np.arange(len(best)), best] = True
-    return pair | pair.T
-
-
-def _search(fr: "_Frame", p, q, X, near, used_blob, opts, found: list) -> None:
-    """Verified candidates from seed pairs, chosen greedily, each blob once (appends to found)."""
-    blob = fr.blob
-    S = fr.verify(p, q, X, near, used_blob, opts.tol_px)
-    S = S[(S >= 0).sum(axis=1) >= opts.min_support]
-    S = S[_unique_rows(S)]
-    if not len(S):
-        return
-    S, _, rms, nv = fr.solve(S, opts.tol_px)
-    for _ in range(opts.max_rounds):
-        keep = nv >= opts.min_support
-        S, rms, nv = S[keep], rms[keep], nv[keep]
-        first = _unique_rows(S)
-        S, rms, nv = S[first], rms[first], nv[first]
-        if not len(S):
-            break
-        win = _winners(S, blob, nv - rms / opts.tol_px)
-        found.append(S[win])
-        used_blob[blob[S[win][S[win] >= 0]]] = True
-        S, rms, nv = S[~win], rms[~win], nv[~win]
-        hit = (S >= 0) & used_blob[blob[np.maximum(S, 0)]]
-        touched = np.flatnonzero(hit.any(axis=1))
-        if len(touched):
-            S, rms, nv = S.copy(), rms.copy(), nv.copy()
-            S[touched], _, rms[touched], nv[touched] = fr.solve(
-                np.where(hit[touched], -1, S[touched]), opts.tol_px)
-
-
-def match_frame(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndarray,
-                opts: ReconstructOptions, seed_pairs: np.ndarray | None = None) -> np.ndarray:
-    """Which observations of one frame are the same marker.
-
-    Parameters
-    ----------
-    cams : RigArrays
-    cam : (M,) int
-        Camera index of each observation, sorted ascending.
-    nrm : (M, 2) float
-        Undistorted normalised coordinates of each observation.
-    blob : (M,) int
-        Blob of each observation, ``0 .. n_blobs - 1`` (the two centres of an
-        occluded blob share it).
-    opts : ReconstructOptions
-    seed_pairs : (n_cams, n_cams) bool, optional
-        Camera pairs of the first search (default: each camera's partner
-        nearest 90 degrees); the second search seeds from all pairs among
-        the blobs left.
-
-    Returns
-    -------
-    (n_points, n_cams) int
-        Observation index per camera of each point found, -1 where unused; a
-        blob appears in at most one point.
-    """
-    n_cams = len(cams.names)
-    empty = np.zeros((0, n_cams), dtype=np.int64)
-    if len(cam) < 2:
-        return empty
-    fr = _Frame(cams, cam, nrm, blob)
-    d = _rays(cams, cam, nrm)
-    E = _epipolar(cams, cam, d, fr.starts)  # upper triangle by camera; inf below
-    near = E <= _NEAR * opts.tol_px
-    p, q = np.nonzero(E <= opts.tol_px)
-    X, ok = _seed_points(cams.centers, cam, d, p, q, np.sin(np.radians(opts.min_angle_deg)) ** 2)
-    near |= near.T
-    found: list = []
-    used_blob = np.zeros(int(blob.max()) + 1, dtype=bool)
-    first = ok & (_seed_camera_pairs(cams) if seed_pairs is None else seed_pairs)[cam[p], cam[q]]
-    if first.any():
-        _search(fr, p[first], q[first], X[first], near, used_blob, opts, found)
-    rest = ok & ~first & ~used_blob[blob[p]] & ~used_blob[blob[q]]
-    if rest.any():
-        _search(fr, p[rest], q[rest], X[rest], near, used_blob, opts, found)
-    if opts.min_views == 2:
-        pairs = _lone_pairs(p, q, ok & (E[p, q] <= opts.pair_tol_px), blob, used_blob)
-        if len(pairs):
-            S2 = np.full((len(pairs), n_cams), -1)
-            S2[np.arange(len(pairs)), cam[pairs[:, 0]]] = pairs[:, 0]
-            S2[np.arange(len(pairs)), cam[pairs[:, 1]]] = pairs[:, 1]
-            found.append(S2)
-    return np.concatenate(found).astype(np.int64) if found else empty
-
-
-def _winners(S: np.ndarray, blob: np.ndarray, score: np.ndarray) -> np.ndarray:
-    """Candidates that are the best-scoring candidate of every blob they use, (n,) bool."""
-    hh, cc = np.nonzero(S >= 0)
-    bb = blob[S[hh, cc]]
-    order = np.lexsort((hh, -score[hh], bb))  # by blob, then best score, then lowest index
-    bs, hs = bb[order], hh[order]
-    first = np.r_[True, bs[1:] != bs[:-1]]
-    best = np.full(int(blob.max()) + 1, -1)
-    best[bs[first]] = hs[first]
-    mine = np.bincount(hh[best[bb] == hh], minlength=len(S))
-    return mine == (S >= 0).sum(axis=1)
-
-
-def _lone_pairs(p, q, ok, blob, used_blob) -> np.ndarray:
-    """Epipolar pairs of unused blobs that have no other unused partner: (n, 2) observations."""
-    free = ok & ~used_blob[blob[p]] & ~used_blob[blob[q]]
-    p, q = p[free], q[free]
-    if not len(p):
-        return np.zeros((0, 2), dtype=np.int64)
-    bp, bq = blob[p], blob[q]
-    # Distinct partner blobs of each blob (the two centres of one blob count once).
-    pairs = np.unique(np.column_stack([np.minimum(bp, bq), np.maximum(bp, bq)]), axis=0)
-    deg = np.bincount(pairs.ravel(), minlength=len(used_blob))
-    lone = (deg[bp] == 1) & (deg[bq] == 1)
-    p, q = p[lone], q[lone]
-    # A lone blob pair may still come as up to 4 observation pairs (two centres each): keep one.
-    _, first = np.unique(np.minimum(blob[p], blob[q]), return_index=True)
-    return np.column_stack([p[first], q[first]])
-
-
 # ---------------------------------------------------------------------- whole table
-def _check_detections(rig: Rig, detections: pd.DataFrame) -> pd.DataFrame:
+def _column(df: pd.DataFrame, name: str, dtype) -> tuple[np.ndarray, bool]:
+    """A column as a numpy array of ``dtype``, and whether it was stored so.
+
+    Without building a Series where the column already is such an array
+    (a Series costs tens of microseconds, a frame's whole search a few hundred).
+    """
+    try:
+        arr = df._get_column_array(df.columns.get_loc(name))
+    except (AttributeError, TypeError, KeyError, ValueError):  # a pandas without it, duplicate names
+        arr = None
+    if isinstance(arr, np.ndarray) and arr.dtype == dtype and arr.ndim == 1:
+        return arr, True
+    return df[name].to_numpy(dtype), False
+
+
+def _camera_index(rig: Rig, detections: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Rig index of each row's camera, (n,) int, -1 for a name the rig does not have; the names.
+
+    By the table's distinct names (a dictionary look-up each), not a pandas index per row.
+    The columns read are the table's own arrays: never written to.
+    """
+    try:
+        raw = detections._get_column_array(detections.columns.get_loc("camera"))
+    except (AttributeError, TypeError, KeyError, ValueError):
+        raw = detections["camera"].to_numpy()
+    values = np.asarray(raw, dtype=object)
+    codes, uniq = pd.factorize(values)  # NaN / None: code -1
+    lut = {n: i for i, n in enumerate(rig.names)}
+    index = np.array([lut.get(u, -1) for u in uniq] + [-1], dtype=np.int64)
+    return index[codes], values
+
+
+def _check_detections(rig: Rig, detections: pd.DataFrame):
+    """Validate the detections table; returns the camera index (n,) int and the columns used."""
     if not isinstance(detections, pd.DataFrame):
         raise TriangulationInputError(
             f"detections must be a pandas DataFrame, got {type(detections).__name__}")
-    missing = [c for c in _REQUIRED if c not in detections.columns]
+    names = set(detections.columns)
+    missing = [c for c in _REQUIRED if c not in names]
     if missing:
         raise TriangulationInputError(f"detections lack column(s) {missing} (need {list(_REQUIRED)})")
-    cam = pd.Index(rig.names).get_indexer(detections["camera"])
+    cam, values = _camera_index(rig, detections)
     if (cam < 0).any():
-        unknown = sorted(set(map(str, detections["camera"][cam < 0])))
+        unknown = sorted(set(map(str, values[cam < 0])))
         raise TriangulationInputError(
             f"detections name camera(s) {unknown} that the rig does not have (rig: {rig.names})")
     try:
-        frame = detections["frame"].to_numpy(np.int64)
+        frame, exact = _column(detections, "frame", np.dtype(np.int64))
     except (TypeError, ValueError):
         raise TriangulationInputError("detections' frame column must be integers") from None
-    if len(frame) and not np.array_equal(frame, detections["frame"].to_numpy()):
+    if len(frame) and not exact and not np.array_equal(frame, detections["frame"].to_numpy()):
         raise TriangulationInputError("detections' frame column must be integers")
-    for c in ("x", "y", "x_alt", "y_alt"):
-        if c in detections.columns and np.isinf(detections[c].to_numpy(np.float64)).any():
-            raise TriangulationInputError(f"detections' column {c!r} has infinite values")
-    return cam
+    cols = {"frame": frame}
+    f8 = np.dtype(np.float64)
+    for c in ("x", "y", "x_alt", "y_alt", "sigma_px"):
+        if c in names:
+            cols[c] = _column(detections, c, f8)[0]
+            if c != "sigma_px" and np.isinf(cols[c]).any():
+                raise TriangulationInputError(f"detections' column {c!r} has infinite values")
+    if "occluded" in names:
+        cols["occluded"] = detections["occluded"].to_numpy().astype(bool)
+    return cam, cols
 
 
 def _empty_table(rig: Rig) -> pd.DataFrame:
@@ -452,42 +200,44 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         if bad:
             raise TriangulationInputError(f"unknown option(s) {bad}; options are {sorted(names)}")
         opts = replace(opts, **overrides)
-    cam = _check_detections(rig, detections)
+    cam, col = _check_detections(rig, detections)
     cams = rig_arrays(rig)
-    frames_all = np.unique(detections["frame"].to_numpy(np.int64))
+    frame = col["frame"]
+    frames_all = np.unique(frame)
     det = detections
-    x = det["x"].to_numpy(np.float64)
-    y = det["y"].to_numpy(np.float64)
-    has_alt = "x_alt" in det.columns and "y_alt" in det.columns
-    xa = det["x_alt"].to_numpy(np.float64) if has_alt else np.full(len(det), np.nan)
-    ya = det["y_alt"].to_numpy(np.float64) if has_alt else np.full(len(det), np.nan)
-    if "occluded" in det.columns:
-        occ = det["occluded"].to_numpy().astype(bool)
+    x, y = col["x"], col["y"]
+    has_alt = "x_alt" in col and "y_alt" in col
+    xa = col["x_alt"] if has_alt else np.full(len(det), np.nan)
+    ya = col["y_alt"] if has_alt else np.full(len(det), np.nan)
+    if "occluded" in col:
+        occ = col["occluded"]
         xa = np.where(occ, xa, np.nan)
         ya = np.where(occ, ya, np.nan)
-    frame = det["frame"].to_numpy(np.int64)
-    row = np.arange(len(det))
+    n_det = len(det)
+    nan2 = np.full((1, 2), np.nan)
+    px1 = np.concatenate([np.column_stack([x, y]), nan2])  # each row's two centres, px; index -1: NaN
+    px2 = np.concatenate([np.column_stack([xa, ya]), nan2])
     ok = np.isfinite(x) & np.isfinite(y)
     alt = ok & np.isfinite(xa) & np.isfinite(ya)
+    r_ok, r_alt = np.flatnonzero(ok), np.flatnonzero(alt)
     # Observations: every usable blob's centre, then the alternative centres.
-    o_row = np.concatenate([row[ok], row[alt]])
-    o_xy = np.concatenate([np.column_stack([x, y])[ok], np.column_stack([xa, ya])[alt]])
+    o_row = np.concatenate([r_ok, r_alt])
     o_cam, o_frame = cam[o_row], frame[o_row]
-    o_nrm = _undistort_rows(cams, o_cam, o_xy)
-    n_ok = int(ok.sum())
-    n1 = np.full((len(det), 2), np.nan)  # normalised coordinates of each row's two centres
-    n2 = np.full((len(det), 2), np.nan)
-    n1[row[ok]] = o_nrm[:n_ok]
-    n2[row[alt]] = o_nrm[n_ok:]
-    fine = np.isfinite(o_nrm).all(axis=1)
-    o_row, o_cam, o_frame, o_nrm = o_row[fine], o_cam[fine], o_frame[fine], o_nrm[fine]
-    order = np.lexsort((o_cam, o_frame))
-    o_row, o_cam, o_frame, o_nrm = o_row[order], o_cam[order], o_frame[order], o_nrm[order]
-    bounds = np.flatnonzero(np.r_[True, o_frame[1:] != o_frame[:-1], True]) if len(o_row) else [0]
+    o_nrm = undistort_rows(cams, o_cam, np.concatenate([np.take(px1, r_ok, axis=0),
+                                                        np.take(px2, r_alt, axis=0)]))
+    n1 = np.full((n_det + 1, 2), np.nan)  # normalised coordinates of each row's two centres
+    n2 = np.full((n_det + 1, 2), np.nan)
+    n1[r_ok] = o_nrm[:len(r_ok)]
+    n2[r_alt] = o_nrm[len(r_ok):]
+    fine = np.isfinite(o_nrm[:, 0]) & np.isfinite(o_nrm[:, 1])
+    order = np.flatnonzero(fine)
+    order = order[np.lexsort((o_cam[order], o_frame[order]))]
+    o_row, o_cam, o_frame, o_nrm = o_row[order], o_cam[order], o_frame[order], np.take(o_nrm, order, axis=0)
+    bounds = np.append(np.flatnonzero(_changes(o_frame)), len(o_frame)) if len(o_row) else [0]
+    local_blob = _blob_in_frame(o_row, o_frame)
     sets, set_frame = [], []
     for lo, hi in zip(bounds[:-1], bounds[1:]):
-        local_blob = np.unique(o_row[lo:hi], return_inverse=True)[1]
-        S = match_frame(cams, o_cam[lo:hi], o_nrm[lo:hi], local_blob, opts)
+        S = match_frame(cams, o_cam[lo:hi], o_nrm[lo:hi], local_blob[lo:hi], opts)
         if len(S):
             sets.append(np.where(S >= 0, S + lo, -1))
             set_frame.append(np.full(len(S), o_frame[lo]))
@@ -497,63 +247,85 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         return out
     S = np.concatenate(sets)
     pf = np.concatenate(set_frame)
-    blob_rows = np.where(S >= 0, o_row[np.maximum(S, 0)], -1).T  # (n_cams, n_points)
-    seen = blob_rows >= 0
-    br = np.maximum(blob_rows, 0)
-    p1 = np.where(seen[..., None], np.stack([x[br], y[br]], axis=-1), np.nan)
-    p2 = np.where(seen[..., None], np.stack([xa[br], ya[br]], axis=-1), np.nan)
-    q1 = np.where(seen[..., None], n1[br], np.nan)
-    q2 = np.where(seen[..., None], n2[br], np.nan)
+    blob_rows = np.append(o_row, -1)[S.T]  # (n_cams, n_points), -1 where unseen
+    p1, p2, q1, q2 = (np.take(a, blob_rows, axis=0) for a in (px1, px2, n1, n2))  # (n_cams, n, 2)
     use_alt = choose_hypotheses(cams, p1, p2, normalized=(q1, q2))
     chosen = np.where(use_alt[..., None], p2, p1)
-    sigma = np.full(len(det), opts.sigma_px)
-    if opts.weight_by_sigma and "sigma_px" in det.columns:
-        s_det = det["sigma_px"].to_numpy(np.float64)
-        good = np.isfinite(s_det) & (s_det >= 0)
+    sigma = np.full(n_det + 1, opts.sigma_px)  # index -1 (unseen): any positive value
+    if opts.weight_by_sigma and "sigma_px" in col:
+        s_det = col["sigma_px"]
+        good = np.flatnonzero(np.isfinite(s_det) & (s_det >= 0))
         sigma[good] = np.hypot(s_det[good], opts.sigma_floor_px)
         sigma[sigma <= 0] = opts.sigma_px
+    sig = sigma[blob_rows]
     tri = triangulate_full(rig, chosen, refine=opts.refine, robust=True,
-                           threshold_px=opts.robust_px, sigma_px=sigma[br], _cams=cams,
-                           _normalized=np.where(use_alt[..., None], q2, q1))
+                           threshold_px=opts.robust_px, sigma_px=sig, _cams=cams,
+                           _normalized=np.where(use_alt[..., None], q2, q1), _covariance=False)
     if opts.marker_radius_m is not None:
         from triangulate.eccentricity import correct_eccentricity
 
         corrected = correct_eccentricity(rig, chosen, tri.points, opts.marker_radius_m, _cams=cams)
         tri = triangulate_full(rig, np.where(tri.used[..., None], corrected, np.nan),
-                               refine=opts.refine, sigma_px=sigma[br], _cams=cams)
-    keep = tri.ok & (tri.n_views >= opts.min_views)
-    used = tri.used & keep[None]
-    blob_rows = np.where(used, blob_rows, -1)
-    use_alt &= used
-    pf, X = pf[keep], tri.points[keep]
+                               refine=opts.refine, sigma_px=sig, _cams=cams, _covariance=False)
+    keep = np.flatnonzero(tri.ok & (tri.n_views >= opts.min_views))
+    used = tri.used[:, keep]
+    blob_rows = np.where(used, blob_rows[:, keep], -1)
+    use_alt = use_alt[:, keep] & used
+    pf, X = pf[keep], np.take(tri.points, keep, axis=0)
     point = np.arange(len(pf)) - np.searchsorted(pf, pf)
-    cols = {"frame": pf, "point": point.astype(np.int64), "x": X[:, 0], "y": X[:, 1], "z": X[:, 2],
-            "n_cams": tri.n_views[keep].astype(np.int64), "rms_px": tri.rms_px[keep]}
-    for i, name in enumerate(rig.names):
-        cols[f"blob_{name}"] = blob_rows[i, keep].astype(np.int64)
-    for i, name in enumerate(rig.names):
-        cols[f"alt_{name}"] = use_alt[i, keep]
-    out = _table(cols)
-    out.attrs.update(frames=frames_all.tolist(),
-                     unused_blobs=int(ok.sum() - (blob_rows[:, keep] >= 0).sum()))
+    n_used = int(np.count_nonzero(used))
+    out = _table(rig, pf, point, X, tri.n_views[keep], tri.rms_px[keep], blob_rows, use_alt)
+    out.attrs.update(frames=frames_all.tolist(), unused_blobs=int(ok.sum()) - n_used)
     log.info("reconstruct: %d points in %d frames, %d of %d blobs unused", len(out), len(frames_all),
              out.attrs["unused_blobs"], int(ok.sum()))
     return out
 
 
-def _table(cols: dict) -> pd.DataFrame:
-    """A DataFrame from typed 1-D arrays without pandas' per-column checks (as detect's table)."""
+def _blob_in_frame(row: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """Blob index within its frame of each observation: the rank of its row among the frame's rows.
+
+    ``row``, ``frame`` : (M,) int, observations sorted by frame (the two centres
+    of a blob share its row). Returns (M,) int, ``0 ..`` in each frame.
+    """
+    if not len(row):
+        return np.zeros(0, dtype=np.int64)
+    srt = np.lexsort((row, frame))
+    r, f = row[srt], frame[srt]
+    dense = np.cumsum(_changes(r)) - 1
+    start = np.flatnonzero(_changes(f))
+    first = np.repeat(dense[start], np.diff(np.append(start, len(r))))
+    out = np.empty(len(row), dtype=np.int64)
+    out[srt] = dense - first
+    return out
+
+
+@lru_cache(maxsize=16)
+def _table_layout(names: tuple) -> tuple:
+    """The points table's columns (an Index, built once per rig) and where each block goes."""
+    n_c = len(names)
+    columns = pd.Index(POINT_COLUMNS + [f"blob_{c}" for c in names] + [f"alt_{c}" for c in names])
+    placement = (np.r_[0, 1, 5, 7:7 + n_c], np.r_[2, 3, 4, 6], np.arange(7 + n_c, 7 + 2 * n_c))
+    return columns, placement
+
+
+def _table(rig: Rig, frame, point, X, n_cams, rms, blob_rows, use_alt) -> pd.DataFrame:
+    """The points table from its arrays (one block per dtype: a tenth of pandas' per-column cost).
+
+    ``frame, point, n_cams`` (n,) int; ``X`` (n, 3) m; ``rms`` (n,) px;
+    ``blob_rows`` (n_cams, n) int; ``use_alt`` (n_cams, n) bool.
+    """
+    columns, placement = _table_layout(tuple(rig.names))
+    ints = np.concatenate([np.stack([frame, point, n_cams]).astype(np.int64),
+                           blob_rows.astype(np.int64)])
+    floats = np.ascontiguousarray(np.column_stack([X, rms]).T)
+    bools = np.ascontiguousarray(use_alt, dtype=bool)
+    index = pd.RangeIndex(len(frame))
     try:
-        return pd.DataFrame._from_arrays(list(cols.values()), columns=pd.Index(list(cols)),
-                                         index=pd.RangeIndex(len(cols["frame"])),
-                                         verify_integrity=False)
-    except (AttributeError, TypeError):  # a pandas without it
-        return pd.DataFrame(cols, copy=False)
+        from pandas.api.internals import create_dataframe_from_blocks
 
-
-def _undistort_rows(cams: RigArrays, cam: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Distorted pixels of mixed cameras to normalised coordinates: (M,), (M, 2) -> (M, 2)."""
-    K = cams.K[cam]
-    xd = (xy[:, 0] - K[:, 0, 2]) / K[:, 0, 0]
-    yd = (xy[:, 1] - K[:, 1, 2]) / K[:, 1, 1]
-    return undistort_normalized_fast(np.stack([xd, yd], axis=-1), cams.dist[:, cam, 0])
+        return create_dataframe_from_blocks(list(zip((ints, floats, bools), placement)),
+                                            index=index, columns=columns)
+    except (ImportError, AttributeError, TypeError, ValueError):  # a pandas before 3.0
+        arrays = [ints[0], ints[1], floats[0], floats[1], floats[2], ints[2], floats[3],
+                  *ints[3:], *bools]
+        return pd.DataFrame(dict(zip(columns, arrays)), index=index, copy=False)

@@ -171,3 +171,44 @@ def test_the_order_of_the_blobs_does_not_matter(seed):
     xyz_ref = ref.set_index(key)[["x", "y", "z"]].sort_index().to_numpy()
     xyz = out.assign(**dict(zip(key, back.T))).set_index(key)[["x", "y", "z"]].sort_index().to_numpy()
     assert np.abs(xyz - xyz_ref).max() < 1e-9
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_the_search_helpers_against_plain_references(seed):
+    """Packed-key row sorting, the greedy winners, run minima and blob numbering, by brute force."""
+    from triangulate.correspond import _blob_in_frame
+    from triangulate.matching import _smallest_of_runs, _unique_rows, _winners
+
+    rng = np.random.default_rng(seed)
+    n, k, m = int(rng.integers(1, 60)), int(rng.integers(1, 10)), int(rng.integers(2, 700))
+    S = np.where(rng.random((n, k)) < 0.4, -1, rng.integers(0, m, (n, k)))
+    S[rng.integers(0, n, n // 3)] = S[rng.integers(0, n, n // 3)]  # repeated rows
+    got = _unique_rows(S)
+    rows = [tuple(r) for r in S]
+    want = sorted({r: i for i, r in reversed(list(enumerate(rows)))}.items())  # first index of each
+    assert [rows[i] for i in got] == [r for r, _ in want] and list(got) == [i for _, i in want]
+    # Winners: a candidate wins if, for every blob it uses, it has the highest score (ties: lowest index).
+    blob = rng.integers(0, max(1, m // 2), m)
+    score = rng.integers(0, 4, n).astype(float)  # ties are common
+    best = {}
+    for i in range(n):
+        for o in S[i][S[i] >= 0]:
+            b = blob[o]
+            if b not in best or score[i] > score[best[b]]:
+                best[b] = i
+    ref = np.array([all(best[blob[o]] == i for o in S[i][S[i] >= 0]) for i in range(n)])
+    assert np.array_equal(_winners(S, blob, score), ref)
+    # The smallest value of each run of keys, the first of equal ones.
+    key = np.sort(rng.integers(0, 8, n))
+    val = rng.integers(0, 3, n).astype(float)
+    sel = _smallest_of_runs(key, val)
+    ref = [np.flatnonzero(key == kk)[np.argmin(val[key == kk])] for kk in np.unique(key)]
+    assert list(sel) == ref
+    # Blob numbers within a frame: the rank of the row among the frame's rows.
+    frame = np.sort(rng.integers(0, 4, m))
+    row = rng.permutation(m)[rng.integers(0, m, m)]  # rows repeat (a blob's two centres)
+    rank = _blob_in_frame(row, frame)
+    for f in np.unique(frame):
+        sl = frame == f
+        assert np.array_equal(rank[sl], np.unique(row[sl], return_inverse=True)[1])

@@ -169,3 +169,53 @@ def test_fast_undistortion_equals_calibs():
     nan = xd.copy()
     nan[0] = np.nan
     assert np.isnan(undistort_normalized_fast(nan, strong)[0]).all()
+
+
+def test_closed_form_normal_equations_match_the_explicit_sums():
+    """The per-rig bases of the linear and Gauss-Newton systems give the sums they stand for."""
+    from triangulate.linear import _linear_xyw, _normal_equations, _pixel_metric, _solve_sym3
+    from triangulate.views import project_views, rig_arrays, undistort_views
+
+    cams = rig_arrays(RIG)
+    assert rig_arrays(RIG) is cams  # built once per rig
+    rng = np.random.default_rng(11)
+    X = _volume_points(rng, 40)
+    nrm = undistort_views(cams, RIG.project(X) + rng.normal(0, 0.3, (8, 40, 2)))
+    w = rng.uniform(0.0, 2.0, (8, 40))
+    x, y = nrm[..., 0], nrm[..., 1]
+    # DLT rows x r3 - r1, y r3 - r2 with right-hand sides t1 - x t3, t2 - y t3, weighted.
+    R, t = cams.R, cams.t
+    ax = x[..., None] * R[:, None, 2] - R[:, None, 0]
+    ay = y[..., None] * R[:, None, 2] - R[:, None, 1]
+    bx = t[:, None, 0] - x * t[:, None, 2]
+    by = t[:, None, 1] - y * t[:, None, 2]
+    A = np.einsum("cn,cni,cnj->nij", w, ax, ax) + np.einsum("cn,cni,cnj->nij", w, ay, ay)
+    b = np.einsum("cn,cni->ni", w, ax * bx[..., None] + ay * by[..., None])
+    got, ok = _linear_xyw(cams, x, y, w)
+    assert ok.all()
+    assert np.allclose(got, np.linalg.solve(A, b[..., None])[..., 0], rtol=0, atol=1e-12)
+    # Gauss-Newton: J^T W J and J^T W e of the normalised residuals at a point off the solution.
+    W = _pixel_metric(cams, nrm, np.ones((8, 40)))
+    X0 = got + rng.normal(0, 0.01, got.shape)
+    H, g = _normal_equations(cams, nrm, X0, np.ones((8, 40), bool), W)
+    Xc = np.einsum("cij,nj->cni", R, X0) + t[:, None]
+    iz = 1.0 / Xc[..., 2]
+    xp, yp = Xc[..., 0] * iz, Xc[..., 1] * iz
+    J = np.stack([iz[..., None] * (R[:, None, 0] - xp[..., None] * R[:, None, 2]),
+                  iz[..., None] * (R[:, None, 1] - yp[..., None] * R[:, None, 2])], axis=2)  # (c, n, 2, 3)
+    Wm = np.stack([np.stack([W[0], W[1]], -1), np.stack([W[1], W[2]], -1)], -2)  # (c, n, 2, 2)
+    e = np.stack([x - xp, y - yp], -1)
+    H_ref = np.einsum("cnki,cnkl,cnlj->nij", J, Wm, J)
+    g_ref = np.einsum("cnki,cnkl,cnl->ni", J, Wm, e)
+    assert np.allclose(H.reshape(-1, 3, 3), H_ref, rtol=1e-12, atol=1e-9 * np.abs(H_ref).max())
+    assert np.allclose(g, g_ref, rtol=1e-12, atol=1e-9 * np.abs(g_ref).max())
+    # The closed-form 3x3 solve and inverse, and its degenerate case.
+    sol, ok, inv = _solve_sym3(H, g)
+    assert ok.all()
+    assert np.allclose(sol, np.linalg.solve(H.reshape(-1, 3, 3), g[..., None])[..., 0], rtol=1e-10)
+    assert np.allclose(inv, np.linalg.inv(H.reshape(-1, 3, 3)), rtol=1e-10)
+    flat = np.zeros((1, 9))
+    flat[0, [0, 4]] = 1.0  # rank 2
+    assert not _solve_sym3(flat, np.ones((1, 3)))[1][0]
+    # The projection written out equals the camera model's.
+    assert np.allclose(project_views(cams, X), RIG.project(X), rtol=0, atol=1e-9)
