@@ -18,7 +18,9 @@
  *   patches(image, blobs..., index, x0, y0, side) -> 4 bytearrays
  *       The stacked windows of detect.regions.Blobs.patches: values, the
  *       blob's own pixels, other blobs' pixels, and the local background
- *       (median of the ring of free pixels more than 2 px from the blob).
+ *       (median of the ring of free pixels more than 2 px from the blob);
+ *       and, for the rim estimators, the blob's mask dilated by one pixel and
+ *       its background-subtracted weighted moments over that.
  *
  *   tail_sums(image, level) -> (count, sum)
  *       Count and sum of the pixel values strictly above `level` (every pixel
@@ -376,8 +378,9 @@ static PyObject *py_patches(PyObject *self, PyObject *args) {
     PyObject *o_img, *o_starts, *o_px, *o_py, *o_bbox, *o_idx, *o_x0, *o_y0;
     Py_ssize_t h, w, s;
     int itemsize;
-    if (!PyArg_ParseTuple(args, "OnniOOOOOOOn", &o_img, &h, &w, &itemsize, &o_starts, &o_px, &o_py,
-                          &o_bbox, &o_idx, &o_x0, &o_y0, &s))
+    double fallback_bg;
+    if (!PyArg_ParseTuple(args, "OnniOOOOOOOnd", &o_img, &h, &w, &itemsize, &o_starts, &o_px, &o_py,
+                          &o_bbox, &o_idx, &o_x0, &o_y0, &s, &fallback_bg))
         return NULL;
     Py_buffer img, bst, bpx, bpy, bbb, bix, bx0, by0;
     if (get_image(o_img, &img, h, w, itemsize) < 0) return NULL;
@@ -387,6 +390,7 @@ static PyObject *py_patches(PyObject *self, PyObject *args) {
     for (; got < 7; got++)
         if (PyObject_GetBuffer(objs[got], bufs[got], PyBUF_C_CONTIGUOUS) < 0) break;
     PyObject *res = NULL, *o_values = NULL, *o_mask = NULL, *o_others = NULL, *o_bg = NULL;
+    PyObject *o_near3 = NULL, *o_mom = NULL;
     double *ring = NULL;
     unsigned char *near = NULL;
     if (got < 7) goto done;
@@ -408,15 +412,19 @@ static PyObject *py_patches(PyObject *self, PyObject *args) {
     o_mask = PyByteArray_FromStringAndSize(NULL, k * ss);
     o_others = PyByteArray_FromStringAndSize(NULL, k * ss);
     o_bg = PyByteArray_FromStringAndSize(NULL, k * 8);
+    o_near3 = PyByteArray_FromStringAndSize(NULL, k * ss);
+    o_mom = PyByteArray_FromStringAndSize(NULL, k * 5 * 8);
     ring = (double *)malloc((size_t)ss * sizeof(double));
     near = (unsigned char *)malloc((size_t)ss * 2);
-    if (!o_values || !o_mask || !o_others || !o_bg || !ring || !near) {
+    if (!o_values || !o_mask || !o_others || !o_bg || !o_near3 || !o_mom || !ring || !near) {
         PyErr_NoMemory();
         goto done;
     }
     double *values = (double *)PyByteArray_AS_STRING(o_values), *bg = (double *)PyByteArray_AS_STRING(o_bg);
     unsigned char *mask = (unsigned char *)PyByteArray_AS_STRING(o_mask);
     unsigned char *others = (unsigned char *)PyByteArray_AS_STRING(o_others);
+    unsigned char *near3_all = (unsigned char *)PyByteArray_AS_STRING(o_near3);
+    double *mom = (double *)PyByteArray_AS_STRING(o_mom);
     memset(mask, 0, (size_t)(k * ss));
     memset(others, 0, (size_t)(k * ss));
     unsigned char *tmp = near + ss;
@@ -494,8 +502,63 @@ static PyObject *py_patches(PyObject *self, PyObject *args) {
         } else {
             bg[i] = median(ring, cnt);
         }
+        /* 3 x 3 dilation of the mask (rim crossings and moments use it); rows as bit
+         * masks when the window is at most 64 px wide */
+        unsigned char *n3 = near3_all + i * ss;
+        if (s <= 64) {
+            uint64_t rows3[64];
+            for (Py_ssize_t r = 0; r < s; r++) {
+                uint64_t bits = 0;
+                for (Py_ssize_t c = 0; c < s; c++) bits |= (uint64_t)m[r * s + c] << c;
+                rows3[r] = bits | bits << 1 | bits >> 1;
+            }
+            for (Py_ssize_t r = 0; r < s; r++) {
+                uint64_t bits = rows3[r] | (r > 0 ? rows3[r - 1] : 0) | (r + 1 < s ? rows3[r + 1] : 0);
+                for (Py_ssize_t c = 0; c < s; c++) n3[r * s + c] = (unsigned char)((bits >> c) & 1u);
+            }
+        } else {
+            for (Py_ssize_t r = 0; r < s; r++)
+                for (Py_ssize_t c = 0; c < s; c++) {
+                    unsigned char any = 0;
+                    for (Py_ssize_t dr = r > 0 ? r - 1 : 0; dr <= r + 1 && dr < s && !any; dr++)
+                        for (Py_ssize_t dc = c > 0 ? c - 1 : 0; dc <= c + 1 && dc < s; dc++)
+                            if (m[dr * s + dc]) {
+                                any = 1;
+                                break;
+                            }
+                    n3[r * s + c] = any;
+                }
+        }
+        /* background-subtracted weighted moments over the dilated blob, window coordinates:
+         * cx, cy, sxx, syy, sxy (NaN when no weight) */
+        double b0 = isnan(bg[i]) ? fallback_bg : bg[i];
+        double sw = 0, sx = 0, sy = 0, sxx = 0, syy = 0, sxy = 0;
+        for (Py_ssize_t r = 0; r < s; r++)
+            for (Py_ssize_t c = 0; c < s; c++) {
+                Py_ssize_t q = r * s + c;
+                if (!n3[q] || o[q] || isnan(v[q])) continue;
+                double wt = v[q] - b0;
+                if (wt <= 0) continue;
+                sw += wt;
+                sx += wt * c;
+                sy += wt * r;
+                sxx += wt * c * c;
+                syy += wt * r * r;
+                sxy += wt * r * c;
+            }
+        double *mo = mom + i * 5;
+        if (sw > 0) {
+            double cx = sx / sw, cy = sy / sw;
+            mo[0] = cx;
+            mo[1] = cy;
+            mo[2] = sxx / sw - cx * cx;
+            mo[3] = syy / sw - cy * cy;
+            mo[4] = sxy / sw - cx * cy;
+        } else {
+            mo[0] = mo[1] = mo[2] = mo[3] = mo[4] = NAN;
+        }
     }
-    res = Py_BuildValue("OOOO", o_values, o_mask, o_others, o_bg);
+    res = Py_BuildValue("OOOOOO", o_values, o_mask, o_others, o_bg, o_near3, o_mom);
 done:
     free(ring);
     free(near);
@@ -503,6 +566,8 @@ done:
     Py_XDECREF(o_mask);
     Py_XDECREF(o_others);
     Py_XDECREF(o_bg);
+    Py_XDECREF(o_near3);
+    Py_XDECREF(o_mom);
     for (int q = 0; q < got; q++) PyBuffer_Release(bufs[q]);
     PyBuffer_Release(&img);
     return res;
@@ -630,8 +695,9 @@ static PyObject *py_tail_sums(PyObject *self, PyObject *args) {
 
 static PyMethodDef methods[] = {
     {"patches", py_patches, METH_VARARGS,
-     "patches(image, h, w, itemsize, starts, px, py, bbox, index, x0, y0, side) -> "
-     "(values float64, mask uint8, others uint8, background float64) as bytearrays"},
+     "patches(image, h, w, itemsize, starts, px, py, bbox, index, x0, y0, side, fallback_bg) -> "
+     "(values float64, mask uint8, others uint8, background float64, near3 uint8, "
+     "moments float64 (k, 5)) as bytearrays"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

@@ -72,6 +72,13 @@ class Patches:
         Local background, DN: the median of the window's pixels that are at
         least 2 px from the blob and belong to no blob (the threshold's
         mean background if none).
+    near3 : (k, s, s) bool or None
+        ``mask`` dilated by one pixel (3 x 3), when the compiled kernel made
+        the windows (else computed where needed).
+    moments : (k, 5) float64 or None
+        With ``near3``: the background-subtracted weighted centre and second
+        moments ``cx, cy, sxx, syy, sxy`` (window px) over ``near3`` outside
+        other blobs.
     """
 
     index: np.ndarray
@@ -81,6 +88,8 @@ class Patches:
     mask: np.ndarray
     others: np.ndarray
     background: np.ndarray
+    near3: np.ndarray | None = None
+    moments: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -213,18 +222,21 @@ class Blobs:
         image = np.ascontiguousarray(self.image)
         h, w = image.shape
         i64 = np.int64
-        values, mask, others, bg = _scan.patches(
+        values, mask, others, bg, near3, moments = _scan.patches(
             image, h, w, image.itemsize, np.ascontiguousarray(self.starts, i64),
             np.ascontiguousarray(self.px, i64), np.ascontiguousarray(self.py, i64),
             np.ascontiguousarray(self.bbox, i64), np.ascontiguousarray(idx, i64),
-            np.ascontiguousarray(x0, i64), np.ascontiguousarray(y0, i64), s)
+            np.ascontiguousarray(x0, i64), np.ascontiguousarray(y0, i64), s,
+            float(self.threshold.value))
         k = len(idx)
         bg = np.frombuffer(bg, np.float64)
         return Patches(index=idx, x0=x0, y0=y0,
                        values=np.frombuffer(values, np.float64).reshape(k, s, s),
                        mask=np.frombuffer(mask, np.bool_).reshape(k, s, s),
                        others=np.frombuffer(others, np.bool_).reshape(k, s, s),
-                       background=np.where(np.isfinite(bg), bg, self.threshold.value))
+                       background=np.where(np.isfinite(bg), bg, self.threshold.value),
+                       near3=np.frombuffer(near3, np.bool_).reshape(k, s, s),
+                       moments=np.frombuffer(moments, np.float64).reshape(k, 5))
 
     def window_groups(self, pad: int = 2, overhead_px: float = 20_000.0) -> list[np.ndarray]:
         """Blobs grouped for stacked windows, trading wasted window pixels against calls.

@@ -91,7 +91,7 @@ def crossing_level(peak: np.ndarray, background: np.ndarray, level: float = 0.5,
 
 
 def level_crossings(patches: Patches, level: float = 0.5, relative_to: str = "background", *,
-                    level_dn: np.ndarray | None = None,
+                    level_dn: np.ndarray | None = None, near: np.ndarray | None = None,
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Sub-pixel crossings of a level along every row and column of each window.
 
@@ -114,6 +114,8 @@ def level_crossings(patches: Patches, level: float = 0.5, relative_to: str = "ba
         local background; ``"zero"``: ``L = level * peak`` (the study's).
     level_dn : (k,) float, optional
         Levels in DN, one per window, used instead of ``level``.
+    near : (k, s, s) bool, optional
+        ``dilate3(patches.mask)`` when the caller has it already.
 
     Returns
     -------
@@ -157,7 +159,7 @@ def level_crossings(patches: Patches, level: float = 0.5, relative_to: str = "ba
     # Rows and columns at once: stack each window with its transpose, (k, 2, s, s),
     # so that every pair is two neighbours along the last axis.
     both = np.stack([v, v.swapaxes(1, 2)], axis=1)
-    near = dilate3(patches.mask)
+    near = dilate3(patches.mask) if near is None else near
     ok = ~patches.others
     ok = np.stack([ok, ok.swapaxes(1, 2)], axis=1)
     near = np.stack([near, near.swapaxes(1, 2)], axis=1)
@@ -234,9 +236,13 @@ class RimPoints:
                          cov=self.cov)
 
 
-def _weighted_moments(p: Patches) -> tuple[np.ndarray, np.ndarray]:
-    """Background-subtracted weighted centre (k, 2) and second moments (k, 2, 2) of windows."""
-    use = dilate3(p.mask) & ~p.others & np.isfinite(p.values)
+def _weighted_moments(p: Patches, near: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Background-subtracted weighted centre (k, 2) and second moments (k, 2, 2) of windows.
+
+    ``near`` is ``dilate3(p.mask)`` when the caller has it already.
+    """
+    near = dilate3(p.mask) if near is None else near
+    use = near & ~p.others & np.isfinite(p.values)
     w = np.where(use, np.maximum(p.values - p.background[:, None, None], 0.0), 0.0)
     k, s, _ = w.shape
     r = np.arange(s, dtype=np.float64)
@@ -250,7 +256,7 @@ def _weighted_moments(p: Patches) -> tuple[np.ndarray, np.ndarray]:
         dy = r[None, :] - cy[:, None]
         sxx = (wx * dx**2).sum(axis=1) / sw
         syy = (wy * dy**2).sum(axis=1) / sw
-        sxy = np.einsum("kij,ki,kj->k", w, dy, dx) / sw
+        sxy = ((w @ dx[:, :, None])[:, :, 0] * dy).sum(axis=1) / sw  # sum_ij w_ij dy_i dx_j
     com = np.stack([p.x0 + cx, p.y0 + cy], axis=1)
     cov = np.stack([np.stack([sxx, sxy], -1), np.stack([sxy, syy], -1)], -2)
     return com, cov
@@ -290,10 +296,16 @@ def rim_points(blobs: Blobs, level: float = 0.5, relative_to: str = "background"
         p = blobs.patches(_RIM_PAD, idx)
         bg[idx] = p.background
         lv[idx] = crossing_level(blobs.peak[idx], p.background, level, relative_to)
-        x, y, g, d = level_crossings(p, level_dn=lv[idx])
+        near = dilate3(p.mask) if p.near3 is None else p.near3
+        x, y, g, d = level_crossings(p, level_dn=lv[idx], near=near)
         parts.append((x, y, idx[g], d))
-        if moments:
-            com[idx], cov[idx] = _weighted_moments(p)
+        if moments and p.moments is not None:  # the compiled kernel made them with the windows
+            m = p.moments
+            com[idx] = np.stack([p.x0 + m[:, 0], p.y0 + m[:, 1]], axis=1)
+            cov[idx, 0, 0], cov[idx, 1, 1] = m[:, 2], m[:, 3]
+            cov[idx, 0, 1] = cov[idx, 1, 0] = m[:, 4]
+        elif moments:
+            com[idx], cov[idx] = _weighted_moments(p, near)
     if parts:
         x, y, b, d = (np.concatenate(c) for c in zip(*parts))
         order = np.argsort(b, kind="stable")

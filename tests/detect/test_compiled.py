@@ -139,3 +139,12 @@ def test_compiled_patches_equal_numpy(seed, density, pad, wide):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     np.testing.assert_array_equal(a.values, b.values)        # NaN where outside, in both
     np.testing.assert_allclose(a.background, b.background, rtol=0, atol=0)
+    from detect.rim import _weighted_moments, dilate3
+
+    assert b.near3 is None and b.moments is None               # the numpy path computes them later
+    np.testing.assert_array_equal(a.near3, dilate3(b.mask))
+    com, cov = _weighted_moments(b)
+    m = a.moments
+    np.testing.assert_allclose(np.stack([b.x0 + m[:, 0], b.y0 + m[:, 1]], 1), com, atol=1e-9)
+    np.testing.assert_allclose(m[:, 2:], np.stack([cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1]], 1),
+                               atol=1e-8)
