@@ -248,14 +248,16 @@ def _nearest(found: np.ndarray, t) -> np.ndarray:
     return found[np.argmin(d)]
 
 
-def accuracy_table(n_images: int, with_crb: bool = True) -> str:
+def accuracy_table(n_images: int, with_crb: bool = True, conditions=None) -> str:
     peers = available_peers()
     names = list(ESTIMATORS) + list(peers)
     header = ["| condition | bound (px) | " + " | ".join(f"`{n}`" if n in ESTIMATORS else n
                                                       for n in names) + " |",
               "|---|---|" + "---|" * len(names)]
     lines = []
-    for cond in CONDITIONS:
+    for cond in conditions or CONDITIONS:
+        if cond not in CONDITIONS:
+            raise SystemExit(f"unknown condition {cond!r}; choose from {list(CONDITIONS)}")
         imgs = condition_images(cond, n_images)
         crb = np.nan
         occluded = CONDITIONS[cond][3] or CONDITIONS[cond][4]
@@ -305,15 +307,19 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=50)
     ap.add_argument("--images", type=int, default=40)
     ap.add_argument("--quick", action="store_true", help="speed table only")
+    ap.add_argument("--conditions", nargs="+", default=None,
+                    help="accuracy conditions to run (default all), e.g. '25 px, bright'")
+    ap.add_argument("--no-speed", action="store_true", help="accuracy table only")
     args = ap.parse_args()
-    print("## Detection speed: one 1280x1024 uint8 frame, 50 markers, one core\n")
-    print(speed_table(args.repeat))
+    if not args.no_speed:
+        print("## Detection speed: one 1280x1024 uint8 frame, 50 markers, one core\n")
+        print(speed_table(args.repeat))
     if args.quick:
         return
     print(f"\n## Accuracy: {args.images} single markers per condition, 8-bit sensor; cells: RMS error "
           "per axis / bias (px) against the silhouette-ellipse centre, (ratio to the Cramer-Rao "
           "bound); `two_hypothesis` on occluded markers: the better of its two hypotheses\n")
-    print(accuracy_table(args.images))
+    print(accuracy_table(args.images, conditions=args.conditions))
 
 
 if __name__ == "__main__":
