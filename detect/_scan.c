@@ -201,32 +201,44 @@ static int get_image(PyObject *obj, Py_buffer *buf, Py_ssize_t h, Py_ssize_t w, 
     return 0;
 }
 
+/* The arguments shared by runs() and components(): the image's buffer, its item size,
+ * the level and the connectivity, checked. Returns 0, or -1 with the exception set. */
+static int labelling_args(PyObject *args, Py_buffer *buf, Py_ssize_t *h, Py_ssize_t *w, int *itemsize,
+                          long *level, int *connectivity) {
+    PyObject *obj;
+    if (!PyArg_ParseTuple(args, "Onnili", &obj, h, w, itemsize, level, connectivity)) return -1;
+    if (*connectivity != 4 && *connectivity != 6 && *connectivity != 8) {
+        PyErr_SetString(PyExc_ValueError, "connectivity must be 4, 6 or 8");
+        return -1;
+    }
+    if (*level < 0) {
+        PyErr_SetString(PyExc_ValueError, "level must be at least 0");
+        return -1;
+    }
+    return get_image(obj, buf, *h, *w, *itemsize);
+}
+
+/* Runs above the level, linked and ranked (call without the GIL). Returns 0 or -1 (memory). */
+static int label_runs(const void *img, Py_ssize_t h, Py_ssize_t w, int itemsize, long level,
+                      int connectivity, RunVec *runs) {
+    int err = itemsize == 1 ? scan_rows_u8((const uint8_t *)img, h, w, (unsigned)(level > 255 ? 255 : level), runs)
+                            : scan_rows_u16((const uint16_t *)img, h, w, (unsigned)(level > 65535 ? 65535 : level), runs);
+    if (err) return err;
+    link_rows(runs->v, runs->n, connectivity);
+    return rank_components(runs->v, runs->n);
+}
+
 static PyObject *py_runs(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *obj;
     Py_ssize_t h, w;
     int itemsize, connectivity;
     long level;
-    if (!PyArg_ParseTuple(args, "Onnili", &obj, &h, &w, &itemsize, &level, &connectivity)) return NULL;
-    if (connectivity != 4 && connectivity != 6 && connectivity != 8) {
-        PyErr_SetString(PyExc_ValueError, "connectivity must be 4, 6 or 8");
-        return NULL;
-    }
-    if (level < 0) {
-        PyErr_SetString(PyExc_ValueError, "level must be at least 0");
-        return NULL;
-    }
     Py_buffer buf;
-    if (get_image(obj, &buf, h, w, itemsize) < 0) return NULL;
+    if (labelling_args(args, &buf, &h, &w, &itemsize, &level, &connectivity) < 0) return NULL;
     RunVec runs = {NULL, 0, 0};
     int err;
     Py_BEGIN_ALLOW_THREADS
-    err = itemsize == 1 ? scan_rows_u8((const uint8_t *)buf.buf, h, w, (unsigned)(level > 255 ? 255 : level), &runs)
-                        : scan_rows_u16((const uint16_t *)buf.buf, h, w, (unsigned)(level > 65535 ? 65535 : level), &runs);
-    if (!err) {
-        link_rows(runs.v, runs.n, connectivity);
-        err = rank_components(runs.v, runs.n);
-    }
+    err = label_runs(buf.buf, h, w, itemsize, level, connectivity, &runs);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&buf);
     if (err) {
@@ -247,33 +259,18 @@ static double sum_squares_to(double m) { return m * (m + 1.0) * (2.0 * m + 1.0) 
 
 static PyObject *py_components(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *obj;
     Py_ssize_t h, w;
     int itemsize, connectivity;
     long level;
-    if (!PyArg_ParseTuple(args, "Onnili", &obj, &h, &w, &itemsize, &level, &connectivity)) return NULL;
-    if (connectivity != 4 && connectivity != 6 && connectivity != 8) {
-        PyErr_SetString(PyExc_ValueError, "connectivity must be 4, 6 or 8");
-        return NULL;
-    }
-    if (level < 0) {
-        PyErr_SetString(PyExc_ValueError, "level must be at least 0");
-        return NULL;
-    }
     Py_buffer buf;
-    if (get_image(obj, &buf, h, w, itemsize) < 0) return NULL;
+    if (labelling_args(args, &buf, &h, &w, &itemsize, &level, &connectivity) < 0) return NULL;
     RunVec runs = {NULL, 0, 0};
     Run *grouped = NULL;
     double *stats = NULL;
     Py_ssize_t n_comp = 0;
     int err;
     Py_BEGIN_ALLOW_THREADS
-    err = itemsize == 1 ? scan_rows_u8((const uint8_t *)buf.buf, h, w, (unsigned)(level > 255 ? 255 : level), &runs)
-                        : scan_rows_u16((const uint16_t *)buf.buf, h, w, (unsigned)(level > 65535 ? 65535 : level), &runs);
-    if (!err) {
-        link_rows(runs.v, runs.n, connectivity);
-        err = rank_components(runs.v, runs.n);
-    }
+    err = label_runs(buf.buf, h, w, itemsize, level, connectivity, &runs);
     if (!err) {
         for (Py_ssize_t k = 0; k < runs.n; k++)
             if (runs.v[k].lab + 1 > n_comp) n_comp = runs.v[k].lab + 1;
