@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from eval.crossratio_figures import histograms, sensitivity_figure, spacing_figure, truth_figure
 from eval.crossratio_study import BASELINE, SET_DISTANCE_M, SETS, TRUE_CR, StudyResult
 
 __all__ = ["STUDY_FIGURES", "headline_table", "write_report"]
@@ -52,125 +53,6 @@ def _atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _save(fig, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, format="png", dpi=100, metadata={"Software": None})
-    os.replace(tmp, path)
-
-
-def _figure(w=7.0, h=4.2):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w, h))
-    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.13, top=0.92, wspace=0.35)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-# ---------------------------------------------------------------------- figures
-def _histograms(res: StudyResult, out: Path) -> list[str]:
-    names = []
-    ests = res.params["estimators"]
-    for name in SETS:
-        d = res.images[(res.images["set"] == name) & res.images["found"] & res.images["correct"]]
-        if d.empty:
-            continue
-        fig = _figure()
-        ax = fig.add_subplot()
-        v = d["cross_ratio"].to_numpy()
-        lo, hi = np.percentile(v, [0.5, 99.5])
-        lo, hi = min(lo, TRUE_CR), max(hi, TRUE_CR)
-        bins = np.linspace(lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo), 40)
-        for k, est in enumerate(ests):
-            e = d[d["estimator"] == est]["cross_ratio"].to_numpy()
-            if len(e):
-                ax.hist(e, bins=bins, histtype="step", lw=1.4, color=f"C{k % 10}",
-                        ls="-" if k < 10 else "--", label=f"{est} (n={len(e)})")
-        ax.axvline(TRUE_CR, color="k", lw=1, ls=":", label="4/3")
-        ref = res.reference[res.reference["set"] == name]["cr_light"].mean()
-        if name.endswith("_taped"):
-            ax.axvline(ref, color="grey", lw=1, ls="--", label="noise-free light centroid")
-        ax.set_xlabel("image cross-ratio")
-        ax.set_ylabel("images")
-        ax.set_title(f"set {name}: cross-ratio per estimator")
-        ax.legend(fontsize=7, ncols=2)
-        fn = f"hist_{name}.png"
-        _save(fig, out / fn)
-        names.append(fn)
-    return names
-
-
-def _sensitivity_figure(res: StudyResult, out: Path) -> str:
-    fig = _figure(7.5, 4.2)
-    ax = fig.add_subplot()
-    s = res.summary
-    for k, (d, c) in enumerate(sorted(res.curves.items())):
-        pos = c.sigma_px > 0
-        ax.plot(c.sigma_px[pos], c.cr_std[pos], "-", color=f"C{k}", label=f"Monte-Carlo, bar at "
-                f"{d:g} m (span {c.span_px:.0f} px)")
-        ax.plot(c.sigma_px[pos], c.slope * c.sigma_px[pos], ":", color=f"C{k}", lw=1)
-        b = s[(s["set"] == f"{d:g}m") & s["std"].notna()]
-        ax.plot(b["gt_rms_px"], b["std"], "o", color=f"C{k}", mfc="none",
-                label=f"estimators at {d:g} m: truth RMS vs CR std")
-    ax.set_xlabel("position std per coordinate (px)")
-    ax.set_ylabel("cross-ratio std")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_title("Cross-ratio spread against marker position noise (study camera)")
-    ax.legend(fontsize=8)
-    _save(fig, out / "sensitivity.png")
-    return "sensitivity.png"
-
-
-def _spacing_figure(res: StudyResult, out: Path) -> str:
-    sp = res.spacing
-    fig = _figure(10.0, 3.8)
-    fig.subplots_adjust(left=0.07, right=0.95, wspace=0.55)
-    for k, (key, title) in enumerate((("abs_std", "|grad CR|"), ("rel_std", "|grad CR| / CR"),
-                                      ("rel_excess_std", "|grad CR| / (CR - 1)"))):
-        ax = fig.add_subplot(1, 3, k + 1)
-        ua, ub = np.unique(sp.a), np.unique(sp.b)
-        grid = np.full((len(ub), len(ua)), np.nan)
-        grid[np.searchsorted(ub, sp.b), np.searchsorted(ua, sp.a)] = np.log10(getattr(sp, key))
-        im = ax.pcolormesh(ua, ub, grid, cmap="viridis", shading="nearest")
-        fig.colorbar(im, ax=ax, label="log10", shrink=0.8)
-        ax.plot([1 / 3], [2 / 3], "r+", ms=10, label="equal")
-        a, b, _ = sp.best[key]
-        ax.plot([a], [b], "wx", ms=8, mec="k", label="least")
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("a (2nd marker)")
-        if k == 0:
-            ax.set_ylabel("b (3rd marker)")
-            ax.legend(fontsize=7, loc="lower right")
-    _save(fig, out / "spacing.png")
-    return "spacing.png"
-
-
-def _truth_figure(res: StudyResult, out: Path) -> str:
-    fig = _figure(8.0, 4.0)
-    ax = fig.add_subplot()
-    ests = res.params["estimators"]
-    s = res.summary.set_index(["set", "estimator"])
-    w = 0.8 / len(SETS)
-    x = np.arange(len(ests))
-    for k, name in enumerate(SETS):
-        vals = [s.loc[(name, e), "gt_rms_bare_px"] if (name, e) in s.index else np.nan for e in ests]
-        ax.bar(x + (k - 1.5) * w, vals, w, color=f"C{k}", label=f"{name} (bare markers)")
-        if name in res.crb_summary.index:
-            ax.hlines(res.crb_summary.loc[name, "sigma_bare_px"], -0.5, len(ests) - 0.5,
-                      color=f"C{k}", ls=":", lw=1)
-    ax.set_yscale("log")
-    ax.set_xticks(x, ests, rotation=30, ha="right", fontsize=8)
-    fig.subplots_adjust(bottom=0.22)
-    ax.set_ylabel("RMS error per coordinate (px)")
-    ax.set_title("Error against the projected centre; dotted: Cramér-Rao bound")
-    ax.legend(fontsize=7)
-    _save(fig, out / "truth_error.png")
-    return "truth_error.png"
-
-
-# ---------------------------------------------------------------------- text
 def _f(v, fmt=".5f") -> str:
     return "-" if v is None or not np.isfinite(v) else format(v, fmt)
 
@@ -587,8 +469,8 @@ def write_report(res: StudyResult, out_dir: str | os.PathLike) -> Path:
         raise TypeError(f"res must be a StudyResult, got {type(res).__name__}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    hists = _histograms(res, out)
-    fig_s, fig_sp, fig_t = _sensitivity_figure(res, out), _spacing_figure(res, out), _truth_figure(res, out)
+    hists = histograms(res, out)
+    fig_s, fig_sp, fig_t = sensitivity_figure(res, out), spacing_figure(res, out), truth_figure(res, out)
     p = res.params
     cam = p["camera"]
     md = ["# The cross-ratio bar experiment, reproduced on the simulated study camera", "",
