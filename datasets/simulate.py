@@ -105,6 +105,21 @@ def _render_encoded(frame: int):
     return f, [EncodedPNG.encode(img) for img in images], truths
 
 
+def _truth_of_frame(frame: int) -> pd.DataFrame:
+    """Worker: the noise-free 2D truth of one frame's views (as :attr:`SimulatedTake.truth2d`)."""
+    from datasets.render import render_signal
+
+    s, seed = _WORKER["scene"], _WORKER["seed"]
+    rows = []
+    for ci, cam in enumerate(s.rig):
+        t = render_signal(cam, s.frames[frame], s.optics, s.sensor, s.extras,
+                          frame_rng(seed, frame, ci)).truth
+        t.insert(0, "camera", cam.name)
+        t.insert(0, "frame", frame)
+        rows.append(t)
+    return _concat_truth(rows)
+
+
 def _frames_in_parallel(scene: SceneTake, seed: int, workers: int, rows: list):
     """Yield ``(frame, encoded images)`` rendered by a pool of processes, in frame order."""
     import multiprocessing as mp
@@ -241,6 +256,26 @@ class SimulatedTake:
     def truth3d(self) -> pd.DataFrame:
         """3D truth (see :meth:`SceneTake.truth3d`)."""
         return self.scene.truth3d()
+
+    def compute_truth(self, workers: int | None = None) -> pd.DataFrame:
+        """Compute :attr:`truth2d` in a pool of ``workers`` processes (default: one per core).
+
+        The same table as the property computes in this process (each view's truth
+        comes from its own noise-free render), only sooner on several cores.
+        """
+        if self._truth2d is None:
+            import multiprocessing as mp
+
+            workers = default_workers() if workers is None else int(workers)
+            if workers <= 1 or len(self.frames) < 2:
+                return self.truth2d
+            ctx = mp.get_context("spawn")  # no fork: OpenCV's thread pool does not survive one
+            with ctx.Pool(min(workers, len(self.frames)), initializer=_init_worker,
+                          initargs=(self.scene, self.seed)) as pool:
+                parts = pool.map(_truth_of_frame, self.frames,
+                                 chunksize=max(1, len(self.frames) // (4 * workers)))
+            self._truth2d = _concat_truth(parts)
+        return self._truth2d
 
     @property
     def truth2d(self) -> pd.DataFrame:

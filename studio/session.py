@@ -425,7 +425,9 @@ def run_demo(out: str | Path = "out/demo", plan: DemoPlan = DemoPlan(), config: 
     bar_take = simulated_take("bar", frames=plan.bar_frames, seed=seed + 1)
     with timer.stage("bar: render + detect"):
         bar_det = _detect(bar_take, "bar", plan.bar_frames, seed + 1, estimators, config, plan.workers)
-    with timer.stage("bar: reconstruct"):
+    with timer.stage("bar: ground truth (noise-free renders)"):
+        bar_take.compute_truth(plan.workers)
+    with timer.stage("bar: reconstruct, measure"):
         bar = bar_stage(bar_take, bar_det, rig, config)
 
     say(f"4/5 walking take: {plan.walk_frames} frames (Qualisys C3D motion), two_hypothesis")
@@ -433,10 +435,12 @@ def run_demo(out: str | Path = "out/demo", plan: DemoPlan = DemoPlan(), config: 
     with timer.stage("walk: render + detect"):
         walk_det = _detect(walk_take, "walk", plan.walk_frames, seed + 2, ["two_hypothesis"], config,
                            plan.workers)["two_hypothesis"]
-    with timer.stage("walk: reconstruct + track"):
+    with timer.stage("walk: ground truth (noise-free renders)"):
+        walk_take.compute_truth(plan.workers)
+    with timer.stage("walk: reconstruct, track, compare"):
         walk = walk_stage(walk_take, walk_det, rig, config)
 
-    with timer.stage("2D against the truth"):
+    with timer.stage("2D against the truth and the bound"):
         det_truth = detection_truth_table(bar_take, bar_det)
     result = DemoResult(out=out, plan=plan, calibration=cal, bar=bar, walk=walk,
                         detection_truth=det_truth, timer=timer)

@@ -100,3 +100,11 @@ def test_in_memory_take_matches_the_take_on_disk(study_take):
         mem.image("study", 12)
     with pytest.raises(KeyError, match="no camera"):
         mem.image("cam9", 0)
+
+
+def test_truth_in_a_pool_equals_the_serial_truth():
+    from datasets.simulate import simulated_take
+
+    a = simulated_take("bar", frames=2, seed=9)
+    b = simulated_take("bar", frames=2, seed=9)
+    pd.testing.assert_frame_equal(a.compute_truth(workers=2), b.truth2d)
