@@ -33,9 +33,39 @@ def detect_blobs(image: np.ndarray, threshold: str | float = "iterative", connec
     return find_blobs(image, thr, connectivity, min_area, max_area, labeller)
 
 
+# Positions in DETECTION_COLUMNS of each dtype's columns, for building the table by blocks.
+_FLOAT_AT = np.array([2, 3, 5, 7, 8, 9, 12])   # x, y, peak, x_alt, y_alt, sigma_px, threshold
+_INT_AT = np.array([0, 4])                      # frame, area
+_BOOL_AT = np.array([6, 10, 11])                # occluded, border, merged
+_OBJECT_AT = np.array([1])                      # camera
+
+
+def _table_by_blocks(blobs: Blobs, centres: Centres, frame: int, camera: str) -> pd.DataFrame:
+    """The table built from one 2-D block per dtype (pandas >= 3: half the cost of arrays)."""
+    from pandas.api.internals import create_dataframe_from_blocks
+
+    n = blobs.n
+    floats = np.empty((7, n))
+    floats[0], floats[1], floats[2] = centres.x, centres.y, blobs.peak
+    floats[3], floats[4], floats[5] = centres.x_alt, centres.y_alt, centres.sigma
+    floats[6] = blobs.threshold.value
+    ints = np.empty((2, n), np.int64)
+    ints[0], ints[1] = frame, blobs.area
+    bools = np.empty((3, n), bool)
+    bools[0], bools[1], bools[2] = centres.occluded, blobs.border, blobs.merged
+    objects = np.full((1, n), camera, dtype=object)
+    return create_dataframe_from_blocks(
+        [(floats, _FLOAT_AT), (ints, _INT_AT), (bools, _BOOL_AT), (objects, _OBJECT_AT)],
+        index=pd.RangeIndex(n), columns=_COLUMN_INDEX)
+
+
 def detections_table(blobs: Blobs, centres: Centres, frame: int = 0,
                      camera: str = "") -> pd.DataFrame:
     """The detections table of one image from its blobs and their centres."""
+    try:
+        return _table_by_blocks(blobs, centres, frame, camera)
+    except (ImportError, AttributeError, TypeError):  # a pandas before 3.0: by arrays
+        pass
     n = blobs.n
     cols = {
         "frame": np.full(n, frame, np.int64), "camera": np.full(n, camera, dtype=object),

@@ -66,3 +66,18 @@ def test_several_estimators_in_one_pass_equal_one_at_a_time(take):
         detect_take_estimators(take, ["nope"])
     with pytest.raises(DetectionInputError, match="no estimator"):
         detect_take_estimators(take, [])
+
+
+def test_the_table_by_blocks_equals_the_table_by_columns(take):
+    from detect.centres import get_estimator
+    from detect.core import DETECTION_COLUMNS, _table_by_blocks, detect_blobs
+
+    blobs = detect_blobs(take.image(take.cameras[0], 0))
+    c = get_estimator("two_hypothesis")(blobs)
+    fast = _table_by_blocks(blobs, c, 7, "camX")
+    ref = pd.DataFrame({"frame": 7, "camera": "camX", "x": c.x, "y": c.y, "area": blobs.area,
+                        "peak": blobs.peak, "occluded": c.occluded, "x_alt": c.x_alt,
+                        "y_alt": c.y_alt, "sigma_px": c.sigma, "border": blobs.border,
+                        "merged": blobs.merged, "threshold": blobs.threshold.value})
+    ref = ref.astype({"frame": "int64", "area": "int64", "camera": object})[DETECTION_COLUMNS]
+    pd.testing.assert_frame_equal(fast, ref)
