@@ -3,28 +3,15 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from calib.calibrate import CalibrationReport
+from calib.files import write_atomic
 from calib.rig import Rig
 
 __all__ = ["coverage_figure", "report_markdown", "write_report"]
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def coverage_figure(report: CalibrationReport) -> bytes:
@@ -121,6 +108,6 @@ def write_report(report: CalibrationReport, rig: Rig, path: str | os.PathLike) -
     """
     path = Path(path)
     fig = path.with_name(f"{path.stem}_coverage.png")
-    _atomic_write(fig, coverage_figure(report))
-    _atomic_write(path, report_markdown(report, rig, fig.name).encode("utf-8"))
+    write_atomic(fig, coverage_figure(report))
+    write_atomic(path, report_markdown(report, rig, fig.name).encode("utf-8"))
     return path

@@ -6,20 +6,19 @@ temporary name, then renamed) and returns its file name for the Markdown.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from calib.files import atomic_path
 from eval.crossratio_study import SETS, TRUE_CR, StudyResult
 
 __all__ = ["histograms", "sensitivity_figure", "spacing_figure", "truth_figure"]
 
 
 def _save(fig, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, format="png", dpi=100, metadata={"Software": None})
-    os.replace(tmp, path)
+    with atomic_path(path, ".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=100, metadata={"Software": None})
 
 
 def _figure(w=7.0, h=4.2):

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from calib.files import write_atomic
 from eval.crossratio_figures import histograms, sensitivity_figure, spacing_figure, truth_figure
 from eval.crossratio_study import BASELINE, SET_DISTANCE_M, SETS, TRUE_CR, StudyResult
 
@@ -47,12 +48,6 @@ _CITE = "`seed-thesis.md`, section \"The study's figures (60 images a set)\""
 
 
 # ---------------------------------------------------------------------- files
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def _f(v, fmt=".5f") -> str:
     return "-" if v is None or not np.isfinite(v) else format(v, fmt)
 
@@ -531,7 +526,7 @@ def write_report(res: StudyResult, out_dir: str | os.PathLike) -> Path:
                   f"{'yes' if r.ci_overlap else 'no'} |")
     md += ["", "## 7. Does the simulated camera show the study's effects?", ""] + _effects(res) + [""]
     path = out / "report.md"
-    _atomic_write_text(path, "\n".join(md))
+    write_atomic(path, "\n".join(md))
     return path
 
 

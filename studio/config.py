@@ -24,13 +24,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from calib.files import write_atomic
 
 __all__ = ["BundleConfig", "CalibrationConfig", "ConfigError", "DetectConfig", "RecordingConfig", "RunConfig",
            "RunSection", "TrackingConfig", "TriangulateConfig", "WandConfig", "default_config_toml",
@@ -341,16 +342,7 @@ class RunConfig:
     def save(self, path: str | os.PathLike) -> Path:
         """Write :meth:`to_toml` to ``path`` atomically (temporary name, then rename)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(self.to_toml())
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(path, self.to_toml())
         return path
 
 

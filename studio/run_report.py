@@ -9,12 +9,13 @@ same run gives the same text apart from the timings.
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
+
+from calib.files import write_atomic
 
 if TYPE_CHECKING:  # pragma: no cover
     from studio.session import DemoResult
@@ -38,17 +39,6 @@ def markdown_table(df: pd.DataFrame, floatfmt: str = "{:.3f}", index: bool = Tru
                 cells.append(str(v))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def _atomic_write(path: Path, data: bytes) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def detection_truth_table(take, detections: dict[str, pd.DataFrame], n_crb: int = 12) -> pd.DataFrame:
@@ -334,7 +324,7 @@ def write_run_report(result: "DemoResult") -> Path:
     out = Path(result.out)
     figures = {"bar": "figures/bar_length.png", "walk": "figures/walk_error.png"}
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / figures["bar"], _bar_figure(result))
+    write_atomic(out / figures["bar"], _bar_figure(result))
     if result.walk.matched is not None:
-        _atomic_write(out / figures["walk"], _walk_figure(result))
-    return _atomic_write(out / "report.md", report_markdown(result, figures).encode())
+        write_atomic(out / figures["walk"], _walk_figure(result))
+    return write_atomic(out / "report.md", report_markdown(result, figures).encode())

@@ -24,7 +24,6 @@ import dataclasses
 import functools
 import logging
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -33,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from calib import Rig
+from calib.files import write_atomic
 from studio.config import RunConfig
 from studio.session import CalibrationRun, Timer
 
@@ -448,19 +448,6 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, *,
 
 
 # ---------------------------------------------------------------------- outputs
-def _atomic_write(path: Path, data: bytes) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _write_outputs(run: TakeRun, config: RunConfig, cal_det: pd.DataFrame | None) -> None:
     from studio.recording import write_recording
     from studio.run_take_report import report_markdown
@@ -486,7 +473,7 @@ def _write_outputs(run: TakeRun, config: RunConfig, cal_det: pd.DataFrame | None
             (out / "take.c3d").unlink(missing_ok=True)
             log.warning("no tracked points: take.c3d not written")
     text = report_markdown(run)
-    files["report"] = _atomic_write(out / "report.md", text.encode("utf-8"))
+    files["report"] = write_atomic(out / "report.md", text.encode("utf-8"))
     if config.recording.enabled:
         with run.timer.stage("write: recording"):
             images = run.take.iter_frames() if config.recording.images else None

@@ -19,17 +19,15 @@ so a failed write never leaves a half-written file.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pandas as pd
 
+from calib.files import atomic_path
 from triangulate.tracks import TrackingError, Trajectories, trajectories
 
 __all__ = [
@@ -80,20 +78,6 @@ class MarkerData:
 
 
 # ---------------------------------------------------------------------- helpers
-@contextlib.contextmanager
-def _atomic(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
-    """Yield a temporary path beside ``path`` (ending in ``suffix``); rename it onto ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # A fresh name the writer creates itself, so the file gets the usual permissions.
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp{suffix}")
-    try:
-        yield tmp
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _rate(rate_hz: float) -> float:
     try:
         r = float(rate_hz)
@@ -189,7 +173,7 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     c3d["data"]["points"] = pts
     c3d["data"]["meta_points"] = {"residuals": res.T[None].copy(),
                                   "camera_masks": np.zeros((7, n_markers, n_frames), dtype=bool)}
-    with _atomic(path, ".c3d") as tmp:
+    with atomic_path(path, ".c3d") as tmp:
         c3d.write(str(tmp))
     log.info("wrote %s: %d markers, %d frames at %g Hz", path, n_markers, n_frames, rate)
     return Path(path)
@@ -285,7 +269,7 @@ def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     text = body.to_csv(sep="\t", header=False, index=False, na_rep="", lineterminator="\n",
                        float_format=f"%.{int(decimals)}f")
     rows = text.splitlines()
-    with _atomic(path) as tmp:
+    with atomic_path(path) as tmp:
         tmp.write_text("\n".join(header + rows) + "\n", encoding="utf-8")
     log.info("wrote %s: %d markers, %d frames at %g Hz", path, n_markers, n_frames, rate)
     return Path(path)
@@ -338,7 +322,7 @@ def write_table(path: str | os.PathLike, table: pd.DataFrame) -> Path:
     """
     if not isinstance(table, pd.DataFrame):
         raise ExportError(f"table must be a pandas DataFrame, got {type(table).__name__}")
-    with _atomic(path, ".parquet") as tmp:
+    with atomic_path(path, ".parquet") as tmp:
         try:
             table.to_parquet(tmp, index=False)
         except (TypeError, ValueError) as e:  # pyarrow's errors subclass these
