@@ -239,6 +239,8 @@ class BarRun:
     metrics: pd.DataFrame
     choices: pd.DataFrame = field(default_factory=pd.DataFrame)
     detections: dict[str, pd.DataFrame] = field(default_factory=dict)
+    bars: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    """Per estimator: the bar's four reconstructed markers of each frame where all were found."""
 
 
 def _bar_points(points: pd.DataFrame, truth3d: pd.DataFrame) -> dict[int, np.ndarray]:
@@ -279,11 +281,11 @@ def bar_stage(take, detections: dict[str, pd.DataFrame], rig: Rig, config: RunCo
 
     offsets = np.asarray(BAR_OFFSETS_M)
     opts = config.reconstruct_options()
-    points, rows, choices = {}, [], []
+    points, rows, choices, bar_points = {}, [], [], {}
     for est, det in detections.items():
         pts = reconstruct(rig, det, opts)
         points[est] = pts
-        bars = _bar_points(pts, truth)
+        bars = bar_points[est] = _bar_points(pts, truth)
         frames = sorted(bars)
         if frames:
             bm = bar_metrics(np.stack([bars[f] for f in frames]), offsets)
@@ -302,7 +304,7 @@ def bar_stage(take, detections: dict[str, pd.DataFrame], rig: Rig, config: RunCo
         if est == "two_hypothesis":
             choices.append(_choices(pts, det, take))
     metrics = pd.DataFrame(rows).sort_values(["estimator", "frame"]).reset_index(drop=True)
-    return BarRun(points=points, metrics=metrics, detections=dict(detections),
+    return BarRun(points=points, metrics=metrics, detections=dict(detections), bars=bar_points,
                   choices=pd.concat(choices, ignore_index=True) if choices else pd.DataFrame())
 
 
@@ -496,7 +498,7 @@ def _record(path: Path, result: DemoResult, walk_take, bar_take, config: RunConf
                                 "bar_length_error_mm": m["length_error_mm"].to_numpy(),
                                 "cross_ratio": m["cross_ratio"].to_numpy()})
     metrics = metrics.merge(bar_metrics, on="frame", how="outer").sort_values("frame")
-    bar_rows = _bar_points(result.bar.points[est], bar_take.truth3d)
+    bar_rows = result.bar.bars[est]
     bar = pd.DataFrame([(f + shift, *p) for f, xyz in sorted(bar_rows.items()) for p in xyz],
                        columns=["frame", "x", "y", "z"])
     images = None
