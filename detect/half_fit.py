@@ -37,7 +37,8 @@ __all__ = ["refine_halves"]
 def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.ndarray,
                   circles: np.ndarray, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
                   margin_px: float = 0.0, pad: int = 3, iterations: int = 30,
-                  gain_e_per_dn: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  gain_e_per_dn: float | None = None,
+                  radius_px: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine the two circle hypotheses of occluded blobs by half-disc model fits.
 
     Parameters
@@ -63,6 +64,11 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
     gain_e_per_dn : float, optional
         Sensor gain for the shot noise of the weights; default: estimated
         from the residuals of first, unweighted fits (pooled over the blobs).
+    radius_px : (k,) float, optional
+        The marker's image radius (the disc's, px), known from elsewhere (the
+        3D point's depth): held fixed in the fits where finite. Half an arc
+        fixes a centre poorly along the arc's axis when the radius is free
+        too (the two trade off); with the radius known it fixes it well.
 
     Returns
     -------
@@ -96,6 +102,15 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
     # The centre of a half-hidden marker can lie outside its visible blob: allow the window.
     lower[:, 0], upper[:, 0] = base.xs[:, 0] - 0.5, base.xs[:, -1] + 0.5
     lower[:, 1], upper[:, 1] = base.ys[:, 0] - 0.5, base.ys[:, -1] + 0.5
+    fixed = None
+    r_known = np.full(k, np.nan) if radius_px is None else np.broadcast_to(
+        np.asarray(radius_px, np.float64), (k,))
+    if np.isfinite(r_known).any():
+        fixed = np.zeros((k, 5), bool)
+        fixed[:, 4] = np.isfinite(r_known)
+        # A known radius may lie outside the free fit's bounds (a blob much smaller than the disc).
+        lower[:, 4] = np.fmin(lower[:, 4], r_known * 0.5)
+        upper[:, 4] = np.fmax(upper[:, 4], r_known * 2.0)
     problems, starts = [], []
     for h, sign in ((0, -1.0), (1, 1.0)):
         start = circles[:, h]
@@ -112,10 +127,13 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
         pr.bbox = np.column_stack([lower[:, 0], lower[:, 1], upper[:, 0], upper[:, 1]])
         pr.reach_px = np.full(k, float(s))
         radius = np.where(have, start[:, 2], 1.0) / OCCLUDED_RIM_RATIO
+        radius = np.where(np.isfinite(r_known), r_known, radius)
         amp = np.maximum(blobs.peak[index] - p.background, 1.0)  # the disc's central brightness
         p0 = np.column_stack([np.where(have, start[:, 0], base.start[:, 0]),
                               np.where(have, start[:, 1], base.start[:, 1]),
-                              amp, p.background, np.clip(radius, lower[:, 4] * 1.01, upper[:, 4] * 0.99)])
+                              amp, p.background,
+                              np.where(np.isfinite(r_known), r_known,
+                                       np.clip(radius, lower[:, 4] * 1.01, upper[:, 4] * 0.99))])
         problems.append((pr, have))
         starts.append(p0)
     # First fits with the background variance alone; the shot-noise slope from their
@@ -129,7 +147,7 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
             if item is None:
                 continue
             pr, have = item
-            res, r, mu = _fit(model, pr, starts[j], v_bg, 0.0, min(10, iterations), lower, upper)
+            res, r, mu = _fit(model, pr, starts[j], v_bg, 0.0, min(10, iterations), lower, upper, fixed)
             n_, d_ = _gain_sums(pr, res.params, r, mu - res.params[:, 3, None, None],
                                 pr.use & res.ok[:, None, None], v_bg)
             num, den = num + n_, den + d_
@@ -139,7 +157,7 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
         if item is None:
             continue
         pr, have = item
-        res, _, _ = _fit(model, pr, starts[h], v_bg, inv_gain, iterations, lower, upper)
+        res, _, _ = _fit(model, pr, starts[h], v_bg, inv_gain, iterations, lower, upper, fixed)
         ok = res.ok & have
         xy[ok, h] = res.params[ok, :2]
         with np.errstate(invalid="ignore"):

@@ -100,14 +100,32 @@ def _variance(mu: np.ndarray, b: np.ndarray, v_bg: np.ndarray, inv_gain: float) 
     return v_bg[:, None, None] + inv_gain * np.maximum(mu - b[:, None, None], 0.0)
 
 
+def _hold(H: np.ndarray, g: np.ndarray | None, fixed: np.ndarray | None) -> None:
+    """Hold parameters: their rows and columns of the normal matrix become the identity's, in place.
+
+    ``H`` (k, q, q), ``g`` (k, q) or None, ``fixed`` (k, q) bool or None. The step of a
+    held parameter is then zero and the other parameters' covariance that of the
+    problem without it.
+    """
+    if fixed is None or not fixed.any():
+        return
+    free = (~fixed).astype(H.dtype)
+    H *= free[:, :, None] * free[:, None, :]
+    H += fixed[:, :, None] * np.eye(H.shape[1], dtype=H.dtype)
+    if g is not None:
+        g *= free
+
+
 def _lm(model: Callable, p: np.ndarray, data: np.ndarray, use: np.ndarray, xs: np.ndarray,
         ys: np.ndarray, v_bg: np.ndarray, inv_gain: float, n_iter: int, lam: np.ndarray,
-        lower: np.ndarray, upper: np.ndarray, tol_px: float = 1e-4):
+        lower: np.ndarray, upper: np.ndarray, tol_px: float = 1e-4,
+        fixed: np.ndarray | None = None):
     """Levenberg-Marquardt with reweighting, vectorised over windows.
 
     Returns ``p, lam, done, iterations``. ``done``: converged (the centre's step fell
     below ``tol_px``, or no step lowers the cost); a window whose centre or width is
-    held at its bounds three iterations running stops, not done.
+    held at its bounds three iterations running stops, not done. ``fixed`` (k, q)
+    bool: parameters held at their start value.
     """
     k, q = p.shape
     p = p.copy()
@@ -128,6 +146,7 @@ def _lm(model: Callable, p: np.ndarray, data: np.ndarray, use: np.ndarray, xs: n
         JwT = Jf.transpose(0, 2, 1) * w.reshape(len(act), 1, -1)
         H = JwT @ Jf
         g = (JwT @ r.reshape(len(act), -1, 1))[..., 0]
+        _hold(H, g, None if fixed is None else fixed[act])
         cost = (w * r * r).sum(axis=(1, 2))
         diag = np.maximum(np.diagonal(H, axis1=1, axis2=2), 1e-12)
         A = H + lam[act, None, None] * diag[:, :, None] * eye
@@ -160,14 +179,15 @@ def _lm(model: Callable, p: np.ndarray, data: np.ndarray, use: np.ndarray, xs: n
     return p, lam, done, iters
 
 
-def _normal_matrix(model: Callable, p, data, use, xs, ys, v_bg, inv_gain):
-    """Undamped weighted normal matrix, chi^2 and residuals at ``p``."""
+def _normal_matrix(model: Callable, p, data, use, xs, ys, v_bg, inv_gain, fixed=None):
+    """Undamped weighted normal matrix (held parameters: identity), chi^2 and residuals at ``p``."""
     mu, J = model(p, xs, ys)
     w = np.where(use, 1.0 / _variance(mu, p[:, 3], v_bg, inv_gain), 0.0)
     r = np.where(use, data - mu, 0.0)
     k, q = p.shape
     Jf = J.reshape(k, -1, q)
     H = (Jf.transpose(0, 2, 1) * w.reshape(k, 1, -1)) @ Jf
+    _hold(H, None, fixed)
     return H, (w * r * r).sum(axis=(1, 2)), r, mu
 
 
@@ -261,11 +281,14 @@ def _gain_sums(pr: _Problem, params: np.ndarray, resid: np.ndarray, signal: np.n
 
 
 def _fit(model: Callable, pr: _Problem, p0: np.ndarray, v_bg: np.ndarray, inv_gain: float,
-         iterations: int, lower: np.ndarray, upper: np.ndarray):
-    """LM fit of one group, then the covariance and validity of each fit."""
+         iterations: int, lower: np.ndarray, upper: np.ndarray, fixed: np.ndarray | None = None):
+    """LM fit of one group, then the covariance and validity of each fit.
+
+    ``fixed`` (k, q) bool: parameters held at ``p0`` (their covariance rows are the identity's).
+    """
     pf, _, done, iters = _lm(model, p0, pr.data, pr.use, pr.xs, pr.ys, v_bg, inv_gain, iterations,
-                             np.full(len(p0), 1e-3), lower, upper)
-    H, chi2, r, mu = _normal_matrix(model, pf, pr.data, pr.use, pr.xs, pr.ys, v_bg, inv_gain)
+                             np.full(len(p0), 1e-3), lower, upper, fixed=fixed)
+    H, chi2, r, mu = _normal_matrix(model, pf, pr.data, pr.use, pr.xs, pr.ys, v_bg, inv_gain, fixed)
     cov = np.full_like(H, np.nan)
     with np.errstate(all="ignore"):
         inv_ok = np.all(np.isfinite(H), axis=(1, 2)) & (np.linalg.det(H) > 0)

@@ -273,7 +273,7 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
             start[~np.isfinite(score)] = np.nan
             normal = np.stack([cue["squash_x"][occ], cue["squash_y"][occ]], axis=1)
             rxy, rsig, _ = refine_halves(blobs, occ, rim.com[occ], normal, start,
-                                         psf_sigma_px=psf_sigma_px)
+                                         psf_sigma_px=psf_sigma_px, radius_px=r_given[occ])
             good = np.isfinite(rxy[..., 0]).reshape(-1)
             cx[good], cy[good], cs[good] = rxy[..., 0].reshape(-1)[good], \
                 rxy[..., 1].reshape(-1)[good], rsig.reshape(-1)[good]
