@@ -12,6 +12,9 @@
 - :func:`resolve_hypotheses`: labelled points whose views may offer two centres.
 - :func:`triangulate_spheres`, :func:`correct_eccentricity`: the sphere
   image's perspective eccentricity removed.
+- :func:`fit_taped_spheres` (:mod:`triangulate.sphere_fit`): taped markers
+  (crescents in every view) located by fitting the sphere with its hidden
+  cap to the pixels of all their views at once.
 - :func:`track_points` (:mod:`triangulate.tracks`): 3D points linked into
   trajectories, gaps filled, tracks labelled with :class:`MarkerSet` s.
 - :func:`write_c3d`, :func:`write_trc` (:mod:`triangulate.export`): C3D and
@@ -31,6 +34,7 @@ from triangulate.linear import (
                                 triangulate,
                                 triangulate_full,
 )
+from triangulate.sphere_fit import fit_taped_spheres
 from triangulate.tracks import MarkerSet, TrackerConfig, track_points
 
 __all__ = [
@@ -38,6 +42,7 @@ __all__ = [
     "STATUS",
     "TrackerConfig",
     "HypothesisChoice",
+    "fit_taped_spheres",
     "MarkerSet",
     "ReconstructOptions",
     "RigArrays",

@@ -1,0 +1,377 @@
+"""Taped markers located in 3D by fitting the sphere's image in every view at once.
+
+A marker with tape over part of its surface images as a crescent whose
+shape depends on where the camera stands: a 2D estimator of one view sees
+only its crescent, and its centre is biased by the unknown edge (the
+two-hypothesis fits of :mod:`detect.occlusion` reach 0.05 px typical, 0.2 px
+in the tail, on the studio's half-taped bar: ten times their Cramér-Rao
+bound). Across the views, though, the unknowns are few and shared: the
+sphere's centre ``X`` (world, 3), the axis ``a`` of its hidden cap (world, 2
+angles), and per view a brightness and a background. :func:`fit_taped_spheres`
+fits exactly that model to the pixels of all the views of a point:
+
+- each view's window (the blob's, from :meth:`detect.regions.Blobs.patches`)
+  is sampled by ``supersample x supersample`` rays a pixel, undistorted
+  through the camera model (so lens distortion is honoured);
+- each ray is cast against the sphere (radius ``R`` known): it hits at
+  ``t = d.C - sqrt(disc)``, ``disc = (d.C)^2 - |C|^2 + R^2``; the surface
+  there is lit with brightness ``(sqrt(disc) / R) ** limb_exponent``
+  (retroreflection: the light source sits at the lens) unless it lies on the
+  cap ``n . a > cap_cos`` (0: a hemisphere), whose edge is anti-aliased over
+  one ray cell;
+- the rays' light is blurred by a Gaussian point-spread function and
+  integrated over each pixel exactly (two small matrix products a view, as
+  the renderer of :mod:`datasets.render` does);
+- each view's brightness and background enter linearly and are solved in
+  closed form for any ``(X, a)`` (variable projection): the nonlinear fit
+  has five parameters whatever the number of views, solved by
+  Levenberg-Marquardt (:func:`scipy.optimize.least_squares`) from the first
+  triangulation and the best of a set of cap axes spread over the sphere.
+
+The centre found is the sphere's centre, not an image centre: the
+perspective eccentricity is part of the model. The cost is that of a
+ray-cast renderer in the loop: tens of milliseconds a point, a step for the
+few taped markers of a take (the cross-ratio bar's centre markers), not for
+every marker of a frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import least_squares
+from scipy.special import ndtr
+
+from calib import Rig
+from detect.core import detect_blobs
+from triangulate.linear import TriangulationInputError, rig_arrays
+from triangulate.views import RigArrays, undistort_normalized_fast
+
+__all__ = ["SphereFit", "SphereView", "fit_sphere_views", "fit_taped_spheres", "sphere_views"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class SphereView:
+    """One camera's window onto one marker, ready for the model.
+
+    Attributes
+    ----------
+    cam : int
+        Camera index in the rig.
+    values : (S, S) float, DN
+        The window's pixels.
+    use : (S, S) bool
+        Pixels the fit uses (in the image, unsaturated, not another blob's).
+    rays : (Ny, Nx, 3) float
+        Unit directions, camera frame, of the sub-pixel rays of the window
+        and its margin.
+    by, bx : (S, Ny), (S, Nx) float
+        Share of a ray cell's light that the blur puts in each window row
+        and column (over the cells per pixel squared).
+    focal_px : float
+        The camera's mean focal length.
+    """
+
+    cam: int
+    values: np.ndarray
+    use: np.ndarray
+    rays: np.ndarray
+    by: np.ndarray
+    bx: np.ndarray
+    focal_px: float
+
+
+@dataclass(frozen=True)
+class SphereFit:
+    """Result of :func:`fit_sphere_views`.
+
+    Attributes
+    ----------
+    point : (3,) float, m
+        Sphere centre, world frame.
+    axis : (3,) float
+        Unit axis of the hidden cap, world frame; NaN if the whole sphere fitted better.
+    rms_dn : float
+        RMS residual over the pixels used, DN.
+    n_views : int
+        Views fitted.
+    success : bool
+        The optimiser converged and the point moved less than ``max_move_m``.
+    """
+
+    point: np.ndarray
+    axis: np.ndarray
+    rms_dn: float
+    n_views: int
+    success: bool
+
+
+def _blur_matrix(n_pix: int, margin: int, ss: int, sigma: float) -> np.ndarray:
+    """(n_pix, (n_pix + 2 margin) ss): share of each cell's blurred light falling in each pixel."""
+    pix = np.arange(n_pix, dtype=np.float64)[:, None]
+    cell = -margin - 0.5 + (np.arange((n_pix + 2 * margin) * ss) + 0.5)[None, :] / ss
+    if sigma <= 1e-6:
+        w = ((cell >= pix - 0.5) & (cell < pix + 0.5)).astype(np.float64)
+    else:
+        w = ndtr((pix + 0.5 - cell) / sigma) - ndtr((pix - 0.5 - cell) / sigma)
+    return w / ss
+
+
+def sphere_views(cams: RigArrays, cam: int, values: np.ndarray, use: np.ndarray, x0: int, y0: int,
+                 supersample: int = 5, psf_sigma_px: float = 0.6) -> SphereView:
+    """Prepare one window for the model: its sub-pixel rays and blur matrices.
+
+    Parameters
+    ----------
+    cams : RigArrays
+    cam : int
+        Camera index.
+    values, use : (S, S) float, bool
+        The window's pixels (DN) and which to fit.
+    x0, y0 : int
+        Image column and row of the window's top-left pixel.
+    supersample : int
+        Rays per pixel along each axis.
+    psf_sigma_px : float
+        Standard deviation of the lens blur, px.
+
+    Returns
+    -------
+    SphereView
+    """
+    S = values.shape[0]
+    ss = int(supersample)
+    margin = int(np.ceil(3.0 * psf_sigma_px)) + 1
+    n_f = (S + 2 * margin) * ss
+    sub = -margin - 0.5 + (np.arange(n_f) + 0.5) / ss  # window px of the cells
+    gx, gy = np.meshgrid(x0 + sub, y0 + sub)
+    K = cams.K[cam]
+    xd = np.stack([(gx - K[0, 2]) / K[0, 0], (gy - K[1, 2]) / K[1, 1]], axis=-1).reshape(-1, 2)
+    nrm = undistort_normalized_fast(xd, cams.dist[:, cam, 0])
+    d = np.concatenate([nrm, np.ones((len(nrm), 1))], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    b = _blur_matrix(S, margin, ss, psf_sigma_px)
+    return SphereView(cam=int(cam), values=np.asarray(values, np.float64), use=np.asarray(use, bool),
+                      rays=d.reshape(n_f, n_f, 3), by=b, bx=b, focal_px=float(cams.focal[cam]))
+
+
+def _shape(view: SphereView, C: np.ndarray, R: float, a: np.ndarray, cap_cos: float,
+           limb_exponent: float) -> np.ndarray:
+    """The unit-brightness image (S, S) of a sphere at camera-frame ``C`` with cap axis ``a`` hidden."""
+    d = view.rays
+    b = d @ C
+    disc = b * b - (C @ C - R * R)
+    root = np.sqrt(np.maximum(disc, 0.0))
+    light = np.minimum(root / R, 1.0)
+    if limb_exponent != 1.0:
+        light = light**limb_exponent
+    # The cap: n . a > cap_cos, with n the normal where the ray meets the sphere (or, for rays
+    # that miss, where it passes closest: continuous across the limb).
+    t = b - root
+    g = ((t[..., None] * d - C) @ a) / R - cap_cos
+    gy_, gx_ = np.gradient(g)
+    slope = np.sqrt(gx_ * gx_ + gy_ * gy_)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lit = np.clip(0.5 - g / slope, 0.0, 1.0)
+    lit = np.where(slope > 0, lit, (g <= 0).astype(np.float64))
+    return view.by @ (light * lit) @ view.bx.T
+
+
+def _axis(angles: np.ndarray) -> np.ndarray:
+    th, ph = angles
+    return np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
+
+
+def _residuals(views, cams: RigArrays, X: np.ndarray, a: np.ndarray, R: float, cap_cos: float,
+               limb_exponent: float) -> np.ndarray:
+    """Residuals of every view's used pixels after its best brightness and background, DN."""
+    out = []
+    for v in views:
+        C = cams.R[v.cam] @ X + cams.t[v.cam]
+        s = _shape(v, C, R, cams.R[v.cam] @ a, cap_cos, limb_exponent)[v.use]
+        y = v.values[v.use]
+        # Brightness and background by linear least squares (2 x 2 normal equations).
+        n, sx, sxx = len(s), s.sum(), s @ s
+        sy, sxy = y.sum(), s @ y
+        det = n * sxx - sx * sx
+        if det <= 1e-12 * max(n * sxx, 1e-300):
+            out.append(y - y.mean())
+            continue
+        A = (n * sxy - sx * sy) / det
+        bg = (sy - A * sx) / n
+        out.append(y - A * s - bg)
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _fibonacci_axes(n: int) -> np.ndarray:
+    """(n, 2) polar and azimuth angles of points spread evenly over the sphere."""
+    i = np.arange(n) + 0.5
+    return np.column_stack([np.arccos(1.0 - 2.0 * i / n), np.pi * (1.0 + 5**0.5) * i % (2 * np.pi)])
+
+
+def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray, radius_m: float,
+                     cap_cos: float = 0.0, limb_exponent: float = 1.0, n_axes: int = 48,
+                     max_move_m: float = 0.005, also_bare: bool = True) -> SphereFit:
+    """Fit one sphere with a hidden cap to its views.
+
+    Parameters
+    ----------
+    cams : RigArrays
+    views : list of SphereView
+        At least two.
+    start : (3,) float, m
+        First estimate of the centre (the triangulated point).
+    radius_m : float
+        Sphere radius.
+    cap_cos : float
+        The hidden cap is ``n . a > cap_cos`` (0: a hemisphere, as half-taped markers).
+    limb_exponent : float
+        Brightness ``cos(theta) ** limb_exponent`` of the lit surface.
+    n_axes : int
+        Cap axes tried at ``start`` before the fit (spread over the sphere).
+    max_move_m : float
+        A fit that moves the point further than this from ``start`` fails.
+    also_bare : bool
+        Also fit the whole sphere, nothing hidden, and keep it if it fits
+        better (its ``axis`` is then NaN).
+
+    Returns
+    -------
+    SphereFit
+    """
+    X0 = np.asarray(start, np.float64)
+    if len(views) < 2 or not np.all(np.isfinite(X0)):
+        return SphereFit(X0, np.full(3, np.nan), np.nan, len(views), False)
+    R = float(radius_m)
+
+    def cost(dx_mm, angles):
+        return _residuals(views, cams, X0 + 1e-3 * dx_mm, _axis(angles), R, cap_cos, limb_exponent)
+
+    tried = _fibonacci_axes(int(n_axes))
+    costs = [float(np.sum(cost(np.zeros(3), ang) ** 2)) for ang in tried]
+    ang0 = tried[int(np.argmin(costs))]
+    res = least_squares(lambda p: cost(p[:3], p[3:]), np.r_[0.0, 0.0, 0.0, ang0], method="lm",
+                        diff_step=1e-4, x_scale=np.r_[0.01, 0.01, 0.01, 0.1, 0.1], max_nfev=400)
+    axis = _axis(res.x[3:])
+    if also_bare:
+        # The whole sphere (no cap can hide half of a marker from cameras all round it).
+        bare = least_squares(
+            lambda p: _residuals(views, cams, X0 + 1e-3 * p, np.zeros(3), R, 1.0, limb_exponent),
+            np.zeros(3), method="lm", diff_step=1e-4, x_scale=np.full(3, 0.01), max_nfev=200)
+        if bare.cost < res.cost:
+            res = bare
+            axis = np.full(3, np.nan)
+    X = X0 + 1e-3 * res.x[:3]
+    moved = float(np.linalg.norm(X - X0))
+    ok = bool(res.success) and moved <= max_move_m
+    rms = float(np.sqrt(np.mean(res.fun**2))) if len(res.fun) else np.nan
+    return SphereFit(point=X, axis=axis, rms_dn=rms, n_views=len(views), success=ok)
+
+
+def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detections: pd.DataFrame,
+                      points: pd.DataFrame, radius_m: float, *, select: np.ndarray | None = None,
+                      cap_cos: float = 0.0, supersample: int = 5, psf_sigma_px: float = 0.6,
+                      limb_exponent: float = 1.0, pad: int = 3) -> pd.DataFrame:
+    """Move taped markers' points to the centre of the sphere that best explains all their views.
+
+    Parameters
+    ----------
+    rig : Rig
+    images : callable
+        ``images(camera, frame)`` -> the (H, W) uint8 / uint16 image the
+        detections came from (``SimulatedTake.image`` has this signature).
+    detections : DataFrame
+        The detections table the points were made from: each image's rows in
+        the detector's blob order (as :func:`detect.detect_take` writes them)
+        with its ``threshold`` column.
+    points : DataFrame
+        :func:`triangulate.reconstruct` of ``detections``.
+    radius_m : float
+        Marker radius, m.
+    select : (n_points,) bool, optional
+        Points to fit; default those using a blob the detector judged occluded.
+    cap_cos, limb_exponent
+        The model (see :func:`fit_sphere_views`).
+    supersample, psf_sigma_px, pad
+        Rays per pixel per axis, the lens blur (px), the window margin (px).
+
+    Returns
+    -------
+    DataFrame
+        A copy of ``points`` with ``x, y, z`` of the fitted points replaced
+        and two columns added: ``sphere_fit`` (bool, the point was fitted
+        and the fit converged) and ``fit_rms_dn`` (float, NaN where not fitted).
+
+    Raises
+    ------
+    TriangulationInputError
+        For a non-positive radius, a points table not of this rig, or a
+        ``select`` of the wrong length.
+    """
+    if not (np.isscalar(radius_m) and radius_m > 0):
+        raise TriangulationInputError(f"radius_m must be a positive number, got {radius_m!r}")
+    cols = [f"blob_{c}" for c in rig.names]
+    missing = [c for c in cols + ["x", "y", "z"] if c not in points.columns]
+    if missing:
+        raise TriangulationInputError(f"points lack column(s) {missing}: not reconstruct's table of this rig")
+    out = points.copy()
+    out["sphere_fit"] = False
+    out["fit_rms_dn"] = np.nan
+    if not len(points):
+        return out
+    rows = points[cols].to_numpy(np.int64)  # (n_points, n_cams)
+    occ = detections["occluded"].to_numpy(bool)
+    if select is None:
+        select = ((rows >= 0) & occ[np.maximum(rows, 0)]).any(axis=1)
+    select = np.asarray(select, bool)
+    if select.shape != (len(points),):
+        raise TriangulationInputError(f"select must be of shape ({len(points)},), got {select.shape}")
+    cams = rig_arrays(rig)
+    frame = detections["frame"].to_numpy(np.int64)
+    camera = detections["camera"].to_numpy(object)
+    group_start: dict = {}  # (frame, camera) -> first row, number of rows
+    for f, c in {(int(frame[r]), camera[r]) for r in rows[select][rows[select] >= 0]}:
+        idx = np.flatnonzero((frame == f) & (camera == c))
+        group_start[(f, c)] = (int(idx[0]), len(idx), idx)
+    blob_cache: dict = {}
+    xyz = out[["x", "y", "z"]].to_numpy(float).copy()
+    n_fit = 0
+    for p in np.flatnonzero(select):
+        views = []
+        for ci, r in enumerate(rows[p]):
+            if r < 0:
+                continue
+            key = (int(frame[r]), camera[r])
+            first, n_rows, idx = group_start[key]
+            if key not in blob_cache:
+                level = float(detections["threshold"].iloc[first])
+                blobs = detect_blobs(images(key[1], key[0]), threshold=level)
+                blob_cache[key] = blobs if blobs.n == n_rows else None
+                if blob_cache[key] is None:
+                    log.warning("fit_taped_spheres: camera %s frame %d has %d blobs, the table %d rows",
+                                key[1], key[0], blobs.n, n_rows)
+            blobs = blob_cache[key]
+            if blobs is None:
+                continue
+            k = int(np.searchsorted(idx, r))
+            win = blobs.patches(pad=pad, index=np.array([k]))
+            sat = float(np.iinfo(blobs.image.dtype).max)
+            values = win.values[0]
+            use = ~win.others[0] & np.isfinite(values) & (values < sat)
+            views.append(sphere_views(cams, ci, np.nan_to_num(values), use, int(win.x0[0]), int(win.y0[0]),
+                                      supersample, psf_sigma_px))
+        fit = fit_sphere_views(cams, views, xyz[p], radius_m, cap_cos, limb_exponent)
+        if fit.success:
+            xyz[p] = fit.point
+            out.iloc[p, out.columns.get_loc("sphere_fit")] = True
+            out.iloc[p, out.columns.get_loc("fit_rms_dn")] = fit.rms_dn
+            n_fit += 1
+    out[["x", "y", "z"]] = xyz
+    log.info("fit_taped_spheres: %d of %d selected points fitted", n_fit, int(select.sum()))
+    return out
