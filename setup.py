@@ -1,10 +1,17 @@
-"""Build of the optional compiled kernel; everything else is in pyproject.toml.
+"""Build of the optional compiled kernels; everything else is in pyproject.toml.
 
-``detect._scan`` (C, no dependency but the Python headers) does the two
-whole-image passes of detection. It is optional: if it cannot be compiled the
-install goes on and detection uses its numpy path (same results, slower).
+Three small C kernels, no dependency but the Python headers: ``detect._scan``
+(the two whole-image passes of detection), ``triangulate._match`` (one frame's
+correspondence search) and ``triangulate._solve`` (labelled triangulation and
+undistortion, one point at a time: a frame's few points or millions). Each is
+optional: if it cannot be compiled the install goes on and its numpy path runs
+(same results, slower).
 """
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("detect._scan", ["detect/_scan.c"], optional=True)])
+setup(ext_modules=[
+    Extension("detect._scan", ["detect/_scan.c"], optional=True),
+    Extension("triangulate._match", ["triangulate/_match.c"], optional=True),
+    Extension("triangulate._solve", ["triangulate/_solve.c"], optional=True),
+])

@@ -37,7 +37,7 @@ def ensure_env(extras: str) -> None:
         run(BIN / "python", "-m", "pip", "install", "-q", "--upgrade", "pip")
     stamp = VENV / f".installed-{extras.replace(',', '-')}"
     # reinstall when the package's definition or its compiled kernel changed
-    sources = [ROOT / "pyproject.toml", ROOT / "setup.py", ROOT / "detect" / "_scan.c"]
+    sources = [ROOT / "pyproject.toml", ROOT / "setup.py", *ROOT.glob("*/_*.c")]
     if not stamp.exists() or stamp.stat().st_mtime < max(p.stat().st_mtime for p in sources):
         run(BIN / "python", "-m", "pip", "install", "-q", "-e", f".[{extras}]")
         if "bench" in extras:

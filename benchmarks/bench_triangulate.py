@@ -51,6 +51,7 @@ from datasets.rigs import default_studio  # noqa: E402
 from triangulate import (  # noqa: E402
     ReconstructOptions,
     eccentricity_px,
+    fit_taped_spheres,
     match_frame,
     reconstruct,
     rig_arrays,
@@ -311,14 +312,22 @@ def bar_table(n_frames: int) -> str:
     d2 = np.hypot(det.loc[matched.index, "x_alt"] - matched.x_ellipse.astype(float),
                   det.loc[matched.index, "y_alt"] - matched.y_ellipse.astype(float))
     alt_right = pd.Series(d2 < d1, index=matched.index)
+    sphere = "two_hypothesis, then the taped-sphere fit of all views (`fit_taped_spheres`)"
     variants = {"two_hypothesis, resolved by the other views": det,
+                sphere: det,
                 "two_hypothesis, primary only (alternative ignored)": det.assign(x_alt=np.nan, y_alt=np.nan)}
+    radius = float(t3.radius_m.iloc[0])
+    fit_s = []
     for est in ("grey_com", "ellipse"):
         variants[est] = _detect(take, frames, est)
     for seg, (a, b) in take.scene.segments.items():
         for name, d_all in variants.items():
             d = d_all[(d_all.frame >= a) & (d_all.frame < b)]
             pts = reconstruct(RIG, d)
+            if name == sphere:
+                t0 = time.perf_counter()
+                pts = fit_taped_spheres(RIG, take.image, d, pts, radius)
+                fit_s.append((time.perf_counter() - t0, int(pts.sphere_fit.sum())))
             mk, dist = _nearest_truth(pts, t3)
             pts = pts.assign(marker=mk, err=dist)
             good = pts[pts.marker >= 0]
@@ -348,6 +357,10 @@ def bar_table(n_frames: int) -> str:
             lines.append(f"| {seg} | {name} | {len(good)} | {e_end[0]:.3f} | {e_mid[0]:.3f} | "
                          f"{1000 * np.sqrt(np.nanmean(length**2)):.3f} | "
                          f"{np.sqrt(np.nanmean(cr**2)):.5f} | {choice} |")
+    n_fit, t_fit = sum(n for _, n in fit_s), sum(t for t, _ in fit_s)
+    lines += ["", f"The taped-sphere fit ran on the points using a blob judged occluded: {n_fit} points "
+              f"in {t_fit:.1f} s wall ({1000 * t_fit / max(n_fit, 1):.0f} ms a point, re-reading the "
+              f"images included)."]
     return "\n".join(lines)
 
 

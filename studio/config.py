@@ -190,6 +190,9 @@ class TriangulateConfig(_Section):
     correct_eccentricity: bool = _f(True, "correct the sphere image's eccentricity (marker radius "
                                     "from [wand])")
     max_rounds: int = _f(20, "rounds of the greedy choice per frame", ge=1)
+    taped_sphere_fit: bool = _f(True, "bar take: locate points using an occluded blob by fitting the "
+                                "sphere with a hidden cap (tape) to all their views (marker radius "
+                                "from [wand])")
 
 
 @dataclass(frozen=True)

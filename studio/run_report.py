@@ -170,9 +170,11 @@ def headline_table(result: "DemoResult") -> str:
     best = dt["ratio"].idxmin()
     rows.append((f"2D: best estimator ({best})", f"{dt.loc[best, 'rms_px']:.4f} px "
                  f"({dt.loc[best, 'ratio']:.2f}x the bound)"))
+    from studio.session import SPHERE_FIT
+
     bt = _bar_table(result)
     for sset in ("bare", "taped"):
-        for e in (est, "two_hypothesis"):
+        for e in (est, "two_hypothesis") + ((SPHERE_FIT,) if sset == "taped" else ()):
             sel = bt[(bt.index == e) & (bt["set"] == sset)]
             if len(sel):
                 r = sel.iloc[0]
@@ -288,7 +290,10 @@ def report_markdown(result: "DemoResult", figures: dict[str, str]) -> str:
               "(correspondence across views unlabelled; each occluded blob's two hypotheses "
               "decided by the other cameras). Length error: distance of the end markers minus "
               "1 m; the cross-ratio's true value is 4/3; marker RMS is the 3D error of the four "
-              "markers against the truth.", "", markdown_table(_bar_table(result), "{:.4f}"), "",
+              "markers against the truth. `two_hypothesis + sphere fit`: the `two_hypothesis` "
+              "points that use an occluded blob (the taped centre markers) located again by "
+              "fitting the sphere with its hidden cap to the pixels of all their views at once "
+              "(`triangulate.fit_taped_spheres`).", "", markdown_table(_bar_table(result), "{:.4f}"), "",
               f"![bar length error]({figures['bar']})", ""]
     ch = _choice_summary(result)
     parts += ["## 4. Occluded markers: the two hypotheses chosen by the other views", ""]

@@ -257,6 +257,33 @@ def _bar_points(points: pd.DataFrame, truth3d: pd.DataFrame) -> dict[int, np.nda
     return out
 
 
+SPHERE_FIT = "two_hypothesis + sphere fit"
+"""Name of the bar's points from :func:`triangulate.fit_taped_spheres` in :class:`BarRun`."""
+
+
+def _bar_rows(est: str, bars: dict, truth: pd.DataFrame, seg_of: dict, offsets: np.ndarray,
+              n_frames: int) -> list[dict]:
+    """The metrics rows of one estimator's bars: every frame, NaN where the bar was not found."""
+    from eval.bar3d import bar_metrics
+
+    rows = []
+    frames = sorted(bars)
+    if frames:
+        bm = bar_metrics(np.stack([bars[f] for f in frames]), offsets)
+        true = truth.set_index(["frame", "marker"]).sort_index()
+        for k, f in enumerate(frames):
+            t = true.loc[f][["x", "y", "z"]].to_numpy(np.float64)
+            rows.append({"estimator": est, "set": seg_of.get(f, ""), "frame": f,
+                         "cross_ratio": float(bm.cross_ratio[k]),
+                         "length_error_mm": float(bm.length_error_mm[k]),
+                         "straightness_mm": float(bm.straightness_rms_mm[k]),
+                         "marker_rms_mm": 1e3 * float(np.sqrt(np.mean((bars[f] - t) ** 2) * 3))})
+    rows.extend({"estimator": est, "set": seg_of.get(f, ""), "frame": f, "cross_ratio": np.nan,
+                 "length_error_mm": np.nan, "straightness_mm": np.nan, "marker_rms_mm": np.nan}
+                for f in range(n_frames) if f not in bars)
+    return rows
+
+
 def bar_stage(take, detections: dict[str, pd.DataFrame], rig: Rig, config: RunConfig) -> BarRun:
     """Reconstruct the bar take with each estimator and measure the bar.
 
@@ -269,8 +296,11 @@ def bar_stage(take, detections: dict[str, pd.DataFrame], rig: Rig, config: RunCo
         :func:`detect.batch.detect_take_estimators`).
     rig : Rig
         The calibrated rig.
+    config : RunConfig
+        With ``[triangulate] taped_sphere_fit`` the ``two_hypothesis`` points
+        using an occluded blob are also located by :func:`triangulate.fit_taped_spheres`
+        (the bar's taped centre markers), reported as :data:`SPHERE_FIT`.
     """
-    from eval.bar3d import bar_metrics
     from triangulate import reconstruct
 
     truth = take.truth3d
@@ -286,23 +316,20 @@ def bar_stage(take, detections: dict[str, pd.DataFrame], rig: Rig, config: RunCo
         pts = reconstruct(rig, det, opts)
         points[est] = pts
         bars = bar_points[est] = _bar_points(pts, truth)
-        frames = sorted(bars)
-        if frames:
-            bm = bar_metrics(np.stack([bars[f] for f in frames]), offsets)
-            true = truth.set_index(["frame", "marker"]).sort_index()
-            for k, f in enumerate(frames):
-                t = true.loc[f][["x", "y", "z"]].to_numpy(np.float64)
-                rows.append({"estimator": est, "set": seg_of.get(f, ""), "frame": f,
-                             "cross_ratio": float(bm.cross_ratio[k]),
-                             "length_error_mm": float(bm.length_error_mm[k]),
-                             "straightness_mm": float(bm.straightness_rms_mm[k]),
-                             "marker_rms_mm": 1e3 * float(np.sqrt(np.mean((bars[f] - t) ** 2) * 3))})
-        n_frames = len(take.frames)
-        rows.extend({"estimator": est, "set": seg_of.get(f, ""), "frame": f, "cross_ratio": np.nan,
-                     "length_error_mm": np.nan, "straightness_mm": np.nan, "marker_rms_mm": np.nan}
-                    for f in range(n_frames) if f not in bars)
+        rows.extend(_bar_rows(est, bars, truth, seg_of, offsets, len(take.frames)))
         if est == "two_hypothesis":
             choices.append(_choices(pts, det, take))
+    if config.triangulate.taped_sphere_fit and "two_hypothesis" in detections:
+        from triangulate import fit_taped_spheres
+
+        est = SPHERE_FIT
+        kw = config.detect.detect_kwargs()
+        pts = fit_taped_spheres(rig, take.image, detections["two_hypothesis"], points["two_hypothesis"],
+                                config.wand.marker_diameter_m / 2, connectivity=kw["connectivity"],
+                                min_area=kw["min_area"], max_area=kw["max_area"])
+        points[est] = pts
+        bars = bar_points[est] = _bar_points(pts, truth)
+        rows.extend(_bar_rows(est, bars, truth, seg_of, offsets, len(take.frames)))
     metrics = pd.DataFrame(rows).sort_values(["estimator", "frame"]).reset_index(drop=True)
     return BarRun(points=points, metrics=metrics, detections=dict(detections), bars=bar_points,
                   choices=pd.concat(choices, ignore_index=True) if choices else pd.DataFrame())

@@ -19,6 +19,14 @@ points and cameras (no Python loop over points):
    ``threshold_px`` are solved again from the best pair of views (the pair
    whose point has most views within ``threshold_px``: ``n_cams (n_cams - 1) / 2``
    linear solves, not the ``2^n_cams`` subsets) and those inliers.
+
+With the compiled kernel :mod:`triangulate._solve` (built at install; C,
+``triangulate/_solve.c``) steps 1-5 run as one loop over points, each over the
+cameras, on the per-camera parameters: the same arithmetic, without numpy's
+call overhead on small arrays (a frame's ~50 points) and without its
+temporaries on large batches. The numpy functions below are the fallback
+(without a compiler) and the reference the kernel is tested against
+(``tests/triangulate/test_solve_compiled.py``).
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib import Rig
+from calib import Rig, undistort_normalized
 from triangulate.views import (
     RigArrays,
     TriangulationInputError,
@@ -45,6 +53,11 @@ from triangulate.views import (
 __all__ = ["STATUS", "RigArrays", "Triangulation", "TriangulationInputError", "check_points2d",
            "linear_points", "project_views", "rig_arrays", "triangulate", "triangulate_full",
            "undistort_normalized_fast", "undistort_rows", "undistort_views"]
+
+try:
+    from triangulate import _solve
+except ImportError:  # not built: the numpy path
+    _solve = None
 
 log = logging.getLogger(__name__)
 
@@ -310,6 +323,75 @@ def _solve_block(cams, p, inv_var, refine, iterations, robust, threshold_px, nrm
     return X, rms, use, res, cov
 
 
+_GN_TOL_M = 1e-7  # Gauss-Newton stop: _gauss_newton's default
+_PER_POINT_STOP = False  # the kernel's Gauss-Newton stop test: per block, as numpy (False), or per point
+
+
+def _kernel_cams(cams: RigArrays) -> np.ndarray:
+    """(n_cams, 21) float: the kernel's camera parameters (:attr:`RigArrays.kernel_params`)."""
+    return cams.kernel_params
+
+
+def _sigma_shape_error(sigma_px, n_cams, n):
+    return TriangulationInputError(
+        f"sigma_px must be a scalar or of shape {(n_cams, n)}, got {np.shape(sigma_px)}")
+
+
+def _threshold_error(threshold_px):
+    return TriangulationInputError(f"threshold_px must be positive, got {threshold_px}")
+
+
+def _solve_compiled(cams, p, sigma_px, refine, iterations, robust, threshold_px, nrm=None, covariance=True):
+    """:func:`_solve_blocks` and :func:`_status` in one call of the kernel :mod:`triangulate._solve`.
+
+    The kernel checks ``sigma_px`` (then ``threshold_px``) before computing, and
+    takes the blocks of ``_BLOCK`` points of the numpy path, so that the
+    Gauss-Newton stop test sees the same points (results equal to rounding).
+    Returns points, rms, n_views, used, residuals, covariance, status, the
+    number of points not ok and of those seen by fewer than 2 cameras.
+    """
+    par = _kernel_cams(cams)
+    p = np.ascontiguousarray(p)  # (check_points2d keeps the input's layout)
+    n_cams, n = p.shape[:2]
+    sig = np.asarray(sigma_px, dtype=np.float64)
+    if sig.ndim == 0:
+        sig = sig.reshape(1)  # one value for all
+    else:
+        if sig.shape != (n_cams, n):  # (broadcast_to costs more than a frame's kernel call)
+            try:
+                sig = np.broadcast_to(sig, (n_cams, n))
+            except ValueError:
+                raise _sigma_shape_error(sigma_px, n_cams, n) from None
+        sig = np.ascontiguousarray(sig)
+    thr = float(threshold_px) if threshold_px > 0 else np.nan  # (a TypeError as the numpy path's)
+    if nrm is None:
+        nrm = np.empty((n_cams, n, 2))
+        slow = np.empty((n_cams, n), dtype=bool)
+        if _solve.undistort(par, p, nrm, slow):  # as undistort_normalized_fast: the slow ones again
+            c, i = np.nonzero(slow)
+            K = cams.K[c]
+            xd = np.column_stack([(p[c, i, 0] - K[:, 0, 2]) / K[:, 0, 0],
+                                  (p[c, i, 1] - K[:, 1, 2]) / K[:, 1, 1]])
+            nrm[c, i] = undistort_normalized(xd, cams.dist[:, c, 0])
+    else:
+        nrm = np.ascontiguousarray(nrm, dtype=np.float64)
+    X = np.empty((n, 3))
+    rms = np.empty(n)
+    n_views = np.empty(n, dtype=np.int64)
+    used = np.empty((n_cams, n), dtype=bool)
+    res = np.empty((n_cams, n, 2))
+    cov = np.empty((n, 3, 3))
+    status = np.empty(n, dtype=np.int8)
+    n_bad, n_one = _solve.solve(par, p, nrm, sig, bool(refine), int(iterations), _GN_TOL_M, bool(robust), thr,
+                                bool(covariance), _BLOCK, _PER_POINT_STOP, X, rms, used, res, cov, n_views,
+                                status)
+    if n_bad == -1:
+        raise TriangulationInputError("sigma_px must be positive")
+    if n_bad == -2:
+        raise _threshold_error(threshold_px)
+    return X, rms, n_views, used, res, cov, status, n_bad, n_one
+
+
 def triangulate_full(rig: Rig, points2d: np.ndarray, *, refine: bool = True, iterations: int = 5,
                      robust: bool = False, threshold_px: float = 2.0,
                      sigma_px: float | np.ndarray = 0.1, _cams: RigArrays | None = None,
@@ -361,30 +443,51 @@ def triangulate_full(rig: Rig, points2d: np.ndarray, *, refine: bool = True, ite
     cams = rig_arrays(rig) if _cams is None else _cams
     p = check_points2d(rig, points2d)
     n_cams, n = p.shape[:2]
-    try:
-        sig = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (n_cams, n))
-    except ValueError:
-        raise TriangulationInputError(
-            f"sigma_px must be a scalar or of shape {(n_cams, n)}, got {np.shape(sigma_px)}") from None
-    if not np.all(sig > 0):
-        raise TriangulationInputError("sigma_px must be positive")
-    if not threshold_px > 0:
-        raise TriangulationInputError(f"threshold_px must be positive, got {threshold_px}")
-    inv_var = 1.0 / sig**2
-    if n <= _BLOCK:
-        X, rms, used, res, cov = _solve_block(cams, p, inv_var, refine, iterations, robust, threshold_px,
-                                              _normalized, _covariance)
+    if _solve is not None:
+        X, rms, n_views, used, res, cov, status, n_bad, n_one = _solve_compiled(
+            cams, p, sigma_px, refine, iterations, robust, threshold_px, _normalized, _covariance)
     else:
-        X = np.full((n, 3), np.nan)
-        rms = np.full(n, np.nan)
-        used = np.zeros((n_cams, n), dtype=bool)
-        res = np.full((n_cams, n, 2), np.nan)
-        cov = np.full((n, 3, 3), np.nan)
-        for s in range(0, n, _BLOCK):  # blocks that fit the cache: 3-4x faster than one pass
-            sl = slice(s, s + _BLOCK)
-            X[sl], rms[sl], used[:, sl], res[:, sl], cov[sl] = _solve_block(
-                cams, p[:, sl], inv_var[:, sl], refine, iterations, robust, threshold_px,
-                None if _normalized is None else _normalized[:, sl], _covariance)
+        try:
+            sig = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (n_cams, n))
+        except ValueError:
+            raise _sigma_shape_error(sigma_px, n_cams, n) from None
+        if not np.all(sig > 0):
+            raise TriangulationInputError("sigma_px must be positive")
+        if not threshold_px > 0:
+            raise _threshold_error(threshold_px)
+        inv_var = 1.0 / sig**2
+        X, rms, used, res, cov = _solve_blocks(cams, p, inv_var, refine, iterations, robust, threshold_px,
+                                               _normalized, _covariance)
+        n_views, status = _status(p, X, rms, used, cov)
+        n_bad, n_one = n - int(np.count_nonzero(status == 0)), int(np.count_nonzero(status == 1))
+    if n_bad:
+        log.info("triangulate: %d of %d points not triangulated (%d seen by fewer than 2 cameras)",
+                 n_bad, n, n_one)
+    return Triangulation(points=X, rms_px=rms, n_views=n_views, used=used, residuals_px=res,
+                         cov_m2=cov, status=status)
+
+
+def _solve_blocks(cams, p, inv_var, refine, iterations, robust, threshold_px, nrm, covariance):
+    """:func:`_solve_block` over all points, in blocks of ``_BLOCK`` (the numpy path)."""
+    n_cams, n = p.shape[:2]
+    if n <= _BLOCK:
+        return _solve_block(cams, p, inv_var, refine, iterations, robust, threshold_px, nrm, covariance)
+    X = np.full((n, 3), np.nan)
+    rms = np.full(n, np.nan)
+    used = np.zeros((n_cams, n), dtype=bool)
+    res = np.full((n_cams, n, 2), np.nan)
+    cov = np.full((n, 3, 3), np.nan)
+    for s in range(0, n, _BLOCK):  # blocks that fit the cache: 3-4x faster than one pass
+        sl = slice(s, s + _BLOCK)
+        X[sl], rms[sl], used[:, sl], res[:, sl], cov[sl] = _solve_block(
+            cams, p[:, sl], inv_var[:, sl], refine, iterations, robust, threshold_px,
+            None if nrm is None else nrm[:, sl], covariance)
+    return X, rms, used, res, cov
+
+
+def _status(p, X, rms, used, cov):
+    """Views used (N,) and :data:`STATUS` codes (N,) int8; the points not ok are blanked in place."""
+    n = len(X)
     n_views = used.sum(axis=0)
     status = np.zeros(n, dtype=np.int8)
     seen = np.isfinite(p[..., 0]).sum(axis=0)
@@ -397,11 +500,7 @@ def triangulate_full(rig: Rig, points2d: np.ndarray, *, refine: bool = True, ite
     cov[bad] = np.nan
     used[:, bad] = False
     n_views[bad] = 0
-    if bad.any():
-        log.info("triangulate: %d of %d points not triangulated (%d seen by fewer than 2 cameras)",
-                 int(bad.sum()), n, int((status == 1).sum()))
-    return Triangulation(points=X, rms_px=rms, n_views=n_views, used=used, residuals_px=res,
-                         cov_m2=cov, status=status)
+    return n_views, status
 
 
 def triangulate(rig: Rig, points2d: np.ndarray, **options) -> np.ndarray:

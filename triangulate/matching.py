@@ -27,6 +27,14 @@ of them; the per-rig quantities come cached on :class:`RigArrays`):
    three rare), which suppresses ghosts.
 4. **Two-view points** (``min_views=2``): among the blobs left, a pair of
    epipolar partners within ``pair_tol_px`` that have no other such partner.
+
+With the compiled kernel :mod:`triangulate._match` (built at install; C, see
+``_match.c``) :func:`match_frame` runs the same search, formula for formula,
+in plain loops over the frame's observations (about a tenth of the numpy
+path's cost, which is numpy's per-call overhead on a few hundred elements;
+both grow as M^2 in the epipolar step): the same rows in the same order;
+floats may differ in the last bits where numpy's matrix products round
+otherwise. The numpy code below is the fallback and the reference.
 """
 
 from __future__ import annotations
@@ -35,6 +43,11 @@ import numpy as np
 
 from triangulate.linear import _linear_xyw
 from triangulate.views import RigArrays, _dot, _to_cameras
+
+try:
+    from triangulate import _match
+except ImportError:  # not compiled: the numpy path
+    _match = None
 
 __all__ = ["match_frame"]
 
@@ -315,7 +328,8 @@ def match_frame(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndar
     ----------
     cams : RigArrays
     cam : (M,) int
-        Camera index of each observation, sorted ascending.
+        Camera index of each observation, sorted ascending (the compiled
+        kernel raises ValueError for an unsorted one or an index out of range).
     nrm : (M, 2) float
         Undistorted normalised coordinates of each observation.
     blob : (M,) int
@@ -337,6 +351,8 @@ def match_frame(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndar
     empty = np.zeros((0, n_cams), dtype=np.int64)
     if len(cam) < 2:
         return empty
+    if _match is not None:
+        return _match_compiled(cams, cam, nrm, blob, opts, seed_pairs)
     fr = _Frame(cams, cam, nrm, blob)
     d = _rays(cams, cam, nrm)
     near, p, q, e = _epipolar(cams, cam, d, fr.starts, opts.tol_px, _NEAR * opts.tol_px)
@@ -358,6 +374,22 @@ def match_frame(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndar
             S2[np.arange(len(pairs)), cam[pairs[:, 1]]] = pairs[:, 1]
             found.append(S2)
     return np.concatenate(found).astype(np.int64) if found else empty
+
+
+def _match_compiled(cams: RigArrays, cam, nrm, blob, opts, seed_pairs) -> np.ndarray:
+    """:func:`match_frame` by the compiled kernel (same rows, same order)."""
+    f8, i8 = np.float64, np.int64
+    pairs = cams.seed_pairs if seed_pairs is None else seed_pairs
+    n_cams = len(cams.names)
+    out = _match.match(
+        np.ascontiguousarray(cam, i8), np.ascontiguousarray(nrm, f8), np.ascontiguousarray(blob, i8),
+        np.ascontiguousarray(cams.R, f8), np.ascontiguousarray(cams.t, f8),
+        np.ascontiguousarray(cams.centers, f8), np.ascontiguousarray(cams.focal, f8),
+        np.ascontiguousarray(cams.dlt_basis, f8), np.ascontiguousarray(pairs, np.bool_), n_cams,
+        float(opts.tol_px), float(_NEAR * opts.tol_px), float(opts.pair_tol_px),
+        float(np.sin(np.radians(opts.min_angle_deg)) ** 2), int(opts.min_support), int(opts.min_views),
+        int(opts.max_rounds))
+    return np.frombuffer(out, dtype=i8).reshape(-1, n_cams)
 
 
 def _winners(S: np.ndarray, blob: np.ndarray, score: np.ndarray) -> np.ndarray:

@@ -29,7 +29,11 @@ fits exactly that model to the pixels of all the views of a point:
   triangulation and the best of a set of cap axes spread over the sphere.
 
 The centre found is the sphere's centre, not an image centre: the
-perspective eccentricity is part of the model. The cost is that of a
+perspective eccentricity is part of the model. The model is that of tape,
+a cap of the sphere itself; a marker hidden by something in front of it
+(a limb, another marker) is not a sphere with a cap, and fitting it so moves
+its point away (on the walking take: from 0.05 to 0.6 mm): select only the
+taped markers' points there. The cost is that of a
 ray-cast renderer in the loop: tens of milliseconds a point, a step for the
 few taped markers of a take (the cross-ratio bar's centre markers), not for
 every marker of a frame.
@@ -277,7 +281,8 @@ def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray
 def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detections: pd.DataFrame,
                       points: pd.DataFrame, radius_m: float, *, select: np.ndarray | None = None,
                       cap_cos: float = 0.0, supersample: int = 5, psf_sigma_px: float = 0.6,
-                      limb_exponent: float = 1.0, pad: int = 3) -> pd.DataFrame:
+                      limb_exponent: float = 1.0, pad: int = 3, connectivity: int = 8, min_area: int = 1,
+                      max_area: int | None = None) -> pd.DataFrame:
     """Move taped markers' points to the centre of the sphere that best explains all their views.
 
     Parameters
@@ -300,6 +305,8 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
         The model (see :func:`fit_sphere_views`).
     supersample, psf_sigma_px, pad
         Rays per pixel per axis, the lens blur (px), the window margin (px).
+    connectivity, min_area, max_area
+        As the detection was made (its blobs are found again, at its threshold).
 
     Returns
     -------
@@ -351,7 +358,8 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
             first, n_rows, idx = group_start[key]
             if key not in blob_cache:
                 level = float(detections["threshold"].iloc[first])
-                blobs = detect_blobs(images(key[1], key[0]), threshold=level)
+                blobs = detect_blobs(images(key[1], key[0]), threshold=level, connectivity=connectivity,
+                                     min_area=min_area, max_area=max_area)
                 blob_cache[key] = blobs if blobs.n == n_rows else None
                 if blob_cache[key] is None:
                     log.warning("fit_taped_spheres: camera %s frame %d has %d blobs, the table %d rows",

@@ -25,6 +25,11 @@ __all__ = ["RigArrays", "TriangulationInputError", "check_points2d", "project_vi
 
 _NEWTON_STEPS = 3  # Newton steps of the undistortion before its check (3 reach 1e-15 in the studio)
 
+try:
+    from triangulate import _solve  # the compiled kernel (triangulate/_solve.c): same arithmetic
+except ImportError:  # not built: numpy
+    _solve = None
+
 
 class TriangulationInputError(ValueError):
     """Bad input to triangulation or reconstruction (the message names it)."""
@@ -149,6 +154,17 @@ class RigArrays:
         pair[np.arange(len(best)), best] = True
         return pair | pair.T
 
+    @cached_property
+    def kernel_params(self) -> np.ndarray:
+        """(n_cams, 21) float: R (9), t, fx, fy, cx, cy, k1, k2, p1, p2, k3 of each camera.
+
+        The layout the compiled kernel :mod:`triangulate._solve` reads.
+        """
+        K = self.K
+        return np.ascontiguousarray(np.column_stack([
+            self.R.reshape(-1, 9), self.t, K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2],
+            self.dist[:, :, 0].T]), dtype=np.float64)
+
     def take(self, idx: np.ndarray) -> "RigArrays":
         """The cameras ``idx`` (in that order)."""
         return RigArrays(self.R[idx], self.t[idx], self.K[idx], self.dist[:, idx],
@@ -213,7 +229,9 @@ def check_points2d(rig: Rig, points2d: np.ndarray, name: str = "points2d") -> np
             f"{name} has {p.shape[0]} cameras but the rig has {len(rig)} ({rig.names})")
     if np.isinf(p).any():
         raise TriangulationInputError(f"{name} has infinite values (use NaN for unseen)")
-    p[np.isnan(p).any(axis=2)] = np.nan
+    # A view with one NaN coordinate is unseen: both NaN (copyto: half the cost of a masked store).
+    np.copyto(p[..., 0], np.nan, where=np.isnan(p[..., 1]))
+    np.copyto(p[..., 1], np.nan, where=np.isnan(p[..., 0]))
     return p
 
 
@@ -303,6 +321,18 @@ def undistort_rows(cams: RigArrays, cam: np.ndarray, xy: np.ndarray) -> np.ndarr
     (M, 2) float
         Undistorted normalised coordinates; NaN where ``xy`` is NaN or the undistortion fails.
     """
+    if _solve is not None and len(cam):
+        cam_i = np.ascontiguousarray(cam, dtype=np.int64)
+        xy_c = np.ascontiguousarray(xy, dtype=np.float64)
+        out = np.empty((len(cam_i), 2))
+        slow = np.empty(len(cam_i), dtype=np.uint8)
+        if _solve.undistort_rows(cams.kernel_params, cam_i, xy_c, out, slow):
+            i = np.flatnonzero(slow)  # as undistort_normalized_fast: these again, converged or NaN
+            K = np.take(cams.K, cam_i[i], axis=0)
+            xd = np.column_stack([(xy_c[i, 0] - K[:, 0, 2]) / K[:, 0, 0],
+                                  (xy_c[i, 1] - K[:, 1, 2]) / K[:, 1, 1]])
+            out[i] = undistort_normalized(xd, cams.dist[:, cam_i[i], 0])
+        return out
     K = np.take(cams.K, cam, axis=0)
     xd = (xy[:, 0] - K[:, 0, 2]) / K[:, 0, 0]
     yd = (xy[:, 1] - K[:, 1, 2]) / K[:, 1, 1]

@@ -44,6 +44,21 @@ def test_reconstruction_against_the_truth(demo):
     np.testing.assert_allclose(bare.cross_ratio, 4 / 3, atol=2e-3)
 
 
+def test_the_taped_markers_are_located_by_the_sphere_fit(demo):
+    from studio.session import SPHERE_FIT
+
+    m = demo.bar.metrics.dropna()
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    taped = m[m.set == "taped"]
+    fit = taped[taped.estimator == SPHERE_FIT].marker_rms_mm
+    before = taped[taped.estimator == "two_hypothesis"].marker_rms_mm
+    bare = m[(m.set == "bare") & (m.estimator == "two_hypothesis")].marker_rms_mm
+    assert len(fit) >= 2
+    # The taped markers' crescents, decided in 2D, are biased; the fit of all views is not.
+    assert rms(fit) < 0.5 * rms(before)
+    assert rms(fit) < 2.0 * max(rms(bare), 0.03)
+
+
 def test_recording_holds_the_rig_and_the_points(demo):
     from studio.recording import read_recording
 
