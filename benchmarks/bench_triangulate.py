@@ -364,21 +364,29 @@ def bar_table(n_frames: int) -> str:
     return "\n".join(lines)
 
 
-def walk_table(n_frames: int) -> str:
+def walk_table(n_frames: int, seed: int = 0) -> str:
     from datasets.simulate import simulated_take
 
-    take = simulated_take("walk", frames=n_frames, seed=0)
+    take = simulated_take("walk", frames=n_frames, seed=seed)
     det = _detect(take, list(range(n_frames)))
     seen2, matched = _seen_by(det, take.truth2d, 2)
     # Blobs of partly hidden markers (by the body or another marker): the truth's visible share < 0.9.
     hidden = np.zeros(len(det), dtype=bool)
     hidden[matched.index] = matched.visible_fraction.astype(float).to_numpy() < 0.9
+    # Markers partly hidden in at least one view where they were detected (whether or not the
+    # point then used that view): the half-occluded markers of the target.
+    part_hidden = {(int(f), int(m)) for f, m in
+                   matched.loc[matched.visible_fraction.astype(float) < 0.9, ["frame", "marker"]].to_numpy()}
     t3 = take.truth3d
     lines = ["| options | points | seen by >= 2 cameras found | ghost points | RMS error, >= 3 views mm "
-             "| median mm | RMS, points with a partly hidden blob mm | RMS, the others mm | CPU ms a frame |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for label, kw in (("default (robust_px=0.3)", {}), ("robust_px=1.0", {"robust_px": 1.0}),
-                      ("robust_px=2.0", {"robust_px": 2.0})):
+             "| median mm | RMS, points with a partly hidden blob mm | RMS, the others mm | ratio "
+             "| RMS, markers partly hidden in a view mm | RMS, markers never hidden mm | ratio | "
+             "CPU ms a frame |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for label, kw in (("default (robust_px=0.3, robust_sigma=3)", {}),
+                      ("robust_sigma=0 (off: the pixel threshold alone)", {"robust_sigma": 0.0}),
+                      ("robust_sigma=2.5", {"robust_sigma": 2.5}),
+                      ("robust_px=1.0", {"robust_px": 1.0})):
         t = time.thread_time()
         pts = reconstruct(RIG, det, **kw)
         dt = (time.thread_time() - t) / n_frames
@@ -391,10 +399,15 @@ def walk_table(n_frames: int) -> str:
         part = (hidden[np.maximum(blobs, 0)] & (blobs >= 0)).any(axis=1)
         r_hid, _, n_hid = _err_stats(dist[many & part])
         r_clear, _, _ = _err_stats(dist[many & ~part])
+        marker_hidden = np.array([(int(f), int(m)) in part_hidden for f, m in zip(pts.frame, mk)], bool)
+        m_hid, _, nm_hid = _err_stats(dist[many & marker_hidden])
+        m_clear, _, _ = _err_stats(dist[many & ~marker_hidden])
         lines.append(f"| {label} | {len(pts)} | {len(found & seen2)} of {len(seen2)} "
                      f"({len(found & seen2) / max(1, len(seen2)):.2%}) | "
                      f"{ghosts} ({ghosts / max(1, len(pts)):.2%}) "
-                     f"| {rms:.3f} | {med:.3f} | {r_hid:.3f} ({n_hid}) | {r_clear:.3f} | {1000 * dt:.1f} |")
+                     f"| {rms:.3f} | {med:.3f} | {r_hid:.3f} ({n_hid}) | {r_clear:.3f} | "
+                     f"{r_hid / r_clear:.2f} | {m_hid:.3f} ({nm_hid}) | {m_clear:.3f} | "
+                     f"{m_hid / m_clear:.2f} | {1000 * dt:.1f} |")
     return "\n".join(lines)
 
 
@@ -428,6 +441,7 @@ def main() -> None:
     ap.add_argument("--ransac-points", type=int, default=200)
     ap.add_argument("--bar-frames", type=int, default=10)
     ap.add_argument("--walk-frames", type=int, default=10)
+    ap.add_argument("--walk-seed", type=int, default=0, help="seed of the simulated walking take")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     ap.add_argument("--only", choices=["frame", "labelled", "bar", "walk", "eccentricity"], action="append")
@@ -445,8 +459,8 @@ def main() -> None:
         print(f"## The bar in the studio ({a.bar_frames} bare + {a.bar_frames} taped frames)\n")
         print(bar_table(a.bar_frames), "\n")
     if "walk" in only:
-        print(f"## The walk ({a.walk_frames} frames, two_hypothesis)\n")
-        print(walk_table(a.walk_frames), "\n")
+        print(f"## The walk ({a.walk_frames} frames, seed {a.walk_seed}, two_hypothesis)\n")
+        print(walk_table(a.walk_frames, a.walk_seed), "\n")
     if "eccentricity" in only:
         print("## Sphere eccentricity (exact ellipse centres, no noise)\n")
         print(eccentricity_table(), "\n")

@@ -182,6 +182,8 @@ class TriangulateConfig(_Section):
     pair_tol_px: float = _f(0.5, "epipolar tolerance of a two-view point, pixels", gt=0.0)
     min_angle_deg: float = _f(2.0, "smallest angle between a seed pair's rays, degrees", ge=0.0)
     robust_px: float = _f(0.3, "the final triangulation drops views off by more, pixels", gt=0.0)
+    robust_sigma: float = _f(3.0, "then views off by more than this many of their sigma are dropped, "
+                             "the worst first, down to 2 views (0: off)", ge=0.0)
     refine: bool = _f(True, "Gauss-Newton refinement of the final points")
     sigma_px: float = _f(0.1, "2D noise per coordinate where detections give none, pixels", gt=0.0)
     sigma_floor_px: float = _f(0.02, "added in quadrature to the detections' own sigma_px (model "

@@ -22,7 +22,7 @@ import pandas as pd
 
 from calib import Rig
 from triangulate.hypotheses import choose_hypotheses
-from triangulate.linear import triangulate_full
+from triangulate.linear import Triangulation, triangulate_full
 from triangulate.matching import _changes, match_frame
 from triangulate.views import TriangulationInputError, rig_arrays, undistort_rows
 
@@ -46,6 +46,7 @@ class ReconstructOptions:
     pair_tol_px: float = 0.5  # epipolar tolerance of a two-view point, px (chance pairs are common)
     min_angle_deg: float = 2.0  # smallest angle between a seed pair's rays, degrees
     robust_px: float = 0.3  # final triangulation drops views off by more, px (partly hidden blobs)
+    robust_sigma: float = 3.0  # then views off by more than this many of their sigma, worst first (0: off)
     refine: bool = True  # Gauss-Newton refinement of the final points
     sigma_px: float = 0.1  # 2D noise per coordinate where detections give none, px
     sigma_floor_px: float = 0.02  # added in quadrature to the detections' sigma_px (model, calibration), px
@@ -65,6 +66,8 @@ class ReconstructOptions:
                 f"{self.min_views} and {self.min_support}")
         if not 0 < self.min_angle_deg < 90:
             raise TriangulationInputError(f"min_angle_deg must be in (0, 90), got {self.min_angle_deg}")
+        if not self.robust_sigma >= 0:
+            raise TriangulationInputError(f"robust_sigma must be >= 0 (0: off), got {self.robust_sigma!r}")
         if self.marker_radius_m is not None and not self.marker_radius_m > 0:
             raise TriangulationInputError(
                 f"marker_radius_m must be positive or None, got {self.marker_radius_m!r}")
@@ -265,8 +268,10 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         from triangulate.eccentricity import correct_eccentricity
 
         corrected = correct_eccentricity(rig, chosen, tri.points, opts.marker_radius_m, _cams=cams)
-        tri = triangulate_full(rig, np.where(tri.used[..., None], corrected, np.nan),
-                               refine=opts.refine, sigma_px=sig, _cams=cams, _covariance=False)
+        chosen = np.where(tri.used[..., None], corrected, np.nan)
+        tri = triangulate_full(rig, chosen, refine=opts.refine, sigma_px=sig, _cams=cams, _covariance=False)
+    if opts.robust_sigma > 0:
+        tri = _drop_inconsistent_views(rig, cams, tri, chosen, sig, opts.robust_sigma, opts.refine)
     keep = np.flatnonzero(tri.ok & (tri.n_views >= opts.min_views))
     used = tri.used[:, keep]
     blob_rows = np.where(used, blob_rows[:, keep], -1)
@@ -279,6 +284,40 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     log.info("reconstruct: %d points in %d frames, %d of %d blobs unused", len(out), len(frames_all),
              out.attrs["unused_blobs"], int(ok.sum()))
     return out
+
+
+def _drop_inconsistent_views(rig: Rig, cams, tri: Triangulation, obs: np.ndarray, sigma: np.ndarray,
+                             k: float, refine: bool) -> Triangulation:
+    """Drop, the worst first, the views of points off by more than ``k`` of their sigma.
+
+    The robust step of the first triangulation uses one threshold in pixels
+    (``robust_px``), loose enough for the noisiest blobs; a partly hidden blob
+    whose centre is off by a tenth of a pixel passes it, while the
+    detector's own uncertainty of a bright marker is a hundredth. Here each
+    view's residual is measured in its own sigma; points with a view beyond
+    ``k`` and more than two views lose their worst view and are solved again,
+    round after round (a few calls, each over the points concerned only).
+
+    ``obs`` (n_cams, N, 2) px the observations ``tri`` was solved from;
+    ``sigma`` (n_cams, N) px their standard deviations. Returns the new
+    :class:`Triangulation` (covariance not computed).
+    """
+    X, rms, n_views = tri.points.copy(), tri.rms_px.copy(), tri.n_views.copy()
+    used, res, status = tri.used.copy(), tri.residuals_px.copy(), tri.status.copy()
+    obs = np.where(used[..., None], obs, np.nan)
+    for _ in range(len(cams.names) - 2):
+        with np.errstate(invalid="ignore"):
+            z = np.where(used, np.hypot(res[..., 0], res[..., 1]) / sigma, 0.0)
+        z = np.nan_to_num(z, nan=0.0)
+        bad = np.flatnonzero((z.max(axis=0) > k) & (n_views > 2))
+        if not len(bad):
+            break
+        obs[np.argmax(z[:, bad], axis=0), bad] = np.nan
+        sub = triangulate_full(rig, obs[:, bad], refine=refine, sigma_px=sigma[:, bad], _cams=cams,
+                               _covariance=False)
+        X[bad], rms[bad], n_views[bad], status[bad] = sub.points, sub.rms_px, sub.n_views, sub.status
+        used[:, bad], res[:, bad] = sub.used, sub.residuals_px
+    return replace(tri, points=X, rms_px=rms, n_views=n_views, used=used, residuals_px=res, status=status)
 
 
 def _blob_in_frame(row: np.ndarray, frame: np.ndarray) -> np.ndarray:

@@ -212,3 +212,31 @@ def test_the_search_helpers_against_plain_references(seed):
     for f in np.unique(frame):
         sl = frame == f
         assert np.array_equal(rank[sl], np.unique(row[sl], return_inverse=True)[1])
+
+
+def test_a_view_off_by_many_of_its_sigma_is_dropped_though_within_the_pixel_threshold():
+    rng = np.random.default_rng(11)
+    X = np.column_stack([rng.uniform(-0.8, 0.8, 30), rng.uniform(-0.8, 0.8, 30), rng.uniform(0.3, 1.8, 30)])
+    p = RIG.project(X) + rng.normal(0, 0.01, (len(RIG), 30, 2))
+    # One view of every point partly hidden: its centre off by 0.15 px (robust_px is 0.3).
+    bad_cam = rng.integers(0, len(RIG), 30)
+    angle = rng.uniform(0, 2 * np.pi, 30)
+    p[bad_cam, np.arange(30)] += 0.15 * np.column_stack([np.cos(angle), np.sin(angle)])
+    det = pd.DataFrame({"frame": 0, "camera": np.repeat(RIG.names, 30), "x": p[..., 0].ravel(),
+                        "y": p[..., 1].ravel(), "sigma_px": 0.01,
+                        "marker": np.tile(np.arange(30), len(RIG))})
+    errs = {}
+    for k in (0.0, 3.0):
+        pts = reconstruct(RIG, det, robust_sigma=k)
+        assert len(pts) == 30
+        rows = pts[[f"blob_{c}" for c in RIG.names]].to_numpy()
+        marker = det.marker.to_numpy()[rows.max(axis=1)]
+        dropped = rows[np.arange(30), bad_cam[marker]] < 0
+        errs[k] = np.linalg.norm(pts[["x", "y", "z"]].to_numpy() - X[marker], axis=1)
+        if k == 0.0:
+            assert not dropped.any()  # within robust_px: kept
+        else:
+            assert dropped.all() and (pts.n_cams == len(RIG) - 1).all()
+    assert np.sqrt(np.mean(errs[3.0] ** 2)) < 0.5 * np.sqrt(np.mean(errs[0.0] ** 2))
+    with pytest.raises(TriangulationInputError, match="robust_sigma"):
+        reconstruct(RIG, det, robust_sigma=-1.0)
