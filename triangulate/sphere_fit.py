@@ -192,12 +192,10 @@ def _axis(angles: np.ndarray) -> np.ndarray:
     return np.array([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)])
 
 
-def _linear_fit(s: np.ndarray, y: np.ndarray, w: np.ndarray | None = None):
-    """Brightness and background ``y ~ A s + b`` by (weighted) least squares; None if degenerate."""
-    if w is None:
-        w = np.ones_like(s)
-    n, sx, sxx = w.sum(), w @ s, w @ (s * s)
-    sy, sxy = w @ y, w @ (s * y)
+def _linear_fit(s: np.ndarray, y: np.ndarray):
+    """Brightness and background ``y ~ A s + b`` by least squares; None if degenerate."""
+    n, sx, sxx = len(s), s.sum(), s @ s
+    sy, sxy = y.sum(), s @ y
     det = n * sxx - sx * sx
     if det <= 1e-12 * max(n * sxx, 1e-300):
         return None
@@ -206,36 +204,15 @@ def _linear_fit(s: np.ndarray, y: np.ndarray, w: np.ndarray | None = None):
 
 
 def _residuals(views, cams: RigArrays, X: np.ndarray, a: np.ndarray, R: float, cap_cos: float,
-               limb_exponent: float, front: float | None = None) -> np.ndarray:
-    """Residuals of every view's used pixels after its best brightness and background, DN.
-
-    ``front``: something in front of the marker may hide part of it in any
-    view, so a pixel darker than the model by much more than ``front`` times
-    the view's brightness costs little (``front * A * tanh(r / (front * A))``
-    for ``r < 0``); the brightness and background are then fitted with the
-    matching weights (two reweightings).
-    """
+               limb_exponent: float) -> np.ndarray:
+    """Residuals of every view's used pixels after its best brightness and background, DN."""
     out = []
     for v in views:
         C = cams.R[v.cam] @ X + cams.t[v.cam]
         s = _shape(v, C, R, cams.R[v.cam] @ a, cap_cos, limb_exponent)[v.use]
         y = v.values[v.use]
         ab = _linear_fit(s, y)
-        if ab is None:
-            out.append(y - y.mean())
-            continue
-        r = y - ab[0] * s - ab[1]
-        if front is not None:
-            for _ in range(2):
-                c = front * max(ab[0], 1e-9)
-                rr = np.where(r < 0, c * np.tanh(np.minimum(r, 0.0) / c), r)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    w = np.where(r < 0, (rr / r) ** 2, 1.0)
-                ab = _linear_fit(s, y, np.nan_to_num(w, nan=1.0)) or ab
-                r = y - ab[0] * s - ab[1]
-            c = front * max(ab[0], 1e-9)
-            r = np.where(r < 0, c * np.tanh(np.minimum(r, 0.0) / c), r)
-        out.append(r)
+        out.append(y - y.mean() if ab is None else y - ab[0] * s - ab[1])
     return np.concatenate(out) if out else np.zeros(0)
 
 
@@ -247,8 +224,7 @@ def _fibonacci_axes(n: int) -> np.ndarray:
 
 def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray, radius_m: float,
                      cap_cos: float = 0.0, limb_exponent: float = 1.0, n_axes: int = 48,
-                     max_move_m: float = 0.005, also_bare: bool = True,
-                     front: float | None = None) -> SphereFit:
+                     max_move_m: float = 0.005, also_bare: bool = True) -> SphereFit:
     """Fit one sphere with a hidden cap to its views.
 
     Parameters
@@ -284,14 +260,6 @@ def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray
     def cost(dx_mm, angles):
         return _residuals(views, cams, X0 + 1e-3 * dx_mm, _axis(angles), R, cap_cos, limb_exponent)
 
-    if front is not None:  # something in front, no tape: the whole sphere, robust to missing light
-        res = least_squares(
-            lambda p: _residuals(views, cams, X0 + 1e-3 * p, np.zeros(3), R, 1.0, limb_exponent, front),
-            np.zeros(3), method="lm", diff_step=1e-4, x_scale=np.full(3, 0.01), max_nfev=200)
-        X = X0 + 1e-3 * res.x
-        ok = bool(res.success) and float(np.linalg.norm(X - X0)) <= max_move_m
-        return SphereFit(point=X, axis=np.full(3, np.nan), rms_dn=float(np.sqrt(np.mean(res.fun**2))),
-                         n_views=len(views), success=ok)
     tried = _fibonacci_axes(int(n_axes))
     costs = [float(np.sum(cost(np.zeros(3), ang) ** 2)) for ang in tried]
     ang0 = tried[int(np.argmin(costs))]
@@ -317,7 +285,7 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
                       points: pd.DataFrame, radius_m: float, *, select: np.ndarray | None = None,
                       cap_cos: float = 0.0, supersample: int = 5, psf_sigma_px: float = 0.6,
                       limb_exponent: float = 1.0, pad: int = 3, connectivity: int = 8, min_area: int = 1,
-                      max_area: int | None = None, front: float | None = None) -> pd.DataFrame:
+                      max_area: int | None = None) -> pd.DataFrame:
     """Move taped markers' points to the centre of the sphere that best explains all their views.
 
     Parameters
@@ -409,7 +377,7 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
             use = ~win.others[0] & np.isfinite(values) & (values < sat)
             views.append(sphere_views(cams, ci, np.nan_to_num(values), use, int(win.x0[0]), int(win.y0[0]),
                                       supersample, psf_sigma_px))
-        fit = fit_sphere_views(cams, views, xyz[p], radius_m, cap_cos, limb_exponent, front=front)
+        fit = fit_sphere_views(cams, views, xyz[p], radius_m, cap_cos, limb_exponent)
         if fit.success:
             xyz[p] = fit.point
             out.iloc[p, out.columns.get_loc("sphere_fit")] = True
