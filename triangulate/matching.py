@@ -42,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from triangulate.linear import _linear_xyw
-from triangulate.views import RigArrays, _dot, _to_cameras
+from triangulate.views import RigArrays, TriangulationInputError, _dot, _to_cameras
 
 try:
     from triangulate import _match
@@ -328,8 +328,8 @@ def match_frame(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndar
     ----------
     cams : RigArrays
     cam : (M,) int
-        Camera index of each observation, sorted ascending (the compiled
-        kernel raises ValueError for an unsorted one or an index out of range).
+        Camera index of each observation, sorted ascending
+        (:class:`TriangulationInputError` for an unsorted one or an index out of range).
     nrm : (M, 2) float
         Undistorted normalised coordinates of each observation.
     blob : (M,) int
@@ -351,6 +351,10 @@ def match_frame(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndar
     empty = np.zeros((0, n_cams), dtype=np.int64)
     if len(cam) < 2:
         return empty
+    cam = np.asarray(cam)
+    if (np.diff(cam) < 0).any() or cam[0] < 0 or cam[-1] >= n_cams:
+        raise TriangulationInputError(
+            f"match_frame: cam must be sorted camera indices in 0..{n_cams - 1}, got {cam[:8]}...")
     if _match is not None:
         return _match_compiled(cams, cam, nrm, blob, opts, seed_pairs)
     fr = _Frame(cams, cam, nrm, blob)

@@ -270,3 +270,16 @@ def test_reconstruct_same_table(monkeypatch):
         assert len(fast) >= 150
         assert fast[[c for c in fast.columns if c.startswith("alt_")]].to_numpy().any()
         pd.testing.assert_frame_equal(fast, ref)
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_match_frame_refuses_unsorted_cameras_on_both_paths(kernel, monkeypatch):
+    from triangulate import TriangulationInputError
+
+    if not kernel:
+        monkeypatch.setattr(matching, "_match", None)
+    cam, nrm, blob, _ = _frame(np.random.default_rng(8), 20)
+    with pytest.raises(TriangulationInputError, match="sorted"):
+        matching.match_frame(CAMS, cam[::-1].copy(), nrm, blob, ReconstructOptions())
+    with pytest.raises(TriangulationInputError, match="sorted"):
+        matching.match_frame(CAMS, np.where(cam == cam.max(), N_CAMS, cam), nrm, blob, ReconstructOptions())
