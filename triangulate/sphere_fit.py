@@ -245,8 +245,8 @@ def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray
     max_move_m : float
         A fit that moves the point further than this from ``start`` fails.
     also_bare : bool
-        Also fit the whole sphere, nothing hidden, and keep it if it fits
-        better (its ``axis`` is then NaN).
+        Fit the whole sphere, nothing hidden, instead where it explains the
+        views better at ``start`` than the best cap does (``axis`` is then NaN).
 
     Returns
     -------
@@ -263,17 +263,18 @@ def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray
     tried = _fibonacci_axes(int(n_axes))
     costs = [float(np.sum(cost(np.zeros(3), ang) ** 2)) for ang in tried]
     ang0 = tried[int(np.argmin(costs))]
-    res = least_squares(lambda p: cost(p[:3], p[3:]), np.r_[0.0, 0.0, 0.0, ang0], method="lm",
-                        diff_step=1e-4, x_scale=np.r_[0.01, 0.01, 0.01, 0.1, 0.1], max_nfev=400)
-    axis = _axis(res.x[3:])
-    if also_bare:
-        # The whole sphere (no cap can hide half of a marker from cameras all round it).
-        bare = least_squares(
-            lambda p: _residuals(views, cams, X0 + 1e-3 * p, np.zeros(3), R, 1.0, limb_exponent),
-            np.zeros(3), method="lm", diff_step=1e-4, x_scale=np.full(3, 0.01), max_nfev=200)
-        if bare.cost < res.cost:
-            res = bare
-            axis = np.full(3, np.nan)
+    bare = lambda p: _residuals(views, cams, X0 + 1e-3 * p, np.zeros(3), R, 1.0, limb_exponent)  # noqa: E731
+    # The model that explains the views better at the first estimate is the one fitted: a taped
+    # marker's crescents against a whole sphere differ by tens of times the noise there (and no
+    # cap can hide half of a marker from cameras all round it, so an untaped one is bare).
+    if also_bare and float(np.sum(bare(np.zeros(3)) ** 2)) < min(costs):
+        res = least_squares(bare, np.zeros(3), method="lm", diff_step=1e-4, x_scale=np.full(3, 0.01),
+                            max_nfev=200)
+        axis = np.full(3, np.nan)
+    else:
+        res = least_squares(lambda p: cost(p[:3], p[3:]), np.r_[0.0, 0.0, 0.0, ang0], method="lm",
+                            diff_step=1e-4, x_scale=np.r_[0.01, 0.01, 0.01, 0.1, 0.1], max_nfev=400)
+        axis = _axis(res.x[3:])
     X = X0 + 1e-3 * res.x[:3]
     moved = float(np.linalg.norm(X - X0))
     ok = bool(res.success) and moved <= max_move_m
