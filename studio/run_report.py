@@ -181,6 +181,11 @@ def headline_table(result: "DemoResult") -> str:
                 rows.append((f"3D bar, {sset}, {e}: length error RMS / cross-ratio",
                              f"{r['length err RMS (mm)']:.3f} mm / {r['CR mean']:.5f} "
                              f"(std {r['CR std']:.5f})"))
+    tap = bt[bt["set"] == "taped"]
+    if SPHERE_FIT in tap.index and "two_hypothesis" in tap.index:
+        rows.append(("3D bar, taped: marker RMS, two_hypothesis -> + sphere fit",
+                     f"{tap.loc['two_hypothesis', 'marker RMS (mm)']:.3f} mm -> "
+                     f"{tap.loc[SPHERE_FIT, 'marker RMS (mm)']:.3f} mm"))
     ch = _choice_summary(result)
     if ch:
         rows.append(("occlusion: hypothesis chosen by the other views right",

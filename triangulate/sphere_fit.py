@@ -245,8 +245,9 @@ def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray
     max_move_m : float
         A fit that moves the point further than this from ``start`` fails.
     also_bare : bool
-        Fit the whole sphere, nothing hidden, instead where it explains the
-        views better at ``start`` than the best cap does (``axis`` is then NaN).
+        Also fit the whole sphere, nothing hidden, and keep it where it fits
+        better (``axis`` is then NaN); the model that explains the views ten
+        times better at ``start`` is fitted alone.
 
     Returns
     -------
@@ -264,22 +265,59 @@ def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray
     costs = [float(np.sum(cost(np.zeros(3), ang) ** 2)) for ang in tried]
     ang0 = tried[int(np.argmin(costs))]
     bare = lambda p: _residuals(views, cams, X0 + 1e-3 * p, np.zeros(3), R, 1.0, limb_exponent)  # noqa: E731
-    # The model that explains the views better at the first estimate is the one fitted: a taped
-    # marker's crescents against a whole sphere differ by tens of times the noise there (and no
-    # cap can hide half of a marker from cameras all round it, so an untaped one is bare).
-    if also_bare and float(np.sum(bare(np.zeros(3)) ** 2)) < min(costs):
-        res = least_squares(bare, np.zeros(3), method="lm", diff_step=1e-4, x_scale=np.full(3, 0.01),
-                            max_nfev=200)
-        axis = np.full(3, np.nan)
-    else:
+    # Where one model explains the views ten times better at the first estimate only it is fitted:
+    # a taped marker's crescents against a whole sphere differ by hundreds of times there (and no
+    # cap can hide half of a marker from cameras all round it: an untaped one is bare).
+    c_bare = float(np.sum(bare(np.zeros(3)) ** 2)) if also_bare else np.inf
+    res = axis = None
+    if c_bare > 0.1 * min(costs):  # unless the whole sphere is ten times better at the start
         res = least_squares(lambda p: cost(p[:3], p[3:]), np.r_[0.0, 0.0, 0.0, ang0], method="lm",
                             diff_step=1e-4, x_scale=np.r_[0.01, 0.01, 0.01, 0.1, 0.1], max_nfev=400)
         axis = _axis(res.x[3:])
+    if c_bare < 10.0 * min(costs):  # unless a cap is ten times better at the start
+        fit_bare = least_squares(bare, np.zeros(3), method="lm", diff_step=1e-4, x_scale=np.full(3, 0.01),
+                                 max_nfev=200)
+        if res is None or fit_bare.cost < res.cost:
+            res, axis = fit_bare, np.full(3, np.nan)
     X = X0 + 1e-3 * res.x[:3]
     moved = float(np.linalg.norm(X - X0))
     ok = bool(res.success) and moved <= max_move_m
     rms = float(np.sqrt(np.mean(res.fun**2))) if len(res.fun) else np.nan
     return SphereFit(point=X, axis=axis, rms_dn=rms, n_views=len(views), success=ok)
+
+
+def _candidate_views(rig: Rig, detections: pd.DataFrame, points: pd.DataFrame, groups: dict,
+                     reach_px: float = 1.0) -> np.ndarray:
+    """The blob of every camera at each point's projection: (n_points, n_cams) row positions, -1 none.
+
+    The blobs the point was triangulated from, and in the other cameras the
+    blob with a centre (either hypothesis) within ``reach_px`` of the
+    projection that no other point uses and that does not look like two
+    merged markers: the views the robust steps dropped as inconsistent are
+    the partly hidden ones, which the model explains.
+    """
+    used = points[[f"blob_{c}" for c in rig.names]].to_numpy(np.int64).copy()
+    taken = np.zeros(len(detections) + 1, bool)
+    taken[used[used >= 0]] = True
+    if "merged" in detections:
+        taken[:-1] |= detections["merged"].to_numpy(bool)
+    X = points[["x", "y", "z"]].to_numpy(np.float64)
+    proj = rig.project(X)  # (n_cams, n_points, 2) px
+    xy = detections[["x", "y"]].to_numpy(np.float64)
+    xy_alt = detections[["x_alt", "y_alt"]].to_numpy(np.float64) if "x_alt" in detections else xy
+    pf = points["frame"].to_numpy(np.int64)
+    for ci, name in enumerate(rig.names):
+        for p in np.flatnonzero(used[:, ci] < 0):
+            idx = groups.get((int(pf[p]), name))
+            if idx is None or not np.isfinite(proj[ci, p]).all():
+                continue
+            d = np.fmin(np.hypot(*(xy[idx] - proj[ci, p]).T), np.hypot(*(xy_alt[idx] - proj[ci, p]).T))
+            d = np.where(np.isfinite(d) & ~taken[idx], d, np.inf)
+            k = int(np.argmin(d))
+            if d[k] <= reach_px:
+                used[p, ci] = idx[k]
+                taken[idx[k]] = True
+    return used
 
 
 def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detections: pd.DataFrame,
@@ -304,7 +342,10 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
     radius_m : float
         Marker radius, m.
     select : (n_points,) bool, optional
-        Points to fit; default those using a blob the detector judged occluded.
+        Points to fit; default those with a blob the detector judged occluded
+        among their views. Their views: the blobs they were triangulated
+        from, and in the other cameras a blob at their projection (the
+        robust steps drop partly hidden views, which the model explains).
     cap_cos, limb_exponent
         The model (see :func:`fit_sphere_views`).
     supersample, psf_sigma_px, pad
@@ -336,30 +377,33 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
     out["fit_rms_dn"] = np.nan
     if not len(points):
         return out
-    rows = points[cols].to_numpy(np.int64)  # (n_points, n_cams)
-    occ = detections["occluded"].to_numpy(bool)
-    if select is None:
-        select = ((rows >= 0) & occ[np.maximum(rows, 0)]).any(axis=1)
-    select = np.asarray(select, bool)
-    if select.shape != (len(points),):
-        raise TriangulationInputError(f"select must be of shape ({len(points)},), got {select.shape}")
+    if select is not None:
+        select = np.asarray(select, bool)
+        if select.shape != (len(points),):
+            raise TriangulationInputError(f"select must be of shape ({len(points)},), got {select.shape}")
     cams = rig_arrays(rig)
     frame = detections["frame"].to_numpy(np.int64)
     camera = detections["camera"].to_numpy(object)
-    group_start: dict = {}  # (frame, camera) -> first row, number of rows
-    for f, c in {(int(frame[r]), camera[r]) for r in rows[select][rows[select] >= 0]}:
-        idx = np.flatnonzero((frame == f) & (camera == c))
-        group_start[(f, c)] = (int(idx[0]), len(idx), idx)
-    blob_cache: dict = {}
+    # Each image's rows (positions in the table), found once: (frame, camera) -> positions.
+    groups = pd.DataFrame({"frame": frame, "camera": camera}).groupby(["frame", "camera"], sort=False).indices
+    rows = _candidate_views(rig, detections, points, groups)
+    occ = detections["occluded"].to_numpy(bool)
+    if select is None:
+        select = ((rows >= 0) & occ[np.maximum(rows, 0)]).any(axis=1)
+    blob_cache: dict = {}  # the blobs of the images of the current frame (points come frame by frame)
     xyz = out[["x", "y", "z"]].to_numpy(float).copy()
+    point_frame = points["frame"].to_numpy(np.int64)
     n_fit = 0
     for p in np.flatnonzero(select):
+        if blob_cache and next(iter(blob_cache))[0] != point_frame[p]:
+            blob_cache.clear()
         views = []
         for ci, r in enumerate(rows[p]):
             if r < 0:
                 continue
             key = (int(frame[r]), camera[r])
-            first, n_rows, idx = group_start[key]
+            idx = groups[key]
+            first, n_rows = int(idx[0]), len(idx)
             if key not in blob_cache:
                 level = float(detections["threshold"].iloc[first])
                 blobs = detect_blobs(images(key[1], key[0]), threshold=level, connectivity=connectivity,
