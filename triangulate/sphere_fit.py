@@ -175,10 +175,11 @@ def _shape(view: SphereView, C: np.ndarray, R: float, a: np.ndarray, cap_cos: fl
     light = np.minimum(root / R, 1.0)
     if limb_exponent != 1.0:
         light = light**limb_exponent
-    # The cap: n . a > cap_cos, with n the normal where the ray meets the sphere (or, for rays
-    # that miss, where it passes closest: continuous across the limb).
-    t = b - root
-    g = ((t[..., None] * d - C) @ a) / R - cap_cos
+    if not a.any() or cap_cos >= 1.0:  # nothing hidden
+        return view.by @ light @ view.bx.T
+    # The cap: n . a > cap_cos, with n = (t d - C) / R the normal where the ray meets the sphere
+    # (or, for rays that miss, where it passes closest: continuous across the limb).
+    g = ((b - root) * (d @ a) - C @ a) / R - cap_cos
     gy_, gx_ = np.gradient(g)
     slope = np.sqrt(gx_ * gx_ + gy_ * gy_)
     with np.errstate(divide="ignore", invalid="ignore"):
