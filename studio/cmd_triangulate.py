@@ -68,7 +68,7 @@ def run_triangulate(take_path, out, *, calibration=None, c3d=None, trc=None, det
                     estimator: str = "two_hypothesis", threshold="iterative", workers: int | None = 1,
                     fps: float | None = None, marker_radius_m: float | None = None,
                     tol_px: float = 2.0, min_views: int = 2, max_gap: int = 10,
-                    marker_sets=(), progress: bool | None = None) -> dict:
+                    marker_sets=(), taped: bool = False, progress: bool | None = None) -> dict:
     """Detect, reconstruct, track and write one take; return a summary (counts, seconds).
 
     Parameters
@@ -98,6 +98,12 @@ def run_triangulate(take_path, out, *, calibration=None, c3d=None, trc=None, det
         Longest gap filled, frames.
     marker_sets : sequence of str
         Names from :data:`MARKER_SETS` to label.
+    taped : bool
+        Half-taped markers: the points with an occluded blob among their views
+        are located by fitting the sphere with its hidden cap to all their
+        views (:func:`triangulate.fit_taped_spheres`; needs ``marker_radius_m``
+        and the take's images, not a detections table). For tape only: a
+        marker hidden by something in front of it is not a capped sphere.
     progress : bool or None
         Progress lines on stderr; None: only on a terminal.
 
@@ -118,6 +124,10 @@ def run_triangulate(take_path, out, *, calibration=None, c3d=None, trc=None, det
     from triangulate.tracks import TrackerConfig, track_points, trajectories
 
     take_path = Path(take_path)
+    if taped and marker_radius_m is None:
+        raise ValueError("--taped needs the marker radius (--marker-radius-mm)")
+    if taped and take_path.suffix.lower() == ".parquet":
+        raise ValueError("--taped needs the take's images, not a detections table")
     seconds: dict[str, float] = {}
     sets = [_marker_set(n) for n in marker_sets]
     options = ReconstructOptions(tol_px=tol_px, min_views=min_views,
@@ -156,6 +166,14 @@ def run_triangulate(take_path, out, *, calibration=None, c3d=None, trc=None, det
     points, unused = _reconstruct_chunks(rig, det, options, bar.update)
     bar.close()
     seconds["reconstruct"] = time.perf_counter() - t0
+    n_fitted = 0
+    if taped:
+        from triangulate import fit_taped_spheres
+
+        t0 = time.perf_counter()
+        points = fit_taped_spheres(rig, take.image, det, points, marker_radius_m)
+        n_fitted = int(points["sphere_fit"].sum())
+        seconds["sphere fit"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     tracked = track_points(points, rate, config, sets)
@@ -184,7 +202,7 @@ def run_triangulate(take_path, out, *, calibration=None, c3d=None, trc=None, det
         "labels": sorted(set(labels[labels != ""])) if labels is not None else [],
         "median_rms_px": float(np.median(measured["rms_px"])) if len(measured) else float("nan"),
         "mean_n_cams": float(measured["n_cams"].mean()) if len(measured) else float("nan"),
-        "rate_hz": float(rate), "seconds": seconds,
+        "rate_hz": float(rate), "seconds": seconds, "sphere_fits": n_fitted,
     }
 
 
@@ -200,7 +218,7 @@ def cmd_triangulate(args) -> int:
                         detections_out=args.detections, estimator=args.estimator, threshold=threshold,
                         workers=args.workers, fps=args.fps, marker_radius_m=radius, tol_px=args.tol_px,
                         min_views=args.min_views, max_gap=args.max_gap, marker_sets=args.label or (),
-                        progress=None if not args.quiet else False)
+                        taped=args.taped, progress=None if not args.quiet else False)
     for path in s["written"]:
         print(f"wrote {path}")
     t = s["seconds"]
@@ -210,6 +228,8 @@ def cmd_triangulate(args) -> int:
           f"-> {s['tracks']} tracks ({s['untracked_points']} points left out, {s['filled']} filled)")
     if s["labels"]:
         print(f"labelled: {', '.join(s['labels'])}")
+    if args.taped:
+        print(f"taped-sphere fit: {s['sphere_fits']} points located ({t['sphere fit']:.1f} s)")
     print(f"times: detect {t['detect']:.1f} s, reconstruct {t['reconstruct']:.1f} s, "
           f"track {t['track']:.2f} s, write {t['write']:.2f} s")
     return 0
@@ -259,5 +279,8 @@ def register(sub) -> None:
                    help="label this marker set's tracks (repeat for several)")
     t.add_argument("--workers", type=_positive_int, default=None,
                    help="detection processes (default: one per core)")
+    t.add_argument("--taped", action="store_true",
+                   help="half-taped markers: locate the points with an occluded blob by fitting the sphere "
+                   "with its hidden cap to all their views (needs --marker-radius-mm and the images)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.set_defaults(func=cmd_triangulate)

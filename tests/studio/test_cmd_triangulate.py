@@ -153,3 +153,33 @@ def test_progress_lines_go_to_stderr(projected, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "reconstruct: [####################] 60/60 frames" in err
     assert s["frames"] == 60 and s["tracks"] == 7 and (tmp_path / "p.parquet").is_file()
+
+
+def test_taped_markers_are_located_by_the_sphere_fit(tmp_path, capsys):
+    take = simulate("bar", tmp_path / "bar", frames=2, seed=4, progress=False, workers=1)
+    t3 = take.truth3d
+    taped = t3[t3.taped.astype(bool)]
+    errors = {}
+    for flag in ([], ["--taped"]):
+        out = tmp_path / f"points{len(flag)}.parquet"
+        assert run([str(take.path), "--out", str(out), "--marker-radius-mm", "12.5", "--workers", "1",
+                    "--quiet", *flag]) == 0
+        pts = read_table(out)
+        pts = pts[~pts["filled"]]
+        e = []
+        for _, row in taped.iterrows():
+            g = pts[pts["frame"] == row.frame][["x", "y", "z"]].to_numpy()
+            e.append(np.linalg.norm(g - row[["x", "y", "z"]].to_numpy(float), axis=1).min())
+        errors[bool(flag)] = np.sqrt(np.mean(np.square(e)))
+    assert "taped-sphere fit: " in capsys.readouterr().out
+    assert errors[True] < 1e-4 and errors[True] < 0.3 * errors[False]  # m
+
+
+def test_taped_needs_the_radius_and_the_images(projected, tmp_path, capsys):
+    d, _ = projected
+    base = ["triangulate", str(d / "detections.parquet"), "--calibration", str(d / "calibration.toml"),
+            "--out", str(tmp_path / "p.parquet"), "--taped"]
+    assert main(base) == EXIT_BAD_INPUT
+    assert "marker radius" in capsys.readouterr().err
+    assert main([*base, "--marker-radius-mm", "12.5"]) == EXIT_BAD_INPUT
+    assert "images" in capsys.readouterr().err
