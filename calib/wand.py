@@ -116,7 +116,7 @@ def wand_observations(detections: pd.DataFrame, wand: Wand, cameras: Sequence[st
     frames : (n_frames,) int
         Frame numbers of the second axis.
     """
-    from detect.pattern import find_bar_in_detections
+    from detect.pattern_batch import find_bar_in_detections
 
     found = find_bar_in_detections(detections, wand.offsets, cameras=cameras, frames=frames,
                                    **options)

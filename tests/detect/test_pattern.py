@@ -9,13 +9,8 @@ from hypothesis import strategies as st
 from datasets.scenes import BAR_OFFSETS_M, THREE_WAND_OFFSETS_M
 from datasets.simulate import simulated_take
 from detect import DetectionInputError, detect_markers
-from detect.pattern import (
-    cross_ratio,
-    find_bar,
-    find_bar_batch,
-    find_bar_in_detections,
-    order_collinear,
-)
+from detect.pattern import cross_ratio, find_bar, order_collinear
+from detect.pattern_batch import find_bar_batch, find_bar_in_detections
 
 
 def _homography(rng):
