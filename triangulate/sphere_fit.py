@@ -74,7 +74,7 @@ class SphereView:
         Pixels the fit uses (in the image, unsaturated, not another blob's).
     rays : (Ny, Nx, 3) float
         Unit directions, camera frame, of the sub-pixel rays of the window
-        and its margin.
+        and its margin (or of the square where the sphere's image can be).
     by, bx : (S, Ny), (S, Nx) float
         Share of a ray cell's light that the blur puts in each window row
         and column (over the cells per pixel squared).
@@ -128,7 +128,8 @@ def _blur_matrix(n_pix: int, margin: int, ss: int, sigma: float) -> np.ndarray:
 
 
 def sphere_views(cams: RigArrays, cam: int, values: np.ndarray, use: np.ndarray, x0: int, y0: int,
-                 supersample: int = 5, psf_sigma_px: float = 0.6) -> SphereView:
+                 supersample: int = 5, psf_sigma_px: float = 0.6,
+                 around: tuple[float, float, float] | None = None) -> SphereView:
     """Prepare one window for the model: its sub-pixel rays and blur matrices.
 
     Parameters
@@ -144,6 +145,11 @@ def sphere_views(cams: RigArrays, cam: int, values: np.ndarray, use: np.ndarray,
         Rays per pixel along each axis.
     psf_sigma_px : float
         Standard deviation of the lens blur, px.
+    around : (x, y, r) float, optional
+        Where the sphere's image can be (its centre and a reach, px): only
+        the rays of that square are cast (light starts nowhere else; the
+        blur still spreads it over the whole window). A marker of a few
+        pixels lights a tenth of its window's rays.
 
     Returns
     -------
@@ -154,7 +160,14 @@ def sphere_views(cams: RigArrays, cam: int, values: np.ndarray, use: np.ndarray,
     margin = int(np.ceil(3.0 * psf_sigma_px)) + 1
     n_f = (S + 2 * margin) * ss
     sub = -margin - 0.5 + (np.arange(n_f) + 0.5) / ss  # window px of the cells
-    gx, gy = np.meshgrid(x0 + sub, y0 + sub)
+    cols = rows = np.arange(n_f)
+    if around is not None:
+        cx, cy, reach = around
+        cols = np.flatnonzero(np.abs(x0 + sub - cx) <= reach)
+        rows = np.flatnonzero(np.abs(y0 + sub - cy) <= reach)
+        if not (len(cols) and len(rows)):
+            cols = rows = np.arange(n_f)
+    gx, gy = np.meshgrid(x0 + sub[cols], y0 + sub[rows])
     K = cams.K[cam]
     xd = np.stack([(gx - K[0, 2]) / K[0, 0], (gy - K[1, 2]) / K[1, 1]], axis=-1).reshape(-1, 2)
     nrm = undistort_normalized_fast(xd, cams.dist[:, cam, 0])
@@ -162,7 +175,18 @@ def sphere_views(cams: RigArrays, cam: int, values: np.ndarray, use: np.ndarray,
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     b = _blur_matrix(S, margin, ss, psf_sigma_px)
     return SphereView(cam=int(cam), values=np.asarray(values, np.float64), use=np.asarray(use, bool),
-                      rays=d.reshape(n_f, n_f, 3), by=b, bx=b, focal_px=float(cams.focal[cam]))
+                      rays=d.reshape(len(rows), len(cols), 3), by=b[:, rows], bx=b[:, cols],
+                      focal_px=float(cams.focal[cam]))
+
+
+def _gradient(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.gradient`` of a 2-D array (central differences, one-sided at the edges), in a few slices."""
+    gy, gx = np.empty_like(g), np.empty_like(g)
+    gx[:, 1:-1] = 0.5 * (g[:, 2:] - g[:, :-2])
+    gx[:, 0], gx[:, -1] = g[:, 1] - g[:, 0], g[:, -1] - g[:, -2]
+    gy[1:-1] = 0.5 * (g[2:] - g[:-2])
+    gy[0], gy[-1] = g[1] - g[0], g[-1] - g[-2]
+    return gy, gx
 
 
 def _shape(view: SphereView, C: np.ndarray, R: float, a: np.ndarray, cap_cos: float,
@@ -180,7 +204,7 @@ def _shape(view: SphereView, C: np.ndarray, R: float, a: np.ndarray, cap_cos: fl
     # The cap: n . a > cap_cos, with n = (t d - C) / R the normal where the ray meets the sphere
     # (or, for rays that miss, where it passes closest: continuous across the limb).
     g = ((b - root) * (d @ a) - C @ a) / R - cap_cos
-    gy_, gx_ = np.gradient(g)
+    gy_, gx_ = _gradient(g)
     slope = np.sqrt(gx_ * gx_ + gy_ * gy_)
     with np.errstate(divide="ignore", invalid="ignore"):
         lit = np.clip(0.5 - g / slope, 0.0, 1.0)
@@ -392,6 +416,11 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
     if select is None:
         select = ((rows >= 0) & occ[np.maximum(rows, 0)]).any(axis=1)
     blob_cache: dict = {}  # the blobs of the images of the current frame (points come frame by frame)
+    # Where each sphere's image can be: its projection, and its radius plus 1.5 px (the fit moves it less).
+    X_all = points[["x", "y", "z"]].to_numpy(np.float64)
+    proj = rig.project(X_all)  # (n_cams, n_points, 2) px
+    dist = np.stack([np.linalg.norm(X_all - cam.center, axis=1) for cam in rig])
+    reach = cams.focal[:, None] * radius_m / dist + 1.5
     xyz = out[["x", "y", "z"]].to_numpy(float).copy()
     point_frame = points["frame"].to_numpy(np.int64)
     n_fit = 0
@@ -422,7 +451,7 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
             values = win.values[0]
             use = ~win.others[0] & np.isfinite(values) & (values < sat)
             views.append(sphere_views(cams, ci, np.nan_to_num(values), use, int(win.x0[0]), int(win.y0[0]),
-                                      supersample, psf_sigma_px))
+                                      supersample, psf_sigma_px, around=(*proj[ci, p], reach[ci, p])))
         fit = fit_sphere_views(cams, views, xyz[p], radius_m, cap_cos, limb_exponent)
         if fit.success:
             xyz[p] = fit.point
