@@ -506,26 +506,29 @@ def _record(path: Path, result: DemoResult, walk_take, bar_take, config: RunConf
 
     rig = result.calibration.rig
     est = "two_hypothesis"
+    # The bar's points as best measured: the taped markers located by the sphere fit, when run
+    # (its table keeps the two_hypothesis blob columns, so the same detections go with it).
+    best = SPHERE_FIT if SPHERE_FIT in result.bar.points else est
     shift = len(walk_take.frames)
     walk_pts = result.walk.points
-    bar_pts = result.bar.points[est].assign(frame=lambda d: d["frame"] + shift)
+    bar_pts = result.bar.points[best].assign(frame=lambda d: d["frame"] + shift)
     measured = walk_pts[~walk_pts["filled"]] if "filled" in walk_pts else walk_pts
     # Which centre the 3D stage used, per take (blob rows index each take's own table).
     walk_det = chosen_hypotheses(result.walk.detections, measured)
-    bar_det = chosen_hypotheses(result.bar.detections[est], result.bar.points[est]).assign(
+    bar_det = chosen_hypotheses(result.bar.detections[est], result.bar.points[best]).assign(
         frame=lambda d: d["frame"] + shift)
     points = pd.concat([walk_pts, bar_pts], ignore_index=True)
     detections = pd.concat([walk_det, bar_det], ignore_index=True)
     metrics = pd.concat([
         reprojection_by_camera(rig, measured, result.walk.detections),
-        reprojection_by_camera(rig, result.bar.points[est], result.bar.detections[est]).assign(
+        reprojection_by_camera(rig, result.bar.points[best], result.bar.detections[est]).assign(
             frame=lambda d: d["frame"] + shift)], ignore_index=True)
-    m = result.bar.metrics[result.bar.metrics.estimator == est]
+    m = result.bar.metrics[result.bar.metrics.estimator == best]
     bar_metrics = pd.DataFrame({"frame": m["frame"].to_numpy() + shift,
                                 "bar_length_error_mm": m["length_error_mm"].to_numpy(),
                                 "cross_ratio": m["cross_ratio"].to_numpy()})
     metrics = metrics.merge(bar_metrics, on="frame", how="outer").sort_values("frame")
-    bar_rows = result.bar.bars[est]
+    bar_rows = result.bar.bars[best]
     bar = pd.DataFrame([(f + shift, *p) for f, xyz in sorted(bar_rows.items()) for p in xyz],
                        columns=["frame", "x", "y", "z"])
     images = None

@@ -80,3 +80,21 @@ def test_recording_holds_the_rig_and_the_points(demo):
     assert d.max() < 1e-5
     assert "/report" in rec
     assert any(k.startswith("/metrics/reprojection_rms_px") for k in rec)
+
+
+def test_recording_shows_the_bar_as_best_measured(demo):
+    from studio.recording import read_recording
+    from studio.session import SPHERE_FIT
+
+    rec = read_recording(demo.files["recording"])
+    bar = rec["/world/bar"]
+    frames = bar.column("frame").to_pylist()
+    shift = demo.plan.walk_frames  # the bar take follows the walk
+    bars = demo.bar.bars[SPHERE_FIT]
+    m = demo.bar.metrics
+    taped = [f for f in m[(m.set == "taped") & (m.estimator == SPHERE_FIT)].frame
+             if f in bars and f + shift in frames]
+    assert taped
+    f = taped[0]
+    strip = np.asarray(bar.column("LineStrips3D:strips").to_pylist()[frames.index(f + shift)][0], float)
+    np.testing.assert_allclose(strip, bars[f], atol=1e-6)
