@@ -265,13 +265,14 @@ static void view_rows(const Ctx *k, const double *vd, int c, double *out) {
 }
 
 /* The views of point i (block-local) after the robust check, into keep; returns 1 if changed.
- * A point is checked if it has 2 or more views and one off by more than the threshold (a NaN
- * residual of a used view, as numpy's max, counts as none) or no solution. Then each pair of its
- * views, in numpy's order (0,1), (0,2), ..., gets a linear solution and a score: inliers
+ * A point is checked if it has 2 or more views and one off by more than the threshold (a view
+ * with a NaN residual, the point behind its camera, has no weight and is skipped) or no
+ * solution. Then each pair of its views, in numpy's order (0,1), (0,2), ..., gets a linear
+ * solution and a score: inliers
  * (views within the threshold) minus their squared errors over threshold^2 (n_cams + 1), -1
  * under 2 inliers; the first best pair's inliers are kept (none if its score is negative). */
 static int robust_views(const Ctx *k, Py_ssize_t s, Py_ssize_t i, unsigned char *keep) {
-    int nc = k->nc, nused = 0, nanres = 0;
+    int nc = k->nc, nused = 0;
     const double *vd = k->vd + i * nc * VD, *X = k->Xb + 3 * i;
     const unsigned char *u = k->ub + i * nc;
     Py_ssize_t n = k->n, gi = s + i;
@@ -282,12 +283,11 @@ static int robust_views(const Ctx *k, Py_ssize_t s, Py_ssize_t i, unsigned char 
         if (!u[c]) continue;
         k->vlist[nused++] = c;
         double r0 = res[2 * c], r1 = res[2 * c + 1], rn = sqrt(r0 * r0 + r1 * r1);
-        if (isnan(rn)) nanres = 1; /* numpy's max propagates NaN: not above the threshold */
-        else if (rn > mx) mx = rn;
+        if (rn > mx) mx = rn; /* NaN (the point behind that camera, no weight): skipped */
     }
     if (nused < 2) return 0;
     int finite = isfinite(X[0]) && isfinite(X[1]) && isfinite(X[2]);
-    if (!((!nanres && mx > k->thr) || !finite)) return 0;
+    if (!(mx > k->thr || !finite)) return 0;
     for (int q = 0; q < nused; q++) view_rows(k, vd, k->vlist[q], k->rows + 9 * k->vlist[q]);
     double scale = k->thr * k->thr * (nc + 1), best = -INFINITY, Xp[3], cof[9], det;
     int have = 0;

@@ -254,7 +254,9 @@ def _robust_views(cams, points2d, normalized, X, used, threshold_px):
     pred = project_views(cams, X)
     r = points2d - pred
     res_norm = np.sqrt(r[..., 0] ** 2 + r[..., 1] ** 2)
-    bad = np.where(used, res_norm, 0.0).max(axis=0) > threshold_px
+    # A used view with a NaN residual (the point behind that camera: it has no weight) is skipped,
+    # so that the other views are still checked.
+    bad = np.where(used & np.isfinite(res_norm), res_norm, 0.0).max(axis=0) > threshold_px
     bad |= ~np.isfinite(X).all(axis=1) & (used.sum(axis=0) >= 2)
     bad &= used.sum(axis=0) >= 2  # two views that disagree are dropped: which one is wrong is unknown
     idx = np.flatnonzero(bad)

@@ -256,3 +256,25 @@ def test_any_configuration_matches_numpy(seed, n, hide, outliers, noise, refine,
     finally:
         linear._solve = saved
     _assert_same(a, b)
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_a_view_behind_its_camera_does_not_hide_an_outlier(monkeypatch, kernel):
+    """A point behind one camera that has a blob at its mirror image (the DLT rows cannot tell)
+    and an outlier view: the outlier is still found (the view behind has no weight)."""
+    if not kernel:
+        monkeypatch.setattr(linear, "_solve", None)
+    rig = RIG
+    C0 = rig[0].center
+    X = C0 + 0.6 * (C0 - np.array([0.0, 0.0, 1.0])) / np.linalg.norm(C0 - np.array([0.0, 0.0, 1.0]))
+    p = rig.project(X[None])
+    Xc = np.array([cam.R @ X + cam.t for cam in rig])
+    seen = (Xc[:, 2] > 0) & np.array([cam.in_image(p[i])[0] for i, cam in enumerate(rig)])
+    assert seen.sum() >= 3 and not seen[0]
+    obs = np.where(seen[:, None, None], p, np.nan)
+    obs[0, 0] = rig[0].normalized_to_pixels((Xc[0, :2] / Xc[0, 2])[None])[0]
+    bad = np.flatnonzero(seen)[0]
+    obs[bad, 0] += [8.0, -6.0]  # an outlier view
+    tri = triangulate_full(rig, obs, robust=True, threshold_px=2.0)
+    assert not tri.used[bad, 0] and not tri.used[0, 0]
+    assert np.linalg.norm(tri.points[0] - X) < 1e-6
