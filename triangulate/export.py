@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from calib.files import atomic_path
-from triangulate.tracks import TrackingError, Trajectories, trajectories
+from triangulate.tracks import TrackingError, Trajectories, _rate, trajectories
 
 __all__ = [
     "ExportError",
@@ -78,16 +78,6 @@ class MarkerData:
 
 
 # ---------------------------------------------------------------------- helpers
-def _rate(rate_hz: float) -> float:
-    try:
-        r = float(rate_hz)
-    except (TypeError, ValueError):
-        r = np.nan
-    if not (np.isfinite(r) and r > 0):
-        raise ExportError(f"rate_hz must be positive and finite, got {rate_hz!r}")
-    return r
-
-
 def _as_trajectories(tracks: Trajectories | pd.DataFrame) -> Trajectories:
     if isinstance(tracks, Trajectories):
         return tracks
@@ -140,7 +130,7 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     """
     import ezc3d
 
-    rate = _rate(rate_hz)
+    rate = _rate(rate_hz, ExportError)
     tr = _as_trajectories(tracks)
     _check_labels(tr.names, "C3D")
     pos_mm = tr.positions * 1e3  # (F, M, 3)
@@ -246,7 +236,7 @@ def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     ExportError
         For a bad rate or ``axes``, or repeated, empty or tabbed labels.
     """
-    rate = _rate(rate_hz)
+    rate = _rate(rate_hz, ExportError)
     if axes not in _TRC_AXES:
         raise ExportError(f"axes must be one of {sorted(_TRC_AXES)}, got {axes!r}")
     tr = _as_trajectories(tracks)

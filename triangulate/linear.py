@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib import Rig, undistort_normalized
+from calib import Rig
 from triangulate.views import (
     RigArrays,
     TriangulationInputError,
@@ -329,11 +329,6 @@ _GN_TOL_M = 1e-7  # Gauss-Newton stop: _gauss_newton's default
 _PER_POINT_STOP = False  # the kernel's Gauss-Newton stop test: per block, as numpy (False), or per point
 
 
-def _kernel_cams(cams: RigArrays) -> np.ndarray:
-    """(n_cams, 21) float: the kernel's camera parameters (:attr:`RigArrays.kernel_params`)."""
-    return cams.kernel_params
-
-
 def _sigma_shape_error(sigma_px, n_cams, n):
     return TriangulationInputError(
         f"sigma_px must be a scalar or of shape {(n_cams, n)}, got {np.shape(sigma_px)}")
@@ -352,7 +347,7 @@ def _solve_compiled(cams, p, sigma_px, refine, iterations, robust, threshold_px,
     Returns points, rms, n_views, used, residuals, covariance, status, the
     number of points not ok and of those seen by fewer than 2 cameras.
     """
-    par = _kernel_cams(cams)
+    par = cams.kernel_params
     p = np.ascontiguousarray(p)  # (check_points2d keeps the input's layout)
     n_cams, n = p.shape[:2]
     sig = np.asarray(sigma_px, dtype=np.float64)
@@ -366,17 +361,7 @@ def _solve_compiled(cams, p, sigma_px, refine, iterations, robust, threshold_px,
                 raise _sigma_shape_error(sigma_px, n_cams, n) from None
         sig = np.ascontiguousarray(sig)
     thr = float(threshold_px) if threshold_px > 0 else np.nan  # (a TypeError as the numpy path's)
-    if nrm is None:
-        nrm = np.empty((n_cams, n, 2))
-        slow = np.empty((n_cams, n), dtype=bool)
-        if _solve.undistort(par, p, nrm, slow):  # as undistort_normalized_fast: the slow ones again
-            c, i = np.nonzero(slow)
-            K = cams.K[c]
-            xd = np.column_stack([(p[c, i, 0] - K[:, 0, 2]) / K[:, 0, 0],
-                                  (p[c, i, 1] - K[:, 1, 2]) / K[:, 1, 1]])
-            nrm[c, i] = undistort_normalized(xd, cams.dist[:, c, 0])
-    else:
-        nrm = np.ascontiguousarray(nrm, dtype=np.float64)
+    nrm = undistort_views(cams, p) if nrm is None else np.ascontiguousarray(nrm, dtype=np.float64)
     X = np.empty((n, 3))
     rms = np.empty(n)
     n_views = np.empty(n, dtype=np.int64)

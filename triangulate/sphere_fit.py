@@ -312,22 +312,21 @@ def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray
 
 
 def _candidate_views(rig: Rig, detections: pd.DataFrame, points: pd.DataFrame, groups: dict,
-                     reach_px: float = 1.0) -> np.ndarray:
+                     proj: np.ndarray, reach_px: float = 1.0) -> np.ndarray:
     """The blob of every camera at each point's projection: (n_points, n_cams) row positions, -1 none.
 
     The blobs the point was triangulated from, and in the other cameras the
     blob with a centre (either hypothesis) within ``reach_px`` of the
     projection that no other point uses and that does not look like two
     merged markers: the views the robust steps dropped as inconsistent are
-    the partly hidden ones, which the model explains.
+    the partly hidden ones, which the model explains. ``proj`` (n_cams,
+    n_points, 2) px: the points' projections.
     """
     used = points[[f"blob_{c}" for c in rig.names]].to_numpy(np.int64).copy()
     taken = np.zeros(len(detections) + 1, bool)
     taken[used[used >= 0]] = True
     if "merged" in detections:
         taken[:-1] |= detections["merged"].to_numpy(bool)
-    X = points[["x", "y", "z"]].to_numpy(np.float64)
-    proj = rig.project(X)  # (n_cams, n_points, 2) px
     xy = detections[["x", "y"]].to_numpy(np.float64)
     xy_alt = detections[["x_alt", "y_alt"]].to_numpy(np.float64) if "x_alt" in detections else xy
     pf = points["frame"].to_numpy(np.int64)
@@ -411,17 +410,16 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
     camera = detections["camera"].to_numpy(object)
     # Each image's rows (positions in the table), found once: (frame, camera) -> positions.
     groups = pd.DataFrame({"frame": frame, "camera": camera}).groupby(["frame", "camera"], sort=False).indices
-    rows = _candidate_views(rig, detections, points, groups)
+    xyz = out[["x", "y", "z"]].to_numpy(float).copy()
+    proj = rig.project(xyz)  # (n_cams, n_points, 2) px
+    rows = _candidate_views(rig, detections, points, groups, proj)
     occ = detections["occluded"].to_numpy(bool)
     if select is None:
         select = ((rows >= 0) & occ[np.maximum(rows, 0)]).any(axis=1)
     blob_cache: dict = {}  # the blobs of the images of the current frame (points come frame by frame)
     # Where each sphere's image can be: its projection, and its radius plus 1.5 px (the fit moves it less).
-    X_all = points[["x", "y", "z"]].to_numpy(np.float64)
-    proj = rig.project(X_all)  # (n_cams, n_points, 2) px
-    dist = np.stack([np.linalg.norm(X_all - cam.center, axis=1) for cam in rig])
+    dist = np.linalg.norm(xyz[None] - cams.centers[:, None], axis=2)  # (n_cams, n_points) m
     reach = cams.focal[:, None] * radius_m / dist + 1.5
-    xyz = out[["x", "y", "z"]].to_numpy(float).copy()
     point_frame = points["frame"].to_numpy(np.int64)
     n_fit = 0
     for p in np.flatnonzero(select):

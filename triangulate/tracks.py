@@ -133,13 +133,14 @@ def _check_points(points: pd.DataFrame, need: Sequence[str] = ("frame", *_XYZ)) 
         raise TrackingError(f"points table's frame column must hold integers, got dtype {frame.dtype}")
 
 
-def _rate(rate_hz: float) -> float:
+def _rate(rate_hz: float, error: type[ValueError] = TrackingError) -> float:
+    """``rate_hz`` as a positive finite float, or ``error`` naming it."""
     try:
         r = float(rate_hz)
     except (TypeError, ValueError):
         r = np.nan
     if not (np.isfinite(r) and r > 0):
-        raise TrackingError(f"rate_hz must be positive and finite, got {rate_hz!r}")
+        raise error(f"rate_hz must be positive and finite, got {rate_hz!r}")
     return r
 
 

@@ -300,10 +300,28 @@ def undistort_views(cams: RigArrays, points2d: np.ndarray) -> np.ndarray:
     (n_cams, N, 2) float
         ``(X/Z, Y/Z)``; NaN where unseen or where the undistortion does not converge.
     """
+    if _solve is not None and points2d.size:
+        p = np.ascontiguousarray(points2d, dtype=np.float64)
+        out = np.empty(p.shape)
+        slow = np.empty(p.shape[:2], dtype=bool)
+        if _solve.undistort(cams.kernel_params, p, out, slow):
+            c, i = np.nonzero(slow)
+            out[c, i] = _undistort_again(cams, c, p[c, i])
+        return out
     K = cams.K
     xd = (points2d[..., 0] - K[:, 0, 2, None]) / K[:, 0, 0, None]
     yd = (points2d[..., 1] - K[:, 1, 2, None]) / K[:, 1, 1, None]
     return undistort_normalized_fast(np.stack([xd, yd], axis=-1), cams.dist)
+
+
+def _undistort_again(cams: RigArrays, cam: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """The kernel's unconverged observations by :func:`calib.undistort_normalized` (NaN if it fails too).
+
+    ``cam`` (M,) int, ``xy`` (M, 2) px; as :func:`undistort_normalized_fast` does for its own.
+    """
+    K = np.take(cams.K, cam, axis=0)
+    xd = np.column_stack([(xy[:, 0] - K[:, 0, 2]) / K[:, 0, 0], (xy[:, 1] - K[:, 1, 2]) / K[:, 1, 1]])
+    return undistort_normalized(xd, cams.dist[:, cam, 0])
 
 
 def undistort_rows(cams: RigArrays, cam: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -327,11 +345,8 @@ def undistort_rows(cams: RigArrays, cam: np.ndarray, xy: np.ndarray) -> np.ndarr
         out = np.empty((len(cam_i), 2))
         slow = np.empty(len(cam_i), dtype=np.uint8)
         if _solve.undistort_rows(cams.kernel_params, cam_i, xy_c, out, slow):
-            i = np.flatnonzero(slow)  # as undistort_normalized_fast: these again, converged or NaN
-            K = np.take(cams.K, cam_i[i], axis=0)
-            xd = np.column_stack([(xy_c[i, 0] - K[:, 0, 2]) / K[:, 0, 0],
-                                  (xy_c[i, 1] - K[:, 1, 2]) / K[:, 1, 1]])
-            out[i] = undistort_normalized(xd, cams.dist[:, cam_i[i], 0])
+            i = np.flatnonzero(slow)
+            out[i] = _undistort_again(cams, cam_i[i], xy_c[i])
         return out
     K = np.take(cams.K, cam, axis=0)
     xd = (xy[:, 0] - K[:, 0, 2]) / K[:, 0, 0]

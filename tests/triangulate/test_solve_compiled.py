@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from calib import Rig
 from datasets.rigs import default_studio
-from triangulate import TriangulationInputError, linear, rig_arrays, triangulate_full
+from triangulate import TriangulationInputError, linear, rig_arrays, triangulate_full, views
 from triangulate.views import undistort_rows, undistort_views
 
 pytest.importorskip("triangulate._solve")
@@ -32,12 +32,18 @@ def _volume_points(rng, n):
     return np.column_stack([r * np.cos(a), r * np.sin(a), rng.uniform(0.1, 2.0, n)])
 
 
+def _numpy_only(m):
+    """Switch the kernel off (triangulation and undistortion), as on an install without it."""
+    m.setattr(linear, "_solve", None)
+    m.setattr(views, "_solve", None)
+
+
 def _both(monkeypatch, rig, p, **options):
     """(kernel, numpy) results of triangulate_full on the same input."""
     assert linear._solve is not None
     kernel = triangulate_full(rig, p, **options)
     with monkeypatch.context() as m:
-        m.setattr(linear, "_solve", None)
+        _numpy_only(m)
         reference = triangulate_full(rig, p, **options)
     return kernel, reference
 
@@ -107,7 +113,9 @@ def test_strong_lens_rig_undistortion_and_exact_recovery(monkeypatch):
     rng = np.random.default_rng(2)
     X, p = _observe(STRONG, rng, 500, hide=0.2)
     cams = rig_arrays(STRONG)
-    nrm = undistort_views(cams, p)
+    with monkeypatch.context() as m:
+        _numpy_only(m)
+        nrm = undistort_views(cams, p)
     a, b = _both(monkeypatch, STRONG, p)
     _assert_same(a, b)
     ok = np.isfinite(nrm[..., 0]).sum(axis=0) >= 2
@@ -115,14 +123,14 @@ def test_strong_lens_rig_undistortion_and_exact_recovery(monkeypatch):
     # The kernel's own undistortion (three Newton steps, then the slow path) is the numpy one.
     out = np.empty_like(p)
     slow = np.empty(p.shape[:2], dtype=bool)
-    linear._solve.undistort(linear._kernel_cams(cams), p, out, slow)
+    linear._solve.undistort(cams.kernel_params, p, out, slow)
     fine = ~slow
     np.testing.assert_allclose(out[fine], nrm[fine], rtol=0, atol=1e-14)
     # An extreme lens where three steps do not reach 1e-12: the slow path recomputes those views.
     wild = Rig([c.replace(dist=[0.9, -0.6, 0.05, 0.05, 0.5]) for c in RIG.cameras])
     Xw, pw = _observe(wild, rng, 300)
     slow = np.empty(pw.shape[:2], dtype=bool)
-    linear._solve.undistort(linear._kernel_cams(rig_arrays(wild)), pw, np.empty_like(pw), slow)
+    linear._solve.undistort(rig_arrays(wild).kernel_params, pw, np.empty_like(pw), slow)
     assert slow.any()
     a, b = _both(monkeypatch, wild, pw)
     _assert_same(a, b)
@@ -130,8 +138,6 @@ def test_strong_lens_rig_undistortion_and_exact_recovery(monkeypatch):
 
 def test_undistort_rows_of_mixed_cameras_is_the_numpy_one(monkeypatch):
     """The kernel's undistortion of observations of mixed cameras (triangulate.views.undistort_rows)."""
-    import triangulate.views as views
-
     rng = np.random.default_rng(7)
     for rig in (RIG, STRONG):  # through undistort_rows: the kernel, its slow rows again, as numpy
         cams = rig_arrays(rig)
@@ -152,7 +158,7 @@ def test_undistort_rows_of_mixed_cameras_is_the_numpy_one(monkeypatch):
         xy = p[cam, rng.integers(0, 100, 333)]
         out = np.empty((333, 2))
         slow = np.empty(333, dtype=bool)
-        n_slow = linear._solve.undistort_rows(linear._kernel_cams(cams), cam.astype(np.int64), xy, out, slow)
+        n_slow = linear._solve.undistort_rows(cams.kernel_params, cam.astype(np.int64), xy, out, slow)
         assert n_slow == slow.sum()
         ref = undistort_rows(cams, cam, xy)
         np.testing.assert_allclose(out[~slow], ref[~slow], rtol=0, atol=1e-14)
@@ -163,7 +169,7 @@ def test_undistort_rows_of_mixed_cameras_is_the_numpy_one(monkeypatch):
             assert np.abs(camera.normalized_to_pixels(out[mine]) - xy[mine]).max() < 1e-6
     far = np.full(333, 99, dtype=np.int64)
     with pytest.raises(ValueError, match="camera index"):
-        linear._solve.undistort_rows(linear._kernel_cams(cams), far, xy, out, slow)
+        linear._solve.undistort_rows(cams.kernel_params, far, xy, out, slow)
 
 
 @pytest.mark.parametrize("refine", [True, False])
@@ -232,7 +238,7 @@ def test_bad_input_is_refused_as_by_numpy(monkeypatch):
         with pytest.raises(TriangulationInputError, match=match):
             triangulate_full(RIG, p, **options)
         with monkeypatch.context() as m, pytest.raises(TriangulationInputError, match=match):
-            m.setattr(linear, "_solve", None)
+            _numpy_only(m)
             triangulate_full(RIG, p, **options)
     a, b = _both(monkeypatch, RIG, np.zeros((8, 0, 2)), sigma_px=-1.0)  # nothing to weigh: no error
     _assert_same(a, b)
@@ -263,7 +269,7 @@ def test_a_view_behind_its_camera_does_not_hide_an_outlier(monkeypatch, kernel):
     """A point behind one camera that has a blob at its mirror image (the DLT rows cannot tell)
     and an outlier view: the outlier is still found (the view behind has no weight)."""
     if not kernel:
-        monkeypatch.setattr(linear, "_solve", None)
+        _numpy_only(monkeypatch)
     rig = RIG
     C0 = rig[0].center
     X = C0 + 0.6 * (C0 - np.array([0.0, 0.0, 1.0])) / np.linalg.norm(C0 - np.array([0.0, 0.0, 1.0]))
