@@ -15,11 +15,12 @@ import cv2
 import numpy as np
 
 from calib.camera import Camera
+from mocap.errors import MocapError
 
 __all__ = ["BoardError", "BoardReport", "Chessboard", "Charuco", "calibrate_intrinsics"]
 
 
-class BoardError(ValueError):
+class BoardError(MocapError):
     """The board or the images cannot give a calibration."""
 
 

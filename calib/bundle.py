@@ -25,6 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from calib.camera import Camera
+from mocap.errors import MocapError
 
 __all__ = ["INTRINSIC_NAMES", "BundleError", "BundleOptions", "BundleResult", "bundle_adjust",
            "wand_markers", "wand_residuals"]
@@ -37,7 +38,7 @@ INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 _CAM0, _INTR0, _WAND0 = 0, 1_000, 10_000  # gtsam keys: cameras, intrinsic groups, wand frames
 
 
-class BundleError(ValueError):
+class BundleError(MocapError):
     """The bundle adjustment cannot run on the input given."""
 
 

@@ -31,6 +31,7 @@ from calib.initialise import (
 )
 from calib.rig import Rig
 from calib.wand import Coverage, Wand, coverage
+from mocap.errors import MocapError
 
 __all__ = ["CalibrationError", "CalibrationOptions", "CalibrationReport", "calibrate_take",
            "calibrate_wand", "triangulate_wand"]
@@ -38,7 +39,7 @@ __all__ = ["CalibrationError", "CalibrationOptions", "CalibrationReport", "calib
 log = logging.getLogger(__name__)
 
 
-class CalibrationError(ValueError):
+class CalibrationError(MocapError):
     """The calibration cannot be made, or would be wrong, from the input given."""
 
 

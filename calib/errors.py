@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from mocap.errors import MocapError
+
 __all__ = ["CameraModelError", "RigFileError"]
 
 
-class CameraModelError(ValueError):
+class CameraModelError(MocapError):
     """A camera's parameters are invalid (the message names the camera and field)."""
 
 

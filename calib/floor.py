@@ -25,6 +25,7 @@ import numpy as np
 
 from calib.initialise import triangulate_normalised
 from calib.rig import Rig
+from mocap.errors import MocapError
 
 __all__ = ["FloorError", "FloorResult", "LFrame", "align_to_floor", "find_points",
            "fit_lframe", "transform_rig"]
@@ -32,7 +33,7 @@ __all__ = ["FloorError", "FloorResult", "LFrame", "align_to_floor", "find_points
 log = logging.getLogger(__name__)
 
 
-class FloorError(ValueError):
+class FloorError(MocapError):
     """The L-frame cannot be found, does not fit, or the aligned world is implausible."""
 
 

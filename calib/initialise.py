@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from calib.camera import Camera
+from mocap.errors import MocapError
 
 __all__ = ["InitialisationError", "Initialisation", "fit_wand_poses", "initialise",
            "is_symmetric", "normalise_observations", "orient_by_reprojection",
@@ -42,7 +43,7 @@ __all__ = ["InitialisationError", "Initialisation", "fit_wand_poses", "initialis
 log = logging.getLogger(__name__)
 
 
-class InitialisationError(ValueError):
+class InitialisationError(MocapError):
     """No initial calibration can be found from the observations given."""
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from calib.calibrate import CalibrationReport
-from calib.files import write_atomic
 from calib.rig import Rig
+from mocap.files import write_atomic
 
 __all__ = ["coverage_figure", "report_markdown", "write_report"]
 

@@ -23,7 +23,8 @@ import numpy as np
 
 from calib.camera import Camera
 from calib.errors import CameraModelError, RigFileError
-from calib.files import write_atomic
+from mocap.errors import MocapKeyError
+from mocap.files import write_atomic
 
 __all__ = ["Rig"]
 
@@ -82,7 +83,7 @@ class Rig:
             for c in self.cameras:
                 if c.name == key:
                     return c
-            raise KeyError(f"no camera named {key!r} in the rig (cameras: {self.names})")
+            raise MocapKeyError(f"no camera named {key!r} in the rig (cameras: {self.names})")
         return self.cameras[key]
 
     def __contains__(self, name: object) -> bool:
@@ -98,7 +99,7 @@ class Rig:
         for i, c in enumerate(self.cameras):
             if c.name == name:
                 return i
-        raise KeyError(f"no camera named {name!r} in the rig (cameras: {self.names})")
+        raise MocapKeyError(f"no camera named {name!r} in the rig (cameras: {self.names})")
 
     def project(self, points3d: np.ndarray) -> np.ndarray:
         """Project world points into every camera.

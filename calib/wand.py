@@ -15,13 +15,15 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from mocap.errors import MocapError
+
 if TYPE_CHECKING:
     import pandas as pd
 
 __all__ = ["Coverage", "Wand", "WandError", "coverage", "wand_observations"]
 
 
-class WandError(ValueError):
+class WandError(MocapError):
     """The wand's geometry or observations are invalid."""
 
 

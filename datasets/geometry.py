@@ -13,6 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
+from datasets.errors import SceneError
+
 __all__ = [
     "CylinderOccluder",
     "DiscOccluder",
@@ -60,7 +62,7 @@ class Occluder(Protocol):
 def _vec(v, name: str, shape=(3,)) -> np.ndarray:
     a = np.asarray(v, dtype=np.float64)
     if a.shape != shape or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be a finite array of shape {shape}, got {np.shape(v)}")
+        raise SceneError(f"{name} must be a finite array of shape {shape}, got {np.shape(v)}")
     a = a.copy()
     a.setflags(write=False)
     return a
@@ -69,7 +71,7 @@ def _vec(v, name: str, shape=(3,)) -> np.ndarray:
 def _positive(x: float, name: str) -> float:
     x = float(x)
     if not (x > 0 and np.isfinite(x)):
-        raise ValueError(f"{name} must be positive and finite, got {x}")
+        raise SceneError(f"{name} must be positive and finite, got {x}")
     return x
 
 
@@ -103,7 +105,7 @@ class RectOccluder:
             object.__setattr__(self, name, _vec(getattr(self, name), name))
         lu, lv = np.linalg.norm(self.half_u), np.linalg.norm(self.half_v)
         if lu == 0 or lv == 0 or abs(self.half_u @ self.half_v) > 1e-9 * lu * lv:
-            raise ValueError("RectOccluder: half_u and half_v must be non-zero and perpendicular")
+            raise SceneError("RectOccluder: half_u and half_v must be non-zero and perpendicular")
 
     def hit_distance(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """See :meth:`Occluder.hit_distance`."""
@@ -141,7 +143,7 @@ class DiscOccluder:
         object.__setattr__(self, "center", _vec(self.center, "center"))
         n = _vec(self.normal, "normal")
         if np.linalg.norm(n) == 0:
-            raise ValueError("DiscOccluder: normal must be non-zero")
+            raise SceneError("DiscOccluder: normal must be non-zero")
         object.__setattr__(self, "normal", _vec(n / np.linalg.norm(n), "normal"))
         object.__setattr__(self, "radius_m", _positive(self.radius_m, "radius_m"))
 
@@ -209,7 +211,7 @@ class CylinderOccluder:
         object.__setattr__(self, "p1", _vec(self.p1, "p1"))
         object.__setattr__(self, "radius_m", _positive(self.radius_m, "radius_m"))
         if np.linalg.norm(self.p1 - self.p0) == 0:
-            raise ValueError("CylinderOccluder: p0 and p1 must differ")
+            raise SceneError("CylinderOccluder: p0 and p1 must differ")
 
     def hit_distance(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """See :meth:`Occluder.hit_distance`."""
@@ -359,7 +361,7 @@ class SceneFrame:
         n = len(pos)
         rad = np.broadcast_to(np.asarray(self.radius_m, dtype=np.float64), (n,)).copy()
         if np.any(~(rad > 0)):
-            raise ValueError("SceneFrame: every marker radius must be positive")
+            raise SceneError("SceneFrame: every marker radius must be positive")
         axis = (np.zeros((n, 3)) if self.tape_axis is None
                 else np.asarray(self.tape_axis, dtype=np.float64).reshape(n, 3))
         cos = (np.zeros(n) if self.tape_cos is None
@@ -367,7 +369,7 @@ class SceneFrame:
         ids = (np.arange(n) if self.marker_ids is None
                else np.asarray(self.marker_ids, dtype=np.int64).reshape(n))
         if self.labels and len(self.labels) != n:
-            raise ValueError(f"SceneFrame: {len(self.labels)} labels for {n} markers")
+            raise SceneError(f"SceneFrame: {len(self.labels)} labels for {n} markers")
         object.__setattr__(self, "positions", pos)
         object.__setattr__(self, "radius_m", rad)
         object.__setattr__(self, "tape_axis", axis)

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from calib.camera import Camera
+from datasets.errors import SceneError
 from datasets.geometry import SceneFrame
 from datasets.raycast import box_pixels, cast_markers, marker_boxes
 from datasets.sensor import Sensor
@@ -85,13 +86,13 @@ class Optics:
 
     def __post_init__(self) -> None:
         if int(self.samples) != self.samples or self.samples < 1:
-            raise ValueError(f"Optics.samples must be a positive integer, got {self.samples}")
+            raise SceneError(f"Optics.samples must be a positive integer, got {self.samples}")
         if not (self.psf_sigma_px >= 0 and np.isfinite(self.psf_sigma_px)):
-            raise ValueError(f"Optics.psf_sigma_px must be >= 0, got {self.psf_sigma_px}")
+            raise SceneError(f"Optics.psf_sigma_px must be >= 0, got {self.psf_sigma_px}")
         if int(self.refine) != self.refine or self.refine < 1:
-            raise ValueError(f"Optics.refine must be a positive integer, got {self.refine}")
+            raise SceneError(f"Optics.refine must be a positive integer, got {self.refine}")
         if not (self.limb_exponent >= 0 and np.isfinite(self.limb_exponent)):
-            raise ValueError(f"Optics.limb_exponent must be >= 0, got {self.limb_exponent}")
+            raise SceneError(f"Optics.limb_exponent must be >= 0, got {self.limb_exponent}")
 
     @property
     def pad_px(self) -> int:

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from calib import Rig
+from datasets.errors import SceneError
 from datasets.geometry import SceneFrame
 from datasets.render import Extras, Optics
 from datasets.rigs import STUDY_CAMERA_HEIGHT_M, default_studio, study_rig
@@ -245,9 +246,9 @@ def calibration_scene(n_frames: int = 2000, seed: int = 0, wand: str = "bar",
         has left the volume by then.
     """
     if wand not in ("bar", "three"):
-        raise ValueError(f"wand must be 'bar' or 'three', got {wand!r}")
+        raise SceneError(f"wand must be 'bar' or 'three', got {wand!r}")
     if n_frames < 1:
-        raise ValueError(f"n_frames must be positive, got {n_frames}")
+        raise SceneError(f"n_frames must be positive, got {n_frames}")
     rng = np.random.default_rng(seed)
     offsets = BAR_OFFSETS_M if wand == "bar" else THREE_WAND_OFFSETS_M
     n_w = len(offsets)
@@ -291,5 +292,5 @@ SCENES = {"study": study_scene, "bar": bar_scene, "calibration": calibration_sce
 def make_scene(name: str, **kwargs) -> SceneTake:
     """Build a scene by name (see :data:`SCENES`) with its keyword arguments."""
     if name not in SCENES:
-        raise ValueError(f"unknown scene {name!r}; choose one of {sorted(SCENES)}")
+        raise SceneError(f"unknown scene {name!r}; choose one of {sorted(SCENES)}")
     return SCENES[name](**kwargs)

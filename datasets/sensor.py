@@ -19,6 +19,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from datasets.errors import SceneError
+
 __all__ = ["Sensor"]
 
 _BANK_CACHE: dict[tuple, np.ndarray] = {}
@@ -62,15 +64,15 @@ class Sensor:
 
     def __post_init__(self) -> None:
         if self.bit_depth not in (8, 10, 12, 16):
-            raise ValueError(f"Sensor.bit_depth must be 8, 10, 12 or 16, got {self.bit_depth}")
+            raise SceneError(f"Sensor.bit_depth must be 8, 10, 12 or 16, got {self.bit_depth}")
         for name in ("full_well_e", "marker_peak_e", "reference_distance_m"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"Sensor.{name} must be positive, got {v}")
+                raise SceneError(f"Sensor.{name} must be positive, got {v}")
         for name in ("read_noise_e", "background_e", "black_level_dn"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"Sensor.{name} must be non-negative, got {v}")
+                raise SceneError(f"Sensor.{name} must be non-negative, got {v}")
 
     @property
     def max_dn(self) -> int:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from datasets.errors import SceneError
+
 __all__ = ["SilhouetteEllipse", "perspective_offset_px", "silhouette_boundary", "silhouette_ellipse"]
 
 
@@ -46,7 +48,7 @@ def _check(centers_cam: np.ndarray, radius_m: np.ndarray):
     R = np.broadcast_to(np.asarray(radius_m, dtype=np.float64), (len(C),))
     dist = np.linalg.norm(C, axis=1)
     if np.any(~(dist > R)):
-        raise ValueError("silhouette: the camera centre lies inside or on a sphere")
+        raise SceneError("silhouette: the camera centre lies inside or on a sphere")
     return C, R, dist
 
 

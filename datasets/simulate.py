@@ -10,9 +10,11 @@ from typing import Iterator
 import numpy as np
 import pandas as pd
 
+from datasets.errors import SceneError
 from datasets.render import TRUTH2D_COLUMNS, render_view
 from datasets.scenes import SceneTake, make_scene
 from datasets.takes import Take, write_take
+from mocap.errors import MocapKeyError
 
 __all__ = ["FRAME_ARGUMENT", "SimulatedTake", "build_scene", "default_workers", "frame_rng",
            "render_frames", "simulate", "simulated_take", "summarise_truth"]
@@ -38,10 +40,10 @@ def build_scene(scene_name: str, frames: int | None, seed: int, **scene_kwargs) 
         For an unknown scene or fewer than one frame.
     """
     if scene_name not in FRAME_ARGUMENT:
-        raise ValueError(f"unknown scene {scene_name!r}; choose one of {sorted(FRAME_ARGUMENT)}")
+        raise SceneError(f"unknown scene {scene_name!r}; choose one of {sorted(FRAME_ARGUMENT)}")
     if frames is not None:
         if frames < 1:
-            raise ValueError(f"frames must be at least 1, got {frames}")
+            raise SceneError(f"frames must be at least 1, got {frames}")
         scene_kwargs[FRAME_ARGUMENT[scene_name]] = frames
     return make_scene(scene_name, seed=seed, **scene_kwargs)
 
@@ -177,7 +179,7 @@ def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = No
                   labels=list(scene.labels))
     workers = default_workers() if workers is None else int(workers)
     if workers < 1:
-        raise ValueError(f"workers must be at least 1, got {workers}")
+        raise SceneError(f"workers must be at least 1, got {workers}")
     n = len(scene.frames)
     if workers > 1 and n > 1:
         frames_iter = _frames_in_parallel(scene, seed, min(workers, n), rows)
@@ -228,9 +230,9 @@ class SimulatedTake:
 
     def _check(self, camera: str, frame: int) -> int:
         if camera not in self.rig:
-            raise KeyError(f"no camera {camera!r} in the take (cameras: {self.cameras})")
+            raise MocapKeyError(f"no camera {camera!r} in the take (cameras: {self.cameras})")
         if not (isinstance(frame, (int, np.integer)) and 0 <= frame < len(self.frames)):
-            raise KeyError(f"no frame {frame!r} in the take (frames 0..{len(self.frames) - 1})")
+            raise MocapKeyError(f"no frame {frame!r} in the take (frames 0..{len(self.frames) - 1})")
         return self.rig.index(camera)
 
     def image(self, camera: str, frame: int) -> np.ndarray:

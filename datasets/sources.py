@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from calib.rig import Rig
+from mocap.errors import MocapError
 
 __all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "ImageFiles", "TakeError", "Videos",
            "open_plain_folder", "open_videos", "read_image"]
@@ -30,7 +31,7 @@ _EXPECTED = (
 )
 
 
-class TakeError(ValueError):
+class TakeError(MocapError):
     """A take, image folder or video is invalid (the message names the input)."""
 
 

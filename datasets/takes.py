@@ -38,6 +38,7 @@ from datasets.sources import (
     open_plain_folder,
     open_videos,
 )
+from mocap.errors import MocapKeyError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -118,7 +119,7 @@ class Take:
 
     def _check_camera(self, camera: str) -> None:
         if camera not in self.cameras:
-            raise KeyError(f"no camera {camera!r} in take {self.path} (cameras: {self.cameras})")
+            raise MocapKeyError(f"no camera {camera!r} in take {self.path} (cameras: {self.cameras})")
 
     def image(self, camera: str, frame: int) -> np.ndarray:
         """Read one image.
@@ -142,7 +143,7 @@ class Take:
         self._check_camera(camera)
         i = bisect_left(self.frames, frame)
         if i == len(self.frames) or self.frames[i] != frame:
-            raise KeyError(f"no frame {frame!r} in take {self.path} ({len(self)} frames, "
+            raise MocapKeyError(f"no frame {frame!r} in take {self.path} ({len(self)} frames, "
                            f"{self.frames[0]}..{self.frames[-1]})")
         return self._source.read(camera, int(frame))
 

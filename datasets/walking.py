@@ -25,6 +25,7 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from datasets.geometry import CylinderOccluder, SceneFrame, SphereOccluder
+from mocap.errors import MocapError
 
 __all__ = [
     "MarkerDataError",
@@ -64,7 +65,7 @@ _SEGMENTS = (
 )
 
 
-class MarkerDataError(ValueError):
+class MarkerDataError(MocapError):
     """Marker data (a C3D file, a trajectory, a rate) that cannot be used."""
 
 

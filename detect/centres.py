@@ -12,6 +12,8 @@ from typing import Callable
 
 import numpy as np
 
+from detect.errors import DetectionInputError
+
 __all__ = ["ESTIMATORS", "Centres", "get_estimator", "register"]
 
 _REGISTRY: dict[str, Callable] = {}
@@ -66,7 +68,7 @@ def register(name: str) -> Callable[[Callable], Callable]:
 
     def wrap(fn: Callable) -> Callable:
         if name in _REGISTRY:
-            raise ValueError(f"estimator {name!r} is already registered")
+            raise DetectionInputError(f"estimator {name!r} is already registered")
         _REGISTRY[name] = fn
         ESTIMATORS.append(name)
         return fn

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from mocap.errors import MocapError
+
 __all__ = ["DetectionInputError"]
 
 
-class DetectionInputError(ValueError):
+class DetectionInputError(MocapError):
     """An image or an option given to the detector is invalid (the message says which)."""

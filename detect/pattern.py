@@ -73,7 +73,7 @@ def cross_ratio(points: np.ndarray) -> np.ndarray:
     """
     p = np.asarray(points, dtype=float)
     if p.ndim < 2 or p.shape[-2] != 4:
-        raise ValueError(f"cross_ratio needs points of shape (..., 4, D), got {p.shape}")
+        raise DetectionInputError(f"cross_ratio needs points of shape (..., 4, D), got {p.shape}")
 
     def d(i: int, j: int) -> np.ndarray:
         return np.linalg.norm(p[..., i, :] - p[..., j, :], axis=-1)
@@ -102,7 +102,7 @@ def order_collinear(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     p = np.asarray(points, dtype=float)
     if p.ndim < 2:
-        raise ValueError(f"order_collinear needs points of shape (..., n, D), got {p.shape}")
+        raise DetectionInputError(f"order_collinear needs points of shape (..., n, D), got {p.shape}")
     centred = p - p.mean(axis=-2, keepdims=True)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     direction = vt[..., 0, :]                                   # (..., D)

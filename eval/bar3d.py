@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from eval.stats import summarise
+from mocap.errors import MocapError
 
 __all__ = ["BAR_METRIC_COLUMNS", "Bar3DInputError", "BarMetrics", "bar_metrics", "summarise_bar"]
 
@@ -31,7 +32,7 @@ BAR_METRIC_COLUMNS = ("cross_ratio", "cross_ratio_error", "length_error_mm", "st
 """Per-frame scalar metrics of :meth:`BarMetrics.table` (besides the pair distances)."""
 
 
-class Bar3DInputError(ValueError):
+class Bar3DInputError(MocapError):
     """Triangulated bar points or offsets are invalid (the message names them)."""
 
 

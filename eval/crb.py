@@ -43,6 +43,7 @@ from calib.camera import Camera
 from datasets.geometry import SceneFrame
 from datasets.render import Optics, render_signal
 from datasets.sensor import Sensor
+from mocap.errors import MocapError
 
 __all__ = ["CRB", "CRBInputError", "centre_crb", "fisher_information", "pixel_variance_dn2"]
 
@@ -54,7 +55,7 @@ CRB_PARAMS = ("x", "y", "amplitude", "background", "radius")
 _NEGLIGIBLE_E = 1e-3  # expected signal below which a pixel is not the marker's, electrons
 
 
-class CRBInputError(ValueError):
+class CRBInputError(MocapError):
     """An input to the bound is invalid (the message names it)."""
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.files import atomic_path
 from eval.crossratio_study import SETS, TRUE_CR, StudyResult
+from mocap.files import atomic_path
 
 __all__ = ["histograms", "sensitivity_figure", "spacing_figure", "truth_figure"]
 

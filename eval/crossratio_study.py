@@ -49,6 +49,7 @@ from eval.sensitivity import (
     spacing_study,
 )
 from eval.stats import bootstrap_spread_test, f_test, holm, pitman_morgan_test, summarise
+from mocap.errors import MocapError
 
 __all__ = ["BASELINE", "SETS", "TRUE_CR", "StudyInputError", "StudyResult", "run_study"]
 
@@ -64,7 +65,7 @@ SET_DISTANCE_M = {"3m": 3.0, "3m_taped": 3.0, "6m": 6.0, "6m_taped": 6.0}
 SENSITIVITY_SIGMAS_PX = np.r_[0.0, np.geomspace(0.002, 1.5, 18)]
 
 
-class StudyInputError(ValueError):
+class StudyInputError(MocapError):
     """An argument of the study is invalid (the message names it)."""
 
 

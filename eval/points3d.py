@@ -20,7 +20,13 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["PointErrors", "cameras_seeing", "match_points", "summarise_points"]
+from mocap.errors import MocapError
+
+__all__ = ["PointErrors", "PointsInputError", "cameras_seeing", "match_points", "summarise_points"]
+
+
+class PointsInputError(MocapError):
+    """A points or truth table cannot be matched (a column missing, a bad distance)."""
 
 
 def match_points(points: pd.DataFrame, truth3d: pd.DataFrame, max_distance_m: float = 0.02
@@ -47,11 +53,11 @@ def match_points(points: pd.DataFrame, truth3d: pd.DataFrame, max_distance_m: fl
         marker.
     """
     if not max_distance_m > 0:
-        raise ValueError(f"max_distance_m must be positive, got {max_distance_m!r}")
+        raise PointsInputError(f"max_distance_m must be positive, got {max_distance_m!r}")
     for name, table in (("points", points), ("truth3d", truth3d)):
         missing = {"frame", "x", "y", "z"} - set(table.columns)
         if missing:
-            raise ValueError(f"{name} lacks columns {sorted(missing)}")
+            raise PointsInputError(f"{name} lacks columns {sorted(missing)}")
     truth = truth3d.reset_index(drop=True).rename(columns={"x": "x_true", "y": "y_true",
                                                           "z": "z_true"})
     row_of = np.full(len(truth), -1, np.int64)

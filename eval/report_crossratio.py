@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from calib.files import write_atomic
 from eval.crossratio_figures import histograms, sensitivity_figure, spacing_figure, truth_figure
 from eval.crossratio_study import BASELINE, SET_DISTANCE_M, SETS, TRUE_CR, StudyResult
+from mocap.files import write_atomic
 
 __all__ = ["STUDY_FIGURES", "headline_table", "write_report"]
 

@@ -25,12 +25,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.camera import Camera
+from mocap.errors import MocapError
 
 __all__ = ["SensitivityCurve", "SensitivityInputError", "SpacingStudy", "bar_image_points",
            "cr_gradient_1d", "cr_std_curve", "mm_per_px", "position_std_px", "spacing_study"]
 
 
-class SensitivityInputError(ValueError):
+class SensitivityInputError(MocapError):
     """An input to the sensitivity study is invalid (the message names it)."""
 
 

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats as sps
 
+from mocap.errors import MocapError
+
 __all__ = [
     "SpreadTest",
     "StatsInputError",
@@ -38,7 +40,7 @@ __all__ = [
 ]
 
 
-class StatsInputError(ValueError):
+class StatsInputError(MocapError):
     """A sample or option given to a statistic is invalid (the message names it)."""
 
 

@@ -34,7 +34,7 @@ def _marker_set(name: str):
 
 
 def _read_detections(path: Path):
-    from triangulate.export import read_table
+    from mocap.files import read_table
 
     return read_table(path, columns=["frame", "camera", "x", "y"])
 
@@ -119,8 +119,9 @@ def run_triangulate(take_path, out, *, calibration=None, c3d=None, trc=None, det
 
     from calib import Rig
     from datasets.takes import Progress, open_take
+    from mocap.files import write_table
     from triangulate import ReconstructOptions
-    from triangulate.export import write_c3d, write_table, write_trc
+    from triangulate.export import write_c3d, write_trc
     from triangulate.tracks import TrackerConfig, track_points, trajectories
 
     take_path = Path(take_path)

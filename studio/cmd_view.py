@@ -25,6 +25,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from mocap.errors import MocapError
+
 __all__ = ["NO_ANALYTICS_ENV", "RRD_MAGIC", "NotARecordingError", "check_rrd", "cmd_view", "find_viewer",
            "register", "viewer_command", "viewer_env"]
 
@@ -45,7 +47,7 @@ INSTALL_HINT = ("install the viewer with `pip install 'rerun-sdk==0.41.*'` (it b
                 "`rerun {path}`")
 
 
-class NotARecordingError(ValueError):
+class NotARecordingError(MocapError):
     """A file given as a recording is not an ``.rrd`` file."""
 
 

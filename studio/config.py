@@ -31,7 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calib.files import write_atomic
+from mocap.errors import MocapError
+from mocap.files import write_atomic
 
 __all__ = ["BundleConfig", "CalibrationConfig", "ConfigError", "DetectConfig", "RecordingConfig", "RunConfig",
            "RunSection", "TrackingConfig", "TriangulateConfig", "WandConfig", "default_config_toml",
@@ -41,7 +42,7 @@ _BAR_OFFSETS_M = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)  # datasets.scenes.BAR_OFFSETS
 _COMPARE = ("binary_com", "grey_com", "grey_com_bg", "ellipse", "two_hypothesis", "gaussian")
 
 
-class ConfigError(ValueError):
+class ConfigError(MocapError):
     """A run config is invalid: the message names the file, the key and the value."""
 
 

@@ -69,6 +69,8 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 import pandas as pd
 
+from mocap.errors import MocapError
+
 if TYPE_CHECKING:
     import pyarrow as pa
     import rerun.blueprint
@@ -98,7 +100,7 @@ _PALETTE = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 1
 """Colours (RGB): an occluded blob's primary and alternative centres, the chosen one, the link."""
 
 
-class RecordingError(ValueError):
+class RecordingError(MocapError):
     """Input to a recording is invalid (the message names the table, column or camera)."""
 
 

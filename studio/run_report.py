@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from calib.files import write_atomic
+from mocap.files import write_atomic
 
 if TYPE_CHECKING:  # pragma: no cover
     from studio.session import DemoResult

@@ -32,7 +32,8 @@ import numpy as np
 import pandas as pd
 
 from calib import Rig
-from calib.files import write_atomic
+from mocap.errors import MocapError
+from mocap.files import write_atomic
 from studio.config import RunConfig
 from studio.session import CalibrationRun, Timer
 
@@ -42,7 +43,7 @@ __all__ = ["RunInputError", "TakeRun", "calibrate_from_take", "check_detections"
 log = logging.getLogger(__name__)
 
 
-class RunInputError(ValueError):
+class RunInputError(MocapError):
     """An input of ``mocap run`` is unusable (the message names it and what is wrong)."""
 
 
@@ -198,7 +199,7 @@ def check_detections(det: pd.DataFrame, cameras: list[str], frames: list[int], w
 
 
 def _read_detections(path: str | os.PathLike, take, what: str) -> pd.DataFrame:
-    from triangulate.export import read_table
+    from mocap.files import read_table
 
     path = Path(path)
     if not path.is_file():
@@ -449,9 +450,10 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, *,
 
 # ---------------------------------------------------------------------- outputs
 def _write_outputs(run: TakeRun, config: RunConfig, cal_det: pd.DataFrame | None) -> None:
+    from mocap.files import write_table
     from studio.recording import write_recording
     from studio.run_take_report import report_markdown
-    from triangulate.export import write_c3d, write_table
+    from triangulate.export import write_c3d
 
     out, files = run.out, run.files
     out.mkdir(parents=True, exist_ok=True)

@@ -480,8 +480,9 @@ def run_demo(out: str | Path = "out/demo", plan: DemoPlan = DemoPlan(), config: 
 
 def _write_outputs(result: DemoResult, walk_take, bar_take, config: RunConfig) -> None:
     from calib.report import write_report as write_calibration_report
+    from mocap.files import write_table
     from studio.run_report import write_run_report
-    from triangulate.export import write_c3d, write_table
+    from triangulate.export import write_c3d
 
     out, timer, files = result.out, result.timer, result.files
     with timer.stage("write: calibration, points, C3D"):

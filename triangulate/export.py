@@ -27,17 +27,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from calib.files import atomic_path
+from mocap.errors import MocapError
+from mocap.files import atomic_path
 from triangulate.tracks import TrackingError, Trajectories, _rate, trajectories
 
 __all__ = [
     "ExportError",
     "MarkerData",
     "read_c3d",
-    "read_table",
     "read_trc",
     "write_c3d",
-    "write_table",
     "write_trc",
 ]
 
@@ -49,7 +48,7 @@ _MIN_RESIDUAL_MM = abs(C3D_SCALE)
 _MAX_RESIDUAL_MM = 255 * abs(C3D_SCALE)
 
 
-class ExportError(ValueError):
+class ExportError(MocapError):
     """Data that cannot be written, or a file that cannot be read back."""
 
 
@@ -299,42 +298,3 @@ def read_trc(path: str | os.PathLike) -> MarkerData:
         raise ExportError(f"{path}: a data row is not numbers ({e})") from None
     return MarkerData(tuple(labels), arr[:, 0].astype(np.int64) - 1,
                       arr[:, 2:].reshape(len(cells), n_markers, 3) * scale, rate, None)
-
-
-# ---------------------------------------------------------------------- Parquet
-def write_table(path: str | os.PathLike, table: pd.DataFrame) -> Path:
-    """Write a table (detections, 3D points) to Parquet atomically.
-
-    Raises
-    ------
-    ExportError
-        If ``table`` is not a DataFrame or pyarrow cannot store a column.
-    """
-    if not isinstance(table, pd.DataFrame):
-        raise ExportError(f"table must be a pandas DataFrame, got {type(table).__name__}")
-    with atomic_path(path, ".parquet") as tmp:
-        try:
-            table.to_parquet(tmp, index=False)
-        except (TypeError, ValueError) as e:  # pyarrow's errors subclass these
-            raise ExportError(f"cannot store the table as Parquet: {e}") from e
-    return Path(path)
-
-
-def read_table(path: str | os.PathLike, columns: list[str] | None = None) -> pd.DataFrame:
-    """Read a Parquet table, checking that ``columns`` (if given) are present.
-
-    Raises
-    ------
-    FileNotFoundError
-        If ``path`` does not exist.
-    ExportError
-        If a required column is missing.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"table not found: {path}")
-    df = pd.read_parquet(path)
-    missing = [c for c in (columns or []) if c not in df.columns]
-    if missing:
-        raise ExportError(f"{path}: missing column(s) {missing}")
-    return df

@@ -39,6 +39,8 @@ import pandas as pd
 from scipy.interpolate import CubicSpline
 from scipy.optimize import linear_sum_assignment
 
+from mocap.errors import MocapError
+
 __all__ = [
     "MarkerSet",
     "TrackerConfig",
@@ -57,7 +59,7 @@ _XYZ = ["x", "y", "z"]
 _REFUSED = 1e6  # assignment cost of a pair outside its gate (finite: scipy needs a feasible matrix)
 
 
-class TrackingError(ValueError):
+class TrackingError(MocapError):
     """A points table, a setting or a marker set that tracking cannot use."""
 
 

@@ -19,6 +19,7 @@ from functools import cached_property
 import numpy as np
 
 from calib import Rig, undistort_normalized
+from mocap.errors import MocapError
 
 __all__ = ["RigArrays", "TriangulationInputError", "check_points2d", "project_views", "rig_arrays",
            "undistort_normalized_fast", "undistort_rows", "undistort_views"]
@@ -31,7 +32,7 @@ except ImportError:  # not built: numpy
     _solve = None
 
 
-class TriangulationInputError(ValueError):
+class TriangulationInputError(MocapError):
     """Bad input to triangulation or reconstruction (the message names it)."""
 
 

@@ -7,9 +7,10 @@ import pytest
 from datasets.rigs import default_studio
 from datasets.scenes import THREE_WAND_OFFSETS_M
 from datasets.simulate import simulate
+from mocap.files import read_table
 from studio.cli import EXIT_BAD_INPUT, _Parser, build_parser, main
 from studio.cmd_triangulate import register
-from triangulate.export import read_c3d, read_table, read_trc
+from triangulate.export import read_c3d, read_trc
 
 RATE_HZ = 120.0
 

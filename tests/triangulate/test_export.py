@@ -9,13 +9,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from datasets.walking import load_c3d_markers
+from mocap.files import OutputError, TableError, read_table, write_table
 from triangulate.export import (
     ExportError,
     read_c3d,
-    read_table,
     read_trc,
     write_c3d,
-    write_table,
     write_trc,
 )
 from triangulate.tracks import TrackerConfig, Trajectories, fill_gaps, link_tracks, trajectories
@@ -131,7 +130,7 @@ def test_parquet_round_trip(tmp_path):
     out = write_table(tmp_path / "points.parquet", tracked)
     back = read_table(out, columns=["frame", "point", "x", "y", "z", "n_cams", "rms_px", "track"])
     pd.testing.assert_frame_equal(back, tracked.reset_index(drop=True))
-    with pytest.raises(ExportError, match="missing column"):
+    with pytest.raises(TableError, match="missing column"):
         read_table(out, columns=["nope"])
 
 
@@ -187,7 +186,7 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
     good = pd.DataFrame({"frame": [0, 1], "x": [0.1, 0.2]})
     write_table(target, good)
     unstorable = pd.DataFrame({"frame": [0, 1], "x": [object(), 1.0]})
-    with pytest.raises(ExportError, match="Parquet"):
+    with pytest.raises(OutputError, match="Parquet"):
         write_table(target, unstorable)
     assert only_files(tmp_path) == ["points.parquet"]
     pd.testing.assert_frame_equal(read_table(target), good)

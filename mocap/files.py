@@ -1,0 +1,273 @@
+"""Writing outputs safely: atomic files, all-or-nothing output sets, Parquet tables.
+
+Every output of the suite is written so that a failure or a kill leaves the
+previous file (or set of files) intact and no temporaries behind:
+
+- :func:`atomic_path` / :func:`write_atomic`: one file, written under a
+  temporary name beside the target and renamed onto it;
+- :class:`OutputSet`: a command's whole set of outputs, written into a
+  temporary folder beside each destination and moved into place together
+  when the command succeeds (and only then). It also checks, before any
+  work, that every destination can be written;
+- :func:`write_table` / :func:`read_table`: Parquet tables.
+
+Temporary names carry the process id and a random part, so two runs never
+collide; a temporary left by a killed process (whose id is no longer alive)
+is removed by the next output set made in the same folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import pandas as pd
+
+from mocap.errors import MocapError
+
+__all__ = ["OutputError", "OutputSet", "TableError", "atomic_path", "read_table", "sweep_stale",
+           "write_atomic", "write_table"]
+
+log = logging.getLogger(__name__)
+
+_TMP_PREFIX = ".mocap-tmp-"
+
+
+class OutputError(MocapError):
+    """An output cannot be written where asked (a folder in the way, a file where a folder is needed)."""
+
+
+def _tmp_name(name: str, suffix: str = "") -> str:
+    return f"{_TMP_PREFIX}{os.getpid()}-{uuid.uuid4().hex[:8]}-{name}{suffix}"
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def sweep_stale(folder: str | os.PathLike) -> int:
+    """Remove the temporaries that killed processes left in ``folder``; return how many.
+
+    Only names this module makes (``.mocap-tmp-<pid>-...``) whose process is
+    no longer alive are touched.
+    """
+    folder = Path(folder)
+    n = 0
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return 0
+    for p in entries:
+        if not p.name.startswith(_TMP_PREFIX):
+            continue
+        try:
+            pid = int(p.name[len(_TMP_PREFIX):].split("-", 1)[0])
+        except ValueError:
+            continue
+        if _pid_alive(pid):
+            continue
+        with contextlib.suppress(OSError):
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+            n += 1
+    if n:
+        log.info("removed %d temporaries left by killed runs in %s", n, folder)
+    return n
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (ending in ``suffix``); rename it onto ``path``.
+
+    The writer creates the temporary file itself (so it gets the usual
+    permissions); it is renamed onto ``path`` when the block ends without an
+    error and removed in every case. The parent folder is created if needed.
+
+    Raises
+    ------
+    OutputError
+        If ``path`` is an existing folder.
+    OSError
+        If the folder cannot be written.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"cannot write {path}: it is a folder")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(_tmp_name(path.name, suffix))
+    try:
+        yield tmp
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
+    """Write ``data`` (bytes, or text as UTF-8) to ``path`` atomically; return the path."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        if isinstance(data, str):
+            tmp.write_text(data, encoding="utf-8")
+        else:
+            tmp.write_bytes(data)
+    return path
+
+
+class OutputSet:
+    """A command's outputs, written aside and moved into place together on success.
+
+    >>> import tempfile
+    >>> out = Path(tempfile.mkdtemp())
+    >>> with OutputSet([out / "a.txt", out / "b.txt"]) as outputs:
+    ...     _ = outputs.path(out / "a.txt").write_text("new a")
+    ...     _ = outputs.path(out / "b.txt").write_text("new b")
+    >>> sorted(p.name for p in out.iterdir())
+    ['a.txt', 'b.txt']
+
+    Parameters
+    ----------
+    destinations : iterable of path-like
+        Every file the command may write. Each is checked before any work:
+        its folder is created (or must be writable) and it must not be a
+        folder. A temporary folder is made beside each destination's folder.
+    remove : iterable of path-like, optional
+        Files of an earlier set that this one replaces without writing them
+        again (e.g. a C3D when there is no track this time): removed at the
+        commit, so the set on disk stays consistent.
+
+    Notes
+    -----
+    Each destination is written by the command into :meth:`path` (a file in
+    the temporary folder). When the ``with`` block ends without an error the
+    files are renamed onto their destinations, one rename each (the moves
+    take microseconds; a kill can fall between two of them only in that
+    window); on an error, or ``KeyboardInterrupt``, the temporary folders are
+    removed and the destinations are as they were. A destination the command
+    did not write is left as it was (or removed, if named in ``remove``).
+    """
+
+    def __init__(self, destinations: Iterable[str | os.PathLike],
+                 remove: Iterable[str | os.PathLike] = ()) -> None:
+        self.destinations = [Path(p) for p in destinations]
+        self.remove = [Path(p) for p in remove]
+        seen: set[Path] = set()
+        for p in self.destinations:
+            key = p.resolve()
+            if key in seen:
+                raise OutputError(f"output {p} is named twice")
+            seen.add(key)
+            if p.is_dir():
+                raise OutputError(f"cannot write {p}: it is a folder")
+        self._tmp: dict[Path, Path] = {}
+        self._written: dict[Path, Path] = {}
+        self._open = True
+        try:
+            for folder in dict.fromkeys(p.parent for p in self.destinations):
+                if folder.exists() and not folder.is_dir():
+                    raise OutputError(f"cannot write into {folder}: it is a file, not a folder")
+                folder.mkdir(parents=True, exist_ok=True)
+                sweep_stale(folder)
+                tmp = folder / _tmp_name("outputs")
+                tmp.mkdir()  # fails here, before any work, on a read-only folder
+                self._tmp[folder] = tmp
+        except BaseException:
+            self.discard()
+            raise
+
+    def path(self, destination: str | os.PathLike) -> Path:
+        """The temporary file to write for ``destination`` (one of the set's destinations)."""
+        dest = Path(destination)
+        if dest not in self.destinations:
+            raise OutputError(f"{dest} is not an output of this set ({[str(p) for p in self.destinations]})")
+        if not self._open:
+            raise OutputError("the output set is closed")
+        tmp = self._tmp[dest.parent] / dest.name
+        self._written[dest] = tmp
+        return tmp
+
+    def commit(self) -> list[Path]:
+        """Move every written file onto its destination; return the destinations written."""
+        done = []
+        for dest, tmp in self._written.items():
+            if tmp.exists():
+                tmp.replace(dest)
+                done.append(dest)
+        for p in self.remove:
+            if p not in self._written:
+                p.unlink(missing_ok=True)
+        self.discard()
+        return done
+
+    def discard(self) -> None:
+        """Remove the temporary folders (and whatever was written into them)."""
+        for tmp in self._tmp.values():
+            shutil.rmtree(tmp, ignore_errors=True)
+        self._tmp = {}
+        self._open = False
+
+    def __enter__(self) -> "OutputSet":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.written = self.commit()
+        else:
+            self.discard()
+
+
+# ---------------------------------------------------------------------- Parquet
+def write_table(path: str | os.PathLike, table: pd.DataFrame) -> Path:
+    """Write a table (detections, 3D points, observations) to Parquet atomically.
+
+    Raises
+    ------
+    OutputError
+        If ``table`` is not a DataFrame or pyarrow cannot store a column.
+    """
+    if not isinstance(table, pd.DataFrame):
+        raise OutputError(f"table must be a pandas DataFrame, got {type(table).__name__}")
+    with atomic_path(path, ".parquet") as tmp:
+        try:
+            table.to_parquet(tmp, index=False)
+        except (TypeError, ValueError) as e:  # pyarrow's errors subclass these
+            raise OutputError(f"cannot store the table as Parquet: {e}") from e
+    return Path(path)
+
+
+class TableError(MocapError):
+    """A table file cannot be used: not Parquet, or a column missing."""
+
+
+def read_table(path: str | os.PathLike, columns: list[str] | None = None) -> pd.DataFrame:
+    """Read a Parquet table, checking that ``columns`` (if given) are present.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    TableError
+        If it is not a readable Parquet file, or a required column is missing.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"table not found: {path}")
+    try:
+        df = pd.read_parquet(path)
+    except (OSError, ValueError) as e:
+        raise TableError(f"{path} is not a readable Parquet table ({e})") from None
+    missing = [c for c in (columns or []) if c not in df.columns]
+    if missing:
+        raise TableError(f"{path}: missing column(s) {missing}")
+    return df
