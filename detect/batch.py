@@ -14,6 +14,7 @@ import logging
 import os
 from typing import Any, Callable, Iterator, Sequence
 
+import numpy as np
 import pandas as pd
 
 from detect.centres import Centres, get_estimator
@@ -94,7 +95,8 @@ def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float =
     -------
     pandas.DataFrame
         The detections of every image (columns :data:`detect.DETECTION_COLUMNS`),
-        sorted by frame then camera in the take's order.
+        sorted by frame then camera in the take's order; ``blob_id`` numbers the
+        rows from 0 in that order (unique in the take).
 
     Raises
     ------
@@ -163,4 +165,7 @@ def detect_take_estimators(take: Any, estimators: Sequence[str], threshold: str 
             parts[e].append(tables[e])
         if progress is not None:
             progress(k, len(frs))
-    return {e: pd.concat(p, ignore_index=True) if p else empty_detections() for e, p in parts.items()}
+    out = {e: pd.concat(p, ignore_index=True) if p else empty_detections() for e, p in parts.items()}
+    for table in out.values():  # ids unique in the take, the same blob the same id in every table
+        table["blob_id"] = np.arange(len(table), dtype=np.int64)
+    return out

@@ -13,16 +13,20 @@ __all__ = ["DETECTION_COLUMNS", "detect_blobs", "detect_markers", "detections_ta
            "empty_detections"]
 
 DETECTION_COLUMNS = ["frame", "camera", "x", "y", "area", "peak", "occluded", "x_alt", "y_alt",
-                     "sigma_px", "border", "merged", "threshold"]
-"""Columns of a detections table (design.md's, then ``sigma_px`` (the estimator's own
+                     "sigma_px", "border", "merged", "threshold", "blob_id"]
+"""Columns of a detections table (docs/conventions.md): ``frame``, ``camera``, the centre
+``x``, ``y`` (px), ``area`` (px), ``peak`` (DN), ``occluded`` with the alternative centre
+``x_alt``, ``y_alt`` (px, NaN unless occluded), ``sigma_px`` (the estimator's own
 uncertainty, px), ``border`` (the blob touches the image edge), ``merged`` (looks like two
-markers) and ``threshold`` (DN))."""
+markers), ``threshold`` (DN) and ``blob_id`` (the blob's id: unique in a take's table, the
+blob's index in its image for one image's table)."""
 
 _COLUMN_INDEX = pd.Index(DETECTION_COLUMNS)  # built once: an Index costs more than the table
 
 _DTYPES = {"frame": "int64", "camera": "object", "x": "float64", "y": "float64", "area": "int64",
            "peak": "float64", "occluded": "bool", "x_alt": "float64", "y_alt": "float64",
-           "sigma_px": "float64", "border": "bool", "merged": "bool", "threshold": "float64"}
+           "sigma_px": "float64", "border": "bool", "merged": "bool", "threshold": "float64",
+           "blob_id": "int64"}
 
 
 def detect_blobs(image: np.ndarray, threshold: str | float = "iterative", connectivity: int = 8,
@@ -35,7 +39,7 @@ def detect_blobs(image: np.ndarray, threshold: str | float = "iterative", connec
 
 # Positions in DETECTION_COLUMNS of each dtype's columns, for building the table by blocks.
 _FLOAT_AT = np.array([2, 3, 5, 7, 8, 9, 12])   # x, y, peak, x_alt, y_alt, sigma_px, threshold
-_INT_AT = np.array([0, 4])                      # frame, area
+_INT_AT = np.array([0, 4, 13])                  # frame, area, blob_id
 _BOOL_AT = np.array([6, 10, 11])                # occluded, border, merged
 _OBJECT_AT = np.array([1])                      # camera
 
@@ -49,8 +53,8 @@ def _table_by_blocks(blobs: Blobs, centres: Centres, frame: int, camera: str) ->
     floats[0], floats[1], floats[2] = centres.x, centres.y, blobs.peak
     floats[3], floats[4], floats[5] = centres.x_alt, centres.y_alt, centres.sigma
     floats[6] = blobs.threshold.value
-    ints = np.empty((2, n), np.int64)
-    ints[0], ints[1] = frame, blobs.area
+    ints = np.empty((3, n), np.int64)
+    ints[0], ints[1], ints[2] = frame, blobs.area, np.arange(n)
     bools = np.empty((3, n), bool)
     bools[0], bools[1], bools[2] = centres.occluded, blobs.border, blobs.merged
     objects = np.full((1, n), camera, dtype=object)
@@ -73,7 +77,7 @@ def detections_table(blobs: Blobs, centres: Centres, frame: int = 0,
         "peak": blobs.peak, "occluded": centres.occluded,
         "x_alt": centres.x_alt, "y_alt": centres.y_alt, "sigma_px": centres.sigma,
         "border": blobs.border, "merged": blobs.merged,
-        "threshold": np.full(n, blobs.threshold.value),
+        "threshold": np.full(n, blobs.threshold.value), "blob_id": np.arange(n),
     }
     arrays = [np.asarray(v, dtype=_DTYPES[k]) for k, v in cols.items()]
     # Typed arrays straight in (DataFrame.astype would cost ten times more); pandas'

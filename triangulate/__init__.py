@@ -21,7 +21,17 @@
   TRC files for biomechanics tools.
 """
 
-from triangulate.correspond import POINT_COLUMNS, ReconstructOptions, match_frame, reconstruct
+from triangulate.correspond import (
+    OBSERVATION_COLUMNS,
+    POINT_COLUMNS,
+    Reconstruction,
+    ReconstructOptions,
+    blob_ids,
+    blob_rows,
+    match_frame,
+    observed_pixels,
+    reconstruct,
+)
 from triangulate.eccentricity import correct_eccentricity, eccentricity_px, triangulate_spheres
 from triangulate.export import read_c3d, read_trc, write_c3d, write_trc
 from triangulate.hypotheses import HypothesisChoice, choose_hypotheses, resolve_hypotheses
@@ -38,7 +48,12 @@ from triangulate.sphere_fit import fit_taped_spheres
 from triangulate.tracks import MarkerSet, TrackerConfig, track_points
 
 __all__ = [
+    "OBSERVATION_COLUMNS",
     "POINT_COLUMNS",
+    "Reconstruction",
+    "blob_ids",
+    "blob_rows",
+    "observed_pixels",
     "STATUS",
     "TrackerConfig",
     "HypothesisChoice",

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, fields, replace
-from functools import lru_cache
 
 import numpy as np
 import pandas as pd
@@ -26,12 +25,22 @@ from triangulate.linear import Triangulation, triangulate_full
 from triangulate.matching import _changes, match_frame
 from triangulate.views import TriangulationInputError, rig_arrays, undistort_rows
 
-__all__ = ["POINT_COLUMNS", "ReconstructOptions", "match_frame", "reconstruct"]
+__all__ = ["OBSERVATION_COLUMNS", "POINT_COLUMNS", "Reconstruction", "ReconstructOptions", "blob_ids",
+           "blob_rows", "match_frame", "observed_pixels", "reconstruct"]
 
 log = logging.getLogger(__name__)
 
 POINT_COLUMNS = ["frame", "point", "x", "y", "z", "n_cams", "rms_px"]
-"""The 3D points table of design.md; ``reconstruct`` adds ``blob_<camera>`` and ``alt_<camera>``."""
+"""The 3D points table (docs/conventions.md): one row per point, metres."""
+
+OBSERVATION_COLUMNS = ["frame", "point", "camera", "blob_id", "used_alt", "x_px", "y_px", "residual_px"]
+"""The observations table: one row per view a point used (docs/conventions.md).
+
+``frame``, ``point`` name the point (as in :data:`POINT_COLUMNS`); ``camera`` the
+view; ``blob_id`` the detection (the ``blob_id`` column of the detections
+table); ``used_alt`` whether its alternative centre (``x_alt``, ``y_alt``) was
+the one used; ``x_px``, ``y_px`` the observed pixel used (distorted px);
+``residual_px`` the distance of the point's reprojection from it."""
 
 _REQUIRED = ("frame", "camera", "x", "y")
 
@@ -71,6 +80,137 @@ class ReconstructOptions:
         if self.marker_radius_m is not None and not self.marker_radius_m > 0:
             raise TriangulationInputError(
                 f"marker_radius_m must be positive or None, got {self.marker_radius_m!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class Reconstruction:
+    """What :func:`reconstruct` found.
+
+    Attributes
+    ----------
+    points : DataFrame
+        One row per point, columns :data:`POINT_COLUMNS`, sorted by frame.
+    observations : DataFrame
+        One row per view a point used, columns :data:`OBSERVATION_COLUMNS`,
+        sorted by frame, point, then camera in rig order.
+    frames : (F,) int ndarray
+        Every frame of the input, with or without points.
+    unused_blobs : int
+        Blobs with a finite centre that no point used.
+    """
+
+    points: pd.DataFrame
+    observations: pd.DataFrame
+    frames: np.ndarray
+    unused_blobs: int
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def view_matrix(self, cameras: list[str] | tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The views of every point as matrices, point by point in ``points`` order.
+
+        Parameters
+        ----------
+        cameras : sequence of str
+            The columns' cameras (the rig's names).
+
+        Returns
+        -------
+        blob_id : (n_points, n_cams) int64 ndarray
+            The blob each point used in each camera, -1 none.
+        used_alt : (n_points, n_cams) bool ndarray
+            Whether the blob's alternative centre was used.
+        """
+        n = len(self.points)
+        ids = np.full((n, len(cameras)), -1, np.int64)
+        alt = np.zeros((n, len(cameras)), bool)
+        obs = self.observations
+        if not len(obs):
+            return ids, alt
+        key = pd.MultiIndex.from_arrays([self.points["frame"].to_numpy(np.int64),
+                                         self.points["point"].to_numpy(np.int64)])
+        p = key.get_indexer(pd.MultiIndex.from_arrays([obs["frame"].to_numpy(np.int64),
+                                                       obs["point"].to_numpy(np.int64)]))
+        c = pd.Index(list(cameras)).get_indexer(obs["camera"].to_numpy(object))
+        ok = (p >= 0) & (c >= 0)
+        ids[p[ok], c[ok]] = obs["blob_id"].to_numpy(np.int64)[ok]
+        alt[p[ok], c[ok]] = obs["used_alt"].to_numpy(bool)[ok]
+        return ids, alt
+
+
+def blob_ids(detections: pd.DataFrame) -> np.ndarray:
+    """The ``blob_id`` of each row of a detections table, (n,) int64.
+
+    A table without the column (one made by hand) takes its row positions
+    as ids.
+
+    Raises
+    ------
+    TriangulationInputError
+        If the ids are not integers or not unique.
+    """
+    if "blob_id" not in detections.columns:
+        return np.arange(len(detections), dtype=np.int64)
+    ids = detections["blob_id"].to_numpy()
+    if ids.dtype.kind not in "iu":
+        raise TriangulationInputError(f"detections' blob_id column must be integers, got {ids.dtype}")
+    ids = ids.astype(np.int64, copy=False)
+    if len(ids) > 1:
+        srt = np.sort(ids)
+        dup = srt[1:][srt[1:] == srt[:-1]]
+        if len(dup):
+            raise TriangulationInputError(
+                f"detections' blob_id must be unique, but {len(dup)} are repeated (e.g. {int(dup[0])}): "
+                "a table concatenated from several takes? give each take its own ids")
+    return ids
+
+
+def blob_rows(ids: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Row positions of blob ids ``wanted`` (any shape, int) among ``ids`` ((n,) int, unique).
+
+    Raises
+    ------
+    TriangulationInputError
+        If an id of ``wanted`` is not in ``ids``.
+    """
+    wanted = np.asarray(wanted, dtype=np.int64)
+    order = np.argsort(ids, kind="stable")
+    pos = np.minimum(np.searchsorted(ids[order], wanted), max(len(ids) - 1, 0))
+    if wanted.size and (not len(ids) or not np.array_equal(ids[order][pos], wanted)):
+        raise TriangulationInputError("observations name blob_id(s) that the detections table does not have")
+    return order[pos]
+
+
+def observed_pixels(detections: pd.DataFrame, blob_id: np.ndarray, used_alt: np.ndarray) -> np.ndarray:
+    """The pixel a view observed: its blob's centre, or its alternative centre where chosen.
+
+    Parameters
+    ----------
+    detections : DataFrame
+        ``x``, ``y`` (px), optionally ``x_alt``, ``y_alt``, and ``blob_id``
+        (else row positions are the ids, as :func:`blob_ids`).
+    blob_id : (n,) int
+        The blobs of the views (ids in ``detections``).
+    used_alt : (n,) bool
+        Whether each view used the alternative centre.
+
+    Returns
+    -------
+    (n, 2) float64 ndarray
+        The observed pixels, distorted px.
+
+    Raises
+    ------
+    TriangulationInputError
+        If a ``blob_id`` is not in ``detections``.
+    """
+    rows = blob_rows(blob_ids(detections), blob_id)
+    xy = detections[["x", "y"]].to_numpy(np.float64)[rows]
+    if "x_alt" in detections.columns and np.any(used_alt):
+        alt = detections[["x_alt", "y_alt"]].to_numpy(np.float64)[rows]
+        xy = np.where(np.asarray(used_alt, bool)[:, None], alt, xy)
+    return xy
 
 
 # ---------------------------------------------------------------------- whole table
@@ -138,19 +278,21 @@ def _check_detections(rig: Rig, detections: pd.DataFrame):
     return cam, cols
 
 
-def _empty_table(rig: Rig) -> pd.DataFrame:
-    cols = {"frame": np.zeros(0, np.int64), "point": np.zeros(0, np.int64),
-            "x": np.zeros(0), "y": np.zeros(0), "z": np.zeros(0),
-            "n_cams": np.zeros(0, np.int64), "rms_px": np.zeros(0)}
-    for name in rig.names:
-        cols[f"blob_{name}"] = np.zeros(0, np.int64)
-    for name in rig.names:
-        cols[f"alt_{name}"] = np.zeros(0, bool)
-    return pd.DataFrame(cols)
+def _empty_points() -> pd.DataFrame:
+    return pd.DataFrame({"frame": np.zeros(0, np.int64), "point": np.zeros(0, np.int64),
+                         "x": np.zeros(0), "y": np.zeros(0), "z": np.zeros(0),
+                         "n_cams": np.zeros(0, np.int64), "rms_px": np.zeros(0)})
+
+
+def _empty_observations() -> pd.DataFrame:
+    return pd.DataFrame({"frame": np.zeros(0, np.int64), "point": np.zeros(0, np.int64),
+                         "camera": np.zeros(0, object), "blob_id": np.zeros(0, np.int64),
+                         "used_alt": np.zeros(0, bool), "x_px": np.zeros(0), "y_px": np.zeros(0),
+                         "residual_px": np.zeros(0)})
 
 
 def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions | None = None,
-                **overrides) -> pd.DataFrame:
+                **overrides) -> Reconstruction:
     """Reconstruct 3D points from unlabelled detections of one or many frames.
 
     Parameters
@@ -161,22 +303,22 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         ``x``, ``y`` (distorted px), and optionally ``occluded`` (bool) with
         ``x_alt``, ``y_alt`` (the second centre of a blob judged occluded, NaN
         otherwise) and ``sigma_px`` (the centre's standard deviation, px, which
-        weights the views): the table of :func:`detect.detect_markers`. Rows
-        with NaN ``x`` or ``y`` are not used.
+        weights the views), and ``blob_id`` (unique ids, else the row positions
+        are the ids): the table of :func:`detect.detect_markers`. Rows with NaN
+        ``x`` or ``y`` are not used; the row order does not matter.
     options : ReconstructOptions, optional
     **overrides
         Fields of :class:`ReconstructOptions` (``tol_px=1.5``, ``marker_radius_m=0.007``...).
 
     Returns
     -------
-    DataFrame
-        One row per point: ``frame``, ``point`` (0.. within a frame), ``x``,
-        ``y``, ``z`` (m), ``n_cams``, ``rms_px``; then ``blob_<camera>`` (int:
-        the row position in ``detections`` of the blob the point used in that
-        camera, -1 none) and ``alt_<camera>`` (bool: its alternative centre was
-        chosen), in rig order. Sorted by frame. A frame without points has no
-        rows; ``attrs["frames"]`` lists every frame of the input, and
-        ``attrs["unused_blobs"]`` counts the blobs no point used.
+    Reconstruction
+        ``points``: one row per point, ``frame``, ``point`` (0.. within a
+        frame), ``x``, ``y``, ``z`` (m), ``n_cams``, ``rms_px``, sorted by
+        frame (a frame without points has no rows); ``observations``: one row
+        per view a point used (:data:`OBSERVATION_COLUMNS`: its camera,
+        ``blob_id``, the centre used and its residual); ``frames``: every frame
+        of the input; ``unused_blobs``: the blobs no point used.
 
     Raises
     ------
@@ -192,9 +334,9 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     >>> px = rig.project(X)
     >>> det = pd.DataFrame({"frame": 0, "camera": np.repeat(rig.names, 3),
     ...                     "x": px[..., 0].ravel(), "y": px[..., 1].ravel()})
-    >>> pts = reconstruct(rig, det.sample(frac=1.0, random_state=1))
-    >>> len(pts), pts["n_cams"].tolist()
-    (3, [8, 8, 8])
+    >>> rec = reconstruct(rig, det.sample(frac=1.0, random_state=1))
+    >>> len(rec.points), rec.points["n_cams"].tolist(), len(rec.observations)
+    (3, [8, 8, 8], 24)
     """
     opts = options if options is not None else ReconstructOptions()
     if overrides:
@@ -204,6 +346,7 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
             raise TriangulationInputError(f"unknown option(s) {bad}; options are {sorted(names)}")
         opts = replace(opts, **overrides)
     cam, col = _check_detections(rig, detections)
+    ids = blob_ids(detections)
     cams = rig_arrays(rig)
     frame = col["frame"]
     frames_all = np.unique(frame)
@@ -245,15 +388,13 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
             sets.append(np.where(S >= 0, S + lo, -1))
             set_frame.append(np.full(len(S), o_frame[lo]))
     if not sets:
-        out = _empty_table(rig)
-        out.attrs.update(frames=frames_all.tolist(), unused_blobs=int(ok.sum()))
-        return out
+        return Reconstruction(_empty_points(), _empty_observations(), frames_all, int(ok.sum()))
     S = np.concatenate(sets)
     pf = np.concatenate(set_frame)
     blob_rows = np.append(o_row, -1)[S.T]  # (n_cams, n_points), -1 where unseen
     p1, p2, q1, q2 = (np.take(a, blob_rows, axis=0) for a in (px1, px2, n1, n2))  # (n_cams, n, 2)
     use_alt = choose_hypotheses(cams, p1, p2, normalized=(q1, q2))
-    chosen = np.where(use_alt[..., None], p2, p1)
+    chosen = observed = np.where(use_alt[..., None], p2, p1)
     sigma = np.full(n_det + 1, opts.sigma_px)  # index -1 (unseen): any positive value
     if opts.weight_by_sigma and "sigma_px" in col:
         s_det = col["sigma_px"]
@@ -274,16 +415,23 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         tri = _drop_inconsistent_views(rig, cams, tri, chosen, sig, opts.robust_sigma, opts.refine)
     keep = np.flatnonzero(tri.ok & (tri.n_views >= opts.min_views))
     used = tri.used[:, keep]
-    blob_rows = np.where(used, blob_rows[:, keep], -1)
-    use_alt = use_alt[:, keep] & used
     pf, X = pf[keep], np.take(tri.points, keep, axis=0)
     point = np.arange(len(pf)) - np.searchsorted(pf, pf)
-    n_used = int(np.count_nonzero(used))
-    out = _table(rig, pf, point, X, tri.n_views[keep], tri.rms_px[keep], blob_rows, use_alt)
-    out.attrs.update(frames=frames_all.tolist(), unused_blobs=int(ok.sum()) - n_used)
+    # The views used, point by point, cameras in rig order.
+    p_used, c_used = np.nonzero(used.T)
+    rows = blob_rows[:, keep][c_used, p_used]
+    res = tri.residuals_px[:, keep][c_used, p_used]
+    obs = pd.DataFrame({
+        "frame": pf[p_used], "point": point[p_used],
+        "camera": np.asarray(rig.names, dtype=object)[c_used], "blob_id": ids[rows],
+        "used_alt": use_alt[:, keep][c_used, p_used],
+        "x_px": observed[:, keep][c_used, p_used, 0], "y_px": observed[:, keep][c_used, p_used, 1],
+        "residual_px": np.hypot(res[:, 0], res[:, 1])})
+    unused = int(ok.sum()) - len(obs)
+    out = _table(pf, point, X, tri.n_views[keep], tri.rms_px[keep])
     log.info("reconstruct: %d points in %d frames, %d of %d blobs unused", len(out), len(frames_all),
-             out.attrs["unused_blobs"], int(ok.sum()))
-    return out
+             unused, int(ok.sum()))
+    return Reconstruction(out, obs, frames_all, unused)
 
 
 def _drop_inconsistent_views(rig: Rig, cams, tri: Triangulation, obs: np.ndarray, sigma: np.ndarray,
@@ -338,33 +486,23 @@ def _blob_in_frame(row: np.ndarray, frame: np.ndarray) -> np.ndarray:
     return out
 
 
-@lru_cache(maxsize=16)
-def _table_layout(names: tuple) -> tuple:
-    """The points table's columns (an Index, built once per rig) and where each block goes."""
-    n_c = len(names)
-    columns = pd.Index(POINT_COLUMNS + [f"blob_{c}" for c in names] + [f"alt_{c}" for c in names])
-    placement = (np.r_[0, 1, 5, 7:7 + n_c], np.r_[2, 3, 4, 6], np.arange(7 + n_c, 7 + 2 * n_c))
-    return columns, placement
+_POINT_INDEX = pd.Index(POINT_COLUMNS)
+_POINT_PLACEMENT = (np.array([0, 1, 5]), np.array([2, 3, 4, 6]))
 
 
-def _table(rig: Rig, frame, point, X, n_cams, rms, blob_rows, use_alt) -> pd.DataFrame:
+def _table(frame, point, X, n_cams, rms) -> pd.DataFrame:
     """The points table from its arrays (one block per dtype: a tenth of pandas' per-column cost).
 
-    ``frame, point, n_cams`` (n,) int; ``X`` (n, 3) m; ``rms`` (n,) px;
-    ``blob_rows`` (n_cams, n) int; ``use_alt`` (n_cams, n) bool.
+    ``frame, point, n_cams`` (n,) int; ``X`` (n, 3) m; ``rms`` (n,) px.
     """
-    columns, placement = _table_layout(tuple(rig.names))
-    ints = np.concatenate([np.stack([frame, point, n_cams]).astype(np.int64),
-                           blob_rows.astype(np.int64)])
+    ints = np.stack([frame, point, n_cams]).astype(np.int64)
     floats = np.ascontiguousarray(np.column_stack([X, rms]).T)
-    bools = np.ascontiguousarray(use_alt, dtype=bool)
     index = pd.RangeIndex(len(frame))
     try:
         from pandas.api.internals import create_dataframe_from_blocks
 
-        return create_dataframe_from_blocks(list(zip((ints, floats, bools), placement)),
-                                            index=index, columns=columns)
+        return create_dataframe_from_blocks(list(zip((ints, floats), _POINT_PLACEMENT)),
+                                            index=index, columns=_POINT_INDEX)
     except (ImportError, AttributeError, TypeError, ValueError):  # a pandas before 3.0
-        arrays = [ints[0], ints[1], floats[0], floats[1], floats[2], ints[2], floats[3],
-                  *ints[3:], *bools]
-        return pd.DataFrame(dict(zip(columns, arrays)), index=index, copy=False)
+        arrays = [ints[0], ints[1], floats[0], floats[1], floats[2], ints[2], floats[3]]
+        return pd.DataFrame(dict(zip(POINT_COLUMNS, arrays)), index=index, copy=False)

@@ -52,6 +52,7 @@ from scipy.special import ndtr
 
 from calib import Rig
 from detect.core import detect_blobs
+from triangulate.correspond import Reconstruction, blob_ids, blob_rows
 from triangulate.linear import TriangulationInputError, rig_arrays
 from triangulate.views import RigArrays, undistort_normalized_fast
 
@@ -311,28 +312,27 @@ def fit_sphere_views(cams: RigArrays, views: list[SphereView], start: np.ndarray
     return SphereFit(point=X, axis=axis, rms_dn=rms, n_views=len(views), success=ok)
 
 
-def _candidate_views(rig: Rig, detections: pd.DataFrame, points: pd.DataFrame, groups: dict,
-                     proj: np.ndarray, reach_px: float = 1.0) -> np.ndarray:
+def _candidate_views(rig: Rig, detections: pd.DataFrame, used: np.ndarray, groups: dict,
+                     point_frame: np.ndarray, proj: np.ndarray, reach_px: float = 1.0) -> np.ndarray:
     """The blob of every camera at each point's projection: (n_points, n_cams) row positions, -1 none.
 
-    The blobs the point was triangulated from, and in the other cameras the
-    blob with a centre (either hypothesis) within ``reach_px`` of the
-    projection that no other point uses and that does not look like two
-    merged markers: the views the robust steps dropped as inconsistent are
-    the partly hidden ones, which the model explains. ``proj`` (n_cams,
-    n_points, 2) px: the points' projections.
+    The blobs the point was triangulated from (``used``, row positions), and in
+    the other cameras the blob with a centre (either hypothesis) within
+    ``reach_px`` of the projection that no other point uses and that does not
+    look like two merged markers: the views the robust steps dropped as
+    inconsistent are the partly hidden ones, which the model explains.
+    ``proj`` (n_cams, n_points, 2) px: the points' projections.
     """
-    used = points[[f"blob_{c}" for c in rig.names]].to_numpy(np.int64).copy()
+    used = used.copy()
     taken = np.zeros(len(detections) + 1, bool)
     taken[used[used >= 0]] = True
     if "merged" in detections:
         taken[:-1] |= detections["merged"].to_numpy(bool)
     xy = detections[["x", "y"]].to_numpy(np.float64)
     xy_alt = detections[["x_alt", "y_alt"]].to_numpy(np.float64) if "x_alt" in detections else xy
-    pf = points["frame"].to_numpy(np.int64)
     for ci, name in enumerate(rig.names):
         for p in np.flatnonzero(used[:, ci] < 0):
-            idx = groups.get((int(pf[p]), name))
+            idx = groups.get((int(point_frame[p]), name))
             if idx is None or not np.isfinite(proj[ci, p]).all():
                 continue
             d = np.fmin(np.hypot(*(xy[idx] - proj[ci, p]).T), np.hypot(*(xy_alt[idx] - proj[ci, p]).T))
@@ -344,8 +344,27 @@ def _candidate_views(rig: Rig, detections: pd.DataFrame, points: pd.DataFrame, g
     return used
 
 
+def _used_rows(rig: Rig, reconstruction: Reconstruction, ids: np.ndarray) -> np.ndarray:
+    """Row positions in the detections of the blobs each point used: (n_points, n_cams) int, -1 none."""
+    view_ids, _ = reconstruction.view_matrix(rig.names)
+    used = np.full(view_ids.shape, -1, np.int64)
+    seen = view_ids >= 0
+    used[seen] = blob_rows(ids, view_ids[seen])
+    return used
+
+
+def _blob_of_row(blobs, x: float, y: float, area: int) -> int:
+    """The blob (index in ``blobs``) a detections row describes: its centre in the box, same area; -1 none."""
+    if not (np.isfinite(x) and np.isfinite(y)):
+        return -1
+    b = blobs.bbox
+    inside = (b[:, 0] - 0.5 <= x) & (x <= b[:, 2] + 0.5) & (b[:, 1] - 0.5 <= y) & (y <= b[:, 3] + 0.5)
+    hit = np.flatnonzero(inside & (blobs.area == area))
+    return int(hit[0]) if len(hit) == 1 else -1
+
+
 def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detections: pd.DataFrame,
-                      points: pd.DataFrame, radius_m: float, *, select: np.ndarray | None = None,
+                      reconstruction: Reconstruction, radius_m: float, *, select: np.ndarray | None = None,
                       cap_cos: float = 0.0, supersample: int = 5, psf_sigma_px: float = 0.6,
                       limb_exponent: float = 1.0, pad: int = 3, connectivity: int = 8, min_area: int = 1,
                       max_area: int | None = None) -> pd.DataFrame:
@@ -358,11 +377,13 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
         ``images(camera, frame)`` -> the (H, W) uint8 / uint16 image the
         detections came from (``SimulatedTake.image`` has this signature).
     detections : DataFrame
-        The detections table the points were made from: each image's rows in
-        the detector's blob order (as :func:`detect.detect_take` writes them)
-        with its ``threshold`` column.
-    points : DataFrame
-        :func:`triangulate.reconstruct` of ``detections``.
+        The detections table the points were made from (``blob_id``, ``x``,
+        ``y``, ``area``, ``threshold``, ``occluded``; any row order): each
+        view's blob is found again in its image at the detection's threshold,
+        by its centre and area.
+    reconstruction : Reconstruction
+        :func:`triangulate.reconstruct` of ``detections`` (its points and
+        observations).
     radius_m : float
         Marker radius, m.
     select : (n_points,) bool, optional
@@ -380,22 +401,19 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
     Returns
     -------
     DataFrame
-        A copy of ``points`` with ``x, y, z`` of the fitted points replaced
+        A copy of the points with ``x, y, z`` of the fitted points replaced
         and two columns added: ``sphere_fit`` (bool, the point was fitted
         and the fit converged) and ``fit_rms_dn`` (float, NaN where not fitted).
 
     Raises
     ------
     TriangulationInputError
-        For a non-positive radius, a points table not of this rig, or a
-        ``select`` of the wrong length.
+        For a non-positive radius, observations that do not belong to the
+        detections, or a ``select`` of the wrong length.
     """
     if not (np.isscalar(radius_m) and radius_m > 0):
         raise TriangulationInputError(f"radius_m must be a positive number, got {radius_m!r}")
-    cols = [f"blob_{c}" for c in rig.names]
-    missing = [c for c in cols + ["x", "y", "z"] if c not in points.columns]
-    if missing:
-        raise TriangulationInputError(f"points lack column(s) {missing}: not reconstruct's table of this rig")
+    points = reconstruction.points
     out = points.copy()
     out["sphere_fit"] = False
     out["fit_rms_dn"] = np.nan
@@ -405,45 +423,49 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
         select = np.asarray(select, bool)
         if select.shape != (len(points),):
             raise TriangulationInputError(f"select must be of shape ({len(points)},), got {select.shape}")
+    missing = [c for c in ("frame", "camera", "x", "y", "area", "threshold") if c not in detections.columns]
+    if missing:
+        raise TriangulationInputError(f"detections lack column(s) {missing} (the detector's table)")
     cams = rig_arrays(rig)
+    ids = blob_ids(detections)
     frame = detections["frame"].to_numpy(np.int64)
     camera = detections["camera"].to_numpy(object)
+    det_xy = detections[["x", "y"]].to_numpy(np.float64)
+    det_area = detections["area"].to_numpy(np.int64)
+    det_level = detections["threshold"].to_numpy(np.float64)
     # Each image's rows (positions in the table), found once: (frame, camera) -> positions.
     groups = pd.DataFrame({"frame": frame, "camera": camera}).groupby(["frame", "camera"], sort=False).indices
     xyz = out[["x", "y", "z"]].to_numpy(float).copy()
     proj = rig.project(xyz)  # (n_cams, n_points, 2) px
-    rows = _candidate_views(rig, detections, points, groups, proj)
-    occ = detections["occluded"].to_numpy(bool)
+    point_frame = points["frame"].to_numpy(np.int64)
+    used = _used_rows(rig, reconstruction, ids)
+    rows = _candidate_views(rig, detections, used, groups, point_frame, proj)
+    occ = detections["occluded"].to_numpy(bool) if "occluded" in detections else np.zeros(len(ids), bool)
     if select is None:
         select = ((rows >= 0) & occ[np.maximum(rows, 0)]).any(axis=1)
     blob_cache: dict = {}  # the blobs of the images of the current frame (points come frame by frame)
     # Where each sphere's image can be: its projection, and its radius plus 1.5 px (the fit moves it less).
     dist = np.linalg.norm(xyz[None] - cams.centers[:, None], axis=2)  # (n_cams, n_points) m
     reach = cams.focal[:, None] * radius_m / dist + 1.5
-    point_frame = points["frame"].to_numpy(np.int64)
     n_fit = 0
     for p in np.flatnonzero(select):
-        if blob_cache and next(iter(blob_cache))[0] != point_frame[p]:
+        if blob_cache and next(iter(blob_cache))[0][0] != point_frame[p]:
             blob_cache.clear()
         views = []
         for ci, r in enumerate(rows[p]):
             if r < 0:
                 continue
-            key = (int(frame[r]), camera[r])
-            idx = groups[key]
-            first, n_rows = int(idx[0]), len(idx)
+            key = ((int(frame[r]), camera[r]), float(det_level[r]))
             if key not in blob_cache:
-                level = float(detections["threshold"].iloc[first])
-                blobs = detect_blobs(images(key[1], key[0]), threshold=level, connectivity=connectivity,
-                                     min_area=min_area, max_area=max_area)
-                blob_cache[key] = blobs if blobs.n == n_rows else None
-                if blob_cache[key] is None:
-                    log.warning("fit_taped_spheres: camera %s frame %d has %d blobs, the table %d rows",
-                                key[1], key[0], blobs.n, n_rows)
+                blob_cache[key] = detect_blobs(images(key[0][1], key[0][0]), threshold=key[1],
+                                               connectivity=connectivity, min_area=min_area,
+                                               max_area=max_area)
             blobs = blob_cache[key]
-            if blobs is None:
+            k = _blob_of_row(blobs, *det_xy[r], int(det_area[r]))
+            if k < 0:
+                log.warning("fit_taped_spheres: blob %d (camera %s, frame %d) not found again in its image",
+                            int(ids[r]), key[0][1], key[0][0])
                 continue
-            k = int(np.searchsorted(idx, r))
             win = blobs.patches(pad=pad, index=np.array([k]))
             sat = float(np.iinfo(blobs.image.dtype).max)
             values = win.values[0]

@@ -78,6 +78,7 @@ def test_the_table_by_blocks_equals_the_table_by_columns(take):
     ref = pd.DataFrame({"frame": 7, "camera": "camX", "x": c.x, "y": c.y, "area": blobs.area,
                         "peak": blobs.peak, "occluded": c.occluded, "x_alt": c.x_alt,
                         "y_alt": c.y_alt, "sigma_px": c.sigma, "border": blobs.border,
-                        "merged": blobs.merged, "threshold": blobs.threshold.value})
+                        "merged": blobs.merged, "threshold": blobs.threshold.value,
+                        "blob_id": np.arange(blobs.n)})
     ref = ref.astype({"frame": "int64", "area": "int64", "camera": object})[DETECTION_COLUMNS]
     pd.testing.assert_frame_equal(fast, ref)

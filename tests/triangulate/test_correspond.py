@@ -8,7 +8,13 @@ from hypothesis import strategies as st
 
 from datasets.rigs import default_studio
 from detect.core import empty_detections
-from triangulate import POINT_COLUMNS, TriangulationInputError, reconstruct
+from triangulate import (
+    OBSERVATION_COLUMNS,
+    POINT_COLUMNS,
+    TriangulationInputError,
+    observed_pixels,
+    reconstruct,
+)
 
 RIG = default_studio()
 
@@ -56,9 +62,9 @@ def _truth_views(det, n_frames, n_markers):
     return n
 
 
-def _markers_of(pts, det):
+def _markers_of(rec, det):
     """Marker of each point's blobs (n_points, n_cams), -2 unused, and the point's marker."""
-    blobs = pts[[f"blob_{n}" for n in RIG.names]].to_numpy()
+    blobs = rec.view_matrix(RIG.names)[0]  # blob ids: the row positions (the table has no blob_id)
     ids = np.where(blobs >= 0, det.marker.to_numpy()[np.maximum(blobs, 0)], -2)
     first = np.array([r[r > -2][0] for r in ids], dtype=int)
     pure = np.all((ids == first[:, None]) | (ids == -2), axis=1) & (first >= 0)
@@ -70,10 +76,11 @@ def test_shuffled_blobs_with_spurious_ones(min_views):
     rng = np.random.default_rng(0)
     n_frames, n_markers = 3, 40
     det, X = _scene(rng, n_markers, n_frames, hide=0.3, two_view=4)
-    pts = reconstruct(RIG, det, min_views=min_views)
-    assert list(pts.columns[:7]) == POINT_COLUMNS
+    rec = reconstruct(RIG, det, min_views=min_views)
+    pts = rec.points
+    assert list(pts.columns) == POINT_COLUMNS
     views = _truth_views(det, n_frames, n_markers)
-    blobs, first, pure = _markers_of(pts, det)
+    blobs, first, pure = _markers_of(rec, det)
     # Each point's blobs are one marker's (no spurious blob, no mixing), each blob used once.
     if min_views == 3:
         assert pure.all()
@@ -101,8 +108,9 @@ def test_shuffled_blobs_with_spurious_ones(min_views):
 def test_noise_free_blobs_give_exact_points():
     rng = np.random.default_rng(3)
     det, X = _scene(rng, 25, 1, noise_px=0.0, spurious_per_view=0, hide=0.0)
-    pts = reconstruct(RIG, det)
-    first = det.marker.to_numpy()[pts.blob_cam0.to_numpy()]
+    rec = reconstruct(RIG, det)
+    pts = rec.points
+    first = det.marker.to_numpy()[rec.view_matrix(RIG.names)[0][:, 0]]
     assert len(pts) == 25 and (pts.n_cams == 8).all()
     assert np.abs(pts[["x", "y", "z"]].to_numpy() - X[0, first]).max() < 1e-9
 
@@ -123,14 +131,18 @@ def test_bad_input_and_empty_frames():
     # No detections at all, and the detector's own empty table.
     for empty in (det.iloc[:0], empty_detections()):
         out = reconstruct(RIG, empty)
-        assert len(out) == 0 and list(out.columns[:7]) == POINT_COLUMNS
+        assert len(out) == 0 and list(out.points.columns) == POINT_COLUMNS
+        assert len(out.observations) == 0 and list(out.observations.columns) == OBSERVATION_COLUMNS
     # A frame seen by one camera only gives no point (never an invented one).
     one = det[det.camera == "cam2"]
     assert len(reconstruct(RIG, one)) == 0
-    # Frames without points are listed in attrs.
+    # Frames without points are listed in the result.
     two = pd.concat([det, one.assign(frame=7)], ignore_index=True)
     out = reconstruct(RIG, two)
-    assert set(out.frame) == {0} and out.attrs["frames"] == [0, 7]
+    assert set(out.points.frame) == {0} and out.frames.tolist() == [0, 7]
+    # Blob ids must be unique (two takes' tables concatenated would mix their blobs).
+    with pytest.raises(TriangulationInputError, match="blob_id must be unique"):
+        reconstruct(RIG, det.assign(blob_id=0))
 
 
 def test_a_rendered_walk_frame():
@@ -142,8 +154,19 @@ def test_a_rendered_walk_frame():
 
     take = simulated_take("walk", frames=1, seed=5)
     det = detect_take(take, "two_hypothesis")
-    pts = reconstruct(take.rig, det)
+    rec = reconstruct(take.rig, det)
+    pts = rec.points
     t3 = take.truth3d
+    # The observations name the detector's blobs by id, with the pixels the table holds.
+    obs = rec.observations
+    assert len(obs) == pts.n_cams.sum() and obs.blob_id.is_unique
+    xy = observed_pixels(det, obs.blob_id.to_numpy(), obs.used_alt.to_numpy())
+    assert np.array_equal(xy, obs[["x_px", "y_px"]].to_numpy())
+    m = obs.merge(pts, on=["frame", "point"])
+    for cam in take.rig:
+        g = m[m.camera == cam.name]
+        r = np.hypot(*(cam.project(g[["x", "y", "z"]].to_numpy()) - g[["x_px", "y_px"]].to_numpy()).T)
+        assert np.allclose(r, g.residual_px, atol=1e-6)
     d, i = cKDTree(t3[["x", "y", "z"]].to_numpy()).query(pts[["x", "y", "z"]].to_numpy())
     assert (d < 0.005).all()  # no ghost
     found = t3.marker.to_numpy()[i]
@@ -159,18 +182,17 @@ _ORDER_SCENE = _scene(np.random.default_rng(7), 20, 1, spurious_per_view=2, two_
 @given(st.integers(0, 2**31 - 1))
 def test_the_order_of_the_blobs_does_not_matter(seed):
     det, _ = _ORDER_SCENE
+    det = det.assign(blob_id=np.arange(len(det)) * 3 + 11)  # ids that are not row positions
     ref = reconstruct(RIG, det)
     perm = np.random.default_rng(seed).permutation(len(det))
     out = reconstruct(RIG, det.iloc[perm].reset_index(drop=True))
     key = [f"blob_{n}" for n in RIG.names]
-    # The same blobs make the same points (row positions mapped back through the permutation).
-    back = np.where(out[key].to_numpy() >= 0, perm[np.maximum(out[key].to_numpy(), 0)], -1)
-    a = sorted(map(tuple, ref[key].to_numpy()))
-    b = sorted(map(tuple, back))
-    assert a == b
-    xyz_ref = ref.set_index(key)[["x", "y", "z"]].sort_index().to_numpy()
-    xyz = out.assign(**dict(zip(key, back.T))).set_index(key)[["x", "y", "z"]].sort_index().to_numpy()
-    assert np.abs(xyz - xyz_ref).max() < 1e-9
+    # The same blobs (by id, whatever the row order) make the same points.
+    a_ids, b_ids = ref.view_matrix(RIG.names)[0], out.view_matrix(RIG.names)[0]
+    assert sorted(map(tuple, a_ids)) == sorted(map(tuple, b_ids))
+    xyz_ref = ref.points.assign(**dict(zip(key, a_ids.T))).set_index(key)[["x", "y", "z"]].sort_index()
+    xyz = out.points.assign(**dict(zip(key, b_ids.T))).set_index(key)[["x", "y", "z"]].sort_index()
+    assert np.abs(xyz.to_numpy() - xyz_ref.to_numpy()).max() < 1e-9
 
 
 @settings(max_examples=40, deadline=None)
@@ -227,9 +249,10 @@ def test_a_view_off_by_many_of_its_sigma_is_dropped_though_within_the_pixel_thre
                         "marker": np.tile(np.arange(30), len(RIG))})
     errs = {}
     for k in (0.0, 3.0):
-        pts = reconstruct(RIG, det, robust_sigma=k)
+        rec = reconstruct(RIG, det, robust_sigma=k)
+        pts = rec.points
         assert len(pts) == 30
-        rows = pts[[f"blob_{c}" for c in RIG.names]].to_numpy()
+        rows = rec.view_matrix(RIG.names)[0]
         marker = det.marker.to_numpy()[rows.max(axis=1)]
         dropped = rows[np.arange(30), bad_cam[marker]] < 0
         errs[k] = np.linalg.norm(pts[["x", "y", "z"]].to_numpy() - X[marker], axis=1)

@@ -84,8 +84,8 @@ def test_reconstruct_with_marker_radius():
 
     det = pd.DataFrame({"frame": 0, "camera": np.repeat(rig.names, 12),
                         "x": ell[..., 0].ravel(), "y": ell[..., 1].ravel()})
-    pts = reconstruct(rig, det, marker_radius_m=0.02)
-    plain = reconstruct(rig, det)
+    pts = reconstruct(rig, det, marker_radius_m=0.02).points
+    plain = reconstruct(rig, det).points
     assert len(pts) == 12
     got = pts[["x", "y", "z"]].to_numpy()
     d = np.linalg.norm(got[:, None] - X[None], axis=2).min(axis=1)

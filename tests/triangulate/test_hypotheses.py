@@ -83,16 +83,12 @@ def test_reconstruct_records_the_choice_per_camera():
                                   "x_alt": alt[c, :, 0], "y_alt": alt[c, :, 1], "marker": np.arange(n),
                                   "alt_right": alt_right[c]}))
     det = pd.concat(rows, ignore_index=True).sample(frac=1.0, random_state=3).reset_index(drop=True)
-    pts = reconstruct(RIG, det, tol_px=4.0)
+    rec = reconstruct(RIG, det, tol_px=4.0)
+    pts = rec.points
     assert len(pts) == n and (pts.n_cams >= 7).all()
-    chose, truth = [], []
-    for name in RIG.names:
-        b = pts[f"blob_{name}"].to_numpy()
-        ok = b >= 0
-        chose.append(pts[f"alt_{name}"].to_numpy()[ok])
-        truth.append(det.alt_right.to_numpy()[b[ok]])
-    assert (np.concatenate(chose) == np.concatenate(truth)).mean() > 0.99
-    blobs = pts[[f"blob_{n}" for n in RIG.names]].to_numpy()
+    obs = rec.observations  # blob ids are the row positions (the table has no blob_id)
+    assert (obs.used_alt.to_numpy() == det.alt_right.to_numpy()[obs.blob_id]).mean() > 0.99
+    blobs = rec.view_matrix(RIG.names)[0]
     m = det.marker.to_numpy()[blobs.max(axis=1)]
     err = np.linalg.norm(pts[["x", "y", "z"]].to_numpy() - X[m], axis=1)
     assert np.sqrt(np.mean(err**2)) < 3e-4

@@ -268,8 +268,9 @@ def test_reconstruct_same_table(monkeypatch):
             mp.setattr(matching, "_match", None)
             ref = reconstruct(RIG, det, min_views=min_views)
         assert len(fast) >= 150
-        assert fast[[c for c in fast.columns if c.startswith("alt_")]].to_numpy().any()
-        pd.testing.assert_frame_equal(fast, ref)
+        assert fast.observations.used_alt.any()
+        pd.testing.assert_frame_equal(fast.points, ref.points)
+        pd.testing.assert_frame_equal(fast.observations, ref.observations)
 
 
 @pytest.mark.parametrize("kernel", [True, False])

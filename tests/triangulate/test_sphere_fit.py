@@ -57,14 +57,17 @@ def test_the_model_reproduces_the_renderers_image_of_a_taped_marker():
 def _points(take, frames, images):
     det = pd.concat([detect_markers(images(c, f), "two_hypothesis", frame=f, camera=c)
                      for f in frames for c in take.rig.names], ignore_index=True)
+    det["blob_id"] = np.arange(len(det)) + 100  # one image's table numbers its blobs from 0: renumber
+    det = det.sample(frac=1.0, random_state=0)  # any row order: blobs are found by id, centre and area
     return det, reconstruct(take.rig, det)
 
 
 def test_noise_free_taped_markers_are_found_at_the_sphere_centre():
     take = _take()
     images = lambda c, f: _clean_image(take, c, f)  # noqa: E731
-    det, pts = _points(take, [3, 4], images)
-    fitted = fit_taped_spheres(take.rig, images, det, pts, float(take.truth3d.radius_m.iloc[0]))
+    det, rec = _points(take, [3, 4], images)
+    pts = rec.points
+    fitted = fit_taped_spheres(take.rig, images, det, rec, float(take.truth3d.radius_m.iloc[0]))
     t3 = take.truth3d[take.truth3d.frame.isin([3, 4])]
     m = match_points(fitted, t3)
     taped = m[m.taped.astype(bool)]
@@ -81,8 +84,9 @@ def test_noise_free_taped_markers_are_found_at_the_sphere_centre():
 def test_noisy_taped_markers_come_within_one_and_a_half_times_the_bare_ones():
     take = _take()
     det = detect_take(take, "two_hypothesis", frames=[3, 4, 5])
-    pts = reconstruct(take.rig, det)
-    fitted = fit_taped_spheres(take.rig, take.image, det, pts, float(take.truth3d.radius_m.iloc[0]))
+    rec = reconstruct(take.rig, det)
+    pts = rec.points
+    fitted = fit_taped_spheres(take.rig, take.image, det, rec, float(take.truth3d.radius_m.iloc[0]))
     t3 = take.truth3d[take.truth3d.frame.isin([3, 4, 5])]
     m = match_points(fitted, t3)
     taped = m.taped.astype(bool).to_numpy()
@@ -97,15 +101,18 @@ def test_noisy_taped_markers_come_within_one_and_a_half_times_the_bare_ones():
 def test_bad_input_is_named():
     take = _take()
     images = lambda c, f: _clean_image(take, c, f)  # noqa: E731
-    det, pts = _points(take, [3], images)
+    det, rec = _points(take, [3], images)
+    pts = rec.points
     with pytest.raises(TriangulationInputError, match="radius_m"):
-        fit_taped_spheres(take.rig, images, det, pts, 0.0)
+        fit_taped_spheres(take.rig, images, det, rec, 0.0)
     with pytest.raises(TriangulationInputError, match="lack column"):
-        fit_taped_spheres(take.rig, images, det, pts.drop(columns=["blob_cam0"]), 0.0125)
+        fit_taped_spheres(take.rig, images, det.drop(columns=["threshold"]), rec, 0.0125)
+    with pytest.raises(TriangulationInputError, match="blob_id"):  # observations of other detections
+        fit_taped_spheres(take.rig, images, det.assign(blob_id=det.blob_id + 10_000), rec, 0.0125)
     with pytest.raises(TriangulationInputError, match="select"):
-        fit_taped_spheres(take.rig, images, det, pts, 0.0125, select=np.ones(len(pts) + 1, bool))
+        fit_taped_spheres(take.rig, images, det, rec, 0.0125, select=np.ones(len(pts) + 1, bool))
     # Nothing selected: the points come back as they were, marked not fitted.
-    out = fit_taped_spheres(take.rig, images, det, pts, 0.0125, select=np.zeros(len(pts), bool))
+    out = fit_taped_spheres(take.rig, images, det, rec, 0.0125, select=np.zeros(len(pts), bool))
     assert not out.sphere_fit.any() and np.array_equal(out[["x", "y", "z"]], pts[["x", "y", "z"]])
 
 
