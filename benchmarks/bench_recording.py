@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from datasets.simulate import simulated_take  # noqa: E402
 from detect.batch import detect_take  # noqa: E402
-from studio.config import RecordingConfig  # noqa: E402
+from studio.recording import RecordingOptions  # noqa: E402
 from studio.recording import RecordingWriter  # noqa: E402
 
 cv2.setNumThreads(1)
@@ -74,7 +74,7 @@ class Clock:
 def record(path: Path, take: RenderedTake, images, detections, points, image_format: str) -> Clock:
     """Write one recording of the take; the clock of its parts."""
     clock = Clock()
-    options = RecordingConfig(images=image_format != "none",
+    options = RecordingOptions(images=image_format != "none",
                               image_format="jpeg" if image_format == "none" else image_format)
     with clock("close"):  # opening the file (rig, blueprint) counts with closing it
         w = RecordingWriter(path, take.rig, fps=take.fps, name="walk", options=options, frames=take.frames)

@@ -26,6 +26,7 @@ import numpy as np
 
 from calib.camera import Camera
 from mocap.errors import MocapError
+from mocap.options import OptionError, option, validate
 
 __all__ = ["INTRINSIC_NAMES", "BundleError", "BundleOptions", "BundleResult", "bundle_adjust",
            "wand_markers", "wand_residuals"]
@@ -76,28 +77,32 @@ class BundleOptions:
         vectorises within it; fewer Python calls).
     """
 
-    fixed: tuple[str, ...] = ("k3",)
-    fixed_cameras: tuple[str, ...] = ()
-    fixed_by_camera: tuple[tuple[str, tuple[str, ...]], ...] = ()
-    share: tuple[tuple[str, ...], ...] = ()
-    loss: str = "huber"
-    loss_scale_px: float = 2.0
-    outlier_px: float = 2.0
-    max_iterations: int = 100
-    relative_tolerance: float = 1e-10
-    frames_per_factor: int = 8
+    fixed: tuple[str, ...] = option(("k3",), "intrinsics held at their start in every camera",
+                                    each_in=INTRINSIC_NAMES)
+    fixed_cameras: tuple[str, ...] = option((), "cameras whose intrinsics are all held fixed")
+    fixed_by_camera: tuple[tuple[str, tuple[str, ...]], ...] = option(
+        (), "further intrinsics held fixed in single cameras", config=False)
+    share: tuple[tuple[str, ...], ...] = option((), "groups of cameras sharing one set of intrinsics, "
+                                                "e.g. [[\"cam0\", \"cam1\"]]")
+    loss: str = option("huber", "robust loss: 'huber', 'cauchy' or 'none'",
+                       choices=("huber", "cauchy", "none"))
+    loss_scale_px: float = option(2.0, "scale of the robust loss, pixels", gt=0.0)
+    outlier_px: float = option(2.0, "residual above which an observation is reported an outlier, "
+                               "pixels", gt=0.0)
+    max_iterations: int = option(100, "Levenberg-Marquardt iterations at most", ge=1)
+    relative_tolerance: float = option(1e-10, "stop when the cost changes by less than this fraction",
+                                       gt=0.0)
+    frames_per_factor: int = option(8, "frames per gtsam factor (speed only)", ge=1)
 
     def __post_init__(self) -> None:
-        bad = [n for n in self.fixed if n not in INTRINSIC_NAMES] + [
-            n for _, names in self.fixed_by_camera for n in names if n not in INTRINSIC_NAMES]
+        if not isinstance(self.fixed_by_camera, tuple):
+            raise OptionError("fixed_by_camera", f"must be a tuple of (camera, names), got "
+                              f"{self.fixed_by_camera!r}")
+        bad = [n for _, names in self.fixed_by_camera for n in names if n not in INTRINSIC_NAMES]
         if bad:
-            raise BundleError(f"BundleOptions.fixed: unknown parameter(s) {bad}; "
-                              f"choose from {INTRINSIC_NAMES}")
-        if self.loss not in ("huber", "cauchy", "none"):
-            raise BundleError(f"BundleOptions.loss must be 'huber', 'cauchy' or 'none', "
-                              f"got {self.loss!r}")
-        if not self.loss_scale_px > 0 or not self.outlier_px > 0:
-            raise BundleError("BundleOptions.loss_scale_px and outlier_px must be positive")
+            raise OptionError("fixed_by_camera", f"has unknown parameter(s) {bad}; choose from "
+                              f"{INTRINSIC_NAMES}")
+        validate(self)
 
 
 @dataclass(frozen=True, eq=False)

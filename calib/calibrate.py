@@ -32,6 +32,7 @@ from calib.initialise import (
 from calib.rig import Rig
 from calib.wand import Coverage, Wand, coverage
 from mocap.errors import MocapError
+from mocap.options import OptionError, option, validate
 
 __all__ = ["CalibrationError", "CalibrationOptions", "CalibrationReport", "calibrate_take",
            "calibrate_wand", "triangulate_wand"]
@@ -90,30 +91,46 @@ class CalibrationOptions:
         Stop with an error when more than this fraction of the observations
         end as outliers (over the outlier threshold): a calibration that fits
         only part of its data did not converge, or the data are not the wand.
+    align_floor : bool
+        Put the world's origin and floor at the L-frame when the take has one
+        (:func:`calibrate_take`); False keeps the first camera's frame.
+    floor_scale_tolerance : float
+        Largest relative difference between the L-frame's measured and given
+        size (:func:`calib.floor.align_to_floor`).
+    floor_tol_px : float
+        Correspondence tolerance of the L-frame's markers, px.
     """
 
-    min_frames_per_camera: int = 30
-    min_frames: int = 50
+    min_frames_per_camera: int = option(30, "frames a camera must see the whole wand in to be "
+                                        "calibrated", ge=6)
+    min_frames: int = option(50, "frames seen whole by two cameras below which calibration stops", ge=6)
     bundle: BundleOptions = field(default_factory=BundleOptions)
-    plane_warning: float = 0.15
-    plane_error: float = 0.02
-    wand_fit_warning: float = 1.5
-    marginals: bool = True
-    first_pass_frames: int = 400
-    k3: str = "auto"
-    adaptive_loss: bool = True
-    max_rms_px: float = 2.0
-    max_outlier_fraction: float = 0.05
+    plane_warning: float = option(0.15, "warn when the wand's motion spread its thinnest way is below "
+                                  "this (nearly a plane)", ge=0.0)
+    plane_error: float = option(0.02, "stop when that spread is below this (the calibration would be "
+                                "wrong by centimetres); 0 accepts any motion", ge=0.0)
+    wand_fit_warning: float = option(1.5, "warn when the rigid wand fits worse than free markers by "
+                                     "this factor", gt=0.0)
+    marginals: bool = option(True, "compute camera-centre uncertainties")
+    first_pass_frames: int = option(400, "frames of the first adjustment (finds the distortion)", ge=6)
+    k3: str = option("auto", "sixth-order radial term: 'auto' (freed where a likelihood-ratio test "
+                     "supports it), 'fixed' or 'free'", choices=("auto", "fixed", "free"))
+    adaptive_loss: bool = option(True, "set the second pass's robust scale and outlier threshold from "
+                                 "the first pass's noise")
+    max_rms_px: float = option(2.0, "stop when a camera's final reprojection RMS is above this, pixels "
+                               "(the adjustment did not converge)", gt=0.0)
+    max_outlier_fraction: float = option(0.05, "stop when more than this fraction of the observations "
+                                         "end as outliers", gt=0.0, le=1.0)
+    align_floor: bool = option(True, "put the world's origin and floor at the L-frame (when the take "
+                               "has one)")
+    floor_scale_tolerance: float = option(0.01, "largest relative scale disagreement of the L-frame "
+                                          "with the wand", gt=0.0)
+    floor_tol_px: float = option(2.0, "matching tolerance of the L-frame markers, pixels", gt=0.0)
 
     def __post_init__(self) -> None:
-        if self.k3 not in ("auto", "fixed", "free"):
-            raise CalibrationError(f"CalibrationOptions.k3 must be 'auto', 'fixed' or 'free', "
-                                   f"got {self.k3!r}")
-        if self.min_frames_per_camera < 6 or self.min_frames < 6 or self.first_pass_frames < 6:
-            raise CalibrationError("CalibrationOptions: frame counts must be at least 6")
-        if not self.max_rms_px > 0 or not 0 < self.max_outlier_fraction <= 1:
-            raise CalibrationError("CalibrationOptions: max_rms_px must be positive and "
-                                   "max_outlier_fraction in (0, 1]")
+        if not isinstance(self.bundle, BundleOptions):
+            raise OptionError("bundle", f"must be a BundleOptions, got {type(self.bundle).__name__}")
+        validate(self)
 
 
 @dataclass(eq=False)
@@ -541,7 +558,10 @@ def calibrate_take(detections, wand: Wand | Sequence[float], cameras: Sequence[C
     lset = set(int(f) for f in (lframe_frames or ()))
     if wand_frames is None:
         wand_frames = sorted(set(int(f) for f in detections["frame"].unique()) - lset)
-    if (lframe is None or not lset) and require_floor:
+    opts = options if options is not None else CalibrationOptions()
+    if not opts.align_floor:
+        lframe, lset = None, set()
+    if (lframe is None or not lset) and require_floor and opts.align_floor:
         raise CalibrationError("no L-frame (or no L-frame frames) given: the floor and origin "
                                "cannot be set (allow the first camera's frame explicitly to go on)")
     say(f"finding the wand in {len(wand_frames)} frames x {len(names)} cameras")
@@ -554,14 +574,15 @@ def calibrate_take(detections, wand: Wand | Sequence[float], cameras: Sequence[C
     report.notes.append("wand found per camera (images found / ambiguous / none): " + ", ".join(
         f"{n} {int(r.found)}/{int(r.ambiguous)}/{int(r.none)}" for n, r in counts.iterrows()))
     if lframe is None or not lset:
-        report.warn("no L-frame: the world frame is the first camera's, not the floor's")
+        report.warn("no L-frame used: the world frame is the first camera's, not the floor's")
         return rig, report
     say(f"finding the L-frame in {len(lset)} frames")
     lf = detections[detections["frame"].isin(sorted(lset))]
     frames_blobs = []
     for _, g in lf.groupby("frame"):
         frames_blobs.append([g.loc[g["camera"] == c.name, ["x", "y"]].to_numpy(float) for c in rig])
-    rig_f, floor = align_to_floor(rig, frames_blobs, lframe)
+    rig_f, floor = align_to_floor(rig, frames_blobs, lframe, scale_tolerance=opts.floor_scale_tolerance,
+                                  tol_px=opts.floor_tol_px)
     report.time_s["total"] = time.perf_counter() - t0
     for w in floor.warnings:
         report.warn(w)

@@ -22,7 +22,8 @@ mocap.options.OptionError: tol_px must be greater than 0.0, got -1.0
 Rules a field may carry: ``choices`` (allowed values), ``each_in`` (allowed
 items of a list), ``ge`` / ``gt`` / ``le`` / ``lt`` (bounds of a number or of
 each item of a list), ``min_len`` (of a list), ``increasing`` (a list's
-items), ``optional`` (None allowed: "off").
+items); ``config=False`` keeps a field out of run-config files (a value TOML cannot
+hold, or one the run sets from elsewhere).
 """
 
 from __future__ import annotations
@@ -83,7 +84,8 @@ def validate(obj: Any) -> None:
         if "help" not in f.metadata:
             continue
         value = getattr(obj, f.name)
-        convert(f.name, plain(value), hints[f.name])
+        if f.metadata.get("config", True):  # a field kept out of config files checks its own type
+            convert(f.name, plain(value), hints[f.name])
         _check_rules(f.name, value, f.metadata)
 
 

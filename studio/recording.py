@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
@@ -31,7 +32,7 @@ import pandas as pd
 
 from calib import Rig
 from studio import rrd
-from studio.config import RecordingConfig
+from mocap.options import option, validate
 from studio.rrd import (  # re-exported: callers import them from here
     APPLICATION_ID,
     DEFAULT_METRIC_GROUPS,
@@ -42,7 +43,8 @@ from studio.rrd import (  # re-exported: callers import them from here
     recording_blueprint,
 )
 
-__all__ = ["APPLICATION_ID", "DEFAULT_METRIC_GROUPS", "PIXEL_OFFSET", "RecordingError", "RecordingWriter",
+__all__ = ["APPLICATION_ID", "DEFAULT_METRIC_GROUPS", "PIXEL_OFFSET", "RecordingError", "RecordingOptions",
+           "RecordingWriter",
            "chosen_hypotheses", "read_recording", "recording_blueprint", "write_recording"]
 
 def _require(table: pd.DataFrame, columns: Sequence[str], what: str) -> None:
@@ -67,6 +69,22 @@ def _frame_numbers(frames, what: str) -> np.ndarray:
     return np.unique(arr.astype(np.int64))
 
 
+@dataclass(frozen=True)
+class RecordingOptions:
+    """What a recording holds and how it draws (the run config's ``[recording]`` table)."""
+
+    enabled: bool = option(True, "write recording.rrd")
+    images: bool = option(True, "include the camera images (the bulk of the file)")
+    image_format: str = option("jpeg", "'jpeg' or 'png' (lossless; always used for 16-bit images)",
+                               choices=("jpeg", "png"))
+    jpeg_quality: int = option(90, "JPEG quality, 1-100", ge=1, le=100)
+    track_history_frames: int = option(30, "frames of recent positions drawn behind each track", ge=1)
+    detection_radius_px: float = option(2.0, "radius of a drawn detection, pixels", gt=0.0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
 class RecordingWriter:
     """Write a take to a Rerun ``.rrd`` file, part by part; the file appears on :meth:`close`.
 
@@ -84,8 +102,8 @@ class RecordingWriter:
         Frame rate, Hz: the ``time`` time line is ``frame / fps`` seconds.
     name : str
         Recording name (shown by the viewer; the ids derive from it).
-    options : RecordingConfig, optional
-        Image format, track history, drawing sizes (default :class:`RecordingConfig`).
+    options : RecordingOptions, optional
+        Image format, track history, drawing sizes (default :class:`RecordingOptions`).
     metric_groups : sequence of str
         Metric groups the blueprint plots.
     marker_radius_m : float
@@ -103,7 +121,7 @@ class RecordingWriter:
     """
 
     def __init__(self, path: str | os.PathLike, rig: Rig, *, fps: float, name: str = "take",
-                 options: RecordingConfig | None = None,
+                 options: RecordingOptions | None = None,
                  metric_groups: Sequence[str] = DEFAULT_METRIC_GROUPS,
                  marker_radius_m: float = 0.0125, frames: Sequence[int] | None = None) -> None:
         import rerun as rr
@@ -114,7 +132,7 @@ class RecordingWriter:
             raise RecordingError(f"fps must be a positive number of Hz, got {fps!r}")
         self.path = Path(path)
         self.rig, self.fps, self.name = rig, float(fps), str(name)
-        self.options = options if options is not None else RecordingConfig()
+        self.options = options if options is not None else RecordingOptions()
         self.marker_radius_m = float(marker_radius_m)
         self._frames = set() if frames is None else set(_frame_numbers(frames, "frames").tolist())
         self._occlusion_paths: set[str] = set()  # written once: then cleared where a frame has none
@@ -444,7 +462,7 @@ def write_recording(path: str | os.PathLike, rig: Rig, *, fps: float,
                     detections: pd.DataFrame | Mapping[str, pd.DataFrame] | None = None,
                     points: pd.DataFrame | None = None, bar: pd.DataFrame | None = None,
                     metrics: pd.DataFrame | None = None, report: str | None = None,
-                    name: str = "take", options: RecordingConfig | None = None,
+                    name: str = "take", options: RecordingOptions | None = None,
                     marker_radius_m: float = 0.0125, frames: Sequence[int] | None = None) -> Path:
     """Write a whole take to a ``.rrd`` file in one call (see :class:`RecordingWriter`).
 

@@ -189,16 +189,17 @@ def recording_blueprint(cameras: Sequence[str], metric_groups: Sequence[str] = D
     return rrb.Blueprint(root, collapse_panels=True)
 
 
-def chosen_hypotheses(detections: pd.DataFrame, points: pd.DataFrame) -> pd.DataFrame:
+def chosen_hypotheses(detections: pd.DataFrame, observations: pd.DataFrame) -> pd.DataFrame:
     """The detections with ``chosen_alt``: whether the 3D stage used a blob's alternative centre.
 
     Parameters
     ----------
     detections : DataFrame
-        The detections table given to ``triangulate.reconstruct``.
-    points : DataFrame
-        Its output, with ``blob_<camera>`` (row position in ``detections``, -1 none) and
-        ``alt_<camera>`` (bool) for each camera.
+        The detections table given to ``triangulate.reconstruct`` (``blob_id``,
+        else row positions as ids).
+    observations : DataFrame
+        The views its points used (``blob_id``, ``used_alt``): the
+        reconstruction's observations table.
 
     Returns
     -------
@@ -209,20 +210,19 @@ def chosen_hypotheses(detections: pd.DataFrame, points: pd.DataFrame) -> pd.Data
     Raises
     ------
     RecordingError
-        If ``points`` has no ``blob_<camera>`` column or a row position is out of range.
+        If ``observations`` lacks its columns or names a blob the detections do not have.
     """
-    blob_cols = [c for c in points.columns if c.startswith("blob_")]
-    if not blob_cols:
-        raise RecordingError("points table has no blob_<camera> columns (not from triangulate.reconstruct)")
+    from triangulate import TriangulationInputError, blob_ids, blob_rows
+
+    missing = [c for c in ("blob_id", "used_alt") if c not in observations.columns]
+    if missing:
+        raise RecordingError(f"observations lack column(s) {missing} (not a reconstruction's observations)")
     chosen = np.zeros(len(detections), bool)
-    for col in blob_cols:
-        rows = points[col].to_numpy(np.int64)
-        alt = points.get("alt_" + col[5:], pd.Series(False, index=points.index)).to_numpy(bool)
-        used = rows >= 0
-        if used.any() and rows[used].max() >= len(detections):
-            raise RecordingError(f"points column {col} refers to row {rows[used].max()} of a "
-                                 f"{len(detections)}-row detections table")
-        chosen[rows[used]] = alt[used]
+    try:
+        rows = blob_rows(blob_ids(detections), observations["blob_id"].to_numpy(np.int64))
+    except TriangulationInputError as e:
+        raise RecordingError(f"observations do not belong to these detections: {e}") from None
+    chosen[rows] = observations["used_alt"].to_numpy(bool)
     return detections.assign(chosen_alt=chosen)
 
 

@@ -36,16 +36,17 @@ from triangulate.eccentricity import correct_eccentricity, eccentricity_px, tria
 from triangulate.export import read_c3d, read_trc, write_c3d, write_trc
 from triangulate.hypotheses import HypothesisChoice, choose_hypotheses, resolve_hypotheses
 from triangulate.linear import (
-                                STATUS,
-                                RigArrays,
-                                Triangulation,
-                                TriangulationInputError,
-                                rig_arrays,
-                                triangulate,
-                                triangulate_full,
+    STATUS,
+    RigArrays,
+    Triangulation,
+    TriangulationInputError,
+    rig_arrays,
+    triangulate,
+    triangulate_full,
 )
+from triangulate.marker_sets import MarkerSet, label_tracks, track_points
 from triangulate.sphere_fit import fit_taped_spheres
-from triangulate.tracks import MarkerSet, TrackerConfig, track_points
+from triangulate.tracks import TrackerConfig
 
 __all__ = [
     "OBSERVATION_COLUMNS",
@@ -59,6 +60,7 @@ __all__ = [
     "HypothesisChoice",
     "fit_taped_spheres",
     "MarkerSet",
+    "label_tracks",
     "ReconstructOptions",
     "RigArrays",
     "Triangulation",

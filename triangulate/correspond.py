@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from calib import Rig
+from mocap.options import OptionError, option, validate
 from triangulate.hypotheses import choose_hypotheses
 from triangulate.linear import Triangulation, triangulate_full
 from triangulate.matching import _changes, match_frame
@@ -47,39 +48,39 @@ _REQUIRED = ("frame", "camera", "x", "y")
 
 @dataclass(frozen=True)
 class ReconstructOptions:
-    """Settings of :func:`reconstruct`."""
+    """Settings of :func:`reconstruct` (each field's help and valid range in its metadata).
 
-    tol_px: float = 2.0  # epipolar and reprojection tolerance of the search, px
-    min_views: int = 2  # fewest views of a point (2 adds the lone epipolar pairs)
-    min_support: int = 3  # fewest views of a point found by the verified search
-    pair_tol_px: float = 0.5  # epipolar tolerance of a two-view point, px (chance pairs are common)
-    min_angle_deg: float = 2.0  # smallest angle between a seed pair's rays, degrees
-    robust_px: float = 0.3  # final triangulation drops views off by more, px (partly hidden blobs)
-    robust_sigma: float = 3.0  # then views off by more than this many of their sigma, worst first (0: off)
-    refine: bool = True  # Gauss-Newton refinement of the final points
-    sigma_px: float = 0.1  # 2D noise per coordinate where detections give none, px
-    sigma_floor_px: float = 0.02  # added in quadrature to the detections' sigma_px (model, calibration), px
-    weight_by_sigma: bool = True  # weight views by the detections' sigma_px column when present
-    marker_radius_m: float | None = None  # correct the sphere eccentricity for this radius, m
-    max_rounds: int = 20  # rounds of the greedy choice per frame
+    Raises
+    ------
+    mocap.options.OptionError
+        For a value out of range (naming the field).
+    """
+
+    tol_px: float = option(2.0, "epipolar and reprojection tolerance of the search, pixels", gt=0.0)
+    min_views: int = option(2, "fewest views of a point (2 adds the lone epipolar pairs)", ge=2)
+    min_support: int = option(3, "fewest views of a point found by the verified search", ge=2)
+    pair_tol_px: float = option(0.5, "epipolar tolerance of a two-view point, pixels (chance pairs are "
+                                "common)", gt=0.0)
+    min_angle_deg: float = option(2.0, "smallest angle between a seed pair's rays, degrees", gt=0.0, lt=90.0)
+    robust_px: float = option(0.3, "the final triangulation drops views off by more, pixels (partly "
+                              "hidden blobs)", gt=0.0)
+    robust_sigma: float = option(3.0, "then views off by more than this many of their sigma are "
+                                 "dropped, the worst first, down to 2 views (0: off)", ge=0.0)
+    refine: bool = option(True, "Gauss-Newton refinement of the final points")
+    sigma_px: float = option(0.1, "2D noise per coordinate where detections give none, pixels", gt=0.0)
+    sigma_floor_px: float = option(0.02, "added in quadrature to the detections' own sigma_px (model "
+                                   "and calibration errors), pixels", ge=0.0)
+    weight_by_sigma: bool = option(True, "weight the views by the detections' sigma_px column")
+    marker_radius_m: float | None = option(None, "correct the sphere image's eccentricity for markers "
+                                           "of this radius, metres (None: no correction)", gt=0.0,
+                                           config=False)
+    max_rounds: int = option(20, "rounds of the greedy choice per frame", ge=1)
 
     def __post_init__(self) -> None:
-        if not self.sigma_floor_px >= 0:
-            raise TriangulationInputError(f"sigma_floor_px must be >= 0, got {self.sigma_floor_px!r}")
-        for name in ("tol_px", "pair_tol_px", "robust_px", "sigma_px"):
-            if not getattr(self, name) > 0:
-                raise TriangulationInputError(f"{name} must be positive, got {getattr(self, name)!r}")
-        if self.min_views not in (2, 3, 4, 5, 6, 7, 8) or self.min_support < max(2, self.min_views):
-            raise TriangulationInputError(
-                f"min_views must be 2 or more and min_support at least min_views, got "
-                f"{self.min_views} and {self.min_support}")
-        if not 0 < self.min_angle_deg < 90:
-            raise TriangulationInputError(f"min_angle_deg must be in (0, 90), got {self.min_angle_deg}")
-        if not self.robust_sigma >= 0:
-            raise TriangulationInputError(f"robust_sigma must be >= 0 (0: off), got {self.robust_sigma!r}")
-        if self.marker_radius_m is not None and not self.marker_radius_m > 0:
-            raise TriangulationInputError(
-                f"marker_radius_m must be positive or None, got {self.marker_radius_m!r}")
+        validate(self)
+        if self.min_support < self.min_views:
+            raise OptionError("min_support", f"must be at least min_views ({self.min_views}), "
+                              f"got {self.min_support}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -345,6 +346,8 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         if bad:
             raise TriangulationInputError(f"unknown option(s) {bad}; options are {sorted(names)}")
         opts = replace(opts, **overrides)
+    if opts.min_views > len(rig):
+        raise TriangulationInputError(f"min_views is {opts.min_views} but the rig has {len(rig)} cameras")
     cam, col = _check_detections(rig, detections)
     ids = blob_ids(detections)
     cams = rig_arrays(rig)

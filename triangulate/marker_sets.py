@@ -16,9 +16,17 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from triangulate.tracks import _XYZ, TrackingError, _check_points, trajectories
+from triangulate.tracks import (
+    _XYZ,
+    TrackerConfig,
+    TrackingError,
+    _check_points,
+    fill_gaps,
+    link_tracks,
+    trajectories,
+)
 
-__all__ = ["MarkerSet", "label_tracks"]
+__all__ = ["MarkerSet", "label_tracks", "track_points"]
 
 log = logging.getLogger(__name__)
 
@@ -296,4 +304,32 @@ def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_
     lab_ext, set_ext = np.append(label_of, ""), np.append(set_of, "")
     out["label"] = lab_ext[row].astype(str)
     out["marker_set"] = set_ext[row].astype(str)
+    return out
+
+
+def track_points(points: pd.DataFrame, rate_hz: float, config: TrackerConfig | None = None,
+                 marker_sets: Sequence[MarkerSet] = ()) -> pd.DataFrame:
+    """Link, fill gaps, and (with marker sets) label: the tracking stage in one call.
+
+    Parameters
+    ----------
+    points : pandas.DataFrame
+        3D points table (``frame``, ``x``, ``y``, ``z`` m, ...).
+    rate_hz : float
+        Frame rate, Hz.
+    config : TrackerConfig
+    marker_sets : sequence of MarkerSet
+        When given, a ``label`` and a ``marker_set`` column are added.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns of ``points`` plus ``track``, ``filled`` (and ``label``,
+        ``marker_set``); see :func:`link_tracks`, :func:`fill_gaps`,
+        :func:`label_tracks`.
+    """
+    config = config if config is not None else TrackerConfig()
+    out = fill_gaps(link_tracks(points, rate_hz, config), config)
+    if marker_sets:
+        out = label_tracks(out, marker_sets)
     return out

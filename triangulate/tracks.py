@@ -40,15 +40,13 @@ from scipy.interpolate import CubicSpline
 from scipy.optimize import linear_sum_assignment
 
 from mocap.errors import MocapError
+from mocap.options import option, validate
 
 __all__ = [
-    "MarkerSet",
     "TrackerConfig",
     "TrackingError",
     "fill_gaps",
-    "label_tracks",
     "link_tracks",
-    "track_points",
     "trajectories",
     "Trajectories",
 ]
@@ -97,27 +95,18 @@ class TrackerConfig:
         Measured frames used on each side of a gap by the spline.
     """
 
-    gate_m: float = 0.02
-    accel_max_mps2: float = 100.0
-    max_gate_m: float = 0.15
-    speed_max_mps: float = 8.0
-    max_missed: int = 10
-    min_length: int = 3
-    max_gap: int = 10
-    fill: str = "spline"
-    fill_context: int = 4
+    gate_m: float = option(0.02, "distance from the prediction always accepted, metres", gt=0.0)
+    accel_max_mps2: float = option(100.0, "largest sustained acceleration of a marker, m/s^2", gt=0.0)
+    max_gate_m: float = option(0.15, "largest gate however long a track was lost, metres", gt=0.0)
+    speed_max_mps: float = option(8.0, "largest speed of a marker, m/s", gt=0.0)
+    max_missed: int = option(10, "frames a track may go unseen and still take a point", ge=0)
+    min_length: int = option(3, "tracks with fewer measured points are dropped (track -1)", ge=0)
+    max_gap: int = option(10, "longest gap filled by interpolation, frames", ge=0)
+    fill: str = option("spline", "gap interpolation: 'spline' or 'linear'", choices=("spline", "linear"))
+    fill_context: int = option(4, "measured frames each side of a gap for the spline", ge=1)
 
     def __post_init__(self) -> None:
-        for name in ("gate_m", "accel_max_mps2", "max_gate_m", "speed_max_mps"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise TrackingError(f"TrackerConfig.{name} must be a positive number, got {v!r}")
-        for name in ("max_missed", "max_gap", "min_length", "fill_context"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, np.integer)) and v >= (1 if name == "fill_context" else 0)):
-                raise TrackingError(f"TrackerConfig.{name} must be a non-negative int, got {v!r}")
-        if self.fill not in ("spline", "linear"):
-            raise TrackingError(f"TrackerConfig.fill must be 'spline' or 'linear', got {self.fill!r}")
+        validate(self)
 
 
 # ---------------------------------------------------------------------- input checks
@@ -491,34 +480,3 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig = TrackerConfig()) -> 
     df = df.sort_values(["frame", "track"], kind="stable").reset_index(drop=True)
     log.info("filled %d frames in gaps of at most %d frames", int(df["filled"].sum()), config.max_gap)
     return df
-
-
-def track_points(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = TrackerConfig(),
-                 marker_sets: Sequence[MarkerSet] = ()) -> pd.DataFrame:
-    """Link, fill gaps, and (with marker sets) label: the tracking stage in one call.
-
-    Parameters
-    ----------
-    points : pandas.DataFrame
-        3D points table (``frame``, ``x``, ``y``, ``z`` m, ...).
-    rate_hz : float
-        Frame rate, Hz.
-    config : TrackerConfig
-    marker_sets : sequence of MarkerSet
-        When given, a ``label`` and a ``marker_set`` column are added.
-
-    Returns
-    -------
-    pandas.DataFrame
-        Columns of ``points`` plus ``track``, ``filled`` (and ``label``,
-        ``marker_set``); see :func:`link_tracks`, :func:`fill_gaps`,
-        :func:`label_tracks`.
-    """
-    out = fill_gaps(link_tracks(points, rate_hz, config), config)
-    if marker_sets:
-        out = label_tracks(out, marker_sets)
-    return out
-
-
-# Marker sets live in their own module; re-exported here (they use this module's helpers).
-from triangulate.marker_sets import MarkerSet, label_tracks  # noqa: E402

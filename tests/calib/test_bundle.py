@@ -10,6 +10,7 @@ from calib.bundle import BundleError, BundleOptions, _predict, bundle_adjust, wa
 from calib.initialise import fit_wand_poses
 from datasets.rigs import default_studio
 from datasets.scenes import BAR_OFFSETS_M, calibration_scene
+from mocap.options import OptionError
 
 OFF = np.array(BAR_OFFSETS_M)
 
@@ -138,11 +139,11 @@ def test_fixed_parameters_stay_and_options_are_checked():
     assert res.cameras[2].K[0, 2] == pytest.approx(cams[2].K[0, 2], abs=1e-9)
     assert res.cameras[2].K[1, 1] == pytest.approx(cams[2].K[1, 1], abs=1e-9)
     assert abs(res.cameras[2].K[0, 0] - cams[2].K[0, 0]) > 1e-3  # fx stays free
-    with pytest.raises(BundleError, match="unknown parameter"):
+    with pytest.raises(OptionError, match="fixed has 'k4', which is not one of fx"):
         BundleOptions(fixed=("k4",))
-    with pytest.raises(BundleError, match="unknown parameter"):
+    with pytest.raises(OptionError, match="fixed_by_camera has unknown parameter"):
         BundleOptions(fixed_by_camera=(("cam1", ("f",)),))
-    with pytest.raises(BundleError, match="loss"):
+    with pytest.raises(OptionError, match="loss must be one of"):
         BundleOptions(loss="l1")
     with pytest.raises(BundleError, match="do not agree"):
         bundle_adjust(obs[:7], OFF, cams, T0)

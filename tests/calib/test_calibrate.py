@@ -12,6 +12,7 @@ from calib.bundle import BundleOptions
 from calib.calibrate import CalibrationError, CalibrationOptions, calibrate_wand
 from datasets.rigs import default_studio
 from datasets.scenes import BAR_OFFSETS_M, THREE_WAND_OFFSETS_M, calibration_scene
+from mocap.options import OptionError
 
 
 def wand_take(n=200, wand="bar", noise_px=0.05, seed=1, every=8, flip=True, rig=None):
@@ -193,7 +194,7 @@ def test_bad_shapes_are_named():
         calibrate_wand(obs[:, :, :3], off, guesses(truth))
     with pytest.raises(CalibrationError, match="cameras"):
         calibrate_wand(obs, off, guesses(truth)[:7])
-    with pytest.raises(CalibrationError, match="k3"):
+    with pytest.raises(OptionError, match="k3"):
         CalibrationOptions(k3="maybe")
     with pytest.raises(ValueError, match="strictly increasing"):
         calibrate_wand(obs, off[::-1], guesses(truth))

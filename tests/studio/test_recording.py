@@ -7,7 +7,7 @@ import pytest
 
 from calib import Rig
 from datasets.rigs import default_studio
-from studio.config import RecordingConfig
+from studio.recording import RecordingOptions
 from studio.recording import (
     PIXEL_OFFSET,
     RecordingError,
@@ -64,7 +64,7 @@ def written(tmp_path_factory):
     rig = _rig()
     scene = _scene(rig)
     path = _write(tmp_path_factory.mktemp("rec") / "take.rrd", rig, scene,
-                  options=RecordingConfig(image_format="png", track_history_frames=5))
+                  options=RecordingOptions(image_format="png", track_history_frames=5))
     return rig, scene, path, read_recording(path)
 
 
@@ -172,7 +172,7 @@ def test_jpeg_images_and_sixteen_bit_png(tmp_path):
     img8 = np.zeros((SIZE[1], SIZE[0]), np.uint8)
     img8[40:60, 50:80] = 200
     img16 = (img8.astype(np.uint16) * 257)
-    with RecordingWriter(tmp_path / "j.rrd", rig, fps=FPS, options=RecordingConfig(jpeg_quality=95)) as w:
+    with RecordingWriter(tmp_path / "j.rrd", rig, fps=FPS, options=RecordingOptions(jpeg_quality=95)) as w:
         w.log_image(0, "cam0", img8)
         w.log_image(0, "cam1", img16)
     rec = read_recording(tmp_path / "j.rrd")
@@ -187,7 +187,7 @@ def test_jpeg_images_and_sixteen_bit_png(tmp_path):
 def test_same_input_gives_the_same_content(tmp_path, written):
     rig, scene, path, rec = written
     again = _write(tmp_path / "again.rrd", rig, scene,
-                   options=RecordingConfig(image_format="png", track_history_frames=5))
+                   options=RecordingOptions(image_format="png", track_history_frames=5))
     rec2 = read_recording(again)
     assert rec2.keys() == rec.keys()
     assert all(rec2[k].equals(rec[k]) for k in rec)

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from datasets.rigs import default_studio
 from detect.core import empty_detections
+from mocap.options import OptionError
 from triangulate import (
     OBSERVATION_COLUMNS,
     POINT_COLUMNS,
@@ -126,8 +127,10 @@ def test_bad_input_and_empty_frames():
         reconstruct(RIG, det.drop(columns="y"))
     with pytest.raises(TriangulationInputError, match="unknown option"):
         reconstruct(RIG, det, tolerance=1.0)
-    with pytest.raises(TriangulationInputError, match="tol_px"):
+    with pytest.raises(OptionError, match="tol_px"):
         reconstruct(RIG, det, tol_px=-1.0)
+    with pytest.raises(TriangulationInputError, match="min_views is 9 but the rig has 8 cameras"):
+        reconstruct(RIG, det, min_views=9, min_support=9)
     # No detections at all, and the detector's own empty table.
     for empty in (det.iloc[:0], empty_detections()):
         out = reconstruct(RIG, empty)
@@ -261,5 +264,5 @@ def test_a_view_off_by_many_of_its_sigma_is_dropped_though_within_the_pixel_thre
         else:
             assert dropped.all() and (pts.n_cams == len(RIG) - 1).all()
     assert np.sqrt(np.mean(errs[3.0] ** 2)) < 0.5 * np.sqrt(np.mean(errs[0.0] ** 2))
-    with pytest.raises(TriangulationInputError, match="robust_sigma"):
+    with pytest.raises(OptionError, match="robust_sigma"):
         reconstruct(RIG, det, robust_sigma=-1.0)

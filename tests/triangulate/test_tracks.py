@@ -8,14 +8,13 @@ from hypothesis import strategies as st
 
 from datasets.scenes import BAR_OFFSETS_M, THREE_WAND_OFFSETS_M
 from datasets.walking import load_c3d_markers, rigid_clusters
+from mocap.options import OptionError
+from triangulate.marker_sets import MarkerSet, label_tracks, track_points
 from triangulate.tracks import (
-    MarkerSet,
     TrackerConfig,
     TrackingError,
     fill_gaps,
-    label_tracks,
     link_tracks,
-    track_points,
     trajectories,
 )
 
@@ -277,9 +276,9 @@ def test_bad_input_is_named():
         link_tracks(df.dropna(), 0.0)
     with pytest.raises(TrackingError, match="track"):
         fill_gaps(df.dropna())
-    with pytest.raises(TrackingError, match="gate_m"):
+    with pytest.raises(OptionError, match="gate_m"):
         TrackerConfig(gate_m=-1.0)
-    with pytest.raises(TrackingError, match="fill"):
+    with pytest.raises(OptionError, match="fill"):
         TrackerConfig(fill="cubic")
     with pytest.raises(TrackingError, match="unique"):
         MarkerSet.from_offsets("w", ("a", "a"), (0.0, 1.0))

@@ -1,0 +1,302 @@
+"""The inputs of a run, opened and checked before any stage starts.
+
+Every command reads its inputs through these functions, so a missing file, an
+empty take, a calibration without one of the take's cameras, images of another
+size than the calibrated cameras', or a detections table that does not fit
+the take is refused with one clear error before any work (and before any
+output is written).
+
+- :func:`open_input`: a take folder, image folder or video set;
+- :func:`load_calibration` / :func:`rig_for_take`: a calibration for a take's cameras;
+- :func:`check_image_sizes`: the take's images against the calibrated sizes;
+- :func:`check_detections` / :func:`read_detections`: a detections table for a take;
+- :func:`take_config`: the run config completed from the take (frame rate, marker size);
+- :func:`initial_cameras`: the intrinsic guesses a calibration starts from;
+- :func:`calibration_plan`: the wand, the L-frame and their frames, from the take or given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+
+from calib import Camera, Rig
+from mocap.errors import MocapError
+from mocap.files import read_table
+from studio.config import RunConfig
+
+__all__ = ["CalibrationPlan", "RunInputError", "calibration_plan", "check_detections", "check_image_sizes",
+           "initial_cameras", "load_calibration", "open_input", "read_detections", "rig_for_take",
+           "take_config"]
+
+
+class RunInputError(MocapError):
+    """An input of a run is unusable (the message names it and what is wrong)."""
+
+
+def open_input(path: str | os.PathLike, what: str = "take"):
+    """Open a take folder, image folder or video set; refuse a missing or empty one.
+
+    Returns
+    -------
+    datasets.takes.Take
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    RunInputError
+        If it has no frames or no cameras.
+    """
+    from datasets.takes import open_take
+
+    path = Path(path)
+    if not os.path.lexists(path):
+        raise FileNotFoundError(f"{what} not found: {path}")
+    take = open_take(path)
+    if len(take) == 0 or not take.cameras:
+        raise RunInputError(f"{what} {path} is empty: no frames or no cameras")
+    return take
+
+
+def rig_for_take(rig: Rig, cameras: Sequence[str], what: str, take_path: Any = "the take") -> Rig:
+    """The rig's cameras of a take, in the take's order.
+
+    Raises
+    ------
+    RunInputError
+        If a camera of the take is not in the rig.
+    """
+    missing = [c for c in cameras if c not in rig]
+    if missing:
+        raise RunInputError(f"{what} has no camera(s) {missing} of {take_path} (it has {rig.names})")
+    return Rig(tuple(rig[c] for c in cameras), metadata=rig.metadata)
+
+
+def load_calibration(path: str | os.PathLike, cameras: Sequence[str] | None = None,
+                     take_path: Any = "the take") -> Rig:
+    """Read a calibration file, restricted to ``cameras`` (in their order) when given.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the file does not exist.
+    calib.RigFileError
+        If it does not load (the message names the file and the field).
+    RunInputError
+        If a camera of the take is not in it.
+    """
+    rig = Rig.load(path)
+    if cameras is None:
+        return rig
+    return rig_for_take(rig, cameras, f"calibration {path}", take_path)
+
+
+def check_image_sizes(take, rig: Rig, what: str) -> None:
+    """Refuse a take whose images are not the calibrated cameras' size (camera and both sizes named).
+
+    A take folder's manifest gives the sizes; otherwise one image of each
+    camera is read.
+
+    Raises
+    ------
+    RunInputError
+    """
+    sizes = take.manifest.get("image_size") or {}
+    for cam in rig:
+        size = sizes.get(cam.name)
+        if size is None:
+            h, w = take.image(cam.name, take.frames[0]).shape[:2]
+            size = [w, h]
+        if list(size) != [cam.width, cam.height]:
+            raise RunInputError(f"camera {cam.name!r}: the images of {take.path} are {size[0]} x "
+                                f"{size[1]} px but {what} has {cam.width} x {cam.height}")
+
+
+def check_detections(det: pd.DataFrame, cameras: Sequence[str], frames: Sequence[int] | None,
+                     what: str) -> pd.DataFrame:
+    """Check a detections table against a take; return it sorted by frame, with ``blob_id``.
+
+    Parameters
+    ----------
+    det : DataFrame
+        ``frame``, ``camera``, ``x``, ``y`` (px) at least; ``blob_id`` (unique)
+        if it has one, else the row positions become the ids.
+    cameras : sequence of str
+        The take's (or calibration's) cameras.
+    frames : sequence of int or None
+        The take's frames (None: any).
+
+    Raises
+    ------
+    RunInputError
+        A missing column, a camera or frame not in the take, repeated blob ids,
+        or no blob at all.
+    """
+    from triangulate import TriangulationInputError, blob_ids
+
+    missing = [c for c in ("frame", "camera", "x", "y") if c not in det.columns]
+    if missing:
+        raise RunInputError(f"{what}: missing column(s) {missing}")
+    if not len(det):
+        n_frames = f"the {len(frames)}" if frames is not None else "any of the"
+        raise RunInputError(f"{what}: no blobs detected in {n_frames} frames x {len(cameras)} cameras "
+                            "(an empty take: check the threshold and exposure)")
+    unknown = sorted(set(det["camera"].astype(str)) - set(cameras))
+    if unknown:
+        raise RunInputError(f"{what}: camera(s) {unknown} are not in the take (cameras {list(cameras)})")
+    if frames is not None:
+        extra = np.setdiff1d(det["frame"].to_numpy(np.int64), np.asarray(frames, np.int64))
+        if len(extra):
+            raise RunInputError(f"{what}: frame(s) {extra[:5].tolist()} are not in the take")
+    try:
+        ids = blob_ids(det)
+    except TriangulationInputError as e:
+        raise RunInputError(f"{what}: {e}") from None
+    return det.assign(blob_id=ids).sort_values("frame", kind="stable").reset_index(drop=True)
+
+
+def read_detections(path: str | os.PathLike, cameras: Sequence[str], frames: Sequence[int] | None,
+                    what: str = "detections") -> pd.DataFrame:
+    """Read a detections table (Parquet) and :func:`check_detections` it.
+
+    Raises
+    ------
+    FileNotFoundError, mocap.files.TableError, RunInputError
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    return check_detections(read_table(path), cameras, frames, f"{what} {path}")
+
+
+def take_config(take, config: RunConfig) -> RunConfig:
+    """The config with the frame rate resolved and, for a simulated take, its markers' size.
+
+    Raises
+    ------
+    RunInputError
+        If neither the config nor the take gives a frame rate.
+    """
+    fps = config.run.fps or take.fps
+    if not fps:
+        raise RunInputError(f"the frame rate of {take.path} is unknown: set [run] fps in the run config "
+                            "(or --fps)")
+    params = take.manifest.get("params") or {}
+    wand = config.wand
+    radius = params.get("marker_radius_m")
+    if radius:  # a simulated take says how large its markers are
+        wand = dataclasses.replace(wand, marker_diameter_m=2.0 * float(radius))
+    elif params.get("marker_diameter_m"):
+        wand = dataclasses.replace(wand, marker_diameter_m=float(params["marker_diameter_m"]))
+    return dataclasses.replace(config, run=dataclasses.replace(config.run, fps=float(fps)), wand=wand)
+
+
+def initial_cameras(take=None, *, nominal: Rig | None = None, focal_px: float | None = None,
+                    focal_error: float = 0.0) -> list[Camera]:
+    """Intrinsic guesses as an operator has them: the lens's focal length, nothing else.
+
+    Parameters
+    ----------
+    take : Take, optional
+        Its ``rig.toml`` (the focal lengths and sizes of its cameras), else one
+        image of each camera for the size.
+    nominal : Rig, optional
+        Cameras standing for the lens data (default the take's rig).
+    focal_px : float, optional
+        One focal length for every camera, px (overrides the rig's).
+    focal_error : float
+        Relative error applied to the focal length (``fx * (1 + focal_error)``;
+        the demo's guess).
+
+    Returns
+    -------
+    list of Camera
+        Principal point at the image centre, no distortion, identity pose.
+
+    Raises
+    ------
+    RunInputError
+        If no focal length is known.
+    """
+    nominal = nominal if nominal is not None else getattr(take, "rig", None)
+    names = list(take.cameras) if take is not None else list(nominal.names)
+    if nominal is None and focal_px is None:
+        raise RunInputError("no focal-length guess: give --focal-px or --initial (the take has no rig file)")
+    cams = []
+    for name in names:
+        if nominal is not None and name in nominal:
+            size = nominal[name].size
+            f = float(nominal[name].K[0, 0])
+        else:
+            h, w = take.image(name, take.frames[0]).shape[:2]
+            size, f = (w, h), float(focal_px)
+        if focal_px is not None:
+            f = float(focal_px)
+        f *= 1.0 + focal_error
+        w, h = size
+        K = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+        cams.append(Camera(name, size, K=K))
+    return cams
+
+
+@dataclass(frozen=True)
+class CalibrationPlan:
+    """What a calibration take holds: the wand, its frames, the L-frame and its frames.
+
+    Attributes
+    ----------
+    offsets_m : tuple of float
+        The wand's marker positions along it, m.
+    wand_frames : list of int or None
+        Frames of the waved wand (None: every frame not the L-frame's).
+    lframe : calib.floor.LFrame or None
+    lframe_frames : list of int or None
+    """
+
+    offsets_m: tuple[float, ...]
+    wand_frames: list[int] | None
+    lframe: Any
+    lframe_frames: list[int] | None
+
+
+def calibration_plan(take, config: RunConfig, *, offsets_m: Sequence[float] | None = None,
+                     wand_frames: Sequence[int] | None = None, lframe_frames: Sequence[int] | None = None,
+                     lframe_xy_m: Sequence[Sequence[float]] | None = None,
+                     lframe_height_m: float | None = None) -> CalibrationPlan:
+    """The calibration plan of a take: what is given, else the take's manifest, else the config.
+
+    A simulated calibration take's manifest says everything (``params``:
+    ``wand_offsets_m``, ``segments``, ``lframe_xy_m``, ...); a real take's
+    wand comes from ``[wand]`` and its L-frame from the arguments.
+
+    Raises
+    ------
+    RunInputError
+        L-frame positions without their height.
+    """
+    from calib.floor import LFrame
+
+    params = take.manifest.get("params") or {}
+    segments = getattr(getattr(take, "scene", None), "segments", {}) or params.get("segments") or {}
+    offsets = tuple(offsets_m or params.get("wand_offsets_m") or config.wand.offsets_m)
+    wf = list(wand_frames) if wand_frames else (list(range(*segments["wand"])) if "wand" in segments
+                                                 else None)
+    lf = list(lframe_frames) if lframe_frames else (list(range(*segments["lframe"])) if "lframe" in segments
+                                                     else None)
+    lframe = None
+    xy = lframe_xy_m or params.get("lframe_xy_m")
+    if xy:
+        h = lframe_height_m
+        if h is None and lframe_xy_m:
+            raise RunInputError("--lframe-xy needs --lframe-height (marker centres above the floor, m)")
+        if h is None:
+            h = params.get("lframe_base_m", 0.0) + params.get("marker_diameter_m", 0.0) / 2
+        lframe = LFrame.from_xy(xy, h)
+    return CalibrationPlan(offsets, wf, lframe, lf)

@@ -1,0 +1,405 @@
+"""The commands' runs: the pipeline's stages composed for one take, outputs all or nothing.
+
+- :func:`run_detect` (``mocap detect``): the detections table of a take;
+- :func:`run_calibrate` (``mocap calibrate``): a calibration from a wand take;
+- :func:`run_triangulate` (``mocap triangulate``): 3D points, tracks, C3D / TRC;
+- :func:`run_take` (``mocap run``): every stage, the report and the recording.
+
+Each one reads and checks every input and the run config first
+(:mod:`studio.inputs`), names every file it will write before any work
+(:class:`studio.outputs.Outputs`: a folder that cannot be written fails
+here), runs the stages (:mod:`studio.pipeline`), and moves its files into
+place together at the end: a refusal, an error or Ctrl-C leaves the previous
+files as they were.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import pandas as pd
+
+from studio import inputs
+from studio.config import RunConfig, check_for_rig
+from studio.outputs import Outputs, calibration_files
+from studio.pipeline import (
+    CalibrationRun,
+    TakeRun,
+    Timer,
+    calibrate_stage,
+    detect_stage,
+    evaluate_stage,
+    reconstruct_stage,
+    reprojection_by_camera,
+    rig_errors,
+    track_stage,
+)
+
+__all__ = ["MARKER_SETS", "calibrate_from_take", "marker_set", "run_calibrate", "run_detect", "run_take",
+           "run_triangulate"]
+
+log = logging.getLogger(__name__)
+
+MARKER_SETS = ("bar", "wand")
+"""Marker sets known by name: the study's bar (4 markers, 0, 1/3, 2/3, 1 m) and the 3-marker wand."""
+
+Say = Callable[[str], None]
+
+
+def _quiet(text: str) -> None:
+    pass
+
+
+def marker_set(name: str):
+    """The :class:`triangulate.MarkerSet` of a name in :data:`MARKER_SETS`.
+
+    Raises
+    ------
+    studio.inputs.RunInputError
+        For another name.
+    """
+    from mocap.markers import BAR_LABELS, BAR_OFFSETS_M, THREE_WAND_LABELS, THREE_WAND_OFFSETS_M
+    from triangulate import MarkerSet
+
+    if name == "bar":
+        return MarkerSet.from_offsets("bar", BAR_LABELS, BAR_OFFSETS_M)
+    if name == "wand":
+        return MarkerSet.from_offsets("wand", THREE_WAND_LABELS, THREE_WAND_OFFSETS_M)
+    raise inputs.RunInputError(f"unknown marker set {name!r}; choose from {MARKER_SETS}")
+
+
+# ---------------------------------------------------------------------- detect
+def run_detect(take_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig, *,
+               workers: int | None = None, progress: bool | None = None) -> tuple[pd.DataFrame, Any, Path]:
+    """Detect every image of a take and write the detections table.
+
+    Returns
+    -------
+    detections : DataFrame
+    take : Take
+    path : Path
+        The table written.
+    """
+    take = inputs.open_input(take_path)
+    with Outputs({"detections": out}) as o:
+        det = detect_stage(take, config, workers=workers, progress=progress)[config.detect.estimator]
+        o.table("detections", det)
+    return det, take, Path(out)
+
+
+# ---------------------------------------------------------------------- calibrate
+def calibrate_from_take(path: str | os.PathLike, config: RunConfig, *,
+                        detections: str | os.PathLike | None = None, cameras: Sequence | None = None,
+                        plan: inputs.CalibrationPlan | None = None, require_floor: bool = True,
+                        workers: int | None = 1, progress: bool | None = None, say: Say = _quiet
+                        ) -> CalibrationRun:
+    """Calibrate from a calibration take (wand, then L-frame): open, detect (or read), calibrate.
+
+    Parameters
+    ----------
+    path : path-like
+        The calibration take.
+    config : RunConfig
+    detections : path-like, optional
+        Its detections table; default: detect now.
+    cameras : sequence of Camera, optional
+        Intrinsic guesses; default from the take's ``rig.toml``
+        (:func:`studio.inputs.initial_cameras`).
+    plan : CalibrationPlan, optional
+        Default: from the take's manifest and ``[wand]``.
+
+    Raises
+    ------
+    FileNotFoundError, studio.inputs.RunInputError
+        A missing or empty take, no focal-length guess, unusable detections.
+    calib.calibrate.CalibrationError, calib.floor.FloorError
+        The calibration failed (saying what failed).
+    """
+    take = inputs.open_input(path, "calibration take")
+    cameras = list(cameras) if cameras is not None else inputs.initial_cameras(take)
+    plan = plan if plan is not None else inputs.calibration_plan(take, config)
+    if detections is not None:
+        det = inputs.read_detections(detections, list(take.cameras), list(take.frames),
+                                     "calibration detections")
+    else:
+        say(f"detecting {len(take)} frames x {len(take.cameras)} cameras of {take.path}")
+        det = detect_stage(take, config, workers=workers, progress=progress)[config.detect.estimator]
+    say("calibrating: the wand (gtsam bundle adjustment), then the floor")
+    return calibrate_stage(take, det, cameras, config, plan, require_floor=require_floor,
+                           say=lambda s: say(f"calibrate: {s}"))
+
+
+def run_calibrate(take_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig, *,
+                  detections: str | os.PathLike | None = None, cameras: Sequence | None = None,
+                  plan_overrides: dict | None = None, require_floor: bool = True,
+                  workers: int | None = None, progress: bool | None = None,
+                  say: Say = _quiet) -> tuple[CalibrationRun, dict[str, Path]]:
+    """Calibrate from a wand take and write the calibration, its report and its figure.
+
+    Parameters
+    ----------
+    out : path-like
+        The calibration file (``.toml``); the report is named after it
+        (:func:`studio.outputs.calibration_files`).
+    plan_overrides : dict, optional
+        Keyword arguments of :func:`studio.inputs.calibration_plan` (wand
+        offsets, frames, L-frame) given on the command line.
+
+    Returns
+    -------
+    CalibrationRun
+    dict of str to Path
+        The files written.
+    """
+    take = inputs.open_input(take_path, "calibration take")
+    plan = inputs.calibration_plan(take, config, **(plan_overrides or {}))
+    with Outputs(calibration_files(out)) as o:
+        cal = calibrate_from_take(take_path, config, detections=detections, cameras=cameras, plan=plan,
+                                  require_floor=require_floor, workers=workers, progress=progress, say=say)
+        o.calibration(cal.rig, cal.report)
+    return cal, o.files
+
+
+# ---------------------------------------------------------------------- triangulate
+def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: RunConfig, *,
+                    calibration: str | os.PathLike | None = None, c3d: str | os.PathLike | None = None,
+                    trc: str | os.PathLike | None = None, trc_axes: str = "z-up",
+                    detections_out: str | os.PathLike | None = None,
+                    observations_out: str | os.PathLike | None = None,
+                    marker_sets: Sequence[str] = (), taped: bool = False, workers: int | None = None,
+                    progress: bool | None = None) -> TakeRun:
+    """Detect (or read), reconstruct, track and write one take's points.
+
+    Parameters
+    ----------
+    source : path-like
+        A take folder, image folder or video set (detected here), or a
+        detections table (``.parquet``, as ``mocap detect`` writes).
+    out : path-like
+        The tracked 3D points table (Parquet, :data:`triangulate.POINT_COLUMNS`
+        with ``track``, ``filled`` and, with marker sets, ``label``, ``marker_set``).
+    config : RunConfig
+        Every setting (the command line's options already applied to it).
+    calibration : path-like, optional
+        Rig file; default the take's own ``rig.toml``.
+    c3d, trc, detections_out, observations_out : path-like, optional
+        Further files to write.
+    trc_axes : str
+        ``"z-up"`` (the suite's world) or ``"y-up"`` (OpenSim's).
+    marker_sets : sequence of str
+        Names from :data:`MARKER_SETS` to label.
+    taped : bool
+        Locate half-taped markers by the taped-sphere fit (needs the images).
+
+    Raises
+    ------
+    FileNotFoundError, studio.inputs.RunInputError, studio.config.ConfigError
+        Missing or unusable inputs, found before any work.
+    """
+    sets = [marker_set(n) for n in marker_sets]
+    source = Path(source)
+    table_input = source.suffix.lower() == ".parquet"
+    if taped and table_input:
+        raise inputs.RunInputError("--taped needs the take's images, not a detections table")
+    timer = Timer()
+    take = None
+    if table_input:
+        if not source.is_file():
+            raise FileNotFoundError(f"detections table not found: {source}")
+        if calibration is None:
+            raise inputs.RunInputError(f"{source} is a detections table: pass --calibration")
+        rig = inputs.load_calibration(calibration)
+        det = inputs.read_detections(source, rig.names, None)
+        cams = [c for c in rig.names if c in set(det["camera"].astype(str))]
+        rig = inputs.rig_for_take(rig, cams, f"calibration {calibration}", source)
+        if not config.run.fps:
+            raise inputs.RunInputError(f"the frame rate of {source} is unknown: pass --fps")
+    else:
+        take = inputs.open_input(source)
+        config = inputs.take_config(take, config)
+        if calibration is not None:
+            rig = inputs.load_calibration(calibration, list(take.cameras), take.path)
+            inputs.check_image_sizes(take, rig, f"calibration {calibration}")
+        elif take.rig is not None:
+            rig = inputs.rig_for_take(take.rig, list(take.cameras), f"{take.path}/rig.toml", take.path)
+        else:
+            raise inputs.RunInputError(f"{source} has no rig.toml: pass --calibration")
+    check_for_rig(config, len(rig))
+    names = {"points": out, "c3d": c3d, "trc": trc, "detections": detections_out,
+             "observations": observations_out}
+    with Outputs({k: v for k, v in names.items() if v is not None}) as o:
+        if not table_input:
+            with timer.stage("detect"):
+                det = detect_stage(take, config, workers=workers, progress=progress)[config.detect.estimator]
+        with timer.stage("reconstruct"):
+            s3 = reconstruct_stage(rig, det, config, images=take.image if taped else None, taped=taped,
+                                   progress=progress)
+        with timer.stage("track"):
+            tracked = track_stage(s3.points, config, sets)
+        with timer.stage("write"):
+            o.table("points", tracked)
+            if detections_out is not None:
+                o.table("detections", det)
+            if observations_out is not None:
+                o.table("observations", s3.observations)
+            if c3d is not None or trc is not None:
+                keep = tracked[tracked["track"] >= 0]
+                if not len(keep):
+                    raise inputs.RunInputError("no tracked points: nothing to write to C3D or TRC "
+                                               "(nothing was written)")
+                from triangulate.tracks import trajectories
+
+                traj = trajectories(keep, order=[lab for s in sets for lab in s.labels])
+                if c3d is not None:
+                    o.c3d("c3d", traj, config.run.fps)
+                if trc is not None:
+                    o.trc("trc", traj, config.run.fps, axes=trc_axes)
+    return TakeRun(out=Path(out).parent, take=take if take is not None else source, rig=rig,
+                   calibration_source=str(calibration or "the take's rig.toml"), calibration=None,
+                   estimator=config.detect.estimator, detections={config.detect.estimator: det},
+                   stage3d=s3, points=tracked, fps=config.run.fps, timer=timer, files=o.files)
+
+
+# ---------------------------------------------------------------------- run
+_RUN_FILES = ("detections.parquet", "points.parquet", "observations.parquet", "take.c3d", "report.md",
+              "recording.rrd")
+
+
+def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig | None = None, *,
+             calibration: str | os.PathLike | None = None,
+             calibration_take: str | os.PathLike | None = None,
+             detections: str | os.PathLike | None = None,
+             calibration_detections: str | os.PathLike | None = None, workers: int | None = 1,
+             progress: bool | None = None, say: Say = _quiet) -> TakeRun:
+    """Run every stage on a take on disk and write the outputs into the folder ``out``.
+
+    Parameters
+    ----------
+    take_path : path-like
+        Take folder, image folder or video (``datasets.takes.open_take``).
+    out : path-like
+        Output folder: ``detections.parquet``, ``points.parquet``,
+        ``observations.parquet``, ``take.c3d``, ``report.md``, ``recording.rrd``
+        and, when it calibrated, ``calibration.toml``, ``calibration_report.md``
+        (+ figure) and ``calibration_detections.parquet``; moved in together at the end.
+    calibration, calibration_take : path-like
+        Exactly one: a calibration file, or a calibration take to calibrate from.
+    config : RunConfig, optional
+    detections, calibration_detections : path-like, optional
+        Saved detections tables of the take and of the calibration take (their
+        detection is skipped).
+    workers : int or None
+        Detection processes (None: one per core).
+    progress : bool or None
+        Progress bars (None: on a terminal; log lines otherwise).
+    say : callable
+        Called with a line as each stage starts.
+
+    Returns
+    -------
+    TakeRun
+
+    Raises
+    ------
+    FileNotFoundError, studio.inputs.RunInputError, calib.RigFileError, studio.config.ConfigError
+        Bad inputs, found before any work; nothing is written then.
+    calib.calibrate.CalibrationError, calib.floor.FloorError
+        The calibration failed; nothing is written.
+    """
+    if (calibration is None) == (calibration_take is None):
+        raise inputs.RunInputError("give exactly one of a calibration file (--calibration) and a "
+                                   "calibration take (--calibration-take)")
+    config = config or RunConfig()
+    timer = Timer()
+    take = inputs.open_input(take_path)
+    config = inputs.take_config(take, config)
+    out = Path(out)
+    det_table = None
+    if calibration is not None:
+        rig = inputs.load_calibration(calibration, list(take.cameras), take.path)
+        inputs.check_image_sizes(take, rig, f"calibration {calibration}")
+        check_for_rig(config, len(rig))
+    if detections is not None:  # checked before the long calibration
+        det_table = inputs.read_detections(detections, list(take.cameras), list(take.frames))
+    names = {n.split(".")[0]: out / n for n in _RUN_FILES}
+    if calibration_take is not None:
+        names.update(calibration_files(out / "calibration.toml"))
+        names["calibration_detections"] = out / "calibration_detections.parquet"
+    n_steps = 5 if calibration_take is not None else 4
+    step = iter(range(1, n_steps + 1))
+    with Outputs(names, remove=("take", "recording")) as o:
+        cal_run = None
+        if calibration_take is not None:
+            say(f"{next(step)}/{n_steps} calibrating from {calibration_take}")
+            with timer.stage("calibration"):
+                cal_run = calibrate_from_take(calibration_take, config, detections=calibration_detections,
+                                              workers=workers, progress=progress, say=say)
+            what = f"the calibration of {calibration_take}"
+            rig = inputs.rig_for_take(cal_run.rig, list(take.cameras), what, take.path)
+            inputs.check_image_sizes(take, rig, what)
+            check_for_rig(config, len(rig))
+        est = config.detect.estimator
+        if det_table is not None:
+            say(f"{next(step)}/{n_steps} detections read from {detections}")
+            dets = {est: det_table}
+        else:
+            ests = list(dict.fromkeys([est, *config.detect.compare] if take.has_truth else [est]))
+            say(f"{next(step)}/{n_steps} detecting {len(take)} frames x {len(take.cameras)} cameras "
+                f"({', '.join(ests)})")
+            with timer.stage("detect"):
+                dets = detect_stage(take, config, ests, workers=workers, progress=progress)
+        say(f"{next(step)}/{n_steps} reconstructing and tracking ({len(take)} frames, {len(rig)} cameras)")
+        with timer.stage("reconstruct + track"):
+            s3 = reconstruct_stage(rig, dets[est], config, progress=progress)
+            tracked = track_stage(s3.points, config)
+        run = TakeRun(out=out, take=take, rig=rig,
+                      calibration_source=str(calibration if calibration is not None else calibration_take),
+                      calibration=cal_run, estimator=est, detections=dets, stage3d=s3, points=tracked,
+                      fps=config.run.fps, timer=timer)
+        if take.has_truth:
+            say(f"{next(step)}/{n_steps} against the simulator's truth")
+            with timer.stage("against the truth"):
+                run.evaluation = evaluate_stage(take, dets, tracked, est)
+                if take.rig is not None and all(c in take.rig for c in rig.names):
+                    run.calibration_errors = rig_errors(rig, take.rig)
+        else:
+            next(step)
+        say(f"{next(step)}/{n_steps} writing {out}")
+        _write_take(o, run, config)
+    run.files = o.files
+    return run
+
+
+def _write_take(o: Outputs, run: TakeRun, config: RunConfig) -> None:
+    """The files of :func:`run_take` into ``o``."""
+    from studio.recording import chosen_hypotheses, write_recording
+    from studio.report import report_markdown
+
+    with run.timer.stage("write"):
+        if run.calibration is not None:
+            o.calibration(run.calibration.rig, run.calibration.report)
+            o.table("calibration_detections", run.calibration.detections)
+        det = run.detections[run.estimator]
+        o.table("detections", det)
+        o.table("points", run.points)
+        o.table("observations", run.observations)
+        tracked = run.points[run.points["track"] >= 0]
+        if len(tracked):
+            o.c3d("take", tracked, run.fps)
+        else:
+            log.warning("no tracked points: take.c3d not written")
+    text = report_markdown(run)
+    o.text("report", text)
+    if config.recording.enabled:
+        with run.timer.stage("write: recording"):
+            images = run.take.iter_frames() if config.recording.images else None
+            metrics = reprojection_by_camera(run.rig, run.measured, run.observations)
+            o.by("recording", lambda path: write_recording(
+                path, run.rig, fps=run.fps, images=images,
+                detections={run.estimator: chosen_hypotheses(det, run.observations)}, points=run.points,
+                metrics=metrics, name=f"mocap run {Path(run.take.path).name}", report=text,
+                options=config.recording, marker_radius_m=config.wand.marker_diameter_m / 2,
+                frames=list(run.take.frames)))
