@@ -17,6 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from calib.errors import CameraModelError
+from calib.limits import check_camera_name, check_camera_values, check_size
 
 __all__ = ["Camera", "distort_normalized", "undistort_normalized"]
 
@@ -119,10 +120,6 @@ def _as_points(points: np.ndarray, dim: int, name: str) -> np.ndarray:
     return arr
 
 
-def _rotation_error(R: np.ndarray) -> float:
-    return float(np.abs(R @ R.T - np.eye(3)).max())
-
-
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=np.float64, copy=True)
     a.setflags(write=False)
@@ -136,23 +133,30 @@ class Camera:
     Parameters
     ----------
     name : str
-        Camera name, unique within a rig.
+        Camera name, unique within a rig; also a folder name, so 1 to 64 ASCII
+        letters, digits, ``_``, ``-``, ``.``, not starting with ``.``, no ``..``.
     size : (int, int)
-        Image ``(width, height)`` in px.
+        Image ``(width, height)`` in px, each in ``[1, 65535]``; floats with an
+        integral value are accepted, booleans are not.
     K : (3, 3) float
-        Intrinsic matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in px. No skew.
+        Intrinsic matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in px. No skew;
+        ``fx``, ``fy`` in ``[1e-3, 1e6]``; ``cx`` in ``[-2 w, 3 w]``, ``cy`` in
+        ``[-2 h, 3 h]``.
     dist : (5,) float
-        Distortion ``(k1, k2, p1, p2, k3)``.
+        Distortion ``(k1, k2, p1, p2, k3)``: ``|k| <= 1e3``, ``|p| <= 1``.
     R : (3, 3) float
         Rotation camera-from-world.
     t : (3,) float
-        Translation camera-from-world, metres: ``X_cam = R @ X_world + t``.
+        Translation camera-from-world, metres: ``X_cam = R @ X_world + t``;
+        ``|t| <= 1e4`` m.
 
     Raises
     ------
     CameraModelError
-        For any field of the wrong shape, non-finite values, a non-positive
-        focal length or image size, skew, or ``R`` not a proper rotation.
+        For an unsafe name, any field of the wrong shape, non-finite values,
+        skew, ``R`` not a proper rotation, or a value outside the plausible
+        ranges of :mod:`calib.limits` (the message names the camera, the
+        field, the value and the range).
 
     Examples
     --------
@@ -170,21 +174,9 @@ class Camera:
     t: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self) -> None:
+        check_camera_name(self.name)
         where = f"camera {self.name!r}"
-        if not isinstance(self.name, str) or not self.name:
-            raise CameraModelError(f"camera name must be a non-empty string, got {self.name!r}")
-        try:
-            size = tuple(int(v) for v in self.size)
-        except (TypeError, ValueError, OverflowError):
-            raise CameraModelError(
-                f"{where}: size must be (width, height), got {self.size!r}") from None
-        if len(size) != 2 or any(float(a) != b for a, b in zip(self.size, size)):
-            raise CameraModelError(
-                f"{where}: size must be two integers (width, height), got {self.size!r}"
-            )
-        if size[0] <= 0 or size[1] <= 0:
-            raise CameraModelError(f"{where}: image size must be positive, got {size}")
-        object.__setattr__(self, "size", size)
+        object.__setattr__(self, "size", check_size(self.size, where))
         for fname, shape in (("K", (3, 3)), ("dist", (5,)), ("R", (3, 3)), ("t", (3,))):
             try:
                 value = np.asarray(getattr(self, fname), dtype=np.float64)
@@ -197,21 +189,7 @@ class Camera:
             if not np.all(np.isfinite(value)):
                 raise CameraModelError(f"{where}: {fname} has non-finite values")
             object.__setattr__(self, fname, _readonly(value))
-        K = self.K
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise CameraModelError(
-                f"{where}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}"
-            )
-        if K[0, 1] != 0 or np.any(K[1:, 0] != 0) or K[2, 1] != 0 or K[2, 2] != 1:
-            raise CameraModelError(
-                f"{where}: K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}"
-            )
-        err = _rotation_error(self.R)
-        if err > 1e-6 or np.linalg.det(self.R) < 0:
-            raise CameraModelError(
-                f"{where}: R is not a rotation (|R R^T - I| = {err:.3g}, "
-                f"det = {np.linalg.det(self.R):.6f})"
-            )
+        check_camera_values(self.size, self.K, self.dist, self.R, self.t, where)
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -4,6 +4,8 @@ The file has one table per camera, ``[cam_0]``, ``[cam_1]``, ..., each with
 ``name``, ``size = [width, height]``, ``matrix`` (3x3), ``distortions`` (5),
 ``rotation`` (Rodrigues vector, radians; a 3x3 matrix is also read) and
 ``translation`` (metres, camera-from-world), plus a ``[metadata]`` table.
+Every value must lie in the plausible ranges of :mod:`calib.limits`, and every
+name must be a safe folder name, as for a :class:`calib.Camera` built in code.
 aniposelib's ``CameraGroup.load`` reads these files; it orders the tables by
 sorting their keys as text (so ``cam_10`` comes before ``cam_2``), while
 :meth:`Rig.load` orders ``cam_<n>`` tables by ``n`` and any other key as
@@ -23,6 +25,7 @@ import numpy as np
 
 from calib.camera import Camera
 from calib.errors import CameraModelError, RigFileError
+from calib.limits import check_camera_name, check_camera_values, check_size
 from mocap.errors import MocapKeyError
 from mocap.files import write_atomic
 
@@ -30,6 +33,8 @@ __all__ = ["Rig"]
 
 _CAM_KEY = re.compile(r"^cam_(\d+)$")
 _REQUIRED = ("name", "size", "matrix", "distortions", "rotation", "translation")
+_LABELS = {"size": "field 'size'", "K": "field 'matrix'", "dist": "field 'distortions'",
+           "R": "field 'rotation'", "t": "field 'translation'"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +73,13 @@ class Rig:
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise CameraModelError(f"camera names must be unique in a rig, repeated: {dup}")
+        folded: dict[str, str] = {}
+        for n in names:  # names are folder names: unique on case-insensitive file systems too
+            other = folded.setdefault(n.casefold(), n)
+            if other != n:
+                raise CameraModelError(
+                    f"camera names must differ in more than case in a rig (they name folders, "
+                    f"and some file systems ignore case): {other!r} and {n!r}")
         object.__setattr__(self, "cameras", cams)
         object.__setattr__(self, "metadata", dict(self.metadata))
 
@@ -176,8 +188,11 @@ class Rig:
             If the file does not exist.
         RigFileError
             If it is not TOML, has no camera tables, or a camera has a
-            missing or invalid field (the message names the file, the table,
-            the camera and the field).
+            missing or invalid field: a wrong shape, a non-finite value, a
+            value outside the plausible ranges of :mod:`calib.limits` (focal
+            length, principal point, distortion, image size, translation) or
+            a name that is not a safe folder name. The message names the file,
+            the table, the camera, the field, the value and the valid range.
         """
         path = Path(path)
         if not path.is_file():
@@ -221,37 +236,25 @@ def _camera_from_table(key: str, table: Any, source: str) -> Camera:
         raise RigFileError(f"{where}: field 'name' must be a non-empty string, got {name!r}")
     if table.get("fisheye", False):
         raise RigFileError(f"{where}: fisheye cameras are not supported (field 'fisheye')")
-    size = _array(table, "size", (2,), where)
-    if np.any(size != np.round(size)):
-        raise RigFileError(f"{where}: field 'size' must be integers, got {table['size']}")
-    if np.any(size <= 0):
-        raise RigFileError(f"{where}: field 'size' must be positive, got {table['size']}")
-    K = _array(table, "matrix", (3, 3), where)
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise RigFileError(
-            f"{where}: field 'matrix' has a non-positive focal length "
-            f"(fx={K[0, 0]}, fy={K[1, 1]})"
-        )
-    dist = _array(table, "distortions", (5,), where, allow_shorter=True)
-    rot = np.asarray(table["rotation"], dtype=object)
-    if rot.shape == (3, 3):
-        R = _array(table, "rotation", (3, 3), where)
-        err = float(np.abs(R @ R.T - np.eye(3)).max())
-        if err > 1e-6 or np.linalg.det(R) < 0:
-            raise RigFileError(
-                f"{where}: field 'rotation' is not a rotation matrix "
-                f"(|R R^T - I| = {err:.3g}, det = {np.linalg.det(R):.4f})"
-            )
-    else:
-        import cv2
-
-        rvec = _array(table, "rotation", (3,), where)
-        R = cv2.Rodrigues(rvec)[0]
-    t = _array(table, "translation", (3,), where)
     try:
-        return Camera(name=name, size=(int(size[0]), int(size[1])), K=K, dist=dist, R=R, t=t)
-    except CameraModelError as e:
-        raise RigFileError(f"{where}: {e}") from None
+        check_camera_name(name, f"{where}: field 'name'")
+        size = check_size(table["size"], where, _LABELS["size"])
+        K = _array(table, "matrix", (3, 3), where)
+        dist = _array(table, "distortions", (5,), where, allow_shorter=True)
+        if np.asarray(table["rotation"], dtype=object).shape == (3, 3):
+            R = _array(table, "rotation", (3, 3), where)
+        else:
+            import cv2
+
+            R = cv2.Rodrigues(_array(table, "rotation", (3,), where))[0]
+        t = _array(table, "translation", (3,), where)
+        check_camera_values(size, K, dist, R, t, where, _LABELS)
+        return Camera(name=name, size=size, K=K, dist=dist, R=R, t=t)
+    except RigFileError:
+        raise
+    except CameraModelError as e:  # the checks above name the file; Camera's own would not
+        msg = str(e)
+        raise RigFileError(msg if msg.startswith(where) else f"{where}: {msg}") from None
 
 
 def _array(table: dict, fname: str, shape: tuple[int, ...], where: str,

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from calib.camera import Camera
+from calib.limits import camera_name_problem
 from calib.rig import Rig
 from datasets.sources import (
     _BIT_DEPTH,
@@ -381,9 +382,7 @@ def write_take(
     path = Path(path)
     if not isinstance(rig, Rig):
         raise TakeError(f"rig must be a calib.Rig, got {type(rig).__name__}")
-    for name in rig.names:
-        if name.startswith(".") or "/" in name or "\\" in name:
-            raise TakeError(f"camera name {name!r} cannot be used as a folder name")
+    # Camera names are safe folder names: calib.Camera refuses any other (calib.limits).
     if os.path.lexists(path) and not overwrite and not (path.is_dir() and not any(path.iterdir())):
         raise FileExistsError(f"{path} exists and is not empty (pass overwrite=True to replace it)")
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
@@ -446,6 +445,14 @@ def _open_take_folder(path: Path) -> Take:
     missing = [k for k in ("cameras", "frames", "image_size") if k not in m]
     if missing:
         raise TakeError(f"{file}: missing field(s) {', '.join(missing)}")
+    cameras = m["cameras"]
+    if not isinstance(cameras, list) or not cameras:
+        raise TakeError(f"{file}: 'cameras' must be a non-empty list of names, got {cameras!r}")
+    for name in cameras:  # each names a folder frames/<name>: none may lead out of the take
+        problem = camera_name_problem(name)
+        if problem is not None:
+            raise TakeError(f"{file}: 'cameras' holds {name!r}, which cannot be a camera name: "
+                            f"it {problem}; camera names are folder names inside the take")
     if m.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
         raise TakeError(f"{file}: unsupported format_version {m['format_version']!r}")
     frames, fps = m["frames"], m.get("fps")

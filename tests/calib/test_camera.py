@@ -368,6 +368,30 @@ INVALID = {
     "size_none": (_with("size", None), "size"),
     "size_inf": (_with("size", (np.inf, 1024)), "size"),
     "size_text": (_with("size", ("wide", "tall")), "size"),
+    # Finite but absurd values (the camera is 1280 x 1024 px).
+    "fx_tiny": (_with("K", _K(k00=1e-300)), "K: focal length fx = 1e-300 px is outside the "
+                "plausible range [0.001, 1e+06] px"),
+    "fy_huge": (_with("K", _K(k11=1.5e6)), "K: focal length fy = 1500000.0 px is outside"),
+    "cx_far": (_with("K", _K(k02=1e12)), "K: principal point cx = 1000000000000.0 px is "
+               "outside the plausible range [-2560, 3840] px"),
+    "cy_far": (_with("K", _K(k12=-2048.5)), "cy = -2048.5 px is outside the plausible range "
+               "[-2048, 3072] px"),
+    "k1_huge": (_with("dist", [1e6, 0, 0, 0, 0]), "dist: k1 = 1000000.0 is outside the "
+                "plausible range [-1000, 1000]"),
+    "k2_huge": (_with("dist", [0, 2e3, 0, 0, 0]), "dist: k2 = 2000.0 is outside"),
+    "k3_huge": (_with("dist", [0, 0, 0, 0, -1e9]), "dist: k3 = -1000000000.0 is outside"),
+    "p1_huge": (_with("dist", [0, 0, 1.01, 0, 0]), "dist: p1 = 1.01 is outside the "
+                "plausible range [-1, 1]"),
+    "p2_huge": (_with("dist", [0, 0, 0, -3.0, 0]), "dist: p2 = -3.0 is outside"),
+    "t_far": (_with("t", [0.0, 3e4, 4e4]), "t = [0.0, 30000.0, 40000.0] m has length 50000 m, "
+              "outside the plausible range [0, 10000] m"),
+    "size_bools": (_with("size", (True, True)), "true/false is not a size"),
+    "size_numpy_bool": (_with("size", (np.bool_(True), 1024)), "true/false is not a size"),
+    "size_strings": (_with("size", ("1280", "1024")), "size must be numbers"),
+    "size_string": (_with("size", "12"), "size must be numbers"),
+    "size_wide": (_with("size", (65536, 1024)), "size: width = 65536 px is outside [1, 65535] px"),
+    "size_tall": (_with("size", (1280, 10**400)), "size: height = 1000000000000"),
+    "size_2d_array": (_with("size", np.array([[1280, 1024]])), "size must be numbers"),
 }
 
 
@@ -382,17 +406,61 @@ def test_invalid_camera_raises_naming_camera(case):
     assert isinstance(info.value, ValueError)
 
 
-@pytest.mark.parametrize("name", ["", None, 3])
-def test_invalid_name(name):
-    with pytest.raises(CameraModelError, match="name"):
+@pytest.mark.parametrize("name, problem", [
+    ("", "is empty"), (None, "must be a string"), (3, "must be a string"),
+    ("../escape", "contains '/'"), ("/etc/passwd", "contains '/'"), ("a\\b", "contains '\\\\'"),
+    ("..", "contains '..'"), ("cam..0", "contains '..'"), (".", "starts with '.'"),
+    (".hidden", "starts with '.'"), ("cam 1", "contains ' '"), ("tab\there", "contains '\\t'"),
+    ("caméra", "contains 'é'"), ("a:b", "contains ':'"), ("x" * 65, "has 65 characters"),
+    ("C:\\x", "contains '\\\\'"), ("nul\x00", "contains '\\x00'"),
+])
+def test_unsafe_name_is_refused(name, problem):
+    with pytest.raises(CameraModelError) as info:
         Camera(**_with("name", name))
+    msg = str(info.value)
+    assert f"camera name {name!r} {problem}" in msg
+    assert "allowed: 1 to 64 characters: ASCII letters, digits, '_', '-', '.'" in msg
+    # replace() and look_at() build through the same check.
+    with pytest.raises(CameraModelError, match="camera name"):
+        Camera(**_good_fields()).replace(name=name)
+    with pytest.raises(CameraModelError, match="camera name"):
+        Camera.look_at(name, SIZE, 1000.0, (1.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("name", ["A", "cam_1", "cam0", "28513", "Miqus_3.left", "x" * 64,
+                                  "v1.2-rear", "_"])
+def test_safe_names_are_accepted(name):
+    assert Camera(**_with("name", name)).name == name
+
+
+def test_limits_name_helpers():
+    assert calib.limits.camera_name_problem("cam0") is None
+    assert calib.limits.camera_name_problem("../x") == "contains '/' (a path separator)"
+    assert calib.limits.check_camera_name("cam_1") == "cam_1"
+    with pytest.raises(CameraModelError, match=r"^rig\.toml: camera name '\.\.'"):
+        calib.limits.check_camera_name("..", "rig.toml")
 
 
 def test_valid_edge_cases_accepted():
     cam = Camera(**_with("size", (640.0, np.int64(480))))
     assert cam.size == (640, 480) and all(type(v) is int for v in cam.size)
+    # Every bound is inclusive: 1280 x 1024 px allows cx in [-2560, 3840], cy in [-2048, 3072].
+    edges = [
+        _with("K", _K(k00=1e-3, k11=1e6, k02=-2560.0, k12=3072.0)),
+        _with("K", _K(k00=1e6, k11=1e-3, k02=3840.0, k12=-2048.0)),
+        _with("dist", [1e3, -1e3, 1.0, -1.0, -1e3]),
+        _with("t", [6e3, 0.0, -8e3]),  # |t| = 1e4 m
+        _with("size", (65535, 1), K=np.array([[1e3, 0, 32767.0], [0, 1e3, 0.0], [0, 0, 1]])),
+    ]
+    for fields in edges:
+        cam = Camera(**fields)
+        for f in ("K", "dist", "t"):
+            np.testing.assert_array_equal(getattr(cam, f), fields[f])
+    # A wide lens fitted with the 5-term model: k2 and k3 large and nearly cancelling.
+    wide = Camera(**_with("dist", [-0.38, 3.21, 0.0011, -0.0009, -41.7]))
+    assert wide.project([[0.0, 0.0, 5.0]]).shape == (1, 2)
     # Defaults: no distortion, identity pose.
-    c = Camera("d", (10, 10), _good_fields()["K"])
+    c = Camera("d", (10, 10), np.array([[12.0, 0.0, 4.5], [0.0, 12.0, 4.5], [0.0, 0.0, 1.0]]))
     np.testing.assert_array_equal(c.dist, np.zeros(5))
     np.testing.assert_array_equal(c.R, np.eye(3))
     np.testing.assert_array_equal(c.t, np.zeros(3))

@@ -7,6 +7,7 @@ import os
 import re
 import stat
 import tomllib
+import warnings
 
 import numpy as np
 import pytest
@@ -327,7 +328,7 @@ BAD_VALUES = {
     "matrix_zero_fy": ("matrix", [[1000.0, 0.0, 640.0], [0.0, 0.0, 512.0], [0.0, 0.0, 1.0]],
                        "focal"),
     "matrix_skew": ("matrix", [[1000.0, 3.0, 640.0], [0.0, 1000.0, 512.0], [0.0, 0.0, 1.0]],
-                    "K must be"),
+                    "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]"),
     "matrix_nan": ("matrix", [[float("nan"), 0.0, 640.0], [0.0, 1000.0, 512.0],
                               [0.0, 0.0, 1.0]], "non-finite"),
     "distortions_long": ("distortions", [0.0] * 8, "shape"),
@@ -348,8 +349,173 @@ def test_bad_field_value(tmp_path, case):
     doc["cam_1"][field] = value
     msg = _load_error(tmp_path, doc)
     assert "[cam_1]" in msg and "'cam1'" in msg and fragment in msg
-    if case != "matrix_skew":
-        assert f"'{field}'" in msg
+    assert f"field '{field}'" in msg
+
+
+def _matrix(**entries) -> list:
+    """cam_1's matrix of ``make_rig(3)`` (2048 x 1536 px) with some entries replaced."""
+    K = np.array(make_rig(3)[1].K)
+    for key, v in entries.items():
+        K[int(key[1]), int(key[2])] = v
+    return K.tolist()
+
+
+# field, value for cam_1 (2048 x 1536 px), fragments the message must hold: the value, the range.
+ABSURD = {
+    "fx_tiny": ("matrix", _matrix(k00=1e-300), ["fx = 1e-300 px", "[0.001, 1e+06] px"]),
+    "fy_huge": ("matrix", _matrix(k11=2e6), ["fy = 2000000.0 px", "[0.001, 1e+06] px"]),
+    "fx_negative": ("matrix", _matrix(k00=-900.0), ["fx = -900.0 px", "[0.001, 1e+06] px"]),
+    "cx_far": ("matrix", _matrix(k02=1e12), ["cx = 1000000000000.0 px", "[-4096, 6144] px"]),
+    "cx_just_left": ("matrix", _matrix(k02=-4096.5), ["cx = -4096.5 px", "[-4096, 6144] px"]),
+    "cy_far_up": ("matrix", _matrix(k12=-3073.0), ["cy = -3073.0 px", "[-3072, 4608] px"]),
+    "cy_just_below": ("matrix", _matrix(k12=4608.25), ["cy = 4608.25 px", "[-3072, 4608] px"]),
+    "k1_huge": ("distortions", [1e6, 0.0, 0.0, 0.0, 0.0], ["k1 = 1000000.0", "[-1000, 1000]"]),
+    "k2_huge": ("distortions", [0.0, -1000.5, 0.0, 0.0, 0.0], ["k2 = -1000.5", "[-1000, 1000]"]),
+    "k3_huge": ("distortions", [0.0, 0.0, 0.0, 0.0, 3e4], ["k3 = 30000.0", "[-1000, 1000]"]),
+    "p1_huge": ("distortions", [0.0, 0.0, 1.5, 0.0, 0.0], ["p1 = 1.5", "[-1, 1]"]),
+    "p2_huge": ("distortions", [0.0, 0.0, 0.0, -2.0, 0.0], ["p2 = -2.0", "[-1, 1]"]),
+    "size_bools": ("size", [True, True], ["[True, True]", "true/false is not a size"]),
+    "size_one_bool": ("size", [2048, False], ["[2048, False]", "true/false is not a size"]),
+    "size_wide": ("size", [70000, 1536], ["width = 70000 px", "[1, 65535] px"]),
+    "size_tall": ("size", [2048, 65536], ["height = 65536 px", "[1, 65535] px"]),
+    "translation_far": ("translation", [1e5, 0.0, 0.0], ["length 100000 m", "[0, 10000] m"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ABSURD))
+def test_absurd_value_is_refused_naming_file_camera_field_value_and_range(tmp_path, case):
+    field, value, fragments = ABSURD[case]
+    doc = make_rig(3).to_dict()
+    doc["cam_1"][field] = value
+    msg = _load_error(tmp_path, doc)
+    assert "[cam_1] (camera 'cam1')" in msg and f"field '{field}'" in msg
+    for fragment in fragments:
+        assert fragment in msg
+
+
+def test_absurd_values_fail_at_load_without_warnings(tmp_path):
+    # fx = 1e-300 used to load, then drop the camera later after a burst of RuntimeWarnings.
+    doc = make_rig(3).to_dict()
+    doc["cam_1"]["matrix"] = _matrix(k00=1e-300, k11=1e-300)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert "fx = 1e-300" in _load_error(tmp_path, doc)
+
+
+def test_values_at_the_edges_of_the_ranges_load(tmp_path):
+    doc = make_rig(3).to_dict()
+    edges = {  # cam_0: 1280 x 1024 px, cam_1: 2048 x 1536 px, cam_2: 1280 x 1024 px
+        "cam_0": {"matrix": [[1e-3, 0.0, -2560.0], [0.0, 1e6, 3072.0], [0.0, 0.0, 1.0]],
+                  "distortions": [1e3, -1e3, 1.0, -1.0, 1e3], "translation": [1e4, 0.0, 0.0]},
+        "cam_1": {"matrix": [[1e6, 0.0, 6144.0], [0.0, 1e-3, -3072.0], [0.0, 0.0, 1.0]],
+                  "size": [2048.0, 1536.0]},  # integral floats are sizes
+        "cam_2": {"size": [65535, 1024], "translation": [6e3, -8e3, 0.0]},  # |t| = 1e4 m
+    }
+    for key, fields in edges.items():
+        doc[key].update(fields)
+    rig = Rig.load(write_doc(tmp_path / "edges.toml", doc))
+    np.testing.assert_array_equal(rig[0].K, edges["cam_0"]["matrix"])
+    np.testing.assert_array_equal(rig[0].dist, edges["cam_0"]["distortions"])
+    np.testing.assert_array_equal(rig[1].K, edges["cam_1"]["matrix"])
+    assert rig[1].size == (2048, 1536) and all(type(v) is int for v in rig[1].size)
+    assert rig[2].size == (65535, 1024)
+    np.testing.assert_array_equal(rig[2].t, [6e3, -8e3, 0.0])
+
+
+BAD_NAMES = ["../escape", "../../etc/passwd", "/etc/passwd", "frames/cam0", "a\\b",
+             "C:\\Windows", "..", ".", ".hidden", "cam..0", "cam 1", "cam\n", "caméra", "a:b",
+             "x" * 65, ""]
+
+
+@pytest.mark.parametrize("name", BAD_NAMES)
+def test_unsafe_camera_name_in_file_is_refused(tmp_path, name):
+    doc = make_rig(3).to_dict()
+    doc["cam_1"]["name"] = name
+    msg = _load_error(tmp_path, doc)
+    assert "[cam_1]" in msg and "field 'name'" in msg and repr(name) in msg
+    if name:
+        assert "allowed:" in msg and "letters, digits" in msg
+
+
+@pytest.mark.parametrize("name", ["A", "cam_1", "cam7", "28513", "Miqus_3.left", "x" * 64,
+                                  "v1.2-rear", "_tmp"])
+def test_real_world_camera_names_load(tmp_path, name):
+    doc = make_rig(2).to_dict()
+    doc["cam_1"]["name"] = name
+    assert Rig.load(write_doc(tmp_path / "n.toml", doc)).names == ["cam0", name]
+
+
+def test_names_differing_only_in_case_are_refused(tmp_path):
+    cams = make_rig(2).cameras
+    with pytest.raises(CameraModelError, match="more than case.*'cam0'.*'CAM0'"):
+        Rig((cams[0], cams[1].replace(name="CAM0")))
+    doc = make_rig(2).to_dict()
+    doc["cam_1"]["name"] = "Cam0"
+    assert "more than case" in _load_error(tmp_path, doc)
+
+
+def test_the_suites_own_rigs_load(tmp_path):
+    from datasets.rigs import default_studio, study_rig
+
+    for rig in (default_studio(), default_studio(n_cameras=12, size=(2048, 1536)), study_rig()):
+        assert_same_rig(rig, Rig.load(rig.save(tmp_path / "r.toml")), atol=1e-14)
+
+
+# Written by aniposelib 0.8.0 (CameraGroup.dump, through the toml package) for four
+# cameras: two wide 1920 x 1080 lenses, a machine-vision lens, and a wide lens whose
+# 5-term fit ran off (k2 = 3.21, k3 = -41.7 nearly cancel over the image).
+ANIPOSE_FILE = """\
+[cam_0]
+name = "A"
+size = [ 1920, 1080,]
+matrix = [ [ 915.3, 0.0, 958.1,], [ 0.0, 913.8, 541.7,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.2712, 0.1093, 0.00041, -0.00027, -0.0228,]
+rotation = [ 1.6227564144208921, 1.6227564144208921, -0.8760510554371227,]
+translation = [ 0.0, 7.642589746575958e-18, 3.8275318418009276,]
+
+[cam_1]
+name = "B"
+size = [ 1920, 1080,]
+matrix = [ [ 921.7, 0.0, 962.4,], [ 0.0, 920.2, 536.2,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.265, 0.0981, -0.00018, 0.00052, -0.0174,]
+rotation = [ 8.463758771545985e-17, 2.764473406516486, -1.4924111986153465,]
+translation = [ 0.0, 7.642589746575958e-18, 3.8275318418009276,]
+
+[cam_2]
+name = "cam_1"
+size = [ 2048, 1536,]
+matrix = [ [ 1765.2, 0.0, 1031.8,], [ 0.0, 1764.9, 770.3,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.0812, 0.1347, 0.0, 0.0, -0.0413,]
+rotation = [ 1.6227564144208917, -1.6227564144208917, 0.8760510554371225,]
+translation = [ -2.0325745446249618e-33, 7.642589746575958e-18, 3.8275318418009276,]
+
+[cam_3]
+name = "28513"
+size = [ 1280, 1024,]
+matrix = [ [ 612.4, 0.0, 647.0,], [ 0.0, 611.9, 503.3,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.38, 3.21, 0.0011, -0.0009, -41.7,]
+rotation = [ 2.1515526803625673, -1.9761690774021945e-16, 1.0668421893733289e-16,]
+translation = [ 0.0, 7.642589746575958e-18, 3.8275318418009276,]
+
+[metadata]
+adjusted = true
+error = 0.4187
+"""
+
+
+def test_aniposelib_written_file_with_wide_lenses_loads(tmp_path):
+    path = tmp_path / "calibration.toml"
+    path.write_text(ANIPOSE_FILE)
+    rig = Rig.load(path)
+    assert rig.names == ["A", "B", "cam_1", "28513"]
+    assert [c.size for c in rig] == [(1920, 1080), (1920, 1080), (2048, 1536), (1280, 1024)]
+    np.testing.assert_array_equal(rig["28513"].dist, [-0.38, 3.21, 0.0011, -0.0009, -41.7])
+    np.testing.assert_array_equal(rig["A"].K, [[915.3, 0, 958.1], [0, 913.8, 541.7], [0, 0, 1]])
+    # Every camera sits 3.8 m from the origin, aimed at it: the origin is on its principal point.
+    for cam in rig:
+        assert np.linalg.norm(cam.center) == pytest.approx(3.8275318418009276, abs=1e-12)
+        np.testing.assert_allclose(cam.project([[0.0, 0.0, 0.0]]), [cam.K[:2, 2]], atol=1e-9)
+    assert rig.metadata == {"adjusted": True, "error": 0.4187}
 
 
 HAND_WRITTEN = """\
@@ -451,22 +617,30 @@ def test_missing_file(tmp_path):
 # --------------------------------------------------------------------------- property
 
 
+_NAME_TAIL = st.from_regex(r"[A-Za-z0-9_.\-]{0,58}", fullmatch=True).filter(
+    lambda s: ".." not in s)
+
+
 def _random_camera(i: int, data) -> Camera:
+    """A camera anywhere in the plausible ranges, edges included, with a random safe name."""
     axis = data.draw(st.tuples(*[st.floats(-1.0, 1.0)] * 3).filter(
         lambda a: np.linalg.norm(a) > 1e-3))
     angle = data.draw(st.floats(0.0, np.pi))
     R = Rotation.from_rotvec(angle * np.asarray(axis) / np.linalg.norm(axis)).as_matrix()
-    w = data.draw(st.integers(1, 8192))
-    h = data.draw(st.integers(1, 8192))
-    fx = data.draw(st.floats(1.0, 1e5))
-    fy = data.draw(st.floats(1.0, 1e5))
-    cx = data.draw(st.floats(-1e4, 1e4))
-    cy = data.draw(st.floats(-1e4, 1e4))
-    dist = data.draw(st.tuples(*[st.floats(-1.0, 1.0)] * 5))
-    t = data.draw(st.tuples(*[st.floats(-100.0, 100.0)] * 3))
-    name = data.draw(st.text(max_size=12))
+    w = data.draw(st.integers(1, 65535))
+    h = data.draw(st.integers(1, 65535))
+    fx = data.draw(st.floats(1e-3, 1e6))
+    fy = data.draw(st.floats(1e-3, 1e6))
+    cx = data.draw(st.floats(-2.0 * w, 3.0 * w))
+    cy = data.draw(st.floats(-2.0 * h, 3.0 * h))
+    k = st.floats(-1e3, 1e3)
+    p = st.floats(-1.0, 1.0)
+    dist = data.draw(st.tuples(k, k, p, p, k))
+    t = data.draw(st.tuples(*[st.floats(-5e3, 5e3)] * 3))  # |t| <= 8.7 km
+    name = data.draw(_NAME_TAIL)
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return Camera(f"{i}:{name}", (w, h), K, dist=dist, R=R, t=t)
+    # "<i>-" keeps names unique, also ignoring case, and never starting with '.'.
+    return Camera(f"{i}-{name}", (w, h), K, dist=dist, R=R, t=t)
 
 
 @settings(max_examples=60, deadline=None,

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from pandas.testing import assert_frame_equal
 
-from calib import Camera, Rig
+from calib import Camera, CameraModelError, Rig, RigFileError
 from datasets.takes import Take, TakeError, open_take, write_take
 
 W, H = 64, 48
@@ -275,3 +275,50 @@ def test_missing_path_and_empty_folder(tmp_path):
     (tmp_path / "bogus.avi").write_bytes(b"not a video")
     with pytest.raises(TakeError, match="bogus.avi.*cannot open"):
         open_take(tmp_path / "bogus.avi")
+
+
+@pytest.mark.parametrize("name", ["../outside", "../../etc", "/abs/cam", "frames/../x", "..",
+                                  ".git", "a\\b", "", 7])
+def test_manifest_camera_name_that_would_escape_the_take_is_refused(tmp_path, name):
+    take = write_take(tmp_path / "t", make_rig(), random_frames(1))
+    # A frame outside the take, where such a name would lead (frames/<name>/000000.png).
+    (tmp_path / "outside").mkdir()
+    cv2.imwrite(str(tmp_path / "outside" / "000000.png"), np.zeros((H, W), np.uint8))
+    m = json.loads((take.path / "manifest.json").read_text())
+    m["cameras"] = ["cam0", name]
+    (take.path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(TakeError) as info:
+        open_take(take.path)
+    msg = str(info.value)
+    assert "manifest.json" in msg and f"'cameras' holds {name!r}" in msg
+    assert "folder names inside the take" in msg
+
+
+def test_rig_camera_name_that_would_escape_the_take_is_refused(tmp_path):
+    take = write_take(tmp_path / "t", make_rig(), random_frames(1))
+    rig_file = take.path / "rig.toml"
+    rig_file.write_text(rig_file.read_text().replace('name = "cam1"', 'name = "../../outside"'))
+    with pytest.raises(RigFileError, match=r"rig\.toml: \[cam_1\].*field 'name'.*'\.\./\.\./outside'"):
+        open_take(take.path)
+    m = json.loads((take.path / "manifest.json").read_text())
+    m["cameras"] = ["cam0", "../../outside"]
+    (take.path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(TakeError, match="'cameras' holds '../../outside'"):
+        open_take(take.path)  # the manifest is checked first, as a take error
+
+
+def test_manifest_cameras_must_be_a_list(tmp_path):
+    take = write_take(tmp_path / "t", make_rig(), random_frames(1))
+    m = json.loads((take.path / "manifest.json").read_text())
+    for bad in ("cam0", [], {"cam0": 1}):
+        m["cameras"] = bad
+        (take.path / "manifest.json").write_text(json.dumps(m))
+        with pytest.raises(TakeError, match="manifest.json: 'cameras' must be a non-empty list"):
+            open_take(take.path)
+
+
+def test_unsafe_camera_names_never_reach_write_take():
+    # A rig cannot hold such a camera, so write_take never makes a folder outside the take.
+    for name in ("../x", "/tmp/x", ".hidden"):
+        with pytest.raises(CameraModelError, match=f"camera name {name!r}"):
+            make_rig()[0].replace(name=name)
