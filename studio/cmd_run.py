@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
 
+from studio.args import add_common
+
 __all__ = ["cmd_run", "register"]
 
 
-def cmd_run(args) -> int:
-    """Run :func:`studio.run_take.run_take`; print what was written. Returns the exit status."""
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run :func:`studio.runs.run_take`; print what was written. Returns the exit status."""
     from studio.config import load_config
-    from studio.run_take import run_take
-    from studio.run_take_report import track_statistics
+    from studio.runs import run_take
+    from studio.tables import track_statistics
 
     config = load_config(args.config)
 
@@ -22,9 +25,9 @@ def cmd_run(args) -> int:
             print(text, file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
-    out = Path(args.out) if args.out else Path("out") / Path(args.take).name
-    run = run_take(args.take, out, calibration=args.calibration, calibration_take=args.calibration_take,
-                   config=config, detections=args.detections,
+    out = Path(args.out_dir) if args.out_dir else Path("out") / Path(args.take).name
+    run = run_take(args.take, out, config, calibration=args.calibration,
+                   calibration_take=args.calibration_take, detections=args.detections,
                    calibration_detections=args.calibration_detections, workers=args.workers,
                    progress=False if args.quiet else None, say=say)
     pts = run.measured
@@ -45,22 +48,19 @@ def cmd_run(args) -> int:
 
 def register(sub) -> None:
     """Add ``run`` to ``mocap``'s subparsers ``sub``."""
-    from studio.cli import _positive_int
-
     p = sub.add_parser("run", help="detect, reconstruct, track, report and record a take on disk "
                        "(calibrating first from a calibration take if asked)")
     p.add_argument("take", help="take folder, image folder or video")
     cal = p.add_mutually_exclusive_group(required=True)
-    cal.add_argument("--calibration", default=None, help="calibration file (calibration.toml)")
-    cal.add_argument("--calibration-take", default=None, dest="calibration_take",
+    cal.add_argument("--calibration", default=None, metavar="FILE",
+                     help="calibration file (calibration.toml)")
+    cal.add_argument("--calibration-take", default=None, dest="calibration_take", metavar="TAKE",
                      help="calibration take (wand, then L-frame) to calibrate from first")
-    p.add_argument("--config", default=None, help="run config (TOML; see mocap config --default)")
-    p.add_argument("--out", default=None, help="output folder (default out/<take name>)")
-    p.add_argument("--detections", default=None,
+    p.add_argument("--out-dir", default=None, dest="out_dir", metavar="DIR",
+                   help="output folder (default out/<take name>)")
+    p.add_argument("--detections", default=None, metavar="FILE",
                    help="detections table of the take (.parquet, as this command writes): skip detection")
-    p.add_argument("--calibration-detections", default=None, dest="calibration_detections",
+    p.add_argument("--calibration-detections", default=None, dest="calibration_detections", metavar="FILE",
                    help="detections table of the calibration take (.parquet): skip its detection")
-    p.add_argument("--workers", type=_positive_int, default=None,
-                   help="detection processes (default: one per core)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_common(p)
     p.set_defaults(func=cmd_run)

@@ -33,7 +33,7 @@ from triangulate import Reconstruction
 
 __all__ = ["CalibrationRun", "Evaluation", "Stage3D", "TakeRun", "Timer", "calibrate_stage", "detect_stage",
            "evaluate_stage", "measured", "reconstruct_stage", "reprojection_by_camera",
-           "reprojection_summary", "rig_errors", "track_stage", "with_overrides"]
+           "reprojection_summary", "rig_errors", "taped_sphere_stage", "track_stage", "with_overrides"]
 
 log = logging.getLogger(__name__)
 
@@ -247,12 +247,22 @@ def reconstruct_stage(rig: Rig, detections: pd.DataFrame, config: RunConfig, *,
         return Stage3D(rec, rec.points)
     if images is None:
         raise TriangulationInputError("the taped-sphere fit needs the take's images, not a detections table")
+    return taped_sphere_stage(rig, images, detections, rec, config)
+
+
+def taped_sphere_stage(rig: Rig, images: Callable[[str, int], np.ndarray], detections: pd.DataFrame,
+                       reconstruction: Reconstruction, config: RunConfig) -> Stage3D:
+    """Locate the points with an occluded blob by fitting the taped sphere to all their views.
+
+    :func:`triangulate.fit_taped_spheres` with the marker radius of ``[wand]``
+    and the blobs found again as ``[detect]`` found them.
+    """
     from triangulate import fit_taped_spheres
 
     kw = config.detect.options().kwargs()
-    pts = fit_taped_spheres(rig, images, detections, rec, config.wand.marker_diameter_m / 2,
+    pts = fit_taped_spheres(rig, images, detections, reconstruction, config.wand.marker_diameter_m / 2,
                             connectivity=kw["connectivity"], min_area=kw["min_area"], max_area=kw["max_area"])
-    return Stage3D(rec, pts, int(pts["sphere_fit"].sum()))
+    return Stage3D(reconstruction, pts, int(pts["sphere_fit"].sum()))
 
 
 # ---------------------------------------------------------------------- track

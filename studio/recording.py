@@ -31,8 +31,8 @@ import numpy as np
 import pandas as pd
 
 from calib import Rig
-from studio import rrd
 from mocap.options import option, validate
+from studio import rrd
 from studio.rrd import (  # re-exported: callers import them from here
     APPLICATION_ID,
     DEFAULT_METRIC_GROUPS,

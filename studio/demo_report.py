@@ -1,44 +1,26 @@
-"""The accuracy report of an end-to-end run: ``report.md``, its figures, and the headline table.
+"""The demo's accuracy report: ``report.md``, its figures, and the headline table.
 
 Written for someone who has never seen the suite: each section says what was
-measured, against what truth, and how to read it. Files are written under a
-temporary name and renamed; no wall-clock date goes into the report, so the
-same run gives the same text apart from the timings.
+measured, against what truth, and how to read it. No wall-clock date goes
+into the report, so the same run gives the same text apart from the timings.
+The tables are :mod:`studio.tables`'; a take's report is :mod:`studio.report`.
 """
 
 from __future__ import annotations
 
 import io
-from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
-from mocap.files import write_atomic
+from mocap import __version__
+from studio.demo_stages import SPHERE_FIT, DemoResult
+from studio.tables import markdown_table, measure_table
 
-if TYPE_CHECKING:  # pragma: no cover
-    from studio.session import DemoResult
+__all__ = ["FIGURES", "detection_truth_table", "headline_table", "report_markdown"]
 
-__all__ = ["detection_truth_table", "headline_table", "markdown_table", "write_run_report"]
-
-
-def markdown_table(df: pd.DataFrame, floatfmt: str = "{:.3f}", index: bool = True) -> str:
-    """A DataFrame as a Markdown table (floats formatted, NaN as a dash)."""
-    cols = ([df.index.name or ""] if index else []) + [str(c) for c in df.columns]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    ints = {c for c in df.columns if pd.api.types.is_integer_dtype(df[c])}
-    for idx, row in zip(df.index, df.itertuples(index=False)):
-        cells = [str(idx)] if index else []
-        for col, v in zip(df.columns, row):
-            if col in ints:
-                cells.append(str(int(v)))
-            elif isinstance(v, (float, np.floating)):
-                cells.append("-" if not np.isfinite(v) else floatfmt.format(v))
-            else:
-                cells.append(str(v))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+FIGURES = {"bar": "figures/bar_length.png", "walk": "figures/walk_error.png"}
+"""The report's figures, by key: their paths in the output folder."""
 
 
 def detection_truth_table(take, detections: dict[str, pd.DataFrame], n_crb: int = 12) -> pd.DataFrame:
@@ -115,7 +97,7 @@ def _take_bound(take, n: int) -> float:
 
 
 # ---------------------------------------------------------------------- tables
-def _calibration_table(result: "DemoResult") -> pd.DataFrame:
+def _calibration_table(result: DemoResult) -> pd.DataFrame:
     rep = result.calibration.report
     df = pd.DataFrame({"rms_px": pd.Series(rep.rms_px),
                        "centre_sigma_mm": pd.Series(rep.centre_sigma_mm)})
@@ -126,7 +108,7 @@ def _calibration_table(result: "DemoResult") -> pd.DataFrame:
     return df
 
 
-def _bar_table(result: "DemoResult") -> pd.DataFrame:
+def _bar_table(result: DemoResult) -> pd.DataFrame:
     m = result.bar.metrics
     rows = []
     for (est, sset), g in m.groupby(["estimator", "set"], sort=False):
@@ -141,7 +123,7 @@ def _bar_table(result: "DemoResult") -> pd.DataFrame:
     return pd.DataFrame(rows).set_index("estimator")
 
 
-def _choice_summary(result: "DemoResult") -> dict:
+def _choice_summary(result: DemoResult) -> dict:
     c = result.bar.choices
     if c is None or not len(c):
         return {}
@@ -150,7 +132,7 @@ def _choice_summary(result: "DemoResult") -> dict:
             "primary_error_px": float(np.median(c.error_primary_px))}
 
 
-def headline_table(result: "DemoResult") -> str:
+def headline_table(result: DemoResult) -> str:
     """The short table the demo prints (and the README quotes)."""
     rows = []
     rep = result.calibration.report
@@ -170,8 +152,6 @@ def headline_table(result: "DemoResult") -> str:
     best = dt["ratio"].idxmin()
     rows.append((f"2D: best estimator ({best})", f"{dt.loc[best, 'rms_px']:.4f} px "
                  f"({dt.loc[best, 'ratio']:.2f}x the bound)"))
-    from studio.session import SPHERE_FIT
-
     bt = _bar_table(result)
     for sset in ("bare", "taped"):
         for e in (est, "two_hypothesis") + ((SPHERE_FIT,) if sset == "taped" else ()):
@@ -197,8 +177,7 @@ def headline_table(result: "DemoResult") -> str:
         rows.append(("walk: 3D error RMS (3+ cameras)", f"{s.rms_mm_3plus:.3f} mm"))
     for name, sec in result.timer.seconds.items():
         rows.append((f"time: {name}", f"{sec:.1f} s"))
-    lines = ["| measure | value |", "|---|---|"] + [f"| {a} | {b} |" for a, b in rows]
-    return "\n".join(lines)
+    return measure_table(rows)
 
 
 # ---------------------------------------------------------------------- figures
@@ -211,7 +190,7 @@ def _figure_bytes(fig) -> bytes:
     return buf.getvalue()
 
 
-def _bar_figure(result: "DemoResult") -> bytes:
+def _bar_figure(result: DemoResult) -> bytes:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -231,7 +210,7 @@ def _bar_figure(result: "DemoResult") -> bytes:
     return _figure_bytes(fig)
 
 
-def _walk_figure(result: "DemoResult") -> bytes:
+def _walk_figure(result: DemoResult) -> bytes:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -248,13 +227,18 @@ def _walk_figure(result: "DemoResult") -> bytes:
 
 
 # ---------------------------------------------------------------------- the report
-def report_markdown(result: "DemoResult", figures: dict[str, str]) -> str:
-    """The text of ``report.md``."""
+def report_markdown(result: DemoResult) -> tuple[str, dict[str, bytes]]:
+    """The text of ``report.md`` and its figures (PNG bytes by :data:`FIGURES` key)."""
+    figures = dict(FIGURES)
+    images = {"bar": _bar_figure(result)}
+    if result.walk.matched is not None:
+        images["walk"] = _walk_figure(result)
     plan = result.plan
     cal = result.calibration
     rep = cal.report
     parts = ["# Accuracy report of a simulated studio session", "",
-             "Made by `mocap demo`: the default studio (8 cameras, 1280 x 1024, 56 degree lenses, "
+             f"Made by `mocap demo` (mocap-suite {__version__}): the default studio (8 cameras, "
+             "1280 x 1024, 56 degree lenses, "
              "on a circle of 4.5 m radius at 2.6 m height) simulated by the suite's ray-cast "
              "renderer, which knows the true position of every marker. Every number below is "
              "measured against that truth. Takes: a calibration take "
@@ -325,16 +309,6 @@ def report_markdown(result: "DemoResult", figures: dict[str, str]) -> str:
     parts += [f"| {k} | {v:.1f} |" for k, v in result.timer.seconds.items()]
     parts += ["", "## Files", "", "`calibration.toml` (anipose / aniposelib layout), "
               "`calibration_report.md`, `points.parquet` (3D points of the walking take with "
-              "tracks), `take.c3d` (the tracks, mm), `recording.rrd` (open with `mocap view`).", ""]
-    return "\n".join(parts)
-
-
-def write_run_report(result: "DemoResult") -> Path:
-    """Write ``report.md`` and its figures into the run's folder; returns the report's path."""
-    out = Path(result.out)
-    figures = {"bar": "figures/bar_length.png", "walk": "figures/walk_error.png"}
-    (out / "figures").mkdir(parents=True, exist_ok=True)
-    write_atomic(out / figures["bar"], _bar_figure(result))
-    if result.walk.matched is not None:
-        write_atomic(out / figures["walk"], _walk_figure(result))
-    return write_atomic(out / "report.md", report_markdown(result, figures).encode())
+              "tracks), `observations.parquet` (the blobs each point used), `take.c3d` (the tracks, "
+              "mm), `recording.rrd` (open with `mocap view`).", ""]
+    return "\n".join(parts), images
