@@ -32,8 +32,7 @@ import numpy as np  # noqa: E402
 
 from datasets.simulate import simulated_take  # noqa: E402
 from detect.batch import detect_take  # noqa: E402
-from studio.recording import RecordingOptions  # noqa: E402
-from studio.recording import RecordingWriter  # noqa: E402
+from studio.recording import RecordingOptions, RecordingWriter  # noqa: E402
 
 cv2.setNumThreads(1)
 

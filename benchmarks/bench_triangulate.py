@@ -50,6 +50,8 @@ from calib import Rig  # noqa: E402
 from datasets.rigs import default_studio  # noqa: E402
 from triangulate import (  # noqa: E402
     ReconstructOptions,
+    blob_ids,
+    blob_rows,
     eccentricity_px,
     fit_taped_spheres,
     match_frame,
@@ -120,7 +122,8 @@ def speed_frame_table(repeat: int) -> str:
     rng = np.random.default_rng(0)
     det, X = unlabelled_frame(rng)
     cams = rig_arrays(RIG)
-    pts = reconstruct(RIG, det)
+    rec = reconstruct(RIG, det)
+    pts = rec.points
     t_full = cpu_wall_best(lambda: reconstruct(RIG, det), repeat, 10)
     # The correspondence alone, on arrays (what a real-time loop would call).
     cam = pd.Index(RIG.names).get_indexer(det.camera)
@@ -137,7 +140,7 @@ def speed_frame_table(repeat: int) -> str:
     t_many = cpu_wall_best(lambda: reconstruct(RIG, many), max(1, repeat // 2), 1)
     t_many = (t_many[0] / 20, t_many[1] / 20)
     m = det.marker.to_numpy()
-    ids = pts[[f"blob_{c}" for c in RIG.names]].to_numpy()
+    ids = rec.view_matrix(RIG.names)[0]  # the table has no blob_id: ids are row positions
     first = np.array([m[r[r >= 0][0]] for r in ids])
     err = np.linalg.norm(pts[["x", "y", "z"]].to_numpy() - X[np.maximum(first, 0)], axis=1)
 
@@ -323,14 +326,17 @@ def bar_table(n_frames: int) -> str:
     for seg, (a, b) in take.scene.segments.items():
         for name, d_all in variants.items():
             d = d_all[(d_all.frame >= a) & (d_all.frame < b)]
-            pts = reconstruct(RIG, d)
+            rec = reconstruct(RIG, d)
+            pts = rec.points
             if name == sphere:
                 t0 = time.perf_counter()
-                pts = fit_taped_spheres(RIG, take.image, d, pts, radius)
+                pts = fit_taped_spheres(RIG, take.image, d, rec, radius)
                 fit_s.append((time.perf_counter() - t0, int(pts.sphere_fit.sum())))
             mk, dist = _nearest_truth(pts, t3)
             pts = pts.assign(marker=mk, err=dist)
-            good = pts[pts.marker >= 0]
+            keep = pts.marker.to_numpy() >= 0
+            good = pts[keep]
+            view_ids, view_alt = (v[keep] for v in rec.view_matrix(RIG.names))
             many = good[good.n_cams >= 3]
             e_end = _err_stats(many[many.marker.isin([0, 3])].err.to_numpy())
             e_mid = _err_stats(many[many.marker.isin([1, 2])].err.to_numpy())
@@ -344,14 +350,14 @@ def bar_table(n_frames: int) -> str:
             cr = cross_ratio(P) - 4 / 3 if len(P) else np.array([np.nan])
             # Hypothesis choices against the truth, on blobs that offered two centres.
             right = []
-            for c in RIG.names:
-                br = good[f"blob_{c}"].to_numpy()
+            for ci in range(len(RIG)):
+                br = view_ids[:, ci]
                 use = br >= 0
-                rows = d.index[br[use]]  # blob_<camera> is a row position in the table given
+                rows = d.index[blob_rows(blob_ids(d), br[use])]  # the labels of the blobs used
                 offered = d.loc[rows, "x_alt"].notna().to_numpy() & np.isin(rows, alt_right.index)
                 if offered.any():
                     truth = alt_right.reindex(rows[offered]).to_numpy(bool)
-                    right.append(good[f"alt_{c}"].to_numpy()[use][offered] == truth)
+                    right.append(view_alt[:, ci][use][offered] == truth)
             right = np.concatenate(right) if right else np.zeros(0, bool)
             choice = f"{right.mean():.1%} of {len(right)}" if len(right) and "resolved" in name else "-"
             lines.append(f"| {seg} | {name} | {len(good)} | {e_end[0]:.3f} | {e_mid[0]:.3f} | "
@@ -388,14 +394,17 @@ def walk_table(n_frames: int, seed: int = 0) -> str:
                       ("robust_sigma=2.5", {"robust_sigma": 2.5}),
                       ("robust_px=1.0", {"robust_px": 1.0})):
         t = time.thread_time()
-        pts = reconstruct(RIG, det, **kw)
+        rec = reconstruct(RIG, det, **kw)
+        pts = rec.points
         dt = (time.thread_time() - t) / n_frames
         mk, dist = _nearest_truth(pts, t3)
         found = {(int(f), int(m)) for f, m in zip(pts.frame, mk) if m >= 0}
         ghosts = int((mk < 0).sum())
         many = (mk >= 0) & (pts.n_cams.to_numpy() >= 3)
         rms, med, _ = _err_stats(dist[many])
-        blobs = pts[[f"blob_{c}" for c in RIG.names]].to_numpy()
+        ids = rec.view_matrix(RIG.names)[0]
+        blobs = np.full(ids.shape, -1)
+        blobs[ids >= 0] = blob_rows(blob_ids(det), ids[ids >= 0])  # row positions in det
         part = (hidden[np.maximum(blobs, 0)] & (blobs >= 0)).any(axis=1)
         r_hid, _, n_hid = _err_stats(dist[many & part])
         r_clear, _, _ = _err_stats(dist[many & ~part])
