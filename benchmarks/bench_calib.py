@@ -32,7 +32,8 @@ from calib import Camera, Rig
 from calib.calibrate import CalibrationOptions, calibrate_take, calibrate_wand, triangulate_wand
 from calib.floor import LFrame
 from calib.initialise import initialise
-from datasets.scenes import BAR_OFFSETS_M, L_FRAME_BASE_M, L_FRAME_M, calibration_scene
+from datasets.scenes import calibration_scene
+from mocap.markers import BAR_OFFSETS_M, L_FRAME_BASE_M, L_FRAME_M
 
 
 def guesses(rig: Rig, focal_error: float = 0.0) -> list[Camera]:

@@ -29,6 +29,7 @@ from datasets.geometry import SceneFrame
 from datasets.raycast import box_pixels, cast_markers, marker_boxes
 from datasets.sensor import Sensor
 from datasets.silhouette import silhouette_ellipse
+from mocap.spots import pixel_gaussian
 
 __all__ = ["Optics", "Extras", "ViewSignal", "render_signal", "render_view", "TRUTH2D_COLUMNS"]
 
@@ -162,13 +163,11 @@ class ViewSignal:
 
 def _gaussian_patch(x0: float, y0: float, sigma: float, peak: float, half: int):
     """Pixel-integrated 2D Gaussian spot: (flat pixel x, y arrays, values)."""
-    from scipy.special import ndtr
-
     cx, cy = int(round(x0)), int(round(y0))
     xs = np.arange(cx - half, cx + half + 1)
     ys = np.arange(cy - half, cy + half + 1)
-    gx = ndtr((xs + 0.5 - x0) / sigma) - ndtr((xs - 0.5 - x0) / sigma)
-    gy = ndtr((ys + 0.5 - y0) / sigma) - ndtr((ys - 0.5 - y0) / sigma)
+    gx = pixel_gaussian(xs, x0, sigma)
+    gy = pixel_gaussian(ys, y0, sigma)
     vals = peak * 2 * np.pi * sigma**2 * np.outer(gy, gx)
     X, Y = np.meshgrid(xs, ys)
     return X.ravel(), Y.ravel(), vals.ravel()
@@ -185,11 +184,9 @@ def _psf_weights(p0: int, p1: int, c0: int, nc: int, n: int, sigma: float) -> np
 
 @lru_cache(maxsize=4096)
 def _psf_weights_rel(offset: int, n_pix: int, nc: int, n: int, sigma: float) -> np.ndarray:
-    from scipy.special import ndtr
-
     pix = (offset + np.arange(n_pix, dtype=np.float64))[:, None]
     cell = -0.5 + (np.arange(nc * n) + 0.5)[None, :] / n
-    w = ndtr((pix + 0.5 - cell) / sigma) - ndtr((pix - 0.5 - cell) / sigma)
+    w = pixel_gaussian(pix, cell, sigma)
     w.setflags(write=False)
     return w
 

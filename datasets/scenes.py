@@ -22,9 +22,11 @@ from datasets.geometry import SceneFrame
 from datasets.render import Extras, Optics
 from datasets.rigs import STUDY_CAMERA_HEIGHT_M, default_studio, study_rig
 from datasets.sensor import Sensor
+from mocap.markers import BAR_OFFSETS_M, L_FRAME_BASE_M, L_FRAME_M, THREE_WAND_OFFSETS_M
 
 __all__ = [
     "BAR_OFFSETS_M",
+    "L_FRAME_BASE_M",
     "L_FRAME_M",
     "SCENES",
     "THREE_WAND_OFFSETS_M",
@@ -36,14 +38,8 @@ __all__ = [
     "walk_scene",
 ]
 
-BAR_OFFSETS_M = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
-"""The study's bar: four markers at 0, 1/3, 2/3 and 1 of 1 m (cross-ratio 4/3)."""
-THREE_WAND_OFFSETS_M = (0.0, 0.15, 0.5)
-"""A 3-marker calibration wand with unequal spacing, so it orders itself."""
-L_FRAME_M = ((0.0, 0.0), (0.2, 0.0), (0.5, 0.0), (0.0, 0.3))
-"""L-frame marker positions on the floor (x, y), metres: origin, two on +x, one on +y."""
-L_FRAME_BASE_M = 0.005
-"""Height of the L-frame's base plate under its markers, metres."""
+# The marker objects' geometry is the base layer's (mocap.markers); the names stay importable
+# from here for the simulator's users.
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,11 +25,11 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from datasets.geometry import CylinderOccluder, SceneFrame, SphereOccluder
-from mocap.errors import MocapError
+from mocap.motion_files import read_c3d
+from mocap.trajectories import MarkerDataError, Trajectories, check_rate
 
 __all__ = [
     "MarkerDataError",
-    "MarkerTrajectories",
     "SegmentTrack",
     "WalkingScene",
     "body_segments",
@@ -44,7 +44,6 @@ log = logging.getLogger(__name__)
 DEFAULT_C3D = Path(__file__).parent / "data" / "Qualisys.c3d"
 SKIN_MARGIN_M = 0.002  # free gap between a marker's surface-to-be and an occluder
 VOLUME = ((-1.5, 1.5), (-1.5, 1.5), (0.3, 2.0))  # capture volume for clusters, m
-_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 _TRIMS = np.round(np.arange(0.0, 0.41, 0.05), 2)  # candidate end trims, fraction of length
 _MIN_RADIUS_M = 0.015  # a segment allowed less than this is left out
 
@@ -63,55 +62,6 @@ _SEGMENTS = (
         ("foot", "ankle", "toe", 0.035),
     )),
 )
-
-
-class MarkerDataError(MocapError):
-    """Marker data (a C3D file, a trajectory, a rate) that cannot be used."""
-
-
-@dataclass(frozen=True, eq=False)
-class MarkerTrajectories:
-    """Labelled 3D marker trajectories.
-
-    Parameters
-    ----------
-    labels : tuple of str
-        One label per marker.
-    positions : (n_frames, n_markers, 3) float
-        Marker centres, world frame, metres; NaN where a marker is not seen.
-    rate_hz : float
-        Frame rate; frame ``k`` is at time ``k / rate_hz`` seconds.
-    source : str
-        Where the data came from (a file path, a generator and its seed).
-    """
-
-    labels: tuple[str, ...]
-    positions: np.ndarray
-    rate_hz: float
-    source: str = ""
-
-    def __post_init__(self) -> None:
-        pos = np.array(self.positions, dtype=np.float64)
-        labels = tuple(str(s) for s in self.labels)
-        if pos.ndim != 3 or pos.shape[1:] != (len(labels), 3):
-            raise MarkerDataError(f"positions must have shape (n_frames, {len(labels)}, 3) for "
-                                  f"{len(labels)} labels, got {pos.shape}")
-        pos.setflags(write=False)
-        object.__setattr__(self, "positions", pos)
-        object.__setattr__(self, "labels", labels)
-        object.__setattr__(self, "rate_hz", _rate(self.rate_hz, "rate_hz"))
-
-    @property
-    def n_frames(self) -> int:
-        """Number of frames."""
-        return self.positions.shape[0]
-
-    def marker(self, label: str) -> np.ndarray:
-        """(n_frames, 3) float, metres: the trajectory of the marker named ``label``."""
-        try:
-            return self.positions[:, self.labels.index(label)]
-        except ValueError:
-            raise MarkerDataError(f"no marker labelled {label!r} in {self.source}") from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,14 +124,13 @@ class WalkingScene:
 
 
 def _rate(rate_hz: float, name: str) -> float:
-    r = float(rate_hz)
-    if not (np.isfinite(r) and r > 0):
-        raise MarkerDataError(f"{name} must be positive and finite, got {rate_hz!r}")
-    return r
+    return check_rate(rate_hz, MarkerDataError, name)
 
 
-def load_c3d_markers(path: str | Path | None = None) -> MarkerTrajectories:
-    """Read the 3D marker trajectories of a C3D file, in metres.
+def load_c3d_markers(path: str | Path | None = None) -> Trajectories:
+    """Read the 3D marker trajectories of a C3D file, in metres (default: the bundled walk).
+
+    :func:`mocap.motion_files.read_c3d` with the bundled file as default.
 
     Parameters
     ----------
@@ -190,17 +139,18 @@ def load_c3d_markers(path: str | Path | None = None) -> MarkerTrajectories:
 
     Returns
     -------
-    MarkerTrajectories
+    Trajectories
         Positions (n_frames, n_markers, 3) in metres, axes as stored in the
         file (z up for the bundled file); NaN where a point is missing
-        (negative residual).
+        (negative residual); the file's labels, rate and residuals.
 
     Raises
     ------
     FileNotFoundError
         If ``path`` does not exist.
     MarkerDataError
-        If the file is not a readable C3D file or its point units are unknown.
+        If the file is not a readable C3D file or its point units are unknown
+        (a :class:`mocap.motion_files.ExportError`).
 
     Examples
     --------
@@ -208,35 +158,10 @@ def load_c3d_markers(path: str | Path | None = None) -> MarkerTrajectories:
     >>> traj.positions.shape, traj.rate_hz
     ((340, 55, 3), 200.0)
     """
-    import ezc3d
-
-    path = Path(DEFAULT_C3D if path is None else path)
-    if not path.is_file():
-        raise FileNotFoundError(f"C3D file not found: {path}")
-    try:
-        c3d = ezc3d.c3d(str(path))
-    except Exception as exc:  # ezc3d raises OSError/RuntimeError on bad files
-        raise MarkerDataError(f"cannot read C3D file {path}: {exc}") from exc
-    point = c3d["parameters"]["POINT"]
-    xyz = np.asarray(c3d["data"]["points"], dtype=np.float64)[:3]  # (3, n_markers, n_frames)
-    n_markers = xyz.shape[1]
-    labels = list(point["LABELS"]["value"])
-    for extra in ("LABELS2", "LABELS3"):
-        labels += list(point.get(extra, {}).get("value", []))
-    labels = [s.strip() for s in labels[:n_markers]]
-    labels += [f"M{i:03d}" for i in range(len(labels), n_markers)]
-    units = (point.get("UNITS", {}).get("value") or ["mm"])[0].strip().lower()
-    if units not in _UNITS:
-        raise MarkerDataError(f"{path}: unknown POINT UNITS {units!r}, expected one of {_UNITS}")
-    positions = xyz.transpose(2, 1, 0) * _UNITS[units]
-    residuals = c3d["data"].get("meta_points", {}).get("residuals")
-    if residuals is not None:
-        positions[np.asarray(residuals)[0].T < 0] = np.nan
-    rate = float(np.ravel(point["RATE"]["value"])[0])
-    return MarkerTrajectories(tuple(labels), positions, rate, source=str(path))
+    return read_c3d(DEFAULT_C3D if path is None else path)
 
 
-def resample(traj: MarkerTrajectories, rate_hz: float) -> MarkerTrajectories:
+def resample(traj: Trajectories, rate_hz: float) -> Trajectories:
     """Resample trajectories to a new frame rate by cubic-spline interpolation.
 
     New frame ``k`` is at ``k / rate_hz`` seconds, up to the last original
@@ -247,13 +172,13 @@ def resample(traj: MarkerTrajectories, rate_hz: float) -> MarkerTrajectories:
 
     Parameters
     ----------
-    traj : MarkerTrajectories
+    traj : Trajectories
     rate_hz : float
         New frame rate, Hz.
 
     Returns
     -------
-    MarkerTrajectories
+    Trajectories
         Positions (n_new, n_markers, 3), metres, ``n_new = floor(T * rate_hz) + 1``
         for a recording of duration ``T = (n_frames - 1) / traj.rate_hz``.
 
@@ -282,14 +207,14 @@ def resample(traj: MarkerTrajectories, rate_hz: float) -> MarkerTrajectories:
             elif inside.any():
                 out[inside, m] = CubicSpline(t_old[start:stop], traj.positions[start:stop, m],
                                              axis=0)(t_new[inside])
-    return MarkerTrajectories(traj.labels, out, rate, source=f"{traj.source} @ {rate:g} Hz")
+    return Trajectories(traj.labels, out, rate, source=f"{traj.source} @ {rate:g} Hz")
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _joint_centres(traj: MarkerTrajectories) -> dict[str, np.ndarray]:
+def _joint_centres(traj: Trajectories) -> dict[str, np.ndarray]:
     """Joint and segment-end centres (name -> (n_frames, 3) m) from the marker set."""
     m = traj.marker
     mid = lambda a, b: 0.5 * (m(a) + m(b))  # noqa: E731
@@ -342,7 +267,7 @@ def _fit_cylinder(P, D, points, default_r, clearance):
     return float(radius[i, k]), float(_TRIMS[i]), float(_TRIMS[k])
 
 
-def body_segments(traj: MarkerTrajectories, marker_radius_m: float = 0.007,
+def body_segments(traj: Trajectories, marker_radius_m: float = 0.007,
                   margin_m: float = SKIN_MARGIN_M) -> tuple[SegmentTrack, ...]:
     """Body segments of the walker as occluders clear of every marker.
 
@@ -356,7 +281,7 @@ def body_segments(traj: MarkerTrajectories, marker_radius_m: float = 0.007,
 
     Parameters
     ----------
-    traj : MarkerTrajectories
+    traj : Trajectories
         A take with the 55-marker set of the bundled file (labels as there).
     marker_radius_m : float
         Radius of the marker spheres, metres.
@@ -420,7 +345,7 @@ def _smooth(rng: np.random.Generator, t: np.ndarray, shape: tuple[int, ...]) -> 
 
 def rigid_clusters(n_frames: int, rate_hz: float, seed: int, n_clusters: int = 3, *,
                    keep_out_y_m: float = 0.6, marker_radius_m: float = 0.007,
-                   gap_m: float = 0.03) -> MarkerTrajectories:
+                   gap_m: float = 0.03) -> Trajectories:
     """Rigid 4-marker clusters on smooth random paths beside the walkway.
 
     Each cluster is a random non-coplanar tetrahedron (edges 5-15 cm, all
@@ -443,7 +368,7 @@ def rigid_clusters(n_frames: int, rate_hz: float, seed: int, n_clusters: int = 3
 
     Returns
     -------
-    MarkerTrajectories
+    Trajectories
         Labels ``"C{i}_M{j}"``, positions (n_frames, 4 * n_clusters, 3), metres.
 
     Raises
@@ -474,7 +399,7 @@ def rigid_clusters(n_frames: int, rate_hz: float, seed: int, n_clusters: int = 3
         positions.append(centre[:, None] + np.einsum("fij,mj->fmi", rot, local))
         labels += [f"C{i}_M{j}" for j in range(4)]
     pos = np.concatenate(positions, axis=1) if positions else np.zeros((len(t), 0, 3))
-    return MarkerTrajectories(tuple(labels), pos, rate_hz, source=f"rigid_clusters(seed={seed})")
+    return Trajectories(tuple(labels), pos, rate_hz, source=f"rigid_clusters(seed={seed})")
 
 
 def _ping_pong(n_frames: int, n_rec: int) -> np.ndarray:
@@ -535,7 +460,7 @@ def walking_scene(n_frames: int | None = None, rate_hz: float = 120.0, seed: int
     rec = raw if rate == raw.rate_hz else resample(raw, rate)
     pelvis = np.mean([rec.marker(s) for s in ("L_IAS", "R_IAS", "L_IPS", "R_IPS")], axis=0)
     offset = np.array([*np.nanmean(pelvis, axis=0)[:2], 0.0])
-    walker = MarkerTrajectories(rec.labels, rec.positions - offset, rate, rec.source)
+    walker = Trajectories(rec.labels, rec.positions - offset, rate, source=rec.source)
     n = rec.n_frames if n_frames is None else int(n_frames)
     if n < 1:
         raise MarkerDataError(f"n_frames must be >= 1, got {n_frames!r}")

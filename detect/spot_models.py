@@ -1,7 +1,7 @@
 """Spot models for the model-fit estimators: value and Jacobian over pixel windows.
 
 - :func:`gaussian_spot`: a circular Gaussian integrated over each pixel's
-  square (differences of the normal distribution function). Parameters: centre
+  square (:func:`mocap.spots.pixel_gaussian` along each axis). Parameters: centre
   ``(x0, y0)`` px, total flux DN, background DN, width px.
 - :func:`disc_spot`: the image of a retroreflective sphere: a disc whose
   brightness falls as ``cos(theta) ** limb_exponent`` towards its rim, blurred
@@ -17,11 +17,12 @@ from functools import lru_cache
 
 import numpy as np
 from scipy.interpolate import RectBivariateSpline
-from scipy.special import i0e, ndtr
+from scipy.special import i0e
+
+from mocap.spots import pixel_gaussian
 
 __all__ = ["MIN_WIDTH_PX", "Q_RANGE", "disc_spot", "gaussian_spot"]
 
-_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 MIN_WIDTH_PX = 0.2
 """Smallest Gaussian width or disc radius a fit may take, px."""
 
@@ -49,17 +50,11 @@ def gaussian_spot(params: np.ndarray, xs: np.ndarray, ys: np.ndarray,
         ``d mu / d params``.
     """
     x0, y0, A, b, s = (params[:, j] for j in range(5))
-    inv_s = (1.0 / s)[:, None]
 
     def axis(c, c0):
-        hi = (c + 0.5 - c0[:, None]) * inv_s
-        lo = (c - 0.5 - c0[:, None]) * inv_s
-        g = ndtr(hi) - ndtr(lo)
         if not jacobian:
-            return g, None, None
-        p_hi = _INV_SQRT_2PI * np.exp(-0.5 * hi * hi)
-        p_lo = _INV_SQRT_2PI * np.exp(-0.5 * lo * lo)
-        return g, -(p_hi - p_lo) * inv_s, -(hi * p_hi - lo * p_lo) * inv_s
+            return pixel_gaussian(c, c0[:, None], s[:, None]), None, None
+        return pixel_gaussian(c, c0[:, None], s[:, None], derivatives=True)
 
     gx, dgx_dc, dgx_ds = axis(xs, x0)
     gy, dgy_dc, dgy_ds = axis(ys, y0)

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from datasets.scenes import BAR_OFFSETS_M, study_scene
+from datasets.scenes import study_scene
 from datasets.simulate import SimulatedTake
 from detect import ESTIMATORS, detect_blobs, get_estimator
 from detect.pattern import cross_ratio, find_bar
@@ -50,6 +50,7 @@ from eval.sensitivity import (
 )
 from eval.stats import bootstrap_spread_test, f_test, holm, pitman_morgan_test, summarise
 from mocap.errors import MocapError
+from mocap.markers import BAR_OFFSETS_M
 
 __all__ = ["BASELINE", "SETS", "TRUE_CR", "StudyInputError", "StudyResult", "run_study"]
 

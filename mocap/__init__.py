@@ -9,7 +9,12 @@ It holds what no single stage owns:
 - :mod:`mocap.options`: option dataclass fields with help text and valid ranges,
   validated once when built (the run config is generated from them);
 - :mod:`mocap.markers`: the geometry of the calibration bar, the 3-marker wand
-  and the L-frame.
+  and the L-frame;
+- :mod:`mocap.trajectories`: :class:`~mocap.trajectories.Trajectories`, the one
+  array form of labelled marker trajectories (tracked, read from a file, or
+  driving the simulator);
+- :mod:`mocap.motion_files`: C3D and TRC files, written and read;
+- :mod:`mocap.spots`: the pixel-integrated Gaussian (spot models, blur).
 
 It depends on no other package of the suite; the conventions every package
 relies on are written down in ``docs/conventions.md``.

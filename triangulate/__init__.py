@@ -17,13 +17,14 @@
   cap to the pixels of all their views at once.
 - :func:`track_points` (:mod:`triangulate.tracks`): 3D points linked into
   trajectories, gaps filled, tracks labelled with :class:`MarkerSet` s.
-- :func:`write_c3d`, :func:`write_trc` (:mod:`triangulate.export`): C3D and
-  TRC files for biomechanics tools.
+- :func:`write_c3d`, :func:`write_trc`, :func:`read_c3d`, :func:`read_trc`:
+  C3D and TRC files for biomechanics tools (re-exported from the base layer,
+  :mod:`mocap.motion_files`).
 """
 
+from mocap.motion_files import read_c3d, read_trc, write_c3d, write_trc
 from triangulate.correspond import POINT_COLUMNS, ReconstructOptions, match_frame, reconstruct
 from triangulate.eccentricity import correct_eccentricity, eccentricity_px, triangulate_spheres
-from triangulate.export import read_c3d, read_trc, write_c3d, write_trc
 from triangulate.hypotheses import HypothesisChoice, choose_hypotheses, resolve_hypotheses
 from triangulate.linear import (
                                 STATUS,

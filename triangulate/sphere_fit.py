@@ -48,10 +48,10 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
-from scipy.special import ndtr
 
 from calib import Rig
 from detect.core import detect_blobs
+from mocap.spots import pixel_gaussian
 from triangulate.linear import TriangulationInputError, rig_arrays
 from triangulate.views import RigArrays, undistort_normalized_fast
 
@@ -123,7 +123,7 @@ def _blur_matrix(n_pix: int, margin: int, ss: int, sigma: float) -> np.ndarray:
     if sigma <= 1e-6:
         w = ((cell >= pix - 0.5) & (cell < pix + 0.5)).astype(np.float64)
     else:
-        w = ndtr((pix + 0.5 - cell) / sigma) - ndtr((pix - 0.5 - cell) / sigma)
+        w = pixel_gaussian(pix, cell, sigma)
     return w / ss
 
 

@@ -26,6 +26,9 @@ divided by that track's gate, pairs beyond the gate refused):
 4. every point still free starts a new track.
 
 Every gate is at most ``max_gate_m``.
+
+:func:`trajectories` arranges a tracked table as the suite's
+:class:`mocap.trajectories.Trajectories` (re-exported here).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from scipy.interpolate import CubicSpline
 from scipy.optimize import linear_sum_assignment
 
 from mocap.errors import MocapError
+from mocap.trajectories import MarkerDataError, Trajectories, check_points_table, check_rate
 
 __all__ = [
     "MarkerSet",
@@ -122,28 +126,12 @@ class TrackerConfig:
 
 # ---------------------------------------------------------------------- input checks
 def _check_points(points: pd.DataFrame, need: Sequence[str] = ("frame", *_XYZ)) -> None:
-    if not isinstance(points, pd.DataFrame):
-        raise TrackingError(f"points must be a pandas DataFrame, got {type(points).__name__}")
-    missing = [c for c in need if c not in points.columns]
-    if missing:
-        raise TrackingError(f"points table lacks column(s) {missing}; it has {list(points.columns)}")
-    if len(points) and not np.all(np.isfinite(points[_XYZ].to_numpy(np.float64))):
-        raise TrackingError("points table has non-finite x, y or z (drop unreconstructed points first)")
-    frame = points["frame"].to_numpy()
-    if len(frame) and not (np.issubdtype(frame.dtype, np.integer)
-                           or (np.issubdtype(frame.dtype, np.floating) and np.all(frame == np.round(frame)))):
-        raise TrackingError(f"points table's frame column must hold integers, got dtype {frame.dtype}")
+    check_points_table(points, need, TrackingError)
 
 
-def _rate(rate_hz: float, error: type[ValueError] = TrackingError) -> float:
-    """``rate_hz`` as a positive finite float, or ``error`` naming it."""
-    try:
-        r = float(rate_hz)
-    except (TypeError, ValueError):
-        r = np.nan
-    if not (np.isfinite(r) and r > 0):
-        raise error(f"rate_hz must be positive and finite, got {rate_hz!r}")
-    return r
+def _rate(rate_hz: float) -> float:
+    """``rate_hz`` as a positive finite float, or a TrackingError naming it."""
+    return check_rate(rate_hz, TrackingError)
 
 
 # ---------------------------------------------------------------------- linking
@@ -294,52 +282,11 @@ def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = Tr
 
 
 # ---------------------------------------------------------------------- trajectories
-@dataclass(frozen=True, eq=False)
-class Trajectories:
-    """Tracks as arrays: one column per track (or label), one row per frame.
-
-    Attributes
-    ----------
-    frames : (n_frames,) int64
-        Frame numbers, consecutive from the first to the last frame of the table.
-    names : tuple of str
-        One per column: the label where the tracks are labelled, else ``"track<N>"``.
-    tracks : tuple of tuple of int
-        The track numbers merged into each column (several for a label whose
-        marker was tracked in pieces).
-    positions : (n_frames, n_markers, 3) float64
-        Metres; NaN where the marker is missing.
-    filled : (n_frames, n_markers) bool
-        True where the position was interpolated by :func:`fill_gaps`.
-    """
-
-    frames: np.ndarray
-    names: tuple[str, ...]
-    tracks: tuple[tuple[int, ...], ...]
-    positions: np.ndarray
-    filled: np.ndarray
-
-    def __post_init__(self) -> None:
-        frames = np.asarray(self.frames)
-        pos = np.asarray(self.positions, dtype=np.float64)
-        filled = np.asarray(self.filled, dtype=bool)
-        names = tuple(str(n) for n in self.names)
-        shape = (len(frames), len(names))
-        if frames.ndim != 1 or (len(frames) and not np.issubdtype(frames.dtype, np.integer)):
-            raise TrackingError(f"Trajectories.frames must be a 1-D integer array, got {frames.dtype} "
-                                f"of shape {frames.shape}")
-        if pos.shape != (*shape, 3) or filled.shape != shape or len(self.tracks) != len(names):
-            raise TrackingError(f"Trajectories: {len(frames)} frames and {len(names)} names need positions "
-                                f"{(*shape, 3)}, filled {shape} and {len(names)} track tuples; got "
-                                f"{pos.shape}, {filled.shape} and {len(self.tracks)}")
-        object.__setattr__(self, "frames", frames.astype(np.int64))
-        object.__setattr__(self, "names", names)
-        object.__setattr__(self, "positions", pos)
-        object.__setattr__(self, "filled", filled)
-
-
-def trajectories(points: pd.DataFrame, by: str = "auto", order: Sequence[str] = ()) -> Trajectories:
+def trajectories(points: pd.DataFrame, by: str = "auto", order: Sequence[str] = (),
+                 rate_hz: float | None = None) -> Trajectories:
     """Arrange a tracked points table as (n_frames, n_markers, 3) trajectories.
+
+    :meth:`mocap.trajectories.Trajectories.from_table` with this stage's error.
 
     Parameters
     ----------
@@ -354,10 +301,15 @@ def trajectories(points: pd.DataFrame, by: str = "auto", order: Sequence[str] = 
     order : sequence of str
         Labels to put first, in this order (for example a marker set's);
         labels not in the table are skipped.
+    rate_hz : float, optional
+        Frame rate, Hz, kept in the result.
 
     Returns
     -------
     Trajectories
+        ``labels`` (the label, or ``"track<N>"``), ``frames`` consecutive
+        from the table's first to its last, ``positions`` (n_frames,
+        n_markers, 3) m with NaN where missing, ``filled`` and ``tracks``.
 
     Raises
     ------
@@ -365,46 +317,10 @@ def trajectories(points: pd.DataFrame, by: str = "auto", order: Sequence[str] = 
         If the table has no ``track`` column, or two rows of one column fall
         on the same frame.
     """
-    _check_points(points, ("frame", "track", *_XYZ))
-    if by not in ("auto", "track", "label"):
-        raise TrackingError(f"by must be 'auto', 'track' or 'label', got {by!r}")
-    use_label = "label" in points.columns if by == "auto" else by == "label"
-    if use_label and "label" not in points.columns:
-        raise TrackingError("by='label' needs a 'label' column (see label_tracks)")
-    df = points[points["track"].to_numpy() >= 0].sort_values("frame", kind="stable")
-    trk = df["track"].to_numpy(np.int64)
-    lab = (df["label"].fillna("").astype(str).to_numpy(object) if use_label
-           else np.full(len(df), "", dtype=object))
-    is_lab = lab != ""
-    # Columns: labels by first frame (then name), then unlabelled tracks in track order.
-    lab_names, lab_first, lab_col = np.unique(lab[is_lab].astype(str), return_index=True,
-                                              return_inverse=True)
-    first_frame = df["frame"].to_numpy(np.int64)[is_lab][lab_first]
-    wanted = {str(s): i for i, s in enumerate(order)}
-    key = np.array([wanted.get(s, len(wanted)) for s in lab_names], dtype=np.int64)
-    rank = np.empty(len(lab_names), dtype=np.int64)
-    rank[np.lexsort((first_frame, key))] = np.arange(len(lab_names))  # ties: by name
-    trk_ids, trk_col = np.unique(trk[~is_lab], return_inverse=True)
-    col = np.empty(len(df), dtype=np.int64)
-    col[is_lab] = rank[lab_col]
-    col[~is_lab] = len(lab_names) + trk_col
-    names = tuple(str(s) for s in lab_names[np.argsort(rank)]) + tuple(f"track{t}" for t in trk_ids)
-    fr = df["frame"].to_numpy(np.int64)
-    lo, hi = (int(fr.min()), int(fr.max())) if len(fr) else (0, -1)
-    frames = np.arange(lo, hi + 1, dtype=np.int64)
-    pos = np.full((len(frames), len(names), 3), np.nan)
-    row = fr - lo
-    flat = row * len(names) + col
-    if len(np.unique(flat)) != len(flat):
-        raise TrackingError("two points of one trajectory fall on the same frame")
-    pos[row, col] = df[_XYZ].to_numpy(np.float64)
-    filled = np.zeros(pos.shape[:2], dtype=bool)
-    if "filled" in df.columns:
-        filled[row, col] = df["filled"].to_numpy(bool)
-    pairs = np.unique(np.column_stack([col, trk]), axis=0)  # (column, track), sorted by column
-    split = np.split(pairs[:, 1], np.flatnonzero(np.diff(pairs[:, 0])) + 1) if len(pairs) else []
-    members = tuple(tuple(int(t) for t in s) for s in split)
-    return Trajectories(frames, names, members, pos, filled)
+    try:
+        return Trajectories.from_table(points, by=by, order=order, rate_hz=rate_hz)
+    except MarkerDataError as e:
+        raise TrackingError(str(e)) from None
 
 
 # ---------------------------------------------------------------------- gap filling

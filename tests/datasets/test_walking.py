@@ -10,12 +10,12 @@ import pytest
 from datasets.geometry import CylinderOccluder, SphereOccluder
 from datasets.walking import (
     MarkerDataError,
-    MarkerTrajectories,
     load_c3d_markers,
     resample,
     rigid_clusters,
     walking_scene,
 )
+from mocap.trajectories import Trajectories
 
 HEAD = ["L_HDF", "L_HDB", "R_HDB", "R_HDF"]
 FEET = ["L_FCC", "L_FM1", "L_FM5", "R_FCC", "R_FM1", "R_FM5"]
@@ -92,7 +92,7 @@ def test_missing_and_corrupt_files_are_rejected(tmp_path, raw):
     with pytest.raises(MarkerDataError, match="no marker labelled"):
         raw.marker("NOSE")
     with pytest.raises(MarkerDataError, match="positions"):
-        MarkerTrajectories(("a",), np.zeros((3, 2, 3)), 100.0)
+        Trajectories(("a",), np.zeros((3, 2, 3)), 100.0)
 
 
 # --- resampling -----------------------------------------------------------------------------
@@ -116,7 +116,7 @@ def test_resample_interpolates_smooth_motion_and_keeps_gaps():
     pos = np.zeros((101, 2, 3))
     pos[:, :, 0] = np.sin(2 * np.pi * 1.3 * t)[:, None]
     pos[40:50, 1] = np.nan  # marker 1 is unseen for 0.40-0.49 s
-    out = resample(MarkerTrajectories(("a", "b"), pos, 100.0), 330.0)
+    out = resample(Trajectories(("a", "b"), pos, 100.0), 330.0)
     tn = np.arange(out.n_frames) / 330.0
     assert out.n_frames == 331
     np.testing.assert_allclose(out.positions[:, 0, 0], np.sin(2 * np.pi * 1.3 * tn), atol=1e-5)

@@ -1,13 +1,16 @@
 """The Cramér-Rao bound: the Fisher machinery against the analytic bound, and rendered markers."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from scipy.special import ndtr
 
 from calib.camera import Camera
+from datasets.crb_images import crb_images
 from datasets.geometry import SceneFrame
 from datasets.sensor import Sensor
-from eval.crb import CRBInputError, centre_crb, fisher_information, pixel_variance_dn2
+from eval.crb import CRBInputError, centre_crb, fisher_information, image_crb, pixel_variance_dn2
 
 CAM = Camera.look_at("c", (160, 120), 800.0, (0, 0, 0), (0, 0, 1.0), up=(0, -1, 0))
 MARKER = SceneFrame(positions=[[0.0123, 0.0071, 1.0]], radius_m=0.005)  # 4 px radius, off-grid
@@ -40,6 +43,43 @@ def test_fisher_of_a_gaussian_spot_gives_the_analytic_bound(s):
     assert np.sqrt(cov[1, 1]) == pytest.approx(analytic, rel=0.10)
     assert np.sqrt(cov[0, 0]) == pytest.approx(np.sqrt(s * s + 1 / 12) / np.sqrt(n), rel=0.01)
 
+
+
+def test_image_crb_of_arrays_gives_the_analytic_bound():
+    # Shot noise only (gain 1, no background or read noise): sigma_x = sqrt(s^2 + 1/12) / sqrt(N).
+    n, s, h, x0, y0 = 1e5, 1.5, 1e-4, 20.3, 19.8
+    mu = _gaussian_image(x0, y0, s, n)
+    d = np.stack([
+        (_gaussian_image(x0 + h, y0, s, n) - _gaussian_image(x0 - h, y0, s, n)) / (2 * h),
+        (_gaussian_image(x0, y0 + h, s, n) - _gaussian_image(x0, y0 - h, s, n)) / (2 * h),
+        mu / n,
+    ]).reshape(3, -1)
+    shot = SimpleNamespace(gain_dn_per_e=1.0, background_e=0.0, read_noise_e=0.0)
+    b = image_crb(mu.ravel(), d, shot, params=("x", "y", "flux"))
+    assert b.sigma_x == pytest.approx(np.sqrt(s * s + 1 / 12) / np.sqrt(n), rel=0.01)
+    assert b.sigma == pytest.approx(b.sigma_x, rel=0.01) and b.n_pixels == mu.size and b.n_saturated == 0
+    core = (mu > 0.5 * mu.max()).ravel()
+    clipped = image_crb(mu.ravel(), d, shot, saturated=core, params=("x", "y", "flux"))
+    assert clipped.n_saturated == core.sum() and clipped.sigma > 1.05 * b.sigma  # the core told most
+    with pytest.raises(CRBInputError, match="saturated"):
+        image_crb(mu.ravel(), d, shot, saturated=np.ones(mu.size, bool), params=("x", "y", "flux"))
+    with pytest.raises(CRBInputError, match="derivatives"):
+        image_crb(mu.ravel(), d[:2], shot, params=("x", "y", "flux"))
+
+
+def test_centre_crb_is_the_bound_of_the_simulators_images_as_before():
+    """The bound of the rendered marker: the same numbers as when eval rendered them itself."""
+    sensor = Sensor(bit_depth=12, marker_peak_e=230.0)
+    b = centre_crb(CAM, MARKER, 0, sensor=sensor)
+    img = crb_images(CAM, MARKER, 0, sensor=sensor)
+    again = image_crb(img.signal_e, img.derivatives, sensor, img.saturated)
+    assert (b.sigma_x, b.sigma_y, b.n_pixels) == (again.sigma_x, again.sigma_y, again.n_pixels)
+    np.testing.assert_array_equal(b.fisher, again.fisher)
+    # Values of centre_crb before the rendering moved to datasets.crb_images.
+    assert b.sigma_x == pytest.approx(0.005293566341757762, rel=1e-9)
+    assert b.sigma_y == pytest.approx(0.005373451238258051, rel=1e-9)
+    assert b.step_change == pytest.approx(0.0015252748012408723, rel=1e-6)
+    assert b.n_pixels == 286
 
 def test_fisher_information_validates_and_ignores_infinite_variance():
     d = np.array([[1.0, 2.0, 3.0]])

@@ -84,11 +84,11 @@ def test_triangulate_detections_to_tracks_c3d_and_trc(projected, capsys):
     c3d = read_c3d(out / "take.c3d")
     assert c3d.labels[:3] == ("wand0", "wand1", "wand2") and len(c3d.labels) == 7
     assert c3d.rate_hz == RATE_HZ and np.array_equal(c3d.frames, np.arange(60))
-    err = np.linalg.norm(c3d.positions_m[:, :3] - truth[:, :3], axis=2)
+    err = np.linalg.norm(c3d.positions[:, :3] - truth[:, :3], axis=2)
     assert np.nanmax(err) < 3e-3 and np.isfinite(err).mean() > 0.95
     trc = read_trc(out / "take.trc")
     assert trc.labels == c3d.labels
-    np.testing.assert_allclose(trc.positions_m, c3d.positions_m, atol=1e-6, equal_nan=True)
+    np.testing.assert_allclose(trc.positions, c3d.positions, atol=1e-6, equal_nan=True)
 
 
 @pytest.fixture(scope="module")

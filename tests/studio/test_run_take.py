@@ -61,11 +61,11 @@ def test_outputs_are_written_and_agree(run, sim):
     assert len(det) == len(run.detections[run.estimator])
     c3d = read_c3d(out / "take.c3d")
     tracks = sorted(run.points.loc[run.points.track >= 0, "track"].unique())
-    assert c3d.positions_m.shape[1] == len(tracks)
+    assert c3d.positions.shape[1] == len(tracks)
     # every C3D position is a reconstructed point of that frame (metres as read back)
     f0 = int(run.points.frame.min())
     xyz = run.points[run.points.frame == f0][["x", "y", "z"]].to_numpy()
-    p0 = c3d.positions_m[0][np.isfinite(c3d.positions_m[0]).all(axis=1)]
+    p0 = c3d.positions[0][np.isfinite(c3d.positions[0]).all(axis=1)]
     assert c3d.rate_hz == run.fps and c3d.frames[0] == f0
     assert len(p0) and np.linalg.norm(p0[:, None] - xyz[None], axis=2).min(axis=1).max() < 1e-3
 

@@ -238,7 +238,7 @@ def test_marker_sets_label_their_tracks(studio_with_sets):
     assert len(ghosts) > 300 and (ghosts["label"] == "").all()
     # Trajectories by label: one column per label first, in the table's frames.
     tr = trajectories(tracked)
-    assert set(tr.names[:len(wanted)]) == wanted
+    assert set(tr.labels[:len(wanted)]) == wanted
 
 
 def test_a_marker_tracked_in_pieces_gets_its_label_on_every_piece(studio_with_sets):
@@ -252,7 +252,7 @@ def test_a_marker_tracked_in_pieces_gets_its_label_on_every_piece(studio_with_se
     w1 = tracked[(tracked["truth"] == wand[1])]
     assert w1["track"].nunique() == 2 and (w1["label"] == "w1").all()
     tr = trajectories(tracked)
-    assert tr.names == ("w0", "w1", "w2") and len(tr.tracks[1]) == 2
+    assert tr.labels == ("w0", "w1", "w2") and len(tr.tracks[1]) == 2
     assert np.isnan(tr.positions[175, 1]).all() and np.isfinite(tr.positions[[169, 190], 1]).all()
 
 
@@ -277,6 +277,8 @@ def test_bad_input_is_named():
         link_tracks(df.dropna(), 0.0)
     with pytest.raises(TrackingError, match="track"):
         fill_gaps(df.dropna())
+    with pytest.raises(TrackingError, match="same frame"):
+        trajectories(pd.DataFrame({"frame": [0, 0], "track": [0, 0], "x": 0.0, "y": 0.0, "z": 0.0}))
     with pytest.raises(TrackingError, match="gate_m"):
         TrackerConfig(gate_m=-1.0)
     with pytest.raises(TrackingError, match="fill"):

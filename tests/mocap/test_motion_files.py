@@ -10,14 +10,9 @@ from hypothesis import strategies as st
 
 from datasets.walking import load_c3d_markers
 from mocap.files import OutputError, TableError, read_table, write_table
-from triangulate.export import (
-    ExportError,
-    read_c3d,
-    read_trc,
-    write_c3d,
-    write_trc,
-)
-from triangulate.tracks import TrackerConfig, Trajectories, fill_gaps, link_tracks, trajectories
+from mocap.motion_files import ExportError, read_c3d, read_trc, write_c3d, write_trc
+from mocap.trajectories import Trajectories
+from triangulate.tracks import TrackerConfig, fill_gaps, link_tracks, trajectories
 
 WALK = load_c3d_markers()
 
@@ -47,22 +42,22 @@ def test_c3d_round_trip_values_labels_rate_and_gaps(tmp_path):
     out = write_c3d(tmp_path / "take.c3d", tr, WALK.rate_hz)
     assert only_files(tmp_path) == ["take.c3d"]
     back = read_c3d(out)
-    assert back.labels == tr.names == WALK.labels[:8]
+    assert back.labels == tr.labels == WALK.labels[:8]
     assert back.rate_hz == WALK.rate_hz
     assert np.array_equal(back.frames, np.arange(5, 65))
     # float32 storage in mm: about 1e-7 relative
-    np.testing.assert_allclose(back.positions_m, tr.positions, atol=1e-6, equal_nan=True)
-    np.testing.assert_allclose(back.positions_m[:, :8][np.isfinite(pos)].reshape(-1),
+    np.testing.assert_allclose(back.positions, tr.positions, atol=1e-6, equal_nan=True)
+    np.testing.assert_allclose(back.positions[:, :8][np.isfinite(pos)].reshape(-1),
                                pos[np.isfinite(pos)].reshape(-1), atol=1e-6)
     # Gap of 4 frames filled (residual 0), gap of 15 frames missing (residual -1, NaN).
     col2, col5 = 2, 5
-    assert (back.residual_mm[10:14, col2] == 0).all() and np.isfinite(back.positions_m[10:14, col2]).all()
-    assert (back.residual_mm[30:45, col5] == -1).all() and np.isnan(back.positions_m[30:45, col5]).all()
+    assert (back.residual_mm[10:14, col2] == 0).all() and np.isfinite(back.positions[10:14, col2]).all()
+    assert (back.residual_mm[30:45, col5] == -1).all() and np.isnan(back.positions[30:45, col5]).all()
     assert (back.residual_mm[~tr.filled & np.isfinite(tr.positions[..., 0])] > 0).all()
-    # The dataset's own C3D reader (another path through ezc3d) agrees.
+    # The simulator's loader (the same reader, the default file aside) agrees.
     theirs = load_c3d_markers(out)
     assert theirs.labels == back.labels and theirs.rate_hz == back.rate_hz
-    np.testing.assert_allclose(theirs.positions, back.positions_m, equal_nan=True)
+    np.testing.assert_allclose(theirs.positions, back.positions, equal_nan=True)
 
 
 def test_c3d_bytes_follow_the_c3d_format(tmp_path):
@@ -83,19 +78,43 @@ def test_c3d_bytes_follow_the_c3d_format(tmp_path):
 
 
 def test_c3d_of_the_real_recording_survives_a_round_trip(tmp_path):
-    tr = Trajectories(np.arange(WALK.n_frames), WALK.labels, tuple((i,) for i in range(55)),
-                      WALK.positions, np.zeros(WALK.positions.shape[:2], dtype=bool))
+    tr = Trajectories(WALK.labels, WALK.positions)
     res = np.random.default_rng(0).uniform(0.1, 2.0, WALK.positions.shape[:2])
     back = read_c3d(write_c3d(tmp_path / "walk.c3d", tr, WALK.rate_hz, residual_mm=res))
-    assert back.labels == WALK.labels and back.positions_m.shape == (340, 55, 3)
-    np.testing.assert_allclose(back.positions_m, WALK.positions, atol=1e-6)
+    assert back.labels == WALK.labels and back.positions.shape == (340, 55, 3)
+    np.testing.assert_allclose(back.positions, WALK.positions, atol=1e-6)
     np.testing.assert_allclose(back.residual_mm, res, atol=0.0051)  # 0.01 mm steps
 
+
+
+def test_a_file_read_back_writes_again_with_its_rate_residuals_and_gaps(tmp_path):
+    tracked, _ = walk_table()
+    first = read_c3d(write_c3d(tmp_path / "a.c3d", tracked, WALK.rate_hz,
+                               residual_mm=np.full((60, 8), 0.37)))
+    assert first.source == str(tmp_path / "a.c3d") and first.filled.sum() == 4  # the gap of 4 filled
+    again = read_c3d(write_c3d(tmp_path / "b.c3d", first))  # no rate, no residuals: the file's own
+    assert again.rate_hz == WALK.rate_hz and np.array_equal(again.frames, first.frames)
+    np.testing.assert_array_equal(again.residual_mm, first.residual_mm)
+    np.testing.assert_array_equal(again.filled, first.filled)
+    res = again.residual_mm
+    assert set(np.unique(res[res <= 0])) == {-1.0, 0.0}
+    np.testing.assert_allclose(res[res > 0], 0.37, atol=1e-6)  # in 0.01 mm steps, stable
+    np.testing.assert_allclose(again.positions, first.positions, atol=1e-9, equal_nan=True)
+    trc = read_trc(write_trc(tmp_path / "a.trc", first))
+    assert trc.rate_hz == WALK.rate_hz and trc.residual_mm is None and not trc.filled.any()
+    with pytest.raises(ExportError, match="differs"):
+        write_c3d(tmp_path / "c.c3d", first, 100.0)
+    with pytest.raises(ExportError, match="no rate"):
+        write_trc(tmp_path / "c.trc", tracked)
+    gappy = Trajectories(first.labels, first.positions[:3], 100.0, frames=[0, 1, 5])
+    with pytest.raises(ExportError, match="consecutive"):
+        write_c3d(tmp_path / "c.c3d", gappy)
+    assert not (tmp_path / "c.c3d").exists() and not (tmp_path / "c.trc").exists()
 
 def test_trc_parsed_back(tmp_path):
     tracked, pos = walk_table()
     tr = trajectories(tracked)
-    assert tr.names == tuple(sorted(WALK.labels[:8]))  # same first frame: by name
+    assert tr.labels == tuple(sorted(WALK.labels[:8]))  # same first frame: by name
     tr = trajectories(tracked, order=WALK.labels)
     out = write_trc(tmp_path / "take.trc", tr, WALK.rate_hz)
     lines = out.read_text().splitlines()
@@ -111,9 +130,9 @@ def test_trc_parsed_back(tmp_path):
     row_missing = lines[6 + 35].split("\t")  # frame index 35: marker 6 (column 5) hidden
     assert row_missing[2 + 15:2 + 18] == ["", "", ""]
     back = read_trc(out)
-    assert back.labels == tr.names and back.rate_hz == WALK.rate_hz
+    assert back.labels == tr.labels and back.rate_hz == WALK.rate_hz
     assert np.array_equal(back.frames, tr.frames)
-    np.testing.assert_allclose(back.positions_m, tr.positions, atol=0.51e-7, equal_nan=True)
+    np.testing.assert_allclose(back.positions, tr.positions, atol=0.51e-7, equal_nan=True)
 
 
 def test_trc_y_up_turns_the_axes_for_opensim(tmp_path):
@@ -121,8 +140,8 @@ def test_trc_y_up_turns_the_axes_for_opensim(tmp_path):
     tr = trajectories(tracked)
     back = read_trc(write_trc(tmp_path / "y.trc", tracked, WALK.rate_hz, axes="y-up"))
     x, y, z = np.moveaxis(tr.positions, 2, 0)
-    np.testing.assert_allclose(back.positions_m, np.stack([x, z, -y], axis=2), atol=1e-7)
-    assert np.allclose(back.positions_m[..., 1], z, atol=1e-7)  # height is OpenSim's y
+    np.testing.assert_allclose(back.positions, np.stack([x, z, -y], axis=2), atol=1e-7)
+    assert np.allclose(back.positions[..., 1], z, atol=1e-7)  # height is OpenSim's y
 
 
 def test_parquet_round_trip(tmp_path):
@@ -143,15 +162,15 @@ def test_files_round_trip_any_trajectories(tmp_path_factory, seed, n_frames, n_m
     pos[rng.random((n_frames, n_markers)) < 0.3] = np.nan
     filled = (rng.random((n_frames, n_markers)) < 0.2) & np.isfinite(pos[..., 0])
     first = int(rng.integers(0, 1000))
-    tr = Trajectories(np.arange(first, first + n_frames), tuple(f"M{i}" for i in range(n_markers)),
-                      tuple((i,) for i in range(n_markers)), pos, filled)
+    tr = Trajectories(tuple(f"M{i}" for i in range(n_markers)), pos,
+                      frames=np.arange(first, first + n_frames), filled=filled)
     d = tmp_path_factory.mktemp("rt")
     c3d = read_c3d(write_c3d(d / "a.c3d", tr, rate))
     trc = read_trc(write_trc(d / "a.trc", tr, rate))
     for back in (c3d, trc):
-        assert back.labels == tr.names and np.array_equal(back.frames, tr.frames)
+        assert back.labels == tr.labels and np.array_equal(back.frames, tr.frames)
         assert back.rate_hz == pytest.approx(rate)
-        np.testing.assert_allclose(back.positions_m, pos, atol=1e-6, equal_nan=True)
+        np.testing.assert_allclose(back.positions, pos, atol=1e-6, equal_nan=True)
     assert np.array_equal(c3d.residual_mm == 0, filled)
 
 
@@ -175,7 +194,7 @@ def test_bad_data_raises_before_anything_is_written(tmp_path):
     with pytest.raises(ExportError, match="rate_hz"):
         write_trc(tmp_path / "a.trc", tracked, "fast")
     with pytest.raises(ValueError, match="positions"):
-        Trajectories(np.arange(3), ("a",), ((0,),), np.zeros((3, 2, 3)), np.zeros((3, 2), bool))
+        Trajectories(("a",), np.zeros((3, 2, 3)), frames=np.arange(3), filled=np.zeros((3, 2), bool))
     with pytest.raises(ExportError, match="nothing to write"):
         write_c3d(tmp_path / "a.c3d", tracked[tracked["frame"] < 0], 100.0)
     assert only_files(tmp_path) == []

@@ -1,0 +1,334 @@
+"""Motion files: marker trajectories to and from C3D and TRC.
+
+- **C3D** (with ezc3d): float format, points in millimetres, ``POINT:RATE``,
+  one label per trajectory. A missing sample is written the C3D way:
+  coordinates 0 and residual -1 (ezc3d reads it back as NaN). A sample
+  filled by interpolation has residual 0, a measured one a positive
+  residual (``POINT:SCALE`` = -0.01, so residuals have 0.01 mm steps up to
+  2.55 mm). Our frame ``f`` (0-based) is C3D frame ``f + 1``.
+- **TRC** (Motion Analysis / OpenSim): tab-separated, three header lines
+  (``PathFileType``, the ``DataRate ...`` names and their values), the
+  ``Frame#  Time  label ...`` and ``X1 Y1 Z1 ...`` lines, a blank line, then
+  one row per frame: ``Frame#`` (``f + 1``), ``Time`` (``f / rate``, s),
+  coordinates in mm; a missing marker leaves its three fields empty.
+
+Both readers return :class:`mocap.trajectories.Trajectories` in metres; both
+writers take one (or a tracked points table, arranged by
+:meth:`~mocap.trajectories.Trajectories.from_table`). Every writer writes to a
+temporary file beside the target and renames it, so a failed write never
+leaves a half-written file.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mocap.files import atomic_path
+from mocap.trajectories import MarkerDataError, Trajectories, check_rate
+
+__all__ = [
+    "C3D_SCALE",
+    "ExportError",
+    "read_c3d",
+    "read_trc",
+    "write_c3d",
+    "write_trc",
+]
+
+log = logging.getLogger(__name__)
+
+C3D_SCALE = -0.01
+"""POINT:SCALE of the C3D files written: negative = float format; |SCALE| is the residual step, mm."""
+_MIN_RESIDUAL_MM = abs(C3D_SCALE)
+_MAX_RESIDUAL_MM = 255 * abs(C3D_SCALE)
+_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+
+
+class ExportError(MarkerDataError):
+    """Data that cannot be written to a motion file, or a motion file that cannot be read back."""
+
+
+# ---------------------------------------------------------------------- helpers
+def _as_trajectories(tracks: Trajectories | pd.DataFrame) -> Trajectories:
+    if isinstance(tracks, Trajectories):
+        return tracks
+    if isinstance(tracks, pd.DataFrame):
+        try:
+            return Trajectories.from_table(tracks)
+        except MarkerDataError as e:
+            raise ExportError(f"cannot arrange the points table as trajectories: {e}") from None
+    raise ExportError(f"expected Trajectories or a tracked points table, got {type(tracks).__name__}")
+
+
+def _check_labels(names: tuple[str, ...], what: str) -> None:
+    bad = [n for n in names if not n or any(c in n for c in "\t\n\r")]
+    if bad:
+        raise ExportError(f"{what}: labels must be non-empty without tabs or newlines, got {bad[:5]}")
+    if len(set(names)) != len(names):
+        raise ExportError(f"{what}: labels repeat: {sorted(n for n in set(names) if names.count(n) > 1)}")
+
+
+def _prepare(tracks: Trajectories | pd.DataFrame, rate_hz: float | None, what: str
+             ) -> tuple[Trajectories, float]:
+    """The trajectories to write and their rate, checked: labels, rate, consecutive frames."""
+    tr = _as_trajectories(tracks)
+    if rate_hz is None:
+        if tr.rate_hz is None:
+            raise ExportError(f"{what}: rate_hz must be given (the trajectories carry no rate)")
+        rate = tr.rate_hz
+    else:
+        rate = check_rate(rate_hz, ExportError)
+        if tr.rate_hz is not None and not np.isclose(rate, tr.rate_hz, rtol=1e-6, atol=0.0):
+            raise ExportError(f"{what}: rate_hz {rate:g} differs from the trajectories' {tr.rate_hz:g} Hz")
+    _check_labels(tr.labels, what)
+    if len(tr.frames) > 1 and np.any(np.diff(tr.frames) != 1):
+        raise ExportError(f"{what}: frames must be consecutive, got {tr.frames[:5]} ...")
+    return tr, rate
+
+
+# ---------------------------------------------------------------------- C3D
+def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float | None = None,
+              *, residual_mm: np.ndarray | None = None) -> Path:
+    """Write trajectories to a C3D file (points in mm, with frame rate and labels).
+
+    Parameters
+    ----------
+    path : path-like
+        The file to write (``.c3d`` is expected; any name works).
+    tracks : Trajectories or pandas.DataFrame
+        Trajectories, or a tracked points table (``frame``, ``track``, ``x``,
+        ``y``, ``z`` m, optional ``label`` and ``filled``), arranged by
+        :meth:`Trajectories.from_table`. Frames must be consecutive.
+    rate_hz : float, optional
+        Frame rate, Hz (``POINT:RATE``); default the trajectories' own.
+    residual_mm : (n_frames, n_markers) float, optional
+        Residual of each measured sample, mm (clipped to 0.01 - 2.55 mm);
+        default the trajectories' own, else 0.01 mm, the smallest
+        "measured" residual. Missing samples get -1 and filled ones 0
+        whatever is given here.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    ExportError
+        For a bad or missing rate (or one differing from the trajectories'),
+        repeated or empty labels, frames that are not consecutive, no
+        trajectory or no frame, or a residual array of the wrong shape.
+    """
+    import ezc3d
+
+    tr, rate = _prepare(tracks, rate_hz, "C3D")
+    pos_mm = tr.positions * 1e3  # (F, M, 3)
+    n_frames, n_markers = pos_mm.shape[:2]
+    if n_frames == 0 or n_markers == 0:
+        raise ExportError(f"nothing to write to C3D: {n_markers} trajectories, {n_frames} frames")
+    missing = ~np.all(np.isfinite(pos_mm), axis=2)
+    if residual_mm is None:
+        residual_mm = tr.residual_mm
+    if residual_mm is None:
+        res = np.full((n_frames, n_markers), _MIN_RESIDUAL_MM)
+    else:
+        res = np.asarray(residual_mm, dtype=np.float64)
+        if res.shape != (n_frames, n_markers):
+            raise ExportError(f"residual_mm must be ({n_frames}, {n_markers}), got {res.shape}")
+        res = np.clip(np.nan_to_num(res, nan=_MIN_RESIDUAL_MM), _MIN_RESIDUAL_MM, _MAX_RESIDUAL_MM)
+    # ezc3d truncates the residual to whole steps of |SCALE|: quantise, then aim mid-step.
+    res = (np.round(res / _MIN_RESIDUAL_MM) + 0.25) * _MIN_RESIDUAL_MM
+    res = np.where(tr.filled, 0.0, res)
+    res[missing] = -1.0
+    pts = np.ones((4, n_markers, n_frames))
+    pts[:3] = np.where(missing[..., None], 0.0, pos_mm).transpose(2, 1, 0)
+    c3d = ezc3d.c3d()
+    point = c3d["parameters"]["POINT"]
+    point["RATE"]["value"] = [rate]
+    point["LABELS"]["value"] = list(tr.labels)
+    point["UNITS"]["value"] = ["mm"]
+    point["SCALE"]["value"] = [C3D_SCALE]
+    point["DESCRIPTIONS"]["value"] = [""] * n_markers  # one per point, as readers expect
+    c3d.add_parameter("MANUFACTURER", "SOFTWARE", "mocap-suite")
+    c3d["header"]["points"]["first_frame"] = int(tr.frames[0])
+    c3d["data"]["points"] = pts
+    c3d["data"]["meta_points"] = {"residuals": res.T[None].copy(),
+                                  "camera_masks": np.zeros((7, n_markers, n_frames), dtype=bool)}
+    with atomic_path(path, ".c3d") as tmp:
+        c3d.write(str(tmp))
+    log.info("wrote %s: %d markers, %d frames at %g Hz", path, n_markers, n_frames, rate)
+    return Path(path)
+
+
+def read_c3d(path: str | os.PathLike) -> Trajectories:
+    """Read a C3D file's points: metres, labels, rate, frames, residuals.
+
+    Parameters
+    ----------
+    path : path-like
+        A C3D file whose ``POINT:UNITS`` are mm, cm or m.
+
+    Returns
+    -------
+    Trajectories
+        ``positions`` (n_frames, n_markers, 3) float64 in metres, axes as in
+        the file, NaN where a sample is missing (negative residual);
+        ``labels`` the file's (``LABELS``, ``LABELS2``, ...; ``"M<NNN>"`` for
+        points without one); ``frames`` the file's 1-based frames minus one;
+        ``rate_hz`` ``POINT:RATE``; ``residual_mm`` (n_frames, n_markers) the
+        residuals (-1 missing, 0 filled, positive measured) and ``filled``
+        where they are 0, when the file has residuals; ``source`` the path.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ExportError
+        If ezc3d cannot read it or its point units are not mm, cm or m.
+    """
+    import ezc3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"C3D file not found: {path}")
+    try:
+        c3d = ezc3d.c3d(str(path))
+    except Exception as e:  # ezc3d raises RuntimeError/OSError on bad files
+        raise ExportError(f"cannot read C3D file {path}: {e}") from e
+    point = c3d["parameters"]["POINT"]
+    xyz = np.asarray(c3d["data"]["points"], dtype=np.float64)[:3]  # (3, M, F)
+    n_markers = xyz.shape[1]
+    labels = list(point["LABELS"]["value"])
+    for extra in ("LABELS2", "LABELS3"):
+        labels += list(point.get(extra, {}).get("value", []))
+    labels = [s.strip() for s in labels[:n_markers]]
+    labels += [f"M{i:03d}" for i in range(len(labels), n_markers)]
+    units = (point.get("UNITS", {}).get("value") or ["mm"])[0].strip().lower()
+    if units not in _UNITS:
+        raise ExportError(f"{path}: unknown POINT:UNITS {units!r}, expected one of {sorted(_UNITS)}")
+    pos = xyz.transpose(2, 1, 0) * _UNITS[units]
+    residuals = c3d["data"].get("meta_points", {}).get("residuals")
+    res = filled = None
+    if residuals is not None:
+        res = np.asarray(residuals, dtype=np.float64)[0].T  # (F, M)
+        pos[res < 0] = np.nan
+        filled = res == 0
+    first = int(c3d["header"]["points"]["first_frame"])
+    return Trajectories(tuple(labels), pos, float(np.ravel(point["RATE"]["value"])[0]),
+                        frames=np.arange(first, first + pos.shape[0], dtype=np.int64), filled=filled,
+                        residual_mm=res, source=str(path))
+
+
+# ---------------------------------------------------------------------- TRC
+_TRC_AXES = {"z-up": np.eye(3), "y-up": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])}
+
+
+def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float | None = None,
+              *, axes: str = "z-up", decimals: int = 4) -> Path:
+    """Write trajectories to a TRC file (OpenSim's marker format), in mm.
+
+    Parameters
+    ----------
+    path : path-like
+    tracks : Trajectories or pandas.DataFrame
+        As :func:`write_c3d`.
+    rate_hz : float, optional
+        ``DataRate``, ``CameraRate`` and ``OrigDataRate``, Hz; default the
+        trajectories' own.
+    axes : {"z-up", "y-up"}
+        ``"z-up"`` writes our world axes as they are; ``"y-up"`` turns them
+        to OpenSim's (x forward, y up, z right): ``(x, y, z) -> (x, z, -y)``.
+    decimals : int
+        Digits after the decimal point of the mm coordinates.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ExportError
+        For a bad or missing rate or a bad ``axes``, repeated, empty or
+        tabbed labels, or frames that are not consecutive.
+    """
+    if axes not in _TRC_AXES:
+        raise ExportError(f"axes must be one of {sorted(_TRC_AXES)}, got {axes!r}")
+    tr, rate = _prepare(tracks, rate_hz, "TRC")
+    n_frames, n_markers = tr.positions.shape[:2]
+    mm = (tr.positions @ _TRC_AXES[axes].T) * 1e3
+    first = int(tr.frames[0]) + 1 if n_frames else 1
+    header = [
+        f"PathFileType\t4\t(X/Y/Z)\t{Path(path).name}",
+        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame"
+        "\tOrigNumFrames",
+        f"{rate:g}\t{rate:g}\t{n_frames}\t{n_markers}\tmm\t{rate:g}\t{first}\t{n_frames}",
+        "Frame#\tTime\t" + "\t".join(f"{n}\t\t" for n in tr.labels).rstrip("\t"),
+        "\t\t" + "\t".join(f"X{i}\tY{i}\tZ{i}" for i in range(1, n_markers + 1)),
+        "",
+    ]
+    body = pd.DataFrame(mm.reshape(n_frames, 3 * n_markers))
+    body.insert(0, "time", [f"{t:.6f}" for t in tr.frames / rate])  # text: not rounded as mm
+    body.insert(0, "frame", tr.frames + 1)
+    text = body.to_csv(sep="\t", header=False, index=False, na_rep="", lineterminator="\n",
+                       float_format=f"%.{int(decimals)}f")
+    rows = text.splitlines()
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(header + rows) + "\n", encoding="utf-8")
+    log.info("wrote %s: %d markers, %d frames at %g Hz", path, n_markers, n_frames, rate)
+    return Path(path)
+
+
+def read_trc(path: str | os.PathLike) -> Trajectories:
+    """Read a TRC file (coordinates to metres, empty fields to NaN).
+
+    Parameters
+    ----------
+    path : path-like
+        A TRC file whose ``Units`` are mm, cm or m.
+
+    Returns
+    -------
+    Trajectories
+        ``positions`` (n_frames, n_markers, 3) float64 in metres, axes as in
+        the file; ``frames`` the ``Frame#`` column minus one; ``rate_hz``
+        ``DataRate``; no residuals; ``source`` the path.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ExportError
+        If the header is not a TRC header or the rows do not match it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"TRC file not found: {path}")
+    lines = path.read_text(encoding="utf-8").splitlines()
+    if len(lines) < 5 or not lines[0].startswith("PathFileType") or "DataRate" not in lines[1]:
+        raise ExportError(f"{path}: not a TRC file (no PathFileType / DataRate header)")
+    meta = dict(zip(lines[1].split("\t"), lines[2].split("\t")))
+    try:
+        rate, n_markers = float(meta["DataRate"]), int(meta["NumMarkers"])
+        scale = _UNITS[meta.get("Units", "mm").strip().lower()]
+    except (KeyError, ValueError) as e:
+        raise ExportError(f"{path}: bad TRC header values {meta} ({e})") from None
+    labels = [s for s in lines[3].split("\t")[2:] if s.strip()]
+    if len(labels) != n_markers:
+        raise ExportError(f"{path}: {len(labels)} labels but NumMarkers {n_markers}")
+    data = [ln for ln in lines[5:] if ln.strip()]
+    cells = [(ln.split("\t") + [""] * (2 + 3 * n_markers))[:2 + 3 * n_markers] for ln in data]
+    try:
+        arr = np.array([[float(c) if c.strip() else np.nan for c in row] for row in cells],
+                       dtype=np.float64).reshape(len(cells), 2 + 3 * n_markers)
+    except ValueError as e:
+        raise ExportError(f"{path}: a data row is not numbers ({e})") from None
+    try:
+        return Trajectories(tuple(labels), arr[:, 2:].reshape(len(cells), n_markers, 3) * scale, rate,
+                            frames=arr[:, 0].astype(np.int64) - 1, source=str(path))
+    except MarkerDataError as e:
+        raise ExportError(f"{path}: {e}") from None
