@@ -278,7 +278,8 @@ def test_command_line_writes_rig_and_report(tmp_path, capsys):
     det, sc, wf, lff = detections_of()
     blank = [np.zeros((c.height, c.width), np.uint8) for c in sc.rig]
     params = dict(sc.params, segments={"wand": [0, 70], "lframe": [70, 73]})
-    take = write_take(tmp_path / "take", sc.rig, [(0, blank)], scene="calibration", params=params,
+    frames = [(f, blank) for f in range(73)]  # the detections' frames (the images are not read)
+    take = write_take(tmp_path / "take", sc.rig, frames, scene="calibration", params=params,
                       progress=False)
     det.to_parquet(tmp_path / "det.parquet")
     parser = argparse.ArgumentParser(prog="mocap")
@@ -296,7 +297,7 @@ def test_command_line_writes_rig_and_report(tmp_path, capsys):
     assert (out.parent / "calibration_report_coverage.png").stat().st_size > 1000
     # without an L-frame the command refuses to write a file in the camera's frame
     params.pop("lframe_xy_m")
-    take2 = write_take(tmp_path / "take2", sc.rig, [(0, blank)], scene="calibration",
+    take2 = write_take(tmp_path / "take2", sc.rig, frames, scene="calibration",
                        params=params, progress=False)
     args = parser.parse_args(["calibrate", str(take2.path), "--out", str(tmp_path / "x.toml"),
                               "--detections", str(tmp_path / "det.parquet"), "--quiet"])

@@ -7,10 +7,10 @@ import pytest
 
 from calib import Rig
 from datasets.rigs import default_studio
-from studio.recording import RecordingOptions
 from studio.recording import (
     PIXEL_OFFSET,
     RecordingError,
+    RecordingOptions,
     RecordingWriter,
     chosen_hypotheses,
     read_recording,

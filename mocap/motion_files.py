@@ -1,4 +1,4 @@
-"""Write trajectories to C3D and TRC, tables to Parquet; read them back.
+"""Motion files: marker trajectories to and from C3D and TRC.
 
 - **C3D** (with ezc3d): float format, points in millimetres, ``POINT:RATE``,
   one label per trajectory. A missing sample is written the C3D way:
@@ -11,29 +11,29 @@
   ``Frame#  Time  label ...`` and ``X1 Y1 Z1 ...`` lines, a blank line, then
   one row per frame: ``Frame#`` (``f + 1``), ``Time`` (``f / rate``, s),
   coordinates in mm; a missing marker leaves its three fields empty.
-- **Parquet** for our tables (detections, 3D points).
 
-Every writer writes to a temporary file beside the target and renames it,
-so a failed write never leaves a half-written file.
+Both readers return :class:`mocap.trajectories.Trajectories` in metres; both
+writers take one (or a tracked points table, arranged by
+:meth:`~mocap.trajectories.Trajectories.from_table`). Every writer writes to a
+temporary file beside the target and renames it, so a failed write never
+leaves a half-written file.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from mocap.errors import MocapError
 from mocap.files import atomic_path
-from triangulate.tracks import TrackingError, Trajectories, _rate, trajectories
+from mocap.trajectories import MarkerDataError, Trajectories, check_rate
 
 __all__ = [
+    "C3D_SCALE",
     "ExportError",
-    "MarkerData",
     "read_c3d",
     "read_trc",
     "write_c3d",
@@ -46,34 +46,11 @@ C3D_SCALE = -0.01
 """POINT:SCALE of the C3D files written: negative = float format; |SCALE| is the residual step, mm."""
 _MIN_RESIDUAL_MM = abs(C3D_SCALE)
 _MAX_RESIDUAL_MM = 255 * abs(C3D_SCALE)
+_UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 
 
-class ExportError(MocapError):
-    """Data that cannot be written, or a file that cannot be read back."""
-
-
-@dataclass(frozen=True, eq=False)
-class MarkerData:
-    """Marker trajectories read back from a C3D or TRC file.
-
-    Attributes
-    ----------
-    labels : tuple of str
-        One per marker.
-    frames : (n_frames,) int64
-        Our 0-based frame numbers (the file's 1-based frame minus one).
-    positions_m : (n_frames, n_markers, 3) float64
-        Metres, axes as in the file; NaN where a marker is missing.
-    rate_hz : float
-    residual_mm : (n_frames, n_markers) float64 or None
-        C3D residuals: -1 missing, 0 filled, positive measured; None for TRC.
-    """
-
-    labels: tuple[str, ...]
-    frames: np.ndarray
-    positions_m: np.ndarray
-    rate_hz: float
-    residual_mm: np.ndarray | None = None
+class ExportError(MarkerDataError):
+    """Data that cannot be written to a motion file, or a motion file that cannot be read back."""
 
 
 # ---------------------------------------------------------------------- helpers
@@ -82,8 +59,8 @@ def _as_trajectories(tracks: Trajectories | pd.DataFrame) -> Trajectories:
         return tracks
     if isinstance(tracks, pd.DataFrame):
         try:
-            return trajectories(tracks)
-        except TrackingError as e:
+            return Trajectories.from_table(tracks)
+        except MarkerDataError as e:
             raise ExportError(f"cannot arrange the points table as trajectories: {e}") from None
     raise ExportError(f"expected Trajectories or a tracked points table, got {type(tracks).__name__}")
 
@@ -96,9 +73,27 @@ def _check_labels(names: tuple[str, ...], what: str) -> None:
         raise ExportError(f"{what}: labels repeat: {sorted(n for n in set(names) if names.count(n) > 1)}")
 
 
+def _prepare(tracks: Trajectories | pd.DataFrame, rate_hz: float | None, what: str
+             ) -> tuple[Trajectories, float]:
+    """The trajectories to write and their rate, checked: labels, rate, consecutive frames."""
+    tr = _as_trajectories(tracks)
+    if rate_hz is None:
+        if tr.rate_hz is None:
+            raise ExportError(f"{what}: rate_hz must be given (the trajectories carry no rate)")
+        rate = tr.rate_hz
+    else:
+        rate = check_rate(rate_hz, ExportError)
+        if tr.rate_hz is not None and not np.isclose(rate, tr.rate_hz, rtol=1e-6, atol=0.0):
+            raise ExportError(f"{what}: rate_hz {rate:g} differs from the trajectories' {tr.rate_hz:g} Hz")
+    _check_labels(tr.labels, what)
+    if len(tr.frames) > 1 and np.any(np.diff(tr.frames) != 1):
+        raise ExportError(f"{what}: frames must be consecutive, got {tr.frames[:5]} ...")
+    return tr, rate
+
+
 # ---------------------------------------------------------------------- C3D
-def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float, *,
-              residual_mm: np.ndarray | None = None) -> Path:
+def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float | None = None,
+              *, residual_mm: np.ndarray | None = None) -> Path:
     """Write trajectories to a C3D file (points in mm, with frame rate and labels).
 
     Parameters
@@ -106,15 +101,16 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     path : path-like
         The file to write (``.c3d`` is expected; any name works).
     tracks : Trajectories or pandas.DataFrame
-        Trajectories (:func:`triangulate.tracks.trajectories`) or a tracked
-        points table (``frame``, ``track``, ``x``, ``y``, ``z`` m, optional
-        ``label`` and ``filled``), converted by that function.
-    rate_hz : float
-        Frame rate, Hz (``POINT:RATE``).
+        Trajectories, or a tracked points table (``frame``, ``track``, ``x``,
+        ``y``, ``z`` m, optional ``label`` and ``filled``), arranged by
+        :meth:`Trajectories.from_table`. Frames must be consecutive.
+    rate_hz : float, optional
+        Frame rate, Hz (``POINT:RATE``); default the trajectories' own.
     residual_mm : (n_frames, n_markers) float, optional
         Residual of each measured sample, mm (clipped to 0.01 - 2.55 mm);
-        default 0.01 mm, the smallest "measured" residual. Missing samples
-        get -1 and filled ones 0 whatever is given here.
+        default the trajectories' own, else 0.01 mm, the smallest
+        "measured" residual. Missing samples get -1 and filled ones 0
+        whatever is given here.
 
     Returns
     -------
@@ -124,19 +120,20 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     Raises
     ------
     ExportError
-        For a bad rate, repeated or empty labels, no trajectory or no frame,
-        or a residual array of the wrong shape.
+        For a bad or missing rate (or one differing from the trajectories'),
+        repeated or empty labels, frames that are not consecutive, no
+        trajectory or no frame, or a residual array of the wrong shape.
     """
     import ezc3d
 
-    rate = _rate(rate_hz, ExportError)
-    tr = _as_trajectories(tracks)
-    _check_labels(tr.names, "C3D")
+    tr, rate = _prepare(tracks, rate_hz, "C3D")
     pos_mm = tr.positions * 1e3  # (F, M, 3)
     n_frames, n_markers = pos_mm.shape[:2]
     if n_frames == 0 or n_markers == 0:
         raise ExportError(f"nothing to write to C3D: {n_markers} trajectories, {n_frames} frames")
     missing = ~np.all(np.isfinite(pos_mm), axis=2)
+    if residual_mm is None:
+        residual_mm = tr.residual_mm
     if residual_mm is None:
         res = np.full((n_frames, n_markers), _MIN_RESIDUAL_MM)
     else:
@@ -153,12 +150,12 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     c3d = ezc3d.c3d()
     point = c3d["parameters"]["POINT"]
     point["RATE"]["value"] = [rate]
-    point["LABELS"]["value"] = list(tr.names)
+    point["LABELS"]["value"] = list(tr.labels)
     point["UNITS"]["value"] = ["mm"]
     point["SCALE"]["value"] = [C3D_SCALE]
     point["DESCRIPTIONS"]["value"] = [""] * n_markers  # one per point, as readers expect
-    c3d.add_parameter("MANUFACTURER", "SOFTWARE", "mocap-suite triangulate")
-    c3d["header"]["points"]["first_frame"] = int(tr.frames[0]) if len(tr.frames) else 0
+    c3d.add_parameter("MANUFACTURER", "SOFTWARE", "mocap-suite")
+    c3d["header"]["points"]["first_frame"] = int(tr.frames[0])
     c3d["data"]["points"] = pts
     c3d["data"]["meta_points"] = {"residuals": res.T[None].copy(),
                                   "camera_masks": np.zeros((7, n_markers, n_frames), dtype=bool)}
@@ -168,8 +165,24 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     return Path(path)
 
 
-def read_c3d(path: str | os.PathLike) -> MarkerData:
-    """Read a C3D file's points back: metres, labels, rate, residuals, frames.
+def read_c3d(path: str | os.PathLike) -> Trajectories:
+    """Read a C3D file's points: metres, labels, rate, frames, residuals.
+
+    Parameters
+    ----------
+    path : path-like
+        A C3D file whose ``POINT:UNITS`` are mm, cm or m.
+
+    Returns
+    -------
+    Trajectories
+        ``positions`` (n_frames, n_markers, 3) float64 in metres, axes as in
+        the file, NaN where a sample is missing (negative residual);
+        ``labels`` the file's (``LABELS``, ``LABELS2``, ...; ``"M<NNN>"`` for
+        points without one); ``frames`` the file's 1-based frames minus one;
+        ``rate_hz`` ``POINT:RATE``; ``residual_mm`` (n_frames, n_markers) the
+        residuals (-1 missing, 0 filled, positive measured) and ``filled``
+        where they are 0, when the file has residuals; ``source`` the path.
 
     Raises
     ------
@@ -189,28 +202,34 @@ def read_c3d(path: str | os.PathLike) -> MarkerData:
         raise ExportError(f"cannot read C3D file {path}: {e}") from e
     point = c3d["parameters"]["POINT"]
     xyz = np.asarray(c3d["data"]["points"], dtype=np.float64)[:3]  # (3, M, F)
+    n_markers = xyz.shape[1]
     labels = list(point["LABELS"]["value"])
     for extra in ("LABELS2", "LABELS3"):
         labels += list(point.get(extra, {}).get("value", []))
+    labels = [s.strip() for s in labels[:n_markers]]
+    labels += [f"M{i:03d}" for i in range(len(labels), n_markers)]
     units = (point.get("UNITS", {}).get("value") or ["mm"])[0].strip().lower()
-    scale = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}.get(units)
-    if scale is None:
-        raise ExportError(f"{path}: unknown POINT:UNITS {units!r}")
-    res = np.asarray(c3d["data"]["meta_points"]["residuals"], dtype=np.float64)[0].T  # (F, M)
-    pos = xyz.transpose(2, 1, 0) * scale
-    pos[res < 0] = np.nan
+    if units not in _UNITS:
+        raise ExportError(f"{path}: unknown POINT:UNITS {units!r}, expected one of {sorted(_UNITS)}")
+    pos = xyz.transpose(2, 1, 0) * _UNITS[units]
+    residuals = c3d["data"].get("meta_points", {}).get("residuals")
+    res = filled = None
+    if residuals is not None:
+        res = np.asarray(residuals, dtype=np.float64)[0].T  # (F, M)
+        pos[res < 0] = np.nan
+        filled = res == 0
     first = int(c3d["header"]["points"]["first_frame"])
-    return MarkerData(tuple(s.strip() for s in labels[:pos.shape[1]]),
-                      np.arange(first, first + pos.shape[0], dtype=np.int64), pos,
-                      float(np.ravel(point["RATE"]["value"])[0]), res)
+    return Trajectories(tuple(labels), pos, float(np.ravel(point["RATE"]["value"])[0]),
+                        frames=np.arange(first, first + pos.shape[0], dtype=np.int64), filled=filled,
+                        residual_mm=res, source=str(path))
 
 
 # ---------------------------------------------------------------------- TRC
 _TRC_AXES = {"z-up": np.eye(3), "y-up": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])}
 
 
-def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float, *,
-              axes: str = "z-up", decimals: int = 4) -> Path:
+def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float | None = None,
+              *, axes: str = "z-up", decimals: int = 4) -> Path:
     """Write trajectories to a TRC file (OpenSim's marker format), in mm.
 
     Parameters
@@ -218,8 +237,9 @@ def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     path : path-like
     tracks : Trajectories or pandas.DataFrame
         As :func:`write_c3d`.
-    rate_hz : float
-        ``DataRate``, ``CameraRate`` and ``OrigDataRate``, Hz.
+    rate_hz : float, optional
+        ``DataRate``, ``CameraRate`` and ``OrigDataRate``, Hz; default the
+        trajectories' own.
     axes : {"z-up", "y-up"}
         ``"z-up"`` writes our world axes as they are; ``"y-up"`` turns them
         to OpenSim's (x forward, y up, z right): ``(x, y, z) -> (x, z, -y)``.
@@ -233,13 +253,12 @@ def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     Raises
     ------
     ExportError
-        For a bad rate or ``axes``, or repeated, empty or tabbed labels.
+        For a bad or missing rate or a bad ``axes``, repeated, empty or
+        tabbed labels, or frames that are not consecutive.
     """
-    rate = _rate(rate_hz, ExportError)
     if axes not in _TRC_AXES:
         raise ExportError(f"axes must be one of {sorted(_TRC_AXES)}, got {axes!r}")
-    tr = _as_trajectories(tracks)
-    _check_labels(tr.names, "TRC")
+    tr, rate = _prepare(tracks, rate_hz, "TRC")
     n_frames, n_markers = tr.positions.shape[:2]
     mm = (tr.positions @ _TRC_AXES[axes].T) * 1e3
     first = int(tr.frames[0]) + 1 if n_frames else 1
@@ -248,7 +267,7 @@ def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame"
         "\tOrigNumFrames",
         f"{rate:g}\t{rate:g}\t{n_frames}\t{n_markers}\tmm\t{rate:g}\t{first}\t{n_frames}",
-        "Frame#\tTime\t" + "\t".join(f"{n}\t\t" for n in tr.names).rstrip("\t"),
+        "Frame#\tTime\t" + "\t".join(f"{n}\t\t" for n in tr.labels).rstrip("\t"),
         "\t\t" + "\t".join(f"X{i}\tY{i}\tZ{i}" for i in range(1, n_markers + 1)),
         "",
     ]
@@ -264,8 +283,20 @@ def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     return Path(path)
 
 
-def read_trc(path: str | os.PathLike) -> MarkerData:
-    """Read a TRC file back (coordinates to metres, empty fields to NaN).
+def read_trc(path: str | os.PathLike) -> Trajectories:
+    """Read a TRC file (coordinates to metres, empty fields to NaN).
+
+    Parameters
+    ----------
+    path : path-like
+        A TRC file whose ``Units`` are mm, cm or m.
+
+    Returns
+    -------
+    Trajectories
+        ``positions`` (n_frames, n_markers, 3) float64 in metres, axes as in
+        the file; ``frames`` the ``Frame#`` column minus one; ``rate_hz``
+        ``DataRate``; no residuals; ``source`` the path.
 
     Raises
     ------
@@ -283,7 +314,7 @@ def read_trc(path: str | os.PathLike) -> MarkerData:
     meta = dict(zip(lines[1].split("\t"), lines[2].split("\t")))
     try:
         rate, n_markers = float(meta["DataRate"]), int(meta["NumMarkers"])
-        scale = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}[meta.get("Units", "mm").strip().lower()]
+        scale = _UNITS[meta.get("Units", "mm").strip().lower()]
     except (KeyError, ValueError) as e:
         raise ExportError(f"{path}: bad TRC header values {meta} ({e})") from None
     labels = [s for s in lines[3].split("\t")[2:] if s.strip()]
@@ -296,5 +327,8 @@ def read_trc(path: str | os.PathLike) -> MarkerData:
                        dtype=np.float64).reshape(len(cells), 2 + 3 * n_markers)
     except ValueError as e:
         raise ExportError(f"{path}: a data row is not numbers ({e})") from None
-    return MarkerData(tuple(labels), arr[:, 0].astype(np.int64) - 1,
-                      arr[:, 2:].reshape(len(cells), n_markers, 3) * scale, rate, None)
+    try:
+        return Trajectories(tuple(labels), arr[:, 2:].reshape(len(cells), n_markers, 3) * scale, rate,
+                            frames=arr[:, 0].astype(np.int64) - 1, source=str(path))
+    except MarkerDataError as e:
+        raise ExportError(f"{path}: {e}") from None
