@@ -20,7 +20,7 @@ runs beside it where it matters, and the load average printed.
    on ``--ransac-points`` points, its speed per point extrapolated).
    aniposelib 0.8 triangulates with jax; without jax installed a numpy
    stand-in runs its code (same arithmetic, so its accuracy; not its speed,
-   which the issue gives as about 70,000 points/s and 18 ms a point).
+   quoted elsewhere as about 70,000 points/s and 18 ms a point).
 3. Simulated takes (rendered, detected with ``two_hypothesis``, reconstructed
    unlabelled): the bar (bare and taped: the two centre markers half taped),
    its 3D error, length and cross-ratio, with the occluded blobs' two centres
@@ -380,7 +380,7 @@ def walk_table(n_frames: int, seed: int = 0) -> str:
     hidden = np.zeros(len(det), dtype=bool)
     hidden[matched.index] = matched.visible_fraction.astype(float).to_numpy() < 0.9
     # Markers partly hidden in at least one view where they were detected (whether or not the
-    # point then used that view): the half-occluded markers of the issue's target.
+    # point then used that view): the half-occluded markers.
     part_hidden = {(int(f), int(m)) for f, m in
                    matched.loc[matched.visible_fraction.astype(float) < 0.9, ["frame", "marker"]].to_numpy()}
     t3 = take.truth3d

@@ -1,6 +1,6 @@
 """The camera model every stage trusts: OpenCV's pinhole with 5 distortion terms.
 
-Conventions (design.md):
+Conventions (docs/conventions.md):
 
 - pixels: x = column, y = row, the centre of the top-left pixel is (0, 0);
 - extrinsics are camera-from-world, ``X_cam = R @ X_world + t`` in metres;

@@ -14,12 +14,9 @@ import logging
 import math
 import os
 import shutil
-import sys
 import tempfile
-import time
 from bisect import bisect_left
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
 
@@ -39,12 +36,14 @@ from datasets.sources import (
     open_plain_folder,
     open_videos,
 )
+from mocap import __version__
 from mocap.errors import MocapKeyError
+from mocap.progress import Progress
 
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "EncodedPNG", "Progress", "Take", "TakeError",
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "EncodedPNG", "Take", "TakeError",
            "open_take", "write_take"]
 
 log = logging.getLogger(__name__)
@@ -167,45 +166,6 @@ class Take:
 
 
 # ---------------------------------------------------------------------- writing
-class Progress:
-    """One stderr line rewritten with a carriage return, at most 10 times a second."""
-
-    def __init__(self, label: str, total: int | None, enabled: bool | None) -> None:
-        if enabled is None:
-            isatty = getattr(sys.stderr, "isatty", None)
-            enabled = bool(isatty and isatty())
-        self.enabled, self.label, self.total, self.count, self.last = enabled, label, total, 0, 0.0
-
-    def update(self, count: int | None = None) -> None:
-        """Count one more item (or set the count), redrawing at most 10 times a second."""
-        self.count = self.count + 1 if count is None else count
-        if self.enabled and time.monotonic() - self.last >= 0.1:
-            self.last = time.monotonic()
-            self.draw()
-
-    def draw(self) -> None:
-        """Rewrite the line now."""
-        text = f"{self.label}: {self.count} frames"
-        if self.total:
-            bar = "#" * int(20 * min(self.count / self.total, 1.0))
-            text = f"{self.label}: [{bar:<20}] {self.count}/{self.total} frames"
-        sys.stderr.write("\r" + text)
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        """Draw the final state and end the line."""
-        if self.enabled:
-            self.draw()
-            sys.stderr.write("\n")
-
-
-def _suite_version() -> str:
-    try:
-        return metadata.version("mocap-suite")
-    except metadata.PackageNotFoundError:
-        return "unknown"
-
-
 def _json_plain(value: Any, where: str) -> Any:
     """Numpy values to JSON types; reject what JSON cannot hold exactly."""
     if isinstance(value, dict):
@@ -400,7 +360,7 @@ def write_take(
         "params": _json_plain(dict(params or {}), "params"),
         "seed": None if seed is None else int(seed),
         "fps": None if fps is None else float(fps),
-        "suite_version": _suite_version(),
+        "suite_version": __version__,
         "cameras": rig.names,
         "image_size": {c.name: [c.width, c.height] for c in rig},
     }

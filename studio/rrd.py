@@ -13,7 +13,7 @@ suite pins it):
 - ``world``: world axes, right-handed, z up (``ViewCoordinates.RIGHT_HAND_Z_UP``).
 - ``world/cams/<name>``: the camera, static: a ``Transform3D`` with
   ``relation=ChildFromParent``, ``translation=t`` and ``mat3x3=R`` (camera-from-world,
-  ``X_cam = R X_world + t``, as design.md fixes) and a ``Pinhole`` with RDF camera
+  ``X_cam = R X_world + t``, as docs/conventions.md fixes) and a ``Pinhole`` with RDF camera
   axes. Rerun puts the centre of the top-left pixel at (0.5, 0.5) (rerun-io/rerun#3896)
   where OpenCV and the suite put it at (0, 0): every 2D position, and the pinhole's
   principal point, is logged shifted by +0.5 px so that points sit on their pixels.

@@ -1,6 +1,6 @@
 """Trajectories: link 3D points frame to frame, fill short gaps, label with marker sets.
 
-The input is the 3D points table of design.md (``frame``, ``point``, ``x``,
+The input is the 3D points table (docs/conventions.md) (``frame``, ``point``, ``x``,
 ``y``, ``z`` in metres, ``n_cams``, ``rms_px``, and any other per-point
 columns, such as the blobs each point used). :func:`link_tracks` adds a
 ``track`` column: each track follows one marker through the take, across

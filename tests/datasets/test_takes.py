@@ -161,13 +161,17 @@ def test_existing_folder_needs_overwrite(tmp_path):
     assert leftovers(tmp_path) == ["t"]
 
 
-def test_progress_line_only_when_asked(tmp_path, capsys):
-    write_take(tmp_path / "a", make_rig(), random_frames(3), progress=True)
-    err = capsys.readouterr().err
-    assert "\r" in err and "3/3 frames" in err
-    write_take(tmp_path / "b", make_rig(), random_frames(3))  # stderr is not a TTY here
-    write_take(tmp_path / "c", make_rig(), random_frames(3), progress=False)
-    assert capsys.readouterr().err == ""
+def test_progress_is_logged_off_a_terminal_and_silent_when_off(tmp_path, capsys, caplog):
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="mocap.progress"):
+        write_take(tmp_path / "a", make_rig(), random_frames(3), progress=True)  # not a TTY here
+        lines = [r.getMessage() for r in caplog.records if r.name == "mocap.progress"]
+        assert len(lines) == 1 and "3/3" in lines[0] and "frames/s" in lines[0]  # count and rate
+        caplog.clear()
+        write_take(tmp_path / "c", make_rig(), random_frames(3), progress=False)
+        assert not [r for r in caplog.records if r.name == "mocap.progress"]
+    assert capsys.readouterr().err == ""  # no bar drawn off a terminal
 
 
 def test_per_camera_image_subfolders(tmp_path):
