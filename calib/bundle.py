@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -343,9 +343,36 @@ def _wand_pose3(T: np.ndarray):
     return gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3])
 
 
+def _optimize(lm, params, progress: Callable[[int, float], None] | None):
+    """The Levenberg-Marquardt loop of gtsam, one iteration at a time (to report each): its own stop rules.
+
+    As ``NonlinearOptimizer::defaultOptimize``: iterate until the relative or
+    absolute decrease of the error is within the tolerances, the error is
+    within ``errorTol``, lambda passes its upper bound, or the iterations run out.
+    """
+    import gtsam
+
+    current = lm.error()
+    if current <= params.getErrorTol():
+        return lm.values()
+    while True:
+        lm.iterate()
+        new = lm.error()
+        if progress is not None:
+            progress(lm.iterations(), new)
+        if lm.lambda_() >= params.getlambdaUpperBound() or lm.iterations() >= params.getMaxIterations():
+            break
+        if gtsam.checkConvergence(params.getRelativeErrorTol(), params.getAbsoluteErrorTol(),
+                                  params.getErrorTol(), current, new):
+            break
+        current = new
+    return lm.values()
+
+
 def bundle_adjust(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequence[Camera],
                   world_from_wand: np.ndarray, options: BundleOptions | None = None,
-                  marginals: bool = True) -> BundleResult:
+                  marginals: bool = True,
+                  progress: Callable[[int, float], None] | None = None) -> BundleResult:
     """Refine cameras and wand poses by Levenberg-Marquardt in gtsam.
 
     Parameters
@@ -365,6 +392,10 @@ def bundle_adjust(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequ
     marginals : bool
         Compute the camera-centre standard deviations (costs a few seconds
         for thousands of frames).
+    progress : callable, optional
+        Called after each Levenberg-Marquardt iteration as
+        ``progress(iteration, cost)`` (cost: half the sum of squared, robustly
+        weighted residuals, px^2).
 
     Returns
     -------
@@ -446,7 +477,7 @@ def bundle_adjust(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequ
     params.setOrdering(ordering)
     initial_cost = graph.error(values)
     lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = lm.optimize()
+    result = _optimize(lm, params, progress)
     final_cost = graph.error(result)
     iterations = lm.iterations()
     log.info("bundle: %d frames, cost %.4g -> %.4g px^2 in %d iterations", len(frames),

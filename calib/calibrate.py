@@ -335,6 +335,13 @@ def _check_convergence(report: CalibrationReport, res: BundleResult, first_conve
                     f"({bundle_opt.max_iterations}) before converging: {summary}")
 
 
+def _iterations(say: Callable[[str], None], label: str) -> Callable[[int, float], None]:
+    """A bundle adjustment's per-iteration report, as a line for ``say``."""
+    def report(k: int, cost: float) -> None:
+        say(f"bundle adjustment, {label}: iteration {k}, cost {cost:.6g} px^2")
+    return report
+
+
 def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], cameras: Sequence[Camera],
                    options: CalibrationOptions | None = None,
                    progress: Callable[[str], None] | None = None) -> tuple[Rig, CalibrationReport]:
@@ -447,7 +454,7 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     first[known[np.linspace(0, len(known) - 1, min(len(known), opt.first_pass_frames)).astype(int)]] = True
     obs_first = np.where(first[None, :, None, None], obs_r, np.nan)
     res = bundle_adjust(obs_first, wand.offsets, cams, np.where(first[:, None, None], T, np.nan),
-                        opt.bundle, marginals=False)
+                        opt.bundle, marginals=False, progress=_iterations(say, "first pass"))
     first_converged = res.converged
     bundle_opt = opt.bundle
     if opt.k3 == "free" and "k3" in bundle_opt.fixed:
@@ -474,7 +481,8 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     obs_all = obs2
     obs2 = np.where(res.outliers[..., None], np.nan, obs2)
     say("bundle adjustment: second pass")
-    res = bundle_adjust(obs2, wand.offsets, res.cameras, T2, bundle_opt, marginals=opt.marginals)
+    res = bundle_adjust(obs2, wand.offsets, res.cameras, T2, bundle_opt, marginals=opt.marginals,
+                        progress=_iterations(say, "second pass"))
     times["bundle"] = time.perf_counter() - t1
     report.bundle = res
     report.notes.extend(res.notes)
