@@ -6,7 +6,6 @@ from scipy.spatial.transform import Rotation
 
 from calib import Rig
 from calib.floor import FloorError, LFrame, align_to_floor, find_points, transform_rig
-from datasets.rigs import default_studio
 from datasets.scenes import L_FRAME_BASE_M, L_FRAME_M
 
 R_MARKER = 0.0125
@@ -39,8 +38,8 @@ def blobs(rig, points, n_frames=3, noise_px=0.05, spurious=3, seed=0):
     return frames
 
 
-def test_l_frame_puts_the_world_back():
-    truth = default_studio()
+def test_l_frame_puts_the_world_back(studio_rig):
+    truth = studio_rig
     world = moved(truth)
     frames = blobs(truth, LF.markers)  # the images do not depend on the world frame
     rig, res = align_to_floor(world, frames, LF)
@@ -51,16 +50,16 @@ def test_l_frame_puts_the_world_back():
     assert np.all(res.camera_heights_m > 2) and np.all(res.axis_z < 0)
 
 
-def test_find_points_ignores_spurious_blobs():
-    truth = default_studio()
+def test_find_points_ignores_spurious_blobs(studio_rig):
+    truth = studio_rig
     P = find_points(blobs(truth, LF.markers, n_frames=1, spurious=6)[0], truth)
     assert len(P) == 4
     d = np.linalg.norm(P[:, None] - LF.markers[None], axis=-1).min(axis=0)
     assert d.max() < 2e-3
 
 
-def test_missing_l_frame_is_an_error():
-    truth = default_studio()
+def test_missing_l_frame_is_an_error(studio_rig):
+    truth = studio_rig
     with pytest.raises(FloorError, match="no L-frame frames"):
         align_to_floor(truth, [], LF)
     empty = [[np.zeros((0, 2)) for _ in truth]]
@@ -68,23 +67,23 @@ def test_missing_l_frame_is_an_error():
         align_to_floor(truth, empty, LF)
 
 
-def test_mirrored_world_is_refused():
-    truth = default_studio()
+def test_mirrored_world_is_refused(studio_rig):
+    truth = studio_rig
     # the short arm on -y: a flat L-frame's mirror image fits only turned over
     mirrored = LFrame(tuple(map(tuple, LF.markers * [1, -1, 1])))
     with pytest.raises(FloorError, match="under the floor.*mirrored"):
         align_to_floor(truth, blobs(truth, LF.markers), mirrored)
 
 
-def test_upside_down_world_is_refused():
-    truth = default_studio()
+def test_upside_down_world_is_refused(studio_rig):
+    truth = studio_rig
     face_down = LFrame(tuple(map(tuple, LF.markers * [1, -1, -1])))  # turned over about x
     with pytest.raises(FloorError, match="under the floor"):
         align_to_floor(truth, blobs(truth, LF.markers), face_down)
 
 
-def test_wrong_wand_length_shows_in_the_l_frame():
-    truth = default_studio()
+def test_wrong_wand_length_shows_in_the_l_frame(studio_rig):
+    truth = studio_rig
     world = moved(truth, scale=1.05)  # as if the wand had been declared 5% too long
     with pytest.raises(FloorError, match="wand length"):
         align_to_floor(world, blobs(truth, LF.markers), LF)
