@@ -27,6 +27,7 @@ import pandas as pd
 from eval.crossratio_figures import histograms, sensitivity_figure, spacing_figure, truth_figure
 from eval.crossratio_study import BASELINE, SET_DISTANCE_M, SETS, TRUE_CR, StudyResult
 from mocap.files import write_atomic
+from mocap.markdown import markdown_table
 
 __all__ = ["STUDY_FIGURES", "headline_table", "write_report"]
 
@@ -439,12 +440,7 @@ def headline_table(res: StudyResult) -> pd.DataFrame:
 
 
 def _markdown(df: pd.DataFrame, fmt: str = ".5f") -> list[str]:
-    cols = [df.index.name or ""] + list(df.columns)
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for idx, row in df.iterrows():
-        cells = [str(idx)] + [format(v, fmt) if isinstance(v, float) else str(v) for v in row]
-        lines.append("| " + " | ".join(cells) + " |")
-    return lines
+    return markdown_table(df, "{:" + fmt + "}").split("\n")
 
 
 def write_report(res: StudyResult, out_dir: str | os.PathLike) -> Path:
