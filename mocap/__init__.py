@@ -14,7 +14,8 @@ It holds what no single stage owns:
   array form of labelled marker trajectories (tracked, read from a file, or
   driving the simulator);
 - :mod:`mocap.motion_files`: C3D and TRC files, written and read;
-- :mod:`mocap.spots`: the pixel-integrated Gaussian (spot models, blur).
+- :mod:`mocap.spots`: the pixel-integrated Gaussian (spot models, blur);
+- :mod:`mocap.markdown`: the Markdown tables of the command line and the reports.
 
 It depends on no other package of the suite; the conventions every package
 relies on are written down in ``docs/conventions.md``.
