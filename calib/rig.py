@@ -201,6 +201,8 @@ class Rig:
             doc = tomllib.loads(path.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise RigFileError(f"{path}: not a valid TOML file ({e})") from None
+        except RecursionError:
+            raise RigFileError(f"{path}: nested too deeply to be a calibration file") from None
         return cls.from_dict(doc, source=str(path))
 
     @classmethod

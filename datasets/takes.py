@@ -400,6 +400,8 @@ def _open_take_folder(path: Path) -> Take:
         m = json.loads(file.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise TakeError(f"{file}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise TakeError(f"{file}: nested too deeply to be a take's manifest") from None
     if not isinstance(m, dict):
         raise TakeError(f"{file}: must hold a JSON object")
     missing = [k for k in ("cameras", "frames", "image_size") if k not in m]

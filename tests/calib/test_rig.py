@@ -717,3 +717,12 @@ def test_we_read_aniposelib_file(tmp_path, n):
         np.testing.assert_allclose(cam.R, a.get_extrinsics_mat()[:3, :3], rtol=0, atol=1e-14)
         assert cam.size == tuple(a.get_size())
     assert rig.metadata == {"adjusted": True, "error": 0.7}
+
+
+def test_a_file_nested_too_deeply_is_a_clear_error(tmp_path):
+    from calib import RigFileError
+
+    p = tmp_path / "deep.toml"
+    p.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(RigFileError, match="nested too deeply"):
+        Rig.load(p)
