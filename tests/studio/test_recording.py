@@ -7,10 +7,10 @@ import pytest
 
 from calib import Rig
 from datasets.rigs import default_studio
-from studio.recording import RecordingOptions
 from studio.recording import (
     PIXEL_OFFSET,
     RecordingError,
+    RecordingOptions,
     RecordingWriter,
     chosen_hypotheses,
     read_recording,
@@ -247,19 +247,23 @@ def test_a_simulated_take_with_its_detections(tmp_path):
     np.testing.assert_allclose(_cells(rec["/world/points"], "Points3D:positions")[0], first, atol=1e-6)
 
 
-def test_chosen_hypotheses_follow_the_points_table():
+def test_chosen_hypotheses_follow_the_observations():
+    # blob ids in any order (not row positions); blob 11 used by no point
     det = pd.DataFrame({"frame": [0, 0, 0, 1], "camera": ["cam0", "cam1", "cam1", "cam0"],
-                        "x": [1.0, 2.0, 3.0, 4.0], "y": 0.0})
-    points = pd.DataFrame({"frame": [0, 1], "point": [0, 0], "x": 0.0, "y": 0.0, "z": 1.0,
-                           "blob_cam0": [0, 3], "alt_cam0": [False, True],
-                           "blob_cam1": [2, -1], "alt_cam1": [True, False]})
-    out = chosen_hypotheses(det, points)
-    assert out["chosen_alt"].tolist() == [False, False, True, True]  # row 1: no point used it
-    assert "chosen_alt" not in det.columns
-    with pytest.raises(RecordingError, match="no blob_"):
-        chosen_hypotheses(det, points[["frame", "point", "x", "y", "z"]])
-    with pytest.raises(RecordingError, match="row 9 of a 4-row"):
-        chosen_hypotheses(det, points.assign(blob_cam1=[9, -1]))
+                        "x": [1.0, 2.0, 3.0, 4.0], "y": 0.0, "blob_id": [12, 11, 10, 13]})
+    obs = pd.DataFrame({"frame": [0, 0, 1], "point": [0, 0, 0], "camera": ["cam0", "cam1", "cam0"],
+                        "blob_id": [12, 10, 13], "used_alt": [False, True, True],
+                        "x_px": [1.0, 3.0, 4.0], "y_px": 0.0, "residual_px": 0.0})
+    out = chosen_hypotheses(det, obs)
+    assert out["chosen_alt"].tolist() == [False, False, True, True]  # row 1 (blob 11): no point used it
+    assert out["blob_id"].tolist() == [12, 11, 10, 13] and "chosen_alt" not in det.columns
+    # without ids, the row positions are the ids
+    rows = chosen_hypotheses(det.drop(columns="blob_id"), obs.assign(blob_id=[0, 2, 3]))
+    assert rows["chosen_alt"].tolist() == [False, False, True, True]
+    with pytest.raises(RecordingError, match=r"lack column\(s\) \['blob_id', 'used_alt'\]"):
+        chosen_hypotheses(det, obs.drop(columns=["blob_id", "used_alt"]))
+    with pytest.raises(RecordingError, match="do not belong to these detections"):
+        chosen_hypotheses(det, obs.assign(blob_id=[12, 99, 13]))
 
 
 def test_points_without_tracks_draw_no_strips(tmp_path):
