@@ -172,12 +172,15 @@ class OutputSet:
                 raise OutputError(f"cannot write {p}: it is a folder")
         self._tmp: dict[Path, Path] = {}
         self._written: dict[Path, Path] = {}
+        self._made: list[Path] = []  # folders made here: removed again if left empty
         self._open = True
         try:
             for folder in dict.fromkeys(p.parent for p in self.destinations):
                 if folder.exists() and not folder.is_dir():
                     raise OutputError(f"cannot write into {folder}: it is a file, not a folder")
+                missing = [f for f in (folder, *folder.parents) if not f.exists()]
                 folder.mkdir(parents=True, exist_ok=True)
+                self._made.extend(missing)
                 sweep_stale(folder)
                 tmp = folder / _tmp_name("outputs")
                 tmp.mkdir()  # fails here, before any work, on a read-only folder
@@ -211,10 +214,18 @@ class OutputSet:
         return done
 
     def discard(self) -> None:
-        """Remove the temporary folders (and whatever was written into them)."""
+        """Remove the temporary folders (and whatever was written into them).
+
+        The output folders this set made are removed too if nothing was
+        moved into them: a failed run leaves no empty folder behind.
+        """
         for tmp in self._tmp.values():
             shutil.rmtree(tmp, ignore_errors=True)
         self._tmp = {}
+        for folder in sorted(self._made, key=lambda f: len(f.parts), reverse=True):
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only if empty
+        self._made = []
         self._open = False
 
     def __enter__(self) -> "OutputSet":

@@ -26,9 +26,11 @@ def cmd_triangulate(args: argparse.Namespace) -> int:
     from studio.tables import track_statistics
 
     diameter = None if args.marker_radius_mm is None else 2 * args.marker_radius_mm / 1000.0
+    # The sphere fit starts from the blobs judged occluded: only two_hypothesis judges them.
+    estimator = args.estimator or ("two_hypothesis" if args.taped else None)
     config = with_overrides(
         load_config(args.config), run={"fps": args.fps},
-        detect={"estimator": args.estimator, "threshold": args.threshold},
+        detect={"estimator": estimator, "threshold": args.threshold},
         wand={"marker_diameter_m": diameter},
         triangulate={"tol_px": args.tol_px, "min_views": args.min_views,
                      "min_support": max(3, args.min_views) if args.min_views else None,
@@ -99,6 +101,7 @@ def register(sub) -> None:
     t.add_argument("--taped", action="store_true",
                    help="half-taped markers: locate the points with an occluded blob by fitting the sphere "
                    "with its hidden cap to all their views (needs the images; the marker radius from "
-                   "--marker-radius-mm, the take or [wand])")
+                   "--marker-radius-mm, the take or [wand]; the estimator two_hypothesis unless "
+                   "--estimator says otherwise)")
     add_common(t)
     t.set_defaults(func=cmd_triangulate)

@@ -1,4 +1,4 @@
-"""``mocap triangulate``: detections or a rendered take -> tracked points, C3D and TRC files."""
+"""``mocap triangulate``: detections or a rendered take -> tracked points, observations, C3D and TRC."""
 
 import numpy as np
 import pandas as pd
@@ -7,10 +7,11 @@ import pytest
 from datasets.rigs import default_studio
 from datasets.scenes import THREE_WAND_OFFSETS_M
 from datasets.simulate import simulate
+from mocap.errors import MocapError
 from mocap.files import read_table
-from studio.cli import EXIT_BAD_INPUT, _Parser, build_parser, main
+from studio.cli import EXIT_BAD_INPUT, _Parser, main
 from studio.cmd_triangulate import register
-from triangulate.export import read_c3d, read_trc
+from triangulate import OBSERVATION_COLUMNS, read_c3d, read_trc
 
 RATE_HZ = 120.0
 
@@ -103,34 +104,39 @@ def test_triangulate_a_rendered_take(rendered, tmp_path, capsys):
     out = tmp_path / "points.parquet"
     # No --calibration: the take's own rig.toml.
     assert run([str(rendered.path), "--out", str(out), "--detections", str(tmp_path / "det.parquet"),
-                "--estimator", "grey_com", "--workers", "1", "--quiet"]) == 0
+                "--observations", str(tmp_path / "obs.parquet"), "--estimator", "grey_com",
+                "--workers", "1", "--quiet"]) == 0
     assert "4 frames at 120 Hz" in capsys.readouterr().out
     pts = read_table(out)
     det = read_table(tmp_path / "det.parquet")
+    obs = read_table(tmp_path / "obs.parquet")
     truth = rendered.truth3d
     for f, g in pts[~pts["filled"]].groupby("frame"):
         t = truth[truth["frame"] == f][["x", "y", "z"]].to_numpy()
         dist = np.linalg.norm(g[["x", "y", "z"]].to_numpy()[:, None] - t[None], axis=2)
         assert len(g) == 3 and dist.min(axis=1).max() < 2e-3  # the wand's three markers
-    # blob_<camera> points at rows of the detections written beside.
-    cam = rendered.cameras[0]
-    used = pts[f"blob_{cam}"].to_numpy()
-    used = used[used >= 0]
-    assert len(used) and (det.loc[used, "camera"] == cam).all()
-    assert (det.loc[used, "frame"].to_numpy() == pts.loc[pts[f"blob_{cam}"] >= 0, "frame"].to_numpy()).all()
+    # The observations name the blobs of the detections written beside, by blob_id.
+    assert list(obs.columns) == OBSERVATION_COLUMNS and det["blob_id"].is_unique
+    used = det.set_index("blob_id").loc[obs["blob_id"]]
+    assert (used["camera"].to_numpy() == obs["camera"].to_numpy()).all()
+    assert (used["frame"].to_numpy() == obs["frame"].to_numpy()).all()
+    np.testing.assert_array_equal(used["x"].to_numpy(), obs["x_px"].to_numpy())  # grey_com: no alternative
+    # ... and each point's views are its n_cams.
+    n_views = obs.groupby(["frame", "point"]).size()
+    measured = pts[~pts["filled"]].set_index(["frame", "point"])["n_cams"]
+    assert n_views.sort_index().tolist() == measured.sort_index().tolist()
 
 
 def test_bad_input_gives_one_line_and_status_2(projected, tmp_path, capsys):
     d, _ = projected
     det = str(d / "detections.parquet")
     out = str(tmp_path / "p.parquet")
-    # Through the real entry point once the command is wired into studio.cli; else our parser.
-    if "triangulate" in build_parser().format_help():
-        status = main(["triangulate", det, "--out", out, "--fps", "120"])
-        assert status == EXIT_BAD_INPUT and "calibration" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="--calibration"):
+    status = main(["triangulate", det, "--out", out, "--fps", "120"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == EXIT_BAD_INPUT and len(err) == 1 and "--calibration" in err[0]
+    with pytest.raises(MocapError, match="--calibration"):
         run([det, "--out", out, "--fps", "120"])
-    with pytest.raises(ValueError, match="--fps"):
+    with pytest.raises(MocapError, match="--fps"):
         run([det, "--calibration", str(d / "calibration.toml"), "--out", out])
     with pytest.raises(FileNotFoundError):
         run([str(tmp_path / "none.parquet"), "--calibration", str(d / "calibration.toml"), "--out", out])
@@ -138,22 +144,27 @@ def test_bad_input_gives_one_line_and_status_2(projected, tmp_path, capsys):
     from calib import Rig
 
     Rig(list(wrong)[:7]).save(tmp_path / "seven.toml")  # detections name a camera it lacks
-    with pytest.raises(ValueError, match="rig does not have"):
+    with pytest.raises(MocapError, match=r"camera\(s\) \['cam7'\]"):
         run([det, "--calibration", str(tmp_path / "seven.toml"), "--out", out, "--fps", "120"])
     with pytest.raises(SystemExit):
         parser().parse_args(["triangulate", det, "--out", out, "--label", "nope"])
     assert not (tmp_path / "p.parquet").exists()
 
 
-def test_progress_lines_go_to_stderr(projected, tmp_path, capsys):
-    from studio.cmd_triangulate import run_triangulate
+def test_progress_is_logged_off_a_terminal(projected, tmp_path, capsys, caplog):
+    from studio.config import RunConfig
+    from studio.runs import run_triangulate
 
     d, _ = projected
-    s = run_triangulate(d / "detections.parquet", tmp_path / "p.parquet", calibration=d / "calibration.toml",
-                        fps=RATE_HZ, progress=True)
-    err = capsys.readouterr().err
-    assert "reconstruct: [####################] 60/60 frames" in err
-    assert s["frames"] == 60 and s["tracks"] == 7 and (tmp_path / "p.parquet").is_file()
+    config = RunConfig.from_dict({"run": {"fps": RATE_HZ}})
+    with caplog.at_level("INFO", logger="mocap.progress"):
+        s = run_triangulate(d / "detections.parquet", tmp_path / "p.parquet", config,
+                            calibration=d / "calibration.toml", progress=True)
+    lines = [r.getMessage() for r in caplog.records if r.name == "mocap.progress"]
+    assert any(line.startswith("reconstruct: 100%") and "60/60" in line for line in lines), lines
+    assert capsys.readouterr().out == ""  # progress is not output
+    assert s.points["frame"].nunique() == 60 and s.points.loc[s.points.track >= 0, "track"].nunique() == 7
+    assert (tmp_path / "p.parquet").is_file() and s.files == {"points": tmp_path / "p.parquet"}
 
 
 def test_taped_markers_are_located_by_the_sphere_fit(tmp_path, capsys):
@@ -176,11 +187,12 @@ def test_taped_markers_are_located_by_the_sphere_fit(tmp_path, capsys):
     assert errors[True] < 1e-4 and errors[True] < 0.3 * errors[False]  # m
 
 
-def test_taped_needs_the_radius_and_the_images(projected, tmp_path, capsys):
+def test_taped_needs_the_images(projected, tmp_path, capsys):
+    # (The marker radius now defaults to the take's, else the run config's [wand].)
     d, _ = projected
     base = ["triangulate", str(d / "detections.parquet"), "--calibration", str(d / "calibration.toml"),
-            "--out", str(tmp_path / "p.parquet"), "--taped"]
-    assert main(base) == EXIT_BAD_INPUT
-    assert "marker radius" in capsys.readouterr().err
+            "--out", str(tmp_path / "p.parquet"), "--taped", "--fps", "120"]
     assert main([*base, "--marker-radius-mm", "12.5"]) == EXIT_BAD_INPUT
-    assert "images" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--taped needs the take's images" in err[0]
+    assert not (tmp_path / "p.parquet").exists()

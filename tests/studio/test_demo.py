@@ -1,17 +1,22 @@
-"""The end-to-end run on a small simulated session: every output written and consistent."""
+"""The demo on a small simulated studio: every output written, consistent, and close to the truth."""
 
 import numpy as np
 import pytest
 
 from calib import Rig
-from studio.session import DemoPlan, run_demo
+from studio.config import RunConfig
+from studio.demo import run_demo
+from studio.demo_stages import SPHERE_FIT, DemoPlan
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    plan = DemoPlan(calibration_frames=200, bar_frames=3, walk_frames=6, workers=2)
-    return run_demo(out, plan, say=lambda s: None)
+    # One process: a pool is slower than one on takes this small. The smallest calibration take
+    # that calibrates; the bar compared with two estimators only (grey_com_bg, two_hypothesis).
+    plan = DemoPlan(calibration_frames=200, bar_frames=3, walk_frames=6, workers=1)
+    config = RunConfig.from_dict({"detect": {"compare": ["two_hypothesis"]}})
+    return run_demo(out, plan, config, say=lambda s: None)
 
 
 def test_every_output_is_written(demo):
@@ -45,8 +50,6 @@ def test_reconstruction_against_the_truth(demo):
 
 
 def test_the_taped_markers_are_located_by_the_sphere_fit(demo):
-    from studio.session import SPHERE_FIT
-
     m = demo.bar.metrics.dropna()
     rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
     taped = m[m.set == "taped"]
@@ -84,8 +87,6 @@ def test_recording_holds_the_rig_and_the_points(demo):
 
 def test_recording_shows_the_bar_as_best_measured(demo):
     from studio.recording import read_recording
-    from studio.session import SPHERE_FIT
-
     rec = read_recording(demo.files["recording"])
     bar = rec["/world/bar"]
     frames = bar.column("frame").to_pylist()

@@ -1,4 +1,7 @@
-"""``mocap run`` on a small simulated take on disk: outputs, report, reuse of saved outputs, bad input."""
+"""``mocap run`` (:mod:`studio.runs`) on a small simulated take on disk: outputs, report, reuse, bad input.
+
+The take (``sim``) is the session fixture of conftest.py.
+"""
 
 import numpy as np
 import pandas as pd
@@ -7,10 +10,11 @@ import pytest
 from calib import Rig
 from calib.errors import RigFileError
 from studio import cmd_run
-from studio.run_take import RunInputError, run_take
-from studio.run_take_report import SECTIONS
-
-NO_RECORDING = "[recording]\nenabled = false\n"
+from studio.config import RunConfig
+from studio.inputs import RunInputError
+from studio.pipeline import reprojection_summary
+from studio.report import SECTIONS
+from studio.runs import run_take
 
 
 def _parser():
@@ -28,33 +32,23 @@ def _cli(*argv):
 
 
 @pytest.fixture(scope="module")
-def sim(tmp_path_factory):
-    from datasets.simulate import simulate
-
-    root = tmp_path_factory.mktemp("run_take")
-    take = simulate("walk", root / "walk", frames=4, seed=2, workers=1, progress=False)
-    meta = {"method": "test", "date": "2026-01-01", "frames_used": 123,
-            "rms_px": {c: 0.01 * (i + 1) for i, c in enumerate(take.rig.names)},
-            "wand_length_error_mm": 0.02, "wand_length_std_mm": 0.3}
-    cal = Rig(tuple(take.rig), metadata=meta).save(root / "calibration.toml")  # the true rig
-    (root / "norec.toml").write_text(NO_RECORDING)
-    return root, take, cal
-
-
-@pytest.fixture(scope="module")
 def run(sim):
+    """``mocap run`` with two_hypothesis: occluded blobs have an alternative centre the 3D stage may use."""
     root, _, cal = sim
-    return run_take(root / "walk", root / "out", calibration=cal, workers=1, progress=False)
+    config = RunConfig.from_dict({"detect": {"estimator": "two_hypothesis"}})
+    return run_take(root / "walk", root / "out", config, calibration=cal, workers=1, progress=False)
 
 
 def test_outputs_are_written_and_agree(run, sim):
-    from triangulate.export import read_c3d
+    from triangulate import read_c3d
 
     out = run.out
-    for name in ("detections.parquet", "points.parquet", "take.c3d", "recording.rrd", "report.md"):
+    for name in ("detections.parquet", "points.parquet", "observations.parquet", "take.c3d", "recording.rrd",
+                 "report.md"):
         assert (out / name).is_file(), name
     assert not (out / "calibration.toml").exists()          # not calibrated here
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
+    assert sorted(run.files) == ["detections", "observations", "points", "recording", "report", "take"]
     pts = pd.read_parquet(out / "points.parquet")
     assert len(pts) == len(run.points)
     det = pd.read_parquet(out / "detections.parquet")
@@ -70,15 +64,38 @@ def test_outputs_are_written_and_agree(run, sim):
     assert len(p0) and np.linalg.norm(p0[:, None] - xyz[None], axis=2).min(axis=1).max() < 1e-3
 
 
+def test_observations_name_the_detections_blobs_and_their_pixels(run):
+    """Each view of observations.parquet is a blob of detections.parquet, at the centre it used."""
+    from triangulate import OBSERVATION_COLUMNS
+
+    obs = pd.read_parquet(run.out / "observations.parquet")
+    det = pd.read_parquet(run.out / "detections.parquet")
+    assert list(obs.columns) == OBSERVATION_COLUMNS and len(obs) == run.measured["n_cams"].sum()
+    assert det["blob_id"].is_unique and obs["blob_id"].isin(det["blob_id"]).all()
+    used = det.set_index("blob_id").loc[obs["blob_id"]]
+    assert (used["camera"].to_numpy() == obs["camera"].to_numpy()).all()
+    assert (used["frame"].to_numpy() == obs["frame"].to_numpy()).all()
+    alt = obs["used_alt"].to_numpy(bool)
+    want_x = np.where(alt, used["x_alt"], used["x"])
+    want_y = np.where(alt, used["y_alt"], used["y"])
+    np.testing.assert_array_equal(obs["x_px"].to_numpy(), want_x)
+    np.testing.assert_array_equal(obs["y_px"].to_numpy(), want_y)
+    assert not np.isnan(want_x).any()
+    assert alt.any() and (used["x_alt"].to_numpy()[alt] != used["x"].to_numpy()[alt]).all()
+    # one view per camera per point, and each point's views are its n_cams
+    assert not obs.duplicated(["frame", "point", "camera"]).any()
+    n = obs.groupby(["frame", "point"]).size().sort_index()
+    pts = run.measured.set_index(["frame", "point"])["n_cams"].sort_index()
+    assert n.tolist() == pts.tolist()
+
+
 def test_reconstruction_matches_the_truth(run, sim):
     s = run.summary
     assert s is not None and s.markers > 100
     assert s.reconstructed > 0.95 and s.ghosts < 0.02
     assert s.median_mm < 0.5
     # with the true rig, each camera's residual is sub-pixel and the views add up to the points' n_cams
-    from studio.run_take import reprojection_summary
-
-    rep = reprojection_summary(run.rig, run.measured, run.detections[run.estimator])
+    rep = reprojection_summary(run.rig, run.measured, run.observations)
     assert rep["views"].sum() == run.measured["n_cams"].sum()
     assert (rep["rms_px"] < 0.5).all()
     np.testing.assert_allclose(run.calibration_errors["centre_mm"], 0.0, atol=1e-9)
@@ -115,7 +132,7 @@ def test_detections_are_reused_from_a_saved_table(run, sim, tmp_path):
     root, _, cal = sim
     out = tmp_path / "again"
     assert _cli(root / "walk", "--calibration", cal, "--detections", run.out / "detections.parquet",
-                "--config", root / "norec.toml", "--out", out) == 0
+                "--config", root / "norec.toml", "--out-dir", out) == 0
     again = pd.read_parquet(out / "points.parquet")
     cols = ["frame", "x", "y", "z", "n_cams", "track"]
     pd.testing.assert_frame_equal(again[cols], run.points[cols].reset_index(drop=True))
@@ -125,27 +142,27 @@ def test_detections_are_reused_from_a_saved_table(run, sim, tmp_path):
 
 def test_calibration_take_calibrates_first(run, sim, tmp_path, monkeypatch):
     """The calibration-take path: its detections, guesses and outputs (the solver itself is calib's)."""
-    import studio.session
+    import studio.runs
     from calib.calibrate import CalibrationReport
     from calib.wand import coverage
 
     root, take, _ = sim
     seen = {}
 
-    def fake_stage(cal_take, detections, cameras, config, say=None):
+    def fake_stage(cal_take, detections, cameras, config, plan, require_floor=True, say=None):
         seen.update(take=cal_take, n=len(detections), cameras=cameras)
         obs = np.full((len(take.rig), 1, 4, 2), 100.0)
         cov = coverage(obs, [c.size for c in take.rig], take.rig.names)
         rep = CalibrationReport(cameras=take.rig.names, excluded={}, coverage=cov,
                                 rms_px={c: 0.0421 for c in take.rig.names},
                                 wand_length_mm=(0.01, 0.2, 1), frames_used=1)
-        return studio.session.CalibrationRun(rig=take.rig, report=rep, detections=detections)
+        return studio.runs.CalibrationRun(rig=take.rig, report=rep, detections=detections)
 
-    monkeypatch.setattr(studio.session, "calibration_stage", fake_stage)
+    monkeypatch.setattr(studio.runs, "calibrate_stage", fake_stage)
     out = tmp_path / "calibrated"
     det = run.out / "detections.parquet"
     assert _cli(root / "walk", "--calibration-take", root / "walk", "--calibration-detections", det,
-                "--detections", det, "--config", root / "norec.toml", "--out", out) == 0
+                "--detections", det, "--config", root / "norec.toml", "--out-dir", out) == 0
     assert seen["n"] == len(run.detections[run.estimator])
     for guess, true in zip(seen["cameras"], take.rig, strict=True):  # focal only, not the truth
         assert guess.K[0, 0] == true.K[0, 0]
@@ -163,7 +180,7 @@ def test_calibration_take_calibrates_first(run, sim, tmp_path, monkeypatch):
 def test_a_missing_take(sim, tmp_path):
     root, _, cal = sim
     with pytest.raises(FileNotFoundError, match="take not found"):
-        _cli(tmp_path / "nowhere", "--calibration", cal, "--out", tmp_path / "o")
+        _cli(tmp_path / "nowhere", "--calibration", cal, "--out-dir", tmp_path / "o")
     assert not (tmp_path / "o").exists()
 
 
@@ -172,9 +189,9 @@ def test_a_calibration_that_does_not_load(sim, tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[cam_0]\nname = 'cam0'\nsize = [10, 10]\n")
     with pytest.raises(RigFileError, match="bad.toml"):
-        _cli(root / "walk", "--calibration", bad, "--out", tmp_path / "o")
+        _cli(root / "walk", "--calibration", bad, "--out-dir", tmp_path / "o")
     with pytest.raises(FileNotFoundError, match="calibration file not found"):
-        _cli(root / "walk", "--calibration", tmp_path / "none.toml", "--out", tmp_path / "o")
+        _cli(root / "walk", "--calibration", tmp_path / "none.toml", "--out-dir", tmp_path / "o")
     assert not (tmp_path / "o").exists()
 
 
@@ -182,7 +199,7 @@ def test_cameras_absent_from_the_calibration(sim, tmp_path):
     root, take, _ = sim
     partial = Rig(tuple(c for c in take.rig if c.name != "cam5")).save(tmp_path / "seven.toml")
     with pytest.raises(RunInputError, match=r"no camera\(s\) \['cam5'\]"):
-        _cli(root / "walk", "--calibration", partial, "--out", tmp_path / "o")
+        _cli(root / "walk", "--calibration", partial, "--out-dir", tmp_path / "o")
     assert not (tmp_path / "o").exists()
 
 
@@ -191,7 +208,7 @@ def test_a_calibration_of_other_image_sizes(sim, tmp_path):
     cams = tuple(c.replace(size=(640, 512)) if c.name == "cam2" else c for c in take.rig)
     other = Rig(cams).save(tmp_path / "small.toml")
     with pytest.raises(RunInputError, match=r"'cam2'.* 1280 x 1024 px .* 640 x 512"):
-        _cli(root / "walk", "--calibration", other, "--out", tmp_path / "o")
+        _cli(root / "walk", "--calibration", other, "--out-dir", tmp_path / "o")
     assert not (tmp_path / "o").exists()
 
 
@@ -202,7 +219,7 @@ def test_an_empty_take(sim, tmp_path):
     blank = [np.zeros((c.height, c.width), np.uint8) for c in take.rig]
     write_take(tmp_path / "dark", take.rig, [(0, blank)], fps=120.0)
     with pytest.raises(RunInputError, match="no blobs detected"):
-        _cli(tmp_path / "dark", "--calibration", cal, "--out", tmp_path / "o")
+        _cli(tmp_path / "dark", "--calibration", cal, "--out-dir", tmp_path / "o")
     assert not (tmp_path / "o").exists()
 
 
@@ -220,14 +237,14 @@ def test_a_bad_detections_table(sim, tmp_path):
     table = tmp_path / "det.parquet"
     pd.DataFrame({"frame": [0], "camera": ["cam9"], "x": [1.0], "y": [2.0]}).to_parquet(table)
     with pytest.raises(RunInputError, match="cam9"):
-        _cli(root / "walk", "--calibration", cal, "--detections", table, "--out", tmp_path / "o")
+        _cli(root / "walk", "--calibration", cal, "--detections", table, "--out-dir", tmp_path / "o")
     assert not (tmp_path / "o").exists()
 
 
 def test_cli_prints_a_summary(sim, run, tmp_path, capsys):
     root, _, cal = sim
     assert _cli(root / "walk", "--calibration", cal, "--detections", run.out / "detections.parquet",
-                "--config", root / "norec.toml", "--out", tmp_path / "p") == 0
+                "--config", root / "norec.toml", "--out-dir", tmp_path / "p") == 0
     out = capsys.readouterr().out
     assert f"-> {len(run.measured)} points" in out and "report:" in out
 
@@ -235,7 +252,7 @@ def test_cli_prints_a_summary(sim, run, tmp_path, capsys):
 
 # ---------------------------------------------------------------------- report helpers
 def test_track_statistics_counts_lengths_and_gaps():
-    from studio.run_take_report import track_statistics
+    from studio.tables import track_statistics
 
     # track 0: frames 0-5 with frames 1 and 3-4 filled (two gaps); track 1: frames 2-3; one stray point
     pts = pd.DataFrame({"frame": [0, 1, 2, 3, 4, 5, 2, 3, 0],
@@ -248,7 +265,7 @@ def test_track_statistics_counts_lengths_and_gaps():
 
 
 def test_detection_statistics_per_camera():
-    from studio.run_take_report import detection_statistics
+    from studio.tables import detection_statistics
 
     det = pd.DataFrame({"frame": [0, 0, 1, 1, 1], "camera": ["a", "a", "a", "b", "b"],
                         "occluded": [False, True, False, False, False]})
