@@ -183,7 +183,10 @@ class OutputSet:
                 self._made.extend(missing)
                 sweep_stale(folder)
                 tmp = folder / _tmp_name("outputs")
-                tmp.mkdir()  # fails here, before any work, on a read-only folder
+                try:
+                    tmp.mkdir()  # fails here, before any work, on a read-only folder
+                except PermissionError as e:
+                    raise OutputError(f"cannot write into {folder}: {e.strerror}") from None
                 self._tmp[folder] = tmp
         except BaseException:
             self.discard()
