@@ -13,21 +13,45 @@ from studio.demo_stages import SPHERE_FIT, DemoPlan
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
     # One process: a pool is slower than one on takes this small. The smallest calibration take
-    # that calibrates; the bar compared with two estimators only (grey_com_bg, two_hypothesis).
+    # that calibrates; the bar compared with two estimators only (grey_com_bg, two_hypothesis);
+    # a recording without the images (they are tested in test_recording.py).
     plan = DemoPlan(calibration_frames=200, bar_frames=3, walk_frames=6, workers=1)
-    config = RunConfig.from_dict({"detect": {"compare": ["two_hypothesis"]}})
+    config = RunConfig.from_dict({"detect": {"compare": ["two_hypothesis"]},
+                                  "recording": {"images": False}})
     return run_demo(out, plan, config, say=lambda s: None)
 
 
 def test_every_output_is_written(demo):
-    for name in ("calibration", "calibration_report", "points", "c3d", "report", "recording"):
+    names = ("calibration", "calibration_report", "calibration_figure", "points", "observations", "c3d",
+             "report", "recording", "figure_bar", "figure_walk")
+    assert sorted(demo.files) == sorted(names)
+    for name in names:
         assert demo.files[name].is_file(), name
-    assert not list(demo.out.glob(".*tmp*"))                       # no temporary left behind
+    assert not [p for p in demo.out.rglob("*") if p.name.startswith(".mocap-tmp-")]  # no temporary left
+    assert sorted(p.name for p in demo.out.iterdir()) == sorted(
+        ["calibration.toml", "calibration_report.md", "calibration_report_coverage.png", "figures",
+         "observations.parquet", "points.parquet", "recording.rrd", "report.md", "take.c3d"])
     report = demo.files["report"].read_text()
     for section in ("## 1. Calibration", "## 2. Marker centres", "## 3. The bar in 3D",
                     "## 4. Occluded markers", "## 5. The walking take", "## 6. Time per stage"):
         assert section in report
     assert (demo.out / "figures" / "bar_length.png").stat().st_size > 1000
+
+
+def test_the_walks_points_and_observations_agree(demo):
+    """points.parquet and observations.parquet are the walk's; each view names a blob at its centre."""
+    from mocap.files import read_table
+    from triangulate import observed_pixels
+
+    pts = read_table(demo.files["points"])
+    obs = read_table(demo.files["observations"])
+    det = demo.walk.detections
+    assert len(pts) == len(demo.walk.points) and len(obs) == len(demo.walk.stage3d.observations)
+    assert obs["blob_id"].isin(det["blob_id"]).all()
+    px = observed_pixels(det, obs["blob_id"].to_numpy(), obs["used_alt"].to_numpy(bool))
+    np.testing.assert_array_equal(px, obs[["x_px", "y_px"]].to_numpy())
+    measured = pts[~pts["filled"]].set_index(["frame", "point"])["n_cams"].sort_index()
+    assert obs.groupby(["frame", "point"]).size().sort_index().tolist() == measured.tolist()
 
 
 def test_calibration_is_close_to_the_true_rig(demo):

@@ -140,17 +140,24 @@ def test_detections_are_reused_from_a_saved_table(run, sim, tmp_path):
     assert "| detect |" not in (out / "report.md").read_text()
 
 
-def test_calibration_take_calibrates_first(run, sim, tmp_path, monkeypatch):
-    """The calibration-take path: its detections, guesses and outputs (the solver itself is calib's)."""
+@pytest.fixture
+def fake_calibration(sim, monkeypatch):
+    """Replace the calibration stage by one returning the true rig (the solver itself is calib's).
+
+    Returns the dict where each call records its take, detections, guesses and plan;
+    ``fail`` set in it makes the stage raise a CalibrationError.
+    """
     import studio.runs
-    from calib.calibrate import CalibrationReport
+    from calib.calibrate import CalibrationError, CalibrationReport
     from calib.wand import coverage
 
-    root, take, _ = sim
+    _, take, _ = sim
     seen = {}
 
     def fake_stage(cal_take, detections, cameras, config, plan, require_floor=True, say=None):
-        seen.update(take=cal_take, n=len(detections), cameras=cameras)
+        seen.update(take=cal_take, n=len(detections), cameras=cameras, plan=plan)
+        if seen.get("fail"):
+            raise CalibrationError("the wand was never seen whole by two cameras")
         obs = np.full((len(take.rig), 1, 4, 2), 100.0)
         cov = coverage(obs, [c.size for c in take.rig], take.rig.names)
         rep = CalibrationReport(cameras=take.rig.names, excluded={}, coverage=cov,
@@ -159,6 +166,13 @@ def test_calibration_take_calibrates_first(run, sim, tmp_path, monkeypatch):
         return studio.runs.CalibrationRun(rig=take.rig, report=rep, detections=detections)
 
     monkeypatch.setattr(studio.runs, "calibrate_stage", fake_stage)
+    return seen
+
+
+def test_calibration_take_calibrates_first(run, sim, tmp_path, fake_calibration):
+    """The calibration-take path: its detections, guesses and outputs."""
+    root, take, _ = sim
+    seen = fake_calibration
     out = tmp_path / "calibrated"
     det = run.out / "detections.parquet"
     assert _cli(root / "walk", "--calibration-take", root / "walk", "--calibration-detections", det,
@@ -170,10 +184,34 @@ def test_calibration_take_calibrates_first(run, sim, tmp_path, monkeypatch):
         assert not np.any(guess.dist) and np.allclose(guess.t, 0)
     rig = Rig.load(out / "calibration.toml")
     np.testing.assert_allclose(rig["cam3"].t, take.rig["cam3"].t)
-    for name in ("calibration_report.md", "calibration_detections.parquet", "points.parquet"):
+    for name in ("calibration_report.md", "calibration_report_coverage.png", "calibration_detections.parquet",
+                 "points.parquet"):
         assert (out / name).is_file(), name
     text = (out / "report.md").read_text()
     assert "Calibrated by this run" in text and "0.042" in text
+
+
+def test_calibrate_names_the_report_after_the_calibration(run, sim, tmp_path, fake_calibration, mocap):
+    root, take, _ = sim
+    det = run.out / "detections.parquet"
+    base = ["calibrate", root / "walk", "--detections", det, "--quiet", "--workers", "1",
+            "--wand-offsets", "0,0.15,0.5"]
+    status, out, _ = mocap(*base, "--out", tmp_path / "cal.toml")
+    assert status == 0
+    assert f"wrote {tmp_path / 'cal.toml'} and {tmp_path / 'cal_report.md'}: 8 cameras" in out
+    assert fake_calibration["plan"].offsets_m == (0.0, 0.15, 0.5)  # the command line's wand
+    np.testing.assert_allclose(Rig.load(tmp_path / "cal.toml")["cam5"].R, take.rig["cam5"].R)
+    assert "cal_report_coverage.png" in (tmp_path / "cal_report.md").read_text()  # the figure beside it
+    assert mocap(*base, "--out", tmp_path / "calibration.toml")[0] == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["cal.toml", "cal_report.md", "cal_report_coverage.png", "calibration.toml", "calibration_report.md",
+         "calibration_report_coverage.png"])
+    # a calibration that fails writes nothing and leaves the earlier one
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    fake_calibration["fail"] = True
+    status, _, err = mocap(*base, "--out", tmp_path / "cal.toml")
+    assert status == 2 and err.strip() == "mocap: error: the wand was never seen whole by two cameras"
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
 
 
 # ---------------------------------------------------------------------- bad input
