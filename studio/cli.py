@@ -40,6 +40,10 @@ _COMMANDS = (cmd_demo, cmd_simulate, cmd_detect, cmd_calibrate, cmd_triangulate,
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs["allow_abbrev"] = False  # --out is never read as --out-dir
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str):  # one line, status 2 (argparse's own convention)
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
