@@ -87,6 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         previous = None
     try:
         return args.func(args)
+    except BrokenPipeError:  # the reader of our output went away (`mocap ... | head`): stop quietly
+        import os
+
+        fd = os.open(os.devnull, os.O_WRONLY)  # so that the exit's flush of stdout fails no more
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+        return 141
     except (MocapError, OSError) as e:
         if args.verbose:
             traceback.print_exc()

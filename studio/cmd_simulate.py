@@ -6,12 +6,9 @@ import argparse
 import time
 
 from studio.args import add_common, positive_int
+from studio.tables import plural as _plural
 
 __all__ = ["cmd_info", "cmd_simulate", "register"]
-
-
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}" + ("" if n == 1 else "s")
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

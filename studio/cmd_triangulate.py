@@ -23,7 +23,7 @@ def cmd_triangulate(args: argparse.Namespace) -> int:
     from studio.config import load_config
     from studio.pipeline import with_overrides
     from studio.runs import run_triangulate
-    from studio.tables import track_statistics
+    from studio.tables import plural, track_statistics
 
     diameter = None if args.marker_radius_mm is None else 2 * args.marker_radius_mm / 1000.0
     # The sphere fit starts from the blobs judged occluded: only two_hypothesis judges them.
@@ -46,11 +46,14 @@ def cmd_triangulate(args: argparse.Namespace) -> int:
     n_frames = int(run.detections[run.estimator]["frame"].nunique())
     tracks = track_statistics(run.points)
     rec = run.stage3d.reconstruction
-    print(f"{n_frames} frames at {run.fps:g} Hz: {len(run.detections[run.estimator])} blobs "
-          f"({rec.unused_blobs} unused) -> {len(pts)} points ({len(pts) / max(n_frames, 1):.1f} a frame, "
-          f"{pts['n_cams'].mean() if len(pts) else np.nan:.1f} cameras each, median RMS "
-          f"{np.median(pts['rms_px']) if len(pts) else np.nan:.3f} px) -> {tracks['tracks']} tracks "
-          f"({tracks['untracked']} points left out, {tracks['filled']} filled)")
+    n_blobs = len(run.detections[run.estimator])
+    cams = f"{pts['n_cams'].mean():.1f}" if len(pts) else "-"
+    rms = f"{np.median(pts['rms_px']):.3f}" if len(pts) else "-"
+    print(f"{plural(n_frames, 'frame')} at {run.fps:g} Hz: {plural(n_blobs, 'blob')} "
+          f"({rec.unused_blobs} unused) -> {plural(len(pts), 'point')} "
+          f"({len(pts) / max(n_frames, 1):.1f} a frame, {cams} cameras each, median RMS {rms} px) -> "
+          f"{plural(tracks['tracks'], 'track')} ({plural(tracks['untracked'], 'point')} left out, "
+          f"{tracks['filled']} filled)")
     if "label" in run.points:
         labels = sorted(set(run.points["label"]) - {""})
         if labels:

@@ -13,7 +13,12 @@ import pandas as pd
 
 from mocap.markdown import markdown_table, measure_table
 
-__all__ = ["detection_statistics", "markdown_table", "measure_table", "track_statistics"]
+__all__ = ["detection_statistics", "markdown_table", "measure_table", "plural", "track_statistics"]
+
+
+def plural(n: int, word: str) -> str:
+    """``n`` and ``word``, with an ``s`` unless ``n`` is 1 (``plural(1, "point")`` is "1 point")."""
+    return f"{n} {word}" + ("" if n == 1 else "s")
 
 
 def detection_statistics(det: pd.DataFrame, cameras: list[str], n_frames: int,

@@ -218,3 +218,19 @@ def test_a_bug_shows_its_traceback(sim, tmp_path, monkeypatch):
         main(["run", str(root / "walk"), "--calibration", str(cal), "--detections", str(det),
               "--out-dir", str(tmp_path / "o"), "--quiet", "--workers", "1"])
     assert not (tmp_path / "o").exists()  # and nothing written
+
+
+def test_a_closed_pipe_ends_quietly(monkeypatch, capsys):
+    """``mocap ... | head``: when the reader goes away, no error line and status 141 (as SIGPIPE)."""
+    import os
+
+    from studio import cli, cmd_config
+
+    def broken(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(cmd_config, "cmd_config", broken)
+    dup = []
+    monkeypatch.setattr(os, "dup2", lambda a, b: dup.append((a, b)))  # keep pytest's stdout
+    assert cli.main(["config", "--default"]) == 141
+    assert capsys.readouterr().err == "" and dup
