@@ -90,8 +90,12 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # the reader of our output went away (`mocap ... | head`): stop quietly
         import os
 
+        try:
+            out = sys.stdout.fileno()
+        except (AttributeError, ValueError, OSError):  # not a real file (captured)
+            return 141
         fd = os.open(os.devnull, os.O_WRONLY)  # so that the exit's flush of stdout fails no more
-        os.dup2(fd, sys.stdout.fileno())
+        os.dup2(fd, out)
         os.close(fd)
         return 141
     except (MocapError, OSError) as e:

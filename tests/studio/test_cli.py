@@ -222,15 +222,11 @@ def test_a_bug_shows_its_traceback(sim, tmp_path, monkeypatch):
 
 def test_a_closed_pipe_ends_quietly(monkeypatch, capsys):
     """``mocap ... | head``: when the reader goes away, no error line and status 141 (as SIGPIPE)."""
-    import os
-
     from studio import cli, cmd_config
 
     def broken(args):
         raise BrokenPipeError(32, "Broken pipe")
 
     monkeypatch.setattr(cmd_config, "cmd_config", broken)
-    dup = []
-    monkeypatch.setattr(os, "dup2", lambda a, b: dup.append((a, b)))  # keep pytest's stdout
     assert cli.main(["config", "--default"]) == 141
-    assert capsys.readouterr().err == "" and dup
+    assert capsys.readouterr().err == ""
