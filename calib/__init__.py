@@ -1,4 +1,4 @@
-"""Camera model, rig file, wand calibration (gtsam bundle adjustment), floor, board intrinsics."""
+"""Camera model, rig files (also other tools'), wand calibration (gtsam), floor, board intrinsics."""
 
 from calib.board import BoardError, Charuco, Chessboard, calibrate_intrinsics
 from calib.bundle import BundleOptions
@@ -12,6 +12,7 @@ from calib.calibrate import (
 from calib.camera import Camera, distort_normalized, undistort_normalized
 from calib.errors import CameraModelError, RigFileError
 from calib.floor import FloorError, LFrame, align_to_floor
+from calib.formats import FORMATS, detect_format, read_calibration, write_calibration
 from calib.rig import Rig
 from calib.wand import Wand, coverage
 
@@ -25,6 +26,7 @@ __all__ = [
     "CameraModelError",
     "Charuco",
     "Chessboard",
+    "FORMATS",
     "FloorError",
     "LFrame",
     "Rig",
@@ -35,6 +37,9 @@ __all__ = [
     "calibrate_take",
     "calibrate_wand",
     "coverage",
+    "detect_format",
     "distort_normalized",
+    "read_calibration",
     "undistort_normalized",
+    "write_calibration",
 ]

@@ -1,15 +1,20 @@
 """An ordered set of cameras and its calibration file (anipose-compatible TOML).
 
-The file has one table per camera, ``[cam_0]``, ``[cam_1]``, ..., each with
+The file has one table per camera, ``[cam_00]``, ``[cam_01]``, ..., each with
 ``name``, ``size = [width, height]``, ``matrix`` (3x3), ``distortions`` (5),
 ``rotation`` (Rodrigues vector, radians; a 3x3 matrix is also read) and
 ``translation`` (metres, camera-from-world), plus a ``[metadata]`` table.
 Every value must lie in the plausible ranges of :mod:`calib.limits`, and every
 name must be a safe folder name, as for a :class:`calib.Camera` built in code.
 aniposelib's ``CameraGroup.load`` reads these files; it orders the tables by
-sorting their keys as text (so ``cam_10`` comes before ``cam_2``), while
-:meth:`Rig.load` orders ``cam_<n>`` tables by ``n`` and any other key as
-written.
+sorting their keys as text (so ``cam_10`` comes before ``cam_2``), so
+:meth:`Rig.save` pads the numbers with zeros to one width (``cam_00`` ...
+``cam_11``; three digits past 100 cameras), which sorts the same as text and
+as numbers. :meth:`Rig.load` orders ``cam_<n>`` tables by ``n`` (so older
+files with ``cam_0``, ``cam_1``, ... still read in order) and any other key as
+written; a top-level value that is not a table (``CreationDate = ...``) is not
+a camera and is kept in :attr:`Rig.metadata`. :meth:`Rig.load` also reads the
+other tools' files of :mod:`calib.formats` (caliscope, Qualisys ``.qca``).
 """
 
 from __future__ import annotations
@@ -134,8 +139,9 @@ class Rig:
     def to_dict(self) -> dict[str, Any]:
         """The TOML document as nested dicts (plain Python types)."""
         doc: dict[str, Any] = {}
+        width = max(2, len(str(len(self.cameras) - 1)))
         for i, c in enumerate(self.cameras):
-            doc[f"cam_{i}"] = {
+            doc[f"cam_{i:0{width}d}"] = {
                 "name": c.name,
                 "size": [int(c.size[0]), int(c.size[1])],
                 "matrix": c.K.tolist(),
@@ -179,8 +185,17 @@ class Rig:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "Rig":
-        """Read a calibration file written by :meth:`save` or by aniposelib.
+    def load(cls, path: str | os.PathLike, format: str = "auto") -> "Rig":
+        """Read a calibration file written by :meth:`save`, aniposelib or another tool.
+
+        Parameters
+        ----------
+        path : path-like
+            The file.
+        format : str
+            ``"auto"`` (from the file's content and name), or one of
+            :data:`calib.formats.FORMATS` (``"anipose"``, ``"caliscope"``,
+            ``"qualisys"``); see :func:`calib.formats.read_calibration`.
 
         Raises
         ------
@@ -193,7 +208,15 @@ class Rig:
             length, principal point, distortion, image size, translation) or
             a name that is not a safe folder name. The message names the file,
             the table, the camera, the field, the value and the valid range.
+            Also a file of no known format, naming the formats read.
         """
+        from calib.formats import read_calibration
+
+        return read_calibration(path, format)
+
+    @classmethod
+    def load_anipose(cls, path: str | os.PathLike) -> "Rig":
+        """Read an anipose/aniposelib/Pose2Sim TOML file (what :meth:`save` writes); see :meth:`load`."""
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"calibration file not found: {path}")
@@ -208,9 +231,12 @@ class Rig:
     @classmethod
     def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "Rig":
         """Build a rig from the parsed TOML document (see :meth:`load`)."""
-        tables = [(k, v) for k, v in doc.items() if k != "metadata"]
+        tables = [(k, v) for k, v in doc.items()
+                  if k != "metadata" and (isinstance(v, dict) or _CAM_KEY.match(k))]
+        extra = {k: v for k, v in doc.items()
+                 if k != "metadata" and not isinstance(v, dict) and not _CAM_KEY.match(k)}
         if not tables:
-            raise RigFileError(f"{source}: no camera tables (expected [cam_0], [cam_1], ...)")
+            raise RigFileError(f"{source}: no camera tables (expected [cam_00], [cam_01], ...)")
         numbered = [(k, v) for k, v in tables if _CAM_KEY.match(k)]
         if len(numbered) == len(tables):
             tables = sorted(tables, key=lambda kv: int(_CAM_KEY.match(kv[0]).group(1)))
@@ -218,6 +244,7 @@ class Rig:
         meta = doc.get("metadata", {})
         if not isinstance(meta, dict):
             raise RigFileError(f"{source}: [metadata] must be a table")
+        meta = {**extra, **meta}
         try:
             return cls(tuple(cameras), metadata=meta)
         except CameraModelError as e:

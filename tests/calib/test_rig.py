@@ -56,6 +56,11 @@ def assert_same_rig(a: Rig, b: Rig, atol: float = 1e-12) -> None:
         assert_same_camera(ca, cb, atol)
 
 
+def unpadded(doc: dict) -> dict:
+    """A document with the older, unpadded table keys (``cam_0``, ``cam_1``, ...), as older files have."""
+    return {(f"cam_{int(k[4:])}" if re.fullmatch(r"cam_\d+", k) else k): v for k, v in doc.items()}
+
+
 def write_doc(path, doc: dict):
     path.write_text(tomli_w.dumps(doc), encoding="utf-8")
     return path
@@ -107,17 +112,18 @@ def test_twelve_cameras_keep_numeric_order(tmp_path):
     rig = make_rig(12)
     path = rig.save(tmp_path / "c.toml")
     doc = tomllib.loads(path.read_text())
-    assert [k for k in doc if k != "metadata"] == [f"cam_{i}" for i in range(12)]
+    assert [k for k in doc if k != "metadata"] == [f"cam_{i:02d}" for i in range(12)]
     back = Rig.load(path)
     assert back.names == [f"cam{i}" for i in range(12)]
     assert back.index("cam10") == 10 and back.index("cam11") == 11
     assert back.index("cam9") == 9
-    # Sorting keys as text (aniposelib's way) would put cam_10 right after cam_1.
-    assert sorted(doc)[:3] == ["cam_0", "cam_1", "cam_10"]
+    # Zero-padded keys sort as text (aniposelib's way) in the rig's order.
+    tables = [k for k in sorted(doc) if k != "metadata"]
+    assert [doc[k]["name"] for k in tables] == [f"cam{i}" for i in range(12)]
 
 
 def test_tables_out_of_order_in_file_are_ordered_by_number(tmp_path):
-    doc = make_rig(12).to_dict()
+    doc = unpadded(make_rig(12).to_dict())
     shuffled = {k: doc[k] for k in ["metadata", "cam_10", "cam_2", "cam_11", "cam_0", "cam_1",
                                     "cam_3", "cam_9", "cam_4", "cam_5", "cam_8", "cam_6",
                                     "cam_7"]}
@@ -126,7 +132,7 @@ def test_tables_out_of_order_in_file_are_ordered_by_number(tmp_path):
 
 
 def test_other_table_names_keep_file_order(tmp_path):
-    doc = make_rig(3).to_dict()
+    doc = unpadded(make_rig(3).to_dict())
     named = {"right": doc["cam_2"], "left": doc["cam_0"], "middle": doc["cam_1"]}
     back = Rig.load(write_doc(tmp_path / "n.toml", named))
     assert back.names == ["cam2", "cam0", "cam1"]
@@ -252,8 +258,8 @@ def test_save_makes_parents_and_honours_umask(tmp_path):
 def test_file_layout_is_anipose(tmp_path):
     rig = make_rig(2)
     doc = tomllib.loads(rig.save(tmp_path / "c.toml").read_text())
-    assert list(doc) == ["cam_0", "cam_1", "metadata"]
-    t = doc["cam_1"]
+    assert list(doc) == ["cam_00", "cam_01", "metadata"]
+    t = doc["cam_01"]
     assert set(t) == set(FIELDS)
     assert t["name"] == "cam1" and t["size"] == [2048, 1536]
     assert np.shape(t["matrix"]) == (3, 3) and len(t["distortions"]) == 5
@@ -267,7 +273,7 @@ def test_file_layout_is_anipose(tmp_path):
 
 def test_rotation_as_matrix_is_read(tmp_path):
     rig = make_rig(3)
-    doc = rig.to_dict()
+    doc = unpadded(rig.to_dict())
     doc["cam_1"]["rotation"] = rig[1].R.tolist()
     back = Rig.load(write_doc(tmp_path / "m.toml", doc))
     np.testing.assert_array_equal(back[1].R, rig[1].R)
@@ -282,14 +288,14 @@ def test_rotation_matrix_that_is_not_a_rotation_is_rejected(tmp_path, bad):
     R = rig[1].R
     R_bad = {"scaled": 1.05 * R, "reflected": R @ np.diag([1.0, -1.0, 1.0]),
              "sheared": R + np.triu(np.full((3, 3), 0.01), 1)}[bad]
-    doc = rig.to_dict()
+    doc = unpadded(rig.to_dict())
     doc["cam_1"]["rotation"] = R_bad.tolist()
     with pytest.raises(RigFileError, match=r"\[cam_1\] \(camera 'cam1'\).*'rotation'"):
         Rig.load(write_doc(tmp_path / "m.toml", doc))
 
 
 def test_short_distortion_is_padded_with_zeros(tmp_path):
-    doc = make_rig(1).to_dict()
+    doc = unpadded(make_rig(1).to_dict())
     doc["cam_0"]["distortions"] = [-0.2, 0.05, 0.001, 0.002]
     back = Rig.load(write_doc(tmp_path / "d.toml", doc))
     np.testing.assert_array_equal(back[0].dist, [-0.2, 0.05, 0.001, 0.002, 0.0])
@@ -307,7 +313,7 @@ def _load_error(tmp_path, doc) -> str:
 
 @pytest.mark.parametrize("field", FIELDS)
 def test_missing_field(tmp_path, field):
-    doc = make_rig(3).to_dict()
+    doc = unpadded(make_rig(3).to_dict())
     del doc["cam_1"][field]
     msg = _load_error(tmp_path, doc)
     assert "[cam_1]" in msg and "missing" in msg and field in msg
@@ -345,7 +351,7 @@ BAD_VALUES = {
 @pytest.mark.parametrize("case", sorted(BAD_VALUES))
 def test_bad_field_value(tmp_path, case):
     field, value, fragment = BAD_VALUES[case]
-    doc = make_rig(3).to_dict()
+    doc = unpadded(make_rig(3).to_dict())
     doc["cam_1"][field] = value
     msg = _load_error(tmp_path, doc)
     assert "[cam_1]" in msg and "'cam1'" in msg and fragment in msg
@@ -385,7 +391,7 @@ ABSURD = {
 @pytest.mark.parametrize("case", sorted(ABSURD))
 def test_absurd_value_is_refused_naming_file_camera_field_value_and_range(tmp_path, case):
     field, value, fragments = ABSURD[case]
-    doc = make_rig(3).to_dict()
+    doc = unpadded(make_rig(3).to_dict())
     doc["cam_1"][field] = value
     msg = _load_error(tmp_path, doc)
     assert "[cam_1] (camera 'cam1')" in msg and f"field '{field}'" in msg
@@ -395,7 +401,7 @@ def test_absurd_value_is_refused_naming_file_camera_field_value_and_range(tmp_pa
 
 def test_absurd_values_fail_at_load_without_warnings(tmp_path):
     # fx = 1e-300 used to load, then drop the camera later after a burst of RuntimeWarnings.
-    doc = make_rig(3).to_dict()
+    doc = unpadded(make_rig(3).to_dict())
     doc["cam_1"]["matrix"] = _matrix(k00=1e-300, k11=1e-300)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -403,7 +409,7 @@ def test_absurd_values_fail_at_load_without_warnings(tmp_path):
 
 
 def test_values_at_the_edges_of_the_ranges_load(tmp_path):
-    doc = make_rig(3).to_dict()
+    doc = unpadded(make_rig(3).to_dict())
     edges = {  # cam_0: 1280 x 1024 px, cam_1: 2048 x 1536 px, cam_2: 1280 x 1024 px
         "cam_0": {"matrix": [[1e-3, 0.0, -2560.0], [0.0, 1e6, 3072.0], [0.0, 0.0, 1.0]],
                   "distortions": [1e3, -1e3, 1.0, -1.0, 1e3], "translation": [1e4, 0.0, 0.0]},
@@ -429,7 +435,7 @@ BAD_NAMES = ["../escape", "../../etc/passwd", "/etc/passwd", "frames/cam0", "a\\
 
 @pytest.mark.parametrize("name", BAD_NAMES)
 def test_unsafe_camera_name_in_file_is_refused(tmp_path, name):
-    doc = make_rig(3).to_dict()
+    doc = unpadded(make_rig(3).to_dict())
     doc["cam_1"]["name"] = name
     msg = _load_error(tmp_path, doc)
     assert "[cam_1]" in msg and "field 'name'" in msg and repr(name) in msg
@@ -440,7 +446,7 @@ def test_unsafe_camera_name_in_file_is_refused(tmp_path, name):
 @pytest.mark.parametrize("name", ["A", "cam_1", "cam7", "28513", "Miqus_3.left", "x" * 64,
                                   "v1.2-rear", "_tmp"])
 def test_real_world_camera_names_load(tmp_path, name):
-    doc = make_rig(2).to_dict()
+    doc = unpadded(make_rig(2).to_dict())
     doc["cam_1"]["name"] = name
     assert Rig.load(write_doc(tmp_path / "n.toml", doc)).names == ["cam0", name]
 
@@ -449,7 +455,7 @@ def test_names_differing_only_in_case_are_refused(tmp_path):
     cams = make_rig(2).cameras
     with pytest.raises(CameraModelError, match="more than case.*'cam0'.*'CAM0'"):
         Rig((cams[0], cams[1].replace(name="CAM0")))
-    doc = make_rig(2).to_dict()
+    doc = unpadded(make_rig(2).to_dict())
     doc["cam_1"]["name"] = "Cam0"
     assert "more than case" in _load_error(tmp_path, doc)
 
@@ -552,20 +558,20 @@ def test_nan_and_inf_literals_in_text(tmp_path, literal):
 
 
 def test_bad_name_and_non_table(tmp_path):
-    doc = make_rig(2).to_dict()
+    doc = unpadded(make_rig(2).to_dict())
     doc["cam_1"]["name"] = 7
     msg = _load_error(tmp_path, doc)
     assert "[cam_1]" in msg and "'name'" in msg
-    doc = make_rig(2).to_dict()
+    doc = unpadded(make_rig(2).to_dict())
     doc["cam_1"] = [1, 2, 3]
     assert "[cam_1] must be a table" in _load_error(tmp_path, doc)
-    doc = make_rig(2).to_dict()
+    doc = unpadded(make_rig(2).to_dict())
     doc["metadata"] = "none"
     assert "[metadata]" in _load_error(tmp_path, doc)
 
 
 def test_duplicate_names_in_file(tmp_path):
-    doc = make_rig(3).to_dict()
+    doc = unpadded(make_rig(3).to_dict())
     doc["cam_2"]["name"] = "cam0"
     msg = _load_error(tmp_path, doc)
     assert "unique" in msg and "cam0" in msg
@@ -573,7 +579,7 @@ def test_duplicate_names_in_file(tmp_path):
 
 def test_fisheye_table_is_rejected(tmp_path):
     # aniposelib marks fisheye cameras; reading one as a pinhole would be silently wrong.
-    doc = make_rig(2).to_dict()
+    doc = unpadded(make_rig(2).to_dict())
     doc["cam_1"]["fisheye"] = True
     doc["cam_1"]["distortions"] = [0.01, -0.002, 0.0003, 0.0]
     msg = _load_error(tmp_path, doc)
