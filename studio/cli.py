@@ -22,6 +22,7 @@ from mocap import MocapError, __version__
 from studio import (
     cmd_calibrate,
     cmd_config,
+    cmd_convert,
     cmd_demo,
     cmd_detect,
     cmd_report,
@@ -36,7 +37,7 @@ __all__ = ["EXIT_BAD_INPUT", "build_parser", "main"]
 EXIT_BAD_INPUT = 2
 
 _COMMANDS = (cmd_demo, cmd_simulate, cmd_detect, cmd_calibrate, cmd_triangulate, cmd_run, cmd_report,
-             cmd_config, cmd_view)
+             cmd_config, cmd_view, cmd_convert)
 
 
 class _Parser(argparse.ArgumentParser):
