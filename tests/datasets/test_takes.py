@@ -302,7 +302,7 @@ def test_rig_camera_name_that_would_escape_the_take_is_refused(tmp_path):
     take = write_take(tmp_path / "t", make_rig(), random_frames(1))
     rig_file = take.path / "rig.toml"
     rig_file.write_text(rig_file.read_text().replace('name = "cam1"', 'name = "../../outside"'))
-    with pytest.raises(RigFileError, match=r"rig\.toml: \[cam_1\].*field 'name'.*'\.\./\.\./outside'"):
+    with pytest.raises(RigFileError, match=r"rig\.toml: \[cam_01\].*field 'name'.*'\.\./\.\./outside'"):
         open_take(take.path)
     m = json.loads((take.path / "manifest.json").read_text())
     m["cameras"] = ["cam0", "../../outside"]

@@ -121,7 +121,7 @@ def test_bad_input_is_named():
         triangulate(RIG, p, sigma_px=0.0)
     # A rig with a camera of NaN parameters is refused when read.
     doc = RIG.to_dict()
-    doc["cam_3"]["translation"] = [float("nan"), 0.0, 1.0]
+    doc["cam_03"]["translation"] = [float("nan"), 0.0, 1.0]
     with pytest.raises(RigFileError, match="cam3.*translation"):
         Rig.from_dict(doc)
 
