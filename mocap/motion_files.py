@@ -1,16 +1,29 @@
 """Motion files: marker trajectories to and from C3D and TRC.
 
-- **C3D** (with ezc3d): float format, points in millimetres, ``POINT:RATE``,
-  one label per trajectory. A missing sample is written the C3D way:
-  coordinates 0 and residual -1 (ezc3d reads it back as NaN). A sample
-  filled by interpolation has residual 0, a measured one a positive
-  residual (``POINT:SCALE`` = -0.01, so residuals have 0.01 mm steps up to
-  2.55 mm). Our frame ``f`` (0-based) is C3D frame ``f + 1``.
+- **C3D** (with ezc3d, then the point records' fourth words set by hand):
+  float format, points in millimetres, ``POINT:RATE``, one label per
+  trajectory, the header's scale word equal to ``POINT:SCALE`` (strict
+  readers such as the ``c3d`` package check it). The fourth word of every
+  sample is the C3D one, an integer stored as a float: bits 0-7 the residual
+  in steps of ``|POINT:SCALE|`` mm, bits 8-14 the cameras that saw it (bit 8
+  the first camera ... bit 14 the seventh; the format has no bit for more),
+  the word -1 a missing sample (coordinates 0). A measured sample has a
+  residual of at least one step (> 0), a sample filled by interpolation the
+  word 0 (residual 0, no camera: the format's "not measured, computed"
+  sample). ``POINT:SCALE`` = -0.01: residuals have 0.01 mm steps up to
+  2.55 mm. ezc3d (1.5, 1.6) reads the two bytes of a float file swapped
+  (its residual is the camera byte), so :func:`read_c3d` reads the words
+  from the file itself. Our frame ``f`` (0-based) is C3D frame ``f + 1``.
 - **TRC** (Motion Analysis / OpenSim): tab-separated, three header lines
   (``PathFileType``, the ``DataRate ...`` names and their values), the
   ``Frame#  Time  label ...`` and ``X1 Y1 Z1 ...`` lines, a blank line, then
   one row per frame: ``Frame#`` (``f + 1``), ``Time`` (``f / rate``, s),
-  coordinates in mm; a missing marker leaves its three fields empty.
+  coordinates in mm; a missing marker's three fields are ``NaN`` (OpenSim's
+  reader drops empty fields at the end of a line and then refuses it; the
+  reader here takes empty fields too). The
+  axes are the suite's world (``z-up``) or OpenSim's (``y-up``: x forward,
+  y up, z to the right; our world's (x, y, z) written as (x, z, -y), a
+  rotation of -90 degrees about x).
 
 Both readers return :class:`mocap.trajectories.Trajectories` in metres; both
 writers take one (or a tracked points table, arranged by
@@ -23,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +49,7 @@ __all__ = [
     "C3D_SCALE",
     "ExportError",
     "read_c3d",
+    "read_c3d_cameras",
     "read_trc",
     "write_c3d",
     "write_trc",
@@ -92,8 +107,70 @@ def _prepare(tracks: Trajectories | pd.DataFrame, rate_hz: float | None, what: s
 
 
 # ---------------------------------------------------------------------- C3D
+_C3D_CAMERA_BITS = 7  # bits 8-14 of the fourth word: cameras 1-7
+
+
+def _point_words(res_mm: np.ndarray, filled: np.ndarray, missing: np.ndarray,
+                 camera_mask: np.ndarray | None) -> np.ndarray:
+    """The C3D fourth word of every sample, (n_frames, n_markers) int32.
+
+    ``res_mm`` (F, M) float residuals of the measured samples, mm (clipped
+    to one step .. 255 steps); ``filled``, ``missing`` (F, M) bool;
+    ``camera_mask`` (F, M, n_cams) bool or None (no camera bits).
+    """
+    steps = np.clip(np.round(res_mm / _MIN_RESIDUAL_MM), 1, 255).astype(np.int32)
+    if camera_mask is not None:
+        k = min(camera_mask.shape[2], _C3D_CAMERA_BITS)
+        bits = (camera_mask[..., :k].astype(np.int32) << np.arange(k, dtype=np.int32)).sum(axis=2)
+        steps |= bits.astype(np.int32) << 8
+    words = np.where(filled, 0, steps).astype(np.int32)
+    words[missing] = -1
+    return words
+
+
+def _check_camera_mask(camera_mask, n_frames: int, n_markers: int) -> np.ndarray | None:
+    if camera_mask is None:
+        return None
+    mask = np.asarray(camera_mask)
+    if mask.ndim != 3 or mask.shape[:2] != (n_frames, n_markers) or mask.dtype.kind != "b":
+        raise ExportError(f"camera_mask must be a ({n_frames}, {n_markers}, n_cams) bool array, "
+                          f"got {mask.shape} {mask.dtype}")
+    if mask.shape[2] > _C3D_CAMERA_BITS and mask[..., _C3D_CAMERA_BITS:].any():
+        log.warning("C3D: the camera mask has bits for %d cameras only; cameras %d.. of %d are not recorded",
+                    _C3D_CAMERA_BITS, _C3D_CAMERA_BITS + 1, mask.shape[2])
+    return mask
+
+
+def _set_point_words(path: Path, words: np.ndarray) -> None:
+    """Write the header's scale word and every sample's fourth word into a float C3D ezc3d wrote."""
+    n_frames, n_markers = words.shape
+    with open(path, "r+b") as fh:
+        head = fh.read(512)
+        param_block, key, n_points, n_analog = struct.unpack_from("<BBHH", head, 0)
+        data_block = struct.unpack_from("<H", head, 16)[0]
+        fh.seek((param_block - 1) * 512 + 3)
+        processor = fh.read(1)
+        if key != 0x50 or n_points != n_markers or n_analog != 0 or processor != b"\x54":
+            raise ExportError(f"{path}: unexpected C3D written by ezc3d (key {key:#x}, {n_points} points, "
+                              f"{n_analog} analog words, processor {processor!r}); cannot set its residuals")
+        fh.seek(12)
+        fh.write(struct.pack("<f", C3D_SCALE))
+        offset = (data_block - 1) * 512
+        fh.seek(offset)
+        rec = np.frombuffer(fh.read(n_frames * n_markers * 16), "<f4").reshape(n_frames, n_markers, 4).copy()
+        rec[..., 3] = words.astype("<f4")
+        fh.seek(offset)
+        fh.write(rec.tobytes())
+        # ezc3d pads the data to whole 512-byte blocks, and adds a block of zeros when it already
+        # ends on one, which strict readers report: keep the blocks the data needs.
+        end = offset + -(-rec.nbytes // 512) * 512
+        fh.seek(end)
+        if not fh.read().strip(b"\x00"):
+            fh.truncate(end)
+
+
 def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float | None = None,
-              *, residual_mm: np.ndarray | None = None) -> Path:
+              *, residual_mm: np.ndarray | None = None, camera_mask: np.ndarray | None = None) -> Path:
     """Write trajectories to a C3D file (points in mm, with frame rate and labels).
 
     Parameters
@@ -107,10 +184,15 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     rate_hz : float, optional
         Frame rate, Hz (``POINT:RATE``); default the trajectories' own.
     residual_mm : (n_frames, n_markers) float, optional
-        Residual of each measured sample, mm (clipped to 0.01 - 2.55 mm);
-        default the trajectories' own, else 0.01 mm, the smallest
-        "measured" residual. Missing samples get -1 and filled ones 0
-        whatever is given here.
+        Residual of each measured sample, mm (rounded to 0.01 mm steps and
+        clipped to 0.01 - 2.55 mm: a measured sample's residual is never 0);
+        default the trajectories' own, else 0.01 mm. Missing samples get the
+        word -1 and filled ones 0 whatever is given here.
+    camera_mask : (n_frames, n_markers, n_cams) bool, optional
+        The cameras (in rig order) each measured sample was seen by, written
+        as the sample's camera bits; the format has bits for the first 7
+        cameras only (a warning names the others when any is set). Default:
+        no camera bits.
 
     Returns
     -------
@@ -122,7 +204,8 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     ExportError
         For a bad or missing rate (or one differing from the trajectories'),
         repeated or empty labels, frames that are not consecutive, no
-        trajectory or no frame, or a residual array of the wrong shape.
+        trajectory or no frame, or a residual or camera-mask array of the
+        wrong shape.
     """
     import ezc3d
 
@@ -140,11 +223,9 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
         res = np.asarray(residual_mm, dtype=np.float64)
         if res.shape != (n_frames, n_markers):
             raise ExportError(f"residual_mm must be ({n_frames}, {n_markers}), got {res.shape}")
-        res = np.clip(np.nan_to_num(res, nan=_MIN_RESIDUAL_MM), _MIN_RESIDUAL_MM, _MAX_RESIDUAL_MM)
-    # ezc3d truncates the residual to whole steps of |SCALE|: quantise, then aim mid-step.
-    res = (np.round(res / _MIN_RESIDUAL_MM) + 0.25) * _MIN_RESIDUAL_MM
-    res = np.where(tr.filled, 0.0, res)
-    res[missing] = -1.0
+        res = np.nan_to_num(res, nan=_MIN_RESIDUAL_MM)
+    words = _point_words(res, tr.filled & ~missing, missing,
+                         _check_camera_mask(camera_mask, n_frames, n_markers))
     pts = np.ones((4, n_markers, n_frames))
     pts[:3] = np.where(missing[..., None], 0.0, pos_mm).transpose(2, 1, 0)
     c3d = ezc3d.c3d()
@@ -157,12 +238,77 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     c3d.add_parameter("MANUFACTURER", "SOFTWARE", "mocap-suite")
     c3d["header"]["points"]["first_frame"] = int(tr.frames[0])
     c3d["data"]["points"] = pts
-    c3d["data"]["meta_points"] = {"residuals": res.T[None].copy(),
+    c3d["data"]["meta_points"] = {"residuals": np.where(missing, -1.0, 0.0).T[None].copy(),
                                   "camera_masks": np.zeros((7, n_markers, n_frames), dtype=bool)}
     with atomic_path(path, ".c3d") as tmp:
         c3d.write(str(tmp))
+        _set_point_words(Path(tmp), words)
     log.info("wrote %s: %d markers, %d frames at %g Hz", path, n_markers, n_frames, rate)
     return Path(path)
+
+
+def _read_point_words(path: Path, n_frames: int, n_markers: int) -> np.ndarray | None:
+    """The fourth word of every sample read from the file, (n_frames, n_markers) int32.
+
+    For Intel files (float or integer); None for DEC and MIPS ones, or a
+    file whose header does not match what ezc3d read.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(512)
+        if len(head) < 512:
+            return None
+        param_block, _, n_points, n_analog = struct.unpack_from("<BBHH", head, 0)
+        scale, data_block = struct.unpack_from("<fH", head, 12)
+        fh.seek((param_block - 1) * 512 + 3)
+        if fh.read(1) != b"\x54" or n_points != n_markers or data_block < 1:
+            return None
+        size = 4 if scale < 0 else 2
+        per_frame = (4 * n_points + n_analog) * size
+        fh.seek((data_block - 1) * 512)
+        raw = fh.read(n_frames * per_frame)
+    if len(raw) < n_frames * per_frame:
+        return None
+    rec = np.frombuffer(raw, "<f4" if size == 4 else "<i2").reshape(n_frames, -1)
+    fourth = rec[:, 3:4 * n_points:4].astype(np.float64)
+    if not np.isfinite(fourth).all():
+        return None
+    return fourth.astype(np.int32)
+
+
+def read_c3d_cameras(path: str | os.PathLike) -> np.ndarray:
+    """The camera bits of every sample of a C3D file (Intel files only).
+
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    (n_frames, n_markers, 7) bool ndarray
+        Bit ``k`` (the word's bit ``8 + k``): camera ``k + 1`` saw the
+        sample; all False for a missing sample.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ExportError
+        If the file cannot be read or is not an Intel C3D.
+    """
+    import ezc3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"C3D file not found: {path}")
+    try:
+        shape = np.shape(ezc3d.c3d(str(path))["data"]["points"])
+    except Exception as e:  # ezc3d raises RuntimeError/OSError on bad files
+        raise ExportError(f"cannot read C3D file {path}: {e}") from e
+    words = _read_point_words(path, shape[2], shape[1])
+    if words is None:
+        raise ExportError(f"{path}: the camera bits are read from Intel C3D files only")
+    bits = (np.maximum(words, 0)[..., None] >> (8 + np.arange(_C3D_CAMERA_BITS))) & 1
+    return bits.astype(bool)
 
 
 def read_c3d(path: str | os.PathLike) -> Trajectories:
@@ -177,12 +323,13 @@ def read_c3d(path: str | os.PathLike) -> Trajectories:
     -------
     Trajectories
         ``positions`` (n_frames, n_markers, 3) float64 in metres, axes as in
-        the file, NaN where a sample is missing (negative residual);
+        the file, NaN where a sample is missing (negative fourth word);
         ``labels`` the file's (``LABELS``, ``LABELS2``, ...; ``"M<NNN>"`` for
         points without one); ``frames`` the file's 1-based frames minus one;
         ``rate_hz`` ``POINT:RATE``; ``residual_mm`` (n_frames, n_markers) the
-        residuals (-1 missing, 0 filled, positive measured) and ``filled``
-        where they are 0, when the file has residuals; ``source`` the path.
+        residuals, mm (-1 missing, 0 computed/filled, positive measured;
+        read from the words themselves in Intel files, from ezc3d in
+        others) and ``filled`` where they are 0; ``source`` the path.
 
     Raises
     ------
@@ -212,10 +359,16 @@ def read_c3d(path: str | os.PathLike) -> Trajectories:
     if units not in _UNITS:
         raise ExportError(f"{path}: unknown POINT:UNITS {units!r}, expected one of {sorted(_UNITS)}")
     pos = xyz.transpose(2, 1, 0) * _UNITS[units]
-    residuals = c3d["data"].get("meta_points", {}).get("residuals")
+    step = abs(float(np.ravel(point["SCALE"]["value"])[0])) if "SCALE" in point else 1.0
+    words = _read_point_words(path, pos.shape[0], n_markers)
     res = filled = None
-    if residuals is not None:
-        res = np.asarray(residuals, dtype=np.float64)[0].T  # (F, M)
+    if words is not None:
+        res = np.where(words < 0, -1.0, (words & 0xFF) * step)
+    else:
+        residuals = c3d["data"].get("meta_points", {}).get("residuals")
+        if residuals is not None:
+            res = np.asarray(residuals, dtype=np.float64)[0].T  # (F, M)
+    if res is not None:
         pos[res < 0] = np.nan
         filled = res == 0
     first = int(c3d["header"]["points"]["first_frame"])
@@ -225,6 +378,7 @@ def read_c3d(path: str | os.PathLike) -> Trajectories:
 
 
 # ---------------------------------------------------------------------- TRC
+_NA = "NaN"
 _TRC_AXES = {"z-up": np.eye(3), "y-up": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])}
 
 
@@ -274,7 +428,7 @@ def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
     body = pd.DataFrame(mm.reshape(n_frames, 3 * n_markers))
     body.insert(0, "time", [f"{t:.6f}" for t in tr.frames / rate])  # text: not rounded as mm
     body.insert(0, "frame", tr.frames + 1)
-    text = body.to_csv(sep="\t", header=False, index=False, na_rep="", lineterminator="\n",
+    text = body.to_csv(sep="\t", header=False, index=False, na_rep=_NA, lineterminator="\n",
                        float_format=f"%.{int(decimals)}f")
     rows = text.splitlines()
     with atomic_path(path) as tmp:

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from datasets.walking import load_c3d_markers
 from mocap.files import OutputError, TableError, read_table, write_table
-from mocap.motion_files import ExportError, read_c3d, read_trc, write_c3d, write_trc
+from mocap.motion_files import ExportError, read_c3d, read_c3d_cameras, read_trc, write_c3d, write_trc
 from mocap.trajectories import Trajectories
 from triangulate.tracks import TrackerConfig, fill_gaps, link_tracks, trajectories
 
@@ -64,17 +64,84 @@ def test_c3d_bytes_follow_the_c3d_format(tmp_path):
     """Header words and float point records read straight from the file, without ezc3d."""
     tracked, pos = walk_table()
     tr = trajectories(tracked, order=WALK.labels)
-    raw = write_c3d(tmp_path / "take.c3d", tr, WALK.rate_hz).read_bytes()
+    mask = np.zeros((60, 8, 8), bool)
+    mask[:, :, [0, 3, 6]] = True
+    res = np.full((60, 8), 0.37)
+    raw = write_c3d(tmp_path / "take.c3d", tr, WALK.rate_hz, residual_mm=res, camera_mask=mask).read_bytes()
     param_block, key, n_points, n_analog, first, last = struct.unpack_from("<BBHHHH", raw, 0)
     scale, data_block, _, rate = struct.unpack_from("<fHHf", raw, 12)
     assert key == 0x50 and raw[(param_block - 1) * 512 + 3] == 84  # C3D key; Intel processor
     assert (n_points, n_analog, first, last) == (8, 0, 6, 65)  # 1-based frames 6..65 = ours 5..64
-    assert scale < 0 and rate == WALK.rate_hz  # negative scale: float data
+    assert scale == np.float32(-0.01) and rate == WALK.rate_hz  # negative scale: float data
     rec = np.frombuffer(raw, "<f4", count=60 * 8 * 4, offset=(data_block - 1) * 512).reshape(60, 8, 4)
     missing = ~np.isfinite(tr.positions[..., 0])
     np.testing.assert_allclose(rec[..., :3][~missing], 1e3 * tr.positions[~missing], rtol=1e-6)
-    assert (rec[missing] == [0, 0, 0, -1]).all()  # a gap: zeros, residual word -1
-    assert (rec[..., 3][tr.filled] == 0).all() and (rec[..., 3][~missing & ~tr.filled] > 0).all()
+    assert (rec[missing] == [0, 0, 0, -1]).all()  # a gap: zeros, word -1
+    assert (rec[..., 3][tr.filled] == 0).all()  # filled: residual 0, no camera
+    measured = ~missing & ~tr.filled
+    # measured: residual 37 steps of 0.01 mm in bits 0-7, cameras 1, 4, 7 in bits 8, 11, 14
+    assert (rec[..., 3][measured] == 37 + (1 << 8) + (1 << 11) + (1 << 14)).all()
+
+
+def test_c3d_read_by_the_strict_c3d_package_and_by_ezc3d(tmp_path):
+    """The ``c3d`` package checks the header against the parameters and decodes the words by the spec."""
+    c3d = pytest.importorskip("c3d")
+    import ezc3d
+
+    tracked, _ = walk_table()
+    tr = trajectories(tracked, order=WALK.labels)
+    rng = np.random.default_rng(3)
+    res = rng.uniform(0.05, 2.0, (60, 8))
+    mask = rng.random((60, 8, 7)) < 0.5
+    path = write_c3d(tmp_path / "take.c3d", tr, WALK.rate_hz, residual_mm=res, camera_mask=mask)
+    missing = ~np.isfinite(tr.positions[..., 0])
+    with open(path, "rb") as fh, pytest.warns(UserWarning, match="No analog"):
+        reader = c3d.Reader(fh)  # asserts header scale == POINT:SCALE, rate, point count
+        assert [s.strip() for s in reader.point_labels] == list(WALK.labels[:8])
+        assert reader.point_rate == WALK.rate_hz and reader.first_frame == 6 and reader.last_frame == 65
+        frames = list(reader.read_frames())
+    assert [f[0] for f in frames] == list(range(6, 66))
+    pts = np.stack([f[1] for f in frames])  # (60, 8, 5): x, y, z mm, residual mm, camera byte
+    np.testing.assert_allclose(pts[..., :3][~missing], 1e3 * tr.positions[~missing], rtol=1e-6)
+    assert (pts[..., 3][missing] == -1).all() and (pts[..., 3][tr.filled] == 0).all()
+    measured = ~missing & ~tr.filled
+    assert measured.sum() > 400 and tr.filled.sum() == 4
+    np.testing.assert_allclose(pts[..., 3][measured], np.round(res[measured] / 0.01) * 0.01, atol=1e-6)
+    cam_byte = (mask * (1 << np.arange(7))).sum(axis=2)
+    assert (pts[..., 4][measured] == cam_byte[measured]).all() and (pts[..., 4][tr.filled] == 0).all()
+    # Ours reads the same words back; ezc3d reads positions, labels and gaps (its float-file
+    # residual and camera bytes are swapped, so they are not compared).
+    back = read_c3d(path)
+    np.testing.assert_allclose(back.residual_mm[measured], pts[..., 3][measured], atol=1e-6)
+    assert (back.residual_mm[missing] == -1).all() and np.array_equal(back.filled, tr.filled)
+    cams = read_c3d_cameras(path)
+    assert np.array_equal(cams[measured], mask[measured]) and not cams[missing | tr.filled].any()
+    e = ezc3d.c3d(str(path))
+    assert list(e["parameters"]["POINT"]["LABELS"]["value"]) == list(WALK.labels[:8])
+    xyz = np.asarray(e["data"]["points"])[:3].transpose(2, 1, 0)
+    np.testing.assert_allclose(xyz[~missing], 1e3 * tr.positions[~missing], rtol=1e-6)
+    assert np.isnan(xyz[missing]).all()
+    assert (np.asarray(e["data"]["meta_points"]["residuals"])[0].T[missing] == -1).all()
+
+
+def test_c3d_camera_mask_checked(tmp_path, caplog):
+    tr = Trajectories(("a", "b"), np.ones((3, 2, 3)), 100.0)
+    with pytest.raises(ExportError, match=r"camera_mask must be a \(3, 2, n_cams\) bool"):
+        write_c3d(tmp_path / "a.c3d", tr, camera_mask=np.zeros((3, 2)))
+    with pytest.raises(ExportError, match="camera_mask"):
+        write_c3d(tmp_path / "a.c3d", tr, camera_mask=np.zeros((3, 2, 8), int))
+    assert not (tmp_path / "a.c3d").exists()
+    mask = np.zeros((3, 2, 8), bool)
+    mask[:, :, 7] = True  # the eighth camera has no bit
+    write_c3d(tmp_path / "a.c3d", tr, camera_mask=mask)
+    assert "7 cameras only" in caplog.text
+    assert not read_c3d_cameras(tmp_path / "a.c3d").any()
+
+
+def test_the_bundled_recording_has_measured_residuals():
+    """Qualisys' words: residuals in bits 0-7 (mostly measured, none read as filled but a computed marker)."""
+    res = WALK.residual_mm
+    assert (res > 0).mean() > 0.9 and res.max() <= 255 * 0.0763
 
 
 def test_c3d_of_the_real_recording_survives_a_round_trip(tmp_path):
@@ -128,11 +195,29 @@ def test_trc_parsed_back(tmp_path):
     assert first[0] == "6" and float(first[1]) == pytest.approx(5 / WALK.rate_hz)
     assert float(first[2]) == pytest.approx(1e3 * tr.positions[0, 0, 0], abs=1e-4)
     row_missing = lines[6 + 35].split("\t")  # frame index 35: marker 6 (column 5) hidden
-    assert row_missing[2 + 15:2 + 18] == ["", "", ""]
+    assert row_missing[2 + 15:2 + 18] == ["NaN", "NaN", "NaN"]
     back = read_trc(out)
     assert back.labels == tr.labels and back.rate_hz == WALK.rate_hz
     assert np.array_equal(back.frames, tr.frames)
     np.testing.assert_allclose(back.positions, tr.positions, atol=0.51e-7, equal_nan=True)
+    # Motion Analysis' own files leave a missing marker's fields empty: read as NaN too.
+    out.write_text(out.read_text().replace("NaN", ""))
+    np.testing.assert_allclose(read_trc(out).positions, tr.positions, atol=0.51e-7, equal_nan=True)
+
+
+def test_trc_read_by_opensim(tmp_path):
+    """OpenSim's own TRC reader (where its wheel installs) takes the file, y-up, gaps as NaN."""
+    osim = pytest.importorskip("opensim")
+    tracked, _ = walk_table(n_frames=20, n_markers=8, hide=((7, 3, 12), (2, 5, 15)))
+    tr = trajectories(tracked, order=WALK.labels)
+    assert np.isnan(tr.positions[:, -1]).any()  # the last column has a gap: the line's last fields
+    table = osim.TimeSeriesTableVec3(str(write_trc(tmp_path / "y.trc", tr, WALK.rate_hz, axes="y-up")))
+    assert table.getNumRows() == 20 and list(table.getColumnLabels()) == list(WALK.labels[:8])
+    assert table.getTableMetaDataAsString("Units") == "mm"
+    np.testing.assert_allclose(list(table.getIndependentColumn()), tr.frames / WALK.rate_hz, atol=1e-9)
+    got = np.array([[[table.getRowAtIndex(i)[j][k] for k in range(3)] for j in range(8)] for i in range(20)])
+    x, y, z = np.moveaxis(1e3 * tr.positions, 2, 0)
+    np.testing.assert_allclose(got, np.stack([x, z, -y], axis=2), atol=1e-4, equal_nan=True)
 
 
 def test_trc_y_up_turns_the_axes_for_opensim(tmp_path):
