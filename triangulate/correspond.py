@@ -7,8 +7,11 @@ other views, each blob used once, ghosts suppressed). Then, for all frames at
 once: the occlusion hypotheses of every point are resolved by its other views
 (:mod:`triangulate.hypotheses`), the point is triangulated (robustly,
 :func:`triangulate.triangulate_full`), optionally corrected for the sphere's
-perspective eccentricity (:mod:`triangulate.eccentricity`), and the points
-table is built one block per dtype.
+perspective eccentricity (:mod:`triangulate.eccentricity`), ghosts are
+dropped (:mod:`triangulate.ghosts`: duplicated rows, ambiguous two-view
+points, two-view points hidden in more than ``pair_max_hidden`` cameras,
+points outside the capture volume, the floor rule and the box), and the
+points table is built one block per dtype.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import pandas as pd
 
 from calib import Rig
 from mocap.options import OptionError, option, validate
+from triangulate.ghosts import ambiguous_pairs, duplicate_rows, has_floor, in_view, outside_volume
 from triangulate.hypotheses import choose_hypotheses
 from triangulate.linear import Triangulation, triangulate_full
 from triangulate.matching import _changes, match_frame
@@ -75,12 +79,48 @@ class ReconstructOptions:
                                            "of this radius, metres (None: no correction)", gt=0.0,
                                            config=False)
     max_rounds: int = option(20, "rounds of the greedy choice per frame", ge=1)
+    unambiguous_pairs: bool = option(True, "keep a two-view point only if neither view has another blob "
+                                     "within pair_tol_px of the other view's epipolar line")
+    pair_max_hidden: int = option(2, "a point of two views is dropped when more cameras than this have it "
+                                  "in their image but saw no blob of it (chance pairs of stray blobs)", ge=0)
+    volume: bool = option(True, "drop points outside the capture volume: seen in the image of fewer "
+                          "than 2 cameras, below the floor (floor rule), outside the box")
+    floor: str = option("auto", "floor rule of the volume: drop points more than floor_margin_m below "
+                        "z = 0 (auto: when the rig's metadata has a floor calibration)",
+                        choices=("auto", "on", "off"))
+    floor_margin_m: float = option(0.1, "how far below the floor a point may lie, metres", ge=0.0)
+    box_min_m: tuple[float, ...] | None = option(None, "lowest corner (x, y, z) of a box points must lie "
+                                                 "in, world metres (None: no box)", config=False)
+    box_max_m: tuple[float, ...] | None = option(None, "highest corner (x, y, z) of that box, world "
+                                                 "metres", config=False)
 
     def __post_init__(self) -> None:
         validate(self)
         if self.min_support < self.min_views:
             raise OptionError("min_support", f"must be at least min_views ({self.min_views}), "
                               f"got {self.min_support}")
+        _check_box(self.box_min_m, self.box_max_m)
+
+
+def _check_box(lo, hi) -> None:
+    """Refuse a box given by one corner only, without 3 finite numbers a corner, or with min > max."""
+    if (lo is None) != (hi is None):
+        key = "box_max_m" if hi is None else "box_min_m"
+        raise OptionError(key, f"must be given with {'box_min_m' if hi is None else 'box_max_m'} "
+                          f"(a box needs both corners), got None")
+    if lo is None:
+        return
+    for key, v in (("box_min_m", lo), ("box_max_m", hi)):
+        try:
+            arr = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = np.zeros(0)
+        if arr.shape != (3,) or not np.isfinite(arr).all():
+            raise OptionError(key, f"must be 3 finite numbers (x, y, z), metres, got {v!r}")
+    bad = [ax for ax, a, b in zip("xyz", lo, hi) if not float(a) < float(b)]
+    if bad:
+        raise OptionError("box_min_m", f"must be below box_max_m on every axis, but on {', '.join(bad)} "
+                          f"box_min_m {tuple(lo)} >= box_max_m {tuple(hi)}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -367,6 +407,11 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     px1 = np.concatenate([np.column_stack([x, y]), nan2])  # each row's two centres, px; index -1: NaN
     px2 = np.concatenate([np.column_stack([xa, ya]), nan2])
     ok = np.isfinite(x) & np.isfinite(y)
+    dup = duplicate_rows(frame, cam, x, y, ok)
+    if dup.any():
+        log.warning("reconstruct: %d detection rows repeat another row's frame, camera and centre; "
+                    "each is used once", int(dup.sum()))
+        ok &= ~dup
     alt = ok & np.isfinite(xa) & np.isfinite(ya)
     r_ok, r_alt = np.flatnonzero(ok), np.flatnonzero(alt)
     # Observations: every usable blob's centre, then the alternative centres.
@@ -394,6 +439,17 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         return Reconstruction(_empty_points(), _empty_observations(), frames_all, int(ok.sum()))
     S = np.concatenate(sets)
     pf = np.concatenate(set_frame)
+    if opts.unambiguous_pairs:
+        two = np.flatnonzero((S >= 0).sum(axis=1) == 2)
+        if len(two):
+            srt = np.sort(S[two], axis=1)[:, -2:]  # the two views, -1s first
+            amb = ambiguous_pairs(cams, o_frame, o_cam, o_row, o_nrm, srt[:, 0], srt[:, 1], opts.pair_tol_px)
+            if amb.any():
+                keep_set = np.ones(len(S), dtype=bool)
+                keep_set[two[amb]] = False
+                S, pf = S[keep_set], pf[keep_set]
+    if not len(S):
+        return Reconstruction(_empty_points(), _empty_observations(), frames_all, int(ok.sum()))
     blob_rows = np.append(o_row, -1)[S.T]  # (n_cams, n_points), -1 where unseen
     p1, p2, q1, q2 = (np.take(a, blob_rows, axis=0) for a in (px1, px2, n1, n2))  # (n_cams, n, 2)
     use_alt = choose_hypotheses(cams, p1, p2, normalized=(q1, q2))
@@ -417,6 +473,20 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     if opts.robust_sigma > 0:
         tri = _drop_inconsistent_views(rig, cams, tri, chosen, sig, opts.robust_sigma, opts.refine)
     keep = np.flatnonzero(tri.ok & (tri.n_views >= opts.min_views))
+    if opts.volume and len(keep):
+        floor = opts.floor == "on" or (opts.floor == "auto" and has_floor(rig.metadata))
+        box = None if opts.box_min_m is None else (np.asarray(opts.box_min_m, np.float64),
+                                                   np.asarray(opts.box_max_m, np.float64))
+        sizes = np.array([c.size for c in rig.cameras], dtype=np.float64)
+        out = outside_volume(cams, sizes, np.take(tri.points, keep, axis=0),
+                             floor_margin_m=opts.floor_margin_m if floor else None, box=box)
+        keep = keep[~out]
+    if opts.pair_max_hidden < len(rig) - 2 and len(keep):
+        two = keep[tri.n_views[keep] == 2]
+        if len(two):
+            sizes = np.array([c.size for c in rig.cameras], dtype=np.float64)
+            hidden = in_view(cams, sizes, np.take(tri.points, two, axis=0)).sum(axis=0) - 2
+            keep = np.setdiff1d(keep, two[hidden > opts.pair_max_hidden])
     used = tri.used[:, keep]
     pf, X = pf[keep], np.take(tri.points, keep, axis=0)
     point = np.arange(len(pf)) - np.searchsorted(pf, pf)

@@ -1,0 +1,136 @@
+"""Ghost-free points: duplicated rows, the capture volume, the box, unambiguous two-view points."""
+
+import logging
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calib import Rig
+from datasets.rigs import default_studio
+from datasets.walking import load_c3d_markers
+from mocap.options import OptionError
+from triangulate.correspond import ReconstructOptions, reconstruct
+
+RIG = default_studio()
+
+
+def table(rig, X, frame=0, skip=()):
+    """Detections of points X (N, 3) in every camera of ``rig``; ``skip``: (camera, point) unseen."""
+    px = rig.project(np.asarray(X, float))
+    rows = [(frame, rig.names[c], *px[c, i]) for c in range(len(rig)) for i in range(len(X))
+            if (c, i) not in skip and np.isfinite(px[c, i, 0])]
+    return pd.DataFrame(rows, columns=["frame", "camera", "x", "y"])
+
+
+def near(points, X, tol=1e-3):
+    P = points[["x", "y", "z"]].to_numpy()
+    return np.array([len(P) > 0 and np.linalg.norm(P - x, axis=1).min() < tol for x in np.atleast_2d(X)])
+
+
+def test_duplicated_rows_are_merged_with_a_warning(caplog):
+    X = np.array([[0.0, 0.0, 1.0], [0.3, -0.2, 1.4], [-0.4, 0.1, 0.6]])
+    det = table(RIG, X)
+    once = reconstruct(RIG, det)
+    twice = pd.concat([det, det.iloc[:5]], ignore_index=True).sample(frac=1.0, random_state=2)
+    with caplog.at_level(logging.WARNING, logger="triangulate.correspond"):
+        rec = reconstruct(RIG, twice)
+    assert "5 detection rows repeat" in caplog.text
+    assert len(rec.points) == len(once.points) == 3 and rec.points["n_cams"].tolist() == [8, 8, 8]
+    np.testing.assert_allclose(np.sort(rec.points[["x", "y", "z"]].to_numpy(), axis=0),
+                               np.sort(once.points[["x", "y", "z"]].to_numpy(), axis=0), atol=1e-9)
+
+
+@pytest.mark.parametrize("kw, key", [
+    ({"box_min_m": (0.0, 0.0, 1.0), "box_max_m": (1.0, 1.0, 0.5)}, "box_min_m"),  # min > max on z
+    ({"box_min_m": (0.0, 0.0, 0.0)}, "box_max_m"),
+    ({"box_max_m": (1.0, 1.0, 1.0)}, "box_min_m"),
+    ({"box_min_m": (0.0, 0.0), "box_max_m": (1.0, 1.0, 1.0)}, "box_min_m"),
+    ({"box_min_m": (0.0, 0.0, np.nan), "box_max_m": (1.0, 1.0, 1.0)}, "box_min_m"),
+    ({"floor": "maybe"}, "floor"),
+    ({"floor_margin_m": -0.1}, "floor_margin_m"),
+])
+def test_bad_volume_options_name_the_field(kw, key):
+    with pytest.raises(OptionError) as e:
+        ReconstructOptions(**kw)
+    assert e.value.key == key and str(e.value).startswith(key)
+
+
+def test_box_and_floor_drop_points_outside():
+    X = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 1.0], [0.0, 0.0, -0.5], [0.0, 0.3, 0.05]])
+    det = table(RIG, X)
+    assert near(reconstruct(RIG, det).points, X).all()  # no floor calibration: all kept
+    assert near(reconstruct(RIG, det, floor="on").points, X).tolist() == [True, True, False, True]
+    floored = Rig(RIG.cameras, metadata={"floor": {"method": "L-frame"}})
+    assert near(reconstruct(floored, det).points, X).tolist() == [True, True, False, True]
+    assert near(reconstruct(floored, det, floor="off").points, X).all()
+    assert near(reconstruct(floored, det, floor_margin_m=0.6).points, X).all()
+    boxed = reconstruct(RIG, det, box_min_m=(-0.2, -1.0, 0.0), box_max_m=(0.2, 1.0, 2.0))
+    assert near(boxed.points, X).tolist() == [True, False, False, True]
+
+
+def test_two_view_point_dropped_when_a_blob_of_another_point_shares_its_epipolar_line():
+    rig = Rig(RIG.cameras[:3])
+    c0, c1 = rig.centers()[:2]
+    A = np.array([0.1, 0.2, 1.0])
+    on_plane = A + 0.25 * (c1 - c0) / np.linalg.norm(c1 - c0)  # in the plane of A and the two centres
+    off_plane = on_plane + np.array([0.0, 0.0, 0.2])
+    for B, kept in ((on_plane, False), (off_plane, True)):
+        det = table(rig, [A, B], skip={(2, 0)})  # A seen by cameras 0 and 1 only; B by all three
+        rec = reconstruct(rig, det)
+        assert near(rec.points, B).all()
+        assert near(rec.points, A)[0] == kept
+        assert near(reconstruct(rig, det, unambiguous_pairs=False).points, A)[0]  # the old behaviour
+
+
+def walk_detections(n_frames, noise=0.2, spurious=10, merge_px=4.0, seed=0):
+    """Real markers (the bundled Qualisys walk) seen by the default studio, with stray blobs."""
+    rng = np.random.default_rng(seed)
+    pos = load_c3d_markers().positions[:n_frames]
+    size = np.array([c.size for c in RIG.cameras], float)
+    rows, truth = [], []
+    for f in range(n_frames):
+        X = pos[f][np.isfinite(pos[f, :, 0])]
+        px = RIG.project(X)
+        vis = np.isfinite(px[..., 0]) & (px >= 0).all(axis=2) & (px < size[:, None]).all(axis=2)
+        for c in range(len(RIG)):
+            d = np.linalg.norm(px[c][:, None] - px[c][None], axis=2)
+            np.fill_diagonal(d, np.inf)
+            vis[c] &= ~(d < merge_px).any(axis=1)  # merged blobs: neither is usable
+        truth.append(X[vis.sum(axis=0) >= 2])
+        for c in range(len(RIG)):
+            xy = np.vstack([px[c][vis[c]] + rng.normal(0, noise, (vis[c].sum(), 2)),
+                            rng.uniform(0, size[c], (spurious, 2))])
+            rows.append(pd.DataFrame({"frame": f, "camera": RIG.names[c], "x": xy[:, 0], "y": xy[:, 1]}))
+    det = pd.concat(rows, ignore_index=True).sample(frac=1.0, random_state=seed)
+    return det, truth
+
+
+def score(points, truth, tol=0.01):
+    found = ghosts = 0
+    for f, T in enumerate(truth):
+        P = points.loc[points["frame"] == f, ["x", "y", "z"]].to_numpy()
+        d = np.linalg.norm(P[:, None] - T[None], axis=2) if len(P) else np.full((0, len(T)), np.inf)
+        found += int((d.min(axis=0, initial=np.inf) < tol).sum())
+        ghosts += int((d.min(axis=1, initial=np.inf) >= tol).sum())
+    return found / sum(len(T) for T in truth), ghosts / max(len(points), 1)
+
+
+def test_real_motion_with_stray_blobs_few_ghosts_full_recall():
+    det, truth = walk_detections(100)
+    rec = reconstruct(RIG, det, floor="on")  # the studio's world is on its floor
+    recall, ghosts = score(rec.points, truth)
+    assert recall >= 0.99 and ghosts <= 0.005  # measured: 100 %, 0.45 % (3.75 % before)
+    old = reconstruct(RIG, det, unambiguous_pairs=False, volume=False, pair_max_hidden=6)
+    assert score(old.points, truth)[1] > 0.03
+
+
+def test_pure_clutter_gives_almost_no_points():
+    rng = np.random.default_rng(5)
+    rows = [pd.DataFrame({"frame": f, "camera": c.name, "x": rng.uniform(0, c.size[0], 10),
+                          "y": rng.uniform(0, c.size[1], 10)}) for f in range(100) for c in RIG.cameras]
+    det = pd.concat(rows, ignore_index=True)
+    rec = reconstruct(RIG, det, floor="on")
+    assert len(rec.points) <= 20  # measured 16 in 100 frames of 80 stray blobs (195 before)
+    assert (rec.points["z"] >= -0.1).all()
+    assert len(reconstruct(RIG, det, floor="on", min_views=3).points) == 0

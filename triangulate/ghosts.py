@@ -1,0 +1,169 @@
+"""Ghost suppression of :func:`triangulate.reconstruct`: what a real marker must satisfy.
+
+Three checks, each vectorised over all frames, applied after the one-frame
+search (:mod:`triangulate.matching`, whose semantics they leave alone):
+
+- **Duplicated detections** (:func:`duplicate_rows`): rows of one frame and
+  camera with the same centre would each make a point; all but the first
+  are dropped, with a warning giving their count.
+- **Two-view points only when unambiguous** (:func:`ambiguous_pairs`): a
+  point of two views is kept only if neither view has another blob within
+  the epipolar tolerance of the other view's ray (a second blob on the same
+  epipolar line means the pair may be a chance alignment, and which blob is
+  the marker cannot be told).
+- **The capture volume** (:func:`outside_volume`): a point must lie in front
+  of, and inside the image of, at least two cameras (where a marker can be
+  seen at all); with a floor calibration it must not lie more than a margin
+  below the floor (z = 0); an optional box (world axes, metres) bounds it
+  further.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from triangulate.views import RigArrays, _to_cameras, project_views
+
+__all__ = ["ambiguous_pairs", "duplicate_rows", "has_floor", "in_view", "outside_volume"]
+
+log = logging.getLogger(__name__)
+
+
+def has_floor(metadata: dict) -> bool:
+    """Whether a rig's metadata says its world was put on a floor (z = 0 the floor, z up).
+
+    A calibration aligned to an L-frame writes a ``floor`` table (see
+    :func:`calib.calibrate_take`); a rig whose metadata has ``floor = true``
+    (a simulated studio, a rig made by hand) counts too.
+    """
+    floor = metadata.get("floor")
+    return bool(floor) if not isinstance(floor, dict) else True
+
+
+def duplicate_rows(frame: np.ndarray, cam: np.ndarray, x: np.ndarray, y: np.ndarray,
+                   usable: np.ndarray) -> np.ndarray:
+    """Rows repeating an earlier usable row of the same frame, camera and centre.
+
+    Parameters
+    ----------
+    frame, cam : (n,) int
+        Each detection's frame and camera index.
+    x, y : (n,) float, px
+        Its centre.
+    usable : (n,) bool
+        Rows considered (finite centres).
+
+    Returns
+    -------
+    (n,) bool
+        True for every duplicate but the first (in row order) of each group.
+    """
+    idx = np.flatnonzero(usable)
+    dup = np.zeros(len(frame), dtype=bool)
+    if len(idx) < 2:
+        return dup
+    order = idx[np.lexsort((idx, y[idx], x[idx], cam[idx], frame[idx]))]
+    same = ((frame[order][1:] == frame[order][:-1]) & (cam[order][1:] == cam[order][:-1])
+            & (x[order][1:] == x[order][:-1]) & (y[order][1:] == y[order][:-1]))
+    dup[order[1:][same]] = True
+    return dup
+
+
+def _unit_rays(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    R = np.take(cams.R, cam, axis=0)
+    v = np.einsum("nji,nj->ni", R, np.column_stack([nrm, np.ones(len(nrm))]))  # R^T (x, y, 1)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def ambiguous_pairs(cams: RigArrays, frame: np.ndarray, cam: np.ndarray, row: np.ndarray, nrm: np.ndarray,
+                    p: np.ndarray, q: np.ndarray, tol_px: float) -> np.ndarray:
+    """Which two-view points (p, q) have another candidate on an epipolar line, (k,) bool.
+
+    Parameters
+    ----------
+    cams : RigArrays
+    frame, cam, row : (M,) int
+        Each observation's frame, camera index and detection row, sorted by
+        frame then camera.
+    nrm : (M, 2) float
+        Undistorted normalised coordinates of the observations.
+    p, q : (k,) int
+        The two observations of each two-view point (different cameras).
+    tol_px : float
+        Epipolar tolerance, px (of the camera the distance is measured in).
+
+    Returns
+    -------
+    (k,) bool
+        True where another observation (not of the same detection) of
+        ``q``'s camera lies within ``tol_px`` of ``p``'s epipolar line, or one
+        of ``p``'s camera within ``tol_px`` of ``q``'s.
+    """
+    k = len(p)
+    out = np.zeros(k, dtype=bool)
+    if not k:
+        return out
+    n_cams = len(cams.names)
+    key = frame * n_cams + cam  # sorted
+    d = _unit_rays(cams, cam, nrm)
+    for a, b in ((p, q), (q, p)):  # the ray of a, the other blobs of b's camera
+        lo = np.searchsorted(key, key[b], side="left")
+        hi = np.searchsorted(key, key[b], side="right")
+        cnt = hi - lo
+        owner = np.repeat(np.arange(k), cnt)
+        r = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)
+        base = cams.centers[cam[b]] - cams.centers[cam[a]]  # (k, 3)
+        nv = np.cross(base, d[a])
+        nv /= np.linalg.norm(nv, axis=1, keepdims=True)
+        e = np.abs(np.einsum("ij,ij->i", nv[owner], d[r])) * cams.focal[cam[r]]
+        hit = (e <= tol_px) & (row[r] != row[b[owner]])
+        out |= np.bincount(owner[hit], minlength=k) > 0
+    return out
+
+
+def in_view(cams: RigArrays, sizes: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Which cameras have each point in their image, (n_cams, N) bool.
+
+    In front of the camera and its distorted projection within the image
+    (``sizes`` (n_cams, 2) px: width, height); ``X`` (N, 3) m.
+    """
+    front = _to_cameras(cams, X)[..., 2] > 0  # (n_cams, N)
+    px = project_views(cams, X)
+    with np.errstate(invalid="ignore"):
+        return (front & (px[..., 0] >= 0) & (px[..., 1] >= 0)
+                & (px[..., 0] <= sizes[:, 0:1]) & (px[..., 1] <= sizes[:, 1:2]))
+
+
+def outside_volume(cams: RigArrays, sizes: np.ndarray, X: np.ndarray, *, floor_margin_m: float | None,
+                   box: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    """Which points lie outside the capture volume, (N,) bool.
+
+    Parameters
+    ----------
+    cams : RigArrays
+    sizes : (n_cams, 2) float, px
+        Each camera's image width and height.
+    X : (N, 3) float, m
+        The points, world frame.
+    floor_margin_m : float or None
+        Points lower than ``-floor_margin_m`` (z, m) are outside; None: no floor rule.
+    box : ((3,), (3,)) float, m, or None
+        The box's lowest and highest corner, world axes: points outside it are outside.
+
+    Returns
+    -------
+    (N,) bool
+        True where fewer than two cameras see the point in their image
+        (in front of them, the distorted projection within the image), or
+        below the floor margin, or outside the box.
+    """
+    if not len(X):
+        return np.zeros(0, dtype=bool)
+    out = in_view(cams, sizes, X).sum(axis=0) < 2
+    if floor_margin_m is not None:
+        out |= X[:, 2] < -floor_margin_m
+    if box is not None:
+        out |= ((X < box[0]) | (X > box[1])).any(axis=1)
+    return out
