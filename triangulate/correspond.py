@@ -81,8 +81,9 @@ class ReconstructOptions:
     max_rounds: int = option(20, "rounds of the greedy choice per frame", ge=1)
     unambiguous_pairs: bool = option(True, "keep a two-view point only if neither view has another blob "
                                      "within pair_tol_px of the other view's epipolar line")
-    pair_max_hidden: int = option(2, "a point of two views is dropped when more cameras than this have it "
-                                  "in their image but saw no blob of it (chance pairs of stray blobs)", ge=0)
+    pair_max_hidden: int = option(99, "a point of two views is dropped when more cameras than this have "
+                                  "it in their image but saw no blob of it (chance pairs of stray blobs; "
+                                  "off by default: it drops markers the body hides from the others)", ge=0)
     volume: bool = option(True, "drop points outside the capture volume: seen in the image of fewer "
                           "than 2 cameras, below the floor (floor rule), outside the box")
     floor: str = option("auto", "floor rule of the volume: drop points more than floor_margin_m below "

@@ -118,9 +118,12 @@ def score(points, truth, tol=0.01):
 
 def test_real_motion_with_stray_blobs_few_ghosts_full_recall():
     det, truth = walk_detections(100)
-    rec = reconstruct(RIG, det, floor="on")  # the studio's world is on its floor
+    rec = reconstruct(RIG, det, floor="on", pair_max_hidden=2)  # the studio's world is on its floor
     recall, ghosts = score(rec.points, truth)
     assert recall >= 0.99 and ghosts <= 0.005  # measured: 100 %, 0.45 % (3.75 % before)
+    # By default (pair_max_hidden off: on the rendered walk it drops the 1.2 % of markers that a body
+    # hides from all but two cameras) the volume and the unambiguous pairs alone: measured 3.0 %.
+    assert 0.005 < score(reconstruct(RIG, det, floor="on").points, truth)[1] < 0.04
     old = reconstruct(RIG, det, unambiguous_pairs=False, volume=False, pair_max_hidden=6)
     assert score(old.points, truth)[1] > 0.03
 
@@ -130,7 +133,7 @@ def test_pure_clutter_gives_almost_no_points():
     rows = [pd.DataFrame({"frame": f, "camera": c.name, "x": rng.uniform(0, c.size[0], 10),
                           "y": rng.uniform(0, c.size[1], 10)}) for f in range(100) for c in RIG.cameras]
     det = pd.concat(rows, ignore_index=True)
-    rec = reconstruct(RIG, det, floor="on")
+    rec = reconstruct(RIG, det, floor="on", pair_max_hidden=2)
     assert len(rec.points) <= 20  # measured 16 in 100 frames of 80 stray blobs (195 before)
     assert (rec.points["z"] >= -0.1).all()
     assert len(reconstruct(RIG, det, floor="on", min_views=3).points) == 0
