@@ -4,7 +4,7 @@ Formats (the names :func:`read_calibration` and :func:`write_calibration` take):
 
 - ``"anipose"``: the anipose/aniposelib TOML, also Pose2Sim's
   ``Calib*.toml`` and the suite's own ``calibration.toml``
-  (:meth:`calib.Rig.save`, :meth:`calib.Rig.load_anipose`). Read and written.
+  (:meth:`calib.Rig.save`, :meth:`calib.Rig.load`). Read and written.
 - ``"caliscope"``: caliscope's ``camera_array.toml`` (and an older caliscope
   project's ``config.toml``), :mod:`calib.caliscope`. Read and written.
 - ``"qualisys"``: Qualisys Track Manager's ``.qca`` XML (``.qca.txt``),
@@ -158,7 +158,7 @@ def read_calibration(path: str | os.PathLike, format: str = "auto") -> "Rig":  #
         return read_qca(path)
     if fmt == "caliscope":
         return read_caliscope(path)
-    return Rig.load_anipose(path)
+    return Rig.load(path)
 
 
 def calibration_text(rig: "Rig", format: str = "anipose") -> str:  # noqa: F821

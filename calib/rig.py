@@ -185,17 +185,11 @@ class Rig:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, format: str = "auto") -> "Rig":
-        """Read a calibration file written by :meth:`save`, aniposelib or another tool.
+    def load(cls, path: str | os.PathLike) -> "Rig":
+        """Read a calibration file written by :meth:`save`, by aniposelib or by Pose2Sim (TOML).
 
-        Parameters
-        ----------
-        path : path-like
-            The file.
-        format : str
-            ``"auto"`` (from the file's content and name), or one of
-            :data:`calib.formats.FORMATS` (``"anipose"``, ``"caliscope"``,
-            ``"qualisys"``); see :func:`calib.formats.read_calibration`.
+        Other tools' files (Qualisys ``.qca``, caliscope): :func:`calib.read_calibration`,
+        which reads every format the suite knows.
 
         Raises
         ------
@@ -208,15 +202,7 @@ class Rig:
             length, principal point, distortion, image size, translation) or
             a name that is not a safe folder name. The message names the file,
             the table, the camera, the field, the value and the valid range.
-            Also a file of no known format, naming the formats read.
         """
-        from calib.formats import read_calibration
-
-        return read_calibration(path, format)
-
-    @classmethod
-    def load_anipose(cls, path: str | os.PathLike) -> "Rig":
-        """Read an anipose/aniposelib/Pose2Sim TOML file (what :meth:`save` writes); see :meth:`load`."""
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"calibration file not found: {path}")

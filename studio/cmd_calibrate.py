@@ -13,7 +13,7 @@ __all__ = ["cmd_calibrate", "register"]
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Run the calibration (:func:`studio.runs.run_calibrate`); print its summary."""
-    from calib import Rig
+    from calib import read_calibration
     from studio.config import load_config
     from studio.inputs import initial_cameras, open_input
     from studio.pipeline import with_overrides
@@ -26,7 +26,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     config = with_overrides(load_config(args.config), detect={"estimator": args.estimator})
     t0 = time.perf_counter()
     take = open_input(args.take, "calibration take")
-    cameras = list(Rig.load(args.initial)) if args.initial else initial_cameras(take, focal_px=args.focal_px)
+    cameras = (list(read_calibration(args.initial)) if args.initial
+               else initial_cameras(take, focal_px=args.focal_px))
     plan = {"offsets_m": args.wand_offsets, "wand_frames": args.wand_frames,
             "lframe_frames": args.lframe_frames, "lframe_xy_m": args.lframe_xy,
             "lframe_height_m": args.lframe_height}

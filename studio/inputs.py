@@ -81,7 +81,7 @@ def rig_for_take(rig: Rig, cameras: Sequence[str], what: str, take_path: Any = "
 
 def load_calibration(path: str | os.PathLike, cameras: Sequence[str] | None = None,
                      take_path: Any = "the take") -> Rig:
-    """Read a calibration file, restricted to ``cameras`` (in their order) when given.
+    """Read a calibration file (any format :func:`calib.read_calibration` knows), restricted to ``cameras``.
 
     Raises
     ------
@@ -92,7 +92,9 @@ def load_calibration(path: str | os.PathLike, cameras: Sequence[str] | None = No
     RunInputError
         If a camera of the take is not in it.
     """
-    rig = Rig.load(path)
+    from calib import read_calibration
+
+    rig = read_calibration(path)
     if cameras is None:
         return rig
     return rig_for_take(rig, cameras, f"calibration {path}", take_path)

@@ -108,7 +108,7 @@ def test_qca_cameras_look_at_the_volume():
 
 
 def test_rig_load_reads_qca_too():
-    assert_same_rig(Rig.load(QCA), read_calibration(QCA, format="qca"), atol=0)
+    assert_same_rig(read_calibration(QCA), read_calibration(QCA, format="qca"), atol=0)
 
 
 def test_qca_marker_fov(tmp_path):
@@ -336,7 +336,7 @@ def test_detect_formats(tmp_path):
     assert detect_format(p) == "anipose"
     c = write_calibration(ring(2), tmp_path / "c.toml", "caliscope")
     assert detect_format(c) == "caliscope"
-    assert_same_rig(Rig.load(p), Rig.load(c))
+    assert_same_rig(read_calibration(p), read_calibration(c))
 
 
 @pytest.mark.parametrize("name, data", [
