@@ -15,8 +15,10 @@
  *       bounding box, peak and pixel-coordinate sums up to second order
  *       (float64), so that no per-blob statistic needs a pass in numpy.
  *
- *   patches(image, blobs..., index, x0, y0, side) -> 4 bytearrays
- *       The stacked windows of detect.regions.Blobs.patches: values, the
+ *   patches(image, blobs..., index, x0, y0, side, fallback, outputs...) -> None
+ *       Fills the stacked windows of detect.regions.Blobs.patches (arrays the
+ *       caller allocated, so that no allocation here fails half-way with
+ *       buffers exported): values, the
  *       blob's own pixels, other blobs' pixels, and the local background
  *       (median of the ring of free pixels more than 2 px from the blob);
  *       and, for the rim estimators, the blob's mask dilated by one pixel and
@@ -104,34 +106,132 @@ static inline Py_ssize_t skip_dark_u8(const uint8_t *p, Py_ssize_t x, Py_ssize_t
     return x;
 }
 
-static int scan_rows_u8(const uint8_t *img, Py_ssize_t h, Py_ssize_t w, unsigned level, RunVec *out) {
+/* The same against a level per pixel (lv[i] for p[i]): blocks of pixels each at or
+ * below its own level are skipped, sixteen at a time with SSE2. */
+static inline Py_ssize_t skip_dark_map_u8(const uint8_t *p, const uint8_t *lv, Py_ssize_t x, Py_ssize_t n) {
+#ifdef __SSE2__
+    const __m128i flip = _mm_set1_epi8((char)0x80);
+    while (x + 16 <= n) {
+        __m128i v = _mm_xor_si128(_mm_loadu_si128((const __m128i *)(p + x)), flip);
+        __m128i t = _mm_xor_si128(_mm_loadu_si128((const __m128i *)(lv + x)), flip);
+        if (_mm_movemask_epi8(_mm_cmpgt_epi8(v, t))) break;
+        x += 16;
+    }
+#else
+    (void)p;
+    (void)lv;
+    (void)n;
+#endif
+    return x;
+}
+
+/* The same for uint16 pixels, eight at a time with SSE2. */
+static inline Py_ssize_t skip_dark_map_u16(const uint16_t *p, const uint16_t *lv, Py_ssize_t x, Py_ssize_t n) {
+#ifdef __SSE2__
+    const __m128i flip = _mm_set1_epi16((short)0x8000);
+    while (x + 8 <= n) {
+        __m128i v = _mm_xor_si128(_mm_loadu_si128((const __m128i *)(p + x)), flip);
+        __m128i t = _mm_xor_si128(_mm_loadu_si128((const __m128i *)(lv + x)), flip);
+        if (_mm_movemask_epi8(_mm_cmpgt_epi16(v, t))) break;
+        x += 8;
+    }
+#else
+    (void)p;
+    (void)lv;
+    (void)n;
+#endif
+    return x;
+}
+
+/* The level each pixel is compared with: one for the image, or one per tile (a map of
+ * nty x ntx levels over tiles of `tile` x `tile` pixels, the last row and column of tiles
+ * taking the remainder of the image). Levels are clamped to the dtype's range: below 0
+ * is 0 (every map level of detect.threshold is above 0), above the maximum is the maximum
+ * (no pixel is above it). */
+typedef struct {
+    long level;               /* without a map */
+    const int64_t *map;       /* nty * ntx levels, or NULL */
+    Py_ssize_t tile, ntx, nty;
+} Levels;
+
+static long clamp_level(int64_t v, long top) { return v < 0 ? 0 : (v > top ? top : (long)v); }
+
+/* Fill row[0..w-1] with the levels of image row y (itemsize 1: uint8, 2: uint16). */
+static void level_row(const Levels *lv, Py_ssize_t y, Py_ssize_t w, int itemsize, void *row) {
+    long top = itemsize == 1 ? 255 : 65535;
+    if (!lv->map) {
+        long t = clamp_level(lv->level, top);
+        for (Py_ssize_t x = 0; x < w; x++) {
+            if (itemsize == 1) ((uint8_t *)row)[x] = (uint8_t)t;
+            else ((uint16_t *)row)[x] = (uint16_t)t;
+        }
+        return;
+    }
+    Py_ssize_t ty = y / lv->tile;
+    if (ty >= lv->nty) ty = lv->nty - 1;
+    const int64_t *m = lv->map + ty * lv->ntx;
+    for (Py_ssize_t x = 0; x < w; x++) {
+        Py_ssize_t tx = x / lv->tile;
+        if (tx >= lv->ntx) tx = lv->ntx - 1;
+        long t = clamp_level(m[tx], top);
+        if (itemsize == 1) ((uint8_t *)row)[x] = (uint8_t)t;
+        else ((uint16_t *)row)[x] = (uint16_t)t;
+    }
+}
+
+static int scan_rows_u8(const uint8_t *img, Py_ssize_t h, Py_ssize_t w, const Levels *lv, RunVec *out) {
+    uint8_t *lrow = (uint8_t *)malloc((size_t)(w ? w : 1));
+    if (!lrow) return -1;
+    Py_ssize_t filled_for = -1;   /* the tile row (or, without a map, 0) lrow holds */
     for (Py_ssize_t y = 0; y < h; y++) {
         const uint8_t *row = img + y * w;
+        Py_ssize_t key = lv->map ? (y / lv->tile < lv->nty ? y / lv->tile : lv->nty - 1) : 0;
+        if (key != filled_for) {
+            level_row(lv, y, w, 1, lrow);
+            filled_for = key;
+        }
         Py_ssize_t x = 0;
         while (x < w) {
-            x = skip_dark_u8(row, x, w, level);
-            while (x < w && row[x] <= level) x++;
+            x = lv->map ? skip_dark_map_u8(row, lrow, x, w) : skip_dark_u8(row, x, w, lrow[0]);
+            while (x < w && row[x] <= lrow[x]) x++;
             if (x >= w) break;
             Py_ssize_t x0 = x;
-            while (x < w && row[x] > level) x++;
-            if (push(out, (int32_t)y, (int32_t)x0, (int32_t)x)) return -1;
+            while (x < w && row[x] > lrow[x]) x++;
+            if (push(out, (int32_t)y, (int32_t)x0, (int32_t)x)) {
+                free(lrow);
+                return -1;
+            }
         }
     }
+    free(lrow);
     return 0;
 }
 
-static int scan_rows_u16(const uint16_t *img, Py_ssize_t h, Py_ssize_t w, unsigned level, RunVec *out) {
+static int scan_rows_u16(const uint16_t *img, Py_ssize_t h, Py_ssize_t w, const Levels *lv, RunVec *out) {
+    uint16_t *lrow = (uint16_t *)malloc((size_t)(w ? w : 1) * sizeof(uint16_t));
+    if (!lrow) return -1;
+    Py_ssize_t filled_for = -1;
     for (Py_ssize_t y = 0; y < h; y++) {
         const uint16_t *row = img + y * w;
+        Py_ssize_t key = lv->map ? (y / lv->tile < lv->nty ? y / lv->tile : lv->nty - 1) : 0;
+        if (key != filled_for) {
+            level_row(lv, y, w, 2, lrow);
+            filled_for = key;
+        }
         Py_ssize_t x = 0;
         while (x < w) {
-            while (x < w && row[x] <= level) x++;
+            x = skip_dark_map_u16(row, lrow, x, w);
+            while (x < w && row[x] <= lrow[x]) x++;
             if (x >= w) break;
             Py_ssize_t x0 = x;
-            while (x < w && row[x] > level) x++;
-            if (push(out, (int32_t)y, (int32_t)x0, (int32_t)x)) return -1;
+            while (x < w && row[x] > lrow[x]) x++;
+            if (push(out, (int32_t)y, (int32_t)x0, (int32_t)x)) {
+                free(lrow);
+                return -1;
+            }
         }
     }
+    free(lrow);
     return 0;
 }
 
@@ -202,27 +302,63 @@ static int get_image(PyObject *obj, Py_buffer *buf, Py_ssize_t h, Py_ssize_t w, 
 }
 
 /* The arguments shared by runs() and components(): the image's buffer, its item size,
- * the level and the connectivity, checked. Returns 0, or -1 with the exception set. */
-static int labelling_args(PyObject *args, Py_buffer *buf, Py_ssize_t *h, Py_ssize_t *w, int *itemsize,
-                          long *level, int *connectivity) {
-    PyObject *obj;
-    if (!PyArg_ParseTuple(args, "Onnili", &obj, h, w, itemsize, level, connectivity)) return -1;
+ * the level and the connectivity, checked, and optionally a map of levels per tile
+ * (a C-contiguous int64 buffer of nty * ntx levels, and the tile side) that replaces the
+ * level. Returns 0, or -1 with the exception set (and no buffer held). */
+static int labelling_args(PyObject *args, Py_buffer *buf, Py_buffer *mapbuf, Py_ssize_t *h, Py_ssize_t *w,
+                          int *itemsize, Levels *lv, int *connectivity) {
+    PyObject *obj, *o_map = Py_None;
+    Py_ssize_t tile = 0;
+    long level;
+    mapbuf->obj = NULL;
+    if (!PyArg_ParseTuple(args, "Onnili|On", &obj, h, w, itemsize, &level, connectivity, &o_map, &tile))
+        return -1;
     if (*connectivity != 4 && *connectivity != 6 && *connectivity != 8) {
         PyErr_SetString(PyExc_ValueError, "connectivity must be 4, 6 or 8");
         return -1;
     }
-    if (*level < 0) {
+    if (level < 0) {
         PyErr_SetString(PyExc_ValueError, "level must be at least 0");
         return -1;
     }
-    return get_image(obj, buf, *h, *w, *itemsize);
+    lv->level = level;
+    lv->map = NULL;
+    lv->tile = lv->ntx = lv->nty = 0;
+    if (o_map != Py_None) {
+        if (tile < 1 || *h < 1 || *w < 1) {
+            PyErr_SetString(PyExc_ValueError, "a level map needs a tile side of at least 1 and a non-empty image");
+            return -1;
+        }
+        lv->tile = tile;
+        lv->nty = *h / tile > 0 ? *h / tile : 1;
+        lv->ntx = *w / tile > 0 ? *w / tile : 1;
+        if (PyObject_GetBuffer(o_map, mapbuf, PyBUF_C_CONTIGUOUS) < 0) return -1;
+        if (mapbuf->len != lv->nty * lv->ntx * (Py_ssize_t)sizeof(int64_t)) {
+            PyBuffer_Release(mapbuf);
+            mapbuf->obj = NULL;
+            PyErr_SetString(PyExc_ValueError, "level map does not match the image's tiles");
+            return -1;
+        }
+        lv->map = (const int64_t *)mapbuf->buf;
+    }
+    if (get_image(obj, buf, *h, *w, *itemsize) < 0) {
+        if (mapbuf->obj) PyBuffer_Release(mapbuf);
+        mapbuf->obj = NULL;
+        return -1;
+    }
+    return 0;
+}
+
+static void release_map(Py_buffer *mapbuf) {
+    if (mapbuf->obj) PyBuffer_Release(mapbuf);
+    mapbuf->obj = NULL;
 }
 
 /* Runs above the level, linked and ranked (call without the GIL). Returns 0 or -1 (memory). */
-static int label_runs(const void *img, Py_ssize_t h, Py_ssize_t w, int itemsize, long level,
+static int label_runs(const void *img, Py_ssize_t h, Py_ssize_t w, int itemsize, const Levels *lv,
                       int connectivity, RunVec *runs) {
-    int err = itemsize == 1 ? scan_rows_u8((const uint8_t *)img, h, w, (unsigned)(level > 255 ? 255 : level), runs)
-                            : scan_rows_u16((const uint16_t *)img, h, w, (unsigned)(level > 65535 ? 65535 : level), runs);
+    int err = itemsize == 1 ? scan_rows_u8((const uint8_t *)img, h, w, lv, runs)
+                            : scan_rows_u16((const uint16_t *)img, h, w, lv, runs);
     if (err) return err;
     link_rows(runs->v, runs->n, connectivity);
     return rank_components(runs->v, runs->n);
@@ -232,15 +368,16 @@ static PyObject *py_runs(PyObject *self, PyObject *args) {
     (void)self;
     Py_ssize_t h, w;
     int itemsize, connectivity;
-    long level;
-    Py_buffer buf;
-    if (labelling_args(args, &buf, &h, &w, &itemsize, &level, &connectivity) < 0) return NULL;
+    Levels lv;
+    Py_buffer buf, mapbuf;
+    if (labelling_args(args, &buf, &mapbuf, &h, &w, &itemsize, &lv, &connectivity) < 0) return NULL;
     RunVec runs = {NULL, 0, 0};
     int err;
     Py_BEGIN_ALLOW_THREADS
-    err = label_runs(buf.buf, h, w, itemsize, level, connectivity, &runs);
+    err = label_runs(buf.buf, h, w, itemsize, &lv, connectivity, &runs);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&buf);
+    release_map(&mapbuf);
     if (err) {
         free(runs.v);
         return PyErr_NoMemory();
@@ -261,16 +398,16 @@ static PyObject *py_components(PyObject *self, PyObject *args) {
     (void)self;
     Py_ssize_t h, w;
     int itemsize, connectivity;
-    long level;
-    Py_buffer buf;
-    if (labelling_args(args, &buf, &h, &w, &itemsize, &level, &connectivity) < 0) return NULL;
+    Levels lv;
+    Py_buffer buf, mapbuf;
+    if (labelling_args(args, &buf, &mapbuf, &h, &w, &itemsize, &lv, &connectivity) < 0) return NULL;
     RunVec runs = {NULL, 0, 0};
     Run *grouped = NULL;
     double *stats = NULL;
     Py_ssize_t n_comp = 0;
     int err;
     Py_BEGIN_ALLOW_THREADS
-    err = label_runs(buf.buf, h, w, itemsize, level, connectivity, &runs);
+    err = label_runs(buf.buf, h, w, itemsize, &lv, connectivity, &runs);
     if (!err) {
         for (Py_ssize_t k = 0; k < runs.n; k++)
             if (runs.v[k].lab + 1 > n_comp) n_comp = runs.v[k].lab + 1;
@@ -318,6 +455,7 @@ static PyObject *py_components(PyObject *self, PyObject *args) {
     }
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&buf);
+    release_map(&mapbuf);
     free(runs.v);
     if (err) {
         free(grouped);
@@ -373,27 +511,43 @@ static double median(double *a, Py_ssize_t n) {
 static PyObject *py_patches(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *o_img, *o_starts, *o_px, *o_py, *o_bbox, *o_idx, *o_x0, *o_y0;
+    PyObject *o_values, *o_mask, *o_others, *o_bg, *o_near3, *o_mom;
     Py_ssize_t h, w, s;
     int itemsize;
     double fallback_bg;
-    if (!PyArg_ParseTuple(args, "OnniOOOOOOOnd", &o_img, &h, &w, &itemsize, &o_starts, &o_px, &o_py,
-                          &o_bbox, &o_idx, &o_x0, &o_y0, &s, &fallback_bg))
+    if (!PyArg_ParseTuple(args, "OnniOOOOOOOndOOOOOO", &o_img, &h, &w, &itemsize, &o_starts, &o_px, &o_py,
+                          &o_bbox, &o_idx, &o_x0, &o_y0, &s, &fallback_bg, &o_values, &o_mask, &o_others,
+                          &o_bg, &o_near3, &o_mom))
         return NULL;
-    Py_buffer img, bst, bpx, bpy, bbb, bix, bx0, by0;
-    if (get_image(o_img, &img, h, w, itemsize) < 0) return NULL;
-    Py_buffer *bufs[7] = {&bst, &bpx, &bpy, &bbb, &bix, &bx0, &by0};
-    PyObject *objs[7] = {o_starts, o_px, o_py, o_bbox, o_idx, o_x0, o_y0};
+    /* Every buffer taken is released at `done`, on every path: the inputs read-only, the
+     * six outputs (arrays the caller allocated, so that no allocation here can fail half
+     * way through with buffers exported) writable. */
+    Py_buffer img, bst, bpx, bpy, bbb, bix, bx0, by0, bv, bm, bo, bb, bn, bmo;
+    Py_buffer *bufs[14] = {&img, &bst, &bpx, &bpy, &bbb, &bix, &bx0, &by0, &bv, &bm, &bo, &bb, &bn, &bmo};
+    PyObject *objs[14] = {o_img, o_starts, o_px, o_py, o_bbox, o_idx, o_x0, o_y0,
+                          o_values, o_mask, o_others, o_bg, o_near3, o_mom};
     int got = 0;
-    for (; got < 7; got++)
-        if (PyObject_GetBuffer(objs[got], bufs[got], PyBUF_C_CONTIGUOUS) < 0) break;
-    PyObject *res = NULL, *o_values = NULL, *o_mask = NULL, *o_others = NULL, *o_bg = NULL;
-    PyObject *o_near3 = NULL, *o_mom = NULL;
+    for (; got < 14; got++) {
+        int flags = got < 8 ? PyBUF_C_CONTIGUOUS : PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE;
+        if (PyObject_GetBuffer(objs[got], bufs[got], flags) < 0) break;
+    }
+    PyObject *res = NULL;
     double *ring = NULL;
     unsigned char *near = NULL;
-    if (got < 7) goto done;
+    if (got < 14) goto done;
+    if (h < 0 || w < 0 || (itemsize != 1 && itemsize != 2) || img.len != h * w * itemsize) {
+        PyErr_SetString(PyExc_ValueError, "image buffer does not match its shape and item size");
+        goto done;
+    }
     Py_ssize_t n = bst.len / 8 - 1, k = bix.len / 8;
     if (n < 0 || bpx.len != bpy.len || bbb.len != n * 4 * 8 || bx0.len != k * 8 || by0.len != k * 8 || s < 1) {
         PyErr_SetString(PyExc_ValueError, "patches: inconsistent blob arrays");
+        goto done;
+    }
+    Py_ssize_t ss = s * s;
+    if (bv.len != k * ss * 8 || bm.len != k * ss || bo.len != k * ss || bb.len != k * 8 || bn.len != k * ss
+        || bmo.len != k * 5 * 8) {
+        PyErr_SetString(PyExc_ValueError, "patches: output arrays of the wrong size");
         goto done;
     }
     const int64_t *starts = (const int64_t *)bst.buf, *px = (const int64_t *)bpx.buf, *py = (const int64_t *)bpy.buf;
@@ -404,24 +558,17 @@ static PyObject *py_patches(PyObject *self, PyObject *args) {
             PyErr_SetString(PyExc_ValueError, "patches: blob index out of range");
             goto done;
         }
-    Py_ssize_t ss = s * s;
-    o_values = PyByteArray_FromStringAndSize(NULL, k * ss * 8);
-    o_mask = PyByteArray_FromStringAndSize(NULL, k * ss);
-    o_others = PyByteArray_FromStringAndSize(NULL, k * ss);
-    o_bg = PyByteArray_FromStringAndSize(NULL, k * 8);
-    o_near3 = PyByteArray_FromStringAndSize(NULL, k * ss);
-    o_mom = PyByteArray_FromStringAndSize(NULL, k * 5 * 8);
-    ring = (double *)malloc((size_t)ss * sizeof(double));
-    near = (unsigned char *)malloc((size_t)ss * 2);
-    if (!o_values || !o_mask || !o_others || !o_bg || !o_near3 || !o_mom || !ring || !near) {
+    ring = (double *)malloc((size_t)(ss ? ss : 1) * sizeof(double));
+    near = (unsigned char *)malloc((size_t)(ss ? ss : 1) * 2);
+    if (!ring || !near) {
         PyErr_NoMemory();
         goto done;
     }
-    double *values = (double *)PyByteArray_AS_STRING(o_values), *bg = (double *)PyByteArray_AS_STRING(o_bg);
-    unsigned char *mask = (unsigned char *)PyByteArray_AS_STRING(o_mask);
-    unsigned char *others = (unsigned char *)PyByteArray_AS_STRING(o_others);
-    unsigned char *near3_all = (unsigned char *)PyByteArray_AS_STRING(o_near3);
-    double *mom = (double *)PyByteArray_AS_STRING(o_mom);
+    double *values = (double *)bv.buf, *bg = (double *)bb.buf;
+    unsigned char *mask = (unsigned char *)bm.buf;
+    unsigned char *others = (unsigned char *)bo.buf;
+    unsigned char *near3_all = (unsigned char *)bn.buf;
+    double *mom = (double *)bmo.buf;
     memset(mask, 0, (size_t)(k * ss));
     memset(others, 0, (size_t)(k * ss));
     unsigned char *tmp = near + ss;
@@ -555,18 +702,12 @@ static PyObject *py_patches(PyObject *self, PyObject *args) {
             mo[0] = mo[1] = mo[2] = mo[3] = mo[4] = NAN;
         }
     }
-    res = Py_BuildValue("OOOOOO", o_values, o_mask, o_others, o_bg, o_near3, o_mom);
+    Py_INCREF(Py_None);
+    res = Py_None;
 done:
     free(ring);
     free(near);
-    Py_XDECREF(o_values);
-    Py_XDECREF(o_mask);
-    Py_XDECREF(o_others);
-    Py_XDECREF(o_bg);
-    Py_XDECREF(o_near3);
-    Py_XDECREF(o_mom);
     for (int q = 0; q < got; q++) PyBuffer_Release(bufs[q]);
-    PyBuffer_Release(&img);
     return res;
 }
 
@@ -690,13 +831,215 @@ static PyObject *py_tail_sums(PyObject *self, PyObject *args) {
     return Py_BuildValue("LL", (long long)count, (long long)sum);
 }
 
+/* Robust background statistics per tile (see detect.threshold's "noise" method): for each
+ * of nty x ntx tiles (side `tile`, the last row and column of tiles taking the remainder),
+ * the histogram of every `step`-th pixel of every `step`-th row, and from it, by quantiles
+ * that spread each bin's count uniformly over its width (so that integer, quantised values
+ * give continuous quantiles), with the sample clipped to [m - 4 s, m + 4 s] about the
+ * previous round's median m and spread s (three rounds; the first s is the lower half's):
+ *   0: the median m, DN
+ *   1: m - q(0.1587)            (the lower half's spread, one sigma for a Gaussian)
+ *   2: q(0.8413) - m            (the upper half's)
+ *   3: (q(0.97725) - m) / 2     (the upper tail's at two sigma)
+ *   4: the pixels left in the last round's clipped sample.
+ * A tile's histogram has at most TILE_BINS bins: uint16 values are taken relative to the
+ * tile's smallest sample and, when the tile spans more, in bins of a power of two DN. */
+#define TILE_BINS 4096
+#define TILE_STATS 5
+
+typedef struct {
+    const int64_t *cum;     /* cum[j]: samples in bins < j, j = 0..nb */
+    Py_ssize_t nb;
+    double vmin, width;     /* bin j holds the integers vmin + j * width .. + width - 1 */
+} TileHist;
+
+/* The p-quantile of the samples in bins b0..b1; NaN if there are none. */
+static double tile_quantile(const TileHist *t, double p, Py_ssize_t b0, Py_ssize_t b1) {
+    int64_t lo = t->cum[b0], total = t->cum[b1 + 1] - lo;
+    if (total <= 0) return NAN;
+    double target = (double)lo + p * (double)total;
+    Py_ssize_t a = b0, b = b1;                /* the first bin j with cum[j + 1] > target */
+    while (a < b) {
+        Py_ssize_t mid = a + (b - a) / 2;
+        if ((double)t->cum[mid + 1] > target) b = mid;
+        else a = mid + 1;
+    }
+    double in_bin = (double)(t->cum[a + 1] - t->cum[a]);
+    double frac = in_bin > 0 ? (target - (double)t->cum[a]) / in_bin : 0.5;
+    return t->vmin - 0.5 + ((double)a + frac) * t->width;
+}
+
+static Py_ssize_t tile_bin(const TileHist *t, double v) {   /* bin of a continuous value, clamped */
+    double j = floor((v + 0.5 - t->vmin) / t->width);
+    if (j < 0) return 0;
+    if (j > (double)(t->nb - 1)) return t->nb - 1;
+    return (Py_ssize_t)j;
+}
+
+static void tile_robust(const TileHist *t, double *out) {
+    Py_ssize_t b0 = 0, b1 = t->nb - 1;
+    double m = tile_quantile(t, 0.5, b0, b1);
+    double s = m - tile_quantile(t, 0.15866, b0, b1);
+    double lo = NAN, hi = NAN, hi2 = NAN;
+    for (int round = 0; round < 3; round++) {
+        Py_ssize_t c0 = tile_bin(t, m - 4.0 * s), c1 = tile_bin(t, m + 4.0 * s);
+        if (round > 0 && c0 == b0 && c1 == b1) break;
+        b0 = c0;
+        b1 = c1;
+        m = tile_quantile(t, 0.5, b0, b1);
+        lo = m - tile_quantile(t, 0.15866, b0, b1);
+        hi = tile_quantile(t, 0.84134, b0, b1) - m;
+        hi2 = 0.5 * (tile_quantile(t, 0.97725, b0, b1) - m);
+        s = lo > hi ? lo : hi;
+    }
+    out[0] = m;
+    out[1] = lo;
+    out[2] = hi;
+    out[3] = hi2;
+    out[4] = (double)(t->cum[b1 + 1] - t->cum[b0]);
+}
+
+static PyObject *py_tile_stats(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *obj;
+    Py_ssize_t h, w, tile, step;
+    int itemsize;
+    if (!PyArg_ParseTuple(args, "Onninn", &obj, &h, &w, &itemsize, &tile, &step)) return NULL;
+    if (tile < 1 || step < 1 || h < 1 || w < 1) {
+        PyErr_SetString(PyExc_ValueError, "tile_stats: tile, step and the image's sides must be at least 1");
+        return NULL;
+    }
+    Py_buffer buf;
+    if (get_image(obj, &buf, h, w, itemsize) < 0) return NULL;
+    Py_ssize_t nty = h / tile > 0 ? h / tile : 1, ntx = w / tile > 0 ? w / tile : 1;
+    Py_ssize_t max_side = 2 * tile > h ? h : 2 * tile, max_wide = 2 * tile > w ? w : 2 * tile;
+    Py_ssize_t max_samples = (max_side / step + 1) * (max_wide / step + 1);
+    double *stats = (double *)malloc((size_t)(nty * ntx * TILE_STATS) * sizeof(double));
+    uint16_t *samples = itemsize == 2 ? (uint16_t *)malloc((size_t)max_samples * sizeof(uint16_t)) : NULL;
+    int32_t *hist = (int32_t *)calloc((size_t)4 * TILE_BINS, sizeof(int32_t));  /* kept clean */
+    int64_t *cum = (int64_t *)malloc((size_t)(TILE_BINS + 1) * sizeof(int64_t));
+    if (!stats || (itemsize == 2 && !samples) || !hist || !cum) {
+        free(stats);
+        free(samples);
+        free(hist);
+        free(cum);
+        PyBuffer_Release(&buf);
+        return PyErr_NoMemory();
+    }
+    Py_BEGIN_ALLOW_THREADS
+    Py_ssize_t off = step / 2;  /* sample the middle of each step x step cell */
+    for (Py_ssize_t ty = 0; ty < nty; ty++) {
+        Py_ssize_t y0 = ty * tile, y1 = ty == nty - 1 ? h : y0 + tile;
+        Py_ssize_t ys = y0 + (y1 - y0 > off ? off : 0);
+        for (Py_ssize_t tx = 0; tx < ntx; tx++) {
+            Py_ssize_t x0 = tx * tile, x1 = tx == ntx - 1 ? w : x0 + tile;
+            Py_ssize_t xs = x0 + (x1 - x0 > off ? off : 0);
+            unsigned vmin = 0, vmax = 0;
+            int shift = 0;
+            Py_ssize_t nb;
+            /* four interleaved histograms: a flat background's runs of equal values do not
+             * wait on each other's increments */
+            int32_t *h0 = hist, *h1, *h2, *h3;
+            if (itemsize == 1) {
+                /* the sampled rows' range (every pixel of them: a superset of the samples'),
+                 * so that only the bins in it are summed and cleared */
+                unsigned lo = 255, hi = 0;
+                for (Py_ssize_t y = ys; y < y1; y += step) {
+                    const uint8_t *row = (const uint8_t *)buf.buf + y * w;
+                    Py_ssize_t x = x0;
+#ifdef __SSE2__
+                    if (x1 - x0 >= 16) {
+                        __m128i vlo = _mm_loadu_si128((const __m128i *)(row + x)), vhi = vlo;
+                        for (x += 16; x + 16 <= x1; x += 16) {
+                            __m128i v = _mm_loadu_si128((const __m128i *)(row + x));
+                            vlo = _mm_min_epu8(vlo, v);
+                            vhi = _mm_max_epu8(vhi, v);
+                        }
+                        uint8_t a[16], b[16];
+                        _mm_storeu_si128((__m128i *)a, vlo);
+                        _mm_storeu_si128((__m128i *)b, vhi);
+                        for (int q = 0; q < 16; q++) {
+                            if (a[q] < lo) lo = a[q];
+                            if (b[q] > hi) hi = b[q];
+                        }
+                    }
+#endif
+                    for (; x < x1; x++) {
+                        if (row[x] < lo) lo = row[x];
+                        if (row[x] > hi) hi = row[x];
+                    }
+                }
+                vmin = lo;
+                vmax = hi;
+                nb = (Py_ssize_t)(vmax - vmin) + 1;
+                h1 = hist + 256, h2 = hist + 512, h3 = hist + 768;
+                for (Py_ssize_t y = ys; y < y1; y += step) {
+                    const uint8_t *row = (const uint8_t *)buf.buf + y * w;
+                    Py_ssize_t x = xs;
+                    for (; x + 3 * step < x1; x += 4 * step) {
+                        h0[row[x]]++;
+                        h1[row[x + step]]++;
+                        h2[row[x + 2 * step]]++;
+                        h3[row[x + 3 * step]]++;
+                    }
+                    for (; x < x1; x += step) h0[row[x]]++;
+                }
+                cum[0] = 0;
+                for (Py_ssize_t j = 0; j < nb; j++) {
+                    Py_ssize_t v = (Py_ssize_t)vmin + j;
+                    cum[j + 1] = cum[j] + h0[v] + h1[v] + h2[v] + h3[v];
+                    h0[v] = h1[v] = h2[v] = h3[v] = 0;   /* clean for the next tile */
+                }
+            } else {
+                Py_ssize_t n = 0;
+                vmin = 65535;
+                for (Py_ssize_t y = ys; y < y1; y += step) {
+                    const uint16_t *row = (const uint16_t *)buf.buf + y * w;
+                    for (Py_ssize_t x = xs; x < x1; x += step) {
+                        uint16_t v = row[x];
+                        samples[n++] = v;
+                        if (v < vmin) vmin = v;
+                        if (v > vmax) vmax = v;
+                    }
+                }
+                while (((vmax - vmin) >> shift) >= TILE_BINS) shift++;
+                nb = (Py_ssize_t)((vmax - vmin) >> shift) + 1;
+                h1 = hist + nb, h2 = hist + 2 * nb, h3 = hist + 3 * nb;
+                Py_ssize_t i = 0;
+                for (; i + 4 <= n; i += 4) {
+                    h0[(samples[i] - vmin) >> shift]++;
+                    h1[(samples[i + 1] - vmin) >> shift]++;
+                    h2[(samples[i + 2] - vmin) >> shift]++;
+                    h3[(samples[i + 3] - vmin) >> shift]++;
+                }
+                for (; i < n; i++) h0[(samples[i] - vmin) >> shift]++;
+                cum[0] = 0;
+                for (Py_ssize_t j = 0; j < nb; j++) {
+                    cum[j + 1] = cum[j] + h0[j] + h1[j] + h2[j] + h3[j];
+                    h0[j] = h1[j] = h2[j] = h3[j] = 0;   /* clean for the next tile */
+                }
+            }
+            TileHist t = {cum, nb, (double)vmin, (double)(1 << shift)};
+            tile_robust(&t, stats + (ty * ntx + tx) * TILE_STATS);
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&buf);
+    free(samples);
+    free(hist);
+    free(cum);
+    PyObject *res = PyBytes_FromStringAndSize((const char *)stats, nty * ntx * TILE_STATS * (Py_ssize_t)sizeof(double));
+    free(stats);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"patches", py_patches, METH_VARARGS,
-     "patches(image, h, w, itemsize, starts, px, py, bbox, index, x0, y0, side, fallback_bg) -> "
-     "(values float64, mask uint8, others uint8, background float64, near3 uint8, "
-     "moments float64 (k, 5)) as bytearrays"},
+     "patches(image, h, w, itemsize, starts, px, py, bbox, index, x0, y0, side, fallback_bg, values, "
+     "mask, others, background, near3, moments) -> None: fills the arrays given (C-contiguous: "
+     "float64 (k, s, s), bool (k, s, s) x 2, float64 (k,), bool (k, s, s), float64 (k, 5))"},
     {"components", py_components, METH_VARARGS,
-     "components(image, h, w, itemsize, level, connectivity) -> (runs grouped by component, "
+     "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},
     {"tail_sums", py_tail_sums, METH_VARARGS,
      "tail_sums(image, h, w, itemsize, level) -> (count, sum) of the values above level"},
@@ -704,6 +1047,9 @@ static PyMethodDef methods[] = {
      "runs(image, h, w, itemsize, level, connectivity) -> bytes of int32 (row, x0, x1, label) per run"},
     {"tail_histogram", py_tail_histogram, METH_VARARGS,
      "tail_histogram(image, h, w, itemsize, level) -> bytes of int64 counts of values above level"},
+    {"tile_stats", py_tile_stats, METH_VARARGS,
+     "tile_stats(image, h, w, itemsize, tile, step) -> bytes of float64 (nty, ntx, 5): median, "
+     "lower spread, upper spread, upper-tail spread / 2, pixels used, per tile"},
     {NULL, NULL, 0, NULL},
 };
 

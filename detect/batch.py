@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterator, Sequence
 import pandas as pd
 
 from detect.centres import Centres, get_estimator
-from detect.core import detect_blobs, detections_table, empty_detections
+from detect.core import DEFAULT_THRESHOLD, detect_blobs, detections_table, empty_detections
 from detect.errors import DetectionInputError
 
 __all__ = ["detect_take", "detect_take_estimators"]
@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 _WORKER: dict = {}
 
 
-_BLOB_OPTIONS = ("threshold", "connectivity", "min_area", "max_area", "labeller")
+_BLOB_OPTIONS = ("threshold", "connectivity", "min_area", "max_area", "labeller", "max_blobs")
 
 
 def _detect_frame(take: Any, frame: int, cameras: Sequence[str], kwargs: dict) -> dict[str, pd.DataFrame]:
@@ -39,7 +39,8 @@ def _detect_frame(take: Any, frame: int, cameras: Sequence[str], kwargs: dict) -
     parts: dict[str, list] = {e: [] for e in estimators}
     for cam in cameras:
         try:
-            blobs = detect_blobs(take.image(cam, frame), **blob_kw)
+            blobs = detect_blobs(take.image(cam, frame), **blob_kw,
+                                 where=f"frame {frame}, camera {cam!r}")
             for e, fn in fns.items():
                 centres = fn(blobs, **kw) if blobs.n else Centres.empty()
                 parts[e].append(detections_table(blobs, centres, frame, cam))
@@ -67,7 +68,7 @@ def _frames_in_pool(opener, frames, cameras, kwargs, workers) -> Iterator[dict[s
         yield from pool.imap(_work, frames, chunksize=max(1, len(frames) // (8 * workers)))
 
 
-def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float = "iterative", *,
+def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float = DEFAULT_THRESHOLD, *,
                 cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
                 workers: int | None = 1, opener: Callable[[], Any] | None = None,
                 progress: Callable[[int, int], None] | None = None, **options) -> pd.DataFrame:
@@ -106,7 +107,8 @@ def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float =
                                   **options)[estimator]
 
 
-def detect_take_estimators(take: Any, estimators: Sequence[str], threshold: str | float = "iterative",
+def detect_take_estimators(take: Any, estimators: Sequence[str],
+                           threshold: str | float = DEFAULT_THRESHOLD,
                            *, cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
                            workers: int | None = 1, opener: Callable[[], Any] | None = None,
                            progress: Callable[[int, int], None] | None = None,

@@ -3,18 +3,33 @@
 Every estimator is a function ``estimate(blobs: Blobs, **options) -> Centres``,
 vectorised over the blobs of one image. It is registered under its name with
 :func:`register`; ``detect.ESTIMATORS`` lists the names.
+
+Whatever an estimator computes, what it returns is passed through :func:`confine`:
+a centre lies inside its blob's bounding box grown by half a pixel (the blob's
+pixel squares), or is NaN with a NaN ``sigma``. The one exception is a blob that
+the estimator flags as occluded (``two_hypothesis``): its two hypotheses are
+where the whole marker's centre would be, which lies outside the visible part
+when more than half is hidden (by up to the marker's radius; on the simulator's
+taped bar up to 2.1 px outside blobs of 1 to 6 px), so only NaN centres get a
+NaN ``sigma`` there; ``two_hypothesis`` itself keeps them within its fitted
+circle's radius of the box.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
 
 from detect.errors import DetectionInputError
 
-__all__ = ["ESTIMATORS", "Centres", "get_estimator", "register"]
+__all__ = ["ESTIMATORS", "PIXEL_MARGIN_PX", "Centres", "confine", "get_estimator", "register"]
+
+PIXEL_MARGIN_PX = 0.5
+"""How far outside the bounding box of its pixel centres a blob's centre may lie, px: the
+pixels' own half width."""
 
 _REGISTRY: dict[str, Callable] = {}
 ESTIMATORS: list[str] = []
@@ -63,15 +78,64 @@ class Centres:
         return len(self.x)
 
 
+def confine(centres: Centres, blobs) -> Centres:
+    """Centres inside their blobs, or NaN (see the module's notes).
+
+    Parameters
+    ----------
+    centres : Centres
+        ``n`` centres.
+    blobs : Blobs
+        Their blobs (``bbox`` (n, 4) and ``area`` (n,) are used).
+
+    Returns
+    -------
+    Centres
+        ``x, y`` and ``sigma`` NaN where ``x`` or ``y`` is NaN or, for a blob
+        not flagged occluded, the centre lies outside the blob's bounding box
+        grown by :data:`PIXEL_MARGIN_PX`; ``x_alt, y_alt`` NaN where ``x_alt``
+        or ``y_alt`` is.
+    """
+    n = len(centres)
+    if n == 0 or n != len(blobs.area):
+        return centres
+    box = np.asarray(blobs.bbox, np.float64)
+    margin = np.where(centres.occluded, np.inf, PIXEL_MARGIN_PX)
+
+    def inside(x, y):
+        with np.errstate(invalid="ignore"):
+            return (np.isfinite(x) & np.isfinite(y)
+                    & (x >= box[:, 0] - margin) & (x <= box[:, 2] + margin)
+                    & (y >= box[:, 1] - margin) & (y <= box[:, 3] + margin))
+
+    ok = inside(centres.x, centres.y)
+    alt = inside(centres.x_alt, centres.y_alt)
+    if ok.all() and (alt | np.isnan(centres.x_alt)).all():
+        return centres
+    nan = np.where(ok, 0.0, np.nan)
+    alt_nan = np.where(alt, 0.0, np.nan)
+    return replace(centres, x=centres.x + nan, y=centres.y + nan, sigma=centres.sigma + nan,
+                   x_alt=centres.x_alt + alt_nan, y_alt=centres.y_alt + alt_nan)
+
+
 def register(name: str) -> Callable[[Callable], Callable]:
-    """Decorator: register a centre estimator under ``name``."""
+    """Decorator: register a centre estimator under ``name``.
+
+    The function registered (and returned) is the estimator with its result
+    passed through :func:`confine`.
+    """
 
     def wrap(fn: Callable) -> Callable:
         if name in _REGISTRY:
             raise DetectionInputError(f"estimator {name!r} is already registered")
-        _REGISTRY[name] = fn
+
+        @functools.wraps(fn)
+        def confined(blobs, **options) -> Centres:
+            return confine(fn(blobs, **options), blobs)
+
+        _REGISTRY[name] = confined
         ESTIMATORS.append(name)
-        return fn
+        return confined
 
     return wrap
 

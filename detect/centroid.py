@@ -113,10 +113,11 @@ def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, gain_e_per_dn,
     near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
                       np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).reshape(k, s, s).astype(bool)
     use = near & ~p.others & np.isfinite(p.values)
-    base = p.background if subtract == "background" else np.full(k, blobs.threshold.value)
-    w = np.where(use, p.values - base[:, None, None], 0.0)
-    if subtract == "threshold":  # the classical form: only what rises above the threshold counts
-        w = np.maximum(w, 0.0)
+    base = p.background if subtract == "background" else blobs.level[p.index]
+    # Only what rises above the base counts: a pixel below it (noise, or a window whose
+    # background is brighter than the blob's rim) would weigh negatively and could throw
+    # the centre out of the blob, even out of the image.
+    w = np.where(use, np.maximum(p.values - base[:, None, None], 0.0), 0.0)
     xx, yy = p.grids()
     sw = w.sum(axis=(1, 2))
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -128,4 +129,6 @@ def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, gain_e_per_dn,
     bad = ~(sw > 0)
     x[bad] = np.nan
     y[bad] = np.nan
-    return x, y, np.sqrt(0.5 * (var_x + var_y))
+    sigma = np.sqrt(0.5 * (var_x + var_y))
+    sigma[bad] = np.nan
+    return x, y, sigma

@@ -19,6 +19,7 @@ the loss of part of the rim. The rim points are the level crossings of
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,9 @@ from detect.errors import DetectionInputError
 from detect.regions import MAX_FIT_AREA_PX, Blobs
 from detect.rim import MAX_RADIUS_SPREAD, RIM_RATIO, check_level, rim_points
 
-__all__ = ["CircleFit", "circle_ransac", "fit_circles", "in_box", "ransac_circles"]
+__all__ = ["CircleFit", "circle_ransac", "fit_circles", "in_box", "nan_reasons", "ransac_circles"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
@@ -363,6 +366,11 @@ def circle_ransac(blobs: Blobs, level: float = 0.5, relative_to: str = "backgrou
         where no circle is found, or where its centre lies more than 1 px
         outside the blob's bounding box (a circle fitted to junk; the
         centre of a marker hidden by more than half can lie outside too).
+        A blob with fewer than ``min_points`` rim points (a 1-pixel blob, a
+        saturated region that fills its window or the image, with no
+        brightness falling through the level) gets NaN, never an error; the
+        reasons are counted in one log message (``logging.INFO``, see
+        :func:`nan_reasons`).
 
     Raises
     ------
@@ -386,7 +394,33 @@ def circle_ransac(blobs: Blobs, level: float = 0.5, relative_to: str = "backgrou
                             n_trials, threshold_px, r_exp, radius_tolerance, min_points)
     inside = in_box(fit.x, fit.y, blobs.bbox, 1.0)
     x, y, sigma = (np.where(inside, a, np.nan) for a in (fit.x, fit.y, fit.sigma))
+    if np.isnan(x).any():
+        counts = np.bincount(rim_b, minlength=blobs.n)
+        log.info("circle_ransac: %s", nan_reasons(blobs.area > MAX_FIT_AREA_PX, counts < min_points,
+                                                  ~fit.ok, ~inside & fit.ok))
     return Centres.simple(x, y, sigma)
+
+
+def nan_reasons(huge: np.ndarray, few_points: np.ndarray, no_fit: np.ndarray,
+                outside: np.ndarray) -> str:
+    """Why blobs got no centre, counted: each argument is (n,) bool, the first reason that applies wins.
+
+    >>> no, yes = np.array([False, False]), np.array([True, True])
+    >>> nan_reasons(no, np.array([True, False]), yes, no).split(": ")[1].split(", ")
+    ['1 with too few rim points (no brightness falling through the level)', '1 with no circle found']
+    """
+    left = np.ones(len(huge), bool)
+    parts = []
+    for flag, why in ((huge, f"larger than {MAX_FIT_AREA_PX} px (not a marker)"),
+                      (few_points, "with too few rim points (no brightness falling through the level)"),
+                      (no_fit, "with no circle found"),
+                      (outside, "whose circle's centre lies outside the blob")):
+        hit = left & flag
+        if hit.any():
+            parts.append(f"{int(hit.sum())} {why}")
+        left &= ~hit
+    n = len(huge) - int(left.sum())
+    return f"NaN for {n} blob(s): " + ", ".join(parts)
 
 
 def in_box(x: np.ndarray, y: np.ndarray, bbox: np.ndarray, margin: np.ndarray | float) -> np.ndarray:

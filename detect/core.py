@@ -6,17 +6,18 @@ import numpy as np
 import pandas as pd
 
 from detect.centres import Centres, get_estimator
-from detect.regions import Blobs, find_blobs
+from detect.regions import DEFAULT_MAX_BLOBS, Blobs, find_blobs
 from detect.threshold import Threshold, check_image, compute_threshold
 
-__all__ = ["DETECTION_COLUMNS", "detect_blobs", "detect_markers", "detections_table",
-           "empty_detections"]
+__all__ = ["DEFAULT_THRESHOLD", "DETECTION_COLUMNS", "detect_blobs", "detect_markers",
+           "detections_table", "empty_detections"]
 
 DETECTION_COLUMNS = ["frame", "camera", "x", "y", "area", "peak", "occluded", "x_alt", "y_alt",
                      "sigma_px", "border", "merged", "threshold"]
 """Columns of a detections table (design.md's, then ``sigma_px`` (the estimator's own
 uncertainty, px), ``border`` (the blob touches the image edge), ``merged`` (looks like two
-markers) and ``threshold`` (DN))."""
+markers) and ``threshold`` (DN: the level that applied to the blob, its tile's for a
+threshold per tile))."""
 
 _COLUMN_INDEX = pd.Index(DETECTION_COLUMNS)  # built once: an Index costs more than the table
 
@@ -25,12 +26,21 @@ _DTYPES = {"frame": "int64", "camera": "object", "x": "float64", "y": "float64",
            "sigma_px": "float64", "border": "bool", "merged": "bool", "threshold": "float64"}
 
 
-def detect_blobs(image: np.ndarray, threshold: str | float = "iterative", connectivity: int = 8,
-                 min_area: int = 1, max_area: int | None = None, labeller: str = "sparse") -> Blobs:
-    """Threshold an image and group its bright pixels into blobs (see :func:`detect_markers`)."""
+DEFAULT_THRESHOLD = "iterative"
+"""The threshold method of :func:`detect_markers`, :func:`detect_blobs` and :mod:`detect.batch`."""
+
+
+def detect_blobs(image: np.ndarray, threshold: str | float | Threshold = DEFAULT_THRESHOLD,
+                 connectivity: int = 8, min_area: int = 1, max_area: int | None = None,
+                 labeller: str = "sparse", max_blobs: int | None = DEFAULT_MAX_BLOBS,
+                 where: str = "") -> Blobs:
+    """Threshold an image and group its bright pixels into blobs (see :func:`detect_markers`).
+
+    ``where`` names the image (frame, camera) in the warning of ``max_blobs``.
+    """
     check_image(image)
     thr = threshold if isinstance(threshold, Threshold) else compute_threshold(image, threshold)
-    return find_blobs(image, thr, connectivity, min_area, max_area, labeller)
+    return find_blobs(image, thr, connectivity, min_area, max_area, labeller, max_blobs, where)
 
 
 # Positions in DETECTION_COLUMNS of each dtype's columns, for building the table by blocks.
@@ -48,7 +58,7 @@ def _table_by_blocks(blobs: Blobs, centres: Centres, frame: int, camera: str) ->
     floats = np.empty((7, n))
     floats[0], floats[1], floats[2] = centres.x, centres.y, blobs.peak
     floats[3], floats[4], floats[5] = centres.x_alt, centres.y_alt, centres.sigma
-    floats[6] = blobs.threshold.value
+    floats[6] = blobs.level
     ints = np.empty((2, n), np.int64)
     ints[0], ints[1] = frame, blobs.area
     bools = np.empty((3, n), bool)
@@ -73,7 +83,7 @@ def detections_table(blobs: Blobs, centres: Centres, frame: int = 0,
         "peak": blobs.peak, "occluded": centres.occluded,
         "x_alt": centres.x_alt, "y_alt": centres.y_alt, "sigma_px": centres.sigma,
         "border": blobs.border, "merged": blobs.merged,
-        "threshold": np.full(n, blobs.threshold.value),
+        "threshold": blobs.level,
     }
     arrays = [np.asarray(v, dtype=_DTYPES[k]) for k, v in cols.items()]
     # Typed arrays straight in (DataFrame.astype would cost ten times more); pandas'
@@ -91,9 +101,10 @@ def empty_detections() -> pd.DataFrame:
 
 
 def detect_markers(image: np.ndarray, estimator: str = "grey_com",
-                   threshold: str | float = "iterative", *, connectivity: int = 8,
+                   threshold: str | float | Threshold = DEFAULT_THRESHOLD, *, connectivity: int = 8,
                    min_area: int = 1, max_area: int | None = None, labeller: str = "sparse",
-                   frame: int = 0, camera: str = "", **options) -> pd.DataFrame:
+                   max_blobs: int | None = DEFAULT_MAX_BLOBS, frame: int = 0, camera: str = "",
+                   **options) -> pd.DataFrame:
     """Find every marker in an infrared camera image and locate its centre.
 
     Parameters
@@ -102,15 +113,23 @@ def detect_markers(image: np.ndarray, estimator: str = "grey_com",
         One camera image, ``image[row, column]``.
     estimator : str
         A name in ``detect.ESTIMATORS``.
-    threshold : {"iterative", "otsu"} or float
-        How to choose the threshold, or a fixed value in DN (pixels strictly
-        above it are marker pixels). The value used is in the ``threshold`` column.
+    threshold : {"iterative", "otsu", "noise"}, float or Threshold
+        How to choose the threshold (see :mod:`detect.threshold`), a fixed
+        value in DN (``0 <= value <`` the dtype's largest; pixels strictly
+        above it are marker pixels), or a :class:`Threshold` computed before
+        (e.g. ``compute_threshold(image, "noise", false_alarms=0.1)``). The
+        level that applied to each blob is in the ``threshold`` column.
     connectivity : {4, 6, 8}
         Pixel neighbourhood of the regions (6: the study's left-skewed one).
     min_area, max_area : int
         Blobs of fewer or more pixels are dropped.
     labeller : {"sparse", "opencv", "scipy"}
         Region labelling implementation (same result).
+    max_blobs : int or None
+        With more blobs than this (after ``min_area`` and ``max_area``) the
+        frame gives an empty table and a logged warning naming the frame,
+        the camera and the count (see :func:`detect.regions.find_blobs`).
+        None: no limit.
     frame : int
         Written to the ``frame`` column.
     camera : str
@@ -129,7 +148,8 @@ def detect_markers(image: np.ndarray, estimator: str = "grey_com",
     ------
     DetectionInputError
         For an image that is not 2-D uint8/uint16 (a colour, float or bool
-        image), an unknown estimator or threshold method, or bad options.
+        image), an unknown estimator or threshold method, a fixed threshold
+        out of range, or bad options.
 
     Examples
     --------
@@ -139,6 +159,7 @@ def detect_markers(image: np.ndarray, estimator: str = "grey_com",
     [[21.0, 11.0, 9.0]]
     """
     fn = get_estimator(estimator)
-    blobs = detect_blobs(image, threshold, connectivity, min_area, max_area, labeller)
+    blobs = detect_blobs(image, threshold, connectivity, min_area, max_area, labeller, max_blobs,
+                         where=f"frame {frame}, camera {camera!r}" if camera else f"frame {frame}")
     centres = fn(blobs, **options) if blobs.n else Centres.empty()
     return detections_table(blobs, centres, frame, camera)

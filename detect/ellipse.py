@@ -131,7 +131,9 @@ def segment_sums(group: np.ndarray, columns: np.ndarray, n_groups: int) -> np.nd
     ``numpy.bincount`` otherwise.
     """
     m, c = columns.shape
-    if m and (group[1:] >= group[:-1]).all():
+    if m == 0:  # float zeros (numpy's bincount of nothing would give int64 ones' dtype)
+        return np.zeros((n_groups, c), np.result_type(columns.dtype, np.float64))
+    if (group[1:] >= group[:-1]).all():
         cnt = np.bincount(group, minlength=n_groups)
         starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
         out = np.add.reduceat(columns, np.minimum(starts, m - 1), axis=0)

@@ -18,6 +18,16 @@ fit is Levenberg-Marquardt weighted by the pixel variance (background
 variance from the window's ring, shot noise from the given or a pooled gain),
 from the circle's centre and a radius of the circle's over
 :data:`detect.rim.OCCLUDED_RIM_RATIO`.
+
+Cost and memory stay bounded on any frame: the windows are stacked by size
+groups (:meth:`detect.regions.Blobs.window_groups`, each of at most
+:data:`detect.regions.MAX_GROUP_WINDOW_PX` window pixels), never in one stack
+sized by the largest blob, and blobs larger than
+:data:`detect.regions.MAX_FIT_AREA_PX` are not refined (NaN: their circle's
+centre stays). The noise (the background's variance and the shot-noise slope)
+is pooled over all groups, as over one: when the groups together hold more
+than one group's worth of window pixels, each is prepared twice (once for the
+pooled noise, once for the fits) rather than all kept at once.
 """
 
 from __future__ import annotations
@@ -26,8 +36,8 @@ from functools import partial
 
 import numpy as np
 
-from detect.model_fit import _disc_bounds, _fit, _gain_sums, _pooled_background_variance, _Problem
-from detect.regions import Blobs
+from detect.model_fit import _disc_bounds, _fit, _gain_sums, _Problem
+from detect.regions import MAX_FIT_AREA_PX, MAX_GROUP_WINDOW_PX, Blobs
 from detect.rim import OCCLUDED_RIM_RATIO
 from detect.spot_models import disc_spot
 
@@ -86,16 +96,108 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
     chi2 = np.full((k, 2), np.nan)
     if k == 0:
         return xy, sigma, chi2
+    com, normal = np.asarray(com, np.float64), np.asarray(normal, np.float64)
+    circles = np.asarray(circles, np.float64)
+    r_known = np.full(k, np.nan) if radius_px is None else np.broadcast_to(
+        np.asarray(radius_px, np.float64), (k,))
+    # Size groups of the blobs that are fitted (huge regions are not markers), as
+    # positions in ``index``.
+    fitted = np.flatnonzero(blobs.area[index] <= MAX_FIT_AREA_PX)
+    order = fitted[np.argsort(index[fitted], kind="stable")]
+    groups = [order[np.searchsorted(index[order], g)]
+              for g in blobs.window_groups(pad=pad, index=index[fitted])]
+    if not groups:
+        return xy, sigma, chi2
+    setup = partial(_prepare, blobs, index, com, normal, circles, r_known, psf_sigma_px,
+                    limb_exponent, margin_px, pad)
+    window_px = sum(len(g) * (int((blobs.bbox[index[g], 2:] - blobs.bbox[index[g], :2]).max())
+                              + 1 + 2 * pad) ** 2 for g in groups)
+    keep = window_px <= MAX_GROUP_WINDOW_PX       # small enough to prepare each group once
+    kept = {}
+    # The background variance, pooled over every group's ring pixels.
+    dev = []
+    for j, g in enumerate(groups):
+        prep = setup(g)
+        dev.append(_ring_deviations(prep.base))
+        if keep:
+            kept[j] = prep
+    v_pooled = _robust_variance(np.concatenate(dev))
+    # First fits with the background variance alone; the shot-noise slope from their
+    # residuals, pooled over both halves and every group (as model_fit does); then the
+    # weighted fits.
+    first = {}
+    inv_gain = 0.0
+    if gain_e_per_dn is not None:
+        inv_gain = 1.0 / gain_e_per_dn
+    else:
+        num = den = 0.0
+        for j, g in enumerate(groups):
+            prep = kept[j] if keep else setup(g)
+            v_bg = np.full(len(g), v_pooled)
+            for h, item in enumerate(prep.problems):
+                if item is None:
+                    continue
+                pr, have = item
+                res, r, mu = _fit(prep.model, pr, prep.starts[h], v_bg, 0.0, min(10, iterations),
+                                  prep.lower, prep.upper, prep.fixed)
+                n_, d_ = _gain_sums(pr, res.params, r, mu - res.params[:, 3, None, None],
+                                    pr.use & res.ok[:, None, None], v_bg)
+                num, den = num + n_, den + d_
+                first[j, h] = np.where((res.ok & have)[:, None], res.params, prep.starts[h])
+        inv_gain = max(num / den, 0.0) if den > 0 else 0.0
+    for j, g in enumerate(groups):
+        prep = kept.pop(j) if keep else setup(g)
+        v_bg = np.full(len(g), v_pooled)
+        for h, item in enumerate(prep.problems):
+            if item is None:
+                continue
+            pr, have = item
+            res, _, _ = _fit(prep.model, pr, first.get((j, h), prep.starts[h]), v_bg, inv_gain,
+                             iterations, prep.lower, prep.upper, prep.fixed)
+            ok = res.ok & have
+            at = g[ok]
+            xy[at, h] = res.params[ok, :2]
+            with np.errstate(invalid="ignore"):
+                sigma[at, h] = np.sqrt(0.5 * (res.cov[ok, 0, 0] + res.cov[ok, 1, 1]))
+                chi2[at, h] = res.chi2[ok] / np.maximum(res.n_used[ok] - 5, 1)
+    return xy, sigma, chi2
+
+
+class _Prepared:
+    """One size group's two half problems, their starts and bounds (see :func:`_prepare`)."""
+
+    __slots__ = ("base", "problems", "starts", "lower", "upper", "fixed", "model")
+
+
+def _ring_deviations(pr: _Problem, most: int = 20_000) -> np.ndarray:
+    """Up to ``most`` of a group's ring pixels' deviations from their window's background, DN."""
+    dev = (pr.patches.values - pr.patches.background[:, None, None])[pr.ring]
+    step = max(len(dev) // most, 1)
+    return dev[::step]
+
+
+def _robust_variance(dev: np.ndarray) -> float:
+    """The MAD variance of background deviations (as model_fit pools it), DN^2; 1 with too few."""
+    if len(dev) < 8:
+        return 1.0
+    mad = np.median(np.abs(dev - np.median(dev)))
+    return max(float((1.4826 * mad) ** 2), 1.0 / 12.0)  # rounding's floor
+
+
+def _prepare(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.ndarray,
+             circles: np.ndarray, r_known: np.ndarray, psf_sigma_px: float, limb_exponent: float,
+             margin_px: float, pad: int, pos: np.ndarray) -> _Prepared:
+    """The half problems of the blobs at positions ``pos`` of ``index`` (one size group)."""
+    idx = index[pos]
+    com, normal, circles, r_known = com[pos], normal[pos], circles[pos], r_known[pos]
+    k = len(idx)
     sat = float(np.iinfo(blobs.image.dtype).max)
-    p = blobs.patches(pad=pad, index=index)
-    base = _Problem(blobs, index, p, sat)
+    p = blobs.patches(pad=pad, index=idx)
+    base = _Problem(blobs, idx, p, sat)
     s = base.size
     dx = base.xs[:, None, :] - com[:, 0, None, None]          # (k, 1, s)
     dy = base.ys[:, :, None] - com[:, 1, None, None]          # (k, s, 1)
     dist = dx * normal[:, 0, None, None] + dy * normal[:, 1, None, None]   # (k, s, s)
-    v_bg = np.full(k, _pooled_background_variance([base]))
-    if not np.isfinite(v_bg[0]):
-        v_bg[:] = 1.0
     blur = float(np.sqrt(psf_sigma_px**2 + 1.0 / 12.0))
     model = partial(disc_spot, blur_px=blur, limb_exponent=float(limb_exponent))
     lower, upper = _disc_bounds(base, blur)
@@ -103,8 +205,6 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
     lower[:, 0], upper[:, 0] = base.xs[:, 0] - 0.5, base.xs[:, -1] + 0.5
     lower[:, 1], upper[:, 1] = base.ys[:, 0] - 0.5, base.ys[:, -1] + 0.5
     fixed = None
-    r_known = np.full(k, np.nan) if radius_px is None else np.broadcast_to(
-        np.asarray(radius_px, np.float64), (k,))
     if np.isfinite(r_known).any():
         fixed = np.zeros((k, 5), bool)
         fixed[:, 4] = np.isfinite(r_known)
@@ -128,7 +228,7 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
         pr.reach_px = np.full(k, float(s))
         radius = np.where(have, start[:, 2], 1.0) / OCCLUDED_RIM_RATIO
         radius = np.where(np.isfinite(r_known), r_known, radius)
-        amp = np.maximum(blobs.peak[index] - p.background, 1.0)  # the disc's central brightness
+        amp = np.maximum(blobs.peak[idx] - p.background, 1.0)  # the disc's central brightness
         p0 = np.column_stack([np.where(have, start[:, 0], base.start[:, 0]),
                               np.where(have, start[:, 1], base.start[:, 1]),
                               amp, p.background,
@@ -136,31 +236,7 @@ def refine_halves(blobs: Blobs, index: np.ndarray, com: np.ndarray, normal: np.n
                                        np.clip(radius, lower[:, 4] * 1.01, upper[:, 4] * 0.99))])
         problems.append((pr, have))
         starts.append(p0)
-    # First fits with the background variance alone; the shot-noise slope from their
-    # residuals, pooled over both halves (as model_fit does); then the weighted fits.
-    inv_gain = 0.0
-    if gain_e_per_dn is not None:
-        inv_gain = 1.0 / gain_e_per_dn
-    else:
-        num = den = 0.0
-        for j, item in enumerate(problems):
-            if item is None:
-                continue
-            pr, have = item
-            res, r, mu = _fit(model, pr, starts[j], v_bg, 0.0, min(10, iterations), lower, upper, fixed)
-            n_, d_ = _gain_sums(pr, res.params, r, mu - res.params[:, 3, None, None],
-                                pr.use & res.ok[:, None, None], v_bg)
-            num, den = num + n_, den + d_
-            starts[j] = np.where((res.ok & have)[:, None], res.params, starts[j])
-        inv_gain = max(num / den, 0.0) if den > 0 else 0.0
-    for h, item in enumerate(problems):
-        if item is None:
-            continue
-        pr, have = item
-        res, _, _ = _fit(model, pr, starts[h], v_bg, inv_gain, iterations, lower, upper, fixed)
-        ok = res.ok & have
-        xy[ok, h] = res.params[ok, :2]
-        with np.errstate(invalid="ignore"):
-            sigma[ok, h] = np.sqrt(0.5 * (res.cov[ok, 0, 0] + res.cov[ok, 1, 1]))
-            chi2[ok, h] = res.chi2[ok] / np.maximum(res.n_used[ok] - 5, 1)
-    return xy, sigma, chi2
+    out = _Prepared()
+    out.base, out.problems, out.starts = base, problems, starts
+    out.lower, out.upper, out.fixed, out.model = lower, upper, fixed, model
+    return out

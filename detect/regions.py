@@ -1,55 +1,50 @@
 """Regions: the bright pixels of an image grouped into marker candidates (blobs).
 
-Labelling works on the sparse set of pixels above the threshold, as a graph:
-each bright pixel is joined to its bright neighbours (found by binary search
-in the sorted pixel indices) and the graph's connected components are the
-blobs. That costs time in proportion to the bright pixels, not the image, and
-has no loop over pixels. Three neighbourhoods:
-
-- 4: left, right, up, down;
-- 8: the 4 and the diagonals;
-- 6: the study's left-skewed neighbourhood: a pixel joins its left, upper and
-  upper-left neighbours (and so, by symmetry, right, lower and lower-right),
-  not the upper-right.
-
-With the compiled kernel :mod:`detect._scan` (built at install; C), the
-same labelling is done in one pass over the image: the runs of bright pixels
-of each row, skipped to eight dark pixels at a time, joined to the runs of
-the row above by union-find. Without it the numpy graph above does the work
-(same result, about three times slower).
-
-OpenCV's ``connectedComponents`` (4, 8) and ``scipy.ndimage.label`` (4, 6, 8)
-give the same blobs and can be chosen with ``labeller``.
+The pixels above the threshold are labelled into connected components
+(:mod:`detect.labelling`: the compiled kernel :mod:`detect._scan`, or a numpy
+graph, OpenCV or scipy), and each component is described: its pixels, area,
+bounding box, peak, second moments, whether it touches the border or looks
+like two merged markers. :class:`Blobs` also stacks windows around blobs for
+the vectorised estimators (:meth:`Blobs.patches`, grouped by size with
+:meth:`Blobs.window_groups`, so that memory stays bounded). A frame with more
+blobs than ``max_blobs`` gets none, with a warning (:func:`find_blobs`).
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from functools import cached_property
 
 import cv2
 import numpy as np
 
+from detect import labelling
 from detect.errors import DetectionInputError
+from detect.labelling import CONNECTIVITY, LABELLERS, map_args, ranges
 from detect.threshold import Threshold
 
-try:  # the compiled pass (see the module's notes); the numpy graph stands in without it
+try:  # the compiled passes; numpy and OpenCV stand in without them (same results)
     from detect import _scan
 except ImportError:  # pragma: no cover - exercised by forcing the fallback in the tests
     _scan = None
 
-__all__ = ["CONNECTIVITY", "MAX_FIT_AREA_PX", "Blobs", "Patches", "find_blobs", "label_bright_pixels"]
+__all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "LABELLERS", "MAX_FIT_AREA_PX", "MAX_GROUP_WINDOW_PX",
+           "Blobs", "Patches", "find_blobs", "label_bright_pixels"]
 
-CONNECTIVITY = (4, 6, 8)
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_BLOBS = 5000
+"""Most blobs a frame may have (``max_blobs``): a motion-capture frame holds tens to a few
+hundred markers; thousands of blobs are the threshold lying in the noise, and past this many
+the frame's detection stops (no blobs, a warning) instead of costing seconds to minutes."""
+MAX_GROUP_WINDOW_PX = 1 << 20
+"""Most window pixels of one group of stacked windows (:meth:`Blobs.window_groups`): with
+the model fits' arrays (about 150 bytes a window pixel) a group then takes at most about
+150 MB, however many blobs a frame has and however large."""
 MAX_FIT_AREA_PX = 10_000
 """Blobs larger than this (a lit wall, a window, a 113 px disc) are not fitted by the
 iterative estimators (RANSAC, model fits): they get NaN centres rather than costing seconds."""
-LABELLERS = ("sparse", "opencv", "scipy")
-_SCIPY_STRUCTURE = {
-    4: np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], bool),
-    6: np.array([[1, 1, 0], [1, 1, 1], [0, 1, 1]], bool),  # left-skewed, made symmetric
-    8: np.ones((3, 3), bool),
-}
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,6 +127,9 @@ class Blobs:
         more than 2:1) and not convex (solidity below 0.88).
     cov : (n, 2, 2) float64
         Second central moments of the blob's pixel positions, px^2.
+    dropped : int
+        Blobs found but not kept because there were more than ``max_blobs``
+        (then none is kept; 0 otherwise).
     """
 
     image: np.ndarray
@@ -146,11 +144,24 @@ class Blobs:
     border: np.ndarray
     merged: np.ndarray
     cov: np.ndarray
+    dropped: int = 0
 
     @property
     def n(self) -> int:
         """Number of blobs."""
         return len(self.area)
+
+    @cached_property
+    def level(self) -> np.ndarray:
+        """(n,) float64: the threshold that applied to each blob, DN.
+
+        For a threshold per tile, its tile's at the centre of the blob's bounding box.
+        """
+        if self.threshold.levels is None:
+            return np.full(self.n, float(self.threshold.value))
+        cx = (self.bbox[:, 0] + self.bbox[:, 2]) // 2
+        cy = (self.bbox[:, 1] + self.bbox[:, 3]) // 2
+        return self.threshold.level_at(cx, cy)
 
     @cached_property
     def blob_of(self) -> np.ndarray:
@@ -195,7 +206,7 @@ class Blobs:
         mask = np.zeros((k, s, s), bool)
         others = np.zeros((k, s, s), bool)
         lengths = self.starts[idx + 1] - self.starts[idx]
-        rows = _ranges(self.starts[idx], lengths)
+        rows = ranges(self.starts[idx], lengths)
         win = np.repeat(np.arange(k), lengths)
         mask[win, self.py[rows] - y0[win], self.px[rows] - x0[win]] = True
         b = self.bbox
@@ -205,7 +216,7 @@ class Blobs:
         wi, bj = np.nonzero(ov)
         if len(wi):
             lens = self.starts[bj + 1] - self.starts[bj]
-            prow = _ranges(self.starts[bj], lens)
+            prow = ranges(self.starts[bj], lens)
             pw = np.repeat(wi, lens)
             lx, ly = self.px[prow] - x0[pw], self.py[prow] - y0[pw]
             ok = (lx >= 0) & (lx < s) & (ly >= 0) & (ly < s)
@@ -218,27 +229,31 @@ class Blobs:
                        background=bg)
 
     def _patches_compiled(self, idx: np.ndarray, x0: np.ndarray, y0: np.ndarray, s: int) -> Patches:
-        """:meth:`patches` by the compiled kernel (same arrays, one pass per window)."""
+        """:meth:`patches` by the compiled kernel (same arrays, one pass per window).
+
+        The arrays are allocated here and filled by the kernel, which holds every
+        buffer only for the call (a MemoryError is numpy's, before the kernel runs).
+        """
         image = np.ascontiguousarray(self.image)
         h, w = image.shape
         i64 = np.int64
-        values, mask, others, bg, near3, moments = _scan.patches(
+        k = len(idx)
+        values, near3 = _alloc((k, s, s), np.float64), _alloc((k, s, s), np.bool_)
+        mask, others = _alloc((k, s, s), np.bool_), _alloc((k, s, s), np.bool_)
+        bg, moments = _alloc(k, np.float64), _alloc((k, 5), np.float64)
+        _scan.patches(
             image, h, w, image.itemsize, np.ascontiguousarray(self.starts, i64),
             np.ascontiguousarray(self.px, i64), np.ascontiguousarray(self.py, i64),
             np.ascontiguousarray(self.bbox, i64), np.ascontiguousarray(idx, i64),
             np.ascontiguousarray(x0, i64), np.ascontiguousarray(y0, i64), s,
-            float(self.threshold.value))
-        k = len(idx)
-        bg = np.frombuffer(bg, np.float64)
-        return Patches(index=idx, x0=x0, y0=y0,
-                       values=np.frombuffer(values, np.float64).reshape(k, s, s),
-                       mask=np.frombuffer(mask, np.bool_).reshape(k, s, s),
-                       others=np.frombuffer(others, np.bool_).reshape(k, s, s),
+            float(self.threshold.value), values, mask, others, bg, near3, moments)
+        return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=others,
                        background=np.where(np.isfinite(bg), bg, self.threshold.value),
-                       near3=np.frombuffer(near3, np.bool_).reshape(k, s, s),
-                       moments=np.frombuffer(moments, np.float64).reshape(k, 5))
+                       near3=near3, moments=moments)
 
-    def window_groups(self, pad: int = 2, overhead_px: float = 20_000.0) -> list[np.ndarray]:
+    def window_groups(self, pad: int = 2, overhead_px: float = 20_000.0,
+                      index: np.ndarray | None = None,
+                      max_pixels: int = MAX_GROUP_WINDOW_PX) -> list[np.ndarray]:
         """Blobs grouped for stacked windows, trading wasted window pixels against calls.
 
         Each group costs a fixed overhead (one :meth:`patches` call and the
@@ -247,16 +262,31 @@ class Blobs:
         group. Starting from one group of all blobs sorted by size, the largest
         blobs are split off while that saves more than the overhead; the loop
         runs once per group (a handful at most). One huge region (a lit wall)
-        then costs one window of its own, not one per blob.
+        then costs one window of its own, not one per blob. Last, a group of
+        more than ``max_pixels`` window pixels is cut into consecutive groups
+        of at most that many (at least one blob each), so that memory stays
+        bounded however many blobs a frame has.
+
+        Parameters
+        ----------
+        pad : int
+            Window margin, px (as :meth:`patches`).
+        overhead_px : float
+            A group's fixed cost in window pixels.
+        index : (k,) int, optional
+            The blobs to group (default all).
+        max_pixels : int
+            Most window pixels (blobs times side squared) of a group.
 
         Returns
         -------
         list of (k,) int
             Blob indices of each group, smallest blobs first.
         """
-        if self.n == 0:
+        idx = np.arange(self.n) if index is None else np.asarray(index, dtype=np.int64)
+        if len(idx) == 0:
             return []
-        ext = (self.bbox[:, 2:] - self.bbox[:, :2] + 1).max(axis=1)
+        ext = (self.bbox[idx, 2:] - self.bbox[idx, :2] + 1).max(axis=1)
         order = np.argsort(ext, kind="stable")
         side2 = (ext[order] + 2 * pad).astype(np.float64) ** 2
         groups = []
@@ -270,14 +300,17 @@ class Blobs:
             groups.append(order[i[best]:end])
             end = int(i[best])
         groups.append(order[:end])
-        return [np.sort(gr) for gr in groups[::-1]]
+        out = []
+        for gr in groups[::-1]:
+            per = max(int(max_pixels // (int(ext[gr].max()) + 2 * pad) ** 2), 1)
+            for j in range(0, len(gr), per):
+                out.append(np.sort(idx[gr[j:j + per]]))
+        return out
 
 
-def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """Concatenated ``arange(starts[i], starts[i] + lengths[i])``, vectorised."""
-    total = int(lengths.sum())
-    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
-    return offsets + np.arange(total)
+def _alloc(shape, dtype) -> np.ndarray:
+    """An uninitialised array for the compiled kernel to fill (one place to fail for want of memory)."""
+    return np.empty(shape, dtype)
 
 
 def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -295,160 +328,37 @@ def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.where(cnt > 0, med, np.nan)
 
 
-def label_bright_pixels(image: np.ndarray, value: float, connectivity: int = 8,
+def label_bright_pixels(image: np.ndarray, value: float | Threshold, connectivity: int = 8,
                         labeller: str = "sparse",
                         bright: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Find and label the pixels above a threshold.
-
-    Parameters
-    ----------
-    image : (H, W) uint8 or uint16
-    value : float
-        Pixels strictly above it are bright, DN.
-    connectivity : {4, 6, 8}
-    labeller : {"sparse", "opencv", "scipy"}
-    bright : (x, y, level), optional
-        Pixels above ``level`` already found in row-major order (by the
-        iterative threshold); used by the sparse labeller when ``level <= value``.
-
-    Returns
-    -------
-    x, y : (P,) int
-        Bright pixels, in row-major order.
-    labels : (P,) int
-        Component of each, 0 .. n-1 numbered in order of first pixel.
-    """
-    if connectivity not in CONNECTIVITY:
-        raise DetectionInputError(f"connectivity must be one of {CONNECTIVITY}, got {connectivity}")
-    if labeller not in LABELLERS:
-        raise DetectionInputError(f"labeller must be one of {LABELLERS}, got {labeller!r}")
-    h, w = image.shape
-    top = np.iinfo(image.dtype).max
-    if value >= top:
-        empty = np.zeros(0, np.int64)
-        return empty, empty, empty
-    level = int(np.floor(value)) if value >= 0 else -1
-    if labeller == "sparse" and _scan is not None and level >= 0:
-        return _label_compiled(image, level, connectivity)
-    if labeller == "sparse" and bright is not None and 0 <= bright[2] <= level:
-        bx, by = bright[0], bright[1]
-        keep = image[by, bx] > level
-        x, y = bx[keep], by[keep]
-    else:
-        if level < 0:
-            mask = np.ones_like(image, dtype=np.uint8)
-        else:
-            mask = (image > level).view(np.uint8) if image.dtype != np.uint8 else \
-                cv2.threshold(image, level, 1, cv2.THRESH_BINARY)[1]
-        pts = cv2.findNonZero(mask)
-        pts = np.zeros((0, 2), np.int64) if pts is None else pts.reshape(-1, 2)  # (N,[1,]2)
-        x = pts[:, 0].astype(np.int64)
-        y = pts[:, 1].astype(np.int64)
-    if len(x) == 0:
-        empty = np.zeros(0, np.int64)
-        return empty, empty, empty
-    if labeller == "opencv":
-        if connectivity == 6:
-            raise DetectionInputError("OpenCV labels 4- or 8-connected regions only; "
-                                      "use labeller='sparse' or 'scipy' for 6")
-        _, lab = cv2.connectedComponents(mask, connectivity=connectivity, ltype=cv2.CV_32S)
-        return x, y, _renumber(lab[y, x] - 1)
-    if labeller == "scipy":
-        from scipy import ndimage
-
-        lab, _ = ndimage.label(mask.astype(bool), structure=_SCIPY_STRUCTURE[connectivity])
-        return x, y, _renumber(lab[y, x] - 1)
-    flat = y * w + x  # sorted: findNonZero scans row by row
-    # Runs: maximal horizontal stretches of bright pixels. Pixels of a run are
-    # joined already; only runs in consecutive rows need linking.
-    new_run = np.ones(len(flat), bool)
-    new_run[1:] = flat[1:] != flat[:-1] + 1
-    new_run[1:] |= x[1:] == 0  # a run never wraps to the next row
-    run = np.cumsum(new_run) - 1
-    # Links to the row below: the candidates (x-1, x, x+1 of row y+1) are three
-    # consecutive flat indices, so one binary search finds where they would sit
-    # and the next three entries are checked.
-    n = len(flat)
-    j0 = np.searchsorted(flat, flat + (w - 1))
-    lo = {4: 0, 6: 0, 8: -1}[connectivity]
-    hi = {4: 0, 6: 1, 8: 1}[connectivity]
-    ra, rb = [], []
-    for d in range(3):
-        j = np.minimum(j0 + d, n - 1)
-        dx = x[j] - x
-        link = (y[j] == y + 1) & (dx >= lo) & (dx <= hi)
-        src = np.flatnonzero(link)
-        ra.append(run[src])
-        rb.append(run[j[src]])
-    n_runs = int(run[-1]) + 1
-    root = _components(n_runs, np.concatenate(ra), np.concatenate(rb))
-    # Roots are each component's first run, so ranking the roots numbers the
-    # components in order of their first pixel, with no sort.
-    is_root = np.zeros(n_runs, bool)
-    is_root[root] = True
-    rank = np.cumsum(is_root) - 1
-    return x, y, rank[root[run]]
-
-
-def _label_compiled(image: np.ndarray, level: int, connectivity: int):
-    """The sparse labelling by the compiled kernel: runs and their components in one pass."""
-    image = np.ascontiguousarray(image)
-    h, w = image.shape
-    runs = np.frombuffer(_scan.runs(image, h, w, image.itemsize, level, connectivity),
-                         np.int32).reshape(-1, 4).astype(np.int64)
-    lengths = runs[:, 2] - runs[:, 1]
-    x = _ranges(runs[:, 1], lengths)
-    return x, np.repeat(runs[:, 0], lengths), np.repeat(runs[:, 3], lengths)
-
-
-def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Connected components of a graph of ``n`` nodes and edges ``a[k] - b[k]``.
-
-    Hook-and-compress (Shiloach-Vishkin style), vectorised over edges: every
-    edge hooks the larger of its two roots under the smaller, then pointer
-    jumping flattens the trees; rounds repeat until no edge joins two trees.
-    Returns each node's root (the smallest node of its component).
-    """
-    lab = np.arange(n)
-    while len(a):
-        la, lb = lab[a], lab[b]
-        diff = la != lb
-        if not diff.any():
-            break
-        a, b, la, lb = a[diff], b[diff], la[diff], lb[diff]
-        lo = np.minimum(la, lb)
-        np.minimum.at(lab, np.maximum(la, lb), lo)
-        while True:
-            nxt = lab[lab]
-            if np.array_equal(nxt, lab):
-                break
-            lab = nxt
-    return lab
-
-
-def _renumber(lab: np.ndarray) -> np.ndarray:
-    """Relabel components 0..n-1 in order of their first pixel."""
-    uniq, first = np.unique(lab, return_index=True)
-    rank = np.empty(len(uniq), np.int64)
-    rank[np.argsort(first)] = np.arange(len(uniq))
-    return rank[np.searchsorted(uniq, lab)]
+    """:func:`detect.labelling.label_bright_pixels` with this module's compiled kernel (if any)."""
+    return labelling.label_bright_pixels(image, value, connectivity, labeller, bright, kernel=_scan)
 
 
 def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
                min_area: int = 1, max_area: int | None = None,
-               labeller: str = "sparse") -> Blobs:
+               labeller: str = "sparse", max_blobs: int | None = DEFAULT_MAX_BLOBS,
+               where: str = "") -> Blobs:
     """Group the pixels above the threshold into blobs and describe them.
 
     Parameters
     ----------
     image : (H, W) uint8 or uint16
     threshold : Threshold
+        One level, or a level per tile (``threshold.levels``).
     connectivity : {4, 6, 8}
         Pixel neighbourhood (6: the study's left-skewed one).
     min_area, max_area : int
         Blobs with fewer or more pixels are dropped.
     labeller : {"sparse", "opencv", "scipy"}
         How to label (all give the same blobs).
+    max_blobs : int or None
+        Most blobs (after ``min_area`` and ``max_area``) a frame may have
+        (:data:`DEFAULT_MAX_BLOBS`); with more, the frame gets no blob at all,
+        ``Blobs.dropped`` says how many were found, and a warning is logged
+        (naming ``where``, the count and the threshold). None: no limit.
+    where : str
+        What the image is (e.g. ``"frame 12, camera 'cam3'"``), for the warning.
 
     Returns
     -------
@@ -461,11 +371,15 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         raise DetectionInputError(f"max_area ({max_area}) is below min_area ({min_area})")
     if connectivity not in CONNECTIVITY:
         raise DetectionInputError(f"connectivity must be one of {CONNECTIVITY}, got {connectivity}")
-    if (labeller == "sparse" and _scan is not None and threshold.value >= 0
-            and threshold.value < np.iinfo(image.dtype).max):
-        return _find_blobs_compiled(image, threshold, connectivity, min_area, max_area)
-    x, y, lab = label_bright_pixels(image, threshold.value, connectivity, labeller,
-                                    threshold.bright)
+    if max_blobs is not None and not (int(max_blobs) == max_blobs and max_blobs >= 1):
+        raise DetectionInputError(f"max_blobs must be a positive integer or None, got {max_blobs!r}")
+    if labeller == "sparse" and _scan is not None and (
+            threshold.levels is not None
+            or (threshold.value >= 0 and threshold.value < np.iinfo(image.dtype).max)):
+        return _find_blobs_compiled(image, threshold, connectivity, min_area, max_area,
+                                    max_blobs, where)
+    x, y, lab = label_bright_pixels(image, threshold if threshold.levels is not None
+                                    else threshold.value, connectivity, labeller, threshold.bright)
     h, w = image.shape
     order = np.argsort(lab, kind="stable")
     x, y, lab = x[order], y[order], lab[order]
@@ -474,6 +388,8 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
     keep = area_all >= min_area
     if max_area is not None:
         keep &= area_all <= max_area
+    if _too_many(int(keep.sum()), max_blobs, threshold, where):
+        return _no_blobs(image, threshold, int(keep.sum()))
     if keep.all():
         n, area = n_all, area_all
     else:
@@ -501,24 +417,47 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
                  area=area, bbox=bbox, peak=peak, border=border, merged=merged, cov=cov)
 
 
+def _too_many(n: int, max_blobs: int | None, threshold: Threshold, where: str) -> bool:
+    """More blobs than ``max_blobs``: log the warning of :func:`find_blobs` and say so."""
+    if max_blobs is None or n <= max_blobs:
+        return False
+    log.warning("%s%d blobs, more than max_blobs=%d: the threshold (%s, %g DN) lies in the "
+                "noise or the frame is flooded; no blob kept for this frame",
+                f"{where}: " if where else "", n, max_blobs, threshold.method, threshold.value)
+    return True
+
+
+def _no_blobs(image: np.ndarray, threshold: Threshold, dropped: int = 0) -> Blobs:
+    """The blobs of a frame that has none (or whose ``dropped`` blobs were refused)."""
+    i64, f64 = np.zeros(0, np.int64), np.zeros(0)
+    return Blobs(image=image, threshold=threshold, starts=np.zeros(1, np.int64), px=i64, py=i64,
+                 value=f64, area=i64, bbox=np.zeros((0, 4), np.int64), peak=f64,
+                 border=np.zeros(0, bool), merged=np.zeros(0, bool), cov=np.zeros((0, 2, 2)),
+                 dropped=dropped)
+
+
 def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: int,
-                         min_area: int, max_area: int | None) -> Blobs:
+                         min_area: int, max_area: int | None, max_blobs: int | None = None,
+                         where: str = "") -> Blobs:
     """:func:`find_blobs` by the compiled kernel: labelling and per-blob sums in one pass."""
     image = np.ascontiguousarray(image)
     h, w = image.shape
-    run_bytes, stat_bytes = _scan.components(image, h, w, image.itemsize,
-                                             int(np.floor(threshold.value)), connectivity)
+    level = 0 if threshold.levels is not None else int(np.floor(threshold.value))
+    run_bytes, stat_bytes = _scan.components(image, h, w, image.itemsize, level, connectivity,
+                                             *map_args(threshold))
     runs = np.frombuffer(run_bytes, np.int32).reshape(-1, 4).astype(np.int64)
     stats = np.frombuffer(stat_bytes, np.float64).reshape(-1, 11)
     area = stats[:, 0].astype(np.int64)
     keep = area >= min_area
     if max_area is not None:
         keep &= area <= max_area
+    if _too_many(int(keep.sum()), max_blobs, threshold, where):
+        return _no_blobs(image, threshold, int(keep.sum()))
     if not keep.all():
         runs = runs[keep[runs[:, 3]]]
         stats, area = stats[keep], area[keep]
     lengths = runs[:, 2] - runs[:, 1]
-    x = _ranges(runs[:, 1], lengths)
+    x = ranges(runs[:, 1], lengths)
     y = np.repeat(runs[:, 0], lengths)
     n = len(area)
     starts = np.zeros(n + 1, np.int64)

@@ -10,9 +10,14 @@
   1% of the pixels above T it starts again from halfway between the mean and
   the maximum, which converges to the fixed point between background and
   markers; ``Threshold.restarted`` says so;
-- ``otsu``: Otsu's threshold (maximum between-class variance).
+- ``otsu``: Otsu's threshold (maximum between-class variance);
+- ``noise``: a level per tile of the image, its local background plus a
+  multiple of its noise set by the false alarms wanted per frame
+  (:mod:`detect.noise_threshold`). Unlike the two global thresholds it
+  finds (nearly) nothing on a frame with no marker, and a bright reflection
+  raises it only around itself.
 
-Both are exact (every pixel counts). Otsu works on the histogram; the
+The iterative and Otsu thresholds are exact (every pixel counts). Otsu works on the histogram; the
 iterative threshold of an 8-bit image needs no histogram of the whole image:
 the pixels above each level it visits are counted and summed in one pass
 (the compiled kernel :mod:`detect._scan`, or OpenCV without it), and once
@@ -35,7 +40,7 @@ except ImportError:  # pragma: no cover - exercised by forcing the fallback in t
 
 __all__ = ["THRESHOLDS", "Threshold", "check_image", "compute_threshold", "histogram"]
 
-THRESHOLDS = ("fixed", "iterative", "otsu")
+THRESHOLDS = ("fixed", "iterative", "otsu", "noise")
 _MAX_MARKER_FRACTION = 0.01  # markers never cover 1% of a motion-capture image
 
 
@@ -46,14 +51,26 @@ class Threshold:
     Attributes
     ----------
     value : float
-        Pixels strictly above ``value`` (DN) are marker pixels.
+        Pixels strictly above ``value`` (DN) are marker pixels; for a
+        threshold per tile (``levels``), the median of the tiles' levels.
     method : str
-        ``fixed``, ``iterative`` or ``otsu``.
+        ``fixed``, ``iterative``, ``otsu`` or ``noise``.
     iterations : int
         Iterations of the iterative method (0 otherwise).
     restarted : bool
         The iterative method first settled in the background noise and was
         started again from above (see the module's notes).
+    bright : tuple or None
+        Pixels above some level found on the way, ``(x, y, level)`` (x, y:
+        (P,) int64), for the region stage to reuse when ``level <= value``.
+    levels : (nty, ntx) int64 or None
+        A level per tile of ``tile_px`` x ``tile_px`` pixels (the last row and
+        column of tiles take the remainder of the image), DN: pixels strictly
+        above their tile's level are marker pixels. None for one level.
+    tile_px : int
+        The tiles' side, px (0 without ``levels``).
+    background, noise : (nty, ntx) float64 or None
+        The tiles' background and noise, DN (``noise`` method).
     """
 
     value: float
@@ -61,8 +78,30 @@ class Threshold:
     iterations: int = 0
     restarted: bool = False
     bright: tuple | None = field(default=None, repr=False, compare=False)
-    """Pixels above some level found on the way, ``(x, y, level)`` (x, y: (P,) int64), for
-    the region stage to reuse when ``level <= value``; None if none."""
+    levels: np.ndarray | None = field(default=None, repr=False, compare=False)
+    tile_px: int = 0
+    background: np.ndarray | None = field(default=None, repr=False, compare=False)
+    noise: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def level_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The level that applies at pixels ``(x, y)`` ((n,) int columns and rows), DN: (n,) float64."""
+        x = np.asarray(x)
+        if self.levels is None:
+            return np.full(x.shape, float(self.value))
+        nty, ntx = self.levels.shape
+        tx = np.clip(np.asarray(x, np.int64) // self.tile_px, 0, ntx - 1)
+        ty = np.clip(np.asarray(y, np.int64) // self.tile_px, 0, nty - 1)
+        return self.levels[ty, tx].astype(np.float64)
+
+    def pixel_levels(self, shape: tuple[int, int]) -> np.ndarray:
+        """The level of every pixel of an image of ``shape`` (H, W): (H, W) int64 (or float64), DN."""
+        h, w = shape
+        if self.levels is None:
+            return np.full(shape, float(self.value))
+        nty, ntx = self.levels.shape
+        ty = np.minimum(np.arange(h) // self.tile_px, nty - 1)
+        tx = np.minimum(np.arange(w) // self.tile_px, ntx - 1)
+        return self.levels[ty[:, None], tx[None, :]]
 
 
 def check_image(image: np.ndarray) -> np.ndarray:
@@ -222,14 +261,20 @@ def _otsu(hist: np.ndarray) -> float:
     return float(np.argmax(between))  # pixels > k are foreground
 
 
-def compute_threshold(image: np.ndarray, threshold: str | float = "iterative") -> Threshold:
+def compute_threshold(image: np.ndarray, threshold: str | float = "iterative",
+                      **options) -> Threshold:
     """Choose the marker threshold of an image.
 
     Parameters
     ----------
     image : (H, W) uint8 or uint16
-    threshold : {"iterative", "otsu"} or float
-        A method, or a fixed value in DN.
+    threshold : {"iterative", "otsu", "noise"} or float
+        A method, or a fixed value in DN: ``0 <= value <`` the dtype's
+        largest value (255 or 65,535; at or above it no pixel could be bright).
+    **options
+        For ``"noise"``: the options of
+        :func:`detect.noise_threshold.noise_threshold` (``tile_px``,
+        ``false_alarms``, ``min_contrast_dn``, ``bit_depth``).
 
     Returns
     -------
@@ -238,7 +283,8 @@ def compute_threshold(image: np.ndarray, threshold: str | float = "iterative") -
     Raises
     ------
     DetectionInputError
-        For an unknown method or a non-finite fixed value.
+        For an unknown method, options it does not take, or a fixed value
+        that is not finite or out of range (naming the valid range).
 
     Examples
     --------
@@ -253,14 +299,31 @@ def compute_threshold(image: np.ndarray, threshold: str | float = "iterative") -
         if threshold not in THRESHOLDS:
             raise DetectionInputError(
                 f"threshold must be a number or one of {THRESHOLDS[1:]}, got {threshold!r}")
+        if threshold == "noise":
+            from detect.noise_threshold import noise_threshold
+
+            try:
+                return noise_threshold(image, **options)
+            except TypeError as err:
+                raise DetectionInputError(f"threshold='noise': {err}") from None
+        if options:
+            raise DetectionInputError(
+                f"threshold={threshold!r} takes no options, got {sorted(options)}")
         if threshold == "iterative":
             tail = _ImageTail(image) if image.dtype == np.uint8 else _HistogramTail(histogram(image))
             return _iterative_threshold(tail)
         return Threshold(_otsu(histogram(image)), "otsu")
+    if options:
+        raise DetectionInputError(f"a fixed threshold takes no options, got {sorted(options)}")
     try:
         value = float(threshold)
     except (TypeError, ValueError):
         raise DetectionInputError(f"threshold must be a number or a method name, got {threshold!r}") from None
+    top = int(np.iinfo(image.dtype).max)
     if not np.isfinite(value):
         raise DetectionInputError(f"threshold must be finite, got {value}")
+    if not 0 <= value < top:
+        raise DetectionInputError(
+            f"a fixed threshold of a {image.dtype} image must be in [0, {top}) DN "
+            f"(pixels strictly above it are marker pixels), got {value:g}")
     return Threshold(value, "fixed")

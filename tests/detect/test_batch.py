@@ -81,3 +81,13 @@ def test_the_table_by_blocks_equals_the_table_by_columns(take):
                         "merged": blobs.merged, "threshold": blobs.threshold.value})
     ref = ref.astype({"frame": "int64", "area": "int64", "camera": object})[DETECTION_COLUMNS]
     pd.testing.assert_frame_equal(fast, ref)
+
+
+def test_a_frame_past_max_blobs_is_named_in_the_warning(take, caplog):
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="detect.regions"):
+        det = detect_take(take, "grey_com", frames=[0], max_blobs=1)
+    assert len(det) == 0
+    cam = take.cameras[0]
+    assert f"frame 0, camera {cam!r}" in caplog.text and "max_blobs=1" in caplog.text

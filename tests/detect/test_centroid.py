@@ -9,7 +9,7 @@ from calib import Camera
 from datasets.geometry import SceneFrame
 from datasets.render import Optics, render_view
 from datasets.sensor import Sensor
-from detect import ESTIMATORS, detect_markers
+from detect import ESTIMATORS, detect_blobs, detect_markers
 
 CAM = Camera.look_at("c", (200, 160), 800.0, (0, 0, 0), (0, 0, 1.0), up=(0, -1, 0))
 SENSOR12 = Sensor(bit_depth=12, marker_peak_e=6000.0, reference_distance_m=2.0)
@@ -106,3 +106,28 @@ def test_centroids_lie_inside_their_blobs_bounding_box(seed):
         c = get_estimator(est)(blobs)
         x0, y0, x1, y1 = blobs.bbox.T
         assert np.all((c.x >= x0) & (c.x <= x1) & (c.y >= y0) & (c.y <= y1))
+
+
+@pytest.mark.parametrize("dark_px", [1, 2])
+def test_grey_com_bg_stays_in_a_blob_whose_surroundings_are_brighter_than_its_rim(dark_px):
+    """The window's background (90 DN) is brighter than the dark pixels just beside the blob:
+    signed weights ``value - background`` put the centre 5 px outside the blob (x = 17), or
+    gave NaN with a finite sigma. Only what rises above the background counts now."""
+    img = np.full((30, 30), 90, np.uint8)
+    img[13:16, 10 - dark_px:10] = 0
+    img[13:16, 10:13] = 130
+    d = detect_markers(img, "grey_com_bg", threshold=100)
+    assert d[["x", "y"]].to_numpy().tolist() == [[11.0, 14.0]]
+    assert np.isfinite(d.sigma_px).all()
+
+
+def test_grey_com_bg_with_no_weight_gives_nan_and_nan_sigma():
+    from detect.centroid import _windowed_centroid
+
+    img = np.full((20, 20), 200, np.uint8)
+    img[8:11, 8:11] = 201
+    blobs = detect_blobs(img, 200.5)
+    p = blobs.patches(pad=4)
+    p = type(p)(**{**p.__dict__, "background": np.array([250.0])})  # above every pixel
+    x, y, sigma = _windowed_centroid(blobs, p, "background", 2, None, 0.5)
+    assert np.isnan(x).all() and np.isnan(y).all() and np.isnan(sigma).all()

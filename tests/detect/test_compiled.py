@@ -148,3 +148,57 @@ def test_compiled_patches_equal_numpy(seed, density, pad, wide):
     np.testing.assert_allclose(np.stack([b.x0 + m[:, 0], b.y0 + m[:, 1]], 1), com, atol=1e-9)
     np.testing.assert_allclose(m[:, 2:], np.stack([cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1]], 1),
                                atol=1e-8)
+
+
+def test_a_memory_error_while_stacking_windows_leaves_no_buffer_exported(monkeypatch, capfd):
+    """The windows are allocated by numpy and filled by the kernel: a MemoryError is numpy's,
+    raised before the kernel holds any buffer (once, the error path printed
+    ``SystemError: deallocated bytearray object has exported buffers``)."""
+    import gc
+
+    img = np.zeros((60, 60), np.uint8)
+    img[10:14, 10:14] = 200
+    img[30:33, 40:45] = 180
+    calls = {"n": 0}
+    real = regions._alloc
+
+    def failing(shape, dtype, fail_at):
+        calls["n"] += 1
+        if calls["n"] == fail_at:
+            raise MemoryError("forced")
+        return real(shape, dtype)
+
+    for fail_at in range(1, 7):
+        calls["n"] = 0
+        monkeypatch.setattr(regions, "_alloc", lambda s, d, f=fail_at: failing(s, d, f))
+        with pytest.raises(MemoryError, match="forced"):
+            detect_markers(img, "ellipse", threshold=100)
+        gc.collect()
+    monkeypatch.setattr(regions, "_alloc", real)
+    assert len(detect_markers(img, "ellipse", threshold=100)) == 2
+    err = capfd.readouterr().err
+    assert "SystemError" not in err and "exported buffers" not in err
+
+
+def test_the_kernels_release_every_buffer_on_their_error_paths():
+    """A bytearray whose buffer is still exported cannot be resized (BufferError): after each
+    refused call, resizing the ones passed must work."""
+    img = np.zeros((4, 5), np.uint8)
+    i64 = np.zeros(1, np.int64)
+    outs = [bytearray(8), bytearray(1), bytearray(1), bytearray(8), bytearray(1), bytearray(39)]
+    with pytest.raises(ValueError, match="output arrays"):   # the last one is a byte short
+        _scan.patches(img, 4, 5, 1, np.array([0, 1], np.int64), i64, i64, np.zeros(4, np.int64),
+                      i64, i64, i64, 1, 0.0, *outs)
+    for o in outs:
+        o.extend(b"x")
+    bad_map = bytearray(7)
+    with pytest.raises(ValueError, match="level map"):
+        _scan.components(img, 4, 5, 1, 0, 8, bad_map, 2)
+    bad_map.extend(b"x")
+    bad_img = bytearray(19)
+    with pytest.raises(ValueError, match="image buffer"):
+        _scan.components(bad_img, 4, 5, 1, 0, 8, np.zeros(4, np.int64), 2)
+    bad_img.extend(b"xx")
+    with pytest.raises(ValueError, match="image buffer"):
+        _scan.tile_stats(bad_img, 4, 5, 1, 2, 2)
+    bad_img.extend(b"x")

@@ -374,3 +374,30 @@ def test_rim_points_cover_the_rim():
     d = np.hypot(rim.x - c.x[rim.blob], rim.y - c.y[rim.blob]) / truth.semi_minor_px.to_numpy()[j][rim.blob]
     assert 0.78 < np.median(d) < 0.86
     np.testing.assert_allclose(rim.com, np.column_stack([c.x, c.y]), atol=0.05)
+
+
+def test_circle_ransac_on_blobs_without_rim_points_gives_nan_and_a_reason(caplog):
+    """A 1x1 image and a saturated 120 px blob that fills its image have no level crossing:
+    ``fit_circles`` got zero rows and raised UFuncTypeError (an int64 normal matrix)."""
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="detect.circle"):
+        one = detect_markers(np.array([[1]], np.uint8), "circle_ransac", threshold="otsu")
+        full = detect_markers(np.full((10, 12), 255, np.uint8), "circle_ransac", threshold=100)
+    for d, area in ((one, 1), (full, 120)):
+        assert d.area.tolist() == [area]
+        assert d[["x", "y", "sigma_px"]].isna().all().all()
+    assert caplog.text.count("too few rim points") == 2
+
+
+def test_fits_to_no_points_give_nan_not_an_error():
+    from detect.circle import fit_circles, ransac_circles
+    from detect.ellipse import fit_ellipses, segment_sums
+
+    none = np.zeros(0)
+    g = np.zeros(0, np.int64)
+    assert segment_sums(g, np.zeros((0, 4)), 3).dtype == np.float64
+    assert np.isnan(fit_circles(none, none, g, 2).x).all()
+    fit, inl = ransac_circles(none, none, g, 2, np.random.default_rng(0))
+    assert np.isnan(fit.x).all() and len(inl) == 0
+    assert np.isnan(fit_ellipses(none, none, g, 2).x).all()

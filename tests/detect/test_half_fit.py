@@ -84,3 +84,63 @@ def test_a_held_parameter_keeps_its_value_and_the_others_fit():
     cov = np.linalg.inv(H)
     assert np.allclose(cov[:, 4, 4], 1.0) and np.allclose(cov[:, 4, :4], 0.0)
     assert np.all(np.sqrt(cov[:, 0, 0]) < 0.05)
+
+
+def test_two_hypothesis_memory_is_bounded_on_a_frame_with_no_marker():
+    """A 12-bit frame of sensor noise, thresholded by the iterative method and with no blob
+    limit: 663 blobs, one of them a 34,627 px web of noise. The half-disc refinement used to
+    stack every flagged blob's window at the size of that one: 6.65 GB at its peak (and
+    322 s) on this 256 x 320 frame, out of memory on a whole one. Grouped by size, with
+    blobs past MAX_FIT_AREA_PX left out, it takes 16 MB."""
+    import tracemalloc
+
+    from datasets.sensor import Sensor
+    from detect import detect_markers
+
+    img = Sensor(bit_depth=12).background((256, 320), np.random.default_rng(0))
+    tracemalloc.start()
+    try:
+        d = detect_markers(img, "two_hypothesis", threshold="iterative", max_blobs=None)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert len(d) == 663 and d.occluded.sum() > 100
+    assert peak < 150 * 2**20
+
+
+def test_refine_halves_leaves_out_huge_blobs_and_fits_the_others(monkeypatch):
+    import cv2
+
+    import detect.half_fit as half_fit
+    from detect.regions import MAX_FIT_AREA_PX
+
+    img = np.full((300, 300), 6.0)
+    yy, xx = np.mgrid[:300, :300]
+    rng = np.random.default_rng(1)
+    img[((xx - 170) ** 2 + (yy - 150) ** 2 <= 85**2) & (xx < 170)] = 200   # a huge half disc
+    centres = [(20.5, 20.3), (40.2, 280.7), (280.6, 30.1)]
+    for cx, cy in centres:
+        img[((xx - cx) ** 2 + (yy - cy) ** 2 <= 36) & (xx < cx)] = 200     # half discs, r = 6 px
+    img = cv2.GaussianBlur(img, (0, 0), 0.6)
+    img = np.clip(np.rint(img + rng.normal(0, 1, img.shape)), 0, 255).astype(np.uint8)
+    blobs = detect_blobs(img, 100.0)
+    assert blobs.n == 4 and blobs.area.max() > MAX_FIT_AREA_PX
+    seen = {}
+    real = half_fit.refine_halves
+
+    def spy(b, index, *args, **kw):
+        out = real(b, index, *args, **kw)
+        seen.update(index=index, xy=out[0])
+        return out
+
+    monkeypatch.setattr(half_fit, "refine_halves", spy)
+    c = two_hypothesis(blobs, psf_sigma_px=0.3)
+    huge = int(np.argmax(blobs.area))
+    assert c.occluded.all() and huge in seen["index"].tolist()
+    refined = dict(zip(seen["index"].tolist(), seen["xy"]))
+    assert np.isnan(refined[huge]).all()                 # not fitted: its circle's centre stays
+    for i in set(range(4)) - {huge}:
+        assert np.isfinite(refined[i]).any()
+        cx, cy = min(centres, key=lambda p: np.hypot(p[0] - c.x[i], p[1] - c.y[i]))
+        # (a flat, unblurred half disc is not the fit's model: near, not exact)
+        assert np.fmin(np.hypot(c.x[i] - cx, c.y[i] - cy), np.hypot(c.x_alt[i] - cx, c.y_alt[i] - cy)) < 1.0

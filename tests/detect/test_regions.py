@@ -186,3 +186,50 @@ def test_labelling_reuses_the_thresholds_bright_pixels_exactly(seed, n_spots):
     reused = label_bright_pixels(img, t.value, 8, bright=t.bright)
     for a, b in zip(fresh, reused):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("dtype, bad, good", [(np.uint8, [-5, -0.1, 255, 300], [0, 12.5, 254.5]),
+                                              (np.uint16, [-1, 65535, 70000], [0, 4095, 65534])])
+def test_fixed_thresholds_out_of_range_are_refused_with_the_range(dtype, bad, good):
+    img = np.zeros((8, 8), dtype)
+    top = np.iinfo(dtype).max
+    for v in bad:
+        with pytest.raises(DetectionInputError, match=rf"\[0, {top}\).*got {v:g}"):
+            compute_threshold(img, v)
+        with pytest.raises(DetectionInputError, match="threshold"):
+            detect_markers(img, threshold=v)
+    for v in good:
+        assert compute_threshold(img, v).value == v
+
+
+def test_max_blobs_stops_a_runaway_frame_with_a_warning(caplog):
+    import logging
+
+    img = np.zeros((60, 60), np.uint8)
+    img[::3, ::3] = 200  # 400 one-pixel blobs
+    assert detect_blobs(img, 100).n == 400
+    with caplog.at_level(logging.WARNING, logger="detect.regions"):
+        b = detect_blobs(img, 100, max_blobs=399, where="frame 3, camera 'c1'")
+    assert b.n == 0 and b.dropped == 400
+    assert "frame 3, camera 'c1': 400 blobs, more than max_blobs=399" in caplog.text
+    assert detect_blobs(img, 100, max_blobs=400).n == 400   # at the limit: kept
+    assert detect_blobs(img, 100, min_area=2, max_blobs=10).n == 0  # counted after min_area
+    assert "max_blobs" not in caplog.text.split("max_blobs=399")[-1]
+    with pytest.raises(DetectionInputError, match="max_blobs"):
+        detect_blobs(img, 100, max_blobs=0)
+
+
+def test_window_groups_split_by_size_and_never_exceed_the_pixel_budget():
+    img = np.zeros((400, 400), np.uint8)
+    img[2:5, 2:300:4] = 200                   # 75 small blobs (1 x 3 px)
+    img[100:300, 100:300] = 200               # one 200 x 200 px region
+    b = detect_blobs(img, 100)
+    groups = b.window_groups(pad=2)
+    assert sorted(np.concatenate(groups).tolist()) == list(range(b.n))
+    big = int(np.argmax(b.area))
+    assert [big] in [g.tolist() for g in groups]         # the big one has a window of its own
+    capped = b.window_groups(pad=2, max_pixels=100)
+    sizes = [(int((b.bbox[g, 2:] - b.bbox[g, :2]).max()) + 5) ** 2 * len(g) for g in capped]
+    assert all(s <= 100 or len(g) == 1 for s, g in zip(sizes, capped))
+    sub = b.window_groups(pad=2, index=np.array([0, 5, big]))
+    assert sorted(np.concatenate(sub).tolist()) == sorted([0, 5, big])
