@@ -11,16 +11,19 @@ from detect import occlusion as _occlusion  # noqa: F401
 from detect.centres import ESTIMATORS, Centres, get_estimator, register
 from detect.core import DETECTION_COLUMNS, detect_blobs, detect_markers, detections_table
 from detect.errors import DetectionInputError
+from detect.noise_threshold import noise_threshold
 from detect.regions import Blobs, Patches, find_blobs
-from detect.threshold import Threshold, compute_threshold
+from detect.threshold import DEFAULT_THRESHOLD, THRESHOLDS, Threshold, compute_threshold
 
 __all__ = [
+    "DEFAULT_THRESHOLD",
     "DETECTION_COLUMNS",
     "ESTIMATORS",
     "Blobs",
     "Centres",
     "DetectionInputError",
     "Patches",
+    "THRESHOLDS",
     "Threshold",
     "compute_threshold",
     "detect_blobs",
@@ -28,5 +31,6 @@ __all__ = [
     "detections_table",
     "find_blobs",
     "get_estimator",
+    "noise_threshold",
     "register",
 ]

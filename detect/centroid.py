@@ -74,7 +74,7 @@ def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
 
 
 @register("grey_com_bg")
-def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int = 2,
+def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = None,
                 gain_e_per_dn: float | None = None, read_noise_dn: float = 0.5, **_) -> Centres:
     """Background-subtracted grey centroid over a window around each blob.
 
@@ -84,9 +84,14 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int = 2,
     subtract : {"background", "threshold"}
         Subtract the local background (median of the window's ring, see
         :class:`~detect.regions.Patches`) or the threshold.
-    grow : int
+    grow : int, optional
         The blob's pixels and those within ``grow`` px (a square
-        neighbourhood) take part; pixels of other blobs never do.
+        neighbourhood) take part; pixels of other blobs never do. Default: 2
+        (the tails a threshold at mid-height cuts off), 1 for the ``noise``
+        threshold, whose blobs reach down to the background's noise already
+        (more would add noise, not signal: on the benchmark's 8-bit markers of
+        3 to 25 px, 1 px is as accurate as the iterative threshold with 2 px,
+        or better; 2 px is up to 36 % worse).
     gain_e_per_dn, read_noise_dn : float
         For the uncertainty, as :func:`grey_com`.
     """
@@ -94,6 +99,11 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int = 2,
         raise DetectionInputError(f"subtract must be 'background' or 'threshold', got {subtract!r}")
     if blobs.n == 0:
         return Centres.empty()
+    if grow is None:
+        grow = 1 if blobs.threshold.method == "noise" else 2
+    if not (int(grow) == grow and grow >= 0):
+        raise DetectionInputError(f"grow must be a whole number of pixels >= 0, got {grow!r}")
+    grow = int(grow)
     x = np.full(blobs.n, np.nan)
     y = np.full(blobs.n, np.nan)
     sigma = np.full(blobs.n, np.nan)

@@ -7,7 +7,7 @@ import pandas as pd
 
 from detect.centres import Centres, get_estimator
 from detect.regions import DEFAULT_MAX_BLOBS, Blobs, find_blobs
-from detect.threshold import Threshold, check_image, compute_threshold
+from detect.threshold import DEFAULT_THRESHOLD, Threshold, check_image, compute_threshold
 
 __all__ = ["DEFAULT_THRESHOLD", "DETECTION_COLUMNS", "detect_blobs", "detect_markers",
            "detections_table", "empty_detections"]
@@ -24,10 +24,6 @@ _COLUMN_INDEX = pd.Index(DETECTION_COLUMNS)  # built once: an Index costs more t
 _DTYPES = {"frame": "int64", "camera": "object", "x": "float64", "y": "float64", "area": "int64",
            "peak": "float64", "occluded": "bool", "x_alt": "float64", "y_alt": "float64",
            "sigma_px": "float64", "border": "bool", "merged": "bool", "threshold": "float64"}
-
-
-DEFAULT_THRESHOLD = "iterative"
-"""The threshold method of :func:`detect_markers`, :func:`detect_blobs` and :mod:`detect.batch`."""
 
 
 def detect_blobs(image: np.ndarray, threshold: str | float | Threshold = DEFAULT_THRESHOLD,
@@ -113,8 +109,9 @@ def detect_markers(image: np.ndarray, estimator: str = "grey_com",
         One camera image, ``image[row, column]``.
     estimator : str
         A name in ``detect.ESTIMATORS``.
-    threshold : {"iterative", "otsu", "noise"}, float or Threshold
-        How to choose the threshold (see :mod:`detect.threshold`), a fixed
+    threshold : {"noise", "iterative", "otsu"}, float or Threshold
+        How to choose the threshold (see :mod:`detect.threshold`; default
+        ``"noise"``, a level per tile from the background and its noise), a fixed
         value in DN (``0 <= value <`` the dtype's largest; pixels strictly
         above it are marker pixels), or a :class:`Threshold` computed before
         (e.g. ``compute_threshold(image, "noise", false_alarms=0.1)``). The

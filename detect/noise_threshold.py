@@ -22,17 +22,28 @@ column of tiles take the remainder of the image):
    values (the first round's ``s`` the lower half's, which bright pixels
    cannot inflate), so that marker pixels, a reflection or saturated cores in
    the tile do not count as background.
-2. The tile's noise is the largest of the three spreads: the upper ones
-   follow a skewed (shot-noise) or clipped (black level at 0) background, the
-   lower one a tile whose upper half is crowded with markers' halos. A
-   gradient within a tile (vignetting, uneven light) widens the spread too,
-   as it should: the tile's one level must clear all of its background.
+2. The skew (a shot-noise background has a longer upper tail than a
+   Gaussian) is read off the upper tail with the Cornish-Fisher expansion of
+   the quantile about the mean ``mu``, ``q(z) = mu + sigma (z + g (z^2 - 1))``
+   (``g`` is the skewness over 6): the median is ``mu - g sigma``, so the
+   spreads are ``lo = sigma (1 - g)``, ``hi = sigma (1 + g)`` and ``hi2 =
+   sigma (1 + 2 g)``, and ``g = (hi2 - hi) / (2 hi - hi2)``. One tile's 1,024
+   pixels put only about 23 above its two sigma point, so ``g`` is the median
+   over all tiles (the sensor's noise is one process), and 0 when negative or
+   when the noise is below 1 DN (where rounding, not the signal, shapes the
+   histogram, and the minimum contrast holds the level anyway). The tile's
+   noise ``sigma`` is the larger of ``lo / (1 - g)`` and ``hi / (1 + g)``: the
+   upper one follows a clipped background (black level at 0), the lower one a
+   tile whose upper half is crowded with markers' halos. A gradient within a
+   tile (vignetting, uneven light) widens the spread too, as it should: the
+   tile's one level must clear all of its background.
 3. The background and noise of each tile are replaced by their medians over
    the tile and its eight neighbours: a tile covered by a large marker or a
    reflection (up to nearly half of it) takes its neighbours' values.
-4. The tile's level is ``ceil(m + max(k * noise, min_contrast) - 0.5)``:
-   pixels strictly above it are marker pixels (the ``- 0.5`` and the
-   ceiling: a pixel reads the integer nearest its signal).
+4. The tile's level is ``ceil(m + max(sigma (k + g k^2), min_contrast) -
+   0.5)`` (``q(k)`` of step 2, from the median): pixels strictly above it are
+   marker pixels (the ``- 0.5`` and the ceiling: a pixel reads the integer
+   nearest its signal).
 
 The multiple ``k`` follows from the false alarms wanted per frame, ``F``
 (``false_alarms``, default 0.5). In background alone each pixel exceeds
@@ -42,9 +53,15 @@ pixels has on average at most ``N Q(k)`` false blobs, of any area. Setting
 ``N Q(k) = F`` gives ``k = Q^-1(F / N)``: 4.94 for 0.5 false blobs in a
 1280 x 1024 frame, 4.65 in 640 x 480 (with ``min_area`` above 1 the false
 blobs are fewer still: a noise blob needs that many neighbouring pixels
-above the level). ``min_contrast`` (default 4 DN at 8 bits, scaled by
-``2 ** (bit_depth - 8)``: 16 DN at 10 bits, 64 at 12, 1,024 at 16) keeps a
-level above a background so flat that its noise is all rounding.
+above the level). For a skewed background the ``k``-sigma point of a
+Gaussian falls short of the same tail probability; the skew term moves it
+out: for Poisson noise of 8 DN with 1.5 DN of read noise (skewness 0.24,
+``g = 0.04``) from 24 to 27-28 DN, and the false blobs of a 1280 x 1024 frame
+from 6.4 to 0.2 at 27 DN (exact sums over the Poisson-Gaussian law; 0.3
+counted over ten such frames drawn by numpy). ``min_contrast`` (default 4 DN at 8 bits,
+scaled by ``2 ** (bit_depth - 8)``: 16 DN at 10 bits, 64 at 12, 1,024 at
+16) keeps a level above a background so flat that its noise is all
+rounding.
 
 The cost is one pass over a quarter of the pixels (the compiled kernel
 :mod:`detect._scan`; a numpy loop over the tiles without it), and the
@@ -80,6 +97,7 @@ _CLIP = 4.0        # the sample is clipped to the median +- 4 spreads
 _ROUNDS = 3
 _BINS = 4096       # most bins of a tile's histogram (uint16: wider bins past that)
 _P_LO, _P_HI, _P_HI2 = 0.15866, 0.84134, 0.97725   # -1, +1, +2 sigma
+_MAX_SKEW = 0.3    # g (skewness / 6) at most: a Poisson law of 1 count has 0.17
 
 
 def noise_k(false_alarms: float, n_pixels: int) -> float:
@@ -194,12 +212,13 @@ def _robust(sample: np.ndarray) -> np.ndarray:
     return np.array([m, lo, hi, hi2, float(cum[b1 + 1] - cum[b0])])
 
 
-def _median3x3(grid: np.ndarray) -> np.ndarray:
-    """Median of each cell and its (up to) eight neighbours; edges repeat."""
-    p = np.pad(grid, 1, mode="edge")
-    h, w = grid.shape
-    stack = np.stack([p[i:i + h, j:j + w] for i in range(3) for j in range(3)])
-    return np.median(stack, axis=0)
+def _median3x3(grids: np.ndarray) -> np.ndarray:
+    """Median of each cell and its eight neighbours (edges repeat), over the last two axes."""
+    h, w = grids.shape[-2:]
+    p = np.pad(grids, [(0, 0)] * (grids.ndim - 2) + [(1, 1), (1, 1)], mode="edge")
+    stack = np.stack([p[..., i:i + h, j:j + w] for i in range(3) for j in range(3)])
+    stack.sort(axis=0)
+    return stack[4]
 
 
 def noise_threshold(image: np.ndarray, *, tile_px: int = DEFAULT_TILE_PX,
@@ -225,9 +244,10 @@ def noise_threshold(image: np.ndarray, *, tile_px: int = DEFAULT_TILE_PX,
     -------
     Threshold
         ``method="noise"``; ``levels`` (nty, ntx) int64, the tiles' levels
-        (DN); ``background`` and ``noise`` (nty, ntx) float64, DN; ``value``
-        the median of the levels (a summary: a blob's own level is
-        :meth:`Threshold.level_at` its position).
+        (DN); ``background`` (the median) and ``noise`` (sigma, before the
+        skew term) (nty, ntx) float64, DN; ``value`` the median of the
+        levels (a summary: a blob's own level is :meth:`Threshold.level_at`
+        its position).
 
     Raises
     ------
@@ -253,10 +273,14 @@ def noise_threshold(image: np.ndarray, *, tile_px: int = DEFAULT_TILE_PX,
         raise DetectionInputError(f"min_contrast_dn must be a positive number of DN, got {min_contrast_dn!r}")
     k = noise_k(false_alarms, image.size)
     st = tile_statistics(image, tile_px)
-    background = _median3x3(st[..., 0])
-    noise = _median3x3(np.nanmax(st[..., 1:4], axis=2))
+    m, lo, hi, hi2 = (st[..., j] for j in range(4))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        g = np.where(np.fmax(lo, hi) >= 1.0, (hi2 - hi) / (2.0 * hi - hi2), 0.0)
+    g = float(np.clip(np.median(np.nan_to_num(g)), 0.0, _MAX_SKEW))
+    sigma = np.fmax(lo / (1.0 - g), hi / (1.0 + g))
+    background, noise = _median3x3(np.stack([m, sigma]))
     top = float(np.iinfo(image.dtype).max)
-    level = np.ceil(background + np.maximum(k * noise, float(min_contrast_dn)) - 0.5)
-    levels = np.clip(level, 0, top).astype(np.int64)
+    over = np.maximum(noise * (k + g * k * k), float(min_contrast_dn))
+    levels = np.clip(np.ceil(background + over - 0.5), 0, top).astype(np.int64)
     return Threshold(float(np.median(levels)), "noise", levels=levels, tile_px=int(tile_px),
                      background=background, noise=noise)

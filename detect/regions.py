@@ -30,7 +30,7 @@ except ImportError:  # pragma: no cover - exercised by forcing the fallback in t
     _scan = None
 
 __all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "LABELLERS", "MAX_FIT_AREA_PX", "MAX_GROUP_WINDOW_PX",
-           "Blobs", "Patches", "find_blobs", "label_bright_pixels"]
+           "Blobs", "Patches", "blobs_from_pixels", "find_blobs", "label_bright_pixels"]
 
 log = logging.getLogger(__name__)
 
@@ -338,7 +338,7 @@ def label_bright_pixels(image: np.ndarray, value: float | Threshold, connectivit
 def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
                min_area: int = 1, max_area: int | None = None,
                labeller: str = "sparse", max_blobs: int | None = DEFAULT_MAX_BLOBS,
-               where: str = "") -> Blobs:
+               where: str = "", deblend: bool | None = None) -> Blobs:
     """Group the pixels above the threshold into blobs and describe them.
 
     Parameters
@@ -359,12 +359,26 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         (naming ``where``, the count and the threshold). None: no limit.
     where : str
         What the image is (e.g. ``"frame 12, camera 'cam3'"``), for the warning.
+    deblend : bool, optional
+        Split blobs that are two markers at half their peak
+        (:func:`detect.deblend.deblend`); default: for the ``noise`` threshold
+        (whose low level joins markers whose tails touch), not for the others.
 
     Returns
     -------
     Blobs
         Ordered by their first pixel in raster order.
     """
+    blobs = _find_blobs(image, threshold, connectivity, min_area, max_area, labeller, max_blobs, where)
+    if (threshold.method == "noise" if deblend is None else deblend) and blobs.n:
+        from detect.deblend import deblend as split
+
+        blobs = split(blobs)
+    return blobs
+
+
+def _find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int, min_area: int,
+                max_area: int | None, labeller: str, max_blobs: int | None, where: str) -> Blobs:
     if min_area < 1:
         raise DetectionInputError(f"min_area must be at least 1, got {min_area}")
     if max_area is not None and max_area < min_area:
@@ -380,7 +394,6 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
                                     max_blobs, where)
     x, y, lab = label_bright_pixels(image, threshold if threshold.levels is not None
                                     else threshold.value, connectivity, labeller, threshold.bright)
-    h, w = image.shape
     order = np.argsort(lab, kind="stable")
     x, y, lab = x[order], y[order], lab[order]
     n_all = int(lab.max()) + 1 if len(lab) else 0
@@ -390,14 +403,24 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         keep &= area_all <= max_area
     if _too_many(int(keep.sum()), max_blobs, threshold, where):
         return _no_blobs(image, threshold, int(keep.sum()))
-    if keep.all():
-        n, area = n_all, area_all
-    else:
+    n = n_all
+    if not keep.all():
         sel = keep[lab]
         x, y, lab = x[sel], y[sel], lab[sel]
         lab = (np.cumsum(keep) - 1)[lab]
         n = int(keep.sum())
-        area = np.bincount(lab, minlength=n)
+    return blobs_from_pixels(image, threshold, x, y, lab, n)
+
+
+def blobs_from_pixels(image: np.ndarray, threshold: Threshold, x: np.ndarray, y: np.ndarray,
+                      lab: np.ndarray, n: int) -> Blobs:
+    """:class:`Blobs` from labelled pixels.
+
+    ``x, y, lab`` (P,) int: grouped by ``lab`` (0 .. n-1, numbered in raster order of
+    each blob's first pixel), in raster order within each blob.
+    """
+    h, w = image.shape
+    area = np.bincount(lab, minlength=n)
     starts = np.concatenate([[0], np.cumsum(area)])
     value = image[y, x].astype(np.float64)
     if n:

@@ -11,9 +11,9 @@
   the maximum, which converges to the fixed point between background and
   markers; ``Threshold.restarted`` says so;
 - ``otsu``: Otsu's threshold (maximum between-class variance);
-- ``noise``: a level per tile of the image, its local background plus a
-  multiple of its noise set by the false alarms wanted per frame
-  (:mod:`detect.noise_threshold`). Unlike the two global thresholds it
+- ``noise`` (the default): a level per tile of the image, its local
+  background plus a multiple of its noise set by the false alarms wanted per
+  frame (:mod:`detect.noise_threshold`). Unlike the two global thresholds it
   finds (nearly) nothing on a frame with no marker, and a bright reflection
   raises it only around itself.
 
@@ -38,9 +38,13 @@ try:  # the compiled whole-image passes; the OpenCV / numpy ones stand in withou
 except ImportError:  # pragma: no cover - exercised by forcing the fallback in the tests
     _scan = None
 
-__all__ = ["THRESHOLDS", "Threshold", "check_image", "compute_threshold", "histogram"]
+__all__ = ["DEFAULT_THRESHOLD", "THRESHOLDS", "Threshold", "check_image", "compute_threshold",
+           "histogram"]
 
 THRESHOLDS = ("fixed", "iterative", "otsu", "noise")
+DEFAULT_THRESHOLD = "noise"
+"""The method of :func:`compute_threshold`, :func:`detect.detect_markers`,
+:func:`detect.detect_blobs` and :mod:`detect.batch` when none is given."""
 _MAX_MARKER_FRACTION = 0.01  # markers never cover 1% of a motion-capture image
 
 
@@ -261,16 +265,17 @@ def _otsu(hist: np.ndarray) -> float:
     return float(np.argmax(between))  # pixels > k are foreground
 
 
-def compute_threshold(image: np.ndarray, threshold: str | float = "iterative",
+def compute_threshold(image: np.ndarray, threshold: str | float = DEFAULT_THRESHOLD,
                       **options) -> Threshold:
     """Choose the marker threshold of an image.
 
     Parameters
     ----------
     image : (H, W) uint8 or uint16
-    threshold : {"iterative", "otsu", "noise"} or float
-        A method, or a fixed value in DN: ``0 <= value <`` the dtype's
-        largest value (255 or 65,535; at or above it no pixel could be bright).
+    threshold : {"noise", "iterative", "otsu"} or float
+        A method (default ``"noise"``), or a fixed value in DN: ``0 <= value <``
+        the dtype's largest value (255 or 65,535; at or above it no pixel could
+        be bright).
     **options
         For ``"noise"``: the options of
         :func:`detect.noise_threshold.noise_threshold` (``tile_px``,

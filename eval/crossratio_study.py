@@ -146,7 +146,7 @@ def _detect_all(take: SimulatedTake, estimators: list[str]):
     cam = take.cameras[0]
     rows, det = [], []
     for f in take.frames:
-        blobs = detect_blobs(take.image(cam, f))
+        blobs = detect_blobs(take.image(cam, f), "iterative")  # the study's threshold
         for est in estimators:
             c = get_estimator(est)(blobs)
             xy = np.column_stack([c.x, c.y])

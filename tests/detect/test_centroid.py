@@ -42,12 +42,18 @@ def errors(est, imgs, truth, **kw):
 
 
 def test_grey_level_beats_binary_and_background_subtraction_removes_the_bias():
+    """At the study's iterative threshold (mid-height) the plain centroids lose the tails it
+    cuts; the noise threshold keeps them, and grey_com comes within 1.5x of grey_com_bg."""
     imgs, truth = rendered_markers(40, seed=1)
-    rms = {est: np.sqrt(np.mean(np.sum(errors(est, imgs, truth) ** 2, axis=1)))
-           for est in ("binary_com", "grey_com", "grey_com_bg")}
-    assert rms["grey_com"] < rms["binary_com"]
-    assert rms["grey_com_bg"] < 0.6 * rms["grey_com"]
-    assert rms["grey_com_bg"] < 0.05
+    rms = {(est, thr): np.sqrt(np.mean(np.sum(errors(est, imgs, truth, threshold=thr) ** 2, axis=1)))
+           for est in ("binary_com", "grey_com", "grey_com_bg") for thr in ("iterative", "noise")}
+    for thr in ("iterative", "noise"):
+        assert rms["grey_com", thr] < rms["binary_com", thr]
+        assert rms["grey_com_bg", thr] < 0.05
+    assert rms["grey_com_bg", "iterative"] < 0.6 * rms["grey_com", "iterative"]
+    assert rms["grey_com", "noise"] < 0.2 * rms["grey_com", "iterative"]   # measured 0.0073 vs 0.076
+    assert rms["grey_com", "noise"] < 1.5 * rms["grey_com_bg", "noise"]
+    assert rms["grey_com_bg", "noise"] < 1.1 * rms["grey_com_bg", "iterative"]
 
 
 def test_reported_uncertainty_matches_the_scatter():

@@ -5,6 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import detect.noise_threshold as noise_threshold
 import detect.regions as regions
 import detect.threshold as threshold
 from detect import compute_threshold, detect_markers
@@ -18,6 +19,7 @@ def numpy_only(monkeypatch):
     """Run with the kernel switched off, as on an install where it did not compile."""
     monkeypatch.setattr(regions, "_scan", None)
     monkeypatch.setattr(threshold, "_scan", None)
+    monkeypatch.setattr(noise_threshold, "_scan", None)
 
 
 def _image(rng, shape, density, dtype=np.uint8):
@@ -109,12 +111,13 @@ def test_detection_is_the_same_without_the_kernel(numpy_only):
     for x, y in ((50, 40), (120.3, 150.7), (250, 20)):
         yy, xx = np.mgrid[:200, :300]
         img = np.maximum(img, (200 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / 8)).astype(np.uint8))
-    slow = detect_markers(img, "ellipse")
-    regions._scan = threshold._scan = _scan           # back on (the fixture restores on exit)
-    fast = detect_markers(img, "ellipse")
-    assert len(fast) == 3
-    assert fast.equals(slow)
-    assert compute_threshold(img).value == slow.threshold.iloc[0]
+    slow = {t: detect_markers(img, "ellipse", threshold=t) for t in ("iterative", "noise")}
+    regions._scan = threshold._scan = noise_threshold._scan = _scan   # back on (restored on exit)
+    for t in ("iterative", "noise"):
+        fast = detect_markers(img, "ellipse", threshold=t)
+        assert len(fast) == 3
+        assert fast.equals(slow[t])
+    assert compute_threshold(img, "iterative").value == slow["iterative"].threshold.iloc[0]
 
 
 @settings(max_examples=40, deadline=None)

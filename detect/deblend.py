@@ -1,0 +1,120 @@
+"""Deblending: a blob that is two markers at a higher level is split in two.
+
+A threshold just above the background (the ``noise`` method) keeps each
+marker's blurred tails, which the centre estimators use, but it also joins two
+markers whose tails touch: two 3 px markers whose silhouettes are 0.1 px apart
+make one blob at 8 DN over the background and two at half their peak, where the
+study's iterative threshold cut them. So each blob that could be two markers
+(elongated: the square root of its second moments' eigenvalue ratio at least
+``min_elongation``, 1.3; a disc gives 1.0, two touching equal discs 2.2, a
+half-hidden disc 1.6) is cut again at half-way between its threshold and its
+peak. If it falls apart into two or more parts of at least ``min_part_px``
+pixels each, every pixel of the blob goes to the nearest part (by distance to
+its pixels): the blobs still cover exactly the pixels above the threshold, only
+grouped by marker. A half-hidden or motion-blurred marker stays one part at that
+level, and one blob.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from detect.regions import Blobs, blobs_from_pixels
+
+__all__ = ["MIN_ELONGATION", "deblend", "split_candidates"]
+
+MIN_ELONGATION = 1.3
+"""The least elongation (square root of the second moments' eigenvalue ratio) of a blob
+that is cut again."""
+
+
+def split_candidates(blobs: Blobs, min_elongation: float = MIN_ELONGATION,
+                     min_area: int = 8) -> np.ndarray:
+    """(k,) int: the blobs elongated enough (and of at least ``min_area`` px) to be two markers."""
+    c = blobs.cov
+    tr = c[:, 0, 0] + c[:, 1, 1]
+    half = np.sqrt(0.25 * (c[:, 0, 0] - c[:, 1, 1]) ** 2 + c[:, 0, 1] ** 2)
+    lo, hi = 0.5 * tr - half, 0.5 * tr + half
+    with np.errstate(invalid="ignore", divide="ignore"):
+        elongated = hi > min_elongation**2 * lo
+    return np.flatnonzero(elongated & (blobs.area >= min_area))
+
+
+def deblend(blobs: Blobs, min_elongation: float = MIN_ELONGATION, min_part_px: int = 3) -> Blobs:
+    """Split the blobs that are two (or more) markers (see the module's notes).
+
+    Parameters
+    ----------
+    blobs : Blobs
+    min_elongation : float
+        Blobs less elongated are left as they are.
+    min_part_px : int
+        Parts of fewer pixels at the higher level do not count (noise).
+
+    Returns
+    -------
+    Blobs
+        The same pixels; a split blob's pixels in two or more blobs, all
+        numbered again in raster order of their first pixel. ``blobs`` itself
+        when nothing was split.
+    """
+    cand = split_candidates(blobs, min_elongation, 2 * min_part_px + 2)
+    if len(cand) == 0:
+        return blobs
+    lab = blobs.blob_of.copy()
+    next_label = blobs.n
+    split = False
+    level = blobs.level
+    for i in cand:
+        sl = slice(blobs.starts[i], blobs.starts[i + 1])
+        parts = _parts(blobs.px[sl], blobs.py[sl], blobs.value[sl],
+                       0.5 * (level[i] + blobs.peak[i]), min_part_px)
+        if parts is None:
+            continue
+        split = True
+        new = np.where(parts == 0, i, next_label + parts - 1)
+        next_label += int(parts.max())
+        lab[sl] = new
+    if not split:
+        return blobs
+    # Number the blobs again by their first pixel (raster order), and group their pixels.
+    h, w = blobs.image.shape
+    flat = blobs.py * w + blobs.px
+    first = np.full(next_label, np.iinfo(np.int64).max)
+    np.minimum.at(first, lab, flat)
+    rank = np.empty(next_label, np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(next_label)
+    lab = rank[lab]
+    order = np.lexsort((flat, lab))
+    return blobs_from_pixels(blobs.image, blobs.threshold, blobs.px[order], blobs.py[order],
+                             lab[order], next_label)
+
+
+def _parts(x: np.ndarray, y: np.ndarray, v: np.ndarray, level: float,
+           min_part_px: int) -> np.ndarray | None:
+    """Each pixel's part (0 .. k-1), or None.
+
+    None unless the blob's pixels above ``level`` form k >= 2 parts of at least
+    ``min_part_px`` pixels each.
+    """
+    x0, y0 = int(x.min()), int(y.min())
+    hgt, wid = int(y.max()) - y0 + 1, int(x.max()) - x0 + 1
+    high = np.zeros((hgt, wid), np.uint8)
+    high[y - y0, x - x0] = v > level
+    n, comp = cv2.connectedComponents(high, connectivity=8)
+    if n < 3:
+        return None
+    sizes = np.bincount(comp.ravel(), minlength=n)
+    keep = np.flatnonzero(sizes >= min_part_px)
+    keep = keep[keep > 0]
+    if len(keep) < 2:
+        return None
+    # Every pixel to its nearest part: the distance transform to the parts' pixels (zeros),
+    # labelled by the part each nearest zero belongs to.
+    seeds = np.isin(comp, keep)
+    _, near = cv2.distanceTransformWithLabels((~seeds).astype(np.uint8), cv2.DIST_L2, 5,
+                                              labelType=cv2.DIST_LABEL_CCOMP)
+    which = np.zeros(int(near.max()) + 1, np.int64)
+    which[near[seeds]] = np.searchsorted(keep, comp[seeds])
+    return which[near[y - y0, x - x0]]
