@@ -11,7 +11,6 @@ from detect import occlusion as _occlusion  # noqa: F401
 from detect.centres import ESTIMATORS, Centres, get_estimator, register
 from detect.core import DETECTION_COLUMNS, detect_blobs, detect_markers, detections_table
 from detect.errors import DetectionInputError
-from detect.noise_threshold import noise_threshold
 from detect.regions import Blobs, Patches, find_blobs
 from detect.threshold import DEFAULT_THRESHOLD, THRESHOLDS, Threshold, compute_threshold
 
@@ -31,6 +30,5 @@ __all__ = [
     "detections_table",
     "find_blobs",
     "get_estimator",
-    "noise_threshold",
     "register",
 ]
