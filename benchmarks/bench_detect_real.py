@@ -247,16 +247,22 @@ ACCURACY_ESTIMATORS = ("grey_com", "grey_com_bg", "ellipse", "circle_ransac", "g
 
 def accuracy_table(n_frames: int) -> str:
     out = ["| frames | estimator | threshold | recall | false blobs / frame | RMS px (per axis) "
-           "| ms / frame |",
-           "|---|---|---|---|---|---|---|"]
+           "| median abs. error px (per axis) | ms / frame |",
+           "|---|---|---|---|---|---|---|---|"]
     sets = {}
     studio = []
     for k in range(n_frames):
         img, t = studio_frame(400 + k)
         every = t[["x_ellipse", "y_ellipse"]].to_numpy(float)
-        t = t[(t.kind == "marker") & ~t.at_border.astype(bool)]
-        studio.append((img, every, t[["x_ellipse", "y_ellipse"]].to_numpy(float),
-                       ~t.occluded.astype(bool).to_numpy()))
+        r_all = t.semi_major_px.to_numpy(float)
+        keep = ((t.kind == "marker") & ~t.at_border.astype(bool)).to_numpy()
+        xy = every[keep]
+        # Clean: unoccluded, and no other marker's image within 3 px of its own.
+        gap = np.hypot(xy[:, None, 0] - every[None, :, 0], xy[:, None, 1] - every[None, :, 1]) \
+            - r_all[keep][:, None] - r_all[None, :]
+        gap[np.arange(len(xy)), np.flatnonzero(keep)] = np.inf
+        clean = ~t.occluded.astype(bool).to_numpy()[keep] & (gap.min(axis=1) > 3)
+        studio.append((img, every, xy, clean))
     sets["default studio, 8-bit, 50 markers"] = studio
     indep = []
     for k in range(n_frames):
@@ -284,9 +290,10 @@ def accuracy_table(n_frames: int) -> str:
                     err.append(np.stack([bx[j[sel]] - xy[sel, 0], by[j[sel]] - xy[sel, 1]], 1))
                 e = np.concatenate(err)
                 rms = np.sqrt(np.mean(e**2)) if len(e) else np.nan
+                med = np.median(np.abs(e)) if len(e) else np.nan
                 ms = cpu_ms(lambda f, est=est, thr=thr: detect_markers(f[0], est, threshold=thr), frames)
                 out.append(f"| {name} | `{est}` | {thr} | {found / total:.3f} | {false / len(frames):.1f} | "
-                           f"{rms:.4f} | {ms:.2f} |")
+                           f"{rms:.4f} | {med:.4f} | {ms:.2f} |")
     return "\n".join(out)
 
 
@@ -340,8 +347,9 @@ def main() -> None:
     print(reflection_table(max(n // 10, 2)))
     print(f"\n## The noise threshold's cost: CPU ms per frame over {n} frames\n")
     print(speed_table(n))
-    print(f"\n## Recall and accuracy against the truth, {max(n // 10, 2)} frames per set (RMS over "
-          "unoccluded markers found, against the silhouette-ellipse centre or the disc's centre)\n")
+    print(f"\n## Recall and accuracy against the truth, {max(n // 10, 2)} frames per set (errors of "
+          "the markers found that are unoccluded and 3 px or more from any other, against the "
+          "silhouette-ellipse centre or the disc's centre)\n")
     print(accuracy_table(max(n // 10, 2)))
     if not (args.quick or args.no_memory):
         print("\n## `two_hypothesis` on a frame with no marker: peak memory (child process)\n")
