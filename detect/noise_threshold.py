@@ -58,10 +58,18 @@ Gaussian falls short of the same tail probability; the skew term moves it
 out: for Poisson noise of 8 DN with 1.5 DN of read noise (skewness 0.24,
 ``g = 0.04``) from 24 to 27-28 DN, and the false blobs of a 1280 x 1024 frame
 from 6.4 to 0.2 at 27 DN (exact sums over the Poisson-Gaussian law; 0.3
-counted over ten such frames drawn by numpy). ``min_contrast`` (default 4 DN at 8 bits,
-scaled by ``2 ** (bit_depth - 8)``: 16 DN at 10 bits, 64 at 12, 1,024 at
-16) keeps a level above a background so flat that its noise is all
+counted over ten such frames drawn by numpy). ``min_contrast`` (default 4 DN
+at 8 bits, scaled by ``2 ** (bit_depth - 8)``: 16 DN at 10 bits, 64 at 12,
+1,024 at 16) keeps a level above a background so flat that its noise is all
 rounding.
+
+What it finds is everything the background does not explain: markers down to
+a few DN of contrast (in the simulator's taped bar take, a marker 96 % hidden
+peaking at 10 DN, which the iterative threshold missed), but also faint light
+that is no marker (the simulator's ambient clutter patches of 5 to 8 DN).
+``min_contrast_dn`` or ``min_area`` raise the bar where that matters. With this
+threshold :func:`detect.regions.find_blobs` also splits blobs that are two
+markers whose tails touch (:mod:`detect.deblend`).
 
 The cost is one pass over a quarter of the pixels (the compiled kernel
 :mod:`detect._scan`; a numpy loop over the tiles without it), and the

@@ -240,7 +240,8 @@ def test_a_simulated_take_with_its_detections(tmp_path):
     for cam in cams:
         got = [len(v) for v in rec[f"/world/cams/{cam}/detections/detections"]
                .column("Points2D:positions").to_pylist()]
-        want = det[det.camera == cam].groupby("frame").size().reindex(take.frames, fill_value=0)
+        centred = det[(det.camera == cam) & det.x.notna()]  # blobs without a centre are not drawn
+        want = centred.groupby("frame").size().reindex(take.frames, fill_value=0)
         assert got == want.tolist()
         assert rec[f"/world/cams/{cam}/image"].num_rows == len(take)
     first = truth[truth.frame == 0][["x", "y", "z"]].to_numpy()
