@@ -13,16 +13,22 @@ pixels each, every pixel of the blob goes to the nearest part (by distance to
 its pixels): the blobs still cover exactly the pixels above the threshold, only
 grouped by marker. A half-hidden or motion-blurred marker stays one part at that
 level, and one blob.
+
+The shape statistics of a blob that the regions use live here too: its second
+moments, and whether it looks like two merged markers (the ``merged`` flag).
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
 
-from detect.regions import Blobs, blobs_from_pixels
+if TYPE_CHECKING:  # regions imports this module's shape statistics
+    from detect.regions import Blobs
 
-__all__ = ["MIN_ELONGATION", "deblend", "split_candidates"]
+__all__ = ["MIN_ELONGATION", "deblend", "looks_merged", "second_moments", "split_candidates"]
 
 MIN_ELONGATION = 1.3
 """The least elongation (square root of the second moments' eigenvalue ratio) of a blob
@@ -78,6 +84,7 @@ def deblend(blobs: Blobs, min_elongation: float = MIN_ELONGATION, min_part_px: i
         lab[sl] = new
     if not split:
         return blobs
+    from detect.regions import blobs_from_pixels
     # Number the blobs again by their first pixel (raster order), and group their pixels.
     h, w = blobs.image.shape
     flat = blobs.py * w + blobs.px
@@ -118,3 +125,42 @@ def _parts(x: np.ndarray, y: np.ndarray, v: np.ndarray, level: float,
     which = np.zeros(int(near.max()) + 1, np.int64)
     which[near[seeds]] = np.searchsorted(keep, comp[seeds])
     return which[near[y - y0, x - x0]]
+
+
+def second_moments(x, y, lab, area) -> np.ndarray:
+    """Second central moments of each blob's pixel positions (+ 1/12: a pixel's extent), (n, 2, 2)."""
+    n = len(area)
+    if n == 0:
+        return np.zeros((0, 2, 2))
+    a = np.maximum(area, 1).astype(np.float64)
+    xf, yf = x.astype(np.float64), y.astype(np.float64)
+    mx = np.bincount(lab, xf, n) / a
+    my = np.bincount(lab, yf, n) / a
+    # + 1/12: a pixel's own extent.
+    sxx = np.bincount(lab, xf * xf, n) / a - mx * mx + 1 / 12
+    syy = np.bincount(lab, yf * yf, n) / a - my * my + 1 / 12
+    sxy = np.bincount(lab, xf * yf, n) / a - mx * my
+    cov = np.empty((n, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1], cov[:, 1, 0] = sxx, syy, sxy, sxy
+    return cov
+
+
+def looks_merged(x, y, starts, cov, elongation: float = 2.0, solidity: float = 0.88) -> np.ndarray:
+    """Elongated and concave blobs (two markers touching); a half-hidden disc stays convex."""
+    n = len(cov)
+    merged = np.zeros(n, bool)
+    if n == 0:
+        return merged
+    tr = cov[:, 0, 0] + cov[:, 1, 1]
+    half = np.sqrt(0.25 * (cov[:, 0, 0] - cov[:, 1, 1]) ** 2 + cov[:, 0, 1] ** 2)
+    lo, hi = 0.5 * tr - half, 0.5 * tr + half  # eigenvalues of the 2 x 2 covariances
+    cand = np.flatnonzero((hi > elongation**2 * lo) & (np.diff(starts) >= 6))
+    for i in cand:  # few: only the elongated blobs
+        sl = slice(starts[i], starts[i + 1])
+        # Pixel squares' corners: the hull of the blob's area, not of its pixel centres.
+        pts = np.stack([x[sl], y[sl]], 1).astype(np.float32)
+        corners = (pts[:, None, :] + np.array([[-.5, -.5], [.5, -.5], [.5, .5], [-.5, .5]],
+                                              np.float32)[None]).reshape(-1, 2)
+        hull = cv2.convexHull(corners)
+        merged[i] = (starts[i + 1] - starts[i]) / max(cv2.contourArea(hull), 1e-9) < solidity
+    return merged

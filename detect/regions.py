@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from detect import labelling
+from detect.deblend import looks_merged, second_moments
 from detect.errors import DetectionInputError
 from detect.labelling import CONNECTIVITY, LABELLERS, map_args, ranges
 from detect.threshold import Threshold
@@ -35,9 +36,8 @@ __all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "LABELLERS", "MAX_FIT_AREA_PX", 
 log = logging.getLogger(__name__)
 
 DEFAULT_MAX_BLOBS = 5000
-"""Most blobs a frame may have (``max_blobs``): a motion-capture frame holds tens to a few
-hundred markers; thousands of blobs are the threshold lying in the noise, and past this many
-the frame's detection stops (no blobs, a warning) instead of costing seconds to minutes."""
+"""Most blobs a frame may have (``max_blobs``): thousands are a threshold in the noise, not
+markers; past this many the frame gets no blob and a warning, not minutes of work."""
 MAX_GROUP_WINDOW_PX = 1 << 20
 """Most window pixels of one group of stacked windows (:meth:`Blobs.window_groups`): with
 the model fits' arrays (about 150 bytes a window pixel) a group then takes at most about
@@ -434,8 +434,8 @@ def blobs_from_pixels(image: np.ndarray, threshold: Threshold, x: np.ndarray, y:
         peak = np.zeros(0)
     bbox = np.stack([x0, y0, x1, y1], axis=1).astype(np.int64)
     border = (x0 == 0) | (y0 == 0) | (x1 == w - 1) | (y1 == h - 1)
-    cov = _second_moments(x, y, lab, area)
-    merged = _looks_merged(x, y, starts, cov)
+    cov = second_moments(x, y, lab, area)
+    merged = looks_merged(x, y, starts, cov)
     return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y, value=value,
                  area=area, bbox=bbox, peak=peak, border=border, merged=merged, cov=cov)
 
@@ -494,45 +494,7 @@ def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: 
     cov[:, 0, 0] = stats[:, 8] / a - mx * mx + 1 / 12     # + 1/12: a pixel's own extent
     cov[:, 1, 1] = stats[:, 9] / a - my * my + 1 / 12
     cov[:, 0, 1] = cov[:, 1, 0] = stats[:, 10] / a - mx * my
-    merged = _looks_merged(x, y, starts, cov)
+    merged = looks_merged(x, y, starts, cov)
     return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y,
                  value=image[y, x].astype(np.float64), area=area, bbox=bbox, peak=stats[:, 5].copy(),
                  border=border, merged=merged, cov=cov)
-
-
-def _second_moments(x, y, lab, area) -> np.ndarray:
-    n = len(area)
-    if n == 0:
-        return np.zeros((0, 2, 2))
-    a = np.maximum(area, 1).astype(np.float64)
-    xf, yf = x.astype(np.float64), y.astype(np.float64)
-    mx = np.bincount(lab, xf, n) / a
-    my = np.bincount(lab, yf, n) / a
-    # + 1/12: a pixel's own extent.
-    sxx = np.bincount(lab, xf * xf, n) / a - mx * mx + 1 / 12
-    syy = np.bincount(lab, yf * yf, n) / a - my * my + 1 / 12
-    sxy = np.bincount(lab, xf * yf, n) / a - mx * my
-    cov = np.empty((n, 2, 2))
-    cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1], cov[:, 1, 0] = sxx, syy, sxy, sxy
-    return cov
-
-
-def _looks_merged(x, y, starts, cov, elongation: float = 2.0, solidity: float = 0.88) -> np.ndarray:
-    """Elongated and concave blobs (two markers touching); a half-hidden disc stays convex."""
-    n = len(cov)
-    merged = np.zeros(n, bool)
-    if n == 0:
-        return merged
-    tr = cov[:, 0, 0] + cov[:, 1, 1]
-    half = np.sqrt(0.25 * (cov[:, 0, 0] - cov[:, 1, 1]) ** 2 + cov[:, 0, 1] ** 2)
-    lo, hi = 0.5 * tr - half, 0.5 * tr + half  # eigenvalues of the 2 x 2 covariances
-    cand = np.flatnonzero((hi > elongation**2 * lo) & (np.diff(starts) >= 6))
-    for i in cand:  # few: only the elongated blobs
-        sl = slice(starts[i], starts[i + 1])
-        # Pixel squares' corners: the hull of the blob's area, not of its pixel centres.
-        pts = np.stack([x[sl], y[sl]], 1).astype(np.float32)
-        corners = (pts[:, None, :] + np.array([[-.5, -.5], [.5, -.5], [.5, .5], [-.5, .5]],
-                                              np.float32)[None]).reshape(-1, 2)
-        hull = cv2.convexHull(corners)
-        merged[i] = (starts[i + 1] - starts[i]) / max(cv2.contourArea(hull), 1e-9) < solidity
-    return merged
