@@ -6,8 +6,8 @@ threshold and the region rules. The run config's ``[detect]`` table is
 generated from it.
 
 >>> opts = DetectOptions(estimator="gaussian", threshold=40.0)
->>> opts.kwargs()["threshold"], opts.kwargs()["max_area"]
-(40.0, None)
+>>> opts.kwargs()["threshold"], opts.kwargs()["max_area"], DetectOptions().threshold
+(40.0, None, 'noise')
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from detect.regions import DEFAULT_MAX_BLOBS
+from detect.threshold import DEFAULT_THRESHOLD
 from mocap.options import OptionError, option, validate
 
 __all__ = ["DetectOptions"]
@@ -31,11 +33,13 @@ class DetectOptions:
     """
 
     estimator: str = option("grey_com_bg", "centre estimator (one of detect.ESTIMATORS)")
-    threshold: str | float = option("iterative", "threshold method (see detect.THRESHOLDS) or a "
-                                    "fixed value in DN")
+    threshold: str | float = option(DEFAULT_THRESHOLD, "threshold: 'noise' (background + k noise per "
+                                    "tile), 'iterative' (the study's), 'otsu', or a fixed value in DN")
     connectivity: int = option(8, "pixel neighbourhood of a region: 4, 6 or 8", choices=(4, 6, 8))
     min_area_px: int = option(1, "smallest blob kept, pixels", ge=1)
     max_area_px: int = option(0, "largest blob kept, pixels; 0 = no limit", ge=0)
+    max_blobs: int = option(DEFAULT_MAX_BLOBS, "blobs an image may have; past it the image gives none "
+                            "and a warning (a flooded or dark frame)", ge=1)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -48,11 +52,11 @@ class DetectOptions:
         if isinstance(self.threshold, str) and self.threshold not in methods:
             raise OptionError("threshold", f"must be one of {', '.join(methods)} or a number of DN, "
                               f"got {self.threshold!r}")
-        if not isinstance(self.threshold, str) and not self.threshold >= 0:
-            raise OptionError("threshold", f"must be a non-negative number of DN, got {self.threshold!r}")
+        if not isinstance(self.threshold, str) and not 0 <= self.threshold < 65535:
+            raise OptionError("threshold", f"must be a number of DN in [0, 65535), got {self.threshold!r}")
 
     def kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :func:`detect.detect_markers` and :func:`detect.batch.detect_take`."""
         return {"estimator": self.estimator, "threshold": self.threshold,
                 "connectivity": self.connectivity, "min_area": self.min_area_px,
-                "max_area": self.max_area_px or None}
+                "max_area": self.max_area_px or None, "max_blobs": self.max_blobs}

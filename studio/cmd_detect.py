@@ -54,6 +54,6 @@ def register(sub) -> None:
     t.add_argument("--estimator", default=None, choices=ESTIMATORS,
                    help="centre estimator (default: the config's, grey_com_bg)")
     t.add_argument("--threshold", default=None, type=threshold_value,
-                   help="threshold method (iterative, otsu) or a fixed value in DN (default: the config's)")
+                   help="noise, iterative, otsu, or a fixed value in DN (default: the config's, noise)")
     add_common(t)
     t.set_defaults(func=cmd_detect)

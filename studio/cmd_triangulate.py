@@ -87,7 +87,7 @@ def register(sub) -> None:
     t.add_argument("--estimator", default=None, choices=ESTIMATORS,
                    help="centre estimator (default: the config's)")
     t.add_argument("--threshold", default=None, type=threshold_value,
-                   help="threshold method or a fixed value in DN (default: the config's)")
+                   help="noise, iterative, otsu, or a fixed value in DN (default: the config's, noise)")
     t.add_argument("--fps", type=positive_float, default=None, help="frame rate, Hz (default the take's)")
     t.add_argument("--marker-radius-mm", type=positive_float, default=None, dest="marker_radius_mm",
                    help="marker radius, mm, for the eccentricity correction and the taped-sphere fit "
