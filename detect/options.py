@@ -52,8 +52,9 @@ class DetectOptions:
         if isinstance(self.threshold, str) and self.threshold not in methods:
             raise OptionError("threshold", f"must be one of {', '.join(methods)} or a number of DN, "
                               f"got {self.threshold!r}")
-        if not isinstance(self.threshold, str) and not 0 <= self.threshold < 65535:
-            raise OptionError("threshold", f"must be a number of DN in [0, 65535), got {self.threshold!r}")
+        if not isinstance(self.threshold, str) and not 0 <= self.threshold <= 65535:
+            raise OptionError("threshold", f"must be a number of DN in [0, 65535], got {self.threshold!r} "
+                              "(an image's own range is checked when it is detected)")
 
     def kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :func:`detect.detect_markers` and :func:`detect.batch.detect_take`."""
