@@ -48,6 +48,7 @@ import pandas as pd  # noqa: E402
 
 from calib import Rig  # noqa: E402
 from datasets.rigs import default_studio  # noqa: E402
+from detect.threshold import DEFAULT_THRESHOLD  # noqa: E402
 from triangulate import (  # noqa: E402
     ReconstructOptions,
     blob_ids,
@@ -330,7 +331,7 @@ def bar_table(n_frames: int) -> str:
             pts = rec.points
             if name == sphere:
                 t0 = time.perf_counter()
-                pts = fit_taped_spheres(RIG, take.image, d, rec, radius)
+                pts = fit_taped_spheres(RIG, take.image, d, rec, radius, threshold=DEFAULT_THRESHOLD)
                 fit_s.append((time.perf_counter() - t0, int(pts.sphere_fit.sum())))
             mk, dist = _nearest_truth(pts, t3)
             pts = pts.assign(marker=mk, err=dist)

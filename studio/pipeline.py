@@ -261,7 +261,8 @@ def taped_sphere_stage(rig: Rig, images: Callable[[str, int], np.ndarray], detec
 
     kw = config.detect.options().kwargs()
     pts = fit_taped_spheres(rig, images, detections, reconstruction, config.wand.marker_diameter_m / 2,
-                            connectivity=kw["connectivity"], min_area=kw["min_area"], max_area=kw["max_area"])
+                            threshold=kw["threshold"], connectivity=kw["connectivity"],
+                            min_area=kw["min_area"], max_area=kw["max_area"], max_blobs=kw["max_blobs"])
     return Stage3D(reconstruction, pts, int(pts["sphere_fit"].sum()))
 
 

@@ -366,8 +366,9 @@ def _blob_of_row(blobs, x: float, y: float, area: int) -> int:
 def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detections: pd.DataFrame,
                       reconstruction: Reconstruction, radius_m: float, *, select: np.ndarray | None = None,
                       cap_cos: float = 0.0, supersample: int = 5, psf_sigma_px: float = 0.6,
-                      limb_exponent: float = 1.0, pad: int = 3, connectivity: int = 8, min_area: int = 1,
-                      max_area: int | None = None) -> pd.DataFrame:
+                      limb_exponent: float = 1.0, pad: int = 3, threshold: str | float | None = None,
+                      connectivity: int = 8, min_area: int = 1, max_area: int | None = None,
+                      max_blobs: int | None = None) -> pd.DataFrame:
     """Move taped markers' points to the centre of the sphere that best explains all their views.
 
     Parameters
@@ -395,8 +396,13 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
         The model (see :func:`fit_sphere_views`).
     supersample, psf_sigma_px, pad
         Rays per pixel per axis, the lens blur (px), the window margin (px).
-    connectivity, min_area, max_area
-        As the detection was made (its blobs are found again, at its threshold).
+    threshold : str or float, optional
+        The threshold the detection used (a method such as ``"noise"``, or a
+        level in DN): each view's image is thresholded again so, and its blob
+        found by centre and area. Default: each row's own ``threshold`` level
+        (exact for a threshold that is one level per image).
+    connectivity, min_area, max_area, max_blobs
+        As the detection was made.
 
     Returns
     -------
@@ -455,11 +461,13 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
         for ci, r in enumerate(rows[p]):
             if r < 0:
                 continue
-            key = ((int(frame[r]), camera[r]), float(det_level[r]))
+            level = float(det_level[r]) if threshold is None else threshold
+            key = ((int(frame[r]), camera[r]), level)
             if key not in blob_cache:
-                blob_cache[key] = detect_blobs(images(key[0][1], key[0][0]), threshold=key[1],
+                kw = {} if max_blobs is None else {"max_blobs": max_blobs}
+                blob_cache[key] = detect_blobs(images(key[0][1], key[0][0]), threshold=level,
                                                connectivity=connectivity, min_area=min_area,
-                                               max_area=max_area)
+                                               max_area=max_area, **kw)
             blobs = blob_cache[key]
             k = _blob_of_row(blobs, *det_xy[r], int(det_area[r]))
             if k < 0:

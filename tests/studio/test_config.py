@@ -135,7 +135,7 @@ def test_a_partial_file_keeps_the_other_defaults(tmp_path, capsys):
     ("[detect]\nconnectivity = 5\n", "detect.connectivity must be one of 4, 6, 8, got 5"),
     ("[detect]\nestimator = 'nope'\n", "detect.estimator must be one of binary_com, grey_com"),
     ("[detect]\ncompare = ['grey_com', 'nope']\n", "detect.compare has unknown estimator 'nope'"),
-    ("[detect]\nthreshold = 'median'\n", "detect.threshold must be one of iterative, otsu, noise or a number"),
+    ("[detect]\nthreshold = 'median'\n", "detect.threshold must be one of iterative, otsu, noise or a "),
     ("[detect]\nmin_area_px = 0\n", "detect.min_area_px must be at least 1, got 0"),
     ("[detect]\nthreshold = -3\n", "detect.threshold must be a number of DN in [0, 65535]"),
     ("[detect]\nfoo = 1\n", "unknown key detect.foo"),

@@ -10,6 +10,7 @@ from datasets.render import render_signal
 from datasets.simulate import simulated_take
 from detect import detect_markers
 from detect.batch import detect_take
+from detect.threshold import DEFAULT_THRESHOLD
 from eval.points3d import match_points
 from triangulate import reconstruct, rig_arrays
 from triangulate.linear import TriangulationInputError
@@ -67,7 +68,8 @@ def test_noise_free_taped_markers_are_found_at_the_sphere_centre():
     images = lambda c, f: _clean_image(take, c, f)  # noqa: E731
     det, rec = _points(take, [3, 4], images)
     pts = rec.points
-    fitted = fit_taped_spheres(take.rig, images, det, rec, float(take.truth3d.radius_m.iloc[0]))
+    fitted = fit_taped_spheres(take.rig, images, det, rec, float(take.truth3d.radius_m.iloc[0]),
+                               threshold=DEFAULT_THRESHOLD)  # the detection's, found again
     t3 = take.truth3d[take.truth3d.frame.isin([3, 4])]
     m = match_points(fitted, t3)
     taped = m[m.taped.astype(bool)]
@@ -86,7 +88,8 @@ def test_noisy_taped_markers_come_within_one_and_a_half_times_the_bare_ones():
     det = detect_take(take, "two_hypothesis", frames=[3, 4, 5])
     rec = reconstruct(take.rig, det)
     pts = rec.points
-    fitted = fit_taped_spheres(take.rig, take.image, det, rec, float(take.truth3d.radius_m.iloc[0]))
+    fitted = fit_taped_spheres(take.rig, take.image, det, rec, float(take.truth3d.radius_m.iloc[0]),
+                               threshold=DEFAULT_THRESHOLD)
     t3 = take.truth3d[take.truth3d.frame.isin([3, 4, 5])]
     m = match_points(fitted, t3)
     taped = m.taped.astype(bool).to_numpy()
@@ -120,6 +123,7 @@ def test_untaped_markers_fit_as_whole_spheres():
     take = _take()
     images = lambda c, f: _clean_image(take, c, f)  # noqa: E731
     det, pts = _points(take, [3], images)
-    out = fit_taped_spheres(take.rig, images, det, pts, 0.0125, select=np.ones(len(pts), bool))
+    out = fit_taped_spheres(take.rig, images, det, pts, 0.0125, select=np.ones(len(pts), bool),
+                            threshold=DEFAULT_THRESHOLD)
     m = match_points(out, take.truth3d[take.truth3d.frame == 3])
     assert out.sphere_fit.all() and m.error_mm.max() < 0.025
