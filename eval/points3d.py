@@ -22,7 +22,8 @@ from scipy.optimize import linear_sum_assignment
 
 from mocap.errors import MocapError
 
-__all__ = ["PointErrors", "PointsInputError", "cameras_seeing", "match_points", "summarise_points"]
+__all__ = ["PointErrors", "PointsInputError", "cameras_seeing", "ghost_rows", "match_points",
+           "summarise_points"]
 
 
 class PointsInputError(MocapError):
@@ -48,9 +49,8 @@ def match_points(points: pd.DataFrame, truth3d: pd.DataFrame, max_distance_m: fl
         One row per true marker and frame (the truth's columns, with ``x``,
         ``y``, ``z`` renamed ``x_true`` ...), then ``point_row`` (the row
         position in ``points`` of its point, -1 if missed) and the error
-        ``dx_mm``, ``dy_mm``, ``dz_mm``, ``error_mm`` (NaN if missed).
-        ``attrs["ghosts"]`` holds the row positions of points matched to no
-        marker.
+        ``dx_mm``, ``dy_mm``, ``dz_mm``, ``error_mm`` (NaN if missed). The
+        points matched to no marker (ghosts) are those :func:`ghost_rows` gives.
     """
     if not max_distance_m > 0:
         raise PointsInputError(f"max_distance_m must be positive, got {max_distance_m!r}")
@@ -64,7 +64,6 @@ def match_points(points: pd.DataFrame, truth3d: pd.DataFrame, max_distance_m: fl
     err = np.full((len(truth), 3), np.nan)
     p_xyz = points[["x", "y", "z"]].to_numpy(np.float64)
     t_xyz = truth[["x_true", "y_true", "z_true"]].to_numpy(np.float64)
-    used = np.zeros(len(points), bool)
     t_groups = truth.groupby("frame", sort=False).indices
     for frame, prow in points.groupby("frame", sort=False).indices.items():
         trow = t_groups.get(frame)
@@ -75,14 +74,32 @@ def match_points(points: pd.DataFrame, truth3d: pd.DataFrame, max_distance_m: fl
         r, c = linear_sum_assignment(d)
         ok = d[r, c] <= max_distance_m
         row_of[trow[c[ok]]] = prow[r[ok]]
-        used[prow[r[ok]]] = True
         err[trow[c[ok]]] = p_xyz[prow[r[ok]]] - t_xyz[trow[c[ok]]]
     out = truth.copy()
     out["point_row"] = row_of
     out["dx_mm"], out["dy_mm"], out["dz_mm"] = (1e3 * err).T
     out["error_mm"] = 1e3 * np.linalg.norm(err, axis=1)
-    out.attrs["ghosts"] = np.flatnonzero(~used)
     return out
+
+
+def ghost_rows(matched: pd.DataFrame, n_points: int) -> np.ndarray:
+    """Row positions of the points that :func:`match_points` matched to no marker (ghosts).
+
+    Parameters
+    ----------
+    matched : DataFrame
+        :func:`match_points` output.
+    n_points : int
+        Rows of the points table it was given.
+
+    Returns
+    -------
+    (n_ghosts,) int64 ndarray
+    """
+    used = np.zeros(n_points, bool)
+    rows = matched["point_row"].to_numpy(np.int64)
+    used[rows[rows >= 0]] = True
+    return np.flatnonzero(~used)
 
 
 def cameras_seeing(matched2d: pd.DataFrame) -> pd.DataFrame:
@@ -160,7 +177,7 @@ def summarise_points(matched: pd.DataFrame, seeing: pd.DataFrame | None, n_point
     found = m["point_row"] >= 0
     e = m.loc[found, "error_mm"].to_numpy()
     e3 = e if seeing is None else m.loc[found & (m["n_cams_detected"] >= 3), "error_mm"].to_numpy()
-    n_ghost = len(matched.attrs.get("ghosts", ()))
+    n_ghost = len(ghost_rows(matched, n_points))
 
     def rms(v):
         return float(np.sqrt(np.mean(v**2))) if len(v) else np.nan

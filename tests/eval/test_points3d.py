@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from eval.points3d import cameras_seeing, match_points, summarise_points
+from eval.points3d import cameras_seeing, ghost_rows, match_points, summarise_points
 
 
 def _truth(n_frames=3, n_markers=5, seed=0):
@@ -25,8 +25,8 @@ def test_errors_misses_and_ghosts_are_counted():
     m = match_points(pts, truth)
     assert (m.point_row < 0).sum() == 2
     assert set(m.index[m.point_row < 0]) == set(missed)
-    assert len(m.attrs["ghosts"]) == 1
-    assert pts.iloc[m.attrs["ghosts"][0]].x == 5.0
+    ghosts = ghost_rows(m, len(pts))
+    assert len(ghosts) == 1 and pts.iloc[ghosts[0]].x == 5.0
     found = m[m.point_row >= 0]
     back = pts.iloc[found.point_row.to_numpy()]
     np.testing.assert_allclose(found.dx_mm, 1e3 * (back.x.to_numpy() - found.x_true.to_numpy()))
