@@ -170,11 +170,13 @@ def speed_table(repeat: int) -> str:
         rows.append((f"`{est}`", "fixed", timeit(lambda e=est: detect_markers(img, e, threshold=thr),
                                                  repeat), n))
         if est in ("grey_com", "grey_com_bg", "ellipse", "two_hypothesis"):
-            rows.append((f"`{est}`", "iterative",
-                         timeit(lambda e=est: detect_markers(img, e), repeat), n))
+            for method in ("iterative", "noise"):
+                rows.append((f"`{est}`", method,
+                             timeit(lambda e=est, m=method: detect_markers(img, e, threshold=m), repeat),
+                             len(detect_markers(img, est, threshold=method))))
     if regions._scan is not None:
         for est in ("grey_com", "ellipse", "two_hypothesis"):
-            rows.append((f"`{est}`, numpy path (kernel off)", "iterative",
+            rows.append((f"`{est}`, numpy path (kernel off)", "noise",
                          _without_kernel(lambda e=est: timeit(lambda: detect_markers(img, e), repeat)),
                          len(detect_markers(img, est))))
     det = blob_detector(thr)
