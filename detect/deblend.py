@@ -28,7 +28,7 @@ import numpy as np
 if TYPE_CHECKING:  # regions imports this module's shape statistics
     from detect.regions import Blobs
 
-__all__ = ["MIN_ELONGATION", "deblend", "looks_merged", "second_moments", "split_candidates"]
+__all__ = ["MIN_ELONGATION", "deblend_pixels", "looks_merged", "second_moments", "split_candidates"]
 
 MIN_ELONGATION = 1.3
 """The least elongation (square root of the second moments' eigenvalue ratio) of a blob
@@ -47,7 +47,8 @@ def split_candidates(blobs: Blobs, min_elongation: float = MIN_ELONGATION,
     return np.flatnonzero(elongated & (blobs.area >= min_area))
 
 
-def deblend(blobs: Blobs, min_elongation: float = MIN_ELONGATION, min_part_px: int = 3) -> Blobs:
+def deblend_pixels(blobs: Blobs, min_elongation: float = MIN_ELONGATION, min_part_px: int = 3
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
     """Split the blobs that are two (or more) markers (see the module's notes).
 
     Parameters
@@ -60,14 +61,16 @@ def deblend(blobs: Blobs, min_elongation: float = MIN_ELONGATION, min_part_px: i
 
     Returns
     -------
-    Blobs
-        The same pixels; a split blob's pixels in two or more blobs, all
-        numbered again in raster order of their first pixel. ``blobs`` itself
-        when nothing was split.
+    tuple or None
+        ``(px, py, label, n)``: the same pixels, (m,) int each, grouped by their
+        new blob ``label`` (0 .. n-1, numbered again in raster order of each
+        blob's first pixel: a split blob's pixels in two or more blobs), for
+        :func:`detect.regions.blobs_from_pixels`; None when nothing was split
+        (:func:`detect.regions.deblend_blobs` makes the blobs).
     """
     cand = split_candidates(blobs, min_elongation, 2 * min_part_px + 2)
     if len(cand) == 0:
-        return blobs
+        return None
     lab = blobs.blob_of.copy()
     next_label = blobs.n
     split = False
@@ -83,8 +86,7 @@ def deblend(blobs: Blobs, min_elongation: float = MIN_ELONGATION, min_part_px: i
         next_label += int(parts.max())
         lab[sl] = new
     if not split:
-        return blobs
-    from detect.regions import blobs_from_pixels
+        return None
     # Number the blobs again by their first pixel (raster order), and group their pixels.
     h, w = blobs.image.shape
     flat = blobs.py * w + blobs.px
@@ -94,8 +96,7 @@ def deblend(blobs: Blobs, min_elongation: float = MIN_ELONGATION, min_part_px: i
     rank[np.argsort(first, kind="stable")] = np.arange(next_label)
     lab = rank[lab]
     order = np.lexsort((flat, lab))
-    return blobs_from_pixels(blobs.image, blobs.threshold, blobs.px[order], blobs.py[order],
-                             lab[order], next_label)
+    return blobs.px[order], blobs.py[order], lab[order], next_label
 
 
 def _parts(x: np.ndarray, y: np.ndarray, v: np.ndarray, level: float,

@@ -84,7 +84,7 @@ from statistics import NormalDist
 import numpy as np
 
 from detect.errors import DetectionInputError
-from detect.threshold import Threshold, check_image
+from detect.level import Threshold, check_image
 
 try:  # the compiled tile statistics; a numpy loop over the tiles stands in without it
     from detect import _scan

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from detect import labelling
-from detect.deblend import looks_merged, second_moments
+from detect.deblend import deblend_pixels, looks_merged, second_moments
 from detect.errors import DetectionInputError
 from detect.labelling import CONNECTIVITY, LABELLERS, map_args, ranges
 from detect.threshold import Threshold
@@ -371,10 +371,21 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
     """
     blobs = _find_blobs(image, threshold, connectivity, min_area, max_area, labeller, max_blobs, where)
     if (threshold.method == "noise" if deblend is None else deblend) and blobs.n:
-        from detect.deblend import deblend as split
-
-        blobs = split(blobs)
+        blobs = deblend_blobs(blobs)
     return blobs
+
+
+def deblend_blobs(blobs: Blobs, **options) -> Blobs:
+    """The blobs with those that fall apart half-way up to their peak split (:mod:`detect.deblend`).
+
+    Returns ``blobs`` itself when none is split; ``options`` as
+    :func:`detect.deblend.deblend_pixels`.
+    """
+    cut = deblend_pixels(blobs, **options)
+    if cut is None:
+        return blobs
+    px, py, lab, n = cut
+    return blobs_from_pixels(blobs.image, blobs.threshold, px, py, lab, n)
 
 
 def _find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int, min_area: int,

@@ -4,7 +4,8 @@ import numpy as np
 
 from datasets.sensor import Sensor
 from detect import compute_threshold, detect_blobs, detect_markers
-from detect.deblend import deblend, split_candidates
+from detect.deblend import split_candidates
+from detect.regions import deblend_blobs as deblend
 from detect.regions import find_blobs
 
 
