@@ -111,10 +111,14 @@ def test_triangulate_a_rendered_take(rendered, tmp_path, capsys):
     det = read_table(tmp_path / "det.parquet")
     obs = read_table(tmp_path / "obs.parquet")
     truth = rendered.truth3d
-    for f, g in pts[~pts["filled"]].groupby("frame"):
+    tracked = pts[~pts["filled"] & (pts["track"] >= 0)]
+    for f, g in tracked.groupby("frame"):
         t = truth[truth["frame"] == f][["x", "y", "z"]].to_numpy()
         dist = np.linalg.norm(g[["x", "y", "z"]].to_numpy()[:, None] - t[None], axis=2)
         assert len(g) == 3 and dist.min(axis=1).max() < 2e-3  # the wand's three markers
+    # Untracked points are few (the noise threshold sees the simulator's faint reflections: a
+    # two-view point of them in one frame here, which no track takes).
+    assert (pts["track"] < 0).sum() <= 2
     # The observations name the blobs of the detections written beside, by blob_id.
     assert list(obs.columns) == OBSERVATION_COLUMNS and det["blob_id"].is_unique
     used = det.set_index("blob_id").loc[obs["blob_id"]]

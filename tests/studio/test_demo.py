@@ -15,7 +15,7 @@ def demo(tmp_path_factory):
     # One process: a pool is slower than one on takes this small. The smallest calibration take
     # that calibrates; the bar compared with two estimators only (grey_com_bg, two_hypothesis);
     # a recording without the images (they are tested in test_recording.py).
-    plan = DemoPlan(calibration_frames=200, bar_frames=3, walk_frames=6, workers=1)
+    plan = DemoPlan(calibration_frames=300, bar_frames=3, walk_frames=6, workers=1)
     config = RunConfig.from_dict({"detect": {"compare": ["two_hypothesis"]},
                                   "recording": {"images": False}})
     return run_demo(out, plan, config, say=lambda s: None)
