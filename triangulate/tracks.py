@@ -58,7 +58,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _XYZ = ["x", "y", "z"]
-_REFUSED = 1e6  # assignment cost of a pair outside its gate (finite: scipy needs a feasible matrix)
+_ACC_DECAY = 0.8  # a track's acceleration estimate: the largest recent one, decaying by this a frame
 
 
 class TrackingError(MocapError):
@@ -72,14 +72,27 @@ class TrackerConfig:
     Attributes
     ----------
     gate_m : float
-        Distance from the prediction always accepted, metres: covers the
-        reconstruction noise (about 1 mm) and small glitches.
+        Distance from the prediction always accepted a frame since the track
+        was last seen, metres: the reconstruction noise (0.1 to 1 mm) of a
+        velocity extrapolated from two noisy points, and small glitches.
     accel_max_mps2 : float
-        Largest sustained acceleration of a marker, m/s^2: on the real
-        Qualisys walk, constant-velocity extrapolation over 25 to 100 ms
-        misses by up to what 60 to 200 m/s^2 would give (99th percentile
-        40 to 70). The gate of a track ``k`` frames after it was last seen
-        is ``gate_m * k + accel_max_mps2 * (k dt)**2 / 2``.
+        Largest acceleration a gate allows for, m/s^2 (the real Qualisys walk:
+        constant-velocity extrapolation misses by up to what 60 to 200 m/s^2
+        would give); also the gate of a track that has no measured
+        acceleration yet.
+    accel_gain : float
+        A track's gate allows for this many times its own measured
+        acceleration (the largest recent one), between ``accel_min_mps2`` and
+        ``accel_max_mps2``.
+    accel_min_mps2 : float
+        Least acceleration a gate allows for, m/s^2.
+    spacing_fraction : float
+        A gate is never wider than this fraction of the distance from the
+        track's prediction to the nearest other track's, nor a point taken
+        farther than this fraction of its distance to the nearest other point
+        of its frame: at 0.5 a track and a point can pair only when each is
+        the other's nearest, so a track whose marker vanished cannot take a
+        neighbour's point.
     max_gate_m : float
         Largest gate, metres, however long a track has been lost.
     speed_max_mps : float
@@ -92,25 +105,47 @@ class TrackerConfig:
         (spurious points, ghosts).
     max_gap : int
         Longest run of missing frames :func:`fill_gaps` fills, frames.
+    max_fill_error_m : float
+        Largest predicted error of a filled position, metres: a gap is filled
+        only where the constant-velocity extrapolations from its two sides
+        (velocities fitted on ``fill_context`` frames) stay within twice this
+        of each other over the gap and its two ends.
     fill : {"spline", "linear"}
         Interpolation of a gap: a cubic spline through up to ``fill_context``
         measured frames on each side, or a straight line.
     fill_context : int
         Measured frames used on each side of a gap by the spline.
+
+    Notes
+    -----
+    The gate of a track ``k`` frames after it was last seen is
+    ``gate_m * k + a * (k dt)**2 / 2`` with ``a`` its allowed acceleration,
+    capped by ``max_gate_m`` and by ``spacing_fraction``.
     """
 
-    gate_m: float = option(0.02, "distance from the prediction always accepted, metres", gt=0.0)
-    accel_max_mps2: float = option(100.0, "largest sustained acceleration of a marker, m/s^2", gt=0.0)
+    gate_m: float = option(0.015, "distance from the prediction always accepted a frame, metres",
+                           gt=0.0)
+    accel_max_mps2: float = option(100.0, "largest acceleration a gate allows for, m/s^2", gt=0.0)
+    accel_gain: float = option(3.0, "gate acceleration as a multiple of the track's measured one",
+                               gt=0.0)
+    accel_min_mps2: float = option(20.0, "least acceleration a gate allows for, m/s^2", ge=0.0)
+    spacing_fraction: float = option(0.5, "largest gate as a fraction of the distance to the "
+                                     "nearest other track or point", gt=0.0, le=1.0)
     max_gate_m: float = option(0.15, "largest gate however long a track was lost, metres", gt=0.0)
     speed_max_mps: float = option(8.0, "largest speed of a marker, m/s", gt=0.0)
     max_missed: int = option(10, "frames a track may go unseen and still take a point", ge=0)
     min_length: int = option(3, "tracks with fewer measured points are dropped (track -1)", ge=0)
     max_gap: int = option(10, "longest gap filled by interpolation, frames", ge=0)
+    max_fill_error_m: float = option(0.005, "largest predicted error of a filled position, metres",
+                                     gt=0.0)
     fill: str = option("spline", "gap interpolation: 'spline' or 'linear'", choices=("spline", "linear"))
     fill_context: int = option(4, "measured frames each side of a gap for the spline", ge=1)
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.accel_min_mps2 > self.accel_max_mps2:
+            raise TrackingError(f"accel_min_mps2 ({self.accel_min_mps2}) must not exceed "
+                                f"accel_max_mps2 ({self.accel_max_mps2})")
 
 
 # ---------------------------------------------------------------------- input checks
@@ -125,12 +160,14 @@ def _rate(rate_hz: float) -> float:
 
 # ---------------------------------------------------------------------- linking
 class _Tracks:
-    """Growing state of all tracks: last position, velocity (m/frame), last frame, count."""
+    """Growing state of all tracks: last position, velocity (m/frame), acceleration
+    magnitude (m/frame^2, a decaying maximum), last frame, count."""
 
     def __init__(self, capacity: int = 64) -> None:
         self.n = 0
         self.pos = np.zeros((capacity, 3))
         self.vel = np.zeros((capacity, 3))
+        self.acc = np.zeros(capacity)
         self.last = np.zeros(capacity, dtype=np.int64)
         self.count = np.zeros(capacity, dtype=np.int64)
 
@@ -138,44 +175,89 @@ class _Tracks:
         first, need = self.n, self.n + len(p)
         if need > len(self.last):  # grow by doubling: amortised O(1) a track
             cap = max(need, 2 * len(self.last))
-            for name in ("pos", "vel", "last", "count"):
+            for name in ("pos", "vel", "acc", "last", "count"):
                 old = getattr(self, name)
                 new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
                 new[:first] = old[:first]
                 setattr(self, name, new)
         self.pos[first:need] = p
         self.vel[first:need] = 0.0
+        self.acc[first:need] = 0.0
         self.last[first:need] = frame
         self.count[first:need] = 1
         self.n = need
         return np.arange(first, need)
 
     def update(self, ids: np.ndarray, p: np.ndarray, frame: int) -> None:
-        k = (frame - self.last[ids])[:, None]
-        self.vel[ids] = (p - self.pos[ids]) / k
+        k = (frame - self.last[ids]).astype(np.float64)
+        vel = (p - self.pos[ids]) / k[:, None]
+        had_vel = self.count[ids] >= 2
+        acc = np.linalg.norm(vel - self.vel[ids], axis=1) / k
+        self.acc[ids] = np.where(had_vel, np.maximum(acc, _ACC_DECAY * self.acc[ids]), 0.0)
+        self.vel[ids] = vel
         self.pos[ids] = p
         self.last[ids] = frame
         self.count[ids] += 1
 
 
-def _assign(pred: np.ndarray, gate: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Gated optimal assignment of tracks (predictions (T, 3), gates (T,)) to points (N, 3).
+def _assign(pred: np.ndarray, gate: np.ndarray, p: np.ndarray, point_cap: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Gated assignment of tracks (predictions (T, 3) m, gates (T,) m) to points (N, 3) m.
 
-    Returns matched track indices and point indices (both into the arguments).
+    A pair is allowed when the point lies within the track's gate and within
+    ``point_cap`` (N,) m of the prediction. Nothing is forced: among the allowed
+    pairs the assignment minimises the sum of ``(d / gate)**2`` over the pairs
+    made plus 1/2 for every track left unmatched and 1/2 for every point left
+    free (so a pair inside its gate is always worth making unless it takes a
+    better pair's track or point). Returns matched track indices and point
+    indices (both into the arguments).
     """
     if len(pred) == 0 or len(p) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     d2 = np.sum((pred[:, None, :] - p[None, :, :]) ** 2, axis=2)
-    near = d2 <= (gate * gate)[:, None]
+    lim = np.minimum(gate[:, None], point_cap[None, :])
+    near = d2 <= lim * lim
     per_track, per_point = near.sum(axis=1), near.sum(axis=0)
-    if per_track.max() <= 1 and per_point.max() <= 1:  # no conflict: the gate decides alone
-        return np.nonzero(near)
-    rows, cols = np.flatnonzero(per_track), np.flatnonzero(per_point)
+    lone = near & (per_track[:, None] == 1) & (per_point[None, :] == 1)
+    ti, pi = np.nonzero(lone)  # pairs no other pair competes with: the gate decides alone
+    rival = near & ~lone  # rows and columns of competing pairs (a closed block)
+    rows, cols = np.flatnonzero(rival.any(axis=1)), np.flatnonzero(rival.any(axis=0))
+    if len(rows) == 0:
+        return ti, pi
+    t, n = len(rows), len(cols)
     sub_near = near[np.ix_(rows, cols)]
-    sub = np.where(sub_near, np.sqrt(d2[np.ix_(rows, cols)]) / gate[rows, None], _REFUSED)
-    r, c = linear_sum_assignment(sub)
-    ok = sub_near[r, c]
-    return rows[r[ok]], cols[c[ok]]
+    big = 1e9
+    cost = np.full((t + n, n + t), big)
+    cost[:t, :n] = np.where(sub_near, d2[np.ix_(rows, cols)] / (gate[rows, None] ** 2), big)
+    cost[np.arange(t), n + np.arange(t)] = 0.5  # track left unmatched
+    cost[t + np.arange(n), np.arange(n)] = 0.5  # point left free
+    cost[t:, n:] = 0.0
+    r, c = linear_sum_assignment(cost)
+    ok = (r < t) & (c < n)
+    ok[ok] = sub_near[r[ok], c[ok]]
+    return np.r_[ti, rows[r[ok]]], np.r_[pi, cols[c[ok]]]
+
+
+def _nearest_other(a: np.ndarray) -> np.ndarray:
+    """(n,) distance from each row of ``a`` (n, 3) to the nearest other row, inf if alone."""
+    if len(a) < 2:
+        return np.full(len(a), np.inf)
+    d2 = np.sum((a[:, None, :] - a[None, :, :]) ** 2, axis=2)
+    np.fill_diagonal(d2, np.inf)
+    return np.sqrt(d2.min(axis=1))
+
+
+def _gates(state: _Tracks, ids: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Predictions (T, 3) m and motion gates (T,) m of tracks ``ids`` ``k`` frames after last seen."""
+    kf = k.astype(np.float64)
+    count = state.count[ids]
+    pred = state.pos[ids] + state.vel[ids] * kf[:, None]
+    accel = np.where(count >= 3, np.clip(cfg.accel_gain * state.acc[ids] / dt ** 2,
+                                         cfg.accel_min_mps2, cfg.accel_max_mps2), cfg.accel_max_mps2)
+    gate = np.where(count >= 2, cfg.gate_m * kf + 0.5 * accel * (kf * dt) ** 2,
+                    cfg.gate_m + cfg.speed_max_mps * kf * dt)
+    return pred, np.minimum(gate, cfg.max_gate_m)
 
 
 def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = TrackerConfig()
@@ -223,35 +305,43 @@ def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = Tr
     starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]]) if len(frames) else []
     stops = np.r_[starts[1:], len(frames)] if len(frames) else []
     cfg = config
+    frac = cfg.spacing_fraction
     alive = np.zeros(0, dtype=np.int64)  # tracks that may still take a point
     confirm = max(cfg.min_length, 2)
     for a, b in zip(starts, stops):
         f = int(frames[a])
         p = xyz[a:b]
-        free = np.arange(b - a)
         k = f - state.last[alive]  # frames since each track was last seen
-        count = state.count[alive]
-        confirmed = count >= confirm
-        live = np.where(confirmed, k <= cfg.max_missed + 1, k <= 2)
-        alive, k, count, confirmed = alive[live], k[live], count[live], confirmed[live]
-        tiers = ((count >= 2) & (k == 1), (k > 1) & (confirmed | (count >= 2)), (count == 1))
-        for tier, mask in enumerate(tiers):
-            sel = np.flatnonzero(mask)
+        confirmed = state.count[alive] >= confirm
+        alive = alive[np.where(confirmed, k <= cfg.max_missed + 1, k <= 2)]
+        k = f - state.last[alive]
+        point_cap = frac * _nearest_other(p)
+        pred, gate = _gates(state, alive, k, dt, cfg)
+        taken = np.zeros(len(p), dtype=bool)
+        reserved = np.zeros(len(p), dtype=bool)
+        live = k == 1
+        # Live tracks first, their gates capped by the other live tracks only: a lost
+        # track never takes a point a live one can have, nor narrows a live one's gate.
+        for sel, others in ((np.flatnonzero(live), live), (np.flatnonzero(~live), np.ones_like(live))):
+            free = np.flatnonzero(~taken & ~reserved)
             if len(sel) == 0 or len(free) == 0:
                 continue
-            ids, kt = alive[sel], k[sel].astype(np.float64)
-            pred = state.pos[ids] + state.vel[ids] * kt[:, None]
-            if tier < 2:
-                gate = cfg.gate_m * kt + 0.5 * cfg.accel_max_mps2 * (kt * dt) ** 2
-            else:
-                gate = cfg.gate_m + cfg.speed_max_mps * kt * dt
-            gate = np.minimum(gate, cfg.max_gate_m)
-            ti, pi = _assign(pred, gate, p[free])
-            state.update(ids[ti], p[free[pi]], f)
-            track[a + free[pi]] = ids[ti]
-            keep = np.ones(len(free), dtype=bool)
-            keep[pi] = False
-            free = free[keep]
+            o = np.flatnonzero(others)
+            d2 = np.sum((pred[sel, None, :] - pred[None, o, :]) ** 2, axis=2)
+            d2[sel[:, None] == o[None, :]] = np.inf
+            cap = frac * np.sqrt(d2.min(axis=1, initial=np.inf))
+            ti, pi = _assign(pred[sel], np.minimum(gate[sel], cap), p[free], point_cap[free])
+            ids = alive[sel[ti]]
+            state.update(ids, p[free[pi]], f)
+            track[a + free[pi]] = ids
+            taken[free[pi]] = True
+            if others is live:  # a point in the gate of a live track left out: no lost track's
+                missed = np.setdiff1d(sel, sel[ti], assume_unique=True)
+                if len(missed):
+                    rest = np.flatnonzero(~taken)
+                    d2 = np.sum((pred[missed, None, :] - p[None, rest, :]) ** 2, axis=2)
+                    reserved[rest[(d2 <= gate[missed, None] ** 2).any(axis=0)]] = True
+        free = np.flatnonzero(~taken)
         if len(free):
             new = state.start(p[free], f)
             track[a + free] = new
