@@ -136,7 +136,7 @@ class TrackerConfig:
     max_missed: int = option(10, "frames a track may go unseen and still take a point", ge=0)
     min_length: int = option(3, "tracks with fewer measured points are dropped (track -1)", ge=0)
     max_gap: int = option(10, "longest gap filled by interpolation, frames", ge=0)
-    max_fill_error_m: float = option(0.005, "largest predicted error of a filled position, metres",
+    max_fill_error_m: float = option(0.01, "largest predicted error of a filled position, metres",
                                      gt=0.0)
     fill: str = option("spline", "gap interpolation: 'spline' or 'linear'", choices=("spline", "linear"))
     fill_context: int = option(4, "measured frames each side of a gap for the spline", ge=1)
@@ -412,6 +412,27 @@ def _gaps(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts[:len(stops)], stops
 
 
+def _fill_error(t_ok: np.ndarray, xyz_ok: np.ndarray, i0: int, a: int, b: int, ctx: int) -> float:
+    """Predicted error of filling frames ``a:b``, metres: half the largest distance between
+    straight lines fitted to up to ``ctx`` measured frames before (``t_ok[:i0]``) and after
+    the gap, each extrapolated over the gap and its two ends (frames ``a - 1`` to ``b``).
+
+    Two different markers joined across a gap, or a marker whose motion changes
+    more than the fill can follow, give lines that disagree.
+    """
+    t = np.arange(a - 1, b + 1, dtype=np.float64)
+    lines = []
+    for side, sel in enumerate((slice(max(i0 - ctx, 0), i0), slice(i0, i0 + ctx))):
+        ts, ps = t_ok[sel].astype(np.float64), xyz_ok[sel]
+        if len(ts) < 2:  # one point: no velocity, a constant
+            lines.append(np.broadcast_to(ps[0] if side else ps[-1], (len(t), 3)))
+            continue
+        tm = ts.mean()
+        v = ((ts - tm)[:, None] * (ps - ps.mean(axis=0))).sum(axis=0) / np.sum((ts - tm) ** 2)
+        lines.append(ps.mean(axis=0) + (t - tm)[:, None] * v)
+    return 0.5 * float(np.max(np.linalg.norm(lines[0] - lines[1], axis=1)))
+
+
 def fill_gaps(points: pd.DataFrame, config: TrackerConfig = TrackerConfig()) -> pd.DataFrame:
     """Interpolate each track across its gaps of at most ``config.max_gap`` frames.
 
@@ -430,8 +451,12 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig = TrackerConfig()) -> 
         rows, True on one new row per filled frame and track, sorted by
         frame then track. New rows have ``point = -1``, ``n_cams = 0``,
         ``rms_px = NaN``, -1 in other integer columns, NaN or missing
-        elsewhere. Gaps longer than ``max_gap`` stay gaps; tracks are never
-        extended past their first or last measured frame.
+        elsewhere. Gaps longer than ``max_gap`` stay gaps, and so do gaps whose
+        predicted error is over ``max_fill_error_m`` (straight lines fitted to
+        ``fill_context`` measured frames each side, extrapolated across the
+        gap, more than twice that apart: two markers joined, or motion the
+        fill cannot follow); tracks are never extended past their first or
+        last measured frame.
 
     Raises
     ------
@@ -443,6 +468,7 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig = TrackerConfig()) -> 
     df["filled"] = df["filled"].to_numpy(bool) if "filled" in df.columns else False
     tr = trajectories(df, by="track")
     new_rows = []
+    refused = 0
     ctx = config.fill_context
     for c, members in enumerate(tr.tracks):
         valid = np.isfinite(tr.positions[:, c, 0])
@@ -453,11 +479,15 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig = TrackerConfig()) -> 
         t_ok = np.flatnonzero(valid)
         xyz_ok = tr.positions[t_ok, c]
         for a, b in zip(starts[short], stops[short]):
+            i0 = np.searchsorted(t_ok, a)  # first measured frame after the gap
+            err = _fill_error(t_ok, xyz_ok, i0, a, b, ctx)
+            if err > config.max_fill_error_m:
+                refused += 1
+                continue
             t_new = np.arange(a, b)
             if config.fill == "linear" or len(t_ok) < 4:
                 xyz = np.column_stack([np.interp(t_new, t_ok, xyz_ok[:, i]) for i in range(3)])
             else:
-                i0 = np.searchsorted(t_ok, a)  # first measured frame after the gap
                 sel = slice(max(i0 - ctx, 0), min(i0 + ctx, len(t_ok)))
                 xyz = CubicSpline(t_ok[sel], xyz_ok[sel], axis=0)(t_new)
             new_rows.append((tr.frames[t_new], np.full(len(t_new), members[0]), xyz))
@@ -484,5 +514,7 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig = TrackerConfig()) -> 
                     pass
         df = pd.concat([df, add[[c for c in df.columns if c in add.columns]]], ignore_index=True)
     df = df.sort_values(["frame", "track"], kind="stable").reset_index(drop=True)
-    log.info("filled %d frames in gaps of at most %d frames", int(df["filled"].sum()), config.max_gap)
+    log.info("filled %d frames in gaps of at most %d frames; %d gaps left whose two sides disagree "
+             "by more than twice %g m", int(df["filled"].sum()), config.max_gap, refused,
+             config.max_fill_error_m)
     return df
