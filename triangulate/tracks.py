@@ -160,8 +160,11 @@ def _rate(rate_hz: float) -> float:
 
 # ---------------------------------------------------------------------- linking
 class _Tracks:
-    """Growing state of all tracks: last position, velocity (m/frame), acceleration
-    magnitude (m/frame^2, a decaying maximum), last frame, count."""
+    """Growing state of all tracks.
+
+    Last position (m), velocity (m/frame), acceleration magnitude (m/frame^2,
+    the largest recent one, decaying), last frame seen, number of points.
+    """
 
     def __init__(self, capacity: int = 64) -> None:
         self.n = 0
@@ -200,35 +203,34 @@ class _Tracks:
         self.count[ids] += 1
 
 
-def _assign(pred: np.ndarray, gate: np.ndarray, p: np.ndarray, point_cap: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Gated assignment of tracks (predictions (T, 3) m, gates (T,) m) to points (N, 3) m.
+def _assign(d2: np.ndarray, gate2: np.ndarray, cap2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gated assignment of T tracks to N points that never forces a match.
 
-    A pair is allowed when the point lies within the track's gate and within
-    ``point_cap`` (N,) m of the prediction. Nothing is forced: among the allowed
-    pairs the assignment minimises the sum of ``(d / gate)**2`` over the pairs
-    made plus 1/2 for every track left unmatched and 1/2 for every point left
-    free (so a pair inside its gate is always worth making unless it takes a
-    better pair's track or point). Returns matched track indices and point
-    indices (both into the arguments).
+    ``d2`` (T, N) m^2: squared distance of each track's prediction to each point;
+    ``gate2`` (T,) m^2: each track's squared gate; ``cap2`` (N,) m^2: how far
+    from each point a prediction may be, squared. A pair is allowed when its
+    distance is within both. Among the allowed pairs the assignment minimises
+    the sum of ``d2 / gate2`` over the pairs made plus 1/2 for every track left
+    unmatched and 1/2 for every point left free: a pair is never made because
+    it is the only one left, only because it is inside its gate. Pairs without
+    a rival (the track's only candidate, whose only candidate it is) are taken
+    directly; the others go to ``scipy.optimize.linear_sum_assignment`` on the
+    (T + N, N + T) matrix with the unmatched costs. Returns matched track
+    indices and point indices.
     """
-    if len(pred) == 0 or len(p) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    d2 = np.sum((pred[:, None, :] - p[None, :, :]) ** 2, axis=2)
-    lim = np.minimum(gate[:, None], point_cap[None, :])
-    near = d2 <= lim * lim
+    near = d2 <= np.minimum(gate2[:, None], cap2[None, :])
     per_track, per_point = near.sum(axis=1), near.sum(axis=0)
+    if per_track.max(initial=0) <= 1 and per_point.max(initial=0) <= 1:
+        return np.nonzero(near)  # no rivals: the gates decide alone
     lone = near & (per_track[:, None] == 1) & (per_point[None, :] == 1)
-    ti, pi = np.nonzero(lone)  # pairs no other pair competes with: the gate decides alone
+    ti, pi = np.nonzero(lone)
     rival = near & ~lone  # rows and columns of competing pairs (a closed block)
     rows, cols = np.flatnonzero(rival.any(axis=1)), np.flatnonzero(rival.any(axis=0))
-    if len(rows) == 0:
-        return ti, pi
     t, n = len(rows), len(cols)
     sub_near = near[np.ix_(rows, cols)]
     big = 1e9
     cost = np.full((t + n, n + t), big)
-    cost[:t, :n] = np.where(sub_near, d2[np.ix_(rows, cols)] / (gate[rows, None] ** 2), big)
+    cost[:t, :n] = np.where(sub_near, d2[np.ix_(rows, cols)] / gate2[rows, None], big)
     cost[np.arange(t), n + np.arange(t)] = 0.5  # track left unmatched
     cost[t + np.arange(n), np.arange(n)] = 0.5  # point left free
     cost[t:, n:] = 0.0
@@ -238,13 +240,14 @@ def _assign(pred: np.ndarray, gate: np.ndarray, p: np.ndarray, point_cap: np.nda
     return np.r_[ti, rows[r[ok]]], np.r_[pi, cols[c[ok]]]
 
 
-def _nearest_other(a: np.ndarray) -> np.ndarray:
-    """(n,) distance from each row of ``a`` (n, 3) to the nearest other row, inf if alone."""
-    if len(a) < 2:
-        return np.full(len(a), np.inf)
-    d2 = np.sum((a[:, None, :] - a[None, :, :]) ** 2, axis=2)
-    np.fill_diagonal(d2, np.inf)
-    return np.sqrt(d2.min(axis=1))
+def _sq_distances(x: np.ndarray) -> np.ndarray:
+    """(n, n) squared distances, m^2, between the rows of ``x`` (n, 3) m; inf on the diagonal."""
+    x = x - x[0]
+    sq = np.einsum("ij,ij->i", x, x)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (x @ x.T)
+    np.maximum(d2, 0.0, out=d2)
+    d2.flat[::len(x) + 1] = np.inf
+    return d2
 
 
 def _gates(state: _Tracks, ids: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig
@@ -308,39 +311,47 @@ def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = Tr
     frac = cfg.spacing_fraction
     alive = np.zeros(0, dtype=np.int64)  # tracks that may still take a point
     confirm = max(cfg.min_length, 2)
+    frac2 = frac * frac
     for a, b in zip(starts, stops):
         f = int(frames[a])
         p = xyz[a:b]
         k = f - state.last[alive]  # frames since each track was last seen
-        confirmed = state.count[alive] >= confirm
-        alive = alive[np.where(confirmed, k <= cfg.max_missed + 1, k <= 2)]
+        alive = alive[np.where(state.count[alive] >= confirm, k <= cfg.max_missed + 1, k <= 2)]
         k = f - state.last[alive]
-        point_cap = frac * _nearest_other(p)
+        t_n = len(alive)
         pred, gate = _gates(state, alive, k, dt, cfg)
+        d2 = _sq_distances(np.concatenate([pred, p]))  # predictions and points together
+        cap2 = frac2 * d2[t_n:, t_n:].min(axis=1)  # half the distance to the nearest other point
+        gate2 = gate * gate
         taken = np.zeros(len(p), dtype=bool)
-        reserved = np.zeros(len(p), dtype=bool)
         live = k == 1
+        lost = np.flatnonzero(~live)
         # Live tracks first, their gates capped by the other live tracks only: a lost
         # track never takes a point a live one can have, nor narrows a live one's gate.
-        for sel, others in ((np.flatnonzero(live), live), (np.flatnonzero(~live), np.ones_like(live))):
-            free = np.flatnonzero(~taken & ~reserved)
-            if len(sel) == 0 or len(free) == 0:
-                continue
-            o = np.flatnonzero(others)
-            d2 = np.sum((pred[sel, None, :] - pred[None, o, :]) ** 2, axis=2)
-            d2[sel[:, None] == o[None, :]] = np.inf
-            cap = frac * np.sqrt(d2.min(axis=1, initial=np.inf))
-            ti, pi = _assign(pred[sel], np.minimum(gate[sel], cap), p[free], point_cap[free])
+        sel = np.flatnonzero(live) if len(lost) else np.arange(t_n)
+        if len(sel):
+            dd = d2[np.ix_(sel, sel)] if len(lost) else d2[:t_n, :t_n]
+            g2 = np.minimum(gate2[sel], frac2 * dd.min(axis=1))
+            ti, pi = _assign(d2[sel, t_n:], g2, cap2)
             ids = alive[sel[ti]]
-            state.update(ids, p[free[pi]], f)
-            track[a + free[pi]] = ids
-            taken[free[pi]] = True
-            if others is live:  # a point in the gate of a live track left out: no lost track's
-                missed = np.setdiff1d(sel, sel[ti], assume_unique=True)
-                if len(missed):
-                    rest = np.flatnonzero(~taken)
-                    d2 = np.sum((pred[missed, None, :] - p[None, rest, :]) ** 2, axis=2)
-                    reserved[rest[(d2 <= gate[missed, None] ** 2).any(axis=0)]] = True
+            state.update(ids, p[pi], f)
+            track[a + pi] = ids
+            taken[pi] = True
+        if len(lost):
+            usable = ~taken
+            missed = np.ones(len(sel), dtype=bool)
+            missed[ti] = False
+            if missed.any():  # a point in the gate of a live track left out: no lost track's
+                m = sel[missed]
+                usable &= ~(d2[m, t_n:] <= gate2[m, None]).any(axis=0)
+            free = np.flatnonzero(usable)
+            if len(free):
+                g2 = np.minimum(gate2[lost], frac2 * d2[lost, :t_n].min(axis=1))
+                ti, pi = _assign(d2[np.ix_(lost, t_n + free)], g2, cap2[free])
+                ids = alive[lost[ti]]
+                state.update(ids, p[free[pi]], f)
+                track[a + free[pi]] = ids
+                taken[free[pi]] = True
         free = np.flatnonzero(~taken)
         if len(free):
             new = state.start(p[free], f)
@@ -413,9 +424,11 @@ def _gaps(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _fill_error(t_ok: np.ndarray, xyz_ok: np.ndarray, i0: int, a: int, b: int, ctx: int) -> float:
-    """Predicted error of filling frames ``a:b``, metres: half the largest distance between
-    straight lines fitted to up to ``ctx`` measured frames before (``t_ok[:i0]``) and after
-    the gap, each extrapolated over the gap and its two ends (frames ``a - 1`` to ``b``).
+    """Predicted error of filling frames ``a:b``, metres.
+
+    Half the largest distance between straight lines fitted to up to ``ctx``
+    measured frames before (``t_ok[:i0]``) and after the gap, each extrapolated
+    over the gap and its two ends (frames ``a - 1`` to ``b``).
 
     Two different markers joined across a gap, or a marker whose motion changes
     more than the fill can follow, give lines that disagree.

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from datasets.scenes import BAR_OFFSETS_M, THREE_WAND_OFFSETS_M
-from datasets.walking import load_c3d_markers, rigid_clusters
+from datasets.walking import load_c3d_markers, resample, rigid_clusters
 from mocap.options import OptionError
 from triangulate.marker_sets import MarkerSet, label_tracks, track_points
 from triangulate.tracks import (
@@ -174,6 +174,139 @@ def test_tracks_do_not_depend_on_row_order_or_where_the_walk_is(seed, shift):
     pb = b.groupby("point")["track"].first()
     pairs = pd.DataFrame({"a": pa, "b": pb.loc[pa.index]})
     assert pairs.groupby("a")["b"].nunique().max() == 1 and pairs.groupby("b")["a"].nunique().max() == 1
+
+
+# ---------------------------------------------------------------------- identities
+def identity_switches(tracked, truth):
+    """Identity switches of a tracked table against true positions (F, M, 3) m.
+
+    A switch is a track whose nearest true marker changes: over the measured
+    rows of each track (``track >= 0``, not filled) in frame order, the number
+    of consecutive rows whose nearest true marker in their frame differs.
+    """
+    rows = tracked[tracked["track"] >= 0]
+    if "filled" in rows.columns:
+        rows = rows[~rows["filled"].to_numpy(bool)]
+    fr, xyz = rows["frame"].to_numpy(), rows[["x", "y", "z"]].to_numpy()
+    d = np.linalg.norm(truth[fr] - xyz[:, None], axis=2)
+    nearest = np.argmin(np.where(np.isfinite(d), d, np.inf), axis=1)
+    order = np.lexsort((fr, rows["track"].to_numpy()))
+    t, n = rows["track"].to_numpy()[order], nearest[order]
+    return int(np.sum((t[1:] == t[:-1]) & (n[1:] != n[:-1])))
+
+
+def noisy_table(positions, rng, noise_m=0.0, dropout=0.0, spurious_per_frame=0.0):
+    """Points of every marker seen (a fraction ``dropout`` hidden), 3D noise of ``noise_m`` RMS."""
+    visible = rng.random(positions.shape[:2]) >= dropout
+    df = points_table(positions, visible, rng, spurious_per_frame)
+    df[["x", "y", "z"]] += rng.normal(0.0, noise_m / np.sqrt(3), (len(df), 3))
+    return df
+
+
+def test_identity_switches_counts_a_swap():
+    pos = np.zeros((4, 2, 3))
+    pos[:, 1, 0] = 0.1
+    df = pd.DataFrame({"frame": [0, 0, 1, 1, 2, 2, 3, 3], "track": [0, 1, 0, 1, 1, 0, 1, 0],
+                       "x": [0.0, 0.1] * 4, "y": 0.0, "z": 0.0})
+    assert identity_switches(df, pos) == 2  # both tracks change marker once, at frame 2
+    assert identity_switches(df.assign(track=[0, 1] * 4), pos) == 0
+
+
+@pytest.mark.parametrize("rate", [30.0, 100.0, 200.0])
+def test_a_vanishing_marker_does_not_hand_its_track_to_a_neighbour(rate):
+    """Three static markers 20 mm apart: A seen, then gone while C appears; B keeps its track."""
+    rng = np.random.default_rng(21)
+    n = 40
+    pos = np.zeros((n, 3, 3))
+    pos[:, :, 0] = [0.0, 0.02, 0.04]
+    pos[:, :, 2] = 1.0
+    visible = np.ones((n, 3), dtype=bool)
+    visible[20:, 0] = False  # A vanishes ...
+    visible[:20, 2] = False  # ... as C appears
+    df = points_table(pos, visible, rng)
+    df[["x", "y", "z"]] += rng.normal(0.0, 0.0002, (len(df), 3))
+    tracked = link_tracks(df, rate)
+    by_marker, by_track = track_of_marker(tracked)
+    assert len(by_marker[1]) == 1, "B changed track"
+    assert by_marker[0].isdisjoint(by_marker[1] | by_marker[2]) and by_marker[1].isdisjoint(by_marker[2])
+    assert all(len(s) == 1 for s in by_track)
+    assert identity_switches(tracked, pos) == 0
+
+
+@pytest.mark.parametrize("rate", [30.0, 100.0, 200.0])
+def test_close_and_passing_markers_keep_their_tracks(rate):
+    """Two markers passing 15 mm apart at 1.5 m/s each, and a pair 20 mm apart on a whirling hand."""
+    rng = np.random.default_rng(22)
+    t = np.arange(int(rate)) / rate  # one second
+    pos = np.zeros((len(t), 4, 3))
+    pos[:, 0] = np.c_[-0.75 + 1.5 * t, 0 * t, 1.0 + 0 * t]
+    pos[:, 1] = np.c_[0.75 - 1.5 * t, 0.015 + 0 * t, 1.0 + 0 * t]
+    ang = 2 * np.pi * 1.0 * t  # 1 turn a second on a 0.1 m radius: 4 m/s^2
+    hand = np.c_[0.1 * np.cos(ang), 0.5 + 0.1 * np.sin(ang), 1.2 + 0 * t]
+    pos[:, 2], pos[:, 3] = hand, hand + [0.0, 0.0, 0.02]
+    df = noisy_table(pos, rng, noise_m=0.0005)
+    tracked = link_tracks(df, rate)
+    by_marker, by_track = track_of_marker(tracked)
+    assert all(len(by_marker[m]) == 1 for m in range(4)), by_marker
+    assert all(len(s) == 1 for s in by_track)
+    assert identity_switches(tracked, pos) == 0
+
+
+WALK_RATES = {r: (WALK.positions if r == 200.0 else resample(WALK, r).positions)
+              for r in (30.0, 100.0, 200.0)}
+
+
+@pytest.mark.parametrize("rate", [30.0, 100.0, 200.0])
+def test_true_positions_of_the_walk_make_no_switch(rate):
+    pos = WALK_RATES[rate]
+    tracked = link_tracks(noisy_table(pos, np.random.default_rng(23)), rate)
+    assert identity_switches(tracked, pos) == 0
+    _, by_track = track_of_marker(tracked)
+    assert all(len(s) == 1 for s in by_track)
+
+
+@pytest.mark.parametrize("rate", [30.0, 100.0, 200.0])
+def test_noisy_walk_with_dropouts_and_spurious_points_switches_at_most_once_in_10000(rate):
+    """1 mm RMS 3D noise (0.2 px-equivalent), 5 % dropouts, 3 spurious points a frame."""
+    pos = WALK_RATES[rate]
+    rng = np.random.default_rng(24)
+    tracked = fill_gaps(link_tracks(noisy_table(pos, rng, 0.001, 0.05, 3.0), rate))
+    marker_frames = pos.shape[0] * pos.shape[1]
+    assert identity_switches(tracked, pos) <= marker_frames / 10_000
+
+
+def test_gap_filling_never_joins_two_markers():
+    """A track handed from one marker to another across a gap is left with its gap."""
+    n = 60
+    t = np.arange(n) / 100.0
+    a = np.c_[0.5 * t, 0 * t, 1.0 + 0 * t]
+    b = a + [0.0, 0.025, 0.0]  # 25 mm to the side, same motion
+    rows = [pd.DataFrame({"frame": np.arange(0, 30), "track": 0, "x": a[:30, 0], "y": a[:30, 1],
+                          "z": a[:30, 2]}),
+            pd.DataFrame({"frame": np.arange(34, n), "track": 0, "x": b[34:, 0], "y": b[34:, 1],
+                          "z": b[34:, 2]}),  # the same track continued on the other marker
+            pd.DataFrame({"frame": np.r_[0:30, 34:n], "track": 1, "x": b[np.r_[0:30, 34:n], 0],
+                          "y": b[np.r_[0:30, 34:n], 1], "z": b[np.r_[0:30, 34:n], 2]})]
+    for method in ("spline", "linear"):
+        filled = fill_gaps(pd.concat(rows, ignore_index=True), TrackerConfig(fill=method))
+        got = filled[filled["filled"]]
+        assert (got["track"] == 1).all() and len(got) == 4  # one marker's gap filled, not the join
+        assert np.allclose(got[["x", "y", "z"]].to_numpy(), b[30:34], atol=1e-6)
+
+
+def test_filled_gaps_of_the_noisy_walk_join_one_marker():
+    pos = WALK_RATES[100.0]
+    rng = np.random.default_rng(25)
+    tracked = fill_gaps(link_tracks(noisy_table(pos, rng, 0.001, 0.05, 3.0), 100.0))
+    filled = tracked[tracked["filled"]]
+    assert len(filled) > 100
+    d = np.linalg.norm(pos[filled["frame"].to_numpy()] - filled[["x", "y", "z"]].to_numpy()[:, None],
+                       axis=2)
+    real = tracked[~tracked["filled"] & (tracked["track"] >= 0) & (tracked["truth"] >= 0)]
+    marker = real.groupby("track")["truth"].agg(lambda v: v.mode().iloc[0])
+    # every filled row is nearest to its track's marker, within the bound and the noise
+    assert (d.argmin(axis=1) == marker[filled["track"]].to_numpy()).all()
+    assert np.max(d.min(axis=1)) < 2 * TrackerConfig().max_fill_error_m
 
 
 # ---------------------------------------------------------------------- marker sets
