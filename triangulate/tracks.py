@@ -98,6 +98,13 @@ class TrackerConfig:
     speed_max_mps : float
         Largest speed, m/s: the gate of a track seen only once (whose
         velocity is unknown) is ``gate_m + speed_max_mps * k dt``.
+    neighbours : int
+        A live track the assignment left out is predicted again from the
+        motion of this many nearest matched tracks (within
+        ``neighbour_radius_m``) and offered the points still free: markers
+        of one body segment miss their own extrapolations alike. 0: never.
+    neighbour_radius_m : float
+        Farthest neighbour used, metres.
     max_missed : int
         Frames a track may go unseen and still take a point again.
     min_length : int
@@ -138,6 +145,10 @@ class TrackerConfig:
     max_gap: int = option(10, "longest gap filled by interpolation, frames", ge=0)
     max_fill_error_m: float = option(0.01, "largest predicted error of a filled position, metres",
                                      gt=0.0)
+    neighbours: int = option(3, "matched neighbours whose motion re-predicts a track left out "
+                             "(0: none)", ge=0)
+    neighbour_radius_m: float = option(0.3, "farthest neighbour used to re-predict a track, metres",
+                                       gt=0.0)
     fill: str = option("spline", "gap interpolation: 'spline' or 'linear'", choices=("spline", "linear"))
     fill_context: int = option(4, "measured frames each side of a gap for the spline", ge=1)
 
@@ -263,6 +274,60 @@ def _gates(state: _Tracks, ids: np.ndarray, k: np.ndarray, dt: float, cfg: Track
     return pred, np.minimum(gate, cfg.max_gate_m)
 
 
+def _with_neighbours(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.ndarray, pi: np.ndarray,
+                     missed: np.ndarray, pred: np.ndarray, gate: np.ndarray, p: np.ndarray,
+                     cap2: np.ndarray, taken: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Second chance for the live tracks the first assignment left out, from their neighbours' motion.
+
+    A marker's own extrapolation misses most when its body segment
+    accelerates, and then its neighbours on the segment miss alike. Each left
+    -out track is predicted again: a track with a velocity moves by its own
+    prediction plus the median miss (point minus prediction) of its
+    ``cfg.neighbours`` nearest matched tracks with a velocity within
+    ``cfg.neighbour_radius_m``; a track seen once moves by their median
+    displacement. Gates as in the first pass (a track seen once: as a track
+    with no measured acceleration), capped at ``spacing_fraction`` of the
+    distance to the nearest point and to the other re-predicted tracks; only
+    points no track took. Returns ``ti`` and ``pi`` with the new pairs added.
+    """
+    ids = alive[sel]
+    ref = ti[state.count[ids[ti]] >= 2]  # matched, with a velocity before this frame
+    ref_pt = pi[state.count[ids[ti]] >= 2]
+    usable = ~taken
+    usable[pi] = False
+    free = np.flatnonzero(usable)
+    m = np.flatnonzero(missed)
+    if len(ref) == 0 or len(free) == 0:
+        return ti, pi
+    pm, pr = pred[sel[m]], pred[sel[ref]]
+    d2 = np.sum((pm[:, None, :] - pr[None, :, :]) ** 2, axis=2)
+    n_nb = min(cfg.neighbours, len(ref))
+    nb = np.argpartition(d2, n_nb - 1, axis=1)[:, :n_nb]  # (M, n_nb) nearest matched tracks
+    close = np.take_along_axis(d2, nb, axis=1) <= cfg.neighbour_radius_m ** 2
+    has = close.any(axis=1)
+    if not has.any():
+        return ti, pi
+    miss = p[ref_pt] - pr  # (R, 3) how far each neighbour's own prediction missed
+    moved = p[ref_pt] - state.pos[ids[ref]]  # (R, 3) how far it moved
+    young = state.count[ids[m]] < 2
+    shift = np.where(young[:, None, None], moved[nb], miss[nb])  # (M, n_nb, 3)
+    shift = np.where(close[..., None], shift, np.nan)
+    m, shift, cnt = m[has], np.sort(shift[has], axis=1), close[has].sum(axis=1)  # NaN sort last
+    lo, hi = ((cnt - 1) // 2)[:, None, None], (cnt // 2)[:, None, None]
+    median = 0.5 * (np.take_along_axis(shift, np.broadcast_to(lo, (len(m), 1, 3)), axis=1)
+                    + np.take_along_axis(shift, np.broadcast_to(hi, (len(m), 1, 3)), axis=1))[:, 0]
+    new_pred = pred[sel[m]] + median
+    kf = k[sel[m]].astype(np.float64)
+    g = np.where(young[has], cfg.gate_m * kf + 0.5 * cfg.accel_max_mps2 * (kf * dt) ** 2, gate[sel[m]])
+    g = np.minimum(g, cfg.max_gate_m)
+    dd = _sq_distances(new_pred) if len(m) > 1 else np.full((1, 1), np.inf)
+    g2 = np.minimum(g * g, cfg.spacing_fraction ** 2 * dd.min(axis=1))
+    d2p = np.sum((new_pred[:, None, :] - p[None, free, :]) ** 2, axis=2)
+    t2, p2 = _assign(d2p, g2, cap2[free])
+    return np.r_[ti, m[t2]], np.r_[pi, free[p2]]
+
+
 def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = TrackerConfig()
                 ) -> pd.DataFrame:
     """Link 3D points frame to frame into tracks.
@@ -329,18 +394,24 @@ def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = Tr
         # Live tracks first, their gates capped by the other live tracks only: a lost
         # track never takes a point a live one can have, nor narrows a live one's gate.
         sel = np.flatnonzero(live) if len(lost) else np.arange(t_n)
+        missed = np.zeros(len(sel), dtype=bool)
         if len(sel):
             dd = d2[np.ix_(sel, sel)] if len(lost) else d2[:t_n, :t_n]
             g2 = np.minimum(gate2[sel], frac2 * dd.min(axis=1))
             ti, pi = _assign(d2[sel, t_n:], g2, cap2)
+            missed[:] = True
+            missed[ti] = False
+            if missed.any() and cfg.neighbours and len(ti):
+                ti, pi = _with_neighbours(state, alive, sel, ti, pi, missed, pred, gate, p, cap2, taken,
+                                          k, dt, cfg)
+                missed[:] = True
+                missed[ti] = False
             ids = alive[sel[ti]]
             state.update(ids, p[pi], f)
             track[a + pi] = ids
             taken[pi] = True
         if len(lost):
             usable = ~taken
-            missed = np.ones(len(sel), dtype=bool)
-            missed[ti] = False
             if missed.any():  # a point in the gate of a live track left out: no lost track's
                 m = sel[missed]
                 usable &= ~(d2[m, t_n:] <= gate2[m, None]).any(axis=0)
