@@ -5,25 +5,36 @@ The input is the 3D points table (docs/conventions.md) (``frame``, ``point``, ``
 columns, such as the blobs each point used). :func:`link_tracks` adds a
 ``track`` column: each track follows one marker through the take, across
 brief occlusions. :func:`fill_gaps` adds interpolated rows for the frames a
-track misses (``filled = True``). :func:`label_tracks` adds a ``label``
+track misses (``filled = True``) where the two sides of the gap agree within
+a stated error (``max_fill_error_m``). :func:`label_tracks` adds a ``label``
 column from :class:`MarkerSet` s, named lists of markers with known
 inter-marker distances (a calibration wand, the study's bar, a rigid
 cluster). :func:`track_points` does all three.
 
-Linking, per frame, in tiers (each one ``scipy.optimize.linear_sum_assignment``
-on the points the previous tiers left, cost = distance to the prediction
-divided by that track's gate, pairs beyond the gate refused):
+Linking, per frame (see :class:`TrackerConfig` for the settings):
 
-1. tracks seen in the previous frame, predicted at constant velocity,
-   gate ``gate_m + accel_max_mps2 * dt**2 / 2``;
-2. confirmed tracks (``min_length`` points or more) lost for up to
-   ``max_missed`` frames, predicted at constant velocity across the gap, the
-   gate ``gate_m * k + accel_max_mps2 * (k dt)**2 / 2`` growing with the
-   ``k`` frames since last seen, so a marker hidden briefly keeps its track
-   (younger tracks may skip one frame only);
-3. tracks seen once (no velocity yet) in one of the two previous frames,
-   gate ``gate_m + speed_max_mps * k dt`` (a ghost rarely lines up twice);
-4. every point still free starts a new track.
+1. every track that may still take a point is predicted at constant velocity
+   (a track seen once: where it was). Its gate grows with the frames ``k``
+   since it was seen and allows for its own measured acceleration,
+   ``gate_m * k + a (k dt)**2 / 2``; and it is never wider than
+   ``spacing_fraction`` (1/2) of the distance to the nearest other track's
+   prediction, nor is a point taken farther than that fraction of its
+   distance to the nearest other point: a track and a point pair only when
+   each is the other's nearest, so a track whose marker vanished cannot take
+   a neighbour's point;
+2. the tracks seen in the previous frame (live) are assigned first, by an
+   assignment that never forces a match (a track left unmatched and a point
+   left free each have a finite cost; a pair outside its gate is never
+   made);
+3. a live track left out is predicted again from its nearest matched
+   neighbours' motion (markers of one segment miss their extrapolations
+   alike) and offered the points still free;
+4. then the lost tracks (confirmed tracks, ``min_length`` points or more,
+   unseen for up to ``max_missed`` frames; younger tracks may skip one frame
+   only), their gates capped by the live tracks too; a point inside the gate
+   of a live track that was left out is not theirs: lost tracks never outrank
+   live ones;
+5. every point still free starts a new track.
 
 Every gate is at most ``max_gate_m``.
 
