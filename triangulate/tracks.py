@@ -287,8 +287,8 @@ def _gates(state: _Tracks, ids: np.ndarray, k: np.ndarray, dt: float, cfg: Track
 
 def _with_neighbours(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.ndarray, pi: np.ndarray,
                      missed: np.ndarray, pred: np.ndarray, gate: np.ndarray, p: np.ndarray,
-                     cap2: np.ndarray, taken: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     cap2: np.ndarray, taken: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig,
+                     frame_d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Second chance for the live tracks the first assignment left out, from their neighbours' motion.
 
     A marker's own extrapolation misses most when its body segment
@@ -300,7 +300,8 @@ def _with_neighbours(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.
     displacement. Gates as in the first pass (a track seen once: as a track
     with no measured acceleration), capped at ``spacing_fraction`` of the
     distance to the nearest point and to the other re-predicted tracks; only
-    points no track took. Returns ``ti`` and ``pi`` with the new pairs added.
+    points no track took. ``frame_d2``: the frame's squared distances, m^2,
+    predictions first (as in ``pred``). Returns ``ti`` and ``pi`` with the new pairs added.
     """
     ids = alive[sel]
     ref = ti[state.count[ids[ti]] >= 2]  # matched, with a velocity before this frame
@@ -311,8 +312,12 @@ def _with_neighbours(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.
     m = np.flatnonzero(missed)
     if len(ref) == 0 or len(free) == 0:
         return ti, pi
-    pm, pr = pred[sel[m]], pred[sel[ref]]
-    d2 = np.sum((pm[:, None, :] - pr[None, :, :]) ** 2, axis=2)
+    d2 = frame_d2[np.ix_(sel[m], sel[ref])]  # predictions of left-out and of matched tracks
+    near_any = (d2 <= cfg.neighbour_radius_m ** 2).any(axis=1)
+    if not near_any.any():
+        return ti, pi
+    m, d2 = m[near_any], d2[near_any]
+    pr = pred[sel[ref]]
     n_nb = min(cfg.neighbours, len(ref))
     nb = np.argpartition(d2, n_nb - 1, axis=1)[:, :n_nb]  # (M, n_nb) nearest matched tracks
     close = np.take_along_axis(d2, nb, axis=1) <= cfg.neighbour_radius_m ** 2
@@ -414,7 +419,7 @@ def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = Tr
             missed[ti] = False
             if missed.any() and cfg.neighbours and len(ti):
                 ti, pi = _with_neighbours(state, alive, sel, ti, pi, missed, pred, gate, p, cap2, taken,
-                                          k, dt, cfg)
+                                          k, dt, cfg, d2)
                 missed[:] = True
                 missed[ti] = False
             ids = alive[sel[ti]]
