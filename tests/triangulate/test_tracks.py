@@ -415,6 +415,12 @@ def test_bad_input_is_named():
         TrackerConfig(gate_m=-1.0)
     with pytest.raises(OptionError, match="fill"):
         TrackerConfig(fill="cubic")
+    with pytest.raises(OptionError, match="spacing_fraction"):
+        TrackerConfig(spacing_fraction=1.5)
+    with pytest.raises(OptionError, match="max_fill_error_m"):
+        TrackerConfig(max_fill_error_m=0.0)
+    with pytest.raises(TrackingError, match="accel_min_mps2.*accel_max_mps2"):
+        TrackerConfig(accel_min_mps2=50.0, accel_max_mps2=40.0)
     with pytest.raises(TrackingError, match="unique"):
         MarkerSet.from_offsets("w", ("a", "a"), (0.0, 1.0))
     with pytest.raises(TrackingError, match="symmetric"):
