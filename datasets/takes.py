@@ -31,6 +31,7 @@ from datasets.sources import (
     IMAGE_EXTENSIONS,
     VIDEO_EXTENSIONS,
     ImageFiles,
+    ImageFormat,
     TakeError,
     Videos,
     open_plain_folder,
@@ -43,15 +44,13 @@ from mocap.progress import Progress
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "EncodedPNG", "Take", "TakeError",
+__all__ = ["IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "EncodedPNG", "ImageFormat", "Take", "TakeError",
            "open_take", "write_take"]
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 _TRUTH_FILES = {"truth3d": "truth.parquet", "truth2d": "truth2d.parquet"}
-
-FORMAT_VERSION = 1
 
 # ---------------------------------------------------------------------- the Take
 @dataclass(frozen=True, eq=False)
@@ -121,15 +120,22 @@ class Take:
         if camera not in self.cameras:
             raise MocapKeyError(f"no camera {camera!r} in take {self.path} (cameras: {self.cameras})")
 
+    def _check_frame(self, frame: int) -> int:
+        i = bisect_left(self.frames, frame)
+        if i == len(self.frames) or self.frames[i] != frame:
+            raise MocapKeyError(f"no frame {frame!r} in take {self.path} ({len(self)} frames, "
+                                f"{self.frames[0]}..{self.frames[-1]})")
+        return int(frame)
+
     def image(self, camera: str, frame: int) -> np.ndarray:
         """Read one image.
 
         Returns
         -------
         (height, width) uint8 or uint16
-            The image; colour footage is converted to grey. A video frame is
-            found by seeking, which some codecs do only approximately: use
-            :meth:`iter_frames` to read in order.
+            The image; colour footage is converted to grey. A video stays
+            open per camera: frames asked for in order are decoded in order,
+            an earlier or distant one is reached by one checked seek.
 
         Raises
         ------
@@ -141,28 +147,43 @@ class Take:
             If the image file is missing.
         """
         self._check_camera(camera)
-        i = bisect_left(self.frames, frame)
-        if i == len(self.frames) or self.frames[i] != frame:
-            raise MocapKeyError(f"no frame {frame!r} in take {self.path} ({len(self)} frames, "
-                           f"{self.frames[0]}..{self.frames[-1]})")
-        return self._source.read(camera, int(frame))
+        return self._source.read(camera, self._check_frame(frame))
 
-    def iter_frames(self, cameras: Iterable[str] | None = None,
+    def image_format(self, camera: str) -> ImageFormat:
+        """Size, bit depth and colour of one camera's images (from its first frame).
+
+        Raises
+        ------
+        KeyError
+            If the camera is not in the take.
+        """
+        self._check_camera(camera)
+        return self._source.describe(camera, self.frames[0])
+
+    def iter_frames(self, cameras: Iterable[str] | None = None, frames: Iterable[int] | None = None,
                     ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
         """Yield ``(frame, {camera: (height, width) image})`` in frame order.
 
-        Images are read as the iterator advances (videos decode sequentially).
-        ``cameras`` selects cameras (default all); an unknown name raises
-        KeyError at the call.
+        Images are read as the iterator advances; videos are decoded in order
+        (one checked seek to the first frame asked for, none between
+        consecutive frames). ``cameras`` selects cameras (default all),
+        ``frames`` frames of the take, yielded in the order given (default
+        all); an unknown name or frame raises KeyError at the call.
         """
         names = list(self.cameras) if cameras is None else list(cameras)
         for c in names:
             self._check_camera(c)
-        return self._source.iterate(names, list(self.frames))
+        wanted = list(self.frames) if frames is None else [self._check_frame(f) for f in frames]
+        return self._source.iterate(names, wanted)
 
-    def iter_camera(self, camera: str) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield ``(frame, image)`` of one camera in frame order."""
-        return ((f, images[camera]) for f, images in self.iter_frames([camera]))
+    def iter_camera(self, camera: str, frames: Iterable[int] | None = None,
+                    ) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(frame, image)`` of one camera in frame order (``frames`` as :meth:`iter_frames`)."""
+        return ((f, images[camera]) for f, images in self.iter_frames([camera], frames))
+
+    def close(self) -> None:
+        """Release the files :meth:`image` keeps open (videos); reading again reopens them."""
+        self._source.close()
 
 
 # ---------------------------------------------------------------------- writing

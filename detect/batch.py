@@ -3,14 +3,21 @@
 A take is anything with ``cameras`` (list of names), ``frames`` (list of
 ints) and ``image(camera, frame)`` (a 2-D uint8/uint16 array): a take on disk
 (``datasets.open_take``), a simulated take in memory
-(``datasets.simulate.SimulatedTake``), or your own. Worker processes open the
-take themselves from ``opener`` (a picklable callable returning it), so
-images never travel between processes.
+(``datasets.simulate.SimulatedTake``), or your own. A take whose
+``iter_frames(cameras, frames=...)`` accepts ``frames`` is read through it,
+in order (a video is decoded frame after frame, never sought per frame);
+other takes are read with ``image``. Worker processes open the take
+themselves from ``opener`` (a picklable callable returning it), so images
+never travel between processes; each takes runs of consecutive frames and
+reads a run in order (one seek to its start), and the runs' tables are put
+back in order, so the table is the same whatever the number of workers.
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
+import math
 import os
 from typing import Any, Callable, Iterator, Sequence
 
@@ -26,13 +33,14 @@ __all__ = ["detect_take", "detect_take_estimators"]
 log = logging.getLogger(__name__)
 
 _WORKER: dict = {}
-
+_MAX_RUN = 100  # frames a worker reads in order per task (one seek each)
 
 _BLOB_OPTIONS = ("threshold", "connectivity", "min_area", "max_area", "labeller", "max_blobs")
 
 
-def _detect_frame(take: Any, frame: int, cameras: Sequence[str], kwargs: dict) -> dict[str, pd.DataFrame]:
-    """One frame, every camera, every estimator of ``kwargs["estimators"]`` on the same blobs."""
+def _detect_images(images: dict[str, np.ndarray], frame: int, cameras: Sequence[str],
+                   kwargs: dict) -> dict[str, pd.DataFrame]:
+    """One frame's images, every camera, every estimator of ``kwargs["estimators"]`` on the same blobs."""
     kw = dict(kwargs)
     estimators = kw.pop("estimators")
     blob_kw = {k: kw.pop(k) for k in _BLOB_OPTIONS if k in kw}
@@ -40,14 +48,40 @@ def _detect_frame(take: Any, frame: int, cameras: Sequence[str], kwargs: dict) -
     parts: dict[str, list] = {e: [] for e in estimators}
     for cam in cameras:
         try:
-            blobs = detect_blobs(take.image(cam, frame), **blob_kw,
-                                 where=f"frame {frame}, camera {cam!r}")
+            blobs = detect_blobs(images[cam], **blob_kw, where=f"frame {frame}, camera {cam!r}")
             for e, fn in fns.items():
                 centres = fn(blobs, **kw) if blobs.n else Centres.empty()
                 parts[e].append(detections_table(blobs, centres, frame, cam))
         except DetectionInputError as err:
             raise DetectionInputError(f"frame {frame}, camera {cam!r}: {err}") from None
     return {e: pd.concat(p, ignore_index=True) for e, p in parts.items()}
+
+
+def _reads_in_order(take: Any) -> bool:
+    """Whether ``take.iter_frames`` takes ``frames=`` (then a run of frames is read in order)."""
+    try:
+        return "frames" in inspect.signature(take.iter_frames).parameters
+    except (AttributeError, TypeError, ValueError):
+        return False
+
+
+def _images_in_order(take: Any, frames: Sequence[int], cameras: Sequence[str],
+                     ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """``(frame, {camera: image})`` of ``frames`` in the given order.
+
+    Through ``take.iter_frames(cameras, frames=...)`` where the take has it (a
+    video is then decoded in order, with one seek to the first frame), else
+    one ``take.image`` per camera per frame (a simulated take renders each).
+    """
+    if _reads_in_order(take):
+        return take.iter_frames(list(cameras), frames=list(frames))
+    return ((f, {c: take.image(c, f) for c in cameras}) for f in frames)
+
+
+def _detect_frames(take: Any, frames: Sequence[int], cameras: Sequence[str],
+                   kwargs: dict) -> Iterator[dict[str, pd.DataFrame]]:
+    for f, images in _images_in_order(take, frames, cameras):
+        yield _detect_images(images, f, cameras, kwargs)
 
 
 def _init(opener: Callable[[], Any], cameras: Sequence[str], kwargs: dict) -> None:
@@ -57,8 +91,15 @@ def _init(opener: Callable[[], Any], cameras: Sequence[str], kwargs: dict) -> No
     _WORKER.update(take=opener(), cameras=list(cameras), kwargs=kwargs)
 
 
-def _work(frame: int) -> dict[str, pd.DataFrame]:
-    return _detect_frame(_WORKER["take"], frame, _WORKER["cameras"], _WORKER["kwargs"])
+def _work(frames: list[int]) -> list[dict[str, pd.DataFrame]]:
+    """One run of consecutive frames, read in order by this worker's own take."""
+    return list(_detect_frames(_WORKER["take"], frames, _WORKER["cameras"], _WORKER["kwargs"]))
+
+
+def _runs(frames: Sequence[int], workers: int) -> list[list[int]]:
+    """``frames`` cut, in order, into about 4 runs per worker of at most ``_MAX_RUN`` frames."""
+    size = min(_MAX_RUN, max(1, math.ceil(len(frames) / (4 * workers))))
+    return [list(frames[i:i + size]) for i in range(0, len(frames), size)]
 
 
 def _frames_in_pool(opener, frames, cameras, kwargs, workers) -> Iterator[dict[str, pd.DataFrame]]:
@@ -66,7 +107,8 @@ def _frames_in_pool(opener, frames, cameras, kwargs, workers) -> Iterator[dict[s
 
     ctx = mp.get_context("spawn")  # OpenCV's threads do not survive a fork
     with ctx.Pool(workers, initializer=_init, initargs=(opener, cameras, kwargs)) as pool:
-        yield from pool.imap(_work, frames, chunksize=max(1, len(frames) // (8 * workers)))
+        for tables in pool.imap(_work, _runs(frames, workers)):  # in order: the same table
+            yield from tables
 
 
 def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float = DEFAULT_THRESHOLD, *,
@@ -160,7 +202,7 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
     if workers > 1 and len(frs) > 1:
         results = _frames_in_pool(opener, frs, cams, kwargs, min(workers, len(frs)))
     else:
-        results = (_detect_frame(take, f, cams, kwargs) for f in frs)
+        results = _detect_frames(take, frs, cams, kwargs)
     parts: dict[str, list] = {e: [] for e in estimators}
     for k, tables in enumerate(results, 1):
         for e in estimators:

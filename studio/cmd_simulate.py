@@ -28,20 +28,26 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _image_format(take, name: str) -> str:
+    """``W x H px, N-bit grey`` (or ``colour (read as grey)``) of one camera's images."""
+    if hasattr(take, "image_format"):
+        return str(take.image_format(name))
+    img = take.image(name, take.frames[0])  # a take-like without formats: what it reads
+    return f"{img.shape[1]} x {img.shape[0]} px, {img.dtype.itemsize * 8}-bit grey"
+
+
 def cmd_info(args: argparse.Namespace) -> int:
-    """Describe a take: cameras, frames, image size and depth, and its truth."""
+    """Describe a take: cameras, frames and rate, image size, depth and colour, and its truth."""
     from datasets.simulate import summarise_truth
     from studio.inputs import open_input
     from studio.tables import markdown_table
 
     take = open_input(args.take)
+    fps = "unknown" if take.fps is None else f"{take.fps:g}"
     print(f"{take.path}: {_plural(len(take.cameras), 'camera')}, {_plural(len(take), 'frame')}, "
-          f"scene {take.manifest.get('scene') or '(not simulated)'}, fps {take.fps}")
-    first = take.frames[0]
+          f"scene {take.manifest.get('scene') or '(not simulated)'}, fps {fps}")
     for name in take.cameras:
-        img = take.image(name, first)
-        depth = img.dtype.itemsize * 8
-        line = f"  {name}: {img.shape[1]} x {img.shape[0]} px, {depth}-bit grey"
+        line = f"  {name}: {_image_format(take, name)}"
         if take.rig is not None and name in take.rig:
             cam = take.rig[name]
             hfov, _ = cam.fov_deg
@@ -69,6 +75,7 @@ def register(sub) -> None:
     add_common(s, config=False)
     s.set_defaults(func=cmd_simulate)
 
-    i = sub.add_parser("info", help="describe a take (cameras, frames, image size and depth, truth)")
+    i = sub.add_parser("info", help="describe a take (cameras, frames and rate, image size, depth and "
+                       "colour, truth)")
     i.add_argument("take", help="take folder, image folder or video")
     i.set_defaults(func=cmd_info)
