@@ -92,3 +92,67 @@ def test_a_frame_past_max_blobs_is_named_in_the_warning(take, caplog):
     assert len(det) == 0
     cam = take.cameras[0]
     assert f"frame 0, camera {cam!r}" in caplog.text and "max_blobs=1" in caplog.text
+
+
+def _disc_videos(folder, n_frames=40, size=(160, 120)):
+    """Two cameras' MPEG-4 videos of 3 blurred discs moving 3 px a frame; their true centres."""
+    import cv2
+
+    w, h = size
+    truth, rng = [], np.random.default_rng(5)
+    for cam in range(2):
+        writer = cv2.VideoWriter(str(folder / f"cam{cam}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
+                                 50.0, (w, h), isColor=False)
+        if not writer.isOpened():
+            pytest.skip("cv2.VideoWriter cannot write mp4v .mp4 in this OpenCV build")
+        for f in range(n_frames):
+            img = np.full((h, w), 10, np.float32)
+            for k in range(3):
+                x, y = 20 + 3.0 * f + 7 * cam, 25 + 35 * k + 0.37 * f
+                cv2.circle(img, (round(x * 16), round(y * 16)), 4 * 16, 230, -1, cv2.LINE_AA, shift=4)
+                truth.append((f, f"cam{cam}", x, y))
+            img = cv2.GaussianBlur(img, (0, 0), 1.0) + rng.normal(0.0, 2.0, img.shape)  # sensor noise
+            writer.write(np.clip(img, 0, 255).astype(np.uint8))
+        writer.release()
+    return pd.DataFrame(truth, columns=["frame", "camera", "x", "y"])
+
+
+def test_a_video_take_gives_the_same_table_with_one_or_two_workers_and_by_seeking(tmp_path):
+    from datasets.takes import open_take
+
+    truth = _disc_videos(tmp_path)
+    take = open_take(tmp_path)
+    kw = {"threshold": 60.0}  # fixed: this test is about which frames are read, not thresholds
+    one = detect_take(take, "grey_com_bg", **kw)
+    two = detect_take(take, "grey_com_bg", workers=2, opener=functools.partial(open_take, tmp_path),
+                      **kw)
+    pd.testing.assert_frame_equal(one, two)
+    assert (one.groupby(["frame", "camera"]).size() == 3).all() and len(one) == 40 * 2 * 3
+    # Each frame's centres are that frame's discs (they move 3 px a frame: a frame off fails).
+    for (f, cam), g in one.groupby(["frame", "camera"]):
+        t = truth[(truth.frame == f) & (truth.camera == cam)]
+        d = np.hypot(g.x.to_numpy()[:, None] - t.x.to_numpy()[None],
+                     g.y.to_numpy()[:, None] - t.y.to_numpy()[None]).min(axis=1)
+        assert np.all(d < 1.0), (f, cam, d)
+
+    class BySeeking:  # the old path: reopen and seek for every image
+        cameras, frames = take.cameras, take.frames
+
+        def image(self, camera, frame):
+            return take._source.read_by_seeking(camera, frame)
+
+    pd.testing.assert_frame_equal(detect_take(BySeeking(), "grey_com_bg", **kw), one)
+    part = detect_take(take, "grey_com_bg", frames=[30, 31, 5], **kw)  # a subset, in the order given
+    assert part.frame.unique().tolist() == [30, 31, 5]
+    ref = one[one.frame.isin([30, 31, 5])].drop(columns="blob_id")
+    ref = pd.concat([ref[ref.frame == f] for f in (30, 31, 5)], ignore_index=True)
+    pd.testing.assert_frame_equal(part.drop(columns="blob_id"), ref)
+
+
+def test_runs_cut_the_frames_in_order():
+    from detect.batch import _MAX_RUN, _runs
+
+    frames = list(range(1000, 1250))
+    runs = _runs(frames, 2)
+    assert sum(runs, []) == frames and max(map(len, runs)) <= _MAX_RUN and len(runs) >= 8
+    assert _runs([7], 4) == [[7]] and _runs([], 2) == []
