@@ -19,6 +19,8 @@ import inspect
 import logging
 import math
 import os
+from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
@@ -27,6 +29,7 @@ import pandas as pd
 from detect.centres import Centres, get_estimator
 from detect.core import DEFAULT_THRESHOLD, detect_blobs, detections_table, empty_detections
 from detect.errors import DetectionInputError
+from detect.regions import Blobs
 
 __all__ = ["detect_take", "detect_take_estimators"]
 
@@ -38,23 +41,63 @@ _MAX_RUN = 100  # frames a worker reads in order per task (one seek each)
 _BLOB_OPTIONS = ("threshold", "connectivity", "min_area", "max_area", "labeller", "max_blobs")
 
 
+_BLOB_FIELDS = ("area", "peak", "border", "merged", "level")
+_CENTRE_FIELDS = ("x", "y", "sigma", "occluded", "x_alt", "y_alt")
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """One image's detections as arrays (a table per image costs as much as detecting it).
+
+    ``blobs`` and ``centres`` hold the per-blob arrays of ``_BLOB_FIELDS`` and
+    ``_CENTRE_FIELDS``: the attributes :func:`detect.core.detections_table` reads.
+    """
+
+    frame: int
+    camera: str
+    n: int
+    blobs: tuple[np.ndarray, ...]
+    centres: tuple[np.ndarray, ...]
+
+
+def _rows(blobs: Blobs, centres: Centres, frame: int, camera: str) -> _Rows:
+    return _Rows(frame, camera, blobs.n, tuple(np.asarray(getattr(blobs, k)) for k in _BLOB_FIELDS),
+                 tuple(np.asarray(getattr(centres, k)) for k in _CENTRE_FIELDS))
+
+
+def _table(rows: Sequence[_Rows]) -> pd.DataFrame:
+    """One detections table of many images' rows, built once (``blob_id`` numbers its rows)."""
+    if not rows:
+        return empty_detections()
+    blobs = SimpleNamespace(n=sum(r.n for r in rows), **{
+        k: np.concatenate([r.blobs[i] for r in rows]) for i, k in enumerate(_BLOB_FIELDS)})
+    centres = SimpleNamespace(**{
+        k: np.concatenate([r.centres[i] for r in rows]) for i, k in enumerate(_CENTRE_FIELDS)})
+    table = detections_table(blobs, centres)  # type: ignore[arg-type]  # the same attributes
+    counts = [r.n for r in rows]
+    table["frame"] = np.repeat(np.array([r.frame for r in rows], np.int64), counts)
+    table["camera"] = pd.Series(np.repeat(np.array([r.camera for r in rows], dtype=object), counts),
+                                index=table.index, dtype=object)
+    return table
+
+
 def _detect_images(images: dict[str, np.ndarray], frame: int, cameras: Sequence[str],
-                   kwargs: dict) -> dict[str, pd.DataFrame]:
+                   kwargs: dict) -> dict[str, list[_Rows]]:
     """One frame's images, every camera, every estimator of ``kwargs["estimators"]`` on the same blobs."""
     kw = dict(kwargs)
     estimators = kw.pop("estimators")
     blob_kw = {k: kw.pop(k) for k in _BLOB_OPTIONS if k in kw}
     fns = {e: get_estimator(e) for e in estimators}
-    parts: dict[str, list] = {e: [] for e in estimators}
+    parts: dict[str, list[_Rows]] = {e: [] for e in estimators}
     for cam in cameras:
         try:
             blobs = detect_blobs(images[cam], **blob_kw, where=f"frame {frame}, camera {cam!r}")
             for e, fn in fns.items():
                 centres = fn(blobs, **kw) if blobs.n else Centres.empty()
-                parts[e].append(detections_table(blobs, centres, frame, cam))
+                parts[e].append(_rows(blobs, centres, frame, cam))
         except DetectionInputError as err:
             raise DetectionInputError(f"frame {frame}, camera {cam!r}: {err}") from None
-    return {e: pd.concat(p, ignore_index=True) for e, p in parts.items()}
+    return parts
 
 
 def _reads_in_order(take: Any) -> bool:
@@ -79,7 +122,7 @@ def _images_in_order(take: Any, frames: Sequence[int], cameras: Sequence[str],
 
 
 def _detect_frames(take: Any, frames: Sequence[int], cameras: Sequence[str],
-                   kwargs: dict) -> Iterator[dict[str, pd.DataFrame]]:
+                   kwargs: dict) -> Iterator[dict[str, list[_Rows]]]:
     for f, images in _images_in_order(take, frames, cameras):
         yield _detect_images(images, f, cameras, kwargs)
 
@@ -91,9 +134,13 @@ def _init(opener: Callable[[], Any], cameras: Sequence[str], kwargs: dict) -> No
     _WORKER.update(take=opener(), cameras=list(cameras), kwargs=kwargs)
 
 
-def _work(frames: list[int]) -> list[dict[str, pd.DataFrame]]:
-    """One run of consecutive frames, read in order by this worker's own take."""
-    return list(_detect_frames(_WORKER["take"], frames, _WORKER["cameras"], _WORKER["kwargs"]))
+def _work(frames: list[int]) -> dict[str, pd.DataFrame]:
+    """One run of consecutive frames, read in order by this worker's own take: a table each."""
+    parts: dict[str, list[_Rows]] = {e: [] for e in _WORKER["kwargs"]["estimators"]}
+    for rows in _detect_frames(_WORKER["take"], frames, _WORKER["cameras"], _WORKER["kwargs"]):
+        for e, r in rows.items():
+            parts[e].extend(r)
+    return {e: _table(r) for e, r in parts.items()}
 
 
 def _runs(frames: Sequence[int], workers: int) -> list[list[int]]:
@@ -102,13 +149,12 @@ def _runs(frames: Sequence[int], workers: int) -> list[list[int]]:
     return [list(frames[i:i + size]) for i in range(0, len(frames), size)]
 
 
-def _frames_in_pool(opener, frames, cameras, kwargs, workers) -> Iterator[dict[str, pd.DataFrame]]:
+def _runs_in_pool(opener, runs, cameras, kwargs, workers) -> Iterator[dict[str, pd.DataFrame]]:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # OpenCV's threads do not survive a fork
     with ctx.Pool(workers, initializer=_init, initargs=(opener, cameras, kwargs)) as pool:
-        for tables in pool.imap(_work, _runs(frames, workers)):  # in order: the same table
-            yield from tables
+        yield from pool.imap(_work, runs)  # in order: the same table whatever the workers
 
 
 def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float = DEFAULT_THRESHOLD, *,
@@ -200,16 +246,28 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
         log.info("detect_take: no opener given, working in this process")
         workers = 1
     if workers > 1 and len(frs) > 1:
-        results = _frames_in_pool(opener, frs, cams, kwargs, min(workers, len(frs)))
+        workers = min(workers, len(frs))
+        runs = _runs(frs, workers)
+        tables: dict[str, list[pd.DataFrame]] = {e: [] for e in estimators}
+        done = 0
+        for run, run_tables in zip(runs, _runs_in_pool(opener, runs, cams, kwargs, workers),
+                                   strict=True):
+            for e in estimators:
+                tables[e].append(run_tables[e])
+            for _ in run:
+                done += 1
+                if progress is not None:
+                    progress(done, len(frs))
+        out = {e: pd.concat([x for x in t if len(x)] or [empty_detections()], ignore_index=True)
+               for e, t in tables.items()}
     else:
-        results = _detect_frames(take, frs, cams, kwargs)
-    parts: dict[str, list] = {e: [] for e in estimators}
-    for k, tables in enumerate(results, 1):
-        for e in estimators:
-            parts[e].append(tables[e])
-        if progress is not None:
-            progress(k, len(frs))
-    out = {e: pd.concat(p, ignore_index=True) if p else empty_detections() for e, p in parts.items()}
+        rows: dict[str, list[_Rows]] = {e: [] for e in estimators}
+        for k, frame_rows in enumerate(_detect_frames(take, frs, cams, kwargs), 1):
+            for e in estimators:
+                rows[e].extend(frame_rows[e])
+            if progress is not None:
+                progress(k, len(frs))
+        out = {e: _table(r) for e, r in rows.items()}
     for table in out.values():  # ids unique in the take, the same blob the same id in every table
         table["blob_id"] = np.arange(len(table), dtype=np.int64)
     return out

@@ -156,3 +156,16 @@ def test_runs_cut_the_frames_in_order():
     runs = _runs(frames, 2)
     assert sum(runs, []) == frames and max(map(len, runs)) <= _MAX_RUN and len(runs) >= 8
     assert _runs([7], 4) == [[7]] and _runs([], 2) == []
+
+
+def test_the_take_table_equals_detect_markers_image_by_image(take):
+    from detect import detect_markers
+
+    frames = [0, 3, 5]
+    for name in ("grey_com", "two_hypothesis"):
+        det = detect_take(take, name, frames=frames)
+        ref = pd.concat([detect_markers(take.image(c, f), name, frame=f, camera=c)
+                         for f in frames for c in take.cameras], ignore_index=True)
+        ref["blob_id"] = np.arange(len(ref), dtype=np.int64)
+        assert len(det) > 8
+        pd.testing.assert_frame_equal(det, ref)
