@@ -139,3 +139,39 @@ def test_mocap_info_on_a_video_folder(tmp_path, capsys):
     write_video(tmp_path / "cam1.mp4", n=2, cam=1)
     assert main(["info", str(tmp_path / "cam0.mp4")]) == 0
     assert "1 camera, 2 frames" in capsys.readouterr().out
+
+
+def test_a_seek_that_lands_elsewhere_falls_back_to_reading_from_the_start(clip, monkeypatch, caplog):
+    import logging
+
+    import datasets.sources as sources
+
+    seq = [img for _, img in open_take(clip).iter_camera("cam0")]
+    real_open = sources._open_capture
+
+    class Drifting:  # a capture whose seeks land one frame early, as some codecs' do
+        def __init__(self, cap):
+            self.cap = cap
+
+        def set(self, prop, value):
+            return self.cap.set(prop, max(value - 1, 0))
+
+        def __getattr__(self, name):
+            return getattr(self.cap, name)
+
+    monkeypatch.setattr(sources, "_open_capture", lambda file: Drifting(real_open(file)))
+    take = open_take(clip)
+    with caplog.at_level(logging.WARNING, logger="datasets.sources"):
+        got = dict(take.iter_frames(frames=[45, 46, 10]))
+    for f, images in got.items():
+        np.testing.assert_array_equal(images["cam0"], seq[f])
+    assert "seeking to frame 45 landed on 44.0" in caplog.text
+
+
+def test_a_take_of_videos_pickles_without_its_open_readers(clip):
+    import pickle
+
+    take = open_take(clip)
+    first = take.image("cam0", 5)
+    again = pickle.loads(pickle.dumps(take))
+    np.testing.assert_array_equal(again.image("cam0", 5), first)
