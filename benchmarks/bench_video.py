@@ -11,8 +11,9 @@ threads cannot borrow a second; OpenCV threads limited to one), CPU ms a frame
 machine does not count), the best of ``--repeat`` runs:
 
 - decode: ``cv2.VideoCapture.read`` frame after frame, converted to grey;
-- detect: ``detect_blobs`` + the estimator on the frames already decoded (and,
-  for reference, ``detect_markers``, which also makes each frame's table);
+- detect: ``detect_blobs`` + the estimator on frames already decoded (at most
+  400, spread evenly over the video, so memory stays small; and, for
+  reference, ``detect_markers``, which also makes each frame's table);
 - in order: ``detect_take`` on ``open_take(video)`` (what ``mocap detect`` runs);
   the ratio to decode + detect is the target (at most 1.5);
 - seek per frame: the path ``detect_take`` used to take (reopen the video and
@@ -52,6 +53,7 @@ cv2.setNumThreads(1)
 ALL_CPUS = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else {0}
 W, H = 640, 480
 N_MARKERS = 10
+_KEPT = 400  # decoded frames held in memory for the detection-only rows (evenly spread)
 CODECS = (("mp4v", ".mp4", "MPEG-4 (mp4v)"), ("MJPG", ".avi", "Motion-JPEG"))
 
 
@@ -76,18 +78,20 @@ def write_video(path: Path, fourcc: str, n_frames: int, seed: int = 0) -> None:
     writer.release()
 
 
-def decode_all(path: Path) -> tuple[list[np.ndarray], float]:
-    """Every frame in order, as grey; seconds taken."""
-    t0 = time.perf_counter()
+def decode_all(path: Path, keep_every: int = 0) -> list[np.ndarray]:
+    """Every frame in order, converted to grey; every ``keep_every``-th kept (0: none)."""
     cap = cv2.VideoCapture(str(path))
-    frames = []
+    kept, f = [], 0
     while True:
         ok, img = cap.read()
         if not ok:
             break
-        frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+        grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        if keep_every and f % keep_every == 0:
+            kept.append(grey)
+        f += 1
     cap.release()
-    return frames, time.perf_counter() - t0
+    return kept
 
 
 def detect_all(frames: list[np.ndarray], estimator: str, threshold) -> tuple[int, float]:
@@ -137,23 +141,26 @@ def bench_codec(folder: Path, fourcc: str, ext: str, label: str, n_frames: int, 
     write_video(path, fourcc, n_frames)
     one, every = {min(ALL_CPUS)}, ALL_CPUS
     pin(one)
-    (frames, _), t_decode = timed(lambda: decode_all(path), repeat)
+    _, t_decode = timed(lambda: decode_all(path), repeat)
+    frames = decode_all(path, keep_every=max(1, n_frames // _KEPT))  # bounded memory
+    k = len(frames)
     n_blobs, t_detect = timed(lambda: detect_all(frames, estimator, threshold)[0], repeat)
     _, t_markers = timed(lambda: [detect_markers(f, estimator, threshold) for f in frames], repeat)
+    t_detect, t_markers = t_detect * n_frames / k, t_markers * n_frames / k  # as for every frame
     take = open_take(path)
     in_order, t_order = timed(lambda: detect_take(take, estimator, threshold), repeat)
     sub = take.frames[:n_seek]
     seek, t_seek = timed(lambda: detect_take(BySeeking(take, sub), estimator, threshold))
     same_seek = seek.drop(columns="blob_id").equals(
         in_order[in_order.frame.isin(sub)].reset_index(drop=True).drop(columns="blob_id"))
-    n = len(frames)
+    n = n_frames
     ms = lambda t, k=n: 1e3 * t / k  # noqa: E731
     base = ms(t_decode) + ms(t_detect)
     rows = [
         f"| {label} | decode only | {n} | {ms(t_decode):.2f} | | |",
-        f"| {label} | detect only (frames in memory) | {n} | {ms(t_detect):.2f} | | "
-        f"{n_blobs / n:.1f} blobs a frame |",
-        f"| {label} | `detect_markers` (frames in memory, a table each) | {n} | "
+        f"| {label} | detect only (frames in memory) | {k} | {ms(t_detect):.2f} | | "
+        f"{n_blobs / k:.1f} blobs a frame |",
+        f"| {label} | `detect_markers` (frames in memory, a table each) | {k} | "
         f"{ms(t_markers):.2f} | | |",
         f"| {label} | decode + detect | {n} | {base:.2f} | 1.00 | |",
         f"| {label} | `detect_take`, in order | {n} | {ms(t_order):.2f} | {ms(t_order) / base:.2f} | "

@@ -165,7 +165,7 @@ class Take:
         """Yield ``(frame, {camera: (height, width) image})`` in frame order.
 
         Images are read as the iterator advances; videos are decoded in order
-        (one checked seek to the first frame asked for, none between
+        (at most one checked seek to the first frame asked for, none between
         consecutive frames). ``cameras`` selects cameras (default all),
         ``frames`` frames of the take, yielded in the order given (default
         all); an unknown name or frame raises KeyError at the call.
