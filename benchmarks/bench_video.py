@@ -8,7 +8,7 @@ radius (230 DN on a 12 DN background, sensor noise of sd 2 DN), moving 1-3 px a
 frame. Then, on one core (the process pinned to one CPU, so FFmpeg's decoding
 threads cannot borrow a second; OpenCV threads limited to one), CPU ms a frame
 (``time.process_time``, every thread of the process: other work on a shared
-machine does not count), the best of ``--repeat`` runs:
+machine does not count), the best of ``--repeat`` rounds (each round times every single-process row):
 
 - decode: ``cv2.VideoCapture.read`` frame after frame, converted to grey;
 - detect: ``detect_blobs`` + the estimator on frames already decoded (at most
@@ -141,14 +141,18 @@ def bench_codec(folder: Path, fourcc: str, ext: str, label: str, n_frames: int, 
     write_video(path, fourcc, n_frames)
     one, every = {min(ALL_CPUS)}, ALL_CPUS
     pin(one)
-    _, t_decode = timed(lambda: decode_all(path), repeat)
     frames = decode_all(path, keep_every=max(1, n_frames // _KEPT))  # bounded memory
     k = len(frames)
-    n_blobs, t_detect = timed(lambda: detect_all(frames, estimator, threshold)[0], repeat)
-    _, t_markers = timed(lambda: [detect_markers(f, estimator, threshold) for f in frames], repeat)
-    t_detect, t_markers = t_detect * n_frames / k, t_markers * n_frames / k  # as for every frame
     take = open_take(path)
-    in_order, t_order = timed(lambda: detect_take(take, estimator, threshold), repeat)
+    t_decode = t_detect = t_markers = t_order = np.inf
+    for _ in range(repeat):  # rounds of every timing, so a busy spell hits them alike
+        t_decode = min(t_decode, timed(lambda: decode_all(path))[1])
+        n_blobs, t = timed(lambda: detect_all(frames, estimator, threshold)[0])
+        t_detect = min(t_detect, t * n_frames / k)  # as for every frame
+        t = timed(lambda: [detect_markers(f, estimator, threshold) for f in frames])[1]
+        t_markers = min(t_markers, t * n_frames / k)
+        in_order, t = timed(lambda: detect_take(take, estimator, threshold))
+        t_order = min(t_order, t)
     sub = take.frames[:n_seek]
     seek, t_seek = timed(lambda: detect_take(BySeeking(take, sub), estimator, threshold))
     same_seek = seek.drop(columns="blob_id").equals(
