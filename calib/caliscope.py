@@ -34,7 +34,6 @@ from __future__ import annotations
 import logging
 import os
 import re
-from pathlib import Path
 from typing import Any
 
 from calib.errors import CameraModelError, RigFileError
@@ -67,18 +66,9 @@ def read_caliscope(path: str | os.PathLike) -> "Rig":  # noqa: F821
         Not TOML, not caliscope's layout, or a camera with a missing or
         invalid field (message: file, table, camera and field).
     """
-    import tomllib
+    from calib.rig import read_toml
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"calibration file not found: {path}")
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise RigFileError(f"{path}: not a valid TOML file ({e})") from None
-    except RecursionError:
-        raise RigFileError(f"{path}: nested too deeply to be a calibration file") from None
-    return read_caliscope_doc(doc, source=str(path))
+    return read_caliscope_doc(read_toml(path), source=str(path))
 
 
 def read_caliscope_doc(doc: dict[str, Any], source: str = "<dict>") -> "Rig":  # noqa: F821

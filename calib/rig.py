@@ -34,12 +34,33 @@ from calib.limits import check_camera_name, check_camera_values, check_size
 from mocap.errors import MocapKeyError
 from mocap.files import write_atomic
 
-__all__ = ["Rig"]
+__all__ = ["Rig", "read_toml"]
 
 _CAM_KEY = re.compile(r"^cam_(\d+)$")
 _REQUIRED = ("name", "size", "matrix", "distortions", "rotation", "translation")
 _LABELS = {"size": "field 'size'", "K": "field 'matrix'", "dist": "field 'distortions'",
            "R": "field 'rotation'", "t": "field 'translation'"}
+
+
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """The parsed TOML of a calibration file.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the file does not exist.
+    RigFileError
+        Not UTF-8 TOML, or nested too deeply to be a calibration file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"calibration file not found: {path}")
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise RigFileError(f"{path}: not a valid TOML file ({e})") from None
+    except RecursionError:
+        raise RigFileError(f"{path}: nested too deeply to be a calibration file") from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,16 +224,7 @@ class Rig:
             a name that is not a safe folder name. The message names the file,
             the table, the camera, the field, the value and the valid range.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"calibration file not found: {path}")
-        try:
-            doc = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise RigFileError(f"{path}: not a valid TOML file ({e})") from None
-        except RecursionError:
-            raise RigFileError(f"{path}: nested too deeply to be a calibration file") from None
-        return cls.from_dict(doc, source=str(path))
+        return cls.from_dict(read_toml(path), source=str(path))
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "Rig":
