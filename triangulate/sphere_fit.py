@@ -353,14 +353,22 @@ def _used_rows(rig: Rig, reconstruction: Reconstruction, ids: np.ndarray) -> np.
     return used
 
 
-def _blob_of_row(blobs, x: float, y: float, area: int) -> int:
-    """The blob (index in ``blobs``) a detections row describes: its centre in the box, same area; -1 none."""
+def _blob_of_row(blobs, x: float, y: float, area: int, peak: float, reach_px: float = 3.0) -> int:
+    """The blob (index in ``blobs``) a detections row describes; -1 none.
+
+    The blob of the row's ``area`` and ``peak`` whose box is nearest the row's
+    centre, within ``reach_px`` of the box: an occluded blob's centre (the
+    hidden marker's) may lie outside its visible pixels' box.
+    """
     if not (np.isfinite(x) and np.isfinite(y)):
         return -1
     b = blobs.bbox
-    inside = (b[:, 0] - 0.5 <= x) & (x <= b[:, 2] + 0.5) & (b[:, 1] - 0.5 <= y) & (y <= b[:, 3] + 0.5)
-    hit = np.flatnonzero(inside & (blobs.area == area))
-    return int(hit[0]) if len(hit) == 1 else -1
+    dx = np.maximum(np.maximum(b[:, 0] - x, x - b[:, 2]), 0.0)
+    dy = np.maximum(np.maximum(b[:, 1] - y, y - b[:, 3]), 0.0)
+    d = np.hypot(dx, dy)
+    same = (blobs.area == area) & (np.isnan(peak) | (blobs.peak == peak)) & (d <= reach_px)
+    hit = np.flatnonzero(same)
+    return int(hit[np.argmin(d[hit])]) if len(hit) else -1
 
 
 def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detections: pd.DataFrame,
@@ -438,6 +446,8 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
     camera = detections["camera"].to_numpy(object)
     det_xy = detections[["x", "y"]].to_numpy(np.float64)
     det_area = detections["area"].to_numpy(np.int64)
+    det_peak = (detections["peak"].to_numpy(np.float64) if "peak" in detections
+                else np.full(len(detections), np.nan))
     det_level = detections["threshold"].to_numpy(np.float64)
     # Each image's rows (positions in the table), found once: (frame, camera) -> positions.
     groups = pd.DataFrame({"frame": frame, "camera": camera}).groupby(["frame", "camera"], sort=False).indices
@@ -469,7 +479,7 @@ def fit_taped_spheres(rig: Rig, images: Callable[[str, int], np.ndarray], detect
                                                connectivity=connectivity, min_area=min_area,
                                                max_area=max_area, **kw)
             blobs = blob_cache[key]
-            k = _blob_of_row(blobs, *det_xy[r], int(det_area[r]))
+            k = _blob_of_row(blobs, *det_xy[r], int(det_area[r]), float(det_peak[r]))
             if k < 0:
                 log.warning("fit_taped_spheres: blob %d (camera %s, frame %d) not found again in its image",
                             int(ids[r]), key[0][1], key[0][0])
