@@ -39,10 +39,10 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from datasets.walking import load_c3d_markers, resample, rigid_clusters  # noqa: E402
+from triangulate.gaps import fill_gaps  # noqa: E402
 from triangulate.marker_sets import MarkerSet, label_tracks  # noqa: E402
 from triangulate.tracks import (  # noqa: E402
     TrackerConfig,
-    fill_gaps,
     link_tracks,
 )
 

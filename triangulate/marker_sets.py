@@ -16,12 +16,12 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
+from triangulate.gaps import fill_gaps
 from triangulate.tracks import (
     _XYZ,
     TrackerConfig,
     TrackingError,
     _check_points,
-    fill_gaps,
     link_tracks,
     trajectories,
 )

@@ -12,7 +12,8 @@ from datasets.walking import load_c3d_markers
 from mocap.files import OutputError, TableError, read_table, write_table
 from mocap.motion_files import ExportError, read_c3d, read_c3d_cameras, read_trc, write_c3d, write_trc
 from mocap.trajectories import Trajectories
-from triangulate.tracks import TrackerConfig, fill_gaps, link_tracks, trajectories
+from triangulate.gaps import fill_gaps
+from triangulate.tracks import TrackerConfig, link_tracks, trajectories
 
 WALK = load_c3d_markers()
 

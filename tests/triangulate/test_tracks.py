@@ -9,11 +9,11 @@ from hypothesis import strategies as st
 from datasets.scenes import BAR_OFFSETS_M, THREE_WAND_OFFSETS_M
 from datasets.walking import load_c3d_markers, resample, rigid_clusters
 from mocap.options import OptionError
+from triangulate.gaps import fill_gaps
 from triangulate.marker_sets import MarkerSet, label_tracks, track_points
 from triangulate.tracks import (
     TrackerConfig,
     TrackingError,
-    fill_gaps,
     link_tracks,
     trajectories,
 )
