@@ -390,10 +390,12 @@ def walk_table(n_frames: int, seed: int = 0) -> str:
              "| RMS, markers partly hidden in a view mm | RMS, markers never hidden mm | ratio | "
              "CPU ms a frame |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for label, kw in (("default (robust_px=0.3, robust_sigma=3)", {}),
+    for label, kw in (("default (noise measured, robust_sigma=3.5)", {}),
                       ("robust_sigma=0 (off: the pixel threshold alone)", {"robust_sigma": 0.0}),
                       ("robust_sigma=2.5", {"robust_sigma": 2.5}),
-                      ("robust_px=1.0", {"robust_px": 1.0})):
+                      ("noise not measured (reported sigma_px as it is)", {"measure_noise": False}),
+                      ("robust_px=0.3, robust_sigma=3 (the fixed thresholds before)",
+                       {"robust_px": 0.3, "robust_sigma": 3.0, "measure_noise": False})):
         t = time.thread_time()
         rec = reconstruct(RIG, det, **kw)
         pts = rec.points

@@ -26,8 +26,15 @@ from calib import Rig
 from mocap.options import OptionError, option, validate
 from triangulate.ghosts import ambiguous_pairs, duplicate_rows, has_floor, in_view, outside_volume
 from triangulate.hypotheses import choose_hypotheses
-from triangulate.linear import Triangulation, triangulate_full
+from triangulate.linear import triangulate_full
 from triangulate.matching import _changes, match_frame
+from triangulate.noise import (
+    FALLBACK_SIGMA_PX,
+    NoiseEstimate,
+    drop_inconsistent_views,
+    first_pass,
+    inconsistent_pairs,
+)
 from triangulate.views import TriangulationInputError, rig_arrays, undistort_rows
 
 __all__ = ["OBSERVATION_COLUMNS", "POINT_COLUMNS", "Reconstruction", "ReconstructOptions", "blob_ids",
@@ -66,12 +73,15 @@ class ReconstructOptions:
     pair_tol_px: float = option(0.5, "epipolar tolerance of a two-view point, pixels (chance pairs are "
                                 "common)", gt=0.0)
     min_angle_deg: float = option(2.0, "smallest angle between a seed pair's rays, degrees", gt=0.0, lt=90.0)
-    robust_px: float = option(0.3, "the final triangulation drops views off by more, pixels (partly "
-                              "hidden blobs)", gt=0.0)
-    robust_sigma: float = option(3.0, "then views off by more than this many of their sigma are "
-                                 "dropped, the worst first, down to 2 views (0: off)", ge=0.0)
+    robust_px: float = option(0.0, "the first triangulation drops views off by more, pixels (0: tol_px; "
+                              "the views are then judged in the measured noise)", ge=0.0)
+    robust_sigma: float = option(3.5, "views off by more than this many of their sigma (the measured "
+                                 "noise) are dropped, the worst first, down to 2 views (0: off)", ge=0.0)
     refine: bool = option(True, "Gauss-Newton refinement of the final points")
-    sigma_px: float = option(0.1, "2D noise per coordinate where detections give none, pixels", gt=0.0)
+    sigma_px: float = option(0.0, "2D noise per coordinate of detections without sigma_px, pixels (0: "
+                             "measured from the take's residuals)", ge=0.0)
+    measure_noise: bool = option(True, "measure the detections' sigma_px against the residuals' scatter "
+                                 "and judge the views in the measured noise")
     sigma_floor_px: float = option(0.02, "added in quadrature to the detections' own sigma_px (model "
                                    "and calibration errors), pixels", ge=0.0)
     weight_by_sigma: bool = option(True, "weight the views by the detections' sigma_px column")
@@ -139,12 +149,16 @@ class Reconstruction:
         Every frame of the input, with or without points.
     unused_blobs : int
         Blobs with a finite centre that no point used.
+    noise : NoiseEstimate or None
+        The 2D noise measured from the residuals and used to judge the views
+        (None when no point was triangulated).
     """
 
     points: pd.DataFrame
     observations: pd.DataFrame
     frames: np.ndarray
     unused_blobs: int
+    noise: NoiseEstimate | None = None
 
     def __len__(self) -> int:
         return len(self.points)
@@ -455,16 +469,22 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     p1, p2, q1, q2 = (np.take(a, blob_rows, axis=0) for a in (px1, px2, n1, n2))  # (n_cams, n, 2)
     use_alt = choose_hypotheses(cams, p1, p2, normalized=(q1, q2))
     chosen = observed = np.where(use_alt[..., None], p2, p1)
-    sigma = np.full(n_det + 1, opts.sigma_px)  # index -1 (unseen): any positive value
+    reported = None
     if opts.weight_by_sigma and "sigma_px" in col:
         s_det = col["sigma_px"]
+        sigma = np.full(n_det + 1, np.nan)
         good = np.flatnonzero(np.isfinite(s_det) & (s_det >= 0))
         sigma[good] = np.hypot(s_det[good], opts.sigma_floor_px)
-        sigma[sigma <= 0] = opts.sigma_px
-    sig = sigma[blob_rows]
-    tri = triangulate_full(rig, chosen, refine=opts.refine, robust=True,
-                           threshold_px=opts.robust_px, sigma_px=sig, _cams=cams,
-                           _normalized=np.where(use_alt[..., None], q2, q1), _covariance=False)
+        sigma[~(sigma > 0)] = np.nan
+        reported = sigma[blob_rows]
+        if np.isnan(reported[blob_rows >= 0]).any():  # some rows without a sigma: the median of the others
+            med = np.nanmedian(reported) if np.isfinite(reported).any() else FALLBACK_SIGMA_PX
+            reported = np.where(np.isfinite(reported), reported, med)
+        reported = np.where(blob_rows >= 0, reported, 1.0)
+    first = first_pass(rig, cams, chosen, np.where(use_alt[..., None], q2, q1), reported,
+                       threshold_px=opts.robust_px or opts.tol_px, sigma_px=opts.sigma_px,
+                       measure=opts.measure_noise, refine=opts.refine)
+    tri, sig, noise = first.tri, first.sigma, first.estimate
     if opts.marker_radius_m is not None:
         from triangulate.eccentricity import correct_eccentricity
 
@@ -472,8 +492,10 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         chosen = np.where(tri.used[..., None], corrected, np.nan)
         tri = triangulate_full(rig, chosen, refine=opts.refine, sigma_px=sig, _cams=cams, _covariance=False)
     if opts.robust_sigma > 0:
-        tri = _drop_inconsistent_views(rig, cams, tri, chosen, sig, opts.robust_sigma, opts.refine)
+        tri = drop_inconsistent_views(rig, cams, tri, chosen, sig, opts.robust_sigma, opts.refine)
     keep = np.flatnonzero(tri.ok & (tri.n_views >= opts.min_views))
+    if opts.robust_sigma > 0 and len(keep):
+        keep = keep[~inconsistent_pairs(tri, sig, opts.robust_sigma, keep)]
     if opts.volume and len(keep):
         floor = opts.floor == "on" or (opts.floor == "auto" and has_floor(rig.metadata))
         box = None if opts.box_min_m is None else (np.asarray(opts.box_min_m, np.float64),
@@ -505,41 +527,7 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     out = _table(pf, point, X, tri.n_views[keep], tri.rms_px[keep])
     log.info("reconstruct: %d points in %d frames, %d of %d blobs unused", len(out), len(frames_all),
              unused, int(ok.sum()))
-    return Reconstruction(out, obs, frames_all, unused)
-
-
-def _drop_inconsistent_views(rig: Rig, cams, tri: Triangulation, obs: np.ndarray, sigma: np.ndarray,
-                             k: float, refine: bool) -> Triangulation:
-    """Drop, the worst first, the views of points off by more than ``k`` of their sigma.
-
-    The robust step of the first triangulation uses one threshold in pixels
-    (``robust_px``), loose enough for the noisiest blobs; a partly hidden blob
-    whose centre is off by a tenth of a pixel passes it, while the
-    detector's own uncertainty of a bright marker is a hundredth. Here each
-    view's residual is measured in its own sigma; points with a view beyond
-    ``k`` and more than two views lose their worst view and are solved again,
-    round after round (a few calls, each over the points concerned only).
-
-    ``obs`` (n_cams, N, 2) px the observations ``tri`` was solved from;
-    ``sigma`` (n_cams, N) px their standard deviations. Returns the new
-    :class:`Triangulation` (covariance not computed).
-    """
-    X, rms, n_views = tri.points.copy(), tri.rms_px.copy(), tri.n_views.copy()
-    used, res, status = tri.used.copy(), tri.residuals_px.copy(), tri.status.copy()
-    obs = np.where(used[..., None], obs, np.nan)
-    for _ in range(len(cams.names) - 2):
-        with np.errstate(invalid="ignore"):
-            z = np.where(used, np.hypot(res[..., 0], res[..., 1]) / sigma, 0.0)
-        z = np.nan_to_num(z, nan=0.0)
-        bad = np.flatnonzero((z.max(axis=0) > k) & (n_views > 2))
-        if not len(bad):
-            break
-        obs[np.argmax(z[:, bad], axis=0), bad] = np.nan
-        sub = triangulate_full(rig, obs[:, bad], refine=refine, sigma_px=sigma[:, bad], _cams=cams,
-                               _covariance=False)
-        X[bad], rms[bad], n_views[bad], status[bad] = sub.points, sub.rms_px, sub.n_views, sub.status
-        used[:, bad], res[:, bad] = sub.used, sub.residuals_px
-    return replace(tri, points=X, rms_px=rms, n_views=n_views, used=used, residuals_px=res, status=status)
+    return Reconstruction(out, obs, frames_all, unused, noise)
 
 
 def _blob_in_frame(row: np.ndarray, frame: np.ndarray) -> np.ndarray:

@@ -248,7 +248,8 @@ def test_a_view_off_by_many_of_its_sigma_is_dropped_though_within_the_pixel_thre
     rng = np.random.default_rng(11)
     X = np.column_stack([rng.uniform(-0.8, 0.8, 30), rng.uniform(-0.8, 0.8, 30), rng.uniform(0.3, 1.8, 30)])
     p = RIG.project(X) + rng.normal(0, 0.01, (len(RIG), 30, 2))
-    # One view of every point partly hidden: its centre off by 0.15 px (robust_px is 0.3).
+    # One view of every point partly hidden: its centre off by 0.15 px (15 sigmas; within the
+    # first triangulation's threshold, the search tolerance).
     bad_cam = rng.integers(0, len(RIG), 30)
     angle = rng.uniform(0, 2 * np.pi, 30)
     p[bad_cam, np.arange(30)] += 0.15 * np.column_stack([np.cos(angle), np.sin(angle)])
@@ -265,7 +266,7 @@ def test_a_view_off_by_many_of_its_sigma_is_dropped_though_within_the_pixel_thre
         dropped = rows[np.arange(30), bad_cam[marker]] < 0
         errs[k] = np.linalg.norm(pts[["x", "y", "z"]].to_numpy() - X[marker], axis=1)
         if k == 0.0:
-            assert not dropped.any()  # within robust_px: kept
+            assert not dropped.any()  # within the pixel threshold: kept
         else:
             assert dropped.all() and (pts.n_cams == len(RIG) - 1).all()
     assert np.sqrt(np.mean(errs[3.0] ** 2)) < 0.5 * np.sqrt(np.mean(errs[0.0] ** 2))

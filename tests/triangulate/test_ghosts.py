@@ -120,7 +120,9 @@ def test_real_motion_with_stray_blobs_few_ghosts_full_recall():
     det, truth = walk_detections(100)
     rec = reconstruct(RIG, det, floor="on", pair_max_hidden=2)  # the studio's world is on its floor
     recall, ghosts = score(rec.points, truth)
-    assert recall >= 0.99 and ghosts <= 0.005  # measured: 100 %, 0.45 % (3.75 % before)
+    # measured: 100 %, 0.54 % (3.75 % before the ghost rules; 0.45 % when two-view points were also
+    # refused beyond a fixed 0.3 px, a rule that drops real pairs at 0.5 px of noise)
+    assert recall >= 0.99 and ghosts <= 0.006
     # By default (pair_max_hidden off: on the rendered walk it drops the 1.2 % of markers that a body
     # hides from all but two cameras) the volume and the unambiguous pairs alone: measured 3.0 %.
     assert 0.005 < score(reconstruct(RIG, det, floor="on").points, truth)[1] < 0.04
