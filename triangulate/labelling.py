@@ -1,0 +1,332 @@
+"""Fitting a marker set's distances to tracks: the search behind :func:`triangulate.label_tracks`.
+
+Tracks are compared pair by pair: the median and the spread of each pair's
+distance over the frames both are seen (:func:`pair_stats`). A track pair
+*fits* a rigid pair of the set's markers when the median is within the set's
+tolerance of the expected distance and the spread within twice that; it
+*contradicts* it when the two tracks are seen together and do not fit.
+
+:func:`label_set` names tracks after one set's markers, in two steps that
+repeat until neither labels anything:
+
+1. **seed**: for a group of markers joined by rigid pairs (a segment), the
+   assignment of up to four of its mutually rigid markers to free tracks with
+   the most markers, then the smallest mean error, where no two tracks
+   contradict and each fits one chosen before it (:func:`best_assignment`, a
+   depth-first search over a few markers: it does not grow with the set);
+   when no segment gives one, a marker with free candidates and its rigid
+   neighbours, the labelled ones held to their tracks (ties growth cannot
+   break alone);
+2. **grow**: every free track is scored as every marker by its *support*, the
+   number of labelled tracks it fits as that marker, and its conflicts, the
+   number it contradicts; a track is named when it has no conflict, at least
+   ``min_support`` supports (fewer when the marker has fewer rigid
+   partners), does not overlap in time the marker's other tracks, and is
+   both the marker's clear best (more support than any other candidate
+   seen with it) and has that marker as its clear best. One pair a step,
+   the best first; when none is left, the clear best pair with a single
+   support (soft-tissue segments such as a thigh have few rigid pairs),
+   then the first rule again. Counts are updated incrementally, so a step
+   costs O(markers x tracks).
+
+A marker tracked in pieces (occluded longer than the tracker waits) gets its
+label on each piece from its rigid neighbours: labels are kept across gaps.
+A track whose best marker is tied is left unlabelled: never a name when
+unsure.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+
+__all__ = ["best_assignment", "label_set", "pair_stats"]
+
+log = logging.getLogger(__name__)
+
+_SEED_SIZE = 4  # markers of a seed
+_SEED_TRIES = 6  # seeds tried per segment and round
+
+def pair_stats(pos: np.ndarray, min_overlap: int, distances_m: np.ndarray, tol_m: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Median and spread (90th - 10th percentile) of every track pair's distance, metres.
+
+    pos : (F, T, 3) m, NaN = missing. Returns two (T, T) arrays, NaN where the
+    pair shares fewer than ``min_overlap`` frames (and on the diagonal).
+    First, for all pairs at once, the mean and standard deviation of the
+    distance from sums of ``d**2`` and ``d**4`` over the shared frames (matrix
+    products of the (F, T) coordinate arrays, no (F, T, T) array); then exact
+    percentiles for the pairs whose mean lies within ``2 tol_m`` of one of
+    ``distances_m`` (the others keep the moment estimates, spread = 2.56 std).
+    """
+    seen = np.all(np.isfinite(pos), axis=2)
+    m = seen.astype(np.float64)
+    centre = pos[seen].mean(axis=0) if seen.any() else np.zeros(3)
+    p = np.where(seen[..., None], pos - centre, 0.0)  # (F, T, 3), 0 where unseen
+    s = np.sum(p * p, axis=2)  # (F, T)
+    n = m.T @ m
+    q = sum(p[..., k].T @ p[..., k] for k in range(3))  # sum_t p_i . p_j
+    a = s.T @ m  # sum_t |p_i|^2 over frames j is seen
+    sum_d2 = a + a.T - 2 * q
+    b = (s * s).T @ m
+    sq = sum((s * p[..., k]).T @ p[..., k] for k in range(3))  # sum_t |p_i|^2 (p_i . p_j)
+    q2 = sum((1 if k == j else 2) * (p[..., k] * p[..., j]).T @ (p[..., k] * p[..., j])
+             for k in range(3) for j in range(k, 3))  # sum_t (p_i . p_j)^2
+    sum_d4 = b + b.T + 2 * (s.T @ s) + 4 * q2 - 4 * sq - 4 * sq.T
+    ok = n >= max(min_overlap, 1)
+    np.fill_diagonal(ok, False)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_d2 = np.where(ok, sum_d2 / n, np.nan)
+        var_d2 = np.maximum(np.where(ok, sum_d4 / n, np.nan) - mean_d2 ** 2, 0.0)
+        med = np.sqrt(np.maximum(mean_d2, 0.0))
+        spread = 2.56 * np.sqrt(var_d2) / np.maximum(2 * med, 1e-9)
+    near = np.zeros_like(ok)
+    for dist in np.unique(distances_m):
+        near |= ok & (np.abs(med - dist) <= 2 * tol_m)
+    i, j = np.nonzero(np.triu(near))
+    for lo in range(0, len(i), 256):  # exact percentiles, 256 pairs at a time
+        ii, jj = i[lo:lo + 256], j[lo:lo + 256]
+        d = np.sort(np.linalg.norm(pos[:, ii] - pos[:, jj], axis=2), axis=0)  # NaN sorts last
+        cnt = np.sum(np.isfinite(d), axis=0)
+        pick = [np.take_along_axis(d, np.round(f * (cnt - 1)).astype(np.int64)[None], 0)[0]
+                for f in (0.1, 0.5, 0.9)]
+        med[ii, jj] = med[jj, ii] = pick[1]
+        spread[ii, jj] = spread[jj, ii] = pick[2] - pick[0]
+    return med, spread
+
+
+def best_assignment(err: np.ndarray, allowed: np.ndarray, min_markers: int, new: np.ndarray
+                     ) -> list[int] | None:
+    """Depth-first search of labels -> tracks.
+
+    err : (n, n, T, T) float: distance error of track ``i`` as label ``a`` with
+    track ``j`` as label ``b``; NaN where that pair does not fit; inf where it
+    contradicts (seen together at a wrong distance). allowed : (n, T) bool.
+    new : (T,) bool, tracks not labelled yet: the assignment must take one.
+    Every assigned pair must not contradict, and each track after the first
+    must fit one chosen before it (so tracks never seen together cannot
+    combine freely). Most labels win, then the least mean error.
+    Returns the track index per label (-1 = none), or None.
+    """
+    n = allowed.shape[0]
+    best: dict = {"choice": None, "k": 0, "err": np.inf}
+
+    def search(a: int, chosen: list[int]) -> None:
+        used = [(b, u) for b, u in enumerate(chosen) if u >= 0]
+        if a == n:
+            if len(used) < max(min_markers, 1) or not any(new[u] for _, u in used):
+                return
+            e = np.array([[err[b, c, u, v] for c, v in used] for b, u in used])
+            fits = np.isfinite(e)
+            if not fits.any(axis=1).all():
+                return  # a track joined only through pairs never seen together
+            mean = float(e[fits].mean())
+            if len(used) > best["k"] or (len(used) == best["k"] and mean < best["err"]):
+                best.update(choice=list(chosen), k=len(used), err=mean)
+            return
+        if len(used) + (n - a) < max(min_markers, best["k"]):
+            return  # cannot reach the best count any more
+        cand = allowed[a].copy()
+        if used:
+            fits_one = np.zeros_like(cand)
+            for b, u in used:
+                cand &= ~np.isinf(err[b, a, u])
+                fits_one |= np.isfinite(err[b, a, u])
+                cand[u] = False
+            cand &= fits_one  # grow connected: a new track fits one already chosen
+        for t in np.flatnonzero(cand):
+            search(a + 1, chosen + [int(t)])
+        search(a + 1, chosen + [-1])
+
+    search(0, [])
+    return best["choice"]
+
+
+
+class _Fit:
+    """The growing labelling of one marker set's candidate tracks, with its support counts.
+
+    ``M`` (C, C) m: median distance of the candidate track pairs (NaN: not
+    seen together long enough); ``S`` (C, C) bool: steady (spread within
+    twice the tolerance); ``tog`` (C, C) bool: seen together in some frame.
+    ``F[a, t]``: labelled tracks track ``t`` fits as marker ``a``; ``K[a, t]``:
+    those it contradicts; ``E[a, t]``: sum of the fitting pairs' errors, m;
+    ``clash[a, t]``: ``t`` overlaps in time a track labelled ``a``.
+    """
+
+    def __init__(self, e: np.ndarray, tol: float, M: np.ndarray, S: np.ndarray, tog: np.ndarray) -> None:
+        n, c = len(e), len(M)
+        self.e, self.tol, self.M, self.S, self.tog = e, tol, M, S, tog
+        self.rigid = np.isfinite(e) & ~np.eye(n, dtype=bool)
+        self.known = np.isfinite(M)
+        self.lab = np.full(c, -1, dtype=np.int64)
+        self.F = np.zeros((n, c), dtype=np.int64)
+        self.K = np.zeros((n, c), dtype=np.int64)
+        self.E = np.zeros((n, c))
+        self.clash = np.zeros((n, c), dtype=bool)
+
+    def assign(self, a: int, t: int) -> None:
+        err = np.abs(self.M[t][None, :] - self.e[a][:, None])  # (n, C): track u as marker b
+        with np.errstate(invalid="ignore"):
+            fit = self.rigid[a][:, None] & self.S[t][None, :] & (err <= self.tol)
+        self.lab[t] = a
+        self.F += fit
+        self.K += self.rigid[a][:, None] & self.known[t][None, :] & ~fit
+        self.E += np.where(fit, err, 0.0)
+        self.clash[a] |= self.tog[t]
+
+    def _best(self, min_support: np.ndarray) -> tuple[int, int] | None:
+        """The clear best (marker, track) pair with ``min_support`` supports and no conflict, or None."""
+        ok = (self.lab < 0)[None, :] & ~self.clash & (self.K == 0) & (self.F >= min_support[:, None])
+        if not ok.any():
+            return None
+        fa = np.where(ok, self.F, -1)
+        # The track's clear best marker: more support than as any other marker.
+        top = np.sort(fa, axis=0)
+        second = np.where(fa == top[-1][None, :], top[-2][None, :], top[-1][None, :])
+        good = ok & (fa > second)
+        # The marker's clear best track among the candidates seen with it in time.
+        for a in np.flatnonzero(good.any(axis=1)):
+            rival = np.where(self.tog, fa[a][None, :], -1).max(axis=1)  # (C,)
+            good[a] &= fa[a] > rival
+        if not good.any():
+            return None
+        score = np.where(good, self.F - self.E / np.maximum(self.F, 1) / self.tol * 0.5, -np.inf)
+        a, t = np.unravel_index(int(np.argmax(score)), score.shape)
+        return int(a), int(t)
+
+    def grow(self, min_support: np.ndarray) -> int:
+        """Name free tracks one at a time while a clear best pair is left; return how many.
+
+        Pairs with ``min_support`` supports first; when none is left, the
+        clear best pair with one support (a steady fit to one labelled
+        partner, no conflict, no rival), then the first rule again.
+        """
+        added = 0
+        one = np.ones_like(min_support)
+        while True:
+            pick = self._best(min_support)
+            if pick is None:
+                pick = self._best(one)
+            if pick is None:
+                return added
+            self.assign(*pick)
+            added += 1
+
+    def _try(self, group: list[int], allowed: np.ndarray, need: int) -> bool:
+        """Depth-first search of markers ``group`` over ``allowed`` (k, C) tracks; assign the free ones."""
+        sub = self.e[np.ix_(group, group)]
+        err = np.abs(self.M[None, None] - sub[:, :, None, None])  # (k, k, C, C)
+        with np.errstate(invalid="ignore"):
+            fit = (err <= self.tol) & self.S[None, None]
+        err = np.where(fit, err, np.where(np.isnan(self.M)[None, None], np.nan, np.inf))
+        err = np.where(self.rigid[np.ix_(group, group)][:, :, None, None], err, np.nan)
+        allowed = allowed & np.isfinite(err).any(axis=(1, 3))
+        if np.sum(allowed.any(axis=1)) < need:
+            return False
+        choice = best_assignment(err, allowed, need, self.lab < 0)
+        if choice is None:
+            return False
+        for a, t in zip(group, choice):
+            if t >= 0 and self.lab[t] < 0:
+                self.assign(a, int(t))
+        return True
+
+    def seed(self, need: int) -> bool:
+        """Label a seed of markers by a joint search; False if none is found.
+
+        First up to four mutually rigid markers of a segment, on free tracks
+        only; else a marker with free candidates and its rigid neighbours
+        (up to five markers, breadth first), the labelled ones on their own
+        tracks: a tie that growth cannot break one track at a time (two
+        markers of a thigh at nearly the same distance from a third) is
+        broken by the assignment that explains the most markers.
+        """
+        deg = self.rigid.sum(axis=1)
+        free = self.lab < 0
+        open_ = free[None, :] & ~self.clash & (self.K == 0)
+        _, comp = connected_components(self.rigid, directed=False)
+        for c in sorted(set(comp.tolist()), key=lambda c: -int(np.sum(comp == c))):
+            members = np.flatnonzero(comp == c)
+            if len(members) < need:
+                continue
+            by_degree = members[np.argsort(-deg[members], kind="stable")]
+            for s in by_degree[:_SEED_TRIES]:
+                clique = [int(s)]
+                for b in by_degree:
+                    if len(clique) == _SEED_SIZE:
+                        break
+                    if b not in clique and self.rigid[b, clique].all():
+                        clique.append(int(b))
+                if len(clique) >= need and self._try(clique, open_[clique], need):
+                    return True
+        labelled = np.zeros(len(self.e), dtype=bool)
+        labelled[self.lab[self.lab >= 0]] = True
+        for a in np.flatnonzero(open_.any(axis=1) & (self.rigid[:, labelled].any(axis=1))):
+            group = [int(a)]
+            for g in group:  # breadth first over rigid partners
+                for b in np.flatnonzero(self.rigid[g]):
+                    if len(group) < _SEED_SIZE + 1 and b not in group:
+                        group.append(int(b))
+            if len(group) < need:
+                continue
+            allowed = np.where(labelled[group][:, None], self.lab[None, :] == np.array(group)[:, None],
+                               open_[group])
+            if self._try(group, allowed, need):
+                return True
+        return False
+
+
+def label_set(e: np.ndarray, tol: float, med: np.ndarray, spread: np.ndarray, together: np.ndarray,
+              free: np.ndarray, need: int, min_support: int = 2) -> tuple[np.ndarray, int]:
+    """Marker index of every track for one marker set (seeds, then growth; see the module).
+
+    Parameters
+    ----------
+    e : (n, n) float64
+        The set's expected distances, metres (NaN: not rigid).
+    tol : float
+        The set's tolerance, metres.
+    med, spread : (T, T) float64
+        Median and spread of every track pair's distance, metres (NaN: not
+        seen together long enough), from :func:`pair_stats`.
+    together : (T, T) bool
+        The two tracks are seen in a common frame.
+    free : (T,) bool
+        Tracks no other set has labelled.
+    need : int
+        Least markers of a seed.
+    min_support : int
+        Least labelled rigid partners a track must fit to grow the labelling
+        (a marker with fewer rigid partners needs them all).
+
+    Returns
+    -------
+    (T,) int64
+        The marker (index into the set's labels) of each track, -1 = none.
+    int
+        Candidate tracks left unlabelled because two markers (or two tracks
+        seen together) fit them equally well.
+    """
+    n_tracks = len(med)
+    out = np.full(n_tracks, -1, dtype=np.int64)
+    rigid = np.isfinite(e) & ~np.eye(len(e), dtype=bool)
+    steady = np.nan_to_num(spread, nan=np.inf) <= 2 * tol
+    near = np.zeros((n_tracks, n_tracks), dtype=bool)
+    with np.errstate(invalid="ignore"):
+        for dist in np.unique(e[rigid]):
+            near |= steady & (np.abs(med - dist) <= tol)
+    cand = np.flatnonzero(free & near.any(axis=1))
+    if len(cand) < max(need, 2):
+        return out, 0
+    ix = np.ix_(cand, cand)
+    fit = _Fit(e, tol, med[ix], steady[ix], together[ix])
+    support = np.minimum(min_support, rigid.sum(axis=1))
+    support = np.maximum(support, 1)
+    while fit.seed(need):
+        fit.grow(support)
+    out[cand] = fit.lab
+    ok = (fit.lab < 0)[None, :] & ~fit.clash & (fit.K == 0) & (fit.F >= support[:, None])
+    return out, int(ok.any(axis=0).sum())
