@@ -179,7 +179,7 @@ class _Fit:
 
     def _best(self, min_support: np.ndarray) -> tuple[int, int] | None:
         """The clear best (marker, track) pair with ``min_support`` supports and no conflict, or None."""
-        ok = (self.lab < 0)[None, :] & ~self.clash & (self.K == 0) & (self.F >= min_support[:, None])
+        ok = (self.lab < 0)[None, :] & ~self.clash & (3 * self.K <= self.F) & (self.F >= min_support[:, None])
         if not ok.any():
             return None
         fa = np.where(ok, self.F, -1)
@@ -246,7 +246,7 @@ class _Fit:
         """
         deg = self.rigid.sum(axis=1)
         free = self.lab < 0
-        open_ = free[None, :] & ~self.clash & (self.K == 0)
+        open_ = free[None, :] & ~self.clash & (3 * self.K <= self.F)
         _, comp = connected_components(self.rigid, directed=False)
         for c in sorted(set(comp.tolist()), key=lambda c: -int(np.sum(comp == c))):
             members = np.flatnonzero(comp == c)
