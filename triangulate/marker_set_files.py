@@ -46,8 +46,8 @@ from mocap.files import write_atomic
 from mocap.trajectories import Trajectories
 from triangulate.marker_sets import MarkerSet
 
-__all__ = ["MarkerSetFileError", "learn_marker_set", "marker_set_from_take", "read_marker_set",
-           "write_marker_set"]
+__all__ = ["MarkerSetFileError", "learn_marker_set", "marker_set_from_take", "marker_set_toml",
+           "read_marker_set", "write_marker_set"]
 
 log = logging.getLogger(__name__)
 
@@ -196,7 +196,8 @@ def _segments_for_file(ms: MarkerSet) -> list[tuple[str, tuple[str, ...]]]:
 
 
 def _q(text: str) -> str:
-    return json.dumps(text, ensure_ascii=False)  # a TOML basic string
+    """``text`` as a TOML basic string."""
+    return json.dumps(text, ensure_ascii=False)
 
 
 def marker_set_toml(ms: MarkerSet) -> str:
@@ -206,7 +207,8 @@ def marker_set_toml(ms: MarkerSet) -> str:
         lines += ["[[markers]]", f"name = {_q(lab)}", ""]
     index = {lab: i for i, lab in enumerate(ms.labels)}
     for seg, members in _segments_for_file(ms):
-        lines += ["[[segments]]", f"name = {_q(seg)}", "markers = [" + ", ".join(_q(m) for m in members) + "]"]
+        names = ", ".join(_q(m) for m in members)
+        lines += ["[[segments]]", f"name = {_q(seg)}", f"markers = [{names}]"]
         pairs = [(a, b) for k, a in enumerate(members) for b in members[k + 1:]
                  if np.isfinite(ms.distances_m[index[a], index[b]])]
         if pairs:
