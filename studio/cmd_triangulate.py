@@ -39,6 +39,7 @@ def cmd_triangulate(args: argparse.Namespace) -> int:
     run = run_triangulate(args.take, args.out, config, calibration=args.calibration, c3d=args.c3d,
                           trc=args.trc, trc_axes=args.trc_axes, detections_out=args.detections,
                           observations_out=args.observations, marker_sets=args.label or (),
+                          marker_set_files=args.marker_set or (),
                           taped=args.taped, workers=args.workers, progress=False if args.quiet else None)
     for path in run.files.values():
         print(f"wrote {path}")
@@ -101,6 +102,9 @@ def register(sub) -> None:
                    help="longest gap filled, frames (default: the config's, 10)")
     t.add_argument("--label", action="append", choices=MARKER_SETS, default=None,
                    help="label this marker set's tracks (repeat for several)")
+    t.add_argument("--marker-set", action="append", default=None, metavar="FILE", dest="marker_set",
+                   help="label tracks with a marker-set file (TOML: markers, rigid segments and their "
+                   "distances; repeat for several; with --label too): the C3D and TRC carry its names")
     t.add_argument("--taped", action="store_true",
                    help="half-taped markers: locate the points with an occluded blob by fitting the sphere "
                    "with its hidden cap to all their views (needs the images; the marker radius from "

@@ -38,8 +38,8 @@ from studio.pipeline import (
     track_stage,
 )
 
-__all__ = ["MARKER_SETS", "calibrate_from_take", "marker_set", "run_calibrate", "run_detect", "run_take",
-           "run_triangulate"]
+__all__ = ["MARKER_SETS", "calibrate_from_take", "marker_set", "read_marker_set_files", "run_calibrate",
+           "run_detect", "run_take", "run_triangulate"]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,28 @@ def marker_set(name: str):
     if name == "wand":
         return MarkerSet.from_offsets("wand", THREE_WAND_LABELS, THREE_WAND_OFFSETS_M)
     raise inputs.RunInputError(f"unknown marker set {name!r}; choose from {MARKER_SETS}")
+
+
+def read_marker_set_files(paths: Sequence[str | os.PathLike]) -> list:
+    """The :class:`triangulate.MarkerSet` of each marker-set file, read before any work.
+
+    Raises
+    ------
+    FileNotFoundError, triangulate.MarkerSetFileError
+        A file that is missing or not a usable marker set.
+    studio.inputs.RunInputError
+        A set without distances (its segments' distances must be learned first).
+    """
+    import numpy as np
+
+    from triangulate import read_marker_set
+
+    sets = [read_marker_set(p) for p in paths]
+    for path, ms in zip(paths, sets):
+        if not np.isfinite(ms.distances_m[~np.eye(len(ms.labels), dtype=bool)]).any():
+            raise inputs.RunInputError(f"marker-set file {path} gives no distance: learn them from a "
+                                       "labelled take first (triangulate.MarkerSet.from_trajectories)")
+    return sets
 
 
 # ---------------------------------------------------------------------- detect
@@ -169,7 +191,8 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
                     trc: str | os.PathLike | None = None, trc_axes: str = "z-up",
                     detections_out: str | os.PathLike | None = None,
                     observations_out: str | os.PathLike | None = None,
-                    marker_sets: Sequence[str] = (), taped: bool = False, workers: int | None = None,
+                    marker_sets: Sequence[str] = (), marker_set_files: Sequence[str | os.PathLike] = (),
+                    taped: bool = False, workers: int | None = None,
                     progress: bool | None = None) -> TakeRun:
     """Detect (or read), reconstruct, track and write one take's points.
 
@@ -191,6 +214,9 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
         ``"z-up"`` (the suite's world) or ``"y-up"`` (OpenSim's).
     marker_sets : sequence of str
         Names from :data:`MARKER_SETS` to label.
+    marker_set_files : sequence of path-like
+        Marker-set files (TOML, :func:`triangulate.read_marker_set`) to label
+        too; the C3D and TRC then carry their markers' names.
     taped : bool
         Locate half-taped markers by the taped-sphere fit (needs the images).
 
@@ -199,7 +225,7 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
     FileNotFoundError, studio.inputs.RunInputError, studio.config.ConfigError
         Missing or unusable inputs, found before any work.
     """
-    sets = [marker_set(n) for n in marker_sets]
+    sets = [marker_set(n) for n in marker_sets] + read_marker_set_files(marker_set_files)
     source = Path(source)
     table_input = source.suffix.lower() == ".parquet"
     if taped and table_input:

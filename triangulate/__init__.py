@@ -16,7 +16,9 @@
   (crescents in every view) located by fitting the sphere with its hidden
   cap to the pixels of all their views at once.
 - :func:`track_points` (:mod:`triangulate.tracks`): 3D points linked into
-  trajectories, gaps filled, tracks labelled with :class:`MarkerSet` s.
+  trajectories, gaps filled, tracks labelled with :class:`MarkerSet` s
+  (:func:`read_marker_set`, :func:`write_marker_set`: marker-set files;
+  :meth:`MarkerSet.from_trajectories`: a set learned from a labelled take).
 - :func:`write_c3d`, :func:`write_trc`, :func:`read_c3d`, :func:`read_trc`:
   C3D and TRC files for biomechanics tools (re-exported from the base layer,
   :mod:`mocap.motion_files`).
@@ -45,6 +47,7 @@ from triangulate.linear import (
     triangulate,
     triangulate_full,
 )
+from triangulate.marker_set_files import MarkerSetFileError, read_marker_set, write_marker_set
 from triangulate.marker_sets import MarkerSet, label_tracks, track_points
 from triangulate.sphere_fit import fit_taped_spheres
 from triangulate.tracks import TrackerConfig
@@ -61,7 +64,10 @@ __all__ = [
     "HypothesisChoice",
     "fit_taped_spheres",
     "MarkerSet",
+    "MarkerSetFileError",
     "label_tracks",
+    "read_marker_set",
+    "write_marker_set",
     "ReconstructOptions",
     "RigArrays",
     "Triangulation",
