@@ -29,6 +29,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     run = run_take(args.take, out, config, calibration=args.calibration,
                    calibration_take=args.calibration_take, detections=args.detections,
                    calibration_detections=args.calibration_detections, workers=args.workers,
+                   marker_sets=args.label or (), marker_set_files=args.marker_set or (),
                    progress=False if args.quiet else None, say=say)
     pts = run.measured
     t = track_statistics(run.points)
@@ -48,6 +49,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     """Add ``run`` to ``mocap``'s subparsers ``sub``."""
+    from studio.runs import MARKER_SETS
+
     p = sub.add_parser("run", help="detect, reconstruct, track, report and record a take on disk "
                        "(calibrating first from a calibration take if asked)")
     p.add_argument("take", help="take folder, image folder or video")
@@ -62,5 +65,10 @@ def register(sub) -> None:
                    help="detections table of the take (.parquet, as this command writes): skip detection")
     p.add_argument("--calibration-detections", default=None, dest="calibration_detections", metavar="FILE",
                    help="detections table of the calibration take (.parquet): skip its detection")
+    p.add_argument("--label", action="append", choices=MARKER_SETS, default=None,
+                   help="label this marker set's tracks (repeat for several)")
+    p.add_argument("--marker-set", action="append", default=None, metavar="FILE", dest="marker_set",
+                   help="label tracks with a marker-set file (TOML; repeat for several): the C3D carries "
+                   "its names")
     add_common(p)
     p.set_defaults(func=cmd_run)

@@ -299,6 +299,7 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunCo
              calibration_take: str | os.PathLike | None = None,
              detections: str | os.PathLike | None = None,
              calibration_detections: str | os.PathLike | None = None, workers: int | None = 1,
+             marker_sets: Sequence[str] = (), marker_set_files: Sequence[str | os.PathLike] = (),
              progress: bool | None = None, say: Say = _quiet) -> TakeRun:
     """Run every stage on a take on disk and write the outputs into the folder ``out``.
 
@@ -319,6 +320,11 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunCo
         detection is skipped).
     workers : int or None
         Detection processes (None: one per core).
+    marker_sets : sequence of str
+        Names from :data:`MARKER_SETS` to label the tracks with.
+    marker_set_files : sequence of path-like
+        Marker-set files (TOML, :func:`triangulate.read_marker_set`) to label
+        the tracks with; read and checked before any work.
     progress : bool or None
         Progress bars (None: on a terminal; log lines otherwise).
     say : callable
@@ -340,6 +346,7 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunCo
                                    "calibration take (--calibration-take)")
     config = config or RunConfig()
     timer = Timer()
+    sets = [marker_set(n) for n in marker_sets] + read_marker_set_files(marker_set_files)
     take = inputs.open_input(take_path)
     config = inputs.take_config(take, config)
     out = Path(out)
@@ -380,7 +387,7 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunCo
         say(f"{next(step)}/{n_steps} reconstructing and tracking ({len(take)} frames, {len(rig)} cameras)")
         with timer.stage("reconstruct + track"):
             s3 = reconstruct_stage(rig, dets[est], config, progress=progress)
-            tracked = track_stage(s3.points, config)
+            tracked = track_stage(s3.points, config, sets)
         run = TakeRun(out=out, take=take, rig=rig,
                       calibration_source=str(calibration if calibration is not None else calibration_take),
                       calibration=cal_run, estimator=est, detections=dets, stage3d=s3, points=tracked,

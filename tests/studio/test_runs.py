@@ -9,6 +9,7 @@ import pytest
 
 from calib import Rig
 from calib.errors import RigFileError
+from mocap.errors import MocapError
 from studio import cmd_run
 from studio.config import RunConfig
 from studio.inputs import RunInputError
@@ -315,3 +316,25 @@ def test_detection_statistics_per_camera():
     judged = det.assign(occluded=[True, True, False, False, True])
     s2 = detection_statistics(det, ["a", "b"], 2, judged)
     np.testing.assert_allclose(s2["occluded_pct"], [200 / 3, 50.0])
+
+
+def test_run_refuses_a_bad_marker_set_file_before_any_work(sim, tmp_path):
+    root, _, cal = sim
+    bad = tmp_path / "body.toml"
+    bad.write_text('name = "body"\n[[markers]]\nname = "A"\n[[markers]]\nname = "A"\n')
+    out = tmp_path / "out"
+    with pytest.raises(MocapError) as e:
+        _cli(root / "walk", "--calibration", cal, "--out-dir", out, "--marker-set", bad)
+    assert "body.toml" in str(e.value) and "A" in str(e.value)
+    assert not out.exists()
+
+
+def test_run_labels_with_a_marker_set_file(sim, tmp_path):
+    from triangulate import MarkerSet, write_marker_set
+
+    root, take, cal = sim
+    tri = MarkerSet.from_positions("tri", ("p", "q", "r"), [[0, 0, 0], [0.1, 0, 0], [0, 0.12, 0]])
+    path = write_marker_set(tri, tmp_path / "tri.toml")
+    run = run_take(root / "walk", tmp_path / "out", RunConfig(), calibration=cal, workers=1, progress=False,
+                   marker_set_files=[path])
+    assert {"label", "marker_set"} <= set(run.points.columns)
