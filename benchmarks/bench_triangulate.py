@@ -119,9 +119,34 @@ def unlabelled_frame(rng, n=50, noise_px=0.05, hide=0.1, spurious=0.3):
     return det.reset_index(drop=True), X
 
 
+def with_hypotheses(det: pd.DataFrame, rng, fraction=0.06, offset_px=1.0) -> pd.DataFrame:
+    """``det`` with ``fraction`` of the marker blobs judged occluded: the true centre and one off by
+    ``offset_px``, in random order (as two_hypothesis gives them: the 3D stage must choose)."""
+    det = det.copy()
+    occ = (det["marker"].to_numpy() >= 0) & (rng.random(len(det)) < fraction)
+    ang = rng.uniform(0, 2 * np.pi, occ.sum())
+    off = offset_px * np.column_stack([np.cos(ang), np.sin(ang)])
+    xy = det.loc[occ, ["x", "y"]].to_numpy()
+    swap = rng.random(occ.sum()) < 0.5
+    det["occluded"] = occ
+    det["x_alt"], det["y_alt"] = np.nan, np.nan
+    det.loc[occ, "x_alt"] = xy[:, 0] + off[:, 0]
+    det.loc[occ, "y_alt"] = xy[:, 1] + off[:, 1]
+    moved = det.loc[occ, ["x", "y", "x_alt", "y_alt"]].to_numpy()
+    moved[swap] = moved[swap][:, [2, 3, 0, 1]]
+    det.loc[occ, ["x", "y", "x_alt", "y_alt"]] = moved
+    return det
+
+
 def speed_frame_table(repeat: int) -> str:
     rng = np.random.default_rng(0)
     det, X = unlabelled_frame(rng)
+    hard = with_hypotheses(unlabelled_frame(np.random.default_rng(1), spurious=3.0)[0], rng)
+    t_hard = cpu_wall_best(lambda: reconstruct(RIG, hard), repeat, 10)
+    many_hard = pd.concat([with_hypotheses(unlabelled_frame(np.random.default_rng(200 + f), spurious=3.0)[0],
+                                           rng).assign(frame=f) for f in range(20)], ignore_index=True)
+    t_many_hard = cpu_wall_best(lambda: reconstruct(RIG, many_hard), max(1, repeat // 2), 1)
+    t_many_hard = (t_many_hard[0] / 20, t_many_hard[1] / 20)
     cams = rig_arrays(RIG)
     rec = reconstruct(RIG, det)
     pts = rec.points
@@ -153,7 +178,10 @@ def speed_frame_table(repeat: int) -> str:
              f"refinement, table) | {ms(t_full)} | 2 |",
              f"| `match_frame` (correspondence only) | {ms(t_match)} | |",
              f"| undistortion of the {len(det)} blobs | {ms(t_undist)} | |",
-             f"| `reconstruct` of 20 such frames in one call, per frame | {ms(t_many)} | |",
+             f"| `reconstruct` of 20 such frames in one call, per frame | {ms(t_many)} | 1 |",
+             f"| `reconstruct`, 6 % of the blobs with two hypotheses, 3 spurious blobs a camera "
+             f"({len(hard)} blobs) | {ms(t_hard)} | 2 |",
+             f"| the same, 20 frames in one call, per frame | {ms(t_many_hard)} | 1 |",
              "", f"{len(det)} blobs ({(m < 0).sum()} spurious); {len(pts)} points of {len(X)} markers, "
              f"{(first < 0).sum()} made of spurious blobs; "
              f"3D error RMS {1000 * np.sqrt(np.mean(err**2)):.3f} mm. Best of {repeat} runs; "

@@ -29,6 +29,7 @@ hold, or one the run sets from elsewhere).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -66,9 +67,22 @@ def help_text(cls: type, name: str) -> str:
     return {f.name: f for f in dataclasses.fields(cls)}[name].metadata.get("help", "")
 
 
+@functools.lru_cache(maxsize=None)
+def _hints(cls: type) -> dict[str, Any]:
+    """``typing.get_type_hints`` of a class, resolved once (it compiles every annotation string)."""
+    return typing.get_type_hints(cls)
+
+
+@functools.lru_cache(maxsize=None)
+def _option_fields(cls: type) -> tuple:
+    """The :func:`option` fields of a dataclass, with their resolved types."""
+    hints = _hints(cls)
+    return tuple((f.name, f.metadata, hints[f.name]) for f in dataclasses.fields(cls) if "help" in f.metadata)
+
+
 def option_type(cls: type, name: str) -> Any:
     """The resolved type annotation of field ``name`` of ``cls``."""
-    return typing.get_type_hints(cls)[name]
+    return _hints(cls)[name]
 
 
 def validate(obj: Any) -> None:
@@ -79,14 +93,11 @@ def validate(obj: Any) -> None:
     OptionError
         The first field that fails, named with its reason.
     """
-    hints = typing.get_type_hints(type(obj))
-    for f in dataclasses.fields(obj):
-        if "help" not in f.metadata:
-            continue
-        value = getattr(obj, f.name)
-        if f.metadata.get("config", True):  # a field kept out of config files checks its own type
-            convert(f.name, plain(value), hints[f.name])
-        _check_rules(f.name, value, f.metadata)
+    for name, metadata, tp in _option_fields(type(obj)):
+        value = getattr(obj, name)
+        if metadata.get("config", True):  # a field kept out of config files checks its own type
+            convert(name, plain(value), tp)
+        _check_rules(name, value, metadata)
 
 
 def _check_rules(key: str, value: Any, m: dict) -> None:

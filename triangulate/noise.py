@@ -119,6 +119,13 @@ def inconsistent_pairs(tri: Triangulation, sigma: np.ndarray, k: float, which: n
     return out
 
 
+def _row_medians(a: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Median of the finite values of each row of ``a`` (m, n), ``counts`` (m,) of them (>= 1) a row."""
+    srt = np.sort(a, axis=1)  # NaN last
+    rows = np.arange(len(a))
+    return 0.5 * (srt[rows, (counts - 1) // 2] + srt[rows, counts // 2])
+
+
 def estimate_noise(tri: Triangulation, relative: np.ndarray, fallback: float,
                    min_residuals: int = MIN_RESIDUALS) -> NoiseEstimate:
     """Measure each camera's 2D noise, relative to the views' assumed sigma, from a triangulation.
@@ -146,12 +153,11 @@ def estimate_noise(tri: Triangulation, relative: np.ndarray, fallback: float,
     total = int(counts.sum())
     if total < min_residuals:
         return NoiseEstimate(np.full(n_cams, float(fallback)), np.zeros(n_cams, np.int64), "fallback")
-    take = _MAD_TO_SIGMA * float(np.nanmedian(a))
+    take = _MAD_TO_SIGMA * float(np.median(a[np.isfinite(a)]))
     scale = np.full(n_cams, take)
     own = counts >= min_residuals
     if own.any():
-        with np.errstate(invalid="ignore"):
-            scale[own] = _MAD_TO_SIGMA * np.nanmedian(a[own], axis=1)
+        scale[own] = _MAD_TO_SIGMA * _row_medians(a[own], counts[own])
     scale = np.where(scale > 0, scale, take if take > 0 else fallback)
     return NoiseEstimate(scale, np.where(own, counts, 0).astype(np.int64), "measured")
 
@@ -267,7 +273,7 @@ def first_pass(rig, cams, obs: np.ndarray, normalized: np.ndarray, reported: np.
     else:
         est = estimate_noise(tri, relative, fallback=1.0 if reported is not None else FALLBACK_SIGMA_PX)
     sigma = relative * est.scale[:, None]
-    if est.source == "measured":
+    if est.source == "measured" and log.isEnabledFor(logging.INFO):
         unit = " x the reported sigma" if reported is not None else " px"
         log.info("reconstruct: 2D noise measured from %d residual coordinates: %s%s",
                  int(est.n_residuals.sum()), ", ".join(f"{s:.3g}" for s in est.scale), unit)

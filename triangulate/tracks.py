@@ -51,6 +51,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
 
 from mocap.errors import MocapError
 from mocap.options import option, validate
@@ -213,10 +214,12 @@ class _Tracks:
 
     def update(self, ids: np.ndarray, p: np.ndarray, frame: int) -> None:
         k = (frame - self.last[ids]).astype(np.float64)
-        vel = (p - self.pos[ids]) / k[:, None]
-        had_vel = self.count[ids] >= 2
-        acc = np.linalg.norm(vel - self.vel[ids], axis=1) / k
-        self.acc[ids] = np.where(had_vel, np.maximum(acc, _ACC_DECAY * self.acc[ids]), 0.0)
+        vel = p - self.pos[ids]
+        vel /= k[:, None]
+        dv = vel - self.vel[ids]
+        acc = np.sqrt(np.einsum("ij,ij->i", dv, dv))
+        acc /= k
+        self.acc[ids] = np.where(self.count[ids] >= 2, np.maximum(acc, _ACC_DECAY * self.acc[ids]), 0.0)
         self.vel[ids] = vel
         self.pos[ids] = p
         self.last[ids] = frame
@@ -262,10 +265,7 @@ def _assign(d2: np.ndarray, gate2: np.ndarray, cap2: np.ndarray) -> tuple[np.nda
 
 def _sq_distances(x: np.ndarray) -> np.ndarray:
     """(n, n) squared distances, m^2, between the rows of ``x`` (n, 3) m; inf on the diagonal."""
-    x = x - x[0]
-    sq = np.einsum("ij,ij->i", x, x)
-    d2 = sq[:, None] + sq[None, :] - 2.0 * (x @ x.T)
-    np.maximum(d2, 0.0, out=d2)
+    d2 = cdist(x, x, "sqeuclidean")
     d2.flat[::len(x) + 1] = np.inf
     return d2
 
