@@ -1,6 +1,13 @@
 """Camera model, rig files (also other tools'), wand calibration (gtsam), floor, board intrinsics."""
 
 from calib.board import BoardError, Charuco, Chessboard, calibrate_intrinsics
+from calib.board_bundle import (
+    BoardCalibrationError,
+    BoardCalibrationOptions,
+    BoardCalibrationReport,
+    board_corners,
+    calibrate_board,
+)
 from calib.bundle import BundleOptions
 from calib.calibrate import (
     CalibrationError,
@@ -17,6 +24,9 @@ from calib.rig import Rig
 from calib.wand import Wand, coverage
 
 __all__ = [
+    "BoardCalibrationError",
+    "BoardCalibrationOptions",
+    "BoardCalibrationReport",
     "BoardError",
     "BundleOptions",
     "CalibrationError",
@@ -33,6 +43,8 @@ __all__ = [
     "RigFileError",
     "Wand",
     "align_to_floor",
+    "board_corners",
+    "calibrate_board",
     "calibrate_intrinsics",
     "calibrate_take",
     "calibrate_wand",

@@ -1,0 +1,584 @@
+"""Board calibration of a whole studio: a ChArUco board or chessboard seen by several cameras.
+
+:func:`calibrate_board` takes the board's corners in every camera's images
+(a table: ``frame, camera, corner_id, x, y``) and finds every camera's
+intrinsics, distortion and pose:
+
+1. each camera's intrinsics from its own views (``cv2.calibrateCamera``
+   from the focal guess; ``k3`` fixed), which also gives the board's pose
+   in each of its views;
+2. the cameras' relative poses along a spanning tree of the camera graph
+   (edges weighted by the frames two cameras share; the relative pose of
+   an edge is the chordal mean of its shared frames' rotations and the
+   median of their translations);
+3. one bundle adjustment in gtsam of all cameras (pose, ``fx fy cx cy k1 k2
+   p1 p2``) and all board poses, the board a rigid plane of exact geometry
+   (the factors of :mod:`calib.bundle`), with a robust loss whose scale is a
+   multiple of the residual noise estimated robustly (median absolute
+   deviation) from the data, in two passes.
+
+The world is the board's frame (:mod:`calib.board` conventions: x along the
+columns, y down the rows, z into the board) in a chosen frame.
+:func:`board_corners` turns images into the corners table.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from calib.board import Charuco, Chessboard
+from calib.bundle import (
+    _CAM0,
+    _INTR0,
+    _WAND0,
+    INTRINSIC_NAMES,
+    _BlockFactor,
+    _camera_from_pose,
+    _intrinsic_vector,
+    _optimize,
+    _pose_from_camera,
+    _wand_pose3,
+)
+from calib.camera import Camera
+from calib.rig import Rig
+from mocap.errors import MocapError
+from mocap.options import option, validate
+
+__all__ = ["BoardCalibrationError", "BoardCalibrationOptions", "BoardCalibrationReport",
+           "board_corners", "board_object_points", "calibrate_board"]
+
+log = logging.getLogger(__name__)
+
+_COLUMNS = ("frame", "camera", "corner_id", "x", "y")
+
+
+class BoardCalibrationError(MocapError):
+    """The corners cannot calibrate the cameras (the message names the camera or the input)."""
+
+
+def board_object_points(board: Chessboard | Charuco) -> np.ndarray:
+    """The board's chessboard corners in its own frame, ``(n_corners, 3)`` float, metres.
+
+    Row ``i`` is corner id ``i``: OpenCV's ChArUco corner ids, or the
+    chessboard's inner corners row by row (``findChessboardCorners`` order).
+    """
+    if isinstance(board, Charuco):
+        return np.asarray(board.board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+    if isinstance(board, Chessboard):
+        return board.object_points().astype(np.float64)
+    raise BoardCalibrationError(f"board must be a Chessboard or a Charuco, got {type(board).__name__}")
+
+
+@dataclass(frozen=True)
+class BoardCalibrationOptions:
+    """Settings of :func:`calibrate_board`.
+
+    Attributes
+    ----------
+    world_frame : int
+        Frame whose board pose is the world; -1: the first frame seen by the
+        most cameras.
+    min_corners : int
+        A camera's view of the board with fewer corners is left out.
+    min_views : int
+        Views (frames) of the board each camera needs.
+    fixed : tuple of str
+        Intrinsics held at their per-camera start (``k3`` by default).
+    loss : {"huber", "cauchy", "none"}
+        Robust loss of each residual component.
+    loss_sigmas : float
+        Scale of the robust loss, in units of the estimated residual noise.
+    outlier_sigmas : float
+        A corner whose residual norm exceeds this many noise sigmas is an outlier.
+    min_noise_px : float
+        Floor of the estimated noise, px (exact synthetic corners).
+    max_iterations : int
+        Levenberg-Marquardt iterations per pass at most.
+    frames_per_factor : int
+        Frames per gtsam factor (speed only).
+    marginals : bool
+        Compute the camera centres' standard deviations.
+    focal_drift_warning : float
+        Warn when a camera's focal length ends this fraction away from its guess.
+    """
+
+    world_frame: int = option(-1, "frame whose board pose is the world (-1: the first frame seen by "
+                              "the most cameras)", ge=-1)
+    min_corners: int = option(6, "views of the board with fewer corners are left out", ge=4)
+    min_views: int = option(4, "views of the board each camera needs", ge=3)
+    fixed: tuple[str, ...] = option(("k3",), "intrinsics held at their start", each_in=INTRINSIC_NAMES)
+    loss: str = option("huber", "robust loss: 'huber', 'cauchy' or 'none'",
+                       choices=("huber", "cauchy", "none"))
+    loss_sigmas: float = option(3.0, "robust loss scale, in residual noise sigmas", gt=0.0)
+    outlier_sigmas: float = option(6.0, "outlier threshold, in residual noise sigmas", gt=0.0)
+    min_noise_px: float = option(0.01, "floor of the estimated residual noise, pixels", gt=0.0)
+    max_iterations: int = option(100, "Levenberg-Marquardt iterations per pass at most", ge=1)
+    frames_per_factor: int = option(8, "frames per gtsam factor (speed only)", ge=1)
+    marginals: bool = option(True, "compute camera-centre uncertainties")
+    focal_drift_warning: float = option(0.1, "warn when a focal length ends this fraction away from "
+                                        "its guess", gt=0.0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+@dataclass(frozen=True, eq=False)
+class BoardCalibrationReport:
+    """What :func:`calibrate_board` did and how good it is.
+
+    Attributes
+    ----------
+    cameras : tuple of str
+    rms_px : dict of str to float
+        Reprojection RMS of each camera's inlier corners, px (root mean square
+        of the 2D residual norms).
+    n_corners, n_views, outliers : dict of str to int
+        Corners used, views used and outlier corners of each camera.
+    centre_std_mm : dict of str to float
+        Standard deviation of each camera centre (root of the summed variances of
+        its three coordinates) relative to the world board, from the marginals
+        scaled by the a-posteriori noise, mm; NaN if not computed.
+    initial_rms_px : dict of str to float
+        ``cv2.calibrateCamera``'s RMS of each camera alone, px.
+    noise_px : float
+        Robust estimate of the residual noise of one coordinate, px.
+    frames : (n_frames,) int
+        Frames used (any camera saw the board).
+    world_from_board : (n_frames, 4, 4) float
+        The board's pose in each of ``frames``, metres.
+    world_frame : int
+        The frame whose board is the world.
+    tree : list of (str, str, int)
+        Edges of the spanning tree: parent, child, shared frames.
+    iterations : int
+    converged : bool
+    time_s : float
+    warnings : list of str
+    """
+
+    cameras: tuple[str, ...]
+    rms_px: dict[str, float]
+    n_corners: dict[str, int]
+    n_views: dict[str, int]
+    outliers: dict[str, int]
+    centre_std_mm: dict[str, float]
+    initial_rms_px: dict[str, float]
+    noise_px: float
+    frames: np.ndarray
+    world_from_board: np.ndarray
+    world_frame: int
+    tree: list[tuple[str, str, int]]
+    iterations: int
+    converged: bool
+    time_s: float
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def frames_used(self) -> int:
+        """Frames in the adjustment."""
+        return len(self.frames)
+
+
+# ---------------------------------------------------------------------- input
+def _check_table(corners: pd.DataFrame, names: list[str], n_ids: int) -> pd.DataFrame:
+    if not isinstance(corners, pd.DataFrame):
+        raise BoardCalibrationError(f"corners must be a pandas DataFrame, got {type(corners).__name__}")
+    missing = [c for c in _COLUMNS if c not in corners.columns]
+    if missing:
+        raise BoardCalibrationError(f"corners table: missing column(s) {missing}; expected "
+                                    f"{list(_COLUMNS)}, got {list(corners.columns)}")
+    df = corners.loc[:, list(_COLUMNS)].copy()
+    df["camera"] = df["camera"].astype(str)
+    unknown = sorted(set(df["camera"]) - set(names))
+    if unknown:
+        raise BoardCalibrationError(f"corners table: camera(s) {unknown} not among the cameras "
+                                    f"given {names}")
+    for col in ("frame", "corner_id"):
+        if not pd.api.types.is_integer_dtype(df[col]):
+            raise BoardCalibrationError(f"corners table: column {col!r} must hold integers, got "
+                                        f"{df[col].dtype}")
+    bad = (df["corner_id"] < 0) | (df["corner_id"] >= n_ids)
+    if bad.any():
+        raise BoardCalibrationError(f"corners table: corner_id must be in [0, {n_ids}) for this "
+                                    f"board, got {int(df.loc[bad, 'corner_id'].iloc[0])}")
+    if not np.all(np.isfinite(df[["x", "y"]].to_numpy(dtype=np.float64))):
+        raise BoardCalibrationError("corners table: x and y must be finite pixel positions")
+    dup = df.duplicated(["frame", "camera", "corner_id"])
+    if dup.any():
+        r = df[dup].iloc[0]
+        raise BoardCalibrationError(f"corners table: corner {int(r.corner_id)} of camera "
+                                    f"{r.camera!r} appears twice in frame {int(r.frame)}")
+    return df
+
+
+def _views(df: pd.DataFrame, names: list[str], min_corners: int) -> dict[tuple[int, int], tuple]:
+    """``(camera index, frame) -> (corner ids (n,), pixels (n, 2))`` of views with enough corners."""
+    out = {}
+    for (cam, frame), g in df.groupby(["camera", "frame"], sort=True):
+        if len(g) >= min_corners:
+            out[(names.index(cam), int(frame))] = (g["corner_id"].to_numpy(),
+                                                   g[["x", "y"]].to_numpy(dtype=np.float64))
+    return out
+
+
+def _components(n: int, shared: np.ndarray) -> list[list[int]]:
+    seen, comps = set(), []
+    for s in range(n):
+        if s in seen:
+            continue
+        stack, comp = [s], []
+        seen.add(s)
+        while stack:
+            i = stack.pop()
+            comp.append(i)
+            for j in np.flatnonzero(shared[i] > 0):
+                if int(j) not in seen:
+                    seen.add(int(j))
+                    stack.append(int(j))
+        comps.append(sorted(comp))
+    return comps
+
+
+# ---------------------------------------------------------------------- initialisation
+def _pose(rvec, tvec) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))[0]
+    T[:3, 3] = np.ravel(tvec)
+    return T
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def _intrinsics(cam: Camera, i_views, obj, fixed) -> tuple[Camera, float, dict[int, np.ndarray]]:
+    """One camera's intrinsics from its views and the board's pose in each (camera-from-board)."""
+    frames = sorted(i_views)
+    objs = [obj[i_views[f][0]].astype(np.float32) for f in frames]
+    imgs = [i_views[f][1].astype(np.float32).reshape(-1, 1, 2) for f in frames]
+    flags = cv2.CALIB_USE_INTRINSIC_GUESS
+    for name, flag in (("k1", cv2.CALIB_FIX_K1), ("k2", cv2.CALIB_FIX_K2), ("k3", cv2.CALIB_FIX_K3)):
+        if name in fixed:
+            flags |= flag
+    if "p1" in fixed or "p2" in fixed:
+        flags |= cv2.CALIB_ZERO_TANGENT_DIST
+    if "cx" in fixed or "cy" in fixed:
+        flags |= cv2.CALIB_FIX_PRINCIPAL_POINT
+    try:
+        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+            objs, imgs, tuple(cam.size), cam.K.copy(), cam.dist.copy(), flags=flags,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))
+    except cv2.error as e:
+        raise BoardCalibrationError(f"camera {cam.name!r}: its {len(frames)} views of the board "
+                                    f"give no intrinsics ({e.err})") from None
+    K = np.asarray(K, dtype=np.float64)
+    K[0, 1] = 0.0
+    dist = np.pad(np.asarray(dist, dtype=np.float64).ravel()[:5], (0, 0))
+    poses = {f: _pose(r, t) for f, r, t in zip(frames, rvecs, tvecs)}
+    return cam.replace(K=K, dist=dist), float(rms), poses
+
+
+def _mean_pose(Ts: list[np.ndarray]) -> np.ndarray:
+    """Chordal mean rotation and median translation of several (4, 4) poses."""
+    U, _, Vt = np.linalg.svd(np.sum([T[:3, :3] for T in Ts], axis=0))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = np.median([T[:3, 3] for T in Ts], axis=0)
+    return out
+
+
+def _spanning_tree(root: int, shared: np.ndarray) -> list[tuple[int, int]]:
+    """Edges (parent, child) of the maximum spanning tree by shared frames (Prim), from ``root``."""
+    n = len(shared)
+    inside, edges = {root}, []
+    while len(inside) < n:
+        best = max(((shared[i, j], i, j) for i in inside for j in range(n) if j not in inside
+                    and shared[i, j] > 0), default=None)
+        if best is None:
+            break
+        edges.append((best[1], best[2]))
+        inside.add(best[2])
+    return edges
+
+
+# ---------------------------------------------------------------------- the adjustment
+def _adjust(cams, frames, k_ref, W, obs, opt, scale_px):
+    """One Levenberg-Marquardt pass; returns (cameras, board poses, graph, values, iterations)."""
+    import gtsam
+
+    ci, fk, pts, meas = obs
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    fixed = np.array([n in opt.fixed for n in INTRINSIC_NAMES])
+    scale = np.array([1e3, 1e3, 1e3, 1e3, 1.0, 1.0, 1.0, 1.0, 1.0])
+    for i, cam in enumerate(cams):
+        values.insert(_CAM0 + i, _pose_from_camera(cam))
+        values.insert(_INTR0 + i, _intrinsic_vector(cam))
+        if fixed.any():
+            prec = np.where(fixed, 1.0 / (1e-9 * scale) ** 2, 0.0)
+            graph.add(gtsam.PriorFactorVector(_INTR0 + i, _intrinsic_vector(cam),
+                                              gtsam.noiseModel.Diagonal.Precisions(prec)))
+    for k in range(len(frames)):
+        values.insert(_WAND0 + k, _wand_pose3(W[k]))
+    graph.add(gtsam.PriorFactorPose3(_WAND0 + k_ref, _wand_pose3(W[k_ref]),
+                                     gtsam.noiseModel.Isotropic.Sigma(6, 1e-7)))
+    n_blocks = max(1, int(np.ceil(len(frames) / opt.frames_per_factor)))
+    for block in np.array_split(np.arange(len(frames)), n_blocks):
+        sel = np.flatnonzero(np.isin(fk, block))
+        cams_b = np.unique(ci[sel])
+        keys = ([_WAND0 + int(k) for k in block] + [_CAM0 + int(c) for c in cams_b]
+                + [_INTR0 + int(c) for c in cams_b])
+        slot_c = np.searchsorted(cams_b, ci[sel])
+        fn = _BlockFactor(keys, len(block), len(cams_b), np.searchsorted(block, fk[sel]), slot_c,
+                          slot_c, pts[sel], meas[sel], opt.loss, scale_px)
+        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2 * len(sel)), keys, fn))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(opt.max_iterations)
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(0.0)
+    params.setDiagonalDamping(True)
+    ordering = gtsam.Ordering()
+    for key in ([_WAND0 + k for k in range(len(frames))] + [_CAM0 + i for i in range(len(cams))]
+                + [_INTR0 + i for i in range(len(cams))]):
+        ordering.push_back(key)
+    params.setOrdering(ordering)
+    lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    result = _optimize(lm, params, None)
+    out = [_camera_from_pose(result.atPose3(_CAM0 + i), c, result.atVector(_INTR0 + i))
+           for i, c in enumerate(cams)]
+    W2 = np.stack([result.atPose3(_WAND0 + k).matrix() for k in range(len(frames))])
+    return out, W2, graph, result, int(lm.iterations())
+
+
+def _residuals(cams, W, obs) -> np.ndarray:
+    """Observed minus predicted corners, (n_obs, 2) px."""
+    ci, fk, pts, meas = obs
+    res = np.empty_like(meas)
+    for i, cam in enumerate(cams):
+        s = ci == i
+        X = np.einsum("nij,nj->ni", W[fk[s], :3, :3], pts[s]) + W[fk[s], :3, 3]
+        res[s] = meas[s] - cam.project(X)
+    return res
+
+
+def _robust_sigma(res: np.ndarray, floor: float) -> float:
+    r = res[np.isfinite(res)]
+    return max(float(1.4826 * np.median(np.abs(r - np.median(r)))), floor) if r.size else floor
+
+
+def _centre_std_mm(graph, result, n_cams: int, s0: float) -> np.ndarray:
+    import gtsam
+
+    marg = gtsam.Marginals(graph, result)
+    out = np.empty(n_cams)
+    for i in range(n_cams):
+        cov = marg.marginalCovariance(_CAM0 + i)
+        R = result.atPose3(_CAM0 + i).rotation().matrix()
+        out[i] = 1e3 * s0 * np.sqrt(max(np.trace(R @ cov[3:, 3:] @ R.T), 0.0))
+    return out
+
+
+def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras: Sequence[Camera], *,
+                    options: BoardCalibrationOptions | None = None) -> tuple[Rig, BoardCalibrationReport]:
+    """Calibrate a studio from a board seen by several cameras at once.
+
+    Parameters
+    ----------
+    corners : pandas.DataFrame
+        Columns ``frame`` (int), ``camera`` (str), ``corner_id`` (int, row of
+        :func:`board_object_points`), ``x``, ``y`` (float, px, distorted image).
+    board : Chessboard or Charuco
+        The board (its geometry is exact, metres).
+    cameras : sequence of Camera
+        Initial guesses: names, image sizes and intrinsics (a focal guess;
+        distortion may be zero). Their poses are ignored.
+    options : BoardCalibrationOptions, optional
+
+    Returns
+    -------
+    rig : Rig
+        The calibrated cameras, in the order given; world = the board's frame
+        in ``report.world_frame``.
+    report : BoardCalibrationReport
+
+    Raises
+    ------
+    BoardCalibrationError
+        For a malformed table, a camera that never sees the board (or too
+        few times), cameras not connected by frames they share (the groups are
+        named), or too few frames.
+    """
+    t0 = time.perf_counter()
+    opt = options or BoardCalibrationOptions()
+    cams = list(cameras)
+    names = [c.name for c in cams]
+    if not cams:
+        raise BoardCalibrationError("no cameras given")
+    obj = board_object_points(board)
+    df = _check_table(corners, names, len(obj))
+    views = _views(df, names, opt.min_corners)
+    frames = np.array(sorted({f for _, f in views}), dtype=int)
+    if len(frames) < opt.min_views:
+        raise BoardCalibrationError(f"too few frames: {len(frames)} show the board with >= "
+                                    f"{opt.min_corners} corners (needs {opt.min_views})")
+    by_cam = [{f: v for (i, f), v in views.items() if i == c} for c in range(len(cams))]
+    for c, v in enumerate(by_cam):
+        if not v:
+            raise BoardCalibrationError(f"camera {names[c]!r} never sees the board (0 views with >= "
+                                        f"{opt.min_corners} corners)")
+        if len(v) < opt.min_views:
+            raise BoardCalibrationError(f"camera {names[c]!r} sees the board in {len(v)} frames "
+                                        f"(needs {opt.min_views})")
+    n = len(cams)
+    shared = np.zeros((n, n), int)
+    for a in range(n):
+        for b in range(a + 1, n):
+            shared[a, b] = shared[b, a] = len(by_cam[a].keys() & by_cam[b].keys())
+    comps = _components(n, shared)
+    if len(comps) > 1:
+        groups = " | ".join(str([names[i] for i in g]) for g in comps)
+        raise BoardCalibrationError(f"cameras not connected by frames in which two of them see the "
+                                    f"board: separate groups {groups}")
+    # 1. intrinsics
+    init_rms, cam_from_board = {}, []
+    for c in range(n):
+        cams[c], init_rms[names[c]], poses = _intrinsics(cams[c], by_cam[c], obj, opt.fixed)
+        cam_from_board.append(poses)
+    # 2. world frame and spanning tree
+    count = {int(f): sum(f in v for v in by_cam) for f in frames}
+    if opt.world_frame >= 0:
+        if opt.world_frame not in count:
+            raise BoardCalibrationError(f"world_frame {opt.world_frame}: no camera sees the board "
+                                        f"there with >= {opt.min_corners} corners")
+        f0 = opt.world_frame
+    else:
+        f0 = max(count, key=lambda f: (count[f], -f))
+    seers = [c for c in range(n) if f0 in by_cam[c]]
+    root = max(seers, key=lambda c: (shared[c].sum(), -c))
+    cam_from_root = {root: np.eye(4)}
+    tree = []
+    warnings: list[str] = []
+    for p, ch in _spanning_tree(root, shared):
+        common = sorted(by_cam[p].keys() & by_cam[ch].keys())
+        rel = _mean_pose([cam_from_board[ch][f] @ _inv(cam_from_board[p][f]) for f in common])
+        cam_from_root[ch] = rel @ cam_from_root[p]
+        tree.append((names[p], names[ch], len(common)))
+        if len(common) < 3:
+            warnings.append(f"cameras {names[p]!r} and {names[ch]!r} are linked by only "
+                            f"{len(common)} shared frame(s): their relative pose is weak")
+    root_from_world = cam_from_board[root][f0]
+    for c in range(n):
+        T = cam_from_root[c] @ root_from_world
+        cams[c] = cams[c].replace(R=T[:3, :3], t=T[:3, 3])
+    W = []
+    for f in frames:
+        c = max((c for c in range(n) if f in by_cam[c]), key=lambda c: len(by_cam[c][f][0]))
+        W.append(cams[c].world_from_cam @ cam_from_board[c][f])
+    W = np.stack(W)
+    k_ref = int(np.searchsorted(frames, f0))
+    W[k_ref] = np.eye(4)
+    # 3. bundle adjustment, two passes with the loss scaled to the noise
+    keys = sorted(views)
+    ci = np.concatenate([np.full(len(views[k][0]), k[0]) for k in keys])
+    fk = np.concatenate([np.full(len(views[k][0]), np.searchsorted(frames, k[1])) for k in keys])
+    pts = np.concatenate([obj[views[k][0]] for k in keys])
+    meas = np.concatenate([views[k][1] for k in keys])
+    obs = (ci, fk, pts, meas)
+    sigma = _robust_sigma(_residuals(cams, W, obs), opt.min_noise_px)
+    iterations, converged = 0, True
+    for _ in range(2):
+        cams, W, graph, result, it = _adjust(cams, frames, k_ref, W, obs, opt,
+                                             opt.loss_sigmas * sigma)
+        iterations += it
+        converged = it < opt.max_iterations
+        sigma = _robust_sigma(_residuals(cams, W, obs), opt.min_noise_px)
+    res = _residuals(cams, W, obs)
+    norm = np.linalg.norm(res, axis=1)
+    out = norm > opt.outlier_sigmas * sigma
+    rms, n_corners, n_out, n_views = {}, {}, {}, {}
+    for c, name in enumerate(names):
+        s = ci == c
+        inl = s & ~out
+        rms[name] = float(np.sqrt(np.mean(norm[inl] ** 2))) if inl.any() else float("nan")
+        n_corners[name], n_out[name], n_views[name] = int(s.sum()), int((s & out).sum()), len(by_cam[c])
+        if n_out[name] > 0.05 * s.sum():
+            warnings.append(f"camera {name!r}: {n_out[name]} of {int(s.sum())} corners are outliers "
+                            f"(over {opt.outlier_sigmas * sigma:.2f} px)")
+        f_guess, f_end = cameras[c].K[0, 0], cams[c].K[0, 0]
+        if abs(f_end / f_guess - 1) > opt.focal_drift_warning:
+            warnings.append(f"camera {name!r}: focal length {f_end:.1f} px is "
+                            f"{100 * (f_end / f_guess - 1):+.1f} % from its guess {f_guess:.1f} px")
+    if not converged:
+        warnings.append(f"the adjustment stopped at its iteration limit ({opt.max_iterations})")
+    std = np.full(n, np.nan)
+    if opt.marginals:
+        n_par = 6 * n + 6 * (len(frames) - 1) + n * (len(INTRINSIC_NAMES) - len(opt.fixed))
+        s0 = np.sqrt(np.sum(res[~out] ** 2) / max(2 * int((~out).sum()) - n_par, 1))
+        try:
+            std = _centre_std_mm(graph, result, n, s0)
+        except RuntimeError as e:
+            warnings.append(f"camera-centre uncertainties not computed: {e}")
+    for w in warnings:
+        log.warning("calibrate_board: %s", w)
+    report = BoardCalibrationReport(
+        cameras=tuple(names), rms_px=rms, n_corners=n_corners, n_views=n_views, outliers=n_out,
+        centre_std_mm=dict(zip(names, map(float, std))), initial_rms_px=init_rms, noise_px=sigma,
+        frames=frames, world_from_board=W, world_frame=int(f0), tree=tree, iterations=iterations,
+        converged=converged, time_s=time.perf_counter() - t0, warnings=warnings)
+    meta = {"source": "calib.calibrate_board", "world": f"board frame {f0}",
+            "rms_px": {k: round(v, 4) for k, v in rms.items()}, "noise_px": round(sigma, 4)}
+    return Rig(tuple(cams), metadata=meta), report
+
+
+# ---------------------------------------------------------------------- corners from images
+def board_corners(images_by_camera: Mapping[str, Sequence[np.ndarray]],
+                  board: Chessboard | Charuco) -> pd.DataFrame:
+    """The corners table of :func:`calibrate_board` from each camera's images.
+
+    Parameters
+    ----------
+    images_by_camera : mapping of str to sequence of (height, width) uint8
+        Each camera's grey images; position in the sequence = frame (the
+        cameras synchronised by frame index).
+    board : Chessboard or Charuco
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns ``frame`` (int), ``camera`` (str), ``corner_id`` (int), ``x``,
+        ``y`` (float, px); views with fewer than the board's ``min_corners``
+        (ChArUco) or an incomplete chessboard are left out.
+    """
+    rows = []
+    det = cv2.aruco.CharucoDetector(board.board()) if isinstance(board, Charuco) else None
+    for cam, images in images_by_camera.items():
+        for f, img in enumerate(images):
+            img = np.asarray(img)
+            if img.ndim != 2 or img.dtype != np.uint8:
+                raise BoardCalibrationError(f"camera {cam!r}, frame {f}: expected a 2-D uint8 grey "
+                                            f"image, got {img.dtype} {img.shape}")
+            if det is not None:
+                ch, ids, _, _ = det.detectBoard(img)
+                if ids is None or len(ids) < board.min_corners:
+                    continue
+                ids, uv = ids.ravel(), ch.reshape(-1, 2)
+            else:
+                found = board.detect(img)
+                if found is None:
+                    continue
+                uv = found[1]
+                ids = np.arange(len(uv))
+            rows += [(f, str(cam), int(i), float(x), float(y)) for i, (x, y) in zip(ids, uv)]
+    table = pd.DataFrame(rows, columns=list(_COLUMNS))
+    return table.astype({"frame": np.int64, "corner_id": np.int64})
