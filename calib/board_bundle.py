@@ -543,7 +543,7 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
 
 # ---------------------------------------------------------------------- corners from images
 def board_corners(images_by_camera: Mapping[str, Sequence[np.ndarray]],
-                  board: Chessboard | Charuco) -> pd.DataFrame:
+                  board: Chessboard | Charuco, *, inverted: bool = False) -> pd.DataFrame:
     """The corners table of :func:`calibrate_board` from each camera's images.
 
     Parameters
@@ -552,6 +552,8 @@ def board_corners(images_by_camera: Mapping[str, Sequence[np.ndarray]],
         Each camera's grey images; position in the sequence = frame (the
         cameras synchronised by frame index).
     board : Chessboard or Charuco
+    inverted : bool
+        The print is white on black: images are inverted before detection.
 
     Returns
     -------
@@ -568,6 +570,8 @@ def board_corners(images_by_camera: Mapping[str, Sequence[np.ndarray]],
             if img.ndim != 2 or img.dtype != np.uint8:
                 raise BoardCalibrationError(f"camera {cam!r}, frame {f}: expected a 2-D uint8 grey "
                                             f"image, got {img.dtype} {img.shape}")
+            if inverted:
+                img = 255 - img
             if det is not None:
                 ch, ids, _, _ = det.detectBoard(img)
                 if ids is None or len(ids) < board.min_corners:

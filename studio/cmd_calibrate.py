@@ -1,4 +1,9 @@
-"""``mocap calibrate TAKE --out calibration.toml``: wand calibration of a take, floor from the L-frame."""
+"""``mocap calibrate TAKE --out calibration.toml``: wand calibration of a take, floor from the L-frame.
+
+With ``--board board.toml`` the take shows a calibration board (ChArUco or
+chessboard) seen by several cameras at once instead: :func:`calib.calibrate_board`,
+world = the board's frame where the most cameras see it.
+"""
 
 from __future__ import annotations
 
@@ -23,6 +28,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(text, file=sys.stderr, flush=True)
 
+    if args.board:
+        return _calibrate_board(args, say)
     config = with_overrides(load_config(args.config), detect={"estimator": args.estimator})
     t0 = time.perf_counter()
     take = open_input(args.take, "calibration take")
@@ -44,6 +51,60 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Frames:
+    """One camera's images of a take as a lazy sequence (position = index in ``take.frames``)."""
+
+    def __init__(self, take, camera: str) -> None:
+        self.take, self.camera = take, camera
+
+    def __len__(self) -> int:
+        return len(self.take.frames)
+
+    def __getitem__(self, k: int):
+        import numpy as np
+
+        img = self.take.image(self.camera, self.take.frames[k])
+        return img if img.dtype == np.uint8 else (img >> 8).astype(np.uint8)
+
+
+def _calibrate_board(args: argparse.Namespace, say) -> int:
+    """Board calibration of a take: corners of every image, :func:`calib.calibrate_board`, rig file."""
+    from pathlib import Path
+
+    from calib import board_corners, calibrate_board, read_calibration
+    from calib.board_files import read_board
+    from mocap.files import write_atomic
+    from studio.inputs import initial_cameras, open_input
+
+    t0 = time.perf_counter()
+    spec = read_board(args.board)
+    take = open_input(args.take, "calibration take")
+    cameras = (list(read_calibration(args.initial)) if args.initial
+               else initial_cameras(take, focal_px=args.focal_px))
+    say(f"finding the board in {len(take.frames)} frames of {len(take.cameras)} cameras")
+    corners = board_corners({c: _Frames(take, c) for c in take.cameras}, spec.board,
+                            inverted=spec.inverted)
+    rig, rep = calibrate_board(corners, spec.board, cameras)
+    out = Path(args.out)
+    rig.save(out)
+    report = out.with_name(f"{out.stem}_report.md")
+    lines = ["# Board calibration report", "", f"- board file: {args.board}",
+             f"- frames used: {rep.frames_used}; world = the board in frame {rep.world_frame}",
+             f"- residual noise (robust): {rep.noise_px:.4f} px", "",
+             "| camera | views | corners | outliers | RMS (px) | centre std (mm) |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {n} | {rep.n_views[n]} | {rep.n_corners[n]} | {rep.outliers[n]} | "
+              f"{rep.rms_px[n]:.4f} | {rep.centre_std_mm[n]:.3f} |" for n in rep.cameras]
+    if rep.warnings:
+        lines += ["", "## Warnings", ""] + [f"- {w}" for w in rep.warnings]
+    write_atomic(report, ("\n".join(lines) + "\n").encode("utf-8"))
+    print(f"wrote {out} and {report}: {len(rig)} cameras, {rep.frames_used} board frames, RMS at most "
+          f"{max(rep.rms_px.values()):.3f} px, {time.perf_counter() - t0:.1f} s")
+    for w in rep.warnings:
+        print(f"warning: {w}")
+    return 0
+
+
 def register(sub) -> None:
     """Add the ``calibrate`` subcommand to ``mocap``'s subparsers."""
     from detect import ESTIMATORS
@@ -53,6 +114,9 @@ def register(sub) -> None:
     p.add_argument("take", help="take folder (wand waved, then the L-frame on the floor)")
     p.add_argument("--out", required=True, metavar="FILE", help="calibration file to write (.toml); its "
                    "report is written beside it, named after it (<name>_report.md)")
+    p.add_argument("--board", default=None, metavar="FILE",
+                   help="board file (board.toml, or caliscope's charuco.toml): calibrate from a board "
+                   "seen by several cameras instead of a wand")
     p.add_argument("--detections", default=None, metavar="FILE",
                    help="detections table of the take (.parquet); default: detect now")
     p.add_argument("--estimator", default=None, choices=ESTIMATORS,

@@ -1,0 +1,36 @@
+"""``mocap calibrate TAKE --board board.toml``: a rendered ChArUco take calibrated end to end."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from calib import Charuco, Rig
+from datasets.board_render import wave_board
+from datasets.rigs import default_studio
+from studio.cli import main
+
+
+def test_calibrate_from_a_folder_of_camera_image_folders(tmp_path, capsys):
+    board = Charuco((7, 5), 0.15, 0.09)
+    cams = [default_studio()[i] for i in (1, 2, 3)]
+    sc = wave_board(cams, board, 14, seed=4, tilt_deg=35.0, supersample=2)
+    take = tmp_path / "take"
+    for name, imgs in sc.images.items():
+        (take / name).mkdir(parents=True)
+        for f, img in enumerate(imgs):
+            cv2.imwrite(str(take / name / f"{name}_{f:04d}.png"), 255 - img)  # printed inverted
+    (tmp_path / "board.toml").write_text('type = "charuco"\ncolumns = 7\nrows = 5\nsquare_m = 0.15\n'
+                                         'marker_m = 0.09\ninverted = true\n')
+    out = tmp_path / "cal.toml"
+    rc = main(["calibrate", str(take), "--board", str(tmp_path / "board.toml"), "--out", str(out),
+               "--focal-px", "1180", "--quiet"])
+    assert rc == 0
+    assert "3 cameras, 14 board frames" in capsys.readouterr().out
+    rig = Rig.load(out)
+    assert (tmp_path / "cal_report.md").is_file()
+    true_d = [np.linalg.norm(a.center - b.center) for a, b in zip(cams, cams[1:])]
+    est_d = [np.linalg.norm(rig[a.name].center - rig[b.name].center) for a, b in zip(cams, cams[1:])]
+    assert np.allclose(est_d, true_d, atol=5e-3)  # baselines within 5 mm from 14 frames
+    for c in cams:
+        assert abs(rig[c.name].K[0, 0] / c.K[0, 0] - 1) < 2e-3
