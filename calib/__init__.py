@@ -1,13 +1,8 @@
 """Camera model, rig files (also other tools'), wand calibration (gtsam), floor, board intrinsics."""
 
 from calib.board import BoardError, Charuco, Chessboard, calibrate_intrinsics
-from calib.board_bundle import (
-    BoardCalibrationError,
-    BoardCalibrationOptions,
-    BoardCalibrationReport,
-    board_corners,
-    calibrate_board,
-)
+from calib.board_bundle import BoardCalibrationOptions, BoardCalibrationReport, calibrate_board
+from calib.board_corners import BoardCalibrationError, board_corners
 from calib.bundle import BundleOptions
 from calib.calibrate import (
     CalibrationError,

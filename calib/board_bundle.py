@@ -19,7 +19,7 @@ intrinsics, distortion and pose:
 
 The world is the board's frame (:mod:`calib.board` conventions: x along the
 columns, y down the rows, z into the board) in a chosen frame.
-:func:`board_corners` turns images into the corners table.
+:func:`calib.board_corners.board_corners` turns images into the corners table.
 """
 
 from __future__ import annotations
@@ -27,13 +27,14 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np
 import pandas as pd
 
 from calib.board import Charuco, Chessboard
+from calib.board_corners import BoardCalibrationError, board_object_points, check_corners, corner_views
 from calib.bundle import (
     _CAM0,
     _INTR0,
@@ -48,33 +49,12 @@ from calib.bundle import (
 )
 from calib.camera import Camera
 from calib.rig import Rig
-from mocap.errors import MocapError
 from mocap.options import option, validate
 
 __all__ = ["BoardCalibrationError", "BoardCalibrationOptions", "BoardCalibrationReport",
-           "board_corners", "board_object_points", "calibrate_board"]
+           "calibrate_board"]
 
 log = logging.getLogger(__name__)
-
-_COLUMNS = ("frame", "camera", "corner_id", "x", "y")
-
-
-class BoardCalibrationError(MocapError):
-    """The corners cannot calibrate the cameras (the message names the camera or the input)."""
-
-
-def board_object_points(board: Chessboard | Charuco) -> np.ndarray:
-    """The board's chessboard corners in its own frame, ``(n_corners, 3)`` float, metres.
-
-    Row ``i`` is corner id ``i``: OpenCV's ChArUco corner ids, or the
-    chessboard's inner corners row by row (``findChessboardCorners`` order).
-    """
-    if isinstance(board, Charuco):
-        return np.asarray(board.board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
-    if isinstance(board, Chessboard):
-        return board.object_points().astype(np.float64)
-    raise BoardCalibrationError(f"board must be a Chessboard or a Charuco, got {type(board).__name__}")
-
 
 @dataclass(frozen=True)
 class BoardCalibrationOptions:
@@ -186,48 +166,6 @@ class BoardCalibrationReport:
         return len(self.frames)
 
 
-# ---------------------------------------------------------------------- input
-def _check_table(corners: pd.DataFrame, names: list[str], n_ids: int) -> pd.DataFrame:
-    if not isinstance(corners, pd.DataFrame):
-        raise BoardCalibrationError(f"corners must be a pandas DataFrame, got {type(corners).__name__}")
-    missing = [c for c in _COLUMNS if c not in corners.columns]
-    if missing:
-        raise BoardCalibrationError(f"corners table: missing column(s) {missing}; expected "
-                                    f"{list(_COLUMNS)}, got {list(corners.columns)}")
-    df = corners.loc[:, list(_COLUMNS)].copy()
-    df["camera"] = df["camera"].astype(str)
-    unknown = sorted(set(df["camera"]) - set(names))
-    if unknown:
-        raise BoardCalibrationError(f"corners table: camera(s) {unknown} not among the cameras "
-                                    f"given {names}")
-    for col in ("frame", "corner_id"):
-        if not pd.api.types.is_integer_dtype(df[col]):
-            raise BoardCalibrationError(f"corners table: column {col!r} must hold integers, got "
-                                        f"{df[col].dtype}")
-    bad = (df["corner_id"] < 0) | (df["corner_id"] >= n_ids)
-    if bad.any():
-        raise BoardCalibrationError(f"corners table: corner_id must be in [0, {n_ids}) for this "
-                                    f"board, got {int(df.loc[bad, 'corner_id'].iloc[0])}")
-    if not np.all(np.isfinite(df[["x", "y"]].to_numpy(dtype=np.float64))):
-        raise BoardCalibrationError("corners table: x and y must be finite pixel positions")
-    dup = df.duplicated(["frame", "camera", "corner_id"])
-    if dup.any():
-        r = df[dup].iloc[0]
-        raise BoardCalibrationError(f"corners table: corner {int(r.corner_id)} of camera "
-                                    f"{r.camera!r} appears twice in frame {int(r.frame)}")
-    return df
-
-
-def _views(df: pd.DataFrame, names: list[str], min_corners: int) -> dict[tuple[int, int], tuple]:
-    """``(camera index, frame) -> (corner ids (n,), pixels (n, 2))`` of views with enough corners."""
-    out = {}
-    for (cam, frame), g in df.groupby(["camera", "frame"], sort=True):
-        if len(g) >= min_corners:
-            out[(names.index(cam), int(frame))] = (g["corner_id"].to_numpy(),
-                                                   g[["x", "y"]].to_numpy(dtype=np.float64))
-    return out
-
-
 def _components(n: int, shared: np.ndarray) -> list[list[int]]:
     seen, comps = set(), []
     for s in range(n):
@@ -283,7 +221,8 @@ def _intrinsics(cam: Camera, i_views, obj, fixed) -> tuple[Camera, float, dict[i
                                     f"give no intrinsics ({e.err})") from None
     K = np.asarray(K, dtype=np.float64)
     K[0, 1] = 0.0
-    dist = np.pad(np.asarray(dist, dtype=np.float64).ravel()[:5], (0, 0))
+    dist = np.asarray(dist, dtype=np.float64).ravel()[:5]
+    dist = np.pad(dist, (0, 5 - len(dist)))
     poses = {f: _pose(r, t) for f, r, t in zip(frames, rvecs, tvecs)}
     return cam.replace(K=K, dist=dist), float(rms), poses
 
@@ -426,8 +365,8 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
     if not cams:
         raise BoardCalibrationError("no cameras given")
     obj = board_object_points(board)
-    df = _check_table(corners, names, len(obj))
-    views = _views(df, names, opt.min_corners)
+    df = check_corners(corners, names, len(obj))
+    views = corner_views(df, names, opt.min_corners)
     frames = np.array(sorted({f for _, f in views}), dtype=int)
     if len(frames) < opt.min_views:
         raise BoardCalibrationError(f"too few frames: {len(frames)} show the board with >= "
@@ -539,50 +478,3 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
     meta = {"source": "calib.calibrate_board", "world": f"board frame {f0}",
             "rms_px": {k: round(v, 4) for k, v in rms.items()}, "noise_px": round(sigma, 4)}
     return Rig(tuple(cams), metadata=meta), report
-
-
-# ---------------------------------------------------------------------- corners from images
-def board_corners(images_by_camera: Mapping[str, Sequence[np.ndarray]],
-                  board: Chessboard | Charuco, *, inverted: bool = False) -> pd.DataFrame:
-    """The corners table of :func:`calibrate_board` from each camera's images.
-
-    Parameters
-    ----------
-    images_by_camera : mapping of str to sequence of (height, width) uint8
-        Each camera's grey images; position in the sequence = frame (the
-        cameras synchronised by frame index).
-    board : Chessboard or Charuco
-    inverted : bool
-        The print is white on black: images are inverted before detection.
-
-    Returns
-    -------
-    pandas.DataFrame
-        Columns ``frame`` (int), ``camera`` (str), ``corner_id`` (int), ``x``,
-        ``y`` (float, px); views with fewer than the board's ``min_corners``
-        (ChArUco) or an incomplete chessboard are left out.
-    """
-    rows = []
-    det = cv2.aruco.CharucoDetector(board.board()) if isinstance(board, Charuco) else None
-    for cam, images in images_by_camera.items():
-        for f, img in enumerate(images):
-            img = np.asarray(img)
-            if img.ndim != 2 or img.dtype != np.uint8:
-                raise BoardCalibrationError(f"camera {cam!r}, frame {f}: expected a 2-D uint8 grey "
-                                            f"image, got {img.dtype} {img.shape}")
-            if inverted:
-                img = 255 - img
-            if det is not None:
-                ch, ids, _, _ = det.detectBoard(img)
-                if ids is None or len(ids) < board.min_corners:
-                    continue
-                ids, uv = ids.ravel(), ch.reshape(-1, 2)
-            else:
-                found = board.detect(img)
-                if found is None:
-                    continue
-                uv = found[1]
-                ids = np.arange(len(uv))
-            rows += [(f, str(cam), int(i), float(x), float(y)) for i, (x, y) in zip(ids, uv)]
-    table = pd.DataFrame(rows, columns=list(_COLUMNS))
-    return table.astype({"frame": np.int64, "corner_id": np.int64})

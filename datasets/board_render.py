@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from calib.board import Charuco, Chessboard
-from calib.board_bundle import board_object_points
+from calib.board_corners import board_object_points
 from calib.camera import Camera
 from datasets.errors import SceneError
 

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib import BoardCalibrationError, Charuco, calibrate_board
-from calib.board_bundle import board_corners, board_object_points
+from calib.board_corners import board_corners, board_object_points
 from datasets.board_render import wave_board
 from datasets.rigs import default_studio
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from calib import Camera, Charuco, Chessboard
-from calib.board_bundle import board_corners, board_object_points
+from calib.board_corners import board_corners, board_object_points
 from datasets.board_render import board_texture, render_board, wave_board
 from datasets.errors import SceneError
 
