@@ -1,6 +1,8 @@
 """Camera model, rig files (also other tools'), wand calibration (gtsam), floor, board intrinsics."""
 
 from calib.board import BoardError, Charuco, Chessboard, calibrate_intrinsics
+from calib.board_bundle import BoardCalibrationOptions, BoardCalibrationReport, calibrate_board
+from calib.board_corners import BoardCalibrationError, board_corners
 from calib.bundle import BundleOptions
 from calib.calibrate import (
     CalibrationError,
@@ -17,6 +19,9 @@ from calib.rig import Rig
 from calib.wand import Wand, coverage
 
 __all__ = [
+    "BoardCalibrationError",
+    "BoardCalibrationOptions",
+    "BoardCalibrationReport",
     "BoardError",
     "BundleOptions",
     "CalibrationError",
@@ -33,6 +38,8 @@ __all__ = [
     "RigFileError",
     "Wand",
     "align_to_floor",
+    "board_corners",
+    "calibrate_board",
     "calibrate_intrinsics",
     "calibrate_take",
     "calibrate_wand",
