@@ -502,7 +502,8 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
                                                    np.asarray(opts.box_max_m, np.float64))
         sizes = np.array([c.size for c in rig.cameras], dtype=np.float64)
         out = outside_volume(cams, sizes, np.take(tri.points, keep, axis=0),
-                             floor_margin_m=opts.floor_margin_m if floor else None, box=box)
+                             floor_margin_m=opts.floor_margin_m if floor else None, box=box,
+                             n_views=tri.n_views[keep])
         keep = keep[~out]
     if opts.pair_max_hidden < len(rig) - 2 and len(keep):
         two = keep[tri.n_views[keep] == 2]

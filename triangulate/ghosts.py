@@ -137,7 +137,8 @@ def in_view(cams: RigArrays, sizes: np.ndarray, X: np.ndarray) -> np.ndarray:
 
 
 def outside_volume(cams: RigArrays, sizes: np.ndarray, X: np.ndarray, *, floor_margin_m: float | None,
-                   box: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+                   box: tuple[np.ndarray, np.ndarray] | None,
+                   n_views: np.ndarray | None = None) -> np.ndarray:
     """Which points lie outside the capture volume, (N,) bool.
 
     Parameters
@@ -151,6 +152,9 @@ def outside_volume(cams: RigArrays, sizes: np.ndarray, X: np.ndarray, *, floor_m
         Points lower than ``-floor_margin_m`` (z, m) are outside; None: no floor rule.
     box : ((3,), (3,)) float, m, or None
         The box's lowest and highest corner, world axes: points outside it are outside.
+    n_views : (N,) int, optional
+        Views each point was solved from: a point of three or more consistent
+        views is in those cameras' images, so only the others are projected.
 
     Returns
     -------
@@ -161,7 +165,10 @@ def outside_volume(cams: RigArrays, sizes: np.ndarray, X: np.ndarray, *, floor_m
     """
     if not len(X):
         return np.zeros(0, dtype=bool)
-    out = in_view(cams, sizes, X).sum(axis=0) < 2
+    out = np.zeros(len(X), dtype=bool)
+    check = np.arange(len(X)) if n_views is None else np.flatnonzero(np.asarray(n_views) < 3)
+    if len(check):
+        out[check] = in_view(cams, sizes, X[check]).sum(axis=0) < 2
     if floor_margin_m is not None:
         out |= X[:, 2] < -floor_margin_m
     if box is not None:
