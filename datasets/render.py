@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from calib.camera import Camera
+from datasets.camera_effects import CameraEffects, apply_digital_effects, apply_light_effects
 from datasets.errors import SceneError
 from datasets.geometry import SceneFrame
 from datasets.raycast import box_pixels, cast_markers, marker_boxes
@@ -366,7 +367,8 @@ def _extras_signal(camera: Camera, sensor: Sensor, extras: Extras, rng):
 
 def render_view(camera: Camera, frame: SceneFrame, rng: np.random.Generator,
                 optics: Optics = Optics(), sensor: Sensor = Sensor(),
-                extras: Extras | None = None) -> tuple[np.ndarray, pd.DataFrame]:
+                extras: Extras | None = None,
+                effects: CameraEffects | None = None) -> tuple[np.ndarray, pd.DataFrame]:
     """Render one camera's image of a scene frame, with noise.
 
     Parameters
@@ -377,6 +379,10 @@ def render_view(camera: Camera, frame: SceneFrame, rng: np.random.Generator,
         Source of all randomness (noise, glints): same seed, same image.
     optics, sensor, extras
         See :class:`Optics`, :class:`~datasets.sensor.Sensor`, :class:`Extras`.
+    effects : CameraEffects, optional
+        Real-camera conditions (:mod:`datasets.camera_effects`); None (default)
+        renders exactly as without them. Effects on the light make the whole
+        frame's noise drawn afresh (about 100 ms for 1280x1024).
 
     Returns
     -------
@@ -386,6 +392,11 @@ def render_view(camera: Camera, frame: SceneFrame, rng: np.random.Generator,
         columns :data:`TRUTH2D_COLUMNS` without ``frame`` and ``camera``.
     """
     sig = render_signal(camera, frame, optics, sensor, extras, rng)
+    if effects is not None and effects.acts_on_light:
+        light, truth = apply_light_effects(sig.dense(), effects, rng, sensor, sig.truth)
+        # Rounding (and the filters' FFT) may leave the total light a hair below zero.
+        img = sensor.digitise(np.maximum(light, -sensor.background_e), rng)
+        return apply_digital_effects(img, effects, camera.name, sensor), truth
     img = sensor.background(sig.shape, rng)
     # Pixels whose expected signal is below 1e-3 electrons keep their background
     # value: the shift of their mean is a millionth of a DN.
@@ -399,4 +410,6 @@ def render_view(camera: Camera, frame: SceneFrame, rng: np.random.Generator,
             e = np.add.reduceat(e, np.flatnonzero(first))
             idx = idx[first]
         img.flat[idx] = sensor.digitise(e, rng)
+    if effects is not None:
+        img = apply_digital_effects(img, effects, camera.name, sensor)
     return img, sig.truth
