@@ -10,6 +10,7 @@ from typing import Iterator
 import numpy as np
 import pandas as pd
 
+from datasets.camera_effects import CameraEffects
 from datasets.errors import SceneError
 from datasets.render import TRUTH2D_COLUMNS, render_view
 from datasets.scenes import SceneTake, make_scene
@@ -49,7 +50,8 @@ def build_scene(scene_name: str, frames: int | None, seed: int, **scene_kwargs) 
 
 
 def render_frames(scene: SceneTake, seed: int, truth_rows: list | None = None,
-                  frames: range | None = None) -> Iterator[tuple[int, list[np.ndarray]]]:
+                  frames: range | None = None,
+                  effects: CameraEffects | None = None) -> Iterator[tuple[int, list[np.ndarray]]]:
     """Render every camera's image of each frame of a scene.
 
     Parameters
@@ -62,6 +64,8 @@ def render_frames(scene: SceneTake, seed: int, truth_rows: list | None = None,
         ``camera`` columns) is appended to it.
     frames : range, optional
         Frame numbers to render (default all).
+    effects : CameraEffects, optional
+        Real-camera conditions (:mod:`datasets.camera_effects`); None: none.
 
     Yields
     ------
@@ -72,7 +76,7 @@ def render_frames(scene: SceneTake, seed: int, truth_rows: list | None = None,
         images = []
         for ci, cam in enumerate(scene.rig):
             img, truth = render_view(cam, scene.frames[f], frame_rng(seed, f, ci),
-                                     scene.optics, scene.sensor, scene.extras)
+                                     scene.optics, scene.sensor, scene.extras, effects)
             images.append(img)
             if truth_rows is not None:
                 truth.insert(0, "camera", cam.name)
@@ -91,11 +95,11 @@ def _concat_truth(rows: list) -> pd.DataFrame:
 _WORKER: dict = {}
 
 
-def _init_worker(scene: SceneTake, seed: int) -> None:
+def _init_worker(scene: SceneTake, seed: int, effects: CameraEffects | None = None) -> None:
     import cv2
 
     cv2.setNumThreads(1)
-    _WORKER.update(scene=scene, seed=seed)
+    _WORKER.update(scene=scene, seed=seed, effects=effects)
 
 
 def _render_encoded(frame: int):
@@ -103,7 +107,8 @@ def _render_encoded(frame: int):
     from datasets.takes import EncodedPNG
 
     truths: list = []
-    (f, images), = render_frames(_WORKER["scene"], _WORKER["seed"], truths, range(frame, frame + 1))
+    (f, images), = render_frames(_WORKER["scene"], _WORKER["seed"], truths, range(frame, frame + 1),
+                                 _WORKER.get("effects"))
     return f, [EncodedPNG.encode(img) for img in images], truths
 
 
@@ -122,12 +127,13 @@ def _truth_of_frame(frame: int) -> pd.DataFrame:
     return _concat_truth(rows)
 
 
-def _frames_in_parallel(scene: SceneTake, seed: int, workers: int, rows: list):
+def _frames_in_parallel(scene: SceneTake, seed: int, workers: int, rows: list,
+                        effects: CameraEffects | None = None):
     """Yield ``(frame, encoded images)`` rendered by a pool of processes, in frame order."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # no fork: OpenCV's thread pool does not survive one
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(scene, seed)) as pool:
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(scene, seed, effects)) as pool:
         for f, images, truths in pool.imap(_render_encoded, range(len(scene.frames))):
             rows.extend(truths)
             yield f, images
@@ -143,7 +149,8 @@ def default_workers() -> int:
 
 def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = None,
              seed: int = 0, overwrite: bool = False, progress: bool | None = None,
-             workers: int | None = None, **scene_kwargs) -> Take:
+             workers: int | None = None, effects: CameraEffects | None = None,
+             **scene_kwargs) -> Take:
     """Simulate a scene of the studio and write it as a take folder.
 
     Parameters
@@ -163,6 +170,10 @@ def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = No
     workers : int, optional
         Processes that render and encode frames (default: one per core; 1
         renders in this process). The images do not depend on it.
+    effects : CameraEffects, optional
+        Real-camera conditions applied to every image (:mod:`datasets.camera_effects`;
+        recorded in the take's parameters); the 2D truth written is the renders' own
+        (reflections added, ``dark`` views without rows).
     **scene_kwargs
         Further arguments of the scene builder (see :mod:`datasets.scenes`).
 
@@ -177,14 +188,16 @@ def simulate(scene_name: str, out: str | os.PathLike, *, frames: int | None = No
                   optics=vars(scene.optics), sensor=scene.sensor.to_dict(),
                   extras=None if scene.extras is None else vars(scene.extras),
                   labels=list(scene.labels))
+    if effects is not None:
+        params["camera_effects"] = effects.to_dict()
     workers = default_workers() if workers is None else int(workers)
     if workers < 1:
         raise SceneError(f"workers must be at least 1, got {workers}")
     n = len(scene.frames)
     if workers > 1 and n > 1:
-        frames_iter = _frames_in_parallel(scene, seed, min(workers, n), rows)
+        frames_iter = _frames_in_parallel(scene, seed, min(workers, n), rows, effects)
     else:
-        frames_iter = render_frames(scene, seed, rows)
+        frames_iter = render_frames(scene, seed, rows, effects=effects)
     take = write_take(Path(out), scene.rig, _Sized(frames_iter, n),
                       truth3d=scene.truth3d(), truth2d=lambda: _concat_truth(rows),
                       scene=scene.name, params=params, seed=seed, fps=scene.fps,

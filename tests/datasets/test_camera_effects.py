@@ -265,3 +265,17 @@ def test_apply_effects_on_a_finished_image():
     for x, y in zip(t.x_ellipse, t.y_ellipse):
         far &= np.hypot(xx - x, yy - y) > 10
     np.testing.assert_array_equal(out[far], img[far])  # background untouched (no noise redrawn)
+
+
+def test_simulated_take_with_effects(tmp_path):
+    from datasets.simulate import simulate
+
+    eff = CameraEffects(clip_dn8=240.0, reflections_per_view=1, reflection_radius_px=(4.0, 4.0))
+    take = simulate("study", tmp_path / "t", frames=1, seed=2, progress=False, workers=1, effects=eff)
+    plain = simulate("study", tmp_path / "p", frames=1, seed=2, progress=False, workers=1)
+    assert take.manifest["params"]["camera_effects"]["clip_dn8"] == 240.0
+    img, ref = take.image(take.cameras[0], 0), plain.image(plain.cameras[0], 0)
+    assert img.max() == 240 and ref.max() == 255
+    spur = take.truth2d[take.truth2d.kind == "spurious"]
+    assert len(spur) == len(take) * len(take.cameras)  # one reflection a view
+    assert (take.truth2d.kind == "marker").sum() == (plain.truth2d.kind == "marker").sum()
