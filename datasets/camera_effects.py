@@ -36,8 +36,6 @@ image size: every frame of a camera has the same hot pixels and gains.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, fields
 from functools import lru_cache
 
@@ -46,8 +44,10 @@ import numpy as np
 import pandas as pd
 
 from calib.camera import Camera
+from datasets.compression import round_trip
 from datasets.errors import SceneError
 from datasets.geometry import SceneFrame
+from datasets.light_maps import line_convolve, ramp, vignetting_map
 from datasets.sensor import Sensor
 
 __all__ = ["CameraEffects", "PRESETS", "apply_digital_effects", "apply_effects", "apply_light_effects",
@@ -55,8 +55,6 @@ __all__ = ["CameraEffects", "PRESETS", "apply_digital_effects", "apply_effects",
 
 COMPRESSIONS = ("none", "jpeg", "mpeg4")
 REFLECTION_PROFILES = ("disc", "gaussian")
-CHROMA_GAINS_BGR = (0.8, 1.0, 1.0)
-"""Infrared response of the blue, green and red channels of a colour sensor (``chroma=True``)."""
 
 
 @dataclass(frozen=True)
@@ -248,68 +246,6 @@ PRESETS: dict[str, CameraEffects] = {
 radius); ``dark`` gives frames without light; the others as their fields say."""
 
 
-# ---------------------------------------------------------------------- kernels
-def _line_convolve(img: np.ndarray, dx: float, dy: float, centred: bool, fade: float = 0.0) -> np.ndarray:
-    """Light spread along a segment ``(dx, dy)`` px, convolved exactly in the Fourier domain.
-
-    The segment runs from ``-d/2`` to ``+d/2`` (``centred``) or from 0 to ``d``, with
-    weights ``exp(-fade * t)`` for ``t`` in [0, 1] along it, normalised to keep the light.
-    The transfer function of the continuous segment is used (no interpolation of
-    pixels, which would blur by a further 1/6 px^2), on an image padded by the
-    segment's length so nothing wraps round.
-    """
-    h, w = img.shape
-    pad = int(np.ceil(np.hypot(dx, dy))) + 8
-    H, W = h + 2 * pad, w + 2 * pad
-    ky = np.fft.fftfreq(H)[:, None]
-    kx = np.fft.rfftfreq(W)[None, :]
-    b = 2 * np.pi * (kx * dx + ky * dy)
-    if fade == 0.0:
-        tf = np.sinc(b / (2 * np.pi)).astype(complex)
-        if not centred:
-            tf = tf * np.exp(-0.5j * b)
-    else:
-        z = fade + 1j * b
-        tf = (1 - np.exp(-z)) / z * (fade / (1 - np.exp(-fade)))
-        if centred:
-            tf = tf * np.exp(0.5j * b)
-    f = np.fft.rfft2(np.pad(img, pad), s=(H, W))
-    return np.fft.irfft2(f * tf, s=(H, W))[pad:pad + h, pad:pad + w]
-
-
-def vignetting_map(shape: tuple[int, int], corner: float) -> np.ndarray:
-    """Relative brightness ``1 / (1 + (r / r0)^2)^2`` with ``corner`` at the image corners.
-
-    Parameters
-    ----------
-    shape : (int, int)
-        ``(height, width)``.
-    corner : float
-        Brightness at the corner pixels' centres, (0, 1].
-
-    Returns
-    -------
-    (height, width) float64, 1 at the image centre.
-    """
-    h, w = shape
-    yy, xx = np.ogrid[:h, :w]
-    r2 = (xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2
-    rc2 = ((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2
-    if corner >= 1 or rc2 == 0:
-        return np.ones(shape)
-    r02 = rc2 / (corner ** -0.5 - 1.0)
-    return 1.0 / (1.0 + r2 / r02) ** 2
-
-
-def _ramp(shape: tuple[int, int], top_e: float, angle_deg: float) -> np.ndarray:
-    h, w = shape
-    a = np.radians(angle_deg)
-    yy, xx = np.ogrid[:h, :w]
-    s = xx * np.cos(a) + yy * np.sin(a)
-    lo, hi = s.min(), s.max()
-    return top_e * (s - lo) / (hi - lo) if hi > lo else np.zeros(shape)
-
-
 # ---------------------------------------------------------------------- light
 def _reflections(shape, effects: CameraEffects, sensor: Sensor, rng: np.random.Generator):
     """Reflections' electrons (dense) and their truth rows (a dict of columns)."""
@@ -392,7 +328,7 @@ def apply_light_effects(signal: np.ndarray, effects: CameraEffects, rng: np.rand
         truth = truth.iloc[:0]
     dx, dy = effects.motion_blur_px
     if dx or dy:
-        sig = _line_convolve(sig, dx, dy, centred=True)
+        sig = line_convolve(sig, dx, dy, centred=True)
     rows = None
     if effects.reflections_per_view and not effects.dark:
         spots, rows = _reflections(sig.shape, effects, sensor, rng)
@@ -407,11 +343,11 @@ def apply_light_effects(signal: np.ndarray, effects: CameraEffects, rng: np.rand
         if effects.streak_fraction:
             a = np.radians(effects.streak_angle_deg)
             ln = effects.streak_length_px
-            out += effects.streak_fraction * _line_convolve(
+            out += effects.streak_fraction * line_convolve(
                 sig, ln * np.cos(a), ln * np.sin(a), centred=False, fade=3.0)
         sig = out
     if effects.background_ramp_e:
-        sig = sig + _ramp(sig.shape, effects.background_ramp_e, effects.background_ramp_angle_deg)
+        sig = sig + ramp(sig.shape, effects.background_ramp_e, effects.background_ramp_angle_deg)
     if effects.vignetting_corner < 1:
         v = vignetting_map(sig.shape, effects.vignetting_corner)
         sig = sig * v + (v - 1.0) * sensor.background_e
@@ -449,52 +385,6 @@ def hot_pixels(effects: CameraEffects, shape: tuple[int, int], camera: str = "")
     """Flat indices ``row * width + col`` of a camera's hot pixels: (n,) int64, sorted."""
     return _fixed_pattern(effects.seed, camera, tuple(shape), effects.pixel_gain_sigma,
                           effects.column_offset_dn, effects.hot_pixel_rate)[2]
-
-
-def _encode(img8: np.ndarray, effects: CameraEffects) -> np.ndarray:
-    """JPEG or MPEG-4 round trip of an 8-bit grey image (colour 4:2:0 if ``chroma``)."""
-    if effects.chroma:
-        src = np.clip(np.rint(img8[..., None] * np.array(CHROMA_GAINS_BGR)), 0, 255).astype(np.uint8)
-    else:
-        src = img8
-    if effects.compression == "jpeg":
-        params = [cv2.IMWRITE_JPEG_QUALITY, int(effects.quality)]
-        if effects.chroma:
-            params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420]
-        ok, buf = cv2.imencode(".jpg", src, params)
-        out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED if not effects.chroma else cv2.IMREAD_COLOR)
-    else:
-        out = _mpeg4_frame(src if src.ndim == 3 else cv2.cvtColor(src, cv2.COLOR_GRAY2BGR))
-        if not effects.chroma:
-            return cv2.cvtColor(out, cv2.COLOR_BGR2GRAY)
-    if effects.chroma:
-        mean = out.astype(np.float64).mean(axis=2) / np.mean(CHROMA_GAINS_BGR)
-        return np.clip(np.rint(mean), 0, 255).astype(np.uint8)
-    return out
-
-
-def _mpeg4_frame(bgr: np.ndarray) -> np.ndarray:
-    """One frame through OpenCV's 'mp4v' writer and reader (a temporary file)."""
-    h, w = bgr.shape[:2]
-    ph, pw = h + h % 2, w + w % 2  # the codec wants even sizes
-    src = cv2.copyMakeBorder(bgr, 0, ph - h, 0, pw - w, cv2.BORDER_REPLICATE)
-    fd, path = tempfile.mkstemp(suffix=".avi")
-    os.close(fd)
-    try:
-        wr = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), 50.0, (pw, ph), True)
-        if not wr.isOpened():
-            raise SceneError("CameraEffects.compression 'mpeg4' needs OpenCV's FFmpeg writer "
-                             "(fourcc 'mp4v'), which this OpenCV build does not open")
-        wr.write(src)
-        wr.release()
-        cap = cv2.VideoCapture(path)
-        ok, frame = cap.read()
-        cap.release()
-    finally:
-        os.unlink(path)
-    if not ok:
-        raise SceneError("CameraEffects.compression 'mpeg4': the frame written could not be read back")
-    return frame[:h, :w]
 
 
 def apply_digital_effects(image: np.ndarray, effects: CameraEffects, camera: str = "",
@@ -544,7 +434,7 @@ def apply_digital_effects(image: np.ndarray, effects: CameraEffects, camera: str
         clip = int(round(effects.clip_dn8 * max_dn / 255))
         out = np.minimum(out, np.array(clip, image.dtype))
     if effects.compression != "none":
-        out = _encode(out, effects)
+        out = round_trip(out, effects.compression, effects.quality, effects.chroma)
     return out
 
 
