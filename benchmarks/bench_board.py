@@ -73,6 +73,9 @@ def accuracy(truth: list[Camera], est: list[Camera]) -> dict:
 def aniposelib_cameras(cams: list[Camera], corners) -> list[Camera] | str:
     """aniposelib's ``calibrate_rows`` on the same corners, or why it could not run."""
     try:
+        from bench_triangulate import _jax_or_stand_in
+
+        _jax_or_stand_in()  # aniposelib 0.8 imports jax for one vmapped SVD
         from aniposelib.boards import CharucoBoard
         from aniposelib.cameras import CameraGroup
     except ImportError:
