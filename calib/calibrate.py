@@ -5,11 +5,15 @@ image; :func:`calibrate_take` works from a take's raw detections: it finds the
 wand in every image (:mod:`detect.pattern`), calibrates, then finds the
 L-frame and puts the world's origin and floor where it lies.
 
-A calibration that does not converge to its images stops with
-:class:`CalibrationError` naming the final reprojection RMS (see
-``CalibrationOptions.max_rms_px`` and ``max_outlier_fraction``); one whose
-adjustment stopped at its iteration limit carries a warning with it, also in
-the rig file's metadata.
+Every threshold is relative to the residual noise measured robustly from the
+data (1-2 px webcams as well as 0.05 px studio cameras): a calibration whose
+residuals are not that noise stops with :class:`CalibrationError` saying
+which test failed, with its numbers (see ``CalibrationOptions.max_noise_px``,
+``max_rms_ratio`` and ``max_outlier_fraction``); one whose adjustment stopped
+at its iteration limit carries a warning with it, also in the rig file's
+metadata. Free intrinsics that run far from their guesses (focal length,
+distortion's sign, principal point) are held at the guess and the fit
+redone, with a warning.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import numpy as np
 
 from calib.bundle import BundleOptions, BundleResult, _groups, bundle_adjust
 from calib.camera import Camera
+from calib.errors import CameraModelError
 from calib.initialise import (
     initialise,
     normalise_observations,
@@ -82,15 +87,30 @@ class CalibrationOptions:
     adaptive_loss : bool
         Set the second pass's robust loss scale (3 sigma) and outlier
         threshold (8 sigma) from the noise sigma of the first pass's residuals
-        (never above the values of ``bundle``).
-    max_rms_px : float
-        Stop with an error when a camera's reprojection RMS over all its
-        observations (outliers included) ends above this, px: the adjustment
-        did not converge to the images.
+        (robust: from their median), in place of the values of ``bundle``.
+    max_noise_px : float
+        Stop with an error when a camera's residual noise (per axis, from the
+        median residual) ends above this, px: no real detector is that noisy,
+        the adjustment did not reach the images' minimum.
+    max_rms_ratio : float
+        Stop with an error when a camera's reprojection RMS over its inliers
+        exceeds this factor times the RMS its noise predicts (``sqrt(2)``
+        sigma): residuals that are not noise (a systematic misfit).
     max_outlier_fraction : float
-        Stop with an error when more than this fraction of the observations
-        end as outliers (over the outlier threshold): a calibration that fits
-        only part of its data did not converge, or the data are not the wand.
+        Stop with an error when more than this fraction of a camera's
+        observations end as outliers (over 8 sigma with ``adaptive_loss``): a
+        calibration that fits only part of its data, or data that are not
+        the wand.
+    max_focal_drift : float
+        Largest relative change of a free focal length from its guess; a
+        camera beyond it (or whose k1 or k2 changes sign from a guess of
+        magnitude above 0.01, or whose principal point moves more than
+        ``max_centre_offset`` of the image width from its guess) is held at
+        its guess for those parameters and the fit redone, with a warning.
+    max_centre_offset : float
+        See ``max_focal_drift``; fraction of the image width.
+    refit_drifting : bool
+        Redo the fit with drifting intrinsics held (True) or only warn.
     align_floor : bool
         Put the world's origin and floor at the L-frame when the take has one
         (:func:`calibrate_take`); False keeps the first camera's frame.
@@ -117,10 +137,19 @@ class CalibrationOptions:
                      "supports it), 'fixed' or 'free'", choices=("auto", "fixed", "free"))
     adaptive_loss: bool = option(True, "set the second pass's robust scale and outlier threshold from "
                                  "the first pass's noise")
-    max_rms_px: float = option(2.0, "stop when a camera's final reprojection RMS is above this, pixels "
-                               "(the adjustment did not converge)", gt=0.0)
-    max_outlier_fraction: float = option(0.05, "stop when more than this fraction of the observations "
-                                         "end as outliers", gt=0.0, le=1.0)
+    max_noise_px: float = option(5.0, "stop when a camera's residual noise (per axis, robust) is above "
+                                 "this, pixels", gt=0.0)
+    max_rms_ratio: float = option(1.5, "stop when a camera's inlier RMS exceeds this times what its "
+                                  "noise predicts", gt=1.0)
+    max_outlier_fraction: float = option(0.05, "stop when more than this fraction of a camera's "
+                                         "observations end as outliers (over 8 noise sigma)",
+                                         gt=0.0, le=1.0)
+    max_focal_drift: float = option(0.10, "largest relative drift of a free focal length from its guess "
+                                    "before it is held and the fit redone", gt=0.0)
+    max_centre_offset: float = option(0.10, "largest drift of a free principal point from its guess, "
+                                      "fraction of the image width", gt=0.0)
+    refit_drifting: bool = option(True, "redo the fit with drifting intrinsics held at their guess "
+                                  "(else only warn)")
     align_floor: bool = option(True, "put the world's origin and floor at the L-frame (when the take "
                                "has one)")
     floor_scale_tolerance: float = option(0.01, "largest relative scale disagreement of the L-frame "
@@ -170,6 +199,13 @@ class CalibrationReport:
     notes : list of str
     floor : dict or None
         Filled by :func:`calibrate_take` (see :class:`calib.floor.FloorResult`).
+    bundle : BundleResult or None
+        The second adjustment's result.
+    noise_px : dict of str to float
+        Residual noise per camera, px per axis (robust, from the median
+        inlier residual); the refusal thresholds are relative to it.
+    held : dict of str to str
+        Cameras whose drifting intrinsics were held at their guesses, and why.
     """
 
     cameras: list[str]
@@ -188,6 +224,8 @@ class CalibrationReport:
     notes: list[str] = field(default_factory=list)
     floor: dict[str, Any] | None = None
     bundle: BundleResult | None = None
+    noise_px: dict[str, float] = field(default_factory=dict)
+    held: dict[str, str] = field(default_factory=dict)
 
     def warn(self, text: str) -> None:
         """Record a warning (and log it)."""
@@ -200,6 +238,7 @@ class CalibrationReport:
             "method": "wand bundle adjustment (gtsam)",
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "rms_px": {k: float(v) for k, v in self.rms_px.items()},
+            "noise_px": {k: float(v) for k, v in self.noise_px.items() if np.isfinite(v)},
             "centre_sigma_mm": {k: float(v) for k, v in self.centre_sigma_mm.items()
                                 if np.isfinite(v)},
             "wand_length_error_mm": float(self.wand_length_mm[0]),
@@ -277,8 +316,8 @@ def _choose_k3(obs, wand: Wand, res: BundleResult, bundle_opt: BundleOptions,
     from scipy.stats import chi2
 
     free = replace(bundle_opt, fixed=tuple(n for n in bundle_opt.fixed if n != "k3"))
-    res_k3 = bundle_adjust(obs, wand.offsets, res.cameras, res.world_from_wand, free,
-                           marginals=False)
+    res_k3 = _adjust(obs, wand, res.cameras, res.world_from_wand, free, "first pass with k3 free",
+                     marginals=False)
     n_groups = int(_groups(res.cameras, bundle_opt.share).max() + 1)
     n_res = int(np.isfinite(res_k3.residuals_px).sum())
     n_par = 6 * len(res.cameras) + 5 * int(np.isfinite(res.world_from_wand[:, 0, 0]).sum()) + (
@@ -295,44 +334,121 @@ def _choose_k3(obs, wand: Wand, res: BundleResult, bundle_opt: BundleOptions,
     return bundle_opt, res
 
 
+def _noise_sigma(r: np.ndarray) -> float:
+    """Noise per axis, px, from 2D residual norms: their median over that of a Rayleigh law (1.1774)."""
+    r = r[np.isfinite(r)]
+    return float(np.median(r) / 1.1774) if r.size else np.nan
+
+
 def _check_convergence(report: CalibrationReport, res: BundleResult, first_converged: bool,
                        obs: np.ndarray, offsets: np.ndarray, bundle_opt: BundleOptions,
                        opt: CalibrationOptions) -> None:
-    """Stop, or warn, when the adjustment did not converge to the images.
+    """Stop, or warn, when the adjusted model does not fit the images to their noise.
 
     ``obs`` are all the observations (oriented; the first pass's outliers
-    included). Against the adjusted model, per camera: their RMS and the
-    fraction over the outlier threshold. Raises :class:`CalibrationError`
-    when a camera's RMS exceeds ``opt.max_rms_px`` or its outliers exceed
-    ``opt.max_outlier_fraction``; warns when Levenberg-Marquardt stopped at
-    its iteration limit. Both name the final RMS.
+    included). Per camera, against the adjusted model: the residual noise
+    sigma (robust, per axis), the inlier RMS against the ``sqrt(2)`` sigma
+    the noise predicts, and the fraction over the outlier threshold (itself
+    8 sigma with ``adaptive_loss``). Raises :class:`CalibrationError` naming
+    each failed test, its number and its limit, and whether the adjustment
+    converged; warns when Levenberg-Marquardt stopped at its iteration limit.
+    Fills ``report.noise_px``.
     """
     from calib.bundle import wand_residuals
 
     names = [c.name for c in res.cameras]
-    r2 = np.sum(wand_residuals(obs, offsets, res.cameras, res.world_from_wand) ** 2, axis=-1)
-    fin = np.isfinite(r2)
+    r = np.linalg.norm(wand_residuals(obs, offsets, res.cameras, res.world_from_wand), axis=-1)
+    fin = np.isfinite(r)
     n_obs = fin.sum(axis=(1, 2))
-    rms = np.sqrt(np.where(fin, r2, 0.0).sum(axis=(1, 2)) / np.maximum(n_obs, 1))
-    n_out = (np.where(fin, r2, 0.0) > bundle_opt.outlier_px ** 2).sum(axis=(1, 2))
-    rms_all = float(np.sqrt(r2[fin].mean())) if fin.any() else np.nan
+    out = fin & (np.where(fin, r, 0.0) > bundle_opt.outlier_px)
+    n_out = out.sum(axis=(1, 2))
+    inl = fin & ~out
+    sigma = np.array([_noise_sigma(r[i][inl[i]]) for i in range(len(names))])
+    rms_in = np.array([np.sqrt(np.mean(r[i][inl[i]] ** 2)) if inl[i].any() else np.nan
+                       for i in range(len(names))])
+    ratio = rms_in / (np.sqrt(2.0) * sigma)
     frac = n_out / np.maximum(n_obs, 1)
-    worst = int(np.argmax(rms))
+    report.noise_px = dict(zip(names, map(float, sigma)))
+    rms_all = float(np.sqrt(np.mean(r[fin] ** 2))) if fin.any() else np.nan
+    worst = int(np.nanargmax(rms_in)) if np.isfinite(rms_in).any() else 0
     summary = (f"final reprojection RMS {rms_all:.3g} px over all {int(n_obs.sum())} observations "
-               f"(largest {rms[worst]:.3g} px, {names[worst]}), "
+               f"(inliers: largest {rms_in[worst]:.3g} px, {names[worst]}; noise "
+               f"{np.nanmedian(sigma):.3g} px per axis), "
                f"{100 * n_out.sum() / max(n_obs.sum(), 1):.2f}% of them over {bundle_opt.outlier_px:.3g} px")
-    bad = [n for n, v, f in zip(names, rms, frac)
-           if not (v <= opt.max_rms_px) or f > opt.max_outlier_fraction]
-    if bad:
+    failed = []
+    for i, n in enumerate(names):
+        why = []
+        if not sigma[i] <= opt.max_noise_px:
+            why.append(f"residual noise {sigma[i]:.3g} px per axis (limit max_noise_px "
+                       f"{opt.max_noise_px:g})")
+        if not ratio[i] <= opt.max_rms_ratio:
+            why.append(f"inlier RMS {rms_in[i]:.3g} px, {ratio[i]:.2f} times the {np.sqrt(2) * sigma[i]:.3g} "
+                       f"px its noise predicts (limit max_rms_ratio {opt.max_rms_ratio:g})")
+        if frac[i] > opt.max_outlier_fraction:
+            why.append(f"{100 * frac[i]:.1f}% of its {int(n_obs[i])} observations over "
+                       f"{bundle_opt.outlier_px:.3g} px (limit max_outlier_fraction "
+                       f"{100 * opt.max_outlier_fraction:g}%)")
+        if why:
+            failed.append(f"{n}: " + ", ".join(why))
+    converged = res.converged and first_converged
+    if failed:
+        state = ("the adjustment converged" if converged else
+                 f"the adjustment stopped at its iteration limit ({bundle_opt.max_iterations})")
         raise CalibrationError(
-            f"the calibration did not converge to the images: {summary}; cameras "
-            f"{', '.join(bad)} exceed an RMS of {opt.max_rms_px:g} px or "
-            f"{100 * opt.max_outlier_fraction:g}% outliers (check the focal-length guesses, "
-            "the wand offsets and the detections)")
-    if not (res.converged and first_converged):
+            f"the calibration does not fit its images ({state}): {summary}; " + "; ".join(failed)
+            + " (check the focal-length guesses, the wand offsets and the detections)")
+    if not converged:
         which = "second" if not res.converged else "first"
         report.warn(f"the bundle adjustment's {which} pass stopped at its iteration limit "
                     f"({bundle_opt.max_iterations}) before converging: {summary}")
+
+
+def _adjust(obs, wand: Wand, cams, T, bundle_opt: BundleOptions, stage: str, **kw) -> BundleResult:
+    """:func:`bundle_adjust`, a camera model that runs away turned into a :class:`CalibrationError`.
+
+    :class:`calib.Camera` refuses implausible values (e.g. ``|p1| > 1``): an
+    adjustment that diverges raises that from inside; the error names the
+    stage, the camera and the parameter.
+    """
+    try:
+        return bundle_adjust(obs, wand.offsets, cams, T, bundle_opt, **kw)
+    except CameraModelError as e:
+        raise CalibrationError(
+            f"the bundle adjustment's {stage} diverged: {e}; the data do not determine the free "
+            "intrinsics (a short or narrow wand motion): wave the wand through more of the volume, "
+            "or hold or share intrinsics (bundle.fixed, bundle.share)") from None
+
+
+def _drifting(guess: Sequence[Camera], fitted: Sequence[Camera], bundle_opt: BundleOptions,
+              opt: CalibrationOptions) -> dict[str, tuple[tuple[str, ...], str]]:
+    """Free intrinsics that ran far from their guesses, per camera: ``{name: (params, why)}``.
+
+    Focal length beyond ``opt.max_focal_drift`` (relative), k1 or k2 changed
+    in sign from a guess of magnitude above 0.01, a principal point moved
+    more than ``opt.max_centre_offset`` of the image width.
+    """
+    held = set(bundle_opt.fixed)
+    out = {}
+    for g, f in zip(guess, fitted):
+        if g.name in bundle_opt.fixed_cameras:
+            continue
+        params, why = [], []
+        for k, name in ((0, "fx"), (1, "fy")):
+            d = f.K[k, k] / g.K[k, k] - 1
+            if name not in held and abs(d) > opt.max_focal_drift:
+                params.append(name)
+                why.append(f"{name} {g.K[k, k]:.1f} -> {f.K[k, k]:.1f} px ({100 * d:+.1f}%)")
+        for k, name in ((0, "k1"), (1, "k2")):
+            if name not in held and abs(g.dist[k]) > 0.01 and np.sign(f.dist[k]) != np.sign(g.dist[k]):
+                params.append(name)
+                why.append(f"{name} {g.dist[k]:+.4g} -> {f.dist[k]:+.4g} (sign flipped)")
+        moved = np.hypot(*(f.K[:2, 2] - g.K[:2, 2]))
+        if not {"cx", "cy"} & held and moved > opt.max_centre_offset * g.size[0]:
+            params += ["cx", "cy"]
+            why.append(f"principal point moved {moved:.0f} px")
+        if params:
+            out[g.name] = (tuple(params), ", ".join(why))
+    return out
 
 
 def _iterations(say: Callable[[str], None], label: str) -> Callable[[int, float], None]:
@@ -377,7 +493,8 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
         For inconsistent input, fewer than two calibratable cameras, too few
         frames, wand motion confined to a plane or a line, an
         initialisation that fails, or an adjustment that does not converge
-        to the images (the final RMS named; see ``max_rms_px`` and
+        to the images to their noise, or diverges (the failed test and its
+        numbers named; see ``max_noise_px``, ``max_rms_ratio`` and
         ``max_outlier_fraction``).
     calib.wand.WandError
         For invalid wand offsets.
@@ -453,20 +570,35 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     first = np.zeros(len(T), bool)
     first[known[np.linspace(0, len(known) - 1, min(len(known), opt.first_pass_frames)).astype(int)]] = True
     obs_first = np.where(first[None, :, None, None], obs_r, np.nan)
-    res = bundle_adjust(obs_first, wand.offsets, cams, np.where(first[:, None, None], T, np.nan),
-                        opt.bundle, marginals=False, progress=_iterations(say, "first pass"))
-    first_converged = res.converged
+    T_first = np.where(first[:, None, None], T, np.nan)
+    res = _adjust(obs_first, wand, cams, T_first, opt.bundle, "first pass", marginals=False,
+                  progress=_iterations(say, "first pass"))
     bundle_opt = opt.bundle
+    drift = _drifting(cams, res.cameras, bundle_opt, opt)
+    if drift:
+        text = "; ".join(f"{n}: {why}" for n, (_, why) in drift.items())
+        if opt.refit_drifting:
+            report.held = {n: why for n, (_, why) in drift.items()}
+            bundle_opt = replace(bundle_opt, fixed_by_camera=bundle_opt.fixed_by_camera + tuple(
+                (n, params) for n, (params, _) in drift.items()))
+            report.warn(f"free intrinsics ran far from their guesses on this target ({text}): the first "
+                        "pass was redone with them held at the guesses (the target does not determine "
+                        "them: give better guesses, or a longer, wider wand motion)")
+            res = _adjust(obs_first, wand, cams, T_first, bundle_opt, "first pass (drifting intrinsics "
+                          "held)", marginals=False, progress=_iterations(say, "first pass, again"))
+        else:
+            report.warn(f"free intrinsics ran far from their guesses on this target ({text}): they are "
+                        "probably wrong (refit_drifting is off)")
+    first_converged = res.converged
     if opt.k3 == "free" and "k3" in bundle_opt.fixed:
         bundle_opt = replace(bundle_opt, fixed=tuple(n for n in bundle_opt.fixed if n != "k3"))
     elif opt.k3 == "auto" and "k3" in bundle_opt.fixed:
         bundle_opt, res = _choose_k3(obs_first, wand, res, bundle_opt, report)
     if opt.adaptive_loss:  # the robust scale and outlier threshold from the first pass's noise
         r = np.linalg.norm(res.residuals_px, axis=-1)
-        sigma = float(np.median(r[np.isfinite(r) & ~res.outliers]) / 1.1774)  # Rayleigh median
-        bundle_opt = replace(bundle_opt,
-                             loss_scale_px=min(bundle_opt.loss_scale_px, max(3 * sigma, 1e-3)),
-                             outlier_px=min(bundle_opt.outlier_px, max(8 * sigma, 1e-3)))
+        sigma = _noise_sigma(r[np.isfinite(r) & (r <= 8 * _noise_sigma(r))])  # without gross outliers
+        bundle_opt = replace(bundle_opt, loss_scale_px=max(3 * sigma, 1e-3),
+                             outlier_px=max(8 * sigma, 1e-3))
         report.notes.append(f"noise of the first pass {sigma:.4f} px per axis: robust loss scale "
                             f"{bundle_opt.loss_scale_px:.4f} px, outliers over "
                             f"{bundle_opt.outlier_px:.4f} px")
@@ -479,10 +611,13 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     T2[first] = res.world_from_wand[first]
     obs2 = orient_by_reprojection(obs_r, wand.offsets, res.cameras, T2) if wand.symmetric else obs_r
     obs_all = obs2
-    obs2 = np.where(res.outliers[..., None], np.nan, obs2)
+    with np.errstate(invalid="ignore"):
+        first_out = np.linalg.norm(res.residuals_px, axis=-1) > max(bundle_opt.outlier_px,
+                                                                    opt.bundle.outlier_px)
+    obs2 = np.where(first_out[..., None], np.nan, obs2)
     say("bundle adjustment: second pass")
-    res = bundle_adjust(obs2, wand.offsets, res.cameras, T2, bundle_opt, marginals=opt.marginals,
-                        progress=_iterations(say, "second pass"))
+    res = _adjust(obs2, wand, res.cameras, T2, bundle_opt, "second pass", marginals=opt.marginals,
+                  progress=_iterations(say, "second pass"))
     times["bundle"] = time.perf_counter() - t1
     report.bundle = res
     report.notes.extend(res.notes)

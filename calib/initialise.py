@@ -56,7 +56,7 @@ class Initialisation:
     cameras : tuple of Camera or None
         Initial cameras (the input intrinsics, the found cam_from_world pose),
         None for a camera that could not be added; the world frame is the
-        first camera of the seed pair, metres.
+        first added camera's in input order (whichever pair seeded), metres.
     world_from_wand : (n_frames, 4, 4) float
         Wand poses (markers at ``offset - mean offset`` along x); NaN where
         fewer than two added cameras saw the whole wand.
@@ -230,17 +230,105 @@ def _epipolar_cost(E: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
 
 def _relative_pose(pa: np.ndarray, pb: np.ndarray, name_a: str, name_b: str):
     """Relative pose ``x_b = R x_a + t`` (unit ``t``) from normalised matches, by least median."""
-    E, mask = cv2.findEssentialMat(pa, pb, np.eye(3), method=cv2.LMEDS, prob=0.9999)
-    if E is None or E.shape[0] < 3:
+    cands = _relative_pose_candidates(pa, pb, (), name_a, name_b)
+    return cands[0]
+
+
+def _relative_pose_candidates(pa: np.ndarray, pb: np.ndarray, thresholds: Sequence[float],
+                              name_a: str, name_b: str, lmeds: bool = True) -> list:
+    """Candidate relative poses ``x_b = R x_a + t`` (unit ``t``) from normalised matches.
+
+    Least median of squares first (unless ``lmeds`` is False: it costs
+    about 70 ms on 400 matches, RANSAC 1 ms), then RANSAC at each of
+    ``thresholds`` (normalised units). Returns ``[(R, t, n_inliers), ...]``; raises when no
+    candidate is supported by 30% of the matches.
+    """
+    out = []
+    for method, thr in [(cv2.LMEDS, 1.0)] * lmeds + [(cv2.RANSAC, float(t)) for t in thresholds]:
+        E, mask = cv2.findEssentialMat(pa, pb, np.eye(3), method=method, prob=0.9999, threshold=thr)
+        if E is None or E.shape[0] < 3:
+            continue
+        for k in range(0, E.shape[0] - 2, 3):  # the solver may return several essential matrices
+            n_in, R, t, _ = cv2.recoverPose(E[k:k + 3], pa, pb, np.eye(3), mask=mask.copy())
+            if n_in >= max(8, 0.3 * len(pa)):
+                out.append((R, t.ravel(), int(n_in)))
+    if not out:
         raise InitialisationError(
-            f"no essential matrix between cameras {name_a!r} and {name_b!r} "
-            "(is the wand motion degenerate: along one line or in one plane?)")
-    n_in, R, t, _ = cv2.recoverPose(E[:3], pa, pb, np.eye(3), mask=mask)
-    if n_in < max(8, 0.3 * len(pa)):
+            f"no relative pose of cameras {name_a!r} and {name_b!r} is supported by 30% of their "
+            f"{len(pa)} matches (is the wand motion degenerate: along one line or in one plane?)")
+    return out
+
+
+def _rigidity(xa: np.ndarray, xb: np.ndarray, R: np.ndarray, t: np.ndarray,
+              offsets: np.ndarray) -> float:
+    """How badly the wand triangulated by a candidate pair pose departs from a rigid wand.
+
+    ``xa``, ``xb`` (n, m, 2) normalised, oriented views of the same frames.
+    The median relative deviation of each frame's wand length from their
+    median plus the median distance of the markers from their fitted places
+    (relative to the wand's length); about the noise for the true pose, far
+    more for a wrong one (which bends and stretches the wand from frame to
+    frame). Infinite when fewer than 6 frames triangulate in front of both.
+    """
+    n, m, _ = xa.shape
+    X = triangulate_normalised(np.stack([np.eye(3), R]), np.stack([np.zeros(3), t]),
+                               np.stack([xa, xb]).reshape(2, n * m, 2)).reshape(n, m, 3)
+    za = X[..., 2]
+    zb = (X @ R.T + t)[..., 2]
+    front = np.all((za > 0) & (zb > 0), axis=1)
+    T, scale = fit_wand_poses(X, offsets)
+    ok = front & np.isfinite(scale) & (scale > 0)
+    if ok.sum() < 6:
+        return np.inf
+    med = np.median(scale[ok])
+    s = offsets - offsets.mean()
+    pred = T[ok, None, :3, 3] + (scale[ok, None, None] * s[None, :, None]) * T[ok, None, :3, 0]
+    resid = np.linalg.norm(X[ok] - pred, axis=-1).mean(axis=1) / (med * np.ptp(offsets))
+    return float(np.median(np.abs(scale[ok] / med - 1.0)) + np.median(resid)
+                 + (1.0 - ok.mean()))
+
+
+def _seed_pose(state: "_State", a: int, b: int, frames: np.ndarray, off: np.ndarray,
+               symmetric: bool, thr: float, names: tuple[str, str], lmeds: bool = True):
+    """The seed pair's relative pose: the candidate under which the wand is most rigid.
+
+    A short take's wand markers fill a small, nearly flat part of the
+    images, where least median of squares alone returned poses 5-18 degrees
+    off (two thirds of the matches for the true pose's bent rays); the
+    rigid wand's length tells the true pose from the wrong ones. For a
+    symmetric wand each candidate from the order-free wand centres orders
+    the views by epipolar consistency before the poses from every marker.
+    Returns ``(R, t, n_inliers, n_matches, reversed_views_of_b)``.
+    """
+    thresholds = (thr, 2 * thr, 4 * thr)
+    xa_all, xb_all = state.xn[a, frames], state.xn[b, frames]
+    orders = [np.zeros(len(frames), bool)]
+    if symmetric:
+        orders = []
+        pa, pb = wand_centre_images(xa_all, off), wand_centre_images(xb_all, off)
+        for R, t, _ in _relative_pose_candidates(pa, pb, thresholds, *names, lmeds=lmeds):
+            E = _essential_from(np.eye(3), np.zeros(3), R, t)
+            rev = _epipolar_cost(E, xa_all, xb_all[:, ::-1]) < _epipolar_cost(E, xa_all, xb_all)
+            if not any(np.array_equal(rev, o) for o in orders):
+                orders.append(rev)
+    best, best_score = None, np.inf
+    for rev in orders:
+        xb = np.where(rev[:, None, None], xb_all[:, ::-1], xb_all)
+        try:
+            cands = _relative_pose_candidates(xa_all.reshape(-1, 2), xb.reshape(-1, 2), thresholds,
+                                              *names, lmeds=lmeds)
+        except InitialisationError:
+            continue
+        for R, t, n_in in cands:
+            score = _rigidity(xa_all, xb, R, t, off)
+            if score < best_score:
+                best, best_score = (R, t, n_in, xa_all.size // 2, rev), score
+    if best is None:
         raise InitialisationError(
-            f"the relative pose of cameras {name_a!r} and {name_b!r} is supported by only "
-            f"{n_in} of {len(pa)} points (is the wand motion degenerate?)")
-    return R, t.ravel(), int(n_in)
+            f"no relative pose of cameras {names[0]!r} and {names[1]!r} is supported by 30% of "
+            "their matches (is the wand motion degenerate: along one line or in one plane?)")
+    log.debug("seed pose %s-%s: rigidity %.3g", names[0], names[1], best_score)
+    return best
 
 
 # ---------------------------------------------------------------------- the procedure
@@ -344,6 +432,7 @@ def _pnp(state: _State, c: int, offsets: np.ndarray, T: np.ndarray, symmetric: b
         if fin.sum() < 6:
             continue
         key = (int(np.sum(err < 3 * thr)), -float(np.median(err[fin])))
+        log.debug("PnP candidate for camera %d: %d inliers, median %.3g", c, key[0], -key[1])
         if best_key is None or key > best_key:
             best, best_key = (R, t, rev), key
     if best is None or best_key[0] < 6:
@@ -456,6 +545,46 @@ def _retriangulate(state: _State, offsets: np.ndarray) -> np.ndarray:
     return T
 
 
+def _seed_pair(state: "_State", pair: np.ndarray, min_frames: int, off: np.ndarray,
+               symmetric: bool, threshold_px: float, cameras: Sequence[Camera],
+               max_frames: int = 100) -> tuple[int, int, str]:
+    """The seed pair: of the pairs sharing nearly the most frames, the one whose wand is most rigid.
+
+    Pairs sharing at least 80% of the best pair's frames (and ``min_frames``)
+    are tried on up to ``max_frames`` of their frames (evenly spread): a
+    narrow baseline or a pair seeing the wand foreshortened triangulates a
+    bent, stretching wand (on a 150-frame take the best-shared pair's pose
+    was right but PnP then added a camera 160 degrees wrong from its
+    triangulation). Returns ``(a, b, note)``.
+    """
+    best_n = pair.max()
+    cand = [(int(i), int(j)) for i, j in zip(*np.nonzero(np.triu(pair >= max(min_frames, 0.8 * best_n), 1)))]
+    if len(cand) == 1:
+        return cand[0][0], cand[0][1], ""
+    scores = []
+    for i, j in cand:
+        fr = np.flatnonzero(state.full[i] & state.full[j])
+        fr = fr[np.linspace(0, len(fr) - 1, min(len(fr), max_frames)).astype(int)]
+        focal = np.mean([cameras[i].K[0, 0], cameras[j].K[0, 0]])
+        sub = _State(xn=state.xn, full=state.full, R={}, t={}, known=state.known.copy(),
+                     oriented=state.oriented.copy(), flips=state.flips.copy(), order=[])
+        try:
+            R, t, _, _, rev = _seed_pose(sub, i, j, fr, off, symmetric, threshold_px / focal,
+                                         (cameras[i].name, cameras[j].name), lmeds=False)
+        except InitialisationError:
+            scores.append(np.inf)
+            continue
+        xb = state.xn[j, fr]
+        xb = np.where(rev[:, None, None], xb[:, ::-1], xb)
+        scores.append(_rigidity(state.xn[i, fr], xb, R, t, off))
+    k = int(np.argmin(scores))
+    if not np.isfinite(scores[k]):
+        k = int(np.argmax([pair[i, j] for i, j in cand]))
+    a, b = cand[k]
+    return a, b, (f" (the most rigid wand of {len(cand)} candidate pairs: "
+                  f"{scores[k]:.2g} against a median {np.median(scores):.2g})")
+
+
 def initialise(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequence[Camera],
                min_frames: int = 20, threshold_px: float = 8.0) -> Initialisation:
     """Initial poses of every camera and of the wand in every frame.
@@ -499,21 +628,17 @@ def initialise(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequenc
         raise InitialisationError(
             f"no camera pair sees the whole wand in {min_frames} common frames "
             f"(best: cameras {cameras[a].name!r} and {cameras[b].name!r}, {max(pair[a, b], 0)})")
-    focal = np.mean([cameras[a].K[0, 0], cameras[b].K[0, 0]])
-    thr = threshold_px / focal
     state = _State(xn=xn, full=full, R={}, t={}, known=np.zeros(n_f, bool),
                    oriented=np.zeros((n_c, n_f), bool), flips=np.zeros((n_c, n_f), bool), order=[])
+    a, b, pair_note = _seed_pair(state, pair, min_frames, off, symmetric, threshold_px, cameras)
+    focal = np.mean([cameras[a].K[0, 0], cameras[b].K[0, 0]])
+    thr = threshold_px / focal
     frames = np.flatnonzero(full[a] & full[b])
-    if symmetric:  # first from the order-free wand centres, then from every oriented marker
-        pa, pb = wand_centre_images(xn[a, frames], off), wand_centre_images(xn[b, frames], off)
-        R, t, _ = _relative_pose(pa, pb, cameras[a].name, cameras[b].name)
-        E = _essential_from(np.eye(3), np.zeros(3), R, t)
-        rev = _epipolar_cost(E, xn[a, frames], xn[b, frames, ::-1]) < _epipolar_cost(
-            E, xn[a, frames], xn[b, frames])
+    R, t, n_in, n_pairs, rev = _seed_pose(state, a, b, frames, off, symmetric, thr,
+                                          (cameras[a].name, cameras[b].name))
+    if symmetric:
         _flip(state, b, frames[rev])
         state.oriented[a, frames] = state.oriented[b, frames] = True
-    pa, pb = state.xn[a, frames].reshape(-1, 2), state.xn[b, frames].reshape(-1, 2)
-    R, t, n_in = _relative_pose(pa, pb, cameras[a].name, cameras[b].name)
     state.R[a], state.t[a] = np.eye(3), np.zeros(3)
     state.R[b], state.t[b] = R, t
     state.order = [int(a), int(b)]
@@ -529,7 +654,7 @@ def initialise(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequenc
     s = 1.0 / np.median(scale)
     state.t[b] = state.t[b] * s
     notes = [f"seed pair {cameras[a].name}, {cameras[b].name}: {pair[a, b]} frames, "
-             f"{n_in}/{len(pa)} essential-matrix inliers"]
+             f"{n_in}/{n_pairs} essential-matrix inliers{pair_note}"]
     state.known[:] = False
     _orient_and_triangulate(state, off, symmetric)
     unregistered = []
@@ -554,6 +679,11 @@ def initialise(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequenc
         notes.append(f"added {cameras[added].name} by PnP on {counts[remaining.index(added)]} frames")
         remaining.remove(added)
         _orient_and_triangulate(state, off, symmetric)
+    ref = min(state.R)  # the world: the first registered camera's frame, whichever pair seeded
+    R0, t0 = state.R[ref], state.t[ref]
+    for c in list(state.R):
+        state.R[c] = state.R[c] @ R0.T
+        state.t[c] = state.t[c] - state.R[c] @ t0
     T = _retriangulate(state, off)
     out_cams = tuple(cam.replace(R=state.R[i], t=state.t[i]) if i in state.R else None
                      for i, cam in enumerate(cameras))

@@ -349,5 +349,5 @@ def test_calibration_that_does_not_fit_its_images_stops():
     rng = np.random.default_rng(3)
     bad = rng.uniform(size=obs.shape[1]) < 0.3  # 30% of cam3's views: a wrong blob for one marker
     obs[3, bad, 1] += rng.normal(0, 15, (bad.sum(), 2))
-    with pytest.raises(CalibrationError, match=r"did not converge.*RMS [0-9.]+ px.*cam3"):
+    with pytest.raises(CalibrationError, match=r"does not fit its images.*RMS [0-9.]+ px.*cam3"):
         calibrate_wand(obs, off, guesses(truth), FAST)

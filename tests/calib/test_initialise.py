@@ -77,8 +77,8 @@ def test_initialise_finds_the_poses_and_the_wand_order(wand):
     shown[flip] = obs[flip][:, ::-1]
     ini = initialise(shown, off, list(rig))  # true intrinsics: poses must come out near exact
     assert sorted(ini.order) == list(range(8)) and not ini.unregistered
-    # relative to the seed camera, every camera's pose is the truth's
-    a = ini.order[0]
+    # relative to the first camera (the world), every camera's pose is the truth's
+    a = 0
     for i, c in enumerate(ini.cameras):
         R_rel_true = rig[i].R @ rig[a].R.T
         t_rel_true = rig[i].t - R_rel_true @ rig[a].t
@@ -123,13 +123,14 @@ def test_initialise_from_focal_guesses_a_few_percent_off(focal_error):
                                                            [0, 0, 1]])))
     ini = initialise(obs, OFF, guesses)
     assert not ini.unregistered
-    a = ini.order[0]
+    a = 0  # the world is the first camera's frame, whichever pair seeded
     centres = np.stack([c.center for c in ini.cameras])
     true_centres = np.stack([rig[i].center - rig[a].center for i in range(len(rig))])
-    true_centres = true_centres @ rig[a].R.T  # in the seed camera's frame
+    true_centres = true_centres @ rig[a].R.T  # in the first camera's frame
     scale = np.linalg.norm(centres, axis=1).sum() / np.linalg.norm(true_centres, axis=1).sum()
     for i, c in enumerate(ini.cameras):
         R_rel_true = rig[i].R @ rig[a].R.T
         angle = np.degrees(np.arccos(np.clip((np.trace(c.R @ R_rel_true.T) - 1) / 2, -1, 1)))
         assert angle < 4.0, (c.name, angle)  # close enough for the adjustment to converge
-        assert np.linalg.norm(centres[i] - scale * true_centres[i]) < 0.1 * np.linalg.norm(true_centres[2])
+        baseline = np.linalg.norm(true_centres[ini.order[1]] - true_centres[ini.order[0]])
+        assert np.linalg.norm(centres[i] - scale * true_centres[i]) < 0.1 * baseline

@@ -1,0 +1,94 @@
+"""Short wand takes, real (webcam-like) noise, and intrinsics that run away on a weak target."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import calib.calibrate as calibrate_module
+from calib.calibrate import CalibrationError, CalibrationOptions, calibrate_wand
+from tests.calib.test_calibrate import errors, guesses, off_guesses, wand_take
+
+FAST = CalibrationOptions(marginals=False, k3="fixed")
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_150_frame_take_puts_the_centres_within_2_mm(seed):
+    # 150 frames (4,800 observations) of a 10 s wave
+    obs, off, truth, _ = wand_take(150, seed=seed, every=8)
+    rig, rep = calibrate_wand(obs, off, guesses(truth), FAST)
+    _, c_mm, r_deg, f_pct, _ = errors(rig, truth)
+    assert len(rig) == 8 and not rep.warnings
+    assert c_mm.max() < 2.0 and r_deg.max() < 0.1 and np.abs(f_pct).max() < 0.1, (c_mm, r_deg)
+    assert max(rep.rms_px.values()) < 1.05 * 0.05 * np.sqrt(2)
+
+
+def test_150_consecutive_frames_initialise_and_converge():
+    # 1.25 s of motion: the best-shared seed pair (cam0, cam1) gave a pose 10-18 degrees off and a
+    # camera 160 degrees off; the adjustment then diverged (p1 = -3.6, refused by the camera model)
+    obs, off, truth, _ = wand_take(150, seed=0, every=1)
+    rig, rep = calibrate_wand(obs, off, guesses(truth), FAST)
+    _, c_mm, r_deg, _, _ = errors(rig, truth)
+    assert any("most rigid wand" in n for n in rep.notes)
+    assert c_mm.max() < 15 and r_deg.max() < 0.5, (c_mm, r_deg)  # the data's limit: cm, not mm
+    assert max(rep.rms_px.values()) < 1.05 * 0.05 * np.sqrt(2)
+    assert rig.names[0] == "cam0" and np.allclose(rig["cam0"].center, 0.0)  # world: cam0's frame
+
+
+@pytest.mark.parametrize("noise", [1.0, 1.5])
+def test_webcam_noise_is_accepted_with_its_rms(noise):
+    obs, off, truth, _ = wand_take(150, seed=1, every=8, noise_px=noise)
+    rig, rep = calibrate_wand(obs, off, guesses(truth), FAST)
+    expected = noise * np.sqrt(2)  # 2D RMS of the noise
+    for n in rig.names:
+        assert 0.85 * expected < rep.rms_px[n] < 1.02 * expected
+        assert 0.85 * noise < rep.noise_px[n] < 1.1 * noise
+    assert rig.metadata["noise_px"]["cam0"] == pytest.approx(rep.noise_px["cam0"])
+    assert not rep.warnings
+    _, c_mm, _, _, _ = errors(rig, truth)
+    assert c_mm.max() < 80  # 30 times the noise of the 2 mm test (1.9 mm, same seed): 30 times the error
+
+
+def test_refusal_names_the_failed_test_with_its_numbers():
+    obs, off, truth, _ = wand_take(80, seed=5)
+    rng = np.random.default_rng(3)
+    bad = rng.uniform(size=obs.shape[1]) < 0.3
+    obs[3, bad, 1] += rng.normal(0, 15, (bad.sum(), 2))
+    with pytest.raises(CalibrationError) as e:
+        calibrate_wand(obs, off, guesses(truth), FAST)
+    text = str(e.value)
+    assert "the adjustment converged" in text and "did not converge" not in text
+    assert "cam3: " in text and "max_outlier_fraction 5%" in text
+    assert "cam0:" not in text  # only the failing camera is named
+
+
+def test_camera_model_error_inside_the_adjustment_becomes_a_calibration_error(monkeypatch):
+    real = calibrate_module.bundle_adjust
+
+    def diverging(obs, offsets, cams, T, options, **kw):
+        res = real(obs, offsets, cams, T, options, **kw)
+        res.cameras[2].replace(dist=np.array([0.0, 0.0, -3.6, 0.0, 0.0]))  # what a runaway raises
+        return res
+
+    monkeypatch.setattr(calibrate_module, "bundle_adjust", diverging)
+    obs, off, truth, _ = wand_take(60, seed=6)
+    with pytest.raises(CalibrationError, match=r"first pass diverged: camera 'cam2'.*p1 = -3\.6"):
+        calibrate_wand(obs, off, guesses(truth), FAST)
+
+
+def test_drifting_intrinsics_are_held_and_refitted():
+    obs, off, truth, _ = wand_take(60, seed=2, every=1)  # a weak target: 0.5 s of motion
+    cams = off_guesses(truth, np.full(8, 0.2))  # focal guesses 20% too long
+    cams[4] = cams[4].replace(dist=np.array([0.05, 0.0, 0.0, 0.0, 0.0]))  # k1 of the wrong sign
+    rig, rep = calibrate_wand(obs, off, cams, dataclasses.replace(FAST, min_frames_per_camera=20))
+    assert set(rep.held) >= {"cam4"} and "k1 +0.05" in rep.held["cam4"]
+    assert any("held at the guesses" in w for w in rep.warnings)
+    for n, why in rep.held.items():  # held parameters stay at the guess
+        c = next(c for c in cams if c.name == n)
+        if "fx" in why:
+            assert rig[n].K[0, 0] == pytest.approx(c.K[0, 0], rel=1e-9)
+        if "k1" in why:
+            assert rig[n].dist[0] == pytest.approx(c.dist[0], abs=1e-9)
+    off_rep = calibrate_wand(obs, off, cams, dataclasses.replace(
+        FAST, min_frames_per_camera=20, refit_drifting=False))[1]
+    assert not off_rep.held and any("refit_drifting is off" in w for w in off_rep.warnings)
