@@ -4,26 +4,37 @@ The input is the 3D points table (docs/conventions.md) (``frame``, ``point``, ``
 ``y``, ``z`` in metres, ``n_cams``, ``rms_px``, and any other per-point
 columns, such as the blobs each point used). :func:`link_tracks` adds a
 ``track`` column: each track follows one marker through the take, across
-brief occlusions. :func:`fill_gaps` adds interpolated rows for the frames a
-track misses (``filled = True``). :func:`label_tracks` adds a ``label``
+brief occlusions. :func:`triangulate.gaps.fill_gaps` adds interpolated rows for the frames a
+track misses (``filled = True``) where the two sides of the gap agree within
+a stated error (``max_fill_error_m``). :func:`label_tracks` adds a ``label``
 column from :class:`MarkerSet` s, named lists of markers with known
 inter-marker distances (a calibration wand, the study's bar, a rigid
 cluster). :func:`track_points` does all three.
 
-Linking, per frame, in tiers (each one ``scipy.optimize.linear_sum_assignment``
-on the points the previous tiers left, cost = distance to the prediction
-divided by that track's gate, pairs beyond the gate refused):
+Linking, per frame (see :class:`TrackerConfig` for the settings):
 
-1. tracks seen in the previous frame, predicted at constant velocity,
-   gate ``gate_m + accel_max_mps2 * dt**2 / 2``;
-2. confirmed tracks (``min_length`` points or more) lost for up to
-   ``max_missed`` frames, predicted at constant velocity across the gap, the
-   gate ``gate_m * k + accel_max_mps2 * (k dt)**2 / 2`` growing with the
-   ``k`` frames since last seen, so a marker hidden briefly keeps its track
-   (younger tracks may skip one frame only);
-3. tracks seen once (no velocity yet) in one of the two previous frames,
-   gate ``gate_m + speed_max_mps * k dt`` (a ghost rarely lines up twice);
-4. every point still free starts a new track.
+1. every track that may still take a point is predicted at constant velocity
+   (a track seen once: where it was). Its gate grows with the frames ``k``
+   since it was seen and allows for its own measured acceleration,
+   ``gate_m * k + a (k dt)**2 / 2``; and it is never wider than
+   ``spacing_fraction`` (1/2) of the distance to the nearest other track's
+   prediction, nor is a point taken farther than that fraction of its
+   distance to the nearest other point: a track and a point pair only when
+   each is the other's nearest, so a track whose marker vanished cannot take
+   a neighbour's point;
+2. the tracks seen in the previous frame (live) are assigned first, by an
+   assignment that never forces a match (a track left unmatched and a point
+   left free each have a finite cost; a pair outside its gate is never
+   made);
+3. a live track left out is predicted again from its nearest matched
+   neighbours' motion (markers of one segment miss their extrapolations
+   alike) and offered the points still free;
+4. then the lost tracks (confirmed tracks, ``min_length`` points or more,
+   unseen for up to ``max_missed`` frames; younger tracks may skip one frame
+   only), their gates capped by the live tracks too; a point inside the gate
+   of a live track that was left out is not theirs: lost tracks never outrank
+   live ones;
+5. every point still free starts a new track.
 
 Every gate is at most ``max_gate_m``.
 
@@ -39,7 +50,6 @@ from typing import Sequence
 
 import numpy as np
 import pandas as pd
-from scipy.interpolate import CubicSpline
 from scipy.optimize import linear_sum_assignment
 
 from mocap.errors import MocapError
@@ -49,7 +59,6 @@ from mocap.trajectories import MarkerDataError, Trajectories, check_points_table
 __all__ = [
     "TrackerConfig",
     "TrackingError",
-    "fill_gaps",
     "link_tracks",
     "trajectories",
     "Trajectories",
@@ -58,7 +67,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _XYZ = ["x", "y", "z"]
-_REFUSED = 1e6  # assignment cost of a pair outside its gate (finite: scipy needs a feasible matrix)
+_ACC_DECAY = 0.8  # a track's acceleration estimate: the largest recent one, decaying by this a frame
 
 
 class TrackingError(MocapError):
@@ -72,19 +81,39 @@ class TrackerConfig:
     Attributes
     ----------
     gate_m : float
-        Distance from the prediction always accepted, metres: covers the
-        reconstruction noise (about 1 mm) and small glitches.
+        Distance from the prediction always accepted a frame since the track
+        was last seen, metres: the reconstruction noise (0.1 to 1 mm) of a
+        velocity extrapolated from two noisy points, and small glitches.
     accel_max_mps2 : float
-        Largest sustained acceleration of a marker, m/s^2: on the real
-        Qualisys walk, constant-velocity extrapolation over 25 to 100 ms
-        misses by up to what 60 to 200 m/s^2 would give (99th percentile
-        40 to 70). The gate of a track ``k`` frames after it was last seen
-        is ``gate_m * k + accel_max_mps2 * (k dt)**2 / 2``.
+        Largest acceleration a gate allows for, m/s^2 (the real Qualisys walk:
+        constant-velocity extrapolation misses by up to what 60 to 200 m/s^2
+        would give); also the gate of a track that has no measured
+        acceleration yet.
+    accel_gain : float
+        A track's gate allows for this many times its own measured
+        acceleration (the largest recent one), between ``accel_min_mps2`` and
+        ``accel_max_mps2``.
+    accel_min_mps2 : float
+        Least acceleration a gate allows for, m/s^2.
+    spacing_fraction : float
+        A gate is never wider than this fraction of the distance from the
+        track's prediction to the nearest other track's, nor a point taken
+        farther than this fraction of its distance to the nearest other point
+        of its frame: at 0.5 a track and a point can pair only when each is
+        the other's nearest, so a track whose marker vanished cannot take a
+        neighbour's point.
     max_gate_m : float
         Largest gate, metres, however long a track has been lost.
     speed_max_mps : float
         Largest speed, m/s: the gate of a track seen only once (whose
         velocity is unknown) is ``gate_m + speed_max_mps * k dt``.
+    neighbours : int
+        A live track the assignment left out is predicted again from the
+        motion of this many nearest matched tracks (within
+        ``neighbour_radius_m``) and offered the points still free: markers
+        of one body segment miss their own extrapolations alike. 0: never.
+    neighbour_radius_m : float
+        Farthest neighbour used, metres.
     max_missed : int
         Frames a track may go unseen and still take a point again.
     min_length : int
@@ -92,25 +121,51 @@ class TrackerConfig:
         (spurious points, ghosts).
     max_gap : int
         Longest run of missing frames :func:`fill_gaps` fills, frames.
+    max_fill_error_m : float
+        Largest predicted error of a filled position, metres: a gap is filled
+        only where the constant-velocity extrapolations from its two sides
+        (velocities fitted on ``fill_context`` frames) stay within twice this
+        of each other over the gap and its two ends.
     fill : {"spline", "linear"}
         Interpolation of a gap: a cubic spline through up to ``fill_context``
         measured frames on each side, or a straight line.
     fill_context : int
         Measured frames used on each side of a gap by the spline.
+
+    Notes
+    -----
+    The gate of a track ``k`` frames after it was last seen is
+    ``gate_m * k + a * (k dt)**2 / 2`` with ``a`` its allowed acceleration,
+    capped by ``max_gate_m`` and by ``spacing_fraction``.
     """
 
-    gate_m: float = option(0.02, "distance from the prediction always accepted, metres", gt=0.0)
-    accel_max_mps2: float = option(100.0, "largest sustained acceleration of a marker, m/s^2", gt=0.0)
+    gate_m: float = option(0.015, "distance from the prediction always accepted a frame, metres",
+                           gt=0.0)
+    accel_max_mps2: float = option(100.0, "largest acceleration a gate allows for, m/s^2", gt=0.0)
+    accel_gain: float = option(3.0, "gate acceleration as a multiple of the track's measured one",
+                               gt=0.0)
+    accel_min_mps2: float = option(20.0, "least acceleration a gate allows for, m/s^2", ge=0.0)
+    spacing_fraction: float = option(0.5, "largest gate as a fraction of the distance to the "
+                                     "nearest other track or point", gt=0.0, le=1.0)
     max_gate_m: float = option(0.15, "largest gate however long a track was lost, metres", gt=0.0)
     speed_max_mps: float = option(8.0, "largest speed of a marker, m/s", gt=0.0)
     max_missed: int = option(10, "frames a track may go unseen and still take a point", ge=0)
     min_length: int = option(3, "tracks with fewer measured points are dropped (track -1)", ge=0)
     max_gap: int = option(10, "longest gap filled by interpolation, frames", ge=0)
+    max_fill_error_m: float = option(0.01, "largest predicted error of a filled position, metres",
+                                     gt=0.0)
+    neighbours: int = option(3, "matched neighbours whose motion re-predicts a track left out "
+                             "(0: none)", ge=0)
+    neighbour_radius_m: float = option(0.3, "farthest neighbour used to re-predict a track, metres",
+                                       gt=0.0)
     fill: str = option("spline", "gap interpolation: 'spline' or 'linear'", choices=("spline", "linear"))
     fill_context: int = option(4, "measured frames each side of a gap for the spline", ge=1)
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.accel_min_mps2 > self.accel_max_mps2:
+            raise TrackingError(f"accel_min_mps2 ({self.accel_min_mps2}) must not exceed "
+                                f"accel_max_mps2 ({self.accel_max_mps2})")
 
 
 # ---------------------------------------------------------------------- input checks
@@ -125,12 +180,17 @@ def _rate(rate_hz: float) -> float:
 
 # ---------------------------------------------------------------------- linking
 class _Tracks:
-    """Growing state of all tracks: last position, velocity (m/frame), last frame, count."""
+    """Growing state of all tracks.
+
+    Last position (m), velocity (m/frame), acceleration magnitude (m/frame^2,
+    the largest recent one, decaying), last frame seen, number of points.
+    """
 
     def __init__(self, capacity: int = 64) -> None:
         self.n = 0
         self.pos = np.zeros((capacity, 3))
         self.vel = np.zeros((capacity, 3))
+        self.acc = np.zeros(capacity)
         self.last = np.zeros(capacity, dtype=np.int64)
         self.count = np.zeros(capacity, dtype=np.int64)
 
@@ -138,44 +198,148 @@ class _Tracks:
         first, need = self.n, self.n + len(p)
         if need > len(self.last):  # grow by doubling: amortised O(1) a track
             cap = max(need, 2 * len(self.last))
-            for name in ("pos", "vel", "last", "count"):
+            for name in ("pos", "vel", "acc", "last", "count"):
                 old = getattr(self, name)
                 new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
                 new[:first] = old[:first]
                 setattr(self, name, new)
         self.pos[first:need] = p
         self.vel[first:need] = 0.0
+        self.acc[first:need] = 0.0
         self.last[first:need] = frame
         self.count[first:need] = 1
         self.n = need
         return np.arange(first, need)
 
     def update(self, ids: np.ndarray, p: np.ndarray, frame: int) -> None:
-        k = (frame - self.last[ids])[:, None]
-        self.vel[ids] = (p - self.pos[ids]) / k
+        k = (frame - self.last[ids]).astype(np.float64)
+        vel = (p - self.pos[ids]) / k[:, None]
+        had_vel = self.count[ids] >= 2
+        acc = np.linalg.norm(vel - self.vel[ids], axis=1) / k
+        self.acc[ids] = np.where(had_vel, np.maximum(acc, _ACC_DECAY * self.acc[ids]), 0.0)
+        self.vel[ids] = vel
         self.pos[ids] = p
         self.last[ids] = frame
         self.count[ids] += 1
 
 
-def _assign(pred: np.ndarray, gate: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Gated optimal assignment of tracks (predictions (T, 3), gates (T,)) to points (N, 3).
+def _assign(d2: np.ndarray, gate2: np.ndarray, cap2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gated assignment of T tracks to N points that never forces a match.
 
-    Returns matched track indices and point indices (both into the arguments).
+    ``d2`` (T, N) m^2: squared distance of each track's prediction to each point;
+    ``gate2`` (T,) m^2: each track's squared gate; ``cap2`` (N,) m^2: how far
+    from each point a prediction may be, squared. A pair is allowed when its
+    distance is within both. Among the allowed pairs the assignment minimises
+    the sum of ``d2 / gate2`` over the pairs made plus 1/2 for every track left
+    unmatched and 1/2 for every point left free: a pair is never made because
+    it is the only one left, only because it is inside its gate. Pairs without
+    a rival (the track's only candidate, whose only candidate it is) are taken
+    directly; the others go to ``scipy.optimize.linear_sum_assignment`` on the
+    (T + N, N + T) matrix with the unmatched costs. Returns matched track
+    indices and point indices.
     """
-    if len(pred) == 0 or len(p) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    d2 = np.sum((pred[:, None, :] - p[None, :, :]) ** 2, axis=2)
-    near = d2 <= (gate * gate)[:, None]
+    near = d2 <= np.minimum(gate2[:, None], cap2[None, :])
     per_track, per_point = near.sum(axis=1), near.sum(axis=0)
-    if per_track.max() <= 1 and per_point.max() <= 1:  # no conflict: the gate decides alone
-        return np.nonzero(near)
-    rows, cols = np.flatnonzero(per_track), np.flatnonzero(per_point)
+    if per_track.max(initial=0) <= 1 and per_point.max(initial=0) <= 1:
+        return np.nonzero(near)  # no rivals: the gates decide alone
+    lone = near & (per_track[:, None] == 1) & (per_point[None, :] == 1)
+    ti, pi = np.nonzero(lone)
+    rival = near & ~lone  # rows and columns of competing pairs (a closed block)
+    rows, cols = np.flatnonzero(rival.any(axis=1)), np.flatnonzero(rival.any(axis=0))
+    t, n = len(rows), len(cols)
     sub_near = near[np.ix_(rows, cols)]
-    sub = np.where(sub_near, np.sqrt(d2[np.ix_(rows, cols)]) / gate[rows, None], _REFUSED)
-    r, c = linear_sum_assignment(sub)
-    ok = sub_near[r, c]
-    return rows[r[ok]], cols[c[ok]]
+    big = 1e9
+    cost = np.full((t + n, n + t), big)
+    cost[:t, :n] = np.where(sub_near, d2[np.ix_(rows, cols)] / gate2[rows, None], big)
+    cost[np.arange(t), n + np.arange(t)] = 0.5  # track left unmatched
+    cost[t + np.arange(n), np.arange(n)] = 0.5  # point left free
+    cost[t:, n:] = 0.0
+    r, c = linear_sum_assignment(cost)
+    ok = (r < t) & (c < n)
+    ok[ok] = sub_near[r[ok], c[ok]]
+    return np.r_[ti, rows[r[ok]]], np.r_[pi, cols[c[ok]]]
+
+
+def _sq_distances(x: np.ndarray) -> np.ndarray:
+    """(n, n) squared distances, m^2, between the rows of ``x`` (n, 3) m; inf on the diagonal."""
+    x = x - x[0]
+    sq = np.einsum("ij,ij->i", x, x)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (x @ x.T)
+    np.maximum(d2, 0.0, out=d2)
+    d2.flat[::len(x) + 1] = np.inf
+    return d2
+
+
+def _gates(state: _Tracks, ids: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Predictions (T, 3) m and motion gates (T,) m of tracks ``ids`` ``k`` frames after last seen."""
+    kf = k.astype(np.float64)
+    count = state.count[ids]
+    pred = state.pos[ids] + state.vel[ids] * kf[:, None]
+    accel = np.where(count >= 3, np.clip(cfg.accel_gain * state.acc[ids] / dt ** 2,
+                                         cfg.accel_min_mps2, cfg.accel_max_mps2), cfg.accel_max_mps2)
+    gate = np.where(count >= 2, cfg.gate_m * kf + 0.5 * accel * (kf * dt) ** 2,
+                    cfg.gate_m + cfg.speed_max_mps * kf * dt)
+    return pred, np.minimum(gate, cfg.max_gate_m)
+
+
+def _with_neighbours(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.ndarray, pi: np.ndarray,
+                     missed: np.ndarray, pred: np.ndarray, gate: np.ndarray, p: np.ndarray,
+                     cap2: np.ndarray, taken: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig,
+                     frame_d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Second chance for the live tracks the first assignment left out, from their neighbours' motion.
+
+    A marker's own extrapolation misses most when its body segment
+    accelerates, and then its neighbours on the segment miss alike. Each left
+    -out track is predicted again: a track with a velocity moves by its own
+    prediction plus the median miss (point minus prediction) of its
+    ``cfg.neighbours`` nearest matched tracks with a velocity within
+    ``cfg.neighbour_radius_m``; a track seen once moves by their median
+    displacement. Gates as in the first pass (a track seen once: as a track
+    with no measured acceleration), capped at ``spacing_fraction`` of the
+    distance to the nearest point and to the other re-predicted tracks; only
+    points no track took. ``frame_d2``: the frame's squared distances, m^2,
+    predictions first (as in ``pred``). Returns ``ti`` and ``pi`` with the new pairs added.
+    """
+    ids = alive[sel]
+    ref = ti[state.count[ids[ti]] >= 2]  # matched, with a velocity before this frame
+    ref_pt = pi[state.count[ids[ti]] >= 2]
+    usable = ~taken
+    usable[pi] = False
+    free = np.flatnonzero(usable)
+    m = np.flatnonzero(missed)
+    if len(ref) == 0 or len(free) == 0:
+        return ti, pi
+    d2 = frame_d2[np.ix_(sel[m], sel[ref])]  # predictions of left-out and of matched tracks
+    near_any = (d2 <= cfg.neighbour_radius_m ** 2).any(axis=1)
+    if not near_any.any():
+        return ti, pi
+    m, d2 = m[near_any], d2[near_any]
+    pr = pred[sel[ref]]
+    n_nb = min(cfg.neighbours, len(ref))
+    nb = np.argpartition(d2, n_nb - 1, axis=1)[:, :n_nb]  # (M, n_nb) nearest matched tracks
+    close = np.take_along_axis(d2, nb, axis=1) <= cfg.neighbour_radius_m ** 2
+    has = close.any(axis=1)
+    if not has.any():
+        return ti, pi
+    miss = p[ref_pt] - pr  # (R, 3) how far each neighbour's own prediction missed
+    moved = p[ref_pt] - state.pos[ids[ref]]  # (R, 3) how far it moved
+    young = state.count[ids[m]] < 2
+    shift = np.where(young[:, None, None], moved[nb], miss[nb])  # (M, n_nb, 3)
+    shift = np.where(close[..., None], shift, np.nan)
+    m, shift, cnt = m[has], np.sort(shift[has], axis=1), close[has].sum(axis=1)  # NaN sort last
+    lo, hi = ((cnt - 1) // 2)[:, None, None], (cnt // 2)[:, None, None]
+    median = 0.5 * (np.take_along_axis(shift, np.broadcast_to(lo, (len(m), 1, 3)), axis=1)
+                    + np.take_along_axis(shift, np.broadcast_to(hi, (len(m), 1, 3)), axis=1))[:, 0]
+    new_pred = pred[sel[m]] + median
+    kf = k[sel[m]].astype(np.float64)
+    g = np.where(young[has], cfg.gate_m * kf + 0.5 * cfg.accel_max_mps2 * (kf * dt) ** 2, gate[sel[m]])
+    g = np.minimum(g, cfg.max_gate_m)
+    dd = _sq_distances(new_pred) if len(m) > 1 else np.full((1, 1), np.inf)
+    g2 = np.minimum(g * g, cfg.spacing_fraction ** 2 * dd.min(axis=1))
+    d2p = np.sum((new_pred[:, None, :] - p[None, free, :]) ** 2, axis=2)
+    t2, p2 = _assign(d2p, g2, cap2[free])
+    return np.r_[ti, m[t2]], np.r_[pi, free[p2]]
 
 
 def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = TrackerConfig()
@@ -223,35 +387,57 @@ def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = Tr
     starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]]) if len(frames) else []
     stops = np.r_[starts[1:], len(frames)] if len(frames) else []
     cfg = config
+    frac = cfg.spacing_fraction
     alive = np.zeros(0, dtype=np.int64)  # tracks that may still take a point
     confirm = max(cfg.min_length, 2)
+    frac2 = frac * frac
     for a, b in zip(starts, stops):
         f = int(frames[a])
         p = xyz[a:b]
-        free = np.arange(b - a)
         k = f - state.last[alive]  # frames since each track was last seen
-        count = state.count[alive]
-        confirmed = count >= confirm
-        live = np.where(confirmed, k <= cfg.max_missed + 1, k <= 2)
-        alive, k, count, confirmed = alive[live], k[live], count[live], confirmed[live]
-        tiers = ((count >= 2) & (k == 1), (k > 1) & (confirmed | (count >= 2)), (count == 1))
-        for tier, mask in enumerate(tiers):
-            sel = np.flatnonzero(mask)
-            if len(sel) == 0 or len(free) == 0:
-                continue
-            ids, kt = alive[sel], k[sel].astype(np.float64)
-            pred = state.pos[ids] + state.vel[ids] * kt[:, None]
-            if tier < 2:
-                gate = cfg.gate_m * kt + 0.5 * cfg.accel_max_mps2 * (kt * dt) ** 2
-            else:
-                gate = cfg.gate_m + cfg.speed_max_mps * kt * dt
-            gate = np.minimum(gate, cfg.max_gate_m)
-            ti, pi = _assign(pred, gate, p[free])
-            state.update(ids[ti], p[free[pi]], f)
-            track[a + free[pi]] = ids[ti]
-            keep = np.ones(len(free), dtype=bool)
-            keep[pi] = False
-            free = free[keep]
+        alive = alive[np.where(state.count[alive] >= confirm, k <= cfg.max_missed + 1, k <= 2)]
+        k = f - state.last[alive]
+        t_n = len(alive)
+        pred, gate = _gates(state, alive, k, dt, cfg)
+        d2 = _sq_distances(np.concatenate([pred, p]))  # predictions and points together
+        cap2 = frac2 * d2[t_n:, t_n:].min(axis=1)  # half the distance to the nearest other point
+        gate2 = gate * gate
+        taken = np.zeros(len(p), dtype=bool)
+        live = k == 1
+        lost = np.flatnonzero(~live)
+        # Live tracks first, their gates capped by the other live tracks only: a lost
+        # track never takes a point a live one can have, nor narrows a live one's gate.
+        sel = np.flatnonzero(live) if len(lost) else np.arange(t_n)
+        missed = np.zeros(len(sel), dtype=bool)
+        if len(sel):
+            dd = d2[np.ix_(sel, sel)] if len(lost) else d2[:t_n, :t_n]
+            g2 = np.minimum(gate2[sel], frac2 * dd.min(axis=1))
+            ti, pi = _assign(d2[sel, t_n:], g2, cap2)
+            missed[:] = True
+            missed[ti] = False
+            if missed.any() and cfg.neighbours and len(ti):
+                ti, pi = _with_neighbours(state, alive, sel, ti, pi, missed, pred, gate, p, cap2, taken,
+                                          k, dt, cfg, d2)
+                missed[:] = True
+                missed[ti] = False
+            ids = alive[sel[ti]]
+            state.update(ids, p[pi], f)
+            track[a + pi] = ids
+            taken[pi] = True
+        if len(lost):
+            usable = ~taken
+            if missed.any():  # a point in the gate of a live track left out: no lost track's
+                m = sel[missed]
+                usable &= ~(d2[m, t_n:] <= gate2[m, None]).any(axis=0)
+            free = np.flatnonzero(usable)
+            if len(free):
+                g2 = np.minimum(gate2[lost], frac2 * d2[lost, :t_n].min(axis=1))
+                ti, pi = _assign(d2[np.ix_(lost, t_n + free)], g2, cap2[free])
+                ids = alive[lost[ti]]
+                state.update(ids, p[free[pi]], f)
+                track[a + free[pi]] = ids
+                taken[free[pi]] = True
+        free = np.flatnonzero(~taken)
         if len(free):
             new = state.start(p[free], f)
             track[a + free] = new
@@ -310,89 +496,3 @@ def trajectories(points: pd.DataFrame, by: str = "auto", order: Sequence[str] = 
         return Trajectories.from_table(points, by=by, order=order, rate_hz=rate_hz)
     except MarkerDataError as e:
         raise TrackingError(str(e)) from None
-
-
-# ---------------------------------------------------------------------- gap filling
-def _gaps(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Interior runs of False in a (n,) bool: their starts and stops (exclusive)."""
-    edges = np.diff(valid.astype(np.int8))
-    starts, stops = np.flatnonzero(edges == -1) + 1, np.flatnonzero(edges == 1) + 1
-    if len(stops) and (len(starts) == 0 or stops[0] < starts[0]):
-        stops = stops[1:]
-    return starts[:len(stops)], stops
-
-
-def fill_gaps(points: pd.DataFrame, config: TrackerConfig = TrackerConfig()) -> pd.DataFrame:
-    """Interpolate each track across its gaps of at most ``config.max_gap`` frames.
-
-    Parameters
-    ----------
-    points : pandas.DataFrame
-        Output of :func:`link_tracks`: ``frame``, ``track``, ``x``, ``y``,
-        ``z`` (m), any other columns.
-    config : TrackerConfig
-        ``max_gap``, ``fill`` (spline or linear) and ``fill_context``.
-
-    Returns
-    -------
-    pandas.DataFrame
-        The table with a ``filled`` column (bool): False on the measured
-        rows, True on one new row per filled frame and track, sorted by
-        frame then track. New rows have ``point = -1``, ``n_cams = 0``,
-        ``rms_px = NaN``, -1 in other integer columns, NaN or missing
-        elsewhere. Gaps longer than ``max_gap`` stay gaps; tracks are never
-        extended past their first or last measured frame.
-
-    Raises
-    ------
-    TrackingError
-        If the ``track`` column is missing.
-    """
-    _check_points(points, ("frame", "track", *_XYZ))
-    df = points.copy()
-    df["filled"] = df["filled"].to_numpy(bool) if "filled" in df.columns else False
-    tr = trajectories(df, by="track")
-    new_rows = []
-    ctx = config.fill_context
-    for c, members in enumerate(tr.tracks):
-        valid = np.isfinite(tr.positions[:, c, 0])
-        starts, stops = _gaps(valid)
-        short = (stops - starts) <= config.max_gap
-        if not short.any():
-            continue
-        t_ok = np.flatnonzero(valid)
-        xyz_ok = tr.positions[t_ok, c]
-        for a, b in zip(starts[short], stops[short]):
-            t_new = np.arange(a, b)
-            if config.fill == "linear" or len(t_ok) < 4:
-                xyz = np.column_stack([np.interp(t_new, t_ok, xyz_ok[:, i]) for i in range(3)])
-            else:
-                i0 = np.searchsorted(t_ok, a)  # first measured frame after the gap
-                sel = slice(max(i0 - ctx, 0), min(i0 + ctx, len(t_ok)))
-                xyz = CubicSpline(t_ok[sel], xyz_ok[sel], axis=0)(t_new)
-            new_rows.append((tr.frames[t_new], np.full(len(t_new), members[0]), xyz))
-    if new_rows:
-        fr, trk, xyz = (np.concatenate(v) for v in zip(*new_rows))
-        add = pd.DataFrame({"frame": fr, "track": trk, "x": xyz[:, 0], "y": xyz[:, 1],
-                            "z": xyz[:, 2], "filled": True})
-        for col in df.columns:
-            if col in add.columns:
-                continue
-            dtype = df[col].dtype
-            if col == "point" or pd.api.types.is_integer_dtype(dtype):
-                add[col] = np.zeros(len(add), dtype=dtype) if col == "n_cams" else \
-                    np.full(len(add), -1, dtype=dtype)
-            elif pd.api.types.is_bool_dtype(dtype):
-                add[col] = False
-            elif pd.api.types.is_float_dtype(dtype):
-                add[col] = np.nan
-        for col in add.columns:  # keep the table's dtypes where the new rows allow it
-            if col in df.columns and add[col].dtype != df[col].dtype:
-                try:
-                    add[col] = add[col].astype(df[col].dtype)
-                except (TypeError, ValueError):
-                    pass
-        df = pd.concat([df, add[[c for c in df.columns if c in add.columns]]], ignore_index=True)
-    df = df.sort_values(["frame", "track"], kind="stable").reset_index(drop=True)
-    log.info("filled %d frames in gaps of at most %d frames", int(df["filled"].sum()), config.max_gap)
-    return df
