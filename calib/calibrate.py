@@ -111,6 +111,11 @@ class CalibrationOptions:
         See ``max_focal_drift``; fraction of the image width.
     refit_drifting : bool
         Redo the fit with drifting intrinsics held (True) or only warn.
+    max_held_noise_ratio : float
+        The refit with drifting intrinsics held is kept unless its residual
+        noise exceeds the free fit's by this factor: then the data determine
+        those intrinsics (the guesses were wrong, not the target weak) and
+        the free fit is kept, with a warning naming both noises.
     align_floor : bool
         Put the world's origin and floor at the L-frame when the take has one
         (:func:`calibrate_take`); False keeps the first camera's frame.
@@ -150,6 +155,8 @@ class CalibrationOptions:
                                       "fraction of the image width", gt=0.0)
     refit_drifting: bool = option(True, "redo the fit with drifting intrinsics held at their guess "
                                   "(else only warn)")
+    max_held_noise_ratio: float = option(1.1, "keep the refit with drifting intrinsics held unless its "
+                                         "noise exceeds the free fit's by this factor", gt=1.0)
     align_floor: bool = option(True, "put the world's origin and floor at the L-frame (when the take "
                                "has one)")
     floor_scale_tolerance: float = option(0.01, "largest relative scale disagreement of the L-frame "
@@ -338,6 +345,13 @@ def _noise_sigma(r: np.ndarray) -> float:
     """Noise per axis, px, from 2D residual norms: their median over that of a Rayleigh law (1.1774)."""
     r = r[np.isfinite(r)]
     return float(np.median(r) / 1.1774) if r.size else np.nan
+
+
+def _fit_noise(res: BundleResult) -> float:
+    """Residual noise of an adjustment, px per axis, robust (gross outliers left out)."""
+    r = np.linalg.norm(res.residuals_px, axis=-1)
+    r = r[np.isfinite(r)]
+    return _noise_sigma(r[r <= 8 * _noise_sigma(r)])
 
 
 def _check_convergence(report: CalibrationReport, res: BundleResult, first_converged: bool,
@@ -578,14 +592,25 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     if drift:
         text = "; ".join(f"{n}: {why}" for n, (_, why) in drift.items())
         if opt.refit_drifting:
-            report.held = {n: why for n, (_, why) in drift.items()}
-            bundle_opt = replace(bundle_opt, fixed_by_camera=bundle_opt.fixed_by_camera + tuple(
+            held_opt = replace(bundle_opt, fixed_by_camera=bundle_opt.fixed_by_camera + tuple(
                 (n, params) for n, (params, _) in drift.items()))
-            report.warn(f"free intrinsics ran far from their guesses on this target ({text}): the first "
-                        "pass was redone with them held at the guesses (the target does not determine "
-                        "them: give better guesses, or a longer, wider wand motion)")
-            res = _adjust(obs_first, wand, cams, T_first, bundle_opt, "first pass (drifting intrinsics "
-                          "held)", marginals=False, progress=_iterations(say, "first pass, again"))
+            res_held = _adjust(obs_first, wand, cams, T_first, held_opt, "first pass (drifting "
+                               "intrinsics held)", marginals=False,
+                               progress=_iterations(say, "first pass, again"))
+            s_free, s_held = _fit_noise(res), _fit_noise(res_held)
+            noises = (f"residual noise {s_held:.3g} px per axis held, {s_free:.3g} px free, "
+                      f"limit max_held_noise_ratio {opt.max_held_noise_ratio:g}")
+            if s_held <= opt.max_held_noise_ratio * s_free:
+                report.held = {n: why for n, (_, why) in drift.items()}
+                bundle_opt, res = held_opt, res_held
+                report.warn(f"free intrinsics ran far from their guesses on this target ({text}): the "
+                            f"fit was redone with them held at the guesses, which fits as well ({noises}"
+                            "): the target does not determine them (give better guesses, or a longer, "
+                            "wider wand motion)")
+            else:
+                report.warn(f"free intrinsics ran far from their guesses ({text}); held at the guesses "
+                            f"they do not fit the images ({noises}): the data determine them, they are "
+                            "kept free (check the guesses)")
         else:
             report.warn(f"free intrinsics ran far from their guesses on this target ({text}): they are "
                         "probably wrong (refit_drifting is off)")
@@ -595,8 +620,7 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
     elif opt.k3 == "auto" and "k3" in bundle_opt.fixed:
         bundle_opt, res = _choose_k3(obs_first, wand, res, bundle_opt, report)
     if opt.adaptive_loss:  # the robust scale and outlier threshold from the first pass's noise
-        r = np.linalg.norm(res.residuals_px, axis=-1)
-        sigma = _noise_sigma(r[np.isfinite(r) & (r <= 8 * _noise_sigma(r))])  # without gross outliers
+        sigma = _fit_noise(res)
         bundle_opt = replace(bundle_opt, loss_scale_px=max(3 * sigma, 1e-3),
                              outlier_px=max(8 * sigma, 1e-3))
         report.notes.append(f"noise of the first pass {sigma:.4f} px per axis: robust loss scale "

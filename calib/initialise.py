@@ -585,9 +585,114 @@ def _seed_pair(state: "_State", pair: np.ndarray, min_frames: int, off: np.ndarr
                   f"{scores[k]:.2g} against a median {np.median(scores):.2g})")
 
 
+def _old_seed_pose(state: _State, a: int, b: int, frames: np.ndarray, off: np.ndarray,
+                   symmetric: bool, names: tuple[str, str]):
+    """The seed pair's relative pose by least median of squares alone (on the wand centres first).
+
+    The procedure before the rigidity-scored candidates; kept as a candidate
+    of its own. Returns ``(R, t, n_inliers, n_matches, reversed_views_of_b)``.
+    """
+    xa, xb = state.xn[a, frames], state.xn[b, frames]
+    rev = np.zeros(len(frames), bool)
+    if symmetric:
+        R, t, _ = _relative_pose(wand_centre_images(xa, off), wand_centre_images(xb, off), *names)
+        E = _essential_from(np.eye(3), np.zeros(3), R, t)
+        rev = _epipolar_cost(E, xa, xb[:, ::-1]) < _epipolar_cost(E, xa, xb)
+        xb = np.where(rev[:, None, None], xb[:, ::-1], xb)
+    R, t, n_in = _relative_pose(xa.reshape(-1, 2), xb.reshape(-1, 2), *names)
+    return R, t, n_in, xa.size // 2, rev
+
+
+def _grow(xn: np.ndarray, full: np.ndarray, seed: tuple, off: np.ndarray, symmetric: bool,
+          cameras: Sequence[Camera], pair: np.ndarray, min_frames: int, thr: float):
+    """Every camera's pose from one seed pair and its pose: ``(state, notes, unregistered)``."""
+    a, b, (R, t, n_in, n_pairs, rev), how = seed
+    n_c, n_f = full.shape
+    state = _State(xn=xn.copy(), full=full, R={}, t={}, known=np.zeros(n_f, bool),
+                   oriented=np.zeros((n_c, n_f), bool), flips=np.zeros((n_c, n_f), bool), order=[])
+    frames = np.flatnonzero(full[a] & full[b])
+    if symmetric:
+        _flip(state, b, frames[rev])
+        state.oriented[a, frames] = state.oriented[b, frames] = True
+    state.R[a], state.t[a] = np.eye(3), np.zeros(3)
+    state.R[b], state.t[b] = R, t
+    state.order = [int(a), int(b)]
+    _orient_and_triangulate(state, off, symmetric)
+    x = state.xn[[a, b]]
+    Xr = triangulate_normalised(np.stack([state.R[a], state.R[b]]),
+                                np.stack([state.t[a], state.t[b]]),
+                                np.where(full[[a, b]][..., None, None], x, np.nan).reshape(2, -1, 2))
+    _, scale = fit_wand_poses(Xr.reshape(n_f, len(off), 3), off)
+    scale = scale[state.known]
+    if scale.size < min_frames or not np.isfinite(np.median(scale)):
+        raise InitialisationError("the wand's scale could not be found from the seed pair")
+    state.t[b] = state.t[b] * (1.0 / np.median(scale))
+    notes = [f"seed pair {cameras[a].name}, {cameras[b].name} ({how}): {pair[a, b]} frames, "
+             f"{n_in}/{n_pairs} essential-matrix inliers"]
+    state.known[:] = False
+    _orient_and_triangulate(state, off, symmetric)
+    unregistered = []
+    remaining = [c for c in range(n_c) if c not in state.order]
+    while remaining:
+        T = _retriangulate(state, off)
+        counts = np.array([(full[c] & state.known).sum() for c in remaining])
+        added = None
+        for k in np.argsort(-counts, kind="stable"):  # best-connected first; skip a failed PnP
+            if counts[k] < min_frames:
+                break
+            if _pnp(state, remaining[k], off, T, symmetric, thr):
+                added = remaining[k]
+                break
+            notes.append(f"PnP failed for {cameras[remaining[k]].name} on {counts[k]} frames")
+        if added is None:
+            unregistered.extend(remaining)
+            notes.append(f"not added (fewer than {min_frames} usable shared frames or PnP failed): "
+                         + ", ".join(cameras[i].name for i in remaining))
+            break
+        state.order.append(added)
+        notes.append(f"added {cameras[added].name} by PnP on {counts[remaining.index(added)]} frames")
+        remaining.remove(added)
+        _orient_and_triangulate(state, off, symmetric)
+    return state, notes, unregistered
+
+
+def _consistency(state: _State, off: np.ndarray, cameras: Sequence[Camera]) -> float:
+    """How badly the rigid wand fitted to every added camera reprojects: the worst camera's median, px.
+
+    The markers triangulated by all the added cameras, the exact wand
+    (its known offsets) fitted to them, reprojected into each camera: a
+    camera whose pose came from a bent triangulation (a wrong seed pose, a
+    narrow seed baseline) disagrees with the others by tens of px, a good
+    initialisation by the guessed lens's distortion (a few px).
+    """
+    T = _retriangulate(state, off)
+    X = _markers(off, T)
+    worst = 0.0
+    for c in state.order:
+        fr = np.flatnonzero(state.full[c] & state.known)
+        if fr.size == 0:
+            continue
+        Xc = X[fr] @ state.R[c].T + state.t[c]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.linalg.norm(Xc[..., :2] / Xc[..., 2:] - state.xn[c, fr], axis=-1)
+        e = np.where(np.isfinite(e) & (Xc[..., 2] > 0), e, np.inf)
+        worst = max(worst, float(np.median(e)) * cameras[c].K[0, 0])
+    return worst
+
+
 def initialise(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequence[Camera],
                min_frames: int = 20, threshold_px: float = 8.0) -> Initialisation:
     """Initial poses of every camera and of the wand in every frame.
+
+    Two seeds are grown into a whole initialisation: the best-shared camera
+    pair with its relative pose by least median of squares, and the pair
+    and pose under which the wand triangulates most rigidly (a short take's
+    markers fill a small, nearly flat part of the images, where least
+    median of squares alone went 5-18 degrees wrong; the most rigid pair,
+    in turn, was once a narrow baseline whose depth errors set the next
+    cameras 5-27 degrees off). The one with the most cameras added, then
+    the smallest reprojection disagreement of the rigid wand over all of
+    them (:func:`_consistency`), is kept.
 
     Parameters
     ----------
@@ -623,62 +728,57 @@ def initialise(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequenc
     full = np.all(np.isfinite(xn), axis=(2, 3))
     pair = full.astype(np.int64) @ full.T.astype(np.int64)
     np.fill_diagonal(pair, -1)
-    a, b = np.unravel_index(np.argmax(pair), pair.shape)
+    a, b = (int(v) for v in np.unravel_index(np.argmax(pair), pair.shape))
     if pair[a, b] < min_frames:
         raise InitialisationError(
             f"no camera pair sees the whole wand in {min_frames} common frames "
             f"(best: cameras {cameras[a].name!r} and {cameras[b].name!r}, {max(pair[a, b], 0)})")
-    state = _State(xn=xn, full=full, R={}, t={}, known=np.zeros(n_f, bool),
+    state = _State(xn=xn.copy(), full=full, R={}, t={}, known=np.zeros(n_f, bool),
                    oriented=np.zeros((n_c, n_f), bool), flips=np.zeros((n_c, n_f), bool), order=[])
-    a, b, pair_note = _seed_pair(state, pair, min_frames, off, symmetric, threshold_px, cameras)
-    focal = np.mean([cameras[a].K[0, 0], cameras[b].K[0, 0]])
-    thr = threshold_px / focal
+
+    def thr_of(i, j):
+        return threshold_px / np.mean([cameras[i].K[0, 0], cameras[j].K[0, 0]])
+
+    seeds, errors = [], []
+    names = (cameras[a].name, cameras[b].name)
     frames = np.flatnonzero(full[a] & full[b])
-    R, t, n_in, n_pairs, rev = _seed_pose(state, a, b, frames, off, symmetric, thr,
-                                          (cameras[a].name, cameras[b].name))
-    if symmetric:
-        _flip(state, b, frames[rev])
-        state.oriented[a, frames] = state.oriented[b, frames] = True
-    state.R[a], state.t[a] = np.eye(3), np.zeros(3)
-    state.R[b], state.t[b] = R, t
-    state.order = [int(a), int(b)]
-    _orient_and_triangulate(state, off, symmetric)
-    x = state.xn[[a, b]]
-    Xr = triangulate_normalised(np.stack([state.R[a], state.R[b]]),
-                                np.stack([state.t[a], state.t[b]]),
-                                np.where(full[[a, b]][..., None, None], x, np.nan).reshape(2, -1, 2))
-    _, scale = fit_wand_poses(Xr.reshape(n_f, n_m, 3), off)
-    scale = scale[state.known]
-    if scale.size < min_frames or not np.isfinite(np.median(scale)):
-        raise InitialisationError("the wand's scale could not be found from the seed pair")
-    s = 1.0 / np.median(scale)
-    state.t[b] = state.t[b] * s
-    notes = [f"seed pair {cameras[a].name}, {cameras[b].name}: {pair[a, b]} frames, "
-             f"{n_in}/{n_pairs} essential-matrix inliers{pair_note}"]
-    state.known[:] = False
-    _orient_and_triangulate(state, off, symmetric)
-    unregistered = []
-    remaining = [c for c in range(n_c) if c not in state.order]
-    while remaining:
-        T = _retriangulate(state, off)
-        counts = np.array([(full[c] & state.known).sum() for c in remaining])
-        added = None
-        for k in np.argsort(-counts, kind="stable"):  # best-connected first; skip a failed PnP
-            if counts[k] < min_frames:
-                break
-            if _pnp(state, remaining[k], off, T, symmetric, thr):
-                added = remaining[k]
-                break
-            notes.append(f"PnP failed for {cameras[remaining[k]].name} on {counts[k]} frames")
-        if added is None:
-            unregistered.extend(remaining)
-            notes.append(f"not added (fewer than {min_frames} usable shared frames or PnP failed): "
-                         + ", ".join(cameras[i].name for i in remaining))
-            break
-        state.order.append(added)
-        notes.append(f"added {cameras[added].name} by PnP on {counts[remaining.index(added)]} frames")
-        remaining.remove(added)
-        _orient_and_triangulate(state, off, symmetric)
+    try:
+        seeds.append((a, b, _old_seed_pose(state, a, b, frames, off, symmetric, names),
+                      "best-shared, least median"))
+    except InitialisationError as e:
+        errors.append(str(e))
+    ra, rb, pair_note = _seed_pair(state, pair, min_frames, off, symmetric, threshold_px, cameras)
+    frames = np.flatnonzero(full[ra] & full[rb])
+    try:
+        seeds.append((ra, rb, _seed_pose(state, ra, rb, frames, off, symmetric, thr_of(ra, rb),
+                                         (cameras[ra].name, cameras[rb].name)),
+                      pair_note.strip()[1:-1] if pair_note else "the most rigid wand"))
+    except InitialisationError as e:
+        errors.append(str(e))
+    if not seeds:
+        raise InitialisationError(errors[0])
+    grown = []
+    for seed in seeds:
+        if grown and seed[:2] == seeds[0][:2] and _same_pose(seed[2], seeds[0][2]):
+            continue  # the same seed twice
+        try:
+            st, notes, unreg = _grow(xn, full, seed, off, symmetric, cameras, pair, min_frames,
+                                     thr_of(seed[0], seed[1]))
+        except InitialisationError as e:
+            errors.append(str(e))
+            continue
+        grown.append((len(st.order), -_consistency(st, off, cameras), st, notes, unreg))
+    if not grown:
+        raise InitialisationError(errors[0])
+    for g in grown:
+        log.debug("seed %s: %d cameras, worst median reprojection %.3g px", g[3][0], g[0], -g[1])
+    best = max(range(len(grown)), key=lambda k: grown[k][:2])
+    _, score, state, notes, unregistered = grown[best]
+    if len(grown) > 1:
+        notes.append("the seed of %d whole initialisations whose rigid wand reprojects best: worst "
+                     "camera's median %.3g px (other: %s)" % (
+                         len(grown), -score,
+                         ", ".join(f"{-g[1]:.3g} px" for k, g in enumerate(grown) if k != best)))
     ref = min(state.R)  # the world: the first registered camera's frame, whichever pair seeded
     R0, t0 = state.R[ref], state.t[ref]
     for c in list(state.R):
@@ -690,6 +790,12 @@ def initialise(observations: np.ndarray, offsets_m: np.ndarray, cameras: Sequenc
     xo = np.where(state.flips[..., None, None], obs[:, :, ::-1], obs)
     return Initialisation(cameras=out_cams, world_from_wand=T, observations=xo,
                           order=tuple(state.order), unregistered=tuple(unregistered), notes=notes)
+
+
+def _same_pose(p: tuple, q: tuple) -> bool:
+    """Whether two seed poses ``(R, t, ...)`` are the same (within 1e-6)."""
+    return bool(np.allclose(p[0], q[0], atol=1e-6) and np.allclose(p[1], q[1], atol=1e-6)
+                and np.array_equal(p[4], q[4]))
 
 
 def orient_by_reprojection(observations: np.ndarray, offsets_m: np.ndarray,

@@ -336,12 +336,25 @@ def test_converges_from_focal_guesses_a_few_percent_off(focal_error):
 
 
 def test_adjustment_stopped_early_says_so_with_the_rms():
+    # 3 of the 5 iterations this take needs: near the noise, stopped (one iteration does not fit
+    # the noise and is refused: test_adjustment_stopped_far_from_the_noise_is_refused)
     obs, off, truth, _ = wand_take(80, seed=5)
-    opt = dataclasses.replace(FAST, bundle=BundleOptions(max_iterations=1))
+    opt = dataclasses.replace(FAST, bundle=BundleOptions(max_iterations=3))
     rig, rep = calibrate_wand(obs, off, off_guesses(truth, np.full(8, 0.05)), opt)
     text = [w for w in rep.warnings if "iteration limit" in w]
     assert len(text) == 1 and "final reprojection RMS" in text[0]
     assert text[0] in rig.metadata["warnings"]  # the written file says so too
+
+
+def test_adjustment_stopped_far_from_the_noise_is_refused():
+    obs, off, truth, _ = wand_take(80, seed=5)
+    opt = dataclasses.replace(FAST, bundle=BundleOptions(max_iterations=1))
+    with pytest.raises(CalibrationError) as e:
+        calibrate_wand(obs, off, off_guesses(truth, np.full(8, 0.05)), opt)
+    text = str(e.value)
+    assert "stopped at its iteration limit (1)" in text and "converged" not in text
+    ratios = [float(v) for v in __import__("re").findall(r"([0-9.]+) times the", text)]
+    assert ratios and min(ratios) > 1.5 and "limit max_rms_ratio 1.5" in text
 
 
 def test_calibration_that_does_not_fit_its_images_stops():

@@ -76,19 +76,34 @@ def test_camera_model_error_inside_the_adjustment_becomes_a_calibration_error(mo
         calibrate_wand(obs, off, guesses(truth), FAST)
 
 
-def test_drifting_intrinsics_are_held_and_refitted():
-    obs, off, truth, _ = wand_take(60, seed=2, every=1)  # a weak target: 0.5 s of motion
-    cams = off_guesses(truth, np.full(8, 0.2))  # focal guesses 20% too long
-    cams[4] = cams[4].replace(dist=np.array([0.05, 0.0, 0.0, 0.0, 0.0]))  # k1 of the wrong sign
-    rig, rep = calibrate_wand(obs, off, cams, dataclasses.replace(FAST, min_frames_per_camera=20))
-    assert set(rep.held) >= {"cam4"} and "k1 +0.05" in rep.held["cam4"]
-    assert any("held at the guesses" in w for w in rep.warnings)
+def test_drifting_intrinsics_on_a_weak_target_are_held_and_refitted():
+    # 60 frames at 1.5 px: a weak target; free, fx of cam7 ran 18% off and principal points
+    # 150-320 px (the guesses are the nominal lens, within 0.3% of the truth)
+    obs, off, truth, _ = wand_take(60, seed=2, every=2, noise_px=1.5)
+    cams = guesses(truth)
+    opt = dataclasses.replace(FAST, min_frames_per_camera=20)
+    rig, rep = calibrate_wand(obs, off, cams, opt)
+    assert "cam7" in rep.held and "fx 1203.7 -> " in rep.held["cam7"]
+    text = [w for w in rep.warnings if "held at the guesses, which fits as well" in w]
+    assert len(text) == 1 and "limit max_held_noise_ratio 1.1" in text[0]
     for n, why in rep.held.items():  # held parameters stay at the guess
         c = next(c for c in cams if c.name == n)
         if "fx" in why:
             assert rig[n].K[0, 0] == pytest.approx(c.K[0, 0], rel=1e-9)
-        if "k1" in why:
-            assert rig[n].dist[0] == pytest.approx(c.dist[0], abs=1e-9)
-    off_rep = calibrate_wand(obs, off, cams, dataclasses.replace(
-        FAST, min_frames_per_camera=20, refit_drifting=False))[1]
+        if "principal point" in why:
+            np.testing.assert_allclose(rig[n].K[:2, 2], c.K[:2, 2], atol=1e-6)
+    off_rep = calibrate_wand(obs, off, cams, dataclasses.replace(opt, refit_drifting=False))[1]
     assert not off_rep.held and any("refit_drifting is off" in w for w in off_rep.warnings)
+
+
+def test_intrinsics_the_data_determine_stay_free_when_the_guess_is_wrong():
+    obs, off, truth, _ = wand_take(60, seed=2, every=2)  # 0.05 px: a strong target
+    cams = off_guesses(truth, np.full(8, 0.2))  # focal guesses 20% too long
+    cams[4] = cams[4].replace(dist=np.array([0.05, 0.0, 0.0, 0.0, 0.0]))  # k1 of the wrong sign
+    rig, rep = calibrate_wand(obs, off, cams, dataclasses.replace(FAST, min_frames_per_camera=20))
+    assert not rep.held
+    text = [w for w in rep.warnings if "the data determine them, they are kept free" in w]
+    assert len(text) == 1 and "k1 +0.05 -> -0.0" in text[0] and "cam0: fx 1444.4 -> " in text[0]
+    _, c_mm, _, f_pct, dist = errors(rig, truth)
+    assert np.abs(f_pct).max() < 1.5 and c_mm.max() < 30
+    assert abs(dist[4, 0]) < 0.01  # cam4's k1 (truth about -0.06) found from its wrong-signed guess
