@@ -6,6 +6,7 @@ Usage::
     .venv/bin/python benchmarks/bench_calib.py --projected 0.02    # projected truth + noise (fast)
     .venv/bin/python benchmarks/bench_calib.py --detections out/cal_det.parquet  # cache detections
     .venv/bin/python benchmarks/bench_calib.py --focal-error 0.02  # focal guesses 2% off
+    .venv/bin/python benchmarks/bench_calib.py --short-takes       # 60-300 frames x 3 seeds
 
 The rendered route simulates the calibration take in memory, detects every
 image (``grey_com_bg``), finds the wand (``detect.pattern``) and the L-frame
@@ -156,6 +157,42 @@ def _numpy_triangulate(self, points, undistort=True, progress=False, fast=False,
     return X[0] if one else X
 
 
+def short_takes(sizes=(60, 100, 150, 200, 300), seeds=(0, 1, 2), noise_px: float = 0.05) -> None:
+    """Short wand takes, projected truth + noise: the worst camera's errors per size and seed.
+
+    Two kinds of take: ``spread``, every 8th frame of a tour 8 times longer
+    (a short take sampled over a longer wave, 150 frames = 10 s of motion at
+    120 Hz), and ``consecutive``, every frame of a short wave (150 frames =
+    1.25 s).
+    """
+    off = np.array(BAR_OFFSETS_M)
+    print(f"## Short wand takes (projected truth + {noise_px} px noise, nominal focal guesses)\n")
+    print("| take | frames | seed | worst centre error (mm) | worst rotation error (deg) | "
+          "RMS (px) | result | time (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for kind, every in (("spread", 8), ("consecutive", 1)):
+        for n in sizes:
+            for seed in seeds:
+                scene = calibration_scene(n_frames=n * every, seed=seed, n_lframe_frames=0)
+                obs = projected_observations(scene, noise_px, seed)[:, ::every]
+                t0 = time.perf_counter()
+                try:
+                    rig, rep = calibrate_wand(obs, off, guesses(scene.rig),
+                                              CalibrationOptions(marginals=False))
+                except ValueError as e:
+                    print(f"| {kind} | {n} | {seed} | | | | refused: {str(e)[:160]} | "
+                          f"{time.perf_counter() - t0:.1f} |")
+                    continue
+                acc = accuracy(list(rig), scene.rig)
+                rms = np.sqrt(np.mean(np.square(list(rep.rms_px.values()))))
+                what = f"{len(rig)} cameras" + (f", {len(rep.warnings)} warning(s): "
+                                                 + "; ".join(w[:80] for w in rep.warnings)
+                                                 if rep.warnings else "")
+                print(f"| {kind} | {n} | {seed} | {acc['centre_mm'].max():.2f} | "
+                      f"{acc['rot_deg'].max():.3f} | {rms:.4f} | {what} | "
+                      f"{time.perf_counter() - t0:.1f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=2000)
@@ -166,7 +203,12 @@ def main() -> None:
     ap.add_argument("--no-anipose", action="store_true")
     ap.add_argument("--focal-error", type=float, default=0.0,
                     help="relative error of the focal-length guesses (e.g. 0.02)")
+    ap.add_argument("--short-takes", action="store_true",
+                    help="calibrate projected 60-300 frame takes over 3 seeds (table only)")
     args = ap.parse_args()
+    if args.short_takes:
+        short_takes()
+        return
 
     scene = calibration_scene(n_frames=args.frames, seed=0)
     truth = scene.rig

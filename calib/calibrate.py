@@ -323,8 +323,12 @@ def _choose_k3(obs, wand: Wand, res: BundleResult, bundle_opt: BundleOptions,
     from scipy.stats import chi2
 
     free = replace(bundle_opt, fixed=tuple(n for n in bundle_opt.fixed if n != "k3"))
-    res_k3 = _adjust(obs, wand, res.cameras, res.world_from_wand, free, "first pass with k3 free",
-                     marginals=False)
+    try:
+        res_k3 = _adjust(obs, wand, res.cameras, res.world_from_wand, free, "first pass with k3 free",
+                         marginals=False)
+    except CalibrationError as e:  # k3 ran away: the data do not support freeing it
+        report.notes.append(f"k3 held at its initial value: freeing it diverged ({e})")
+        return bundle_opt, res
     n_groups = int(_groups(res.cameras, bundle_opt.share).max() + 1)
     n_res = int(np.isfinite(res_k3.residuals_px).sum())
     n_par = 6 * len(res.cameras) + 5 * int(np.isfinite(res.world_from_wand[:, 0, 0]).sum()) + (

@@ -107,3 +107,20 @@ def test_intrinsics_the_data_determine_stay_free_when_the_guess_is_wrong():
     _, c_mm, _, f_pct, dist = errors(rig, truth)
     assert np.abs(f_pct).max() < 1.5 and c_mm.max() < 30
     assert abs(dist[4, 0]) < 0.01  # cam4's k1 (truth about -0.06) found from its wrong-signed guess
+
+
+def test_k3_that_runs_away_when_freed_is_held(monkeypatch):
+    # on 100 consecutive frames freeing k3 for the likelihood-ratio test diverged (k3 = 7482,
+    # refused by the camera model) and once refused the whole calibration
+    real = calibrate_module._adjust
+
+    def diverging(obs, wand, cams, T, bundle_opt, stage, **kw):
+        if stage == "first pass with k3 free":
+            raise CalibrationError("the bundle adjustment's first pass with k3 free diverged: k3 = 7482")
+        return real(obs, wand, cams, T, bundle_opt, stage, **kw)
+
+    monkeypatch.setattr(calibrate_module, "_adjust", diverging)
+    obs, off, truth, _ = wand_take(60, seed=6)
+    rig, rep = calibrate_wand(obs, off, guesses(truth), dataclasses.replace(FAST, k3="auto"))
+    assert any(n.startswith("k3 held at its initial value: freeing it diverged") for n in rep.notes)
+    assert all(abs(c.dist[4]) < 1e-9 for c in rig) and len(rig) == 8
