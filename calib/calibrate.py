@@ -137,6 +137,11 @@ class CalibrationOptions:
     wand_fit_warning: float = option(1.5, "warn when the rigid wand fits worse than free markers by "
                                      "this factor", gt=0.0)
     marginals: bool = option(True, "compute camera-centre uncertainties")
+    warn_centre_sigma_mm: float = option(3.0, "warn when a camera centre's standard deviation (from the "
+                                         "marginals) is above this, mm", gt=0.0)
+    max_centre_sigma_mm: float = option(10.0, "stop when a camera centre's standard deviation is above "
+                                        "this, mm: the images fit, but the wand's motion does not "
+                                        "determine the camera", gt=0.0)
     first_pass_frames: int = option(400, "frames of the first adjustment (finds the distortion)", ge=6)
     k3: str = option("auto", "sixth-order radial term: 'auto' (freed where a likelihood-ratio test "
                      "supports it), 'fixed' or 'free'", choices=("auto", "fixed", "free"))
@@ -421,6 +426,34 @@ def _check_convergence(report: CalibrationReport, res: BundleResult, first_conve
                     f"({bundle_opt.max_iterations}) before converging: {summary}")
 
 
+def _check_determined(report: CalibrationReport, opt: CalibrationOptions) -> None:
+    """Stop, or warn, when the marginals say a camera's centre is poorly determined.
+
+    A fit can reproduce its images to the noise and still leave a camera
+    free to slide: a short, flat or narrow wand motion constrains depth and
+    focal length together only weakly. The marginals' centre standard
+    deviations say so (on simulated takes they match the centres' true
+    errors within a factor of about 1.5): above ``max_centre_sigma_mm`` the
+    calibration is refused, above ``warn_centre_sigma_mm`` it carries a
+    warning; each names the cameras and their numbers.
+    """
+    sig = {k: v for k, v in report.centre_sigma_mm.items() if np.isfinite(v)}
+    if not sig:
+        return
+    listed = ", ".join(f"{k} {v:.1f} mm" for k, v in sorted(sig.items(), key=lambda kv: -kv[1]))
+    worst = max(sig.values())
+    hint = ("wave the wand through more of the volume, in every direction, for longer (the motion "
+            "spans " + (f"{report.conditioning:.2f}" if np.isfinite(report.conditioning) else "?")
+            + " of its widest in its thinnest direction)")
+    if worst > opt.max_centre_sigma_mm:
+        raise CalibrationError(f"the camera centres are poorly determined: standard deviations {listed} "
+                               f"(limit max_centre_sigma_mm {opt.max_centre_sigma_mm:g}) although the "
+                               f"images fit to their noise: {hint}")
+    if worst > opt.warn_centre_sigma_mm:
+        report.warn(f"camera centres determined only to {listed} (warning above warn_centre_sigma_mm "
+                    f"{opt.warn_centre_sigma_mm:g}): {hint}")
+
+
 def _adjust(obs, wand: Wand, cams, T, bundle_opt: BundleOptions, stage: str, **kw) -> BundleResult:
     """:func:`bundle_adjust`, a camera model that runs away turned into a :class:`CalibrationError`.
 
@@ -662,6 +695,7 @@ def calibrate_wand(observations: np.ndarray, wand: Wand | Sequence[float], camer
         report.notes.append(f"{int(n_out.sum())} observations over {bundle_opt.outlier_px:.3g} px are "
                             "outliers (down-weighted by the robust loss, left out of the statistics)")
     _check_convergence(report, res, first_converged, obs_all, wand.offsets, bundle_opt, opt)
+    _check_determined(report, opt)
 
     X = triangulate_wand(obs2, res.cameras)
     L = np.linalg.norm(X[:, -1] - X[:, 0], axis=1)

@@ -89,7 +89,7 @@ def read_marker_set_files(paths: Sequence[str | os.PathLike]) -> list:
     for path, ms in zip(paths, sets):
         if not np.isfinite(ms.distances_m[~np.eye(len(ms.labels), dtype=bool)]).any():
             raise inputs.RunInputError(f"marker-set file {path} gives no distance: learn them from a "
-                                       "labelled take first (triangulate.MarkerSet.from_trajectories)")
+                                       "labelled take first (triangulate.learn_marker_set)")
     return sets
 
 

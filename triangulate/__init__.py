@@ -18,7 +18,7 @@
 - :func:`track_points` (:mod:`triangulate.tracks`): 3D points linked into
   trajectories, gaps filled, tracks labelled with :class:`MarkerSet` s
   (:func:`read_marker_set`, :func:`write_marker_set`: marker-set files;
-  :meth:`MarkerSet.from_trajectories`: a set learned from a labelled take).
+  learn_marker_set: a set learned from a labelled take).
 - :func:`write_c3d`, :func:`write_trc`, :func:`read_c3d`, :func:`read_trc`:
   C3D and TRC files for biomechanics tools (re-exported from the base layer,
   :mod:`mocap.motion_files`).
@@ -47,7 +47,13 @@ from triangulate.linear import (
     triangulate,
     triangulate_full,
 )
-from triangulate.marker_set_files import MarkerSetFileError, read_marker_set, write_marker_set
+from triangulate.marker_set_files import (
+    MarkerSetFileError,
+    learn_marker_set,
+    marker_set_from_take,
+    read_marker_set,
+    write_marker_set,
+)
 from triangulate.marker_sets import MarkerSet, label_tracks, track_points
 from triangulate.sphere_fit import fit_taped_spheres
 from triangulate.tracks import TrackerConfig
@@ -66,6 +72,8 @@ __all__ = [
     "MarkerSet",
     "MarkerSetFileError",
     "label_tracks",
+    "learn_marker_set",
+    "marker_set_from_take",
     "read_marker_set",
     "write_marker_set",
     "ReconstructOptions",

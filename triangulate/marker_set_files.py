@@ -21,11 +21,11 @@ A segment's pairs without a distance are learned from a labelled take
 (:func:`learn_marker_set` with ``template=``); until then they are not used.
 
 - :func:`read_marker_set`, :func:`write_marker_set`: the file, round trip;
-- :func:`learn_marker_set` (:meth:`MarkerSet.from_trajectories`): a set from
+- :func:`learn_marker_set`: a set from
   labelled trajectories: the rigid pairs are those whose distance varies by
   less than ``rigid_std_m`` (standard deviation) over the take, the expected
   distance their median, the tolerance from their spread;
-- :func:`marker_set_from_take` (:meth:`MarkerSet.from_static_trial`): the same
+- :func:`marker_set_from_take`: the same
   from a labelled C3D or TRC file.
 """
 

@@ -121,25 +121,6 @@ class MarkerSet:
             raise TrackingError(f"marker set {name!r}: offsets_m must be 1-D, got shape {o.shape}")
         return cls(name, tuple(labels), np.abs(o[:, None] - o[None]), tolerance_m)
 
-    @classmethod
-    def from_trajectories(cls, trajectories, name: str = "markers", **kwargs) -> MarkerSet:
-        """A set learned from labelled trajectories (a static trial, a labelled take).
-
-        See :func:`triangulate.marker_set_files.learn_marker_set` (the keyword
-        arguments are its): rigid pairs are those whose distance varies little
-        over the take; their median is the expected distance.
-        """
-        from triangulate.marker_set_files import learn_marker_set
-
-        return learn_marker_set(trajectories, name, **kwargs)
-
-    @classmethod
-    def from_static_trial(cls, path, name: str | None = None, **kwargs) -> MarkerSet:
-        """A set learned from a labelled C3D or TRC file: :meth:`from_trajectories` of its markers."""
-        from triangulate.marker_set_files import marker_set_from_take
-
-        return marker_set_from_take(path, name, **kwargs)
-
 
 def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_overlap: int = 10,
                  min_markers: int | None = None, min_support: int = 2) -> pd.DataFrame:
@@ -202,7 +183,7 @@ def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_
     for s in sets:
         if not np.isfinite(s.distances_m[~np.eye(len(s.labels), dtype=bool)]).any():
             raise TrackingError(f"marker set {s.name!r} has no distance to label by (learn its "
-                                "segments' distances first: MarkerSet.from_trajectories(..., template=))")
+                                "segments' distances first: learn_marker_set(..., template=))")
     measured = points[~points["filled"].to_numpy(bool)] if "filled" in points.columns else points
     tr = trajectories(measured, by="track")
     n_tracks = len(tr.tracks)

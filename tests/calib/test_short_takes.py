@@ -124,3 +124,27 @@ def test_k3_that_runs_away_when_freed_is_held(monkeypatch):
     rig, rep = calibrate_wand(obs, off, guesses(truth), dataclasses.replace(FAST, k3="auto"))
     assert any(n.startswith("k3 held at its initial value: freeing it diverged") for n in rep.notes)
     assert all(abs(c.dist[4]) < 1e-9 for c in rig) and len(rig) == 8
+
+
+class _Report:
+    """The fields of a CalibrationReport that the determination check reads."""
+
+    def __init__(self, sigma):
+        self.centre_sigma_mm, self.conditioning, self.warnings = sigma, 0.05, []
+
+    def warn(self, text):
+        self.warnings.append(text)
+
+
+def test_poorly_determined_centres_are_refused_or_warned_with_their_numbers():
+    from calib.calibrate import CalibrationError, CalibrationOptions, _check_determined
+
+    opt = CalibrationOptions()
+    ok = _Report({"cam0": 0.9, "cam1": 1.4})
+    _check_determined(ok, opt)
+    assert ok.warnings == []
+    loose = _Report({"cam0": 0.9, "cam1": 6.2})
+    _check_determined(loose, opt)
+    assert len(loose.warnings) == 1 and "cam1 6.2 mm" in loose.warnings[0]
+    with pytest.raises(CalibrationError, match=r"cam3 73\.4 mm.*max_centre_sigma_mm 10"):
+        _check_determined(_Report({"cam0": 27.0, "cam3": 73.4}), opt)

@@ -9,6 +9,7 @@ from mocap.trajectories import Trajectories
 from triangulate.marker_set_files import (
     MarkerSetFileError,
     learn_marker_set,
+    marker_set_from_take,
     read_marker_set,
     write_marker_set,
 )
@@ -66,7 +67,7 @@ def test_a_set_without_segments_is_written_as_one_segment(tmp_path):
 
 def test_the_set_learned_from_the_qualisys_take_keeps_its_rigid_pairs(tmp_path):
     truth = read_c3d(QUALISYS)
-    ms = MarkerSet.from_static_trial(QUALISYS, "walk")
+    ms = marker_set_from_take(QUALISYS, "walk")
     assert "R_SCAP" not in ms.labels  # every sample of it is filled: not measured
     assert len(ms.labels) == 54 and ms.name == "walk"
     # Rigid pairs: their distance's standard deviation over the take is under 3 mm.
@@ -118,7 +119,7 @@ def test_missing_files_and_unusable_takes_are_refused(tmp_path):
     with pytest.raises(FileNotFoundError, match="marker-set file"):
         read_marker_set(tmp_path / "nope.toml")
     with pytest.raises(MarkerSetFileError, match=r"\.c3d or \.trc"):
-        MarkerSet.from_static_trial(write(tmp_path, GOOD))
+        marker_set_from_take(write(tmp_path, GOOD))
     wobbly = Trajectories(("a", "b"), np.random.default_rng(0).normal(0, 0.1, (50, 2, 3)))
     with pytest.raises(MarkerSetFileError, match="no pair of markers keeps its distance"):
         learn_marker_set(wobbly)

@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 
 from mocap.motion_files import read_c3d
+from triangulate.marker_set_files import learn_marker_set
 from triangulate.marker_sets import MarkerSet, track_points
 
 TRUTH = read_c3d("datasets/data/Qualisys.c3d")  # 340 frames, 55 labelled markers at 200 Hz
@@ -44,7 +45,7 @@ def label_scores(tracked: pd.DataFrame, ms: MarkerSet) -> tuple[float, int]:
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_walk_is_labelled_from_its_own_marker_set(seed):
-    ms = MarkerSet.from_trajectories(TRUTH, "walk")
+    ms = learn_marker_set(TRUTH, "walk")
     points = scrambled_points(seed)
     start = time.process_time()
     tracked = track_points(points, TRUTH.rate_hz, marker_sets=[ms])
@@ -59,7 +60,7 @@ def test_the_walk_is_labelled_from_its_own_marker_set(seed):
 
 
 def test_labels_learned_from_the_first_100_frames_hold_for_the_take():
-    ms = MarkerSet.from_trajectories(TRUTH, "walk", frames=slice(0, 100))
+    ms = learn_marker_set(TRUTH, "walk", frames=slice(0, 100))
     tracked = track_points(scrambled_points(2), TRUTH.rate_hz, marker_sets=[ms])
     labelled, wrong = label_scores(tracked, ms)
     assert wrong == 0
@@ -67,7 +68,7 @@ def test_labels_learned_from_the_first_100_frames_hold_for_the_take():
 
 
 def test_too_short_a_window_labels_less_but_never_wrongly():
-    ms = MarkerSet.from_trajectories(TRUTH, "walk", frames=slice(0, 50))  # many pairs look rigid
+    ms = learn_marker_set(TRUTH, "walk", frames=slice(0, 50))  # many pairs look rigid
     tracked = track_points(scrambled_points(3), TRUTH.rate_hz, marker_sets=[ms])
     _, wrong = label_scores(tracked, ms)
     assert wrong == 0
