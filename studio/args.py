@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["add_common", "floats", "frame_range", "positive_float", "positive_int", "xy_points"]
+__all__ = ["add_common", "add_scheduler", "floats", "frame_range", "positive_float", "positive_int",
+           "scheduler_address", "xy_points"]
 
 
 def positive_int(text: str) -> int:
@@ -33,6 +34,16 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return v
+
+
+def scheduler_address(text: str) -> str:
+    """A Dask scheduler: ``tcp://HOST:PORT`` or ``local:N`` (:func:`studio.executors.check_scheduler`)."""
+    from studio.executors import SchedulerError, check_scheduler
+
+    try:
+        return check_scheduler(text)
+    except SchedulerError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def frame_range(text: str) -> range:
@@ -74,3 +85,11 @@ def add_common(p: argparse.ArgumentParser, *, config: bool = True, workers: bool
         p.add_argument("--workers", type=positive_int, default=None, metavar="N",
                        help="processes for rendering and detection (default: one per core)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def add_scheduler(p: argparse.ArgumentParser, what: str = "the detection's chunks of frames") -> None:
+    """``--scheduler ADDRESS|local:N``: run ``what`` as tasks of a Dask cluster."""
+    p.add_argument("--scheduler", type=scheduler_address, default=None, metavar="ADDRESS",
+                   help=f"run {what} as tasks of a Dask cluster: tcp://HOST:PORT (its workers see the same "
+                   "files at the same paths), or local:N for N worker processes here (needs the cluster "
+                   "extra)")

@@ -20,6 +20,7 @@ import traceback
 
 from mocap import MocapError, __version__
 from studio import (
+    cmd_batch,
     cmd_calibrate,
     cmd_config,
     cmd_convert,
@@ -36,8 +37,8 @@ __all__ = ["EXIT_BAD_INPUT", "build_parser", "main"]
 
 EXIT_BAD_INPUT = 2
 
-_COMMANDS = (cmd_demo, cmd_simulate, cmd_detect, cmd_calibrate, cmd_triangulate, cmd_run, cmd_report,
-             cmd_config, cmd_view, cmd_convert)
+_COMMANDS = (cmd_demo, cmd_simulate, cmd_detect, cmd_calibrate, cmd_triangulate, cmd_run, cmd_batch,
+             cmd_report, cmd_config, cmd_view, cmd_convert)
 
 
 class _Parser(argparse.ArgumentParser):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from studio.args import add_common
+from studio.args import add_common, add_scheduler
 
 __all__ = ["cmd_detect", "register", "threshold_value"]
 
@@ -28,8 +28,14 @@ def cmd_detect(args: argparse.Namespace) -> int:
     config = with_overrides(load_config(args.config),
                             detect={"estimator": args.estimator, "threshold": args.threshold})
     t0 = time.perf_counter()
-    det, take, out = run_detect(args.take, args.out, config, workers=args.workers,
-                                progress=False if args.quiet else None)
+    progress = False if args.quiet else None
+    if args.scheduler is not None:
+        from studio.distributed import run_detect_on_scheduler
+
+        det, take, out = run_detect_on_scheduler(args.take, args.out, config, args.scheduler,
+                                                 progress=progress)
+    else:
+        det, take, out = run_detect(args.take, args.out, config, workers=args.workers, progress=progress)
     dt = time.perf_counter() - t0
     n_img = len(take) * len(take.cameras)
     print(f"wrote {out}: {len(det)} detections in {n_img} images ({len(take.cameras)} cameras, "
@@ -56,4 +62,5 @@ def register(sub) -> None:
     t.add_argument("--threshold", default=None, type=threshold_value,
                    help="noise, iterative, otsu, or a fixed value in DN (default: the config's, noise)")
     add_common(t)
+    add_scheduler(t)
     t.set_defaults(func=cmd_detect)

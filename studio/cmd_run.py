@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-from studio.args import add_common
+from studio.args import add_common, add_scheduler
 
 __all__ = ["cmd_run", "register"]
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run :func:`studio.runs.run_take`; print what was written. Returns the exit status."""
+    from mocap.files import write_table
     from studio.config import load_config
     from studio.runs import run_take
     from studio.tables import track_statistics
@@ -26,11 +28,25 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     out = Path(args.out_dir) if args.out_dir else Path("out") / Path(args.take).name
-    run = run_take(args.take, out, config, calibration=args.calibration,
-                   calibration_take=args.calibration_take, detections=args.detections,
-                   calibration_detections=args.calibration_detections, workers=args.workers,
-                   marker_sets=args.label or (), marker_set_files=args.marker_set or (),
-                   progress=False if args.quiet else None, say=say)
+    with tempfile.TemporaryDirectory(prefix="mocap-run-") as scratch:
+        detections = args.detections
+        if args.scheduler is not None:  # the take's detection on the cluster, the other stages here
+            from mocap.errors import MocapError
+            from studio.distributed import detect_on_scheduler
+            from studio.inputs import open_input
+
+            if detections is not None:
+                raise MocapError("--scheduler detects the take: not with --detections (nothing to detect)")
+            take = open_input(args.take)
+            say(f"detecting {len(take)} frames x {len(take.cameras)} cameras on {args.scheduler}")
+            det = detect_on_scheduler(take, config, args.scheduler,
+                                      progress=False if args.quiet else None)[config.detect.estimator]
+            detections = write_table(Path(scratch) / "detections.parquet", det)
+        run = run_take(args.take, out, config, calibration=args.calibration,
+                       calibration_take=args.calibration_take, detections=detections,
+                       calibration_detections=args.calibration_detections, workers=args.workers,
+                       marker_sets=args.label or (), marker_set_files=args.marker_set or (),
+                       progress=False if args.quiet else None, say=say)
     pts = run.measured
     t = track_statistics(run.points)
     print(f"{len(run.take.frames)} frames, {len(run.rig)} cameras: "
@@ -71,4 +87,5 @@ def register(sub) -> None:
                    help="label tracks with a marker-set file (TOML; repeat for several): the C3D carries "
                    "its names")
     add_common(p)
+    add_scheduler(p, "the take's detection (chunks of frames; the other stages run here)")
     p.set_defaults(func=cmd_run)

@@ -10,8 +10,10 @@ run config's (``--config``); the options below override its keys.
 from __future__ import annotations
 
 import argparse
+import tempfile
+from pathlib import Path
 
-from studio.args import add_common, positive_float, positive_int
+from studio.args import add_common, add_scheduler, positive_float, positive_int
 
 __all__ = ["cmd_triangulate", "register"]
 
@@ -36,11 +38,21 @@ def cmd_triangulate(args: argparse.Namespace) -> int:
                      "min_support": max(3, args.min_views) if args.min_views else None,
                      "correct_eccentricity": True if diameter is not None else None},
         tracking={"max_gap": args.max_gap})
-    run = run_triangulate(args.take, args.out, config, calibration=args.calibration, c3d=args.c3d,
-                          trc=args.trc, trc_axes=args.trc_axes, detections_out=args.detections,
-                          observations_out=args.observations, marker_sets=args.label or (),
-                          marker_set_files=args.marker_set or (),
-                          taped=args.taped, workers=args.workers, progress=False if args.quiet else None)
+    with tempfile.TemporaryDirectory(prefix="mocap-triangulate-") as scratch:
+        source, calibration = args.take, args.calibration
+        if args.scheduler is not None and Path(source).suffix.lower() != ".parquet":
+            from mocap.errors import MocapError
+            from studio.distributed import take_files_on_scheduler
+
+            if args.taped:
+                raise MocapError("--taped needs the take's images here: not with --scheduler")
+            source, calibration, config = take_files_on_scheduler(
+                source, scratch, config, args.scheduler, calibration, progress=False if args.quiet else None)
+        run = run_triangulate(source, args.out, config, calibration=calibration, c3d=args.c3d,
+                              trc=args.trc, trc_axes=args.trc_axes, detections_out=args.detections,
+                              observations_out=args.observations, marker_sets=args.label or (),
+                              marker_set_files=args.marker_set or (), taped=args.taped,
+                              workers=args.workers, progress=False if args.quiet else None)
     for path in run.files.values():
         print(f"wrote {path}")
     pts, t = run.measured, run.timer.seconds
@@ -111,4 +123,5 @@ def register(sub) -> None:
                    "--marker-radius-mm, the take or [wand]; the estimator two_hypothesis unless "
                    "--estimator says otherwise)")
     add_common(t)
+    add_scheduler(t, "the take's detection (chunks of frames; reconstruction and tracking run here)")
     t.set_defaults(func=cmd_triangulate)

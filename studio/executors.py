@@ -1,0 +1,178 @@
+"""Where a command's tasks run: local processes, or a Dask cluster.
+
+:func:`make_executor` gives a :class:`concurrent.futures.Executor` either way,
+so a stage submits its tasks (a take's chunks of frames, a session's takes)
+the same way whatever runs them:
+
+- no scheduler: a pool of local processes (``spawn``: OpenCV's threads do not
+  survive a fork);
+- ``local:N``: a ``distributed.LocalCluster`` of N worker processes (one
+  thread each) started here and closed with the executor;
+- ``tcp://HOST:PORT`` (or ``tls://``): the Dask scheduler at that address
+  (``dask-scheduler`` and ``dask-worker`` started by the lab). Its workers
+  must see the same files at the same paths (a shared folder). An address
+  that does not answer within :data:`CONNECT_TIMEOUT_S` is a
+  :class:`SchedulerError`, raised before anything is written.
+
+The Dask branches need the ``cluster`` extra (``pip install
+'mocap-suite[cluster]'``, which installs ``dask[distributed]``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from typing import Any, Callable
+
+from mocap.errors import MocapError
+
+__all__ = ["CONNECT_TIMEOUT_S", "ClusterExecutor", "SchedulerError", "check_scheduler", "executor_workers",
+           "make_executor"]
+
+log = logging.getLogger(__name__)
+
+CONNECT_TIMEOUT_S = 5.0
+"""Seconds a scheduler address has to answer before :class:`SchedulerError`."""
+
+_ADDRESS = re.compile(r"^(tcp|tls)://[^\s:/]+:\d{1,5}$")
+_LOCAL = re.compile(r"^local:(\d+)$")
+
+
+class SchedulerError(MocapError):
+    """A scheduler that cannot be used: a bad address, one that does not answer, no Dask installed."""
+
+
+def check_scheduler(text: str) -> str:
+    """``text`` if it names a scheduler (``local:N`` with N >= 1, ``tcp://HOST:PORT``, ``tls://HOST:PORT``).
+
+    Raises
+    ------
+    SchedulerError
+        For anything else (the text and the expected forms named).
+    """
+    m = _LOCAL.match(text)
+    if m is not None:
+        if int(m.group(1)) < 1:
+            raise SchedulerError(f"scheduler {text!r}: a local cluster needs at least 1 worker")
+        return text
+    if _ADDRESS.match(text) is None:
+        raise SchedulerError(f"scheduler {text!r}: expected local:N (N worker processes here) or "
+                             "tcp://HOST:PORT (a Dask scheduler's address)")
+    return text
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError:
+        raise SchedulerError("--scheduler needs Dask: pip install 'mocap-suite[cluster]' "
+                             "(or pip install 'dask[distributed]')") from None
+    return distributed
+
+
+class ClusterExecutor(Executor):
+    """A Dask client's executor that also closes the client (and the local cluster it started).
+
+    Parameters
+    ----------
+    client : distributed.Client
+    cluster : distributed.LocalCluster, optional
+        Closed with the executor.
+    """
+
+    def __init__(self, client: Any, cluster: Any = None) -> None:
+        self.client = client
+        self.cluster = cluster
+        self._executor = client.get_executor(pure=False)  # a take run twice runs twice
+
+    @property
+    def workers(self) -> int:
+        """Threads of the cluster's workers (tasks it runs at once), at least 1."""
+        info = self.client.scheduler_info()
+        return max(1, sum(int(w.get("nthreads", 1)) for w in info.get("workers", {}).values()))
+
+    def submit(self, fn: Callable, /, *args: Any, **kwargs: Any) -> Future:
+        """Run ``fn(*args, **kwargs)`` on the cluster (a ``concurrent.futures.Future``)."""
+        return self._executor.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Wait for (or cancel) the tasks, then close the client and the local cluster."""
+        try:
+            self._executor.shutdown(wait=wait and not cancel_futures)
+        finally:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+
+
+def _local_cluster(n: int) -> ClusterExecutor:
+    distributed = _distributed()
+    cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                       dashboard_address=None, silence_logs=logging.ERROR)
+    try:
+        return ClusterExecutor(distributed.Client(cluster), cluster)
+    except BaseException:
+        cluster.close()
+        raise
+
+
+def _remote(address: str) -> ClusterExecutor:
+    distributed = _distributed()
+    try:
+        client = distributed.Client(address, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError) as e:
+        raise SchedulerError(f"scheduler {address} cannot be reached ({e}); is dask-scheduler running "
+                             "there, and its port open?") from None
+    return ClusterExecutor(client)
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None) -> Executor:
+    """An executor for a command's tasks: local processes, a local Dask cluster, or a Dask scheduler.
+
+    Parameters
+    ----------
+    workers : int or None
+        Local processes when there is no scheduler (None: one per core).
+        Ignored with a scheduler (its workers are the cluster's).
+    scheduler : str or None
+        None, ``local:N`` or ``tcp://HOST:PORT`` (:func:`check_scheduler`).
+
+    Returns
+    -------
+    concurrent.futures.Executor
+        Shut it down (``with make_executor(...) as ex:``) to free the processes
+        or close the cluster.
+
+    Raises
+    ------
+    SchedulerError
+        A bad scheduler text, an address that does not answer within
+        :data:`CONNECT_TIMEOUT_S`, or Dask not installed.
+    MocapError
+        ``workers`` below 1.
+    """
+    if scheduler is None:
+        if workers is None:
+            try:
+                workers = len(os.sched_getaffinity(0))
+            except AttributeError:
+                workers = os.cpu_count() or 1
+        if workers < 1:
+            raise MocapError(f"workers must be at least 1, got {workers}")
+        import multiprocessing as mp
+
+        return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    check_scheduler(scheduler)
+    m = _LOCAL.match(scheduler)
+    if m is not None:
+        return _local_cluster(int(m.group(1)))
+    return _remote(scheduler)
+
+
+def executor_workers(executor: Executor) -> int:
+    """Tasks an executor runs at once (its processes, or its cluster's worker threads)."""
+    if isinstance(executor, ClusterExecutor):
+        return executor.workers
+    return max(1, int(getattr(executor, "_max_workers", 1)))
