@@ -21,7 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
-EXTRAS = {"demo": "test", "test": "test", "bench": "test,bench"}
+# the cluster extra (dask[distributed], ~5 MB of wheels) so that the LocalCluster tests run
+EXTRAS = {"demo": "test", "test": "test,cluster", "bench": "test,bench,cluster"}
 
 
 def run(*cmd: str | Path) -> None:
