@@ -8,9 +8,12 @@ writes ``OUT/summary.md`` and ``OUT/summary.csv``: one row a take.
 
 Restartable. A take's *input key* is the SHA-256 of
 
-- every file of the take folder: its path in the folder, its size, its
-  modification time (ns) and its content (files up to 2 MiB whole, larger
-  ones their first and last MiB: a video's header and end);
+- every file of the take folder: its path in the folder, its size and its
+  modification time (ns); and the content of every file but the images
+  (files up to 2 MiB whole, larger ones their first and last MiB: a video's
+  header and end). An image folder's frames are not read: checking a
+  finished take of a million images costs a million ``stat`` calls, not a
+  read of the take;
 - the run config (every key, defaults included), the calibration file's
   whole content, the marker sets, and the suite's version.
 
@@ -78,8 +81,12 @@ class SessionError(MocapError):
 
 # ---------------------------------------------------------------------- the inputs' key
 def _file_digest(h: "hashlib._Hash", path: Path, name: str) -> None:
+    from datasets.sources import IMAGE_EXTENSIONS
+
     st = path.stat()
     h.update(f"{name}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
+    if path.suffix.lower() in IMAGE_EXTENSIONS:
+        return
     with open(path, "rb") as f:
         if st.st_size <= 2 * _MIB:
             h.update(f.read())
@@ -90,7 +97,7 @@ def _file_digest(h: "hashlib._Hash", path: Path, name: str) -> None:
 
 
 def take_fingerprint(path: str | os.PathLike) -> str:
-    """SHA-256 (hex) of a take's files: path in the take, size, mtime (ns), content (<= 2 MiB, else ends).
+    """SHA-256 (hex) of a take's files: path, size, mtime (ns); content but for images (<= 2 MiB, else ends).
 
     ``path`` may be a folder (every file under it, hidden ones left out) or one file.
     """
