@@ -30,8 +30,8 @@ import pandas as pd
 
 from mocap.errors import MocapError
 
-__all__ = ["OutputError", "OutputSet", "TableError", "atomic_path", "read_table", "sweep_stale",
-           "write_atomic", "write_table"]
+__all__ = ["ROW_GROUP_ROWS", "OutputError", "OutputSet", "TableError", "TableWriter", "atomic_path",
+           "read_table", "sweep_stale", "write_atomic", "write_table"]
 
 log = logging.getLogger(__name__)
 
@@ -242,8 +242,19 @@ class OutputSet:
 
 
 # ---------------------------------------------------------------------- Parquet
-def write_table(path: str | os.PathLike, table: pd.DataFrame) -> Path:
+ROW_GROUP_ROWS = 262_144
+"""Rows of a Parquet row group the suite writes: a reader streams a table a group at a time."""
+
+
+def write_table(path: str | os.PathLike, table: pd.DataFrame, row_group_rows: int = ROW_GROUP_ROWS) -> Path:
     """Write a table (detections, 3D points, observations) to Parquet atomically.
+
+    Parameters
+    ----------
+    path : path-like
+    table : DataFrame
+    row_group_rows : int
+        Rows per row group (bounded, so that the table can be read in pieces).
 
     Raises
     ------
@@ -254,10 +265,76 @@ def write_table(path: str | os.PathLike, table: pd.DataFrame) -> Path:
         raise OutputError(f"table must be a pandas DataFrame, got {type(table).__name__}")
     with atomic_path(path, ".parquet") as tmp:
         try:
-            table.to_parquet(tmp, index=False)
+            table.to_parquet(tmp, index=False, row_group_size=int(row_group_rows))
         except (TypeError, ValueError) as e:  # pyarrow's errors subclass these
             raise OutputError(f"cannot store the table as Parquet: {e}") from e
     return Path(path)
+
+
+class TableWriter:
+    """A Parquet table written a piece at a time (one row group or more a piece).
+
+    The first piece fixes the columns and their types; later pieces are cast
+    to them. Write into a temporary file (:meth:`OutputSet.path`): the
+    destination appears only at the commit.
+
+    Parameters
+    ----------
+    path : path-like
+        The file to write (created at the first piece).
+    row_group_rows : int
+        Largest row group, rows.
+    """
+
+    def __init__(self, path: str | os.PathLike, row_group_rows: int = ROW_GROUP_ROWS) -> None:
+        self.path = Path(path)
+        self.row_group_rows = int(row_group_rows)
+        self.rows = 0
+        self._writer = None
+        self._schema = None
+
+    def write(self, table: pd.DataFrame) -> None:
+        """Append the rows of ``table`` (the first piece's columns).
+
+        Raises
+        ------
+        OutputError
+            A piece pyarrow cannot store, or whose columns differ from the first's.
+        """
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        try:
+            t = pa.Table.from_pandas(table, preserve_index=False)
+            if self._writer is None:
+                self._schema = t.schema
+                self._writer = pq.ParquetWriter(self.path, t.schema)
+            elif t.schema.names != self._schema.names:
+                raise OutputError(f"{self.path}: a piece with columns {t.schema.names}, not the first "
+                                  f"piece's {self._schema.names}")
+            else:
+                t = t.cast(self._schema)
+            self._writer.write_table(t, row_group_size=self.row_group_rows)
+        except (TypeError, ValueError, pa.ArrowException) as e:
+            if isinstance(e, OutputError):
+                raise
+            raise OutputError(f"cannot store the table as Parquet: {e}") from e
+        self.rows += len(table)
+
+    def close(self, empty: pd.DataFrame | None = None) -> Path:
+        """Finish the file; with no piece written, write ``empty`` (a table without rows) if given."""
+        if self._writer is None and empty is not None:
+            empty.iloc[:0].to_parquet(self.path, index=False)
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        return self.path
+
+    def __enter__(self) -> "TableWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 class TableError(MocapError):

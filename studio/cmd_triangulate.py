@@ -23,6 +23,7 @@ def cmd_triangulate(args: argparse.Namespace) -> int:
     from studio.config import load_config
     from studio.pipeline import with_overrides
     from studio.runs import run_triangulate
+    from studio.streaming import StreamRun
     from studio.tables import plural, track_statistics
 
     diameter = None if args.marker_radius_mm is None else 2 * args.marker_radius_mm / 1000.0
@@ -40,9 +41,19 @@ def cmd_triangulate(args: argparse.Namespace) -> int:
                           trc=args.trc, trc_axes=args.trc_axes, detections_out=args.detections,
                           observations_out=args.observations, marker_sets=args.label or (),
                           marker_set_files=args.marker_set or (),
-                          taped=args.taped, workers=args.workers, progress=False if args.quiet else None)
+                          taped=args.taped, workers=args.workers, progress=False if args.quiet else None,
+                          chunk_frames=_chunk_frames(args))
     for path in run.files.values():
         print(f"wrote {path}")
+    if isinstance(run, StreamRun):
+        t = run.seconds
+        print(f"{plural(run.frames, 'frame')} at {config.run.fps:g} Hz: {plural(run.blobs, 'blob')} -> "
+              f"{plural(run.measured, 'point')} ({run.measured / max(run.frames, 1):.1f} a frame) -> "
+              f"{plural(run.tracks, 'track')} ({plural(run.untracked, 'point')} left out, {run.filled} "
+              f"filled); streamed, {', '.join(f'{k} {v:.1f} s' for k, v in t.items())}")
+        if run.labels:
+            print(f"labelled: {', '.join(run.labels)}")
+        return 0
     pts, t = run.measured, run.timer.seconds
     n_frames = int(run.detections[run.estimator]["frame"].nunique())
     tracks = track_statistics(run.points)
@@ -63,6 +74,15 @@ def cmd_triangulate(args: argparse.Namespace) -> int:
         print(f"taped-sphere fit: {run.stage3d.sphere_fits} points located")
     print("times: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
     return 0
+
+
+def _chunk_frames(args: argparse.Namespace) -> int | None:
+    """Frames a chunk when the input is a detections table (streamed), else None (``--taped``: not)."""
+    from studio.streaming import CHUNK_FRAMES
+
+    if not str(args.take).lower().endswith(".parquet") or args.taped:
+        return None
+    return CHUNK_FRAMES if args.chunk_frames is None else args.chunk_frames
 
 
 def register(sub) -> None:
@@ -105,6 +125,8 @@ def register(sub) -> None:
     t.add_argument("--marker-set", action="append", default=None, metavar="FILE", dest="marker_set",
                    help="label tracks with a marker-set file (TOML: markers, rigid segments and their "
                    "distances; repeat for several; with --label too): the C3D and TRC carry its names")
+    t.add_argument("--chunk-frames", type=int, default=None, dest="chunk_frames", metavar="N",
+                   help="a detections table is streamed N frames at a time in bounded memory (default 250)")
     t.add_argument("--taped", action="store_true",
                    help="half-taped markers: locate the points with an occluded blob by fitting the sphere "
                    "with its hidden cap to all their views (needs the images; the marker radius from "

@@ -21,7 +21,7 @@ import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import pandas as pd
@@ -32,8 +32,8 @@ from mocap.files import read_table
 from studio.config import RunConfig
 
 __all__ = ["CalibrationPlan", "RunInputError", "calibration_plan", "check_detections", "check_image_sizes",
-           "initial_cameras", "load_calibration", "open_input", "read_detections", "rig_for_take",
-           "take_config"]
+           "initial_cameras", "iter_detections", "load_calibration", "open_input", "read_detections",
+           "rig_for_take", "table_frames", "take_config"]
 
 
 class RunInputError(MocapError):
@@ -176,6 +176,108 @@ def read_detections(path: str | os.PathLike, cameras: Sequence[str], frames: Seq
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
     return check_detections(read_table(path), cameras, frames, f"{what} {path}")
+
+
+def iter_detections(path: str | os.PathLike, cameras: Sequence[str], chunk_frames: int,
+                    what: str = "detections", batch_rows: int = 65_536) -> Iterator[pd.DataFrame]:
+    """A detections table (Parquet) read a batch of rows at a time, as chunks of whole frames.
+
+    The rows of a frame may straddle two batches: they are carried to the
+    next chunk. Each chunk is :func:`check_detections`-ed.
+
+    Parameters
+    ----------
+    path : path-like
+        A table sorted by frame (as ``mocap detect`` writes it).
+    cameras : sequence of str
+        The calibration's cameras.
+    chunk_frames : int
+        Frames per chunk (>= 1; the last may have fewer).
+    batch_rows : int
+        Rows read at a time.
+
+    Yields
+    ------
+    DataFrame
+        ``chunk_frames`` consecutive frames of the table, sorted by frame.
+
+    Raises
+    ------
+    FileNotFoundError
+    mocap.files.TableError
+        Not a readable Parquet file (a corrupt one, at the open or mid-file).
+    RunInputError
+        A chunk size below 1, a missing column, an unknown camera, a table
+        not sorted by frame.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from mocap.files import TableError
+    from triangulate.stream import StreamError, check_chunk_frames
+
+    try:
+        n = check_chunk_frames(chunk_frames, "--chunk-frames")
+    except StreamError as e:
+        raise RunInputError(str(e)) from None
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    try:
+        pf = pq.ParquetFile(path)
+    except (OSError, pa.ArrowException) as e:
+        raise TableError(f"{path} is not a readable Parquet table ({e})") from None
+    missing = [c for c in ("frame", "camera", "x", "y") if c not in pf.schema_arrow.names]
+    if missing:
+        raise RunInputError(f"{what} {path}: missing column(s) {missing}")
+    carry = None
+    last = None
+    any_rows = False
+
+    def batches() -> Iterator[pd.DataFrame]:
+        try:
+            for b in pf.iter_batches(batch_size=batch_rows):
+                yield b.to_pandas()
+        except (OSError, pa.ArrowException) as e:
+            raise TableError(f"{path} is not a readable Parquet table ({e})") from None
+
+    for df in batches():
+        if not len(df):
+            continue
+        f = df["frame"].to_numpy(np.int64)
+        if np.any(np.diff(f) < 0) or (last is not None and f[0] < last):
+            raise RunInputError(f"{what} {path}: rows not sorted by frame (frame {int(f[0])} after "
+                                f"{last}); streaming needs the frame order mocap detect writes (sort it)")
+        last = int(f[-1])
+        df = pd.concat([carry, df], ignore_index=True) if carry is not None else df
+        f = df["frame"].to_numpy(np.int64)
+        starts = np.flatnonzero(np.r_[True, f[1:] != f[:-1]])
+        while len(starts) > n:  # whole chunks; the last frame may go on in the next batch
+            cut = int(starts[n])
+            any_rows = True
+            yield check_detections(df.iloc[:cut], cameras, None, f"{what} {path}")
+            df, f = df.iloc[cut:].reset_index(drop=True), f[cut:]
+            starts = starts[n:] - cut
+        carry = df
+    if carry is not None and len(carry):
+        any_rows = True
+        yield check_detections(carry, cameras, None, f"{what} {path}")
+    if not any_rows:
+        raise RunInputError(f"{what} {path}: no blobs (an empty table)")
+
+
+def table_frames(path: str | os.PathLike) -> int | None:
+    """Frames a detections table spans (last - first + 1), from its row groups' statistics (None: unknown)."""
+    import pyarrow.parquet as pq
+
+    try:
+        md = pq.ParquetFile(path).metadata
+        col = md.schema.names.index("frame")
+        lo = min(md.row_group(g).column(col).statistics.min for g in range(md.num_row_groups))
+        hi = max(md.row_group(g).column(col).statistics.max for g in range(md.num_row_groups))
+    except (OSError, ValueError, AttributeError, TypeError):
+        return None
+    return int(hi) - int(lo) + 1
 
 
 def take_config(take, config: RunConfig) -> RunConfig:

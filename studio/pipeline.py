@@ -222,27 +222,28 @@ def reconstruct_stage(rig: Rig, detections: pd.DataFrame, config: RunConfig, *,
     triangulate.TriangulationInputError
         Detections that do not fit the rig; ``taped`` without images.
     """
-    from triangulate import TriangulationInputError, reconstruct
+    from triangulate import TriangulationInputError
+    from triangulate.stream import frame_chunks, reconstruct_chunks
 
     opts = config.reconstruct_options()
-    det = detections.sort_values("frame", kind="stable") if len(detections) else detections
-    frame = det["frame"].to_numpy(np.int64)
-    frames = np.unique(frame)
-    bar = Progress("reconstruct", len(frames), progress)
-    parts = []
-    for k in range(0, max(len(frames), 1), _CHUNK_FRAMES):
-        if len(frames):
-            lo = int(np.searchsorted(frame, frames[k], side="left"))
-            hi = int(np.searchsorted(frame, frames[min(k + _CHUNK_FRAMES, len(frames)) - 1], side="right"))
-        else:
-            lo = hi = 0
-        parts.append(reconstruct(rig, det.iloc[lo:hi], opts))
-        bar.update(min(k + _CHUNK_FRAMES, len(frames)))
+    n_frames = int(detections["frame"].nunique()) if len(detections) else 0
+    bar = Progress("reconstruct", n_frames, progress)
+    parts, done = [], 0
+    # The noise measured once on the take's first frames, every chunk judged in it: the points do
+    # not depend on the chunk size (the streaming run's are the same).
+    for part in reconstruct_chunks(rig, frame_chunks(detections, _CHUNK_FRAMES), opts):
+        parts.append(part)
+        done += len(part.frames)
+        bar.update(done)
     bar.close()
+    if not parts:
+        from triangulate import reconstruct
+
+        parts = [reconstruct(rig, detections, opts)]
     rec = parts[0] if len(parts) == 1 else Reconstruction(
         pd.concat([p.points for p in parts], ignore_index=True),
         pd.concat([p.observations for p in parts], ignore_index=True),
-        np.concatenate([p.frames for p in parts]), sum(p.unused_blobs for p in parts))
+        np.concatenate([p.frames for p in parts]), sum(p.unused_blobs for p in parts), parts[0].noise)
     if not taped:
         return Stage3D(rec, rec.points)
     if images is None:

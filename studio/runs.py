@@ -37,6 +37,7 @@ from studio.pipeline import (
     rig_errors,
     track_stage,
 )
+from studio.streaming import StreamRun
 
 __all__ = ["MARKER_SETS", "calibrate_from_take", "marker_set", "read_marker_set_files", "run_calibrate",
            "run_detect", "run_take", "run_triangulate"]
@@ -192,8 +193,8 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
                     detections_out: str | os.PathLike | None = None,
                     observations_out: str | os.PathLike | None = None,
                     marker_sets: Sequence[str] = (), marker_set_files: Sequence[str | os.PathLike] = (),
-                    taped: bool = False, workers: int | None = None,
-                    progress: bool | None = None) -> TakeRun:
+                    taped: bool = False, workers: int | None = None, chunk_frames: int | None = None,
+                    progress: bool | None = None) -> TakeRun | StreamRun:
     """Detect (or read), reconstruct, track and write one take's points.
 
     Parameters
@@ -219,6 +220,11 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
         too; the C3D and TRC then carry their markers' names.
     taped : bool
         Locate half-taped markers by the taped-sphere fit (needs the images).
+    chunk_frames : int, optional
+        With a detections table: stream it, this many frames at a time, in
+        bounded memory (:func:`studio.streaming.stream_points`; the same
+        files as the whole-table run), and return a :class:`StreamRun`
+        (counts, not tables).
 
     Raises
     ------
@@ -238,6 +244,11 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
         if calibration is None:
             raise inputs.RunInputError(f"{source} is a detections table: pass --calibration")
         rig = inputs.load_calibration(calibration)
+        if chunk_frames is not None:
+            names = {"points": out, "c3d": c3d, "trc": trc, "detections": detections_out,
+                     "observations": observations_out}
+            return _stream_triangulate(source, rig, config, calibration, chunk_frames, sets, workers,
+                                       progress, names, trc_axes)
         det = inputs.read_detections(source, rig.names, None)
         cams = [c for c in rig.names if c in set(det["camera"].astype(str))]
         rig = inputs.rig_for_take(rig, cams, f"calibration {calibration}", source)
@@ -287,6 +298,34 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
                    calibration_source=str(calibration or "the take's rig.toml"), calibration=None,
                    estimator=config.detect.estimator, detections={config.detect.estimator: det},
                    stage3d=s3, points=tracked, fps=config.run.fps, timer=timer, files=o.files)
+
+
+def _stream_triangulate(source: Path, rig, config: RunConfig, calibration, chunk_frames: int, sets,
+                        workers: int | None, progress: bool | None, names: dict, trc_axes: str) -> StreamRun:
+    """:func:`run_triangulate` of a detections table in chunks of frames (bounded memory)."""
+    from studio.streaming import stream_points
+
+    chunks = inputs.iter_detections(source, rig.names, chunk_frames)
+    first = next(chunks)  # the checks of the first chunk (and the chunk size) before any file
+    cams = [c for c in rig.names if c in set(first["camera"].astype(str))]
+    rig = inputs.rig_for_take(rig, cams, f"calibration {calibration}", source)
+    if not config.run.fps:
+        raise inputs.RunInputError(f"the frame rate of {source} is unknown: pass --fps")
+    check_for_rig(config, len(rig))
+
+    def all_chunks():
+        yield first
+        yield from chunks
+
+    with Outputs({k: v for k, v in names.items() if v is not None}) as o:
+        run = stream_points(rig, all_chunks(), config, o, marker_sets=sets, workers=workers,
+                            n_frames=inputs.table_frames(source),
+                            write_detections=names["detections"] is not None,
+                            write_observations=names["observations"] is not None,
+                            c3d=names["c3d"] is not None, trc=names["trc"] is not None, trc_axes=trc_axes,
+                            progress=progress)
+    run.files = o.files
+    return run
 
 
 # ---------------------------------------------------------------------- run

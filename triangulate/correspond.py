@@ -82,6 +82,10 @@ class ReconstructOptions:
                              "measured from the take's residuals)", ge=0.0)
     measure_noise: bool = option(True, "measure the detections' sigma_px against the residuals' scatter "
                                  "and judge the views in the measured noise")
+    noise_scale: tuple[float, ...] | None = option(None, "the 2D noise scale of each rig camera (a "
+                                                   "NoiseEstimate's scale, measured on a sample of the "
+                                                   "take) used instead of measuring it per call",
+                                                   config=False)
     sigma_floor_px: float = option(0.02, "added in quadrature to the detections' own sigma_px (model "
                                    "and calibration errors), pixels", ge=0.0)
     weight_by_sigma: bool = option(True, "weight the views by the detections' sigma_px column")
@@ -111,6 +115,8 @@ class ReconstructOptions:
             raise OptionError("min_support", f"must be at least min_views ({self.min_views}), "
                               f"got {self.min_support}")
         _check_box(self.box_min_m, self.box_max_m)
+        if self.noise_scale is not None and not all(np.isfinite(v) and v > 0 for v in self.noise_scale):
+            raise OptionError("noise_scale", f"must be positive finite numbers, got {self.noise_scale}")
 
 
 def _check_box(lo, hi) -> None:
@@ -403,6 +409,9 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         opts = replace(opts, **overrides)
     if opts.min_views > len(rig):
         raise TriangulationInputError(f"min_views is {opts.min_views} but the rig has {len(rig)} cameras")
+    if opts.noise_scale is not None and len(opts.noise_scale) != len(rig):
+        raise TriangulationInputError(f"noise_scale has {len(opts.noise_scale)} values but the rig has "
+                                      f"{len(rig)} cameras")
     cam, col = _check_detections(rig, detections)
     ids = blob_ids(detections)
     cams = rig_arrays(rig)
@@ -483,7 +492,7 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
         reported = np.where(blob_rows >= 0, reported, 1.0)
     first = first_pass(rig, cams, chosen, np.where(use_alt[..., None], q2, q1), reported,
                        threshold_px=opts.robust_px or opts.tol_px, sigma_px=opts.sigma_px,
-                       measure=opts.measure_noise, refine=opts.refine)
+                       measure=opts.measure_noise, refine=opts.refine, scale=opts.noise_scale)
     tri, sig, noise = first.tri, first.sigma, first.estimate
     if opts.marker_radius_m is not None:
         from triangulate.eccentricity import correct_eccentricity

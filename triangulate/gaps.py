@@ -55,7 +55,8 @@ def _fill_error(t_ok: np.ndarray, xyz_ok: np.ndarray, i0: int, a: int, b: int, c
     return 0.5 * float(np.max(np.linalg.norm(lines[0] - lines[1], axis=1)))
 
 
-def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None) -> pd.DataFrame:
+def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None, *, origin: int | None = None,
+              measured_counts: np.ndarray | None = None) -> pd.DataFrame:
     """Interpolate each track across its gaps of at most ``config.max_gap`` frames.
 
     Parameters
@@ -65,6 +66,15 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None) -> pd.D
         ``z`` (m), any other columns.
     config : TrackerConfig
         ``max_gap``, ``fill`` (spline or linear) and ``fill_context``.
+    origin : int, optional
+        The first tracked frame of the whole take, when ``points`` is a window
+        of it (:mod:`triangulate.stream`): the fits then use the same frame
+        offsets, so a window gives the whole take's values to the bit. Default
+        the table's first tracked frame.
+    measured_counts : (n_tracks,) int, optional
+        Measured points of each track (by track number) in the whole take,
+        when ``points`` is a window of it (a track of fewer than 4 is filled
+        by straight lines). Default: counted in ``points``.
 
     Returns
     -------
@@ -93,6 +103,7 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None) -> pd.D
     new_rows = []
     refused = 0
     ctx = config.fill_context
+    shift = int(tr.frames[0]) - int(origin) if origin is not None and len(tr.frames) else 0
     for c, members in enumerate(tr.tracks):
         valid = np.isfinite(tr.positions[:, c, 0])
         starts, stops = _gaps(valid)
@@ -100,7 +111,10 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None) -> pd.D
         if not short.any():
             continue
         t_ok = np.flatnonzero(valid)
+        n_measured = len(t_ok) if measured_counts is None else int(measured_counts[members[0]])
         xyz_ok = tr.positions[t_ok, c]
+        if shift:
+            t_ok, starts, stops = t_ok + shift, starts + shift, stops + shift
         for a, b in zip(starts[short], stops[short]):
             i0 = np.searchsorted(t_ok, a)  # first measured frame after the gap
             err = _fill_error(t_ok, xyz_ok, i0, a, b, ctx)
@@ -108,12 +122,12 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None) -> pd.D
                 refused += 1
                 continue
             t_new = np.arange(a, b)
-            if config.fill == "linear" or len(t_ok) < 4:
+            if config.fill == "linear" or n_measured < 4:
                 xyz = np.column_stack([np.interp(t_new, t_ok, xyz_ok[:, i]) for i in range(3)])
             else:
                 sel = slice(max(i0 - ctx, 0), min(i0 + ctx, len(t_ok)))
                 xyz = CubicSpline(t_ok[sel], xyz_ok[sel], axis=0)(t_new)
-            new_rows.append((tr.frames[t_new], np.full(len(t_new), members[0]), xyz))
+            new_rows.append((tr.frames[t_new - shift], np.full(len(t_new), members[0]), xyz))
     if new_rows:
         fr, trk, xyz = (np.concatenate(v) for v in zip(*new_rows))
         add = pd.DataFrame({"frame": fr, "track": trk, "x": xyz[:, 0], "y": xyz[:, 1],

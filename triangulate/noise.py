@@ -60,7 +60,8 @@ class NoiseEstimate:
         estimate was used for it).
     source : str
         ``"measured"`` (from the residuals), ``"fixed"`` (``sigma_px`` given:
-        nothing measured) or ``"fallback"`` (too few residuals in the take:
+        nothing measured), ``"given"`` (a scale measured before) or
+        ``"fallback"`` (too few residuals in the take:
         the fallback sigma was used).
     """
 
@@ -231,7 +232,8 @@ class FirstPass:
 
 
 def first_pass(rig, cams, obs: np.ndarray, normalized: np.ndarray, reported: np.ndarray | None,
-               *, threshold_px: float, sigma_px: float, measure: bool, refine: bool) -> FirstPass:
+               *, threshold_px: float, sigma_px: float, measure: bool, refine: bool,
+               scale: tuple[float, ...] | np.ndarray | None = None) -> FirstPass:
     """Triangulate once with a loose threshold and measure the views' noise from the residuals.
 
     Parameters
@@ -252,6 +254,10 @@ def first_pass(rig, cams, obs: np.ndarray, normalized: np.ndarray, reported: np.
         (without, when ``sigma_px`` is 0).
     refine : bool
         Gauss-Newton refinement.
+    scale : (n_cams,) float, optional
+        The noise scale of each camera measured before (on a sample of the
+        take, so that every chunk of a take is judged alike): used instead of
+        measuring it here (``source`` ``"given"``).
 
     Returns
     -------
@@ -266,7 +272,12 @@ def first_pass(rig, cams, obs: np.ndarray, normalized: np.ndarray, reported: np.
         relative = np.ones(obs.shape[:2])
     tri = triangulate_full(rig, obs, refine=refine, robust=True, threshold_px=threshold_px,
                            sigma_px=relative, _cams=cams, _normalized=normalized, _covariance=False)
-    if reported is None and sigma_px > 0 or not measure and reported is not None:
+    if scale is not None:
+        scale = np.asarray(scale, dtype=np.float64)
+        if scale.shape != (n_cams,):
+            raise ValueError(f"scale must have one value per camera ({n_cams}), got {scale.shape}")
+        est = NoiseEstimate(scale, np.zeros(n_cams, np.int64), "given")
+    elif reported is None and sigma_px > 0 or not measure and reported is not None:
         est = NoiseEstimate(np.ones(n_cams), np.zeros(n_cams, np.int64), "fixed")
     elif reported is None and not measure:
         est = NoiseEstimate(np.full(n_cams, FALLBACK_SIGMA_PX), np.zeros(n_cams, np.int64), "fixed")

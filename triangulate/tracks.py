@@ -58,6 +58,7 @@ from mocap.options import option, validate
 from mocap.trajectories import MarkerDataError, Trajectories, check_points_table, check_rate
 
 __all__ = [
+    "TrackLinker",
     "TrackerConfig",
     "TrackingError",
     "link_tracks",
@@ -342,6 +343,143 @@ def _with_neighbours(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.
     return np.r_[ti, m[t2]], np.r_[pi, free[p2]]
 
 
+class TrackLinker:
+    """The linking of :func:`link_tracks` fed frame blocks in order, its state carried between calls.
+
+    Feeding a take's points in consecutive blocks of whole frames gives the
+    same raw track of every point as one call on the whole take (the state,
+    the tracks that may still take a point, is kept between calls).
+
+    Parameters
+    ----------
+    rate_hz : float
+        Frame rate, Hz.
+    config : TrackerConfig
+
+    Raises
+    ------
+    TrackingError
+        ``rate_hz`` not positive.
+    """
+
+    def __init__(self, rate_hz: float, config: TrackerConfig = TrackerConfig()) -> None:
+        self.dt = 1.0 / _rate(rate_hz)
+        self.config = config
+        self.state = _Tracks()
+        self.alive = np.zeros(0, dtype=np.int64)  # tracks that may still take a point
+        self.last_frame: int | None = None
+
+    @property
+    def counts(self) -> np.ndarray:
+        """(n_tracks,) int64: measured points of each raw track so far."""
+        return self.state.count[:self.state.n]
+
+    @property
+    def last_seen(self) -> np.ndarray:
+        """(n_tracks,) int64: the last frame each raw track took a point."""
+        return self.state.last[:self.state.n]
+
+    def link(self, frames: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """Raw track of each point of a block of frames (numbered by start, from 0 for the take).
+
+        Parameters
+        ----------
+        frames : (N,) int64
+            Frame of each point, sorted, all after the frames fed before.
+        xyz : (N, 3) float64, m
+
+        Returns
+        -------
+        (N,) int64
+            Each point's raw track (every point gets one; :meth:`renumbering`
+            drops the short ones).
+
+        Raises
+        ------
+        TrackingError
+            Frames not sorted, or not after the last block's.
+        """
+        frames = np.asarray(frames, dtype=np.int64)
+        track = np.full(len(frames), -1, dtype=np.int64)
+        if not len(frames):
+            return track
+        if np.any(np.diff(frames) < 0) or (self.last_frame is not None and frames[0] <= self.last_frame):
+            raise TrackingError(f"frame blocks must come in frame order: block from frame {int(frames[0])} "
+                                f"after frame {self.last_frame}")
+        self.last_frame = int(frames[-1])
+        state, cfg, dt, alive = self.state, self.config, self.dt, self.alive
+        starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]])
+        stops = np.r_[starts[1:], len(frames)]
+        frac = cfg.spacing_fraction
+        confirm = max(cfg.min_length, 2)
+        frac2 = frac * frac
+        xyz = np.asarray(xyz, dtype=np.float64)
+        for a, b in zip(starts, stops):
+            f = int(frames[a])
+            p = xyz[a:b]
+            k = f - state.last[alive]  # frames since each track was last seen
+            alive = alive[np.where(state.count[alive] >= confirm, k <= cfg.max_missed + 1, k <= 2)]
+            k = f - state.last[alive]
+            t_n = len(alive)
+            pred, gate = _gates(state, alive, k, dt, cfg)
+            d2 = _sq_distances(np.concatenate([pred, p]))  # predictions and points together
+            cap2 = frac2 * d2[t_n:, t_n:].min(axis=1)  # half the distance to the nearest other point
+            gate2 = gate * gate
+            taken = np.zeros(len(p), dtype=bool)
+            live = k == 1
+            lost = np.flatnonzero(~live)
+            # Live tracks first, their gates capped by the other live tracks only: a lost
+            # track never takes a point a live one can have, nor narrows a live one's gate.
+            sel = np.flatnonzero(live) if len(lost) else np.arange(t_n)
+            missed = np.zeros(len(sel), dtype=bool)
+            if len(sel):
+                dd = d2[np.ix_(sel, sel)] if len(lost) else d2[:t_n, :t_n]
+                g2 = np.minimum(gate2[sel], frac2 * dd.min(axis=1))
+                ti, pi = _assign(d2[sel, t_n:], g2, cap2)
+                missed[:] = True
+                missed[ti] = False
+                if missed.any() and cfg.neighbours and len(ti):
+                    ti, pi = _with_neighbours(state, alive, sel, ti, pi, missed, pred, gate, p, cap2, taken,
+                                              k, dt, cfg, d2)
+                    missed[:] = True
+                    missed[ti] = False
+                ids = alive[sel[ti]]
+                state.update(ids, p[pi], f)
+                track[a + pi] = ids
+                taken[pi] = True
+            if len(lost):
+                usable = ~taken
+                if missed.any():  # a point in the gate of a live track left out: no lost track's
+                    m = sel[missed]
+                    usable &= ~(d2[m, t_n:] <= gate2[m, None]).any(axis=0)
+                free = np.flatnonzero(usable)
+                if len(free):
+                    g2 = np.minimum(gate2[lost], frac2 * d2[lost, :t_n].min(axis=1))
+                    ti, pi = _assign(d2[np.ix_(lost, t_n + free)], g2, cap2[free])
+                    ids = alive[lost[ti]]
+                    state.update(ids, p[free[pi]], f)
+                    track[a + free[pi]] = ids
+                    taken[free[pi]] = True
+            free = np.flatnonzero(~taken)
+            if len(free):
+                new = state.start(p[free], f)
+                track[a + free] = new
+                alive = np.concatenate([alive, new])
+        self.alive = alive
+        return track
+
+    def renumbering(self) -> np.ndarray:
+        """(n_tracks,) int64: each raw track's final number (-1: shorter than ``min_length``).
+
+        The kept tracks numbered 0, 1, ... in order of first appearance (raw
+        tracks start in that order), as :func:`link_tracks` numbers them.
+        """
+        keep = self.counts >= max(self.config.min_length, 1)
+        renum = np.full(len(keep), -1, dtype=np.int64)
+        renum[keep] = np.arange(int(keep.sum()))
+        return renum
+
+
 def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = TrackerConfig()
                 ) -> pd.DataFrame:
     """Link 3D points frame to frame into tracks.
@@ -378,81 +516,15 @@ def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = Tr
     [0, 1, 1, 0]
     """
     _check_points(points)
-    dt = 1.0 / _rate(rate_hz)
+    linker = TrackLinker(rate_hz, config)
     out = points.sort_values("frame", kind="stable").reset_index(drop=True)
     frames = out["frame"].to_numpy(np.int64)
-    xyz = out[_XYZ].to_numpy(np.float64)
-    track = np.full(len(out), -1, dtype=np.int64)
-    state = _Tracks()
-    starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]]) if len(frames) else []
-    stops = np.r_[starts[1:], len(frames)] if len(frames) else []
-    cfg = config
-    frac = cfg.spacing_fraction
-    alive = np.zeros(0, dtype=np.int64)  # tracks that may still take a point
-    confirm = max(cfg.min_length, 2)
-    frac2 = frac * frac
-    for a, b in zip(starts, stops):
-        f = int(frames[a])
-        p = xyz[a:b]
-        k = f - state.last[alive]  # frames since each track was last seen
-        alive = alive[np.where(state.count[alive] >= confirm, k <= cfg.max_missed + 1, k <= 2)]
-        k = f - state.last[alive]
-        t_n = len(alive)
-        pred, gate = _gates(state, alive, k, dt, cfg)
-        d2 = _sq_distances(np.concatenate([pred, p]))  # predictions and points together
-        cap2 = frac2 * d2[t_n:, t_n:].min(axis=1)  # half the distance to the nearest other point
-        gate2 = gate * gate
-        taken = np.zeros(len(p), dtype=bool)
-        live = k == 1
-        lost = np.flatnonzero(~live)
-        # Live tracks first, their gates capped by the other live tracks only: a lost
-        # track never takes a point a live one can have, nor narrows a live one's gate.
-        sel = np.flatnonzero(live) if len(lost) else np.arange(t_n)
-        missed = np.zeros(len(sel), dtype=bool)
-        if len(sel):
-            dd = d2[np.ix_(sel, sel)] if len(lost) else d2[:t_n, :t_n]
-            g2 = np.minimum(gate2[sel], frac2 * dd.min(axis=1))
-            ti, pi = _assign(d2[sel, t_n:], g2, cap2)
-            missed[:] = True
-            missed[ti] = False
-            if missed.any() and cfg.neighbours and len(ti):
-                ti, pi = _with_neighbours(state, alive, sel, ti, pi, missed, pred, gate, p, cap2, taken,
-                                          k, dt, cfg, d2)
-                missed[:] = True
-                missed[ti] = False
-            ids = alive[sel[ti]]
-            state.update(ids, p[pi], f)
-            track[a + pi] = ids
-            taken[pi] = True
-        if len(lost):
-            usable = ~taken
-            if missed.any():  # a point in the gate of a live track left out: no lost track's
-                m = sel[missed]
-                usable &= ~(d2[m, t_n:] <= gate2[m, None]).any(axis=0)
-            free = np.flatnonzero(usable)
-            if len(free):
-                g2 = np.minimum(gate2[lost], frac2 * d2[lost, :t_n].min(axis=1))
-                ti, pi = _assign(d2[np.ix_(lost, t_n + free)], g2, cap2[free])
-                ids = alive[lost[ti]]
-                state.update(ids, p[free[pi]], f)
-                track[a + free[pi]] = ids
-                taken[free[pi]] = True
-        free = np.flatnonzero(~taken)
-        if len(free):
-            new = state.start(p[free], f)
-            track[a + free] = new
-            alive = np.concatenate([alive, new])
-    # Drop short tracks, renumber the rest 0.. in order of first appearance.
-    keep = state.count[:state.n] >= max(cfg.min_length, 1)
-    ok = track >= 0
-    ok[ok] = keep[track[ok]]
-    _, first = np.unique(track[ok], return_index=True)
-    order = track[ok][np.sort(first)]
-    renum = np.full(state.n, -1, dtype=np.int64)
-    renum[order] = np.arange(len(order))
-    out["track"] = np.where(ok, renum[np.maximum(track, 0)], -1)
+    track = linker.link(frames, out[_XYZ].to_numpy(np.float64))
+    renum = linker.renumbering()
+    out["track"] = renum[track] if len(track) else track
+    n_kept = int((renum >= 0).sum())
     log.info("linked %d points of %d frames into %d tracks (%d points left out)", len(out),
-             len(starts), len(order), int((~ok).sum()))
+             len(np.unique(frames)), n_kept, int((out["track"].to_numpy() < 0).sum()))
     return out
 
 

@@ -1,0 +1,129 @@
+"""``mocap triangulate DETECTIONS.parquet`` streamed: throughput and peak memory against take length and workers.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_scale.py                       # 1,000 -> 100,000 frames, workers 1 and 2
+    .venv/bin/python benchmarks/bench_scale.py --quick               # 200 and 1,000 frames
+    .venv/bin/python benchmarks/bench_scale.py --frames 20000 --workers 1
+
+A take of 50 markers (a grid 0.12 m apart, swaying through the volume, each
+wobbling, 2 % of the samples hidden: gaps to fill) is projected into the 8
+cameras of :func:`datasets.rigs.default_studio`
+(:func:`datasets.projected.project_detections`: 0.05 px noise, 5 % dropout,
+3 stray blobs a camera and frame), 1,000 frames at a time, and written as a
+detections table sorted by frame in row groups. Each run is
+``python -m studio triangulate TABLE --calibration cal.toml --out points.parquet --c3d take.c3d``
+in a subprocess: its peak resident memory is the largest ``ru_maxrss`` of it
+and its workers (``resource.getrusage(RUSAGE_CHILDREN)``), its CPU time theirs
+(user + system, start-up, reading and writing included), its wall time the
+clock's. The machine's load average (1 min) is printed with every run.
+
+Prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+BLOCK = 1000
+
+
+def moving_markers(frames: np.ndarray, n_markers: int, seed: int = 0) -> np.ndarray:
+    """(len(frames), n_markers, 3) m: a swaying grid of wobbling markers, 2 % of samples hidden."""
+    rng = np.random.default_rng(seed + int(frames[0]))
+    phase = np.random.default_rng(seed).uniform(0, 2 * np.pi, (1, n_markers, 1))
+    side = int(np.ceil(np.sqrt(n_markers)))
+    g = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n_markers] * 0.12
+    base = np.column_stack([g - g.mean(axis=0), np.full(n_markers, 1.0)])
+    t = frames[:, None, None] / 100.0
+    sway = np.concatenate([0.4 * np.sin(0.7 * t), 0.3 * np.cos(0.5 * t), 0.1 * np.sin(1.3 * t)], axis=2)
+    pos = base[None] + sway + 0.01 * np.sin(3.0 * t + phase)
+    pos[rng.random(pos.shape[:2]) < 0.02] = np.nan
+    return pos
+
+
+def write_take(folder: Path, n_frames: int, n_markers: int = 50) -> tuple[Path, Path]:
+    """The detections table (row groups of <= 256k rows, sorted by frame) and the calibration."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from datasets.projected import ProjectionNoise, project_detections
+    from datasets.rigs import default_studio
+
+    rig = default_studio()
+    cal = folder / "cal.toml"
+    rig.save(cal)
+    path = folder / f"detections_{n_frames}.parquet"
+    writer = None
+    next_id = 0
+    for lo in range(0, n_frames, BLOCK):
+        frames = np.arange(lo, min(lo + BLOCK, n_frames))
+        take = project_detections(rig, moving_markers(frames, n_markers),
+                                  ProjectionNoise(seed=lo))
+        det = take.detections
+        det["frame"] = det["frame"].to_numpy(np.int64) + lo
+        det["blob_id"] = det["blob_id"].to_numpy(np.int64) + next_id
+        next_id = int(det["blob_id"].max()) + 1
+        det = det.sort_values("frame", kind="stable")
+        t = pa.Table.from_pandas(det, preserve_index=False)
+        if writer is None:
+            writer = pq.ParquetWriter(path, t.schema)
+        writer.write_table(t.cast(writer.schema), row_group_size=262_144)
+    writer.close()
+    return path, cal
+
+
+def run(table: Path, cal: Path, workers: int, chunk: int, out: Path) -> dict:
+    """One ``mocap triangulate`` in a subprocess: wall s, CPU s, peak RSS MB, its printed summary."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-m", "studio", "triangulate", str(table), "--calibration", str(cal),
+                        "--out", str(out / "points.parquet"), "--c3d", str(out / "take.c3d"), "--fps", "100",
+                        "--workers", str(workers), "--chunk-frames", str(chunk), "--quiet"],
+                       capture_output=True, text=True, env=env, cwd=out)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if p.returncode:
+        raise RuntimeError(p.stderr[-2000:])
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall": wall, "cpu": cpu, "rss_mb": after.ru_maxrss / 1024, "load": load,
+            "summary": p.stdout.strip().splitlines()[-1]}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, nargs="*", default=None)
+    ap.add_argument("--workers", type=int, nargs="*", default=[1, 2])
+    ap.add_argument("--chunk-frames", type=int, default=250, dest="chunk")
+    ap.add_argument("--markers", type=int, default=50)
+    ap.add_argument("--quick", action="store_true", help="200 and 1,000 frames")
+    a = ap.parse_args(argv)
+    sizes = a.frames or ([200, 1000] if a.quick else [1000, 10_000, 20_000, 100_000])
+    print("| frames | workers | wall s | frames/s | CPU ms/frame | peak RSS MB | load (1 min) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for n in sizes:
+            table, cal = write_take(tmp, n, a.markers)
+            for w in a.workers:
+                r = run(table, cal, w, a.chunk, tmp)
+                print(f"| {n} | {w} | {r['wall']:.1f} | {n / r['wall']:.0f} | {1e3 * r['cpu'] / n:.2f} | "
+                      f"{r['rss_mb']:.0f} | {r['load']:.2f} |", flush=True)
+                print(f"<!-- {r['summary']} -->", flush=True)
+            table.unlink()
+
+
+if __name__ == "__main__":
+    main()

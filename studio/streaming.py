@@ -1,0 +1,211 @@
+"""``mocap triangulate`` on a detections table in bounded memory: chunks of frames in, files out.
+
+:func:`stream_points` reads the detections a row batch at a time
+(:func:`studio.inputs.iter_detections`), reconstructs each chunk of frames
+(on the run's executor, :func:`studio.executors.make_executor`; the take's
+noise measured once on its first frames: :mod:`triangulate.stream`), links
+the points with the tracker's state carried (:class:`triangulate.stream.ChunkTracker`),
+and writes the points, observations and detections tables a chunk at a time
+(:class:`mocap.files.TableWriter`) into the run's temporary files; they move
+into place together at the end (:class:`studio.outputs.Outputs`), as the
+other runs' files do. The C3D and TRC are written after, by reading the points
+table just written (its ``frame``, ``track``, ``x``, ``y``, ``z``,
+``filled`` and ``label`` columns only): those hold the take's trajectories
+(frames x tracks x 3) at once.
+
+The result is the one-pass result (the points table of
+:func:`studio.pipeline.reconstruct_stage` then :func:`studio.pipeline.track_stage`)
+whatever the chunk size and the number of workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from calib import Rig
+from mocap.files import TableWriter
+from mocap.progress import Progress
+from studio.config import RunConfig
+from studio.outputs import Outputs
+
+__all__ = ["CHUNK_FRAMES", "SERIAL_BELOW_FRAMES", "StreamRun", "stream_points", "workers_for"]
+
+log = logging.getLogger(__name__)
+
+CHUNK_FRAMES = 250
+"""Frames a chunk by default (its detections, points and look-ahead are what memory holds)."""
+
+SERIAL_BELOW_FRAMES = 400
+"""Takes of fewer frames run in this process whatever the workers: below it, starting a pool
+costs more than it saves (measured on a 2-core machine: docs/scale.md)."""
+
+
+def workers_for(workers: int | None, n_frames: int | None) -> int | None:
+    """The workers to use for a take of ``n_frames`` frames (1 below :data:`SERIAL_BELOW_FRAMES`)."""
+    if n_frames is not None and n_frames < SERIAL_BELOW_FRAMES:
+        return 1
+    return workers
+
+
+@dataclass
+class StreamRun:
+    """What :func:`stream_points` did (counts, not tables).
+
+    Attributes
+    ----------
+    frames : int
+        Frames with detections.
+    blobs : int
+        Detection rows.
+    points : int
+        Rows of the points table (measured and filled).
+    measured : int
+        Points measured (not filled).
+    filled : int
+        Points filled in gaps.
+    tracks : int
+        Tracks kept.
+    untracked : int
+        Points in no track (``track = -1``).
+    labels : list of str
+        Labels given.
+    seconds : dict of str to float
+        Wall-clock seconds: ``reconstruct + track`` (both passes), ``write``
+        (C3D / TRC).
+    files : dict of str to Path
+    """
+
+    frames: int = 0
+    blobs: int = 0
+    points: int = 0
+    measured: int = 0
+    filled: int = 0
+    tracks: int = 0
+    untracked: int = 0
+    labels: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    files: dict[str, Path] = field(default_factory=dict)
+
+
+def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o: Outputs, *,
+                  marker_sets: Sequence = (), workers: int | None = 1, n_frames: int | None = None,
+                  write_detections: bool = False, write_observations: bool = False,
+                  c3d: bool = False, trc: bool = False, trc_axes: str = "z-up",
+                  progress: bool | None = None) -> StreamRun:
+    """Reconstruct, track and write a take's chunks of detections into the outputs ``o``.
+
+    Parameters
+    ----------
+    rig : Rig
+        The calibration, restricted to the take's cameras.
+    chunks : iterable of DataFrame
+        Detections, chunks of whole frames in frame order.
+    config : RunConfig
+        ``[triangulate]``, ``[tracking]``, ``[run] fps``.
+    o : Outputs
+        Names ``points`` and, as asked, ``detections``, ``observations``,
+        ``c3d``, ``trc``.
+    marker_sets : sequence of MarkerSet
+    workers : int or None
+        Reconstruction processes (:func:`studio.executors.make_executor`).
+    n_frames : int, optional
+        Frames of the take, when known (a small take runs in this process).
+    progress : bool or None
+
+    Returns
+    -------
+    StreamRun
+
+    Raises
+    ------
+    studio.inputs.RunInputError
+        No tracked point to write to C3D / TRC.
+    """
+    from studio.executors import make_executor
+    from studio.inputs import RunInputError
+    from triangulate.stream import ChunkTracker, reconstruct_chunks
+
+    run = StreamRun()
+    opts = config.reconstruct_options()
+    t0 = time.perf_counter()
+    points_path = o.path("points")
+    det_w = TableWriter(o.path("detections")) if write_detections else None
+    obs_w = TableWriter(o.path("observations")) if write_observations else None
+    bar = Progress("reconstruct + track", n_frames or 0, progress)
+
+    def counted() -> Iterable[pd.DataFrame]:
+        for chunk in chunks:
+            run.blobs += len(chunk)
+            if det_w is not None:
+                det_w.write(chunk)
+            yield chunk
+
+    import os
+
+    n_workers = workers_for(workers, n_frames)
+    n_workers = (os.cpu_count() or 1) if n_workers is None else n_workers
+    spool = points_path.parent
+    with make_executor(n_workers) as ex, \
+            ChunkTracker(config.run.fps, config.tracking, marker_sets, spool_dir=spool) as tracker:
+        empty_points = empty_obs = None
+        for rec in reconstruct_chunks(rig, counted(), opts, executor=ex, in_flight=2 * n_workers):
+            run.frames += len(rec.frames)
+            tracker.add(rec.points)
+            empty_points = rec.points.iloc[:0] if empty_points is None else empty_points
+            if obs_w is not None:
+                obs_w.write(rec.observations)
+                empty_obs = rec.observations.iloc[:0]
+            bar.update(run.frames)
+        bar.close()
+        with TableWriter(points_path) as pw:
+            labels: set[str] = set()
+            for block in tracker.results():
+                pw.write(block)
+                filled = block["filled"].to_numpy(bool)
+                run.points += len(block)
+                run.filled += int(filled.sum())
+                run.untracked += int((block["track"].to_numpy() < 0).sum())
+                if "label" in block:
+                    labels |= set(block["label"]) - {""}
+            if pw.rows == 0:
+                pw.close(empty=(empty_points if empty_points is not None else pd.DataFrame())
+                         .assign(track=np.zeros(0, np.int64), filled=np.zeros(0, bool)))
+        run.measured = run.points - run.filled
+        run.tracks = int((tracker.linker.renumbering() >= 0).sum())
+        run.labels = sorted(labels)
+    if det_w is not None:
+        det_w.close()
+    if obs_w is not None:
+        obs_w.close(empty=empty_obs)
+    run.seconds["reconstruct + track"] = time.perf_counter() - t0
+    if c3d or trc:
+        t1 = time.perf_counter()
+        import pyarrow.parquet as pq
+
+        from triangulate.tracks import trajectories
+
+        cols = ["frame", "track", "x", "y", "z", "filled"]
+        if run.labels:
+            cols.append("label")
+        pts = pq.read_table(points_path, columns=cols).to_pandas()
+        pts = pts[pts["track"].to_numpy() >= 0]
+        if not len(pts):
+            raise RunInputError("no tracked points: nothing to write to C3D or TRC (nothing was written)")
+        traj = trajectories(pts, order=[lab for s in marker_sets for lab in s.labels])
+        del pts
+        if c3d:
+            o.c3d("c3d", traj, config.run.fps)
+        if trc:
+            o.trc("trc", traj, config.run.fps, axes=trc_axes)
+        run.seconds["write"] = time.perf_counter() - t1
+    run.files = dict(o.files)
+    log.info("streamed %d frames: %d points (%d filled), %d tracks", run.frames, run.points, run.filled,
+             run.tracks)
+    return run

@@ -1,0 +1,405 @@
+"""A take in chunks of frames: reconstruction and tracking in bounded memory, the one-pass result.
+
+Reconstruction (:func:`reconstruct_chunks`) is per frame once the 2D noise is
+known, so the noise is measured once, on a fixed sample (the take's first
+:data:`NOISE_FRAMES` frames with blobs), and handed to every chunk
+(``ReconstructOptions.noise_scale``): the points do not depend on the chunk
+size nor on the number of workers. The chunks go to a
+:class:`concurrent.futures.Executor` a few at a time and come back in order.
+
+Tracking (:class:`ChunkTracker`) in two passes over a spool file (Parquet,
+one row group a chunk):
+
+1. linking, its state carried from chunk to chunk
+   (:class:`triangulate.tracks.TrackLinker`): every point gets its raw track,
+   and the points go to the spool; what is kept of the take is per track
+   (measured points, first frame);
+2. then, chunk by chunk, the raw tracks renumbered as :func:`link_tracks`
+   numbers them (the short ones -1), the gaps filled by
+   :func:`triangulate.gaps.fill_gaps` on a window reaching
+   :func:`fill_margin` frames either side of the chunk (a gap of at most
+   ``max_gap`` frames and the ``fill_context`` measured frames each side
+   lie inside it: a track is never unseen more than ``max_missed`` frames
+   between two of its points), with the take's frame origin and the
+   tracks' measured counts, so every filled value is the one-pass value to
+   the bit.
+
+Labelling with marker sets needs every track pair's distance percentiles
+over the whole take: between the passes the measured positions (frame,
+track, x, y, z: 40 bytes a point) are read back from the spool and
+:func:`triangulate.label_tracks` labels them; its label per track is then
+added to every row of the second pass. That is the one part whose memory
+grows with the take (a point's position, not its whole row).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import os
+import tempfile
+from collections import deque
+from dataclasses import replace
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+import pandas as pd
+
+from calib import Rig
+from mocap.errors import MocapError
+from triangulate.correspond import Reconstruction, ReconstructOptions, reconstruct
+from triangulate.tracks import _XYZ, TrackerConfig, TrackLinker
+
+__all__ = ["NOISE_FRAMES", "RECONSTRUCT_FRAMES", "ChunkTracker", "StreamError", "check_chunk_frames",
+           "fill_margin", "frame_chunks", "noise_scale", "reconstruct_chunks"]
+
+log = logging.getLogger(__name__)
+
+NOISE_FRAMES = 200
+"""Frames with blobs, from the take's first, on which the take's 2D noise is measured."""
+
+RECONSTRUCT_FRAMES = 50
+"""Frames of one :func:`triangulate.reconstruct` call (one task): fixed, because the batched
+solvers' last bits depend on the batch; so the points are the same to the bit in any chunks."""
+
+
+class StreamError(MocapError):
+    """A chunk size, or a chunk of frames out of order."""
+
+
+def check_chunk_frames(chunk_frames: int, what: str = "chunk_frames") -> int:
+    """``chunk_frames`` as a positive int, or a StreamError naming it."""
+    if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, (int, np.integer)) or chunk_frames < 1:
+        raise StreamError(f"{what} must be a positive number of frames, got {chunk_frames!r}")
+    return int(chunk_frames)
+
+
+def frame_chunks(detections: pd.DataFrame, chunk_frames: int) -> Iterator[pd.DataFrame]:
+    """The rows of ``chunk_frames`` frames at a time, in frame order (whole frames).
+
+    Parameters
+    ----------
+    detections : DataFrame
+        Any table with an int ``frame`` column, any row order.
+    chunk_frames : int
+        Frames (present in the table) per chunk, >= 1.
+
+    Raises
+    ------
+    StreamError
+        ``chunk_frames`` not positive.
+    """
+    n = check_chunk_frames(chunk_frames)
+    det = detections.sort_values("frame", kind="stable") if len(detections) else detections
+    frame = det["frame"].to_numpy(np.int64)
+    frames = np.unique(frame)
+    for k in range(0, len(frames), n):
+        lo = int(np.searchsorted(frame, frames[k], side="left"))
+        hi = int(np.searchsorted(frame, frames[min(k + n, len(frames)) - 1], side="right"))
+        yield det.iloc[lo:hi]
+
+
+def noise_scale(rig: Rig, sample: pd.DataFrame, options: ReconstructOptions) -> tuple[float, ...] | None:
+    """The 2D noise scale of each camera measured on a sample of a take, or None when nothing is measured.
+
+    Parameters
+    ----------
+    rig : Rig
+    sample : DataFrame
+        The detections of the take's first :data:`NOISE_FRAMES` frames.
+    options : ReconstructOptions
+
+    Returns
+    -------
+    tuple of float or None
+        ``options.noise_scale`` if set; None when the options measure nothing
+        (``measure_noise`` off, or a fixed ``sigma_px``); else the measured
+        (or fallback) scale per rig camera.
+    """
+    if options.noise_scale is not None:
+        return tuple(options.noise_scale)
+    if not options.measure_noise or (options.sigma_px > 0 and "sigma_px" not in sample.columns):
+        return None
+    rec = reconstruct(rig, sample, options)
+    if rec.noise is None or rec.noise.source == "fixed":
+        return None
+    log.info("2D noise of the take (%s, from its first %d frames): %s", rec.noise.source,
+             len(np.unique(sample["frame"].to_numpy(np.int64))),
+             ", ".join(f"{s:.3g}" for s in rec.noise.scale))
+    return tuple(float(s) for s in rec.noise.scale)
+
+
+def _reconstruct_chunk(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions) -> Reconstruction:
+    return reconstruct(rig, detections, options)
+
+
+def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: ReconstructOptions, *,
+                       executor: concurrent.futures.Executor | None = None, in_flight: int = 4
+                       ) -> Iterator[Reconstruction]:
+    """:func:`triangulate.reconstruct` of each chunk of whole frames, in order, in one noise.
+
+    Parameters
+    ----------
+    rig : Rig
+    chunks : iterable of DataFrame
+        Detections (:func:`reconstruct`'s table), chunks of whole frames in
+        frame order (a frame in one chunk only).
+    options : ReconstructOptions
+        Without ``noise_scale``, the noise is measured first on the first
+        :data:`NOISE_FRAMES` frames (:func:`noise_scale`; the chunks holding
+        them are held until then).
+    executor : concurrent.futures.Executor, optional
+        Where the chunks run (default here, one after the other).
+    in_flight : int
+        Chunks submitted ahead of the one collected (memory: that many chunks).
+
+    Yields
+    ------
+    Reconstruction
+        One per block of :data:`RECONSTRUCT_FRAMES` frames (the chunks cut
+        and joined into these blocks), in frame order.
+    """
+    it = iter(chunks)
+    held: list[pd.DataFrame] = []
+    n_frames = 0
+    for chunk in it:
+        held.append(chunk)
+        n_frames += len(np.unique(chunk["frame"].to_numpy(np.int64)))
+        if n_frames >= NOISE_FRAMES:
+            break
+    if not held:
+        return
+    sample = pd.concat(held, ignore_index=True) if len(held) > 1 else held[0]
+    frames = np.unique(sample["frame"].to_numpy(np.int64))
+    if len(frames) > NOISE_FRAMES:
+        sample = sample[sample["frame"].to_numpy(np.int64) <= frames[NOISE_FRAMES - 1]]
+    opts = replace(options, noise_scale=noise_scale(rig, sample, options))
+    del sample
+
+    def chained() -> Iterator[pd.DataFrame]:
+        while held:
+            yield held.pop(0)
+        yield from it
+
+    def blocks() -> Iterator[pd.DataFrame]:  # RECONSTRUCT_FRAMES frames each, whatever the chunks
+        buf: list[pd.DataFrame] = []
+        for chunk in chained():
+            buf.append(chunk)
+            df = pd.concat(buf, ignore_index=True) if len(buf) > 1 else chunk
+            f = df["frame"].to_numpy(np.int64)
+            starts = np.flatnonzero(np.r_[True, f[1:] != f[:-1]]) if len(f) else np.zeros(0, np.int64)
+            k = 0
+            while len(starts) - k >= RECONSTRUCT_FRAMES:
+                hi = int(starts[k + RECONSTRUCT_FRAMES]) if len(starts) - k > RECONSTRUCT_FRAMES else len(df)
+                yield df.iloc[int(starts[k]):hi]
+                k += RECONSTRUCT_FRAMES
+            buf = [df.iloc[int(starts[k]):]] if k < len(starts) else []
+        if buf and len(buf[0]):
+            yield buf[0]
+
+    if executor is None:
+        for chunk in blocks():
+            yield reconstruct(rig, chunk, opts)
+        return
+    pending: deque[concurrent.futures.Future] = deque()
+    for chunk in blocks():
+        pending.append(executor.submit(_reconstruct_chunk, rig, chunk, opts))
+        if len(pending) >= max(int(in_flight), 1):
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
+
+
+def fill_margin(config: TrackerConfig) -> int:
+    """Frames either side of a chunk its gap filling reads: a gap and its fits' context lie within."""
+    return config.max_gap + 1 + config.fill_context * (config.max_missed + 1) + 1
+
+
+class ChunkTracker:
+    """Link, fill and label a take's points fed in chunks of whole frames: :func:`track_points`' table.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Frame rate, Hz.
+    config : TrackerConfig
+    marker_sets : sequence of MarkerSet
+        Label with these (the measured positions are held between the passes).
+    spool_dir : path-like, optional
+        Folder of the spool file (default the system's temporary folder);
+        the file is removed by :meth:`close`.
+
+    Examples
+    --------
+    >>> tracker = ChunkTracker(100.0)
+    >>> for chunk in chunks:  # doctest: +SKIP
+    ...     tracker.add(chunk)
+    >>> for block in tracker.results():  # doctest: +SKIP
+    ...     write(block)
+    """
+
+    def __init__(self, rate_hz: float, config: TrackerConfig | None = None,
+                 marker_sets: Sequence = (), spool_dir: str | os.PathLike | None = None) -> None:
+        self.config = config if config is not None else TrackerConfig()
+        self.rate_hz = rate_hz
+        self.marker_sets = list(marker_sets)
+        self.linker = TrackLinker(rate_hz, self.config)
+        fd, name = tempfile.mkstemp(prefix=".mocap-spool-", suffix=".parquet", dir=spool_dir)
+        os.close(fd)
+        self.spool = Path(name)
+        self._writer = None
+        self._first = np.zeros(0, np.int64)  # first frame of each raw track
+        self._schema = None
+        self._n_known = 0  # raw tracks started before the current chunk
+        self.n_points = 0
+
+    # ------------------------------------------------------------------ pass 1
+    def add(self, points: pd.DataFrame) -> None:
+        """Link a chunk of points (whole frames, after the previous chunk's) and spool it.
+
+        Parameters
+        ----------
+        points : DataFrame
+            3D points table (``frame``, ``x``, ``y``, ``z`` m, other columns).
+
+        Raises
+        ------
+        triangulate.TrackingError
+            Frames before the previous chunk's, a missing column.
+        """
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from triangulate.tracks import _check_points
+
+        if not len(points):
+            return
+        _check_points(points)
+        out = points.sort_values("frame", kind="stable").reset_index(drop=True)
+        frames = out["frame"].to_numpy(np.int64)
+        raw = self.linker.link(frames, out[_XYZ].to_numpy(np.float64))
+        n = self.linker.state.n
+        if n > len(self._first):
+            grown = np.zeros(max(n, 2 * len(self._first)), np.int64)
+            grown[:len(self._first)] = self._first
+            self._first = grown
+        new = raw >= self._n_known
+        ids, at = np.unique(raw[new], return_index=True)
+        self._first[ids] = frames[new][at]
+        self._n_known = n
+        out["track"] = raw
+        table = pa.Table.from_pandas(out, preserve_index=False)
+        if self._writer is None:
+            self._schema = table.schema
+            self._writer = pq.ParquetWriter(self.spool, table.schema)
+        self._writer.write_table(table.cast(self._schema))
+        self.n_points += len(out)
+
+    # ------------------------------------------------------------------ pass 2
+    def _labels(self, renum: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Label and marker set of each final track (by number), from the spooled positions."""
+        import pyarrow.parquet as pq
+
+        from triangulate.marker_sets import label_tracks
+
+        if not self.marker_sets:
+            return None
+        t = pq.read_table(self.spool, columns=["frame", "track", *_XYZ]).to_pandas()
+        t["track"] = renum[t["track"].to_numpy(np.int64)]
+        n_tracks = int(renum.max(initial=-1)) + 1
+        lab = label_tracks(t, self.marker_sets)
+        label = np.full(n_tracks + 1, "", dtype=object)
+        mset = np.full(n_tracks + 1, "", dtype=object)
+        trk = lab["track"].to_numpy(np.int64)
+        ok = trk >= 0
+        label[trk[ok]] = lab["label"].to_numpy(object)[ok]
+        mset[trk[ok]] = lab["marker_set"].to_numpy(object)[ok]
+        return label, mset
+
+    def results(self) -> Iterator[pd.DataFrame]:
+        """The tracked points, chunk by chunk in frame order: :func:`triangulate.track_points`' rows.
+
+        Yields
+        ------
+        DataFrame
+            The chunk's points with ``track`` (int64, -1: too short),
+            ``filled`` (bool) and filled rows of the gaps (as
+            :func:`triangulate.gaps.fill_gaps`), then ``label`` and
+            ``marker_set`` with marker sets; sorted by frame then track. Put
+            together, the one-pass table row for row.
+        """
+        import pyarrow.parquet as pq
+
+        from triangulate.gaps import fill_gaps
+
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        if not self.n_points:
+            return
+        renum = self.linker.renumbering()
+        counts = self.linker.counts[renum >= 0]
+        kept_first = self._first[:len(renum)][renum >= 0]
+        origin = int(kept_first.min()) if len(kept_first) else None
+        labels = self._labels(renum)
+        margin = fill_margin(self.config)
+        pf = pq.ParquetFile(self.spool)
+        blocks: deque[pd.DataFrame] = deque()  # the core block, what is after it and before it
+
+        def finish(core: pd.DataFrame, before: list[pd.DataFrame], after: list[pd.DataFrame],
+                   hi: int | None) -> pd.DataFrame:
+            lo = int(core["frame"].iloc[0])
+            parts = [b[b["frame"].to_numpy(np.int64) >= lo - margin] for b in before] + [core] + \
+                [b[b["frame"].to_numpy(np.int64) < (hi if hi is not None else lo) + margin] for b in after]
+            win = pd.concat(parts, ignore_index=True) if len(parts) > 1 else core
+            if (win["track"].to_numpy() >= 0).any() and origin is not None:
+                filled = fill_gaps(win, self.config, origin=origin, measured_counts=counts)
+            else:
+                filled = win.assign(filled=False).sort_values(["frame", "track"], kind="stable")
+            f = filled["frame"].to_numpy(np.int64)
+            out = filled[(f >= lo) & ((f < hi) if hi is not None else True)].reset_index(drop=True)
+            if labels is not None:
+                trk = out["track"].to_numpy(np.int64)
+                row = np.where(trk >= 0, trk, len(labels[0]) - 1)
+                out["label"] = labels[0][row].astype(str)
+                out["marker_set"] = labels[1][row].astype(str)
+            return out
+
+        done: list[pd.DataFrame] = []  # blocks already given out, kept as context (last margin frames)
+        for g in range(pf.num_row_groups):
+            b = pf.read_row_group(g).to_pandas()
+            b["track"] = renum[b["track"].to_numpy(np.int64)]
+            blocks.append(b)
+            # give out every block whose look-ahead is loaded
+            while len(blocks) >= 2:
+                core = blocks[0]
+                hi = int(blocks[1]["frame"].iloc[0])
+                if int(blocks[-1]["frame"].iloc[-1]) < hi + margin and g < pf.num_row_groups - 1:
+                    break
+                yield finish(core, done, list(blocks)[1:], hi)
+                done.append(blocks.popleft())
+                done = _trim(done, int(core["frame"].iloc[-1]) - margin)
+        while blocks:
+            core = blocks.popleft()
+            hi = int(blocks[0]["frame"].iloc[0]) if blocks else None
+            yield finish(core, done, list(blocks), hi)
+            done = _trim(done + [core], int(core["frame"].iloc[-1]) - margin)
+
+    def close(self) -> None:
+        """Remove the spool file."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        self.spool.unlink(missing_ok=True)
+
+    def __enter__(self) -> "ChunkTracker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _trim(blocks: list[pd.DataFrame], lo: int) -> list[pd.DataFrame]:
+    """The blocks (in frame order) holding frames from ``lo`` on."""
+    return [b for b in blocks if int(b["frame"].iloc[-1]) >= lo]
