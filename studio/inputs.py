@@ -33,7 +33,7 @@ from studio.config import RunConfig
 
 __all__ = ["CalibrationPlan", "RunInputError", "calibration_plan", "check_detections", "check_image_sizes",
            "initial_cameras", "iter_detections", "load_calibration", "open_input", "read_detections",
-           "rig_for_take", "table_frames", "take_config"]
+           "rig_for_take", "table_frames", "take_config", "UnsortedTableError"]
 
 
 class RunInputError(MocapError):
@@ -178,6 +178,10 @@ def read_detections(path: str | os.PathLike, cameras: Sequence[str], frames: Seq
     return check_detections(read_table(path), cameras, frames, f"{what} {path}")
 
 
+class UnsortedTableError(RunInputError):
+    """A detections table whose rows are not in frame order (it cannot be streamed)."""
+
+
 def iter_detections(path: str | os.PathLike, cameras: Sequence[str], chunk_frames: int,
                     what: str = "detections", batch_rows: int = 65_536) -> Iterator[pd.DataFrame]:
     """A detections table (Parquet) read a batch of rows at a time, as chunks of whole frames.
@@ -208,7 +212,7 @@ def iter_detections(path: str | os.PathLike, cameras: Sequence[str], chunk_frame
         Not a readable Parquet file (a corrupt one, at the open or mid-file).
     RunInputError
         A chunk size below 1, a missing column, an unknown camera, a table
-        not sorted by frame.
+        not sorted by frame (:class:`UnsortedTableError`).
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -245,9 +249,11 @@ def iter_detections(path: str | os.PathLike, cameras: Sequence[str], chunk_frame
         if not len(df):
             continue
         f = df["frame"].to_numpy(np.int64)
-        if np.any(np.diff(f) < 0) or (last is not None and f[0] < last):
-            raise RunInputError(f"{what} {path}: rows not sorted by frame (frame {int(f[0])} after "
-                                f"{last}); streaming needs the frame order mocap detect writes (sort it)")
+        back = np.flatnonzero(np.diff(f) < 0)
+        if len(back) or (last is not None and f[0] < last):
+            at, before = (int(f[back[0] + 1]), int(f[back[0]])) if len(back) else (int(f[0]), last)
+            raise UnsortedTableError(f"{what} {path}: rows not sorted by frame (frame {at} after {before}); "
+                                     "streaming needs the frame order mocap detect writes (sort it)")
         last = int(f[-1])
         df = pd.concat([carry, df], ignore_index=True) if carry is not None else df
         f = df["frame"].to_numpy(np.int64)

@@ -247,8 +247,11 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
         if chunk_frames is not None:
             names = {"points": out, "c3d": c3d, "trc": trc, "detections": detections_out,
                      "observations": observations_out}
-            return _stream_triangulate(source, rig, config, calibration, chunk_frames, sets, workers,
-                                       progress, names, trc_axes)
+            try:
+                return _stream_triangulate(source, rig, config, calibration, chunk_frames, sets, workers,
+                                           progress, names, trc_axes)
+            except inputs.UnsortedTableError as e:  # nothing was written: read it whole instead
+                log.warning("%s; reading it whole", e)
         det = inputs.read_detections(source, rig.names, None)
         cams = [c for c in rig.names if c in set(det["camera"].astype(str))]
         rig = inputs.rig_for_take(rig, cams, f"calibration {calibration}", source)

@@ -73,7 +73,8 @@ def test_defaults_match_the_rest_of_the_suite():
     # per-camera fixes (fixed_by_camera) are set through the API, not the file
     ("bundle", "calib.bundle", "BundleOptions", {"fixed_by_camera"}, "loss_scale_px", 3.0),
     ("calibration", "calib.calibrate", "CalibrationOptions", {"bundle"}, "min_frames", 70),
-    ("triangulate", "triangulate", "ReconstructOptions", {"marker_radius_m", "box_min_m", "box_max_m"},
+    ("triangulate", "triangulate", "ReconstructOptions",
+     {"marker_radius_m", "box_min_m", "box_max_m", "noise_scale"},
      "tol_px", 1.5),
     ("tracking", "triangulate.tracks", "TrackerConfig", set(), "max_gap", 4),
     ("recording", "studio.recording", "RecordingOptions", set(), "jpeg_quality", 70),

@@ -125,6 +125,7 @@ def test_triangulate_without_tracked_points_writes_nothing(sim, tmp_path, mocap,
 def test_a_failed_run_leaves_the_previous_files_byte_identical(sim, walk_detections, tmp_path, mocap,
                                                                no_tracks, monkeypatch):
     import studio.runs
+    from triangulate.stream import ChunkTracker
 
     root, _, cal = sim
     out = tmp_path / "out"
@@ -141,6 +142,7 @@ def test_a_failed_run_leaves_the_previous_files_byte_identical(sim, walk_detecti
     assert _snapshot(out) == first and not _temporaries(out)
     with monkeypatch.context() as m:
         m.setattr(studio.runs, "track_stage", lambda *a, **k: 1 / 0)
+        m.setattr(ChunkTracker, "results", lambda *a, **k: 1 / 0)  # the streamed run's tracking
         with pytest.raises(ZeroDivisionError):
             mocap(*argv)
     assert _snapshot(out) == first and not _temporaries(out)
@@ -149,6 +151,7 @@ def test_a_failed_run_leaves_the_previous_files_byte_identical(sim, walk_detecti
             raise KeyboardInterrupt
 
         m.setattr(studio.runs, "track_stage", interrupted)
+        m.setattr(ChunkTracker, "results", interrupted)
         status, _, err = mocap(*argv)
     assert status == 130 and "nothing was written" in err
     assert _snapshot(out) == first and not _temporaries(out)

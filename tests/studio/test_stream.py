@@ -97,9 +97,11 @@ def test_a_corrupt_table_is_refused_by_name(table, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.parquet"]
 
 
-def test_an_unsorted_table_is_refused(table, tmp_path):
+def test_an_unsorted_table_is_read_whole(table, tmp_path):
     det = pd.read_parquet(table / "det.parquet").sort_values("frame", ascending=False)
     write_table(tmp_path / "rev.parquet", det, row_group_rows=500)
-    with pytest.raises(inputs.RunInputError, match="not sorted by frame"):
-        run_triangulate(tmp_path / "rev.parquet", tmp_path / "p.parquet", _config(),
-                        calibration=table / "cal.toml", chunk_frames=10)
+    with pytest.raises(inputs.UnsortedTableError, match="frame 118 after 119"):
+        list(inputs.iter_detections(tmp_path / "rev.parquet", default_studio().names, 10))
+    got = run_triangulate(tmp_path / "rev.parquet", tmp_path / "p.parquet", _config(),
+                          calibration=table / "cal.toml", chunk_frames=10)
+    assert not isinstance(got, StreamRun) and len(got.points)
