@@ -4,8 +4,9 @@
 so a stage submits its tasks (a take's chunks of frames, a session's takes)
 the same way whatever runs them:
 
-- no scheduler: a pool of local processes (``spawn``: OpenCV's threads do not
-  survive a fork);
+- no scheduler: one worker runs every task at once in this process
+  (:class:`SerialExecutor`, nothing pickled); more, a pool of local processes
+  (``spawn``: OpenCV's threads do not survive a fork);
 - ``local:N``: a ``distributed.LocalCluster`` of N worker processes (one
   thread each) started here and closed with the executor;
 - ``tcp://HOST:PORT`` (or ``tls://``): the Dask scheduler at that address
@@ -28,8 +29,8 @@ from typing import Any, Callable
 
 from mocap.errors import MocapError
 
-__all__ = ["CONNECT_TIMEOUT_S", "ClusterExecutor", "SchedulerError", "check_scheduler", "executor_workers",
-           "make_executor"]
+__all__ = ["CONNECT_TIMEOUT_S", "ClusterExecutor", "SchedulerError", "SerialExecutor", "check_scheduler",
+           "executor_workers", "make_executor"]
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,19 @@ _LOCAL = re.compile(r"^local:(\d+)$")
 
 class SchedulerError(MocapError):
     """A scheduler that cannot be used: a bad address, one that does not answer, no Dask installed."""
+
+
+class SerialExecutor(Executor):
+    """Runs each task at once in the calling process (one worker, no pickling)."""
+
+    def submit(self, fn: Callable, /, *args: Any, **kwargs: Any) -> Future:
+        """Run ``fn(*args, **kwargs)`` now; its result (or exception) in a done future."""
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
+            future.set_exception(e)
+        return future
 
 
 def check_scheduler(text: str) -> str:
@@ -134,8 +148,9 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> E
     Parameters
     ----------
     workers : int or None
-        Local processes when there is no scheduler (None: one per core).
-        Ignored with a scheduler (its workers are the cluster's).
+        Local processes when there is no scheduler (None: one per core; 1:
+        this process, :class:`SerialExecutor`). Ignored with a scheduler (its
+        workers are the cluster's).
     scheduler : str or None
         None, ``local:N`` or ``tcp://HOST:PORT`` (:func:`check_scheduler`).
 
@@ -159,8 +174,10 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> E
                 workers = len(os.sched_getaffinity(0))
             except AttributeError:
                 workers = os.cpu_count() or 1
-        if workers < 1:
-            raise MocapError(f"workers must be at least 1, got {workers}")
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise MocapError(f"workers must be a positive integer or None, got {workers!r}")
+        if workers == 1:
+            return SerialExecutor()
         import multiprocessing as mp
 
         return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
