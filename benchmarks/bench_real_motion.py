@@ -16,7 +16,9 @@ Gaussian centre noise of each level, 3 or 10 stray blobs a camera a frame,
 rows shuffled. No setting is changed from its default across the rows.
 
 - recall: true markers seen by 2+ cameras that have a point within 10 mm;
-- ghosts: points with no true marker within 10 mm, over all points;
+- ghosts: points with no true marker within 10 mm, over all points; ghosts
+  tracked: the same over the measured points of the tracks kept (what the
+  C3D holds: tracks of two-view points only are dropped, ``start_views``);
 - RMS: 3D error of the found markers, mm; oracle: the same markers
   triangulated from the true correspondences (``triangulate_full``, the same
   noisy centres), mm;
@@ -121,6 +123,9 @@ def run(P: np.ndarray, rate_hz: float, noise_px: float, spurious: float, sets: l
     oracle = triangulate_full(rig, take.observed_px, sigma_px=1.0)
     e_or = np.linalg.norm(oracle.points - P.reshape(-1, 3), axis=1)[np.unique(flat)]
     sw = switches(tracked, P)
+    kept = tracked[(tracked["track"] >= 0) & ~tracked["filled"].to_numpy(bool)]
+    dk, _ = _nearest(P, kept[["x", "y", "z"]].to_numpy(), kept["frame"].to_numpy())
+    ghosts_tracked = float(np.mean(dk > 0.01)) if len(kept) else 0.0
     lab, wrong = "", ""
     if sets:
         labelled = label_tracks(tracked, sets)
@@ -131,7 +136,8 @@ def run(P: np.ndarray, rate_hz: float, noise_px: float, spurious: float, sets: l
         wrong = f"{int(np.sum(near != want))} / {len(rows)}"
         lab = f"{100 * len(rows) / (F * (M - first_cluster)):.1f} %"
     return [f"{rate_hz:g}", f"{noise_px:g}", f"{spurious:g}", f"{100 * len(found) / seen.sum():.2f} %",
-            f"{100 * (1 - hit.mean()):.2f} %", f"{1000 * np.sqrt(np.mean(d[hit] ** 2)):.3f}",
+            f"{100 * (1 - hit.mean()):.2f} %", f"{100 * ghosts_tracked:.2f} %",
+            f"{1000 * np.sqrt(np.mean(d[hit] ** 2)):.3f}",
             f"{1000 * np.sqrt(np.nanmean(e_or ** 2)):.3f}", f"{1e4 * sw / max(int(seen.sum()), 1):.1f}",
             wrong, lab, f"{1000 * cpu / F:.2f}"]
 
@@ -149,8 +155,8 @@ def real_motion_table(rates=(30.0, 100.0, 200.0), noises=(0.05, 0.2, 0.5), spuri
             for noise in noises:
                 for sp in spurious:
                     rows.append([layout, *run(P, rate, noise, sp, sets, first)])
-    head = ["layout", "Hz", "noise px", "strays/cam", "recall", "ghosts", "RMS mm", "oracle mm",
-            "switches /10k", "mislabelled", "labelled", "ms/frame"]
+    head = ["layout", "Hz", "noise px", "strays/cam", "recall", "ghosts", "ghosts tracked", "RMS mm",
+            "oracle mm", "switches /10k", "mislabelled", "labelled", "ms/frame"]
     return markdown_table(pd.DataFrame(rows, columns=head), index=False)
 
 

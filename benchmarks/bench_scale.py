@@ -1,9 +1,9 @@
-"""``mocap triangulate DETECTIONS.parquet`` streamed: throughput and peak memory against take length and workers.
+"""``mocap triangulate DETECTIONS.parquet`` streamed: throughput and peak memory by take length and workers.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_scale.py                       # 1,000 -> 100,000 frames, workers 1 and 2
-    .venv/bin/python benchmarks/bench_scale.py --quick               # 200 and 1,000 frames
+    .venv/bin/python benchmarks/bench_scale.py                # 1,000 -> 100,000 frames, workers 1 and 2
+    .venv/bin/python benchmarks/bench_scale.py --quick        # 200 and 1,000 frames
     .venv/bin/python benchmarks/bench_scale.py --frames 20000 --workers 1
 
 A take of 50 markers (a grid 0.12 m apart, swaying through the volume, each

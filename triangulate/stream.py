@@ -278,7 +278,8 @@ class ChunkTracker:
         _check_points(points)
         out = points.sort_values("frame", kind="stable").reset_index(drop=True)
         frames = out["frame"].to_numpy(np.int64)
-        raw = self.linker.link(frames, out[_XYZ].to_numpy(np.float64))
+        views = out["n_cams"].to_numpy(np.int64) if "n_cams" in out.columns else None
+        raw = self.linker.link(frames, out[_XYZ].to_numpy(np.float64), views)
         n = self.linker.state.n
         if n > len(self._first):
             grown = np.zeros(max(n, 2 * len(self._first)), np.int64)

@@ -121,6 +121,13 @@ class TrackerConfig:
     min_length : int
         Tracks with fewer measured points than this get ``track = -1``
         (spurious points, ghosts).
+    start_views : int
+        A track is kept only if one of its points was seen by at least this
+        many cameras (the points table's ``n_cams``; no such column: not
+        applied). Two-view points are where chance pairs of stray blobs live
+        (their rays always meet within the tolerance of some pair of cameras);
+        real markers are seen by three cameras somewhere along their track,
+        so two-view points only continue tracks, as commercial systems do.
     max_gap : int
         Longest run of missing frames :func:`fill_gaps` fills, frames.
     max_fill_error_m : float
@@ -153,6 +160,9 @@ class TrackerConfig:
     speed_max_mps: float = option(8.0, "largest speed of a marker, m/s", gt=0.0)
     max_missed: int = option(10, "frames a track may go unseen and still take a point", ge=0)
     min_length: int = option(3, "tracks with fewer measured points are dropped (track -1)", ge=0)
+    start_views: int = option(3, "tracks none of whose points was seen by this many cameras are dropped "
+                              "(two-view points only continue tracks: chance pairs of stray blobs start "
+                              "none; needs the points' n_cams; 0: off)", ge=0)
     max_gap: int = option(10, "longest gap filled by interpolation, frames", ge=0)
     max_fill_error_m: float = option(0.01, "largest predicted error of a filled position, metres",
                                      gt=0.0)
@@ -368,6 +378,8 @@ class TrackLinker:
         self.state = _Tracks()
         self.alive = np.zeros(0, dtype=np.int64)  # tracks that may still take a point
         self.last_frame: int | None = None
+        self._views = np.zeros(0, dtype=np.int64)  # most views of a point of each raw track
+        self._has_views = False
 
     @property
     def counts(self) -> np.ndarray:
@@ -379,7 +391,7 @@ class TrackLinker:
         """(n_tracks,) int64: the last frame each raw track took a point."""
         return self.state.last[:self.state.n]
 
-    def link(self, frames: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    def link(self, frames: np.ndarray, xyz: np.ndarray, n_views: np.ndarray | None = None) -> np.ndarray:
         """Raw track of each point of a block of frames (numbered by start, from 0 for the take).
 
         Parameters
@@ -387,6 +399,8 @@ class TrackLinker:
         frames : (N,) int64
             Frame of each point, sorted, all after the frames fed before.
         xyz : (N, 3) float64, m
+        n_views : (N,) int, optional
+            Cameras each point was seen by (for ``config.start_views``).
 
         Returns
         -------
@@ -466,15 +480,27 @@ class TrackLinker:
                 track[a + free] = new
                 alive = np.concatenate([alive, new])
         self.alive = alive
+        if n_views is not None:
+            self._has_views = True
+            n = state.n
+            if len(self._views) < n:
+                grown = np.zeros(max(n, 2 * len(self._views)), dtype=np.int64)
+                grown[:len(self._views)] = self._views
+                self._views = grown
+            np.maximum.at(self._views, track, np.asarray(n_views, dtype=np.int64))
         return track
 
     def renumbering(self) -> np.ndarray:
-        """(n_tracks,) int64: each raw track's final number (-1: shorter than ``min_length``).
+        """(n_tracks,) int64: each raw track's final number (-1: dropped).
 
+        A track is dropped when shorter than ``min_length``, or (when the
+        points' views were given) none of its points had ``start_views``.
         The kept tracks numbered 0, 1, ... in order of first appearance (raw
         tracks start in that order), as :func:`link_tracks` numbers them.
         """
         keep = self.counts >= max(self.config.min_length, 1)
+        if self._has_views and self.config.start_views > 0:
+            keep &= self._views[:len(keep)] >= self.config.start_views
         renum = np.full(len(keep), -1, dtype=np.int64)
         renum[keep] = np.arange(int(keep.sum()))
         return renum
@@ -519,7 +545,8 @@ def link_tracks(points: pd.DataFrame, rate_hz: float, config: TrackerConfig = Tr
     linker = TrackLinker(rate_hz, config)
     out = points.sort_values("frame", kind="stable").reset_index(drop=True)
     frames = out["frame"].to_numpy(np.int64)
-    track = linker.link(frames, out[_XYZ].to_numpy(np.float64))
+    views = out["n_cams"].to_numpy(np.int64) if "n_cams" in out.columns else None
+    track = linker.link(frames, out[_XYZ].to_numpy(np.float64), views)
     renum = linker.renumbering()
     out["track"] = renum[track] if len(track) else track
     n_kept = int((renum >= 0).sum())

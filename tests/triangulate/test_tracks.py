@@ -156,8 +156,27 @@ def test_ghosts_shorter_than_min_length_get_no_track():
     tracked = link_tracks(df, WALK.rate_hz, TrackerConfig(min_length=3))
     assert (tracked[tracked["truth"] < 0]["track"] == -1).all()
     assert sorted(tracked["track"].unique()) == [-1, 0, 1, 2]
-    kept = link_tracks(df, WALK.rate_hz, TrackerConfig(min_length=1))
+    kept = link_tracks(df, WALK.rate_hz, TrackerConfig(min_length=1, start_views=0))
     assert kept[kept["truth"] < 0]["track"].nunique() == 2  # the two-frame ghost, the lone one
+
+
+def test_tracks_of_two_view_points_only_are_dropped():
+    rng = np.random.default_rng(6)
+    pos = WALK.positions[:60, :3]
+    df = points_table(pos, np.ones(pos.shape[:2], dtype=bool), rng, shuffle=False)
+    df["n_cams"] = 2
+    df.loc[(df["truth"] == 0) & (df["frame"] == 40), "n_cams"] = 3  # marker 0 seen by 3 cameras once
+    ghost = pd.DataFrame({"frame": np.arange(10, 30), "truth": -1, "x": 2.0 + 0.001 * np.arange(20),
+                          "y": 1.0, "z": 1.0, "point": -5, "n_cams": 2, "rms_px": 0.2})
+    df = pd.concat([df, ghost], ignore_index=True)
+    tracked = link_tracks(df, WALK.rate_hz)
+    kept = tracked[tracked["track"] >= 0]
+    assert set(kept["truth"]) == {0}  # the whole track of marker 0, its two-view points included
+    assert (kept["n_cams"] == 2).sum() == (df["truth"] == 0).sum() - 1
+    loose = link_tracks(df, WALK.rate_hz, TrackerConfig(start_views=2))
+    assert set(loose.loc[loose["track"] >= 0, "truth"]) == {-1, 0, 1, 2}
+    no_column = link_tracks(df.drop(columns="n_cams"), WALK.rate_hz)  # no views known: not applied
+    assert set(no_column.loc[no_column["track"] >= 0, "truth"]) == {-1, 0, 1, 2}
 
 
 @settings(max_examples=8, deadline=None)
