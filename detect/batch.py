@@ -157,10 +157,20 @@ def _runs_in_pool(opener, runs, cameras, kwargs, workers) -> Iterator[dict[str, 
         yield from pool.imap(_work, runs)  # in order: the same table whatever the workers
 
 
+MIN_POOL_IMAGES = 300
+"""Fewest images a take needs for :func:`detect_take` to start a pool of workers.
+
+Starting a spawned worker (Python, the suite, OpenCV) costs about 2.5 s of wall
+time on this project's machine, and an image about 15 ms to detect: two workers
+pay for their start only past about ``2 * 2.5 s / 15 ms`` = 330 images. Below,
+the images are detected in this process (the same table)."""
+
+
 def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float = DEFAULT_THRESHOLD, *,
                 cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
                 workers: int | None = 1, opener: Callable[[], Any] | None = None,
-                progress: Callable[[int, int], None] | None = None, **options) -> pd.DataFrame:
+                progress: Callable[[int, int], None] | None = None,
+                min_pool_images: int = MIN_POOL_IMAGES, **options) -> pd.DataFrame:
     """Run :func:`detect.detect_markers` on every image of a take.
 
     Parameters
@@ -179,6 +189,9 @@ def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float =
         ``functools.partial(datasets.open_take, path)``).
     progress : callable, optional
         Called as ``progress(frames_done, frames_total)`` after each frame.
+    min_pool_images : int
+        Takes of fewer images are detected in this process whatever
+        ``workers`` (:data:`MIN_POOL_IMAGES`; 0: always the pool).
 
     Returns
     -------
@@ -194,7 +207,7 @@ def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float =
     """
     return detect_take_estimators(take, [estimator], threshold, cameras=cameras, frames=frames,
                                   workers=workers, opener=opener, progress=progress,
-                                  **options)[estimator]
+                                  min_pool_images=min_pool_images, **options)[estimator]
 
 
 def detect_take_estimators(take: Any, estimators: Sequence[str],
@@ -202,6 +215,7 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
                            *, cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
                            workers: int | None = 1, opener: Callable[[], Any] | None = None,
                            progress: Callable[[int, int], None] | None = None,
+                           min_pool_images: int = MIN_POOL_IMAGES,
                            **options) -> dict[str, pd.DataFrame]:
     """Several estimators on every image of a take, each image read (or rendered) once.
 
@@ -213,7 +227,7 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
     ----------
     estimators : sequence of str
         Names in ``detect.ESTIMATORS``.
-    take, threshold, cameras, frames, workers, opener, progress, **options
+    take, threshold, cameras, frames, workers, opener, progress, min_pool_images, **options
         As :func:`detect_take`.
 
     Returns
@@ -244,6 +258,10 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
         raise DetectionInputError(f"workers must be at least 1, got {workers}")
     if workers > 1 and opener is None:
         log.info("detect_take: no opener given, working in this process")
+        workers = 1
+    if workers > 1 and len(frs) * len(cams) < min_pool_images:
+        log.info("detect_take: %d images, fewer than %d: working in this process (a pool would not pay "
+                 "for its start)", len(frs) * len(cams), min_pool_images)
         workers = 1
     if workers > 1 and len(frs) > 1:
         workers = min(workers, len(frs))

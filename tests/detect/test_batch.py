@@ -34,9 +34,19 @@ def test_detect_take_finds_the_bar_in_every_image(take):
 
 def test_pool_gives_the_same_table(take):
     seq = detect_take(take, "grey_com", frames=[0, 1, 4])
-    par = detect_take(take, "grey_com", frames=[0, 1, 4], workers=2,
+    par = detect_take(take, "grey_com", frames=[0, 1, 4], workers=2, min_pool_images=0,
                       opener=functools.partial(simulated_take, "study", frames=2, seed=3))
     pd.testing.assert_frame_equal(seq, par)
+
+
+def test_a_small_take_is_detected_in_this_process(take, caplog):
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="detect.batch"):
+        small = detect_take(take, "grey_com", frames=[0, 1], workers=2,
+                            opener=functools.partial(simulated_take, "study", frames=2, seed=3))
+    assert "working in this process" in caplog.text
+    pd.testing.assert_frame_equal(small, detect_take(take, "grey_com", frames=[0, 1]))
 
 
 def test_bad_requests_are_named(take):
@@ -125,7 +135,7 @@ def test_a_video_take_gives_the_same_table_with_one_or_two_workers_and_by_seekin
     kw = {"threshold": 60.0}  # fixed: this test is about which frames are read, not thresholds
     one = detect_take(take, "grey_com_bg", **kw)
     two = detect_take(take, "grey_com_bg", workers=2, opener=functools.partial(open_take, tmp_path),
-                      **kw)
+                      min_pool_images=0, **kw)
     pd.testing.assert_frame_equal(one, two)
     assert (one.groupby(["frame", "camera"]).size() == 3).all() and len(one) == 40 * 2 * 3
     # Each frame's centres are that frame's discs (they move 3 px a frame: a frame off fails).
