@@ -1,8 +1,9 @@
 """Camera model, rig files (also other tools'), wand calibration (gtsam), floor, board intrinsics."""
 
-from calib.board import BoardError, Charuco, Chessboard, calibrate_intrinsics
+from calib.board import BoardError, Charuco, Chessboard
 from calib.board_bundle import BoardCalibrationOptions, BoardCalibrationReport, calibrate_board
 from calib.board_corners import BoardCalibrationError, board_corners
+from calib.board_intrinsics import calibrate_intrinsics
 from calib.bundle import BundleOptions
 from calib.calibrate import (
     CalibrationError,

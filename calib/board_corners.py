@@ -9,11 +9,10 @@ from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-import cv2
 import numpy as np
 import pandas as pd
 
-from calib.board import Charuco, Chessboard
+from calib.board import Charuco, Chessboard, find_corners
 from mocap.errors import MocapError
 
 __all__ = ["BoardCalibrationError", "board_corners", "board_object_points", "check_corners",
@@ -99,35 +98,27 @@ def board_corners(images_by_camera: Mapping[str, Sequence[np.ndarray]],
     board : Chessboard or Charuco
     inverted : bool
         The print is white on black: images are inverted before detection.
+        False: an image where the board is not found is tried inverted.
 
     Returns
     -------
     pandas.DataFrame
         Columns ``frame`` (int), ``camera`` (str), ``corner_id`` (int), ``x``,
         ``y`` (float, px); views with fewer than the board's ``min_corners``
-        (ChArUco) or an incomplete chessboard are left out.
+        (ChArUco) or an incomplete chessboard are left out. Corners refined
+        by :func:`calib.board.find_corners` (window scaled to the squares).
     """
     rows = []
-    det = cv2.aruco.CharucoDetector(board.board()) if isinstance(board, Charuco) else None
     for cam, images in images_by_camera.items():
         for f, img in enumerate(images):
             img = np.asarray(img)
             if img.ndim != 2 or img.dtype != np.uint8:
                 raise BoardCalibrationError(f"camera {cam!r}, frame {f}: expected a 2-D uint8 grey "
                                             f"image, got {img.dtype} {img.shape}")
-            if inverted:
-                img = 255 - img
-            if det is not None:
-                ch, ids, _, _ = det.detectBoard(img)
-                if ids is None or len(ids) < board.min_corners:
-                    continue
-                ids, uv = ids.ravel(), ch.reshape(-1, 2)
-            else:
-                found = board.detect(img)
-                if found is None:
-                    continue
-                uv = found[1]
-                ids = np.arange(len(uv))
+            found = find_corners(img, board, True if inverted else None)
+            if found is None:
+                continue
+            ids, uv = found.ids, found.uv
             rows += [(f, str(cam), int(i), float(x), float(y)) for i, (x, y) in zip(ids, uv)]
     table = pd.DataFrame(rows, columns=list(_COLUMNS))
     return table.astype({"frame": np.int64, "corner_id": np.int64})
