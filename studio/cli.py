@@ -26,6 +26,7 @@ from studio import (
     cmd_convert,
     cmd_demo,
     cmd_detect,
+    cmd_intrinsics,
     cmd_report,
     cmd_run,
     cmd_simulate,
@@ -38,7 +39,7 @@ __all__ = ["EXIT_BAD_INPUT", "build_parser", "main"]
 EXIT_BAD_INPUT = 2
 
 _COMMANDS = (cmd_demo, cmd_simulate, cmd_detect, cmd_calibrate, cmd_triangulate, cmd_run, cmd_batch,
-             cmd_report, cmd_config, cmd_view, cmd_convert)
+             cmd_report, cmd_config, cmd_view, cmd_convert, cmd_intrinsics)
 
 
 class _Parser(argparse.ArgumentParser):
