@@ -33,13 +33,17 @@ def calibration_files(path: str | os.PathLike) -> dict[str, Path]:
     """The files of a calibration written to ``path``: the TOML, its report and the report's figure.
 
     The report is named after the calibration (``cal.toml`` ->
-    ``cal_report.md``, ``cal_report_coverage.png``), so two calibrations in one
-    folder keep both reports.
+    ``cal_report.md``, ``cal_report_coverage.png``, and the other figures of
+    :data:`calib.report.FIGURES`: ``cal_report_residuals.png``...), so two
+    calibrations in one folder keep both reports.
     """
+    from calib.report import figure_names
+
     path = Path(path)
     report = path.with_name(f"{path.stem}_report.md")
-    return {"calibration": path, "calibration_report": report,
-            "calibration_figure": report.with_name(f"{report.stem}_coverage.png")}
+    figs = figure_names(report)
+    return {"calibration": path, "calibration_report": report, "calibration_figure": figs.pop("coverage"),
+            **{f"calibration_figure_{k}": v for k, v in figs.items()}}
 
 
 class Outputs:
@@ -82,14 +86,23 @@ class Outputs:
         """A binary file (a figure)."""
         return write_atomic(self.path(name), data)
 
-    def calibration(self, rig, report) -> None:
-        """The calibration TOML, its report and the report's coverage figure (:func:`calibration_files`)."""
-        from calib.report import coverage_figure, report_markdown
+    def calibration(self, rig, report, *, wand_offsets_m=None, tolerances=None) -> None:
+        """The calibration TOML, its report (a certificate) and its figures (:func:`calibration_files`).
+
+        ``wand_offsets_m`` (the wand's markers, m) draws the wand length over
+        time; ``tolerances`` (``calib.certificate.CertificateTolerances``) are
+        those certified (default: their defaults).
+        """
+        from calib.report import report_figures, report_markdown
 
         rig.save(self.path("calibration"))
-        self.bytes("calibration_figure", coverage_figure(report))
-        fig = self.destinations["calibration_figure"].name
-        self.text("calibration_report", report_markdown(report, rig, fig))
+        names = {}
+        figures = report_figures(report, rig, wand_offsets_m=wand_offsets_m, tolerances=tolerances)
+        for k, data in figures.items():
+            key = "calibration_figure" if k == "coverage" else f"calibration_figure_{k}"
+            self.bytes(key, data)
+            names[k] = self.destinations[key].name
+        self.text("calibration_report", report_markdown(report, rig, figures=names, tolerances=tolerances))
 
     def c3d(self, name: str, tracked: pd.DataFrame, rate_hz: float, **kw: Any) -> Path:
         """A C3D file of the tracked points (``triangulate.write_c3d``)."""

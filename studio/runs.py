@@ -181,7 +181,7 @@ def run_calibrate(take_path: str | os.PathLike, out: str | os.PathLike, config: 
     with Outputs(calibration_files(out)) as o:
         cal = calibrate_from_take(take_path, config, detections=detections, cameras=cameras, plan=plan,
                                   require_floor=require_floor, workers=workers, progress=progress, say=say)
-        o.calibration(cal.rig, cal.report)
+        o.calibration(cal.rig, cal.report, wand_offsets_m=plan.offsets_m)
     return cal, o.files
 
 

@@ -22,14 +22,17 @@ def demo(tmp_path_factory):
 
 
 def test_every_output_is_written(demo):
-    names = ("calibration", "calibration_report", "calibration_figure", "points", "observations", "c3d",
+    names = ("calibration", "calibration_report", "calibration_figure", "calibration_figure_residuals",
+             "calibration_figure_wand_length", "calibration_figure_volume", "points", "observations", "c3d",
              "report", "recording", "figure_bar", "figure_walk")
     assert sorted(demo.files) == sorted(names)
     for name in names:
         assert demo.files[name].is_file(), name
     assert not [p for p in demo.out.rglob("*") if p.name.startswith(".mocap-tmp-")]  # no temporary left
     assert sorted(p.name for p in demo.out.iterdir()) == sorted(
-        ["calibration.toml", "calibration_report.md", "calibration_report_coverage.png", "figures",
+        ["calibration.toml", "calibration_report.md", "calibration_report_coverage.png",
+         "calibration_report_residuals.png", "calibration_report_wand_length.png",
+         "calibration_report_volume.png", "figures",
          "observations.parquet", "points.parquet", "recording.rrd", "report.md", "take.c3d"])
     report = demo.files["report"].read_text()
     for section in ("## 1. Calibration", "## 2. Marker centres", "## 3. The bar in 3D",

@@ -87,7 +87,10 @@ def test_calibration_files_are_named_after_the_calibration():
     files = calibration_files("out/cal.toml")
     assert {k: str(v) for k, v in files.items()} == {
         "calibration": "out/cal.toml", "calibration_report": "out/cal_report.md",
-        "calibration_figure": "out/cal_report_coverage.png"}
+        "calibration_figure": "out/cal_report_coverage.png",
+        "calibration_figure_residuals": "out/cal_report_residuals.png",
+        "calibration_figure_wand_length": "out/cal_report_wand_length.png",
+        "calibration_figure_volume": "out/cal_report_volume.png"}
     assert calibration_files("calibration.toml")["calibration_report"].name == "calibration_report.md"
 
 

@@ -204,9 +204,11 @@ def test_calibrate_names_the_report_after_the_calibration(run, sim, tmp_path, fa
     np.testing.assert_allclose(Rig.load(tmp_path / "cal.toml")["cam5"].R, take.rig["cam5"].R)
     assert "cal_report_coverage.png" in (tmp_path / "cal_report.md").read_text()  # the figure beside it
     assert mocap(*base, "--out", tmp_path / "calibration.toml")[0] == 0
+    figures = [f"_report_{k}.png" for k in ("coverage", "residuals", "wand_length", "volume")]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-        ["cal.toml", "cal_report.md", "cal_report_coverage.png", "calibration.toml", "calibration_report.md",
-         "calibration_report_coverage.png"])
+        ["cal.toml", "cal_report.md", "calibration.toml", "calibration_report.md"]
+        + [s + f for s in ("cal", "calibration") for f in figures])  # two calibrations keep both reports
+    assert "## Certificate" in (tmp_path / "cal_report.md").read_text()
     # a calibration that fails writes nothing and leaves the earlier one
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     fake_calibration["fail"] = True
