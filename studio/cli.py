@@ -39,6 +39,7 @@ EXIT_BAD_INPUT = 2
 
 _COMMANDS = (cmd_demo, cmd_simulate, cmd_detect, cmd_calibrate, cmd_triangulate, cmd_run, cmd_batch,
              cmd_report, cmd_config, cmd_view, cmd_convert)
+_COMMANDS += (__import__("studio.cmd_floor", fromlist=["register"]),)  # mocap floor
 
 
 class _Parser(argparse.ArgumentParser):
