@@ -17,6 +17,8 @@ table                     option dataclass
                           (``triangulate.ReconstructOptions`` + two switches)
 ``[tracking]``            ``triangulate.tracks.TrackerConfig``
 ``[recording]``           ``studio.recording.RecordingOptions``
+``[certificate]``         ``calib.certificate.CertificateTolerances`` (the
+                          calibration report's PASS/FAIL tolerances)
 ========================  ==================================================
 
 Every key is optional: a missing key takes its default, so the smallest
@@ -46,6 +48,7 @@ from typing import Any
 
 from calib.bundle import BundleOptions
 from calib.calibrate import CalibrationOptions
+from calib.certificate import CertificateTolerances
 from calib.wand import Wand
 from detect.options import DetectOptions
 from mocap.errors import MocapError
@@ -123,7 +126,7 @@ class TriangulateSection(ReconstructOptions):
 _SECTIONS: dict[str, type] = {
     "run": RunSection, "detect": DetectSection, "wand": WandSection,
     "calibration": CalibrationOptions, "bundle": BundleOptions, "triangulate": TriangulateSection,
-    "tracking": TrackerConfig, "recording": RecordingOptions,
+    "tracking": TrackerConfig, "recording": RecordingOptions, "certificate": CertificateTolerances,
 }
 
 
@@ -145,6 +148,7 @@ class RunConfig:
     triangulate: TriangulateSection = field(default_factory=TriangulateSection)
     tracking: TrackerConfig = field(default_factory=TrackerConfig)
     recording: RecordingOptions = field(default_factory=RecordingOptions)
+    certificate: CertificateTolerances = field(default_factory=CertificateTolerances)
 
     def __post_init__(self) -> None:
         for name, cls in _SECTIONS.items():

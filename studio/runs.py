@@ -181,7 +181,7 @@ def run_calibrate(take_path: str | os.PathLike, out: str | os.PathLike, config: 
     with Outputs(calibration_files(out)) as o:
         cal = calibrate_from_take(take_path, config, detections=detections, cameras=cameras, plan=plan,
                                   require_floor=require_floor, workers=workers, progress=progress, say=say)
-        o.calibration(cal.rig, cal.report, wand_offsets_m=plan.offsets_m)
+        o.calibration(cal.rig, cal.report, wand_offsets_m=plan.offsets_m, tolerances=config.certificate)
     return cal, o.files
 
 
@@ -413,7 +413,7 @@ def _write_take(o: Outputs, run: TakeRun, config: RunConfig) -> None:
 
     with run.timer.stage("write"):
         if run.calibration is not None:
-            o.calibration(run.calibration.rig, run.calibration.report)
+            o.calibration(run.calibration.rig, run.calibration.report, tolerances=config.certificate)
             o.table("calibration_detections", run.calibration.detections)
         det = run.detections[run.estimator]
         o.table("detections", det)

@@ -217,6 +217,24 @@ def test_calibrate_names_the_report_after_the_calibration(run, sim, tmp_path, fa
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
 
 
+def test_certificate_tolerances_come_from_the_run_config(run, sim, tmp_path, fake_calibration, mocap):
+    root, _, _ = sim
+    strict = tmp_path / "strict.toml"
+    strict.write_text("[certificate]\nmax_rms_px = 0.03\nmax_wand_length_std_mm = 0.25\n")
+    base = ["calibrate", root / "walk", "--detections", run.out / "detections.parquet", "--quiet",
+            "--workers", "1", "--out", tmp_path / "cal.toml", "--config"]
+    assert mocap(*base, strict)[0] == 0
+    text = (tmp_path / "cal_report.md").read_text()
+    assert "**FAIL** against the stated tolerances" in text
+    assert "- FAIL reprojection RMS cam0: 0.042 px > 0.030 px" in text  # the fake calibration's 0.0421
+    assert "- PASS wand length std wand: 0.200 mm <= 0.250 mm" in text
+    assert "- NOT MEASURED camera centre std cam0 (tolerance 2.000 mm)" in text  # no marginals
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[certificate]\nmax_rms_px = -1\n")
+    status, _, err = mocap(*base, bad)
+    assert status == 2 and "certificate.max_rms_px must be" in err
+
+
 # ---------------------------------------------------------------------- bad input
 def test_a_missing_take(sim, tmp_path):
     root, _, cal = sim
