@@ -26,6 +26,7 @@ from studio import (
     cmd_convert,
     cmd_demo,
     cmd_detect,
+    cmd_floor,
     cmd_intrinsics,
     cmd_report,
     cmd_run,
@@ -39,7 +40,7 @@ __all__ = ["EXIT_BAD_INPUT", "build_parser", "main"]
 EXIT_BAD_INPUT = 2
 
 _COMMANDS = (cmd_demo, cmd_simulate, cmd_detect, cmd_calibrate, cmd_triangulate, cmd_run, cmd_batch,
-             cmd_report, cmd_config, cmd_view, cmd_convert, cmd_intrinsics)
+             cmd_report, cmd_config, cmd_view, cmd_convert, cmd_intrinsics, cmd_floor)
 
 
 class _Parser(argparse.ArgumentParser):

@@ -204,15 +204,35 @@ def test_calibrate_names_the_report_after_the_calibration(run, sim, tmp_path, fa
     np.testing.assert_allclose(Rig.load(tmp_path / "cal.toml")["cam5"].R, take.rig["cam5"].R)
     assert "cal_report_coverage.png" in (tmp_path / "cal_report.md").read_text()  # the figure beside it
     assert mocap(*base, "--out", tmp_path / "calibration.toml")[0] == 0
+    figures = [f"_report_{k}.png" for k in ("coverage", "residuals", "wand_length", "volume")]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-        ["cal.toml", "cal_report.md", "cal_report_coverage.png", "calibration.toml", "calibration_report.md",
-         "calibration_report_coverage.png"])
+        ["cal.toml", "cal_report.md", "calibration.toml", "calibration_report.md"]
+        + [s + f for s in ("cal", "calibration") for f in figures])  # two calibrations keep both reports
+    assert "## Certificate" in (tmp_path / "cal_report.md").read_text()
     # a calibration that fails writes nothing and leaves the earlier one
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     fake_calibration["fail"] = True
     status, _, err = mocap(*base, "--out", tmp_path / "cal.toml")
     assert status == 2 and err.strip() == "mocap: error: the wand was never seen whole by two cameras"
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_certificate_tolerances_come_from_the_run_config(run, sim, tmp_path, fake_calibration, mocap):
+    root, _, _ = sim
+    strict = tmp_path / "strict.toml"
+    strict.write_text("[certificate]\nmax_rms_px = 0.03\nmax_wand_length_std_mm = 0.25\n")
+    base = ["calibrate", root / "walk", "--detections", run.out / "detections.parquet", "--quiet",
+            "--workers", "1", "--out", tmp_path / "cal.toml", "--config"]
+    assert mocap(*base, strict)[0] == 0
+    text = (tmp_path / "cal_report.md").read_text()
+    assert "**FAIL** against the stated tolerances" in text
+    assert "- FAIL reprojection RMS cam0: 0.042 px > 0.030 px" in text  # the fake calibration's 0.0421
+    assert "- PASS wand length std wand: 0.200 mm <= 0.250 mm" in text
+    assert "- NOT MEASURED camera centre std cam0 (tolerance 2.000 mm)" in text  # no marginals
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[certificate]\nmax_rms_px = -1\n")
+    status, _, err = mocap(*base, bad)
+    assert status == 2 and "certificate.max_rms_px must be" in err
 
 
 # ---------------------------------------------------------------------- bad input
