@@ -112,7 +112,8 @@ def run_demo(out: str | Path = "out/demo", plan: DemoPlan | None = None, config:
 def _write_outputs(o: Outputs, result: DemoResult, walk_take, bar_take, config: RunConfig) -> None:
     timer = result.timer
     with timer.stage("write: calibration, points, C3D"):
-        o.calibration(result.calibration.rig, result.calibration.report)
+        o.calibration(result.calibration.rig, result.calibration.report,
+                      wand_offsets_m=config.wand.offsets_m, tolerances=config.certificate)
         pts = result.walk.points
         o.table("points", pts)
         o.table("observations", result.walk.stage3d.observations)
