@@ -47,7 +47,7 @@ def test_a_session_on_the_cluster_gives_the_serial_points(session, cluster):
     serial = run_batch(sess, cal, base / "serial", config, workers=1)
     on_cluster = run_batch(sess, cal, base / "cluster", config, scheduler=cluster)
     assert list(serial.summary["status"]) == ["done"] * 3
-    assert list(on_cluster.summary["status"]) == ["done"] * 3
+    assert list(on_cluster.summary["status"]) == ["done"] * 3, on_cluster.summary.to_dict("records")
     for t in "abc":
         a = (base / "serial" / t / "points.parquet").read_bytes()
         assert a == (base / "cluster" / t / "points.parquet").read_bytes()
