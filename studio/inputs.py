@@ -150,7 +150,7 @@ def check_detections(det: pd.DataFrame, cameras: Sequence[str], frames: Sequence
         n_frames = f"the {len(frames)}" if frames is not None else "any of the"
         raise RunInputError(f"{what}: no blobs detected in {n_frames} frames x {len(cameras)} cameras "
                             "(an empty take: check the threshold and exposure)")
-    unknown = sorted(set(det["camera"].astype(str)) - set(cameras))
+    unknown = sorted(set(map(str, pd.unique(det["camera"]))) - set(cameras))
     if unknown:
         raise RunInputError(f"{what}: camera(s) {unknown} are not in the take (cameras {list(cameras)})")
     if frames is not None:

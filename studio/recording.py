@@ -273,7 +273,7 @@ class RecordingWriter:
             groups = list(detections.groupby("estimator", sort=True))
         else:
             groups = [(estimator or "detections", detections)]
-        unknown = sorted(set(detections["camera"].astype(str)) - set(self.rig.names))
+        unknown = sorted(set(map(str, pd.unique(detections["camera"]))) - set(self.rig.names))
         if unknown:
             raise RecordingError(f"detections table has camera(s) {unknown} not in the rig {self.rig.names}")
         rr, radius = self._rr, self.options.detection_radius_px

@@ -253,7 +253,8 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
             except inputs.UnsortedTableError as e:  # nothing was written: read it whole instead
                 log.warning("%s; reading it whole", e)
         det = inputs.read_detections(source, rig.names, None)
-        cams = [c for c in rig.names if c in set(det["camera"].astype(str))]
+        present = set(map(str, pd.unique(det["camera"])))
+        cams = [c for c in rig.names if c in present]
         rig = inputs.rig_for_take(rig, cams, f"calibration {calibration}", source)
         if not config.run.fps:
             raise inputs.RunInputError(f"the frame rate of {source} is unknown: pass --fps")
@@ -310,7 +311,8 @@ def _stream_triangulate(source: Path, rig, config: RunConfig, calibration, chunk
 
     chunks = inputs.iter_detections(source, rig.names, chunk_frames)
     first = next(chunks)  # the checks of the first chunk (and the chunk size) before any file
-    cams = [c for c in rig.names if c in set(first["camera"].astype(str))]
+    present = set(map(str, pd.unique(first["camera"])))
+    cams = [c for c in rig.names if c in present]
     rig = inputs.rig_for_take(rig, cams, f"calibration {calibration}", source)
     if not config.run.fps:
         raise inputs.RunInputError(f"the frame rate of {source} is unknown: pass --fps")

@@ -101,6 +101,7 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None, *, orig
     df["filled"] = df["filled"].to_numpy(bool) if "filled" in df.columns else False
     tr = trajectories(df, by="track")
     new_rows = []
+    splines: dict[tuple, list] = {}  # the spline-filled gaps by shape
     refused = 0
     ctx = config.fill_context
     shift = int(tr.frames[0]) - int(origin) if origin is not None and len(tr.frames) else 0
@@ -124,10 +125,17 @@ def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None, *, orig
             t_new = np.arange(a, b)
             if config.fill == "linear" or n_measured < 4:
                 xyz = np.column_stack([np.interp(t_new, t_ok, xyz_ok[:, i]) for i in range(3)])
-            else:
+                new_rows.append((tr.frames[t_new - shift], np.full(len(t_new), members[0]), xyz))
+            else:  # gaps of one shape (context frames relative to the gap's start) share one spline
                 sel = slice(max(i0 - ctx, 0), min(i0 + ctx, len(t_ok)))
-                xyz = CubicSpline(t_ok[sel], xyz_ok[sel], axis=0)(t_new)
-            new_rows.append((tr.frames[t_new - shift], np.full(len(t_new), members[0]), xyz))
+                key = (tuple((t_ok[sel] - a).tolist()), b - a)
+                splines.setdefault(key, []).append((xyz_ok[sel], tr.frames[t_new - shift], members[0]))
+    for (rel, length), gaps in splines.items():
+        y = np.stack([g[0] for g in gaps], axis=1).reshape(len(rel), -1)  # (k, n_gaps * 3)
+        xyz = CubicSpline(np.asarray(rel, dtype=np.float64), y, axis=0)(np.arange(length, dtype=np.float64))
+        xyz = xyz.reshape(length, len(gaps), 3)
+        for j, (_, frames, track) in enumerate(gaps):
+            new_rows.append((frames, np.full(length, track), xyz[:, j]))
     if new_rows:
         fr, trk, xyz = (np.concatenate(v) for v in zip(*new_rows))
         add = pd.DataFrame({"frame": fr, "track": trk, "x": xyz[:, 0], "y": xyz[:, 1],
