@@ -213,7 +213,24 @@ CONDITIONS = {
 
 def condition_images(name: str, n_images: int, seed: int = 0):
     """Single-marker 8-bit images of one condition, their truth and a (camera, frame) list."""
-    diameter, peak_dn, sigma, tape, edge = CONDITIONS[name]
+    return marker_images(*CONDITIONS[name], n_images=n_images, seed=seed)
+
+
+def jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    """An 8-bit image through JPEG at ``quality`` (OpenCV's encoder and decoder)."""
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+
+
+def marker_images(diameter: float, peak_dn: float, sigma: float, tape: bool, edge: bool,
+                  n_images: int, seed: int = 0, quality: int | None = None):
+    """Single-marker 8-bit images: ``(image, truth row, camera, frame, optics, sensor)`` each.
+
+    ``diameter`` px of the marker's image, ``peak_dn`` its head-on peak (above 255:
+    saturated), ``sigma`` the PSF px; ``tape``: half taped (a hemisphere, its edge
+    through the middle at a random angle); ``edge``: half hidden by a board's straight
+    edge; ``quality``: through JPEG at that quality.
+    """
     R, z = 0.0125, 2.0
     f = diameter * z / (2 * R)
     size = int(max(48, 3 * diameter))
@@ -239,6 +256,8 @@ def condition_images(name: str, n_images: int, seed: int = 0):
             kw["occluders"] = (RectOccluder(c, 0.9 * 5 * R * nrm, np.array([-nrm[1], nrm[0], 0]) * 0.5),)
         fr = SceneFrame(positions=[p], radius_m=R, **kw)
         img, t = render_view(cam, fr, rng, optics, sensor)
+        if quality is not None:
+            img = jpeg(img, quality)
         out.append((img, t.iloc[0], cam, fr, optics, sensor))
     return out
 
@@ -304,6 +323,154 @@ def accuracy_table(n_images: int, with_crb: bool = True, conditions=None) -> str
     return "\n".join(header + lines)
 
 
+# ---------------------------------------------------------------------- occlusion
+OCCLUSION_CONDITIONS = {
+    # name: (diameter px, peak DN, psf sigma, tape, edge, JPEG quality or None, clip DN or None)
+    "3 px": (3, 200, 0.6, False, False, None, None),
+    "5 px": (5, 200, 0.6, False, False, None, None),
+    "8 px": (8, 200, 0.6, False, False, None, None),
+    "14 px": (14, 200, 0.6, False, False, None, None),
+    "25 px": (25, 200, 0.6, False, False, None, None),
+    "8 px, dim (peak 30 DN)": (8, 30, 0.6, False, False, None, None),
+    "8 px, blurred (PSF 1.5 px)": (8, 200, 1.5, False, False, None, None),
+    "5 px, saturated": (5, 765, 0.6, False, False, None, None),
+    "14 px, saturated": (14, 765, 0.6, False, False, None, None),
+    "8 px, saturated, clipped at 240 DN": (8, 765, 0.6, False, False, None, 240),
+    "5 px, JPEG q70": (5, 200, 0.6, False, False, 70, None),
+    "8 px, saturated, JPEG q70": (8, 765, 0.6, False, False, 70, None),
+    "14 px, JPEG q90": (14, 200, 0.6, False, False, 90, None),
+    "25 px, JPEG q70": (25, 200, 0.6, False, False, 70, None),
+    "3 px, half taped (1.5 px radius: below the limit)": (3, 200, 0.6, True, False, None, None),
+    "4 px, half taped (2 px radius)": (4, 200, 0.6, True, False, None, None),
+    "6 px, half taped": (6, 200, 0.6, True, False, None, None),
+    "8 px, half taped": (8, 200, 0.6, True, False, None, None),
+    "14 px, half taped": (14, 200, 0.6, True, False, None, None),
+    "25 px, half taped": (25, 200, 0.6, True, False, None, None),
+    "6 px, half hidden by an edge": (6, 200, 0.6, False, True, None, None),
+    "14 px, half hidden by an edge": (14, 200, 0.6, False, True, None, None),
+    "8 px, half taped, dim": (8, 30, 0.6, True, False, None, None),
+    "8 px, half taped, saturated": (8, 765, 0.6, True, False, None, None),
+    "8 px, half taped, JPEG q70": (8, 200, 0.6, True, False, 70, None),
+    "8 px, edge, blurred (PSF 1.5 px)": (8, 200, 1.5, False, True, None, None),
+}
+OPEN_SCREEN = {"min_axis_ratio": 2.0}  # every blob goes to the likelihood-ratio test
+
+
+def occlusion_table(n_images: int) -> str:
+    """Confusion of ``two_hypothesis`` per condition: flagged or not, against the truth."""
+    lines = ["| condition | truth | markers | flagged | not flagged | rate flagged "
+             "| flagged, pre-screen open | blurred model (PSF option 1.5) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, (dia, peak, psf, tape, edge, quality, clip) in OCCLUSION_CONDITIONS.items():
+        imgs = marker_images(dia, peak, psf, tape, edge, n_images, seed=11, quality=quality)
+        flags = {"default": [], "open": [], "psf": []}
+        for img, t, *_ in imgs:
+            if clip is not None:
+                img = np.minimum(img, clip).astype(np.uint8)
+            thr = compute_threshold(img, "iterative").value
+            for key, opts in (("default", {}), ("open", OPEN_SCREEN),
+                              ("psf", {"psf_sigma_px": psf} if psf != 0.6 else None)):
+                if opts is None:
+                    continue
+                d = detect_markers(img, "two_hypothesis", threshold=thr, **opts)
+                if len(d) == 0:
+                    continue
+                j = int(np.argmin(np.hypot(d.x - t.x_ellipse, d.y - t.y_ellipse)))
+                flags[key].append(bool(d.occluded.iloc[j]))
+        f = np.array(flags["default"])
+        truth = "occluded" if (tape or edge) else "whole"
+        psf_cell = f"{np.mean(flags['psf']):.3f}" if flags["psf"] else ""
+        lines.append(f"| {name} | {truth} | {len(f)} | {int(f.sum())} | {int((~f).sum())} "
+                     f"| {f.mean():.3f} | {np.mean(flags['open']):.3f} | {psf_cell} |")
+    return "\n".join(lines)
+
+
+def occluded_studio_frame(n: int = 50, n_taped: int = 5, seed: int = 1,
+                          sensor: Sensor | None = None) -> np.ndarray:
+    """A 1280x1024 studio frame: ``n`` markers of 25 mm (2.5-4.5 px radius), the first
+    ``n_taped`` half taped (the tape's edge across the line of sight)."""
+    rng = np.random.default_rng(seed)
+    cam = default_studio()[0]
+    rho = 1.3 * np.sqrt(rng.uniform(0, 1, n))
+    phi = rng.uniform(0, 2 * np.pi, n)
+    pos = np.column_stack([rho * np.cos(phi), rho * np.sin(phi), rng.uniform(0.2, 2.0, n)])
+    axis = np.zeros((n, 3))
+    for i in range(n_taped):
+        v = pos[i] - cam.center
+        a = np.cross(v / np.linalg.norm(v), rng.normal(size=3))
+        axis[i] = a / np.linalg.norm(a)
+    img, _ = render_view(cam, SceneFrame(positions=pos, radius_m=0.0125, tape_axis=axis), rng,
+                         Optics(), sensor or Sensor())
+    return img
+
+
+def cpu_best(fn, repeat: int) -> float:
+    """Best CPU time (``time.process_time``, s) of ``repeat`` calls, after one warm-up call."""
+    fn()
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t0)
+    return best
+
+
+FIRST_CALL = """
+import time, numpy as np
+from datasets.sensor import Sensor
+import bench_detect as b
+img = b.occluded_studio_frame()
+from detect import detect_markers
+t0 = time.process_time(); d = detect_markers(img, "two_hypothesis", threshold=50.0)
+print(time.process_time() - t0)
+"""
+
+
+def occlusion_speed_table(repeat: int) -> str:
+    """``two_hypothesis`` CPU time on 50-marker frames with 5 half taped, on several noises."""
+    import subprocess
+    import sys
+
+    from detect.core import detect_blobs
+    from detect.occlusion import two_hypothesis
+
+    closed = {"min_axis_ratio": 0.0, "min_fill": 0.0, "max_residual": np.inf,
+              "max_elongation": np.inf, "neighbour_size_ratio": 0.0}
+    sensors = {
+        "8-bit, read 8 e, background 10 e (default)": Sensor(),
+        "8-bit, read 30 e, background 400 e": Sensor(read_noise_e=30.0, background_e=400.0),
+        "12-bit, read 8 e, background 10 e": Sensor(bit_depth=12),
+        "12-bit, read 30 e, background 2000 e": Sensor(bit_depth=12, read_noise_e=30.0,
+                                                         background_e=2000.0),
+    }
+    lines = ["| frame | blobs | flagged (5 taped) | `ellipse` ms | `two_hypothesis` ms "
+             "| `two_hypothesis`, iterative threshold ms | test ms a flagged blob |",
+             "|---|---|---|---|---|---|---|"]
+    for name, sensor in sensors.items():
+        img = occluded_studio_frame(sensor=sensor)
+        thr = compute_threshold(img, "iterative").value
+        blobs = detect_blobs(img, thr)
+        c = two_hypothesis(blobs)
+        t_e = cpu_best(lambda i=img, t=thr: detect_markers(i, "ellipse", threshold=t), repeat)
+        t_2 = cpu_best(lambda i=img, t=thr: detect_markers(i, "two_hypothesis", threshold=t), repeat)
+        t_i = cpu_best(lambda i=img: detect_markers(i, "two_hypothesis", threshold="iterative"),
+                       repeat)
+        t_open = cpu_best(lambda b=blobs: two_hypothesis(b), repeat)
+        t_shut = cpu_best(lambda b=blobs: two_hypothesis(b, **closed), repeat)
+        per = (t_open - t_shut) / max(int(c.occluded.sum()), 1)
+        lines.append(f"| {name} | {blobs.n} | {int(c.occluded.sum())} | {t_e * 1e3:.2f} "
+                     f"| {t_2 * 1e3:.2f} | {t_i * 1e3:.2f} | {per * 1e3:.2f} |")
+    here = os.path.dirname(os.path.abspath(__file__))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(here), here,
+                                                        os.environ.get("PYTHONPATH", "")]))
+    first = min(float(subprocess.run([sys.executable, "-c", FIRST_CALL], capture_output=True,
+                                     text=True, check=True, env=env).stdout) for _ in range(3))
+    lines.append("")
+    lines.append(f"First call of `two_hypothesis` in a fresh interpreter (imports done, default "
+                 f"frame): {first * 1e3:.1f} ms CPU (best of 3).")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=50)
@@ -312,7 +479,17 @@ def main() -> None:
     ap.add_argument("--conditions", nargs="+", default=None,
                     help="accuracy conditions to run (default all), e.g. '25 px, bright'")
     ap.add_argument("--no-speed", action="store_true", help="accuracy table only")
+    ap.add_argument("--occlusion", action="store_true",
+                    help="only the occlusion tables (two_hypothesis: confusion per condition, speed)")
     args = ap.parse_args()
+    if args.occlusion:
+        print("## `two_hypothesis`: CPU time (time.process_time, one core, best of "
+              f"{args.repeat}) on 1280x1024 frames, 50 markers, 5 half taped\n")
+        print(occlusion_speed_table(args.repeat))
+        print(f"\n## `two_hypothesis`: occlusion flagged against the truth, {args.images} single "
+              "markers per condition (8-bit)\n")
+        print(occlusion_table(args.images))
+        return
     if not args.no_speed:
         print("## Detection speed: one 1280x1024 uint8 frame, 50 markers, one core\n")
         print(speed_table(args.repeat))

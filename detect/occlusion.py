@@ -9,10 +9,13 @@
   row or column neighbours, and the limb of a small marker is itself steep.
   Kept to reproduce the study.
 - ``two_hypothesis`` (proposed at the end of the study, built here): judge
-  from the blob's shape whether it is partly hidden; if so, split its rim
-  points by the line through its centre of mass along the occluding edge,
-  fit a circle to each half and return both centres. One camera cannot tell
-  which is right; the 3D stage decides with the other views.
+  whether a blob is partly hidden by a likelihood-ratio test of a disc cut
+  by a straight edge against the whole disc, at the blob's own noise
+  (:mod:`detect.occlusion_test`); if so, return the cut disc's centre and
+  that of the fit from the other side's start (or, without ``refine``, the
+  study's circles fitted to the two halves of the rim). One camera cannot
+  always tell which is right; the 3D stage decides with the other views.
+  Blobs not judged occluded get the ``ellipse`` estimator's centre.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from detect.centres import Centres, register
 from detect.circle import _expected, fit_circles, in_box
 from detect.ellipse import EllipseFit, _fit_ellipses
 from detect.errors import DetectionInputError
+from detect.occlusion_test import FALSE_ALARM, MIN_HIDDEN_FRACTION, occlusion_test
 from detect.regions import Blobs
 from detect.rim import OCCLUDED_RIM_RATIO, RIM_RATIO, RimPoints, check_level, rim_points
 
@@ -111,52 +115,59 @@ def occlusion_cues(blobs: Blobs, rim: RimPoints, fit: EllipseFit) -> dict[str, n
 @register("two_hypothesis")
 def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "background",
                    expected_radius_px: np.ndarray | float | None = None,
-                   min_axis_ratio: float = 0.85, max_elongation: float = 1.35,
-                   min_fill: float = 0.75, max_residual: float = 0.03,
+                   min_axis_ratio: float = 0.92, max_elongation: float = 1.3,
+                   min_fill: float = 0.8, max_residual: float = 0.03,
                    min_size_ratio: float = 0.75, neighbour_size_ratio: float = 0.6,
                    rim_ratio: float = RIM_RATIO, occluded_rim_ratio: float = OCCLUDED_RIM_RATIO,
                    prior_weight: float = 0.1, min_radius_px: float = 1.5, min_points: int = 6,
-                   refine: bool = True, psf_sigma_px: float = 0.6, **_) -> Centres:
+                   refine: bool = True, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
+                   false_alarm: float = FALSE_ALARM,
+                   min_hidden_fraction: float = MIN_HIDDEN_FRACTION,
+                   gain_e_per_dn: float | None = None, **_) -> Centres:
     """Two centres for each blob judged partly hidden, one for the others.
 
-    1. The rim points (level crossings) and their ellipse fit, as the
-       ``ellipse`` estimator, and the blob's background-subtracted,
-       intensity-weighted second moments.
-    2. Occluded if any cue of :func:`occlusion_cues` fires: axis ratio below
-       ``min_axis_ratio``, elongation above ``max_elongation``, fill below
-       ``min_fill``, residual above ``max_residual``, or a semi-minor axis
-       below ``min_size_ratio`` of the expected rim radius
-       (``rim_ratio * expected_radius_px``) when that is given, else below
-       ``neighbour_size_ratio`` of the median rim radius of the image's
-       round-looking blobs (at least three; a loose limit, since markers at
-       different depths differ in size). Blobs with a rim radius below
-       ``min_radius_px`` or fewer than ``min_points`` crossings are not
-       judged. The defaults sit between what was measured on rendered markers
-       of 2.5-7 px radius (8- and 12-bit, with and without saturation):
-       unoccluded ones reach an axis ratio of 0.95, an elongation of 1.19, a
-       fill of 0.80 and a residual of 0.020; half-taped ones reach 0.68,
-       1.11, 0.98 and 0.019 (the axis ratio alone separates them).
-    3. For an occluded blob: the line through the centre of mass along the
-       occluding edge (the weighted moments' major axis) splits the rim
-       points in two; a circle is fitted to each half (Kasa, then
-       Gauss-Newton on the geometric distance), with a soft prior on its
-       radius where ``expected_radius_px`` is given (``prior_weight`` times
-       the half's number of points, towards ``occluded_rim_ratio *
-       expected_radius_px``), else with a free radius: the neighbours'
-       median is no prior for one marker, their depths differ.
-    4. With ``refine`` (default), each half's centre is refined by a disc model
-       fitted to the pixels on its side of the line (see ``refine``).
-    5. The primary centre ``(x, y)`` is the half whose circle scores lower,
-       ``score = rms / r_ref + |r - r_ref| / r_ref``: a clean arc of the
-       expected radius. ``r_ref`` is the prior radius, else the round
-       neighbours' median rim radius scaled by ``occluded_rim_ratio /
-       rim_ratio``, else the blob's own semi-major axis (an occlusion of up
-       to half the disc keeps it). The other half's centre is ``(x_alt,
-       y_alt)``. A half loses if it has fewer than four points, its fit
-       fails, its radius is off ``r_ref`` by more than half of it, or its
-       centre lies further outside the blob's bounding box than its radius;
-       then ``x_alt, y_alt`` are NaN. If both halves lose the blob keeps its
-       ellipse centre, still flagged.
+    1. The rim points (level crossings) and their ellipse fit, exactly as
+       the ``ellipse`` estimator, and the blob's background-subtracted,
+       intensity-weighted second moments. A blob not judged occluded keeps
+       the ellipse centre and sigma unchanged: ``x, y`` are the ``ellipse``
+       estimator's.
+    2. A cheap pre-screen (it only limits the cost): blobs whose shape cues
+       of :func:`occlusion_cues` fire (axis ratio below ``min_axis_ratio``,
+       elongation above ``max_elongation``, fill below ``min_fill``, residual
+       above ``max_residual``, or a semi-minor axis below ``min_size_ratio``
+       of the expected rim radius ``rim_ratio * expected_radius_px`` when
+       given, else below ``neighbour_size_ratio`` of the median rim radius of
+       the image's round-looking blobs) are candidates. Blobs with a rim
+       radius below ``min_radius_px`` or fewer than ``min_points`` crossings
+       are not candidates. The defaults are loose: half-hidden markers reach
+       an axis ratio of at most 0.7, unoccluded ones of 2.5-7 px radius at
+       least 0.95 (but real, small, compressed blobs fire the cues often).
+    3. Each candidate is judged by the likelihood-ratio test of
+       :func:`detect.occlusion_test.occlusion_test`: the whole disc against a
+       disc cut by a straight blurred edge, at the blob's own measured noise,
+       at a false-alarm probability ``false_alarm`` per blob, the edge hiding
+       at least ``min_hidden_fraction`` of the disc. Blobs whose disc radius
+       is below :data:`detect.occlusion_test.MIN_RADIUS_PX` (2 px) are never
+       flagged: there a half-hidden marker is not told from a smaller whole
+       one at a typical contrast.
+    4. With ``refine`` (default), an occluded blob's ``(x, y)`` is the disc
+       centre of the cut-disc fit (started from ``expected_radius_px`` where
+       that is given), ``sigma`` the fit's; ``(x_alt, y_alt)`` are NaN: the
+       cut disc itself tells on which side the edge is.
+    5. Without ``refine``, the study's construction: the line through the
+       centre of mass along the occluding edge (the weighted moments' major
+       axis) splits the rim points in two; a circle is fitted to each half
+       (Kasa, then Gauss-Newton on the geometric distance), with a soft prior
+       on its radius where ``expected_radius_px`` is given (``prior_weight``
+       times the half's number of points, towards ``occluded_rim_ratio *
+       expected_radius_px``). The primary centre is the half whose circle
+       scores lower, ``score = rms / r_ref + |r - r_ref| / r_ref`` (``r_ref``:
+       the prior radius, else the round neighbours' median rim radius scaled
+       by ``occluded_rim_ratio / rim_ratio``, else the blob's semi-major
+       axis); a half loses if it has fewer than four points, its fit fails,
+       its radius is off ``r_ref`` by more than half of it, or its centre
+       lies further outside the blob's bounding box than its radius. If both
+       halves lose the blob keeps its ellipse centre, still flagged.
 
     Parameters
     ----------
@@ -167,40 +178,41 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
         Expected radius of each marker's image (silhouette), px, e.g. from
         the 3D track; NaN where unknown.
     min_axis_ratio, max_elongation, min_fill, max_residual : float
-        Shape thresholds of step 2 (0 or ``inf`` disables a cue).
+        Pre-screen thresholds of step 2 (0 or ``inf`` disables a cue).
     min_size_ratio, neighbour_size_ratio : float
-        Size thresholds of step 2 (0 disables).
+        Size pre-screen of step 2 (0 disables).
     rim_ratio : float
         Rim radius over image radius of an unoccluded marker (see :data:`RIM_RATIO`).
     occluded_rim_ratio : float
         The same for a half-hidden marker (see :data:`OCCLUDED_RIM_RATIO`).
     prior_weight : float
-        Weight of the radius prior per rim point of the half (0: free radius).
-    refine : bool
-        Refine each half's circle centre by fitting the blurred disc model of
-        ``disc_psf`` to the window's pixels on that half's side of the line
-        (:func:`detect.half_fit.refine_halves`); the circle's centre stays
-        where the fit fails. On rendered half-taped 8 px markers it halves the
-        better hypothesis's error (0.045 to 0.023 px RMS per axis).
-    psf_sigma_px : float
-        The lens blur of that disc model, px.
+        Weight of the radius prior per rim point of the half (0: free radius), step 5.
     min_radius_px : float
-        Blobs whose rim is smaller (semi-major axis, px) are not judged: a few
-        pixels are elongated by the pixel grid alone.
+        Blobs whose rim is smaller (semi-major axis, px) are not candidates.
     min_points : int
         Fewest crossings for the ellipse fit of step 1.
+    refine : bool
+        Centres of occluded blobs from the cut-disc fit (step 4) rather than
+        from the rim's halves (step 5).
+    psf_sigma_px, limb_exponent : float
+        Lens blur (px) and limb darkening of the test's disc model.
+    false_alarm : float
+        Nominal false-alarm probability of the test per blob.
+    min_hidden_fraction : float
+        Least share of the disc the fitted edge must hide.
+    gain_e_per_dn : float, optional
+        Electrons per DN for the test's shot noise; estimated when not given.
 
     Returns
     -------
     Centres
-        ``occluded`` set for the blobs judged hidden; ``sigma`` from the
-        chosen circle's covariance (occluded) or the ellipse fit.
+        ``occluded`` set for the blobs judged hidden; ``sigma`` px.
 
     Raises
     ------
     DetectionInputError
         For bad options (``level``, ``relative_to``, ``rim_ratio``,
-        ``prior_weight``, the shape of ``expected_radius_px``).
+        ``prior_weight``, the test's options, the shape of ``expected_radius_px``).
     """
     check_level(level, relative_to)
     if not (rim_ratio > 0 and occluded_rim_ratio > 0 and prior_weight >= 0):
@@ -223,62 +235,63 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
         given = np.isfinite(r_given)
         size_ref = np.where(given, rim_ratio * r_given, r_neigh)
         small = fit.semi_minor < np.where(given, min_size_ratio, neighbour_size_ratio) * size_ref
-        # Too small to judge from the shape: a blob of a few pixels is elongated by the grid.
         judged = (fit.ok & (rim.counts >= min_points) & (cue["rim_radius"] >= min_radius_px)
                   & np.isfinite(rim.com).all(axis=1))
-    occluded = judged & (shape | small)
-    # Radius of the halves' circles: an occluded blob's peak is lowered by the blurred
-    # edge, so its rim (cut at half its own peak) lies further out than a round blob's.
-    # Only a per-blob expected radius is a prior of the fit; the neighbours (at other
-    # depths) are only a reference for choosing between the halves.
+    x, y, sigma = fit.x.copy(), fit.y.copy(), fit.sigma.copy()
+    x_alt, y_alt = np.full(n, np.nan), np.full(n, np.nan)
+    occluded = np.zeros(n, bool)
+    cand = np.flatnonzero(judged & (shape | small))
+    if len(cand) == 0:
+        return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)
+    normal = np.stack([cue["squash_x"][cand], cue["squash_y"][cand]], axis=1)
+    test = occlusion_test(blobs, cand, np.column_stack([fit.x[cand], fit.y[cand]]),
+                          cue["rim_radius"][cand] / rim_ratio, rim.com[cand], normal,
+                          false_alarm=false_alarm, min_hidden_fraction=min_hidden_fraction,
+                          psf_sigma_px=psf_sigma_px, limb_exponent=limb_exponent,
+                          gain_e_per_dn=gain_e_per_dn, radius_px=r_given[cand])
+    occ = cand[test.occluded]
+    occluded[occ] = True
+    if len(occ) == 0:
+        return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)
+    if refine:
+        t = test.occluded
+        have = np.isfinite(test.xy[t, 0])
+        x[occ[have]], y[occ[have]] = test.xy[t, 0][have], test.xy[t, 1][have]
+        sigma[occ[have]] = test.sigma[t][have]
+        x_alt[occ], y_alt[occ] = test.xy_alt[t, 0], test.xy_alt[t, 1]
+        return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)
+    # The study's construction from the rim's halves (step 5).
     r_prior = occluded_rim_ratio * r_given
     r_ref = np.where(given, r_prior, r_neigh * occluded_rim_ratio / rim_ratio)
     r_ref = np.where(np.isfinite(r_ref), r_ref, cue["rim_radius"])
-    x, y, sigma = fit.x.copy(), fit.y.copy(), fit.sigma.copy()
-    x_alt, y_alt = np.full(n, np.nan), np.full(n, np.nan)
-    occ = np.flatnonzero(occluded)
-    if len(occ):
-        # Rim points of the occluded blobs, split by the side of the line.
-        slot = np.full(n, -1)
-        slot[occ] = np.arange(len(occ))
-        sel = slot[rim.blob] >= 0
-        b = rim.blob[sel]
-        side = ((rim.x[sel] - rim.com[b, 0]) * cue["squash_x"][b]
-                + (rim.y[sel] - rim.com[b, 1]) * cue["squash_y"][b]) > 0
-        g = 2 * slot[b] + side
-        n_half = np.bincount(g, minlength=2 * len(occ)).astype(np.float64)
-        prior = np.repeat(r_prior[occ], 2)
-        ref = np.repeat(r_ref[occ], 2)
-        circ = fit_circles(rim.x[sel], rim.y[sel], g, 2 * len(occ), radius_prior=prior,
-                           prior_weight=prior_weight * n_half, min_points=4)
-        with np.errstate(invalid="ignore"):
-            dev = np.abs(circ.radius - ref) / ref
-            score = circ.rms_px / ref + dev
-        # Implausible halves: a radius off the reference by more than half of it, or a
-        # centre further outside the blob than the radius.
-        two = np.repeat(occ, 2)
-        plausible = (circ.ok & (dev <= 0.5)
-                     & in_box(circ.x, circ.y, blobs.bbox[two], np.nan_to_num(circ.radius)))
-        score = np.where(plausible & np.isfinite(score), score, np.inf).reshape(-1, 2)
-        first = np.argmin(score, axis=1)  # the primary half of each occluded blob
-        k = np.arange(len(occ))
-        gp, ga = 2 * k + first, 2 * k + 1 - first
-        has = np.isfinite(score[k, first])
-        alt_ok = np.isfinite(score[k, 1 - first])
-        cx, cy, cs = circ.x.copy(), circ.y.copy(), circ.sigma.copy()
-        if refine:
-            from detect.half_fit import refine_halves
-
-            start = np.stack([circ.x, circ.y, circ.radius], axis=1).reshape(-1, 2, 3)
-            start[~np.isfinite(score)] = np.nan
-            normal = np.stack([cue["squash_x"][occ], cue["squash_y"][occ]], axis=1)
-            rxy, rsig, _ = refine_halves(blobs, occ, rim.com[occ], normal, start,
-                                         psf_sigma_px=psf_sigma_px, radius_px=r_given[occ])
-            good = np.isfinite(rxy[..., 0]).reshape(-1)
-            cx[good], cy[good], cs[good] = rxy[..., 0].reshape(-1)[good], \
-                rxy[..., 1].reshape(-1)[good], rsig.reshape(-1)[good]
-        take = occ[has]
-        x[take], y[take], sigma[take] = cx[gp[has]], cy[gp[has]], cs[gp[has]]
-        both = has & alt_ok
-        x_alt[occ[both]], y_alt[occ[both]] = cx[ga[both]], cy[ga[both]]
+    slot = np.full(n, -1)
+    slot[occ] = np.arange(len(occ))
+    sel = slot[rim.blob] >= 0
+    b = rim.blob[sel]
+    side = ((rim.x[sel] - rim.com[b, 0]) * cue["squash_x"][b]
+            + (rim.y[sel] - rim.com[b, 1]) * cue["squash_y"][b]) > 0
+    g = 2 * slot[b] + side
+    n_half = np.bincount(g, minlength=2 * len(occ)).astype(np.float64)
+    prior = np.repeat(r_prior[occ], 2)
+    ref = np.repeat(r_ref[occ], 2)
+    circ = fit_circles(rim.x[sel], rim.y[sel], g, 2 * len(occ), radius_prior=prior,
+                       prior_weight=prior_weight * n_half, min_points=4)
+    with np.errstate(invalid="ignore"):
+        dev = np.abs(circ.radius - ref) / ref
+        score = circ.rms_px / ref + dev
+    # Implausible halves: a radius off the reference by more than half of it, or a
+    # centre further outside the blob than the radius.
+    two = np.repeat(occ, 2)
+    plausible = (circ.ok & (dev <= 0.5)
+                 & in_box(circ.x, circ.y, blobs.bbox[two], np.nan_to_num(circ.radius)))
+    score = np.where(plausible & np.isfinite(score), score, np.inf).reshape(-1, 2)
+    first = np.argmin(score, axis=1)  # the primary half of each occluded blob
+    k = np.arange(len(occ))
+    gp, ga = 2 * k + first, 2 * k + 1 - first
+    has = np.isfinite(score[k, first])
+    alt_ok = np.isfinite(score[k, 1 - first])
+    take = occ[has]
+    x[take], y[take], sigma[take] = circ.x[gp[has]], circ.y[gp[has]], circ.sigma[gp[has]]
+    both = has & alt_ok
+    x_alt[occ[both]], y_alt[occ[both]] = circ.x[ga[both]], circ.y[ga[both]]
     return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)

@@ -31,21 +31,22 @@ def _best_errors(views, held: bool) -> np.ndarray:
     errs = []
     for blobs, near, truth, radius in views:
         c = two_hypothesis(blobs, expected_radius_px=radius if held else None)
-        sel = near & c.occluded
         e1 = np.hypot(c.x - truth[:, 0], c.y - truth[:, 1])
         e2 = np.hypot(c.x_alt - truth[:, 0], c.y_alt - truth[:, 1])
-        errs.append(np.fmin(e1, e2)[sel])
+        errs.append(np.where(c.occluded, np.fmin(e1, e2), np.nan)[near])
     return np.concatenate(errs)
 
 
-def test_a_known_radius_shortens_the_tail_of_the_hypotheses_errors():
+def test_the_cut_disc_centres_of_taped_markers_are_near_the_truth_with_or_without_a_radius():
     views = _taped_views(seed=2, frames=range(6, 12))
-    free, held = _best_errors(views, False), _best_errors(views, True)
-    assert len(free) >= 30 and len(held) == len(free)
-    # Half an arc trades its radius against its centre along the arc's axis: with the
-    # radius known the worst views come closer to the truth, the typical ones stay.
-    assert np.percentile(held, 90) < 0.9 * np.percentile(free, 90)
-    assert np.median(held) < 1.2 * np.median(free)
+    free, known = _best_errors(views, False), _best_errors(views, True)
+    both = np.isfinite(free) & np.isfinite(known)
+    assert both.sum() >= 30
+    free, known = free[both], known[both]
+    # The whole marker's centre from its visible half: a tenth of a pixel typically.
+    assert np.median(free) < 0.1 and np.percentile(free, 90) < 0.4
+    # A known radius only starts the fit: the same minimum.
+    assert abs(np.median(known) - np.median(free)) < 0.02
 
 
 def test_a_held_parameter_keeps_its_value_and_the_others_fit():
@@ -91,7 +92,8 @@ def test_two_hypothesis_memory_is_bounded_on_a_frame_with_no_marker():
     limit: 663 blobs, one of them a 34,627 px web of noise. The half-disc refinement used to
     stack every flagged blob's window at the size of that one: 6.65 GB at its peak (and
     322 s) on this 256 x 320 frame, out of memory on a whole one. Grouped by size, with
-    blobs past MAX_FIT_AREA_PX left out, it takes 16 MB."""
+    blobs past MAX_FIT_AREA_PX left out, the test takes a few MB; and noise is not a
+    marker cut by an edge: hardly any blob is flagged (the shape cues flagged over 100)."""
     import tracemalloc
 
     from datasets.sensor import Sensor
@@ -104,14 +106,14 @@ def test_two_hypothesis_memory_is_bounded_on_a_frame_with_no_marker():
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert len(d) == 663 and d.occluded.sum() > 100
+    assert len(d) == 663 and d.occluded.sum() <= 6
     assert peak < 150 * 2**20
 
 
-def test_refine_halves_leaves_out_huge_blobs_and_fits_the_others(monkeypatch):
+def test_the_occlusion_test_leaves_out_huge_blobs_and_fits_the_others(monkeypatch):
     import cv2
 
-    import detect.half_fit as half_fit
+    import detect.occlusion as occlusion
     from detect.regions import MAX_FIT_AREA_PX
 
     img = np.full((300, 300), 6.0)
@@ -126,21 +128,22 @@ def test_refine_halves_leaves_out_huge_blobs_and_fits_the_others(monkeypatch):
     blobs = detect_blobs(img, 100.0)
     assert blobs.n == 4 and blobs.area.max() > MAX_FIT_AREA_PX
     seen = {}
-    real = half_fit.refine_halves
+    real = occlusion.occlusion_test
 
     def spy(b, index, *args, **kw):
         out = real(b, index, *args, **kw)
-        seen.update(index=index, xy=out[0])
+        seen.update(test=out)
         return out
 
-    monkeypatch.setattr(half_fit, "refine_halves", spy)
-    c = two_hypothesis(blobs, psf_sigma_px=0.3)
+    monkeypatch.setattr(occlusion, "occlusion_test", spy)
+    c = two_hypothesis(blobs, psf_sigma_px=0.3, limb_exponent=0.0)
     huge = int(np.argmax(blobs.area))
-    assert c.occluded.all() and huge in seen["index"].tolist()
-    refined = dict(zip(seen["index"].tolist(), seen["xy"]))
-    assert np.isnan(refined[huge]).all()                 # not fitted: its circle's centre stays
+    test = seen["test"]
+    assert huge in test.index.tolist()
+    at = test.index.tolist().index(huge)
+    assert np.isnan(test.xy[at]).all() and not c.occluded[huge]   # not fitted, not judged
     for i in set(range(4)) - {huge}:
-        assert np.isfinite(refined[i]).any()
+        assert c.occluded[i]
         cx, cy = min(centres, key=lambda p: np.hypot(p[0] - c.x[i], p[1] - c.y[i]))
-        # (a flat, unblurred half disc is not the fit's model: near, not exact)
-        assert np.fmin(np.hypot(c.x[i] - cx, c.y[i] - cy), np.hypot(c.x_alt[i] - cx, c.y_alt[i] - cy)) < 1.0
+        # (a flat half disc: the whole disc's centre on its straight edge)
+        assert np.hypot(c.x[i] - cx, c.y[i] - cy) < 0.3
