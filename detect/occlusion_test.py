@@ -2,76 +2,102 @@
 
 For each blob tested, two models are fitted to the pixels of its window by
 weighted least squares (Levenberg-Marquardt, batched over the windows of a
-size group):
+size group, both models in one batch):
 
-- H0, the whole disc: ``mu = b + A P(r)`` with ``P(r) = Phi((R - r) / s) (1 -
-  c r^2 / R^2)``, a disc of radius ``R`` blurred by a Gaussian of ``s = sqrt(psf^2
-  + 1/12)`` px (lens and pixel), limb-darkened with ``c = limb_exponent / 2``
-  (the first term of ``cos(theta) ** limb_exponent``); 5 parameters
-  ``(x0, y0, A, b, R)``.
+- H0, the whole disc: ``mu = b + A P(r)`` with ``P(r) = sig((R - r) / s) (1 -
+  c r^2 / R^2)``, a disc of radius ``R`` blurred by ``s = sqrt(psf^2 + 1/12)``
+  px (lens and pixel), limb-darkened with ``c = limb_exponent / 2`` (the first
+  term of ``cos(theta) ** limb_exponent``); ``sig(z) = 1 / (1 + exp(-1.702
+  z))``, within 0.01 of the normal CDF and cheaper. 5 parameters ``(x0, y0,
+  A, b, R)``.
 - H1, the same disc cut by a straight blurred edge: ``mu = b + A P(r) E(t)``,
-  ``E = Phi(-t / s)``, ``t = (x - x0) cos(theta) + (y - y0) sin(theta) - d``;
-  2 parameters more (the edge's direction ``theta`` and offset ``d`` from the
-  centre). It is fitted from two starts, the edge on either side of the
-  blob's minor axis (the weighted moments' short direction), through the
-  centre; the better fit is kept and the other kept as the alternative.
+  ``E = sig(-t / s)``, ``t = (x - x0) cos(theta) + (y - y0) sin(theta) - d``;
+  2 parameters more (the edge's direction ``theta`` and its offset ``d`` from
+  the centre). It starts with the edge through the centre, across the blob's
+  minor axis (the weighted moments' short direction), on the side whose start
+  fits the pixels better, the centre ``4 R / (3 pi)`` from the blob's centre
+  of mass (a half disc's).
 
 Both are weighted by the same pixel variance, the blob's own: ``var = v_ring
 + max(value - background, 0) / gain``, with ``v_ring`` the robust (MAD)
 variance of the window's ring (pixels 3 px or more from the blob and from
 other blobs; the pooled variance of all tested windows where a ring has
 fewer than 16 pixels) and ``1 / gain`` the shot-noise slope, given or
-estimated from the H0 fits' residuals pooled over the tested blobs. Pixels
-of other blobs (and 2 px around them), outside the image, or clipped are left
-out: clipped are those at the dtype's maximum, and those within ``max(1,
-2 sigma)`` of a blob's brightest pixel when at least three pixels lie there
-(a saturated core clipped below full scale, as real cameras and video
-codecs do). Without that, every saturated marker would look occluded.
+estimated after one iteration from the cut discs' residuals (the cut disc
+fits whole and cut markers alike), pooled over the tested blobs of a size
+group; the fits then go on with those weights. Pixels of other blobs (and
+2 px around them), outside the image, or clipped are left out: clipped are
+those at the dtype's maximum, and those within ``max(1, 2 sigma, 2 %)`` of a
+blob's brightest pixel when at least three pixels lie there (a saturated
+core clipped below full scale, as real cameras and video codecs do). Without
+that, every saturated marker would look occluded.
 
 The statistic is ``F = (chi2_0 - chi2_1) / max(chi2_1 / (n - 7), 1)``: the
 chi-square gain of the two extra parameters, in units of the H1 fit's own
 residual variance when that exceeds the model's (compression, fixed-pattern
 noise and model misfit inflate both fits alike; dividing by it keeps the
-test's size). A blob is occluded when ``F > -2 ln(false_alarm)`` (the
-chi-square quantile of 2 degrees of freedom: 13.8 at the default 1e-3 per
-blob) and the fitted edge hides at least ``min_hidden_fraction`` of the disc
-(0.15 by default: an edge shaving a thin rim absorbs the misfit of a
-symmetric profile, not an occlusion). The edge's direction is not defined
-under H0 (no edge), so the nominal chi-square tail is optimistic; the
-measured false-alarm rates on rendered markers are in docs/benchmarks.md.
+test's size). H1 contains H0 (an edge far away), so ``chi2_1`` is taken as
+at most ``chi2_0``. A blob is occluded when all of these hold:
 
-Below :data:`MIN_RADIUS_PX` (disc radius) occlusion is not judged. The limit
-is where a half-hidden marker stops being told from a whole one at a typical
-contrast (peak 200 DN over 3 DN of noise, 8 bit, 0.6 px PSF): the expected
-``F`` of a half-hidden disc falls as its radius shrinks towards the blur,
-since the half-disc's blurred image then approaches a smaller whole disc
-shifted by ``0.42 R``; it is 25-60 at 2 px and falls under the threshold
-around 1.2-1.5 px (``tests/detect/test_occlusion_test.py`` measures the hit
-rate at 2 and 3 px). The limit is kept at 2 px, where that rate is still
-above 90 %.
+1. ``F > -2 ln(false_alarm)``: the chi-square quantile of 2 degrees of
+   freedom, 13.8 at the default nominal false-alarm probability of 1e-3 per
+   blob. The edge's direction is not defined under H0, and the models are
+   approximate, so the nominal tail is optimistic: at the contrasts of the
+   renders, unoccluded markers reach ``F`` of hundreds by letting an edge
+   shave their rim. The next two conditions are what keeps the measured
+   false-alarm rate under 1 % (docs/benchmarks.md).
+2. The edge hides between :data:`MIN_HIDDEN_FRACTION` (15 %) and
+   :data:`MAX_HIDDEN_FRACTION` of the disc.
+3. The blob is no rounder (rim ellipse's axis ratio) than the visible part of
+   the fitted cut disc plus :data:`SHAPE_SLACK` (a round blob is no disc with a
+   fifth of it cut off; a small whole blob fitted as the cap of a larger,
+   mostly hidden disc fails here).
+4. Its whole-disc radius (H0's ``R``) is at least :data:`MIN_RADIUS_PX`.
+
+The size limit, 1.5 px of whole-disc radius, is where occlusion stops being
+told from noise and from a smaller whole disc (8-bit renders, peak 200 DN over
+about 3 DN of noise, 0.6 px PSF; no radius limit applied): half-taped markers
+of 1 px radius give a median ``F`` of 36 and are found 36 % of the time, of
+1.5 px a median of 160 (90 %), of 2 px 350 (100 %); but a half-hidden disc
+of radius ``r`` is a blob of whole-disc radius ``0.8-0.9 r``, and unoccluded
+markers of 1-1.5 px reach ``F`` of 10^3 with cut fits (the blurred image of a
+half-hidden 2 px disc and of a whole 1.2 px one differ by less than the
+model's own misfit). With the limit on the blob's own radius, half-hidden
+markers of 2 px radius are flagged about 80 % of the time and of 2.5 px and
+more over 95 %; unoccluded ones of every size are not.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import cv2
 import numpy as np
 
+from detect.cut_disc import cut_disc, fit_cut_discs
 from detect.errors import DetectionInputError
 from detect.regions import MAX_FIT_AREA_PX, Blobs
 
-__all__ = ["FALSE_ALARM", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX", "OcclusionTest",
-           "hidden_fraction", "occlusion_test"]
+__all__ = ["FALSE_ALARM", "MAX_HIDDEN_FRACTION", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX",
+           "SHAPE_SLACK", "OcclusionTest", "hidden_fraction", "occlusion_test",
+           "visible_axis_ratio"]
 
 FALSE_ALARM = 1e-3
 """Nominal false-alarm probability of the test, per blob."""
 MIN_HIDDEN_FRACTION = 0.15
 """Least share of the disc the fitted edge must hide for a blob to be judged occluded."""
-MIN_RADIUS_PX = 2.0
-"""Smallest disc radius (px) at which occlusion is judged; smaller blobs are never flagged."""
+MIN_RADIUS_PX = 1.5
+"""Smallest whole-disc radius (px) of a blob at which occlusion is judged; smaller blobs are
+never flagged."""
+MAX_HIDDEN_FRACTION = 0.95
+"""Most of the disc a flagged blob's edge may hide (the fit's edge stays within 0.9 R of the
+centre, on the hidden side)."""
+SHAPE_SLACK = 0.15
+"""How much rounder (axis ratio) than the fitted cut disc's visible part a flagged blob may be."""
 
 _MIN_RING_PX = 16
+_GROUP_OVERHEAD_PX = 200_000.0  # a size group's fixed cost, in window pixels (window_groups)
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,14 +118,14 @@ class OcclusionTest:
         Pixels in the fits.
     hidden_fraction : (k,) float64
         Share of the disc beyond the better H1 fit's edge.
-    xy, xy_alt : (k, 2) float64
-        Disc centre of the better H1 fit and of the other one, px; NaN where
-        it failed (``xy_alt`` also where both starts found the same fit).
+    xy : (k, 2) float64
+        Disc centre of the cut disc's fit, px; NaN where it failed.
     sigma : (k,) float64
         Uncertainty per axis of ``xy``, px (the fit's covariance scaled by
-        its reduced chi-square when above 1).
+        its reduced chi-square when above 1); for the occluded blobs only, NaN
+        for the others.
     radius_px : (k,) float64
-        Disc radius of H0, px.
+        Disc radius of the whole disc's fit, px (compared with ``min_radius_px``).
     normal : (k, 2) float64
         Unit normal of the better H1 fit's edge, pointing to the hidden side.
     """
@@ -112,10 +138,33 @@ class OcclusionTest:
     n_used: np.ndarray
     hidden_fraction: np.ndarray
     xy: np.ndarray
-    xy_alt: np.ndarray
     sigma: np.ndarray
     radius_px: np.ndarray
     normal: np.ndarray
+
+
+def visible_axis_ratio(offset: np.ndarray, radius: np.ndarray, blur_px: float) -> np.ndarray:
+    """Axis ratio of the visible part of a disc cut by a line, blurred: its short over long extent.
+
+    Parameters
+    ----------
+    offset, radius : (k,) float
+        As :func:`hidden_fraction`, px.
+    blur_px : float
+        The blur's standard deviation, px: ``2.4 blur`` (the half-maximum width) is
+        added to both extents.
+
+    Returns
+    -------
+    (k,) float64 in (0, 1]
+    """
+    d = np.clip(np.asarray(offset, np.float64), -np.asarray(radius), np.asarray(radius))
+    r = np.asarray(radius, np.float64)
+    along = r + d
+    across = np.where(d >= 0, 2 * r, 2 * np.sqrt(np.maximum(r * r - d * d, 0.0)))
+    a, b = along + 2.4 * blur_px, across + 2.4 * blur_px
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.minimum(a, b) / np.maximum(a, b)
 
 
 def hidden_fraction(offset: np.ndarray, radius: np.ndarray) -> np.ndarray:
@@ -136,128 +185,6 @@ def hidden_fraction(offset: np.ndarray, radius: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         u = np.clip(np.asarray(offset, np.float64) / np.asarray(radius, np.float64), -1.0, 1.0)
     return (np.arccos(u) - u * np.sqrt(1.0 - u * u)) / np.pi
-
-
-_LOGISTIC = 1.702  # logistic(1.702 z) is within 0.01 of the normal CDF Phi(z) everywhere
-
-
-def _sigmoid(z: np.ndarray) -> np.ndarray:
-    """``1 / (1 + exp(-1.702 z))``: the blurred step (cheaper than the normal CDF)."""
-    with np.errstate(over="ignore"):  # exp(large) = inf gives the exact limit 0
-        return 1.0 / (1.0 + np.exp(-_LOGISTIC * z))
-
-
-def _spot_raw(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float, jacobian: bool):
-    """The cut disc (7 parameters) and its Jacobian: (k, S, S) and (k, S, S, 7) float64.
-
-    ``mu = b + A P(r) E(t)`` with ``P = sig((R - r) / s) (1 - c r^2 / R^2)``, ``E =
-    sig(-t / s)`` and ``sig`` the logistic stand-in for the normal CDF; an edge offset
-    ``d`` of 1e6 px or more (the whole disc) gives ``E = 1`` exactly.
-    """
-    p = p.astype(xs.dtype, copy=False)
-    x0, y0, A, b, R = (p[:, j, None, None] for j in range(5))
-    ct, st, d = np.cos(p[:, 5, None, None]), np.sin(p[:, 5, None, None]), p[:, 6, None, None]
-    dx = xs[:, None, :] - x0
-    dy = ys[:, :, None] - y0
-    r2 = dx * dx + dy * dy
-    r = np.sqrt(r2)
-    F = _sigmoid((R - r) / s)
-    R2 = R * R
-    L = 1.0 - (c / R2) * r2
-    P = F * L
-    t = dx * ct + dy * st - d
-    E = _sigmoid(-t / s)
-    AE = A * E
-    mu = b + AE * P
-    if not jacobian:
-        return mu, None
-    k = _LOGISTIC / s
-    g = k * F * (1.0 - F)  # d F / d (R - r)
-    # d P / d r divided by r (finite at r = 0 where the blur is smooth).
-    dPdr_r = -g * L / np.maximum(r, 1e-9) - F * (2.0 * c / R2)
-    APd = -k * A * P * E * (1.0 - E)  # d mu / d t
-    J = np.empty(mu.shape + (7,), mu.dtype)
-    J[..., 0] = -AE * dPdr_r * dx - APd * ct
-    J[..., 1] = -AE * dPdr_r * dy - APd * st
-    J[..., 2] = E * P
-    J[..., 3] = 1.0
-    J[..., 4] = AE * (g * L + F * (2.0 * c / (R2 * R)) * r2)
-    J[..., 5] = APd * (dy * ct - dx * st)
-    J[..., 6] = -APd
-    return mu, J
-
-
-def _spot(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float, jacobian: bool):
-    """:func:`_spot_raw` with overflow (wild trial steps: their cost is not finite) quiet."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        return _spot_raw(p, xs, ys, s, c, jacobian)
-
-
-def _clip(p: np.ndarray, lower: np.ndarray, upper: np.ndarray, blur: float,
-          cut: np.ndarray) -> np.ndarray:
-    """Parameters within their bounds; a cut disc's edge offset within ``[-0.8 R, R + 3 s]``."""
-    p = np.clip(p, lower, upper)
-    p[cut, 6] = np.clip(p[cut, 6], -0.8 * p[cut, 4], p[cut, 4] + 3.0 * blur)
-    return p
-
-
-def _lm(p, data, sw, xs, ys, lower, upper, blur, c, iterations, free):
-    """Levenberg-Marquardt of the weighted residuals ``sw * (data - mu)``, batched over windows.
-
-    ``free`` (k, 7) float: 1 for a fitted parameter, 0 for one held at its start
-    (the whole disc holds its edge far away). Windows leave the batch as they
-    converge (the cost falls by less than 0.01 + 1e-5 of itself, or no step lowers
-    it). Returns the parameters (k, 7) and their weighted residual sums (k,).
-    The model is evaluated in single precision, in coordinates relative to each
-    window's corner (the normal equations are solved in double precision).
-    """
-    k, q = p.shape
-    cut = free[:, 6] > 0
-    origin = np.zeros((k, q))
-    origin[:, 0], origin[:, 1] = xs[:, 0], ys[:, 0]
-    f32 = np.float32
-    xs, ys = (xs - xs[:, :1]).astype(f32), (ys - ys[:, :1]).astype(f32)
-    data, sw = (data - 0.0).astype(f32), sw.astype(f32)
-    p, lower, upper = p - origin, lower - origin, upper - origin
-    p = _clip(p, lower, upper, blur, cut)
-    cost = np.full(k, np.inf)
-    act = np.arange(k)
-    lam = np.full(k, 1e-3)
-    mu, J = _spot(p, xs, ys, blur, c, True)
-    res = sw * (data - mu)
-    Jw = (J * sw[..., None]).reshape(k, -1, q)
-    cost = np.einsum("kij,kij->k", res, res).astype(np.float64)
-    res = res.reshape(k, -1)
-    eye = np.eye(q)
-    held = (1.0 - free)[:, :, None] * eye
-    for _ in range(iterations):
-        if len(act) == 0:
-            break
-        Ja = Jw
-        JT = Ja.transpose(0, 2, 1)
-        fa = free[act]
-        H = (JT @ Ja).astype(np.float64) * (fa[:, :, None] * fa[:, None, :]) + held[act]
-        g = (JT @ res[..., None])[..., 0].astype(np.float64) * fa
-        A = H + lam[act, None, None] * np.diagonal(H, axis1=1, axis2=2)[:, :, None] * eye
-        try:
-            delta = np.linalg.solve(A, g[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            delta = np.stack([np.linalg.lstsq(m, v, rcond=None)[0] for m, v in zip(A, g)])
-        pt = _clip(p[act] + delta, lower[act], upper[act], blur, cut[act])
-        mu_t, J_t = _spot(pt, xs[act], ys[act], blur, c, True)
-        res_t = (sw[act] * (data[act] - mu_t)).reshape(len(act), -1)
-        cost_t = np.einsum("ki,ki->k", res_t, res_t).astype(np.float64)
-        acc = np.isfinite(cost_t) & (cost_t <= cost[act])
-        conv = acc & (cost[act] - cost_t <= 0.01 + 1e-5 * cost_t)
-        ia = act[acc]
-        p[ia], cost[ia] = pt[acc], cost_t[acc]
-        res[acc] = res_t[acc]
-        Jw[acc] = (J_t[acc] * sw[ia][..., None]).reshape(len(ia), Jw.shape[1], q)
-        lam[act] = np.where(acc, np.maximum(lam[act] / 4.0, 1e-7), lam[act] * 8.0)
-        stop = conv | (lam[act] >= 1e6)
-        keep = ~stop
-        act, Jw, res = act[keep], Jw[keep], res[keep]
-    return p + origin, cost
 
 
 class _Windows:
@@ -295,6 +222,31 @@ class _Windows:
         return v, dev[self.ring]
 
 
+def _reweight(data: np.ndarray, v: np.ndarray, contrast: np.ndarray, use: np.ndarray,
+              p: np.ndarray, rows: np.ndarray, resid: np.ndarray) -> np.ndarray:
+    """Weights with shot noise: its slope from the cut discs' residuals, pooled over the windows.
+
+    ``data, contrast, use`` (k, S, S) and ``v`` (k,) of the ``k`` windows; ``p`` (2k, 7)
+    the whole and the cut discs' parameters, ``resid`` (m, S, S) the residuals of the
+    problems ``rows`` still fitting. The cut disc fits whole and cut markers alike:
+    ``1 / gain`` is its excess squared residual per DN of contrast over the pixels
+    brighter than a quarter of the disc. Returns ``sw`` (2k, S, S).
+    """
+    k = len(v)
+    cut = rows >= k
+    inv_gain = 0.0
+    if cut.any():
+        w = rows[cut] - k
+        pc = p[rows[cut]]
+        mu = data[w] - resid[cut]
+        bright = use[w] & (mu - pc[:, 3, None, None] > 0.25 * pc[:, 2, None, None])
+        num = float(np.sum(np.where(bright, resid[cut] ** 2 - v[w, None, None], 0.0)))
+        den = float(np.sum(np.where(bright, contrast[w], 0.0)))
+        inv_gain = max(num / den, 0.0) if den > 0 else 0.0
+    sw = np.where(use, 1.0 / np.sqrt(v[:, None, None] + inv_gain * contrast), 0.0)
+    return np.concatenate([sw, sw])
+
+
 def _check(false_alarm, min_hidden_fraction, psf_sigma_px, limb_exponent, gain_e_per_dn):
     if not (np.isscalar(false_alarm) and 0 < false_alarm < 1):
         raise DetectionInputError(f"false_alarm must be a probability in (0, 1), got {false_alarm!r}")
@@ -314,8 +266,8 @@ def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: 
                    min_hidden_fraction: float = MIN_HIDDEN_FRACTION,
                    min_radius_px: float = MIN_RADIUS_PX, psf_sigma_px: float = 0.6,
                    limb_exponent: float = 1.0, gain_e_per_dn: float | None = None,
-                   radius_px: np.ndarray | None = None, pad: int = 3,
-                   iterations: int = 12) -> OcclusionTest:
+                   radius_px: np.ndarray | None = None, axis_ratio: np.ndarray | None = None,
+                   pad: int = 3, iterations: int = 12) -> OcclusionTest:
     """Test blobs for a hidden part: whole disc against a disc cut by a straight edge.
 
     Parameters
@@ -347,6 +299,11 @@ def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: 
         the model's radius is that of its own profile, within a few percent
         of the silhouette's, and a held radius a few percent off moves a
         half disc's centre along the edge's normal).
+    axis_ratio : (k,) float, optional
+        The blobs' measured axis ratios (semi-minor over semi-major axis of the
+        rim's ellipse): where given, a blob is flagged only if it is at most
+        :data:`SHAPE_SLACK` rounder than the visible part of the fitted cut
+        disc (a round blob is no disc with a fifth of it cut off).
     pad, iterations : int
         Window margin, px, and most Levenberg-Marquardt iterations of each fit.
 
@@ -365,17 +322,17 @@ def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: 
     with np.errstate(all="ignore"):
         return _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm,
                                min_hidden_fraction, min_radius_px, psf_sigma_px, limb_exponent,
-                               gain_e_per_dn, radius_px, pad, iterations)
+                               gain_e_per_dn, radius_px, axis_ratio, pad, iterations)
 
 
 def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_hidden_fraction,
-                    min_radius_px, psf_sigma_px, limb_exponent, gain_e_per_dn, radius_px, pad,
-                    iterations) -> OcclusionTest:
+                    min_radius_px, psf_sigma_px, limb_exponent, gain_e_per_dn, radius_px,
+                    axis_ratio, pad, iterations) -> OcclusionTest:
     index = np.asarray(index, np.int64)
     k = len(index)
     out = {name: np.full(k, np.nan) for name in
            ("statistic", "chi2_disc", "chi2_cut", "hidden_fraction", "sigma", "radius_px")}
-    out["xy"], out["xy_alt"], out["normal"] = (np.full((k, 2), np.nan) for _ in range(3))
+    out["xy"], out["normal"] = np.full((k, 2), np.nan), np.full((k, 2), np.nan)
     out["n_used"] = np.zeros(k, np.int64)
     occluded = np.zeros(k, bool)
     fitted = np.flatnonzero(blobs.area[index] <= MAX_FIT_AREA_PX)
@@ -385,19 +342,23 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
     c = 0.5 * float(limb_exponent)
     centre, com = np.asarray(centre, np.float64), np.asarray(com, np.float64)
     normal, radius = np.asarray(normal, np.float64), np.asarray(radius, np.float64)
+    if axis_ratio is not None:
+        axis_ratio = np.broadcast_to(np.asarray(axis_ratio, np.float64), (k,))
     r_known = np.full(k, np.nan) if radius_px is None else np.broadcast_to(
         np.asarray(radius_px, np.float64), (k,))
-    pos_of = {int(b): i for i, b in enumerate(index)}
-    groups = [np.array([pos_of[int(b)] for b in g])
-              for g in blobs.window_groups(pad=pad, index=index[fitted])]
+    # Size groups (as positions in ``index``): each group's fit costs tens of array
+    # passes, so groups are split off only for much wasted window area (or memory).
+    order = np.argsort(index, kind="stable")
+    groups = [order[np.searchsorted(index[order], g)]
+              for g in blobs.window_groups(pad=pad, index=index[fitted], overhead_px=_GROUP_OVERHEAD_PX)]
     wins = [_Windows(blobs, index[g], pad) for g in groups]
     ring = [w.ring_variance() for w in wins]
-    dev = np.concatenate([d for _, d in ring])
-    if len(dev) >= 8:
-        mad = np.median(np.abs(dev - np.median(dev)))
-        v_pool = max(float((1.4826 * mad) ** 2), 1.0 / 12.0)
-    else:
-        v_pool = 1.0
+    v_pool = 1.0
+    if any(not np.isfinite(v).all() for v, _ in ring):
+        dev = np.concatenate([d for _, d in ring])
+        if len(dev) >= 8:
+            mad = np.median(np.abs(dev - np.median(dev)))
+            v_pool = max(float((1.4826 * mad) ** 2), 1.0 / 12.0)
     sat = float(np.iinfo(blobs.image.dtype).max) if blobs.image.dtype.kind in "ui" else np.inf
     thr = -2.0 * np.log(false_alarm)
     far = 1e6  # the whole disc: its edge this far away
@@ -420,85 +381,82 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
                                  np.full(kk, np.inf), np.full(kk, float(w.s)),
                                  np.full((kk, 2), np.inf)])
         amp = np.maximum(top - w.background, 1.0)
-        r0 = np.clip(np.nan_to_num(radius[g], nan=2.0), 0.6, 0.9 * w.s)
+        r0 = np.clip(np.where(np.isfinite(radius[g]), radius[g], 2.0), 0.6, 0.9 * w.s)
         xy0 = np.where(np.isfinite(centre[g]), centre[g], com[g])
         # Two problems per window: the whole disc (its edge held far away) from the rim's
-        # ellipse, and the cut disc with its edge through the centre, on the blob's minor
-        # axis, on the side the blob's profile along it is skewed away from (a half disc's
-        # light piles up at its straight edge and tails off towards its arc); the centre
-        # lies 4 R / (3 pi) from the visible half's centre of mass.
-        tn = ((w.xs[:, None, :] - com[g, 0, None, None]) * normal[g, 0, None, None]
-              + (w.ys[:, :, None] - com[g, 1, None, None]) * normal[g, 1, None, None])
-        m3 = np.sum(np.where(w.mask & use, contrast, 0.0) * tn**3, axis=(1, 2))
-        n_ = np.where(m3 > 0, -1.0, 1.0)[:, None] * normal[g]  # towards the hidden side
+        # ellipse, and the cut disc with its edge through the centre, across the blob's
+        # minor axis, on the side whose start fits the pixels better; the centre lies
+        # 4 R / (3 pi) from the visible half's centre of mass.
         r1 = np.where(np.isfinite(r_known[g]), r_known[g], r0)
-        xy = com[g] + (4.0 / (3.0 * np.pi)) * r1[:, None] * n_
+        sides = []
+        for sign in (1.0, -1.0):
+            n_ = sign * normal[g]  # towards the hidden side
+            xy = com[g] + (4.0 / (3.0 * np.pi)) * r1[:, None] * n_
+            sides.append(np.column_stack([xy, amp, w.background, r1,
+                                          np.arctan2(n_[:, 1], n_[:, 0]), np.zeros(kk)]))
+        both = np.concatenate(sides)
+        mu, _ = cut_disc(both, np.tile(w.xs, (2, 1)), np.tile(w.ys, (2, 1)), blur, c, False)
+        e = np.where(np.tile(use, (2, 1, 1)), np.tile(w.data, (2, 1, 1)) - mu, 0.0)
+        cost = np.sum(e * e, axis=(1, 2)).reshape(2, kk)
+        cut0 = np.where((cost[1] < cost[0])[:, None], sides[1], sides[0])
         starts = [np.column_stack([xy0, amp, w.background, r0, np.zeros(kk), np.full(kk, far)]),
-                  np.column_stack([xy, amp, w.background, r1, np.arctan2(n_[:, 1], n_[:, 0]),
-                                   np.zeros(kk)])]
+                  cut0]
         free = np.ones((2 * kk, 7))
         free[:kk, 5:] = 0.0
         fits.append((g, w, v, contrast, use, np.concatenate(starts), np.tile(lower, (2, 1)),
                      np.tile(upper, (2, 1)), free))
-    # The fits weighted by the ring variance alone; then the shot-noise slope from the
-    # better cut disc's residuals (it fits whole and cut discs alike), pooled over the
-    # tested blobs: excess squared residual per DN of contrast; then both models' chi2
-    # with the full weights at those solutions (a reweighting moves the minima by
-    # second-order amounts only).
-    num = den = 0.0
+    # Both models fitted at once, weighted by the ring variance and, after one
+    # iteration, by the shot noise estimated from the cut discs' residuals (unless the
+    # gain is given).
     solved = []
     for g, w, v, contrast, use, p0, lower, upper, free in fits:
         kk = len(g)
         rep = np.tile(np.arange(kk), 2)
-        sw = np.where(use, 1.0 / np.sqrt(v)[:, None, None], 0.0)
-        p, cost = _lm(p0, w.data[rep], sw[rep], w.xs[rep], w.ys[rep], lower, upper, blur, c,
-                      iterations, free)
-        cost = np.where(np.isfinite(cost), cost, np.inf).reshape(2, kk)
-        pb = np.where((cost[1] <= cost[0])[:, None], p[kk:], p[:kk])
-        mu, _ = _spot(pb, w.xs, w.ys, blur, c, False)
-        bright = use & (mu - pb[:, 3, None, None] > 0.25 * pb[:, 2, None, None])
-        num += float(np.sum(np.where(bright, (w.data - mu) ** 2 - v[:, None, None], 0.0)))
-        den += float(np.sum(np.where(bright, contrast, 0.0)))
-        solved.append(p)
-    inv_gain = (1.0 / gain_e_per_dn if gain_e_per_dn is not None
-                else (max(num / den, 0.0) if den > 0 else 0.0))
-    for (g, w, v, contrast, use, _, _, _, free), p in zip(fits, solved):
+        if gain_e_per_dn is not None:
+            sw = np.where(use, 1.0 / np.sqrt(v[:, None, None] + contrast / gain_e_per_dn), 0.0)
+            p, cost, sw = fit_cut_discs(p0, w.data[rep], sw[rep], w.xs[rep], w.ys[rep], lower, upper, blur,
+                              c, iterations, free)
+        else:
+            sw = np.where(use, 1.0 / np.sqrt(v)[:, None, None], 0.0)
+            p, cost, sw = fit_cut_discs(p0, w.data[rep], sw[rep], w.xs[rep], w.ys[rep], lower, upper, blur,
+                              c, iterations, free, partial(_reweight, w.data, v, contrast, use))
+        solved.append((p, cost, sw))
+    for (g, w, _v, _c, use, _, _, _, _), (p, cost, sw) in zip(fits, solved):
         kk = len(g)
-        sw = np.where(use, 1.0 / np.sqrt(v[:, None, None] + inv_gain * contrast), 0.0)
+        sw = sw[kk:].astype(np.float64)
         pd_, pb = p[:kk], p[kk:]
-        mu0, _ = _spot(pd_, w.xs, w.ys, blur, c, False)
-        mu1, J = _spot(pb, w.xs, w.ys, blur, c, True)
-        e0, e1 = sw * (w.data - mu0), sw * (w.data - mu1)
-        chi0 = np.sum(e0 * e0, axis=(1, 2))
-        chi1 = np.sum(e1 * e1, axis=(1, 2))
-        chi0, chi1 = (np.where(np.isfinite(x), x, np.inf) for x in (chi0, chi1))
+        chi0, chi1 = (np.where(np.isfinite(x), x, np.inf) for x in (cost[:kk], cost[kk:]))
         # The whole disc is the cut disc with its edge far away: H1's minimum is at most H0's.
         chi_best = np.fmin(chi1, chi0)
         n_used = use.sum(axis=(1, 2))
         scale = np.maximum(chi_best / np.maximum(n_used - 7, 1), 1.0)
-        fb = free[kk:]
-        Jw = (J * sw[..., None]).reshape(kk, -1, 7)
-        H = (Jw.transpose(0, 2, 1) @ Jw) * (fb[:, :, None] * fb[:, None, :]) \
-            + (1.0 - fb)[:, :, None] * np.eye(7)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            stat = (chi0 - chi_best) / scale
-            cov = np.full((kk, 7, 7), np.nan)
-            inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
-            if inv_ok.any():
-                cov[inv_ok] = np.linalg.inv(H[inv_ok])
+        stat = (chi0 - chi_best) / scale
         frac = hidden_fraction(pb[:, 6], pb[:, 4])  # the share beyond the edge, t > 0
         good = (np.isfinite(stat) & np.isfinite(pb).all(axis=1) & (n_used >= 12)
                 & (pd_[:, 2] > 0) & (pb[:, 2] > 0))
         occ = (good & (stat > thr) & (frac >= min_hidden_fraction)
-               & (pb[:, 4] >= min_radius_px))
+               & (frac <= MAX_HIDDEN_FRACTION) & (pd_[:, 4] >= min_radius_px))
+        if axis_ratio is not None:
+            occ &= axis_ratio[g] <= visible_axis_ratio(pb[:, 6], pb[:, 4], blur) + SHAPE_SLACK
+        # The centre's uncertainty, for the flagged blobs only.
+        sigma = np.full(kk, np.nan)
+        f = np.flatnonzero(occ)
+        if len(f):
+            _, J = cut_disc(pb[f], w.xs[f], w.ys[f], blur, c, True)
+            Jw = (J * sw[f][:, None]).reshape(len(f), 7, -1)
+            H = Jw @ Jw.transpose(0, 2, 1)
+            inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
+            cov = np.full((len(f), 7, 7), np.nan)
+            if inv_ok.any():
+                cov[inv_ok] = np.linalg.inv(H[inv_ok])
+            sigma[f] = np.sqrt(0.5 * scale[f] * (cov[:, 0, 0] + cov[:, 1, 1]))
         out["statistic"][g] = np.where(good, stat, np.nan)
         out["chi2_disc"][g], out["chi2_cut"][g] = chi0, chi_best
         out["n_used"][g] = n_used
         out["hidden_fraction"][g] = frac
         out["xy"][g] = np.where(good[:, None], pb[:, :2], np.nan)
-        with np.errstate(invalid="ignore"):
-            out["sigma"][g] = np.sqrt(0.5 * scale * (cov[:, 0, 0] + cov[:, 1, 1]))
-        out["radius_px"][g] = pb[:, 4]
+        out["sigma"][g] = sigma
+        out["radius_px"][g] = pd_[:, 4]
         out["normal"][g] = np.column_stack([np.cos(pb[:, 5]), np.sin(pb[:, 5])])
         occluded[g] = occ
     return OcclusionTest(index=index, occluded=occluded, **out)

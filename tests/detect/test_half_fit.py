@@ -145,5 +145,5 @@ def test_the_occlusion_test_leaves_out_huge_blobs_and_fits_the_others(monkeypatc
     for i in set(range(4)) - {huge}:
         assert c.occluded[i]
         cx, cy = min(centres, key=lambda p: np.hypot(p[0] - c.x[i], p[1] - c.y[i]))
-        # (a flat half disc: the whole disc's centre on its straight edge)
-        assert np.hypot(c.x[i] - cx, c.y[i] - cy) < 0.3
+        # (a flat, unblurred half disc is not the test's model: near, not exact)
+        assert np.hypot(c.x[i] - cx, c.y[i] - cy) < 0.5

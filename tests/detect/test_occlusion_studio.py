@@ -25,7 +25,7 @@ def test_two_hypothesis_on_the_taped_bar_in_the_studio():
     assert not m[m.marker.isin([0, 3])].occluded.any()
 
 
-def test_half_disc_fits_bring_the_hypotheses_closer_to_the_truth():
+def test_the_cut_disc_centre_has_a_shorter_tail_than_the_rim_halves_circles():
     take = simulated_take("bar", frames=6, seed=2)
     frames = list(range(6, 12))
     errors = {}
@@ -34,7 +34,10 @@ def test_half_disc_fits_bring_the_hypotheses_closer_to_the_truth():
         m = match_detections(det, take.truth2d[take.truth2d.frame.isin(frames)], max_distance_px=6)
         m = m[(m.kind == "marker") & (m.visible_fraction.astype(float) < 0.9) & m.occluded.astype(bool)]
         tx, ty = m.x_ellipse.astype(float), m.y_ellipse.astype(float)
-        best = np.fmin(np.hypot(m.x - tx, m.y - ty), np.hypot(m.x_alt - tx, m.y_alt - ty))
-        errors[refine] = np.median(best)
+        # The primary centre, what one camera offers: the cut disc's, or the better-scoring
+        # of the rim halves' circles.
+        e = np.hypot(m.x - tx, m.y - ty)
+        errors[refine] = (np.median(e), np.percentile(e, 90))
     assert len(m) >= 30
-    assert errors[True] < 0.8 * errors[False]
+    # Typical errors alike (0.08 px); the circles' tail (a wrongly chosen half) is gone.
+    assert errors[True][0] < 1.1 * errors[False][0] and errors[True][1] < 0.5 * errors[False][1]

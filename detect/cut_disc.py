@@ -1,0 +1,193 @@
+"""The disc cut by a straight blurred edge: its model and a batched Levenberg-Marquardt fit.
+
+The model of :mod:`detect.occlusion_test`: ``mu = b + A P(r) E(t)``, with ``P(r) =
+sig((R - r) / s) (1 - c r^2 / R^2)`` a blurred, limb-darkened disc and ``E(t) =
+sig(-t / s)`` a blurred half-plane (``t = (x - x0) cos(theta) + (y - y0) sin(theta) -
+d``); ``sig(z) = 1 / (1 + exp(-1.702 z))``, within 0.01 of the normal CDF and cheaper.
+Parameters ``(x0, y0, A, b, R, theta, d)``; an edge offset of 1e6 px is the whole
+disc. The fit runs in single precision in window coordinates, the normal equations in
+double precision.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["cut_disc", "fit_cut_discs"]
+
+_LOGISTIC = 1.702  # logistic(1.702 z) is within 0.01 of the normal CDF Phi(z) everywhere
+
+
+def _sigmoid(z: np.ndarray) -> np.ndarray:
+    """``1 / (1 + exp(-1.702 z))``: the blurred step (cheaper than the normal CDF)."""
+    with np.errstate(over="ignore"):  # exp(large) = inf gives the exact limit 0
+        return 1.0 / (1.0 + np.exp(-_LOGISTIC * z))
+
+
+def _spot_raw(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float, jacobian: bool):
+    """:func:`cut_disc`, without the error-state guard.
+
+    ``mu = b + A P(r) E(t)`` with ``P = sig((R - r) / s) (1 - c r^2 / R^2)``, ``E =
+    sig(-t / s)`` and ``sig`` the logistic stand-in for the normal CDF; an edge offset
+    ``d`` of 1e6 px or more (the whole disc) gives ``E = 1`` exactly.
+    """
+    p = p.astype(xs.dtype, copy=False)
+    x0, y0, A, b, R = (p[:, j, None, None] for j in range(5))
+    ct, st, d = np.cos(p[:, 5, None, None]), np.sin(p[:, 5, None, None]), p[:, 6, None, None]
+    dx = xs[:, None, :] - x0
+    dy = ys[:, :, None] - y0
+    r2 = dx * dx + dy * dy
+    r = np.sqrt(r2)
+    F = _sigmoid((R - r) / s)
+    R2 = R * R
+    L = 1.0 - (c / R2) * r2
+    P = F * L
+    t = dx * ct + dy * st - d
+    E = _sigmoid(-t / s)
+    AE = A * E
+    mu = b + AE * P
+    if not jacobian:
+        return mu, None
+    k = _LOGISTIC / s
+    g = k * F * (1.0 - F)  # d F / d (R - r)
+    # d P / d r divided by r (finite at r = 0 where the blur is smooth).
+    dPdr_r = -g * L / np.maximum(r, 1e-9) - F * (2.0 * c / R2)
+    APd = -k * A * P * E * (1.0 - E)  # d mu / d t
+    J = np.empty((mu.shape[0], 7) + mu.shape[1:], mu.dtype)
+    u = AE * dPdr_r
+    J[:, 0] = -u * dx - APd * ct
+    J[:, 1] = -u * dy - APd * st
+    J[:, 2] = E * P
+    J[:, 3] = 1.0
+    J[:, 4] = AE * (g * L + F * (2.0 * c / (R2 * R)) * r2)
+    J[:, 5] = APd * (dy * ct - dx * st)
+    J[:, 6] = -APd
+    return mu, J
+
+
+def cut_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
+             jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Cut discs over pixel windows, and their Jacobian.
+
+    Parameters
+    ----------
+    p : (k, 7) float
+        ``(x0, y0, A, b, R, theta, d)``: centre px, central brightness DN,
+        background DN, radius px, edge normal direction rad (towards the
+        hidden side), edge offset from the centre px (1e6: no edge).
+    xs, ys : (k, S) float32 or float64
+        Pixel-centre columns and rows of each window, px; the result has their dtype.
+    s : float
+        Blur (lens and pixel), px.
+    c : float
+        Limb darkening, ``limb_exponent / 2``.
+    jacobian : bool
+        Also return ``d mu / d p``.
+
+    Returns
+    -------
+    mu : (k, S, S)
+        Model DN, indexed ``[window, row, col]``.
+    jac : (k, 7, S, S) or None
+        Its derivatives, one plane per parameter.
+
+    Overflow of wild trial steps is quiet: their values are not finite.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _spot_raw(p, xs, ys, s, c, jacobian)
+
+
+def _clip(p: np.ndarray, lower: np.ndarray, upper: np.ndarray, blur: float,
+          cut: np.ndarray) -> np.ndarray:
+    """Parameters within their bounds; a cut disc's edge offset within ``[-0.9 R, R + 3 s]``."""
+    p = np.clip(p, lower, upper)
+    p[cut, 6] = np.clip(p[cut, 6], -0.9 * p[cut, 4], p[cut, 4] + 3.0 * blur)
+    return p
+
+
+def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarray,
+                  ys: np.ndarray, lower: np.ndarray, upper: np.ndarray, blur: float, c: float,
+                  iterations: int, free: np.ndarray, reweight=None,
+                  at: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt of the weighted residuals ``sw * (data - mu)``, batched over windows.
+
+    ``p`` (k, 7) starts, ``lower, upper`` (k, 7) bounds (image px), ``data, sw``
+    (k, S, S) DN and 1 / DN, ``xs, ys`` (k, S) px, ``blur, c`` as :func:`cut_disc`.
+
+    ``free`` (k, 7) float: 1 for a fitted parameter, 0 for one held at its start
+    (the whole disc holds its edge far away). Windows leave the batch as they
+    converge (the cost falls by less than 0.1 + 3e-4 of itself, the centre moves
+    by less than 0.003 px, or no step lowers it).
+    The model is evaluated in single precision, in coordinates relative to each
+    window's corner (the normal equations are solved in double precision).
+    ``reweight(p, rows, resid)``, when given, is called once after ``at`` iterations
+    with the parameters (image coordinates) and the residuals ``data - mu`` of the
+    windows still fitting (``rows``) and returns new weights ``sw`` for every window;
+    the fits go on with them. Returns the parameters, the costs and the final ``sw``.
+    """
+    k, q = p.shape
+    cut = free[:, 6] > 0
+    origin = np.zeros((k, q))
+    origin[:, 0], origin[:, 1] = xs[:, 0], ys[:, 0]
+    f32 = np.float32
+    xs, ys = (xs - xs[:, :1]).astype(f32), (ys - ys[:, :1]).astype(f32)
+    data, sw = (data - 0.0).astype(f32), sw.astype(f32)
+    p, lower, upper = p - origin, lower - origin, upper - origin
+    p = _clip(p, lower, upper, blur, cut)
+    cost = np.full(k, np.inf)
+    act = np.arange(k)
+    lam = np.full(k, 1e-3)
+    mu, J = cut_disc(p, xs, ys, blur, c, True)
+    res = sw * (data - mu)
+    Jw = (J * sw[:, None]).reshape(k, q, xs.shape[1] * ys.shape[1])
+    cost = np.einsum("kij,kij->k", res, res).astype(np.float64)
+    res = res.reshape(k, -1)
+    eye = np.eye(q)
+    held = (1.0 - free)[:, :, None] * eye
+    for it in range(iterations):
+        if reweight is not None and it == at:
+            # New weights from the residuals so far (no new model evaluation).
+            shape = (len(act),) + sw.shape[1:]
+            res3 = res.reshape(shape)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                resid = np.where(sw[act] > 0, res3 / sw[act], 0.0)
+            sw_new = reweight(p + origin, act, resid).astype(f32)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ratio = np.where(sw[act] > 0, sw_new[act] / sw[act], 0.0)
+            res = (res3 * ratio).reshape(len(act), res.shape[1])
+            Jw = Jw * ratio.reshape(len(act), 1, Jw.shape[2])
+            cost[act] = np.einsum("ki,ki->k", res, res)
+            rest = np.ones(k, bool)
+            rest[act] = False
+            if rest.any():  # converged already: their cost under the new weights
+                mu_r, _ = cut_disc(p[rest], xs[rest], ys[rest], blur, c, False)
+                e = sw_new[rest] * (data[rest] - mu_r)
+                cost[rest] = np.einsum("kij,kij->k", e, e)
+            sw = sw_new
+        if len(act) == 0:
+            break
+        fa = free[act]
+        H = (Jw @ Jw.transpose(0, 2, 1)).astype(np.float64) * (fa[:, :, None] * fa[:, None, :]) \
+            + held[act]
+        g = (Jw @ res[..., None])[..., 0].astype(np.float64) * fa
+        A = H + lam[act, None, None] * np.diagonal(H, axis1=1, axis2=2)[:, :, None] * eye
+        try:
+            delta = np.linalg.solve(A, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            delta = np.stack([np.linalg.lstsq(m, v, rcond=None)[0] for m, v in zip(A, g)])
+        pt = _clip(p[act] + delta, lower[act], upper[act], blur, cut[act])
+        mu_t, J_t = cut_disc(pt, xs[act], ys[act], blur, c, True)
+        res_t = (sw[act] * (data[act] - mu_t)).reshape(len(act), res.shape[1])
+        cost_t = np.einsum("ki,ki->k", res_t, res_t).astype(np.float64)
+        acc = np.isfinite(cost_t) & (cost_t <= cost[act])
+        conv = acc & ((cost[act] - cost_t <= 0.1 + 3e-4 * cost_t)
+                      | (np.abs(delta[:, :2]).max(axis=1) < 3e-3))
+        ia = act[acc]
+        p[ia], cost[ia] = pt[acc], cost_t[acc]
+        res[acc] = res_t[acc]
+        Jw[acc] = (J_t[acc] * sw[ia][:, None]).reshape(len(ia), q, Jw.shape[2])
+        lam[act] = np.where(acc, np.maximum(lam[act] / 4.0, 1e-7), lam[act] * 8.0)
+        stop = conv | (lam[act] >= 1e6)
+        keep = ~stop
+        act, Jw, res = act[keep], Jw[keep], res[keep]
+    return p + origin, cost, sw
