@@ -11,10 +11,10 @@
 - ``two_hypothesis`` (proposed at the end of the study, built here): judge
   whether a blob is partly hidden by a likelihood-ratio test of a disc cut
   by a straight edge against the whole disc, at the blob's own noise
-  (:mod:`detect.occlusion_test`); if so, return the cut disc's centre and,
-  as the alternative, the ellipse centre (or, without ``refine``, the study's
-  circles fitted to the two halves of the rim). One camera cannot always
-  tell which is right; the 3D stage decides with the other views.
+  (:mod:`detect.occlusion_test`); if so, return the cut disc's centre (or,
+  without ``refine``, the study's circles fitted to the two halves of the
+  rim, both returned: one camera cannot tell which is right, the 3D stage
+  decides with the other views).
   Blobs not judged occluded get the ``ellipse`` estimator's centre.
 """
 
@@ -152,9 +152,11 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
        one at a typical contrast.
     4. With ``refine`` (default), an occluded blob's ``(x, y)`` is the disc
        centre of the cut-disc fit (started from ``expected_radius_px`` where
-       that is given), ``sigma`` the fit's; ``(x_alt, y_alt)`` the other
-       hypothesis, that the blob is whole: its ellipse centre. (The cut disc
-       itself tells on which side the edge is, which the rim halves could not.)
+       that is given), ``sigma`` the fit's; ``(x_alt, y_alt)`` NaN: the cut
+       disc itself tells on which side the edge is, which the rim halves
+       could not. (With the ellipse centre offered as the alternative, one
+       taped marker of the demo's bar came out 1.5 mm RMS off after the
+       taped-sphere fit, against 0.06 mm without.)
     5. Without ``refine``, the study's construction: the line through the
        centre of mass along the occluding edge (the weighted moments' major
        axis) splits the rim points in two; a circle is fitted to each half
@@ -260,8 +262,6 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
         have = np.isfinite(test.xy[t, 0])
         x[occ[have]], y[occ[have]] = test.xy[t, 0][have], test.xy[t, 1][have]
         sigma[occ[have]] = test.sigma[t][have]
-        # The other hypothesis: the blob is whole after all (its ellipse centre).
-        x_alt[occ[have]], y_alt[occ[have]] = fit.x[occ[have]], fit.y[occ[have]]
         return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)
     # The study's construction from the rim's halves (step 5).
     r_prior = occluded_rim_ratio * r_given
