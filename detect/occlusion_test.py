@@ -20,7 +20,7 @@ size group, both models in one batch):
 
 Both are weighted by the same pixel variance, the blob's own: ``var = v_ring
 + max(value - background, 0) / gain``, with ``v_ring`` the robust (MAD)
-variance of the window's ring (pixels 3 px or more from the blob and from
+variance of the window's ring (pixels 2 px or more from the blob and from
 other blobs; the pooled variance of all tested windows where a ring has
 fewer than 16 pixels) and ``1 / gain`` the shot-noise slope, given or
 estimated after one iteration from the cut discs' residuals (the cut disc
@@ -198,7 +198,7 @@ class _Windows:
         u8 = p.others.astype(np.uint8).reshape(-1, s)
         near_others = cv2.dilate(u8, np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
         near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
-                          np.ones((7, 7), np.uint8)).reshape(k, s, s).astype(bool)
+                          np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
         self.data = np.where(finite, p.values, 0.0)
         self.ring = finite & ~near & ~near_others & ~p.others
         self.background = p.background
@@ -267,7 +267,7 @@ def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: 
                    min_radius_px: float = MIN_RADIUS_PX, psf_sigma_px: float = 0.6,
                    limb_exponent: float = 1.0, gain_e_per_dn: float | None = None,
                    radius_px: np.ndarray | None = None, axis_ratio: np.ndarray | None = None,
-                   pad: int = 3, iterations: int = 12) -> OcclusionTest:
+                   pad: int = 2, iterations: int = 12) -> OcclusionTest:
     """Test blobs for a hidden part: whole disc against a disc cut by a straight edge.
 
     Parameters
