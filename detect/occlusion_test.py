@@ -1,0 +1,462 @@
+"""Is a blob a marker partly hidden by a straight edge? A likelihood-ratio test at its own noise.
+
+For each blob tested, two models are fitted to the pixels of its window by
+weighted least squares (Levenberg-Marquardt, batched over the windows of a
+size group, both models in one batch):
+
+- H0, the whole disc: ``mu = b + A P(r)`` with ``P(r) = sig((R - r) / s) (1 -
+  c r^2 / R^2)``, a disc of radius ``R`` blurred by ``s = sqrt(psf^2 + 1/12)``
+  px (lens and pixel), limb-darkened with ``c = limb_exponent / 2`` (the first
+  term of ``cos(theta) ** limb_exponent``); ``sig(z) = 1 / (1 + exp(-1.702
+  z))``, within 0.01 of the normal CDF and cheaper. 5 parameters ``(x0, y0,
+  A, b, R)``.
+- H1, the same disc cut by a straight blurred edge: ``mu = b + A P(r) E(t)``,
+  ``E = sig(-t / s)``, ``t = (x - x0) cos(theta) + (y - y0) sin(theta) - d``;
+  2 parameters more (the edge's direction ``theta`` and its offset ``d`` from
+  the centre). It starts with the edge through the centre, across the blob's
+  minor axis (the weighted moments' short direction), on the side whose start
+  fits the pixels better, the centre ``4 R / (3 pi)`` from the blob's centre
+  of mass (a half disc's).
+
+Both are weighted by the same pixel variance, the blob's own: ``var = v_ring
++ max(value - background, 0) / gain``, with ``v_ring`` the robust (MAD)
+variance of the window's ring (pixels 2 px or more from the blob and from
+other blobs; the pooled variance of all tested windows where a ring has
+fewer than 16 pixels) and ``1 / gain`` the shot-noise slope, given or
+estimated after one iteration from the cut discs' residuals (the cut disc
+fits whole and cut markers alike), pooled over the tested blobs of a size
+group; the fits then go on with those weights. Pixels of other blobs (and
+2 px around them), outside the image, or clipped are left out: clipped are
+those at the dtype's maximum, and those within ``max(1, 2 sigma, 2 %)`` of a
+blob's brightest pixel when at least three pixels lie there (a saturated
+core clipped below full scale, as real cameras and video codecs do). Without
+that, every saturated marker would look occluded.
+
+The statistic is ``F = (chi2_0 - chi2_1) / max(chi2_1 / (n - 7), 1)``: the
+chi-square gain of the two extra parameters, in units of the H1 fit's own
+residual variance when that exceeds the model's (compression, fixed-pattern
+noise and model misfit inflate both fits alike; dividing by it keeps the
+test's size). H1 contains H0 (an edge far away), so ``chi2_1`` is taken as
+at most ``chi2_0``. A blob is occluded when all of these hold:
+
+1. ``F > -2 ln(false_alarm)``: the chi-square quantile of 2 degrees of
+   freedom, 13.8 at the default nominal false-alarm probability of 1e-3 per
+   blob. The edge's direction is not defined under H0, and the models are
+   approximate, so the nominal tail is optimistic: at the contrasts of the
+   renders, unoccluded markers reach ``F`` of hundreds by letting an edge
+   shave their rim. The next two conditions are what keeps the measured
+   false-alarm rate under 1 % (docs/benchmarks.md).
+2. The edge hides between :data:`MIN_HIDDEN_FRACTION` (15 %) and
+   :data:`MAX_HIDDEN_FRACTION` of the disc.
+3. The blob is no rounder (rim ellipse's axis ratio) than the visible part of
+   the fitted cut disc plus :data:`SHAPE_SLACK` (a round blob is no disc with a
+   fifth of it cut off; a small whole blob fitted as the cap of a larger,
+   mostly hidden disc fails here).
+4. Its whole-disc radius (H0's ``R``) is at least :data:`MIN_RADIUS_PX`.
+
+The size limit, 1.5 px of whole-disc radius, is where occlusion stops being
+told from noise and from a smaller whole disc (8-bit renders, peak 200 DN over
+about 3 DN of noise, 0.6 px PSF; no radius limit applied): half-taped markers
+of 1 px radius give a median ``F`` of 36 and are found 36 % of the time, of
+1.5 px a median of 160 (90 %), of 2 px 350 (100 %); but a half-hidden disc
+of radius ``r`` is a blob of whole-disc radius ``0.8-0.9 r``, and unoccluded
+markers of 1-1.5 px reach ``F`` of 10^3 with cut fits (the blurred image of a
+half-hidden 2 px disc and of a whole 1.2 px one differ by less than the
+model's own misfit). With the limit on the blob's own radius, half-hidden
+markers of 2 px radius are flagged about 80 % of the time and of 2.5 px and
+more over 95 %; unoccluded ones of every size are not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import cv2
+import numpy as np
+
+from detect.cut_disc import cut_disc, fit_cut_discs
+from detect.errors import DetectionInputError
+from detect.regions import MAX_FIT_AREA_PX, Blobs
+
+__all__ = ["FALSE_ALARM", "MAX_HIDDEN_FRACTION", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX",
+           "SHAPE_SLACK", "OcclusionTest", "hidden_fraction", "occlusion_test",
+           "visible_axis_ratio"]
+
+FALSE_ALARM = 1e-3
+"""Nominal false-alarm probability of the test, per blob."""
+MIN_HIDDEN_FRACTION = 0.15
+"""Least share of the disc the fitted edge must hide for a blob to be judged occluded."""
+MIN_RADIUS_PX = 1.5
+"""Smallest whole-disc radius (px) of a blob at which occlusion is judged; smaller blobs are
+never flagged."""
+MAX_HIDDEN_FRACTION = 0.95
+"""Most of the disc a flagged blob's edge may hide (the fit's edge stays within 0.9 R of the
+centre, on the hidden side)."""
+SHAPE_SLACK = 0.15
+"""How much rounder (axis ratio) than the fitted cut disc's visible part a flagged blob may be."""
+
+_MIN_RING_PX = 16
+_GROUP_OVERHEAD_PX = 200_000.0  # a size group's fixed cost, in window pixels (window_groups)
+
+
+@dataclass(frozen=True, eq=False)
+class OcclusionTest:
+    """The likelihood-ratio test of ``k`` blobs (see :func:`occlusion_test`).
+
+    Attributes
+    ----------
+    index : (k,) int
+        The blobs tested (positions in their :class:`~detect.regions.Blobs`).
+    occluded : (k,) bool
+        The test is significant and the edge hides enough of the disc.
+    statistic : (k,) float64
+        ``F`` (see the module), dimensionless; NaN where a fit failed.
+    chi2_disc, chi2_cut : (k,) float64
+        Weighted residual sums of H0 and of the better H1 fit.
+    n_used : (k,) int64
+        Pixels in the fits.
+    hidden_fraction : (k,) float64
+        Share of the disc beyond the better H1 fit's edge.
+    xy : (k, 2) float64
+        Disc centre of the cut disc's fit, px; NaN where it failed.
+    sigma : (k,) float64
+        Uncertainty per axis of ``xy``, px (the fit's covariance scaled by
+        its reduced chi-square when above 1); for the occluded blobs only, NaN
+        for the others.
+    radius_px : (k,) float64
+        Disc radius of the whole disc's fit, px (compared with ``min_radius_px``).
+    normal : (k, 2) float64
+        Unit normal of the better H1 fit's edge, pointing to the hidden side.
+    """
+
+    index: np.ndarray
+    occluded: np.ndarray
+    statistic: np.ndarray
+    chi2_disc: np.ndarray
+    chi2_cut: np.ndarray
+    n_used: np.ndarray
+    hidden_fraction: np.ndarray
+    xy: np.ndarray
+    sigma: np.ndarray
+    radius_px: np.ndarray
+    normal: np.ndarray
+
+
+def visible_axis_ratio(offset: np.ndarray, radius: np.ndarray, blur_px: float) -> np.ndarray:
+    """Axis ratio of the visible part of a disc cut by a line, blurred: its short over long extent.
+
+    Parameters
+    ----------
+    offset, radius : (k,) float
+        As :func:`hidden_fraction`, px.
+    blur_px : float
+        The blur's standard deviation, px: ``2.4 blur`` (the half-maximum width) is
+        added to both extents.
+
+    Returns
+    -------
+    (k,) float64 in (0, 1]
+    """
+    d = np.clip(np.asarray(offset, np.float64), -np.asarray(radius), np.asarray(radius))
+    r = np.asarray(radius, np.float64)
+    along = r + d
+    across = np.where(d >= 0, 2 * r, 2 * np.sqrt(np.maximum(r * r - d * d, 0.0)))
+    a, b = along + 2.4 * blur_px, across + 2.4 * blur_px
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.minimum(a, b) / np.maximum(a, b)
+
+
+def hidden_fraction(offset: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Share of a uniform disc beyond a straight line at ``offset`` from its centre.
+
+    Parameters
+    ----------
+    offset : (k,) float
+        Signed distance of the line from the centre, px, positive when the
+        centre is on the visible side.
+    radius : (k,) float
+        Disc radius, px.
+
+    Returns
+    -------
+    (k,) float64 in [0, 1]
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.clip(np.asarray(offset, np.float64) / np.asarray(radius, np.float64), -1.0, 1.0)
+    return (np.arccos(u) - u * np.sqrt(1.0 - u * u)) / np.pi
+
+
+class _Windows:
+    """One size group's windows: data, weights' inputs and starts."""
+
+    def __init__(self, blobs: Blobs, idx: np.ndarray, pad: int) -> None:
+        p = blobs.patches(pad=pad, index=idx)
+        k, s, _ = p.mask.shape
+        self.k, self.s = k, s
+        finite = np.isfinite(p.values)
+        u8 = p.others.astype(np.uint8).reshape(-1, s)
+        near_others = cv2.dilate(u8, np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
+        near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
+                          np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
+        self.data = np.where(finite, p.values, 0.0)
+        self.ring = finite & ~near & ~near_others & ~p.others
+        self.background = p.background
+        self.use = finite & ~(near_others & ~p.mask)
+        self.xs = (p.x0[:, None] + np.arange(s)).astype(np.float64)
+        self.ys = (p.y0[:, None] + np.arange(s)).astype(np.float64)
+        self.mask = p.mask
+
+    def ring_variance(self) -> tuple[np.ndarray, np.ndarray]:
+        """MAD variance of each window's ring (NaN with too few pixels), and the deviations."""
+        dev = np.where(self.ring, self.data - self.background[:, None, None], np.inf)
+        flat = np.sort(dev.reshape(self.k, -1), axis=1)
+        n = self.ring.reshape(self.k, -1).sum(axis=1)
+        rows = np.arange(self.k)
+        half = np.maximum(n - 1, 0) // 2
+        med = flat[rows, half]
+        with np.errstate(invalid="ignore"):
+            ad = np.sort(np.where(np.isfinite(flat), np.abs(flat - med[:, None]), np.inf), axis=1)
+        mad = ad[rows, half]
+        v = np.where(n >= _MIN_RING_PX, np.maximum((1.4826 * mad) ** 2, 1.0 / 12.0), np.nan)
+        return v, dev[self.ring]
+
+
+def _reweight(data: np.ndarray, v: np.ndarray, contrast: np.ndarray, use: np.ndarray,
+              p: np.ndarray, rows: np.ndarray, resid: np.ndarray) -> np.ndarray:
+    """Weights with shot noise: its slope from the cut discs' residuals, pooled over the windows.
+
+    ``data, contrast, use`` (k, S, S) and ``v`` (k,) of the ``k`` windows; ``p`` (2k, 7)
+    the whole and the cut discs' parameters, ``resid`` (m, S, S) the residuals of the
+    problems ``rows`` still fitting. The cut disc fits whole and cut markers alike:
+    ``1 / gain`` is its excess squared residual per DN of contrast over the pixels
+    brighter than a quarter of the disc. Returns ``sw`` (2k, S, S).
+    """
+    k = len(v)
+    cut = rows >= k
+    inv_gain = 0.0
+    if cut.any():
+        w = rows[cut] - k
+        pc = p[rows[cut]]
+        mu = data[w] - resid[cut]
+        bright = use[w] & (mu - pc[:, 3, None, None] > 0.25 * pc[:, 2, None, None])
+        num = float(np.sum(np.where(bright, resid[cut] ** 2 - v[w, None, None], 0.0)))
+        den = float(np.sum(np.where(bright, contrast[w], 0.0)))
+        inv_gain = max(num / den, 0.0) if den > 0 else 0.0
+    sw = np.where(use, 1.0 / np.sqrt(v[:, None, None] + inv_gain * contrast), 0.0)
+    return np.concatenate([sw, sw])
+
+
+def _check(false_alarm, min_hidden_fraction, psf_sigma_px, limb_exponent, gain_e_per_dn):
+    if not (np.isscalar(false_alarm) and 0 < false_alarm < 1):
+        raise DetectionInputError(f"false_alarm must be a probability in (0, 1), got {false_alarm!r}")
+    if not (np.isscalar(min_hidden_fraction) and 0 <= min_hidden_fraction < 1):
+        raise DetectionInputError(
+            f"min_hidden_fraction must be in [0, 1), got {min_hidden_fraction!r}")
+    if not (np.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
+        raise DetectionInputError(f"psf_sigma_px must be >= 0, got {psf_sigma_px!r}")
+    if not (np.isfinite(limb_exponent) and limb_exponent >= 0):
+        raise DetectionInputError(f"limb_exponent must be >= 0, got {limb_exponent!r}")
+    if gain_e_per_dn is not None and not (np.isfinite(gain_e_per_dn) and gain_e_per_dn > 0):
+        raise DetectionInputError(f"gain_e_per_dn must be a positive number, got {gain_e_per_dn!r}")
+
+
+def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: np.ndarray,
+                   com: np.ndarray, normal: np.ndarray, false_alarm: float = FALSE_ALARM,
+                   min_hidden_fraction: float = MIN_HIDDEN_FRACTION,
+                   min_radius_px: float = MIN_RADIUS_PX, psf_sigma_px: float = 0.6,
+                   limb_exponent: float = 1.0, gain_e_per_dn: float | None = None,
+                   radius_px: np.ndarray | None = None, axis_ratio: np.ndarray | None = None,
+                   pad: int = 2, iterations: int = 12) -> OcclusionTest:
+    """Test blobs for a hidden part: whole disc against a disc cut by a straight edge.
+
+    Parameters
+    ----------
+    blobs : Blobs
+    index : (k,) int
+        The blobs to test.
+    centre : (k, 2) float
+        Start of the whole disc's centre (e.g. the rim's ellipse centre), px.
+    radius : (k,) float
+        Start of the disc radius, px.
+    com : (k, 2) float
+        The blobs' weighted centres of mass, px.
+    normal : (k, 2) float
+        Unit vector of each blob's minor axis (where an edge would cut it).
+    false_alarm : float
+        Nominal false-alarm probability per blob.
+    min_hidden_fraction : float
+        Least share of the disc the edge must hide.
+    min_radius_px : float
+        Blobs whose whole-disc radius is smaller are not flagged.
+    psf_sigma_px, limb_exponent : float
+        The disc's blur (lens) and limb darkening, as ``disc_psf``.
+    gain_e_per_dn : float, optional
+        Electrons per DN for the shot noise; estimated when not given.
+    radius_px : (k,) float, optional
+        The marker's image radius known from elsewhere (the 3D point's depth),
+        px: where finite, the cut disc's fit starts from it (it is not held:
+        the model's radius is that of its own profile, within a few percent
+        of the silhouette's, and a held radius a few percent off moves a
+        half disc's centre along the edge's normal).
+    axis_ratio : (k,) float, optional
+        The blobs' measured axis ratios (semi-minor over semi-major axis of the
+        rim's ellipse): where given, a blob is flagged only if it is at most
+        :data:`SHAPE_SLACK` rounder than the visible part of the fitted cut
+        disc (a round blob is no disc with a fifth of it cut off).
+    pad, iterations : int
+        Window margin, px, and most Levenberg-Marquardt iterations of each fit.
+
+    Returns
+    -------
+    OcclusionTest
+
+    Raises
+    ------
+    DetectionInputError
+        For an option out of range.
+    """
+    _check(false_alarm, min_hidden_fraction, psf_sigma_px, limb_exponent, gain_e_per_dn)
+    # Wild trial steps on odd blobs overflow; their costs are not finite and are refused,
+    # and a fit that ends non-finite is not judged.
+    with np.errstate(all="ignore"):
+        return _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm,
+                               min_hidden_fraction, min_radius_px, psf_sigma_px, limb_exponent,
+                               gain_e_per_dn, radius_px, axis_ratio, pad, iterations)
+
+
+def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_hidden_fraction,
+                    min_radius_px, psf_sigma_px, limb_exponent, gain_e_per_dn, radius_px,
+                    axis_ratio, pad, iterations) -> OcclusionTest:
+    index = np.asarray(index, np.int64)
+    k = len(index)
+    out = {name: np.full(k, np.nan) for name in
+           ("statistic", "chi2_disc", "chi2_cut", "hidden_fraction", "sigma", "radius_px")}
+    out["xy"], out["normal"] = np.full((k, 2), np.nan), np.full((k, 2), np.nan)
+    out["n_used"] = np.zeros(k, np.int64)
+    occluded = np.zeros(k, bool)
+    fitted = np.flatnonzero(blobs.area[index] <= MAX_FIT_AREA_PX)
+    if len(fitted) == 0:
+        return OcclusionTest(index=index, occluded=occluded, **out)
+    blur = float(np.sqrt(psf_sigma_px**2 + 1.0 / 12.0))
+    c = 0.5 * float(limb_exponent)
+    centre, com = np.asarray(centre, np.float64), np.asarray(com, np.float64)
+    normal, radius = np.asarray(normal, np.float64), np.asarray(radius, np.float64)
+    if axis_ratio is not None:
+        axis_ratio = np.broadcast_to(np.asarray(axis_ratio, np.float64), (k,))
+    r_known = np.full(k, np.nan) if radius_px is None else np.broadcast_to(
+        np.asarray(radius_px, np.float64), (k,))
+    # Size groups (as positions in ``index``): each group's fit costs tens of array
+    # passes, so groups are split off only for much wasted window area (or memory).
+    order = np.argsort(index, kind="stable")
+    groups = [order[np.searchsorted(index[order], g)]
+              for g in blobs.window_groups(pad=pad, index=index[fitted], overhead_px=_GROUP_OVERHEAD_PX)]
+    wins = [_Windows(blobs, index[g], pad) for g in groups]
+    ring = [w.ring_variance() for w in wins]
+    v_pool = 1.0
+    if any(not np.isfinite(v).all() for v, _ in ring):
+        dev = np.concatenate([d for _, d in ring])
+        if len(dev) >= 8:
+            mad = np.median(np.abs(dev - np.median(dev)))
+            v_pool = max(float((1.4826 * mad) ** 2), 1.0 / 12.0)
+    sat = float(np.iinfo(blobs.image.dtype).max) if blobs.image.dtype.kind in "ui" else np.inf
+    thr = -2.0 * np.log(false_alarm)
+    far = 1e6  # the whole disc: its edge this far away
+    fits = []
+    for g, w, (v_ring, _) in zip(groups, wins, ring):
+        kk = len(g)
+        v = np.where(np.isfinite(v_ring), v_ring, v_pool)
+        contrast = np.maximum(w.data - w.background[:, None, None], 0.0)
+        top = np.max(np.where(w.mask, w.data, -np.inf), axis=(1, 2))
+        # Clipped cores: the dtype's maximum, or a plateau at the blob's top below it.
+        tol = np.maximum.reduce([np.ones(kk), 2.0 * np.sqrt(v),
+                                 0.02 * np.maximum(top - w.background, 0.0)])
+        plateau = (w.mask & (w.data >= (top - tol)[:, None, None])).sum(axis=(1, 2)) >= 3
+        clip = np.minimum(np.where(plateau, top - tol, sat), sat)
+        use = w.use & (w.data < clip[:, None, None])
+        lower = np.column_stack([w.xs[:, 0] - 0.5, w.ys[:, 0] - 0.5, np.full(kk, 1e-6),
+                                 np.full(kk, -np.inf), np.full(kk, 0.5),
+                                 np.full((kk, 2), -np.inf)])
+        upper = np.column_stack([w.xs[:, -1] + 0.5, w.ys[:, -1] + 0.5, np.full(kk, np.inf),
+                                 np.full(kk, np.inf), np.full(kk, float(w.s)),
+                                 np.full((kk, 2), np.inf)])
+        amp = np.maximum(top - w.background, 1.0)
+        r0 = np.clip(np.where(np.isfinite(radius[g]), radius[g], 2.0), 0.6, 0.9 * w.s)
+        xy0 = np.where(np.isfinite(centre[g]), centre[g], com[g])
+        # Two problems per window: the whole disc (its edge held far away) from the rim's
+        # ellipse, and the cut disc with its edge through the centre, across the blob's
+        # minor axis, on the side whose start fits the pixels better; the centre lies
+        # 4 R / (3 pi) from the visible half's centre of mass.
+        r1 = np.where(np.isfinite(r_known[g]), r_known[g], r0)
+        sides = []
+        for sign in (1.0, -1.0):
+            n_ = sign * normal[g]  # towards the hidden side
+            xy = com[g] + (4.0 / (3.0 * np.pi)) * r1[:, None] * n_
+            sides.append(np.column_stack([xy, amp, w.background, r1,
+                                          np.arctan2(n_[:, 1], n_[:, 0]), np.zeros(kk)]))
+        both = np.concatenate(sides)
+        mu, _ = cut_disc(both, np.tile(w.xs, (2, 1)), np.tile(w.ys, (2, 1)), blur, c, False)
+        e = np.where(np.tile(use, (2, 1, 1)), np.tile(w.data, (2, 1, 1)) - mu, 0.0)
+        cost = np.sum(e * e, axis=(1, 2)).reshape(2, kk)
+        cut0 = np.where((cost[1] < cost[0])[:, None], sides[1], sides[0])
+        starts = [np.column_stack([xy0, amp, w.background, r0, np.zeros(kk), np.full(kk, far)]),
+                  cut0]
+        free = np.ones((2 * kk, 7))
+        free[:kk, 5:] = 0.0
+        fits.append((g, w, v, contrast, use, np.concatenate(starts), np.tile(lower, (2, 1)),
+                     np.tile(upper, (2, 1)), free))
+    # Both models fitted at once, weighted by the ring variance and, after one
+    # iteration, by the shot noise estimated from the cut discs' residuals (unless the
+    # gain is given).
+    solved = []
+    for g, w, v, contrast, use, p0, lower, upper, free in fits:
+        kk = len(g)
+        rep = np.tile(np.arange(kk), 2)
+        if gain_e_per_dn is not None:
+            sw = np.where(use, 1.0 / np.sqrt(v[:, None, None] + contrast / gain_e_per_dn), 0.0)
+            p, cost, sw = fit_cut_discs(p0, w.data[rep], sw[rep], w.xs[rep], w.ys[rep], lower, upper, blur,
+                              c, iterations, free)
+        else:
+            sw = np.where(use, 1.0 / np.sqrt(v)[:, None, None], 0.0)
+            p, cost, sw = fit_cut_discs(p0, w.data[rep], sw[rep], w.xs[rep], w.ys[rep], lower, upper, blur,
+                              c, iterations, free, partial(_reweight, w.data, v, contrast, use))
+        solved.append((p, cost, sw))
+    for (g, w, _v, _c, use, _, _, _, _), (p, cost, sw) in zip(fits, solved):
+        kk = len(g)
+        sw = sw[kk:].astype(np.float64)
+        pd_, pb = p[:kk], p[kk:]
+        chi0, chi1 = (np.where(np.isfinite(x), x, np.inf) for x in (cost[:kk], cost[kk:]))
+        # The whole disc is the cut disc with its edge far away: H1's minimum is at most H0's.
+        chi_best = np.fmin(chi1, chi0)
+        n_used = use.sum(axis=(1, 2))
+        scale = np.maximum(chi_best / np.maximum(n_used - 7, 1), 1.0)
+        stat = (chi0 - chi_best) / scale
+        frac = hidden_fraction(pb[:, 6], pb[:, 4])  # the share beyond the edge, t > 0
+        good = (np.isfinite(stat) & np.isfinite(pb).all(axis=1) & (n_used >= 12)
+                & (pd_[:, 2] > 0) & (pb[:, 2] > 0))
+        occ = (good & (stat > thr) & (frac >= min_hidden_fraction)
+               & (frac <= MAX_HIDDEN_FRACTION) & (pd_[:, 4] >= min_radius_px))
+        if axis_ratio is not None:
+            occ &= axis_ratio[g] <= visible_axis_ratio(pb[:, 6], pb[:, 4], blur) + SHAPE_SLACK
+        # The centre's uncertainty, for the flagged blobs only.
+        sigma = np.full(kk, np.nan)
+        f = np.flatnonzero(occ)
+        if len(f):
+            _, J = cut_disc(pb[f], w.xs[f], w.ys[f], blur, c, True)
+            Jw = (J * sw[f][:, None]).reshape(len(f), 7, -1)
+            H = Jw @ Jw.transpose(0, 2, 1)
+            inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
+            cov = np.full((len(f), 7, 7), np.nan)
+            if inv_ok.any():
+                cov[inv_ok] = np.linalg.inv(H[inv_ok])
+            sigma[f] = np.sqrt(0.5 * scale[f] * (cov[:, 0, 0] + cov[:, 1, 1]))
+        out["statistic"][g] = np.where(good, stat, np.nan)
+        out["chi2_disc"][g], out["chi2_cut"][g] = chi0, chi_best
+        out["n_used"][g] = n_used
+        out["hidden_fraction"][g] = frac
+        out["xy"][g] = np.where(good[:, None], pb[:, :2], np.nan)
+        out["sigma"][g] = sigma
+        out["radius_px"][g] = pd_[:, 4]
+        out["normal"][g] = np.column_stack([np.cos(pb[:, 5]), np.sin(pb[:, 5])])
+        occluded[g] = occ
+    return OcclusionTest(index=index, occluded=occluded, **out)
