@@ -34,7 +34,7 @@ def _cli(*argv):
 
 @pytest.fixture(scope="module")
 def run(sim):
-    """``mocap run`` with two_hypothesis: occluded blobs have an alternative centre the 3D stage may use."""
+    """``mocap run`` with two_hypothesis: the blobs its likelihood-ratio test judges partly hidden."""
     root, _, cal = sim
     config = RunConfig.from_dict({"detect": {"estimator": "two_hypothesis"}})
     return run_take(root / "walk", root / "out", config, calibration=cal, workers=1, progress=False)
@@ -82,7 +82,9 @@ def test_observations_name_the_detections_blobs_and_their_pixels(run):
     np.testing.assert_array_equal(obs["x_px"].to_numpy(), want_x)
     np.testing.assert_array_equal(obs["y_px"].to_numpy(), want_y)
     assert not np.isnan(want_x).any()
-    assert alt.any() and (used["x_alt"].to_numpy()[alt] != used["x"].to_numpy()[alt]).all()
+    assert (used["x_alt"].to_numpy()[alt] != used["x"].to_numpy()[alt]).all()
+    # two_hypothesis flags partly hidden blobs by its likelihood-ratio test; the points use them
+    assert used["occluded"].to_numpy(bool).any()
     # one view per camera per point, and each point's views are its n_cams
     assert not obs.duplicated(["frame", "point", "camera"]).any()
     n = obs.groupby(["frame", "point"]).size().sort_index()
