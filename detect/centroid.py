@@ -21,6 +21,7 @@ import numpy as np
 
 from detect.centres import Centres, register
 from detect.errors import DetectionInputError
+from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import Blobs
 
 __all__ = ["binary_com", "grey_com", "grey_com_bg"]
@@ -32,6 +33,19 @@ def _noise_variance(dn: np.ndarray, gain_e_per_dn: float | None, read_dn: float)
     if gain_e_per_dn:
         v = v + np.maximum(dn, 0) / gain_e_per_dn
     return v
+
+
+def _noise_model(blobs: Blobs, gain_e_per_dn: float | None, read_noise_dn: float | None,
+                 pixel_noise: PixelNoise | None) -> PixelNoise:
+    """The pixel noise for the uncertainty: the sensor's when given, else :mod:`detect.pixel_noise`'s."""
+    if gain_e_per_dn is None and read_noise_dn is None:
+        return pixel_noise_of(blobs, pixel_noise)
+    if gain_e_per_dn is not None and not (np.isfinite(gain_e_per_dn) and gain_e_per_dn > 0):
+        raise DetectionInputError(f"gain_e_per_dn must be a positive number, got {gain_e_per_dn!r}")
+    read = 0.5 if read_noise_dn is None else float(read_noise_dn)
+    if not (np.isfinite(read) and read >= 0):
+        raise DetectionInputError(f"read_noise_dn must be a number >= 0, got {read_noise_dn!r}")
+    return PixelNoise(read**2 + 1 / 12, 1.0 / gain_e_per_dn if gain_e_per_dn else 0.0)
 
 
 @register("binary_com")
@@ -48,17 +62,28 @@ def binary_com(blobs: Blobs, **_) -> Centres:
 
 
 @register("grey_com")
-def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: float = 0.5,
-             **_) -> Centres:
+def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: float | None = None,
+             pixel_noise: PixelNoise | None = None, **_) -> Centres:
     """Intensity-weighted centroid of the blob's pixels, as the study defines it.
+
+    Its ``sigma`` adds two parts in quadrature: the pixel noise propagated
+    (``var(x) = sum((x_i - x)^2 v_i) / (sum I_i)^2``, ``v_i`` from the pixel
+    noise model) and the pull of the background the raw weights carry: the
+    difference between this centroid and the centroid of the same pixels
+    with the local background subtracted (their intensities minus the
+    threshold's background at the blob, or the blob's dimmest pixel for a
+    threshold without one), an estimate of the estimator's own bias.
 
     Parameters
     ----------
     blobs : Blobs
     gain_e_per_dn : float, optional
         Electrons per DN, for the shot-noise part of the uncertainty.
-    read_noise_dn : float
-        Read noise, DN RMS, for the uncertainty.
+    read_noise_dn : float, optional
+        Read noise, DN RMS, for the uncertainty (0.5 when only the gain is given).
+    pixel_noise : PixelNoise, optional
+        The pixel-noise model (a take's); measured from the image when neither
+        it nor the sensor's gain and read noise are given.
     """
     if blobs.n == 0:
         return Centres.empty()
@@ -66,16 +91,39 @@ def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
     sw = blobs.sums(w)
     x = blobs.sums(w * blobs.px) / sw
     y = blobs.sums(w * blobs.py) / sw
-    v = _noise_variance(w, gain_e_per_dn, read_noise_dn)
     lab = blobs.blob_of
+    bg = _blob_background(blobs)
+    sig = np.maximum(w - bg[lab], 0.0)
+    noise = _noise_model(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
+    v = noise.variance(sig)
     var_x = blobs.sums((blobs.px - x[lab]) ** 2 * v) / sw**2
     var_y = blobs.sums((blobs.py - y[lab]) ** 2 * v) / sw**2
-    return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y)))
+    ss = blobs.sums(sig)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pull = np.where(ss > 0, 0.5 * ((blobs.sums(sig * blobs.px) / ss - x) ** 2
+                                       + (blobs.sums(sig * blobs.py) / ss - y) ** 2), 0.0)
+    return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y) + pull))
+
+
+def _blob_background(blobs: Blobs) -> np.ndarray:
+    """Each blob's background, DN: the threshold's tile background, else its dimmest pixel less one."""
+    if blobs.threshold.background is not None and blobs.threshold.levels is not None:
+        t = blobs.threshold
+        nty, ntx = t.background.shape
+        cx = blobs.sums(blobs.px) / blobs.area
+        cy = blobs.sums(blobs.py) / blobs.area
+        tx = np.clip(cx.astype(np.int64) // t.tile_px, 0, ntx - 1)
+        ty = np.clip(cy.astype(np.int64) // t.tile_px, 0, nty - 1)
+        return t.background[ty, tx].astype(np.float64)
+    lo = np.full(blobs.n, np.inf)
+    np.minimum.at(lo, blobs.blob_of, blobs.value)
+    return lo - 1.0
 
 
 @register("grey_com_bg")
 def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = None,
-                gain_e_per_dn: float | None = None, read_noise_dn: float = 0.5, **_) -> Centres:
+                gain_e_per_dn: float | None = None, read_noise_dn: float | None = None,
+                pixel_noise: PixelNoise | None = None, **_) -> Centres:
     """Background-subtracted grey centroid over a window around each blob.
 
     Parameters
@@ -92,8 +140,13 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = N
         (more would add noise, not signal: on the benchmark's 8-bit markers of
         3 to 25 px, 1 px is as accurate as the iterative threshold with 2 px,
         or better; 2 px is up to 36 % worse).
-    gain_e_per_dn, read_noise_dn : float
+    gain_e_per_dn, read_noise_dn, pixel_noise
         For the uncertainty, as :func:`grey_com`.
+
+    Notes
+    -----
+    ``sigma`` is the pixel noise propagated (the model of
+    :mod:`detect.pixel_noise`, measured from the image unless given).
     """
     if subtract not in ("background", "threshold"):
         raise DetectionInputError(f"subtract must be 'background' or 'threshold', got {subtract!r}")
@@ -104,18 +157,17 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = N
     if not (int(grow) == grow and grow >= 0):
         raise DetectionInputError(f"grow must be a whole number of pixels >= 0, got {grow!r}")
     grow = int(grow)
+    noise = _noise_model(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
     x = np.full(blobs.n, np.nan)
     y = np.full(blobs.n, np.nan)
     sigma = np.full(blobs.n, np.nan)
     for idx in blobs.window_groups(pad=grow + 2):
         p = blobs.patches(pad=grow + 2, index=idx)
-        x[idx], y[idx], sigma[idx] = _windowed_centroid(blobs, p, subtract, grow,
-                                                        gain_e_per_dn, read_noise_dn)
+        x[idx], y[idx], sigma[idx] = _windowed_centroid(blobs, p, subtract, grow, noise)
     return Centres.simple(x, y, sigma)
 
 
-def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, gain_e_per_dn,
-                       read_noise_dn):
+def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, noise: PixelNoise):
     """Background-subtracted centroid of each window's blob and its surroundings: x, y, sigma."""
     import cv2
 
@@ -133,7 +185,8 @@ def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, gain_e_per_dn,
     with np.errstate(invalid="ignore", divide="ignore"):
         x = (w * xx).sum(axis=(1, 2)) / sw
         y = (w * yy).sum(axis=(1, 2)) / sw
-        v = np.where(use, _noise_variance(p.values, gain_e_per_dn, read_noise_dn), 0.0)
+        sig = np.where(use, p.values - p.background[:, None, None], 0.0)
+        v = np.where(use, noise.variance(sig), 0.0)
         var_x = (((xx - x[:, None, None]) ** 2) * v).sum(axis=(1, 2)) / sw**2
         var_y = (((yy - y[:, None, None]) ** 2) * v).sum(axis=(1, 2)) / sw**2
     bad = ~(sw > 0)

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 
 from detect.centres import Centres, get_estimator
-from detect.regions import DEFAULT_MAX_BLOBS, Blobs, find_blobs
+from detect.regions import DEFAULT_MAX_BLOBS, DEFAULT_MIN_AREA_PX, Blobs, find_blobs
 from detect.threshold import DEFAULT_THRESHOLD, Threshold, check_image, compute_threshold
 
 __all__ = ["DEFAULT_THRESHOLD", "DETECTION_COLUMNS", "detect_blobs", "detect_markers",
@@ -30,7 +30,8 @@ _DTYPES = {"frame": "int64", "camera": "object", "x": "float64", "y": "float64",
 
 
 def detect_blobs(image: np.ndarray, threshold: str | float | Threshold = DEFAULT_THRESHOLD,
-                 connectivity: int = 8, min_area: int = 1, max_area: int | None = None,
+                 connectivity: int = 8, min_area: int = DEFAULT_MIN_AREA_PX,
+                 max_area: int | None = None,
                  labeller: str = "sparse", max_blobs: int | None = DEFAULT_MAX_BLOBS,
                  where: str = "") -> Blobs:
     """Threshold an image and group its bright pixels into blobs (see :func:`detect_markers`).
@@ -101,7 +102,8 @@ def empty_detections() -> pd.DataFrame:
 
 def detect_markers(image: np.ndarray, estimator: str = "grey_com",
                    threshold: str | float | Threshold = DEFAULT_THRESHOLD, *, connectivity: int = 8,
-                   min_area: int = 1, max_area: int | None = None, labeller: str = "sparse",
+                   min_area: int = DEFAULT_MIN_AREA_PX, max_area: int | None = None,
+                   labeller: str = "sparse",
                    max_blobs: int | None = DEFAULT_MAX_BLOBS, frame: int = 0, camera: str = "",
                    **options) -> pd.DataFrame:
     """Find every marker in an infrared camera image and locate its centre.
@@ -122,7 +124,8 @@ def detect_markers(image: np.ndarray, estimator: str = "grey_com",
     connectivity : {4, 6, 8}
         Pixel neighbourhood of the regions (6: the study's left-skewed one).
     min_area, max_area : int
-        Blobs of fewer or more pixels are dropped.
+        Blobs of fewer or more pixels are dropped (default ``min_area``: 2,
+        :data:`detect.regions.DEFAULT_MIN_AREA_PX`: one pixel is no marker).
     labeller : {"sparse", "opencv", "scipy"}
         Region labelling implementation (same result).
     max_blobs : int or None

@@ -50,6 +50,7 @@ import numpy as np
 
 from detect.centres import Centres, register
 from detect.errors import DetectionInputError
+from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import MAX_FIT_AREA_PX, Blobs, Patches
 from detect.spot_models import (  # noqa: F401  (_disc_table: re-exported for tests)
     MIN_WIDTH_PX,
@@ -59,7 +60,10 @@ from detect.spot_models import (  # noqa: F401  (_disc_table: re-exported for te
     gaussian_spot,
 )
 
-__all__ = ["disc_psf", "disc_spot", "gaussian", "gaussian_spot"]
+MIN_NOISE_BLOBS = 8
+"""Blobs an image needs for its measured pixel noise to replace the fits' own estimate."""
+
+__all__ = ["MIN_NOISE_BLOBS", "disc_psf", "disc_spot", "gaussian", "gaussian_spot"]
 
 
 
@@ -332,7 +336,8 @@ def _disc_start(start: np.ndarray, psf_sigma_px: float, limb_exponent: float) ->
 
 def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Callable,
                gain_e_per_dn: float | None, read_noise_dn: float | None, black_level_dn: float,
-               saturation_dn: float | None, pad: int, iterations: int) -> Centres:
+               saturation_dn: float | None, pad: int, iterations: int,
+               pixel_noise: PixelNoise | None = None) -> Centres:
     """Fit every size group of an image's blobs, sharing the noise estimates across groups."""
     if blobs.n == 0:
         return Centres.empty()
@@ -344,7 +349,11 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
     problems = [_Problem(blobs, g, blobs.patches(pad=pad, index=g), sat) for g in groups]
     starts = [to_params(pr.start) for pr in problems]
     bnds = [bounds(pr) for pr in problems]
-    v_pooled = _pooled_background_variance(problems) if read_noise_dn is None else np.nan
+    measured = _measured_noise(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
+    if measured is not None:  # the image's (or the take's) pixel noise: detect.pixel_noise
+        v_pooled, gain_e_per_dn = measured.v0, measured.gain_e_per_dn or np.inf
+    else:
+        v_pooled = _pooled_background_variance(problems) if read_noise_dn is None else np.nan
     if not np.isfinite(v_pooled):
         v_pooled = 1.0
 
@@ -382,6 +391,20 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
     return Centres.simple(x, y, sigma)
 
 
+def _measured_noise(blobs: Blobs, gain_e_per_dn, read_noise_dn, pixel_noise) -> PixelNoise | None:
+    """The pixel noise of :mod:`detect.pixel_noise` when the sensor's is not given and it is known.
+
+    Given (a take's), or measured on at least :data:`MIN_NOISE_BLOBS` of the
+    image's blobs; None otherwise (the fit's own residuals then estimate it).
+    """
+    if gain_e_per_dn is not None or read_noise_dn is not None:
+        return None
+    if pixel_noise is not None:
+        return pixel_noise_of(blobs, pixel_noise)
+    est = pixel_noise_of(blobs)
+    return est if est.n_blobs >= MIN_NOISE_BLOBS else None
+
+
 def _check_options(saturation_dn, gain_e_per_dn, read_noise_dn, pad, iterations) -> None:
     if gain_e_per_dn is not None and not (np.isfinite(gain_e_per_dn) and gain_e_per_dn > 0):
         raise DetectionInputError(f"gain_e_per_dn must be a positive finite number, got {gain_e_per_dn}")
@@ -398,7 +421,7 @@ def _check_options(saturation_dn, gain_e_per_dn, read_noise_dn, pad, iterations)
 @register("gaussian")
 def gaussian(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: float | None = None,
              black_level_dn: float = 0.0, saturation_dn: float | None = None, pad: int = 3,
-             iterations: int = 50, **_) -> Centres:
+             iterations: int = 50, pixel_noise: PixelNoise | None = None, **_) -> Centres:
     """Centre of a pixel-integrated Gaussian fitted to each blob's window.
 
     Parameters
@@ -420,6 +443,10 @@ def gaussian(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
         Window margin around each blob's bounding box, px.
     iterations : int
         Maximum Levenberg-Marquardt iterations.
+    pixel_noise : PixelNoise, optional
+        The pixel-noise model (:mod:`detect.pixel_noise`, a take's); without
+        it and without ``gain_e_per_dn`` and ``read_noise_dn`` the image's own
+        is measured and used when it has at least :data:`MIN_NOISE_BLOBS` blobs.
 
     Returns
     -------
@@ -433,14 +460,15 @@ def gaussian(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
     """
     _check_options(saturation_dn, gain_e_per_dn, read_noise_dn, pad, iterations)
     return _fit_blobs(blobs, gaussian_spot, _gaussian_bounds, lambda s: s, gain_e_per_dn,
-                      read_noise_dn, black_level_dn, saturation_dn, int(pad), int(iterations))
+                      read_noise_dn, black_level_dn, saturation_dn, int(pad), int(iterations),
+                      pixel_noise)
 
 
 @register("disc_psf")
 def disc_psf(blobs: Blobs, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
              gain_e_per_dn: float | None = None, read_noise_dn: float | None = None,
              black_level_dn: float = 0.0, saturation_dn: float | None = None, pad: int = 3,
-             iterations: int = 50, **_) -> Centres:
+             iterations: int = 50, pixel_noise: PixelNoise | None = None, **_) -> Centres:
     """Centre of a blurred, limb-darkened disc fitted to each blob's window.
 
     The model is the image of a retroreflective sphere lit from the lens: a
@@ -483,4 +511,4 @@ def disc_psf(blobs: Blobs, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0
                       partial(_disc_start, psf_sigma_px=float(psf_sigma_px),
                               limb_exponent=float(limb_exponent)),
                       gain_e_per_dn, read_noise_dn, black_level_dn, saturation_dn, int(pad),
-                      int(iterations))
+                      int(iterations), pixel_noise)

@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from detect.regions import DEFAULT_MAX_BLOBS
+from detect.regions import DEFAULT_MAX_BLOBS, DEFAULT_MIN_AREA_PX
 from detect.threshold import DEFAULT_THRESHOLD
 from mocap.options import OptionError, option, validate
 
@@ -36,7 +36,8 @@ class DetectOptions:
     threshold: str | float = option(DEFAULT_THRESHOLD, "threshold: 'noise' (background + k noise per "
                                     "tile), 'iterative' (the study's), 'otsu', or a fixed value in DN")
     connectivity: int = option(8, "pixel neighbourhood of a region: 4, 6 or 8", choices=(4, 6, 8))
-    min_area_px: int = option(1, "smallest blob kept, pixels", ge=1)
+    min_area_px: int = option(DEFAULT_MIN_AREA_PX, "smallest blob kept, pixels (1 keeps "
+                              "single-pixel blobs: hot pixels)", ge=1)
     max_area_px: int = option(0, "largest blob kept, pixels; 0 = no limit", ge=0)
     max_blobs: int = option(DEFAULT_MAX_BLOBS, "blobs an image may have; past it the image gives none "
                             "and a warning (a flooded or dark frame)", ge=1)

@@ -30,7 +30,8 @@ try:  # the compiled passes; numpy and OpenCV stand in without them (same result
 except ImportError:  # pragma: no cover - exercised by forcing the fallback in the tests
     _scan = None
 
-__all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "LABELLERS", "MAX_FIT_AREA_PX", "MAX_GROUP_WINDOW_PX",
+__all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "DEFAULT_MIN_AREA_PX", "LABELLERS", "MAX_FIT_AREA_PX",
+           "MAX_GROUP_WINDOW_PX",
            "Blobs", "Patches", "blobs_from_pixels", "find_blobs", "label_bright_pixels"]
 
 log = logging.getLogger(__name__)
@@ -45,6 +46,14 @@ the model fits' arrays (about 150 bytes a window pixel) a group then takes at mo
 MAX_FIT_AREA_PX = 10_000
 """Blobs larger than this (a lit wall, a window, a 113 px disc) are not fitted by the
 iterative estimators (RANSAC, model fits): they get NaN centres rather than costing seconds."""
+DEFAULT_MIN_AREA_PX = 2
+"""Smallest blob kept by default, px. A marker's image is the light of a sphere spread by
+the lens's blur and the pixel's own extent (at the least a Gaussian of 0.6 px with the
+pixel's 1/12 px^2: a point's image puts under 70 % of its light in its brightest pixel and
+one of its neighbours takes over 12 % of the peak), so above a threshold a few noise sigma
+over the background a marker covers at least two pixels; a single pixel above it is a hot
+pixel, a cosmic hit or an isolated compression artefact (on the simulator's ``hot_pixels``
+frames, 35 blobs a 480x360 frame; on its compressed frames about half the false blobs)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -336,7 +345,7 @@ def label_bright_pixels(image: np.ndarray, value: float | Threshold, connectivit
 
 
 def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
-               min_area: int = 1, max_area: int | None = None,
+               min_area: int = DEFAULT_MIN_AREA_PX, max_area: int | None = None,
                labeller: str = "sparse", max_blobs: int | None = DEFAULT_MAX_BLOBS,
                where: str = "", deblend: bool | None = None) -> Blobs:
     """Group the pixels above the threshold into blobs and describe them.

@@ -10,6 +10,7 @@ from datasets.geometry import SceneFrame
 from datasets.render import Optics, render_view
 from datasets.sensor import Sensor
 from detect import ESTIMATORS, detect_blobs, detect_markers
+from detect.pixel_noise import PixelNoise
 
 CAM = Camera.look_at("c", (200, 160), 800.0, (0, 0, 0), (0, 0, 1.0), up=(0, -1, 0))
 SENSOR12 = Sensor(bit_depth=12, marker_peak_e=6000.0, reference_distance_m=2.0)
@@ -135,5 +136,5 @@ def test_grey_com_bg_with_no_weight_gives_nan_and_nan_sigma():
     blobs = detect_blobs(img, 200.5)
     p = blobs.patches(pad=4)
     p = type(p)(**{**p.__dict__, "background": np.array([250.0])})  # above every pixel
-    x, y, sigma = _windowed_centroid(blobs, p, "background", 2, None, 0.5)
+    x, y, sigma = _windowed_centroid(blobs, p, "background", 2, PixelNoise(0.25, 0.0))
     assert np.isnan(x).all() and np.isnan(y).all() and np.isnan(sigma).all()

@@ -318,9 +318,9 @@ def test_no_blobs_and_one_pixel_blobs(est):
     fn = get_estimator(est)
     img = np.full((40, 40), 5, np.uint16)
     assert len(fn(detect_blobs(img, 100.0))) == 0
-    img[10, 12] = 900
+    img[10, 12] = 900  # 1-px blobs: min_area=1
     img[30, 25:27] = 900  # and a 2-pixel blob: 6 crossings, on an ellipse about (25.5, 30)
-    out = fn(detect_blobs(img, 100.0))
+    out = fn(detect_blobs(img, 100.0, min_area=1))
     assert len(out) == 2 and np.isnan(out.x[0]) and np.isnan(out.y[0])
     assert np.isnan(out.x[1]) or (out.x[1] == pytest.approx(25.5) and out.y[1] == pytest.approx(30))
 
@@ -382,7 +382,8 @@ def test_circle_ransac_on_blobs_without_rim_points_gives_nan_and_a_reason(caplog
     import logging
 
     with caplog.at_level(logging.INFO, logger="detect.circle"):
-        one = detect_markers(np.array([[1]], np.uint8), "circle_ransac", threshold="otsu")
+        one = detect_markers(np.array([[1]], np.uint8), "circle_ransac", threshold="otsu",
+                             min_area=1)  # 1-px blobs: min_area=1
         full = detect_markers(np.full((10, 12), 255, np.uint8), "circle_ransac", threshold=100)
     for d, area in ((one, 1), (full, 120)):
         assert d.area.tolist() == [area]

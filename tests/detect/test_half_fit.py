@@ -100,7 +100,8 @@ def test_two_hypothesis_memory_is_bounded_on_a_frame_with_no_marker():
     img = Sensor(bit_depth=12).background((256, 320), np.random.default_rng(0))
     tracemalloc.start()
     try:
-        d = detect_markers(img, "two_hypothesis", threshold="iterative", max_blobs=None)
+        d = detect_markers(img, "two_hypothesis", threshold="iterative", max_blobs=None,
+                           min_area=1)  # 1-px blobs: min_area=1
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()

@@ -245,7 +245,7 @@ def test_the_level_map_labels_exactly_the_pixels_above_their_tiles_level():
         from detect.threshold import Threshold
 
         t = Threshold(float(np.median(levels)), "noise", levels=levels, tile_px=32)
-        b = detect_blobs(img, t, max_blobs=None)
+        b = detect_blobs(img, t, max_blobs=None, min_area=1)  # 1-px blobs: min_area=1
         above = img > t.pixel_levels(img.shape)
         got = np.zeros_like(above)
         got[b.py, b.px] = True
@@ -255,6 +255,6 @@ def test_the_level_map_labels_exactly_the_pixels_above_their_tiles_level():
 def test_a_noisy_take_warns_and_stops_at_max_blobs(caplog):
     img = Sensor(bit_depth=10).background((512, 640), np.random.default_rng(0))
     with caplog.at_level(logging.WARNING, logger="detect.regions"):
-        d = detect_markers(img, threshold="iterative", frame=7, camera="cam3")
+        d = detect_markers(img, threshold="iterative", frame=7, camera="cam3", min_area=1)
     assert len(d) == 0
     assert "frame 7, camera 'cam3'" in caplog.text and "max_blobs=5000" in caplog.text

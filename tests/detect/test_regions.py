@@ -74,7 +74,8 @@ def test_connectivity_4_6_8_on_a_hand_made_pattern():
     img[1, 1] = img[2, 2] = 200  # diagonal down-right: joined in 6 and 8
     img[1, 6] = img[2, 5] = 200  # diagonal down-left: joined in 8 only
     img[5, 2] = img[5, 3] = 200  # side by side: joined in all
-    counts = {c: len(detect_markers(img, threshold=100, connectivity=c)) for c in (4, 6, 8)}
+    counts = {c: len(detect_markers(img, threshold=100, connectivity=c, min_area=1))  # 1-px blobs: min_area=1
+              for c in (4, 6, 8)}
     assert counts == {4: 5, 6: 4, 8: 3}
 
 
@@ -207,12 +208,12 @@ def test_max_blobs_stops_a_runaway_frame_with_a_warning(caplog):
 
     img = np.zeros((60, 60), np.uint8)
     img[::3, ::3] = 200  # 400 one-pixel blobs
-    assert detect_blobs(img, 100).n == 400
+    assert detect_blobs(img, 100, min_area=1).n == 400  # 1-px blobs: min_area=1
     with caplog.at_level(logging.WARNING, logger="detect.regions"):
-        b = detect_blobs(img, 100, max_blobs=399, where="frame 3, camera 'c1'")
+        b = detect_blobs(img, 100, min_area=1, max_blobs=399, where="frame 3, camera 'c1'")
     assert b.n == 0 and b.dropped == 400
     assert "frame 3, camera 'c1': 400 blobs, more than max_blobs=399" in caplog.text
-    assert detect_blobs(img, 100, max_blobs=400).n == 400   # at the limit: kept
+    assert detect_blobs(img, 100, min_area=1, max_blobs=400).n == 400   # at the limit: kept
     assert detect_blobs(img, 100, min_area=2, max_blobs=10).n == 0  # counted after min_area
     assert "max_blobs" not in caplog.text.split("max_blobs=399")[-1]
     with pytest.raises(DetectionInputError, match="max_blobs"):
