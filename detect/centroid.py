@@ -21,6 +21,7 @@ import numpy as np
 
 from detect.centres import Centres, register
 from detect.errors import DetectionInputError
+from detect.model_error import core_excess, window_terms
 from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import Blobs
 
@@ -66,13 +67,15 @@ def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
              pixel_noise: PixelNoise | None = None, **_) -> Centres:
     """Intensity-weighted centroid of the blob's pixels, as the study defines it.
 
-    Its ``sigma`` adds two parts in quadrature: the pixel noise propagated
+    Its ``sigma`` adds three parts in quadrature: the pixel noise propagated
     (``var(x) = sum((x_i - x)^2 v_i) / (sum I_i)^2``, ``v_i`` from the pixel
-    noise model) and the pull of the background the raw weights carry: the
-    difference between this centroid and the centroid of the same pixels
-    with the local background subtracted (their intensities minus the
-    threshold's background at the blob, or the blob's dimmest pixel for a
-    threshold without one), an estimate of the estimator's own bias.
+    noise model, the signal taken over the threshold's background at the
+    blob, or the blob's dimmest pixel for a threshold without one), its own
+    bias (the pull of the background its raw weights carry and the tails the
+    threshold cuts off), estimated by its difference from the
+    background-subtracted centroid of the blob and its 1-px surroundings
+    (:func:`detect.model_error.window_terms`), and the light asymmetry of
+    :mod:`detect.model_error`.
 
     Parameters
     ----------
@@ -98,11 +101,10 @@ def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
     v = noise.variance(sig)
     var_x = blobs.sums((blobs.px - x[lab]) ** 2 * v) / sw**2
     var_y = blobs.sums((blobs.py - y[lab]) ** 2 * v) / sw**2
-    ss = blobs.sums(sig)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        pull = np.where(ss > 0, 0.5 * ((blobs.sums(sig * blobs.px) / ss - x) ** 2
-                                       + (blobs.sums(sig * blobs.py) / ss - y) ** 2), 0.0)
-    return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y) + pull))
+    win = window_terms(blobs, noise)
+    with np.errstate(invalid="ignore"):
+        bias = np.nan_to_num(0.5 * ((win.x - x) ** 2 + (win.y - y) ** 2), nan=0.0)
+    return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y) + bias + win.excess))
 
 
 def _blob_background(blobs: Blobs) -> np.ndarray:
@@ -146,7 +148,9 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = N
     Notes
     -----
     ``sigma`` is the pixel noise propagated (the model of
-    :mod:`detect.pixel_noise`, measured from the image unless given).
+    :mod:`detect.pixel_noise`, measured from the image unless given) and the
+    light asymmetry of :mod:`detect.model_error` (the core-whole test), in
+    quadrature.
     """
     if subtract not in ("background", "threshold"):
         raise DetectionInputError(f"subtract must be 'background' or 'threshold', got {subtract!r}")
@@ -192,6 +196,7 @@ def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, noise: PixelNo
     bad = ~(sw > 0)
     x[bad] = np.nan
     y[bad] = np.nan
-    sigma = np.sqrt(0.5 * (var_x + var_y))
+    ex = core_excess(w, np.asarray(xx), np.asarray(yy), v)
+    sigma = np.sqrt(0.5 * (var_x + var_y) + ex)
     sigma[bad] = np.nan
     return x, y, sigma

@@ -50,6 +50,7 @@ import numpy as np
 
 from detect.centres import Centres, register
 from detect.errors import DetectionInputError
+from detect.model_error import window_terms
 from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import MAX_FIT_AREA_PX, Blobs, Patches
 from detect.spot_models import (  # noqa: F401  (_disc_table: re-exported for tests)
@@ -380,6 +381,8 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
     x = np.full(blobs.n, np.nan)
     y = np.full(blobs.n, np.nan)
     sigma = np.full(blobs.n, np.nan)
+    # light thrown to one side of the spot pulls the fit as it pulls a centroid: detect.model_error
+    excess = window_terms(blobs, measured).excess if measured is not None else np.zeros(blobs.n)
     for j, pr in enumerate(problems):
         v = background_variance(pr, starts[j][:, 3], inv_gain)
         res, _, _ = _fit(model, pr, starts[j], v, inv_gain, iterations, *bnds[j])
@@ -387,7 +390,8 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
         x[g] = np.where(res.ok, res.params[:, 0], np.nan)
         y[g] = np.where(res.ok, res.params[:, 1], np.nan)
         with np.errstate(invalid="ignore"):
-            sigma[g] = np.where(res.ok, np.sqrt(0.5 * (res.cov[:, 0, 0] + res.cov[:, 1, 1])), np.nan)
+            sigma[g] = np.where(res.ok, np.sqrt(0.5 * (res.cov[:, 0, 0] + res.cov[:, 1, 1])
+                                                + excess[g]), np.nan)
     return Centres.simple(x, y, sigma)
 
 
