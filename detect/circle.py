@@ -25,14 +25,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from detect.centres import Centres, register
-from detect.ellipse import _check_points, centred_points, segment_sums
+from detect.ellipse import _check_points, _fit_ellipses, centred_points, rim_sigma, segment_sums
 from detect.errors import DetectionInputError
+from detect.pixel_noise import pixel_noise_of
 from detect.regions import MAX_FIT_AREA_PX, Blobs
 from detect.rim import MAX_RADIUS_SPREAD, RIM_RATIO, check_level, rim_points
 
-__all__ = ["CircleFit", "circle_ransac", "fit_circles", "in_box", "nan_reasons", "ransac_circles"]
+__all__ = ["MODEL_GATE_SIGMA", "CircleFit", "circle_ransac", "fit_circles", "in_box", "nan_reasons",
+           "ransac_circles"]
 
 log = logging.getLogger(__name__)
+
+MODEL_GATE_SIGMA = 4.0
+"""``circle_ransac`` adds the circle-ellipse difference to ``sigma`` beyond this many sigma."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -362,7 +367,12 @@ def circle_ransac(blobs: Blobs, level: float = 0.5, relative_to: str = "backgrou
     Returns
     -------
     Centres
-        ``sigma`` from the least-squares covariance of the inlier fit. NaN
+        ``sigma``: the image's pixel noise (:mod:`detect.pixel_noise`)
+        propagated through the inlier crossings
+        (:func:`detect.ellipse.rim_sigma`), and the difference between the
+        circle's centre and that of an ellipse through the same crossings
+        when it exceeds :data:`MODEL_GATE_SIGMA` of it (a rim that is no
+        circle: motion blur, an oblique view). NaN
         where no circle is found, or where its centre lies more than 1 px
         outside the blob's bounding box (a circle fitted to junk; the
         centre of a marker hidden by more than half can lie outside too).
@@ -390,10 +400,18 @@ def circle_ransac(blobs: Blobs, level: float = 0.5, relative_to: str = "backgrou
     rim = rim_points(blobs, level, relative_to)
     small = blobs.area[rim.blob] <= MAX_FIT_AREA_PX  # huge regions are not markers: NaN
     rim_x, rim_y, rim_b = rim.x[small], rim.y[small], rim.blob[small]
-    fit, _ = ransac_circles(rim_x, rim_y, rim_b, blobs.n, np.random.default_rng(seed),
-                            n_trials, threshold_px, r_exp, radius_tolerance, min_points)
+    fit, inlier = ransac_circles(rim_x, rim_y, rim_b, blobs.n, np.random.default_rng(seed),
+                                 n_trials, threshold_px, r_exp, radius_tolerance, min_points)
     inside = in_box(fit.x, fit.y, blobs.bbox, 1.0)
-    x, y, sigma = (np.where(inside, a, np.nan) for a in (fit.x, fit.y, fit.sigma))
+    used = rim.select(small).select(inlier)
+    sig = rim_sigma(used, fit.x, fit.y, pixel_noise_of(blobs))
+    # A rim that is no circle (a moving marker's, an oblique one's) draws the circle's centre
+    # off: its difference from the ellipse through the same points, when significant.
+    ell = _fit_ellipses(used.x, used.y, used.blob, blobs.n, 6)
+    with np.errstate(invalid="ignore"):
+        d2 = 0.5 * ((fit.x - ell.x) ** 2 + (fit.y - ell.y) ** 2)
+        sig = np.sqrt(sig**2 + np.where(d2 > MODEL_GATE_SIGMA**2 * sig**2, d2 - sig**2, 0.0))
+    x, y, sigma = (np.where(inside, a, np.nan) for a in (fit.x, fit.y, sig))
     if np.isnan(x).any():
         counts = np.bincount(rim_b, minlength=blobs.n)
         log.info("circle_ransac: %s", nan_reasons(blobs.area > MAX_FIT_AREA_PX, counts < min_points,

@@ -28,16 +28,18 @@ import numpy as np
 
 from detect.centres import Centres, register
 from detect.errors import DetectionInputError
+from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import Blobs
 from detect.rim import (  # noqa: F401  (level_crossings, rim_points: re-exported)
     MAX_RADIUS_SPREAD,
     RIM_RATIO,
+    RimPoints,
     check_level,
     level_crossings,
     rim_points,
 )
 
-__all__ = ["EllipseFit", "ellipse", "fit_ellipses", "level_crossings", "rim_points"]
+__all__ = ["EllipseFit", "ellipse", "fit_ellipses", "level_crossings", "rim_points", "rim_sigma"]
 
 # ---------------------------------------------------------------------- ellipse fit
 @dataclass(frozen=True, eq=False)
@@ -334,7 +336,8 @@ def ellipse(blobs: Blobs, level: float = 0.5, relative_to: str = "background",
     Returns
     -------
     Centres
-        ``sigma`` is :attr:`EllipseFit.sigma`.
+        ``sigma`` is the image's pixel noise (:mod:`detect.pixel_noise`) propagated
+        through the crossings to the centre (:func:`rim_sigma`).
 
     Raises
     ------
@@ -346,4 +349,42 @@ def ellipse(blobs: Blobs, level: float = 0.5, relative_to: str = "background",
         return Centres.empty()
     rim = rim_points(blobs, level, relative_to)
     fit = _fit_ellipses(rim.x, rim.y, rim.blob, blobs.n, min_points)
-    return Centres.simple(fit.x, fit.y, fit.sigma)
+    return Centres.simple(fit.x, fit.y, rim_sigma(rim, fit.x, fit.y, pixel_noise_of(blobs)))
+
+
+def rim_sigma(rim: RimPoints, x: np.ndarray, y: np.ndarray, noise: PixelNoise) -> np.ndarray:
+    """The pixel noise propagated to the centre of a fit to ``rim``'s crossings, px (per axis).
+
+    A crossing between pixels of values ``v1`` and ``v2`` (``delta = |v2 - v1|``)
+    at the fraction ``t`` from the first moves along its row (or column) by
+    ``((1 - t) e1 - t e2) / delta`` for pixel errors ``e1, e2``: a variance of
+    ``((1 - t)^2 + t^2) var_L / delta^2``, ``2/3 var_L / delta^2`` on average
+    over ``t``, with ``var_L`` the pixel noise at the crossed level. Its radial
+    part (``cos`` of the angle between the row and the direction from the
+    centre) is what a circle's centre feels; the centre's covariance is that of
+    the weighted least squares of ``(cos phi, sin phi, 1)``.
+    """
+    n = rim.n
+    if n == 0 or len(rim.x) == 0:
+        return np.full(n, np.nan)
+    b = rim.blob
+    var_l = noise.variance(rim.level_dn - rim.background)[b]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var_pt = (2.0 / 3.0) * var_l / rim.delta**2
+        dx, dy = rim.x - x[b], rim.y - y[b]
+        rho = np.hypot(dx, dy)
+        c, s = dx / rho, dy / rho
+        along_row = np.abs(rim.y - np.round(rim.y)) < 1e-9  # a crossing along a row sits on it
+        proj = np.where(along_row, c, s)
+        wgt = np.where(np.isfinite(var_pt) & (rho > 0), proj**2 / var_pt, 0.0)
+        wgt = np.where(np.isfinite(wgt), wgt, 0.0)
+    c, s = np.nan_to_num(c), np.nan_to_num(s)
+    sums = [np.bincount(b, wgt * t, n) for t in (c * c, c * s, c, s * s, s, np.ones_like(c))]
+    m = np.empty((n, 3, 3))
+    m[:, 0, 0], m[:, 0, 1], m[:, 0, 2] = sums[0], sums[1], sums[2]
+    m[:, 1, 0], m[:, 1, 1], m[:, 1, 2] = sums[1], sums[3], sums[4]
+    m[:, 2, 0], m[:, 2, 1], m[:, 2, 2] = sums[2], sums[4], sums[5]
+    good = np.isfinite(m).all(axis=(1, 2)) & (np.abs(np.linalg.det(np.where(np.isfinite(m), m, 0))) > 0)
+    inv = np.linalg.inv(np.where(good[:, None, None], m, np.eye(3)))
+    out = np.sqrt(np.maximum(0.5 * (inv[:, 0, 0] + inv[:, 1, 1]), 0.0))
+    return np.where(good & np.isfinite(x), out, np.nan)

@@ -13,7 +13,7 @@ blobs than ``max_blobs`` gets none, with a warning (:func:`find_blobs`).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import cv2
@@ -139,6 +139,11 @@ class Blobs:
     dropped : int
         Blobs found but not kept because there were more than ``max_blobs``
         (then none is kept; 0 otherwise).
+    small_px : (2, m) int64 or None
+        Columns and rows of the pixels of the regions dropped for having fewer
+        than ``min_area`` pixels (hot pixels, specks): they are no blob, but a
+        window that holds one counts them among ``others``, so that they stay
+        out of the estimates of the blob next to them.
     """
 
     image: np.ndarray
@@ -154,6 +159,7 @@ class Blobs:
     merged: np.ndarray
     cov: np.ndarray
     dropped: int = 0
+    small_px: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def n(self) -> int:
@@ -202,7 +208,7 @@ class Blobs:
         x0 = cx - (s - 1) // 2
         y0 = cy - (s - 1) // 2
         if _scan is not None:
-            return self._patches_compiled(idx, x0, y0, s)
+            return self._with_small(self._patches_compiled(idx, x0, y0, s))
         r = np.arange(s)
         xx = x0[:, None, None] + r[None, None, :]
         yy = y0[:, None, None] + r[None, :, None]
@@ -234,8 +240,31 @@ class Blobs:
         ring = inside & ~others & ~near.reshape(mask.shape).astype(bool)
         bg = _masked_median(values.reshape(len(idx), -1), ring.reshape(len(idx), -1))
         bg = np.where(np.isfinite(bg), bg, self.threshold.value)
-        return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=others,
-                       background=bg)
+        return self._with_small(Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask,
+                                        others=others, background=bg))
+
+    @cached_property
+    def _small_image(self) -> np.ndarray | None:
+        """(H, W) bool: the pixels of :attr:`small_px`, or None for none."""
+        if self.small_px is None or self.small_px.shape[1] == 0:
+            return None
+        img = np.zeros(self.image.shape, bool)
+        img[self.small_px[1], self.small_px[0]] = True
+        return img
+
+    def _with_small(self, p: Patches) -> Patches:
+        """``p`` with the pixels of regions below ``min_area`` among its ``others``."""
+        small = self._small_image
+        if small is None or len(p.index) == 0:
+            return p
+        h, w = small.shape
+        r = np.arange(p.size)
+        xx = np.clip(p.x0[:, None, None] + r[None, None, :], 0, w - 1)
+        yy = np.clip(p.y0[:, None, None] + r[None, :, None], 0, h - 1)
+        hit = small[yy, xx] & np.isfinite(p.values)
+        if not hit.any():
+            return p
+        return replace(p, others=p.others | hit)
 
     def _patches_compiled(self, idx: np.ndarray, x0: np.ndarray, y0: np.ndarray, s: int) -> Patches:
         """:meth:`patches` by the compiled kernel (same arrays, one pass per window).
@@ -394,7 +423,8 @@ def deblend_blobs(blobs: Blobs, **options) -> Blobs:
     if cut is None:
         return blobs
     px, py, lab, n = cut
-    return blobs_from_pixels(blobs.image, blobs.threshold, px, py, lab, n)
+    return replace(blobs_from_pixels(blobs.image, blobs.threshold, px, py, lab, n),
+                   small_px=blobs.small_px)
 
 
 def _find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int, min_area: int,
@@ -424,12 +454,16 @@ def _find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int, min_
     if _too_many(int(keep.sum()), max_blobs, threshold, where):
         return _no_blobs(image, threshold, int(keep.sum()))
     n = n_all
+    small = None
     if not keep.all():
         sel = keep[lab]
+        tiny = (area_all < min_area)[lab]
+        small = np.stack([x[tiny], y[tiny]]).astype(np.int64) if tiny.any() else None
         x, y, lab = x[sel], y[sel], lab[sel]
         lab = (np.cumsum(keep) - 1)[lab]
         n = int(keep.sum())
-    return blobs_from_pixels(image, threshold, x, y, lab, n)
+    blobs = blobs_from_pixels(image, threshold, x, y, lab, n)
+    return blobs if small is None else replace(blobs, small_px=small)
 
 
 def blobs_from_pixels(image: np.ndarray, threshold: Threshold, x: np.ndarray, y: np.ndarray,
@@ -496,7 +530,12 @@ def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: 
         keep &= area <= max_area
     if _too_many(int(keep.sum()), max_blobs, threshold, where):
         return _no_blobs(image, threshold, int(keep.sum()))
+    small = None
     if not keep.all():
+        tiny = runs[(area < min_area)[runs[:, 3]]]
+        if len(tiny):
+            tl = tiny[:, 2] - tiny[:, 1]
+            small = np.stack([ranges(tiny[:, 1], tl), np.repeat(tiny[:, 0], tl)]).astype(np.int64)
         runs = runs[keep[runs[:, 3]]]
         stats, area = stats[keep], area[keep]
     lengths = runs[:, 2] - runs[:, 1]
@@ -517,4 +556,4 @@ def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: 
     merged = looks_merged(x, y, starts, cov)
     return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y,
                  value=image[y, x].astype(np.float64), area=area, bbox=bbox, peak=stats[:, 5].copy(),
-                 border=border, merged=merged, cov=cov)
+                 border=border, merged=merged, cov=cov, small_px=small)

@@ -137,7 +137,12 @@ def test_patches_know_their_blob_and_its_neighbours():
     inside = (xx >= 0) & (xx < 70) & (yy >= 0) & (yy < 50)
     owner = np.where(inside, lab[np.clip(yy, 0, 49).astype(int), np.clip(xx, 0, 69).astype(int)], -1)
     np.testing.assert_array_equal(p.mask, owner == p.index[:, None, None])
-    np.testing.assert_array_equal(p.others, (owner >= 0) & (owner != p.index[:, None, None]))
+    # regions below min_area (single pixels here) are no blob but count among the others
+    small = np.zeros(img.shape, bool)
+    small[b.small_px[1], b.small_px[0]] = True
+    assert small.sum() > 10 and not (small & (lab >= 0)).any()
+    tiny = inside & small[np.clip(yy, 0, 49).astype(int), np.clip(xx, 0, 69).astype(int)]
+    np.testing.assert_array_equal(p.others, ((owner >= 0) & (owner != p.index[:, None, None])) | tiny)
     np.testing.assert_array_equal(np.isnan(p.values), ~inside)
 
 
@@ -234,3 +239,21 @@ def test_window_groups_split_by_size_and_never_exceed_the_pixel_budget():
     assert all(s <= 100 or len(g) == 1 for s, g in zip(sizes, capped))
     sub = b.window_groups(pad=2, index=np.array([0, 5, big]))
     assert sorted(np.concatenate(sub).tolist()) == sorted([0, 5, big])
+
+
+def test_a_hot_pixel_dropped_by_min_area_stays_out_of_its_neighbours_window():
+    """With the default min_area (2) a lone hot pixel is no blob; before it was kept out of the
+    marker beside it as another blob's pixel, and it still must be (the rim estimators' RMS on the
+    simulator's hot_pixels frames went from 0.015 to 0.067 px when it was not)."""
+    import cv2
+
+    yy, xx = np.mgrid[0:60, 0:60]
+    disc = (np.hypot(xx - 30.2, yy - 30.7) < 5).astype(np.float32)
+    img = np.round(10 + 200 * cv2.GaussianBlur(disc, (0, 0), 0.8)).astype(np.uint8)
+    img[30, 37] = 250  # 2 px outside the rim, inside the marker's window
+    one = detect_markers(img, "ellipse", threshold=60, min_area=1)
+    two = detect_markers(img, "ellipse", threshold=60)
+    assert len(one) == 2 and len(two) == 1
+    marker = one.iloc[int(np.argmax(one.area))]
+    assert two.x[0] == pytest.approx(marker.x, abs=1e-9) and two.y[0] == pytest.approx(marker.y, abs=1e-9)
+    assert abs(two.x[0] - 30.2) < 0.05
