@@ -29,14 +29,17 @@ import pandas as pd
 from detect.centres import Centres, get_estimator
 from detect.core import DEFAULT_THRESHOLD, detect_blobs, detections_table, empty_detections
 from detect.errors import DetectionInputError
+from detect.pixel_noise import PixelNoise, pool_pixel_noise
 from detect.regions import Blobs
 
-__all__ = ["detect_take", "detect_take_estimators"]
+__all__ = ["TAKE_NOISE_FRAMES", "detect_take", "detect_take_estimators", "take_pixel_noise"]
 
 log = logging.getLogger(__name__)
 
 _WORKER: dict = {}
 _MAX_RUN = 100  # frames a worker reads in order per task (one seek each)
+TAKE_NOISE_FRAMES = 5
+"""Frames per camera whose blobs give a take's pixel-noise model (:func:`take_pixel_noise`)."""
 
 _BLOB_OPTIONS = ("threshold", "connectivity", "min_area", "max_area", "labeller", "max_blobs")
 
@@ -87,13 +90,15 @@ def _detect_images(images: dict[str, np.ndarray], frame: int, cameras: Sequence[
     kw = dict(kwargs)
     estimators = kw.pop("estimators")
     blob_kw = {k: kw.pop(k) for k in _BLOB_OPTIONS if k in kw}
+    take_noise = kw.pop("take_noise", None) or {}
     fns = {e: get_estimator(e) for e in estimators}
     parts: dict[str, list[_Rows]] = {e: [] for e in estimators}
     for cam in cameras:
         try:
             blobs = detect_blobs(images[cam], **blob_kw, where=f"frame {frame}, camera {cam!r}")
+            ckw = dict(kw, pixel_noise=take_noise[cam]) if cam in take_noise else kw
             for e, fn in fns.items():
-                centres = fn(blobs, **kw) if blobs.n else Centres.empty()
+                centres = fn(blobs, **ckw) if blobs.n else Centres.empty()
                 parts[e].append(_rows(blobs, centres, frame, cam))
         except DetectionInputError as err:
             raise DetectionInputError(f"frame {frame}, camera {cam!r}: {err}") from None
@@ -157,6 +162,35 @@ def _runs_in_pool(opener, runs, cameras, kwargs, workers) -> Iterator[dict[str, 
         yield from pool.imap(_work, runs)  # in order: the same table whatever the workers
 
 
+def take_pixel_noise(take: Any, cameras: Sequence[str], frames: Sequence[int], kwargs: dict,
+                     n_frames: int = TAKE_NOISE_FRAMES) -> dict[str, PixelNoise]:
+    """Each camera's pixel-noise model, pooled over ``n_frames`` frames spread over ``frames``.
+
+    The noise beyond shot and read noise (compression, pixel-gain spread) is a
+    property of the camera and its settings, so it is measured once per take
+    (:func:`detect.pixel_noise.pool_pixel_noise` over the sampled frames'
+    blobs) rather than on the few markers of each frame.
+    """
+    frames = list(frames)
+    if not frames or n_frames < 1:
+        return {}
+    pick = sorted({frames[int(i)] for i in np.linspace(0, len(frames) - 1, min(n_frames, len(frames)))})
+    blob_kw = {k: kwargs[k] for k in _BLOB_OPTIONS if k in kwargs}
+    many: dict[str, list[Blobs]] = {c: [] for c in cameras}
+    for f in pick:
+        for f_read, images in _images_in_order(take, [f], cameras):
+            for c in cameras:
+                try:
+                    many[c].append(detect_blobs(images[c], **blob_kw, where=f"frame {f_read}, camera {c!r}"))
+                except DetectionInputError as err:
+                    raise DetectionInputError(f"frame {f_read}, camera {c!r}: {err}") from None
+    out = {c: pool_pixel_noise(b) for c, b in many.items() if b}
+    for c, n in out.items():
+        log.debug("camera %s: pixel noise v0 %.3g DN^2, slope %.3g DN^2/DN over %d blobs", c, n.v0,
+                  n.slope, n.n_blobs)
+    return out
+
+
 def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float = DEFAULT_THRESHOLD, *,
                 cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
                 workers: int | None = 1, opener: Callable[[], Any] | None = None,
@@ -202,6 +236,7 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
                            *, cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
                            workers: int | None = 1, opener: Callable[[], Any] | None = None,
                            progress: Callable[[int, int], None] | None = None,
+                           pixel_noise_frames: int = TAKE_NOISE_FRAMES,
                            **options) -> dict[str, pd.DataFrame]:
     """Several estimators on every image of a take, each image read (or rendered) once.
 
@@ -215,6 +250,11 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
         Names in ``detect.ESTIMATORS``.
     take, threshold, cameras, frames, workers, opener, progress, **options
         As :func:`detect_take`.
+    pixel_noise_frames : int
+        Frames per camera, spread over the take, whose blobs give the camera's
+        pixel-noise model (:func:`take_pixel_noise`) that every frame's
+        ``sigma_px`` then uses; 0 measures it per image. Not used when the
+        options give ``pixel_noise``, ``gain_e_per_dn`` or ``read_noise_dn``.
 
     Returns
     -------
@@ -235,6 +275,8 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
     if missing:
         raise DetectionInputError(f"frame(s) {missing[:5]} not in the take")
     kwargs = dict(options, estimators=estimators, threshold=threshold)
+    if pixel_noise_frames and not {"pixel_noise", "gain_e_per_dn", "read_noise_dn"} & set(options):
+        kwargs["take_noise"] = take_pixel_noise(take, cams, frs, kwargs, pixel_noise_frames)
     if workers is None:
         try:
             workers = len(os.sched_getaffinity(0))

@@ -66,6 +66,15 @@ class Threshold:
         ty = np.clip(np.asarray(y, np.int64) // self.tile_px, 0, nty - 1)
         return self.levels[ty, tx].astype(np.float64)
 
+    def background_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray | None:
+        """The tiles' background at pixels ``(x, y)``, DN: (n,) float64; None without one."""
+        if self.background is None:
+            return None
+        nty, ntx = self.background.shape
+        tx = np.clip(np.asarray(x, np.int64) // self.tile_px, 0, ntx - 1)
+        ty = np.clip(np.asarray(y, np.int64) // self.tile_px, 0, nty - 1)
+        return self.background[ty, tx].astype(np.float64)
+
     def pixel_levels(self, shape: tuple[int, int]) -> np.ndarray:
         """The level of every pixel of an image of ``shape`` (H, W): (H, W) int64 (or float64), DN."""
         h, w = shape

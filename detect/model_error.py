@@ -25,6 +25,10 @@ estimators; a smaller one counts for nothing (on a symmetric spot, a 4-sigma
 difference has a chance of 3e-4 per blob, so the clean frames' ``sigma`` is
 unchanged).
 
+:meth:`WindowTerms.disagreement` applies the same test to a spot fit against
+the windowed centroid (the fit being the more efficient of the two), for a
+fit whose model is not the spot.
+
 What it does not see: a smooth gradient of the light across the whole spot
 (vignetting) moves core and whole alike; a symmetric misfit moves neither.
 """
@@ -109,13 +113,37 @@ class WindowTerms:
     x, y : (n,) float64
         The background-subtracted centroid over the blob and its 1-px surroundings, px
         (what ``grey_com_bg`` computes with the ``noise`` threshold).
+    var : (n,) float64
+        Its pixel-noise variance per axis, px^2.
+    big : (n,) bool
+        The core has at least :data:`MIN_CORE_PX` pixels (smaller spots are not tested:
+        the centroid's own pixel locking would be taken for the other's misfit).
     excess : (n,) float64
         :func:`core_excess` of each blob, px^2 per axis.
     """
 
     x: np.ndarray
     y: np.ndarray
+    var: np.ndarray
     excess: np.ndarray
+    big: np.ndarray
+
+    def disagreement(self, x: np.ndarray, y: np.ndarray, var: np.ndarray) -> np.ndarray:
+        """What another estimator owes its difference from the windowed centroid, px^2 per axis.
+
+        ``x, y`` (n,) px are its centres and ``var`` (n,) px^2 their variance; the
+        result is 0 where the difference is not significant. For an estimator more
+        efficient than the centroid (a spot fit) both estimate the same centre when
+        its model holds, and their difference has the variance ``var_centroid - var``
+        (to first order); a difference beyond :data:`GATE_SIGMA` of that is the
+        model's misfit (a Gaussian on a saturated disc's flanks, a clip the model does
+        not know), and its excess is added as in the core-whole test.
+        """
+        with np.errstate(invalid="ignore"):
+            d2 = 0.5 * ((x - self.x) ** 2 + (y - self.y) ** 2)
+            vd = np.maximum(self.var - var, 0.0)
+            out = np.where(self.big & (d2 > GATE_SIGMA**2 * vd), d2 - vd, 0.0)
+        return np.nan_to_num(out, nan=0.0)
 
 
 def window_terms(blobs, noise) -> WindowTerms:
@@ -127,7 +155,8 @@ def window_terms(blobs, noise) -> WindowTerms:
     if hit is not None and hit[0] == key:
         return hit[1]
     n = blobs.n
-    x, y, ex = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
+    x, y, var, ex = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
+    big = np.zeros(n, bool)
     grow = 1
     for idx in blobs.window_groups(pad=grow + 2):
         p = blobs.patches(pad=grow + 2, index=idx)
@@ -139,9 +168,11 @@ def window_terms(blobs, noise) -> WindowTerms:
         w = np.maximum(sig, 0.0)
         xx, yy = (np.asarray(a) for a in p.grids())
         v = noise.variance(sig)
-        x[idx], y[idx], _ = _centroid(w, xx, yy, v)
+        x[idx], y[idx], var[idx] = _centroid(w, xx, yy, v)
         ex[idx] = core_excess(w, xx, yy, v)
-    out = WindowTerms(x, y, ex)
+        peak = w.reshape(k, -1).max(axis=1)
+        big[idx] = (w > CORE_LEVEL * peak[:, None, None]).sum(axis=(1, 2)) >= MIN_CORE_PX
+    out = WindowTerms(x, y, var, ex, big)
     try:
         _CACHE[blobs] = (key, out)
     except TypeError:  # pragma: no cover - an object without weak references

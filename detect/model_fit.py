@@ -26,7 +26,13 @@ second moments of the blob's pixels.
 
 The reported ``sigma`` is ``sqrt((C_xx + C_yy) / 2)`` with ``C`` the inverse
 of the undamped normal matrix at the solution: the model's own uncertainty,
-right when the noise model is. A fit that fails (non-finite, amplitude not
+right when the noise model is. Without the sensor's gain and read noise the
+noise model is the image's (or the take's) measured pixel noise
+(:mod:`detect.pixel_noise`, when measured on at least :data:`MIN_NOISE_BLOBS`
+blobs), and ``sigma`` then adds, in quadrature, what :mod:`detect.model_error`
+finds: light thrown to one side of the spot (the core-whole test) and a
+significant difference from the windowed centroid (the model is not the spot:
+a Gaussian on a saturated disc's flanks, a clip below full scale). A fit that fails (non-finite, amplitude not
 positive, width or radius at its bounds, not converged, or a centre outside
 the blob's bounding box or farther than 1 px plus its equivalent radius
 ``sqrt(area / pi)`` from the blob's pixel mean) gives a NaN centre.
@@ -381,8 +387,9 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
     x = np.full(blobs.n, np.nan)
     y = np.full(blobs.n, np.nan)
     sigma = np.full(blobs.n, np.nan)
-    # light thrown to one side of the spot pulls the fit as it pulls a centroid: detect.model_error
-    excess = window_terms(blobs, measured).excess if measured is not None else np.zeros(blobs.n)
+    # light thrown to one side of the spot pulls the fit as it pulls a centroid, and a fit
+    # whose model is not the spot strays from the centroid: detect.model_error
+    win = window_terms(blobs, measured) if measured is not None else None
     for j, pr in enumerate(problems):
         v = background_variance(pr, starts[j][:, 3], inv_gain)
         res, _, _ = _fit(model, pr, starts[j], v, inv_gain, iterations, *bnds[j])
@@ -390,8 +397,9 @@ def _fit_blobs(blobs: Blobs, model: Callable, bounds: Callable, to_params: Calla
         x[g] = np.where(res.ok, res.params[:, 0], np.nan)
         y[g] = np.where(res.ok, res.params[:, 1], np.nan)
         with np.errstate(invalid="ignore"):
-            sigma[g] = np.where(res.ok, np.sqrt(0.5 * (res.cov[:, 0, 0] + res.cov[:, 1, 1])
-                                                + excess[g]), np.nan)
+            sigma[g] = np.where(res.ok, np.sqrt(0.5 * (res.cov[:, 0, 0] + res.cov[:, 1, 1])), np.nan)
+    if win is not None:
+        sigma = np.sqrt(sigma**2 + win.excess + win.disagreement(x, y, sigma**2))
     return Centres.simple(x, y, sigma)
 
 

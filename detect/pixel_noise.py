@@ -54,7 +54,7 @@ import numpy as np
 
 from detect.errors import DetectionInputError
 
-__all__ = ["MIN_SPLIT_AREA_PX", "PixelNoise", "estimate_pixel_noise", "pixel_noise_of",
+__all__ = ["MIN_SPLIT_AREA_PX", "PixelNoise", "estimate_pixel_noise", "pixel_noise_of", "pool_pixel_noise",
            "split_centroids", "solve_slope"]
 
 MIN_SPLIT_AREA_PX = 4
@@ -201,6 +201,28 @@ def estimate_pixel_noise(blobs, grow: int = 1) -> PixelNoise:
         With ``v0`` from the windows' background (the threshold's tiles when
         the windows have too few background pixels) and ``slope`` from the split.
     """
+    return pool_pixel_noise([blobs], grow)
+
+
+def pool_pixel_noise(many: list, grow: int = 1) -> PixelNoise:
+    """One pixel-noise model from the blobs of several images of one camera (a take's).
+
+    ``v0`` is the blob-weighted mean of the images' background variances and
+    the slope is solved once over all their blobs (:func:`solve_slope`), so a
+    take's few-marker frames pool into one estimate.
+    """
+    parts = [_split_samples(b, grow) for b in many]
+    rings = [r for p in parts for r in p[2]]
+    v0 = _background_variance(many[0], rings) if many else 1.0
+    splits = [s for p in parts for s in p[0]]
+    if not splits:
+        return PixelNoise(v0, 0.0, 0)
+    slope, used = solve_slope(np.concatenate(splits), np.concatenate([a for p in parts for a in p[1]]), v0)
+    return PixelNoise(v0, slope, used)
+
+
+def _split_samples(blobs, grow: int):
+    """The split estimates, their coefficients and the rings' variances of one image's blobs."""
     import cv2
 
     splits, abs_, rings = [], [], []
@@ -220,11 +242,7 @@ def estimate_pixel_noise(blobs, grow: int = 1) -> PixelNoise:
         splits.append(split)
         abs_.append(ab)
         rings.append((_ring_variance(p), k))
-    v0 = _background_variance(blobs, rings)
-    if not splits:
-        return PixelNoise(v0, 0.0, 0)
-    slope, used = solve_slope(np.concatenate(splits), np.concatenate(abs_), v0)
-    return PixelNoise(v0, slope, used)
+    return splits, abs_, rings
 
 
 def _background_variance(blobs, rings) -> float:

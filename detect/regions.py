@@ -23,6 +23,7 @@ from detect import labelling
 from detect.deblend import deblend_pixels, looks_merged, second_moments
 from detect.errors import DetectionInputError
 from detect.labelling import CONNECTIVITY, LABELLERS, map_args, ranges
+from detect.satellites import SATELLITE_RATIO, satellites
 from detect.threshold import Threshold
 
 try:  # the compiled passes; numpy and OpenCV stand in without them (same results)
@@ -32,7 +33,8 @@ except ImportError:  # pragma: no cover - exercised by forcing the fallback in t
 
 __all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "DEFAULT_MIN_AREA_PX", "LABELLERS", "MAX_FIT_AREA_PX",
            "MAX_GROUP_WINDOW_PX",
-           "Blobs", "Patches", "blobs_from_pixels", "find_blobs", "label_bright_pixels"]
+           "Blobs", "Patches", "blobs_from_pixels", "drop_satellites", "find_blobs",
+           "label_bright_pixels"]
 
 log = logging.getLogger(__name__)
 
@@ -376,7 +378,8 @@ def label_bright_pixels(image: np.ndarray, value: float | Threshold, connectivit
 def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
                min_area: int = DEFAULT_MIN_AREA_PX, max_area: int | None = None,
                labeller: str = "sparse", max_blobs: int | None = DEFAULT_MAX_BLOBS,
-               where: str = "", deblend: bool | None = None) -> Blobs:
+               where: str = "", deblend: bool | None = None,
+               satellite_ratio: float | None = None) -> Blobs:
     """Group the pixels above the threshold into blobs and describe them.
 
     Parameters
@@ -401,6 +404,11 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         Split blobs that are two markers at half their peak
         (:func:`detect.deblend.deblend`); default: for the ``noise`` threshold
         (whose low level joins markers whose tails touch), not for the others.
+    satellite_ratio : float, optional
+        Drop blobs of less than this share of the contrast of a blob within
+        8 px (compression ringing, halo specks: :mod:`detect.satellites`);
+        default :data:`detect.satellites.SATELLITE_RATIO` (0.1) for a
+        threshold that knows its background (``noise``), 0 (none) otherwise.
 
     Returns
     -------
@@ -408,9 +416,36 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         Ordered by their first pixel in raster order.
     """
     blobs = _find_blobs(image, threshold, connectivity, min_area, max_area, labeller, max_blobs, where)
+    if satellite_ratio is None:
+        satellite_ratio = SATELLITE_RATIO if threshold.background is not None else 0.0
+    if satellite_ratio > 0 and blobs.n > 1:
+        blobs = drop_satellites(blobs, satellite_ratio)
     if (threshold.method == "noise" if deblend is None else deblend) and blobs.n:
         blobs = deblend_blobs(blobs)
     return blobs
+
+
+def drop_satellites(blobs: Blobs, ratio: float = SATELLITE_RATIO) -> Blobs:
+    """The blobs without the satellites of brighter neighbours (:mod:`detect.satellites`).
+
+    Their contrast is the peak over the threshold's background (its value without one);
+    the satellites' pixels join :attr:`Blobs.small_px` (kept out of their neighbours' windows).
+    """
+    cx = blobs.bbox[:, 0] + (blobs.bbox[:, 2] - blobs.bbox[:, 0]) // 2
+    cy = blobs.bbox[:, 1] + (blobs.bbox[:, 3] - blobs.bbox[:, 1]) // 2
+    bg = blobs.threshold.background_at(cx, cy)
+    base = bg if bg is not None else np.full(blobs.n, float(blobs.threshold.value))
+    sat = satellites(blobs.bbox, blobs.peak - base, ratio)
+    if not sat.any():
+        return blobs
+    drop = sat[blobs.blob_of]
+    keep = ~sat
+    lab = (np.cumsum(keep) - 1)[blobs.blob_of[~drop]]
+    out = blobs_from_pixels(blobs.image, blobs.threshold, blobs.px[~drop], blobs.py[~drop], lab,
+                            int(keep.sum()))
+    gone = np.stack([blobs.px[drop], blobs.py[drop]]).astype(np.int64)
+    small = gone if blobs.small_px is None else np.concatenate([blobs.small_px, gone], axis=1)
+    return replace(out, small_px=small, dropped=blobs.dropped)
 
 
 def deblend_blobs(blobs: Blobs, **options) -> Blobs:

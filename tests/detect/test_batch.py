@@ -122,7 +122,9 @@ def test_a_video_take_gives_the_same_table_with_one_or_two_workers_and_by_seekin
 
     truth = _disc_videos(tmp_path)
     take = open_take(tmp_path)
-    kw = {"threshold": 60.0}  # fixed: this test is about which frames are read, not thresholds
+    # fixed threshold and per-image pixel noise: this test is about which frames are read (a
+    # subset of frames would otherwise pool its own take noise model for sigma_px)
+    kw = {"threshold": 60.0, "pixel_noise_frames": 0}
     one = detect_take(take, "grey_com_bg", **kw)
     two = detect_take(take, "grey_com_bg", workers=2, opener=functools.partial(open_take, tmp_path),
                       **kw)
@@ -160,12 +162,19 @@ def test_runs_cut_the_frames_in_order():
 
 def test_the_take_table_equals_detect_markers_image_by_image(take):
     from detect import detect_markers
+    from detect.batch import take_pixel_noise
 
     frames = [0, 3, 5]
+    # sigma_px uses the camera's pixel noise pooled over the take (detect.batch.take_pixel_noise);
+    # given the same model, or measured per image (pixel_noise_frames=0), the tables are identical
+    noise = take_pixel_noise(take, take.cameras, frames, {})
+    assert set(noise) == set(take.cameras) and all(n.n_blobs > 0 for n in noise.values())
     for name in ("grey_com", "two_hypothesis"):
-        det = detect_take(take, name, frames=frames)
-        ref = pd.concat([detect_markers(take.image(c, f), name, frame=f, camera=c)
-                         for f in frames for c in take.cameras], ignore_index=True)
-        ref["blob_id"] = np.arange(len(ref), dtype=np.int64)
-        assert len(det) > 8
-        pd.testing.assert_frame_equal(det, ref)
+        for per_image in (False, True):
+            det = detect_take(take, name, frames=frames, pixel_noise_frames=0 if per_image else 5)
+            ref = pd.concat([detect_markers(take.image(c, f), name, frame=f, camera=c,
+                                            **({} if per_image else {"pixel_noise": noise[c]}))
+                             for f in frames for c in take.cameras], ignore_index=True)
+            ref["blob_id"] = np.arange(len(ref), dtype=np.int64)
+            assert len(det) > 8
+            pd.testing.assert_frame_equal(det, ref)

@@ -257,3 +257,29 @@ def test_a_hot_pixel_dropped_by_min_area_stays_out_of_its_neighbours_window():
     marker = one.iloc[int(np.argmax(one.area))]
     assert two.x[0] == pytest.approx(marker.x, abs=1e-9) and two.y[0] == pytest.approx(marker.y, abs=1e-9)
     assert abs(two.x[0] - 30.2) < 0.05
+
+
+def test_compression_ringing_beside_a_marker_is_dropped_and_a_far_dim_marker_kept():
+    """On a JPEG frame (quality 75) of two bright saturated markers and one dim marker far from
+    them, the ripples beside the bright ones pass the noise threshold but are their satellites."""
+    import cv2
+
+    from detect.regions import find_blobs
+    from detect.satellites import satellites
+
+    yy, xx = np.mgrid[0:128, 0:160]
+    light = np.zeros((128, 160), np.float32)
+    for cx, cy, peak in ((40.3, 40.6, 600.0), (100.7, 44.2, 600.0), (120.4, 100.5, 30.0)):
+        light += peak * (np.hypot(xx - cx, yy - cy) < 3.5)
+    img = np.clip(cv2.GaussianBlur(light, (0, 0), 0.8) + 3, 0, 245).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+    jpeg = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    every = find_blobs(jpeg, compute_threshold(jpeg), satellite_ratio=0)
+    kept = find_blobs(jpeg, compute_threshold(jpeg))
+    assert every.n > kept.n == 3   # the ripples were blobs; now only the three markers
+    assert sorted(np.round(kept.sums(kept.px) / kept.area).astype(int).tolist()) == [40, 101, 120]
+    # the rule itself: a blob at 5 % of a neighbour 3 px away goes, one 20 px away stays
+    box = np.array([[10, 10, 16, 16], [19, 10, 20, 11], [40, 10, 41, 11]])
+    assert satellites(box, np.array([200.0, 10.0, 10.0])).tolist() == [False, True, False]
+    assert not satellites(box, np.array([200.0, 30.0, 10.0]))[1]
+    assert not satellites(box, np.array([200.0, 10.0, 10.0]), ratio=0).any()
