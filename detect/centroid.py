@@ -24,6 +24,7 @@ from detect.errors import DetectionInputError
 from detect.model_error import core_excess, window_terms
 from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import Blobs
+from detect.window_stats import GROW_PX, window_stats
 
 __all__ = ["binary_com", "grey_com", "grey_com_bg"]
 
@@ -162,6 +163,12 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = N
         raise DetectionInputError(f"grow must be a whole number of pixels >= 0, got {grow!r}")
     grow = int(grow)
     noise = _noise_model(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
+    if grow == GROW_PX and subtract == "background":  # the sums the noise was measured from
+        st = window_stats(blobs)
+        bad = ~np.isfinite(st.x) | ~np.isfinite(st.y)
+        sigma = np.sqrt(st.var(noise) + st.excess(noise))
+        sigma[bad] = np.nan
+        return Centres.simple(st.x, st.y, sigma)
     x = np.full(blobs.n, np.nan)
     y = np.full(blobs.n, np.nan)
     sigma = np.full(blobs.n, np.nan)

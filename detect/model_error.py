@@ -35,23 +35,15 @@ What it does not see: a smooth gradient of the light across the whole spot
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
+from detect.window_stats import CORE_LEVEL, GATE_SIGMA, MIN_CORE_PX, window_stats
+
 __all__ = ["CORE_LEVEL", "GATE_SIGMA", "MIN_CORE_PX", "WindowTerms", "core_excess", "window_terms"]
 
-CORE_LEVEL = 0.2
-"""The core's weights: the whole window's less this share of the blob's peak (above the background)."""
-MIN_CORE_PX = 16
-"""Cores of fewer pixels are not tested: a core of a few pixels has a sampling bias of its own
-(pixel locking) that the test would take for asymmetry (on the simulator's markers of 1.5-2.5
-px radius, 12 px still let it fire on 0.2 of them; 16 px on none)."""
-GATE_SIGMA = 4.0
-"""A core-whole difference counts when it exceeds this many of its own sigma."""
 
-_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _centroid(w: np.ndarray, xx: np.ndarray, yy: np.ndarray, v: np.ndarray):
@@ -147,34 +139,9 @@ class WindowTerms:
 
 
 def window_terms(blobs, noise) -> WindowTerms:
-    """:class:`WindowTerms` of an image's blobs under the pixel-noise model ``noise`` (kept per blobs)."""
-    import cv2
+    """:class:`WindowTerms` of an image's blobs under the pixel-noise model ``noise``.
 
-    key = (id(noise), noise.v0, noise.slope)
-    hit = _CACHE.get(blobs)
-    if hit is not None and hit[0] == key:
-        return hit[1]
-    n = blobs.n
-    x, y, var, ex = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan), np.zeros(n)
-    big = np.zeros(n, bool)
-    grow = 1
-    for idx in blobs.window_groups(pad=grow + 2):
-        p = blobs.patches(pad=grow + 2, index=idx)
-        k, s, _ = p.mask.shape
-        near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
-                          np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).reshape(k, s, s).astype(bool)
-        use = near & ~p.others & np.isfinite(p.values)
-        sig = np.where(use, p.values - p.background[:, None, None], 0.0)
-        w = np.maximum(sig, 0.0)
-        xx, yy = (np.asarray(a) for a in p.grids())
-        v = noise.variance(sig)
-        x[idx], y[idx], var[idx] = _centroid(w, xx, yy, v)
-        ex[idx] = core_excess(w, xx, yy, v)
-        peak = w.reshape(k, -1).max(axis=1)
-        big[idx] = (w > CORE_LEVEL * peak[:, None, None]).sum(axis=(1, 2)) >= MIN_CORE_PX
-    out = WindowTerms(x, y, var, ex, big)
-    try:
-        _CACHE[blobs] = (key, out)
-    except TypeError:  # pragma: no cover - an object without weak references
-        pass
-    return out
+    From :func:`detect.window_stats.window_stats` (one pass over the windows per blobs).
+    """
+    st = window_stats(blobs)
+    return WindowTerms(st.x, st.y, st.var(noise), st.excess(noise), st.big)

@@ -11,7 +11,9 @@ known in advance, so it is measured, per image (and, through
 
 ``v0`` is the background's variance: the robust (MAD) spread of the windows'
 background pixels (those at least 2 px from any blob), pooled over the
-image's blobs, at least the rounding's 1/12 DN^2. ``slope`` (DN^2 per DN:
+image's blobs (the local background: the ``noise`` threshold's tiles of 64 px
+take in gradients of the light too), or the tiles' noise when the windows
+have too few; at least the rounding's 1/12 DN^2. ``slope`` (DN^2 per DN:
 ``1 / gain`` for a shot-noise-limited sensor) is read off the blobs
 themselves by **splitting each blob's pixels in two**, the two colours of a
 checkerboard: the background-subtracted centroid of the white pixels and
@@ -155,45 +157,20 @@ def solve_slope(split: np.ndarray, ab: np.ndarray, v0: float) -> tuple[float, in
     s, a, b = split[ok], ab[ok, 0], ab[ok, 1]
     if len(s) == 0:
         return 0.0, 0
-
-    def med(slope: float) -> float:
-        return float(np.median(s / (a * v0 + b * slope)))
-
-    if med(0.0) <= _LN2:
-        return 0.0, len(s)
-    lo, hi = 0.0, 1.0
-    while med(hi) > _LN2 and hi < 1e9:
-        lo, hi = hi, hi * 4.0
-    for _ in range(40):  # bisection on a monotone function: 1e-12 relative
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if med(mid) > _LN2 else (lo, mid)
-    return 0.5 * (lo + hi), len(s)
+    # Each ratio falls with the slope and crosses ln 2 at its own slope_i: the median ratio is
+    # above ln 2 exactly when more than half the slope_i are above the slope, so the slope
+    # sought is the median of the slope_i.
+    slope_i = (s / _LN2 - a * v0) / b
+    return max(float(np.median(slope_i)), 0.0), len(s)
 
 
-def _ring_variance(p) -> float:
-    """Robust variance of the windows' background pixels (>= 2 px from any blob), DN^2; NaN if few."""
-    import cv2
-
-    k, s, _ = p.mask.shape
-    near = cv2.dilate((p.mask | p.others).astype(np.uint8).reshape(-1, s),
-                      np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
-    ring = ~near & np.isfinite(p.values)
-    dev = (p.values - p.background[:, None, None])[ring]
-    if len(dev) < 16:
-        return float("nan")
-    mad = np.median(np.abs(dev - np.median(dev)))
-    return float((1.4826 * mad) ** 2)
-
-
-def estimate_pixel_noise(blobs, grow: int = 1) -> PixelNoise:
+def estimate_pixel_noise(blobs) -> PixelNoise:
     """Measure the pixel-noise model of one image's blobs (see the module's notes).
 
     Parameters
     ----------
     blobs : Blobs
         The blobs of one image.
-    grow : int
-        The centroid's window: the blob's pixels and those within ``grow`` px.
 
     Returns
     -------
@@ -201,59 +178,34 @@ def estimate_pixel_noise(blobs, grow: int = 1) -> PixelNoise:
         With ``v0`` from the windows' background (the threshold's tiles when
         the windows have too few background pixels) and ``slope`` from the split.
     """
-    return pool_pixel_noise([blobs], grow)
+    return pool_pixel_noise([blobs])
 
 
-def pool_pixel_noise(many: list, grow: int = 1) -> PixelNoise:
+def pool_pixel_noise(many: list) -> PixelNoise:
     """One pixel-noise model from the blobs of several images of one camera (a take's).
 
-    ``v0`` is the blob-weighted mean of the images' background variances and
+    ``v0`` is the window-weighted mean of the images' background variances and
     the slope is solved once over all their blobs (:func:`solve_slope`), so a
-    take's few-marker frames pool into one estimate.
+    take's few-marker frames pool into one estimate. The sums come from
+    :func:`detect.window_stats.window_stats` (the blob and its 1-px surroundings).
     """
-    parts = [_split_samples(b, grow) for b in many]
-    rings = [r for p in parts for r in p[2]]
-    v0 = _background_variance(many[0], rings) if many else 1.0
-    splits = [s for p in parts for s in p[0]]
-    if not splits:
-        return PixelNoise(v0, 0.0, 0)
-    slope, used = solve_slope(np.concatenate(splits), np.concatenate([a for p in parts for a in p[1]]), v0)
-    return PixelNoise(v0, slope, used)
+    from detect.window_stats import window_stats
 
-
-def _split_samples(blobs, grow: int):
-    """The split estimates, their coefficients and the rings' variances of one image's blobs."""
-    import cv2
-
-    splits, abs_, rings = [], [], []
-    pad = int(grow) + 2
-    for idx in blobs.window_groups(pad=pad):
-        idx = idx[blobs.area[idx] >= MIN_SPLIT_AREA_PX]
-        if len(idx) == 0:
-            continue
-        p = blobs.patches(pad=pad, index=idx)
-        k, s, _ = p.mask.shape
-        near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
-                          np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).reshape(k, s, s).astype(bool)
-        use = near & ~p.others & np.isfinite(p.values)
-        w = np.where(use, np.maximum(p.values - p.background[:, None, None], 0.0), 0.0)
-        xx, yy = p.grids()
-        _, ab, split = split_centroids(p.values, w, np.asarray(xx), np.asarray(yy))
-        splits.append(split)
-        abs_.append(ab)
-        rings.append((_ring_variance(p), k))
-    return splits, abs_, rings
-
-
-def _background_variance(blobs, rings) -> float:
-    ring = [(v, k) for v, k in rings if np.isfinite(v)]
-    if ring:
-        v = float(np.average([v for v, _ in ring], weights=[k for _, k in ring]))
-    elif blobs.threshold.noise is not None:
-        v = float(np.median(blobs.threshold.noise)) ** 2
+    stats = [window_stats(b) for b in many]
+    rings = [(st.ring_var, st.ring_n) for st in stats if np.isfinite(st.ring_var)]
+    tiles = [float(np.median(b.threshold.noise)) ** 2 for b in many if b.threshold.noise is not None]
+    if rings:
+        v0 = float(np.average([v for v, _ in rings], weights=[k for _, k in rings]))
+    elif tiles:
+        v0 = float(np.median(tiles))
     else:
-        v = 1.0
-    return max(v, _ROUNDING)
+        v0 = 1.0
+    v0 = max(v0, _ROUNDING)
+    split = np.concatenate([st.split[st.area >= MIN_SPLIT_AREA_PX] for st in stats] or [np.zeros(0)])
+    ab = np.concatenate([np.column_stack([st.a, st.b])[st.area >= MIN_SPLIT_AREA_PX] for st in stats]
+                        or [np.zeros((0, 2))])
+    slope, used = solve_slope(split, ab, v0)
+    return PixelNoise(v0, slope, used)
 
 
 def pixel_noise_of(blobs, noise: PixelNoise | None = None) -> PixelNoise:
