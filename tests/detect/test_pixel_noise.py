@@ -71,17 +71,13 @@ def test_the_split_finds_the_shot_noise_slope_of_an_independent_image_model(draw
     assert 0.7 / GAIN < np.median(slopes) < 1.6 / GAIN
 
 
-@pytest.mark.parametrize("estimator", ["grey_com_bg", "gaussian"])
+@pytest.mark.parametrize("estimator", ["grey_com", "grey_com_bg", "ellipse", "circle_ransac", "gaussian"])
 def test_sigma_matches_the_scatter_on_opencv_drawn_discs(drawn, estimator):
-    # disc_psf is left out: its limb-darkened disc is not these flat discs (ratio 1.65 here)
+    # measured 1.16, 1.17, 1.36, 1.35, 1.06; disc_psf is left out: its limb-darkened disc is not
+    # these flat discs, and the misfit is symmetric, so nothing in the data shows it (1.63 here)
     ratio, rms, n = _ratio(drawn, estimator)
     assert n >= 80
     assert 0.7 <= ratio <= 1.4, (ratio, rms)
-
-
-def test_grey_com_sigma_counts_the_background_pull(drawn):
-    ratio, _, _ = _ratio(drawn, "grey_com")
-    assert 0.6 <= ratio <= 1.6  # it was 4 to 17 times too small without the pull term
 
 
 CAM = Camera.look_at("t", (320, 240), 600.0, (0, 0, 0), (0, 0, 1.0), up=(0, -1, 0))
