@@ -13,7 +13,7 @@ blobs than ``max_blobs`` gets none, with a warning (:func:`find_blobs`).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import cv2
@@ -23,6 +23,7 @@ from detect import labelling
 from detect.deblend import deblend_pixels, looks_merged, second_moments
 from detect.errors import DetectionInputError
 from detect.labelling import CONNECTIVITY, LABELLERS, map_args, ranges
+from detect.satellites import SATELLITE_RATIO, satellites
 from detect.threshold import Threshold
 
 try:  # the compiled passes; numpy and OpenCV stand in without them (same results)
@@ -30,8 +31,10 @@ try:  # the compiled passes; numpy and OpenCV stand in without them (same result
 except ImportError:  # pragma: no cover - exercised by forcing the fallback in the tests
     _scan = None
 
-__all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "LABELLERS", "MAX_FIT_AREA_PX", "MAX_GROUP_WINDOW_PX",
-           "Blobs", "Patches", "blobs_from_pixels", "find_blobs", "label_bright_pixels"]
+__all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "DEFAULT_MIN_AREA_PX", "LABELLERS", "MAX_FIT_AREA_PX",
+           "MAX_GROUP_WINDOW_PX",
+           "Blobs", "Patches", "blobs_from_pixels", "drop_satellites", "find_blobs",
+           "label_bright_pixels"]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +48,14 @@ the model fits' arrays (about 150 bytes a window pixel) a group then takes at mo
 MAX_FIT_AREA_PX = 10_000
 """Blobs larger than this (a lit wall, a window, a 113 px disc) are not fitted by the
 iterative estimators (RANSAC, model fits): they get NaN centres rather than costing seconds."""
+DEFAULT_MIN_AREA_PX = 2
+"""Smallest blob kept by default, px. A marker's image is the light of a sphere spread by
+the lens's blur and the pixel's own extent (at the least a Gaussian of 0.6 px with the
+pixel's 1/12 px^2: a point's image puts under 70 % of its light in its brightest pixel and
+one of its neighbours takes over 12 % of the peak), so above a threshold a few noise sigma
+over the background a marker covers at least two pixels; a single pixel above it is a hot
+pixel, a cosmic hit or an isolated compression artefact (on the simulator's ``hot_pixels``
+frames, 35 blobs a 480x360 frame; on its compressed frames about half the false blobs)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,6 +141,11 @@ class Blobs:
     dropped : int
         Blobs found but not kept because there were more than ``max_blobs``
         (then none is kept; 0 otherwise).
+    small_px : (2, m) int64 or None
+        Columns and rows of the pixels of the regions dropped for having fewer
+        than ``min_area`` pixels (hot pixels, specks): they are no blob, but a
+        window that holds one counts them among ``others``, so that they stay
+        out of the estimates of the blob next to them.
     """
 
     image: np.ndarray
@@ -145,6 +161,7 @@ class Blobs:
     merged: np.ndarray
     cov: np.ndarray
     dropped: int = 0
+    small_px: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def n(self) -> int:
@@ -193,7 +210,7 @@ class Blobs:
         x0 = cx - (s - 1) // 2
         y0 = cy - (s - 1) // 2
         if _scan is not None:
-            return self._patches_compiled(idx, x0, y0, s)
+            return self._with_small(self._patches_compiled(idx, x0, y0, s))
         r = np.arange(s)
         xx = x0[:, None, None] + r[None, None, :]
         yy = y0[:, None, None] + r[None, :, None]
@@ -225,8 +242,31 @@ class Blobs:
         ring = inside & ~others & ~near.reshape(mask.shape).astype(bool)
         bg = _masked_median(values.reshape(len(idx), -1), ring.reshape(len(idx), -1))
         bg = np.where(np.isfinite(bg), bg, self.threshold.value)
-        return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=others,
-                       background=bg)
+        return self._with_small(Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask,
+                                        others=others, background=bg))
+
+    @cached_property
+    def _small_image(self) -> np.ndarray | None:
+        """(H, W) bool: the pixels of :attr:`small_px`, or None for none."""
+        if self.small_px is None or self.small_px.shape[1] == 0:
+            return None
+        img = np.zeros(self.image.shape, bool)
+        img[self.small_px[1], self.small_px[0]] = True
+        return img
+
+    def _with_small(self, p: Patches) -> Patches:
+        """``p`` with the pixels of regions below ``min_area`` among its ``others``."""
+        small = self._small_image
+        if small is None or len(p.index) == 0:
+            return p
+        h, w = small.shape
+        r = np.arange(p.size)
+        xx = np.clip(p.x0[:, None, None] + r[None, None, :], 0, w - 1)
+        yy = np.clip(p.y0[:, None, None] + r[None, :, None], 0, h - 1)
+        hit = small[yy, xx] & np.isfinite(p.values)
+        if not hit.any():
+            return p
+        return replace(p, others=p.others | hit)
 
     def _patches_compiled(self, idx: np.ndarray, x0: np.ndarray, y0: np.ndarray, s: int) -> Patches:
         """:meth:`patches` by the compiled kernel (same arrays, one pass per window).
@@ -336,9 +376,10 @@ def label_bright_pixels(image: np.ndarray, value: float | Threshold, connectivit
 
 
 def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
-               min_area: int = 1, max_area: int | None = None,
+               min_area: int = DEFAULT_MIN_AREA_PX, max_area: int | None = None,
                labeller: str = "sparse", max_blobs: int | None = DEFAULT_MAX_BLOBS,
-               where: str = "", deblend: bool | None = None) -> Blobs:
+               where: str = "", deblend: bool | None = None,
+               satellite_ratio: float | None = None) -> Blobs:
     """Group the pixels above the threshold into blobs and describe them.
 
     Parameters
@@ -363,6 +404,11 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         Split blobs that are two markers at half their peak
         (:func:`detect.deblend.deblend`); default: for the ``noise`` threshold
         (whose low level joins markers whose tails touch), not for the others.
+    satellite_ratio : float, optional
+        Drop blobs of less than this share of the contrast of a blob within
+        8 px (compression ringing, halo specks: :mod:`detect.satellites`);
+        default :data:`detect.satellites.SATELLITE_RATIO` (0.1) for a
+        threshold that knows its background (``noise``), 0 (none) otherwise.
 
     Returns
     -------
@@ -370,9 +416,36 @@ def find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int = 8,
         Ordered by their first pixel in raster order.
     """
     blobs = _find_blobs(image, threshold, connectivity, min_area, max_area, labeller, max_blobs, where)
+    if satellite_ratio is None:
+        satellite_ratio = SATELLITE_RATIO if threshold.background is not None else 0.0
+    if satellite_ratio > 0 and blobs.n > 1:
+        blobs = drop_satellites(blobs, satellite_ratio)
     if (threshold.method == "noise" if deblend is None else deblend) and blobs.n:
         blobs = deblend_blobs(blobs)
     return blobs
+
+
+def drop_satellites(blobs: Blobs, ratio: float = SATELLITE_RATIO) -> Blobs:
+    """The blobs without the satellites of brighter neighbours (:mod:`detect.satellites`).
+
+    Their contrast is the peak over the threshold's background (its value without one);
+    the satellites' pixels join :attr:`Blobs.small_px` (kept out of their neighbours' windows).
+    """
+    cx = blobs.bbox[:, 0] + (blobs.bbox[:, 2] - blobs.bbox[:, 0]) // 2
+    cy = blobs.bbox[:, 1] + (blobs.bbox[:, 3] - blobs.bbox[:, 1]) // 2
+    bg = blobs.threshold.background_at(cx, cy)
+    base = bg if bg is not None else np.full(blobs.n, float(blobs.threshold.value))
+    sat = satellites(blobs.bbox, blobs.peak - base, ratio)
+    if not sat.any():
+        return blobs
+    drop = sat[blobs.blob_of]
+    keep = ~sat
+    lab = (np.cumsum(keep) - 1)[blobs.blob_of[~drop]]
+    out = blobs_from_pixels(blobs.image, blobs.threshold, blobs.px[~drop], blobs.py[~drop], lab,
+                            int(keep.sum()))
+    gone = np.stack([blobs.px[drop], blobs.py[drop]]).astype(np.int64)
+    small = gone if blobs.small_px is None else np.concatenate([blobs.small_px, gone], axis=1)
+    return replace(out, small_px=small, dropped=blobs.dropped)
 
 
 def deblend_blobs(blobs: Blobs, **options) -> Blobs:
@@ -385,7 +458,8 @@ def deblend_blobs(blobs: Blobs, **options) -> Blobs:
     if cut is None:
         return blobs
     px, py, lab, n = cut
-    return blobs_from_pixels(blobs.image, blobs.threshold, px, py, lab, n)
+    return replace(blobs_from_pixels(blobs.image, blobs.threshold, px, py, lab, n),
+                   small_px=blobs.small_px)
 
 
 def _find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int, min_area: int,
@@ -415,12 +489,16 @@ def _find_blobs(image: np.ndarray, threshold: Threshold, connectivity: int, min_
     if _too_many(int(keep.sum()), max_blobs, threshold, where):
         return _no_blobs(image, threshold, int(keep.sum()))
     n = n_all
+    small = None
     if not keep.all():
         sel = keep[lab]
+        tiny = (area_all < min_area)[lab]
+        small = np.stack([x[tiny], y[tiny]]).astype(np.int64) if tiny.any() else None
         x, y, lab = x[sel], y[sel], lab[sel]
         lab = (np.cumsum(keep) - 1)[lab]
         n = int(keep.sum())
-    return blobs_from_pixels(image, threshold, x, y, lab, n)
+    blobs = blobs_from_pixels(image, threshold, x, y, lab, n)
+    return blobs if small is None else replace(blobs, small_px=small)
 
 
 def blobs_from_pixels(image: np.ndarray, threshold: Threshold, x: np.ndarray, y: np.ndarray,
@@ -487,7 +565,12 @@ def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: 
         keep &= area <= max_area
     if _too_many(int(keep.sum()), max_blobs, threshold, where):
         return _no_blobs(image, threshold, int(keep.sum()))
+    small = None
     if not keep.all():
+        tiny = runs[(area < min_area)[runs[:, 3]]]
+        if len(tiny):
+            tl = tiny[:, 2] - tiny[:, 1]
+            small = np.stack([ranges(tiny[:, 1], tl), np.repeat(tiny[:, 0], tl)]).astype(np.int64)
         runs = runs[keep[runs[:, 3]]]
         stats, area = stats[keep], area[keep]
     lengths = runs[:, 2] - runs[:, 1]
@@ -508,4 +591,4 @@ def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: 
     merged = looks_merged(x, y, starts, cov)
     return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y,
                  value=image[y, x].astype(np.float64), area=area, bbox=bbox, peak=stats[:, 5].copy(),
-                 border=border, merged=merged, cov=cov)
+                 border=border, merged=merged, cov=cov, small_px=small)

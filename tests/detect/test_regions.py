@@ -74,7 +74,8 @@ def test_connectivity_4_6_8_on_a_hand_made_pattern():
     img[1, 1] = img[2, 2] = 200  # diagonal down-right: joined in 6 and 8
     img[1, 6] = img[2, 5] = 200  # diagonal down-left: joined in 8 only
     img[5, 2] = img[5, 3] = 200  # side by side: joined in all
-    counts = {c: len(detect_markers(img, threshold=100, connectivity=c)) for c in (4, 6, 8)}
+    counts = {c: len(detect_markers(img, threshold=100, connectivity=c, min_area=1))  # 1-px blobs: min_area=1
+              for c in (4, 6, 8)}
     assert counts == {4: 5, 6: 4, 8: 3}
 
 
@@ -136,7 +137,12 @@ def test_patches_know_their_blob_and_its_neighbours():
     inside = (xx >= 0) & (xx < 70) & (yy >= 0) & (yy < 50)
     owner = np.where(inside, lab[np.clip(yy, 0, 49).astype(int), np.clip(xx, 0, 69).astype(int)], -1)
     np.testing.assert_array_equal(p.mask, owner == p.index[:, None, None])
-    np.testing.assert_array_equal(p.others, (owner >= 0) & (owner != p.index[:, None, None]))
+    # regions below min_area (single pixels here) are no blob but count among the others
+    small = np.zeros(img.shape, bool)
+    small[b.small_px[1], b.small_px[0]] = True
+    assert small.sum() > 10 and not (small & (lab >= 0)).any()
+    tiny = inside & small[np.clip(yy, 0, 49).astype(int), np.clip(xx, 0, 69).astype(int)]
+    np.testing.assert_array_equal(p.others, ((owner >= 0) & (owner != p.index[:, None, None])) | tiny)
     np.testing.assert_array_equal(np.isnan(p.values), ~inside)
 
 
@@ -207,12 +213,12 @@ def test_max_blobs_stops_a_runaway_frame_with_a_warning(caplog):
 
     img = np.zeros((60, 60), np.uint8)
     img[::3, ::3] = 200  # 400 one-pixel blobs
-    assert detect_blobs(img, 100).n == 400
+    assert detect_blobs(img, 100, min_area=1).n == 400  # 1-px blobs: min_area=1
     with caplog.at_level(logging.WARNING, logger="detect.regions"):
-        b = detect_blobs(img, 100, max_blobs=399, where="frame 3, camera 'c1'")
+        b = detect_blobs(img, 100, min_area=1, max_blobs=399, where="frame 3, camera 'c1'")
     assert b.n == 0 and b.dropped == 400
     assert "frame 3, camera 'c1': 400 blobs, more than max_blobs=399" in caplog.text
-    assert detect_blobs(img, 100, max_blobs=400).n == 400   # at the limit: kept
+    assert detect_blobs(img, 100, min_area=1, max_blobs=400).n == 400   # at the limit: kept
     assert detect_blobs(img, 100, min_area=2, max_blobs=10).n == 0  # counted after min_area
     assert "max_blobs" not in caplog.text.split("max_blobs=399")[-1]
     with pytest.raises(DetectionInputError, match="max_blobs"):
@@ -233,3 +239,47 @@ def test_window_groups_split_by_size_and_never_exceed_the_pixel_budget():
     assert all(s <= 100 or len(g) == 1 for s, g in zip(sizes, capped))
     sub = b.window_groups(pad=2, index=np.array([0, 5, big]))
     assert sorted(np.concatenate(sub).tolist()) == sorted([0, 5, big])
+
+
+def test_a_hot_pixel_dropped_by_min_area_stays_out_of_its_neighbours_window():
+    """With the default min_area (2) a lone hot pixel is no blob; before it was kept out of the
+    marker beside it as another blob's pixel, and it still must be (the rim estimators' RMS on the
+    simulator's hot_pixels frames went from 0.015 to 0.067 px when it was not)."""
+    import cv2
+
+    yy, xx = np.mgrid[0:60, 0:60]
+    disc = (np.hypot(xx - 30.2, yy - 30.7) < 5).astype(np.float32)
+    img = np.round(10 + 200 * cv2.GaussianBlur(disc, (0, 0), 0.8)).astype(np.uint8)
+    img[30, 37] = 250  # 2 px outside the rim, inside the marker's window
+    one = detect_markers(img, "ellipse", threshold=60, min_area=1)
+    two = detect_markers(img, "ellipse", threshold=60)
+    assert len(one) == 2 and len(two) == 1
+    marker = one.iloc[int(np.argmax(one.area))]
+    assert two.x[0] == pytest.approx(marker.x, abs=1e-9) and two.y[0] == pytest.approx(marker.y, abs=1e-9)
+    assert abs(two.x[0] - 30.2) < 0.05
+
+
+def test_compression_ringing_beside_a_marker_is_dropped_and_a_far_dim_marker_kept():
+    """On a JPEG frame (quality 75) of two bright saturated markers and one dim marker far from
+    them, the ripples beside the bright ones pass the noise threshold but are their satellites."""
+    import cv2
+
+    from detect.regions import find_blobs
+    from detect.satellites import satellites
+
+    yy, xx = np.mgrid[0:128, 0:160]
+    light = np.zeros((128, 160), np.float32)
+    for cx, cy, peak in ((40.3, 40.6, 600.0), (100.7, 44.2, 600.0), (120.4, 100.5, 30.0)):
+        light += peak * (np.hypot(xx - cx, yy - cy) < 3.5)
+    img = np.clip(cv2.GaussianBlur(light, (0, 0), 0.8) + 3, 0, 245).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+    jpeg = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    every = find_blobs(jpeg, compute_threshold(jpeg), satellite_ratio=0)
+    kept = find_blobs(jpeg, compute_threshold(jpeg))
+    assert every.n > kept.n == 3   # the ripples were blobs; now only the three markers
+    assert sorted(np.round(kept.sums(kept.px) / kept.area).astype(int).tolist()) == [40, 101, 120]
+    # the rule itself: a blob at 5 % of a neighbour 3 px away goes, one 20 px away stays
+    box = np.array([[10, 10, 16, 16], [19, 10, 20, 11], [40, 10, 41, 11]])
+    assert satellites(box, np.array([200.0, 10.0, 10.0])).tolist() == [False, True, False]
+    assert not satellites(box, np.array([200.0, 30.0, 10.0]))[1]
+    assert not satellites(box, np.array([200.0, 10.0, 10.0]), ratio=0).any()
