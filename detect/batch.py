@@ -289,7 +289,8 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
     if missing:
         raise DetectionInputError(f"frame(s) {missing[:5]} not in the take")
     kwargs = dict(options, estimators=estimators, threshold=threshold)
-    if pixel_noise_frames and not {"pixel_noise", "gain_e_per_dn", "read_noise_dn"} & set(options):
+    given = {"pixel_noise", "gain_e_per_dn", "read_noise_dn", "take_noise"} & set(options)
+    if pixel_noise_frames and not given:
         kwargs["take_noise"] = take_pixel_noise(take, cams, frs, kwargs, pixel_noise_frames)
     if workers is None:
         try:

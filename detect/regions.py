@@ -239,11 +239,12 @@ class Blobs:
             ok = (lx >= 0) & (lx < s) & (ly >= 0) & (ly < s)
             others[pw[ok], ly[ok], lx[ok]] = True
         near = cv2.dilate(mask.astype(np.uint8).reshape(-1, s), np.ones((5, 5), np.uint8))
-        ring = inside & ~others & ~near.reshape(mask.shape).astype(bool)
+        small = self._with_small(Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask,
+                                         others=others, background=np.zeros(k))).others
+        ring = inside & ~small & ~near.reshape(mask.shape).astype(bool)
         bg = _masked_median(values.reshape(len(idx), -1), ring.reshape(len(idx), -1))
         bg = np.where(np.isfinite(bg), bg, self.threshold.value)
-        return self._with_small(Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask,
-                                        others=others, background=bg))
+        return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=small, background=bg)
 
     @cached_property
     def _small_image(self) -> np.ndarray | None:
