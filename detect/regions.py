@@ -210,7 +210,7 @@ class Blobs:
         x0 = cx - (s - 1) // 2
         y0 = cy - (s - 1) // 2
         if _scan is not None:
-            return self._with_small(self._patches_compiled(idx, x0, y0, s))
+            return self._rebackground(self._patches_compiled(idx, x0, y0, s))
         r = np.arange(s)
         xx = x0[:, None, None] + r[None, None, :]
         yy = y0[:, None, None] + r[None, :, None]
@@ -254,6 +254,26 @@ class Blobs:
         img = np.zeros(self.image.shape, bool)
         img[self.small_px[1], self.small_px[0]] = True
         return img
+
+    def _rebackground(self, p: Patches) -> Patches:
+        """The kernel's windows with the pixels below ``min_area`` among ``others``.
+
+        The background of each window that holds such a pixel is taken again without
+        it, as the numpy path takes it.
+        """
+        q = self._with_small(p)
+        if q is p:
+            return p
+        w = np.flatnonzero((q.others & ~p.others).any(axis=(1, 2)))
+        if not len(w):
+            return q
+        k, s = len(w), p.mask.shape[1]
+        near = cv2.dilate(p.mask[w].astype(np.uint8).reshape(-1, s), np.ones((5, 5), np.uint8))
+        ring = np.isfinite(p.values[w]) & ~q.others[w] & ~near.reshape(k, s, s).astype(bool)
+        bg = _masked_median(p.values[w].reshape(k, -1), ring.reshape(k, -1))
+        background = q.background.copy()
+        background[w] = np.where(np.isfinite(bg), bg, self.threshold.value)
+        return replace(q, background=background)
 
     def _with_small(self, p: Patches) -> Patches:
         """``p`` with the pixels of regions below ``min_area`` among its ``others``."""
