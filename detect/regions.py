@@ -273,7 +273,7 @@ class Blobs:
         bg = _masked_median(p.values[w].reshape(k, -1), ring.reshape(k, -1))
         background = q.background.copy()
         background[w] = np.where(np.isfinite(bg), bg, self.threshold.value)
-        return replace(q, background=background)
+        return replace(q, background=background, moments=None)  # moments: again, from the new background
 
     def _with_small(self, p: Patches) -> Patches:
         """``p`` with the pixels of regions below ``min_area`` among its ``others``."""

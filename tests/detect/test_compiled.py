@@ -147,6 +147,11 @@ def test_compiled_patches_equal_numpy(seed, density, pad, wide):
     assert b.near3 is None and b.moments is None               # the numpy path computes them later
     np.testing.assert_array_equal(a.near3, dilate3(b.mask))
     com, cov = _weighted_moments(b)
+    if a.moments is None:  # a window held a speck below min_area: moments again from its background
+        c2, v2 = _weighted_moments(a)
+        np.testing.assert_allclose(c2, com, atol=1e-9)
+        np.testing.assert_allclose(v2, cov, atol=1e-8)
+        return
     m = a.moments
     np.testing.assert_allclose(np.stack([b.x0 + m[:, 0], b.y0 + m[:, 1]], 1), com, atol=1e-9)
     np.testing.assert_allclose(m[:, 2:], np.stack([cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1]], 1),
