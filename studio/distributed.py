@@ -240,13 +240,7 @@ def take_files_on_scheduler(take_path: str | os.PathLike, folder: str | os.PathL
     """
     take = inputs.open_input(take_path)
     config = inputs.take_config(take, config)
-    if calibration is not None:
-        rig = inputs.load_calibration(calibration, list(take.cameras), take.path)
-        inputs.check_image_sizes(take, rig, f"calibration {calibration}")
-    elif take.rig is not None:
-        rig = inputs.rig_for_take(take.rig, list(take.cameras), f"{take.path}/rig.toml", take.path)
-    else:
-        raise inputs.RunInputError(f"{take_path} has no rig.toml: pass --calibration")
+    rig = inputs.take_rig(take, calibration, take_path)
     folder = Path(folder)
     det = detect_on_scheduler(take, config, scheduler, progress=progress)[config.detect.estimator]
     return write_table(folder / "detections.parquet", det), rig.save(folder / "calibration.toml"), config

@@ -33,7 +33,7 @@ from studio.config import RunConfig
 
 __all__ = ["CalibrationPlan", "RunInputError", "calibration_plan", "check_detections", "check_image_sizes",
            "initial_cameras", "iter_detections", "load_calibration", "open_input", "read_detections",
-           "rig_for_take", "table_frames", "take_config", "UnsortedTableError"]
+           "rig_for_take", "table_frames", "take_config", "take_rig", "UnsortedTableError"]
 
 
 class RunInputError(MocapError):
@@ -119,6 +119,27 @@ def check_image_sizes(take, rig: Rig, what: str) -> None:
         if list(size) != [cam.width, cam.height]:
             raise RunInputError(f"camera {cam.name!r}: the images of {take.path} are {size[0]} x "
                                 f"{size[1]} px but {what} has {cam.width} x {cam.height}")
+
+
+def take_rig(take, calibration: str | os.PathLike | None, source: str | os.PathLike):
+    """The rig of a take: its calibration file, else the take's own ``rig.toml``.
+
+    A calibration file is checked against the take's cameras and image sizes
+    (:func:`load_calibration`, :func:`check_image_sizes`).
+
+    Raises
+    ------
+    RunInputError
+        No calibration given and the take has no ``rig.toml``; or a camera or
+        image size that does not match.
+    """
+    if calibration is not None:
+        rig = load_calibration(calibration, list(take.cameras), take.path)
+        check_image_sizes(take, rig, f"calibration {calibration}")
+        return rig
+    if take.rig is not None:
+        return rig_for_take(take.rig, list(take.cameras), f"{take.path}/rig.toml", take.path)
+    raise RunInputError(f"{source} has no rig.toml: pass --calibration")
 
 
 def check_detections(det: pd.DataFrame, cameras: Sequence[str], frames: Sequence[int] | None,

@@ -261,13 +261,7 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
     else:
         take = inputs.open_input(source)
         config = inputs.take_config(take, config)
-        if calibration is not None:
-            rig = inputs.load_calibration(calibration, list(take.cameras), take.path)
-            inputs.check_image_sizes(take, rig, f"calibration {calibration}")
-        elif take.rig is not None:
-            rig = inputs.rig_for_take(take.rig, list(take.cameras), f"{take.path}/rig.toml", take.path)
-        else:
-            raise inputs.RunInputError(f"{source} has no rig.toml: pass --calibration")
+        rig = inputs.take_rig(take, calibration, source)
     check_for_rig(config, len(rig))
     names = {"points": out, "c3d": c3d, "trc": trc, "detections": detections_out,
              "observations": observations_out}
