@@ -277,12 +277,14 @@ def first_pass(rig, cams, obs: np.ndarray, normalized: np.ndarray, reported: np.
         if scale.shape != (n_cams,):
             raise ValueError(f"scale must have one value per camera ({n_cams}), got {scale.shape}")
         est = NoiseEstimate(scale, np.zeros(n_cams, np.int64), "given")
-    elif reported is None and sigma_px > 0 or not measure and reported is not None:
-        est = NoiseEstimate(np.ones(n_cams), np.zeros(n_cams, np.int64), "fixed")
-    elif reported is None and not measure:
-        est = NoiseEstimate(np.full(n_cams, FALLBACK_SIGMA_PX), np.zeros(n_cams, np.int64), "fixed")
     else:
-        est = estimate_noise(tri, relative, fallback=1.0 if reported is not None else FALLBACK_SIGMA_PX)
+        fixed = reported is None and sigma_px > 0  # ``relative`` is the noise itself
+        # the scale of ``relative`` when nothing is measured: 1, or the fallback noise for ones
+        unit = FALLBACK_SIGMA_PX if reported is None and not fixed else 1.0
+        if fixed or not measure:
+            est = NoiseEstimate(np.full(n_cams, unit), np.zeros(n_cams, np.int64), "fixed")
+        else:
+            est = estimate_noise(tri, relative, fallback=unit)
     sigma = relative * est.scale[:, None]
     if est.source == "measured" and log.isEnabledFor(logging.INFO):
         unit = " x the reported sigma" if reported is not None else " px"
