@@ -1,6 +1,7 @@
 """Motion files: marker trajectories to and from C3D and TRC.
 
-- **C3D** (with ezc3d, then the point records' fourth words set by hand):
+- **C3D** (the header and parameters by ezc3d, the point records by
+  :class:`mocap.motion_writers.C3DWriter`, which also writes a take chunk by chunk):
   float format, points in millimetres, ``POINT:RATE``, one label per
   trajectory, the header's scale word equal to ``POINT:SCALE`` (strict
   readers such as the ``c3d`` package check it). The fourth word of every
@@ -42,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from mocap.files import atomic_path
+from mocap.motion_writers import TRC_AXES
 from mocap.trajectories import MarkerDataError, Trajectories, check_rate
 
 __all__ = [
@@ -141,34 +142,6 @@ def _check_camera_mask(camera_mask, n_frames: int, n_markers: int) -> np.ndarray
     return mask
 
 
-def _set_point_words(path: Path, words: np.ndarray) -> None:
-    """Write the header's scale word and every sample's fourth word into a float C3D ezc3d wrote."""
-    n_frames, n_markers = words.shape
-    with open(path, "r+b") as fh:
-        head = fh.read(512)
-        param_block, key, n_points, n_analog = struct.unpack_from("<BBHH", head, 0)
-        data_block = struct.unpack_from("<H", head, 16)[0]
-        fh.seek((param_block - 1) * 512 + 3)
-        processor = fh.read(1)
-        if key != 0x50 or n_points != n_markers or n_analog != 0 or processor != b"\x54":
-            raise ExportError(f"{path}: unexpected C3D written by ezc3d (key {key:#x}, {n_points} points, "
-                              f"{n_analog} analog words, processor {processor!r}); cannot set its residuals")
-        fh.seek(12)
-        fh.write(struct.pack("<f", C3D_SCALE))
-        offset = (data_block - 1) * 512
-        fh.seek(offset)
-        rec = np.frombuffer(fh.read(n_frames * n_markers * 16), "<f4").reshape(n_frames, n_markers, 4).copy()
-        rec[..., 3] = words.astype("<f4")
-        fh.seek(offset)
-        fh.write(rec.tobytes())
-        # ezc3d pads the data to whole 512-byte blocks, and adds a block of zeros when it already
-        # ends on one, which strict readers report: keep the blocks the data needs.
-        end = offset + -(-rec.nbytes // 512) * 512
-        fh.seek(end)
-        if not fh.read().strip(b"\x00"):
-            fh.truncate(end)
-
-
 def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float | None = None,
               *, residual_mm: np.ndarray | None = None, camera_mask: np.ndarray | None = None) -> Path:
     """Write trajectories to a C3D file (points in mm, with frame rate and labels).
@@ -207,43 +180,18 @@ def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
         trajectory or no frame, or a residual or camera-mask array of the
         wrong shape.
     """
-    import ezc3d
+    from mocap.motion_writers import C3DWriter
 
     tr, rate = _prepare(tracks, rate_hz, "C3D")
-    pos_mm = tr.positions * 1e3  # (F, M, 3)
-    n_frames, n_markers = pos_mm.shape[:2]
+    n_frames, n_markers = tr.positions.shape[:2]
     if n_frames == 0 or n_markers == 0:
         raise ExportError(f"nothing to write to C3D: {n_markers} trajectories, {n_frames} frames")
-    missing = ~np.all(np.isfinite(pos_mm), axis=2)
     if residual_mm is None:
         residual_mm = tr.residual_mm
-    if residual_mm is None:
-        res = np.full((n_frames, n_markers), _MIN_RESIDUAL_MM)
-    else:
-        res = np.asarray(residual_mm, dtype=np.float64)
-        if res.shape != (n_frames, n_markers):
-            raise ExportError(f"residual_mm must be ({n_frames}, {n_markers}), got {res.shape}")
-        res = np.nan_to_num(res, nan=_MIN_RESIDUAL_MM)
-    words = _point_words(res, tr.filled & ~missing, missing,
-                         _check_camera_mask(camera_mask, n_frames, n_markers))
-    pts = np.ones((4, n_markers, n_frames))
-    pts[:3] = np.where(missing[..., None], 0.0, pos_mm).transpose(2, 1, 0)
-    c3d = ezc3d.c3d()
-    point = c3d["parameters"]["POINT"]
-    point["RATE"]["value"] = [rate]
-    point["LABELS"]["value"] = list(tr.labels)
-    point["UNITS"]["value"] = ["mm"]
-    point["SCALE"]["value"] = [C3D_SCALE]
-    point["DESCRIPTIONS"]["value"] = [""] * n_markers  # one per point, as readers expect
-    c3d.add_parameter("MANUFACTURER", "SOFTWARE", "mocap-suite")
-    c3d["header"]["points"]["first_frame"] = int(tr.frames[0])
-    c3d["data"]["points"] = pts
-    c3d["data"]["meta_points"] = {"residuals": np.where(missing, -1.0, 0.0).T[None].copy(),
-                                  "camera_masks": np.zeros((7, n_markers, n_frames), dtype=bool)}
-    with atomic_path(path, ".c3d") as tmp:
-        c3d.write(str(tmp))
-        _set_point_words(Path(tmp), words)
-    log.info("wrote %s: %d markers, %d frames at %g Hz", path, n_markers, n_frames, rate)
+    if residual_mm is not None and np.shape(residual_mm) != (n_frames, n_markers):
+        raise ExportError(f"residual_mm must be ({n_frames}, {n_markers}), got {np.shape(residual_mm)}")
+    with C3DWriter(path, tr.labels, int(tr.frames[0]), n_frames, rate) as w:
+        w.write(tr.positions, tr.filled, residual_mm, camera_mask)
     return Path(path)
 
 
@@ -378,8 +326,7 @@ def read_c3d(path: str | os.PathLike) -> Trajectories:
 
 
 # ---------------------------------------------------------------------- TRC
-_NA = "NaN"
-_TRC_AXES = {"z-up": np.eye(3), "y-up": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])}
+_TRC_AXES = TRC_AXES
 
 
 def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float | None = None,
@@ -410,30 +357,14 @@ def write_trc(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate
         For a bad or missing rate or a bad ``axes``, repeated, empty or
         tabbed labels, or frames that are not consecutive.
     """
+    from mocap.motion_writers import TRCWriter
+
     if axes not in _TRC_AXES:
         raise ExportError(f"axes must be one of {sorted(_TRC_AXES)}, got {axes!r}")
     tr, rate = _prepare(tracks, rate_hz, "TRC")
-    n_frames, n_markers = tr.positions.shape[:2]
-    mm = (tr.positions @ _TRC_AXES[axes].T) * 1e3
-    first = int(tr.frames[0]) + 1 if n_frames else 1
-    header = [
-        f"PathFileType\t4\t(X/Y/Z)\t{Path(path).name}",
-        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame"
-        "\tOrigNumFrames",
-        f"{rate:g}\t{rate:g}\t{n_frames}\t{n_markers}\tmm\t{rate:g}\t{first}\t{n_frames}",
-        "Frame#\tTime\t" + "\t".join(f"{n}\t\t" for n in tr.labels).rstrip("\t"),
-        "\t\t" + "\t".join(f"X{i}\tY{i}\tZ{i}" for i in range(1, n_markers + 1)),
-        "",
-    ]
-    body = pd.DataFrame(mm.reshape(n_frames, 3 * n_markers))
-    body.insert(0, "time", [f"{t:.6f}" for t in tr.frames / rate])  # text: not rounded as mm
-    body.insert(0, "frame", tr.frames + 1)
-    text = body.to_csv(sep="\t", header=False, index=False, na_rep=_NA, lineterminator="\n",
-                       float_format=f"%.{int(decimals)}f")
-    rows = text.splitlines()
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(header + rows) + "\n", encoding="utf-8")
-    log.info("wrote %s: %d markers, %d frames at %g Hz", path, n_markers, n_frames, rate)
+    first = int(tr.frames[0]) if len(tr.frames) else 0
+    with TRCWriter(path, tr.labels, first, tr.positions.shape[0], rate, axes=axes, decimals=decimals) as w:
+        w.write(tr.positions)
     return Path(path)
 
 
