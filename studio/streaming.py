@@ -8,10 +8,11 @@ the points with the tracker's state carried (:class:`triangulate.stream.ChunkTra
 and writes the points, observations and detections tables a chunk at a time
 (:class:`mocap.files.TableWriter`) into the run's temporary files; they move
 into place together at the end (:class:`studio.outputs.Outputs`), as the
-other runs' files do. The C3D and TRC are written after, by reading the points
-table just written (its ``frame``, ``track``, ``x``, ``y``, ``z``,
-``filled`` and ``label`` columns only): those hold the take's trajectories
-(frames x tracks x 3) at once.
+other runs' files do. The C3D and TRC are written in the second pass too,
+block by block (:class:`mocap.motion_writers.C3DWriter`,
+:class:`~mocap.motion_writers.TRCWriter`): their columns and frames
+(:meth:`triangulate.stream.ChunkTracker.layout`) are known once the first
+pass is done, so no stage holds the take's trajectories at once.
 
 The result is the one-pass result (the points table of
 :func:`studio.pipeline.reconstruct_stage` then :func:`studio.pipeline.track_stage`)
@@ -77,8 +78,12 @@ class StreamRun:
     labels : list of str
         Labels given.
     seconds : dict of str to float
-        Wall-clock seconds: ``reconstruct + track`` (both passes), ``write``
-        (C3D / TRC).
+        Wall-clock seconds: ``reconstruct + track`` (the first pass),
+        ``fill, label, write`` (the second); and CPU seconds: ``CPU
+        reconstruct`` (:func:`triangulate.reconstruct`, in whichever process),
+        ``CPU link``, ``CPU fill gaps``, ``CPU label`` (the tracker's kernels)
+        and ``CPU rest`` (everything else this function did in this process:
+        reading, batching, spooling, writing).
     files : dict of str to Path
     """
 
@@ -92,6 +97,26 @@ class StreamRun:
     labels: list[str] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     files: dict[str, Path] = field(default_factory=dict)
+
+
+def _motion_writers(tracker, o: Outputs, fps: float, marker_sets: Sequence, c3d: bool, trc: bool,
+                    trc_axes: str) -> list:
+    """[layout, C3D writer, TRC writer] as asked (the trajectories' layout once the first pass is done)."""
+    from mocap.motion_writers import C3DWriter, TRCWriter
+    from studio.inputs import RunInputError
+
+    if not (c3d or trc):
+        return []
+    layout = tracker.layout([lab for s in marker_sets for lab in s.labels])
+    if layout is None:
+        raise RunInputError("no tracked points: nothing to write to C3D or TRC (nothing was written)")
+    out: list = [layout]
+    if c3d:
+        out.append(C3DWriter(o.path("c3d"), layout.labels, layout.first_frame, layout.n_frames, fps))
+    if trc:
+        out.append(TRCWriter(o.path("trc"), layout.labels, layout.first_frame, layout.n_frames, fps,
+                             axes=trc_axes))
+    return out
 
 
 def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o: Outputs, *,
@@ -129,12 +154,13 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
         No tracked point to write to C3D / TRC.
     """
     from studio.executors import make_executor
-    from studio.inputs import RunInputError
     from triangulate.stream import ChunkTracker, reconstruct_chunks
 
     run = StreamRun()
     opts = config.reconstruct_options()
     t0 = time.perf_counter()
+    cpu0 = time.process_time()
+    cpu: dict[str, float] = {}
     points_path = o.path("points")
     det_w = TableWriter(o.path("detections")) if write_detections else None
     obs_w = TableWriter(o.path("observations")) if write_observations else None
@@ -155,7 +181,8 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
     with make_executor(n_workers) as ex, \
             ChunkTracker(config.run.fps, config.tracking, marker_sets, spool_dir=spool) as tracker:
         empty_points = empty_obs = None
-        for rec in reconstruct_chunks(rig, counted(), opts, executor=ex, in_flight=2 * n_workers):
+        for rec in reconstruct_chunks(rig, counted(), opts, executor=ex, in_flight=2 * n_workers,
+                                      cpu=cpu):
             run.frames += len(rec.frames)
             tracker.add(rec.points)
             empty_points = rec.points.iloc[:0] if empty_points is None else empty_points
@@ -164,47 +191,52 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
                 empty_obs = rec.observations.iloc[:0]
             bar.update(run.frames)
         bar.close()
-        with TableWriter(points_path) as pw:
-            labels: set[str] = set()
-            for block in tracker.results():
-                pw.write(block)
-                filled = block["filled"].to_numpy(bool)
-                run.points += len(block)
-                run.filled += int(filled.sum())
-                run.untracked += int((block["track"].to_numpy() < 0).sum())
-                if "label" in block:
-                    labels |= set(block["label"]) - {""}
-            if pw.rows == 0:
-                pw.close(empty=(empty_points if empty_points is not None else pd.DataFrame())
-                         .assign(track=np.zeros(0, np.int64), filled=np.zeros(0, bool)))
+        t_pass2 = time.perf_counter()
+        writers = _motion_writers(tracker, o, config.run.fps, marker_sets, c3d, trc, trc_axes)
+        try:
+            with TableWriter(points_path) as pw:
+                labels: set[str] = set()
+                row = 0  # trajectories' rows written
+                for block in tracker.results():
+                    pw.write(block)
+                    filled = block["filled"].to_numpy(bool)
+                    run.points += len(block)
+                    run.filled += int(filled.sum())
+                    trk = block["track"].to_numpy()
+                    run.untracked += int((trk < 0).sum())
+                    if "label" in block:
+                        labels |= set(block["label"]) - {""}
+                    if writers and (trk >= 0).any():
+                        layout = writers[0]
+                        stop = int(block["frame"].to_numpy(np.int64)[trk >= 0].max()) - layout.first_frame + 1
+                        pos, fill = layout.arrange(block, row, stop)
+                        for w in writers[1:]:
+                            w.write(pos, fill) if w.what == "C3D" else w.write(pos)
+                        row = stop
+                if pw.rows == 0:
+                    pw.close(empty=(empty_points if empty_points is not None else pd.DataFrame())
+                             .assign(track=np.zeros(0, np.int64), filled=np.zeros(0, bool)))
+            for w in writers[1:]:
+                w.close()
+        except BaseException:
+            for w in writers[1:]:
+                w.discard()
+            raise
         run.measured = run.points - run.filled
         run.tracks = int((tracker.linker.renumbering() >= 0).sum())
         run.labels = sorted(labels)
+        kernels = dict(tracker.cpu)
     if det_w is not None:
         det_w.close()
     if obs_w is not None:
         obs_w.close(empty=empty_obs)
-    run.seconds["reconstruct + track"] = time.perf_counter() - t0
-    if c3d or trc:
-        t1 = time.perf_counter()
-        import pyarrow.parquet as pq
-
-        from triangulate.tracks import trajectories
-
-        cols = ["frame", "track", "x", "y", "z", "filled"]
-        if run.labels:
-            cols.append("label")
-        pts = pq.read_table(points_path, columns=cols).to_pandas()
-        pts = pts[pts["track"].to_numpy() >= 0]
-        if not len(pts):
-            raise RunInputError("no tracked points: nothing to write to C3D or TRC (nothing was written)")
-        traj = trajectories(pts, order=[lab for s in marker_sets for lab in s.labels])
-        del pts
-        if c3d:
-            o.c3d("c3d", traj, config.run.fps)
-        if trc:
-            o.trc("trc", traj, config.run.fps, axes=trc_axes)
-        run.seconds["write"] = time.perf_counter() - t1
+    run.seconds["reconstruct + track"] = t_pass2 - t0
+    run.seconds["fill, label, write"] = time.perf_counter() - t_pass2
+    here = time.process_time() - cpu0
+    run.seconds["CPU reconstruct"] = cpu.get("reconstruct", 0.0)
+    for k, v in kernels.items():
+        run.seconds[f"CPU {k}"] = v
+    run.seconds["CPU rest"] = here - cpu.get("reconstruct here", 0.0) - sum(kernels.values())
     run.files = dict(o.files)
     log.info("streamed %d frames: %d points (%d filled), %d tracks", run.frames, run.points, run.filled,
              run.tracks)

@@ -38,8 +38,9 @@ import concurrent.futures
 import logging
 import os
 import tempfile
+import time
 from collections import deque
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
@@ -51,8 +52,9 @@ from mocap.errors import MocapError
 from triangulate.correspond import Reconstruction, ReconstructOptions, reconstruct
 from triangulate.tracks import _XYZ, TrackerConfig, TrackLinker
 
-__all__ = ["NOISE_FRAMES", "RECONSTRUCT_FRAMES", "ChunkTracker", "StreamError", "check_chunk_frames",
-           "fill_margin", "frame_chunks", "noise_scale", "reconstruct_chunks"]
+__all__ = ["NOISE_FRAMES", "RECONSTRUCT_FRAMES", "SPOOL_FRAMES", "ChunkTracker", "StreamError",
+           "TrajectoryLayout", "check_chunk_frames", "fill_margin", "frame_chunks", "noise_scale",
+           "reconstruct_chunks"]
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,12 @@ NOISE_FRAMES = 200
 RECONSTRUCT_FRAMES = 50
 """Frames of one :func:`triangulate.reconstruct` call (one task): fixed, because the batched
 solvers' last bits depend on the batch; so the points are the same to the bit in any chunks."""
+
+
+SPOOL_FRAMES = 1000
+"""Frames of one spool row group, the block of the second pass: its gap filling reads
+:func:`fill_margin` frames either side, so a longer block re-reads fewer (memory: one block
+and its margins, some 50,000 points at 50 markers)."""
 
 
 class StreamError(MocapError):
@@ -130,13 +138,17 @@ def noise_scale(rig: Rig, sample: pd.DataFrame, options: ReconstructOptions) -> 
     return tuple(float(s) for s in rec.noise.scale)
 
 
-def _reconstruct_chunk(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions) -> Reconstruction:
-    return reconstruct(rig, detections, options)
+def _reconstruct_chunk(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions
+                       ) -> tuple[Reconstruction, float, int]:
+    """The block's reconstruction, the CPU seconds it took and the process that ran it."""
+    t0 = time.process_time()
+    rec = reconstruct(rig, detections, options)
+    return rec, time.process_time() - t0, os.getpid()
 
 
 def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: ReconstructOptions, *,
-                       executor: concurrent.futures.Executor | None = None, in_flight: int = 4
-                       ) -> Iterator[Reconstruction]:
+                       executor: concurrent.futures.Executor | None = None, in_flight: int = 4,
+                       cpu: dict[str, float] | None = None) -> Iterator[Reconstruction]:
     """:func:`triangulate.reconstruct` of each chunk of whole frames, in order, in one noise.
 
     Parameters
@@ -153,6 +165,10 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
         Where the chunks run (default here, one after the other).
     in_flight : int
         Chunks submitted ahead of the one collected (memory: that many chunks).
+    cpu : dict of str to float, optional
+        CPU seconds added to it: ``"reconstruct"`` (the blocks' and the noise
+        sample's :func:`triangulate.reconstruct` calls, wherever they ran)
+        and ``"reconstruct here"`` (those run in this process).
 
     Yields
     ------
@@ -174,8 +190,23 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
     frames = np.unique(sample["frame"].to_numpy(np.int64))
     if len(frames) > NOISE_FRAMES:
         sample = sample[sample["frame"].to_numpy(np.int64) <= frames[NOISE_FRAMES - 1]]
+    cpu = cpu if cpu is not None else {}
+    for k in ("reconstruct", "reconstruct here"):
+        cpu.setdefault(k, 0.0)
+    t_noise = time.process_time()
     opts = replace(options, noise_scale=noise_scale(rig, sample, options))
+    t_noise = time.process_time() - t_noise
+    cpu["reconstruct"] += t_noise
+    cpu["reconstruct here"] += t_noise
     del sample
+    me = os.getpid()
+
+    def collect(result: tuple[Reconstruction, float, int]) -> Reconstruction:
+        rec, seconds, pid = result
+        cpu["reconstruct"] += seconds
+        if pid == me:
+            cpu["reconstruct here"] += seconds
+        return rec
 
     def chained() -> Iterator[pd.DataFrame]:
         while held:
@@ -200,15 +231,15 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
 
     if executor is None:
         for chunk in blocks():
-            yield reconstruct(rig, chunk, opts)
+            yield collect(_reconstruct_chunk(rig, chunk, opts))
         return
     pending: deque[concurrent.futures.Future] = deque()
     for chunk in blocks():
         pending.append(executor.submit(_reconstruct_chunk, rig, chunk, opts))
         if len(pending) >= max(int(in_flight), 1):
-            yield pending.popleft().result()
+            yield collect(pending.popleft().result())
     while pending:
-        yield pending.popleft().result()
+        yield collect(pending.popleft().result())
 
 
 def fill_margin(config: TrackerConfig) -> int:
@@ -229,6 +260,9 @@ class ChunkTracker:
     spool_dir : path-like, optional
         Folder of the spool file (default the system's temporary folder);
         the file is removed by :meth:`close`.
+    spool_frames : int
+        Frames (at least) of a spool row group: the second pass's block
+        (default :data:`SPOOL_FRAMES`; the result does not depend on it).
 
     Examples
     --------
@@ -240,8 +274,12 @@ class ChunkTracker:
     """
 
     def __init__(self, rate_hz: float, config: TrackerConfig | None = None,
-                 marker_sets: Sequence = (), spool_dir: str | os.PathLike | None = None) -> None:
+                 marker_sets: Sequence = (), spool_dir: str | os.PathLike | None = None,
+                 spool_frames: int = SPOOL_FRAMES) -> None:
         self.config = config if config is not None else TrackerConfig()
+        self.spool_frames = check_chunk_frames(spool_frames, "spool_frames")
+        self._buffer: list = []  # arrow tables of the row group being gathered
+        self._buffered_frames = 0
         self.rate_hz = rate_hz
         self.marker_sets = list(marker_sets)
         self.linker = TrackLinker(rate_hz, self.config)
@@ -252,6 +290,9 @@ class ChunkTracker:
         self._first = np.zeros(0, np.int64)  # first frame of each raw track
         self._schema = None
         self._n_known = 0  # raw tracks started before the current chunk
+        self._track_labels = None  # (label, marker set) of each final track, once labelled
+        self.cpu = {"link": 0.0, "fill gaps": 0.0, "label": 0.0}
+        """CPU seconds of the tracker's kernels: linking, :func:`fill_gaps`, :func:`label_tracks`."""
         self.n_points = 0
 
     # ------------------------------------------------------------------ pass 1
@@ -268,9 +309,6 @@ class ChunkTracker:
         triangulate.TrackingError
             Frames before the previous chunk's, a missing column.
         """
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
         from triangulate.tracks import _check_points
 
         if not len(points):
@@ -279,7 +317,9 @@ class ChunkTracker:
         out = points.sort_values("frame", kind="stable").reset_index(drop=True)
         frames = out["frame"].to_numpy(np.int64)
         views = out["n_cams"].to_numpy(np.int64) if "n_cams" in out.columns else None
-        raw = self.linker.link(frames, out[_XYZ].to_numpy(np.float64), views)
+        t0 = time.process_time()
+        raw = self.linker.link(frames, np.column_stack([out[c].to_numpy(np.float64) for c in _XYZ]), views)
+        self.cpu["link"] += time.process_time() - t0
         n = self.linker.state.n
         if n > len(self._first):
             grown = np.zeros(max(n, 2 * len(self._first)), np.int64)
@@ -290,12 +330,34 @@ class ChunkTracker:
         self._first[ids] = frames[new][at]
         self._n_known = n
         out["track"] = raw
-        table = pa.Table.from_pandas(out, preserve_index=False)
-        if self._writer is None:
+        table = _to_arrow(out)
+        if self._schema is None:
             self._schema = table.schema
-            self._writer = pq.ParquetWriter(self.spool, table.schema)
-        self._writer.write_table(table.cast(self._schema))
+        self._buffer.append(table.cast(self._schema) if table.schema != self._schema else table)
+        self._buffered_frames += int(frames[-1]) - int(frames[0]) + 1
         self.n_points += len(out)
+        if self._buffered_frames >= self.spool_frames:
+            self._flush()
+
+    def _close_spool(self) -> None:
+        """The first pass is over: write what is gathered and close the spool file."""
+        self._flush()
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def _flush(self) -> None:
+        """Write the gathered tables as one spool row group."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not self._buffer:
+            return
+        if self._writer is None:
+            self._writer = pq.ParquetWriter(self.spool, self._schema)
+        t = pa.concat_tables(self._buffer) if len(self._buffer) > 1 else self._buffer[0]
+        self._writer.write_table(t, row_group_size=max(len(t), 1))
+        self._buffer, self._buffered_frames = [], 0
 
     # ------------------------------------------------------------------ pass 2
     def _labels(self, renum: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -306,10 +368,13 @@ class ChunkTracker:
 
         if not self.marker_sets:
             return None
+        self._close_spool()
         t = pq.read_table(self.spool, columns=["frame", "track", *_XYZ]).to_pandas()
         t["track"] = renum[t["track"].to_numpy(np.int64)]
         n_tracks = int(renum.max(initial=-1)) + 1
+        t0 = time.process_time()
         lab = label_tracks(t, self.marker_sets)
+        self.cpu["label"] += time.process_time() - t0
         label = np.full(n_tracks + 1, "", dtype=object)
         mset = np.full(n_tracks + 1, "", dtype=object)
         trk = lab["track"].to_numpy(np.int64)
@@ -334,16 +399,16 @@ class ChunkTracker:
 
         from triangulate.gaps import fill_gaps
 
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+        self._close_spool()
         if not self.n_points:
             return
         renum = self.linker.renumbering()
         counts = self.linker.counts[renum >= 0]
         kept_first = self._first[:len(renum)][renum >= 0]
         origin = int(kept_first.min()) if len(kept_first) else None
-        labels = self._labels(renum)
+        if self._track_labels is None:
+            self._track_labels = self._labels(renum)
+        labels = self._track_labels
         margin = fill_margin(self.config)
         pf = pq.ParquetFile(self.spool)
         blocks: deque[pd.DataFrame] = deque()  # the core block, what is after it and before it
@@ -355,7 +420,9 @@ class ChunkTracker:
                 [b[b["frame"].to_numpy(np.int64) < (hi if hi is not None else lo) + margin] for b in after]
             win = pd.concat(parts, ignore_index=True) if len(parts) > 1 else core
             if (win["track"].to_numpy() >= 0).any() and origin is not None:
+                t0 = time.process_time()
                 filled = fill_gaps(win, self.config, origin=origin, measured_counts=counts)
+                self.cpu["fill gaps"] += time.process_time() - t0
             else:
                 filled = win.assign(filled=False).sort_values(["frame", "track"], kind="stable")
             f = filled["frame"].to_numpy(np.int64)
@@ -387,6 +454,51 @@ class ChunkTracker:
             yield finish(core, done, list(blocks), hi)
             done = _trim(done + [core], int(core["frame"].iloc[-1]) - margin)
 
+    def layout(self, order: Sequence[str] = ()) -> "TrajectoryLayout | None":
+        """The columns and frames of the take's trajectories (:func:`triangulate.trajectories`' layout).
+
+        Known after the first pass (every chunk added): for the C3D and TRC
+        written chunk by chunk from :meth:`results`' blocks.
+
+        Parameters
+        ----------
+        order : sequence of str
+            Labels to put first (a marker set's), as :func:`triangulate.trajectories`.
+
+        Returns
+        -------
+        TrajectoryLayout or None
+            None when no track is kept.
+        """
+        renum = self.linker.renumbering()
+        kept = renum >= 0
+        n_tracks = int(kept.sum())
+        if n_tracks == 0:
+            return None
+        first = np.empty(n_tracks, np.int64)
+        last = np.empty(n_tracks, np.int64)
+        first[renum[kept]] = self._first[:len(renum)][kept]
+        last[renum[kept]] = self.linker.last_seen[kept]
+        if self._track_labels is None:
+            self._track_labels = self._labels(renum)
+        labels = (np.full(n_tracks, "", dtype=object) if self._track_labels is None
+                  else self._track_labels[0][:n_tracks])
+        is_lab = labels != ""
+        lab_names, lab_col = np.unique(labels[is_lab].astype(str), return_inverse=True)
+        lab_first = np.full(len(lab_names), np.iinfo(np.int64).max, np.int64)
+        np.minimum.at(lab_first, lab_col, first[is_lab])
+        wanted = {str(x): i for i, x in enumerate(order)}
+        key = np.array([wanted.get(x, len(wanted)) for x in lab_names], dtype=np.int64)
+        rank = np.empty(len(lab_names), dtype=np.int64)
+        rank[np.lexsort((lab_first, key))] = np.arange(len(lab_names))  # ties: by name
+        column = np.empty(n_tracks, np.int64)
+        column[is_lab] = rank[lab_col]
+        unlabelled = np.flatnonzero(~is_lab)
+        column[unlabelled] = len(lab_names) + np.arange(len(unlabelled))
+        names = tuple(str(x) for x in lab_names[np.argsort(rank)]) + tuple(f"track{t}" for t in unlabelled)
+        lo, hi = int(first.min()), int(last.max())
+        return TrajectoryLayout(names, column, lo, hi - lo + 1)
+
     def close(self) -> None:
         """Remove the spool file."""
         if self._writer is not None:
@@ -399,6 +511,81 @@ class ChunkTracker:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@dataclass(frozen=True)
+class TrajectoryLayout:
+    """Where a take's tracked points go in its trajectories (the C3D / TRC columns and rows).
+
+    Attributes
+    ----------
+    labels : tuple of str
+        The columns' names: labels by first frame (a marker set's order
+        first), then ``track<N>`` for the unlabelled tracks.
+    column : (n_tracks,) int64
+        Column of each final track.
+    first_frame : int
+        The first tracked frame (row 0).
+    n_frames : int
+        Rows: the first to the last tracked frame.
+    """
+
+    labels: tuple[str, ...]
+    column: np.ndarray
+    first_frame: int
+    n_frames: int
+
+    def arrange(self, block: pd.DataFrame, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        """The rows ``start`` .. ``stop - 1`` (frames ``first_frame + start`` ..) from a block of points.
+
+        Parameters
+        ----------
+        block : DataFrame
+            Tracked points (``frame``, ``track``, ``x``, ``y``, ``z`` m,
+            ``filled``) of those frames (and maybe others, left out).
+        start, stop : int
+            Rows.
+
+        Returns
+        -------
+        positions : (stop - start, n_labels, 3) float64
+            Metres, NaN where missing.
+        filled : (stop - start, n_labels) bool
+
+        Raises
+        ------
+        triangulate.TrackingError
+            Two points of one column on one frame (two tracks of one label at once).
+        """
+        from triangulate.tracks import TrackingError
+
+        f = block["frame"].to_numpy(np.int64) - self.first_frame
+        trk = block["track"].to_numpy(np.int64)
+        sel = (trk >= 0) & (f >= start) & (f < stop)
+        row, col = f[sel] - start, self.column[trk[sel]]
+        n, m = stop - start, len(self.labels)
+        flat = row * m + col
+        if len(np.unique(flat)) != len(flat):
+            raise TrackingError("two points of one trajectory fall on the same frame")
+        pos = np.full((n, m, 3), np.nan)
+        pos[row, col] = block[list(_XYZ)].to_numpy(np.float64)[sel]
+        filled = np.zeros((n, m), bool)
+        if "filled" in block.columns:
+            filled[row, col] = block["filled"].to_numpy(bool)[sel]
+        return pos, filled
+
+
+def _to_arrow(table: pd.DataFrame):
+    """``table`` as a pyarrow Table, read back by ``to_pandas`` as the same frame.
+
+    Numeric and bool columns go straight from their arrays (no pandas
+    metadata to build, a tenth of the time); others through pandas.
+    """
+    import pyarrow as pa
+
+    if all(t.kind in "biuf" for t in table.dtypes):
+        return pa.table({str(c): table[c].to_numpy() for c in table.columns})
+    return pa.Table.from_pandas(table, preserve_index=False)
 
 
 def _trim(blocks: list[pd.DataFrame], lo: int) -> list[pd.DataFrame]:

@@ -45,19 +45,22 @@ def _config():
 @pytest.mark.parametrize("chunk", [1, 33])
 def test_streamed_files_equal_the_whole_table_run(table, chunk, tmp_path):
     run_triangulate(table / "det.parquet", tmp_path / "a.parquet", _config(),
-                    calibration=table / "cal.toml", c3d=tmp_path / "a.c3d", workers=1)
+                    calibration=table / "cal.toml", c3d=tmp_path / "a.c3d", trc=tmp_path / "a" / "t.trc",
+                    workers=1)
     got = run_triangulate(table / "det.parquet", tmp_path / "b.parquet", _config(),
                           calibration=table / "cal.toml", c3d=tmp_path / "b.c3d",
-                          observations_out=tmp_path / "obs.parquet", workers=1, chunk_frames=chunk)
+                          trc=tmp_path / "b" / "t.trc", observations_out=tmp_path / "obs.parquet", workers=1,
+                          chunk_frames=chunk)
     assert isinstance(got, StreamRun) and got.frames == 120
     a, b = pd.read_parquet(tmp_path / "a.parquet"), pd.read_parquet(tmp_path / "b.parquet")
     pd.testing.assert_frame_equal(b, a, check_exact=True)
     assert a["filled"].any() and got.filled == int(a["filled"].sum())
     assert (tmp_path / "a.c3d").read_bytes() == (tmp_path / "b.c3d").read_bytes()
+    assert (tmp_path / "a" / "t.trc").read_bytes() == (tmp_path / "b" / "t.trc").read_bytes()
     obs = pd.read_parquet(tmp_path / "obs.parquet")
     assert len(obs) == int(a.loc[~a["filled"], "n_cams"].sum())
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.c3d", "a.parquet", "b.c3d", "b.parquet",
-                                                          "obs.parquet"]  # no spool left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "a.c3d", "a.parquet", "b", "b.c3d",
+                                                          "b.parquet", "obs.parquet"]  # no spool left
 
 
 def test_two_workers_write_the_same_bytes(table, tmp_path, monkeypatch):

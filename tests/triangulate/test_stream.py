@@ -68,15 +68,15 @@ def test_the_noise_is_measured_once_and_given_to_every_chunk(take):
     assert first.noise.source == "given"
 
 
-@pytest.mark.parametrize("chunk,marker_sets", [(9, False), (50, True)])
-def test_tracks_in_chunks_are_the_one_pass_tracks(points, chunk, marker_sets, tmp_path):
+@pytest.mark.parametrize("chunk,marker_sets,spool", [(9, False, 1), (50, True, 20), (50, False, 1000)])
+def test_tracks_in_chunks_are_the_one_pass_tracks(points, chunk, marker_sets, spool, tmp_path):
     cfg = TrackerConfig(max_gap=4, max_missed=3)
     sets = []
     if marker_sets:
         sets = [MarkerSet.from_offsets("row", ["a", "b", "c", "d"], [0.0, 0.12, 0.24, 0.36],
                                        tolerance_m=0.03)]
     whole = track_points(points, 100.0, cfg, sets)
-    with ChunkTracker(100.0, cfg, sets, spool_dir=tmp_path) as tracker:
+    with ChunkTracker(100.0, cfg, sets, spool_dir=tmp_path, spool_frames=spool) as tracker:
         for block in frame_chunks(points, chunk):
             tracker.add(block)
         got = pd.concat(list(tracker.results()), ignore_index=True)
@@ -90,3 +90,33 @@ def test_tracks_in_chunks_are_the_one_pass_tracks(points, chunk, marker_sets, tm
 def test_a_chunk_size_of_zero_is_refused(take):
     with pytest.raises(StreamError, match="chunk_frames.*0"):
         list(frame_chunks(take[1], 0))
+
+
+@pytest.mark.parametrize("marker_sets", [False, True])
+def test_the_layout_arranges_the_blocks_as_the_whole_takes_trajectories(points, marker_sets, tmp_path):
+    """Columns (labels by first frame, a marker set's order first, then tracks), rows and fills."""
+    from triangulate.tracks import trajectories
+
+    cfg = TrackerConfig(max_gap=4, max_missed=3)
+    sets = [MarkerSet.from_offsets("row", ["d", "c", "b", "a"], [0.0, 0.12, 0.24, 0.36], tolerance_m=0.03)
+            ] if marker_sets else []
+    whole = track_points(points, 100.0, cfg, sets)
+    want = trajectories(whole[whole["track"] >= 0], order=["d", "c", "b", "a"] if sets else ())
+    with ChunkTracker(100.0, cfg, sets, spool_dir=tmp_path, spool_frames=30) as tracker:
+        for block in frame_chunks(points, 25):
+            tracker.add(block)
+        layout = tracker.layout(["d", "c", "b", "a"] if sets else ())
+        assert layout.labels == want.labels and layout.n_frames == want.n_frames
+        assert layout.first_frame == int(want.frames[0])
+        pos, filled, row = [], [], 0
+        for block in tracker.results():
+            tracked = block["frame"].to_numpy()[block["track"].to_numpy() >= 0]
+            stop = int(tracked.max()) - layout.first_frame + 1 if len(tracked) else row
+            p, f = layout.arrange(block, row, stop)
+            pos.append(p)
+            filled.append(f)
+            row = stop
+    np.testing.assert_array_equal(np.concatenate(pos), want.positions)
+    np.testing.assert_array_equal(np.concatenate(filled), want.filled)
+    if marker_sets:
+        assert {"a", "b", "c", "d"} <= set(layout.labels) and layout.labels[:4] == ("d", "c", "b", "a")
