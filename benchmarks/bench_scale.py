@@ -24,7 +24,9 @@ Prints a Markdown table.
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import re
 import resource
 import subprocess
 import sys
@@ -98,8 +100,10 @@ def run(table: Path, cal: Path, workers: int, chunk: int, out: Path) -> dict:
     if p.returncode:
         raise RuntimeError(p.stderr[-2000:])
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    summary = p.stdout.strip().splitlines()[-1]
+    split = {k: float(v) for k, v in re.findall(r"CPU ([a-z ]+?) ([0-9.]+) s", summary)}
     return {"wall": wall, "cpu": cpu, "rss_mb": after.ru_maxrss / 1024, "load": load,
-            "summary": p.stdout.strip().splitlines()[-1]}
+            "summary": summary, "split": split}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -109,19 +113,29 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--chunk-frames", type=int, default=250, dest="chunk")
     ap.add_argument("--markers", type=int, default=50)
     ap.add_argument("--quick", action="store_true", help="200 and 1,000 frames")
+    ap.add_argument("--json", default=None, help="also write the rows to this JSON file (for the plot)")
     a = ap.parse_args(argv)
     sizes = a.frames or ([200, 1000] if a.quick else [1000, 10_000, 20_000, 100_000])
-    print("| frames | workers | wall s | frames/s | CPU ms/frame | peak RSS MB | load (1 min) |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("| frames | workers | wall s | frames/s | CPU ms/frame | reconstruct | link | fill gaps | rest "
+          "| peak RSS MB | load (1 min) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    rows: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for n in sizes:
             table, cal = write_take(tmp, n, a.markers)
             for w in a.workers:
                 r = run(table, cal, w, a.chunk, tmp)
+                sp = r["split"]
+                ms = {k: 1e3 * sp.get(k, float("nan")) / n for k in ("reconstruct", "link", "fill gaps")}
+                rest = 1e3 * r["cpu"] / n - sum(ms.values())  # start-up, reading, writing, the pool
                 print(f"| {n} | {w} | {r['wall']:.1f} | {n / r['wall']:.0f} | {1e3 * r['cpu'] / n:.2f} | "
+                      f"{ms['reconstruct']:.2f} | {ms['link']:.2f} | {ms['fill gaps']:.2f} | {rest:.2f} | "
                       f"{r['rss_mb']:.0f} | {r['load']:.2f} |", flush=True)
                 print(f"<!-- {r['summary']} -->", flush=True)
+                rows.append({"frames": n, "workers": w, **{k: v for k, v in r.items() if k != "summary"}})
+                if a.json:
+                    Path(a.json).write_text(json.dumps(rows, indent=1))
             table.unlink()
 
 

@@ -32,7 +32,8 @@ from detect.errors import DetectionInputError
 from detect.pixel_noise import PixelNoise, pool_pixel_noise
 from detect.regions import Blobs
 
-__all__ = ["TAKE_NOISE_FRAMES", "detect_take", "detect_take_estimators", "take_pixel_noise"]
+__all__ = ["TAKE_NOISE_FRAMES", "detect_take", "detect_take_estimators", "iter_detect_take_estimators",
+           "take_pixel_noise"]
 
 log = logging.getLogger(__name__)
 
@@ -275,6 +276,55 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
     dict of str to pandas.DataFrame
         The detections table of each estimator.
     """
+    parts: dict[str, list[pd.DataFrame]] = {e: [] for e in dict.fromkeys(estimators)}
+    for chunk in iter_detect_take_estimators(take, estimators, threshold, cameras=cameras, frames=frames,
+                                             workers=workers, opener=opener, progress=progress,
+                                             min_pool_images=min_pool_images,
+                                             pixel_noise_frames=pixel_noise_frames, **options):
+        for e, t in chunk.items():
+            if len(t):
+                parts[e].append(t)
+    return {e: pd.concat(t, ignore_index=True) if len(t) > 1 else (t[0] if t else empty_detections())
+            for e, t in parts.items()}
+
+
+def iter_detect_take_estimators(take: Any, estimators: Sequence[str],
+                                threshold: str | float = DEFAULT_THRESHOLD,
+                                *, cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
+                                workers: int | None = 1, opener: Callable[[], Any] | None = None,
+                                progress: Callable[[int, int], None] | None = None,
+                                min_pool_images: int = MIN_POOL_IMAGES,
+                                pixel_noise_frames: int = TAKE_NOISE_FRAMES,
+                                chunk_frames: int = _MAX_RUN, **options) -> Iterator[dict[str, pd.DataFrame]]:
+    """:func:`detect_take_estimators` a chunk of consecutive frames at a time, in frame order.
+
+    Memory holds a chunk's blobs (and, with a pool, the chunks the workers
+    finished ahead), never the take's: images are read one frame at a time.
+    Put together, the chunks are :func:`detect_take_estimators`' tables row
+    for row (``blob_id`` numbering the take's rows from 0).
+
+    Parameters
+    ----------
+    take, estimators, threshold, cameras, frames, workers, opener, progress, min_pool_images, \
+pixel_noise_frames, **options
+        As :func:`detect_take_estimators`.
+    chunk_frames : int
+        Frames of a chunk in this process (a pool's chunks are its tasks,
+        at most ``_MAX_RUN`` frames).
+
+    Yields
+    ------
+    dict of str to pandas.DataFrame
+        Each estimator's detections of the chunk's frames.
+
+    Raises
+    ------
+    DetectionInputError
+        No or an unknown estimator, a camera or frame not in the take, a
+        chunk size below 1 (before any image is read).
+    """
+    if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, (int, np.integer)) or chunk_frames < 1:
+        raise DetectionInputError(f"chunk_frames must be a positive number of frames, got {chunk_frames!r}")
     estimators = list(dict.fromkeys(estimators))
     if not estimators:
         raise DetectionInputError("no estimator given")
@@ -309,26 +359,28 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
     if workers > 1 and len(frs) > 1:
         workers = min(workers, len(frs))
         runs = _runs(frs, workers)
-        tables: dict[str, list[pd.DataFrame]] = {e: [] for e in estimators}
-        done = 0
-        for run, run_tables in zip(runs, _runs_in_pool(opener, runs, cams, kwargs, workers),
-                                   strict=True):
-            for e in estimators:
-                tables[e].append(run_tables[e])
-            for _ in run:
-                done += 1
-                if progress is not None:
-                    progress(done, len(frs))
-        out = {e: pd.concat([x for x in t if len(x)] or [empty_detections()], ignore_index=True)
-               for e, t in tables.items()}
+        chunks: Iterator[dict[str, pd.DataFrame]] = _runs_in_pool(opener, runs, cams, kwargs, workers)
     else:
-        rows: dict[str, list[_Rows]] = {e: [] for e in estimators}
-        for k, frame_rows in enumerate(_detect_frames(take, frs, cams, kwargs), 1):
-            for e in estimators:
-                rows[e].extend(frame_rows[e])
-            if progress is not None:
-                progress(k, len(frs))
-        out = {e: _table(r) for e, r in rows.items()}
-    for table in out.values():  # ids unique in the take, the same blob the same id in every table
-        table["blob_id"] = np.arange(len(table), dtype=np.int64)
-    return out
+        runs = [frs[i:i + int(chunk_frames)] for i in range(0, len(frs), int(chunk_frames))]
+
+        def in_order() -> Iterator[dict[str, pd.DataFrame]]:
+            frame_rows = _detect_frames(take, frs, cams, kwargs)
+            for run in runs:
+                rows: dict[str, list[_Rows]] = {e: [] for e in estimators}
+                for _ in run:
+                    for e, r in next(frame_rows).items():
+                        rows[e].extend(r)
+                yield {e: _table(r) for e, r in rows.items()}
+
+        chunks = in_order()
+    done = n_rows = 0
+    for run, tables in zip(runs, chunks, strict=True):
+        n = 0
+        for e in estimators:  # ids unique in the take, the same blob the same id in every table
+            n = len(tables[e])
+            tables[e]["blob_id"] = np.arange(n_rows, n_rows + n, dtype=np.int64)
+        n_rows += n
+        done += len(run)
+        if progress is not None:
+            progress(done, len(frs))
+        yield tables
