@@ -108,21 +108,16 @@ def detect_on_executor(take, config: RunConfig, executor: Executor, estimators: 
         ``[detect]`` (threshold, regions; the estimator if ``estimators`` is not given).
     executor : concurrent.futures.Executor
         From :func:`studio.executors.make_executor`.
-    estimators : sequence of str, optional
-        Default ``[config.detect.estimator]``.
     chunk_size : int, optional
         Frames per task (:func:`chunk_frames`).
-    opener : callable, optional
-        Picklable, returns the take in a worker (default: reopen ``take.path``).
-    progress : bool or None
-        A progress bar (None: on a terminal; log lines otherwise).
+    estimators, opener, progress
+        As :func:`studio.pipeline.detect_stage`.
 
     Returns
     -------
     dict of str to DataFrame
-        Each estimator's detections (``detect.DETECTION_COLUMNS``), sorted by
-        frame, ``blob_id`` numbering the rows from 0: the same table as
-        :func:`studio.pipeline.detect_stage`.
+        :func:`studio.pipeline.detect_stage`'s tables (``blob_id`` numbering
+        the rows from 0), whatever the chunks and the workers.
 
     Raises
     ------
@@ -238,9 +233,7 @@ def take_files_on_scheduler(take_path: str | os.PathLike, folder: str | os.PathL
         The take or its calibration, checked before the cluster is asked.
     studio.executors.SchedulerError
     """
-    take = inputs.open_input(take_path)
-    config = inputs.take_config(take, config)
-    rig = inputs.take_rig(take, calibration, take_path)
+    take, config, rig = inputs.open_take_with_rig(take_path, config, calibration)
     folder = Path(folder)
     det = detect_on_scheduler(take, config, scheduler, progress=progress)[config.detect.estimator]
     return write_table(folder / "detections.parquet", det), rig.save(folder / "calibration.toml"), config

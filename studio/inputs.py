@@ -33,7 +33,8 @@ from studio.config import RunConfig
 
 __all__ = ["CalibrationPlan", "RunInputError", "calibration_plan", "check_detections", "check_image_sizes",
            "initial_cameras", "iter_detections", "load_calibration", "open_input", "read_detections",
-           "rig_for_take", "table_frames", "take_config", "take_rig", "UnsortedTableError"]
+           "open_take_with_rig", "rig_for_take", "table_frames", "take_config", "take_rig",
+           "UnsortedTableError"]
 
 
 class RunInputError(MocapError):
@@ -327,6 +328,27 @@ def take_config(take, config: RunConfig) -> RunConfig:
     elif params.get("marker_diameter_m"):
         wand = dataclasses.replace(wand, marker_diameter_m=float(params["marker_diameter_m"]))
     return dataclasses.replace(config, run=dataclasses.replace(config.run, fps=float(fps)), wand=wand)
+
+
+def open_take_with_rig(source: str | os.PathLike, config: RunConfig,
+                       calibration: str | os.PathLike | None = None):
+    """A take opened, the run config completed from it and its rig: what a run on images starts with.
+
+    :func:`open_input`, :func:`take_config` and :func:`take_rig` in turn.
+
+    Returns
+    -------
+    take : Take
+    config : RunConfig
+    rig : Rig
+
+    Raises
+    ------
+    FileNotFoundError, RunInputError, calib.RigFileError
+    """
+    take = open_input(source)
+    config = take_config(take, config)
+    return take, config, take_rig(take, calibration, source)
 
 
 def initial_cameras(take=None, *, nominal: Rig | None = None, focal_px: float | None = None,

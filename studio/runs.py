@@ -259,9 +259,7 @@ def run_triangulate(source: str | os.PathLike, out: str | os.PathLike, config: R
         if not config.run.fps:
             raise inputs.RunInputError(f"the frame rate of {source} is unknown: pass --fps")
     else:
-        take = inputs.open_input(source)
-        config = inputs.take_config(take, config)
-        rig = inputs.take_rig(take, calibration, source)
+        take, config, rig = inputs.open_take_with_rig(source, config, calibration)
     check_for_rig(config, len(rig))
     names = {"points": out, "c3d": c3d, "trc": trc, "detections": detections_out,
              "observations": observations_out}
