@@ -106,6 +106,41 @@ def run(table: Path, cal: Path, workers: int, chunk: int, out: Path) -> dict:
             "summary": summary, "split": split}
 
 
+def plot(rows: list[dict], out: Path) -> None:
+    """CPU ms a frame (split: reconstruct, link, fill gaps, rest) and peak RSS against take length."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted((r for r in rows if r["workers"] == 1), key=lambda r: r["frames"])
+    n = np.array([r["frames"] for r in rows], float)
+    parts = {k: np.array([1e3 * r["split"].get(k, 0.0) / r["frames"] for r in rows])
+             for k in ("reconstruct", "link", "fill gaps")}
+    parts["rest"] = np.array([1e3 * r["cpu"] / r["frames"] for r in rows]) - sum(parts.values())
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    x = np.arange(len(n))
+    bottom = np.zeros(len(n))
+    for k, v in parts.items():
+        a.bar(x, v, bottom=bottom, label=k)
+        bottom += v
+    a.axhline(1.0, color="k", ls="--", lw=1, label="target: reconstruct + track")
+    a.set_xticks(x, [f"{int(v):,}" for v in n])
+    a.set_xlabel("frames (8 cameras, 50 markers)")
+    a.set_ylabel("CPU ms a frame")
+    a.legend(fontsize=8)
+    b.plot(n, [r["rss_mb"] for r in rows], "o-")
+    b.axhline(1024, color="k", ls="--", lw=1, label="1 GB")
+    b.set_xscale("log")
+    b.set_xlabel("frames")
+    b.set_ylabel("peak RSS, MB")
+    b.set_ylim(0, 1100)
+    b.legend(fontsize=8)
+    fig.suptitle("mocap triangulate DETECTIONS.parquet, streamed (one worker)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, nargs="*", default=None)
@@ -114,7 +149,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--markers", type=int, default=50)
     ap.add_argument("--quick", action="store_true", help="200 and 1,000 frames")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file (for the plot)")
+    ap.add_argument("--plot", nargs=2, metavar=("JSON", "PNG"), default=None,
+                    help="only plot the rows of an earlier --json run")
     a = ap.parse_args(argv)
+    if a.plot:
+        plot(json.loads(Path(a.plot[0]).read_text()), Path(a.plot[1]))
+        return
     sizes = a.frames or ([200, 1000] if a.quick else [1000, 10_000, 20_000, 100_000])
     print("| frames | workers | wall s | frames/s | CPU ms/frame | reconstruct | link | fill gaps | rest "
           "| peak RSS MB | load (1 min) |")
