@@ -170,6 +170,9 @@ class TrackerConfig:
                              "(0: none)", ge=0)
     neighbour_radius_m: float = option(0.3, "farthest neighbour used to re-predict a track, metres",
                                        gt=0.0)
+    group_ratio: float = option(1.5, "a crowded track (its gate narrowed by the spacing) is predicted "
+                                "again from matched neighbours at least this many times as sparse "
+                                "(0: never)", ge=0.0)
     fill: str = option("spline", "gap interpolation: 'spline' or 'linear'", choices=("spline", "linear"))
     fill_context: int = option(4, "measured frames each side of a gap for the spline", ge=1)
 
@@ -346,11 +349,92 @@ def _with_neighbours(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.
     kf = k[sel[m]].astype(np.float64)
     g = np.where(young[has], cfg.gate_m * kf + 0.5 * cfg.accel_max_mps2 * (kf * dt) ** 2, gate[sel[m]])
     g = np.minimum(g, cfg.max_gate_m)
-    dd = _sq_distances(new_pred) if len(m) > 1 else np.full((1, 1), np.inf)
+    dd = _sq_distances(np.concatenate([new_pred, p[pi]]))[:len(m)]  # the others and the points taken
     g2 = np.minimum(g * g, cfg.spacing_fraction ** 2 * dd.min(axis=1))
     d2p = np.sum((new_pred[:, None, :] - p[None, free, :]) ** 2, axis=2)
     t2, p2 = _assign(d2p, g2, cap2[free])
     return np.r_[ti, m[t2]], np.r_[pi, free[p2]]
+
+
+def _median_shift(d2: np.ndarray, shift: np.ndarray, n_nb: int, radius2: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Median shift of each row's ``n_nb`` nearest references within the radius.
+
+    ``d2`` (M, R) m^2: squared distances to the references, inf where one may not
+    be used; ``shift`` (M, R, 3) m: what each reference says for each row.
+    Returns ``has`` (M,) bool (a reference in reach) and the (M, 3) medians of
+    those rows, coordinate by coordinate.
+    """
+    n_nb = min(n_nb, d2.shape[1])
+    nb = np.argpartition(d2, n_nb - 1, axis=1)[:, :n_nb]
+    close = np.take_along_axis(d2, nb, axis=1) <= radius2
+    has = close.any(axis=1)
+    sh = np.take_along_axis(shift, nb[..., None], axis=1)
+    sh = np.where(close[..., None], sh, np.nan)[has]
+    sh, cnt = np.sort(sh, axis=1), close[has].sum(axis=1)  # NaN sort last
+    m = len(sh)
+    lo, hi = ((cnt - 1) // 2)[:, None, None], (cnt // 2)[:, None, None]
+    median = 0.5 * (np.take_along_axis(sh, np.broadcast_to(lo, (m, 1, 3)), axis=1)
+                    + np.take_along_axis(sh, np.broadcast_to(hi, (m, 1, 3)), axis=1))[:, 0]
+    return has, median
+
+
+def _group_pass(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.ndarray, pi: np.ndarray,
+                pred: np.ndarray, gate: np.ndarray, g2: np.ndarray, space2: np.ndarray, p: np.ndarray,
+                cap2: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig, frame_d2: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The crowded live tracks assigned again, predicted from their sparser neighbours' motion.
+
+    A track is crowded when the spacing cap narrows its motion gate (its
+    extrapolation may miss by more than half the distance to the next
+    track: a rigid cluster whose segment accelerates can slide onto its
+    neighbours' points). Each crowded track is predicted again by its own
+    prediction plus the median miss (point minus prediction; a track seen
+    once: the median displacement) of its ``cfg.neighbours`` nearest tracks
+    matched in the first assignment, with a velocity, within
+    ``cfg.neighbour_radius_m``, whose spacing is at least ``cfg.group_ratio``
+    times its own (markers of one segment miss alike, and the sparser ones
+    were matched without ambiguity). Those tracks then give up their first
+    matches and are assigned again to the points the others left, their
+    gates capped by the new predictions' spacing. Returns ``ti``, ``pi``.
+    """
+    ids = alive[sel]
+    crowded = np.flatnonzero(g2 < gate[sel] ** 2)
+    ok = state.count[ids[ti]] >= 2
+    ref, ref_pt = ti[ok], pi[ok]
+    if len(ref) == 0:
+        return ti, pi
+    d2 = frame_d2[np.ix_(sel[crowded], sel[ref])]
+    d2 = np.where((space2[ref][None, :] >= cfg.group_ratio ** 2 * space2[crowded][:, None])
+                  & (ref[None, :] != crowded[:, None]), d2, np.inf)
+    young = state.count[ids[crowded]] < 2
+    miss = p[ref_pt] - pred[sel[ref]]
+    moved = p[ref_pt] - state.pos[ids[ref]]
+    shift = np.where(young[:, None, None], moved[None], miss[None])
+    has, median = _median_shift(d2, shift, max(cfg.neighbours, 1), cfg.neighbour_radius_m ** 2)
+    if not has.any():
+        return ti, pi
+    g, young = crowded[has], young[has]
+    new_pred = pred[sel].copy()
+    new_pred[g] += median
+    again = np.zeros(len(sel), dtype=bool)
+    again[g] = True
+    keep = ~again[ti]
+    ti, pi = ti[keep], pi[keep]
+    usable = np.ones(len(p), dtype=bool)
+    usable[pi] = False
+    free = np.flatnonzero(usable)
+    if len(free) == 0:
+        return ti, pi
+    kf = k[sel[g]].astype(np.float64)
+    gg = np.where(young, cfg.gate_m * kf + 0.5 * cfg.accel_max_mps2 * (kf * dt) ** 2, gate[sel[g]])
+    gg = np.minimum(gg, cfg.max_gate_m)
+    dd = cdist(new_pred[g], new_pred, "sqeuclidean")
+    dd[np.arange(len(g)), g] = np.inf
+    g2n = np.minimum(gg * gg, cfg.spacing_fraction ** 2 * dd.min(axis=1))
+    d2p = cdist(new_pred[g], p[free], "sqeuclidean")
+    t2, p2 = _assign(d2p, g2n, cap2[free])
+    return np.r_[ti, g[t2]], np.r_[pi, free[p2]]
 
 
 class TrackLinker:
@@ -448,8 +532,12 @@ class TrackLinker:
             missed = np.zeros(len(sel), dtype=bool)
             if len(sel):
                 dd = d2[np.ix_(sel, sel)] if len(lost) else d2[:t_n, :t_n]
-                g2 = np.minimum(gate2[sel], frac2 * dd.min(axis=1))
+                space2 = dd.min(axis=1)
+                g2 = np.minimum(gate2[sel], frac2 * space2)
                 ti, pi = _assign(d2[sel, t_n:], g2, cap2)
+                if cfg.group_ratio > 0 and len(ti) and (g2 < gate2[sel]).any():
+                    ti, pi = _group_pass(state, alive, sel, ti, pi, pred, gate, g2, space2, p, cap2, k,
+                                         dt, cfg, d2)
                 missed[:] = True
                 missed[ti] = False
                 if missed.any() and cfg.neighbours and len(ti):
