@@ -1,9 +1,10 @@
 """Build of the optional compiled kernels; everything else is in pyproject.toml.
 
-Three small C kernels, no dependency but the Python headers: ``detect._scan``
+Four small C kernels, no dependency but the Python headers: ``detect._scan``
 (the two whole-image passes of detection), ``triangulate._match`` (one frame's
-correspondence search) and ``triangulate._solve`` (labelled triangulation and
-undistortion, one point at a time: a frame's few points or millions). Each is
+correspondence search), ``triangulate._solve`` (labelled triangulation and
+undistortion, one point at a time: a frame's few points or millions) and
+``triangulate._track`` (the tracker's frame loop: gates and assignments). Each is
 optional: if it cannot be compiled the install goes on and its numpy path runs
 (same results, slower).
 """
@@ -14,4 +15,5 @@ setup(ext_modules=[
     Extension("detect._scan", ["detect/_scan.c"], optional=True),
     Extension("triangulate._match", ["triangulate/_match.c"], optional=True),
     Extension("triangulate._solve", ["triangulate/_solve.c"], optional=True),
+    Extension("triangulate._track", ["triangulate/_track.c"], optional=True),
 ])

@@ -26,17 +26,25 @@ Linking, per frame (see :class:`TrackerConfig` for the settings):
    assignment that never forces a match (a track left unmatched and a point
    left free each have a finite cost; a pair outside its gate is never
    made);
-3. a live track left out is predicted again from its nearest matched
-   neighbours' motion (markers of one segment miss their extrapolations
-   alike) and offered the points still free;
-4. then the lost tracks (confirmed tracks, ``min_length`` points or more,
+3. a crowded live track (one whose gate the spacing narrowed: its
+   extrapolation may miss by more than half the distance to the next
+   track, as in a rigid cluster on an accelerating hand) is predicted again
+   by its own prediction plus the median miss of its nearest matched
+   neighbours that are at least ``group_ratio`` times as sparse (markers of
+   one segment miss alike, and the sparser ones matched unambiguously), and
+   these tracks are assigned again to the points the others left;
+4. a live track still left out is predicted again from its nearest matched
+   neighbours' motion and offered the points still free, its gate capped by
+   half the distance to the points taken and to the other such tracks;
+5. then the lost tracks (confirmed tracks, ``min_length`` points or more,
    unseen for up to ``max_missed`` frames; younger tracks may skip one frame
    only), their gates capped by the live tracks too; a point inside the gate
    of a live track that was left out is not theirs: lost tracks never outrank
    live ones;
-5. every point still free starts a new track.
+6. every point still free starts a new track.
 
-Every gate is at most ``max_gate_m``.
+Every gate is at most ``max_gate_m``. The loop runs in :mod:`triangulate.track_step`
+(compiled, ``triangulate/_track.c``, when built).
 
 :func:`trajectories` arranges a tracked table as the suite's
 :class:`mocap.trajectories.Trajectories` (re-exported here).
@@ -50,12 +58,11 @@ from typing import Sequence
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import cdist
 
 from mocap.errors import MocapError
 from mocap.options import option, validate
 from mocap.trajectories import MarkerDataError, Trajectories, check_points_table, check_rate
+from triangulate.track_step import _Tracks, link_frames
 
 __all__ = [
     "TrackLinker",
@@ -69,7 +76,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _XYZ = ["x", "y", "z"]
-_ACC_DECAY = 0.8  # a track's acceleration estimate: the largest recent one, decaying by this a frame
 
 
 class TrackingError(MocapError):
@@ -116,6 +122,12 @@ class TrackerConfig:
         of one body segment miss their own extrapolations alike. 0: never.
     neighbour_radius_m : float
         Farthest neighbour used, metres.
+    group_ratio : float
+        A crowded live track (its motion gate narrowed by ``spacing_fraction``)
+        is predicted again from the median miss of its ``neighbours`` nearest
+        matched tracks (within ``neighbour_radius_m``) whose own spacing is at
+        least this many times its own, and assigned again: a rigid cluster
+        whose segment accelerates keeps its identities. 0: never.
     max_missed : int
         Frames a track may go unseen and still take a point again.
     min_length : int
@@ -194,249 +206,6 @@ def _rate(rate_hz: float) -> float:
 
 
 # ---------------------------------------------------------------------- linking
-class _Tracks:
-    """Growing state of all tracks.
-
-    Last position (m), velocity (m/frame), acceleration magnitude (m/frame^2,
-    the largest recent one, decaying), last frame seen, number of points.
-    """
-
-    def __init__(self, capacity: int = 64) -> None:
-        self.n = 0
-        self.pos = np.zeros((capacity, 3))
-        self.vel = np.zeros((capacity, 3))
-        self.acc = np.zeros(capacity)
-        self.last = np.zeros(capacity, dtype=np.int64)
-        self.count = np.zeros(capacity, dtype=np.int64)
-
-    def start(self, p: np.ndarray, frame: int) -> np.ndarray:
-        first, need = self.n, self.n + len(p)
-        if need > len(self.last):  # grow by doubling: amortised O(1) a track
-            cap = max(need, 2 * len(self.last))
-            for name in ("pos", "vel", "acc", "last", "count"):
-                old = getattr(self, name)
-                new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
-                new[:first] = old[:first]
-                setattr(self, name, new)
-        self.pos[first:need] = p
-        self.vel[first:need] = 0.0
-        self.acc[first:need] = 0.0
-        self.last[first:need] = frame
-        self.count[first:need] = 1
-        self.n = need
-        return np.arange(first, need)
-
-    def update(self, ids: np.ndarray, p: np.ndarray, frame: int) -> None:
-        k = (frame - self.last[ids]).astype(np.float64)
-        vel = p - self.pos[ids]
-        vel /= k[:, None]
-        dv = vel - self.vel[ids]
-        acc = np.sqrt(np.einsum("ij,ij->i", dv, dv))
-        acc /= k
-        self.acc[ids] = np.where(self.count[ids] >= 2, np.maximum(acc, _ACC_DECAY * self.acc[ids]), 0.0)
-        self.vel[ids] = vel
-        self.pos[ids] = p
-        self.last[ids] = frame
-        self.count[ids] += 1
-
-
-def _assign(d2: np.ndarray, gate2: np.ndarray, cap2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Gated assignment of T tracks to N points that never forces a match.
-
-    ``d2`` (T, N) m^2: squared distance of each track's prediction to each point;
-    ``gate2`` (T,) m^2: each track's squared gate; ``cap2`` (N,) m^2: how far
-    from each point a prediction may be, squared. A pair is allowed when its
-    distance is within both. Among the allowed pairs the assignment minimises
-    the sum of ``d2 / gate2`` over the pairs made plus 1/2 for every track left
-    unmatched and 1/2 for every point left free: a pair is never made because
-    it is the only one left, only because it is inside its gate. Pairs without
-    a rival (the track's only candidate, whose only candidate it is) are taken
-    directly; the others go to ``scipy.optimize.linear_sum_assignment`` on the
-    (T + N, N + T) matrix with the unmatched costs. Returns matched track
-    indices and point indices.
-    """
-    near = d2 <= np.minimum(gate2[:, None], cap2[None, :])
-    per_track, per_point = near.sum(axis=1), near.sum(axis=0)
-    if per_track.max(initial=0) <= 1 and per_point.max(initial=0) <= 1:
-        return np.nonzero(near)  # no rivals: the gates decide alone
-    lone = near & (per_track[:, None] == 1) & (per_point[None, :] == 1)
-    ti, pi = np.nonzero(lone)
-    rival = near & ~lone  # rows and columns of competing pairs (a closed block)
-    rows, cols = np.flatnonzero(rival.any(axis=1)), np.flatnonzero(rival.any(axis=0))
-    t, n = len(rows), len(cols)
-    sub_near = near[np.ix_(rows, cols)]
-    big = 1e9
-    cost = np.full((t + n, n + t), big)
-    cost[:t, :n] = np.where(sub_near, d2[np.ix_(rows, cols)] / gate2[rows, None], big)
-    cost[np.arange(t), n + np.arange(t)] = 0.5  # track left unmatched
-    cost[t + np.arange(n), np.arange(n)] = 0.5  # point left free
-    cost[t:, n:] = 0.0
-    r, c = linear_sum_assignment(cost)
-    ok = (r < t) & (c < n)
-    ok[ok] = sub_near[r[ok], c[ok]]
-    return np.r_[ti, rows[r[ok]]], np.r_[pi, cols[c[ok]]]
-
-
-def _sq_distances(x: np.ndarray) -> np.ndarray:
-    """(n, n) squared distances, m^2, between the rows of ``x`` (n, 3) m; inf on the diagonal."""
-    d2 = cdist(x, x, "sqeuclidean")
-    d2.flat[::len(x) + 1] = np.inf
-    return d2
-
-
-def _gates(state: _Tracks, ids: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """Predictions (T, 3) m and motion gates (T,) m of tracks ``ids`` ``k`` frames after last seen."""
-    kf = k.astype(np.float64)
-    count = state.count[ids]
-    pred = state.pos[ids] + state.vel[ids] * kf[:, None]
-    accel = np.where(count >= 3, np.clip(cfg.accel_gain * state.acc[ids] / dt ** 2,
-                                         cfg.accel_min_mps2, cfg.accel_max_mps2), cfg.accel_max_mps2)
-    gate = np.where(count >= 2, cfg.gate_m * kf + 0.5 * accel * (kf * dt) ** 2,
-                    cfg.gate_m + cfg.speed_max_mps * kf * dt)
-    return pred, np.minimum(gate, cfg.max_gate_m)
-
-
-def _with_neighbours(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.ndarray, pi: np.ndarray,
-                     missed: np.ndarray, pred: np.ndarray, gate: np.ndarray, p: np.ndarray,
-                     cap2: np.ndarray, taken: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig,
-                     frame_d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Second chance for the live tracks the first assignment left out, from their neighbours' motion.
-
-    A marker's own extrapolation misses most when its body segment
-    accelerates, and then its neighbours on the segment miss alike. Each left
-    -out track is predicted again: a track with a velocity moves by its own
-    prediction plus the median miss (point minus prediction) of its
-    ``cfg.neighbours`` nearest matched tracks with a velocity within
-    ``cfg.neighbour_radius_m``; a track seen once moves by their median
-    displacement. Gates as in the first pass (a track seen once: as a track
-    with no measured acceleration), capped at ``spacing_fraction`` of the
-    distance to the nearest point and to the other re-predicted tracks; only
-    points no track took. ``frame_d2``: the frame's squared distances, m^2,
-    predictions first (as in ``pred``). Returns ``ti`` and ``pi`` with the new pairs added.
-    """
-    ids = alive[sel]
-    ref = ti[state.count[ids[ti]] >= 2]  # matched, with a velocity before this frame
-    ref_pt = pi[state.count[ids[ti]] >= 2]
-    usable = ~taken
-    usable[pi] = False
-    free = np.flatnonzero(usable)
-    m = np.flatnonzero(missed)
-    if len(ref) == 0 or len(free) == 0:
-        return ti, pi
-    d2 = frame_d2[np.ix_(sel[m], sel[ref])]  # predictions of left-out and of matched tracks
-    near_any = (d2 <= cfg.neighbour_radius_m ** 2).any(axis=1)
-    if not near_any.any():
-        return ti, pi
-    m, d2 = m[near_any], d2[near_any]
-    pr = pred[sel[ref]]
-    n_nb = min(cfg.neighbours, len(ref))
-    nb = np.argpartition(d2, n_nb - 1, axis=1)[:, :n_nb]  # (M, n_nb) nearest matched tracks
-    close = np.take_along_axis(d2, nb, axis=1) <= cfg.neighbour_radius_m ** 2
-    has = close.any(axis=1)
-    if not has.any():
-        return ti, pi
-    miss = p[ref_pt] - pr  # (R, 3) how far each neighbour's own prediction missed
-    moved = p[ref_pt] - state.pos[ids[ref]]  # (R, 3) how far it moved
-    young = state.count[ids[m]] < 2
-    shift = np.where(young[:, None, None], moved[nb], miss[nb])  # (M, n_nb, 3)
-    shift = np.where(close[..., None], shift, np.nan)
-    m, shift, cnt = m[has], np.sort(shift[has], axis=1), close[has].sum(axis=1)  # NaN sort last
-    lo, hi = ((cnt - 1) // 2)[:, None, None], (cnt // 2)[:, None, None]
-    median = 0.5 * (np.take_along_axis(shift, np.broadcast_to(lo, (len(m), 1, 3)), axis=1)
-                    + np.take_along_axis(shift, np.broadcast_to(hi, (len(m), 1, 3)), axis=1))[:, 0]
-    new_pred = pred[sel[m]] + median
-    kf = k[sel[m]].astype(np.float64)
-    g = np.where(young[has], cfg.gate_m * kf + 0.5 * cfg.accel_max_mps2 * (kf * dt) ** 2, gate[sel[m]])
-    g = np.minimum(g, cfg.max_gate_m)
-    dd = _sq_distances(np.concatenate([new_pred, p[pi]]))[:len(m)]  # the others and the points taken
-    g2 = np.minimum(g * g, cfg.spacing_fraction ** 2 * dd.min(axis=1))
-    d2p = np.sum((new_pred[:, None, :] - p[None, free, :]) ** 2, axis=2)
-    t2, p2 = _assign(d2p, g2, cap2[free])
-    return np.r_[ti, m[t2]], np.r_[pi, free[p2]]
-
-
-def _median_shift(d2: np.ndarray, shift: np.ndarray, n_nb: int, radius2: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Median shift of each row's ``n_nb`` nearest references within the radius.
-
-    ``d2`` (M, R) m^2: squared distances to the references, inf where one may not
-    be used; ``shift`` (M, R, 3) m: what each reference says for each row.
-    Returns ``has`` (M,) bool (a reference in reach) and the (M, 3) medians of
-    those rows, coordinate by coordinate.
-    """
-    n_nb = min(n_nb, d2.shape[1])
-    nb = np.argpartition(d2, n_nb - 1, axis=1)[:, :n_nb]
-    close = np.take_along_axis(d2, nb, axis=1) <= radius2
-    has = close.any(axis=1)
-    sh = np.take_along_axis(shift, nb[..., None], axis=1)
-    sh = np.where(close[..., None], sh, np.nan)[has]
-    sh, cnt = np.sort(sh, axis=1), close[has].sum(axis=1)  # NaN sort last
-    m = len(sh)
-    lo, hi = ((cnt - 1) // 2)[:, None, None], (cnt // 2)[:, None, None]
-    median = 0.5 * (np.take_along_axis(sh, np.broadcast_to(lo, (m, 1, 3)), axis=1)
-                    + np.take_along_axis(sh, np.broadcast_to(hi, (m, 1, 3)), axis=1))[:, 0]
-    return has, median
-
-
-def _group_pass(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.ndarray, pi: np.ndarray,
-                pred: np.ndarray, gate: np.ndarray, g2: np.ndarray, space2: np.ndarray, p: np.ndarray,
-                cap2: np.ndarray, k: np.ndarray, dt: float, cfg: TrackerConfig, frame_d2: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """The crowded live tracks assigned again, predicted from their sparser neighbours' motion.
-
-    A track is crowded when the spacing cap narrows its motion gate (its
-    extrapolation may miss by more than half the distance to the next
-    track: a rigid cluster whose segment accelerates can slide onto its
-    neighbours' points). Each crowded track is predicted again by its own
-    prediction plus the median miss (point minus prediction; a track seen
-    once: the median displacement) of its ``cfg.neighbours`` nearest tracks
-    matched in the first assignment, with a velocity, within
-    ``cfg.neighbour_radius_m``, whose spacing is at least ``cfg.group_ratio``
-    times its own (markers of one segment miss alike, and the sparser ones
-    were matched without ambiguity). Those tracks then give up their first
-    matches and are assigned again to the points the others left, their
-    gates capped by the new predictions' spacing. Returns ``ti``, ``pi``.
-    """
-    ids = alive[sel]
-    crowded = np.flatnonzero(g2 < gate[sel] ** 2)
-    ok = state.count[ids[ti]] >= 2
-    ref, ref_pt = ti[ok], pi[ok]
-    if len(ref) == 0:
-        return ti, pi
-    d2 = frame_d2[np.ix_(sel[crowded], sel[ref])]
-    d2 = np.where((space2[ref][None, :] >= cfg.group_ratio ** 2 * space2[crowded][:, None])
-                  & (ref[None, :] != crowded[:, None]), d2, np.inf)
-    young = state.count[ids[crowded]] < 2
-    miss = p[ref_pt] - pred[sel[ref]]
-    moved = p[ref_pt] - state.pos[ids[ref]]
-    shift = np.where(young[:, None, None], moved[None], miss[None])
-    has, median = _median_shift(d2, shift, max(cfg.neighbours, 1), cfg.neighbour_radius_m ** 2)
-    if not has.any():
-        return ti, pi
-    g, young = crowded[has], young[has]
-    new_pred = pred[sel].copy()
-    new_pred[g] += median
-    again = np.zeros(len(sel), dtype=bool)
-    again[g] = True
-    keep = ~again[ti]
-    ti, pi = ti[keep], pi[keep]
-    usable = np.ones(len(p), dtype=bool)
-    usable[pi] = False
-    free = np.flatnonzero(usable)
-    if len(free) == 0:
-        return ti, pi
-    kf = k[sel[g]].astype(np.float64)
-    gg = np.where(young, cfg.gate_m * kf + 0.5 * cfg.accel_max_mps2 * (kf * dt) ** 2, gate[sel[g]])
-    gg = np.minimum(gg, cfg.max_gate_m)
-    dd = cdist(new_pred[g], new_pred, "sqeuclidean")
-    dd[np.arange(len(g)), g] = np.inf
-    g2n = np.minimum(gg * gg, cfg.spacing_fraction ** 2 * dd.min(axis=1))
-    d2p = cdist(new_pred[g], p[free], "sqeuclidean")
-    t2, p2 = _assign(d2p, g2n, cap2[free])
-    return np.r_[ti, g[t2]], np.r_[pi, free[p2]]
-
-
 class TrackLinker:
     """The linking of :func:`link_tracks` fed frame blocks in order, its state carried between calls.
 
@@ -505,72 +274,11 @@ class TrackLinker:
             raise TrackingError(f"frame blocks must come in frame order: block from frame {int(frames[0])} "
                                 f"after frame {self.last_frame}")
         self.last_frame = int(frames[-1])
-        state, cfg, dt, alive = self.state, self.config, self.dt, self.alive
-        starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]])
-        stops = np.r_[starts[1:], len(frames)]
-        frac = cfg.spacing_fraction
-        confirm = max(cfg.min_length, 2)
-        frac2 = frac * frac
-        xyz = np.asarray(xyz, dtype=np.float64)
-        for a, b in zip(starts, stops):
-            f = int(frames[a])
-            p = xyz[a:b]
-            k = f - state.last[alive]  # frames since each track was last seen
-            alive = alive[np.where(state.count[alive] >= confirm, k <= cfg.max_missed + 1, k <= 2)]
-            k = f - state.last[alive]
-            t_n = len(alive)
-            pred, gate = _gates(state, alive, k, dt, cfg)
-            d2 = _sq_distances(np.concatenate([pred, p]))  # predictions and points together
-            cap2 = frac2 * d2[t_n:, t_n:].min(axis=1)  # half the distance to the nearest other point
-            gate2 = gate * gate
-            taken = np.zeros(len(p), dtype=bool)
-            live = k == 1
-            lost = np.flatnonzero(~live)
-            # Live tracks first, their gates capped by the other live tracks only: a lost
-            # track never takes a point a live one can have, nor narrows a live one's gate.
-            sel = np.flatnonzero(live) if len(lost) else np.arange(t_n)
-            missed = np.zeros(len(sel), dtype=bool)
-            if len(sel):
-                dd = d2[np.ix_(sel, sel)] if len(lost) else d2[:t_n, :t_n]
-                space2 = dd.min(axis=1)
-                g2 = np.minimum(gate2[sel], frac2 * space2)
-                ti, pi = _assign(d2[sel, t_n:], g2, cap2)
-                if cfg.group_ratio > 0 and len(ti) and (g2 < gate2[sel]).any():
-                    ti, pi = _group_pass(state, alive, sel, ti, pi, pred, gate, g2, space2, p, cap2, k,
-                                         dt, cfg, d2)
-                missed[:] = True
-                missed[ti] = False
-                if missed.any() and cfg.neighbours and len(ti):
-                    ti, pi = _with_neighbours(state, alive, sel, ti, pi, missed, pred, gate, p, cap2, taken,
-                                              k, dt, cfg, d2)
-                    missed[:] = True
-                    missed[ti] = False
-                ids = alive[sel[ti]]
-                state.update(ids, p[pi], f)
-                track[a + pi] = ids
-                taken[pi] = True
-            if len(lost):
-                usable = ~taken
-                if missed.any():  # a point in the gate of a live track left out: no lost track's
-                    m = sel[missed]
-                    usable &= ~(d2[m, t_n:] <= gate2[m, None]).any(axis=0)
-                free = np.flatnonzero(usable)
-                if len(free):
-                    g2 = np.minimum(gate2[lost], frac2 * d2[lost, :t_n].min(axis=1))
-                    ti, pi = _assign(d2[np.ix_(lost, t_n + free)], g2, cap2[free])
-                    ids = alive[lost[ti]]
-                    state.update(ids, p[free[pi]], f)
-                    track[a + free[pi]] = ids
-                    taken[free[pi]] = True
-            free = np.flatnonzero(~taken)
-            if len(free):
-                new = state.start(p[free], f)
-                track[a + free] = new
-                alive = np.concatenate([alive, new])
-        self.alive = alive
+        self.alive = link_frames(self.state, self.alive, frames, np.asarray(xyz, dtype=np.float64), track,
+                                 self.dt, self.config)
         if n_views is not None:
             self._has_views = True
-            n = state.n
+            n = self.state.n
             if len(self._views) < n:
                 grown = np.zeros(max(n, 2 * len(self._views)), dtype=np.int64)
                 grown[:len(self._views)] = self._views
