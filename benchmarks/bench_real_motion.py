@@ -29,6 +29,10 @@ rows shuffled. No setting is changed from its default across the rows.
   marker sets) with another marker's name, over the labelled rows;
   labelled: labelled rows over the clusters' marker-frames;
 - ms a frame: CPU time of ``reconstruct`` plus tracking, one core.
+
+A second table feeds the tracker the exact true positions (every marker,
+every frame, rows shuffled; no reconstruction): switches, tracks kept and
+the CPU time of ``link_tracks``.
 """
 
 from __future__ import annotations
@@ -160,6 +164,36 @@ def real_motion_table(rates=(30.0, 100.0, 200.0), noises=(0.05, 0.2, 0.5), spuri
     return markdown_table(pd.DataFrame(rows, columns=head), index=False)
 
 
+def true_positions_table(rates=(30.0, 100.0, 200.0)) -> str:
+    """Tracking of the exact true positions (Markdown): switches per 10k, tracks, link CPU time."""
+    from triangulate.tracks import link_tracks
+
+    rows = []
+    for layout in ("walk", "walk + hand clusters"):
+        for rate in rates:
+            P, labels = walk(rate)
+            if layout != "walk":
+                P = np.concatenate([P, hand_clusters(P, labels, rate)[0]], axis=1)
+            F, M = P.shape[:2]
+            fr, mk = np.nonzero(np.isfinite(P[..., 0]))
+            order = np.random.default_rng(0).permutation(len(fr))
+            fr, mk = fr[order], mk[order]
+            pts = pd.DataFrame({"frame": fr, "x": P[fr, mk, 0], "y": P[fr, mk, 1], "z": P[fr, mk, 2],
+                                "n_cams": 4}).sort_values("frame", kind="stable").reset_index(drop=True)
+            cpu = []
+            for _ in range(3):
+                t0 = time.process_time()
+                tracked = link_tracks(pts, rate)
+                cpu.append(time.process_time() - t0)
+            tracked["filled"] = False
+            sw = switches(tracked, P)
+            rows.append([layout, f"{rate:g}", len(pts), sw, f"{1e4 * sw / len(pts):.1f}",
+                         int(tracked["track"].max()) + 1, M, f"{1e6 * min(cpu) / F:.0f}"])
+    head = ["layout", "Hz", "marker-frames", "switches", "switches /10k", "tracks", "markers",
+            "link us/frame (best of 3)"]
+    return markdown_table(pd.DataFrame(rows, columns=head), index=False)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rates", type=float, nargs="+", default=[30.0, 100.0, 200.0])
@@ -170,6 +204,8 @@ def main() -> None:
         a.rates, a.noise = [100.0], [0.05, 0.5]
     print("## Real motion projected into an uneven studio (defaults throughout)\n")
     print(real_motion_table(tuple(a.rates), tuple(a.noise)), "\n")
+    print("## Tracking the true positions (no reconstruction)\n")
+    print(true_positions_table(tuple(a.rates)), "\n")
 
 
 if __name__ == "__main__":

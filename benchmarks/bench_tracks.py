@@ -22,8 +22,11 @@ the real Qualisys walk (55 markers, 340 frames at 200 Hz, or resampled to
 the walk scene's count), the points of each frame shuffled. Variants add
 occlusions (1% of the samples hidden, in runs of 2 to 8 frames) and ghost
 points (2 a frame, uniform in the volume). "tracks" counts the tracks kept
-(67 when every identity survives). Times are the best of ``--repeat`` runs;
-the machine is shared, so they are noisy.
+(67 when every identity survives). Times are CPU times (``time.process_time``),
+the best of ``--repeat`` runs; the machine is shared, so they are noisy. "link"
+is :func:`link_tracks` on the whole table (its pandas sorting included), with
+the compiled frame loop (``triangulate._track``) when it is built; "numpy loop"
+the same with the numpy fallback.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+import triangulate.track_step as track_step  # noqa: E402
 from datasets.walking import load_c3d_markers, resample, rigid_clusters  # noqa: E402
 from triangulate.gaps import fill_gaps  # noqa: E402
 from triangulate.marker_sets import MarkerSet, label_tracks  # noqa: E402
@@ -153,9 +157,9 @@ def identity_table(rates: list[float], repeat: int) -> None:
 def best(fn, repeat: int) -> tuple[float, object]:
     times, out = [], None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return min(times), out
 
 
@@ -173,19 +177,24 @@ def main() -> None:
     cfg = TrackerConfig()
     print(f"Tracking speed, {pos.shape[1]} markers (walk + 3 clusters), {n_frames} frames at "
           f"{args.rate:g} Hz, one core, best of {args.repeat}\n")
-    print("| case | points / frame | link (frames/s) | link (us / frame) | fill gaps (ms) | "
-          "label 3 sets (ms) | tracks |")
-    print("|---|---|---|---|---|---|---|")
+    print("| case | points / frame | link (frames/s) | link (us / frame) | numpy loop (frames/s) | "
+          "fill gaps (ms) | label 3 sets (ms) | tracks |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, hidden, ghosts in (("all seen", 0.0, 0.0), ("1% hidden", 0.01, 0.0),
                                  ("1% hidden + 2 ghosts/frame", 0.01, 2.0)):
         df = table(pos, np.random.default_rng(0), hidden, ghosts)
         t_link, linked = best(lambda df=df: link_tracks(df, args.rate, cfg), args.repeat)
+        kernel, track_step._track = track_step._track, None
+        try:
+            t_np, _ = best(lambda df=df: link_tracks(df, args.rate, cfg), max(1, args.repeat // 2))
+        finally:
+            track_step._track = kernel
         t_fill, filled = best(lambda linked=linked: fill_gaps(linked, cfg), args.repeat)
         t_label, _ = best(lambda filled=filled: label_tracks(filled, sets), max(1, args.repeat // 2))
         n_tracks = int(linked["track"].max()) + 1
         print(f"| {name} | {len(df) / n_frames:.1f} | {n_frames / t_link:.0f} | "
-              f"{1e6 * t_link / n_frames:.0f} | {1e3 * t_fill:.1f} | {1e3 * t_label:.1f} | "
-              f"{n_tracks} |")
+              f"{1e6 * t_link / n_frames:.0f} | {n_frames / t_np:.0f} | {1e3 * t_fill:.1f} | "
+              f"{1e3 * t_label:.1f} | {n_tracks} |")
 
 
 if __name__ == "__main__":
