@@ -253,6 +253,7 @@ typedef struct {
 static int64_t group_pass(Work *w, Frame *F, int64_t m) {
     const Cfg *cfg = F->cfg;
     int64_t S = F->S, T = F->T, N = F->N;
+    if (S <= 0 || N <= 0) return m;
     int64_t *sel = w->sel, *ti = w->ti, *pi = w->pi;
     int64_t *ref = w->idx, *refpt = w->idx2, nref = 0;
     for (int64_t q = 0; q < m; q++)
@@ -334,6 +335,7 @@ static int64_t group_pass(Work *w, Frame *F, int64_t m) {
 static int64_t with_neighbours(Work *w, Frame *F, int64_t m) {
     const Cfg *cfg = F->cfg;
     int64_t S = F->S, T = F->T, N = F->N;
+    if (S <= 0 || N <= 0) return m;
     int64_t *sel = w->sel, *ti = w->ti, *pi = w->pi;
     int64_t *ref = w->idx, *refpt = w->idx2, nref = 0;
     for (int64_t q = 0; q < m; q++)
@@ -489,6 +491,7 @@ static int run(const Cfg *cfg, const int64_t *frames, const double *xyz, int64_t
         int64_t b = a;
         while (b < Np && frames[b] == frames[a]) b++;
         int64_t f = frames[a], N = b - a;
+        if (N <= 0 || N > Nm) break; /* never: b > a, and Nm is the largest frame */
         const double *p = xyz + 3 * a;
         /* the tracks that may still take a point */
         int64_t T = 0;
