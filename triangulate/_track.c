@@ -1,8 +1,8 @@
 /*
  * triangulate._track: the frame loop of triangulate.tracks.TrackLinker.link, compiled.
  *
- *   link(frames, xyz, pos, vel, acc, last, count, n_tracks, alive, n_alive, track, par, ipar)
- *       -> (n_tracks, n_alive)
+ *   link(frames, xyz, pos, vel, acc, last, count, n_tracks, alive, n_alive, track, par, ipar,
+ *        hpos, hvel, hf) -> (n_tracks, n_alive)
  *
  * Arguments (C-contiguous buffers, passed as numpy arrays):
  *   frames (N,) int64            frame of each point, sorted ascending
@@ -15,14 +15,17 @@
  *   track  (N,) int64            out: each point's raw track
  *   par    (10,) float64         gate_m, accel_max, accel_gain, accel_min, spacing_fraction,
  *                                max_gate_m, speed_max, neighbour_radius_m, group_ratio, dt
- *   ipar   (3,) int64            max_missed, confirm (max(min_length, 2)), neighbours
+ *   ipar   (4,) int64            max_missed, confirm (max(min_length, 2)), neighbours, H
+ *   hpos (C, H, 3), hvel (C, H, 3) float64; hf (C, H) int64: each track's position, velocity and
+ *                                frame after each of its last H frames, by frame mod H (-1: none)
  *
  * The algorithm is tracks.py's, step for step and formula for formula, so that every gate
  * comparison gives the same answer (tests/triangulate/test_track_compiled.py): the gates and
  * predictions (_gates), the assignment that never forces a match (_assign, with the shortest
  * augmenting path assignment of scipy.optimize.linear_sum_assignment, Crouse 2016, on the
  * same cost matrix), the group pass of the crowded tracks (_group_pass), the neighbours'
- * second chance (_with_neighbours), the lost tracks and the new ones.
+ * second chance (_with_neighbours), the lost tracks (_lost_gates: crowded ones moved by their sparser
+ * neighbours' drift since they were last seen) and the new ones.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -41,6 +44,7 @@ typedef struct {           /* one frame's work space, sized for T tracks and N p
     double *pred, *gate, *gate2, *kf, *dpp, *dpx, *cap2, *space2, *g2, *npred, *tmp;
     int64_t *sel, *lost, *ti, *pi, *ti2, *pi2, *idx, *idx2, *idx3, *free_;
     unsigned char *flag, *taken, *tk, *missed;
+    double *drift;
     /* assignment */
     double *cost, *u, *v, *spc, *sub;
     int64_t *path, *col4row, *row4col, *rem, *rows, *cols, *ptrack, *ppoint;
@@ -243,8 +247,8 @@ static int median_shift(const double *d2, int64_t nref, int64_t n_nb, double rad
 
 typedef struct {
     const Cfg *cfg;
-    double *pos, *vel, *acc;
-    int64_t *last, *count, *alive;
+    double *pos, *vel, *acc, *hpos, *hvel; /* hpos, hvel (C, H, 3): after each of the last H frames */
+    int64_t *last, *count, *alive, *hf, H;  /* hf (C, H): that frame, -1 none; slot frame mod H */
     const double *p;   /* the frame's points (N, 3) */
     int64_t N, T, S;   /* points, alive tracks, live tracks (sel) */
 } Frame;
@@ -421,6 +425,63 @@ static void update(Frame *F, int64_t id, const double *p, int64_t f) {
     }
     F->last[id] = f;
     F->count[id] += 1;
+    int64_t slot = ((f % F->H) + F->H) % F->H;
+    for (int c = 0; c < 3; c++) {
+        F->hpos[3 * (id * F->H + slot) + c] = p[c];
+        F->hvel[3 * (id * F->H + slot) + c] = v[c];
+    }
+    F->hf[id * F->H + slot] = f;
+}
+
+/* _lost_gates' drift step: crowded lost tracks moved by their sparser live neighbours' drift since
+ * they were last seen; gl (L,) and dx (L, nf) rewritten for the moved ones. */
+static void lost_drift(Work *w, Frame *F, int64_t m, int64_t f, const int64_t *fr, int64_t nf, double *gl,
+                       double *dx) {
+    const Cfg *cfg = F->cfg;
+    int64_t T = F->T, S = F->S, H = F->H, L = 0;
+    for (int64_t t = 0; t < T; t++)
+        if (w->kf[t] != 1.0) L++;
+    const double *space_l = w->space2 + S;
+    double *np_ = w->npred, *d2r = w->drift, *dr = w->drift + m, med[3];
+    unsigned char *moved = w->flag;
+    memcpy(np_, w->pred, sizeof(double) * 3 * (size_t)T);
+    int any = 0;
+    int64_t n_nb = cfg->neighbours > 1 ? cfg->neighbours : 1;
+    for (int64_t q = 0; q < L; q++) {
+        moved[q] = 0;
+        int64_t t = w->lost[q], id = F->alive[t];
+        if (!(gl[q] < w->gate2[t] && F->count[id] >= 2)) continue;
+        int64_t seen = F->last[id], slot = ((seen % H) + H) % H;
+        int ok_any = 0;
+        for (int64_t r = 0; r < m; r++) {
+            int64_t s = w->ti[r], j = F->alive[w->sel[s]];
+            int ok = F->hf[j * H + slot] == seen && w->space2[s] >= cfg->ratio2 * space_l[q];
+            d2r[r] = ok ? w->dpp[t * T + w->sel[s]] : INFINITY;
+            ok_any |= ok;
+            const double *hp = F->hpos + 3 * (j * H + slot), *hv = F->hvel + 3 * (j * H + slot);
+            for (int c = 0; c < 3; c++) dr[3 * r + c] = F->pos[3 * j + c] - (hp[c] + hv[c] * (double)(f - seen));
+        }
+        if (!ok_any) continue;
+        if (median_shift(d2r, m, n_nb, cfg->radius2, dr, med, w->idx3)) {
+            for (int c = 0; c < 3; c++) np_[3 * t + c] += med[c];
+            moved[q] = 1;
+            any = 1;
+        }
+    }
+    if (!any) return;
+    for (int64_t q = 0; q < L; q++) {
+        if (!moved[q]) continue;
+        int64_t t = w->lost[q];
+        double mn = INFINITY;
+        for (int64_t u = 0; u < T; u++)
+            if (u != t) {
+                double e = sqd(np_ + 3 * t, np_ + 3 * u);
+                if (e < mn) mn = e;
+            }
+        double lim = cfg->frac2 * mn;
+        gl[q] = w->gate2[t] < lim ? w->gate2[t] : lim;
+        for (int64_t c = 0; c < nf; c++) dx[q * nf + c] = sqd(np_ + 3 * t, F->p + 3 * fr[c]);
+    }
 }
 
 static void *xmalloc(size_t n, int *bad) {
@@ -431,7 +492,7 @@ static void *xmalloc(size_t n, int *bad) {
 
 static int run(const Cfg *cfg, const int64_t *frames, const double *xyz, int64_t Np, double *pos, double *vel,
                double *acc, int64_t *last, int64_t *count, int64_t *n_tracks, int64_t *alive, int64_t *n_alive,
-               int64_t *track) {
+               int64_t *track, double *hpos, double *hvel, int64_t *hf, int64_t H) {
     int64_t maxN = 0;
     for (int64_t a = 0; a < Np;) {
         int64_t b = a;
@@ -456,6 +517,7 @@ static int run(const Cfg *cfg, const int64_t *frames, const double *xyz, int64_t
     w.sub = xmalloc(sizeof(double) * Tm * Nm, &bad);
     w.tk = xmalloc(Nm, &bad);
     w.missed = xmalloc(Tm, &bad);
+    w.drift = xmalloc(sizeof(double) * 4 * Tm, &bad);
     w.sel = xmalloc(sizeof(int64_t) * Tm, &bad);
     w.lost = xmalloc(sizeof(int64_t) * Tm, &bad);
     w.ti = xmalloc(sizeof(int64_t) * Mx, &bad);
@@ -486,7 +548,7 @@ static int run(const Cfg *cfg, const int64_t *frames, const double *xyz, int64_t
     int64_t dpp_cap = 0;
     int rc = bad ? -1 : 0;
     int64_t na = *n_alive, nt = *n_tracks;
-    Frame F = {cfg, pos, vel, acc, last, count, alive, NULL, 0, 0, 0};
+    Frame F = {cfg, pos, vel, acc, hpos, hvel, last, count, alive, hf, H, NULL, 0, 0, 0};
     for (int64_t a = 0; a < Np && rc == 0;) {
         int64_t b = a;
         while (b < Np && frames[b] == frames[a]) b++;
@@ -599,7 +661,7 @@ static int run(const Cfg *cfg, const int64_t *frames, const double *xyz, int64_t
                 if (!in_gate) fr[nf++] = j;
             }
             if (nf) {
-                double *gl = w.g2, *dx = w.tmp, *cp = w.tmp + L * nf;
+                double *gl = w.g2, *dx = w.tmp, *cp = w.tmp + L * nf, *space_l = w.space2 + S;
                 for (int64_t q = 0; q < L; q++) {
                     int64_t t = w.lost[q];
                     double mn = INFINITY;
@@ -607,10 +669,12 @@ static int run(const Cfg *cfg, const int64_t *frames, const double *xyz, int64_t
                         double e = w.dpp[t * T + u];
                         if (e < mn) mn = e;
                     }
+                    space_l[q] = mn;
                     double lim = cfg->frac2 * mn;
                     gl[q] = w.gate2[t] < lim ? w.gate2[t] : lim;
                     for (int64_t c = 0; c < nf; c++) dx[q * nf + c] = w.dpx[t * N + fr[c]];
                 }
+                if (cfg->ratio2 > 0 && m > 0) lost_drift(&w, &F, m, f, fr, nf, gl, dx);
                 for (int64_t c = 0; c < nf; c++) cp[c] = w.cap2[fr[c]];
                 int64_t ml = assign(&w, dx, gl, cp, L, nf, w.ti2, w.pi2);
                 if (ml < 0) {
@@ -635,6 +699,12 @@ static int run(const Cfg *cfg, const int64_t *frames, const double *xyz, int64_t
             acc[id] = 0.0;
             last[id] = f;
             count[id] = 1;
+            int64_t slot = ((f % H) + H) % H;
+            for (int c = 0; c < 3; c++) {
+                hpos[3 * (id * H + slot) + c] = p[3 * j + c];
+                hvel[3 * (id * H + slot) + c] = 0.0;
+            }
+            hf[id * H + slot] = f;
             track[a + j] = id;
             alive[na++] = id;
         }
@@ -647,27 +717,29 @@ static int run(const Cfg *cfg, const int64_t *frames, const double *xyz, int64_t
     free(w.pi2); free(w.idx); free(w.idx2); free(w.idx3); free(w.free_); free(w.flag); free(w.taken);
     free(w.u); free(w.v); free(w.spc); free(w.path); free(w.col4row); free(w.row4col); free(w.rem);
     free(w.rows); free(w.cols); free(w.ptrack); free(w.ppoint); free(w.SR); free(w.SC); free(w.near);
-    free(w.dpp); free(w.cost); free(w.sub); free(w.tk); free(w.missed);
+    free(w.dpp); free(w.cost); free(w.sub); free(w.tk); free(w.missed); free(w.drift);
     return rc;
 }
 
 static PyObject *py_link(PyObject *self, PyObject *args) {
     (void)self;
-    Py_buffer bf, bx, bpos, bvel, bacc, blast, bcount, balive, btrack, bpar, bipar;
+    Py_buffer bf, bx, bpos, bvel, bacc, blast, bcount, balive, btrack, bpar, bipar, bhpos, bhvel, bhf;
     long long n_tracks, n_alive;
-    if (!PyArg_ParseTuple(args, "y*y*w*w*w*w*w*Lw*Lw*y*y*", &bf, &bx, &bpos, &bvel, &bacc, &blast, &bcount,
-                          &n_tracks, &balive, &n_alive, &btrack, &bpar, &bipar))
+    if (!PyArg_ParseTuple(args, "y*y*w*w*w*w*w*Lw*Lw*y*y*w*w*w*", &bf, &bx, &bpos, &bvel, &bacc, &blast, &bcount,
+                          &n_tracks, &balive, &n_alive, &btrack, &bpar, &bipar, &bhpos, &bhvel, &bhf))
         return NULL;
     PyObject *res = NULL;
     Py_ssize_t N = bf.len / 8, C = bacc.len / 8;
+    const double *par = (const double *)bpar.buf;
+    const int64_t *ipar = (const int64_t *)bipar.buf;
+    int64_t H = bipar.len == 32 ? ipar[3] : 0;
     if (bx.len != 24 * N || btrack.len != 8 * N || bpos.len != 24 * C || bvel.len != 24 * C || blast.len != 8 * C ||
         bcount.len != 8 * C || C < n_tracks + N || balive.len < 8 * (n_alive + N) || bpar.len != 80 ||
-        bipar.len != 24 || n_tracks < 0 || n_alive < 0) {
+        bipar.len != 32 || n_tracks < 0 || n_alive < 0 || H < 1 || bhpos.len != 24 * C * H ||
+        bhvel.len != 24 * C * H || bhf.len != 8 * C * H) {
         PyErr_SetString(PyExc_ValueError, "link: array sizes inconsistent with the points and the state");
         goto done;
     }
-    const double *par = (const double *)bpar.buf;
-    const int64_t *ipar = (const int64_t *)bipar.buf;
     Cfg cfg = {par[0], par[1], par[2], par[3], par[4], par[4] * par[4], par[5], par[6], par[7] * par[7],
                par[8] * par[8], par[9], ipar[0], ipar[1], ipar[2]};
     if (par[8] <= 0) cfg.ratio2 = 0;
@@ -676,7 +748,7 @@ static PyObject *py_link(PyObject *self, PyObject *args) {
     Py_BEGIN_ALLOW_THREADS
     rc = run(&cfg, (const int64_t *)bf.buf, (const double *)bx.buf, N, (double *)bpos.buf, (double *)bvel.buf,
              (double *)bacc.buf, (int64_t *)blast.buf, (int64_t *)bcount.buf, &nt, (int64_t *)balive.buf, &na,
-             (int64_t *)btrack.buf);
+             (int64_t *)btrack.buf, (double *)bhpos.buf, (double *)bhvel.buf, (int64_t *)bhf.buf, H);
     Py_END_ALLOW_THREADS
     if (rc < 0) {
         PyErr_NoMemory();
@@ -695,12 +767,15 @@ done:
     PyBuffer_Release(&btrack);
     PyBuffer_Release(&bpar);
     PyBuffer_Release(&bipar);
+    PyBuffer_Release(&bhpos);
+    PyBuffer_Release(&bhvel);
+    PyBuffer_Release(&bhf);
     return res;
 }
 
 static PyMethodDef methods[] = {
     {"link", py_link, METH_VARARGS,
-     "link(frames, xyz, pos, vel, acc, last, count, n_tracks, alive, n_alive, track, par, ipar) "
+     "link(frames, xyz, pos, vel, acc, last, count, n_tracks, alive, n_alive, track, par, ipar, hpos, hvel, hf) "
      "-> (n_tracks, n_alive)"},
     {NULL, NULL, 0, NULL},
 };

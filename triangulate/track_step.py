@@ -33,11 +33,17 @@ class _Tracks:
     """Growing state of all tracks.
 
     Last position (m), velocity (m/frame), acceleration magnitude (m/frame^2,
-    the largest recent one, decaying), last frame seen, number of points.
+    the largest recent one, decaying), last frame seen, number of points; and
+    the position, velocity and frame after each of the last ``history``
+    frames, by frame modulo ``history`` (frame -1: none).
     """
 
-    def __init__(self, capacity: int = 64) -> None:
+    def __init__(self, capacity: int = 64, history: int = 12) -> None:
         self.n = 0
+        self.h = history
+        self.hpos = np.zeros((capacity, history, 3))
+        self.hvel = np.zeros((capacity, history, 3))
+        self.hf = np.full((capacity, history), -1, dtype=np.int64)
         self.pos = np.zeros((capacity, 3))
         self.vel = np.zeros((capacity, 3))
         self.acc = np.zeros(capacity)
@@ -48,9 +54,9 @@ class _Tracks:
         """Room for ``need`` tracks (grown by doubling: amortised O(1) a track)."""
         if need > len(self.last):
             cap = max(need, 2 * len(self.last))
-            for name in ("pos", "vel", "acc", "last", "count"):
+            for name in ("pos", "vel", "acc", "last", "count", "hpos", "hvel", "hf"):
                 old = getattr(self, name)
-                new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
+                new = np.full((cap, *old.shape[1:]), -1 if name == "hf" else 0, dtype=old.dtype)
                 new[:self.n] = old[:self.n]
                 setattr(self, name, new)
 
@@ -62,6 +68,9 @@ class _Tracks:
         self.acc[first:need] = 0.0
         self.last[first:need] = frame
         self.count[first:need] = 1
+        self.hpos[first:need, frame % self.h] = p
+        self.hvel[first:need, frame % self.h] = 0.0
+        self.hf[first:need, frame % self.h] = frame
         self.n = need
         return np.arange(first, need)
 
@@ -77,6 +86,9 @@ class _Tracks:
         self.pos[ids] = p
         self.last[ids] = frame
         self.count[ids] += 1
+        self.hpos[ids, frame % self.h] = p
+        self.hvel[ids, frame % self.h] = vel
+        self.hf[ids, frame % self.h] = frame
 
 
 def _assign(d2: np.ndarray, gate2: np.ndarray, cap2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -276,6 +288,54 @@ def _group_pass(state: _Tracks, alive: np.ndarray, sel: np.ndarray, ti: np.ndarr
     return np.r_[ti, g[t2]], np.r_[pi, free[p2]]
 
 
+def _lost_gates(state: _Tracks, alive: np.ndarray, lost: np.ndarray, sel: np.ndarray, matched: np.ndarray,
+                f: int, pred: np.ndarray, gate2: np.ndarray, space2: np.ndarray, d2: np.ndarray, t_n: int,
+                p: np.ndarray, free: np.ndarray, cfg: TrackerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The lost tracks' squared distances (L, F) m^2 to the free points and their squared gates (L,) m^2.
+
+    Gates capped at ``spacing_fraction`` of the distance to the nearest other
+    prediction. A crowded lost track (its gate narrowed by the cap; with a
+    velocity) is first moved by the median drift of its ``cfg.neighbours``
+    nearest live tracks matched this frame (``matched``, indices into
+    ``sel``; within ``cfg.neighbour_radius_m``, spacing ``space2`` at least
+    ``group_ratio`` times its own) that were also seen in the frame it was
+    last seen: each one's point now against its constant-velocity
+    extrapolation from that frame (the markers of one segment drift from
+    their extrapolations alike while one of them is hidden).
+    """
+    frac2 = cfg.spacing_fraction ** 2
+    space_l = d2[lost, :t_n].min(axis=1)
+    g2 = np.minimum(gate2[lost], frac2 * space_l)
+    d2l = d2[np.ix_(lost, t_n + free)]
+    if cfg.group_ratio <= 0 or len(matched) == 0:
+        return d2l, g2
+    ids_l, ids_r = alive[lost], alive[sel[matched]]
+    new_pred = pred[lost].copy()
+    moved = np.zeros(len(lost), dtype=bool)
+    for c in np.flatnonzero((g2 < gate2[lost]) & (state.count[ids_l] >= 2)):
+        seen = int(state.last[ids_l[c]])
+        slot = seen % state.h
+        ok = (state.hf[ids_r, slot] == seen) & (space2[matched] >= cfg.group_ratio ** 2 * space_l[c])
+        if not ok.any():
+            continue
+        dd = np.where(ok, d2[lost[c], sel[matched]], np.inf)
+        drift = state.pos[ids_r] - (state.hpos[ids_r, slot] + state.hvel[ids_r, slot] * float(f - seen))
+        has, med = _median_shift(dd[None], drift[None], max(cfg.neighbours, 1), cfg.neighbour_radius_m ** 2)
+        if has[0]:
+            new_pred[c] += med[0]
+            moved[c] = True
+    if not moved.any():
+        return d2l, g2
+    every = pred.copy()
+    every[lost] = new_pred
+    m = np.flatnonzero(moved)
+    dd = cdist(new_pred[m], every, "sqeuclidean")
+    dd[np.arange(len(m)), lost[m]] = np.inf
+    g2[m] = np.minimum(gate2[lost[m]], frac2 * dd.min(axis=1))
+    d2l[m] = cdist(new_pred[m], p[free], "sqeuclidean")
+    return d2l, g2
+
+
 def link_frames(state: _Tracks, alive: np.ndarray, frames: np.ndarray, xyz: np.ndarray, track: np.ndarray,
                 dt: float, cfg: TrackerConfig) -> np.ndarray:
     """Link a block of frames: each point's raw track written into ``track``; the tracks still alive.
@@ -312,11 +372,12 @@ def _link_compiled(state, alive, frames, xyz, track, dt, cfg):
     alive_out[:len(alive)] = alive
     par = np.array([cfg.gate_m, cfg.accel_max_mps2, cfg.accel_gain, cfg.accel_min_mps2, cfg.spacing_fraction,
                     cfg.max_gate_m, cfg.speed_max_mps, cfg.neighbour_radius_m, cfg.group_ratio, dt])
-    ipar = np.array([cfg.max_missed, max(cfg.min_length, 2), cfg.neighbours], dtype=np.int64)
+    ipar = np.array([cfg.max_missed, max(cfg.min_length, 2), cfg.neighbours, state.h], dtype=np.int64)
     frames = np.ascontiguousarray(frames, dtype=np.int64)
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
     state.n, n_alive = _track.link(frames, xyz, state.pos, state.vel, state.acc, state.last, state.count,
-                                   state.n, alive_out, len(alive), track, par, ipar)
+                                   state.n, alive_out, len(alive), track, par, ipar, state.hpos, state.hvel,
+                                   state.hf)
     return alive_out[:n_alive].copy()
 
 
@@ -346,6 +407,8 @@ def _link_numpy(state, alive, frames, xyz, track, dt, cfg):
         # track never takes a point a live one can have, nor narrows a live one's gate.
         sel = np.flatnonzero(live) if len(lost) else np.arange(t_n)
         missed = np.zeros(len(sel), dtype=bool)
+        matched_sel = np.zeros(0, dtype=np.int64)
+        space2_sel = np.zeros(len(sel))
         if len(sel):
             dd = d2[np.ix_(sel, sel)] if len(lost) else d2[:t_n, :t_n]
             space2 = dd.min(axis=1)
@@ -362,6 +425,7 @@ def _link_numpy(state, alive, frames, xyz, track, dt, cfg):
                 missed[:] = True
                 missed[ti] = False
             ids = alive[sel[ti]]
+            matched_sel, space2_sel = ti, space2
             state.update(ids, p[pi], f)
             track[a + pi] = ids
             taken[pi] = True
@@ -372,8 +436,9 @@ def _link_numpy(state, alive, frames, xyz, track, dt, cfg):
                 usable &= ~(d2[m, t_n:] <= gate2[m, None]).any(axis=0)
             free = np.flatnonzero(usable)
             if len(free):
-                g2 = np.minimum(gate2[lost], frac2 * d2[lost, :t_n].min(axis=1))
-                ti, pi = _assign(d2[np.ix_(lost, t_n + free)], g2, cap2[free])
+                d2l, g2 = _lost_gates(state, alive, lost, sel, matched_sel, f, pred, gate2, space2_sel, d2,
+                                      t_n, p, free, cfg)
+                ti, pi = _assign(d2l, g2, cap2[free])
                 ids = alive[lost[ti]]
                 state.update(ids, p[free[pi]], f)
                 track[a + free[pi]] = ids

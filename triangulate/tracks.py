@@ -38,7 +38,10 @@ Linking, per frame (see :class:`TrackerConfig` for the settings):
    half the distance to the points taken and to the other such tracks;
 5. then the lost tracks (confirmed tracks, ``min_length`` points or more,
    unseen for up to ``max_missed`` frames; younger tracks may skip one frame
-   only), their gates capped by the live tracks too; a point inside the gate
+   only), their gates capped by the live tracks too; a crowded lost track is
+   first moved by the median drift, since the frame it was last seen, of its
+   sparser live neighbours (their points now against their constant-velocity
+   extrapolations from that frame); a point inside the gate
    of a live track that was left out is not theirs: lost tracks never outrank
    live ones;
 6. every point still free starts a new track.
@@ -228,7 +231,7 @@ class TrackLinker:
     def __init__(self, rate_hz: float, config: TrackerConfig = TrackerConfig()) -> None:
         self.dt = 1.0 / _rate(rate_hz)
         self.config = config
-        self.state = _Tracks()
+        self.state = _Tracks(history=min(config.max_missed + 2, 32))
         self.alive = np.zeros(0, dtype=np.int64)  # tracks that may still take a point
         self.last_frame: int | None = None
         self._views = np.zeros(0, dtype=np.int64)  # most views of a point of each raw track

@@ -130,3 +130,22 @@ def test_without_the_group_pass_a_fast_hand_cluster_switches():
     P = walk_with_hands(30.0)
     tracked = link_tracks(table(P, np.random.default_rng(7)), 30.0, TrackerConfig(group_ratio=0.0))
     assert switches(tracked) > 0
+
+
+def nearest_switches(tracked, P):
+    """Consecutive measured points of a track whose nearest true markers differ (the benchmarks' count)."""
+    rows = tracked[tracked["track"] >= 0].sort_values(["track", "frame"], kind="stable")
+    X, f = rows[["x", "y", "z"]].to_numpy(), rows["frame"].to_numpy()
+    near = np.argmin(np.linalg.norm(P[f] - X[:, None], axis=2), axis=1)  # the walk has no gap
+    t = rows["track"].to_numpy()
+    return int(np.sum((t[1:] == t[:-1]) & (near[1:] != near[:-1])))
+
+
+@pytest.mark.parametrize("rate, noise_px", [(30.0, 0.05), (30.0, 0.2), (100.0, 0.05), (100.0, 0.2)])
+def test_reconstructed_hand_clusters_switch_at_most_once_in_10000(rate, noise_px):
+    """Walk + hand clusters in the uneven studio, 3 stray blobs a camera, reconstructed, then tracked."""
+    P = walk_with_hands(rate)
+    rig = uneven_studio()
+    take = project_detections(rig, P, ProjectionNoise(noise_px=noise_px, spurious_per_camera=3.0, seed=0))
+    tracked = link_tracks(reconstruct(rig, take.detections).points, rate)
+    assert nearest_switches(tracked, P) <= P.shape[0] * P.shape[1] / 10_000
