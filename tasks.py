@@ -59,7 +59,8 @@ def main(argv: list[str]) -> int:
         if task == "demo":
             run(BIN / "mocap", "demo", *rest)
         elif task == "test":
-            run(BIN / "python", "-m", "pytest", "-q", *rest)
+            # one test process per core (pytest-xdist), a test file kept on one worker (its fixtures)
+            run(BIN / "python", "-m", "pytest", "-q", "-n", "auto", "--dist", "loadfile", *rest)
         elif task == "bench":
             for script in sorted((ROOT / "benchmarks").glob("bench_*.py")):
                 run(BIN / "python", script, *rest)
