@@ -53,6 +53,22 @@
  *      pairs of blobs that have no other such partner, one observation pair per blob pair
  *      (the first), ordered by the lower blob.
  *
+ *   match_frames(cam, nrm, blob, ..., max_rounds, bounds) -> (rows, frames)
+ *
+ *       match() of every frame of a table in one call: bounds (F + 1,) int64 ascending from 0 to
+ *       M, frame f holding the observations bounds[f] .. bounds[f+1] (cam sorted within each, blob
+ *       >= 0 the blob within its frame). rows: the rows of every frame in turn, observation indices
+ *       of the whole table (-1 none); frames: (n_points,) int64, the f of each row. A frame of
+ *       fewer than 2 observations has none (as match_frame).
+ *
+ *   ambiguous(key, cam, row, nrm, R, centers, focal, p, q, n_cams, tol_px, out) -> None
+ *
+ *       triangulate.ghosts.ambiguous_pairs, formula for formula: key (M,) int64 frame * n_cams +
+ *       camera, sorted; cam, row (M,) int64; nrm (M, 2); p, q (k,) int64 observations of each
+ *       two-view point; out (k,) uint8 written: 1 where another observation (not of the same
+ *       row) of q's frame and camera lies within tol_px of p's epipolar plane (px of its camera),
+ *       or one of p's within tol_px of q's.
+ *
  * Memory: O(M + n_blobs + pairs + neighbours) from PyMem_Raw* (callable without the GIL,
  * which is released for the whole search); no fixed limit but M < 2^31. Bad arrays (sizes,
  * cam unsorted or out of range, negative blobs) raise ValueError; no memory, MemoryError.
@@ -631,6 +647,7 @@ static int run(Ctx *x) {
     int rc = -1;
     Vec pairs = {NULL, 0, 0, sizeof(Pair)};
     Py_ssize_t *pick = NULL;
+    x->adj = NULL; /* (freed at the end: a Ctx may run several frames) */
     x->starts = PyMem_RawMalloc((size_t)(nc + 1) * sizeof(Py_ssize_t));
     x->f2 = PyMem_RawMalloc((size_t)nc * sizeof(double));
     x->bestd2 = PyMem_RawMalloc((size_t)nc * sizeof(double));
@@ -786,10 +803,244 @@ done:
     return res;
 }
 
+
+/* match_frames: match() of every frame of a table in one call (see the header). */
+static PyObject *py_match_frames(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer b_cam, b_nrm, b_blob, b_R, b_t, b_C, b_f, b_basis, b_seed, b_bounds;
+    int nc;
+    double tol, near_px, pair_tol, min_sin2;
+    long min_support, min_views, max_rounds;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*iddddllly*", &b_cam, &b_nrm, &b_blob, &b_R, &b_t, &b_C,
+                          &b_f, &b_basis, &b_seed, &nc, &tol, &near_px, &pair_tol, &min_sin2,
+                          &min_support, &min_views, &max_rounds, &b_bounds))
+        return NULL;
+    PyObject *res = NULL, *rows_out = NULL, *frames_out = NULL;
+    Ctx x;
+    memset(&x, 0, sizeof(x));
+    Vec fr = {NULL, 0, 0, sizeof(int32_t)}; /* the frame (bound index) of each row found */
+    Py_ssize_t M = b_cam.len / 8, F = b_bounds.len / 8 - 1;
+    const int64_t *bounds = b_bounds.buf;
+    if (nc < 1 || b_cam.len != 8 * M || b_nrm.len != 16 * M || b_blob.len != 8 * M ||
+        b_R.len != 72 * (Py_ssize_t)nc || b_t.len != 24 * (Py_ssize_t)nc || b_C.len != 24 * (Py_ssize_t)nc ||
+        b_f.len != 8 * (Py_ssize_t)nc || b_basis.len != 4 * 12 * 8 * (Py_ssize_t)nc ||
+        b_seed.len != (Py_ssize_t)nc * nc || b_bounds.len % 8 || F < 0) {
+        PyErr_SetString(PyExc_ValueError, "match_frames: array sizes inconsistent with M observations and n_cams");
+        goto done;
+    }
+    if (M >= INT32_MAX || F >= INT32_MAX) {
+        PyErr_SetString(PyExc_ValueError, "match_frames: too many observations (2^31 or more)");
+        goto done;
+    }
+    if (bounds[0] != 0 || bounds[F] != M) {
+        PyErr_SetString(PyExc_ValueError, "match_frames: bounds must run from 0 to M");
+        goto done;
+    }
+    const int64_t *cam = b_cam.buf, *blob = b_blob.buf;
+    for (Py_ssize_t f = 0; f < F; f++) {
+        if (bounds[f + 1] < bounds[f]) {
+            PyErr_SetString(PyExc_ValueError, "match_frames: bounds must be ascending");
+            goto done;
+        }
+        for (Py_ssize_t i = bounds[f]; i < bounds[f + 1]; i++) {
+            if (cam[i] < 0 || cam[i] >= nc || (i > bounds[f] && cam[i] < cam[i - 1])) {
+                PyErr_SetString(PyExc_ValueError, "match_frames: cam must be sorted ascending within a frame, "
+                                                  "in 0 .. n_cams - 1");
+                goto done;
+            }
+            if (blob[i] < 0 || blob[i] >= PY_SSIZE_T_MAX / 16) {
+                PyErr_SetString(PyExc_ValueError, "match_frames: blob indices must be >= 0");
+                goto done;
+            }
+        }
+    }
+    x.nc = nc;
+    x.R = (const double *)b_R.buf;
+    x.t = (const double *)b_t.buf;
+    x.C = (const double *)b_C.buf;
+    x.focal = (const double *)b_f.buf;
+    x.basis = (const double *)b_basis.buf;
+    x.seed_pairs = (const unsigned char *)b_seed.buf;
+    x.tol = tol;
+    x.tol2 = tol * tol;
+    x.near_px = near_px;
+    x.pair_tol = pair_tol;
+    x.min_sin2 = min_sin2;
+    x.min_support = min_support;
+    x.min_views = min_views;
+    x.max_rounds = max_rounds;
+    x.found.size = (Py_ssize_t)nc * (Py_ssize_t)sizeof(int32_t);
+    int rc = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t f = 0; f < F && rc >= 0; f++) {
+        Py_ssize_t lo = bounds[f], hi = bounds[f + 1];
+        if (hi - lo < 2) continue; /* match_frame: nothing to match */
+        int64_t max_blob = 0;
+        for (Py_ssize_t i = lo; i < hi; i++)
+            if (blob[i] > max_blob) max_blob = blob[i];
+        x.M = hi - lo;
+        x.nb = (Py_ssize_t)(max_blob + 1);
+        x.cam = cam + lo;
+        x.blob = blob + lo;
+        x.nrm = (const double *)b_nrm.buf + 2 * lo;
+        Py_ssize_t before = x.found.n;
+        rc = run(&x);
+        if (rc < 0) break;
+        int32_t *rows = (int32_t *)x.found.v;
+        for (Py_ssize_t k = before * nc; k < x.found.n * nc; k++)
+            if (rows[k] >= 0) rows[k] += (int32_t)lo;
+        for (Py_ssize_t k = before; k < x.found.n; k++) {
+            int32_t *v = (int32_t *)vec_push(&fr);
+            if (!v) {
+                rc = -1;
+                break;
+            }
+            *v = (int32_t)f;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    if (rc == -2) {
+        PyErr_SetString(PyExc_ValueError, "match_frames: 2^31 or more epipolar pairs in a frame");
+        goto done;
+    }
+    if (rc < 0) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    rows_out = PyByteArray_FromStringAndSize(NULL, x.found.n * nc * 8);
+    frames_out = PyByteArray_FromStringAndSize(NULL, x.found.n * 8);
+    if (!rows_out || !frames_out) goto done;
+    int64_t *out = (int64_t *)PyByteArray_AS_STRING(rows_out), *fo = (int64_t *)PyByteArray_AS_STRING(frames_out);
+    const int32_t *rows = (const int32_t *)x.found.v, *fv = (const int32_t *)fr.v;
+    for (Py_ssize_t k = 0; k < x.found.n * nc; k++) out[k] = rows[k];
+    for (Py_ssize_t k = 0; k < x.found.n; k++) fo[k] = fv[k];
+    res = PyTuple_Pack(2, rows_out, frames_out);
+done:
+    Py_XDECREF(rows_out);
+    Py_XDECREF(frames_out);
+    PyMem_RawFree(x.found.v);
+    PyMem_RawFree(fr.v);
+    PyBuffer_Release(&b_cam);
+    PyBuffer_Release(&b_nrm);
+    PyBuffer_Release(&b_blob);
+    PyBuffer_Release(&b_R);
+    PyBuffer_Release(&b_t);
+    PyBuffer_Release(&b_C);
+    PyBuffer_Release(&b_f);
+    PyBuffer_Release(&b_basis);
+    PyBuffer_Release(&b_seed);
+    PyBuffer_Release(&b_bounds);
+    return res;
+}
+
+/* ------------------------------------------------------------------ two-view ambiguity */
+
+/* First index of key >= v in the sorted key[0..n). */
+static Py_ssize_t lower_bound(const int64_t *key, Py_ssize_t n, int64_t v) {
+    Py_ssize_t lo = 0, hi = n;
+    while (lo < hi) {
+        Py_ssize_t mid = lo + (hi - lo) / 2;
+        if (key[mid] < v) lo = mid + 1;
+        else hi = mid;
+    }
+    return lo;
+}
+
+/* triangulate.ghosts.ambiguous_pairs in plain loops (see py_ambiguous). */
+static PyObject *py_ambiguous(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer b_key, b_cam, b_row, b_nrm, b_R, b_C, b_f, b_p, b_q, b_out;
+    int nc;
+    double tol;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*idw*", &b_key, &b_cam, &b_row, &b_nrm, &b_R, &b_C, &b_f,
+                          &b_p, &b_q, &nc, &tol, &b_out))
+        return NULL;
+    PyObject *res = NULL;
+    Py_ssize_t M = b_key.len / 8, k = b_p.len / 8;
+    double *d = NULL;
+    if (nc < 1 || b_key.len != 8 * M || b_cam.len != 8 * M || b_row.len != 8 * M || b_nrm.len != 16 * M ||
+        b_R.len != 72 * (Py_ssize_t)nc || b_C.len != 24 * (Py_ssize_t)nc || b_f.len != 8 * (Py_ssize_t)nc ||
+        b_p.len != 8 * k || b_q.len != 8 * k || b_out.len != k) {
+        PyErr_SetString(PyExc_ValueError, "ambiguous: array sizes inconsistent");
+        goto done;
+    }
+    const int64_t *key = b_key.buf, *cam = b_cam.buf, *row = b_row.buf, *P = b_p.buf, *Q = b_q.buf;
+    const double *nrm = b_nrm.buf, *R = b_R.buf, *C = b_C.buf, *f = b_f.buf;
+    for (Py_ssize_t i = 0; i < M; i++)
+        if (cam[i] < 0 || cam[i] >= nc || (i && key[i] < key[i - 1])) {
+            PyErr_SetString(PyExc_ValueError, "ambiguous: cam out of range or key unsorted");
+            goto done;
+        }
+    for (Py_ssize_t i = 0; i < k; i++)
+        if (P[i] < 0 || P[i] >= M || Q[i] < 0 || Q[i] >= M) {
+            PyErr_SetString(PyExc_ValueError, "ambiguous: p, q out of range");
+            goto done;
+        }
+    d = PyMem_RawMalloc((size_t)(3 * M + 1) * sizeof(double));
+    if (!d) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    unsigned char *out = b_out.buf;
+    Py_BEGIN_ALLOW_THREADS
+    /* unit rays R^T (x, y, 1) / |R^T (x, y, 1)| (ghosts._unit_rays) */
+    for (Py_ssize_t i = 0; i < M; i++) {
+        const double *Rc = R + 9 * cam[i];
+        double x = nrm[2 * i], y = nrm[2 * i + 1], v[3];
+        for (int a = 0; a < 3; a++) v[a] = Rc[a] * x + Rc[3 + a] * y + Rc[6 + a];
+        double len = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+        for (int a = 0; a < 3; a++) d[3 * i + a] = v[a] / len;
+    }
+    for (Py_ssize_t h = 0; h < k; h++) {
+        int hit = 0;
+        for (int dir = 0; dir < 2 && !hit; dir++) {
+            int64_t a = dir ? Q[h] : P[h], b = dir ? P[h] : Q[h]; /* the ray of a, b's camera */
+            const double *ca = C + 3 * cam[a], *cb = C + 3 * cam[b], *da = d + 3 * a;
+            double u0 = cb[0] - ca[0], u1 = cb[1] - ca[1], u2 = cb[2] - ca[2];
+            double n0 = u1 * da[2] - u2 * da[1], n1 = u2 * da[0] - u0 * da[2], n2 = u0 * da[1] - u1 * da[0];
+            double len = sqrt(n0 * n0 + n1 * n1 + n2 * n2);
+            n0 /= len;
+            n1 /= len;
+            n2 /= len;
+            Py_ssize_t lo = lower_bound(key, M, key[b]), hi = lower_bound(key, M, key[b] + 1);
+            for (Py_ssize_t r = lo; r < hi && !hit; r++) {
+                const double *dr = d + 3 * r;
+                double e = fabs(n0 * dr[0] + n1 * dr[1] + n2 * dr[2]) * f[cam[r]];
+                if (e <= tol && row[r] != row[b]) hit = 1;
+            }
+        }
+        out[h] = (unsigned char)hit;
+    }
+    Py_END_ALLOW_THREADS
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    PyMem_RawFree(d);
+    PyBuffer_Release(&b_key);
+    PyBuffer_Release(&b_cam);
+    PyBuffer_Release(&b_row);
+    PyBuffer_Release(&b_nrm);
+    PyBuffer_Release(&b_R);
+    PyBuffer_Release(&b_C);
+    PyBuffer_Release(&b_f);
+    PyBuffer_Release(&b_p);
+    PyBuffer_Release(&b_q);
+    PyBuffer_Release(&b_out);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"match", py_match, METH_VARARGS,
      "match(cam, nrm, blob, R, t, centers, focal, dlt_basis, seed_pairs, n_cams, tol_px, near_px, "
      "pair_tol_px, min_sin2, min_support, min_views, max_rounds) -> bytearray of int64 (n_points, n_cams)"},
+    {"match_frames", py_match_frames, METH_VARARGS,
+     "match_frames(cam, nrm, blob, R, t, centers, focal, dlt_basis, seed_pairs, n_cams, tol_px, near_px, "
+     "pair_tol_px, min_sin2, min_support, min_views, max_rounds, bounds) -> (rows, frames): match() of "
+     "each frame bounds[f]:bounds[f+1], rows (int64 (n_points, n_cams), observation indices of the whole "
+     "table) and the frame f of each (int64), as bytearrays"},
+    {"ambiguous", py_ambiguous, METH_VARARGS,
+     "ambiguous(key, cam, row, nrm, R, centers, focal, p, q, n_cams, tol_px, out) -> None: "
+     "triangulate.ghosts.ambiguous_pairs (writes out, (k,) uint8)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -13,6 +13,10 @@
  *       the steps is above 1e-12 (finite input): the caller recomputes those by
  *       calib.undistort_normalized. Returns the number of such observations.
  *
+ *   hypotheses(cams, p1, p2, n1, n2, max_enumerate, use_alt_out) -> int
+ *       triangulate.hypotheses.choose_hypotheses point by point (see py_hypotheses):
+ *       which views of each point take their alternative centre.
+ *
  *   undistort_rows(cams, cam, xy, nrm_out, slow_out) -> int
  *       The same for observations of mixed cameras (triangulate.views.undistort_rows):
  *       cam (M,) int64 camera indices, xy (M, 2) px, nrm_out (M, 2), slow_out (M,) uint8.
@@ -63,6 +67,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <string.h>
 
 #define NPAR 21
 #define MIN_DET 1e-12
@@ -668,6 +673,146 @@ done:
     return ret;
 }
 
+
+/* ------------------------------------------------------------------ occlusion hypotheses */
+
+/* Linear solution of one point from its views' normalised coordinates xy[2 c] (NaN x: unseen),
+ * as triangulate.linear.linear_points (NaN and 0 if fewer than 2 views or ill conditioned). */
+static int linear_xy(const double *cams, int nc, const double *xy, double *X) {
+    Sym3 A = {0, 0, 0, 0, 0, 0};
+    double b[3] = {0, 0, 0}, cof[9], det;
+    int cnt = 0;
+    for (int c = 0; c < nc; c++) {
+        double x = xy[2 * c], y = xy[2 * c + 1];
+        if (!isfinite(x)) continue;
+        cnt++;
+        const double *R = cams + c * NPAR, *t = R + T0;
+        double u0 = x * R[6] - R[0], u1 = x * R[7] - R[1], u2 = x * R[8] - R[2], hu = t[0] - x * t[2];
+        double v0 = y * R[6] - R[3], v1 = y * R[7] - R[4], v2 = y * R[8] - R[5], hv = t[1] - y * t[2];
+        A.xx += u0 * u0 + v0 * v0;
+        A.xy += u0 * u1 + v0 * v1;
+        A.xz += u0 * u2 + v0 * v2;
+        A.yy += u1 * u1 + v1 * v1;
+        A.yz += u1 * u2 + v1 * v2;
+        A.zz += u2 * u2 + v2 * v2;
+        b[0] += u0 * hu + v0 * hv;
+        b[1] += u1 * hu + v1 * hv;
+        b[2] += u2 * hu + v2 * hv;
+    }
+    int ok = solve3(&A, b, X, cof, &det) && cnt >= 2;
+    if (!ok) X[0] = X[1] = X[2] = NAN;
+    return ok;
+}
+
+/* hypotheses(cams, p1, p2, n1, n2, max_enumerate, use_alt_out) -> number of ambiguous points
+ *
+ * triangulate.hypotheses.choose_hypotheses, point by point: p1, p2 (n_cams, N, 2) px, the
+ * primary and alternative centres (NaN: unseen / no alternative); n1, n2 the same undistorted
+ * to normalised coordinates. A view is ambiguous where both p1 and p2 are finite. A point of
+ * k ambiguous views, 0 < k <= max_enumerate, takes the combination (bit j of the combination:
+ * the alternative in its j-th ambiguous view, cameras in order) whose linear solution has the
+ * smallest reprojection RMS in distorted px over its seen views (infinite where not solved or
+ * behind a camera; ties to the lowest combination, 0 = all primary); with more, each
+ * ambiguous view takes its alternative where it lies nearer the projection of the point solved
+ * from the unambiguous views. use_alt_out (n_cams, N) uint8, written. */
+static PyObject *py_hypotheses(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer bc, b1, b2, bn1, bn2, bo;
+    int max_enum;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*iw*", &bc, &b1, &b2, &bn1, &bn2, &max_enum, &bo)) return NULL;
+    PyObject *ret = NULL;
+    int nc = cam_count(&bc);
+    if (nc < 0) goto done;
+    if (nc > 62 || max_enum < 0 || max_enum > 20) {
+        PyErr_SetString(PyExc_ValueError, "_solve.hypotheses: at most 62 cameras, max_enumerate in 0..20");
+        goto done;
+    }
+    Py_ssize_t n = bo.len / nc;
+    if (bo.len % nc || check_len(&b1, nc * n * 2, 8, "p1") || check_len(&b2, nc * n * 2, 8, "p2") ||
+        check_len(&bn1, nc * n * 2, 8, "n1") || check_len(&bn2, nc * n * 2, 8, "n2")) {
+        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "_solve: use_alt_out must be (n_cams, N) uint8");
+        goto done;
+    }
+    const double *cams = bc.buf, *p1 = b1.buf, *p2 = b2.buf, *q1 = bn1.buf, *q2 = bn2.buf;
+    unsigned char *out = bo.buf;
+    Py_ssize_t n_amb = 0;
+    Py_BEGIN_ALLOW_THREADS
+    double xy[2 * 64], X[3], u[2];
+    int amb[64];
+    memset(out, 0, (size_t)(nc * n));
+    for (Py_ssize_t i = 0; i < n; i++) {
+        int k = 0;
+        for (int c = 0; c < nc; c++) {
+            Py_ssize_t j = c * n + i;
+            if (isfinite(p2[2 * j]) && isfinite(p1[2 * j])) amb[k++] = c;
+        }
+        if (!k) continue;
+        n_amb++;
+        if (k <= max_enum) {
+            double best_rms = INFINITY;
+            long best = 0;
+            for (long combo = 0; combo < (1L << k); combo++) {
+                int r = 0;
+                for (int c = 0; c < nc; c++) {
+                    Py_ssize_t j = c * n + i;
+                    int alt = r < k && amb[r] == c ? (int)((combo >> r++) & 1) : 0;
+                    const double *q = alt ? q2 : q1;
+                    xy[2 * c] = q[2 * j];
+                    xy[2 * c + 1] = q[2 * j + 1];
+                }
+                if (!linear_xy(cams, nc, xy, X)) continue; /* rms infinite */
+                double sum = 0.0;
+                int seen = 0;
+                r = 0;
+                for (int c = 0; c < nc; c++) {
+                    Py_ssize_t j = c * n + i;
+                    int alt = r < k && amb[r] == c ? (int)((combo >> r++) & 1) : 0;
+                    const double *p = alt ? p2 : p1;
+                    if (!isfinite(p[2 * j])) continue;
+                    project(cams + c * NPAR, X, u);
+                    double ex = p[2 * j] - u[0], ey = p[2 * j + 1] - u[1];
+                    sum += ex * ex + ey * ey;
+                    seen++;
+                }
+                double rms = sqrt(sum / seen);
+                if (rms < best_rms) { /* NaN (behind a camera) never wins */
+                    best_rms = rms;
+                    best = combo;
+                }
+            }
+            for (int r = 0; r < k; r++) out[amb[r] * n + i] = (unsigned char)((best >> r) & 1);
+        } else {
+            int r = 0;
+            for (int c = 0; c < nc; c++) {
+                Py_ssize_t j = c * n + i;
+                int a = r < k && amb[r] == c;
+                r += a;
+                xy[2 * c] = a ? NAN : q1[2 * j];
+                xy[2 * c + 1] = a ? NAN : q1[2 * j + 1];
+            }
+            linear_xy(cams, nc, xy, X);
+            for (int r2 = 0; r2 < k; r2++) {
+                int c = amb[r2];
+                Py_ssize_t j = c * n + i;
+                project(cams + c * NPAR, X, u);
+                double d0 = hypot(p1[2 * j] - u[0], p1[2 * j + 1] - u[1]);
+                double d1 = hypot(p2[2 * j] - u[0], p2[2 * j + 1] - u[1]);
+                out[j] = d1 < d0;
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    ret = PyLong_FromSsize_t(n_amb);
+done:
+    PyBuffer_Release(&bc);
+    PyBuffer_Release(&b1);
+    PyBuffer_Release(&b2);
+    PyBuffer_Release(&bn1);
+    PyBuffer_Release(&bn2);
+    PyBuffer_Release(&bo);
+    return ret;
+}
+
 static PyMethodDef methods[] = {
     {"solve", py_solve, METH_VARARGS,
      "solve(cams, p, nrm, sigma, refine, iterations, tol_m, robust, threshold_px, covariance, block, "
@@ -677,6 +822,9 @@ static PyMethodDef methods[] = {
      "undistort(cams, p, nrm_out, slow_out) -> number of observations to recompute (slow_out = 1)"},
     {"undistort_rows", py_undistort_rows, METH_VARARGS,
      "undistort_rows(cams, cam, xy, nrm_out, slow_out) -> number of observations to recompute"},
+    {"hypotheses", py_hypotheses, METH_VARARGS,
+     "hypotheses(cams, p1, p2, n1, n2, max_enumerate, use_alt_out) -> number of points with an "
+     "ambiguous view (writes use_alt_out)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -27,7 +27,7 @@ from mocap.options import OptionError, option, validate
 from triangulate.ghosts import ambiguous_pairs, duplicate_rows, has_floor, in_view, outside_volume
 from triangulate.hypotheses import choose_hypotheses
 from triangulate.linear import triangulate_full
-from triangulate.matching import _changes, match_frame
+from triangulate.matching import _changes, match_frame, match_frames
 from triangulate.noise import (
     FALLBACK_SIGMA_PX,
     NoiseEstimate,
@@ -138,6 +138,9 @@ def _check_box(lo, hi) -> None:
     if bad:
         raise OptionError("box_min_m", f"must be below box_max_m on every axis, but on {', '.join(bad)} "
                           f"box_min_m {tuple(lo)} >= box_max_m {tuple(hi)}")
+
+
+_DEFAULT_OPTIONS = ReconstructOptions()  # validated once: a frame's call should not pay for it
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,21 +294,26 @@ def _column(df: pd.DataFrame, name: str, dtype) -> tuple[np.ndarray, bool]:
     return df[name].to_numpy(dtype), False
 
 
-def _camera_index(rig: Rig, detections: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+def _camera_index(rig: Rig, detections: pd.DataFrame) -> tuple[np.ndarray, np.ndarray | None]:
     """Rig index of each row's camera, (n,) int, -1 for a name the rig does not have; the names.
 
     By the table's distinct names (a dictionary look-up each), not a pandas index per row.
-    The columns read are the table's own arrays: never written to.
+    The columns read are the table's own arrays: never written to. The names (an object
+    array) are returned only where some camera is unknown (for the message), else None.
     """
     try:
         raw = detections._get_column_array(detections.columns.get_loc("camera"))
     except (AttributeError, TypeError, KeyError, ValueError):
         raw = detections["camera"].to_numpy()
-    values = np.asarray(raw, dtype=object)
-    codes, uniq = pd.factorize(values)  # NaN / None: code -1
+    if isinstance(raw, pd.api.extensions.ExtensionArray):
+        codes, uniq = raw.factorize()  # a string column: its own (compiled) factorisation
+        uniq = list(uniq)
+    else:
+        codes, uniq = pd.factorize(np.asarray(raw, dtype=object))  # NaN / None: code -1
     lut = {n: i for i, n in enumerate(rig.names)}
     index = np.array([lut.get(u, -1) for u in uniq] + [-1], dtype=np.int64)
-    return index[codes], values
+    cam = index[codes]
+    return cam, (np.asarray(raw, dtype=object) if (index < 0).any() and (cam < 0).any() else None)
 
 
 def _check_detections(rig: Rig, detections: pd.DataFrame):
@@ -313,12 +321,12 @@ def _check_detections(rig: Rig, detections: pd.DataFrame):
     if not isinstance(detections, pd.DataFrame):
         raise TriangulationInputError(
             f"detections must be a pandas DataFrame, got {type(detections).__name__}")
-    names = set(detections.columns)
+    names = detections.columns
     missing = [c for c in _REQUIRED if c not in names]
     if missing:
         raise TriangulationInputError(f"detections lack column(s) {missing} (need {list(_REQUIRED)})")
     cam, values = _camera_index(rig, detections)
-    if (cam < 0).any():
+    if values is not None:
         unknown = sorted(set(map(str, values[cam < 0])))
         raise TriangulationInputError(
             f"detections name camera(s) {unknown} that the rig does not have (rig: {rig.names})")
@@ -336,7 +344,8 @@ def _check_detections(rig: Rig, detections: pd.DataFrame):
             if c != "sigma_px" and np.isinf(cols[c]).any():
                 raise TriangulationInputError(f"detections' column {c!r} has infinite values")
     if "occluded" in names:
-        cols["occluded"] = detections["occluded"].to_numpy().astype(bool)
+        occ, exact = _column(detections, "occluded", np.dtype(bool))
+        cols["occluded"] = occ if exact else detections["occluded"].to_numpy().astype(bool)
     return cam, cols
 
 
@@ -400,7 +409,7 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     >>> len(rec.points), rec.points["n_cams"].tolist(), len(rec.observations)
     (3, [8, 8, 8], 24)
     """
-    opts = options if options is not None else ReconstructOptions()
+    opts = options if options is not None else _DEFAULT_OPTIONS
     if overrides:
         names = {f.name for f in fields(ReconstructOptions)}
         bad = sorted(set(overrides) - names)
@@ -451,18 +460,12 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     order = np.flatnonzero(fine)
     order = order[np.lexsort((o_cam[order], o_frame[order]))]
     o_row, o_cam, o_frame, o_nrm = o_row[order], o_cam[order], o_frame[order], np.take(o_nrm, order, axis=0)
-    bounds = np.append(np.flatnonzero(_changes(o_frame)), len(o_frame)) if len(o_row) else [0]
+    bounds = np.append(np.flatnonzero(_changes(o_frame)), len(o_frame)) if len(o_row) else np.zeros(1, int)
     local_blob = _blob_in_frame(o_row, o_frame)
-    sets, set_frame = [], []
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        S = match_frame(cams, o_cam[lo:hi], o_nrm[lo:hi], local_blob[lo:hi], opts)
-        if len(S):
-            sets.append(np.where(S >= 0, S + lo, -1))
-            set_frame.append(np.full(len(S), o_frame[lo]))
-    if not sets:
+    S, pf = match_frames(cams, o_cam, o_nrm, local_blob, opts, bounds)
+    if not len(S):
         return Reconstruction(_empty_points(), _empty_observations(), frames_all, int(ok.sum()))
-    S = np.concatenate(sets)
-    pf = np.concatenate(set_frame)
+    pf = o_frame[bounds[pf]]
     if opts.unambiguous_pairs:
         two = np.flatnonzero((S >= 0).sum(axis=1) == 2)
         if len(two):
@@ -527,13 +530,10 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     p_used, c_used = np.nonzero(used.T)
     rows = blob_rows[:, keep][c_used, p_used]
     res = tri.residuals_px[:, keep][c_used, p_used]
-    obs = pd.DataFrame({
-        "frame": pf[p_used], "point": point[p_used],
-        "camera": np.asarray(rig.names, dtype=object)[c_used], "blob_id": ids[rows],
-        "used_alt": use_alt[:, keep][c_used, p_used],
-        "x_px": observed[:, keep][c_used, p_used, 0], "y_px": observed[:, keep][c_used, p_used, 1],
-        "residual_px": np.hypot(res[:, 0], res[:, 1])})
-    unused = int(ok.sum()) - len(obs)
+    xy_used = observed[:, keep][c_used, p_used]
+    obs = _observation_table(cams, pf[p_used], point[p_used], c_used, ids[rows],
+                             use_alt[:, keep][c_used, p_used], xy_used, np.hypot(res[:, 0], res[:, 1]))
+    unused = int(ok.sum()) - len(p_used)
     out = _table(pf, point, X, tri.n_views[keep], tri.rms_px[keep])
     log.info("reconstruct: %d points in %d frames, %d of %d blobs unused", len(out), len(frames_all),
              unused, int(ok.sum()))
@@ -560,6 +560,30 @@ def _blob_in_frame(row: np.ndarray, frame: np.ndarray) -> np.ndarray:
 
 _POINT_INDEX = pd.Index(POINT_COLUMNS)
 _POINT_PLACEMENT = (np.array([0, 1, 5]), np.array([2, 3, 4, 6]))
+
+
+_OBS_INDEX = pd.Index(OBSERVATION_COLUMNS)
+_OBS_PLACEMENT = (np.array([0, 1, 3]), np.array([2]), np.array([4]), np.array([5, 6, 7]))
+def _observation_table(cams, frame, point, cam, blob_id, used_alt, xy, residual) -> pd.DataFrame:
+    """The observations table from its arrays, one block per dtype (as :func:`_table`).
+
+    ``frame, point, cam, blob_id`` (n,) int (``cam``: rig index); ``used_alt``
+    (n,) bool; ``xy`` (n, 2) px; ``residual`` (n,) px.
+    """
+    try:
+        from pandas.api.internals import create_dataframe_from_blocks
+
+        camera = cams.name_strings.take(cam)
+        ints = np.stack([frame, point, blob_id]).astype(np.int64)
+        floats = np.ascontiguousarray(np.column_stack([xy, residual]).T)
+        blocks = (ints, camera, np.asarray(used_alt, bool)[None], floats)
+        return create_dataframe_from_blocks(list(zip(blocks, _OBS_PLACEMENT)),
+                                            index=pd.RangeIndex(len(frame)), columns=_OBS_INDEX)
+    except (ImportError, AttributeError, TypeError, ValueError):  # a pandas before 3.0
+        names = np.asarray(cams.names, dtype=object)
+        return pd.DataFrame({"frame": frame, "point": point, "camera": names[cam], "blob_id": blob_id,
+                             "used_alt": used_alt,
+                             "x_px": xy[:, 0], "y_px": xy[:, 1], "residual_px": residual})
 
 
 def _table(frame, point, X, n_cams, rms) -> pd.DataFrame:

@@ -26,6 +26,11 @@ import numpy as np
 
 from triangulate.views import RigArrays, _to_cameras, project_views
 
+try:
+    from triangulate import _match  # the compiled kernel (triangulate/_match.c): the same test
+except ImportError:  # not built: numpy
+    _match = None
+
 __all__ = ["ambiguous_pairs", "duplicate_rows", "has_floor", "in_view", "outside_volume"]
 
 log = logging.getLogger(__name__)
@@ -63,6 +68,9 @@ def duplicate_rows(frame: np.ndarray, cam: np.ndarray, x: np.ndarray, y: np.ndar
     idx = np.flatnonzero(usable)
     dup = np.zeros(len(frame), dtype=bool)
     if len(idx) < 2:
+        return dup
+    xs = np.sort(x[idx])
+    if not (xs[1:] == xs[:-1]).any():  # no two centres share an x: nothing repeats (the usual table)
         return dup
     order = idx[np.lexsort((idx, y[idx], x[idx], cam[idx], frame[idx]))]
     same = ((frame[order][1:] == frame[order][:-1]) & (cam[order][1:] == cam[order][:-1])
@@ -107,6 +115,15 @@ def ambiguous_pairs(cams: RigArrays, frame: np.ndarray, cam: np.ndarray, row: np
         return out
     n_cams = len(cams.names)
     key = frame * n_cams + cam  # sorted
+    if _match is not None:
+        i8, f8 = np.int64, np.float64
+        flags = np.zeros(k, dtype=np.uint8)
+        _match.ambiguous(np.ascontiguousarray(key, i8), np.ascontiguousarray(cam, i8),
+                         np.ascontiguousarray(row, i8), np.ascontiguousarray(nrm, f8),
+                         np.ascontiguousarray(cams.R, f8), np.ascontiguousarray(cams.centers, f8),
+                         np.ascontiguousarray(cams.focal, f8), np.ascontiguousarray(p, i8),
+                         np.ascontiguousarray(q, i8), n_cams, float(tol_px), flags)
+        return flags.view(bool)
     d = _unit_rays(cams, cam, nrm)
     for a, b in ((p, q), (q, p)):  # the ray of a, the other blobs of b's camera
         lo = np.searchsorted(key, key[b], side="left")

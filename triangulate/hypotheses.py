@@ -30,6 +30,11 @@ from triangulate.linear import (
     undistort_views,
 )
 
+try:
+    from triangulate import _solve  # the compiled kernel (triangulate/_solve.c): the same choice
+except ImportError:  # not built: numpy
+    _solve = None
+
 __all__ = ["HypothesisChoice", "choose_hypotheses", "resolve_hypotheses"]
 
 
@@ -84,7 +89,6 @@ def choose_hypotheses(cams: RigArrays, points2d: np.ndarray, points2d_alt: np.nd
         True where the alternative is chosen.
     """
     amb = np.isfinite(points2d_alt[..., 0]) & np.isfinite(points2d[..., 0])
-    k = amb.sum(axis=0)
     use_alt = np.zeros(amb.shape, dtype=bool)
     if not amb.any():
         return use_alt
@@ -92,6 +96,19 @@ def choose_hypotheses(cams: RigArrays, points2d: np.ndarray, points2d_alt: np.nd
         nrm, nrm_alt = undistort_views(cams, points2d), undistort_views(cams, points2d_alt)
     else:
         nrm, nrm_alt = normalized
+    if _solve is not None and 0 <= max_enumerate <= 20 and amb.shape[0] <= 62:
+        # the same choice point by point in C (a frame's few points: numpy's per-call cost)
+        f8 = np.float64
+        _solve.hypotheses(cams.kernel_params, np.ascontiguousarray(points2d, f8),
+                          np.ascontiguousarray(points2d_alt, f8), np.ascontiguousarray(nrm, f8),
+                          np.ascontiguousarray(nrm_alt, f8), int(max_enumerate), use_alt.view(np.uint8))
+        return use_alt
+    return _choose_numpy(cams, points2d, points2d_alt, nrm, nrm_alt, amb, use_alt, max_enumerate)
+
+
+def _choose_numpy(cams, points2d, points2d_alt, nrm, nrm_alt, amb, use_alt, max_enumerate):
+    """:func:`choose_hypotheses` by numpy, points grouped by their number of ambiguous views."""
+    k = amb.sum(axis=0)
     for kk in np.unique(k[(k > 0) & (k <= max_enumerate)]):
         idx = np.flatnonzero(k == kk)
         n_combo = 1 << int(kk)

@@ -49,7 +49,7 @@ try:
 except ImportError:  # not compiled: the numpy path
     _match = None
 
-__all__ = ["match_frame"]
+__all__ = ["match_frame", "match_frames"]
 
 _NEAR = 1.25  # epipolar neighbours searched in verification, in tol_px (the distance is approximate)
 
@@ -378,6 +378,54 @@ def match_frame(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndar
             S2[np.arange(len(pairs)), cam[pairs[:, 1]]] = pairs[:, 1]
             found.append(S2)
     return np.concatenate(found).astype(np.int64) if found else empty
+
+
+def match_frames(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndarray, opts,
+                 bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`match_frame` of every frame of a table, in one call of the kernel where it is built.
+
+    Parameters
+    ----------
+    cams : RigArrays
+    cam : (M,) int
+        Camera index of each observation, sorted ascending within each frame.
+    nrm : (M, 2) float
+        Undistorted normalised coordinates.
+    blob : (M,) int
+        Blob of each observation within its frame, ``0 ..``.
+    opts : ReconstructOptions
+    bounds : (F + 1,) int
+        Frame ``f`` holds the observations ``bounds[f]:bounds[f + 1]`` (ascending, 0 to M).
+
+    Returns
+    -------
+    rows : (n_points, n_cams) int64
+        The rows of :func:`match_frame` of each frame in turn, as observation
+        indices of the whole table (-1 where unused).
+    frame : (n_points,) int64
+        The ``f`` of each row.
+    """
+    n_cams = len(cams.names)
+    bounds = np.ascontiguousarray(bounds, dtype=np.int64)
+    if _match is None or not hasattr(_match, "match_frames"):
+        rows, frame = [], []
+        for f, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
+            S = match_frame(cams, cam[lo:hi], nrm[lo:hi], blob[lo:hi], opts)
+            rows.append(np.where(S >= 0, S + lo, -1))
+            frame.append(np.full(len(S), f, dtype=np.int64))
+        if not rows:
+            return np.zeros((0, n_cams), np.int64), np.zeros(0, np.int64)
+        return np.concatenate(rows), np.concatenate(frame)
+    f8, i8 = np.float64, np.int64
+    try:
+        out, fr = _match.match_frames(
+            np.ascontiguousarray(cam, i8), np.ascontiguousarray(nrm, f8), np.ascontiguousarray(blob, i8),
+            *cams.match_params, n_cams, float(opts.tol_px), float(_NEAR * opts.tol_px),
+            float(opts.pair_tol_px), float(np.sin(np.radians(opts.min_angle_deg)) ** 2),
+            int(opts.min_support), int(opts.min_views), int(opts.max_rounds), bounds)
+    except ValueError as e:
+        raise TriangulationInputError(f"match_frames: {e}") from None
+    return np.frombuffer(out, dtype=i8).reshape(-1, n_cams), np.frombuffer(fr, dtype=i8)
 
 
 def _match_compiled(cams: RigArrays, cam, nrm, blob, opts, seed_pairs) -> np.ndarray:

@@ -166,6 +166,21 @@ class RigArrays:
             self.R.reshape(-1, 9), self.t, K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2],
             self.dist[:, :, 0].T]), dtype=np.float64)
 
+    @cached_property
+    def name_strings(self):
+        """The camera names as the string array a pandas DataFrame makes of them (its column's array)."""
+        import pandas as pd
+
+        return pd.DataFrame({"camera": np.asarray(self.names, dtype=object)})["camera"].array
+
+    @cached_property
+    def match_params(self) -> tuple:
+        """R, t, centers, focal, dlt_basis, seed_pairs as the kernel :mod:`triangulate._match` reads them."""
+        f8 = np.float64
+        return (np.ascontiguousarray(self.R, f8), np.ascontiguousarray(self.t, f8),
+                np.ascontiguousarray(self.centers, f8), np.ascontiguousarray(self.focal, f8),
+                np.ascontiguousarray(self.dlt_basis, f8), np.ascontiguousarray(self.seed_pairs, np.bool_))
+
     def take(self, idx: np.ndarray) -> "RigArrays":
         """The cameras ``idx`` (in that order)."""
         return RigArrays(self.R[idx], self.t[idx], self.K[idx], self.dist[:, idx],

@@ -139,3 +139,36 @@ def test_pure_clutter_gives_almost_no_points():
     assert len(rec.points) <= 20  # measured 16 in 100 frames of 80 stray blobs (195 before)
     assert (rec.points["z"] >= -0.1).all()
     assert len(reconstruct(RIG, det, floor="on", min_views=3).points) == 0
+
+
+def test_compiled_ambiguity_is_the_numpy_test(monkeypatch):
+    """ambiguous_pairs by the kernel (triangulate._match.ambiguous) and by numpy agree pair for pair."""
+    from triangulate import ghosts
+    from triangulate.views import rig_arrays, undistort_rows
+
+    if ghosts._match is None:
+        pytest.skip("the compiled kernel is not built")
+    cams = rig_arrays(RIG)
+    rng = np.random.default_rng(4)
+    frame, cam, xy = [], [], []
+    for f in range(6):
+        for c, camera in enumerate(RIG.cameras):
+            k = 60
+            frame.append(np.full(k, f))
+            cam.append(np.full(k, c))
+            xy.append(rng.uniform(0, 1, (k, 2)) * camera.size)
+    frame, cam, xy = np.concatenate(frame), np.concatenate(cam), np.concatenate(xy)
+    row = np.arange(len(frame))
+    nrm = undistort_rows(cams, cam, xy)
+    blocks = frame * len(RIG) + cam
+    p = rng.integers(0, len(frame), 4000)
+    other = (cam[p] + rng.integers(1, len(RIG), len(p))) % len(RIG)  # q: the same frame, another camera
+    lo = np.searchsorted(blocks, frame[p] * len(RIG) + other)
+    q = lo + rng.integers(0, 60, len(p))
+    for tol in (0.5, 2.0, 8.0):
+        fast = ghosts.ambiguous_pairs(cams, frame, cam, row, nrm, p, q, tol)
+        with monkeypatch.context() as mp:
+            mp.setattr(ghosts, "_match", None)
+            ref = ghosts.ambiguous_pairs(cams, frame, cam, row, nrm, p, q, tol)
+        assert 0 < fast.sum() < len(p)
+        np.testing.assert_array_equal(fast, ref)

@@ -92,3 +92,35 @@ def test_reconstruct_records_the_choice_per_camera():
     m = det.marker.to_numpy()[blobs.max(axis=1)]
     err = np.linalg.norm(pts[["x", "y", "z"]].to_numpy() - X[m], axis=1)
     assert np.sqrt(np.mean(err**2)) < 3e-4
+
+
+@pytest.mark.parametrize("max_enumerate", [6, 2, 0])
+def test_compiled_choice_is_the_numpy_choice(max_enumerate, monkeypatch):
+    """The kernel (triangulate._solve.hypotheses) picks what the numpy path picks, view for view."""
+    from triangulate import hypotheses
+    from triangulate.views import rig_arrays
+
+    if hypotheses._solve is None:
+        pytest.skip("the compiled kernel is not built")
+    rig = default_studio()
+    cams = rig_arrays(rig)
+    rng = np.random.default_rng(3)
+    n = 1500
+    X = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(0.1, 2, n)])
+    p = rig.project(X) + rng.normal(0, 0.1, (len(rig), n, 2))
+    p[rng.random((len(rig), n)) < 0.2] = np.nan
+    alt = p + rng.normal(0, 2, p.shape)
+    amb = rng.random((len(rig), n)) < rng.uniform(0, 1, n)[None]  # 0 to 8 ambiguous views a point
+    alt[~amb] = np.nan
+    swap = (rng.random((len(rig), n)) < 0.5) & amb
+    p1 = np.where(swap[..., None], alt, p)
+    p2 = np.where(swap[..., None], p, alt)
+    fast = hypotheses.choose_hypotheses(cams, p1, p2, max_enumerate=max_enumerate)
+    monkeypatch.setattr(hypotheses, "_solve", None)
+    ref = hypotheses.choose_hypotheses(cams, p1, p2, max_enumerate=max_enumerate)
+    assert fast.sum() > 500
+    np.testing.assert_array_equal(fast, ref)
+    # the choice is right where the alternative is the truth (2 px against 0.1 px noise)
+    good = amb & np.isfinite(p[..., 0]) & (np.isfinite(p[..., 0]).sum(axis=0) >= 4)[None]
+    if max_enumerate == 6:
+        assert np.mean(fast[good] == swap[good]) > 0.85  # measured 0.90 (up to 8 ambiguous views a point)

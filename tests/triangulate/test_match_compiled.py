@@ -246,7 +246,11 @@ def test_kernel_rejects_bad_arrays():
 
 
 def test_reconstruct_same_table(monkeypatch):
-    """End to end: the points table is the same with and without the kernel (numbering included)."""
+    """End to end: the points table is the same with and without the kernels (numbering included).
+
+    Without them: the numpy search frame by frame, the numpy hypotheses and two-view ambiguity."""
+    from triangulate import ghosts, hypotheses
+
     rows = []
     rng = np.random.default_rng(7)
     for f in range(4):
@@ -266,6 +270,8 @@ def test_reconstruct_same_table(monkeypatch):
         fast = reconstruct(RIG, det, min_views=min_views)
         with monkeypatch.context() as mp:
             mp.setattr(matching, "_match", None)
+            mp.setattr(ghosts, "_match", None)
+            mp.setattr(hypotheses, "_solve", None)
             ref = reconstruct(RIG, det, min_views=min_views)
         assert len(fast) >= 150
         assert fast.observations.used_alt.any()
@@ -284,3 +290,34 @@ def test_match_frame_refuses_unsorted_cameras_on_both_paths(kernel, monkeypatch)
         matching.match_frame(CAMS, cam[::-1].copy(), nrm, blob, ReconstructOptions())
     with pytest.raises(TriangulationInputError, match="sorted"):
         matching.match_frame(CAMS, np.where(cam == cam.max(), N_CAMS, cam), nrm, blob, ReconstructOptions())
+
+
+def test_match_frames_is_match_frame_of_each_frame(monkeypatch):
+    """The kernel's whole-table call: each frame's rows of match_frame, in table indices, frame by frame."""
+    rng = np.random.default_rng(11)
+    parts = [_frame(rng, 30, spurious=1.0, occluded=0.1, two_view=3) for _ in range(5)]
+    parts.insert(2, _frame(rng, 1, hide=0.0)[:3] + (None,))  # a frame of few observations
+    cam = np.concatenate([p[0] for p in parts])
+    nrm = np.concatenate([p[1] for p in parts])
+    blob = np.concatenate([p[2] for p in parts])
+    bounds = np.cumsum([0] + [len(p[0]) for p in parts])
+    opts = ReconstructOptions()
+    rows, frame = matching.match_frames(CAMS, cam, nrm, blob, opts, bounds)
+    for f, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
+        one = matching.match_frame(CAMS, cam[lo:hi], nrm[lo:hi], blob[lo:hi], opts)
+        np.testing.assert_array_equal(rows[frame == f], np.where(one >= 0, one + lo, -1))
+    assert (np.diff(frame) >= 0).all() and len(rows) > 100
+    monkeypatch.setattr(matching, "_match", None)
+    ref_rows, ref_frame = matching.match_frames(CAMS, cam, nrm, blob, opts, bounds)
+    assert _rows(np.column_stack([ref_frame, ref_rows])) == _rows(np.column_stack([frame, rows]))
+
+
+def test_match_frames_refuses_bad_bounds_and_unsorted_cameras():
+    from triangulate import TriangulationInputError
+
+    cam, nrm, blob, _ = _frame(np.random.default_rng(12), 20)
+    opts = ReconstructOptions()
+    with pytest.raises(TriangulationInputError, match="bounds"):
+        matching.match_frames(CAMS, cam, nrm, blob, opts, np.array([0, len(cam) - 1]))
+    with pytest.raises(TriangulationInputError, match="sorted"):
+        matching.match_frames(CAMS, cam[::-1].copy(), nrm, blob, opts, np.array([0, len(cam)]))
