@@ -305,15 +305,19 @@ def _camera_index(rig: Rig, detections: pd.DataFrame) -> tuple[np.ndarray, np.nd
         raw = detections._get_column_array(detections.columns.get_loc("camera"))
     except (AttributeError, TypeError, KeyError, ValueError):
         raw = detections["camera"].to_numpy()
-    if isinstance(raw, pd.api.extensions.ExtensionArray):
-        codes, uniq = raw.factorize()  # a string column: its own (compiled) factorisation
-        uniq = list(uniq)
-    else:
-        codes, uniq = pd.factorize(np.asarray(raw, dtype=object))  # NaN / None: code -1
     lut = {n: i for i, n in enumerate(rig.names)}
-    index = np.array([lut.get(u, -1) for u in uniq] + [-1], dtype=np.int64)
-    cam = index[codes]
-    return cam, (np.asarray(raw, dtype=object) if (index < 0).any() and (cam < 0).any() else None)
+    if len(raw) <= 4096:  # a frame's table: a look-up per row costs less than a factorisation
+        values = raw.tolist() if hasattr(raw, "tolist") else list(raw)
+        cam = np.fromiter((lut.get(v, -1) if isinstance(v, str) else -1 for v in values), np.int64,
+                          len(values))
+    else:
+        if isinstance(raw, pd.api.extensions.ExtensionArray):
+            codes, uniq = raw.factorize()  # a string column: its own (compiled) factorisation
+        else:
+            codes, uniq = pd.factorize(np.asarray(raw, dtype=object))  # NaN / None: code -1
+        index = np.array([lut.get(u, -1) if isinstance(u, str) else -1 for u in uniq] + [-1], dtype=np.int64)
+        cam = index[codes]
+    return cam, (np.asarray(raw, dtype=object) if (cam < 0).any() else None)
 
 
 def _check_detections(rig: Rig, detections: pd.DataFrame):

@@ -154,7 +154,8 @@ def estimate_noise(tri: Triangulation, relative: np.ndarray, fallback: float,
     total = int(counts.sum())
     if total < min_residuals:
         return NoiseEstimate(np.full(n_cams, float(fallback)), np.zeros(n_cams, np.int64), "fallback")
-    take = _MAD_TO_SIGMA * float(np.median(a[np.isfinite(a)]))
+    v = np.sort(a[np.isfinite(a)])  # the median as np.median takes it, without its per-call cost
+    take = _MAD_TO_SIGMA * float(0.5 * (v[(total - 1) // 2] + v[total // 2]))
     scale = np.full(n_cams, take)
     own = counts >= min_residuals
     if own.any():
