@@ -9,8 +9,9 @@ once: the occlusion hypotheses of every point are resolved by its other views
 :func:`triangulate.triangulate_full`), optionally corrected for the sphere's
 perspective eccentricity (:mod:`triangulate.eccentricity`), ghosts are
 dropped (:mod:`triangulate.ghosts`: duplicated rows, ambiguous two-view
-points, two-view points hidden in more than ``pair_max_hidden`` cameras,
-points outside the capture volume, the floor rule and the box), and the
+points, two-view points hidden in more than ``pair_max_hidden`` cameras or
+without a point near them in a neighbouring frame, points outside the
+capture volume, the floor rule and the box), and the
 points table is built one block per dtype.
 """
 
@@ -24,7 +25,14 @@ import pandas as pd
 
 from calib import Rig
 from mocap.options import OptionError, option, validate
-from triangulate.ghosts import ambiguous_pairs, duplicate_rows, has_floor, in_view, outside_volume
+from triangulate.ghosts import (
+    ambiguous_pairs,
+    duplicate_rows,
+    has_floor,
+    in_view,
+    outside_volume,
+    unsupported_pairs,
+)
 from triangulate.hypotheses import choose_hypotheses
 from triangulate.linear import triangulate_full
 from triangulate.matching import _changes, match_frame, match_frames
@@ -98,6 +106,9 @@ class ReconstructOptions:
     pair_max_hidden: int = option(99, "a point of two views is dropped when more cameras than this have "
                                   "it in their image but saw no blob of it (chance pairs of stray blobs; "
                                   "off by default: it drops markers the body hides from the others)", ge=0)
+    pair_support_m: float = option(0.25, "a point of two views is dropped when the frame before or after "
+                                   "has points but none within this distance, metres (a chance pair of "
+                                   "stray blobs lasts one frame, a marker does not; 0: off)", ge=0.0)
     volume: bool = option(True, "drop points outside the capture volume: seen in the image of fewer "
                           "than 2 cameras, below the floor (floor rule), outside the box")
     floor: str = option("auto", "floor rule of the volume: drop points more than floor_margin_m below "
@@ -527,6 +538,9 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
             sizes = np.array([c.size for c in rig.cameras], dtype=np.float64)
             hidden = in_view(cams, sizes, np.take(tri.points, two, axis=0)).sum(axis=0) - 2
             keep = np.setdiff1d(keep, two[hidden > opts.pair_max_hidden])
+    if opts.pair_support_m > 0 and len(keep):
+        keep = keep[~unsupported_pairs(pf[keep], np.take(tri.points, keep, axis=0), tri.n_views[keep],
+                                       opts.pair_support_m)]
     used = tri.used[:, keep]
     pf, X = pf[keep], np.take(tri.points, keep, axis=0)
     point = np.arange(len(pf)) - np.searchsorted(pf, pf)

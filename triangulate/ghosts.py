@@ -1,6 +1,6 @@
 """Ghost suppression of :func:`triangulate.reconstruct`: what a real marker must satisfy.
 
-Three checks, each vectorised over all frames, applied after the one-frame
+Four checks, each vectorised over all frames, applied after the one-frame
 search (:mod:`triangulate.matching`, whose semantics they leave alone):
 
 - **Duplicated detections** (:func:`duplicate_rows`): rows of one frame and
@@ -11,6 +11,10 @@ search (:mod:`triangulate.matching`, whose semantics they leave alone):
   the epipolar tolerance of the other view's ray (a second blob on the same
   epipolar line means the pair may be a chance alignment, and which blob is
   the marker cannot be told).
+- **Two-view points only when they last** (:func:`unsupported_pairs`): a
+  chance pair of stray blobs is a point of one frame, anywhere on two rays;
+  a marker is there the frame before or after too. A point of two views is
+  kept only if some point of a neighbouring frame lies within a radius.
 - **The capture volume** (:func:`outside_volume`): a point must lie in front
   of, and inside the image of, at least two cameras (where a marker can be
   seen at all); with a floor calibration it must not lie more than a margin
@@ -31,7 +35,7 @@ try:
 except ImportError:  # not built: numpy
     _match = None
 
-__all__ = ["ambiguous_pairs", "duplicate_rows", "has_floor", "in_view", "outside_volume"]
+__all__ = ["ambiguous_pairs", "duplicate_rows", "has_floor", "in_view", "outside_volume", "unsupported_pairs"]
 
 log = logging.getLogger(__name__)
 
@@ -190,4 +194,50 @@ def outside_volume(cams: RigArrays, sizes: np.ndarray, X: np.ndarray, *, floor_m
         out |= X[:, 2] < -floor_margin_m
     if box is not None:
         out |= ((X < box[0]) | (X > box[1])).any(axis=1)
+    return out
+
+
+def unsupported_pairs(frame: np.ndarray, X: np.ndarray, n_views: np.ndarray, radius_m: float) -> np.ndarray:
+    """Which two-view points have no point of a neighbouring frame within ``radius_m``, (N,) bool.
+
+    Parameters
+    ----------
+    frame : (N,) int
+        Each point's frame, ascending.
+    X : (N, 3) float, m
+        The points.
+    n_views : (N,) int
+        Views each point was solved from: only points of two are judged.
+    radius_m : float
+        How far the point of the frame before or after may lie, m (a marker's
+        travel in one frame, with margin).
+
+    Returns
+    -------
+    (N,) bool
+        True for the two-view points that a neighbouring frame (``frame - 1``
+        or ``frame + 1``) has points in, none of them within ``radius_m``. A
+        frame whose neighbours have no point is not judged (a single frame, a
+        take's one frame of points): nothing there says a marker would be seen.
+    """
+    out = np.zeros(len(frame), dtype=bool)
+    two = np.flatnonzero(np.asarray(n_views) == 2)
+    if not len(two):
+        return out
+    r2 = float(radius_m) ** 2
+    judged = np.zeros(len(two), dtype=bool)
+    near = np.zeros(len(two), dtype=bool)
+    for df in (-1, 1):
+        lo = np.searchsorted(frame, frame[two] + df, side="left")
+        hi = np.searchsorted(frame, frame[two] + df, side="right")
+        cnt = hi - lo
+        judged |= cnt > 0
+        if not cnt.any():
+            continue
+        owner = np.repeat(np.arange(len(two)), cnt)
+        other = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)
+        e = X[other] - X[two[owner]]
+        hit = (e * e).sum(axis=1) <= r2
+        near |= np.bincount(owner[hit], minlength=len(two)) > 0
+    out[two] = judged & ~near
     return out

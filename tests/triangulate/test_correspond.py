@@ -77,9 +77,11 @@ def test_shuffled_blobs_with_spurious_ones(min_views):
     rng = np.random.default_rng(0)
     n_frames, n_markers = 3, 40
     det, X = _scene(rng, n_markers, n_frames, hide=0.3, two_view=4)
-    # The search itself: without the two-view filters (these two-view markers are in the image of
+    # The search itself: without the two-view filters (the markers are new each frame: no support in
+    # the frames beside; these two-view markers are in the image of
     # all 8 cameras, hidden in 6: pair_max_hidden=2 drops them, as test_ghosts shows).
-    rec = reconstruct(RIG, det, min_views=min_views, pair_max_hidden=8, unambiguous_pairs=False)
+    rec = reconstruct(RIG, det, min_views=min_views, pair_max_hidden=8, unambiguous_pairs=False,
+                      pair_support_m=0.0)
     if min_views == 2:
         strict = reconstruct(RIG, det, min_views=2, pair_max_hidden=2)
         assert (strict.points.n_cams >= 3).all() and (rec.points.n_cams == 2).sum() >= 12

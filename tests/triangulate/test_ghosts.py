@@ -118,16 +118,35 @@ def score(points, truth, tol=0.01):
 
 def test_real_motion_with_stray_blobs_few_ghosts_full_recall():
     det, truth = walk_detections(100)
+    # By default: the volume, the unambiguous pairs and the two-view points' support in the
+    # neighbouring frames. Measured: 100 %, 0.00 % (0 of 5500 points).
+    recall, ghosts = score(reconstruct(RIG, det).points, truth)
+    assert recall >= 0.99 and ghosts <= 0.005
     rec = reconstruct(RIG, det, floor="on", pair_max_hidden=2)  # the studio's world is on its floor
     recall, ghosts = score(rec.points, truth)
-    # measured: 100 %, 0.54 % (3.75 % before the ghost rules; 0.45 % when two-view points were also
-    # refused beyond a fixed 0.3 px, a rule that drops real pairs at 0.5 px of noise)
-    assert recall >= 0.99 and ghosts <= 0.006
-    # By default (pair_max_hidden off: on the rendered walk it drops the 1.2 % of markers that a body
-    # hides from all but two cameras) the volume and the unambiguous pairs alone: measured 3.0 %.
-    assert 0.005 < score(reconstruct(RIG, det, floor="on").points, truth)[1] < 0.04
-    old = reconstruct(RIG, det, unambiguous_pairs=False, volume=False, pair_max_hidden=6)
+    assert recall >= 0.99 and ghosts <= 0.005  # measured 100 %, 0.00 %
+    # Without the support rule: 3.5 % (0.54 % with pair_max_hidden=2, which drops markers a body
+    # hides from all but two cameras on the rendered walk); without any rule 4.3 %.
+    assert 0.01 < score(reconstruct(RIG, det, floor="on", pair_support_m=0.0).points, truth)[1] < 0.06
+    old = reconstruct(RIG, det, unambiguous_pairs=False, volume=False, pair_max_hidden=6, pair_support_m=0.0)
     assert score(old.points, truth)[1] > 0.03
+
+
+def test_two_view_point_kept_only_with_a_point_near_it_in_a_neighbouring_frame():
+    from triangulate.ghosts import unsupported_pairs
+
+    frame = np.array([0, 0, 1, 1, 2, 5])
+    X = np.array([[0.0, 0, 1], [1.0, 0, 1], [0.1, 0, 1], [2.0, 0, 1], [1.9, 0.0, 1.0], [3.0, 0, 1]])
+    n_views = np.array([5, 2, 2, 2, 4, 2])
+    out = unsupported_pairs(frame, X, n_views, 0.25)
+    # frame 0's pair: frame 1 has points, none within 0.25 m; frame 1's first pair: frame 0's point
+    # 0.1 m away; its second: frame 2's 0.1 m away; frame 5: no neighbour has points, not judged
+    assert out.tolist() == [False, True, False, False, False, False]
+    assert not unsupported_pairs(frame, X, n_views, 1.5).any()
+    # a point seen by only two cameras for many frames supports itself: kept
+    t = np.arange(30)
+    walk = np.column_stack([0.01 * t, np.zeros(30), np.ones(30)])
+    assert not unsupported_pairs(t, walk, np.full(30, 2), 0.25).any()
 
 
 def test_pure_clutter_gives_almost_no_points():
