@@ -5,8 +5,9 @@
 
 Prints Markdown tables. One core (BLAS and OpenCV threads limited to one);
 timings on a shared machine are noisy: each is the best of several runs of
-the thread's CPU time (``time.thread_time``), with the wall time of the same
-runs beside it where it matters, and the load average printed.
+the process's CPU time (``time.process_time``; the process runs one thread),
+with the wall time of the same runs beside it where it matters, and the load
+average printed.
 
 1. Unlabelled, one frame: 50 markers at random in the volume, 8 cameras,
    0.05 px noise, 10% of views missing, 0.3 spurious blobs a view, blobs
@@ -71,18 +72,18 @@ RIG = default_studio()
 
 
 def cpu_best(fn, repeat: int = 5, number: int = 1) -> float:
-    """Best over ``repeat`` runs of the thread CPU time of ``number`` calls, seconds per call."""
+    """Best over ``repeat`` runs of the CPU time of ``number`` calls, seconds per call."""
     return cpu_wall_best(fn, repeat, number)[0]
 
 
 def cpu_wall_best(fn, repeat: int = 5, number: int = 1) -> tuple[float, float]:
-    """Best over ``repeat`` runs of ``number`` calls: thread CPU time and wall time, s per call."""
+    """Best over ``repeat`` runs of ``number`` calls: process CPU time and wall time, s per call."""
     best_cpu = best_wall = np.inf
     for _ in range(repeat):
-        t, w = time.thread_time(), time.perf_counter()
+        t, w = time.process_time(), time.perf_counter()
         for _ in range(number):
             fn()
-        best_cpu = min(best_cpu, (time.thread_time() - t) / number)
+        best_cpu = min(best_cpu, (time.process_time() - t) / number)
         best_wall = min(best_wall, (time.perf_counter() - w) / number)
     return best_cpu, best_wall
 
@@ -173,12 +174,12 @@ def speed_frame_table(repeat: int) -> str:
     def ms(t):
         return f"{1000 * t[0]:.2f} | {1000 * t[1]:.2f}"
 
-    lines = ["| step | CPU ms a frame (thread) | wall ms a frame | target |", "|---|---|---|---|",
+    lines = ["| step | CPU ms a frame (process) | wall ms a frame | target |", "|---|---|---|---|",
              f"| `reconstruct` (validation, undistortion, correspondence, hypotheses, robust "
              f"refinement, table) | {ms(t_full)} | 2 |",
              f"| `match_frame` (correspondence only) | {ms(t_match)} | |",
              f"| undistortion of the {len(det)} blobs | {ms(t_undist)} | |",
-             f"| `reconstruct` of 20 such frames in one call, per frame | {ms(t_many)} | 1 |",
+             f"| `reconstruct` of 20 such frames in one call, per frame | {ms(t_many)} | |",
              f"| `reconstruct`, 6 % of the blobs with two hypotheses, 3 spurious blobs a camera "
              f"({len(hard)} blobs) | {ms(t_hard)} | 2 |",
              f"| the same, 20 frames in one call, per frame | {ms(t_many_hard)} | 1 |",

@@ -59,7 +59,9 @@
  *       M, frame f holding the observations bounds[f] .. bounds[f+1] (cam sorted within each, blob
  *       >= 0 the blob within its frame). rows: the rows of every frame in turn, observation indices
  *       of the whole table (-1 none); frames: (n_points,) int64, the f of each row. A frame of
- *       fewer than 2 observations has none (as match_frame).
+ *       fewer than 2 observations has none (as match_frame). With a last argument true, a third
+ *       bytearray: the two-view step's candidates, every seed pair (p, q) within pair_tol_px
+ *       whose blobs the searches left, as records (int64 p, int64 q, float64 e), table indices.
  *
  *   ambiguous(key, cam, row, nrm, R, centers, focal, p, q, n_cams, tol_px, out) -> None
  *
@@ -95,6 +97,11 @@ typedef struct {
     void *v;
     Py_ssize_t n, cap, size;
 } Vec;
+
+typedef struct { /* a candidate two-view pair: observations (of the whole table) and distance */
+    int64_t p, q;
+    double e;
+} Cand;
 
 static int vec_grow(Vec *a, Py_ssize_t at_least) {
     Py_ssize_t cap = a->cap ? 2 * a->cap : 256;
@@ -133,6 +140,7 @@ typedef struct {
     int32_t *best;          /* nb */
     double *bestd2;         /* nc */
     Vec found;              /* int32 rows of nc */
+    Vec *cand;              /* NULL, or: the free seed pairs within pair_tol after the searches (Cand) */
 } Ctx;
 
 /* ------------------------------------------------------------------ one row's solve */
@@ -694,6 +702,16 @@ static int run(Ctx *x) {
         if (n && search(x, pr, pick, n) < 0) goto done;
     }
     if (x->min_views == 2 && lone_pairs(x, pr, pairs.n) < 0) goto done;
+    if (x->cand) /* the two-view step's candidates, for a caller that picks them itself */
+        for (Py_ssize_t k = 0; k < pairs.n; k++) {
+            if (!(pr[k].ok && pr[k].e <= x->pair_tol)) continue;
+            if (x->used[x->blob[pr[k].p]] || x->used[x->blob[pr[k].q]]) continue;
+            Cand *cd = (Cand *)vec_push(x->cand);
+            if (!cd) goto done;
+            cd->p = pr[k].p;
+            cd->q = pr[k].q;
+            cd->e = pr[k].e;
+        }
     rc = 0;
 done:
     PyMem_RawFree(pairs.v);
@@ -811,14 +829,17 @@ static PyObject *py_match_frames(PyObject *self, PyObject *args) {
     int nc;
     double tol, near_px, pair_tol, min_sin2;
     long min_support, min_views, max_rounds;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*iddddllly*", &b_cam, &b_nrm, &b_blob, &b_R, &b_t, &b_C,
+    int want_cand = 0;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*iddddllly*|p", &b_cam, &b_nrm, &b_blob, &b_R, &b_t, &b_C,
                           &b_f, &b_basis, &b_seed, &nc, &tol, &near_px, &pair_tol, &min_sin2,
-                          &min_support, &min_views, &max_rounds, &b_bounds))
+                          &min_support, &min_views, &max_rounds, &b_bounds, &want_cand))
         return NULL;
-    PyObject *res = NULL, *rows_out = NULL, *frames_out = NULL;
+    PyObject *res = NULL, *rows_out = NULL, *frames_out = NULL, *cand_out = NULL;
     Ctx x;
     memset(&x, 0, sizeof(x));
     Vec fr = {NULL, 0, 0, sizeof(int32_t)}; /* the frame (bound index) of each row found */
+    Vec cand = {NULL, 0, 0, sizeof(Cand)};
+    if (want_cand) x.cand = &cand;
     Py_ssize_t M = b_cam.len / 8, F = b_bounds.len / 8 - 1;
     const int64_t *bounds = b_bounds.buf;
     if (nc < 1 || b_cam.len != 8 * M || b_nrm.len != 16 * M || b_blob.len != 8 * M ||
@@ -883,9 +904,13 @@ static PyObject *py_match_frames(PyObject *self, PyObject *args) {
         x.cam = cam + lo;
         x.blob = blob + lo;
         x.nrm = (const double *)b_nrm.buf + 2 * lo;
-        Py_ssize_t before = x.found.n;
+        Py_ssize_t before = x.found.n, before_cand = cand.n;
         rc = run(&x);
         if (rc < 0) break;
+        for (Py_ssize_t k = before_cand; k < cand.n; k++) {
+            ((Cand *)cand.v)[k].p += lo;
+            ((Cand *)cand.v)[k].q += lo;
+        }
         int32_t *rows = (int32_t *)x.found.v;
         for (Py_ssize_t k = before * nc; k < x.found.n * nc; k++)
             if (rows[k] >= 0) rows[k] += (int32_t)lo;
@@ -914,12 +939,20 @@ static PyObject *py_match_frames(PyObject *self, PyObject *args) {
     const int32_t *rows = (const int32_t *)x.found.v, *fv = (const int32_t *)fr.v;
     for (Py_ssize_t k = 0; k < x.found.n * nc; k++) out[k] = rows[k];
     for (Py_ssize_t k = 0; k < x.found.n; k++) fo[k] = fv[k];
-    res = PyTuple_Pack(2, rows_out, frames_out);
+    if (want_cand) {
+        cand_out = PyByteArray_FromStringAndSize(cand.v ? (const char *)cand.v : "", cand.n * (Py_ssize_t)sizeof(Cand));
+        if (!cand_out) goto done;
+        res = PyTuple_Pack(3, rows_out, frames_out, cand_out);
+    } else {
+        res = PyTuple_Pack(2, rows_out, frames_out);
+    }
 done:
     Py_XDECREF(rows_out);
     Py_XDECREF(frames_out);
+    Py_XDECREF(cand_out);
     PyMem_RawFree(x.found.v);
     PyMem_RawFree(fr.v);
+    PyMem_RawFree(cand.v);
     PyBuffer_Release(&b_cam);
     PyBuffer_Release(&b_nrm);
     PyBuffer_Release(&b_blob);

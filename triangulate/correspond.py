@@ -1,18 +1,23 @@
 """``reconstruct``: unlabelled blobs of 8 views -> 3D points, which blob is which marker.
 
 The detections table is read once (its columns as arrays), every centre is
-undistorted in one call, and each frame's blobs are matched across the views
-by :func:`triangulate.matching.match_frame` (epipolar seeds verified in the
-other views, each blob used once, ghosts suppressed). Then, for all frames at
-once: the occlusion hypotheses of every point are resolved by its other views
-(:mod:`triangulate.hypotheses`), the point is triangulated (robustly,
-:func:`triangulate.triangulate_full`), optionally corrected for the sphere's
-perspective eccentricity (:mod:`triangulate.eccentricity`), ghosts are
-dropped (:mod:`triangulate.ghosts`: duplicated rows, ambiguous two-view
-points, two-view points hidden in more than ``pair_max_hidden`` cameras or
-without a point near them in a neighbouring frame, points outside the
-capture volume, the floor rule and the box), and the
-points table is built one block per dtype.
+undistorted in one call, and the blobs of every frame are matched across the
+views by :func:`triangulate.matching.match_frames` (one call of the compiled
+kernel for all frames: epipolar seeds verified in the other views, each blob
+used once, ghosts suppressed). The points of three or more views and every
+two-view candidate are then solved together, for all frames at once: the
+occlusion hypotheses of every point are resolved by its other views
+(:mod:`triangulate.hypotheses`), the point is triangulated robustly and the
+2D noise measured from the residuals (:mod:`triangulate.noise`). The
+two-view points are the lone pairs among the candidates within
+``pair_tol_sigma`` of that noise (at most ``pair_tol_px``). Then optionally
+the sphere's perspective eccentricity is corrected
+(:mod:`triangulate.eccentricity`), ghosts are dropped
+(:mod:`triangulate.ghosts`: duplicated rows, ambiguous two-view points,
+two-view points hidden in more than ``pair_max_hidden`` cameras or without
+a point near them in a neighbouring frame, points outside the capture
+volume, the floor rule and the box), and the points and observations tables
+are built one block per dtype.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from triangulate.ghosts import (
 )
 from triangulate.hypotheses import choose_hypotheses
 from triangulate.linear import triangulate_full
-from triangulate.matching import _changes, match_frame, match_frames
+from triangulate.matching import _changes, lone_candidates, match_frame, match_frames
 from triangulate.noise import (
     FALLBACK_SIGMA_PX,
     NoiseEstimate,
@@ -79,7 +84,12 @@ class ReconstructOptions:
     min_views: int = option(2, "fewest views of a point (2 adds the lone epipolar pairs)", ge=2)
     min_support: int = option(3, "fewest views of a point found by the verified search", ge=2)
     pair_tol_px: float = option(0.5, "epipolar tolerance of a two-view point, pixels (chance pairs are "
-                                "common)", gt=0.0)
+                                "common): the most, and the tolerance where the noise is not measured",
+                                gt=0.0)
+    pair_tol_sigma: float = option(3.0, "epipolar tolerance of a two-view point in the measured noise: "
+                                   "this many sigmas of a pair's epipolar distance, at most pair_tol_px "
+                                   "(a wider one makes pairs of close markers ambiguous; 0: pair_tol_px "
+                                   "always)", ge=0.0)
     min_angle_deg: float = option(2.0, "smallest angle between a seed pair's rays, degrees", gt=0.0, lt=90.0)
     robust_px: float = option(0.0, "the first triangulation drops views off by more, pixels (0: tol_px; "
                               "the views are then judged in the measured noise)", ge=0.0)
@@ -477,41 +487,57 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     o_row, o_cam, o_frame, o_nrm = o_row[order], o_cam[order], o_frame[order], np.take(o_nrm, order, axis=0)
     bounds = np.append(np.flatnonzero(_changes(o_frame)), len(o_frame)) if len(o_row) else np.zeros(1, int)
     local_blob = _blob_in_frame(o_row, o_frame)
-    S, pf = match_frames(cams, o_cam, o_nrm, local_blob, opts, bounds)
-    if not len(S):
-        return Reconstruction(_empty_points(), _empty_observations(), frames_all, int(ok.sum()))
+    # Two-view points in the measured noise: the search's points (of 3+ views, which the noise is
+    # measured on) and every two-view candidate are solved together; then the lone pairs within
+    # the tolerance the noise gives are chosen among the candidates.
+    deferred = opts.min_views == 2 and opts.pair_tol_sigma > 0
+    if deferred:
+        S, pf, cand, cand_e = match_frames(cams, o_cam, o_nrm, local_blob, opts, bounds, min_views=3,
+                                           candidates=True)
+        n_search = len(S)
+        C2 = np.full((len(cand), len(cams.names)), -1, dtype=np.int64)
+        rows_c = np.arange(len(cand))
+        C2[rows_c, o_cam[cand[:, 0]]] = cand[:, 0]
+        C2[rows_c, o_cam[cand[:, 1]]] = cand[:, 1]
+        f_cand = np.searchsorted(bounds, cand[:, 0], side="right") - 1
+        S, pf = np.concatenate([S, C2]), np.concatenate([pf, f_cand])
+        order = np.argsort(pf, kind="stable")
+        S, pf = S[order], pf[order]
+        is_cand = order >= n_search
+    else:
+        S, pf = match_frames(cams, o_cam, o_nrm, local_blob, opts, bounds)
     pf = o_frame[bounds[pf]]
-    if opts.unambiguous_pairs:
-        two = np.flatnonzero((S >= 0).sum(axis=1) == 2)
-        if len(two):
-            srt = np.sort(S[two], axis=1)[:, -2:]  # the two views, -1s first
-            amb = ambiguous_pairs(cams, o_frame, o_cam, o_row, o_nrm, srt[:, 0], srt[:, 1], opts.pair_tol_px)
-            if amb.any():
-                keep_set = np.ones(len(S), dtype=bool)
-                keep_set[two[amb]] = False
-                S, pf = S[keep_set], pf[keep_set]
+    amb_key = (o_frame, o_cam, o_row, o_nrm)
+    if opts.unambiguous_pairs and not deferred:
+        S, pf = _unambiguous(cams, S, pf, amb_key, opts.pair_tol_px)
     if not len(S):
         return Reconstruction(_empty_points(), _empty_observations(), frames_all, int(ok.sum()))
-    blob_rows = np.append(o_row, -1)[S.T]  # (n_cams, n_points), -1 where unseen
-    p1, p2, q1, q2 = (np.take(a, blob_rows, axis=0) for a in (px1, px2, n1, n2))  # (n_cams, n, 2)
-    use_alt = choose_hypotheses(cams, p1, p2, normalized=(q1, q2))
-    chosen = observed = np.where(use_alt[..., None], p2, p1)
-    reported = None
-    if opts.weight_by_sigma and "sigma_px" in col:
-        s_det = col["sigma_px"]
-        sigma = np.full(n_det + 1, np.nan)
-        good = np.flatnonzero(np.isfinite(s_det) & (s_det >= 0))
-        sigma[good] = np.hypot(s_det[good], opts.sigma_floor_px)
-        sigma[~(sigma > 0)] = np.nan
-        reported = sigma[blob_rows]
-        if np.isnan(reported[blob_rows >= 0]).any():  # some rows without a sigma: the median of the others
-            med = np.nanmedian(reported) if np.isfinite(reported).any() else FALLBACK_SIGMA_PX
-            reported = np.where(np.isfinite(reported), reported, med)
-        reported = np.where(blob_rows >= 0, reported, 1.0)
-    first = first_pass(rig, cams, chosen, np.where(use_alt[..., None], q2, q1), reported,
-                       threshold_px=opts.robust_px or opts.tol_px, sigma_px=opts.sigma_px,
-                       measure=opts.measure_noise, refine=opts.refine, scale=opts.noise_scale)
-    tri, sig, noise = first.tri, first.sigma, first.estimate
+    views = (o_row, px1, px2, n1, n2, _detection_sigma(col, n_det, opts))
+    part = _solve_rows(rig, cams, S, views, opts, opts.noise_scale)
+    if deferred:
+        pair_tol = _pair_tolerance(part, opts, ~is_cand)
+        ci = np.flatnonzero(is_cand)  # the candidates' columns, in candidate order
+        cand_sorted = cand[order[ci] - n_search]
+        pick = lone_candidates(cand_sorted, cand_e[order[ci] - n_search], o_row, pair_tol)
+        low = np.minimum(o_row[cand_sorted[pick, 0]], o_row[cand_sorted[pick, 1]])
+        pick = pick[np.lexsort((low, pf[ci[pick]]))]  # as the search orders them: by the lower blob
+        cols = np.sort(ci[pick])
+        if opts.unambiguous_pairs and len(cols):
+            srt = np.sort(S[cols], axis=1)[:, -2:]
+            cols = cols[~ambiguous_pairs(cams, *amb_key, srt[:, 0], srt[:, 1], pair_tol)]
+        keep_cols = np.flatnonzero(~is_cand)
+        if len(cols):
+            # each frame's search points, then its pairs by their lower blob
+            keep_cols = np.concatenate([keep_cols, ci[pick][np.isin(ci[pick], cols)]])
+            keep_cols = keep_cols[np.argsort(pf[keep_cols], kind="stable")]
+        log.debug("reconstruct: two-view pairs within %.3g px: %d of %d candidates", pair_tol, len(cols),
+                  len(ci))
+        part, pf = _take(part, keep_cols), pf[keep_cols]
+        if not len(pf):
+            return Reconstruction(_empty_points(), _empty_observations(), frames_all, int(ok.sum()))
+    blob_rows, use_alt, chosen, tri, sig, noise = (part[k] for k in ("blob_rows", "use_alt", "chosen", "tri",
+                                                                      "sigma", "noise"))
+    observed = chosen
     if opts.marker_radius_m is not None:
         from triangulate.eccentricity import correct_eccentricity
 
@@ -556,6 +582,85 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     log.info("reconstruct: %d points in %d frames, %d of %d blobs unused", len(out), len(frames_all),
              unused, int(ok.sum()))
     return Reconstruction(out, obs, frames_all, unused, noise)
+
+
+def _unambiguous(cams, S, pf, key, tol_px):
+    """The rows of S (and their frames) but the two-view ones another candidate makes ambiguous."""
+    two = np.flatnonzero((S >= 0).sum(axis=1) == 2)
+    if not len(two):
+        return S, pf
+    srt = np.sort(S[two], axis=1)[:, -2:]  # the two views, -1s first
+    amb = ambiguous_pairs(cams, *key, srt[:, 0], srt[:, 1], tol_px)
+    if not amb.any():
+        return S, pf
+    keep = np.ones(len(S), dtype=bool)
+    keep[two[amb]] = False
+    return S[keep], pf[keep]
+
+
+def _detection_sigma(col, n_det, opts):
+    """Each detection row's sigma (floor included), (n_det + 1,) px (last: a pad), or None."""
+    if not (opts.weight_by_sigma and "sigma_px" in col):
+        return None
+    s_det = col["sigma_px"]
+    sigma = np.full(n_det + 1, np.nan)
+    good = np.flatnonzero(np.isfinite(s_det) & (s_det >= 0))
+    sigma[good] = np.hypot(s_det[good], opts.sigma_floor_px)
+    sigma[~(sigma > 0)] = np.nan
+    return sigma
+
+
+def _solve_rows(rig, cams, S, views, opts, scale) -> dict:
+    """Hypotheses and the first (robust) triangulation of the rows S, with the noise measured or ``scale``."""
+    o_row, px1, px2, n1, n2, sig_det = views
+    blob_rows = np.append(o_row, -1)[S.T]  # (n_cams, n_points), -1 where unseen
+    p1, p2, q1, q2 = (np.take(a, blob_rows, axis=0) for a in (px1, px2, n1, n2))  # (n_cams, n, 2)
+    use_alt = choose_hypotheses(cams, p1, p2, normalized=(q1, q2))
+    chosen = np.where(use_alt[..., None], p2, p1)
+    reported = None
+    if sig_det is not None:
+        reported = sig_det[blob_rows]
+        if np.isnan(reported[blob_rows >= 0]).any():  # some rows without a sigma: the median of the others
+            med = np.nanmedian(reported) if np.isfinite(reported).any() else FALLBACK_SIGMA_PX
+            reported = np.where(np.isfinite(reported), reported, med)
+        reported = np.where(blob_rows >= 0, reported, 1.0)
+    first = first_pass(rig, cams, chosen, np.where(use_alt[..., None], q2, q1), reported,
+                       threshold_px=opts.robust_px or opts.tol_px, sigma_px=opts.sigma_px,
+                       measure=opts.measure_noise, refine=opts.refine, scale=scale)
+    return {"blob_rows": blob_rows, "use_alt": use_alt, "chosen": chosen, "tri": first.tri,
+            "sigma": first.sigma, "noise": first.estimate}
+
+
+def _pair_tolerance(part: dict, opts, search: np.ndarray) -> float:
+    """The two-view pairs' epipolar tolerance: ``pair_tol_sigma`` sigmas of a pair's epipolar distance.
+
+    The sigma is the median of the views' measured sigma over the search's
+    points (``search`` (n,) bool) of 3+ views (sqrt 2 of it for the distance
+    of one view from the other's line); ``pair_tol_px`` when nothing was
+    measured, and at most that: a wider band than 0.5 px makes the pairs of
+    markers 5-10 px apart in the images ambiguous (measured on hand
+    clusters: the recall falls at 0.2 and 0.5 px of noise), a narrower one at
+    low noise keeps fewer chance candidates (98.3 % -> 99.0 % of the
+    clusters' markers at 0.05 px).
+    """
+    tri, est = part["tri"], part["noise"]
+    use = tri.used & (search & tri.ok & (tri.n_views >= 3))[None, :]
+    if (est.source in ("fixed", "fallback") and opts.sigma_px <= 0) or not use.any():
+        return float(opts.pair_tol_px)
+    sigma = float(np.median(part["sigma"][use]))
+    return float(min(max(opts.pair_tol_sigma * np.sqrt(2.0) * sigma, 0.02), opts.pair_tol_px, opts.tol_px))
+
+
+def _take(part: dict, idx: np.ndarray) -> dict:
+    """The solved rows ``idx`` of ``part`` (its point axis indexed)."""
+    out = dict(part)
+    for k in ("blob_rows", "use_alt", "chosen", "sigma"):
+        out[k] = part[k][:, idx]
+    t = part["tri"]
+    out["tri"] = replace(t, points=t.points[idx], rms_px=t.rms_px[idx], n_views=t.n_views[idx],
+                         used=t.used[:, idx], residuals_px=t.residuals_px[:, idx],
+                         cov_m2=None if t.cov_m2 is None else t.cov_m2[idx], status=t.status[idx])
+    return out
 
 
 def _blob_in_frame(row: np.ndarray, frame: np.ndarray) -> np.ndarray:

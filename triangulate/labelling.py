@@ -33,6 +33,14 @@ A marker tracked in pieces (occluded longer than the tracker waits) gets its
 label on each piece from its rigid neighbours: labels are kept across gaps.
 A track whose best marker is tied is left unlabelled: never a name when
 unsure.
+
+Distances cannot tell a rigid set from its mirror image, and a set whose
+relabelling keeps every distance within the tolerance (a near-symmetric
+cluster: two markers at nearly the same distances from the others) is
+labelled by distances either way. With the set's positions,
+:func:`resolve_mirrors` tries those relabellings (:func:`near_symmetries`)
+against a proper rigid fit of the positions, frame by frame, and keeps the
+labels the fit prefers.
 """
 
 from __future__ import annotations
@@ -42,7 +50,7 @@ import logging
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-__all__ = ["best_assignment", "label_set", "pair_stats"]
+__all__ = ["best_assignment", "label_set", "near_symmetries", "pair_stats", "resolve_mirrors"]
 
 log = logging.getLogger(__name__)
 
@@ -330,3 +338,201 @@ def label_set(e: np.ndarray, tol: float, med: np.ndarray, spread: np.ndarray, to
     out[cand] = fit.lab
     ok = (fit.lab < 0)[None, :] & ~fit.clash & (fit.K == 0) & (fit.F >= support[:, None])
     return out, int(ok.any(axis=0).sum())
+
+
+_MAX_NODES = 20000  # search nodes of near_symmetries (a set with many alike distances: give up)
+
+
+def near_symmetries(distances_m: np.ndarray, tol_m: float) -> list[np.ndarray]:
+    """Relabellings of a set that keep every known distance within ``tol_m``, identity excluded.
+
+    ``distances_m`` (n, n) m, NaN where unknown. Returns permutations ``p``
+    ((n,) int: marker ``i`` relabelled ``p[i]``) with
+    ``|d[p[i], p[j]] - d[i, j]| <= tol_m`` wherever both are known; empty
+    when there is none or the search would not end in ``_MAX_NODES`` steps.
+    """
+    d = np.asarray(distances_m, dtype=np.float64)
+    n = len(d)
+    known = np.isfinite(d)
+    out: list[np.ndarray] = []
+    nodes = 0
+
+    def ok(i: int, j: int, pi: int, pj: int) -> bool:
+        return not (known[i, j] and known[pi, pj]) or abs(d[pi, pj] - d[i, j]) <= tol_m
+
+    def search(i: int, perm: list[int], used: set) -> bool:
+        nonlocal nodes
+        nodes += 1
+        if nodes > _MAX_NODES:
+            return False
+        if i == n:
+            if perm != list(range(n)):
+                out.append(np.array(perm, dtype=np.int64))
+            return True
+        for c in range(n):
+            if c in used or not all(ok(i, j, c, perm[j]) for j in range(i)):
+                continue
+            perm.append(c)
+            used.add(c)
+            if not search(i + 1, perm, used):
+                return False
+            perm.pop()
+            used.discard(c)
+        return True
+
+    return out if search(0, [], set()) else []
+
+
+def _proper_fit_sq(model: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Squared residual sums of the proper rigid fits of ``model`` to ``obs``, frame by frame.
+
+    ``model``, ``obs`` : (F, k, 3) m, NaN rows where a marker is unseen (left out).
+    Returns (F,) m^2 (NaN for a frame of fewer than 4 seen).
+    """
+    seen = np.isfinite(obs[..., 0]) & np.isfinite(model[..., 0])
+    cnt = seen.sum(axis=1)
+    w = seen[..., None].astype(np.float64)
+    m = np.where(seen[..., None], model, 0.0)
+    o = np.where(seen[..., None], obs, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mc = m - (m * w).sum(axis=1, keepdims=True) / cnt[:, None, None]
+        oc = o - (o * w).sum(axis=1, keepdims=True) / cnt[:, None, None]
+    mc, oc = mc * w, oc * w
+    H = np.einsum("fki,fkj->fij", mc, oc)
+    H = np.where(np.isfinite(H), H, 0.0)
+    U, S, Vt = np.linalg.svd(H)
+    sign = np.sign(np.linalg.det(U @ Vt))
+    S = S.copy()
+    S[:, 2] *= np.where(sign == 0, 1.0, sign)  # proper rotations only: the mirror pays
+    res = (mc ** 2).sum(axis=(1, 2)) + (oc ** 2).sum(axis=(1, 2)) - 2 * S.sum(axis=1)
+    return np.where(cnt >= 4, np.maximum(res, 0.0), np.nan)
+
+
+def _mean_error(measured: np.ndarray, expected: np.ndarray) -> float:
+    """Mean absolute difference of measured and expected distances where both are known (inf: none)."""
+    e = np.abs(measured - expected)
+    return float(np.nanmean(e)) if np.isfinite(e).any() else np.inf
+
+
+def _by_distances(which: np.ndarray, marker: np.ndarray, positions: np.ndarray, distances_m: np.ndarray,
+                  perms: list[np.ndarray], margin: float) -> np.ndarray:
+    """Markers of tracks ``which`` that no rigid fit judged, by their distances to the labelled tracks.
+
+    A track seen with fewer than three labelled partners cannot be told from
+    its mirror image; its marker ``a`` is compared with the markers a
+    near-symmetry maps it to, by the mean error of the median distances to
+    its partners seen with it: another marker is taken when its error is
+    below ``margin`` times ``a``'s (and no track of it is seen with the
+    track), the track is unlabelled (-1) when one is below ``a``'s but not
+    clearly, else ``a`` is kept.
+    """
+    out = marker[which].copy()
+    lab = np.flatnonzero(marker >= 0)
+    seen = np.isfinite(positions[..., 0])
+    for n, k in enumerate(which):
+        a = int(marker[k])
+        partners = [j for j in lab if j != k and np.isfinite(distances_m[a, marker[j]])]
+        alts = sorted({int(p[a]) for p in perms} - {a})
+        if not partners or not alts:
+            continue
+        both = seen[:, [k]] & seen[:, partners]  # (F, P)
+        use = both.any(axis=0)
+        if not use.any():
+            continue
+        partners = [j for j, u in zip(partners, use) if u]
+        d = np.linalg.norm(positions[:, partners] - positions[:, [k]], axis=2)  # (F, P), NaN unseen
+        med = np.nanmedian(np.where(both[:, use], d, np.nan), axis=0)
+        pm = marker[partners]
+
+        e_a = _mean_error(med, distances_m[a, pm])
+        busy = {int(marker[j]) for j in lab if j != k and (seen[:, k] & seen[:, j]).any()}
+        scored = [(_mean_error(med, distances_m[b, pm]), b) for b in alts if b not in busy]
+        if not scored:
+            continue
+        e_b, b = min(scored)
+        if e_b < margin * e_a:
+            out[n] = b
+        elif e_b < e_a:
+            out[n] = -1
+    return out
+
+
+def resolve_mirrors(marker: np.ndarray, positions: np.ndarray, model_m: np.ndarray, distances_m: np.ndarray,
+                    tol_m: float, margin: float = 0.5) -> np.ndarray:
+    """Relabel a set's tracks where its positions fit a near-symmetric relabelling better.
+
+    Parameters
+    ----------
+    marker : (T,) int
+        Each track's marker of the set (-1 none), as :func:`label_set` gives it.
+    positions : (F, T, 3) float, m
+        The tracks' positions (NaN where unseen).
+    model_m : (n, 3) float, m
+        The set's marker positions in its own frame.
+    distances_m : (n, n) float, m
+        The set's distances (NaN where not rigid).
+    tol_m : float
+        The set's tolerance: relabellings keeping the distances within twice it are tried.
+    margin : float
+        A relabelling is taken on a run of frames only when its fit's squared
+        residuals are below ``margin`` times the labelling's.
+
+    Returns
+    -------
+    (T,) int64
+        The markers, each track's the one the runs of frames it is seen in
+        prefer (by frames), -1 for tracks that would then share a marker in
+        a frame (never a name when unsure).
+
+    Notes
+    -----
+    The frames are cut into runs in which the same labelled tracks are seen;
+    in each run of 4 or more tracks every relabelling (and the identity) is
+    fitted to the tracks' positions by a proper rotation, frame by frame.
+    """
+    marker = np.asarray(marker, dtype=np.int64)
+    idx = np.flatnonzero(marker >= 0)
+    if len(idx) < 4:
+        return marker
+    perms = near_symmetries(distances_m, 2 * tol_m)
+    if not perms:
+        return marker
+    cand = [np.arange(len(model_m))] + perms
+    obs = positions[:, idx]  # (F, k, 3)
+    seen = np.isfinite(obs[..., 0])
+    keep = seen.sum(axis=1) >= 4
+    if not keep.any():
+        return marker
+    frames = np.flatnonzero(keep)
+    pattern = seen[frames]
+    new_run = np.r_[True, (pattern[1:] != pattern[:-1]).any(axis=1) | (np.diff(frames) > 1)]
+    run = np.cumsum(new_run) - 1
+    a = marker[idx]
+    cost = np.stack([_proper_fit_sq(np.broadcast_to(model_m[p[a]], obs[frames].shape), obs[frames])
+                     for p in cand])  # (P, n_frames)
+    n_runs = int(run[-1]) + 1
+    per_run = np.stack([np.bincount(run, weights=np.nan_to_num(c), minlength=n_runs) for c in cost])
+    choice = np.argmin(per_run, axis=0)
+    choice = np.where(per_run[choice, np.arange(n_runs)] < margin * per_run[0], choice, 0)
+    votes = np.zeros((len(idx), len(model_m)))
+    chosen = choice[run]  # (n_frames,)
+    for k in range(len(idx)):
+        on = pattern[:, k]
+        votes[k] = np.bincount(np.array([cand[c][a[k]] for c in chosen[on]], dtype=np.int64),
+                               minlength=len(model_m))
+    out = marker.copy()
+    judged = votes.max(axis=1) > 0
+    out[idx] = np.where(judged, np.argmax(votes, axis=1), a)
+    out[idx[~judged]] = _by_distances(idx[~judged], out, positions, distances_m, perms, margin)
+    # two tracks of one marker seen in one frame: neither keeps it
+    lab_seen = np.where(seen, out[idx][None, :], -1)
+    for m in np.unique(out[idx]):
+        both = (lab_seen == m).sum(axis=1) > 1
+        if both.any():
+            clash = np.flatnonzero((lab_seen[both] == m).any(axis=0))
+            out[idx[clash]] = -1
+    changed = int(np.sum(out[idx] != a))
+    if changed:
+        log.info("marker set: %d track(s) relabelled or unlabelled by the rigid fit of the positions "
+                 "(a near-mirror relabelling fits the distances)", changed)
+    return out

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from triangulate.gaps import fill_gaps
-from triangulate.labelling import label_set, pair_stats
+from triangulate.labelling import label_set, pair_stats, resolve_mirrors
 from triangulate.tracks import (
     _XYZ,
     TrackerConfig,
@@ -51,12 +51,20 @@ class MarkerSet:
         Named groups of markers that move together (a pelvis, a thigh): their
         distances are the known ones; empty when the set does not say.
         :mod:`triangulate.marker_set_files` reads and writes them.
+    positions_m : (n, 3) float64 or None
+        The markers' positions in any frame of the set (a rigid cluster made
+        by :meth:`from_positions`), metres; None when only distances are
+        known. Distances cannot tell a set from its mirror image: where a
+        relabelling of the set keeps every distance within the tolerance
+        (a near-symmetric cluster), the positions decide by a rigid fit
+        (:func:`triangulate.labelling.resolve_mirrors`).
 
     Raises
     ------
     TrackingError
         If the labels are not unique, the matrix is not (n, n), symmetric,
-        non-negative, or a segment names a marker that is not in ``labels``.
+        non-negative, a segment names a marker that is not in ``labels``, or
+        ``positions_m`` is not (n, 3) finite.
         A set may have no finite distance yet (a file whose segments'
         distances are to be learned); :func:`label_tracks` refuses it.
 
@@ -72,6 +80,7 @@ class MarkerSet:
     distances_m: np.ndarray
     tolerance_m: float = 0.005
     segments: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    positions_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         labels = tuple(str(s) for s in self.labels)
@@ -96,6 +105,13 @@ class MarkerSet:
             if missing or len(set(members)) != len(members):
                 raise TrackingError(f"marker set {self.name!r}: segment {seg!r} must name distinct "
                                     f"markers of the set, got {members} (not in the set: {missing})")
+        if self.positions_m is not None:
+            pos = np.array(self.positions_m, dtype=np.float64)
+            if pos.shape != (n, 3) or not np.isfinite(pos).all():
+                raise TrackingError(f"marker set {self.name!r}: positions_m must be ({n}, 3) finite, metres, "
+                                    f"got shape {pos.shape}")
+            pos.setflags(write=False)
+            object.__setattr__(self, "positions_m", pos)
         np.fill_diagonal(d, 0.0)
         d.setflags(write=False)
         object.__setattr__(self, "segments", segments)
@@ -110,7 +126,8 @@ class MarkerSet:
         p = np.asarray(positions_m, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:
             raise TrackingError(f"marker set {name!r}: positions_m must be (n, 3), got {p.shape}")
-        return cls(name, tuple(labels), np.linalg.norm(p[:, None] - p[None], axis=2), tolerance_m)
+        return cls(name, tuple(labels), np.linalg.norm(p[:, None] - p[None], axis=2), tolerance_m,
+                   positions_m=p)
 
     @classmethod
     def from_offsets(cls, name: str, labels: Sequence[str], offsets_m, tolerance_m: float = 0.005
@@ -144,7 +161,9 @@ def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_
     number of possible assignments: 55 markers label in well under a second.
 
     A set with a symmetry (the study's bar, equally spaced) gets one of its
-    equivalent labellings. One instance of each set is looked for.
+    equivalent labellings; a set with positions (:meth:`MarkerSet.from_positions`)
+    whose mirror image fits the distances too is told from it by a rigid fit
+    of the positions, frame by frame. One instance of each set is looked for.
 
     Parameters
     ----------
@@ -201,6 +220,8 @@ def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_
             need = min(3, len(ms.labels)) if min_markers is None else int(min_markers)
             marker, unsure = label_set(ms.distances_m, ms.tolerance_m, med, spread, together,
                                        label_of == "", need, min_support)
+            if ms.positions_m is not None:
+                marker = resolve_mirrors(marker, tr.positions, ms.positions_m, ms.distances_m, ms.tolerance_m)
             got = marker >= 0
             label_of[got] = np.asarray(ms.labels, dtype=object)[marker[got]]
             set_of[got] = ms.name

@@ -49,7 +49,7 @@ try:
 except ImportError:  # not compiled: the numpy path
     _match = None
 
-__all__ = ["match_frame", "match_frames"]
+__all__ = ["lone_candidates", "match_frame", "match_frames"]
 
 _NEAR = 1.25  # epipolar neighbours searched in verification, in tol_px (the distance is approximate)
 
@@ -381,7 +381,7 @@ def match_frame(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndar
 
 
 def match_frames(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.ndarray, opts,
-                 bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                 bounds: np.ndarray, min_views: int | None = None, candidates: bool = False) -> tuple:
     """:func:`match_frame` of every frame of a table, in one call of the kernel where it is built.
 
     Parameters
@@ -396,6 +396,12 @@ def match_frames(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.nda
     opts : ReconstructOptions
     bounds : (F + 1,) int
         Frame ``f`` holds the observations ``bounds[f]:bounds[f + 1]`` (ascending, 0 to M).
+    min_views : int, optional
+        ``opts.min_views`` unless given (3: no two-view step; the caller picks the pairs among
+        the candidates, :func:`lone_candidates`).
+    candidates : bool
+        Also return the two-view step's candidates: every seed pair within
+        ``opts.pair_tol_px`` whose blobs the searches left.
 
     Returns
     -------
@@ -404,28 +410,93 @@ def match_frames(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray, blob: np.nda
         indices of the whole table (-1 where unused).
     frame : (n_points,) int64
         The ``f`` of each row.
+    pairs : (n, 2) int64, and (n,) float64 px
+        With ``candidates``: the candidates' observations (table indices,
+        ``cam[p] < cam[q]``, sorted by frame then ``(p, q)``) and epipolar distances.
     """
     n_cams = len(cams.names)
     bounds = np.ascontiguousarray(bounds, dtype=np.int64)
+    min_views = int(opts.min_views if min_views is None else min_views)
     if _match is None or not hasattr(_match, "match_frames"):
         rows, frame = [], []
+        sub = opts if min_views == opts.min_views else _Views(opts, min_views)
         for f, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
-            S = match_frame(cams, cam[lo:hi], nrm[lo:hi], blob[lo:hi], opts)
+            S = match_frame(cams, cam[lo:hi], nrm[lo:hi], blob[lo:hi], sub)
             rows.append(np.where(S >= 0, S + lo, -1))
             frame.append(np.full(len(S), f, dtype=np.int64))
-        if not rows:
-            return np.zeros((0, n_cams), np.int64), np.zeros(0, np.int64)
-        return np.concatenate(rows), np.concatenate(frame)
+        out = (np.concatenate(rows), np.concatenate(frame)) if rows else \
+            (np.zeros((0, n_cams), np.int64), np.zeros(0, np.int64))
+        if not candidates:
+            return out
+        return out + _candidates_numpy(cams, cam, nrm, blob, out[0], opts, bounds)
     f8, i8 = np.float64, np.int64
     try:
-        out, fr = _match.match_frames(
+        res = _match.match_frames(
             np.ascontiguousarray(cam, i8), np.ascontiguousarray(nrm, f8), np.ascontiguousarray(blob, i8),
             *cams.match_params, n_cams, float(opts.tol_px), float(_NEAR * opts.tol_px),
             float(opts.pair_tol_px), float(np.sin(np.radians(opts.min_angle_deg)) ** 2),
-            int(opts.min_support), int(opts.min_views), int(opts.max_rounds), bounds)
+            int(opts.min_support), min_views, int(opts.max_rounds), bounds, bool(candidates))
     except ValueError as e:
         raise TriangulationInputError(f"match_frames: {e}") from None
-    return np.frombuffer(out, dtype=i8).reshape(-1, n_cams), np.frombuffer(fr, dtype=i8)
+    out = (np.frombuffer(res[0], dtype=i8).reshape(-1, n_cams), np.frombuffer(res[1], dtype=i8))
+    if not candidates:
+        return out
+    rec = np.frombuffer(res[2], dtype=[("p", i8), ("q", i8), ("e", f8)])
+    return out + (np.column_stack([rec["p"], rec["q"]]).astype(i8), rec["e"].copy())
+
+
+def _candidates_numpy(cams, cam, nrm, blob, rows, opts, bounds):
+    """The two-view candidates of :func:`match_frames` by numpy, frame by frame."""
+    taken = np.zeros(len(cam), dtype=bool)
+    taken[rows[rows >= 0]] = True
+    min_sin2 = float(np.sin(np.radians(opts.min_angle_deg)) ** 2)
+    n_cams = len(cams.names)
+    pq, ee = [np.zeros((0, 2), np.int64)], [np.zeros(0)]
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        if hi - lo < 2:
+            continue
+        c, b = cam[lo:hi], blob[lo:hi]
+        d = _rays(cams, c, nrm[lo:hi])
+        _, p, q, e = _epipolar(cams, c, d, np.searchsorted(c, np.arange(n_cams + 1)), opts.tol_px, 0.0)
+        _, _, ok = _seed_rays(cams.centers, c, d, p, q, min_sin2)
+        used_blob = np.zeros(int(b.max()) + 1, dtype=bool)
+        used_blob[b[taken[lo:hi]]] = True
+        keep = ok & (e <= opts.pair_tol_px) & ~used_blob[b[p]] & ~used_blob[b[q]]
+        pq.append(np.column_stack([p[keep], q[keep]]) + lo)
+        ee.append(e[keep])
+    return np.concatenate(pq).astype(np.int64), np.concatenate(ee)
+
+
+def lone_candidates(pq: np.ndarray, e: np.ndarray, blob: np.ndarray, tol_px: float) -> np.ndarray:
+    """Which two-view candidates make points: the pairs of blobs within ``tol_px`` with no other partner.
+
+    ``pq`` (n, 2) observations and ``e`` (n,) px, as :func:`match_frames` gives
+    them; ``blob`` (M,) int, each observation's blob, unique across frames (the
+    detection row). Returns the indices of the chosen candidates: for each
+    lone blob pair the first of its observation pairs (:func:`_lone_pairs`).
+    """
+    idx = np.flatnonzero(e <= tol_px)
+    if not len(idx):
+        return idx
+    bp, bq = blob[pq[idx, 0]], blob[pq[idx, 1]]
+    lo, hi = np.minimum(bp, bq), np.maximum(bp, bq)
+    nb = int(max(bp.max(), bq.max())) + 1
+    pairs = np.unique(lo * nb + hi)
+    deg = np.bincount(pairs // nb, minlength=nb) + np.bincount(pairs % nb, minlength=nb)
+    lone = (deg[bp] == 1) & (deg[bq] == 1)
+    idx, lo = idx[lone], lo[lone]
+    _, first = np.unique(lo, return_index=True)
+    return np.sort(idx[first])
+
+
+class _Views:
+    """Options read as ``opts`` but for ``min_views``."""
+
+    def __init__(self, opts, min_views: int) -> None:
+        self._opts, self.min_views = opts, min_views
+
+    def __getattr__(self, name):
+        return getattr(self._opts, name)
 
 
 def _match_compiled(cams: RigArrays, cam, nrm, blob, opts, seed_pairs) -> np.ndarray:

@@ -11,6 +11,7 @@ from datasets.rigs import default_studio
 from datasets.walking import load_c3d_markers
 from mocap.options import OptionError
 from triangulate.correspond import ReconstructOptions, reconstruct
+from triangulate.views import rig_arrays
 
 RIG = default_studio()
 
@@ -191,3 +192,25 @@ def test_compiled_ambiguity_is_the_numpy_test(monkeypatch):
             ref = ghosts.ambiguous_pairs(cams, frame, cam, row, nrm, p, q, tol)
         assert 0 < fast.sum() < len(p)
         np.testing.assert_array_equal(fast, ref)
+
+
+def test_two_view_tolerance_follows_the_measured_noise():
+    """A blob 0.3 px off a two-view point's epipolar line: ambiguous at a fixed 0.5 px, not at 0.02 px."""
+    rig = Rig(RIG.cameras[:3])
+    cams = rig_arrays(rig)
+    c0, c1 = rig.centers()[:2]
+    A = np.array([0.1, 0.2, 1.0])
+    on_plane = A + 0.25 * (c1 - c0) / np.linalg.norm(c1 - c0)
+    normal = np.cross(c1 - c0, A - c0)
+    normal /= np.linalg.norm(normal)
+    px_per_m = cams.focal[1] / np.linalg.norm(on_plane - c1)
+    B = on_plane + normal * 0.3 / px_per_m  # its blob in camera 1 about 0.3 px off A's epipolar line
+    rng = np.random.default_rng(2)
+    others = np.column_stack([rng.uniform(-0.6, 0.6, (12, 2)), rng.uniform(0.3, 1.6, 12)])
+    det = table(rig, np.vstack([A, B, others]), skip={(2, 0)})  # A seen by cameras 0 and 1 only
+    det[["x", "y"]] += rng.normal(0, 0.02, (len(det), 2))
+    rec = reconstruct(rig, det)
+    assert rec.noise.source == "measured" and rec.noise.scale.max() < 0.04
+    assert near(rec.points, np.vstack([A, B, others])).all()  # A kept: nothing else within 3 sigmas
+    fixed = reconstruct(rig, det, pair_tol_sigma=0.0)  # 0.5 px whatever the noise: B's blob competes
+    assert not near(fixed.points, A)[0] and near(fixed.points, B).all()
