@@ -3,7 +3,9 @@
 Tracks are compared pair by pair: the median and the spread of each pair's
 distance over the frames both are seen (:func:`pair_stats`). A track pair
 *fits* a rigid pair of the set's markers when the median is within the set's
-tolerance of the expected distance and the spread within twice that; it
+tolerance of the expected distance, and within its own spread (but never
+less than a quarter of the tolerance: the fit follows the noise), and the
+spread within twice the tolerance; it
 *contradicts* it when the two tracks are seen together and do not fit.
 
 :func:`label_set` names tracks after one set's markers, in two steps that
@@ -164,9 +166,11 @@ class _Fit:
     ``clash[a, t]``: ``t`` overlaps in time a track labelled ``a``.
     """
 
-    def __init__(self, e: np.ndarray, tol: float, M: np.ndarray, S: np.ndarray, tog: np.ndarray) -> None:
+    def __init__(self, e: np.ndarray, tol: float, M: np.ndarray, S: np.ndarray, tog: np.ndarray,
+                 ptol: np.ndarray | None = None) -> None:
         n, c = len(e), len(M)
         self.e, self.tol, self.M, self.S, self.tog = e, tol, M, S, tog
+        self.ptol = np.full((c, c), tol) if ptol is None else ptol  # each pair's own tolerance, m
         self.rigid = np.isfinite(e) & ~np.eye(n, dtype=bool)
         self.known = np.isfinite(M)
         self.lab = np.full(c, -1, dtype=np.int64)
@@ -178,7 +182,7 @@ class _Fit:
     def assign(self, a: int, t: int) -> None:
         err = np.abs(self.M[t][None, :] - self.e[a][:, None])  # (n, C): track u as marker b
         with np.errstate(invalid="ignore"):
-            fit = self.rigid[a][:, None] & self.S[t][None, :] & (err <= self.tol)
+            fit = self.rigid[a][:, None] & self.S[t][None, :] & (err <= self.ptol[t][None, :])
         self.lab[t] = a
         self.F += fit
         self.K += self.rigid[a][:, None] & self.known[t][None, :] & ~fit
@@ -228,7 +232,7 @@ class _Fit:
         sub = self.e[np.ix_(group, group)]
         err = np.abs(self.M[None, None] - sub[:, :, None, None])  # (k, k, C, C)
         with np.errstate(invalid="ignore"):
-            fit = (err <= self.tol) & self.S[None, None]
+            fit = (err <= self.ptol[None, None]) & self.S[None, None]
         err = np.where(fit, err, np.where(np.isnan(self.M)[None, None], np.nan, np.inf))
         err = np.where(self.rigid[np.ix_(group, group)][:, :, None, None], err, np.nan)
         allowed = allowed & np.isfinite(err).any(axis=(1, 3))
@@ -322,15 +326,18 @@ def label_set(e: np.ndarray, tol: float, med: np.ndarray, spread: np.ndarray, to
     out = np.full(n_tracks, -1, dtype=np.int64)
     rigid = np.isfinite(e) & ~np.eye(len(e), dtype=bool)
     steady = np.nan_to_num(spread, nan=np.inf) <= 2 * tol
+    # Each pair's tolerance in its own scatter: a pair whose distance scatters by 0.4 mm does not
+    # fit a distance 2 mm off, whatever the set's tolerance (at most that; not under a quarter of it)
+    ptol = np.minimum(tol, np.maximum(np.nan_to_num(spread, nan=tol), tol / 4))
     near = np.zeros((n_tracks, n_tracks), dtype=bool)
     with np.errstate(invalid="ignore"):
         for dist in np.unique(e[rigid]):
-            near |= steady & (np.abs(med - dist) <= tol)
+            near |= steady & (np.abs(med - dist) <= ptol)
     cand = np.flatnonzero(free & near.any(axis=1))
     if len(cand) < max(need, 2):
         return out, 0
     ix = np.ix_(cand, cand)
-    fit = _Fit(e, tol, med[ix], steady[ix], together[ix])
+    fit = _Fit(e, tol, med[ix], steady[ix], together[ix], ptol[ix])
     support = np.minimum(min_support, rigid.sum(axis=1))
     support = np.maximum(support, 1)
     while fit.seed(need):

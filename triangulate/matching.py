@@ -27,6 +27,13 @@ of them; the per-rig quantities come cached on :class:`RigArrays`):
    three rare), which suppresses ghosts.
 4. **Two-view points** (``min_views=2``): among the blobs left, a pair of
    epipolar partners within ``pair_tol_px`` that have no other such partner.
+   :func:`match_frames` can instead return every such candidate pair with
+   its epipolar distance, for :func:`triangulate.reconstruct` to choose the
+   lone pairs (:func:`lone_candidates`) within a tolerance from the noise it
+   measures on the points of three or more views.
+
+:func:`match_frames` runs the search on every frame of a table in one call of
+the kernel (the per-frame Python cost is then none).
 
 With the compiled kernel :mod:`triangulate._match` (built at install; C, see
 ``_match.c``) :func:`match_frame` runs the same search, formula for formula,
