@@ -65,3 +65,22 @@ def test_positions_of_a_marker_set_are_checked():
     ms = MarkerSet.from_positions("hand", [f"m{k}" for k in range(5)], HAND, tolerance_m=0.003)
     np.testing.assert_allclose(ms.positions_m, HAND)
     assert MarkerSet.from_offsets("bar", ("a", "b"), (0.0, 0.5)).positions_m is None
+
+
+@pytest.mark.parametrize("noise_m, labelled", [(0.0002, False), (0.001, True)])
+def test_a_fit_follows_the_scatter_of_the_distances(noise_m, labelled):
+    """Tracks 1.4-2.3 mm off the distances of a set (tolerance 3 mm) fit it only if they scatter as much."""
+    import pandas as pd
+
+    from triangulate.marker_sets import label_tracks
+
+    tri = np.array([[0.0, 0.0, 0.0], [0.020, 0.0, 0.0], [0.0, 0.024, 0.0]])
+    ms = MarkerSet.from_positions("tri", ("a", "b", "c"), tri, tolerance_m=0.003)
+    off = tri * (1 + 0.0015 / 0.022)  # sides 1.4, 1.6, 2.1 mm longer: another cluster, alike
+    rng = np.random.default_rng(3)
+    rot = Rotation.from_rotvec(np.outer(np.linspace(0, 3, 60), [0.2, 0.9, 0.4])).as_matrix()
+    pos = np.einsum("fij,mj->fmi", rot, off) + rng.normal(0, noise_m, (60, 3, 3)) + 1.0
+    pts = pd.DataFrame({"frame": np.repeat(np.arange(60), 3), "track": np.tile(np.arange(3), 60),
+                        "x": pos[..., 0].ravel(), "y": pos[..., 1].ravel(), "z": pos[..., 2].ravel()})
+    out = label_tracks(pts, [ms])
+    assert (out["label"] != "").all() == labelled and ((out["label"] != "").any() == labelled)
