@@ -143,15 +143,18 @@ def speed_frame_table(repeat: int) -> str:
     rng = np.random.default_rng(0)
     det, X = unlabelled_frame(rng)
     hard = with_hypotheses(unlabelled_frame(np.random.default_rng(1), spurious=3.0)[0], rng)
-    t_hard = cpu_wall_best(lambda: reconstruct(RIG, hard), repeat, 10)
+    # One frame: the best of many single calls (on a shared machine the best is the one no other
+    # job slowed down); 20 frames: the best of several calls.
+    single, batch = 40 * repeat, 4 * repeat
+    t_hard = cpu_wall_best(lambda: reconstruct(RIG, hard), single, 1)
     many_hard = pd.concat([with_hypotheses(unlabelled_frame(np.random.default_rng(200 + f), spurious=3.0)[0],
                                            rng).assign(frame=f) for f in range(20)], ignore_index=True)
-    t_many_hard = cpu_wall_best(lambda: reconstruct(RIG, many_hard), max(1, repeat // 2), 1)
+    t_many_hard = cpu_wall_best(lambda: reconstruct(RIG, many_hard), batch, 1)
     t_many_hard = (t_many_hard[0] / 20, t_many_hard[1] / 20)
     cams = rig_arrays(RIG)
     rec = reconstruct(RIG, det)
     pts = rec.points
-    t_full = cpu_wall_best(lambda: reconstruct(RIG, det), repeat, 10)
+    t_full = cpu_wall_best(lambda: reconstruct(RIG, det), single, 1)
     # The correspondence alone, on arrays (what a real-time loop would call).
     cam = pd.Index(RIG.names).get_indexer(det.camera)
     order = np.argsort(cam, kind="stable")
@@ -159,12 +162,12 @@ def speed_frame_table(repeat: int) -> str:
     nrm = undistort_rows(cams, cam_sorted, xy_sorted)
     opts = ReconstructOptions()
     blob = np.arange(len(det))
-    t_match = cpu_wall_best(lambda: match_frame(cams, cam_sorted, nrm, blob, opts), repeat, 10)
-    t_undist = cpu_wall_best(lambda: undistort_rows(cams, cam_sorted, xy_sorted), repeat, 10)
+    t_match = cpu_wall_best(lambda: match_frame(cams, cam_sorted, nrm, blob, opts), single, 1)
+    t_undist = cpu_wall_best(lambda: undistort_rows(cams, cam_sorted, xy_sorted), single, 1)
     # Many frames in one call: the final triangulation is batched over all of them.
     many = pd.concat([unlabelled_frame(np.random.default_rng(100 + f))[0].assign(frame=f)
                       for f in range(20)], ignore_index=True)
-    t_many = cpu_wall_best(lambda: reconstruct(RIG, many), max(1, repeat // 2), 1)
+    t_many = cpu_wall_best(lambda: reconstruct(RIG, many), batch, 1)
     t_many = (t_many[0] / 20, t_many[1] / 20)
     m = det.marker.to_numpy()
     ids = rec.view_matrix(RIG.names)[0]  # the table has no blob_id: ids are row positions
@@ -185,8 +188,8 @@ def speed_frame_table(repeat: int) -> str:
              f"| the same, 20 frames in one call, per frame | {ms(t_many_hard)} | 1 |",
              "", f"{len(det)} blobs ({(m < 0).sum()} spurious); {len(pts)} points of {len(X)} markers, "
              f"{(first < 0).sum()} made of spurious blobs; "
-             f"3D error RMS {1000 * np.sqrt(np.mean(err**2)):.3f} mm. Best of {repeat} runs; "
-             f"{load_note()}."]
+             f"3D error RMS {1000 * np.sqrt(np.mean(err**2)):.3f} mm. Best of {single} calls (one frame) "
+             f"and of {batch} calls (20 frames); {load_note()}."]
     return "\n".join(lines)
 
 
