@@ -119,7 +119,7 @@ def ambiguous_pairs(cams: RigArrays, frame: np.ndarray, cam: np.ndarray, row: np
         return out
     n_cams = len(cams.names)
     key = frame * n_cams + cam  # sorted
-    if _match is not None:
+    if _match is not None and hasattr(_match, "ambiguous"):  # (a kernel built before it: numpy)
         i8, f8 = np.int64, np.float64
         flags = np.zeros(k, dtype=np.uint8)
         _match.ambiguous(np.ascontiguousarray(key, i8), np.ascontiguousarray(cam, i8),

@@ -96,7 +96,8 @@ def choose_hypotheses(cams: RigArrays, points2d: np.ndarray, points2d_alt: np.nd
         nrm, nrm_alt = undistort_views(cams, points2d), undistort_views(cams, points2d_alt)
     else:
         nrm, nrm_alt = normalized
-    if _solve is not None and 0 <= max_enumerate <= 20 and amb.shape[0] <= 62:
+    compiled = _solve is not None and hasattr(_solve, "hypotheses")  # (a kernel built before it: numpy)
+    if compiled and 0 <= max_enumerate <= 20 and amb.shape[0] <= 62:
         # the same choice point by point in C (a frame's few points: numpy's per-call cost)
         f8 = np.float64
         _solve.hypotheses(cams.kernel_params, np.ascontiguousarray(points2d, f8),
