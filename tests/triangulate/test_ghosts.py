@@ -11,6 +11,7 @@ from datasets.rigs import default_studio
 from datasets.walking import load_c3d_markers
 from mocap.options import OptionError
 from triangulate.correspond import ReconstructOptions, reconstruct
+from triangulate.views import rig_arrays
 
 RIG = default_studio()
 
@@ -118,16 +119,35 @@ def score(points, truth, tol=0.01):
 
 def test_real_motion_with_stray_blobs_few_ghosts_full_recall():
     det, truth = walk_detections(100)
+    # By default: the volume, the unambiguous pairs and the two-view points' support in the
+    # neighbouring frames. Measured: 100 %, 0.00 % (0 of 5500 points).
+    recall, ghosts = score(reconstruct(RIG, det).points, truth)
+    assert recall >= 0.99 and ghosts <= 0.005
     rec = reconstruct(RIG, det, floor="on", pair_max_hidden=2)  # the studio's world is on its floor
     recall, ghosts = score(rec.points, truth)
-    # measured: 100 %, 0.54 % (3.75 % before the ghost rules; 0.45 % when two-view points were also
-    # refused beyond a fixed 0.3 px, a rule that drops real pairs at 0.5 px of noise)
-    assert recall >= 0.99 and ghosts <= 0.006
-    # By default (pair_max_hidden off: on the rendered walk it drops the 1.2 % of markers that a body
-    # hides from all but two cameras) the volume and the unambiguous pairs alone: measured 3.0 %.
-    assert 0.005 < score(reconstruct(RIG, det, floor="on").points, truth)[1] < 0.04
-    old = reconstruct(RIG, det, unambiguous_pairs=False, volume=False, pair_max_hidden=6)
+    assert recall >= 0.99 and ghosts <= 0.005  # measured 100 %, 0.00 %
+    # Without the support rule: 3.5 % (0.54 % with pair_max_hidden=2, which drops markers a body
+    # hides from all but two cameras on the rendered walk); without any rule 4.3 %.
+    assert 0.01 < score(reconstruct(RIG, det, floor="on", pair_support_m=0.0).points, truth)[1] < 0.06
+    old = reconstruct(RIG, det, unambiguous_pairs=False, volume=False, pair_max_hidden=6, pair_support_m=0.0)
     assert score(old.points, truth)[1] > 0.03
+
+
+def test_two_view_point_kept_only_with_a_point_near_it_in_a_neighbouring_frame():
+    from triangulate.ghosts import unsupported_pairs
+
+    frame = np.array([0, 0, 1, 1, 2, 5])
+    X = np.array([[0.0, 0, 1], [1.0, 0, 1], [0.1, 0, 1], [2.0, 0, 1], [1.9, 0.0, 1.0], [3.0, 0, 1]])
+    n_views = np.array([5, 2, 2, 2, 4, 2])
+    out = unsupported_pairs(frame, X, n_views, 0.25)
+    # frame 0's pair: frame 1 has points, none within 0.25 m; frame 1's first pair: frame 0's point
+    # 0.1 m away; its second: frame 2's 0.1 m away; frame 5: no neighbour has points, not judged
+    assert out.tolist() == [False, True, False, False, False, False]
+    assert not unsupported_pairs(frame, X, n_views, 1.5).any()
+    # a point seen by only two cameras for many frames supports itself: kept
+    t = np.arange(30)
+    walk = np.column_stack([0.01 * t, np.zeros(30), np.ones(30)])
+    assert not unsupported_pairs(t, walk, np.full(30, 2), 0.25).any()
 
 
 def test_pure_clutter_gives_almost_no_points():
@@ -139,3 +159,58 @@ def test_pure_clutter_gives_almost_no_points():
     assert len(rec.points) <= 20  # measured 16 in 100 frames of 80 stray blobs (195 before)
     assert (rec.points["z"] >= -0.1).all()
     assert len(reconstruct(RIG, det, floor="on", min_views=3).points) == 0
+
+
+def test_compiled_ambiguity_is_the_numpy_test(monkeypatch):
+    """ambiguous_pairs by the kernel (triangulate._match.ambiguous) and by numpy agree pair for pair."""
+    from triangulate import ghosts
+    from triangulate.views import rig_arrays, undistort_rows
+
+    if ghosts._match is None:
+        pytest.skip("the compiled kernel is not built")
+    cams = rig_arrays(RIG)
+    rng = np.random.default_rng(4)
+    frame, cam, xy = [], [], []
+    for f in range(6):
+        for c, camera in enumerate(RIG.cameras):
+            k = 60
+            frame.append(np.full(k, f))
+            cam.append(np.full(k, c))
+            xy.append(rng.uniform(0, 1, (k, 2)) * camera.size)
+    frame, cam, xy = np.concatenate(frame), np.concatenate(cam), np.concatenate(xy)
+    row = np.arange(len(frame))
+    nrm = undistort_rows(cams, cam, xy)
+    blocks = frame * len(RIG) + cam
+    p = rng.integers(0, len(frame), 4000)
+    other = (cam[p] + rng.integers(1, len(RIG), len(p))) % len(RIG)  # q: the same frame, another camera
+    lo = np.searchsorted(blocks, frame[p] * len(RIG) + other)
+    q = lo + rng.integers(0, 60, len(p))
+    for tol in (0.5, 2.0, 8.0):
+        fast = ghosts.ambiguous_pairs(cams, frame, cam, row, nrm, p, q, tol)
+        with monkeypatch.context() as mp:
+            mp.setattr(ghosts, "_match", None)
+            ref = ghosts.ambiguous_pairs(cams, frame, cam, row, nrm, p, q, tol)
+        assert 0 < fast.sum() < len(p)
+        np.testing.assert_array_equal(fast, ref)
+
+
+def test_two_view_tolerance_follows_the_measured_noise():
+    """A blob 0.3 px off a two-view point's epipolar line: ambiguous at a fixed 0.5 px, not at 0.02 px."""
+    rig = Rig(RIG.cameras[:3])
+    cams = rig_arrays(rig)
+    c0, c1 = rig.centers()[:2]
+    A = np.array([0.1, 0.2, 1.0])
+    on_plane = A + 0.25 * (c1 - c0) / np.linalg.norm(c1 - c0)
+    normal = np.cross(c1 - c0, A - c0)
+    normal /= np.linalg.norm(normal)
+    px_per_m = cams.focal[1] / np.linalg.norm(on_plane - c1)
+    B = on_plane + normal * 0.3 / px_per_m  # its blob in camera 1 about 0.3 px off A's epipolar line
+    rng = np.random.default_rng(2)
+    others = np.column_stack([rng.uniform(-0.6, 0.6, (12, 2)), rng.uniform(0.3, 1.6, 12)])
+    det = table(rig, np.vstack([A, B, others]), skip={(2, 0)})  # A seen by cameras 0 and 1 only
+    det[["x", "y"]] += rng.normal(0, 0.02, (len(det), 2))
+    rec = reconstruct(rig, det)
+    assert rec.noise.source == "measured" and rec.noise.scale.max() < 0.04
+    assert near(rec.points, np.vstack([A, B, others])).all()  # A kept: nothing else within 3 sigmas
+    fixed = reconstruct(rig, det, pair_tol_sigma=0.0)  # 0.5 px whatever the noise: B's blob competes
+    assert not near(fixed.points, A)[0] and near(fixed.points, B).all()
