@@ -4,7 +4,11 @@ A board's corners are found (``findChessboardCorners``, or the aruco module's
 ``CharucoDetector``), then refined by ``cornerSubPix`` with a search window
 scaled to the board's squares in that image: the local square side ``s`` (px)
 comes from the homography of the coarse corners, and the half-window is
-``clip(0.1 * median s, 5, 15)`` px (a fixed ``subpix_window`` overrides it).
+``clip(0.2 * median s, 5, 20)`` px, and at most ``0.4 * min s`` (the window
+stays clear of the neighbouring corners); a fixed ``subpix_window`` overrides
+it. On rendered 4 x 7 chessboards (squares 45-160 px, blur 2.5 px) 0.2 gave
+0.040 px RMS corner error against 0.075 px for 0.1 (0.027 against 0.032 px at
+blur 1 px); larger fractions gain nothing and let edge corners wander.
 A chessboard's coarse corners are first pulled in by a wider pass
 (``clip(0.3 * min s, 5, 30)``: a coarse corner can be 10 px off near the image
 edge). A ChArUco board's corners are OpenCV's (``detectBoard`` already refines
@@ -28,7 +32,8 @@ __all__ = ["BoardError", "Charuco", "Chessboard", "Corners", "coarse_corners", "
            "find_corners", "refine_corners", "subpix_windows"]
 
 _CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 0.001)
-_FINAL_FRACTION, _FINAL_RANGE = 0.1, (5, 15)      # half-window / square side; px
+_FINAL_FRACTION, _FINAL_RANGE = 0.2, (5, 20)      # half-window / square side; px
+_FINAL_MIN_FRACTION = 0.4                         # half-window / smallest square side
 _CAPTURE_FRACTION, _CAPTURE_RANGE = 0.3, (5, 30)
 # families tried on an image where a ChArUco board's own dictionary finds nothing
 _DICTIONARY_FAMILIES = ("DICT_4X4_1000", "DICT_5X5_1000", "DICT_6X6_1000", "DICT_7X7_1000",
@@ -216,7 +221,7 @@ def subpix_windows(board, ids: np.ndarray, uv: np.ndarray) -> tuple[int, int, fl
     """
     s = _local_squares(board, np.asarray(ids), np.asarray(uv, np.float64))
     med, low = float(np.median(s)), float(np.min(s))
-    final = int(round(np.clip(_FINAL_FRACTION * med, *_FINAL_RANGE)))
+    final = int(round(np.clip(min(_FINAL_FRACTION * med, _FINAL_MIN_FRACTION * low), *_FINAL_RANGE)))
     if isinstance(board, Charuco):  # detectBoard refined them (see the module)
         return 0, 0, med
     capture = int(round(np.clip(_CAPTURE_FRACTION * low, *_CAPTURE_RANGE)))

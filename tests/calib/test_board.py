@@ -21,9 +21,12 @@ def test_opencv_sample_chessboard_matches_the_published_reference():
     cam, rep = calibrate_intrinsics(images, Chessboard((9, 6), square_m=1.0), k3="free")
     K_ref = np.array([[532.80992189, 0, 342.4952186], [0, 532.93346422, 233.8879292], [0, 0, 1]])
     d_ref = np.array([-0.281325576, 0.0291130406, 0.0012123433, -0.000140825372, 0.154865844])
-    assert abs(rep.rms_px - 0.196334638034) < 0.01
+    # windows scaled to the squares fit better than OpenCV's fixed 11 px one (0.183 px)
+    assert 0.15 < rep.rms_px < 0.196334638034 + 0.01
     assert np.abs(cam.K - K_ref).sum() < 10
-    assert np.abs(cam.dist - d_ref).sum() < 0.05
+    # other corners, so k2 and k3 (correlated) move within their standard deviations
+    d_std = np.array([rep.std[k] for k in ("k1", "k2", "p1", "p2", "k3")])
+    assert np.all(np.abs(cam.dist - d_ref) < 2 * d_std) and np.abs(cam.dist - d_ref)[:4].sum() < 0.05
     assert cam.size == (640, 480) and len(rep.used) + len(rep.skipped) == 13
     assert rep.k3_free and not rep.rejected
     # by default the likelihood-ratio test holds k3 (p 0.07 > 0.001): the pinhole barely moves

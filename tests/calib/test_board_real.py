@@ -2,8 +2,8 @@
 
 4 cameras x 7 portrait photos (1088 x 1920), 4 x 7 inner corners, 60 mm squares
 (tests/data/pose2sim/README.md). "OpenCV tuned by hand" is computed here, from
-the same coarse corners: ``cornerSubPix`` with an 11 px half-window, k3 fixed,
-on the images our fit keeps.
+the same coarse corners: ``cornerSubPix`` with an 11 px half-window and
+``calibrateCamera``'s default model (k3 free), on the images our fit keeps.
 """
 
 from pathlib import Path
@@ -36,11 +36,11 @@ def cameras():
     return out
 
 
-def _opencv_tuned(imgs, coarse, keep):
+def _opencv_tuned(imgs, coarse, keep, flags=cv2.CALIB_FIX_K3):
     g = BOARD.object_points()
     pts = [cv2.cornerSubPix(imgs[k], coarse[k][1].astype(np.float32).reshape(-1, 1, 2), (11, 11),
                             (-1, -1), CRIT) for k in keep]
-    rms, K, *_ = cv2.calibrateCamera([g] * len(pts), pts, SIZE, None, None, flags=cv2.CALIB_FIX_K3)
+    rms, K, *_ = cv2.calibrateCamera([g] * len(pts), pts, SIZE, None, None, flags=flags)
     return K[0, 0], rms
 
 
@@ -50,14 +50,16 @@ def test_default_corners_match_opencv_tuned_by_hand(cameras, cam):
     assert len(imgs) == 7 and sum(c is not None for c in coarse) == 6
     corners = [None if c is None else refine_corners(im, BOARD, *c) for im, c in zip(imgs, coarse)]
     est, rep = calibrate_from_corners(corners, SIZE, BOARD, f"cam{cam}")
-    # by hand, camera 4's image 6 is dropped: the 11 px window leaves it at 2.1 px RMS (below)
-    fx_ref, rms_ref = _opencv_tuned(imgs, coarse, [k for k in rep.used if (cam, k) != (4, 6)])
-    # measured: fx -0.2 / +1.4 / +1.5 / +1.8 px (sigma 1.9-2.5 px), RMS 0.95-1.04 x OpenCV's
-    assert abs(est.K[0, 0] - fx_ref) < min(2.0, rep.std["fx"])
-    assert rep.rms_px < 1.05 * rms_ref
-    assert not rep.rejected and len(rep.used) == 6 and not rep.k3_free
-    # an 11 px half-window (OpenCV's by hand): about 5x worse in the image it leaves bent
-    assert all(5 <= w <= 15 for w in rep.window_px)
+    # OpenCV by hand: 11 px half-window, its default model (k3 free); camera 4's image 6
+    # dropped (the 11 px window leaves an edge corner 14 px off: fx 1691 with it)
+    fx_ref, rms_ref = _opencv_tuned(imgs, coarse, [k for k in rep.used if (cam, k) != (4, 6)], 0)
+    # measured: fx +0.1 / +0.6 / -0.9 / +2.1 px (sigma 1.7-2.1 px); RMS 0.81-0.98 x OpenCV's
+    assert abs(est.K[0, 0] - fx_ref) < (1.0 if cam < 4 else min(2.5, 1.5 * rep.std["fx"]))
+    assert rep.rms_px < rms_ref
+    assert not rep.rejected and len(rep.used) == 6
+    # k3 freed by the likelihood-ratio test on camera 3 only (p 3e-5; the others p > 0.05)
+    assert rep.k3_free == (cam == 3)
+    assert all(5 <= w <= 20 for w in rep.window_px) and max(rep.window_px) > 11
 
 
 def test_the_image_left_bent_by_a_fixed_window_is_rejected(cameras):
