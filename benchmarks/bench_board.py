@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_board.py                    # 8 cameras, 100 rendered poses
+    .venv/bin/python benchmarks/bench_board.py                    # 8 cameras, 300 rendered poses
     .venv/bin/python benchmarks/bench_board.py --frames 40 --cameras 4
     .venv/bin/python benchmarks/bench_board.py --projected 0.03   # true corners + noise (no render)
 
@@ -13,7 +13,9 @@ into every camera with its distortion, blur and noise, its corners detected
 :func:`calib.calibrate_board` from focal guesses 3 % off (alternately
 high and low), principal points at the image centre and no distortion.
 Accuracy is measured after a similarity fit of the camera centres onto the
-truth. If aniposelib imports, its ``CameraGroup.calibrate_rows`` runs on the
+truth, and also after a fit of the cameras' rotations, as relative rotations,
+and in the frame of the board that is the world (see :func:`accuracy`). If
+aniposelib imports, its ``CameraGroup.calibrate_rows`` runs on the
 same corners in the same process and is measured the same way; without it
 that part is skipped.
 
@@ -57,17 +59,45 @@ def similarity(src: np.ndarray, dst: np.ndarray):
     return s, R, md - s * R @ ms
 
 
-def accuracy(truth: list[Camera], est: list[Camera]) -> dict:
-    """Per-camera centre (mm), rotation (deg), focal (%) and principal point (px) errors."""
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(R).magnitude()))
+
+
+def _chordal_mean(Rs) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(np.sum(Rs, axis=0))
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def accuracy(truth: list[Camera], est: list[Camera], world_from_board: np.ndarray | None = None) -> dict:
+    """Per-camera errors against the truth, with the rotations measured three ways.
+
+    ``rot_deg``: after the similarity fit of the centres (the world's rotation
+    then carries the centres' errors); ``rot_fit_deg``: after the world
+    rotation that best aligns all the cameras' rotations (chordal mean of
+    ``R_true^T R_est``), independent of the world's definition;
+    ``rel_deg``: the worst relative rotation ``R_i R_j^T`` of each camera to
+    any other (no world at all); ``rot_board_deg`` (``world_from_board`` given,
+    the true pose of the board whose frame is the estimate's world): the
+    rotation of each camera in that board's frame, what a user of "the world
+    is the board in frame k" gets.
+    """
     ct = np.array([c.center for c in truth])
     ce = np.array([c.center for c in est])
     s, R, t = similarity(ce, ct)
-    return {"centre_mm": 1e3 * np.linalg.norm(s * ce @ R.T + t - ct, axis=1),
-            "rot_deg": np.array([np.degrees(Rotation.from_matrix(e.R @ R.T @ c.R.T).magnitude())
-                                 for c, e in zip(truth, est)]),
-            "focal_pct": np.array([100 * abs(e.K[0, 0] / c.K[0, 0] - 1) for c, e in zip(truth, est)]),
-            "pp_px": np.array([np.hypot(*(e.K[:2, 2] - c.K[:2, 2])) for c, e in zip(truth, est)]),
-            "scale": s}
+    Q = _chordal_mean([c.R.T @ e.R for c, e in zip(truth, est)])
+    rel = [max(_angle_deg((e.R @ f.R.T) @ (c.R @ d.R.T).T)
+               for d, f in zip(truth, est) if d.name != c.name) for c, e in zip(truth, est)]
+    out = {"centre_mm": 1e3 * np.linalg.norm(s * ce @ R.T + t - ct, axis=1),
+           "rot_deg": np.array([_angle_deg(e.R @ R.T @ c.R.T) for c, e in zip(truth, est)]),
+           "rot_fit_deg": np.array([_angle_deg(e.R @ Q.T @ c.R.T) for c, e in zip(truth, est)]),
+           "rel_deg": np.array(rel),
+           "focal_pct": np.array([100 * abs(e.K[0, 0] / c.K[0, 0] - 1) for c, e in zip(truth, est)]),
+           "pp_px": np.array([np.hypot(*(e.K[:2, 2] - c.K[:2, 2])) for c, e in zip(truth, est)]),
+           "scale": s}
+    if world_from_board is not None:
+        Rb = world_from_board[:3, :3]
+        out["rot_board_deg"] = np.array([_angle_deg(e.R @ (c.R @ Rb).T) for c, e in zip(truth, est)])
+    return out
 
 
 def aniposelib_cameras(cams: list[Camera], corners) -> list[Camera] | str:
@@ -108,25 +138,43 @@ def aniposelib_cameras(cams: list[Camera], corners) -> list[Camera] | str:
 
 
 def table(name: str, acc: dict, names: list[str], extra: dict | None = None) -> str:
-    head = "| camera | centre (mm) | rotation (deg) | focal (%) | principal point (px) |"
-    lines = [f"### {name}", "", head + (" RMS (px) | centre std (mm) |" if extra else ""),
-             "|---" * (5 + (2 if extra else 0)) + "|"]
+    board = "rot_board_deg" in acc
+    cols = ["centre (mm)", "rotation, centre fit (deg)", "rotation, rotation fit (deg)",
+            "relative rotation (deg)"] + (["rotation in the world board (deg)"] if board else []) + [
+            "focal (%)", "principal point (px)"] + (["RMS (px)", "centre std (mm)"] if extra else [])
+    keys = ["centre_mm", "rot_deg", "rot_fit_deg", "rel_deg"] + (["rot_board_deg"] if board else []) + [
+            "focal_pct", "pp_px"]
+    fmt = {"centre_mm": ".3f", "focal_pct": ".4f", "pp_px": ".2f"}
+    lines = [f"### {name}", "", "| camera | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for i, n in enumerate(names):
-        row = (f"| {n} | {acc['centre_mm'][i]:.3f} | {acc['rot_deg'][i]:.4f} | "
-               f"{acc['focal_pct'][i]:.4f} | {acc['pp_px'][i]:.2f} |")
+        row = "| " + n + " | " + " | ".join(format(acc[k][i], fmt.get(k, ".4f")) for k in keys) + " |"
         if extra:
             row += f" {extra['rms'][n]:.3f} | {extra['std'][n]:.3f} |"
         lines.append(row)
-    lines.append(f"| **max** | {acc['centre_mm'].max():.3f} | {acc['rot_deg'].max():.4f} | "
-                 f"{acc['focal_pct'].max():.4f} | {acc['pp_px'].max():.2f} |" + (" | |" if extra else ""))
+    lines.append("| **max** | " + " | ".join(format(acc[k].max(), fmt.get(k, ".4f")) for k in keys)
+                 + " |" + (" | |" if extra else ""))
     lines.append(f"\nscale of the similarity fit: {acc['scale']:.6f}")
     return "\n".join(lines)
+
+
+def corner_errors(corners, truth) -> str:
+    """Detected against true corners: noise, overall bias, and the bias of single corner ids."""
+    m = corners.merge(truth, on=["frame", "camera", "corner_id"], suffixes=("", "_t"))
+    ex, ey = (m.x - m.x_t).to_numpy(), (m.y - m.y_t).to_numpy()
+    e = np.hypot(ex, ey)
+    per_id = m.assign(ex=ex, ey=ey).groupby("corner_id")[["ex", "ey"]].median().abs().to_numpy().max()
+    return (f"corners detected: {len(corners)} of {len(truth)} visible; error against the truth "
+            f"median {np.median(e):.3f} px, RMS {np.sqrt(np.mean(e ** 2)):.3f} px, 95 % "
+            f"{np.percentile(e, 95):.3f} px, max {e.max():.3f} px; bias (median x, y) "
+            f"{np.median(ex):+.4f}, {np.median(ey):+.4f} px, largest median of one corner id "
+            f"{per_id:.4f} px; {100 * np.mean(e > 0.2):.2f} % over 0.2 px")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cameras", type=int, default=8, help="first N cameras of the studio")
-    ap.add_argument("--frames", type=int, default=100, help="board poses")
+    ap.add_argument("--frames", type=int, default=300, help="board poses (300: a one-minute wave "
+                    "at 30 Hz, every 6th frame)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--tilt", type=float, default=35.0, help="largest random board tilt, degrees")
     ap.add_argument("--supersample", type=int, default=3)
@@ -144,11 +192,7 @@ def main() -> None:
         t0 = time.perf_counter()
         corners = board_corners(sc.images, BOARD)
         t_detect = time.perf_counter() - t0
-        m = corners.merge(sc.corners, on=["frame", "camera", "corner_id"], suffixes=("", "_t"))
-        e = np.hypot(m.x - m.x_t, m.y - m.y_t)
-        det = (f"corners detected: {len(corners)} of {len(sc.corners)} visible; error against the "
-               f"truth median {np.median(e):.3f} px, RMS {np.sqrt(np.mean(e ** 2)):.3f} px, "
-               f"95 % {np.percentile(e, 95):.3f} px, max {e.max():.3f} px")
+        det = corner_errors(corners, sc.corners)
     else:
         rng = np.random.default_rng(a.seed)
         corners = sc.corners.copy()
@@ -164,7 +208,7 @@ def main() -> None:
     print(f"- noise estimate {rep.noise_px:.4f} px, {rep.iterations} iterations, world = board in "
           f"frame {rep.world_frame}, tree {rep.tree}")
     print(f"- warnings: {rep.warnings or 'none'}\n")
-    print(table("calibrate_board", accuracy(cams, list(rig)), names,
+    print(table("calibrate_board", accuracy(cams, list(rig), sc.world_from_board[rep.world_frame]), names,
                 {"rms": rep.rms_px, "std": rep.centre_std_mm}))
     t0 = time.perf_counter()
     other = aniposelib_cameras(cams, corners)
