@@ -18,7 +18,12 @@ intrinsics, distortion and pose:
    deviation) from the data, in two passes.
 
 The world is the board's frame (:mod:`calib.board` conventions: x along the
-columns, y down the rows, z into the board) in a chosen frame.
+columns, y down the rows, z into the board) in a chosen frame, or (``world=
+"floor"``) the floor under a board lying face up in ``floor_frames``: z up,
+the origin under the board's origin (the printed face ``board_thickness_m``
+above the floor), x along the board's x (its columns); the board's pose is the
+mean of its poses in those frames (each adjusted like any other frame), so
+several still frames average their noise.
 :func:`calib.board_corners.board_corners` turns images into the corners table.
 """
 
@@ -52,7 +57,7 @@ from calib.rig import Rig
 from mocap.options import option, validate
 
 __all__ = ["BoardCalibrationError", "BoardCalibrationOptions", "BoardCalibrationReport",
-           "calibrate_board"]
+           "calibrate_board", "floor_from_board"]
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +70,16 @@ class BoardCalibrationOptions:
     world_frame : int
         Frame whose board pose is the world; -1: the first frame seen by the
         most cameras.
+    world : {"board", "floor"}
+        "board": the world is the board's frame in ``world_frame``; "floor":
+        the floor under the board lying still in ``floor_frames`` (module).
+    floor_frames : tuple of int
+        Frames in which the board lies still, face up, on the floor.
+    board_thickness_m : float
+        Height of the printed face above the floor, metres.
+    floor_still_deg, floor_still_mm : float
+        A warning when the board's poses in ``floor_frames`` spread more
+        than this (it moved: the floor is their mean).
     min_corners : int
         A camera's view of the board with fewer corners is left out.
     min_views : int
@@ -91,6 +106,16 @@ class BoardCalibrationOptions:
 
     world_frame: int = option(-1, "frame whose board pose is the world (-1: the first frame seen by "
                               "the most cameras)", ge=-1)
+    world: str = option("board", "world: 'board' (the board in world_frame) or 'floor' (the floor "
+                        "under the board lying in floor_frames)", choices=("board", "floor"))
+    floor_frames: tuple[int, ...] = option((), "frames in which the board lies still, face up, on "
+                                           "the floor (world = 'floor')")
+    board_thickness_m: float = option(0.0, "height of the board's printed face above the floor, m",
+                                      ge=0.0)
+    floor_still_deg: float = option(0.05, "warn when the floor frames' board rotations spread more, "
+                                    "degrees", gt=0.0)
+    floor_still_mm: float = option(1.0, "warn when the floor frames' board positions spread more, mm",
+                                   gt=0.0)
     min_corners: int = option(6, "views of the board with fewer corners are left out", ge=4)
     min_views: int = option(4, "views of the board each camera needs", ge=3)
     fixed: tuple[str, ...] = option(("k3",), "intrinsics held at their start", each_in=INTRINSIC_NAMES)
@@ -134,7 +159,12 @@ class BoardCalibrationReport:
     world_from_board : (n_frames, 4, 4) float
         The board's pose in each of ``frames``, metres.
     world_frame : int
-        The frame whose board is the world.
+        The frame whose board fixed the adjustment's gauge (the world when
+        ``world`` is "board").
+    residuals_px : dict of str to (n,) float
+        Each camera's inlier residual norms, px.
+    world : str
+        What the world is: ``"board frame <k>"`` or ``"floor under the board in frames [...]"``.
     tree : list of (str, str, int)
         Edges of the spanning tree: parent, child, shared frames.
     iterations : int
@@ -159,6 +189,8 @@ class BoardCalibrationReport:
     converged: bool
     time_s: float
     warnings: list[str] = field(default_factory=list)
+    world: str = ""
+    residuals_px: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def frames_used(self) -> int:
@@ -328,6 +360,33 @@ def _centre_std_mm(graph, result, n_cams: int, s0: float) -> np.ndarray:
     return out
 
 
+def floor_from_board(thickness_m: float = 0.0) -> np.ndarray:
+    """The floor world's pose of a board lying face up at its origin, ``(4, 4)`` float, metres.
+
+    The board's z (into the board) points down, its y (down the rows) along
+    the floor's -y, its x along the floor's x; the printed face
+    ``thickness_m`` above the floor.
+    """
+    T = np.diag([1.0, -1.0, -1.0, 1.0])
+    T[2, 3] = thickness_m
+    return T
+
+
+def _floor_world(W: np.ndarray, ks: list[int], opt, warnings: list[str]) -> np.ndarray:
+    """``floor_from_world`` (4, 4) from the board's poses ``W[ks]`` in the adjustment's world."""
+    Wf = [W[k] for k in ks]
+    mean = _mean_pose(Wf)
+    mean[:3, 3] = np.mean([T[:3, 3] for T in Wf], axis=0)
+    if len(Wf) > 1:
+        rot = max(np.degrees(np.arccos(np.clip((np.trace(mean[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
+                  for T in Wf)
+        mm = max(1e3 * np.linalg.norm(T[:3, 3] - mean[:3, 3]) for T in Wf)
+        if rot > opt.floor_still_deg or mm > opt.floor_still_mm:
+            warnings.append(f"the board moved during floor_frames: its poses spread {rot:.3f} deg and "
+                            f"{mm:.2f} mm about their mean (the floor is the mean)")
+    return floor_from_board(opt.board_thickness_m) @ _inv(mean)
+
+
 def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras: Sequence[Camera], *,
                     options: BoardCalibrationOptions | None = None) -> tuple[Rig, BoardCalibrationReport]:
     """Calibrate a studio from a board seen by several cameras at once.
@@ -389,6 +448,14 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
         groups = " | ".join(str([names[i] for i in g]) for g in comps)
         raise BoardCalibrationError(f"cameras not connected by frames in which two of them see the "
                                     f"board: separate groups {groups}")
+    if opt.world == "floor":
+        if not opt.floor_frames:
+            raise BoardCalibrationError("world='floor' needs floor_frames: the frames in which the "
+                                        "board lies on the floor (got none)")
+        absent = sorted(set(opt.floor_frames) - set(frames.tolist()))
+        if absent:
+            raise BoardCalibrationError(f"floor_frames {absent}: no camera sees the board there with "
+                                        f">= {opt.min_corners} corners")
     # 1. intrinsics
     init_rms, cam_from_board = {}, []
     for c in range(n):
@@ -443,6 +510,18 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
         converged = it < opt.max_iterations
         sigma = _robust_sigma(_residuals(cams, W, obs), opt.min_noise_px)
     res = _residuals(cams, W, obs)
+    world = f"board frame {f0}"
+    if opt.world == "floor":
+        F = _floor_world(W, [int(np.searchsorted(frames, f)) for f in opt.floor_frames], opt, warnings)
+        Finv = _inv(F)
+        cams = [c.replace(R=(c.cam_from_world @ Finv)[:3, :3], t=(c.cam_from_world @ Finv)[:3, 3])
+                for c in cams]
+        W = np.einsum("ij,njk->nik", F, W)
+        world = f"floor under the board in frames {sorted(opt.floor_frames)}"
+        below = [c.name for c in cams if c.center[2] < 0]
+        if below:
+            warnings.append(f"camera(s) {below} below the floor (z < 0): is the board face up in "
+                            "floor_frames?")
     norm = np.linalg.norm(res, axis=1)
     out = norm > opt.outlier_sigmas * sigma
     rms, n_corners, n_out, n_views = {}, {}, {}, {}
@@ -474,7 +553,8 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
         cameras=tuple(names), rms_px=rms, n_corners=n_corners, n_views=n_views, outliers=n_out,
         centre_std_mm=dict(zip(names, map(float, std))), initial_rms_px=init_rms, noise_px=sigma,
         frames=frames, world_from_board=W, world_frame=int(f0), tree=tree, iterations=iterations,
-        converged=converged, time_s=time.perf_counter() - t0, warnings=warnings)
-    meta = {"source": "calib.calibrate_board", "world": f"board frame {f0}",
+        converged=converged, time_s=time.perf_counter() - t0, warnings=warnings, world=world,
+        residuals_px={name: norm[(ci == c) & ~out] for c, name in enumerate(names)})
+    meta = {"source": "calib.calibrate_board", "world": world,
             "rms_px": {k: round(v, 4) for k, v in rms.items()}, "noise_px": round(sigma, 4)}
     return Rig(tuple(cams), metadata=meta), report

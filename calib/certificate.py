@@ -4,7 +4,8 @@ A studio hands its calibration on with a statement of how good it is. The
 certificate checks a :class:`calib.calibrate.CalibrationReport` against
 :class:`CertificateTolerances`: the reprojection RMS of every camera, the
 standard deviation of the wand length measured by independently triangulated
-markers, and the standard deviation of every camera centre (from the
+markers (for a board calibration, :mod:`calib.board_report`: of the board's
+corner spacing), and the standard deviation of every camera centre (from the
 adjustment's marginals). Each check is one line, PASS or FAIL with its number
 and its tolerance; a quantity that was not measured (marginals off) is NOT
 MEASURED, and the verdict is PASS only when every check passes. A camera whose
@@ -44,12 +45,16 @@ class CertificateTolerances:
         Largest standard deviation of the wand length measured from
         independently triangulated end markers, mm (default 0.5 mm, the
         figure studio vendors quote for a good wand calibration).
+    max_board_spacing_std_mm : float
+        Largest standard deviation of the distance between neighbouring board
+        corners (one square apart) triangulated independently, mm: the board
+        calibration's counterpart of the wand length (default 0.5 mm).
     max_centre_sigma_mm : float
         Largest standard deviation of a camera centre from the adjustment's
         marginals, mm (default 2.0 mm; a 120-frame simulated take reaches
         0.6-1.0 mm, and :class:`calib.calibrate.CalibrationOptions` warns over 3 mm).
     min_area_fraction : float
-        A camera whose image the wand covered over less than this fraction of
+        A camera whose image the wand (or the board) covered over less than this fraction of
         its area (cells of the coverage grid holding a marker) gets a warning
         (default 0.2; a short simulated take covers 25-40 %).
     """
@@ -57,9 +62,11 @@ class CertificateTolerances:
     max_rms_px: float = option(0.5, "largest reprojection RMS of any camera, px", gt=0.0)
     max_wand_length_std_mm: float = option(0.5, "largest standard deviation of the independently "
                                            "triangulated wand length, mm", gt=0.0)
+    max_board_spacing_std_mm: float = option(0.5, "largest standard deviation of the independently "
+                                             "triangulated board corner spacing, mm", gt=0.0)
     max_centre_sigma_mm: float = option(2.0, "largest standard deviation of a camera centre (marginals), "
                                         "mm", gt=0.0)
-    min_area_fraction: float = option(0.2, "warn when the wand covered less than this fraction of a "
+    min_area_fraction: float = option(0.2, "warn when the wand (board) covered less than this fraction of a "
                                       "camera's image", ge=0.0, le=1.0)
 
     def __post_init__(self) -> None:

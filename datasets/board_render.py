@@ -27,7 +27,7 @@ from calib.board_corners import board_object_points
 from calib.camera import Camera
 from datasets.errors import SceneError
 
-__all__ = ["BoardScene", "board_texture", "render_board", "wave_board"]
+__all__ = ["BoardScene", "board_texture", "floor_board_pose", "render_board", "wave_board"]
 
 log = logging.getLogger(__name__)
 
@@ -265,12 +265,42 @@ class BoardScene:
     corners : pandas.DataFrame
         True corner pixels: columns ``frame``, ``camera``, ``corner_id``, ``x``, ``y``
         (px) of the corners each camera sees on the printed face.
+    floor_frames : tuple of int
+        Frames in which the board lies still on the floor (the last ones).
     """
 
     cameras: tuple[str, ...]
     images: dict[str, np.ndarray]
     world_from_board: np.ndarray
     corners: pd.DataFrame
+    floor_frames: tuple[int, ...] = ()
+
+
+def floor_board_pose(board: Chessboard | Charuco, x_m: float = 0.0, y_m: float = 0.0,
+                     yaw_deg: float = 0.0, thickness_m: float = 0.0) -> np.ndarray:
+    """World-from-board pose of a board lying face up on the floor (world z up, floor z = 0).
+
+    Parameters
+    ----------
+    board : Chessboard or Charuco
+    x_m, y_m : float
+        Floor position of the board's centre (the middle of its corners), metres.
+    yaw_deg : float
+        Turn of the board's x axis from the world's x axis about z, degrees.
+    thickness_m : float
+        Height of the printed face above the floor, metres.
+
+    Returns
+    -------
+    (4, 4) float
+        The board's z (into the board) points down: its printed face looks up.
+    """
+    a = np.radians(yaw_deg)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = Rz @ np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = np.array([x_m, y_m, thickness_m]) - T[:3, :3] @ board_object_points(board).mean(axis=0)
+    return T
 
 
 def _look_rotation(normal: np.ndarray, spin: float) -> np.ndarray:
@@ -287,6 +317,7 @@ def _look_rotation(normal: np.ndarray, spin: float) -> np.ndarray:
 def wave_board(cameras: Sequence[Camera], board: Chessboard | Charuco, n_frames: int = 25, *,
                seed: int = 0, centre=(0.0, 0.0, 1.2), radius_m: float = 1.0,
                height_m: float = 0.6, tilt_deg: float = 25.0, min_cameras: int = 2,
+               floor_frames: int = 0, floor_pose: np.ndarray | None = None,
                render: bool = True, **render_options) -> BoardScene:
     """Poses of a board waved through the volume, each seen by several cameras, rendered.
 
@@ -312,7 +343,13 @@ def wave_board(cameras: Sequence[Camera], board: Chessboard | Charuco, n_frames:
     tilt_deg : float
         Largest random tilt of the board's normal, degrees.
     min_cameras : int
-        Cameras that must see the whole board in every frame.
+        Cameras that must see the whole board in every waved frame.
+    floor_frames : int
+        Frames appended after the waved ones in which the board lies still at
+        ``floor_pose`` (each rendered with its own noise).
+    floor_pose : (4, 4) float, optional
+        World-from-board pose of the board on the floor; default
+        :func:`floor_board_pose` at the floor's centre.
     render : bool
         False: poses and true corners only (``images`` empty).
     **render_options
@@ -355,6 +392,9 @@ def wave_board(cameras: Sequence[Camera], board: Chessboard | Charuco, n_frames:
         seen = sum(_facing(q, T) and len(_true_corners(q, T, board)[0]) == len(obj) for q in cams)
         if seen >= min_cameras:
             poses.append(T)
+    if floor_frames:
+        F = floor_pose if floor_pose is not None else floor_board_pose(board)
+        poses += [np.asarray(F, dtype=np.float64)] * floor_frames
     tex = _texture(board, render_options.pop("px_per_square", 96))
     images: dict[str, np.ndarray] = {}
     rows = []
@@ -374,4 +414,5 @@ def wave_board(cameras: Sequence[Camera], board: Chessboard | Charuco, n_frames:
             images[q.name] = np.stack(stack)
     log.info("board scene: %d poses (%d tries), %d true corners", n_frames, tries, len(rows))
     table = pd.DataFrame(rows, columns=["frame", "camera", "corner_id", "x", "y"])
-    return BoardScene(tuple(q.name for q in cams), images, np.stack(poses), table)
+    return BoardScene(tuple(q.name for q in cams), images, np.stack(poses), table,
+                      tuple(range(n_frames, n_frames + floor_frames)))

@@ -2,7 +2,10 @@
 
 With ``--board board.toml`` the take shows a calibration board (ChArUco or
 chessboard) seen by several cameras at once instead: :func:`calib.calibrate_board`,
-world = the board's frame where the most cameras see it.
+world = the board's frame where the most cameras see it (``--world-frame``), or
+the floor under the board lying in ``--floor-frames`` (``--board-thickness``).
+Its report, a certificate with figures (:mod:`calib.board_report`), is named
+after ``--out``.
 """
 
 from __future__ import annotations
@@ -67,39 +70,64 @@ class _Frames:
         return img if img.dtype == np.uint8 else (img >> 8).astype(np.uint8)
 
 
+def _thickness(text: str) -> float:
+    """A board thickness >= 0, metres."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a thickness in metres, got {text!r}") from None
+    if not 0.0 <= v < 0.5:
+        raise argparse.ArgumentTypeError(f"board thickness must be in [0, 0.5) m, got {v}")
+    return v
+
+
+def _frame_indices(take, frames: range | None, what: str) -> tuple[int, ...]:
+    """Positions in ``take.frames`` of the take frames in ``frames``."""
+    if frames is None:
+        return ()
+    idx = tuple(k for k, f in enumerate(take.frames) if int(f) in frames)
+    if not idx:
+        from mocap.errors import MocapError
+
+        raise MocapError(f"{what} {frames.start}:{frames.stop}: no such frames in the take (its frames "
+                         f"run {take.frames[0]}-{take.frames[-1]})")
+    return idx
+
+
 def _calibrate_board(args: argparse.Namespace, say) -> int:
     """Board calibration of a take: corners of every image, :func:`calib.calibrate_board`, rig file."""
     from pathlib import Path
 
     from calib import board_corners, calibrate_board, read_calibration
+    from calib.board_bundle import BoardCalibrationOptions
     from calib.board_files import read_board
-    from mocap.files import write_atomic
+    from calib.board_report import write_board_report
+    from studio.config import load_config
     from studio.inputs import initial_cameras, open_input
 
     t0 = time.perf_counter()
+    config = load_config(args.config)
     spec = read_board(args.board)
     take = open_input(args.take, "calibration take")
     cameras = (list(read_calibration(args.initial)) if args.initial
                else initial_cameras(take, focal_px=args.focal_px))
+    floor = _frame_indices(take, args.floor_frames, "--floor-frames")
+    world_frame = -1
+    if args.world_frame is not None:
+        world_frame = _frame_indices(take, range(args.world_frame, args.world_frame + 1),
+                                     "--world-frame")[0]
+    opt = BoardCalibrationOptions(world="floor" if floor else "board", floor_frames=floor,
+                                  board_thickness_m=args.board_thickness, world_frame=world_frame)
     say(f"finding the board in {len(take.frames)} frames of {len(take.cameras)} cameras")
     corners = board_corners({c: _Frames(take, c) for c in take.cameras}, spec.board,
                             inverted=spec.inverted)
-    rig, rep = calibrate_board(corners, spec.board, cameras)
+    rig, rep = calibrate_board(corners, spec.board, cameras, options=opt)
     out = Path(args.out)
     rig.save(out)
-    report = out.with_name(f"{out.stem}_report.md")
-    lines = ["# Board calibration report", "", f"- board file: {args.board}",
-             f"- frames used: {rep.frames_used}; world = the board in frame {rep.world_frame}",
-             f"- residual noise (robust): {rep.noise_px:.4f} px", "",
-             "| camera | views | corners | outliers | RMS (px) | centre std (mm) |",
-             "|---|---|---|---|---|---|"]
-    lines += [f"| {n} | {rep.n_views[n]} | {rep.n_corners[n]} | {rep.outliers[n]} | "
-              f"{rep.rms_px[n]:.4f} | {rep.centre_std_mm[n]:.3f} |" for n in rep.cameras]
-    if rep.warnings:
-        lines += ["", "## Warnings", ""] + [f"- {w}" for w in rep.warnings]
-    write_atomic(report, ("\n".join(lines) + "\n").encode("utf-8"))
+    report = write_board_report(rep, rig, spec.board, corners, out.with_name(f"{out.stem}_report.md"),
+                                tolerances=config.certificate, board_file=str(args.board))
     print(f"wrote {out} and {report}: {len(rig)} cameras, {rep.frames_used} board frames, RMS at most "
-          f"{max(rep.rms_px.values()):.3f} px, {time.perf_counter() - t0:.1f} s")
+          f"{max(rep.rms_px.values()):.3f} px, world: {rep.world}, {time.perf_counter() - t0:.1f} s")
     for w in rep.warnings:
         print(f"warning: {w}")
     return 0
@@ -117,6 +145,14 @@ def register(sub) -> None:
     p.add_argument("--board", default=None, metavar="FILE",
                    help="board file (board.toml, or caliscope's charuco.toml): calibrate from a board "
                    "seen by several cameras instead of a wand")
+    p.add_argument("--floor-frames", type=frame_range, default=None, metavar="START:STOP",
+                   help="with --board: frames in which the board lies still, face up, on the floor; "
+                   "world = the floor under it (z up, x along the board's columns)")
+    p.add_argument("--board-thickness", type=_thickness, default=0.0, metavar="M",
+                   help="with --floor-frames: height of the board's printed face above the floor, m")
+    p.add_argument("--world-frame", type=int, default=None, metavar="FRAME",
+                   help="with --board: the frame whose board is the world (default: the first frame "
+                   "seen by the most cameras)")
     p.add_argument("--detections", default=None, metavar="FILE",
                    help="detections table of the take (.parquet); default: detect now")
     p.add_argument("--estimator", default=None, choices=ESTIMATORS,

@@ -8,11 +8,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib import BoardCalibrationError, Charuco, calibrate_board
+from calib.board_bundle import BoardCalibrationOptions, floor_from_board
 from calib.board_corners import board_corners, board_object_points
-from datasets.board_render import wave_board
+from datasets.board_render import floor_board_pose, wave_board
 from datasets.rigs import default_studio
 
 BOARD = Charuco((7, 5), 0.15, 0.09)
+THICK = 0.004
+FLOOR = (30, 31, 32)
 
 
 def _guesses(cams, off=0.03):
@@ -51,7 +54,9 @@ def errors(true_cams, est_rig):
 @pytest.fixture(scope="module")
 def scene():
     cams = [default_studio()[i] for i in (0, 1, 2, 3)]
-    sc = wave_board(cams, BOARD, 30, seed=1, tilt_deg=35.0, supersample=2)
+    # 30 waved poses, then 3 frames of the board lying still on the floor (4 mm thick)
+    sc = wave_board(cams, BOARD, 30, seed=1, tilt_deg=35.0, supersample=2, floor_frames=3,
+                    floor_pose=floor_board_pose(BOARD, 0.3, -0.2, 20.0, THICK))
     return cams, sc, board_corners(sc.images, BOARD)
 
 
@@ -65,7 +70,7 @@ def test_detected_corners_match_the_rendered_truth(scene):
 
 def test_calibrate_board_finds_the_studio(scene):
     cams, sc, det = scene
-    rig, rep = calibrate_board(det, BOARD, _guesses(cams))
+    rig, rep = calibrate_board(det[det.frame < 30], BOARD, _guesses(cams))  # the waved board
     dc, dr, df, s = errors(cams, rig)
     assert rig.names == [c.name for c in cams]
     assert abs(s - 1) < 5e-4  # the board's size sets the scale
@@ -131,3 +136,56 @@ def test_malformed_tables():
     n = len(board_object_points(BOARD))
     with pytest.raises(BoardCalibrationError, match=rf"corner_id must be in \[0, {n}\)"):
         calibrate_board(_table([(0, "cam0", n, 1.0, 2.0)]), BOARD, cams)
+
+
+def _in_floor_world(cam, sc):
+    """The true camera in the floor world of the board lying in the scene's floor frames."""
+    T = cam.cam_from_world @ sc.world_from_board[FLOOR[0]] @ np.linalg.inv(floor_from_board(THICK))
+    return T[:3, :3], T[:3, 3]
+
+
+def test_true_corners_give_the_exact_rig_on_the_floor(scene):
+    cams, sc, _ = scene
+    assert sc.floor_frames == FLOOR
+    opt = BoardCalibrationOptions(world="floor", floor_frames=FLOOR, board_thickness_m=THICK)
+    rig, rep = calibrate_board(sc.corners, BOARD, _guesses(cams), options=opt)
+    for c, e in zip(cams, rig):
+        R, t = _in_floor_world(c, sc)
+        assert np.allclose(e.R, R, atol=1e-7) and np.allclose(e.t, t, atol=1e-6)
+        assert 2.0 < e.center[2] < 3.0  # the studio's cameras are 2.6 m above the floor
+    assert rep.world.startswith("floor") and rig.metadata["world"] == rep.world
+    # the board on the floor: its printed face THICK above z = 0, its normal up
+    Tf = rep.world_from_board[list(rep.frames).index(FLOOR[0])]
+    assert np.allclose(Tf, floor_from_board(THICK), atol=1e-7)
+    assert not rep.warnings
+
+
+def test_rendered_floor_board_sets_the_floor(scene):
+    cams, sc, det = scene
+    opt = BoardCalibrationOptions(world="floor", floor_frames=FLOOR, board_thickness_m=THICK)
+    rig, rep = calibrate_board(det, BOARD, _guesses(cams), options=opt)
+    dc, dz, dr = [], [], []
+    for c, e in zip(cams, rig):
+        R, t = _in_floor_world(c, sc)
+        centre = -R.T @ t
+        dc.append(1e3 * np.linalg.norm(e.center - centre))
+        dz.append(1e3 * (e.center[2] - centre[2]))
+        dr.append(np.degrees(Rotation.from_matrix(e.R @ R.T).magnitude()))
+    # no similarity fit: the floor board alone fixes origin, axes and height
+    assert max(dc) < 3.0, dc
+    assert max(np.abs(dz)) < 2.0, dz
+    assert max(dr) < 0.12, dr  # as the waved board's rotations (principal point coupling)
+    assert not rep.warnings
+
+
+def test_floor_options_are_checked(scene):
+    cams, sc, _ = scene
+    with pytest.raises(BoardCalibrationError, match="needs floor_frames"):
+        calibrate_board(sc.corners, BOARD, _guesses(cams), options=BoardCalibrationOptions(world="floor"))
+    opt = BoardCalibrationOptions(world="floor", floor_frames=(31, 99))
+    with pytest.raises(BoardCalibrationError, match=r"floor_frames \[99\]"):
+        calibrate_board(sc.corners, BOARD, _guesses(cams), options=opt)
+    # a frame of the waved board among the floor frames: the board "moved", said
+    opt = BoardCalibrationOptions(world="floor", floor_frames=(0, 30), marginals=False)
+    _, rep = calibrate_board(sc.corners, BOARD, _guesses(cams), options=opt)
+    assert any("board moved during floor_frames" in w for w in rep.warnings)
