@@ -101,7 +101,7 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
 
     spec = read_board(args.board)
     images, names = read_images(Path(args.images), args.max_frames)
-    cam, rep = calibrate_intrinsics(images, spec.board, name=args.camera,
+    cam, rep = calibrate_intrinsics(images, spec.board, name=args.camera, k3=args.k3,
                                     inverted=True if spec.inverted else None)
     out = Path(args.out)
     report = out.with_name(f"{out.stem}_report.md")
@@ -125,5 +125,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="one-camera calibration file to write "
                    "(.toml); its report <name>_report.md is written beside it")
     p.add_argument("--camera", default="cam0", metavar="NAME", help="camera name (default cam0)")
+    p.add_argument("--k3", choices=("auto", "fixed", "free"), default="auto",
+                   help="sixth-order radial term: 'auto' (default: freed when a likelihood-ratio test "
+                   "supports it), 'fixed' (at 0) or 'free' (OpenCV calibrateCamera's default model)")
     p.add_argument("--max-frames", type=int, default=60, help="frames taken from a video (evenly spaced)")
     p.set_defaults(func=cmd_intrinsics)

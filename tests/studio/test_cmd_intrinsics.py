@@ -32,6 +32,15 @@ def test_a_folder_of_photos_gives_the_camera_and_its_report(tmp_path, board, cap
     assert "fx 167" in capsys.readouterr().out
 
 
+def test_opencvs_model_by_option(tmp_path, board):
+    out = tmp_path / "cam01.toml"
+    assert main(["intrinsics", str(DATA), "--board", str(board), "--out", str(out), "--k3", "free"]) == 0
+    (cam,) = list(read_calibration(out))
+    # OpenCV tuned by hand (11 px half-window, k3 free): fx 1671.4 px
+    assert cam.dist[4] != 0 and abs(cam.K[0, 0] - 1671.4) < 1.0
+    assert "k3: adjusted" in (tmp_path / "cam01_report.md").read_text()
+
+
 def test_bad_input_is_one_line(tmp_path, board, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
