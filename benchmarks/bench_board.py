@@ -141,7 +141,8 @@ def table(name: str, acc: dict, names: list[str], extra: dict | None = None) -> 
     board = "rot_board_deg" in acc
     cols = ["centre (mm)", "rotation, centre fit (deg)", "rotation, rotation fit (deg)",
             "relative rotation (deg)"] + (["rotation in the world board (deg)"] if board else []) + [
-            "focal (%)", "principal point (px)"] + (["RMS (px)", "centre std (mm)"] if extra else [])
+            "focal (%)", "principal point (px)"] + (["RMS (px)", "centre std (mm)", "rotation std (deg)"]
+                                                   if extra else [])
     keys = ["centre_mm", "rot_deg", "rot_fit_deg", "rel_deg"] + (["rot_board_deg"] if board else []) + [
             "focal_pct", "pp_px"]
     fmt = {"centre_mm": ".3f", "focal_pct": ".4f", "pp_px": ".2f"}
@@ -149,10 +150,11 @@ def table(name: str, acc: dict, names: list[str], extra: dict | None = None) -> 
     for i, n in enumerate(names):
         row = "| " + n + " | " + " | ".join(format(acc[k][i], fmt.get(k, ".4f")) for k in keys) + " |"
         if extra:
-            row += f" {extra['rms'][n]:.3f} | {extra['std'][n]:.3f} |"
+            row += (f" {extra['rms'][n]:.3f} | {extra['std'][n]:.3f} | "
+                    f"{extra['rot_std'].get(n, np.nan):.4f} |")
         lines.append(row)
     lines.append("| **max** | " + " | ".join(format(acc[k].max(), fmt.get(k, ".4f")) for k in keys)
-                 + " |" + (" | |" if extra else ""))
+                 + " |" + (" | | |" if extra else ""))
     lines.append(f"\nscale of the similarity fit: {acc['scale']:.6f}")
     return "\n".join(lines)
 
@@ -209,7 +211,7 @@ def main() -> None:
           f"frame {rep.world_frame}, tree {rep.tree}")
     print(f"- warnings: {rep.warnings or 'none'}\n")
     print(table("calibrate_board", accuracy(cams, list(rig), sc.world_from_board[rep.world_frame]), names,
-                {"rms": rep.rms_px, "std": rep.centre_std_mm}))
+                {"rms": rep.rms_px, "std": rep.centre_std_mm, "rot_std": rep.rotation_std_deg}))
     t0 = time.perf_counter()
     other = aniposelib_cameras(cams, corners)
     if isinstance(other, str):

@@ -163,6 +163,10 @@ class BoardCalibrationReport:
         ``world`` is "board").
     residuals_px : dict of str to (n,) float
         Each camera's inlier residual norms, px.
+    rotation_std_deg : dict of str to float
+        Standard deviation of each camera's rotation (root of the summed
+        variances of its three angles), from the marginals, degrees; NaN if
+        not computed.
     world : str
         What the world is: ``"board frame <k>"`` or ``"floor under the board in frames [...]"``.
     tree : list of (str, str, int)
@@ -191,6 +195,7 @@ class BoardCalibrationReport:
     warnings: list[str] = field(default_factory=list)
     world: str = ""
     residuals_px: dict[str, np.ndarray] = field(default_factory=dict)
+    rotation_std_deg: dict[str, float] = field(default_factory=dict)
 
     @property
     def frames_used(self) -> int:
@@ -348,16 +353,18 @@ def _robust_sigma(res: np.ndarray, floor: float) -> float:
     return max(float(1.4826 * np.median(np.abs(r - np.median(r)))), floor) if r.size else floor
 
 
-def _centre_std_mm(graph, result, n_cams: int, s0: float) -> np.ndarray:
+def _pose_std(graph, result, n_cams: int, s0: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each camera's centre std (mm) and rotation std (deg, root of the summed variances)."""
     import gtsam
 
     marg = gtsam.Marginals(graph, result)
-    out = np.empty(n_cams)
+    centre, rot = np.empty(n_cams), np.empty(n_cams)
     for i in range(n_cams):
         cov = marg.marginalCovariance(_CAM0 + i)
         R = result.atPose3(_CAM0 + i).rotation().matrix()
-        out[i] = 1e3 * s0 * np.sqrt(max(np.trace(R @ cov[3:, 3:] @ R.T), 0.0))
-    return out
+        centre[i] = 1e3 * s0 * np.sqrt(max(np.trace(R @ cov[3:, 3:] @ R.T), 0.0))
+        rot[i] = np.degrees(s0 * np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))
+    return centre, rot
 
 
 def floor_from_board(thickness_m: float = 0.0) -> np.ndarray:
@@ -539,19 +546,20 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
                             f"{100 * (f_end / f_guess - 1):+.1f} % from its guess {f_guess:.1f} px")
     if not converged:
         warnings.append(f"the adjustment stopped at its iteration limit ({opt.max_iterations})")
-    std = np.full(n, np.nan)
+    std, rot_std = np.full(n, np.nan), np.full(n, np.nan)
     if opt.marginals:
         n_par = 6 * n + 6 * (len(frames) - 1) + n * (len(INTRINSIC_NAMES) - len(opt.fixed))
         s0 = np.sqrt(np.sum(res[~out] ** 2) / max(2 * int((~out).sum()) - n_par, 1))
         try:
-            std = _centre_std_mm(graph, result, n, s0)
+            std, rot_std = _pose_std(graph, result, n, s0)
         except RuntimeError as e:
             warnings.append(f"camera-centre uncertainties not computed: {e}")
     for w in warnings:
         log.warning("calibrate_board: %s", w)
     report = BoardCalibrationReport(
         cameras=tuple(names), rms_px=rms, n_corners=n_corners, n_views=n_views, outliers=n_out,
-        centre_std_mm=dict(zip(names, map(float, std))), initial_rms_px=init_rms, noise_px=sigma,
+        centre_std_mm=dict(zip(names, map(float, std))),
+        rotation_std_deg=dict(zip(names, map(float, rot_std))), initial_rms_px=init_rms, noise_px=sigma,
         frames=frames, world_from_board=W, world_frame=int(f0), tree=tree, iterations=iterations,
         converged=converged, time_s=time.perf_counter() - t0, warnings=warnings, world=world,
         residuals_px={name: norm[(ci == c) & ~out] for c, name in enumerate(names)})

@@ -311,6 +311,7 @@ def board_report_markdown(report: BoardCalibrationReport, rig: Rig, board: Chess
         rows.append({"camera": n, "views": report.n_views[n], "corners": report.n_corners[n],
                      "outliers": report.outliers[n], "RMS (px)": f"{report.rms_px[n]:.4f}",
                      "centre std (mm)": f"{report.centre_std_mm[n]:.3f}",
+                     "rotation std (deg)": f"{report.rotation_std_deg.get(n, np.nan):.4f}",
                      "image covered (%)": f"{100 * cov[n][1]:.0f}",
                      "fx (px)": f"{K[0, 0]:.2f}", "fy (px)": f"{K[1, 1]:.2f}", "cx (px)": f"{K[0, 2]:.2f}",
                      "cy (px)": f"{K[1, 2]:.2f}", "k1": f"{d[0]:.5f}", "k2": f"{d[1]:.5f}",

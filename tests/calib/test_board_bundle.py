@@ -83,6 +83,9 @@ def test_calibrate_board_finds_the_studio(scene):
     assert max(rep.rms_px.values()) < 0.1
     assert 0.01 < rep.noise_px < 0.06
     assert all(0 < v < 3 for v in rep.centre_std_mm.values())
+    # the rotations' marginal std: the errors above are of their size (noise-limited)
+    assert all(0.005 < v < 0.1 for v in rep.rotation_std_deg.values())
+    assert dr.max() < 4 * max(rep.rotation_std_deg.values())
     assert rep.frames_used == 30 and not rep.warnings
 
 
@@ -179,7 +182,7 @@ def test_rendered_floor_board_sets_the_floor(scene):
 
 
 def test_floor_options_are_checked(scene):
-    cams, sc, _ = scene
+    cams, sc, det = scene
     with pytest.raises(BoardCalibrationError, match="needs floor_frames"):
         calibrate_board(sc.corners, BOARD, _guesses(cams), options=BoardCalibrationOptions(world="floor"))
     opt = BoardCalibrationOptions(world="floor", floor_frames=(31, 99))
@@ -187,5 +190,5 @@ def test_floor_options_are_checked(scene):
         calibrate_board(sc.corners, BOARD, _guesses(cams), options=opt)
     # a frame of the waved board among the floor frames: the board "moved", said
     opt = BoardCalibrationOptions(world="floor", floor_frames=(0, 30), marginals=False)
-    _, rep = calibrate_board(sc.corners, BOARD, _guesses(cams), options=opt)
+    _, rep = calibrate_board(det, BOARD, _guesses(cams), options=opt)
     assert any("board moved during floor_frames" in w for w in rep.warnings)
