@@ -13,6 +13,12 @@ the calibration read.
 The L-frame's geometry is the take's manifest's (a simulated take), else
 ``--lframe-xy`` and ``--lframe-height``; its frames are the manifest's L-frame
 segment, else ``--frames``, else every frame of the take.
+
+With ``--board board.toml`` the take shows a calibration board lying still,
+face up, on the floor instead (``--frames``, else every frame):
+:func:`calib.board_floor.board_floor` fits its pose to every camera's corners;
+the world's origin is under the board's origin, x along its columns, z up, the
+printed face ``--board-thickness`` above the floor.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import time
 import numpy as np
 
 from studio.args import add_common, frame_range, xy_points
+from studio.cmd_calibrate import _thickness
 
 __all__ = ["cmd_floor", "floor_from_take", "register"]
 
@@ -86,6 +93,42 @@ def floor_from_take(rig, take, detections, lframe, frames, config):
     return Rig(moved.cameras, metadata=meta), res
 
 
+def _board_floor(args: argparse.Namespace, say) -> int:
+    """The floor from a board lying on it: corners of the take's frames, one pose, the moved rig."""
+    from calib import Rig, board_corners, read_calibration
+    from calib.board_files import read_board
+    from calib.board_floor import board_floor
+    from studio import inputs
+
+    t0 = time.perf_counter()
+    spec = read_board(args.board)
+    rig = read_calibration(args.calibration)
+    take = inputs.open_input(args.take, "floor take")
+    inputs.rig_for_take(rig, list(take.cameras), f"calibration {args.calibration}", take.path)
+    frames = [f for f in take.frames if args.frames is None or int(f) in args.frames]
+    if not frames:
+        raise inputs.RunInputError(f"--frames {args.frames.start}:{args.frames.stop}: no such frames in "
+                                   f"{take.path} (frames {take.frames[0]}-{take.frames[-1]})")
+    say(f"finding the board in {len(frames)} frames x {len(take.cameras)} cameras of {take.path}")
+
+    def grey(img):
+        return img if img.dtype == np.uint8 else (img >> 8).astype(np.uint8)
+
+    images = {c: [grey(take.image(c, f)) for f in frames] for c in take.cameras}
+    corners = board_corners(images, spec.board, inverted=spec.inverted)
+    moved, fl = board_floor(rig, corners, spec.board, thickness_m=args.board_thickness)
+    meta = dict(rig.metadata)
+    meta["floor"] = {"method": "board", "board": str(args.board), "take": str(take.path),
+                     "frames": len(frames), "thickness_m": args.board_thickness,
+                     "rms_px": {k: round(v, 4) for k, v in fl.rms_px.items()},
+                     "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    Rig(moved.cameras, metadata=meta).save(args.out)
+    print(f"wrote {args.out}: world moved onto the floor under the board in {len(frames)} frames of "
+          f"{take.path}: {len(fl.rms_px)} cameras see it, RMS at most {max(fl.rms_px.values()):.3f} px, "
+          f"lowest camera {min(fl.camera_heights_m.values()):.2f} m, {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def cmd_floor(args: argparse.Namespace) -> int:
     """Detect the L-frame take, find the floor, write the moved calibration, print the fit."""
     from calib import read_calibration
@@ -99,6 +142,8 @@ def cmd_floor(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(text, file=sys.stderr, flush=True)
 
+    if args.board:
+        return _board_floor(args, say)
     t0 = time.perf_counter()
     config = with_overrides(load_config(args.config), detect={"estimator": args.estimator})
     rig = read_calibration(args.calibration)
@@ -143,7 +188,8 @@ def register(sub) -> None:
     """Add the ``floor`` subcommand to ``mocap``'s subparsers."""
     from detect import ESTIMATORS
 
-    p = sub.add_parser("floor", help="move a calibration's world onto the floor from an L-frame take")
+    p = sub.add_parser("floor", help="move a calibration's world onto the floor from an L-frame take "
+                       "(or a board lying on the floor)")
     p.add_argument("calibration", help="calibration file (.toml, or any format `mocap convert` reads)")
     p.add_argument("take", help="take of the L-frame lying on the floor (static)")
     p.add_argument("--out", required=True, metavar="FILE",
@@ -154,6 +200,11 @@ def register(sub) -> None:
                    help="detections table of the take (.parquet); default: detect now")
     p.add_argument("--estimator", default=None, choices=ESTIMATORS,
                    help="centre estimator when detecting (default: the config's)")
+    p.add_argument("--board", default=None, metavar="FILE",
+                   help="board file: the take shows this board lying still, face up, on the floor "
+                   "(instead of an L-frame)")
+    p.add_argument("--board-thickness", type=_thickness, default=0.0, metavar="M",
+                   help="with --board: height of the board's printed face above the floor, m")
     p.add_argument("--lframe-xy", type=xy_points, default=None,
                    help="L-frame marker positions on the floor, m: x,y;x,y;... (default: the manifest)")
     p.add_argument("--lframe-height", type=float, default=None,

@@ -50,3 +50,19 @@ def test_calibrate_from_a_folder_of_camera_image_folders(tmp_path, capsys):
     assert np.allclose(est_d, true_d, atol=5e-3)  # baselines within 5 mm from 14 frames
     for c in cams:
         assert abs(rig[c.name].K[0, 0] / c.K[0, 0] - 1) < 2e-3
+
+
+def test_world_and_floor_frames_are_take_frames():
+    from types import SimpleNamespace
+
+    import pytest
+
+    from mocap.errors import MocapError
+    from studio.cmd_calibrate import _frame_indices
+
+    take = SimpleNamespace(frames=list(range(100, 120)))
+    assert _frame_indices(take, range(105, 108), "--floor-frames") == (5, 6, 7)
+    assert _frame_indices(take, None, "--floor-frames") == ()
+    with pytest.raises(MocapError, match=r"--world-frame 7:8: no such frames in the take \(its frames run "
+                                         r"100-119\)"):
+        _frame_indices(take, range(7, 8), "--world-frame")
