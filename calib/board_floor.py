@@ -1,11 +1,17 @@
-"""The floor from a board lying on it, for a calibration made before (a wand's, a board's).
+"""The floor from a board lying on it: its geometry, and the floor for a calibration made before.
 
-The board lies still, face up, in a few frames of a take; every calibrated
+:func:`floor_from_board` is the floor world's pose of a board lying face up
+at its origin, :func:`floor_from_poses` the floor under a board's poses in a
+few still frames (their mean; :func:`calib.calibrate_board` with ``world=
+"floor"`` uses it). :func:`board_floor` moves a calibration made before (a
+wand's, a board's) onto the floor under a board lying on it:
+
+the board lies still, face up, in a few frames of a take; every calibrated
 camera that sees it gives its corners. One board pose is fitted to all of them
 (every camera, every frame: the frames average their noise): a PnP start from
 the camera that sees the most corners, then a robust least-squares fit of the
 pose's six parameters to the corners' pixels with the cameras held. The floor
-world is then :func:`calib.board_bundle.floor_from_board`'s: z up, the origin
+world is then :func:`floor_from_board`'s: z up, the origin
 under the board's origin, x along its columns, the printed face
 ``thickness_m`` above the floor.
 """
@@ -21,12 +27,11 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from calib.board import Charuco, Chessboard
-from calib.board_bundle import floor_from_board
 from calib.board_corners import BoardCalibrationError, board_object_points, check_corners
 from calib.floor import transform_rig
 from calib.rig import Rig
 
-__all__ = ["BoardFloor", "board_floor"]
+__all__ = ["BoardFloor", "board_floor", "floor_from_board", "floor_from_poses"]
 
 _MIN_CORNERS = 6
 
@@ -54,6 +59,45 @@ class BoardFloor:
     rms_px: dict[str, float]
     n_corners: dict[str, int]
     camera_heights_m: dict[str, float]
+
+
+def floor_from_board(thickness_m: float = 0.0) -> np.ndarray:
+    """The floor world's pose of a board lying face up at its origin, ``(4, 4)`` float, metres.
+
+    The board's z (into the board) points down, its y (down the rows) along
+    the floor's -y, its x along the floor's x; the printed face
+    ``thickness_m`` above the floor.
+    """
+    T = np.diag([1.0, -1.0, -1.0, 1.0])
+    T[2, 3] = thickness_m
+    return T
+
+
+def floor_from_poses(world_from_board, thickness_m: float = 0.0) -> tuple[np.ndarray, tuple[float, float]]:
+    """The floor under a board lying still in several frames: their mean pose's.
+
+    Parameters
+    ----------
+    world_from_board : sequence of (4, 4) float
+        The board's poses in the calibration's world, metres.
+    thickness_m : float
+        Height of the printed face above the floor, metres.
+
+    Returns
+    -------
+    floor_from_world : (4, 4) float
+        The calibration's world into the floor's, metres.
+    spread : (float, float)
+        The largest rotation (degrees) and shift (mm) of a pose from the mean.
+    """
+    Ts = np.asarray(world_from_board, dtype=np.float64).reshape(-1, 4, 4)
+    U, _, Vt = np.linalg.svd(Ts[:, :3, :3].sum(axis=0))  # chordal mean rotation
+    mean = np.eye(4)
+    mean[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    mean[:3, 3] = Ts[:, :3, 3].mean(axis=0)
+    rot = max(float(np.degrees(Rotation.from_matrix(mean[:3, :3].T @ T[:3, :3]).magnitude())) for T in Ts)
+    mm = float(1e3 * np.linalg.norm(Ts[:, :3, 3] - mean[:3, 3], axis=1).max())
+    return floor_from_board(thickness_m) @ np.linalg.inv(mean), (rot, mm)
 
 
 def _pose_matrix(p: np.ndarray) -> np.ndarray:

@@ -8,8 +8,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib import BoardCalibrationError, Charuco, calibrate_board
-from calib.board_bundle import BoardCalibrationOptions, floor_from_board
+from calib.board_bundle import BoardCalibrationOptions
 from calib.board_corners import board_corners, board_object_points
+from calib.board_floor import floor_from_board
 from datasets.board_render import floor_board_pose, wave_board
 from datasets.rigs import default_studio
 

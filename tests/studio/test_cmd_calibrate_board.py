@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from calib import Charuco, Rig
-from calib.board_bundle import floor_from_board
+from calib.board_floor import floor_from_board
 from datasets.board_render import floor_board_pose, wave_board
 from datasets.rigs import default_studio
 from studio.cli import main

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib import Charuco, Rig
-from calib.board_bundle import floor_from_board
+from calib.board_floor import floor_from_board
 from calib.floor import transform_rig
 from datasets.board_render import floor_board_pose, wave_board
 from datasets.rigs import default_studio
