@@ -18,7 +18,12 @@ intrinsics, distortion and pose:
    deviation) from the data, in two passes.
 
 The world is the board's frame (:mod:`calib.board` conventions: x along the
-columns, y down the rows, z into the board) in a chosen frame.
+columns, y down the rows, z into the board) in a chosen frame, or (``world=
+"floor"``) the floor under a board lying face up in ``floor_frames``: z up,
+the origin under the board's origin (the printed face ``board_thickness_m``
+above the floor), x along the board's x (its columns); the board's pose is the
+mean of its poses in those frames (each adjusted like any other frame), so
+several still frames average their noise.
 :func:`calib.board_corners.board_corners` turns images into the corners table.
 """
 
@@ -26,7 +31,6 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
 from typing import Sequence
 
 import cv2
@@ -35,6 +39,8 @@ import pandas as pd
 
 from calib.board import Charuco, Chessboard
 from calib.board_corners import BoardCalibrationError, board_object_points, check_corners, corner_views
+from calib.board_floor import floor_from_poses
+from calib.board_options import BoardCalibrationOptions, BoardCalibrationReport
 from calib.bundle import (
     _CAM0,
     _INTR0,
@@ -49,121 +55,11 @@ from calib.bundle import (
 )
 from calib.camera import Camera
 from calib.rig import Rig
-from mocap.options import option, validate
 
 __all__ = ["BoardCalibrationError", "BoardCalibrationOptions", "BoardCalibrationReport",
            "calibrate_board"]
 
 log = logging.getLogger(__name__)
-
-@dataclass(frozen=True)
-class BoardCalibrationOptions:
-    """Settings of :func:`calibrate_board`.
-
-    Attributes
-    ----------
-    world_frame : int
-        Frame whose board pose is the world; -1: the first frame seen by the
-        most cameras.
-    min_corners : int
-        A camera's view of the board with fewer corners is left out.
-    min_views : int
-        Views (frames) of the board each camera needs.
-    fixed : tuple of str
-        Intrinsics held at their per-camera start (``k3`` by default).
-    loss : {"huber", "cauchy", "none"}
-        Robust loss of each residual component.
-    loss_sigmas : float
-        Scale of the robust loss, in units of the estimated residual noise.
-    outlier_sigmas : float
-        A corner whose residual norm exceeds this many noise sigmas is an outlier.
-    min_noise_px : float
-        Floor of the estimated noise, px (exact synthetic corners).
-    max_iterations : int
-        Levenberg-Marquardt iterations per pass at most.
-    frames_per_factor : int
-        Frames per gtsam factor (speed only).
-    marginals : bool
-        Compute the camera centres' standard deviations.
-    focal_drift_warning : float
-        Warn when a camera's focal length ends this fraction away from its guess.
-    """
-
-    world_frame: int = option(-1, "frame whose board pose is the world (-1: the first frame seen by "
-                              "the most cameras)", ge=-1)
-    min_corners: int = option(6, "views of the board with fewer corners are left out", ge=4)
-    min_views: int = option(4, "views of the board each camera needs", ge=3)
-    fixed: tuple[str, ...] = option(("k3",), "intrinsics held at their start", each_in=INTRINSIC_NAMES)
-    loss: str = option("huber", "robust loss: 'huber', 'cauchy' or 'none'",
-                       choices=("huber", "cauchy", "none"))
-    loss_sigmas: float = option(3.0, "robust loss scale, in residual noise sigmas", gt=0.0)
-    outlier_sigmas: float = option(6.0, "outlier threshold, in residual noise sigmas", gt=0.0)
-    min_noise_px: float = option(0.01, "floor of the estimated residual noise, pixels", gt=0.0)
-    max_iterations: int = option(100, "Levenberg-Marquardt iterations per pass at most", ge=1)
-    frames_per_factor: int = option(8, "frames per gtsam factor (speed only)", ge=1)
-    marginals: bool = option(True, "compute camera-centre uncertainties")
-    focal_drift_warning: float = option(0.1, "warn when a focal length ends this fraction away from "
-                                        "its guess", gt=0.0)
-
-    def __post_init__(self) -> None:
-        validate(self)
-
-
-@dataclass(frozen=True, eq=False)
-class BoardCalibrationReport:
-    """What :func:`calibrate_board` did and how good it is.
-
-    Attributes
-    ----------
-    cameras : tuple of str
-    rms_px : dict of str to float
-        Reprojection RMS of each camera's inlier corners, px (root mean square
-        of the 2D residual norms).
-    n_corners, n_views, outliers : dict of str to int
-        Corners used, views used and outlier corners of each camera.
-    centre_std_mm : dict of str to float
-        Standard deviation of each camera centre (root of the summed variances of
-        its three coordinates) relative to the world board, from the marginals
-        scaled by the a-posteriori noise, mm; NaN if not computed.
-    initial_rms_px : dict of str to float
-        ``cv2.calibrateCamera``'s RMS of each camera alone, px.
-    noise_px : float
-        Robust estimate of the residual noise of one coordinate, px.
-    frames : (n_frames,) int
-        Frames used (any camera saw the board).
-    world_from_board : (n_frames, 4, 4) float
-        The board's pose in each of ``frames``, metres.
-    world_frame : int
-        The frame whose board is the world.
-    tree : list of (str, str, int)
-        Edges of the spanning tree: parent, child, shared frames.
-    iterations : int
-    converged : bool
-    time_s : float
-    warnings : list of str
-    """
-
-    cameras: tuple[str, ...]
-    rms_px: dict[str, float]
-    n_corners: dict[str, int]
-    n_views: dict[str, int]
-    outliers: dict[str, int]
-    centre_std_mm: dict[str, float]
-    initial_rms_px: dict[str, float]
-    noise_px: float
-    frames: np.ndarray
-    world_from_board: np.ndarray
-    world_frame: int
-    tree: list[tuple[str, str, int]]
-    iterations: int
-    converged: bool
-    time_s: float
-    warnings: list[str] = field(default_factory=list)
-
-    @property
-    def frames_used(self) -> int:
-        """Frames in the adjustment."""
-        return len(self.frames)
 
 
 def _components(n: int, shared: np.ndarray) -> list[list[int]]:
@@ -316,16 +212,18 @@ def _robust_sigma(res: np.ndarray, floor: float) -> float:
     return max(float(1.4826 * np.median(np.abs(r - np.median(r)))), floor) if r.size else floor
 
 
-def _centre_std_mm(graph, result, n_cams: int, s0: float) -> np.ndarray:
+def _pose_std(graph, result, n_cams: int, s0: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each camera's centre std (mm) and rotation std (deg, root of the summed variances)."""
     import gtsam
 
     marg = gtsam.Marginals(graph, result)
-    out = np.empty(n_cams)
+    centre, rot = np.empty(n_cams), np.empty(n_cams)
     for i in range(n_cams):
         cov = marg.marginalCovariance(_CAM0 + i)
         R = result.atPose3(_CAM0 + i).rotation().matrix()
-        out[i] = 1e3 * s0 * np.sqrt(max(np.trace(R @ cov[3:, 3:] @ R.T), 0.0))
-    return out
+        centre[i] = 1e3 * s0 * np.sqrt(max(np.trace(R @ cov[3:, 3:] @ R.T), 0.0))
+        rot[i] = np.degrees(s0 * np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))
+    return centre, rot
 
 
 def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras: Sequence[Camera], *,
@@ -389,6 +287,14 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
         groups = " | ".join(str([names[i] for i in g]) for g in comps)
         raise BoardCalibrationError(f"cameras not connected by frames in which two of them see the "
                                     f"board: separate groups {groups}")
+    if opt.world == "floor":
+        if not opt.floor_frames:
+            raise BoardCalibrationError("world='floor' needs floor_frames: the frames in which the "
+                                        "board lies on the floor (got none)")
+        absent = sorted(set(opt.floor_frames) - set(frames.tolist()))
+        if absent:
+            raise BoardCalibrationError(f"floor_frames {absent}: no camera sees the board there with "
+                                        f">= {opt.min_corners} corners")
     # 1. intrinsics
     init_rms, cam_from_board = {}, []
     for c in range(n):
@@ -443,6 +349,22 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
         converged = it < opt.max_iterations
         sigma = _robust_sigma(_residuals(cams, W, obs), opt.min_noise_px)
     res = _residuals(cams, W, obs)
+    world = f"board frame {f0}"
+    if opt.world == "floor":
+        F, moved = floor_from_poses([W[int(np.searchsorted(frames, f))] for f in opt.floor_frames],
+                                    opt.board_thickness_m)
+        if moved[0] > opt.floor_still_deg or moved[1] > opt.floor_still_mm:
+            warnings.append(f"the board moved during floor_frames: its poses spread {moved[0]:.3f} deg "
+                            f"and {moved[1]:.2f} mm about their mean (the floor is the mean)")
+        Finv = _inv(F)
+        cams = [c.replace(R=(c.cam_from_world @ Finv)[:3, :3], t=(c.cam_from_world @ Finv)[:3, 3])
+                for c in cams]
+        W = np.einsum("ij,njk->nik", F, W)
+        world = f"floor under the board in frames {sorted(opt.floor_frames)}"
+        below = [c.name for c in cams if c.center[2] < 0]
+        if below:
+            warnings.append(f"camera(s) {below} below the floor (z < 0): is the board face up in "
+                            "floor_frames?")
     norm = np.linalg.norm(res, axis=1)
     out = norm > opt.outlier_sigmas * sigma
     rms, n_corners, n_out, n_views = {}, {}, {}, {}
@@ -460,21 +382,23 @@ def calibrate_board(corners: pd.DataFrame, board: Chessboard | Charuco, cameras:
                             f"{100 * (f_end / f_guess - 1):+.1f} % from its guess {f_guess:.1f} px")
     if not converged:
         warnings.append(f"the adjustment stopped at its iteration limit ({opt.max_iterations})")
-    std = np.full(n, np.nan)
+    std, rot_std = np.full(n, np.nan), np.full(n, np.nan)
     if opt.marginals:
         n_par = 6 * n + 6 * (len(frames) - 1) + n * (len(INTRINSIC_NAMES) - len(opt.fixed))
         s0 = np.sqrt(np.sum(res[~out] ** 2) / max(2 * int((~out).sum()) - n_par, 1))
         try:
-            std = _centre_std_mm(graph, result, n, s0)
+            std, rot_std = _pose_std(graph, result, n, s0)
         except RuntimeError as e:
             warnings.append(f"camera-centre uncertainties not computed: {e}")
     for w in warnings:
         log.warning("calibrate_board: %s", w)
     report = BoardCalibrationReport(
         cameras=tuple(names), rms_px=rms, n_corners=n_corners, n_views=n_views, outliers=n_out,
-        centre_std_mm=dict(zip(names, map(float, std))), initial_rms_px=init_rms, noise_px=sigma,
+        centre_std_mm=dict(zip(names, map(float, std))),
+        rotation_std_deg=dict(zip(names, map(float, rot_std))), initial_rms_px=init_rms, noise_px=sigma,
         frames=frames, world_from_board=W, world_frame=int(f0), tree=tree, iterations=iterations,
-        converged=converged, time_s=time.perf_counter() - t0, warnings=warnings)
-    meta = {"source": "calib.calibrate_board", "world": f"board frame {f0}",
+        converged=converged, time_s=time.perf_counter() - t0, warnings=warnings, world=world,
+        residuals_px={name: norm[(ci == c) & ~out] for c, name in enumerate(names)})
+    meta = {"source": "calib.calibrate_board", "world": world,
             "rms_px": {k: round(v, 4) for k, v in rms.items()}, "noise_px": round(sigma, 4)}
     return Rig(tuple(cams), metadata=meta), report
