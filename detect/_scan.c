@@ -24,6 +24,12 @@
  *       and, for the rim estimators, the blob's mask dilated by one pixel and
  *       its background-subtracted weighted moments over that.
  *
+ *   window_sums(image, blobs..., small pixels, windows, grow, fallback, base, out, deviations)
+ *           -> (count, median, MAD)
+ *       For each blob, in one pass over its window, the background-subtracted centroid
+ *       and every sum its uncertainty needs (detect.window_stats, detect.centroid), and
+ *       the deviations of the windows' background pixels (the pixel-noise model's v0).
+ *
  *   tail_sums(image, level) -> (count, sum)
  *       Count and sum of the pixel values strictly above `level` (every pixel
  *       for a negative level), in one vectorised pass.
@@ -38,6 +44,12 @@
  * nearly the whole of a motion-capture image, costs little more than reading
  * it.
  */
+/* No fused multiply-adds: the window sums must give the bits numpy's do. */
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF
+#elif defined(__GNUC__)
+#pragma GCC optimize("fp-contract=off")
+#endif
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
@@ -711,6 +723,406 @@ done:
     return res;
 }
 
+/* Window sums (see detect.window_stats): for each blob, in one pass over its window, the
+ * background-subtracted centroid of the blob and its `grow`-px surroundings and every sum its
+ * uncertainty needs, with the noise model's two parameters kept apart (var = A v0 + B slope).
+ *
+ * Blob i's window is the square of side side[i] with top-left (x0[i], y0[i]) (as
+ * detect.regions.Blobs.patches makes it). Its pixels: values (outside the image: none), the
+ * blob's own (`mine`), other blobs' and the pixels of the regions below min_area (`others`:
+ * a bit map of the image built here from every blob's pixels and the small ones). Then:
+ *   bg     the median of the window's pixels in the image, in no region, more than 2 px
+ *          (Chebyshev) from the blob's own (`fallback` when there are none);
+ *   use    the blob's pixels dilated by `grow` px (a square), outside `others`, in the image;
+ *   w      max(value - base, 0) on `use` (base: base[i], or bg where base[i] is NaN);
+ *   sp     max(value - bg, 0) on `use` (the signal the noise model's slope applies to).
+ * The sums run over the used pixels in raster order, the order in which numpy's bincount
+ * over the stacked windows adds them (detect.window_stats), so that both give the same bits.
+ * Windows of up to 64 px a side (nearly all) are handled as rows of bits.
+ * Columns of out (n, WS_COLS) float64, per blob (NaN where undefined, as numpy gives them):
+ *   0 x, 1 y          sum(w x) / sum(w), image px
+ *   2 a, 3 b          sum(q), sum(q sp) over `use`, / sum(w)^2; q = ((x_i - x)^2 + (y_i - y)^2) / 2
+ *   4 ac, 5 bc        the same for the core (weights c = max(w - 0.2 peak, 0)) over c > 0, / sum(c)^2
+ *   6 p               0.2^2 / 2 (gx^2 + gy^2), g = sum over c > 0 of (x_i - xc) / sum(c)
+ *   7 peak            max(w) (0 without weight)
+ *   8 d2              ((x - xc)^2 + (y - yc)^2) / 2
+ *   9 split           the checkerboard split variance: ((xw - xb)^2 + (yw - yb)^2) / 8
+ *  10 ncore           pixels with c > 0
+ *  11 bg              the background (the fallback without ring pixels)
+ *  12 sp_peak         sp at the first pixel of largest w (raster order; 0 without weight)
+ *  13 aw, 14 bw       sum(q), sum(q sp) over the pixels with w > 0, / sum(w)^2
+ * With `deviations`, also the deviations from bg of the pixels in the image more than 2 px
+ * from the blob and every other region, pooled over the windows: their count, median and
+ * median absolute deviation about the median (NaN for none) are returned. */
+#define WS_COLS 15
+
+static const double CORE_LEVEL = 0.2;
+
+typedef struct {
+    const void *img;
+    Py_ssize_t h, w;
+    int itemsize;
+    const uint8_t *taken;            /* bit map of the pixels of every region */
+    const int64_t *starts, *px, *py;
+    int grow;
+    double fallback;
+} WinCtx;
+
+typedef struct {                     /* the used pixels of one window, in raster order */
+    double *x, *y, *w, *sp;
+    unsigned char *par;
+    Py_ssize_t m;
+} Used;
+
+static inline double pixel_at(const WinCtx *cx, int64_t X, int64_t Y) {
+    Py_ssize_t at = (Py_ssize_t)(Y * cx->w + X);
+    return cx->itemsize == 1 ? ((const uint8_t *)cx->img)[at] : ((const uint16_t *)cx->img)[at];
+}
+
+static inline int taken_at(const WinCtx *cx, int64_t X, int64_t Y) {
+    Py_ssize_t at = (Py_ssize_t)(Y * cx->w + X);
+    return (cx->taken[at >> 3] >> (at & 7)) & 1u;
+}
+
+/* Bits [start, start + len) of the bit map as the low bits of a word (len <= 64; the map
+ * has 8 bytes of padding). */
+static inline uint64_t taken_bits(const uint8_t *map, Py_ssize_t start, Py_ssize_t len) {
+    if (len <= 0) return 0;
+    uint64_t lo;
+    const uint8_t *p = map + (start >> 3);
+    int off = (int)(start & 7);
+    memcpy(&lo, p, 8);   /* little-endian order of the bits: x86 and ARM */
+    uint64_t bits = lo >> off;
+    if (off) bits |= (uint64_t)p[8] << (64 - off);
+    return len >= 64 ? bits : bits & ((1ULL << len) - 1);
+}
+
+static inline int lowest_bit(uint64_t v) {
+#if defined(__GNUC__) || defined(__clang__)
+    return __builtin_ctzll(v);
+#else
+    int k = 0;
+    while (!(v & 1u)) {
+        v >>= 1;
+        k++;
+    }
+    return k;
+#endif
+}
+
+/* rows[0..s-1] (s <= 64 bits each) dilated by r px, into out. */
+static void dilate_bits(const uint64_t *rows, Py_ssize_t s, int r, uint64_t *out) {
+    uint64_t wide[64], full = s >= 64 ? ~0ULL : (1ULL << s) - 1;
+    for (Py_ssize_t y = 0; y < s; y++) {
+        uint64_t b = rows[y], acc = b;
+        for (int d = 1; d <= r && d < 64; d++) acc |= b << d | b >> d;
+        wide[y] = acc & full;
+    }
+    for (Py_ssize_t y = 0; y < s; y++) {
+        uint64_t acc = 0;
+        Py_ssize_t lo = y - r < 0 ? 0 : y - r, hi = y + r >= s ? s - 1 : y + r;
+        for (Py_ssize_t d = lo; d <= hi; d++) acc |= wide[d];
+        out[y] = acc;
+    }
+}
+
+/* Byte masks: m (s x s) dilated by r px into out; tmp: s * s scratch. */
+static void dilate_bytes(const unsigned char *m, Py_ssize_t s, int r, unsigned char *out, unsigned char *tmp) {
+    for (Py_ssize_t y = 0; y < s; y++)
+        for (Py_ssize_t c = 0; c < s; c++) {
+            unsigned char any = 0;
+            for (Py_ssize_t d = c - r; d <= c + r && !any; d++)
+                if (d >= 0 && d < s && m[y * s + d]) any = 1;
+            tmp[y * s + c] = any;
+        }
+    for (Py_ssize_t y = 0; y < s; y++)
+        for (Py_ssize_t c = 0; c < s; c++) {
+            unsigned char any = 0;
+            for (Py_ssize_t d = y - r; d <= y + r && !any; d++)
+                if (d >= 0 && d < s && tmp[d * s + c]) any = 1;
+            out[y * s + c] = any;
+        }
+}
+
+static inline void use_pixel(Used *u, double val, double b0, double bg, int64_t X, int64_t Y) {
+    double wt = val - b0, sg = val - bg;
+    Py_ssize_t j = u->m++;
+    u->x[j] = (double)X;
+    u->y[j] = (double)Y;
+    u->w[j] = wt > 0.0 ? wt : 0.0;
+    u->sp[j] = sg > 0.0 ? sg : 0.0;
+    u->par[j] = (unsigned char)((X + Y) & 1);
+}
+
+/* One window of side s <= 64 as rows of bits: its background (returned), its deviations
+ * appended to dev (when dev), and its used pixels into u. */
+static double gather_bits(const WinCtx *cx, Py_ssize_t i, int64_t X0, int64_t Y0, Py_ssize_t s,
+                          double base, double *ring, double *dev, Py_ssize_t *n_dev, Used *u) {
+    uint64_t in[64], mine[64], oth[64], near[64], tmp[64];
+    Py_ssize_t c0 = X0 < 0 ? -X0 : 0, c1 = X0 + s > cx->w ? cx->w - X0 : s;   /* columns in the image */
+    uint64_t cols = c1 > c0 ? (c1 - c0 >= 64 ? ~0ULL : ((1ULL << (c1 - c0)) - 1) << c0) : 0;
+    for (Py_ssize_t r = 0; r < s; r++) {
+        int64_t Y = Y0 + r;
+        in[r] = Y >= 0 && Y < cx->h ? cols : 0;
+        mine[r] = 0;
+        oth[r] = in[r] ? taken_bits(cx->taken, (Py_ssize_t)(Y * cx->w + X0 + c0), c1 - c0) << c0 : 0;
+    }
+    for (int64_t p = cx->starts[i]; p < cx->starts[i + 1]; p++) {
+        int64_t lx = cx->px[p] - X0, ly = cx->py[p] - Y0;
+        if (lx >= 0 && lx < s && ly >= 0 && ly < s) mine[ly] |= 1ULL << lx;
+    }
+    for (Py_ssize_t r = 0; r < s; r++) oth[r] &= ~mine[r];
+    dilate_bits(mine, s, 2, near);
+    Py_ssize_t cnt = 0;
+    for (Py_ssize_t r = 0; r < s; r++)
+        for (uint64_t b = in[r] & ~oth[r] & ~near[r]; b; b &= b - 1)
+            ring[cnt++] = pixel_at(cx, X0 + lowest_bit(b), Y0 + r);
+    double bg = cnt ? median(ring, cnt) : cx->fallback;
+    if (isnan(bg)) bg = cx->fallback;
+    if (dev) {
+        for (Py_ssize_t r = 0; r < s; r++) tmp[r] = mine[r] | oth[r];
+        dilate_bits(tmp, s, 2, near);
+        for (Py_ssize_t r = 0; r < s; r++)
+            for (uint64_t b = in[r] & ~near[r]; b; b &= b - 1)
+                dev[(*n_dev)++] = pixel_at(cx, X0 + lowest_bit(b), Y0 + r) - bg;
+    }
+    double b0 = isnan(base) ? bg : base;
+    dilate_bits(mine, s, cx->grow, near);
+    u->m = 0;
+    for (Py_ssize_t r = 0; r < s; r++)
+        for (uint64_t b = near[r] & in[r] & ~oth[r]; b; b &= b - 1) {
+            int64_t X = X0 + lowest_bit(b), Y = Y0 + r;
+            use_pixel(u, pixel_at(cx, X, Y), b0, bg, X, Y);
+        }
+    return bg;
+}
+
+/* The same for any side, with byte masks (flags: 6 s^2 bytes of scratch). */
+static double gather_bytes(const WinCtx *cx, Py_ssize_t i, int64_t X0, int64_t Y0, Py_ssize_t s,
+                           double base, double *ring, double *dev, Py_ssize_t *n_dev, Used *u,
+                           unsigned char *flags) {
+    Py_ssize_t ss = s * s;
+    unsigned char *in = flags, *mine = flags + ss, *oth = flags + 2 * ss, *near = flags + 3 * ss;
+    unsigned char *tmp = flags + 4 * ss, *both = flags + 5 * ss;
+    for (Py_ssize_t r = 0; r < s; r++)
+        for (Py_ssize_t c = 0; c < s; c++) {
+            int64_t X = X0 + c, Y = Y0 + r;
+            Py_ssize_t q = r * s + c;
+            in[q] = X >= 0 && X < cx->w && Y >= 0 && Y < cx->h;
+            oth[q] = in[q] ? (unsigned char)taken_at(cx, X, Y) : 0;
+            mine[q] = 0;
+        }
+    for (int64_t p = cx->starts[i]; p < cx->starts[i + 1]; p++) {
+        int64_t lx = cx->px[p] - X0, ly = cx->py[p] - Y0;
+        if (lx >= 0 && lx < s && ly >= 0 && ly < s) {
+            mine[ly * s + lx] = 1;
+            oth[ly * s + lx] = 0;
+        }
+    }
+    dilate_bytes(mine, s, 2, near, tmp);
+    Py_ssize_t cnt = 0;
+    for (Py_ssize_t r = 0; r < s; r++)
+        for (Py_ssize_t c = 0; c < s; c++) {
+            Py_ssize_t q = r * s + c;
+            if (in[q] && !oth[q] && !near[q]) ring[cnt++] = pixel_at(cx, X0 + c, Y0 + r);
+        }
+    double bg = cnt ? median(ring, cnt) : cx->fallback;
+    if (isnan(bg)) bg = cx->fallback;
+    if (dev) {
+        for (Py_ssize_t q = 0; q < ss; q++) both[q] = mine[q] | oth[q];
+        dilate_bytes(both, s, 2, near, tmp);
+        for (Py_ssize_t r = 0; r < s; r++)
+            for (Py_ssize_t c = 0; c < s; c++) {
+                Py_ssize_t q = r * s + c;
+                if (in[q] && !near[q]) dev[(*n_dev)++] = pixel_at(cx, X0 + c, Y0 + r) - bg;
+            }
+    }
+    double b0 = isnan(base) ? bg : base;
+    dilate_bytes(mine, s, cx->grow, near, tmp);
+    u->m = 0;
+    for (Py_ssize_t r = 0; r < s; r++)
+        for (Py_ssize_t c = 0; c < s; c++) {
+            Py_ssize_t q = r * s + c;
+            if (near[q] && in[q] && !oth[q]) use_pixel(u, pixel_at(cx, X0 + c, Y0 + r), b0, bg, X0 + c, Y0 + r);
+        }
+    return bg;
+}
+
+static void window_columns_of(const Used *u, double bg, double *o) {
+    Py_ssize_t m = u->m;
+    double peak = 0.0, sp_peak = 0.0, sw = 0, swx = 0, swy = 0;
+    for (Py_ssize_t j = 0; j < m; j++) {
+        double wt = u->w[j];
+        if (wt > peak) {
+            peak = wt;
+            sp_peak = u->sp[j];
+        }
+        sw += wt;
+        swx += wt * u->x[j];
+        swy += wt * u->y[j];
+    }
+    double x = swx / sw, y = swy / sw, lev = CORE_LEVEL * peak;
+    double a = 0, b = 0, aw = 0, bw = 0, sc = 0, scx = 0, scy = 0, s_w = 0, s_b = 0;
+    double wx = 0, wy = 0, bx = 0, by = 0, ncore = 0;
+    for (Py_ssize_t j = 0; j < m; j++) {
+        double xv = u->x[j], yv = u->y[j], wt = u->w[j], sg = u->sp[j];
+        double dx = xv - x, dy = yv - y, qq = 0.5 * (dx * dx + dy * dy);
+        a += qq;
+        b += qq * sg;
+        if (wt > 0.0) {
+            aw += qq;
+            bw += qq * sg;
+        }
+        double cv = wt - lev;
+        cv = cv > 0.0 ? cv : 0.0;
+        sc += cv;
+        scx += cv * xv;
+        scy += cv * yv;
+        if (cv > 0.0) ncore += 1.0;
+        double ww = u->par[j] ? wt : 0.0, wb = wt - ww;
+        s_w += ww;
+        s_b += wb;
+        wx += ww * xv;
+        wy += ww * yv;
+        bx += wb * xv;
+        by += wb * yv;
+    }
+    double xc = scx / sc, yc = scy / sc;
+    double ac = 0, bc = 0, gx = 0, gy = 0;
+    for (Py_ssize_t j = 0; j < m; j++) {
+        double cv = u->w[j] - lev;
+        double inside = cv > 0.0 ? 1.0 : 0.0;
+        double ex = u->x[j] - xc, ey = u->y[j] - yc, qc = 0.5 * (ex * ex + ey * ey) * inside;
+        ac += qc;
+        bc += qc * u->sp[j];
+        gx += ex * inside;
+        gy += ey * inside;
+    }
+    double sw2 = sw * sw, sc2 = sc * sc;
+    o[0] = x;
+    o[1] = y;
+    o[2] = a / sw2;
+    o[3] = b / sw2;
+    o[4] = ac / sc2;
+    o[5] = bc / sc2;
+    gx = gx / sc;
+    gy = gy / sc;
+    o[6] = (CORE_LEVEL * CORE_LEVEL * 0.5) * (gx * gx + gy * gy);
+    o[7] = peak;
+    o[8] = 0.5 * ((x - xc) * (x - xc) + (y - yc) * (y - yc));
+    double dxs = wx / s_w - bx / s_b, dys = wy / s_w - by / s_b;
+    o[9] = (dxs * dxs + dys * dys) / 8.0;
+    o[10] = ncore;
+    o[11] = bg;
+    o[12] = sp_peak;
+    o[13] = aw / sw2;
+    o[14] = bw / sw2;
+}
+
+static PyObject *py_window_sums(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_img, *o_starts, *o_px, *o_py, *o_sx, *o_sy, *o_x0, *o_y0, *o_side, *o_base, *o_out;
+    Py_ssize_t h, w;
+    int itemsize, grow, deviations;
+    double fallback;
+    if (!PyArg_ParseTuple(args, "OnniOOOOOOOOidOOp", &o_img, &h, &w, &itemsize, &o_starts, &o_px, &o_py,
+                          &o_sx, &o_sy, &o_x0, &o_y0, &o_side, &grow, &fallback, &o_base, &o_out, &deviations))
+        return NULL;
+    Py_buffer img, bst, bpx, bpy, bsx, bsy, bx0, by0, bsd, bba, bou;
+    Py_buffer *bufs[11] = {&img, &bst, &bpx, &bpy, &bsx, &bsy, &bx0, &by0, &bsd, &bba, &bou};
+    PyObject *objs[11] = {o_img, o_starts, o_px, o_py, o_sx, o_sy, o_x0, o_y0, o_side, o_base, o_out};
+    int got = 0;
+    for (; got < 11; got++) {
+        int fl = got < 10 ? PyBUF_C_CONTIGUOUS : PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE;
+        if (PyObject_GetBuffer(objs[got], bufs[got], fl) < 0) break;
+    }
+    PyObject *res = NULL;
+    uint8_t *taken = NULL;
+    double *work = NULL, *dev = NULL;
+    unsigned char *flags = NULL;
+    if (got < 11) goto done;
+    if (h < 0 || w < 0 || (itemsize != 1 && itemsize != 2) || img.len != h * w * itemsize) {
+        PyErr_SetString(PyExc_ValueError, "image buffer does not match its shape and item size");
+        goto done;
+    }
+    Py_ssize_t n = bst.len / 8 - 1, n_px = bpx.len / 8, n_small = bsx.len / 8;
+    if (n < 0 || bpy.len != bpx.len || bsy.len != bsx.len || bx0.len != n * 8 || by0.len != n * 8
+        || bsd.len != n * 8 || bba.len != n * 8 || bou.len != n * WS_COLS * 8 || grow < 0) {
+        PyErr_SetString(PyExc_ValueError, "window_sums: inconsistent arrays");
+        goto done;
+    }
+    const int64_t *starts = (const int64_t *)bst.buf, *px = (const int64_t *)bpx.buf;
+    const int64_t *py = (const int64_t *)bpy.buf, *sx = (const int64_t *)bsx.buf;
+    const int64_t *sy = (const int64_t *)bsy.buf, *x0 = (const int64_t *)bx0.buf;
+    const int64_t *y0 = (const int64_t *)by0.buf, *side = (const int64_t *)bsd.buf;
+    const double *base = (const double *)bba.buf;
+    double *out = (double *)bou.buf;
+    Py_ssize_t s_max = 1, win_px = 0, n_dev = 0;
+    if (starts[0] != 0 || starts[n] != n_px) {
+        PyErr_SetString(PyExc_ValueError, "window_sums: starts do not match the pixels");
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (side[i] < 1 || starts[i + 1] < starts[i]) {
+            PyErr_SetString(PyExc_ValueError, "window_sums: bad window side or starts");
+            goto done;
+        }
+        if (side[i] > s_max) s_max = side[i];
+        win_px += side[i] * side[i];
+    }
+    for (Py_ssize_t p = 0; p < n_px; p++)
+        if (px[p] < 0 || px[p] >= w || py[p] < 0 || py[p] >= h) {
+            PyErr_SetString(PyExc_ValueError, "window_sums: a blob pixel outside the image");
+            goto done;
+        }
+    for (Py_ssize_t p = 0; p < n_small; p++)
+        if (sx[p] < 0 || sx[p] >= w || sy[p] < 0 || sy[p] >= h) {
+            PyErr_SetString(PyExc_ValueError, "window_sums: a small-region pixel outside the image");
+            goto done;
+        }
+    Py_ssize_t ss_max = s_max * s_max;
+    taken = (uint8_t *)calloc((size_t)((h * w + 7) / 8 + 16), 1);
+    work = (double *)malloc((size_t)ss_max * 5 * sizeof(double));
+    flags = (unsigned char *)malloc((size_t)ss_max * 7);
+    if (deviations) dev = (double *)malloc((size_t)(win_px ? win_px : 1) * sizeof(double));
+    if (!taken || !work || !flags || (deviations && !dev)) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double med = NAN, mad = NAN;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t p = 0; p < n_px; p++) {
+        Py_ssize_t q = py[p] * w + px[p];
+        taken[q >> 3] |= (uint8_t)(1u << (q & 7));
+    }
+    for (Py_ssize_t p = 0; p < n_small; p++) {
+        Py_ssize_t q = sy[p] * w + sx[p];
+        taken[q >> 3] |= (uint8_t)(1u << (q & 7));
+    }
+    WinCtx cx = {img.buf, h, w, itemsize, taken, starts, px, py, grow, fallback};
+    Used u = {work + ss_max, work + 2 * ss_max, work + 3 * ss_max, work + 4 * ss_max, flags + 6 * ss_max, 0};
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double bg = side[i] <= 64
+                        ? gather_bits(&cx, i, x0[i], y0[i], side[i], base[i], work, dev, &n_dev, &u)
+                        : gather_bytes(&cx, i, x0[i], y0[i], side[i], base[i], work, dev, &n_dev, &u, flags);
+        window_columns_of(&u, bg, out + i * WS_COLS);
+    }
+    if (n_dev > 0) {
+        med = median(dev, n_dev);
+        for (Py_ssize_t j = 0; j < n_dev; j++) dev[j] = fabs(dev[j] - med);
+        mad = median(dev, n_dev);
+    }
+    Py_END_ALLOW_THREADS
+    res = Py_BuildValue("ndd", n_dev, med, mad);
+done:
+    free(taken);
+    free(work);
+    free(flags);
+    free(dev);
+    for (int q = 0; q < got; q++) PyBuffer_Release(bufs[q]);
+    return res;
+}
+
 static PyObject *py_tail_histogram(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *obj;
@@ -1038,6 +1450,10 @@ static PyMethodDef methods[] = {
      "patches(image, h, w, itemsize, starts, px, py, bbox, index, x0, y0, side, fallback_bg, values, "
      "mask, others, background, near3, moments) -> None: fills the arrays given (C-contiguous: "
      "float64 (k, s, s), bool (k, s, s) x 2, float64 (k,), bool (k, s, s), float64 (k, 5))"},
+    {"window_sums", py_window_sums, METH_VARARGS,
+     "window_sums(image, h, w, itemsize, starts, px, py, small_x, small_y, x0, y0, side, grow, fallback_bg, "
+     "base, out, deviations) -> (count, median, MAD) of the background pixels' deviations: per blob's "
+     "window (int64 (n,) x0, y0, side) the sums of detect.window_stats into out (float64 (n, 15))"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

@@ -21,10 +21,10 @@ import numpy as np
 
 from detect.centres import Centres, register
 from detect.errors import DetectionInputError
-from detect.model_error import core_excess, window_terms
+from detect.model_error import window_terms
 from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import Blobs
-from detect.window_stats import GROW_PX, window_stats
+from detect.window_stats import GATE_SIGMA, GROW_PX, MIN_CORE_PX, window_columns, window_stats
 
 __all__ = ["binary_com", "grey_com", "grey_com_bg"]
 
@@ -169,41 +169,32 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = N
         sigma = np.sqrt(st.var(noise) + st.excess(noise))
         sigma[bad] = np.nan
         return Centres.simple(st.x, st.y, sigma)
-    x = np.full(blobs.n, np.nan)
-    y = np.full(blobs.n, np.nan)
-    sigma = np.full(blobs.n, np.nan)
-    for idx in blobs.window_groups(pad=grow + 2):
-        p = blobs.patches(pad=grow + 2, index=idx)
-        x[idx], y[idx], sigma[idx] = _windowed_centroid(blobs, p, subtract, grow, noise)
-    return Centres.simple(x, y, sigma)
+    base = None if subtract == "background" else np.asarray(blobs.level, np.float64)
+    return Centres.simple(*_windowed_centroid(window_columns(blobs, grow, base)[0], noise))
 
 
-def _windowed_centroid(blobs: Blobs, p, subtract: str, grow: int, noise: PixelNoise):
-    """Background-subtracted centroid of each window's blob and its surroundings: x, y, sigma."""
-    import cv2
+def _windowed_centroid(cols: np.ndarray, noise: PixelNoise):
+    """x, y, sigma of each blob from its window sums (:func:`detect.window_stats.window_columns`).
 
-    k, s, _ = p.mask.shape
-    near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
-                      np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)).reshape(k, s, s).astype(bool)
-    use = near & ~p.others & np.isfinite(p.values)
-    base = p.background if subtract == "background" else blobs.level[p.index]
-    # Only what rises above the base counts: a pixel below it (noise, or a window whose
-    # background is brighter than the blob's rim) would weigh negatively and could throw
-    # the centre out of the blob, even out of the image.
-    w = np.where(use, np.maximum(p.values - base[:, None, None], 0.0), 0.0)
-    xx, yy = p.grids()
-    sw = w.sum(axis=(1, 2))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        x = (w * xx).sum(axis=(1, 2)) / sw
-        y = (w * yy).sum(axis=(1, 2)) / sw
-        sig = np.where(use, p.values - p.background[:, None, None], 0.0)
-        v = np.where(use, noise.variance(sig), 0.0)
-        var_x = (((xx - x[:, None, None]) ** 2) * v).sum(axis=(1, 2)) / sw**2
-        var_y = (((yy - y[:, None, None]) ** 2) * v).sum(axis=(1, 2)) / sw**2
-    bad = ~(sw > 0)
+    Only what rises above the base counts (the kernel's weights are ``max(value - base,
+    0)``): a pixel below it (noise, or a window whose background is brighter than the
+    blob's rim) would weigh negatively and could throw the centre out of the blob, even out
+    of the image. ``sigma`` is the pixel noise propagated over the used pixels and the
+    core-whole excess of :func:`detect.model_error.core_excess` (whole: the pixels of
+    positive weight), in quadrature.
+    """
+    x, y = cols[:, 0].copy(), cols[:, 1].copy()
+    v0, slope = noise.v0, noise.slope
+    with np.errstate(invalid="ignore"):
+        var = cols[:, 2] * v0 + cols[:, 3] * slope
+        var_w = cols[:, 13] * v0 + cols[:, 14] * slope
+        var_c = cols[:, 4] * v0 + cols[:, 5] * slope
+        vd = np.maximum(var_c - var_w, 0.0) + cols[:, 6] * (v0 + slope * cols[:, 12])
+        d2 = cols[:, 8]
+        ex = np.where((cols[:, 10] >= MIN_CORE_PX) & (d2 > GATE_SIGMA**2 * vd), d2 - vd, 0.0)
+    sigma = np.sqrt(var + np.nan_to_num(ex, nan=0.0))
+    bad = ~np.isfinite(x) | ~np.isfinite(y)
     x[bad] = np.nan
     y[bad] = np.nan
-    ex = core_excess(w, np.asarray(xx), np.asarray(yy), v)
-    sigma = np.sqrt(0.5 * (var_x + var_y) + ex)
     sigma[bad] = np.nan
     return x, y, sigma

@@ -33,7 +33,7 @@ except ImportError:  # pragma: no cover - exercised by forcing the fallback in t
 
 __all__ = ["CONNECTIVITY", "DEFAULT_MAX_BLOBS", "DEFAULT_MIN_AREA_PX", "LABELLERS", "MAX_FIT_AREA_PX",
            "MAX_GROUP_WINDOW_PX",
-           "Blobs", "Patches", "blobs_from_pixels", "drop_satellites", "find_blobs",
+           "Blobs", "Patches", "blobs_from_pixels", "dilate_windows", "drop_satellites", "find_blobs",
            "label_bright_pixels"]
 
 log = logging.getLogger(__name__)
@@ -238,10 +238,10 @@ class Blobs:
             lx, ly = self.px[prow] - x0[pw], self.py[prow] - y0[pw]
             ok = (lx >= 0) & (lx < s) & (ly >= 0) & (ly < s)
             others[pw[ok], ly[ok], lx[ok]] = True
-        near = cv2.dilate(mask.astype(np.uint8).reshape(-1, s), np.ones((5, 5), np.uint8))
+        near = dilate_windows(mask, 2)
         small = self._with_small(Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask,
                                          others=others, background=np.zeros(k))).others
-        ring = inside & ~small & ~near.reshape(mask.shape).astype(bool)
+        ring = inside & ~small & ~near
         bg = _masked_median(values.reshape(len(idx), -1), ring.reshape(len(idx), -1))
         bg = np.where(np.isfinite(bg), bg, self.threshold.value)
         return Patches(index=idx, x0=x0, y0=y0, values=values, mask=mask, others=small, background=bg)
@@ -267,9 +267,8 @@ class Blobs:
         w = np.flatnonzero((q.others & ~p.others).any(axis=(1, 2)))
         if not len(w):
             return q
-        k, s = len(w), p.mask.shape[1]
-        near = cv2.dilate(p.mask[w].astype(np.uint8).reshape(-1, s), np.ones((5, 5), np.uint8))
-        ring = np.isfinite(p.values[w]) & ~q.others[w] & ~near.reshape(k, s, s).astype(bool)
+        k = len(w)
+        ring = np.isfinite(p.values[w]) & ~q.others[w] & ~dilate_windows(p.mask[w], 2)
         bg = _masked_median(p.values[w].reshape(k, -1), ring.reshape(k, -1))
         background = q.background.copy()
         background[w] = np.where(np.isfinite(bg), bg, self.threshold.value)
@@ -367,6 +366,30 @@ class Blobs:
             for j in range(0, len(gr), per):
                 out.append(np.sort(idx[gr[j:j + per]]))
         return out
+
+
+def dilate_windows(mask: np.ndarray, r: int) -> np.ndarray:
+    """Each stacked window's mask dilated by ``r`` px (a ``2 r + 1`` square), on its own.
+
+    Parameters
+    ----------
+    mask : (k, s, s) bool
+    r : int
+        Radius, px (0: a copy).
+
+    Returns
+    -------
+    (k, s, s) bool
+        No window's pixels reach into the next one's (the windows are dilated with ``r``
+        empty rows between them, as one image for OpenCV).
+    """
+    k, s = mask.shape[0], mask.shape[-1]
+    if r <= 0 or mask.size == 0:
+        return mask.astype(bool, copy=True)
+    spaced = np.zeros((k, s + r, s), np.uint8)
+    spaced[:, :s] = mask
+    near = cv2.dilate(spaced.reshape(-1, s), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+    return near.reshape(k, s + r, s)[:, :s].astype(bool)
 
 
 def _alloc(shape, dtype) -> np.ndarray:

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CORE_LEVEL", "GATE_SIGMA", "MIN_CORE_PX", "WindowStats", "window_stats"]
+__all__ = ["CORE_LEVEL", "GATE_SIGMA", "GROW_PX", "MIN_CORE_PX", "N_COLUMNS", "WindowStats",
+           "window_columns", "window_stats"]
 
 CORE_LEVEL = 0.2
 """The core's weights: the whole window's less this share of the blob's peak (above the background)."""
@@ -60,7 +61,8 @@ class WindowStats:
         Robust variance of the windows' background pixels (2 px and more from any blob),
         DN^2; NaN with fewer than 16 of them.
     ring_n : int
-        Windows the ring variance was pooled over.
+        Groups of windows (:meth:`~detect.regions.Blobs.window_groups`) the ring variance was
+        pooled over (the weight of the image's ``ring_var`` in a take's pooled noise).
     """
 
     x: np.ndarray
@@ -96,33 +98,13 @@ def window_stats(blobs) -> WindowStats:
     hit = _CACHE.get(blobs)
     if hit is not None:
         return hit
-    import cv2
-
-    n = blobs.n
-    cols = {k: np.full(n, np.nan) for k in ("x", "y", "a", "b", "ac", "bc", "p", "s_peak", "d2",
-                                             "split")}
-    big = np.zeros(n, bool)
-    rings: list[np.ndarray] = []
-    pad = GROW_PX + 2
-    for idx in blobs.window_groups(pad=pad):
-        pt = blobs.patches(pad=pad, index=idx)
-        k, s, _ = pt.mask.shape
-        near = cv2.dilate(pt.mask.astype(np.uint8).reshape(-1, s),
-                          np.ones((2 * GROW_PX + 1,) * 2, np.uint8)).reshape(k, s, s).astype(bool)
-        use = near & ~pt.others & np.isfinite(pt.values)
-        sig = np.where(use, pt.values - pt.background[:, None, None], 0.0)
-        w = np.maximum(sig, 0.0)
-        xx, yy = (np.asarray(g) for g in pt.grids())
-        for key, val in zip(cols, _sums(w, use, xx, yy), strict=True):
-            cols[key][idx] = val
-        big[idx] = _core_pixels(w, use) >= MIN_CORE_PX
-        rings.append(_ring_deviations(pt))
-    dev = np.concatenate(rings) if rings else np.zeros(0)
-    ring_var = float("nan")
-    if len(dev) >= 16:
-        ring_var = float((1.4826 * np.median(np.abs(dev - np.median(dev)))) ** 2)
-    out = WindowStats(**cols, big=big, area=np.asarray(blobs.area), ring_var=ring_var,
-                      ring_n=len(rings))
+    groups = blobs.window_groups(pad=GROW_PX + 2)
+    cols, (n_dev, _, mad) = window_columns(blobs, GROW_PX, deviations=True, groups=groups)
+    ring_var = float((1.4826 * mad) ** 2) if n_dev >= 16 else float("nan")
+    c = cols.T
+    out = WindowStats(x=c[0], y=c[1], a=c[2], b=c[3], ac=c[4], bc=c[5], p=c[6], s_peak=c[7],
+                      d2=c[8], split=c[9], big=c[10] >= MIN_CORE_PX, area=np.asarray(blobs.area),
+                      ring_var=ring_var, ring_n=len(groups))
     try:
         _CACHE[blobs] = out
     except TypeError:  # pragma: no cover - an object without weak references
@@ -130,57 +112,160 @@ def window_stats(blobs) -> WindowStats:
     return out
 
 
-def _core_pixels(w: np.ndarray, use: np.ndarray) -> np.ndarray:
-    peak = w.reshape(len(w), -1).max(axis=1) if w.size else np.zeros(len(w))
-    return ((w > CORE_LEVEL * peak[:, None, None]) & use).sum(axis=(1, 2))
+N_COLUMNS = 15
+"""Columns of :func:`window_columns` (those of the kernel ``detect._scan.window_sums``)."""
 
 
-def _sums(w: np.ndarray, use: np.ndarray, xx: np.ndarray, yy: np.ndarray):
-    """x, y, a, b, ac, bc, p, s_peak, d2, split of each window (see :class:`WindowStats`).
+def window_columns(blobs, grow: int, base: np.ndarray | None = None,
+                   deviations: bool = False,
+                   groups: list[np.ndarray] | None = None) -> tuple[np.ndarray, tuple[int, float, float]]:
+    """Every blob's window sums: the compiled kernel's one pass, or numpy's over stacked windows.
 
-    Over the used pixels only (a third of a window or less), as per-window bincounts.
+    Parameters
+    ----------
+    blobs : Blobs
+        The blobs of one image.
+    grow : int
+        The centroid's pixels: the blob's and those within ``grow`` px (a square), outside
+        every other region; the window is the blob's group's (:meth:`Blobs.window_groups`)
+        with a margin of ``grow + 2`` px.
+    base : (n,) float64, optional
+        What the weights subtract, DN (default: each window's background; NaN entries too).
+    deviations : bool
+        Also pool the deviations from their window's background of the windows' pixels 2 px
+        and more from any region.
+    groups : list of (k,) int, optional
+        ``blobs.window_groups(pad=grow + 2)`` when the caller has them.
+
+    Returns
+    -------
+    columns : (n, N_COLUMNS) float64
+        Per blob, in the order of ``detect._scan.window_sums`` (see ``_scan.c``): x, y (px),
+        a, b, ac, bc, p, peak (DN), d2 (px^2), split (px^2), core pixels, background (DN),
+        the peak's signal (DN), aw, bw. Both paths give the same bits (the same sums in the
+        same order).
+    ring : (int, float, float)
+        How many deviations were pooled, their median and their median absolute deviation
+        about it, DN (0, NaN, NaN without ``deviations`` or without such pixels).
     """
-    k = len(w)
-    s_peak = w.reshape(k, -1).max(axis=1) if w.size else np.zeros(0)
+    import detect.regions as regions
+
+    pad = int(grow) + 2
+    n = blobs.n
+    if base is not None:
+        base = np.ascontiguousarray(base, np.float64)
+    if groups is None:
+        groups = blobs.window_groups(pad=pad)
+    if regions._scan is not None and n:
+        x0, y0, side = _window_frames(blobs, pad, groups)
+        small = blobs.small_px if blobs.small_px is not None else np.zeros((2, 0), np.int64)
+        i64 = np.int64
+        cols = np.empty((n, N_COLUMNS))
+        image = np.ascontiguousarray(blobs.image)
+        h, w = image.shape
+        used = regions._scan.window_sums(
+            image, h, w, image.itemsize, np.ascontiguousarray(blobs.starts, i64),
+            np.ascontiguousarray(blobs.px, i64), np.ascontiguousarray(blobs.py, i64),
+            np.ascontiguousarray(small[0], i64), np.ascontiguousarray(small[1], i64),
+            x0, y0, side, int(grow), float(blobs.threshold.value),
+            np.full(n, np.nan) if base is None else base, cols, bool(deviations))
+        return cols, used
+    cols = np.full((n, N_COLUMNS), np.nan)
+    devs: list[np.ndarray] = []
+    for idx in groups:
+        pt = blobs.patches(pad=pad, index=idx)
+        cols[idx] = _columns(pt, int(grow), None if base is None else base[idx])
+        if deviations:
+            devs.append(_ring_deviations(pt))
+    dev = np.concatenate(devs) if devs else np.zeros(0)
+    if len(dev) == 0:
+        return cols, (0, float("nan"), float("nan"))
+    med = float(np.median(dev))
+    return cols, (len(dev), med, float(np.median(np.abs(dev - med))))
+
+
+def _window_frames(blobs, pad: int, groups: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each blob's window as :meth:`Blobs.patches` makes it for its group: x0, y0, side (int64)."""
+    n = blobs.n
+    x0, y0, side = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    bb = blobs.bbox
+    cx = (bb[:, 0] + bb[:, 2]) // 2
+    cy = (bb[:, 1] + bb[:, 3]) // 2
+    for idx in groups:
+        s = int((bb[idx, 2:] - bb[idx, :2] + 1).max(initial=1)) + 2 * pad
+        side[idx] = s
+        x0[idx] = cx[idx] - (s - 1) // 2
+        y0[idx] = cy[idx] - (s - 1) // 2
+    return x0, y0, side
+
+
+def _columns(pt, grow: int, base: np.ndarray | None) -> np.ndarray:
+    """:func:`window_columns` of one group's stacked windows (numpy), (k, N_COLUMNS).
+
+    Over the used pixels only (a third of a window or less), as per-window bincounts: the
+    kernel's sums in its order.
+    """
+    from detect.regions import dilate_windows
+
+    k, s, _ = pt.mask.shape
+    use = dilate_windows(pt.mask, grow) & ~pt.others & np.isfinite(pt.values)
+    bg = pt.background
+    b0 = bg if base is None else np.where(np.isnan(base), bg, base)
+    xx, yy = (np.asarray(g) for g in pt.grids())
     at = np.flatnonzero(use)
-    g = at // (w.shape[1] * w.shape[2])
-    wv, xv, yv = w.reshape(-1)[at], xx.reshape(-1)[at], yy.reshape(-1)[at]
-    cv = np.maximum(wv - CORE_LEVEL * s_peak[g], 0.0)
+    g = at // (s * s)
+    val = pt.values.reshape(-1)[at]
+    wv = np.maximum(val - b0[g], 0.0)
+    sp = np.maximum(val - bg[g], 0.0) if base is not None else wv
+    xv, yv = xx.reshape(-1)[at], yy.reshape(-1)[at]
+    w_all = np.zeros(k * s * s)
+    w_all[at] = wv
+    w_all = w_all.reshape(k, -1)
+    top = np.argmax(w_all, axis=1) if k and s else np.zeros(k, np.int64)
+    s_peak = w_all[np.arange(k), top] if k and s else np.zeros(k)
+    sp_all = np.zeros(k * s * s)
+    sp_all[at] = sp
+    sp_peak = np.where(s_peak > 0, sp_all.reshape(k, -1)[np.arange(k), top], 0.0) if k else s_peak
     par = ((xv.astype(np.int64) + yv.astype(np.int64)) & 1).astype(bool)
 
     def tot(v: np.ndarray) -> np.ndarray:
         return np.bincount(g, v, k)
 
+    out = np.empty((k, N_COLUMNS))
     with np.errstate(invalid="ignore", divide="ignore"):
         sw = tot(wv)
         x, y = tot(wv * xv) / sw, tot(wv * yv) / sw
         dx, dy = xv - x[g], yv - y[g]
         q = 0.5 * (dx * dx + dy * dy)
-        a, b = tot(q) / sw**2, tot(q * wv) / sw**2
+        pos = wv > 0
+        out[:, 2], out[:, 3] = tot(q) / sw**2, tot(q * sp) / sw**2
+        out[:, 13] = tot(np.where(pos, q, 0.0)) / sw**2
+        out[:, 14] = tot(np.where(pos, q * sp, 0.0)) / sw**2
+        cv = np.maximum(wv - CORE_LEVEL * s_peak[g], 0.0)
         sc = tot(cv)
         xc, yc = tot(cv * xv) / sc, tot(cv * yv) / sc
         inside = (cv > 0).astype(np.float64)
         ex, ey = xv - xc[g], yv - yc[g]
         qc = 0.5 * (ex * ex + ey * ey) * inside
-        ac, bc = tot(qc) / sc**2, tot(qc * wv) / sc**2
+        out[:, 4], out[:, 5] = tot(qc) / sc**2, tot(qc * sp) / sc**2
         gx, gy = tot(ex * inside) / sc, tot(ey * inside) / sc
-        p = CORE_LEVEL**2 * 0.5 * (gx * gx + gy * gy)
-        d2 = 0.5 * ((x - xc) ** 2 + (y - yc) ** 2)
+        out[:, 6] = CORE_LEVEL**2 * 0.5 * (gx * gx + gy * gy)
+        out[:, 8] = 0.5 * ((x - xc) ** 2 + (y - yc) ** 2)
         ww = np.where(par, wv, 0.0)
         wb = wv - ww
         s_w, s_b = tot(ww), tot(wb)
         dxs = tot(ww * xv) / s_w - tot(wb * xv) / s_b
         dys = tot(ww * yv) / s_w - tot(wb * yv) / s_b
-        split = (dxs * dxs + dys * dys) / 8.0
-    return x, y, a, b, ac, bc, p, s_peak, d2, split
+        out[:, 9] = (dxs * dxs + dys * dys) / 8.0
+    out[:, 0], out[:, 1], out[:, 7] = x, y, s_peak
+    out[:, 10], out[:, 11], out[:, 12] = tot(inside), bg, sp_peak
+    return out
 
 
 def _ring_deviations(pt) -> np.ndarray:
     """Deviations from the window's background of its pixels 2 px and more from any blob, DN."""
-    import cv2
+    from detect.regions import dilate_windows
 
-    k, s, _ = pt.mask.shape
-    near = cv2.dilate((pt.mask | pt.others).astype(np.uint8).reshape(-1, s),
-                      np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
+    near = dilate_windows(pt.mask | pt.others, 2)
     ring = ~near & np.isfinite(pt.values)
     return (pt.values - pt.background[:, None, None])[ring]

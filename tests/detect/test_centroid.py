@@ -128,13 +128,17 @@ def test_grey_com_bg_stays_in_a_blob_whose_surroundings_are_brighter_than_its_ri
     assert np.isfinite(d.sigma_px).all()
 
 
-def test_grey_com_bg_with_no_weight_gives_nan_and_nan_sigma():
+@pytest.mark.parametrize("compiled", [True, False])
+def test_grey_com_bg_with_no_weight_gives_nan_and_nan_sigma(compiled, monkeypatch):
+    import detect.regions as regions
     from detect.centroid import _windowed_centroid
+    from detect.window_stats import window_columns
 
+    if not compiled:
+        monkeypatch.setattr(regions, "_scan", None)
     img = np.full((20, 20), 200, np.uint8)
     img[8:11, 8:11] = 201
     blobs = detect_blobs(img, 200.5)
-    p = blobs.patches(pad=4)
-    p = type(p)(**{**p.__dict__, "background": np.array([250.0])})  # above every pixel
-    x, y, sigma = _windowed_centroid(blobs, p, "background", 2, PixelNoise(0.25, 0.0))
+    cols, _ = window_columns(blobs, 2, base=np.array([250.0]))  # a base above every pixel
+    x, y, sigma = _windowed_centroid(cols, PixelNoise(0.25, 0.0))
     assert np.isnan(x).all() and np.isnan(y).all() and np.isnan(sigma).all()

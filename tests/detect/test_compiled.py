@@ -210,3 +210,89 @@ def test_the_kernels_release_every_buffer_on_their_error_paths():
     with pytest.raises(ValueError, match="image buffer"):
         _scan.tile_stats(bad_img, 4, 5, 1, 2, 2)
     bad_img.extend(b"x")
+
+
+def _spots_image(rng, shape, n_spots, wide, hot):
+    """A noisy background with Gaussian spots of random sizes and some hot pixels."""
+    top, bg = (4095, 200.0) if wide else (255, 8.0)
+    img = rng.normal(bg, 3.0 if not wide else 12.0, shape)
+    yy, xx = np.mgrid[:shape[0], :shape[1]]
+    for _ in range(n_spots):
+        x, y = rng.uniform(-2, shape[1] + 2), rng.uniform(-2, shape[0] + 2)
+        r, a = rng.uniform(0.6, 5.0), rng.uniform(0.05, 1.5) * top
+        img += a * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * r * r))
+    at = rng.integers(0, img.size, hot)
+    img.ravel()[at] = top
+    return np.clip(img, 0, top).astype(np.uint16 if wide else np.uint8)
+
+
+def _columns_both_ways(blobs, grow, base, groups=None):
+    from detect.window_stats import window_columns
+
+    fast = window_columns(blobs, grow, base, deviations=True, groups=groups)
+    saved = regions._scan
+    regions._scan = None
+    try:
+        slow = window_columns(blobs, grow, base, deviations=True, groups=groups)
+    finally:
+        regions._scan = saved
+    return fast, slow
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), wide=st.booleans(), n_spots=st.integers(1, 12),
+       hot=st.integers(0, 20), grow=st.integers(0, 3), method=st.sampled_from(["fixed", "noise"]),
+       min_area=st.integers(1, 3), by_level=st.booleans())
+def test_compiled_window_sums_equal_numpy_to_the_bit(seed, wide, n_spots, hot, grow, method, min_area,
+                                                     by_level):
+    """The kernel's window sums (windowed centroid, noise-model coefficients, core, split, ring
+    deviations) are numpy's, bit for bit: the same sums in the same order. Windows at the image's
+    edges, specks below min_area beside blobs, 8 and 12 bits, every grow, both bases."""
+    rng = np.random.default_rng(seed)
+    img = _spots_image(rng, (int(rng.integers(8, 70)), int(rng.integers(8, 70))), n_spots, wide, hot)
+    if method == "noise":
+        thr = compute_threshold(img, "noise", tile_px=16)
+    else:
+        thr = Threshold(float(np.percentile(img, 90)), "fixed")
+    blobs = regions.find_blobs(img, thr, min_area=min_area)
+    if blobs.n == 0:
+        return
+    base = np.asarray(blobs.level, np.float64) if by_level else None
+    (ca, ra), (cb, rb) = _columns_both_ways(blobs, grow, base)
+    np.testing.assert_array_equal(ca, cb)
+    assert ra == rb or (ra[0] == rb[0] == 0)
+
+
+def test_compiled_window_sums_of_a_window_wider_than_64_px():
+    """A blob of 70 px beside small ones: its window (over 64 px, byte masks) and theirs (bit rows,
+    in the same group or not) match numpy's."""
+    rng = np.random.default_rng(8)
+    img = np.clip(rng.normal(10, 2, (140, 160)), 0, 255).astype(np.uint8)
+    yy, xx = np.mgrid[:140, :160]
+    img = np.maximum(img, (200 * (np.hypot(xx - 60.3, yy - 70.6) < 35)).astype(np.uint8))
+    for x, y in ((130, 20), (140, 120), (10, 130), (128, 70)):
+        img = np.maximum(img, (150 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / 6)).astype(np.uint8))
+    img[5, 150] = img[100, 135] = 255   # specks below min_area
+    blobs = regions.find_blobs(img, Threshold(40.0, "fixed"), min_area=2)
+    assert blobs.n == 5 and (blobs.bbox[:, 2] - blobs.bbox[:, 0]).max() > 64
+    for groups in (None, [np.arange(blobs.n)]):            # grouped by size, or one group of 76 px
+        for grow in (1, 2):
+            (ca, ra), (cb, rb) = _columns_both_ways(blobs, grow, None, groups)
+            np.testing.assert_array_equal(ca, cb)
+            assert ra == rb
+
+
+def test_window_sums_refuse_inconsistent_arrays_and_release_their_buffers():
+    img = np.zeros((6, 6), np.uint8)
+    one = np.zeros(1, np.int64)
+    out = bytearray(15 * 8 - 1)                              # a byte short
+    with pytest.raises(ValueError, match="inconsistent"):
+        _scan.window_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one, np.zeros(0, np.int64),
+                          np.zeros(0, np.int64), one, one, np.array([3], np.int64), 1, 0.0,
+                          np.zeros(1), out, True)
+    out.extend(b"x")                                         # not exported any more
+    with pytest.raises(ValueError, match="outside the image"):
+        _scan.window_sums(img, 6, 6, 1, np.array([0, 1], np.int64), np.array([6], np.int64), one,
+                          np.zeros(0, np.int64), np.zeros(0, np.int64), one, one,
+                          np.array([3], np.int64), 1, 0.0, np.zeros(1), out, True)
+    out.extend(b"x")
