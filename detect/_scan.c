@@ -34,6 +34,10 @@
  *       Count and sum of the pixel values strictly above `level` (every pixel
  *       for a negative level), in one vectorised pass.
  *
+ *   tail_stats(image, level, cap) -> (count, sum, largest, histogram or None)
+ *       Both in one pass for uint8 (the histogram when at most `cap` pixels are above),
+ *       and the image's largest value.
+ *
  *   tail_histogram(image, level) -> bytes
  *       int64 counts of the pixel values strictly above `level`, one bin per
  *       value from 0 to the dtype's maximum (bins at or below `level` are 0).
@@ -1213,6 +1217,117 @@ static void sums_u16(const uint16_t *p, Py_ssize_t n, unsigned t, int64_t *count
     *sum = s;
 }
 
+/* Count and sum of the uint8 pixels strictly above `level` (>= 0), the image's largest
+ * value, and the histogram of those pixels when they are at most `cap` (else None): one pass (the iterative threshold's step,
+ * and the histogram that answers its later steps): the count sixteen pixels a step, chunk by
+ * chunk, then, when it is within `cap`, the pixels above the level of the chunks that have
+ * any are binned (dark blocks skipped sixteen at a time). */
+/* sums_u8, and the largest of all n values. */
+static void sums_max_u8(const uint8_t *p, Py_ssize_t n, unsigned t, int64_t *count, int64_t *sum,
+                        unsigned *top) {
+    int64_t c = 0, s = 0;
+    unsigned m = 0;
+    Py_ssize_t i = 0;
+#ifdef __SSE2__
+    const __m128i flip = _mm_set1_epi8((char)0x80), thr = _mm_set1_epi8((char)(t ^ 0x80u));
+    const __m128i one = _mm_set1_epi8(1), zero = _mm_setzero_si128();
+    __m128i vs = _mm_setzero_si128(), vc = _mm_setzero_si128(), vm = _mm_setzero_si128();
+    for (; i + 16 <= n; i += 16) {
+        __m128i v = _mm_loadu_si128((const __m128i *)(p + i));
+        __m128i k = _mm_cmpgt_epi8(_mm_xor_si128(v, flip), thr);
+        vs = _mm_add_epi64(vs, _mm_sad_epu8(_mm_and_si128(v, k), zero));
+        vc = _mm_add_epi64(vc, _mm_sad_epu8(_mm_and_si128(one, k), zero));
+        vm = _mm_max_epu8(vm, v);
+    }
+    int64_t lanes[2];
+    _mm_storeu_si128((__m128i *)lanes, vs);
+    s = lanes[0] + lanes[1];
+    _mm_storeu_si128((__m128i *)lanes, vc);
+    c = lanes[0] + lanes[1];
+    uint8_t a[16];
+    _mm_storeu_si128((__m128i *)a, vm);
+    for (int q = 0; q < 16; q++) if (a[q] > m) m = a[q];
+#endif
+    for (; i < n; i++) {
+        uint32_t v = p[i];
+        uint32_t k = v > t;
+        c += k;
+        s += v & (0u - k);
+        if (v > m) m = v;
+    }
+    *count = c;
+    *sum = s;
+    *top = m;
+}
+
+#define TAIL_CHUNK 8192
+
+/* Add the pixels above t of p[0..n-1] to hist, and their largest to *top. */
+static void tail_bins(const uint8_t *p, Py_ssize_t n, unsigned t, int64_t *hist, unsigned *top) {
+    for (Py_ssize_t i = 0; i < n;) {
+        i = skip_dark_u8(p, i, n, t);
+        Py_ssize_t end = i + 16 < n ? i + 16 : n;
+        for (; i < end; i++) {
+            unsigned v = p[i];
+            if (v > t) {
+                hist[v]++;
+                if (v > *top) *top = v;
+            }
+        }
+    }
+}
+
+static PyObject *py_tail_stats(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *obj;
+    Py_ssize_t h, w, cap;
+    long level;
+    if (!PyArg_ParseTuple(args, "Onnln", &obj, &h, &w, &level, &cap)) return NULL;
+    if (level < 0 || level > 255) {
+        PyErr_SetString(PyExc_ValueError, "tail_stats: level must be in [0, 255]");
+        return NULL;
+    }
+    Py_buffer buf;
+    if (get_image(obj, &buf, h, w, 1) < 0) return NULL;
+    int64_t hist[256];
+    memset(hist, 0, sizeof(hist));
+    int64_t count = 0, sum = 0;
+    unsigned top = 0, t = (unsigned)level;
+    Py_ssize_t n = h * w, n_chunks = (n + TAIL_CHUNK - 1) / TAIL_CHUNK;
+    unsigned char *lit = (unsigned char *)malloc((size_t)(n_chunks ? n_chunks : 1));
+    if (!lit) {
+        PyBuffer_Release(&buf);
+        return PyErr_NoMemory();
+    }
+    int kept;
+    Py_BEGIN_ALLOW_THREADS
+    const uint8_t *p = (const uint8_t *)buf.buf;
+    /* the count and sum sixteen pixels a step, chunk by chunk, noting the chunks with a pixel
+     * above the level; then, if they are at most the cap, the histogram of those chunks */
+    for (Py_ssize_t j = 0; j < n_chunks; j++) {
+        Py_ssize_t i0 = j * TAIL_CHUNK, len = n - i0 < TAIL_CHUNK ? n - i0 : TAIL_CHUNK;
+        int64_t c = 0, sm = 0;
+        unsigned m = 0;
+        sums_max_u8(p + i0, len, t, &c, &sm, &m);
+        if (m > top) top = m;
+        lit[j] = c > 0;
+        count += c;
+        sum += sm;
+    }
+    kept = count <= cap;
+    for (Py_ssize_t j = 0; kept && j < n_chunks; j++) {
+        if (!lit[j]) continue;
+        Py_ssize_t i0 = j * TAIL_CHUNK, len = n - i0 < TAIL_CHUNK ? n - i0 : TAIL_CHUNK;
+        tail_bins(p + i0, len, t, hist, &top);
+    }
+    Py_END_ALLOW_THREADS
+    free(lit);
+    PyBuffer_Release(&buf);
+    if (!kept) return Py_BuildValue("LLiO", (long long)count, (long long)sum, (int)top, Py_None);
+    return Py_BuildValue("LLiy#", (long long)count, (long long)sum, (int)top,
+                         (const char *)hist, (Py_ssize_t)sizeof(hist));
+}
+
 static PyObject *py_tail_sums(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *obj;
@@ -1457,6 +1572,9 @@ static PyMethodDef methods[] = {
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},
+    {"tail_stats", py_tail_stats, METH_VARARGS,
+     "tail_stats(image, h, w, level, cap) -> (count, sum, the image's largest value, int64 histogram "
+     "bytes or None) of the uint8 values above level (the histogram when at most cap of them)"},
     {"tail_sums", py_tail_sums, METH_VARARGS,
      "tail_sums(image, h, w, itemsize, level) -> (count, sum) of the values above level"},
     {"runs", py_runs, METH_VARARGS,

@@ -78,10 +78,15 @@ class _HistogramTail:
 class _ImageTail:
     """The same for a uint8 image without its histogram: sums above each level visited.
 
-    Once at most 2% of the pixels lie above a level, the histogram of just
-    those pixels is taken (compiled kernel) or their values kept (OpenCV),
-    and every higher level is answered from it: the iteration's later steps,
-    among the markers, cost almost nothing.
+    Each level visited costs one pass over the image (the compiled kernel's
+    ``tail_stats``: count, sum and, while they are at most 2% of the pixels,
+    the histogram of the pixels above it; OpenCV without it). Once such a
+    histogram is taken every higher level is answered from it: the
+    iteration's later steps, among the markers, cost almost nothing. An
+    iteration that comes down from above (the restart) moves towards its
+    fixed point in shrinking steps, so a level below the histogram's is
+    taken as far again below it, and the next steps are answered from
+    that histogram too; the last level's answer is kept for a repeated call.
     """
 
     def __init__(self, image: np.ndarray) -> None:
@@ -95,6 +100,7 @@ class _ImageTail:
         self.tail: _HistogramTail | None = None
         self.points: tuple | None = None
         self._top: float | None = None
+        self._last: tuple[int, tuple[float, float]] | None = None
 
     @property
     def top(self) -> float:
@@ -115,15 +121,35 @@ class _ImageTail:
                 return self.tail.above(k)
             v = self.values[self.values > k]
             return float(len(v)), float(v.sum())
-        if _scan is not None:
-            h, w = self.image.shape
-            n_hi, s_hi = _scan.tail_sums(self.image, h, w, 1, k)
-            n_hi, s_hi = float(n_hi), float(s_hi)
-            if n_hi <= 0.02 * self.n:
-                hist = np.frombuffer(_scan.tail_histogram(self.image, h, w, 1, k), np.int64)
-                self.tail, self.level = _HistogramTail(hist), k
-            return n_hi, s_hi
-        return self._above_opencv(k)
+        if self._last is not None and self._last[0] == k:
+            return self._last[1]
+        out = self._above_compiled(k) if _scan is not None else self._above_opencv(k)
+        self._last = (k, out)
+        return out
+
+    def _above_compiled(self, k: int) -> tuple[float, float]:
+        cap = int(0.02 * self.n)
+        if self.level is not None and 2 * k - self.level < k:   # coming down: a step further too
+            if self._tail_at(max(2 * k - self.level, 0), cap):
+                return self.tail.above(k)
+        n_hi, s_hi = self._tail_at(k, cap, always=True)
+        return float(n_hi), float(s_hi)
+
+    def _tail_at(self, k: int, cap: int, always: bool = False):
+        """One pass at level ``k``: keeps its histogram when it has one; (count, sum) or None."""
+        h, w = self.image.shape
+        n_hi, s_hi, top, hist = _scan.tail_stats(self.image, h, w, k, cap)
+        self._top = float(top)
+        if hist is not None:
+            self.tail, self.level = _HistogramTail(np.frombuffer(hist, np.int64)), k
+        elif not always:
+            return None
+        return n_hi, s_hi
+
+    def prepare(self, level: int) -> None:
+        """Take the histogram above ``level`` now if it is small enough (a hint: saves passes)."""
+        if _scan is not None and self.level is None and 0 <= level < 255:
+            self._tail_at(level, int(0.02 * self.n))
 
     def _above_opencv(self, k: int) -> tuple[float, float]:
         import cv2
@@ -162,7 +188,13 @@ def _iterative_threshold(tail) -> Threshold:
     value, it = _iterative(tail)
     restarted = False
     if tail.above(int(np.floor(value)))[0] > _MAX_MARKER_FRACTION * tail.n:
-        value, it2 = _iterative(tail, start=0.5 * (tail.total / tail.n + tail.top))
+        start = 0.5 * (tail.total / tail.n + tail.top)
+        if hasattr(tail, "prepare"):
+            # from above, the iteration comes down towards the fixed point between the
+            # background and the markers: one histogram a third of the way up from the
+            # background's fixed point answers most of its steps (a hint; same result)
+            tail.prepare(int(np.floor(value + (start - value) / 3)))
+        value, it2 = _iterative(tail, start=start)
         it, restarted = it + it2, True
     points = getattr(tail, "points", None)
     bright = None if points is None else (*points, tail.level)

@@ -296,3 +296,46 @@ def test_window_sums_refuse_inconsistent_arrays_and_release_their_buffers():
                           np.zeros(0, np.int64), np.zeros(0, np.int64), one, one,
                           np.array([3], np.int64), 1, 0.0, np.zeros(1), out, True)
     out.extend(b"x")
+
+
+def test_tail_stats_against_numpy():
+    """Count, sum, the image's largest value, and the histogram above the level when its pixels
+    are at most ``cap`` (None past it), in one pass; chunks of 8,192 pixels not a divisor."""
+    rng = np.random.default_rng(12)
+    img = np.clip(rng.normal(12, 4, (301, 517)), 0, 255).astype(np.uint8)
+    img[40:44, 100:300] = 230
+    h, w = img.shape
+    for level in (0, 5, 12, 20, 60, 229, 230, 254, 255):
+        sel = img[img > level]
+        for cap in (0, sel.size - 1, sel.size, img.size):
+            n, s, top, hist = _scan.tail_stats(img, h, w, level, cap)
+            assert (n, s, top) == (sel.size, int(sel.astype(np.int64).sum()), int(img.max()))
+            if sel.size <= cap:
+                np.testing.assert_array_equal(np.frombuffer(hist, np.int64),
+                                              np.bincount(sel, minlength=256))
+            else:
+                assert hist is None
+    with pytest.raises(ValueError, match="level"):
+        _scan.tail_stats(img, h, w, -1, 10)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), noise=st.floats(0.5, 10.0), mean=st.floats(2, 60),
+       n_spots=st.integers(1, 30))
+def test_iterative_threshold_kernel_and_opencv_paths_agree(seed, noise, mean, n_spots):
+    """The passes the kernel saves (one per level, the histogram a step further down, the hint
+    on the restart) change nothing: the OpenCV path's threshold, iterations and restart."""
+    rng = np.random.default_rng(seed)
+    img = rng.normal(mean, noise, (120, 200))
+    for _ in range(n_spots):
+        y, x = rng.integers(3, 117), rng.integers(3, 197)
+        img[y - 2:y + 3, x - 2:x + 3] += rng.uniform(20, 250)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    a = _iterative_threshold(_ImageTail(img))
+    saved = threshold._scan
+    threshold._scan = None
+    try:
+        b = _iterative_threshold(_ImageTail(img))
+    finally:
+        threshold._scan = saved
+    assert (a.value, a.iterations, a.restarted) == (b.value, b.iterations, b.restarted)
