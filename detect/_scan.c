@@ -1471,24 +1471,17 @@ static PyObject *py_tile_stats(PyObject *self, PyObject *args) {
                 /* the sampled rows' range (every pixel of them: a superset of the samples'),
                  * so that only the bins in it are summed and cleared */
                 unsigned lo = 255, hi = 0;
+#ifdef __SSE2__
+                __m128i vlo = _mm_set1_epi8((char)0xff), vhi = _mm_setzero_si128();   /* one reduction a tile */
+#endif
                 for (Py_ssize_t y = ys; y < y1; y += step) {
                     const uint8_t *row = (const uint8_t *)buf.buf + y * w;
                     Py_ssize_t x = x0;
 #ifdef __SSE2__
-                    if (x1 - x0 >= 16) {
-                        __m128i vlo = _mm_loadu_si128((const __m128i *)(row + x)), vhi = vlo;
-                        for (x += 16; x + 16 <= x1; x += 16) {
-                            __m128i v = _mm_loadu_si128((const __m128i *)(row + x));
-                            vlo = _mm_min_epu8(vlo, v);
-                            vhi = _mm_max_epu8(vhi, v);
-                        }
-                        uint8_t a[16], b[16];
-                        _mm_storeu_si128((__m128i *)a, vlo);
-                        _mm_storeu_si128((__m128i *)b, vhi);
-                        for (int q = 0; q < 16; q++) {
-                            if (a[q] < lo) lo = a[q];
-                            if (b[q] > hi) hi = b[q];
-                        }
+                    for (; x + 16 <= x1; x += 16) {
+                        __m128i v = _mm_loadu_si128((const __m128i *)(row + x));
+                        vlo = _mm_min_epu8(vlo, v);
+                        vhi = _mm_max_epu8(vhi, v);
                     }
 #endif
                     for (; x < x1; x++) {
@@ -1496,6 +1489,17 @@ static PyObject *py_tile_stats(PyObject *self, PyObject *args) {
                         if (row[x] > hi) hi = row[x];
                     }
                 }
+#ifdef __SSE2__
+                {
+                    uint8_t a[16], b[16];
+                    _mm_storeu_si128((__m128i *)a, vlo);
+                    _mm_storeu_si128((__m128i *)b, vhi);
+                    for (int q = 0; q < 16; q++) {
+                        if (a[q] < lo) lo = a[q];
+                        if (b[q] > hi) hi = b[q];
+                    }
+                }
+#endif
                 vmin = lo;
                 vmax = hi;
                 nb = (Py_ssize_t)(vmax - vmin) + 1;
@@ -1560,6 +1564,55 @@ static PyObject *py_tile_stats(PyObject *self, PyObject *args) {
     return res;
 }
 
+/* Median of each cell and its eight neighbours (edges repeat) of nz grids of nty x ntx
+ * float64, as numpy's sort of the nine gives it: NaN counts as the largest value. */
+static PyObject *py_median3x3(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_in, *o_out;
+    Py_ssize_t nz, nty, ntx;
+    if (!PyArg_ParseTuple(args, "OnnnO", &o_in, &nz, &nty, &ntx, &o_out)) return NULL;
+    Py_buffer bi, bo;
+    if (PyObject_GetBuffer(o_in, &bi, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (PyObject_GetBuffer(o_out, &bo, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&bi);
+        return NULL;
+    }
+    if (nz < 0 || nty < 1 || ntx < 1 || bi.len != nz * nty * ntx * 8 || bo.len != bi.len) {
+        PyBuffer_Release(&bi);
+        PyBuffer_Release(&bo);
+        PyErr_SetString(PyExc_ValueError, "median3x3: arrays do not match the grids' shape");
+        return NULL;
+    }
+    const double *in = (const double *)bi.buf;
+    double *out = (double *)bo.buf;
+    for (Py_ssize_t z = 0; z < nz; z++) {
+        const double *g = in + z * nty * ntx;
+        for (Py_ssize_t y = 0; y < nty; y++)
+            for (Py_ssize_t x = 0; x < ntx; x++) {
+                double v[9];
+                int k = 0;
+                for (Py_ssize_t dy = -1; dy <= 1; dy++) {
+                    Py_ssize_t yy = y + dy < 0 ? 0 : (y + dy >= nty ? nty - 1 : y + dy);
+                    for (Py_ssize_t dx = -1; dx <= 1; dx++) {
+                        Py_ssize_t xx = x + dx < 0 ? 0 : (x + dx >= ntx ? ntx - 1 : x + dx);
+                        double a = g[yy * ntx + xx];
+                        if (isnan(a)) continue;
+                        int j = k++;
+                        while (j > 0 && v[j - 1] > a) {   /* insertion sort of the finite ones */
+                            v[j] = v[j - 1];
+                            j--;
+                        }
+                        v[j] = a;
+                    }
+                }
+                out[z * nty * ntx + y * ntx + x] = k >= 5 ? v[4] : NAN;
+            }
+    }
+    PyBuffer_Release(&bi);
+    PyBuffer_Release(&bo);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"patches", py_patches, METH_VARARGS,
      "patches(image, h, w, itemsize, starts, px, py, bbox, index, x0, y0, side, fallback_bg, values, "
@@ -1581,6 +1634,9 @@ static PyMethodDef methods[] = {
      "runs(image, h, w, itemsize, level, connectivity) -> bytes of int32 (row, x0, x1, label) per run"},
     {"tail_histogram", py_tail_histogram, METH_VARARGS,
      "tail_histogram(image, h, w, itemsize, level) -> bytes of int64 counts of values above level"},
+    {"median3x3", py_median3x3, METH_VARARGS,
+     "median3x3(grids, nz, nty, ntx, out) -> None: the median of each cell and its eight neighbours "
+     "(edges repeat; NaN the largest) of nz float64 grids into out"},
     {"tile_stats", py_tile_stats, METH_VARARGS,
      "tile_stats(image, h, w, itemsize, tile, step) -> bytes of float64 (nty, ntx, 5): median, "
      "lower spread, upper spread, upper-tail spread / 2, pixels used, per tile"},

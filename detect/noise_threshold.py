@@ -221,8 +221,16 @@ def _robust(sample: np.ndarray) -> np.ndarray:
 
 
 def _median3x3(grids: np.ndarray) -> np.ndarray:
-    """Median of each cell and its eight neighbours (edges repeat), over the last two axes."""
+    """Median of each cell and its eight neighbours (edges repeat), over the last two axes.
+
+    The compiled kernel's, or numpy's sort of the nine (the same values: NaN sorts last).
+    """
     h, w = grids.shape[-2:]
+    if _scan is not None and grids.size:
+        src = np.ascontiguousarray(grids, np.float64)
+        out = np.empty_like(src)
+        _scan.median3x3(src, src.size // (h * w), h, w, out)
+        return out
     p = np.pad(grids, [(0, 0)] * (grids.ndim - 2) + [(1, 1), (1, 1)], mode="edge")
     stack = np.stack([p[..., i:i + h, j:j + w] for i in range(3) for j in range(3)])
     stack.sort(axis=0)

@@ -339,3 +339,18 @@ def test_iterative_threshold_kernel_and_opencv_paths_agree(seed, noise, mean, n_
     finally:
         threshold._scan = saved
     assert (a.value, a.iterations, a.restarted) == (b.value, b.iterations, b.restarted)
+
+
+def test_median3x3_equals_numpy_with_nans_and_edges():
+    rng = np.random.default_rng(21)
+    for shape in ((2, 1, 1), (2, 1, 5), (2, 4, 1), (2, 16, 20), (3, 7, 9)):
+        g = rng.normal(size=shape).round(1)             # ties too
+        g[rng.random(shape) < 0.15] = np.nan
+        fast = noise_threshold._median3x3(g)
+        saved = noise_threshold._scan
+        noise_threshold._scan = None
+        try:
+            slow = noise_threshold._median3x3(g)
+        finally:
+            noise_threshold._scan = saved
+        np.testing.assert_array_equal(fast, slow)
