@@ -23,6 +23,7 @@ from detect.centres import Centres, register
 from detect.errors import DetectionInputError
 from detect.model_error import window_terms
 from detect.pixel_noise import PixelNoise, pixel_noise_of
+from detect.reduce import nan_to_zero
 from detect.regions import Blobs
 from detect.window_stats import GATE_SIGMA, GROW_PX, MIN_CORE_PX, window_columns, window_stats
 
@@ -104,7 +105,7 @@ def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
     var_y = blobs.sums((blobs.py - y[lab]) ** 2 * v) / sw**2
     win = window_terms(blobs, noise)
     with np.errstate(invalid="ignore"):
-        bias = np.nan_to_num(0.5 * ((win.x - x) ** 2 + (win.y - y) ** 2), nan=0.0)
+        bias = nan_to_zero(0.5 * ((win.x - x) ** 2 + (win.y - y) ** 2))
     return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y) + bias + win.excess))
 
 
@@ -192,7 +193,7 @@ def _windowed_centroid(cols: np.ndarray, noise: PixelNoise):
         vd = np.maximum(var_c - var_w, 0.0) + cols[:, 6] * (v0 + slope * cols[:, 12])
         d2 = cols[:, 8]
         ex = np.where((cols[:, 10] >= MIN_CORE_PX) & (d2 > GATE_SIGMA**2 * vd), d2 - vd, 0.0)
-    sigma = np.sqrt(var + np.nan_to_num(ex, nan=0.0))
+    sigma = np.sqrt(var + nan_to_zero(ex))
     bad = ~np.isfinite(x) | ~np.isfinite(y)
     x[bad] = np.nan
     y[bad] = np.nan

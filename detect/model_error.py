@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from detect.reduce import nan_to_zero
 from detect.window_stats import CORE_LEVEL, GATE_SIGMA, MIN_CORE_PX, window_stats
 
 __all__ = ["CORE_LEVEL", "GATE_SIGMA", "MIN_CORE_PX", "WindowTerms", "core_excess", "window_terms"]
@@ -93,7 +94,7 @@ def core_excess(w: np.ndarray, xx: np.ndarray, yy: np.ndarray, v: np.ndarray) ->
         vd = np.maximum(var_c - var, 0.0) + CORE_LEVEL**2 * v_peak * 0.5 * (gx**2 + gy**2)
         big = inside.sum(axis=(1, 2)) >= MIN_CORE_PX
         out = np.where(big & (d2 > GATE_SIGMA**2 * vd), d2 - vd, 0.0)
-    return np.nan_to_num(out, nan=0.0)
+    return nan_to_zero(out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,7 +136,7 @@ class WindowTerms:
             d2 = 0.5 * ((x - self.x) ** 2 + (y - self.y) ** 2)
             vd = np.maximum(self.var - var, 0.0)
             out = np.where(self.big & (d2 > GATE_SIGMA**2 * vd), d2 - vd, 0.0)
-        return np.nan_to_num(out, nan=0.0)
+        return nan_to_zero(out)
 
 
 def window_terms(blobs, noise) -> WindowTerms:

@@ -85,6 +85,7 @@ import numpy as np
 
 from detect.errors import DetectionInputError
 from detect.level import Threshold, check_image
+from detect.reduce import median, nan_to_zero
 
 try:  # the compiled tile statistics; a numpy loop over the tiles stands in without it
     from detect import _scan
@@ -292,11 +293,11 @@ def noise_threshold(image: np.ndarray, *, tile_px: int = DEFAULT_TILE_PX,
     m, lo, hi, hi2 = (st[..., j] for j in range(4))
     with np.errstate(invalid="ignore", divide="ignore"):
         g = np.where(np.fmax(lo, hi) >= 1.0, (hi2 - hi) / (2.0 * hi - hi2), 0.0)
-    g = float(np.clip(np.median(np.nan_to_num(g)), 0.0, _MAX_SKEW))
+    g = float(np.clip(median(nan_to_zero(g)), 0.0, _MAX_SKEW))
     sigma = np.fmax(lo / (1.0 - g), hi / (1.0 + g))
     background, noise = _median3x3(np.stack([m, sigma]))
     top = float(np.iinfo(image.dtype).max)
     over = np.maximum(noise * (k + g * k * k), float(min_contrast_dn))
     levels = np.clip(np.ceil(background + over - 0.5), 0, top).astype(np.int64)
-    return Threshold(float(np.median(levels)), "noise", levels=levels, tile_px=int(tile_px),
+    return Threshold(median(levels), "noise", levels=levels, tile_px=int(tile_px),
                      background=background, noise=noise)

@@ -55,6 +55,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from detect.errors import DetectionInputError
+from detect.reduce import median
 
 __all__ = ["MIN_SPLIT_AREA_PX", "PixelNoise", "estimate_pixel_noise", "pixel_noise_of", "pool_pixel_noise",
            "split_centroids", "solve_slope"]
@@ -161,7 +162,7 @@ def solve_slope(split: np.ndarray, ab: np.ndarray, v0: float) -> tuple[float, in
     # above ln 2 exactly when more than half the slope_i are above the slope, so the slope
     # sought is the median of the slope_i.
     slope_i = (s / _LN2 - a * v0) / b
-    return max(float(np.median(slope_i)), 0.0), len(s)
+    return max(median(slope_i), 0.0), len(s)
 
 
 def estimate_pixel_noise(blobs) -> PixelNoise:
@@ -193,17 +194,23 @@ def pool_pixel_noise(many: list) -> PixelNoise:
 
     stats = [window_stats(b) for b in many]
     rings = [(st.ring_var, st.ring_n) for st in stats if np.isfinite(st.ring_var)]
-    tiles = [float(np.median(b.threshold.noise)) ** 2 for b in many if b.threshold.noise is not None]
-    if rings:
+    if len(rings) == 1:   # numpy's weighted mean of one value, without its overhead (same bits)
+        v0 = float(rings[0][0] * rings[0][1]) / float(rings[0][1])
+    elif rings:
         v0 = float(np.average([v for v, _ in rings], weights=[k for _, k in rings]))
-    elif tiles:
-        v0 = float(np.median(tiles))
     else:
-        v0 = 1.0
+        tiles = [float(np.median(b.threshold.noise)) ** 2 for b in many
+                 if b.threshold.noise is not None]
+        v0 = float(np.median(tiles)) if tiles else 1.0
     v0 = max(v0, _ROUNDING)
-    split = np.concatenate([st.split[st.area >= MIN_SPLIT_AREA_PX] for st in stats] or [np.zeros(0)])
-    ab = np.concatenate([np.column_stack([st.a, st.b])[st.area >= MIN_SPLIT_AREA_PX] for st in stats]
-                        or [np.zeros((0, 2))])
+    if len(stats) == 1:
+        keep = stats[0].area >= MIN_SPLIT_AREA_PX
+        split, ab = stats[0].split[keep], np.column_stack([stats[0].a[keep], stats[0].b[keep]])
+    else:
+        split = np.concatenate([st.split[st.area >= MIN_SPLIT_AREA_PX] for st in stats]
+                               or [np.zeros(0)])
+        ab = np.concatenate([np.column_stack([st.a, st.b])[st.area >= MIN_SPLIT_AREA_PX]
+                             for st in stats] or [np.zeros((0, 2))])
     slope, used = solve_slope(split, ab, v0)
     return PixelNoise(v0, slope, used)
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from detect.reduce import nan_to_zero
+
 __all__ = ["CORE_LEVEL", "GATE_SIGMA", "GROW_PX", "MIN_CORE_PX", "N_COLUMNS", "WindowStats",
            "window_columns", "window_stats"]
 
@@ -90,7 +92,7 @@ class WindowStats:
             vd = (np.maximum((self.ac - self.a) * noise.v0 + (self.bc - self.b) * noise.slope, 0.0)
                   + self.p * (noise.v0 + noise.slope * self.s_peak))
             out = np.where(self.big & (self.d2 > GATE_SIGMA**2 * vd), self.d2 - vd, 0.0)
-        return np.nan_to_num(out, nan=0.0)
+        return nan_to_zero(out)
 
 
 def window_stats(blobs) -> WindowStats:
@@ -188,14 +190,14 @@ def _window_frames(blobs, pad: int, groups: list) -> tuple[np.ndarray, np.ndarra
     """Each blob's window as :meth:`Blobs.patches` makes it for its group: x0, y0, side (int64)."""
     n = blobs.n
     x0, y0, side = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
-    bb = blobs.bbox
+    bb = np.asarray(blobs.bbox, np.int64)
     cx = (bb[:, 0] + bb[:, 2]) // 2
     cy = (bb[:, 1] + bb[:, 3]) // 2
+    ext = (bb[:, 2:] - bb[:, :2] + 1).max(axis=1)
     for idx in groups:
-        s = int((bb[idx, 2:] - bb[idx, :2] + 1).max(initial=1)) + 2 * pad
-        side[idx] = s
-        x0[idx] = cx[idx] - (s - 1) // 2
-        y0[idx] = cy[idx] - (s - 1) // 2
+        side[idx] = max(int(ext[idx].max()), 1) + 2 * pad
+    np.subtract(cx, (side - 1) // 2, out=x0)
+    np.subtract(cy, (side - 1) // 2, out=y0)
     return x0, y0, side
 
 
