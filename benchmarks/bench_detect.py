@@ -6,8 +6,11 @@ Prints Markdown tables. One core (OpenCV and BLAS threads limited to one).
 
 Speed: one 1280x1024 uint8 image of the default studio with 50 markers (25 mm,
 random positions in the volume), the whole detection (threshold, regions,
-centres), for every estimator, beside OpenCV's SimpleBlobDetector, OpenCV
-contours + ``cv2.moments``, and scikit-image ``label`` + ``regionprops``.
+centres), for every estimator, beside OpenCV's SimpleBlobDetector (its default
+sweep of thresholds, and our threshold as its one threshold), OpenCV contours +
+``cv2.moments``, and scikit-image ``label`` + ``regionprops``; and the same
+markers on a noisy background (thresholds, ``grey_com``, ``grey_com_bg`` and
+SimpleBlobDetector).
 
 Accuracy: single markers rendered at random sub-pixel positions in each
 condition (image diameter 3 to 25 px; bright and dim; blurred; saturated;
@@ -122,76 +125,144 @@ def available_peers() -> dict:
 
 
 # ---------------------------------------------------------------------- speed
-def studio_frame(n: int = 50, seed: int = 1) -> np.ndarray:
+NOISY_SENSOR = {"read_noise_e": 30.0, "background_e": 400.0}
+"""The noisy frame's sensor: a bright, noisy background (14 DN, 4 DN RMS at 8 bits)."""
+
+
+def studio_frame(n: int = 50, seed: int = 1, sensor: Sensor | None = None) -> np.ndarray:
     rng = np.random.default_rng(seed)
     rho = 1.3 * np.sqrt(rng.uniform(0, 1, n))
     phi = rng.uniform(0, 2 * np.pi, n)
     pos = np.column_stack([rho * np.cos(phi), rho * np.sin(phi), rng.uniform(0.2, 2.0, n)])
     img, _ = render_view(default_studio()[0], SceneFrame(positions=pos, radius_m=0.0125),
-                         np.random.default_rng(seed))
+                         np.random.default_rng(seed), sensor=sensor or Sensor())
     return img
 
 
-def timeit(fn, repeat: int) -> tuple[float, float]:
-    """Best of 3 runs of ``repeat`` calls: (wall s, CPU s of this thread) per call."""
+def timeit(fn, repeat: int) -> tuple[float, float, float]:
+    """``repeat`` single calls after a warm-up: (best wall s, best CPU s, median CPU s) per call.
+
+    CPU time is ``time.process_time`` (this process, all threads; BLAS and OpenCV are held to
+    one thread). The best is the run least disturbed by other work on the machine; the median
+    says how steady the time is.
+    """
     fn()
-    best, best_cpu = np.inf, np.inf
-    for _ in range(3):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        for _ in range(repeat):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / repeat)
-        best_cpu = min(best_cpu, (time.thread_time() - c0) / repeat)
-    return best, best_cpu
+    walls, cpus = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        cpus.append(time.process_time() - c0)
+        walls.append(time.perf_counter() - t0)
+    return min(walls), min(cpus), float(np.median(cpus))
 
 
 def _without_kernel(fn):
     """Run ``fn`` with detect's compiled kernel switched off (its numpy fallback)."""
+    import detect.noise_threshold as noise_threshold
     import detect.regions as regions
     import detect.threshold as threshold
 
-    saved = regions._scan, threshold._scan
-    regions._scan = threshold._scan = None
+    saved = regions._scan, threshold._scan, noise_threshold._scan
+    regions._scan = threshold._scan = noise_threshold._scan = None
     try:
         return fn()
     finally:
-        regions._scan, threshold._scan = saved
+        regions._scan, threshold._scan, noise_threshold._scan = saved
+
+
+def simple_blob_default():
+    """OpenCV's SimpleBlobDetector with its default parameters, bright blobs (``blobColor``
+    255): its own sweep of thresholds 10-220 DN in steps of 10, repeatability 2, area 25-5000
+    px, circularity, inertia and convexity filters."""
+    p = cv2.SimpleBlobDetector_Params()
+    p.blobColor = 255
+    return cv2.SimpleBlobDetector_create(p)
+
+
+def speed_rows(img: np.ndarray, repeat: int, every_estimator: bool) -> list:
+    """(name, threshold, (wall, cpu, median cpu), blobs) rows of one frame."""
+    import detect.regions as regions
+
+    thr = compute_threshold(img, "iterative").value
+    rows = [("threshold only", "iterative", timeit(lambda: compute_threshold(img, "iterative"), repeat),
+             None),
+            ("threshold only", "noise", timeit(lambda: compute_threshold(img, "noise"), repeat), None)]
+    for est in ESTIMATORS if every_estimator else ("grey_com", "grey_com_bg"):
+        n = len(detect_markers(img, est, threshold=thr))
+        rows.append((f"`{est}`", "fixed", timeit(lambda e=est: detect_markers(img, e, threshold=thr),
+                                                 repeat if est in _FAST else max(repeat // 5, 3)), n))
+        if est in ("binary_com", "grey_com", "grey_com_bg", "ellipse", "two_hypothesis"):
+            for method in ("iterative", "noise"):
+                rows.append((f"`{est}`", method,
+                             timeit(lambda e=est, m=method: detect_markers(img, e, threshold=m), repeat),
+                             len(detect_markers(img, est, threshold=method))))
+    if regions._scan is not None and every_estimator:
+        for est in ("grey_com", "grey_com_bg", "ellipse"):
+            rows.append((f"`{est}`, numpy path (kernel off)", "noise",
+                         _without_kernel(lambda e=est: timeit(lambda: detect_markers(img, e), repeat)),
+                         len(detect_markers(img, est))))
+    sbd = simple_blob_default()
+    rows.append(("cv2.SimpleBlobDetector, default parameters", "its sweep",
+                 timeit(lambda: sbd.detect(img), repeat), len(sbd.detect(img))))
+    det = blob_detector(thr)
+    rows.append(("cv2.SimpleBlobDetector, one threshold (ours)", "fixed",
+                 timeit(lambda: peer_simpleblob(img, thr, det), repeat), len(peer_simpleblob(img, thr, det))))
+    rows.append(("cv2.SimpleBlobDetector, one threshold (ours)", "iterative",
+                 timeit(lambda: peer_simpleblob(img, compute_threshold(img, "iterative").value, det),
+                        repeat), len(peer_simpleblob(img, thr, det))))
+    if every_estimator:
+        for name, fn in available_peers().items():
+            if "photutils" in name or "Simple" in name:
+                continue  # photutils: per-blob cutouts after our own regions, not a detector
+            rows.append((name, "fixed", timeit(lambda f=fn: f(img, thr), max(repeat // 5, 3)),
+                         len(fn(img, thr))))
+    return rows
+
+
+_FAST = ("binary_com", "grey_com", "grey_com_bg", "ellipse", "ellipse_occlusion_filter",
+         "two_hypothesis")
+
+
+def _ratio_lines(rows: list) -> list[str]:
+    """grey_com_bg's speed against SimpleBlobDetector's, from one frame's rows (best CPU)."""
+    cpu = {(name, thr): t[1] for name, thr, t, _ in rows}
+    med = {(name, thr): t[2] for name, thr, t, _ in rows}
+    sweep = cpu[("cv2.SimpleBlobDetector, default parameters", "its sweep")]
+    one = cpu[("cv2.SimpleBlobDetector, one threshold (ours)", "fixed")]
+    one_est = cpu[("cv2.SimpleBlobDetector, one threshold (ours)", "iterative")]
+    out = []
+    for thr in ("fixed", "iterative", "noise"):
+        ours = cpu[("`grey_com_bg`", thr)]
+        out.append(f"`grey_com_bg` ({thr} threshold) {ours * 1e3:.2f} ms: "
+                   f"{sweep / ours:.1f}x faster than SimpleBlobDetector's default sweep "
+                   f"({sweep * 1e3:.2f} ms), {one / ours:.2f}x its time with our threshold as its one "
+                   f"threshold ({one * 1e3:.2f} ms; {one_est / ours:.2f}x with the iterative "
+                   f"threshold estimated first, {one_est * 1e3:.2f} ms); median / best "
+                   f"{med[('`grey_com_bg`', thr)] / ours:.2f} (SimpleBlobDetector's sweep "
+                   f"{med[('cv2.SimpleBlobDetector, default parameters', 'its sweep')] / sweep:.2f}).")
+    return out
 
 
 def speed_table(repeat: int) -> str:
     import detect.regions as regions
 
-    img = studio_frame()
-    thr = compute_threshold(img, "iterative").value
-    rows = [("threshold only (iterative, exact)", "",
-             timeit(lambda: compute_threshold(img, "iterative"), repeat), None)]
-    for est in ESTIMATORS:
-        n = len(detect_markers(img, est, threshold=thr))
-        rows.append((f"`{est}`", "fixed", timeit(lambda e=est: detect_markers(img, e, threshold=thr),
-                                                 repeat), n))
-        if est in ("grey_com", "grey_com_bg", "ellipse", "two_hypothesis"):
-            for method in ("iterative", "noise"):
-                rows.append((f"`{est}`", method,
-                             timeit(lambda e=est, m=method: detect_markers(img, e, threshold=m), repeat),
-                             len(detect_markers(img, est, threshold=method))))
-    if regions._scan is not None:
-        for est in ("grey_com", "ellipse", "two_hypothesis"):
-            rows.append((f"`{est}`, numpy path (kernel off)", "noise",
-                         _without_kernel(lambda e=est: timeit(lambda: detect_markers(img, e), repeat)),
-                         len(detect_markers(img, est))))
-    det = blob_detector(thr)
-    for name, fn in available_peers().items():
-        if "photutils" in name:
-            continue  # per-blob cutouts after our own regions: not a detector of its own
-        call = (lambda: peer_simpleblob(img, thr, det)) if "Simple" in name else (lambda f=fn: f(img, thr))
-        rows.append((name, "fixed", timeit(call, max(repeat // 5, 3)), len(call())))
+    frames = {"quiet background (the default studio sensor: 4 DN, 0.4 DN RMS)":
+              (studio_frame(), True),
+              "noisy background (read noise 30 e, background 400 e: 14 DN, 4 DN RMS)":
+              (studio_frame(sensor=Sensor(**NOISY_SENSOR)), False)}
     kernel = "compiled kernel detect._scan in use" if regions._scan is not None else \
         "compiled kernel NOT built: numpy path"
-    out = [f"({kernel}; best of 3 runs, wall clock and this thread's CPU time)", "",
-           "| detector | threshold | ms / frame | CPU ms / frame | blobs found |",
-           "|---|---|---|---|---|"]
-    for name, t, (dt, cpu), n in rows:
-        out.append(f"| {name} | {t} | {dt * 1e3:.2f} | {cpu * 1e3:.2f} | {'' if n is None else n} |")
+    out = [f"({kernel}; {repeat} single calls a row after a warm-up, fewer for the slow fits: "
+           "CPU time `time.process_time`, one thread; best and median, and the best wall time)"]
+    for title, (img, every) in frames.items():
+        rows = speed_rows(img, repeat, every)
+        out += ["", f"#### {title}", "",
+                "| detector | threshold | CPU ms / frame (best) | CPU ms (median) | wall ms (best) "
+                "| blobs found |", "|---|---|---|---|---|---|"]
+        for name, t, (wall, cpu, med), n in rows:
+            out.append(f"| {name} | {t} | {cpu * 1e3:.2f} | {med * 1e3:.2f} | {wall * 1e3:.2f} "
+                       f"| {'' if n is None else n} |")
+        out += [""] + _ratio_lines(rows)
     return "\n".join(out)
 
 

@@ -116,8 +116,8 @@ def _blob_background(blobs: Blobs) -> np.ndarray:
         nty, ntx = t.background.shape
         cx = blobs.sums(blobs.px) / blobs.area
         cy = blobs.sums(blobs.py) / blobs.area
-        tx = np.clip(cx.astype(np.int64) // t.tile_px, 0, ntx - 1)
-        ty = np.clip(cy.astype(np.int64) // t.tile_px, 0, nty - 1)
+        tx = np.minimum(np.maximum(cx.astype(np.int64) // t.tile_px, 0), ntx - 1)
+        ty = np.minimum(np.maximum(cy.astype(np.int64) // t.tile_px, 0), nty - 1)
         return t.background[ty, tx].astype(np.float64)
     lo = np.full(blobs.n, np.inf)
     np.minimum.at(lo, blobs.blob_of, blobs.value)

@@ -62,8 +62,8 @@ class Threshold:
         if self.levels is None:
             return np.full(x.shape, float(self.value))
         nty, ntx = self.levels.shape
-        tx = np.clip(np.asarray(x, np.int64) // self.tile_px, 0, ntx - 1)
-        ty = np.clip(np.asarray(y, np.int64) // self.tile_px, 0, nty - 1)
+        tx = _clip_index(np.asarray(x, np.int64) // self.tile_px, ntx)
+        ty = _clip_index(np.asarray(y, np.int64) // self.tile_px, nty)
         return self.levels[ty, tx].astype(np.float64)
 
     def background_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray | None:
@@ -71,8 +71,8 @@ class Threshold:
         if self.background is None:
             return None
         nty, ntx = self.background.shape
-        tx = np.clip(np.asarray(x, np.int64) // self.tile_px, 0, ntx - 1)
-        ty = np.clip(np.asarray(y, np.int64) // self.tile_px, 0, nty - 1)
+        tx = _clip_index(np.asarray(x, np.int64) // self.tile_px, ntx)
+        ty = _clip_index(np.asarray(y, np.int64) // self.tile_px, nty)
         return self.background[ty, tx].astype(np.float64)
 
     def pixel_levels(self, shape: tuple[int, int]) -> np.ndarray:
@@ -84,6 +84,11 @@ class Threshold:
         ty = np.minimum(np.arange(h) // self.tile_px, nty - 1)
         tx = np.minimum(np.arange(w) // self.tile_px, ntx - 1)
         return self.levels[ty[:, None], tx[None, :]]
+
+
+def _clip_index(i: np.ndarray, n: int) -> np.ndarray:
+    """``np.clip(i, 0, n - 1)`` of an int array (the same, without np.clip's overhead)."""
+    return np.minimum(np.maximum(i, 0), n - 1)
 
 
 def check_image(image: np.ndarray) -> np.ndarray:

@@ -79,6 +79,7 @@ pass as a single threshold.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from statistics import NormalDist
 
 import numpy as np
@@ -117,7 +118,13 @@ def noise_k(false_alarms: float, n_pixels: int) -> float:
     """
     if not (np.isfinite(false_alarms) and 0 < false_alarms):
         raise DetectionInputError(f"false_alarms must be a positive number per frame, got {false_alarms!r}")
-    p = min(false_alarms / max(int(n_pixels), 1), 0.5)
+    return _noise_k(float(false_alarms), max(int(n_pixels), 1))
+
+
+@lru_cache(maxsize=64)
+def _noise_k(false_alarms: float, n_pixels: int) -> float:
+    """:func:`noise_k` of checked arguments (a take's frames share them)."""
+    p = min(false_alarms / n_pixels, 0.5)
     return float(NormalDist().inv_cdf(1.0 - p))
 
 
@@ -293,11 +300,11 @@ def noise_threshold(image: np.ndarray, *, tile_px: int = DEFAULT_TILE_PX,
     m, lo, hi, hi2 = (st[..., j] for j in range(4))
     with np.errstate(invalid="ignore", divide="ignore"):
         g = np.where(np.fmax(lo, hi) >= 1.0, (hi2 - hi) / (2.0 * hi - hi2), 0.0)
-    g = float(np.clip(median(nan_to_zero(g)), 0.0, _MAX_SKEW))
+    g = min(max(median(nan_to_zero(g)), 0.0), _MAX_SKEW)
     sigma = np.fmax(lo / (1.0 - g), hi / (1.0 + g))
     background, noise = _median3x3(np.stack([m, sigma]))
     top = float(np.iinfo(image.dtype).max)
     over = np.maximum(noise * (k + g * k * k), float(min_contrast_dn))
-    levels = np.clip(np.ceil(background + over - 0.5), 0, top).astype(np.int64)
+    levels = np.minimum(np.maximum(np.ceil(background + over - 0.5), 0), top).astype(np.int64)
     return Threshold(median(levels), "noise", levels=levels, tile_px=int(tile_px),
                      background=background, noise=noise)
