@@ -233,11 +233,11 @@ def _ratio_lines(rows: list) -> list[str]:
     out = []
     for thr in ("fixed", "iterative", "noise"):
         ours = cpu[("`grey_com_bg`", thr)]
-        out.append(f"`grey_com_bg` ({thr} threshold) {ours * 1e3:.2f} ms: "
-                   f"{sweep / ours:.1f}x faster than SimpleBlobDetector's default sweep "
-                   f"({sweep * 1e3:.2f} ms), {one / ours:.2f}x its time with our threshold as its one "
-                   f"threshold ({one * 1e3:.2f} ms; {one_est / ours:.2f}x with the iterative "
-                   f"threshold estimated first, {one_est * 1e3:.2f} ms); median / best "
+        out.append(f"`grey_com_bg`, {thr} threshold, {ours * 1e3:.2f} ms: SimpleBlobDetector's default "
+                   f"sweep ({sweep * 1e3:.2f} ms) takes {sweep / ours:.1f} times as long; with our "
+                   f"threshold as its one threshold ({one * 1e3:.2f} ms) {one / ours:.2f} times, "
+                   f"{one_est / ours:.2f} times with the iterative threshold estimated first "
+                   f"({one_est * 1e3:.2f} ms). Median / best CPU time: "
                    f"{med[('`grey_com_bg`', thr)] / ours:.2f} (SimpleBlobDetector's sweep "
                    f"{med[('cv2.SimpleBlobDetector, default parameters', 'its sweep')] / sweep:.2f}).")
     return out
@@ -252,8 +252,11 @@ def speed_table(repeat: int) -> str:
               (studio_frame(sensor=Sensor(**NOISY_SENSOR)), False)}
     kernel = "compiled kernel detect._scan in use" if regions._scan is not None else \
         "compiled kernel NOT built: numpy path"
+    load = "/".join(f"{v:.1f}" for v in os.getloadavg())
     out = [f"({kernel}; {repeat} single calls a row after a warm-up, fewer for the slow fits: "
-           "CPU time `time.process_time`, one thread; best and median, and the best wall time)"]
+           "CPU time `time.process_time`, one thread; best and median, and the best wall time; "
+           f"{time.strftime('%Y-%m-%d %H:%M')}, load average {load} (1/5/15 min) at the start, "
+           f"{os.cpu_count()} cores)"]
     for title, (img, every) in frames.items():
         rows = speed_rows(img, repeat, every)
         out += ["", f"#### {title}", "",
@@ -263,6 +266,7 @@ def speed_table(repeat: int) -> str:
             out.append(f"| {name} | {t} | {cpu * 1e3:.2f} | {med * 1e3:.2f} | {wall * 1e3:.2f} "
                        f"| {'' if n is None else n} |")
         out += [""] + _ratio_lines(rows)
+    out += ["", "(load average at the end: " + "/".join(f"{v:.1f}" for v in os.getloadavg()) + ")"]
     return "\n".join(out)
 
 
