@@ -198,9 +198,11 @@ def speed_rows(img: np.ndarray, repeat: int, every_estimator: bool) -> list:
                              len(detect_markers(img, est, threshold=method))))
     if regions._scan is not None and every_estimator:
         for est in ("grey_com", "grey_com_bg", "ellipse"):
-            rows.append((f"`{est}`, numpy path (kernel off)", "noise",
-                         _without_kernel(lambda e=est: timeit(lambda: detect_markers(img, e), repeat)),
-                         len(detect_markers(img, est))))
+            for method in ("iterative", "noise"):
+                rows.append((f"`{est}`, numpy path (kernel off)", method, _without_kernel(
+                    lambda e=est, m=method: timeit(lambda: detect_markers(img, e, threshold=m),
+                                                   max(repeat // 5, 3))),
+                    len(detect_markers(img, est, threshold=method))))
     sbd = simple_blob_default()
     rows.append(("cv2.SimpleBlobDetector, default parameters", "its sweep",
                  timeit(lambda: sbd.detect(img), repeat), len(sbd.detect(img))))
