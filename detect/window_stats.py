@@ -7,7 +7,11 @@ subtracted. :func:`window_stats` computes, once per image's blobs, the
 windowed centroid and every sum that the three need, with the parts that
 depend on the noise model kept as coefficients of its two parameters
 (``var = A v0 + B slope``), so that measuring the noise and using it cost one
-pass over the windows.
+pass over the windows. :func:`window_columns` makes that pass: in the compiled
+kernel (``detect._scan.window_sums``, one blob's window at a time, its masks as
+rows of bits) or, without it, in numpy over the stacked windows of
+:meth:`~detect.regions.Blobs.patches`; both add the same terms in the same order
+and give the same bits (``tests/detect/test_compiled.py``).
 """
 
 from __future__ import annotations
