@@ -79,12 +79,14 @@ pass as a single threshold.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from statistics import NormalDist
 
 import numpy as np
 
 from detect.errors import DetectionInputError
 from detect.level import Threshold, check_image
+from detect.reduce import median, nan_to_zero
 
 try:  # the compiled tile statistics; a numpy loop over the tiles stands in without it
     from detect import _scan
@@ -116,7 +118,13 @@ def noise_k(false_alarms: float, n_pixels: int) -> float:
     """
     if not (np.isfinite(false_alarms) and 0 < false_alarms):
         raise DetectionInputError(f"false_alarms must be a positive number per frame, got {false_alarms!r}")
-    p = min(false_alarms / max(int(n_pixels), 1), 0.5)
+    return _noise_k(float(false_alarms), max(int(n_pixels), 1))
+
+
+@lru_cache(maxsize=64)
+def _noise_k(false_alarms: float, n_pixels: int) -> float:
+    """:func:`noise_k` of checked arguments (a take's frames share them)."""
+    p = min(false_alarms / n_pixels, 0.5)
     return float(NormalDist().inv_cdf(1.0 - p))
 
 
@@ -221,8 +229,16 @@ def _robust(sample: np.ndarray) -> np.ndarray:
 
 
 def _median3x3(grids: np.ndarray) -> np.ndarray:
-    """Median of each cell and its eight neighbours (edges repeat), over the last two axes."""
+    """Median of each cell and its eight neighbours (edges repeat), over the last two axes.
+
+    The compiled kernel's, or numpy's sort of the nine (the same values: NaN sorts last).
+    """
     h, w = grids.shape[-2:]
+    if _scan is not None and grids.size:
+        src = np.ascontiguousarray(grids, np.float64)
+        out = np.empty_like(src)
+        _scan.median3x3(src, src.size // (h * w), h, w, out)
+        return out
     p = np.pad(grids, [(0, 0)] * (grids.ndim - 2) + [(1, 1), (1, 1)], mode="edge")
     stack = np.stack([p[..., i:i + h, j:j + w] for i in range(3) for j in range(3)])
     stack.sort(axis=0)
@@ -284,11 +300,11 @@ def noise_threshold(image: np.ndarray, *, tile_px: int = DEFAULT_TILE_PX,
     m, lo, hi, hi2 = (st[..., j] for j in range(4))
     with np.errstate(invalid="ignore", divide="ignore"):
         g = np.where(np.fmax(lo, hi) >= 1.0, (hi2 - hi) / (2.0 * hi - hi2), 0.0)
-    g = float(np.clip(np.median(np.nan_to_num(g)), 0.0, _MAX_SKEW))
+    g = min(max(median(nan_to_zero(g)), 0.0), _MAX_SKEW)
     sigma = np.fmax(lo / (1.0 - g), hi / (1.0 + g))
     background, noise = _median3x3(np.stack([m, sigma]))
     top = float(np.iinfo(image.dtype).max)
     over = np.maximum(noise * (k + g * k * k), float(min_contrast_dn))
-    levels = np.clip(np.ceil(background + over - 0.5), 0, top).astype(np.int64)
-    return Threshold(float(np.median(levels)), "noise", levels=levels, tile_px=int(tile_px),
+    levels = np.minimum(np.maximum(np.ceil(background + over - 0.5), 0), top).astype(np.int64)
+    return Threshold(median(levels), "noise", levels=levels, tile_px=int(tile_px),
                      background=background, noise=noise)
