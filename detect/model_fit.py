@@ -51,14 +51,13 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from detect.centres import Centres, register
 from detect.errors import DetectionInputError
 from detect.model_error import window_terms
 from detect.pixel_noise import PixelNoise, pixel_noise_of
-from detect.regions import MAX_FIT_AREA_PX, Blobs, Patches
+from detect.regions import MAX_FIT_AREA_PX, Blobs, Patches, dilate_windows
 from detect.spot_models import (  # noqa: F401  (_disc_table: re-exported for tests)
     MIN_WIDTH_PX,
     Q_RANGE,
@@ -204,9 +203,7 @@ def _normal_matrix(model: Callable, p, data, use, xs, ys, v_bg, inv_gain, fixed=
 
 def _start(p: Patches) -> np.ndarray:
     """Start ``(x0, y0, flux, b, width)``: background-subtracted centroid and moments of the blob."""
-    k, s, _ = p.mask.shape
-    near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s),
-                      np.ones((3, 3), np.uint8)).reshape(k, s, s).astype(bool)
+    near = dilate_windows(p.mask, 1)
     near &= np.isfinite(p.values) & ~p.others
     w = np.where(near, np.maximum(p.values - p.background[:, None, None], 0.0), 0.0)
     xx, yy = p.grids()
@@ -223,11 +220,10 @@ class _Problem:
     """One size group's windows prepared for fitting."""
 
     def __init__(self, blobs: Blobs, index: np.ndarray, p: Patches, saturation_dn: float) -> None:
-        k, s, _ = p.mask.shape
+        s = p.mask.shape[-1]
         self.index, self.patches, self.size = index, p, s
         finite = np.isfinite(p.values)
-        near_others = cv2.dilate(p.others.astype(np.uint8).reshape(-1, s),
-                                 np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
+        near_others = dilate_windows(p.others, 2)
         self.use = finite & ~(near_others & ~p.mask) & (p.values < saturation_dn)
         self.data = np.where(finite, p.values, 0.0)
         self.xs = (p.x0[:, None] + np.arange(s)).astype(np.float64)
@@ -237,8 +233,7 @@ class _Problem:
         start[self.bad] = np.nan_to_num(start[self.bad])
         start[self.bad, 4] = 1.0
         self.start = start
-        near = cv2.dilate(p.mask.astype(np.uint8).reshape(-1, s), np.ones((7, 7), np.uint8))
-        self.ring = finite & ~p.others & ~near.reshape(k, s, s).astype(bool)
+        self.ring = finite & ~p.others & ~dilate_windows(p.mask, 3)
         # Where a centre may be: the blob's pixel squares' bounding box, and within 1 px
         # of its equivalent radius from its pixel mean.
         self.bbox = blobs.bbox[index].astype(np.float64) + [-0.5, -0.5, 0.5, 0.5]
