@@ -24,36 +24,42 @@ def _sigmoid(z: np.ndarray) -> np.ndarray:
         return 1.0 / (1.0 + np.exp(-_LOGISTIC * z))
 
 
-def _spot_raw(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float, jacobian: bool):
+def _spot_raw(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float, jacobian: bool,
+              n_samples: int = 1):
     """:func:`cut_disc`, without the error-state guard.
 
     ``mu = b + A P(r) E(t)`` with ``P = sig((R - r) / s) (1 - c r^2 / R^2)``, ``E =
     sig(-t / s)`` and ``sig`` the logistic stand-in for the normal CDF; an edge offset
-    ``d`` of 1e6 px or more (the whole disc) gives ``E = 1`` exactly.
+    ``d`` of 1e6 px or more (the whole disc) gives ``E = 1`` exactly. With 9 parameters
+    and ``n_samples > 1``, ``P E`` is the mean of ``n_samples`` cut discs spread evenly
+    along the blur vector ``(lx, ly)`` (:func:`cut_disc`).
     """
     p = p.astype(xs.dtype, copy=False)
+    q = p.shape[1]
     x0, y0, A, b, R = (p[:, j, None, None] for j in range(5))
     ct, st, d = np.cos(p[:, 5, None, None]), np.sin(p[:, 5, None, None]), p[:, 6, None, None]
     dx = xs[:, None, :] - x0
     dy = ys[:, :, None] - y0
-    r2 = dx * dx + dy * dy
-    r = np.sqrt(r2)
-    F = _sigmoid((R - r) / s)
     R2 = R * R
-    L = 1.0 - (c / R2) * r2
-    P = F * L
+    k = _LOGISTIC / s
+    if q == 9 and n_samples > 1:
+        return _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, k, jacobian, n_samples)
     t = dx * ct + dy * st - d
     E = _sigmoid(-t / s)
     AE = A * E
+    r2 = dx * dx + dy * dy
+    r = np.sqrt(r2)
+    F = _sigmoid((R - r) / s)
+    L = 1.0 - (c / R2) * r2
+    P = F * L
     mu = b + AE * P
     if not jacobian:
         return mu, None
-    k = _LOGISTIC / s
     g = k * F * (1.0 - F)  # d F / d (R - r)
     # d P / d r divided by r (finite at r = 0 where the blur is smooth).
     dPdr_r = -g * L / np.maximum(r, 1e-9) - F * (2.0 * c / R2)
     APd = -k * A * P * E * (1.0 - E)  # d mu / d t
-    J = np.empty((mu.shape[0], 7) + mu.shape[1:], mu.dtype)
+    J = np.zeros((mu.shape[0], q) + mu.shape[1:], mu.dtype)
     u = AE * dPdr_r
     J[:, 0] = -u * dx - APd * ct
     J[:, 1] = -u * dy - APd * st
@@ -65,16 +71,68 @@ def _spot_raw(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
     return mu, J
 
 
+def _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, k, jacobian, n):
+    """The cut disc smeared along ``(lx, ly)``: the mean of ``n`` cut discs spread evenly on it."""
+    lx, ly = p[:, 7, None, None], p[:, 8, None, None]
+    R2 = R * R
+    whole = bool(np.all(p[:, 6] >= 1e6))  # no edge: E = 1
+    M = S0 = S1 = SR = SA0 = SA1 = St = Sd = 0.0
+    for a in (np.arange(n) + 0.5) / n - 0.5:
+        dxj, dyj = dx - a * lx, dy - a * ly
+        r2 = dxj * dxj + dyj * dyj
+        r = np.sqrt(r2)
+        F = _sigmoid((R - r) / s)
+        L = 1.0 - (c / R2) * r2
+        P = F * L
+        E = 1.0 if whole else _sigmoid(-(dxj * ct + dyj * st - d) / s)
+        M = M + P * E
+        if jacobian:
+            g = k * F * (1.0 - F)
+            dPdr_r = -g * L / np.maximum(r, 1e-9) - F * (2.0 * c / R2)
+            u = E * dPdr_r
+            if whole:
+                jx, jy = -u * dxj, -u * dyj
+            else:
+                APd = -k * P * E * (1.0 - E)  # d (P E) / d t
+                jx, jy = -u * dxj - APd * ct, -u * dyj - APd * st
+                St = St + APd * (dyj * ct - dxj * st)
+                Sd = Sd - APd
+            S0, S1 = S0 + jx, S1 + jy
+            SA0, SA1 = SA0 + a * jx, SA1 + a * jy
+            SR = SR + E * (g * L + F * (2.0 * c / (R2 * R)) * r2)
+    M = M / n
+    mu = b + A * M
+    if not jacobian:
+        return mu, None
+    w = A / n
+    J = np.empty((mu.shape[0], 9) + mu.shape[1:], mu.dtype)
+    J[:, 0] = w * S0
+    J[:, 1] = w * S1
+    J[:, 2] = M
+    J[:, 3] = 1.0
+    J[:, 4] = w * SR
+    J[:, 5] = w * St
+    J[:, 6] = w * Sd
+    J[:, 7] = w * SA0
+    J[:, 8] = w * SA1
+    return mu, J
+
+
 def cut_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
-             jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+             jacobian: bool, n_samples: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
     """Cut discs over pixel windows, and their Jacobian.
 
     Parameters
     ----------
-    p : (k, 7) float
-        ``(x0, y0, A, b, R, theta, d)``: centre px, central brightness DN,
-        background DN, radius px, edge normal direction rad (towards the
-        hidden side), edge offset from the centre px (1e6: no edge).
+    p : (k, 7) or (k, 9) float
+        ``(x0, y0, A, b, R, theta, d[, lx, ly])``: centre px, central brightness
+        DN, background DN, radius px, edge normal direction rad (towards the
+        hidden side), edge offset from the centre px (1e6: no edge), and the
+        motion blur within the exposure, px: the cut disc's light spread evenly
+        along ``(-lx, -ly) / 2 .. (lx, ly) / 2`` about its centre (the edge moves
+        with the disc, as tape on the marker does; an edge at rest in front of a
+        moving marker gives nearly the same image for a blur short against the
+        disc).
     xs, ys : (k, S) float32 or float64
         Pixel-centre columns and rows of each window, px; the result has their dtype.
     s : float
@@ -83,18 +141,22 @@ def cut_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
         Limb darkening, ``limb_exponent / 2``.
     jacobian : bool
         Also return ``d mu / d p``.
+    n_samples : int
+        Discs averaged along the blur vector (9 parameters only; 1: no blur,
+        the Jacobian's last two planes are then zero). Spaced by at most
+        1.5 ``s`` the ripple of the sum is below 1e-3 of the contrast.
 
     Returns
     -------
     mu : (k, S, S)
         Model DN, indexed ``[window, row, col]``.
-    jac : (k, 7, S, S) or None
+    jac : (k, q, S, S) or None
         Its derivatives, one plane per parameter.
 
     Overflow of wild trial steps is quiet: their values are not finite.
     """
     with np.errstate(over="ignore", invalid="ignore"):
-        return _spot_raw(p, xs, ys, s, c, jacobian)
+        return _spot_raw(p, xs, ys, s, c, jacobian, n_samples)
 
 
 def _clip(p: np.ndarray, lower: np.ndarray, upper: np.ndarray, blur: float,
@@ -108,13 +170,14 @@ def _clip(p: np.ndarray, lower: np.ndarray, upper: np.ndarray, blur: float,
 def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarray,
                   ys: np.ndarray, lower: np.ndarray, upper: np.ndarray, blur: float, c: float,
                   iterations: int, free: np.ndarray, reweight=None,
-                  at: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  at: int = 1, n_samples: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt of the weighted residuals ``sw * (data - mu)``, batched over windows.
 
-    ``p`` (k, 7) starts, ``lower, upper`` (k, 7) bounds (image px), ``data, sw``
-    (k, S, S) DN and 1 / DN, ``xs, ys`` (k, S) px, ``blur, c`` as :func:`cut_disc`.
+    ``p`` (k, q) starts (q = 7, or 9 with the motion blur), ``lower, upper`` (k, q)
+    bounds (image px), ``data, sw`` (k, S, S) DN and 1 / DN, ``xs, ys`` (k, S) px,
+    ``blur, c, n_samples`` as :func:`cut_disc`.
 
-    ``free`` (k, 7) float: 1 for a fitted parameter, 0 for one held at its start
+    ``free`` (k, q) float: 1 for a fitted parameter, 0 for one held at its start
     (the whole disc holds its edge far away). Windows leave the batch as they
     converge (the cost falls by less than 0.1 + 3e-4 of itself, the centre moves
     by less than 0.003 px, or no step lowers it).
@@ -137,7 +200,7 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
     cost = np.full(k, np.inf)
     act = np.arange(k)
     lam = np.full(k, 1e-3)
-    mu, J = cut_disc(p, xs, ys, blur, c, True)
+    mu, J = cut_disc(p, xs, ys, blur, c, True, n_samples)
     res = sw * (data - mu)
     Jw = (J * sw[:, None]).reshape(k, q, xs.shape[1] * ys.shape[1])
     cost = np.einsum("kij,kij->k", res, res).astype(np.float64)
@@ -160,7 +223,7 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
             rest = np.ones(k, bool)
             rest[act] = False
             if rest.any():  # converged already: their cost under the new weights
-                mu_r, _ = cut_disc(p[rest], xs[rest], ys[rest], blur, c, False)
+                mu_r, _ = cut_disc(p[rest], xs[rest], ys[rest], blur, c, False, n_samples)
                 e = sw_new[rest] * (data[rest] - mu_r)
                 cost[rest] = np.einsum("kij,kij->k", e, e)
             sw = sw_new
@@ -170,13 +233,16 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
         H = (Jw @ Jw.transpose(0, 2, 1)).astype(np.float64) * (fa[:, :, None] * fa[:, None, :]) \
             + held[act]
         g = (Jw @ res[..., None])[..., 0].astype(np.float64) * fa
-        A = H + lam[act, None, None] * np.diagonal(H, axis1=1, axis2=2)[:, :, None] * eye
+        dg = np.diagonal(H, axis1=1, axis2=2)
+        # (a blur vector at zero has a zero gradient: a floor keeps the system regular)
+        dg = np.maximum(dg, 1e-9 * dg.max(axis=1, keepdims=True))
+        A = H + lam[act, None, None] * dg[:, :, None] * eye
         try:
             delta = np.linalg.solve(A, g[..., None])[..., 0]
         except np.linalg.LinAlgError:
             delta = np.stack([np.linalg.lstsq(m, v, rcond=None)[0] for m, v in zip(A, g)])
         pt = _clip(p[act] + delta, lower[act], upper[act], blur, cut[act])
-        mu_t, J_t = cut_disc(pt, xs[act], ys[act], blur, c, True)
+        mu_t, J_t = cut_disc(pt, xs[act], ys[act], blur, c, True, n_samples)
         res_t = (sw[act] * (data[act] - mu_t)).reshape(len(act), res.shape[1])
         cost_t = np.einsum("ki,ki->k", res_t, res_t).astype(np.float64)
         acc = np.isfinite(cost_t) & (cost_t <= cost[act])

@@ -27,6 +27,7 @@ from detect.circle import _expected, fit_circles, in_box
 from detect.ellipse import EllipseFit, _fit_ellipses
 from detect.errors import DetectionInputError
 from detect.occlusion_test import FALSE_ALARM, MIN_HIDDEN_FRACTION, occlusion_test
+from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import Blobs
 from detect.rim import OCCLUDED_RIM_RATIO, RIM_RATIO, RimPoints, check_level, rim_points
 
@@ -100,7 +101,11 @@ def occlusion_cues(blobs: Blobs, rim: RimPoints, fit: EllipseFit) -> dict[str, n
         ``rim_radius``: the fit's semi-major axis, px (kept by an occlusion of
         up to half the disc), NaN when it failed;
         ``squash_x, squash_y``: unit vector of the weighted moments' minor
-        axis, the direction in which the blob is squashed.
+        axis, the direction in which the blob is squashed;
+        ``stretch_x, stretch_y``: the motion blur that would stretch a disc
+        to the weighted moments, px: ``sqrt(12 (l1 - l2))`` (``l1 >= l2`` the
+        moments' eigenvalues, px^2; a smear of length ``L`` adds ``L^2 / 12``)
+        along the major axis.
     """
     cov = np.where(np.isfinite(rim.cov), rim.cov, 0.0)
     ev, evec = np.linalg.eigh(cov)
@@ -109,7 +114,9 @@ def occlusion_cues(blobs: Blobs, rim: RimPoints, fit: EllipseFit) -> dict[str, n
         fill = blobs.area / (4 * np.pi * np.sqrt(np.linalg.det(blobs.cov)))
         return {"axis_ratio": fit.semi_minor / fit.semi_major, "elongation": elong,
                 "fill": fill, "residual": fit.rms_px / fit.semi_major,
-                "rim_radius": fit.semi_major, "squash_x": evec[:, 0, 0], "squash_y": evec[:, 1, 0]}
+                "rim_radius": fit.semi_major, "squash_x": evec[:, 0, 0], "squash_y": evec[:, 1, 0],
+                "stretch_x": np.sqrt(12.0 * np.maximum(ev[:, 1] - ev[:, 0], 0.0)) * evec[:, 0, 1],
+                "stretch_y": np.sqrt(12.0 * np.maximum(ev[:, 1] - ev[:, 0], 0.0)) * evec[:, 1, 1]}
 
 
 @register("two_hypothesis")
@@ -123,7 +130,8 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
                    refine: bool = True, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
                    false_alarm: float = FALSE_ALARM,
                    min_hidden_fraction: float = MIN_HIDDEN_FRACTION,
-                   gain_e_per_dn: float | None = None, **_) -> Centres:
+                   gain_e_per_dn: float | None = None, motion_blur: bool = True,
+                   pixel_noise: PixelNoise | None = None, **_) -> Centres:
     """Two centres for each blob judged partly hidden, one for the others.
 
     1. The rim points (level crossings) and their ellipse fit, exactly as
@@ -204,7 +212,17 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
     min_hidden_fraction : float
         Least share of the disc the fitted edge must hide.
     gain_e_per_dn : float, optional
-        Electrons per DN for the test's shot noise; estimated when not given.
+        Electrons per DN for the test's shot noise. When not given, ``1 /
+        slope`` of the image's (or the take's) pixel-noise model
+        (:mod:`detect.pixel_noise`: measured from the blobs' checkerboard
+        halves, so a misfit of the test's models does not pass for noise);
+        where that has no slope, estimated from the cut discs' residuals.
+    pixel_noise : PixelNoise, optional
+        The take's pixel-noise model (as the other estimators take it).
+    motion_blur : bool
+        The test's whole disc may be smeared by a free motion blur (the
+        blobs the plain test flags are judged again; see
+        :mod:`detect.occlusion_test`). False: discs without motion blur only.
 
     Returns
     -------
@@ -247,12 +265,16 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
     if len(cand) == 0:
         return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)
     normal = np.stack([cue["squash_x"][cand], cue["squash_y"][cand]], axis=1)
+    if gain_e_per_dn is None:
+        gain_e_per_dn = pixel_noise_of(blobs, pixel_noise).gain_e_per_dn
     test = occlusion_test(blobs, cand, np.column_stack([fit.x[cand], fit.y[cand]]),
                           cue["rim_radius"][cand] / rim_ratio, rim.com[cand], normal,
                           false_alarm=false_alarm, min_hidden_fraction=min_hidden_fraction,
                           psf_sigma_px=psf_sigma_px, limb_exponent=limb_exponent,
                           gain_e_per_dn=gain_e_per_dn, radius_px=r_given[cand],
-                          axis_ratio=cue["axis_ratio"][cand])
+                          axis_ratio=cue["axis_ratio"][cand],
+                          blur_start=(np.column_stack([cue["stretch_x"][cand], cue["stretch_y"][cand]])
+                                      if motion_blur else None))
     occ = cand[test.occluded]
     occluded[occ] = True
     if len(occ) == 0:

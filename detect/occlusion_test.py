@@ -97,6 +97,7 @@ SHAPE_SLACK = 0.15
 """How much rounder (axis ratio) than the fitted cut disc's visible part a flagged blob may be."""
 
 _MIN_RING_PX = 16
+_GRID_KEEP = 2  # starts of the smeared cut disc kept from its grid (_grid_starts)
 _GROUP_OVERHEAD_PX = 200_000.0  # a size group's fixed cost, in window pixels (window_groups)
 
 
@@ -128,6 +129,9 @@ class OcclusionTest:
         Disc radius of the whole disc's fit, px (compared with ``min_radius_px``).
     normal : (k, 2) float64
         Unit normal of the better H1 fit's edge, pointing to the hidden side.
+    blur : (k, 2) float64
+        Motion blur vector of the cut disc where the smeared cut disc fitted
+        better, px; zero elsewhere.
     """
 
     index: np.ndarray
@@ -141,9 +145,12 @@ class OcclusionTest:
     sigma: np.ndarray
     radius_px: np.ndarray
     normal: np.ndarray
+    blur: np.ndarray
 
 
-def visible_axis_ratio(offset: np.ndarray, radius: np.ndarray, blur_px: float) -> np.ndarray:
+def visible_axis_ratio(offset: np.ndarray, radius: np.ndarray, blur_px: float,
+                       theta: np.ndarray | None = None,
+                       smear: np.ndarray | None = None) -> np.ndarray:
     """Axis ratio of the visible part of a disc cut by a line, blurred: its short over long extent.
 
     Parameters
@@ -153,6 +160,11 @@ def visible_axis_ratio(offset: np.ndarray, radius: np.ndarray, blur_px: float) -
     blur_px : float
         The blur's standard deviation, px: ``2.4 blur`` (the half-maximum width) is
         added to both extents.
+    theta : (k,) float, optional
+        Direction of the edge's normal, rad (needed with ``smear``).
+    smear : (k, 2) float, optional
+        Motion blur vector, px: its projections on the normal and along the
+        edge are added to the extents.
 
     Returns
     -------
@@ -163,6 +175,11 @@ def visible_axis_ratio(offset: np.ndarray, radius: np.ndarray, blur_px: float) -
     along = r + d
     across = np.where(d >= 0, 2 * r, 2 * np.sqrt(np.maximum(r * r - d * d, 0.0)))
     a, b = along + 2.4 * blur_px, across + 2.4 * blur_px
+    if smear is not None:
+        smear = np.asarray(smear, np.float64)
+        ct, st = np.cos(theta), np.sin(theta)
+        a = a + np.abs(smear[:, 0] * ct + smear[:, 1] * st)
+        b = b + np.abs(smear[:, 1] * ct - smear[:, 0] * st)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.minimum(a, b) / np.maximum(a, b)
 
@@ -247,6 +264,150 @@ def _reweight(data: np.ndarray, v: np.ndarray, contrast: np.ndarray, use: np.nda
     return np.concatenate([sw, sw])
 
 
+
+def _centre_sigma(p, xs, ys, sw, scale, blur, c, n_samples) -> np.ndarray:
+    """Per-axis uncertainty of the centre of the fitted models ``p`` (m, q), px."""
+    m, q = p.shape
+    _, J = cut_disc(p, xs, ys, blur, c, True, n_samples)
+    Jw = (J * sw[:, None]).reshape(m, q, -1).astype(np.float64)
+    H = Jw @ Jw.transpose(0, 2, 1)
+    inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
+    cov = np.full((m, q, q), np.nan)
+    if inv_ok.any():
+        cov[inv_ok] = np.linalg.inv(H[inv_ok])
+    return np.sqrt(0.5 * scale * (cov[:, 0, 0] + cov[:, 1, 1]))
+
+
+def _geometry_ok(frac, p_cut, axis_ratio, rows, blur, min_hidden_fraction) -> np.ndarray:
+    """The cut's share of the disc in range, and the blob no rounder than the cut's visible part."""
+    ok = (frac >= min_hidden_fraction) & (frac <= MAX_HIDDEN_FRACTION)
+    if axis_ratio is not None:
+        vis = visible_axis_ratio(p_cut[:, 6], p_cut[:, 4], blur, p_cut[:, 5], p_cut[:, 7:9])
+        ok &= axis_ratio[rows] <= vis + SHAPE_SLACK
+    return ok
+
+
+
+def _grid_starts(p_cut, p_smear, data, sw, xs, ys, blur, c, ns, keep) -> list[np.ndarray]:
+    """The ``keep`` best starts (each (m, 9)) of the smeared cut disc from a grid of starts.
+
+    The grid: the edge's normal in 8 directions, the edge through the centre or at 0.4 R
+    from it, the blur's direction in 4 (from that of the smeared whole disc ``p_smear``,
+    its length kept); the centre placed from the pixels' centroid as the cut's visible
+    part puts it, the radius the larger of the two fits'. Each is scored by its weighted
+    cost with the best brightness and background (linear least squares), no iteration.
+    """
+    m = len(p_cut)
+    use = sw > 0
+    img = np.maximum(np.where(use, data, 0.0) - p_cut[:, 3, None, None] * use, 0.0)
+    m0 = np.maximum(img.sum(axis=(1, 2)), 1e-9)
+    gx = (img.sum(axis=1) * xs).sum(axis=1) / m0
+    gy = (img.sum(axis=2) * ys).sum(axis=1) / m0
+    R = np.maximum(p_cut[:, 4], p_smear[:, 4])
+    L = np.maximum(np.hypot(p_smear[:, 7], p_smear[:, 8]), 1.0)
+    phi0 = np.arctan2(p_smear[:, 8], p_smear[:, 7])
+    cand = []
+    for u in (0.0, 0.4):
+        al = np.arccos(u)
+        off = (2.0 / 3.0) * R * np.sin(al) ** 3 / (np.pi - al + np.sin(al) * np.cos(al))
+        for th in np.arange(8) * (np.pi / 4):
+            for ph in np.arange(4) * (np.pi / 4):
+                q = np.column_stack([gx + off * np.cos(th), gy + off * np.sin(th), np.ones(m),
+                                     np.zeros(m), R, np.full(m, th), u * R,
+                                     L * np.cos(phi0 + ph), L * np.sin(phi0 + ph)])
+                cand.append(q)
+    P = np.concatenate(cand)  # (G m, 9)
+    G = len(cand)
+    rep = np.tile(np.arange(m), G)
+    shape, _ = cut_disc(P, xs[rep], ys[rep], blur, c, False, ns)
+    w2 = (sw[rep] ** 2).astype(np.float64)
+    d = data[rep].astype(np.float64)
+    # weighted least squares of d = b + A shape, per start
+    s00 = w2.sum(axis=(1, 2))
+    s01 = (w2 * shape).sum(axis=(1, 2))
+    s11 = (w2 * shape * shape).sum(axis=(1, 2))
+    t0 = (w2 * d).sum(axis=(1, 2))
+    t1 = (w2 * d * shape).sum(axis=(1, 2))
+    det = s00 * s11 - s01 * s01
+    with np.errstate(invalid="ignore", divide="ignore"):
+        A = (s00 * t1 - s01 * t0) / det
+        b = (s11 * t0 - s01 * t1) / det
+    res = d - b[:, None, None] - A[:, None, None] * shape
+    cost = np.where(np.isfinite(A) & (A > 0), (w2 * res * res).sum(axis=(1, 2)), np.inf)
+    P[:, 2], P[:, 3] = np.where(A > 0, A, 1.0), np.where(np.isfinite(b), b, P[:, 3])
+    order = np.argsort(cost.reshape(G, m), axis=0)[:keep]  # (keep, m)
+    P = P.reshape(G, m, 9)
+    j = np.arange(m)
+    return [P[order[i], j] for i in range(min(keep, G))]
+
+
+def _blurred_test(w, f, sw, p_disc, p_cut, chi_cut, n_used, l0, geo, blur, c, thr, iterations):
+    """The flagged blobs ``f`` of a group judged again with a free motion blur in both models.
+
+    ``p_disc`` (m, 7) and ``p_cut`` (m, 9) are the whole and the cut discs fitted without
+    blur, ``chi_cut`` (m,) the lower of their costs, ``l0`` (m, 2) the blur's start, px.
+    The whole disc smeared by a free blur (H0') is fitted first; where its cost is above
+    the cut disc's by more than the threshold, the cut disc smeared as well (H1') can only
+    widen the gap: the blob stays significant, and where the unsmeared cut's geometry
+    ``geo`` (m,) bool passes it is kept. Elsewhere H1' is fitted from two starts
+    (H0' with the edge at the rim on the cut's side, the cut disc with half of H0's
+    blur) and from the best :data:`_GRID_KEEP` of a grid of starts (:func:`_grid_starts`):
+    a smeared cut disc is a landscape of local minima for a start without its blur.
+    Returns the number of discs averaged, the decision (m,) bool, H1' (m, 9) where it is
+    the better cut by more than two of its residual variances (NaN rows elsewhere), its
+    hidden fraction and the statistic.
+    """
+    m, S = len(f), w.s
+    L0 = np.hypot(l0[:, 0], l0[:, 1])
+    ns = int(np.clip(np.ceil(1.5 * np.max(np.where(np.isfinite(L0), L0, 0.0), initial=0.0)
+                             / (2.0 * blur)) + 1, 2, 8))
+    xs, ys, data, sw = w.xs[f], w.ys[f], w.data[f], sw[f]
+    lower = np.column_stack([xs[:, 0] - 0.5, ys[:, 0] - 0.5, np.full(m, 1e-6), np.full(m, -np.inf),
+                             np.full(m, 0.5), np.full((m, 2), -np.inf), np.full((m, 2), -float(S))])
+    upper = np.column_stack([xs[:, -1] + 0.5, ys[:, -1] + 0.5, np.full(m, np.inf),
+                             np.full(m, np.inf), np.full(m, float(S)), np.full((m, 2), np.inf),
+                             np.full((m, 2), float(S))])
+    l0 = np.where(np.isfinite(l0), l0, 0.0)
+    l0 = np.where((L0 >= 0.5)[:, None], l0, np.column_stack([np.full(m, 0.5), np.zeros(m)]))
+    p0 = np.column_stack([p_disc, l0])
+    free = np.ones((m, 9))
+    free[:, 5:7] = 0.0
+    pd_, chi0, _ = fit_cut_discs(p0, data, sw, xs, ys, lower, upper, blur, c, iterations, free,
+                                 n_samples=ns)
+    chi0 = np.where(np.isfinite(chi0), chi0, np.inf)
+    dof = np.maximum(n_used - 9, 1)
+    gate = (chi0 - chi_cut) / np.maximum(chi_cut / dof, 1.0)
+    keep = gate > thr
+    stat = gate.copy()
+    pcut = np.full((m, 9), np.nan)
+    frac = np.full(m, np.nan)
+    need = np.flatnonzero(~(keep & geo) & np.isfinite(chi0))
+    if len(need):
+        a = pd_[need].copy()
+        a[:, 5], a[:, 6] = p_cut[need, 5], a[:, 4]
+        b = p_cut[need].copy()
+        b[:, 7:9] = 0.5 * pd_[need, 7:9]
+        grid = _grid_starts(p_cut[need], pd_[need], data[need], sw[need], xs[need], ys[need],
+                            blur, c, ns, _GRID_KEEP)
+        starts = np.concatenate([a, b] + grid)
+        n_st = 2 + len(grid)
+        rep = np.tile(need, n_st)
+        p1, chi1, _ = fit_cut_discs(starts, data[rep], sw[rep], xs[rep], ys[rep],
+                                    lower[rep], upper[rep], blur, c, iterations,
+                                    np.ones((n_st * len(need), 9)), n_samples=ns)
+        chi1 = np.where(np.isfinite(chi1), chi1, np.inf).reshape(n_st, -1)
+        pick = np.argmin(chi1, axis=0)
+        j = np.arange(len(need))
+        c1 = chi1[pick, j]
+        p1 = p1.reshape(n_st, len(need), 9)[pick, j]
+        best = np.fmin(np.fmin(c1, chi_cut[need]), chi0[need])
+        stat[need] = (chi0[need] - best) / np.maximum(best / dof[need], 1.0)
+        keep[need] = stat[need] > thr
+        wins = c1 < chi_cut[need] - 2.0 * np.maximum(best / dof[need], 1.0)
+        pcut[need[wins]] = p1[wins]
+        frac[need[wins]] = hidden_fraction(p1[wins, 6], p1[wins, 4])
+    return ns, keep, pcut, frac, stat
+
 def _check(false_alarm, min_hidden_fraction, psf_sigma_px, limb_exponent, gain_e_per_dn):
     if not (np.isscalar(false_alarm) and 0 < false_alarm < 1):
         raise DetectionInputError(f"false_alarm must be a probability in (0, 1), got {false_alarm!r}")
@@ -267,7 +428,8 @@ def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: 
                    min_radius_px: float = MIN_RADIUS_PX, psf_sigma_px: float = 0.6,
                    limb_exponent: float = 1.0, gain_e_per_dn: float | None = None,
                    radius_px: np.ndarray | None = None, axis_ratio: np.ndarray | None = None,
-                   pad: int = 2, iterations: int = 12) -> OcclusionTest:
+                   blur_start: np.ndarray | None = None, pad: int = 2,
+                   iterations: int = 12) -> OcclusionTest:
     """Test blobs for a hidden part: whole disc against a disc cut by a straight edge.
 
     Parameters
@@ -322,17 +484,18 @@ def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: 
     with np.errstate(all="ignore"):
         return _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm,
                                min_hidden_fraction, min_radius_px, psf_sigma_px, limb_exponent,
-                               gain_e_per_dn, radius_px, axis_ratio, pad, iterations)
+                               gain_e_per_dn, radius_px, axis_ratio, blur_start, pad, iterations)
 
 
 def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_hidden_fraction,
                     min_radius_px, psf_sigma_px, limb_exponent, gain_e_per_dn, radius_px,
-                    axis_ratio, pad, iterations) -> OcclusionTest:
+                    axis_ratio, blur_start, pad, iterations) -> OcclusionTest:
     index = np.asarray(index, np.int64)
     k = len(index)
     out = {name: np.full(k, np.nan) for name in
            ("statistic", "chi2_disc", "chi2_cut", "hidden_fraction", "sigma", "radius_px")}
     out["xy"], out["normal"] = np.full((k, 2), np.nan), np.full((k, 2), np.nan)
+    out["blur"] = np.zeros((k, 2))
     out["n_used"] = np.zeros(k, np.int64)
     occluded = np.zeros(k, bool)
     fitted = np.flatnonzero(blobs.area[index] <= MAX_FIT_AREA_PX)
@@ -344,6 +507,8 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
     normal, radius = np.asarray(normal, np.float64), np.asarray(radius, np.float64)
     if axis_ratio is not None:
         axis_ratio = np.broadcast_to(np.asarray(axis_ratio, np.float64), (k,))
+    if blur_start is not None:
+        blur_start = np.broadcast_to(np.asarray(blur_start, np.float64), (k, 2))
     r_known = np.full(k, np.nan) if radius_px is None else np.broadcast_to(
         np.asarray(radius_px, np.float64), (k,))
     # Size groups (as positions in ``index``): each group's fit costs tens of array
@@ -434,29 +599,48 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
         frac = hidden_fraction(pb[:, 6], pb[:, 4])  # the share beyond the edge, t > 0
         good = (np.isfinite(stat) & np.isfinite(pb).all(axis=1) & (n_used >= 12)
                 & (pd_[:, 2] > 0) & (pb[:, 2] > 0))
-        occ = (good & (stat > thr) & (frac >= min_hidden_fraction)
-               & (frac <= MAX_HIDDEN_FRACTION) & (pd_[:, 4] >= min_radius_px))
-        if axis_ratio is not None:
-            occ &= axis_ratio[g] <= visible_axis_ratio(pb[:, 6], pb[:, 4], blur) + SHAPE_SLACK
+        # The blob's whole-disc radius; where that fit collapsed (a clipped core left out,
+        # compression's ringing: a radius under half the rim's) the rim's.
+        r_rim = np.where(np.isfinite(radius[g]), radius[g], pd_[:, 4])
+        r_whole = np.where(pd_[:, 4] < 0.5 * r_rim, r_rim, pd_[:, 4])
+        sig = good & (stat > thr) & (r_whole >= min_radius_px)
+        pb = np.column_stack([pb, np.zeros((kk, 2))])
+        ns = 1
+        if blur_start is not None:
+            # Motion blur: the significant blobs against the whole disc smeared by a free
+            # blur, and (where that is not plainly worse) the smeared cut disc.
+            f = np.flatnonzero(sig)
+            geo = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
+            if len(f):
+                ns, keep, pbl, frac_b, stat_b = _blurred_test(
+                    w, f, sw, pd_[f], pb[f], chi_best[f], n_used[f], blur_start[g[f]], geo, blur,
+                    c, thr, iterations)
+                stat[f] = stat_b
+                better = np.isfinite(pbl).all(axis=1)
+                frac[f[better]] = frac_b[better]
+                pb[f[better]] = pbl[better]
+                sig[f] = keep
+        f = np.flatnonzero(sig)
+        occ = sig.copy()
+        occ[f] = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
         # The centre's uncertainty, for the flagged blobs only.
         sigma = np.full(kk, np.nan)
         f = np.flatnonzero(occ)
         if len(f):
-            _, J = cut_disc(pb[f], w.xs[f], w.ys[f], blur, c, True)
-            Jw = (J * sw[f][:, None]).reshape(len(f), 7, -1)
-            H = Jw @ Jw.transpose(0, 2, 1)
-            inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
-            cov = np.full((len(f), 7, 7), np.nan)
-            if inv_ok.any():
-                cov[inv_ok] = np.linalg.inv(H[inv_ok])
-            sigma[f] = np.sqrt(0.5 * scale[f] * (cov[:, 0, 0] + cov[:, 1, 1]))
+            smeared = np.any(pb[f, 7:9] != 0, axis=1)
+            for sel, q, n_s in ((~smeared, 7, 1), (smeared, 9, ns)):
+                if sel.any():
+                    fs = f[sel]
+                    sigma[fs] = _centre_sigma(pb[fs, :q], w.xs[fs], w.ys[fs], sw[fs], scale[fs],
+                                              blur, c, n_s)
         out["statistic"][g] = np.where(good, stat, np.nan)
         out["chi2_disc"][g], out["chi2_cut"][g] = chi0, chi_best
         out["n_used"][g] = n_used
         out["hidden_fraction"][g] = frac
         out["xy"][g] = np.where(good[:, None], pb[:, :2], np.nan)
         out["sigma"][g] = sigma
-        out["radius_px"][g] = pd_[:, 4]
+        out["radius_px"][g] = r_whole
         out["normal"][g] = np.column_stack([np.cos(pb[:, 5]), np.sin(pb[:, 5])])
+        out["blur"][g] = pb[:, 7:9]
         occluded[g] = occ
     return OcclusionTest(index=index, occluded=occluded, **out)
