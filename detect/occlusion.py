@@ -31,7 +31,16 @@ from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import Blobs
 from detect.rim import OCCLUDED_RIM_RATIO, RIM_RATIO, RimPoints, check_level, rim_points
 
-__all__ = ["ellipse_occlusion_filter", "occlusion_cues", "two_hypothesis"]
+__all__ = ["SHIFT_SIGMA_RATIO", "ellipse_occlusion_filter", "occlusion_cues", "two_hypothesis"]
+
+SHIFT_SIGMA_RATIO = 0.5
+"""A flagged blob's centre uncertainty per axis gains this share of the distance the cut
+disc moved it from the ellipse centre (in quadrature). The fit's covariance knows only the
+pixel noise, but the hidden part is extrapolated from the visible one by a model (a
+straight edge, a disc) that real occluders only approach: on the demo's walk (body and
+other markers as occluders) the flagged blobs' errors were 6.8 times their fitted sigma
+per axis (RMS), and about half of that distance (median error 0.63 px for a median move
+of 0.81 px)."""
 
 @register("ellipse_occlusion_filter")
 def ellipse_occlusion_filter(blobs: Blobs, level: float = 0.5, relative_to: str = "background",
@@ -131,7 +140,8 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
                    false_alarm: float = FALSE_ALARM,
                    min_hidden_fraction: float = MIN_HIDDEN_FRACTION,
                    gain_e_per_dn: float | None = None, motion_blur: bool = True,
-                   pixel_noise: PixelNoise | None = None, **_) -> Centres:
+                   pixel_noise: PixelNoise | None = None,
+                   shift_sigma_ratio: float = SHIFT_SIGMA_RATIO, **_) -> Centres:
     """Two centres for each blob judged partly hidden, one for the others.
 
     1. The rim points (level crossings) and their ellipse fit, exactly as
@@ -154,17 +164,22 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
        :func:`detect.occlusion_test.occlusion_test`: the whole disc against a
        disc cut by a straight blurred edge, at the blob's own measured noise,
        at a false-alarm probability ``false_alarm`` per blob, the edge hiding
-       at least ``min_hidden_fraction`` of the disc. Blobs whose disc radius
-       is below :data:`detect.occlusion_test.MIN_RADIUS_PX` (2 px) are never
+       at least ``min_hidden_fraction`` of the disc, with motion blur in both
+       hypotheses (``motion_blur``): a moving marker's smeared disc is not
+       taken for a cut one. Blobs whose disc radius is below
+       :data:`detect.occlusion_test.MIN_RADIUS_PX` (1.5 px) are never
        flagged: there a half-hidden marker is not told from a smaller whole
        one at a typical contrast.
     4. With ``refine`` (default), an occluded blob's ``(x, y)`` is the disc
        centre of the cut-disc fit (started from ``expected_radius_px`` where
-       that is given), ``sigma`` the fit's; ``(x_alt, y_alt)`` NaN: the cut
+       that is given), ``sigma`` the fit's with ``shift_sigma_ratio`` of the
+       distance from the ellipse centre added in quadrature (the hidden
+       part is a model's extrapolation); ``(x_alt, y_alt)`` NaN: the cut
        disc itself tells on which side the edge is, which the rim halves
        could not. (With the ellipse centre offered as the alternative, one
        taped marker of the demo's bar came out 1.5 mm RMS off after the
-       taped-sphere fit, against 0.06 mm without.)
+       taped-sphere fit, against 0.06 mm without; on the demo's walk the
+       alternative changes nothing, 0.0890 against 0.0886 mm.)
     5. Without ``refine``, the study's construction: the line through the
        centre of mass along the occluding edge (the weighted moments' major
        axis) splits the rim points in two; a circle is fitted to each half
@@ -219,6 +234,10 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
         where that has no slope, estimated from the cut discs' residuals.
     pixel_noise : PixelNoise, optional
         The take's pixel-noise model (as the other estimators take it).
+    shift_sigma_ratio : float
+        Added in quadrature to a flagged blob's fitted sigma: this share of the
+        distance from the ellipse centre to the cut disc's (see
+        :data:`SHIFT_SIGMA_RATIO`; 0: the fit's sigma alone).
     motion_blur : bool
         The test's whole disc may be smeared by a free motion blur (the
         blobs the plain test flags are judged again; see
@@ -240,6 +259,9 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
         raise DetectionInputError(
             f"rim_ratio and occluded_rim_ratio must be positive and prior_weight non-negative, "
             f"got {rim_ratio}, {occluded_rim_ratio} and {prior_weight}")
+    if not (np.isscalar(shift_sigma_ratio) and np.isfinite(shift_sigma_ratio) and shift_sigma_ratio >= 0):
+        raise DetectionInputError(
+            f"shift_sigma_ratio must be a finite number >= 0, got {shift_sigma_ratio!r}")
     if blobs.n == 0:
         return Centres.empty()
     n = blobs.n
@@ -282,8 +304,11 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
     if refine:
         t = test.occluded
         have = np.isfinite(test.xy[t, 0])
-        x[occ[have]], y[occ[have]] = test.xy[t, 0][have], test.xy[t, 1][have]
-        sigma[occ[have]] = test.sigma[t][have]
+        o = occ[have]
+        x[o], y[o] = test.xy[t, 0][have], test.xy[t, 1][have]
+        # The hidden part is extrapolated: the centre's error grows with the distance it moves.
+        shift = np.hypot(x[o] - fit.x[o], y[o] - fit.y[o])
+        sigma[o] = np.hypot(test.sigma[t][have], shift_sigma_ratio * shift)
         return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)
     # The study's construction from the rim's halves (step 5).
     r_prior = occluded_rim_ratio * r_given

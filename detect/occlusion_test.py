@@ -22,10 +22,12 @@ Both are weighted by the same pixel variance, the blob's own: ``var = v_ring
 + max(value - background, 0) / gain``, with ``v_ring`` the robust (MAD)
 variance of the window's ring (pixels 2 px or more from the blob and from
 other blobs; the pooled variance of all tested windows where a ring has
-fewer than 16 pixels) and ``1 / gain`` the shot-noise slope, given or
-estimated after one iteration from the cut discs' residuals (the cut disc
-fits whole and cut markers alike), pooled over the tested blobs of a size
-group; the fits then go on with those weights. Pixels of other blobs (and
+fewer than 16 pixels) and ``1 / gain`` the shot-noise slope: given (by
+``two_hypothesis``, the slope of the image's or the take's pixel-noise model,
+:mod:`detect.pixel_noise`, measured from the blobs' checkerboard halves so
+that no model's misfit passes for noise) or, without one, estimated after one
+iteration from the cut discs' residuals, pooled over the tested blobs of a
+size group; the fits then go on with those weights. Pixels of other blobs (and
 2 px around them), outside the image, or clipped are left out: clipped are
 those at the dtype's maximum, and those within ``max(1, 2 sigma, 2 %)`` of a
 blob's brightest pixel when at least three pixels lie there (a saturated
@@ -52,7 +54,27 @@ at most ``chi2_0``. A blob is occluded when all of these hold:
    the fitted cut disc plus :data:`SHAPE_SLACK` (a round blob is no disc with a
    fifth of it cut off; a small whole blob fitted as the cap of a larger,
    mostly hidden disc fails here).
-4. Its whole-disc radius (H0's ``R``) is at least :data:`MIN_RADIUS_PX`.
+4. Its whole-disc radius (H0's ``R``; the rim's where that fit collapsed to
+   under half of it, as on clipped and compressed cores) is at least
+   :data:`MIN_RADIUS_PX`.
+5. With ``blur_start`` (``two_hypothesis``'s default), motion blur is in both
+   hypotheses. A marker moving during the exposure is a disc smeared along a
+   line (the ``motion_blur`` preset: 6.3 px): no whole disc, and a cut disc
+   shaving one long side fits it much better, so without this step most
+   moving markers are flagged. Every blob passing 1 and 4 is fitted again
+   with H0' = the whole disc smeared by a free blur vector ``(lx, ly)`` (the
+   mean of up to 8 discs spread evenly along it; 7 parameters, started from
+   the weighted moments' excess along their major axis, ``sqrt(12 (l1 -
+   l2))``) and, where H0' comes within the threshold of the cut disc (or the
+   cut's geometry fails), H1' = the smeared cut disc (9 parameters, from the
+   two fits and from the best two of a grid of 64 starts scored in closed
+   form: the smeared cut disc has many local minima). The statistic becomes
+   ``(chi2_0' - min(chi2_1', chi2_1, chi2_0')) / scale`` (H1' contains H0',
+   and the unsmeared cut disc is its blur-free case), and 2-3 are judged on
+   the better cut. A blob that passes 2-3 and whose light is plainly
+   asymmetric about its centre (third moment along the edge's normal above
+   :data:`ASYMMETRY_Z` standard deviations) skips H0': a smeared whole disc is
+   symmetric and cannot explain it (this only saves the fits' cost).
 
 The size limit, 1.5 px of whole-disc radius, is where occlusion stops being
 told from noise and from a smaller whole disc (8-bit renders, peak 200 DN over
@@ -79,7 +101,7 @@ from detect.cut_disc import cut_disc, fit_cut_discs
 from detect.errors import DetectionInputError
 from detect.regions import MAX_FIT_AREA_PX, Blobs
 
-__all__ = ["FALSE_ALARM", "MAX_HIDDEN_FRACTION", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX",
+__all__ = ["ASYMMETRY_Z", "FALSE_ALARM", "MAX_HIDDEN_FRACTION", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX",
            "SHAPE_SLACK", "OcclusionTest", "hidden_fraction", "occlusion_test",
            "visible_axis_ratio"]
 
@@ -95,6 +117,10 @@ MAX_HIDDEN_FRACTION = 0.95
 centre, on the hidden side)."""
 SHAPE_SLACK = 0.15
 """How much rounder (axis ratio) than the fitted cut disc's visible part a flagged blob may be."""
+
+ASYMMETRY_Z = 5.0
+"""Third moment (in standard deviations, scaled as the test's statistic) above which a blob
+is taken as no smeared whole disc without fitting one (the smeared disc is symmetric)."""
 
 _MIN_RING_PX = 16
 _GRID_KEEP = 2  # starts of the smeared cut disc kept from its grid (_grid_starts)
@@ -287,6 +313,28 @@ def _geometry_ok(frac, p_cut, axis_ratio, rows, blur, min_hidden_fraction) -> np
     return ok
 
 
+
+
+def _asymmetry(data, sw, mask, background, theta, xs, ys) -> np.ndarray:
+    """Third moment of each window's light along ``theta``, in standard deviations (m,).
+
+    Under the pixel noise ``1 / sw``, over the blob's own pixels: about 0 for any blob
+    symmetric about its centre (a disc, a disc smeared by motion), large for a cut disc.
+    """
+    use = (sw > 0) & mask
+    img = np.where(use, data - background[:, None, None], 0.0)
+    wgt = np.maximum(img, 0.0)
+    W = np.maximum(wgt.sum(axis=(1, 2)), 1e-9)
+    ct, st = np.cos(theta)[:, None, None], np.sin(theta)[:, None, None]
+    t = xs[:, None, :] * ct + ys[:, :, None] * st
+    tc = (wgt * t).sum(axis=(1, 2)) / W
+    d = t - tc[:, None, None]
+    m2 = (wgt * d * d).sum(axis=(1, 2)) / W
+    m3 = (wgt * d**3).sum(axis=(1, 2)) / W
+    infl = (d**3 - m3[:, None, None] - 3.0 * m2[:, None, None] * d) / W[:, None, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var = np.where(use & (img > 0), infl**2 / (sw * sw), 0.0).sum(axis=(1, 2))
+        return m3 / np.sqrt(var)
 
 def _grid_starts(p_cut, p_smear, data, sw, xs, ys, blur, c, ns, keep) -> list[np.ndarray]:
     """The ``keep`` best starts (each (m, 9)) of the smeared cut disc from a grid of starts.
@@ -611,6 +659,11 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
             # blur, and (where that is not plainly worse) the smeared cut disc.
             f = np.flatnonzero(sig)
             geo = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
+            if len(f):  # plainly asymmetric cuts are no smeared whole disc (cost only)
+                z = _asymmetry(w.data[f], sw[f], w.mask[f], w.background[f], pb[f, 5], w.xs[f],
+                               w.ys[f])
+                rest = ~(geo & (np.abs(z) / np.sqrt(scale[f]) > ASYMMETRY_Z))
+                f, geo = f[rest], geo[rest]
             if len(f):
                 ns, keep, pbl, frac_b, stat_b = _blurred_test(
                     w, f, sw, pd_[f], pb[f], chi_best[f], n_used[f], blur_start[g[f]], geo, blur,

@@ -41,3 +41,22 @@ def test_the_cut_disc_centre_has_a_shorter_tail_than_the_rim_halves_circles():
     assert len(m) >= 30
     # Typical errors alike (0.08 px); the circles' tail (a wrongly chosen half) is gone.
     assert errors[True][0] < 1.1 * errors[False][0] and errors[True][1] < 0.5 * errors[False][1]
+
+
+def test_a_flagged_blob_reports_the_extrapolation_in_its_sigma():
+    """The cut disc's covariance knows only the pixel noise; the hidden part is a model's
+    extrapolation. On the taped bar the fit's sigma alone is 6.6 times too small (RMS
+    error per axis 0.47 px against 0.07 px); with half the centre's move added, the
+    reported sigma is about 1.7 times the error (it errs on the safe side)."""
+    take = simulated_take("bar", frames=6, seed=2)
+    frames = list(range(6, 12))
+    ratio = {}
+    for k in (0.0, None):
+        kw = {} if k is None else {"shift_sigma_ratio": k}
+        det = detect_take(take, "two_hypothesis", frames=frames, **kw)
+        m = match_detections(det, take.truth2d[take.truth2d.frame.isin(frames)], max_distance_px=6)
+        m = m[(m.kind == "marker") & m.occluded.astype(bool)]
+        e = np.concatenate([m.x - m.x_ellipse.astype(float), m.y - m.y_ellipse.astype(float)])
+        ratio[k] = np.sqrt(np.mean(e**2)) / np.sqrt(np.mean(m.sigma_px.to_numpy() ** 2))
+    assert len(m) >= 40
+    assert ratio[0.0] > 3.0 and 0.4 < ratio[None] < 1.5

@@ -26,7 +26,7 @@ OPEN = {"min_axis_ratio": 2.0}  # the pre-screen passes every blob: the test alo
 
 
 def _images(diameter, peak_dn=200.0, psf=0.6, tape=False, edge=False, n=30, seed=0,
-            quality=None, clip=None):
+            quality=None, clip=None, effects=None):
     """Single-marker images and the truth (as benchmarks/bench_detect.py marker_images)."""
     R, z = 0.0125, 2.0
     f = diameter * z / (2 * R)
@@ -49,7 +49,7 @@ def _images(diameter, peak_dn=200.0, psf=0.6, tape=False, edge=False, n=30, seed
             c = p * 0.9 + 0.9 * 5 * R * nrm
             kw["occluders"] = (RectOccluder(c, 0.9 * 5 * R * nrm, np.array([-nrm[1], nrm[0], 0]) * 0.5),)
         img, t = render_view(cam, SceneFrame(positions=[p], radius_m=R, **kw), rng,
-                             Optics(psf_sigma_px=psf), sensor)
+                             Optics(psf_sigma_px=psf), sensor, effects=effects)
         if quality is not None:
             img = cv2.imdecode(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])[1],
                                cv2.IMREAD_GRAYSCALE)
@@ -123,6 +123,68 @@ def test_half_hidden_markers_of_3_px_radius_and_more_are_flagged(name):
     assert np.isfinite(f).all() and f.mean() >= 0.95, f.mean()
 
 
+def test_motion_blurred_markers_are_not_flagged_unless_hidden():
+    """A disc smeared by motion (6.3 px: the ``motion_blur`` preset) is no cut disc: the whole
+    disc smeared by a free blur explains it. Without the blur in the models most are flagged."""
+    from datasets.camera_effects import PRESETS
+
+    blur = PRESETS["motion_blur"]
+    whole = [im for d in (8, 12) for im in _images(d, n=15, seed=7, effects=blur)]
+    f = _flags(whole, **OPEN)
+    assert np.isfinite(f).all() and f.sum() == 0
+    assert np.mean(_flags(whole, motion_blur=False, **OPEN)) > 0.3
+    hidden = [im for d, kw in ((8, {"tape": True}), (12, {"tape": True}), (10, {"edge": True}))
+              for im in _images(d, n=10, seed=8, effects=blur, **kw)]
+    assert np.nanmean(_flags(hidden)) >= 0.9
+
+
+def test_half_taped_saturated_markers_on_jpeg_frames_are_flagged():
+    """Saturated, clipped at 245 DN and JPEG q75 compressed (the ``jpeg_ir`` preset's frame)."""
+    imgs = _images(10, peak_dn=765, tape=True, n=20, seed=9, quality=75, clip=245)
+    assert np.nanmean(_flags(imgs)) >= 0.9
+    plain = _images(10, peak_dn=765, n=20, seed=9, quality=75, clip=245)
+    assert np.nansum(_flags(plain, **OPEN)) == 0
+
+
+def test_the_smeared_cut_disc_model_and_its_jacobian():
+    from detect.cut_disc import cut_disc
+
+    S = 20
+    xs = np.tile(np.arange(S, dtype=float), (2, 1))
+    p = np.array([[9.3, 10.1, 150.0, 5.0, 3.5, 0.7, 0.8, 3.0, 1.5],
+                  [10.3, 9.1, 100.0, 5.0, 4.5, 2.7, 1e6, -2.0, 4.5]])
+    for rows in ([0], [1]):
+        mu, J = cut_disc(p[rows], xs[rows], xs[rows], 0.68, 0.5, True, 6)
+        for j in range(9):
+            dp = np.zeros((1, 9))
+            dp[0, j] = 1e-5
+            num = (cut_disc(p[rows] + dp, xs[rows], xs[rows], 0.68, 0.5, False, 6)[0]
+                   - cut_disc(p[rows] - dp, xs[rows], xs[rows], 0.68, 0.5, False, 6)[0]) / 2e-5
+            assert np.abs(num - J[:, j]).max() < 1e-6 * max(1.0, np.abs(num).max()), (rows, j)
+    # Without blur (or one disc) the 9-parameter model is the 7-parameter one.
+    still = p.copy()
+    still[:, 7:] = 0.0
+    assert np.allclose(cut_disc(still, xs, xs, 0.68, 0.5, False, 6)[0],
+                       cut_disc(p[:, :7], xs, xs, 0.68, 0.5, False)[0])
+    # The smear spreads the light along (lx, ly): the same total, and a variance along the
+    # smear larger by L^2 / 12 (a uniform smear of length L), none across it.
+    whole = p[1:].copy()
+    sharp = whole.copy()
+    sharp[:, 7:] = 0.0
+    u = whole[0, 7:] / np.hypot(*whole[0, 7:])
+    yy, xx = np.mgrid[:S, :S].astype(float)
+    out = []
+    for q in (whole, sharp):
+        img = cut_disc(q, xs[1:], xs[1:], 0.68, 0.5, False, 40)[0][0] - 5.0
+        along, across = xx * u[0] + yy * u[1], yy * u[0] - xx * u[1]
+        m = [np.average(t, weights=img) for t in (along, across)]
+        out.append((img.sum(), np.average((along - m[0]) ** 2, weights=img),
+                    np.average((across - m[1]) ** 2, weights=img)))
+    (s1, va1, vc1), (s0, va0, vc0) = out
+    assert abs(s1 / s0 - 1.0) < 1e-3 and abs(vc1 - vc0) < 0.02
+    assert abs((va1 - va0) / (np.sum(whole[0, 7:] ** 2) / 12.0) - 1.0) < 0.05
+
+
 def test_below_the_radius_limit_nothing_is_flagged_and_above_it_most_are():
     # 1 px radius: a half-taped marker is a smaller whole one (below MIN_RADIUS_PX = 1.5).
     assert MIN_RADIUS_PX == 1.5
@@ -152,7 +214,7 @@ def test_bad_test_options_are_refused():
     img, _ = _images(8, n=1)[0]
     blobs = detect_blobs(img, 60.0)
     for bad in ({"false_alarm": 0.0}, {"false_alarm": 1.5}, {"min_hidden_fraction": 1.0},
-                {"gain_e_per_dn": -1.0}):
+                {"gain_e_per_dn": -1.0}, {"shift_sigma_ratio": -0.5}):
         with pytest.raises(DetectionInputError):
             two_hypothesis(blobs, **OPEN, **bad)
 

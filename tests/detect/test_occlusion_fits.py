@@ -1,4 +1,4 @@
-"""Half-disc fits of occluded blobs with the marker's image radius held (known from 3D)."""
+"""Cut-disc fits of occluded blobs (the image radius known from 3D or not); memory on noise frames."""
 
 import numpy as np
 
