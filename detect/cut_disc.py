@@ -19,9 +19,11 @@ _LOGISTIC = 1.702  # logistic(1.702 z) is within 0.01 of the normal CDF Phi(z) e
 
 
 def _sigmoid(z: np.ndarray) -> np.ndarray:
-    """``1 / (1 + exp(-1.702 z))``: the blurred step (cheaper than the normal CDF)."""
-    with np.errstate(over="ignore"):  # exp(large) = inf gives the exact limit 0
-        return 1.0 / (1.0 + np.exp(-_LOGISTIC * z))
+    """``1 / (1 + exp(-1.702 z))``: the blurred step (cheaper than the normal CDF).
+
+    exp(large) = inf gives the exact limit 0: callers quiet the overflow (:func:`cut_disc`).
+    """
+    return 1.0 / (1.0 + np.exp(-_LOGISTIC * z))
 
 
 def _spot_raw(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float, jacobian: bool,
@@ -188,6 +190,13 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
     windows still fitting (``rows``) and returns new weights ``sw`` for every window;
     the fits go on with them. Returns the parameters, the costs and the final ``sw``.
     """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _fit(p, data, sw, xs, ys, lower, upper, blur, c, iterations, free, reweight, at,
+                    n_samples)
+
+
+def _fit(p, data, sw, xs, ys, lower, upper, blur, c, iterations, free, reweight, at, n_samples):
+    """:func:`fit_cut_discs` inside its error-state guard."""
     k, q = p.shape
     cut = free[:, 6] > 0
     origin = np.zeros((k, q))
@@ -200,7 +209,7 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
     cost = np.full(k, np.inf)
     act = np.arange(k)
     lam = np.full(k, 1e-3)
-    mu, J = cut_disc(p, xs, ys, blur, c, True, n_samples)
+    mu, J = _spot_raw(p, xs, ys, blur, c, True, n_samples)
     res = sw * (data - mu)
     Jw = (J * sw[:, None]).reshape(k, q, xs.shape[1] * ys.shape[1])
     cost = np.einsum("kij,kij->k", res, res).astype(np.float64)
@@ -212,10 +221,10 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
             # New weights from the residuals so far (no new model evaluation).
             shape = (len(act),) + sw.shape[1:]
             res3 = res.reshape(shape)
-            with np.errstate(invalid="ignore", divide="ignore"):
+            with np.errstate(divide="ignore"):
                 resid = np.where(sw[act] > 0, res3 / sw[act], 0.0)
             sw_new = reweight(p + origin, act, resid).astype(f32)
-            with np.errstate(invalid="ignore", divide="ignore"):
+            with np.errstate(divide="ignore"):
                 ratio = np.where(sw[act] > 0, sw_new[act] / sw[act], 0.0)
             res = (res3 * ratio).reshape(len(act), res.shape[1])
             Jw = Jw * ratio.reshape(len(act), 1, Jw.shape[2])
@@ -223,7 +232,7 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
             rest = np.ones(k, bool)
             rest[act] = False
             if rest.any():  # converged already: their cost under the new weights
-                mu_r, _ = cut_disc(p[rest], xs[rest], ys[rest], blur, c, False, n_samples)
+                mu_r, _ = _spot_raw(p[rest], xs[rest], ys[rest], blur, c, False, n_samples)
                 e = sw_new[rest] * (data[rest] - mu_r)
                 cost[rest] = np.einsum("kij,kij->k", e, e)
             sw = sw_new
@@ -242,7 +251,7 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
         except np.linalg.LinAlgError:
             delta = np.stack([np.linalg.lstsq(m, v, rcond=None)[0] for m, v in zip(A, g)])
         pt = _clip(p[act] + delta, lower[act], upper[act], blur, cut[act])
-        mu_t, J_t = cut_disc(pt, xs[act], ys[act], blur, c, True, n_samples)
+        mu_t, J_t = _spot_raw(pt, xs[act], ys[act], blur, c, True, n_samples)
         res_t = (sw[act] * (data[act] - mu_t)).reshape(len(act), res.shape[1])
         cost_t = np.einsum("ki,ki->k", res_t, res_t).astype(np.float64)
         acc = np.isfinite(cost_t) & (cost_t <= cost[act])
