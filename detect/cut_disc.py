@@ -44,8 +44,8 @@ def _spot_raw(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
     dy = ys[:, :, None] - y0
     R2 = R * R
     k = _LOGISTIC / s
-    if q == 9 and n_samples > 1:
-        return _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, k, jacobian, n_samples)
+    if q >= 9 and (n_samples > 1 or q == 10):
+        return _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, jacobian, n_samples)
     t = dx * ct + dy * st - d
     E = _sigmoid(-t / s)
     AE = A * E
@@ -73,12 +73,19 @@ def _spot_raw(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
     return mu, J
 
 
-def _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, k, jacobian, n):
-    """The cut disc smeared along ``(lx, ly)``: the mean of ``n`` cut discs spread evenly on it."""
+def _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, jacobian, n):
+    """The cut disc smeared along ``(lx, ly)``: the mean of ``n`` cut discs spread evenly on it.
+
+    With 10 parameters the blur ``s`` is the tenth (per window), else the given one.
+    """
+    q = p.shape[1]
     lx, ly = p[:, 7, None, None], p[:, 8, None, None]
+    if q == 10:
+        s = p[:, 9, None, None]
+    k = _LOGISTIC / s
     R2 = R * R
     whole = bool(np.all(p[:, 6] >= 1e6))  # no edge: E = 1
-    M = S0 = S1 = SR = SA0 = SA1 = St = Sd = 0.0
+    M = S0 = S1 = SR = SA0 = SA1 = St = Sd = Ss = 0.0
     for a in (np.arange(n) + 0.5) / n - 0.5:
         dxj, dyj = dx - a * lx, dy - a * ly
         r2 = dxj * dxj + dyj * dyj
@@ -86,7 +93,11 @@ def _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, k, jacobian, n):
         F = _sigmoid((R - r) / s)
         L = 1.0 - (c / R2) * r2
         P = F * L
-        E = 1.0 if whole else _sigmoid(-(dxj * ct + dyj * st - d) / s)
+        if not whole:
+            t = dxj * ct + dyj * st - d
+            E = _sigmoid(-t / s)
+        else:
+            E = 1.0
         M = M + P * E
         if jacobian:
             g = k * F * (1.0 - F)
@@ -102,12 +113,17 @@ def _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, k, jacobian, n):
             S0, S1 = S0 + jx, S1 + jy
             SA0, SA1 = SA0 + a * jx, SA1 + a * jy
             SR = SR + E * (g * L + F * (2.0 * c / (R2 * R)) * r2)
+            if q == 10:  # d (P E) / d s
+                ds = -E * L * g * (R - r) / s
+                if not whole:
+                    ds = ds + APd * (-t / s)
+                Ss = Ss + ds
     M = M / n
     mu = b + A * M
     if not jacobian:
         return mu, None
     w = A / n
-    J = np.empty((mu.shape[0], 9) + mu.shape[1:], mu.dtype)
+    J = np.empty((mu.shape[0], q) + mu.shape[1:], mu.dtype)
     J[:, 0] = w * S0
     J[:, 1] = w * S1
     J[:, 2] = M
@@ -117,6 +133,8 @@ def _blurred(p, dx, dy, A, b, R, ct, st, d, s, c, k, jacobian, n):
     J[:, 6] = w * Sd
     J[:, 7] = w * SA0
     J[:, 8] = w * SA1
+    if q == 10:
+        J[:, 9] = w * Ss
     return mu, J
 
 
@@ -126,15 +144,15 @@ def cut_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
 
     Parameters
     ----------
-    p : (k, 7) or (k, 9) float
-        ``(x0, y0, A, b, R, theta, d[, lx, ly])``: centre px, central brightness
+    p : (k, 7), (k, 9) or (k, 10) float
+        ``(x0, y0, A, b, R, theta, d[, lx, ly[, s]])``: centre px, central brightness
         DN, background DN, radius px, edge normal direction rad (towards the
         hidden side), edge offset from the centre px (1e6: no edge), and the
         motion blur within the exposure, px: the cut disc's light spread evenly
         along ``(-lx, -ly) / 2 .. (lx, ly) / 2`` about its centre (the edge moves
         with the disc, as tape on the marker does; an edge at rest in front of a
         moving marker gives nearly the same image for a blur short against the
-        disc).
+        disc); and the blur ``s`` of the tenth column instead of the argument.
     xs, ys : (k, S) float32 or float64
         Pixel-centre columns and rows of each window, px; the result has their dtype.
     s : float

@@ -63,10 +63,11 @@ at most ``chi2_0``. A blob is occluded when all of these hold:
    shaving one long side fits it much better, so without this step most
    moving markers are flagged. Every blob passing 1 and 4 is fitted again
    with H0' = the whole disc smeared by a free blur vector ``(lx, ly)`` (the
-   mean of up to 8 discs spread evenly along it; 7 parameters, started from
+   mean of up to 8 discs spread evenly along it) with a free lens blur (8
+   parameters, started from
    the weighted moments' excess along their major axis, ``sqrt(12 (l1 -
    l2))``) and, where H0' comes within the threshold of the cut disc (or the
-   cut's geometry fails), H1' = the smeared cut disc (9 parameters, from the
+   cut's geometry fails), H1' = the smeared cut disc (10 parameters, from the
    two fits and from the best two of a grid of 64 starts scored in closed
    form: the smeared cut disc has many local minima). The statistic becomes
    ``(chi2_0' - min(chi2_1', chi2_1, chi2_0')) / scale`` (H1' contains H0',
@@ -75,6 +76,10 @@ at most ``chi2_0``. A blob is occluded when all of these hold:
    asymmetric about its centre (third moment along the edge's normal above
    :data:`ASYMMETRY_Z` standard deviations) skips H0': a smeared whole disc is
    symmetric and cannot explain it (this only saves the fits' cost).
+   The price: small markers blurred well beyond the model's lens blur lose
+   power, their half-hidden image being close to a short smeared disc (8 px
+   markers under a 1.5 px lens blur, the model's 0.6: about half flagged,
+   against all with ``two_hypothesis(..., motion_blur=False)``).
 
 The size limit, 1.5 px of whole-disc radius, is where occlusion stops being
 told from noise and from a smaller whole disc (8-bit renders, peak 200 DN over
@@ -124,6 +129,7 @@ is taken as no smeared whole disc without fitting one (the smeared disc is symme
 
 _MIN_RING_PX = 16
 _GRID_KEEP = 2  # starts of the smeared cut disc kept from its grid (_grid_starts)
+_MIN_BLUR_PX, _MAX_BLUR_PX = 0.3, 3.0  # range of the smeared models' free blur (lens and pixel)
 _GROUP_OVERHEAD_PX = 200_000.0  # a size group's fixed cost, in window pixels (window_groups)
 
 
@@ -337,7 +343,7 @@ def _asymmetry(data, sw, mask, background, theta, xs, ys) -> np.ndarray:
         return m3 / np.sqrt(var)
 
 def _grid_starts(p_cut, p_smear, data, sw, xs, ys, blur, c, ns, keep) -> list[np.ndarray]:
-    """The ``keep`` best starts (each (m, 9)) of the smeared cut disc from a grid of starts.
+    """The ``keep`` best starts (each (m, 10)) of the smeared cut disc from a grid of starts.
 
     The grid: the edge's normal in 8 directions, the edge through the centre or at 0.4 R
     from it, the blur's direction in 4 (from that of the smeared whole disc ``p_smear``,
@@ -365,6 +371,7 @@ def _grid_starts(p_cut, p_smear, data, sw, xs, ys, blur, c, ns, keep) -> list[np
                                      L * np.cos(phi0 + ph), L * np.sin(phi0 + ph)])
                 cand.append(q)
     P = np.concatenate(cand)  # (G m, 9)
+    P = np.column_stack([P, np.full(len(P), blur)])
     G = len(cand)
     rep = np.tile(np.arange(m), G)
     shape, _ = cut_disc(P, xs[rep], ys[rep], blur, c, False, ns)
@@ -384,7 +391,7 @@ def _grid_starts(p_cut, p_smear, data, sw, xs, ys, blur, c, ns, keep) -> list[np
     cost = np.where(np.isfinite(A) & (A > 0), (w2 * res * res).sum(axis=(1, 2)), np.inf)
     P[:, 2], P[:, 3] = np.where(A > 0, A, 1.0), np.where(np.isfinite(b), b, P[:, 3])
     order = np.argsort(cost.reshape(G, m), axis=0)[:keep]  # (keep, m)
-    P = P.reshape(G, m, 9)
+    P = P.reshape(G, m, 10)
     j = np.arange(m)
     return [P[order[i], j] for i in range(min(keep, G))]
 
@@ -392,16 +399,20 @@ def _grid_starts(p_cut, p_smear, data, sw, xs, ys, blur, c, ns, keep) -> list[np
 def _blurred_test(w, f, sw, p_disc, p_cut, chi_cut, n_used, l0, geo, blur, c, thr, iterations):
     """The flagged blobs ``f`` of a group judged again with a free motion blur in both models.
 
-    ``p_disc`` (m, 7) and ``p_cut`` (m, 9) are the whole and the cut discs fitted without
-    blur, ``chi_cut`` (m,) the lower of their costs, ``l0`` (m, 2) the blur's start, px.
+    ``p_disc`` (m, 7) and ``p_cut`` (m, 10) are the whole and the cut discs fitted without
+    motion blur, ``chi_cut`` (m,) the lower of their costs, ``l0`` (m, 2) the blur's start, px.
     The whole disc smeared by a free blur (H0') is fitted first; where its cost is above
     the cut disc's by more than the threshold, the cut disc smeared as well (H1') can only
     widen the gap: the blob stays significant, and where the unsmeared cut's geometry
-    ``geo`` (m,) bool passes it is kept. Elsewhere H1' is fitted from two starts
+    ``geo`` (m,) bool passes it is kept. Elsewhere H1' is fitted from three starts
     (H0' with the edge at the rim on the cut's side, the cut disc with half of H0's
-    blur) and from the best :data:`_GRID_KEEP` of a grid of starts (:func:`_grid_starts`):
+    smear, the cut disc with a tenth of it and H0's lens blur) and from the best
+    :data:`_GRID_KEEP` of a grid of starts (:func:`_grid_starts`):
     a smeared cut disc is a landscape of local minima for a start without its blur.
-    Returns the number of discs averaged, the decision (m,) bool, H1' (m, 9) where it is
+    Both smeared models also fit their lens blur (the tenth parameter, within
+    ``_MIN_BLUR_PX .. _MAX_BLUR_PX``): a smeared whole disc with the wrong lens blur
+    explains a blurrier half disc better than the model's cut disc does.
+    Returns the number of discs averaged, the decision (m,) bool, H1' (m, 10) where it is
     the better cut by more than two of its residual variances (NaN rows elsewhere), its
     hidden fraction and the statistic.
     """
@@ -411,14 +422,15 @@ def _blurred_test(w, f, sw, p_disc, p_cut, chi_cut, n_used, l0, geo, blur, c, th
                              / (2.0 * blur)) + 1, 2, 8))
     xs, ys, data, sw = w.xs[f], w.ys[f], w.data[f], sw[f]
     lower = np.column_stack([xs[:, 0] - 0.5, ys[:, 0] - 0.5, np.full(m, 1e-6), np.full(m, -np.inf),
-                             np.full(m, 0.5), np.full((m, 2), -np.inf), np.full((m, 2), -float(S))])
+                             np.full(m, 0.5), np.full((m, 2), -np.inf), np.full((m, 2), -float(S)),
+                             np.full(m, _MIN_BLUR_PX)])
     upper = np.column_stack([xs[:, -1] + 0.5, ys[:, -1] + 0.5, np.full(m, np.inf),
                              np.full(m, np.inf), np.full(m, float(S)), np.full((m, 2), np.inf),
-                             np.full((m, 2), float(S))])
+                             np.full((m, 2), float(S)), np.full(m, _MAX_BLUR_PX)])
     l0 = np.where(np.isfinite(l0), l0, 0.0)
     l0 = np.where((L0 >= 0.5)[:, None], l0, np.column_stack([np.full(m, 0.5), np.zeros(m)]))
-    p0 = np.column_stack([p_disc, l0])
-    free = np.ones((m, 9))
+    p0 = np.column_stack([p_disc, l0, np.full(m, blur)])
+    free = np.ones((m, 10))
     free[:, 5:7] = 0.0
     pd_, chi0, _ = fit_cut_discs(p0, data, sw, xs, ys, lower, upper, blur, c, iterations, free,
                                  n_samples=ns)
@@ -427,7 +439,7 @@ def _blurred_test(w, f, sw, p_disc, p_cut, chi_cut, n_used, l0, geo, blur, c, th
     gate = (chi0 - chi_cut) / np.maximum(chi_cut / dof, 1.0)
     keep = gate > thr
     stat = gate.copy()
-    pcut = np.full((m, 9), np.nan)
+    pcut = np.full((m, 10), np.nan)
     frac = np.full(m, np.nan)
     need = np.flatnonzero(~(keep & geo) & np.isfinite(chi0))
     if len(need):
@@ -435,19 +447,22 @@ def _blurred_test(w, f, sw, p_disc, p_cut, chi_cut, n_used, l0, geo, blur, c, th
         a[:, 5], a[:, 6] = p_cut[need, 5], a[:, 4]
         b = p_cut[need].copy()
         b[:, 7:9] = 0.5 * pd_[need, 7:9]
+        e = p_cut[need].copy()  # the cut disc, hardly smeared, with H0's lens blur
+        e[:, 7:9] = 0.1 * pd_[need, 7:9]
+        e[:, 9] = pd_[need, 9]
         grid = _grid_starts(p_cut[need], pd_[need], data[need], sw[need], xs[need], ys[need],
                             blur, c, ns, _GRID_KEEP)
-        starts = np.concatenate([a, b] + grid)
-        n_st = 2 + len(grid)
+        starts = np.concatenate([a, b, e] + grid)
+        n_st = 3 + len(grid)
         rep = np.tile(need, n_st)
         p1, chi1, _ = fit_cut_discs(starts, data[rep], sw[rep], xs[rep], ys[rep],
                                     lower[rep], upper[rep], blur, c, iterations,
-                                    np.ones((n_st * len(need), 9)), n_samples=ns)
+                                    np.ones((n_st * len(need), 10)), n_samples=ns)
         chi1 = np.where(np.isfinite(chi1), chi1, np.inf).reshape(n_st, -1)
         pick = np.argmin(chi1, axis=0)
         j = np.arange(len(need))
         c1 = chi1[pick, j]
-        p1 = p1.reshape(n_st, len(need), 9)[pick, j]
+        p1 = p1.reshape(n_st, len(need), 10)[pick, j]
         best = np.fmin(np.fmin(c1, chi_cut[need]), chi0[need])
         stat[need] = (chi0[need] - best) / np.maximum(best / dof[need], 1.0)
         keep[need] = stat[need] > thr
@@ -652,7 +667,7 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
         r_rim = np.where(np.isfinite(radius[g]), radius[g], pd_[:, 4])
         r_whole = np.where(pd_[:, 4] < 0.5 * r_rim, r_rim, pd_[:, 4])
         sig = good & (stat > thr) & (r_whole >= min_radius_px)
-        pb = np.column_stack([pb, np.zeros((kk, 2))])
+        pb = np.column_stack([pb, np.zeros((kk, 2)), np.full(kk, blur)])
         ns = 1
         if blur_start is not None:
             # Motion blur: the significant blobs against the whole disc smeared by a free
@@ -681,7 +696,7 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
         f = np.flatnonzero(occ)
         if len(f):
             smeared = np.any(pb[f, 7:9] != 0, axis=1)
-            for sel, q, n_s in ((~smeared, 7, 1), (smeared, 9, ns)):
+            for sel, q, n_s in ((~smeared, 7, 1), (smeared, 10, ns)):
                 if sel.any():
                     fs = f[sel]
                     sigma[fs] = _centre_sigma(pb[fs, :q], w.xs[fs], w.ys[fs], sw[fs], scale[fs],
