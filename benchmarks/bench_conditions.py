@@ -1,6 +1,7 @@
 """Detection under real-camera conditions: occlusion judgement, accuracy, honesty of sigma, cost.
 
     python benchmarks/bench_conditions.py [--frames 12] [--quick] [--conditions clean haloed ...]
+        [--detectors two_hypothesis ...]
 
 Prints Markdown tables. One core (OpenCV and BLAS threads limited to one); times are CPU
 time of the process (``time.process_time``) per frame, threshold included.
@@ -204,8 +205,8 @@ def _pct(k: int, n: int) -> str:
     return f"{100 * k / n:.0f} %" if n else "-"
 
 
-def condition_table(names, n_frames: int, crb_markers: int) -> str:
-    detectors = list(ESTIMATORS) + list(PEERS)
+def condition_table(names, n_frames: int, crb_markers: int, detectors=None) -> str:
+    detectors = detectors or list(ESTIMATORS) + list(PEERS)
     out = []
     for cond in names:
         frames, optics, sensor, peak = condition_frames(cond, n_frames)
@@ -280,8 +281,8 @@ def studio_frame(n: int, seed: int, sensor: Sensor, effects: CameraEffects | Non
                        effects=effects)
 
 
-def big_frames_table(repeat: int) -> str:
-    detectors = list(ESTIMATORS) + list(PEERS)
+def big_frames_table(repeat: int, detectors=None) -> str:
+    detectors = detectors or list(ESTIMATORS) + list(PEERS)
     cases = []
     for bits in (8, 10, 12):
         cases.append((f"dark, {bits}-bit", Sensor(bit_depth=bits), CameraEffects(dark=True), 0))
@@ -324,17 +325,20 @@ def main() -> None:
     ap.add_argument("--conditions", nargs="+", default=None, choices=list(CONDITIONS), metavar="NAME",
                     help=f"conditions to run (default all): {list(CONDITIONS)}")
     ap.add_argument("--no-big", action="store_true", help="skip the 1280x1024 frames")
+    ap.add_argument("--detectors", nargs="+", default=None, metavar="NAME",
+                    choices=list(ESTIMATORS) + list(PEERS),
+                    help="detectors to run (default all), e.g. two_hypothesis")
     args = ap.parse_args()
     if args.quick:
         args.frames, args.crb, args.repeat = 3, 6, 1
     t0 = time.perf_counter()
     print("## Detection per real-camera condition (480x360, 8-bit, one core; "
           "datasets.camera_effects presets)\n")
-    print(condition_table(args.conditions or list(CONDITIONS), args.frames, args.crb))
+    print(condition_table(args.conditions or list(CONDITIONS), args.frames, args.crb, args.detectors))
     if not args.no_big:
         print("\n## Frames without markers and with a reflection (1280x1024; "
               "blobs found, CPU ms a frame, markers lost)\n")
-        print(big_frames_table(args.repeat))
+        print(big_frames_table(args.repeat, args.detectors))
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")
 
 
