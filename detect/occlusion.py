@@ -37,10 +37,10 @@ SHIFT_SIGMA_RATIO = 0.5
 """A flagged blob's centre uncertainty per axis gains this share of the distance the cut
 disc moved it from the ellipse centre (in quadrature). The fit's covariance knows only the
 pixel noise, but the hidden part is extrapolated from the visible one by a model (a
-straight edge, a disc) that real occluders only approach: on the demo's walk (body and
-other markers as occluders) the flagged blobs' errors were 6.8 times their fitted sigma
-per axis (RMS), and about half of that distance (median error 0.63 px for a median move
-of 0.81 px)."""
+straight edge, a disc) that real occluders only approach: the flagged blobs' RMS error per
+axis was 6.6 times their fitted sigma on the taped bar and 9.3 times on the demo's walk
+(body and other markers as occluders; median error 0.29 px for a median move of 0.57 px).
+With half the move added the ratio is 0.57 on the bar and 1.48 on the walk."""
 
 @register("ellipse_occlusion_filter")
 def ellipse_occlusion_filter(blobs: Blobs, level: float = 0.5, relative_to: str = "background",
@@ -239,9 +239,11 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
         distance from the ellipse centre to the cut disc's (see
         :data:`SHIFT_SIGMA_RATIO`; 0: the fit's sigma alone).
     motion_blur : bool
-        The test's whole disc may be smeared by a free motion blur (the
-        blobs the plain test flags are judged again; see
-        :mod:`detect.occlusion_test`). False: discs without motion blur only.
+        Motion blur in both of the test's hypotheses (the blobs significant
+        without it are judged again with a whole and a cut disc smeared by a
+        free blur; see :mod:`detect.occlusion_test`). False: discs without
+        motion blur only (more power on small, much blurred markers, where no
+        marker moves within the exposure).
 
     Returns
     -------
