@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["cut_disc", "fit_cut_discs"]
+__all__ = ["cut_disc", "fit_cut_discs", "hidden_fraction", "visible_axis_ratio"]
 
 _LOGISTIC = 1.702  # logistic(1.702 z) is within 0.01 of the normal CDF Phi(z) everywhere
 
@@ -284,3 +284,59 @@ def _fit(p, data, sw, xs, ys, lower, upper, blur, c, iterations, free, reweight,
         keep = ~stop
         act, Jw, res = act[keep], Jw[keep], res[keep]
     return p + origin, cost, sw
+
+
+def visible_axis_ratio(offset: np.ndarray, radius: np.ndarray, blur_px: float,
+                       theta: np.ndarray | None = None,
+                       smear: np.ndarray | None = None) -> np.ndarray:
+    """Axis ratio of the visible part of a disc cut by a line, blurred: its short over long extent.
+
+    Parameters
+    ----------
+    offset, radius : (k,) float
+        As :func:`hidden_fraction`, px.
+    blur_px : float
+        The blur's standard deviation, px: ``2.4 blur`` (the half-maximum width) is
+        added to both extents.
+    theta : (k,) float, optional
+        Direction of the edge's normal, rad (needed with ``smear``).
+    smear : (k, 2) float, optional
+        Motion blur vector, px: its projections on the normal and along the
+        edge are added to the extents.
+
+    Returns
+    -------
+    (k,) float64 in (0, 1]
+    """
+    d = np.clip(np.asarray(offset, np.float64), -np.asarray(radius), np.asarray(radius))
+    r = np.asarray(radius, np.float64)
+    along = r + d
+    across = np.where(d >= 0, 2 * r, 2 * np.sqrt(np.maximum(r * r - d * d, 0.0)))
+    a, b = along + 2.4 * blur_px, across + 2.4 * blur_px
+    if smear is not None:
+        smear = np.asarray(smear, np.float64)
+        ct, st = np.cos(theta), np.sin(theta)
+        a = a + np.abs(smear[:, 0] * ct + smear[:, 1] * st)
+        b = b + np.abs(smear[:, 1] * ct - smear[:, 0] * st)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.minimum(a, b) / np.maximum(a, b)
+
+
+def hidden_fraction(offset: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Share of a uniform disc beyond a straight line at ``offset`` from its centre.
+
+    Parameters
+    ----------
+    offset : (k,) float
+        Signed distance of the line from the centre, px, positive when the
+        centre is on the visible side.
+    radius : (k,) float
+        Disc radius, px.
+
+    Returns
+    -------
+    (k,) float64 in [0, 1]
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.clip(np.asarray(offset, np.float64) / np.asarray(radius, np.float64), -1.0, 1.0)
+    return (np.arccos(u) - u * np.sqrt(1.0 - u * u)) / np.pi
