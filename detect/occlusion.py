@@ -27,10 +27,20 @@ from detect.circle import _expected, fit_circles, in_box
 from detect.ellipse import EllipseFit, _fit_ellipses
 from detect.errors import DetectionInputError
 from detect.occlusion_test import FALSE_ALARM, MIN_HIDDEN_FRACTION, occlusion_test
+from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import Blobs
 from detect.rim import OCCLUDED_RIM_RATIO, RIM_RATIO, RimPoints, check_level, rim_points
 
-__all__ = ["ellipse_occlusion_filter", "occlusion_cues", "two_hypothesis"]
+__all__ = ["SHIFT_SIGMA_RATIO", "ellipse_occlusion_filter", "occlusion_cues", "two_hypothesis"]
+
+SHIFT_SIGMA_RATIO = 0.5
+"""A flagged blob's centre uncertainty per axis gains this share of the distance the cut
+disc moved it from the ellipse centre (in quadrature). The fit's covariance knows only the
+pixel noise, but the hidden part is extrapolated from the visible one by a model (a
+straight edge, a disc) that real occluders only approach: the flagged blobs' RMS error per
+axis was 6.6 times their fitted sigma on the taped bar and 9.3 times on the demo's walk
+(body and other markers as occluders; median error 0.29 px for a median move of 0.57 px).
+With half the move added the ratio is 0.57 on the bar and 1.48 on the walk."""
 
 @register("ellipse_occlusion_filter")
 def ellipse_occlusion_filter(blobs: Blobs, level: float = 0.5, relative_to: str = "background",
@@ -100,7 +110,11 @@ def occlusion_cues(blobs: Blobs, rim: RimPoints, fit: EllipseFit) -> dict[str, n
         ``rim_radius``: the fit's semi-major axis, px (kept by an occlusion of
         up to half the disc), NaN when it failed;
         ``squash_x, squash_y``: unit vector of the weighted moments' minor
-        axis, the direction in which the blob is squashed.
+        axis, the direction in which the blob is squashed;
+        ``stretch_x, stretch_y``: the motion blur that would stretch a disc
+        to the weighted moments, px: ``sqrt(12 (l1 - l2))`` (``l1 >= l2`` the
+        moments' eigenvalues, px^2; a smear of length ``L`` adds ``L^2 / 12``)
+        along the major axis.
     """
     cov = np.where(np.isfinite(rim.cov), rim.cov, 0.0)
     ev, evec = np.linalg.eigh(cov)
@@ -109,7 +123,9 @@ def occlusion_cues(blobs: Blobs, rim: RimPoints, fit: EllipseFit) -> dict[str, n
         fill = blobs.area / (4 * np.pi * np.sqrt(np.linalg.det(blobs.cov)))
         return {"axis_ratio": fit.semi_minor / fit.semi_major, "elongation": elong,
                 "fill": fill, "residual": fit.rms_px / fit.semi_major,
-                "rim_radius": fit.semi_major, "squash_x": evec[:, 0, 0], "squash_y": evec[:, 1, 0]}
+                "rim_radius": fit.semi_major, "squash_x": evec[:, 0, 0], "squash_y": evec[:, 1, 0],
+                "stretch_x": np.sqrt(12.0 * np.maximum(ev[:, 1] - ev[:, 0], 0.0)) * evec[:, 0, 1],
+                "stretch_y": np.sqrt(12.0 * np.maximum(ev[:, 1] - ev[:, 0], 0.0)) * evec[:, 1, 1]}
 
 
 @register("two_hypothesis")
@@ -123,7 +139,9 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
                    refine: bool = True, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
                    false_alarm: float = FALSE_ALARM,
                    min_hidden_fraction: float = MIN_HIDDEN_FRACTION,
-                   gain_e_per_dn: float | None = None, **_) -> Centres:
+                   gain_e_per_dn: float | None = None, motion_blur: bool = True,
+                   pixel_noise: PixelNoise | None = None,
+                   shift_sigma_ratio: float = SHIFT_SIGMA_RATIO, **_) -> Centres:
     """Two centres for each blob judged partly hidden, one for the others.
 
     1. The rim points (level crossings) and their ellipse fit, exactly as
@@ -146,17 +164,22 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
        :func:`detect.occlusion_test.occlusion_test`: the whole disc against a
        disc cut by a straight blurred edge, at the blob's own measured noise,
        at a false-alarm probability ``false_alarm`` per blob, the edge hiding
-       at least ``min_hidden_fraction`` of the disc. Blobs whose disc radius
-       is below :data:`detect.occlusion_test.MIN_RADIUS_PX` (2 px) are never
+       at least ``min_hidden_fraction`` of the disc, with motion blur in both
+       hypotheses (``motion_blur``): a moving marker's smeared disc is not
+       taken for a cut one. Blobs whose disc radius is below
+       :data:`detect.occlusion_test.MIN_RADIUS_PX` (1.5 px) are never
        flagged: there a half-hidden marker is not told from a smaller whole
        one at a typical contrast.
     4. With ``refine`` (default), an occluded blob's ``(x, y)`` is the disc
        centre of the cut-disc fit (started from ``expected_radius_px`` where
-       that is given), ``sigma`` the fit's; ``(x_alt, y_alt)`` NaN: the cut
+       that is given), ``sigma`` the fit's with ``shift_sigma_ratio`` of the
+       distance from the ellipse centre added in quadrature (the hidden
+       part is a model's extrapolation); ``(x_alt, y_alt)`` NaN: the cut
        disc itself tells on which side the edge is, which the rim halves
        could not. (With the ellipse centre offered as the alternative, one
        taped marker of the demo's bar came out 1.5 mm RMS off after the
-       taped-sphere fit, against 0.06 mm without.)
+       taped-sphere fit, against 0.06 mm without; on the demo's walk the
+       alternative changes nothing, 0.0890 against 0.0886 mm.)
     5. Without ``refine``, the study's construction: the line through the
        centre of mass along the occluding edge (the weighted moments' major
        axis) splits the rim points in two; a circle is fitted to each half
@@ -204,7 +227,23 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
     min_hidden_fraction : float
         Least share of the disc the fitted edge must hide.
     gain_e_per_dn : float, optional
-        Electrons per DN for the test's shot noise; estimated when not given.
+        Electrons per DN for the test's shot noise. When not given, ``1 /
+        slope`` of the image's (or the take's) pixel-noise model
+        (:mod:`detect.pixel_noise`: measured from the blobs' checkerboard
+        halves, so a misfit of the test's models does not pass for noise);
+        where that has no slope, estimated from the cut discs' residuals.
+    pixel_noise : PixelNoise, optional
+        The take's pixel-noise model (as the other estimators take it).
+    shift_sigma_ratio : float
+        Added in quadrature to a flagged blob's fitted sigma: this share of the
+        distance from the ellipse centre to the cut disc's (see
+        :data:`SHIFT_SIGMA_RATIO`; 0: the fit's sigma alone).
+    motion_blur : bool
+        Motion blur in both of the test's hypotheses (the blobs significant
+        without it are judged again with a whole and a cut disc smeared by a
+        free blur; see :mod:`detect.occlusion_test`). False: discs without
+        motion blur only (more power on small, much blurred markers, where no
+        marker moves within the exposure).
 
     Returns
     -------
@@ -222,6 +261,9 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
         raise DetectionInputError(
             f"rim_ratio and occluded_rim_ratio must be positive and prior_weight non-negative, "
             f"got {rim_ratio}, {occluded_rim_ratio} and {prior_weight}")
+    if not (np.isscalar(shift_sigma_ratio) and np.isfinite(shift_sigma_ratio) and shift_sigma_ratio >= 0):
+        raise DetectionInputError(
+            f"shift_sigma_ratio must be a finite number >= 0, got {shift_sigma_ratio!r}")
     if blobs.n == 0:
         return Centres.empty()
     n = blobs.n
@@ -247,12 +289,16 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
     if len(cand) == 0:
         return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)
     normal = np.stack([cue["squash_x"][cand], cue["squash_y"][cand]], axis=1)
+    if gain_e_per_dn is None:
+        gain_e_per_dn = pixel_noise_of(blobs, pixel_noise).gain_e_per_dn
     test = occlusion_test(blobs, cand, np.column_stack([fit.x[cand], fit.y[cand]]),
                           cue["rim_radius"][cand] / rim_ratio, rim.com[cand], normal,
                           false_alarm=false_alarm, min_hidden_fraction=min_hidden_fraction,
                           psf_sigma_px=psf_sigma_px, limb_exponent=limb_exponent,
                           gain_e_per_dn=gain_e_per_dn, radius_px=r_given[cand],
-                          axis_ratio=cue["axis_ratio"][cand])
+                          axis_ratio=cue["axis_ratio"][cand],
+                          blur_start=(np.column_stack([cue["stretch_x"][cand], cue["stretch_y"][cand]])
+                                      if motion_blur else None))
     occ = cand[test.occluded]
     occluded[occ] = True
     if len(occ) == 0:
@@ -260,8 +306,11 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
     if refine:
         t = test.occluded
         have = np.isfinite(test.xy[t, 0])
-        x[occ[have]], y[occ[have]] = test.xy[t, 0][have], test.xy[t, 1][have]
-        sigma[occ[have]] = test.sigma[t][have]
+        o = occ[have]
+        x[o], y[o] = test.xy[t, 0][have], test.xy[t, 1][have]
+        # The hidden part is extrapolated: the centre's error grows with the distance it moves.
+        shift = np.hypot(x[o] - fit.x[o], y[o] - fit.y[o])
+        sigma[o] = np.hypot(test.sigma[t][have], shift_sigma_ratio * shift)
         return Centres(x=x, y=y, sigma=sigma, occluded=occluded, x_alt=x_alt, y_alt=y_alt)
     # The study's construction from the rim's halves (step 5).
     r_prior = occluded_rim_ratio * r_given

@@ -22,10 +22,12 @@ Both are weighted by the same pixel variance, the blob's own: ``var = v_ring
 + max(value - background, 0) / gain``, with ``v_ring`` the robust (MAD)
 variance of the window's ring (pixels 2 px or more from the blob and from
 other blobs; the pooled variance of all tested windows where a ring has
-fewer than 16 pixels) and ``1 / gain`` the shot-noise slope, given or
-estimated after one iteration from the cut discs' residuals (the cut disc
-fits whole and cut markers alike), pooled over the tested blobs of a size
-group; the fits then go on with those weights. Pixels of other blobs (and
+fewer than 16 pixels) and ``1 / gain`` the shot-noise slope: given (by
+``two_hypothesis``, the slope of the image's or the take's pixel-noise model,
+:mod:`detect.pixel_noise`, measured from the blobs' checkerboard halves so
+that no model's misfit passes for noise) or, without one, estimated after one
+iteration from the cut discs' residuals, pooled over the tested blobs of a
+size group; the fits then go on with those weights. Pixels of other blobs (and
 2 px around them), outside the image, or clipped are left out: clipped are
 those at the dtype's maximum, and those within ``max(1, 2 sigma, 2 %)`` of a
 blob's brightest pixel when at least three pixels lie there (a saturated
@@ -52,7 +54,32 @@ at most ``chi2_0``. A blob is occluded when all of these hold:
    the fitted cut disc plus :data:`SHAPE_SLACK` (a round blob is no disc with a
    fifth of it cut off; a small whole blob fitted as the cap of a larger,
    mostly hidden disc fails here).
-4. Its whole-disc radius (H0's ``R``) is at least :data:`MIN_RADIUS_PX`.
+4. Its whole-disc radius (H0's ``R``; the rim's where that fit collapsed to
+   under half of it, as on clipped and compressed cores) is at least
+   :data:`MIN_RADIUS_PX`.
+5. With ``blur_start`` (``two_hypothesis``'s default), motion blur is in both
+   hypotheses. A marker moving during the exposure is a disc smeared along a
+   line (the ``motion_blur`` preset: 6.3 px): no whole disc, and a cut disc
+   shaving one long side fits it much better, so without this step most
+   moving markers are flagged. Every blob passing 1 and 4 is fitted again
+   with H0' = the whole disc smeared by a free blur vector ``(lx, ly)`` (the
+   mean of up to 8 discs spread evenly along it) with a free lens blur (8
+   parameters, started from
+   the weighted moments' excess along their major axis, ``sqrt(12 (l1 -
+   l2))``) and, where H0' comes within the threshold of the cut disc (or the
+   cut's geometry fails), H1' = the smeared cut disc (10 parameters, from the
+   two fits and from the best two of a grid of 64 starts scored in closed
+   form: the smeared cut disc has many local minima). The statistic becomes
+   ``(chi2_0' - min(chi2_1', chi2_1, chi2_0')) / scale`` (H1' contains H0',
+   and the unsmeared cut disc is its blur-free case), and 2-3 are judged on
+   the better cut. A blob that passes 2-3 and whose light is plainly
+   asymmetric about its centre (third moment along the edge's normal above
+   :data:`ASYMMETRY_Z` standard deviations) skips H0': a smeared whole disc is
+   symmetric and cannot explain it (this only saves the fits' cost).
+   The price: small markers blurred well beyond the model's lens blur lose
+   power, their half-hidden image being close to a short smeared disc (8 px
+   markers under a 1.5 px lens blur, the model's 0.6: about half flagged,
+   against all with ``two_hypothesis(..., motion_blur=False)``).
 
 The size limit, 1.5 px of whole-disc radius, is where occlusion stops being
 told from noise and from a smaller whole disc (8-bit renders, peak 200 DN over
@@ -75,11 +102,12 @@ from functools import partial
 import cv2
 import numpy as np
 
-from detect.cut_disc import cut_disc, fit_cut_discs
+from detect.cut_disc import cut_disc, fit_cut_discs, hidden_fraction, visible_axis_ratio
 from detect.errors import DetectionInputError
+from detect.motion_blur_test import ASYMMETRY_Z, asymmetry, smeared_test
 from detect.regions import MAX_FIT_AREA_PX, Blobs
 
-__all__ = ["FALSE_ALARM", "MAX_HIDDEN_FRACTION", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX",
+__all__ = ["ASYMMETRY_Z", "FALSE_ALARM", "MAX_HIDDEN_FRACTION", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX",
            "SHAPE_SLACK", "OcclusionTest", "hidden_fraction", "occlusion_test",
            "visible_axis_ratio"]
 
@@ -128,6 +156,9 @@ class OcclusionTest:
         Disc radius of the whole disc's fit, px (compared with ``min_radius_px``).
     normal : (k, 2) float64
         Unit normal of the better H1 fit's edge, pointing to the hidden side.
+    blur : (k, 2) float64
+        Motion blur vector of the cut disc where the smeared cut disc fitted
+        better, px; zero elsewhere.
     """
 
     index: np.ndarray
@@ -141,50 +172,7 @@ class OcclusionTest:
     sigma: np.ndarray
     radius_px: np.ndarray
     normal: np.ndarray
-
-
-def visible_axis_ratio(offset: np.ndarray, radius: np.ndarray, blur_px: float) -> np.ndarray:
-    """Axis ratio of the visible part of a disc cut by a line, blurred: its short over long extent.
-
-    Parameters
-    ----------
-    offset, radius : (k,) float
-        As :func:`hidden_fraction`, px.
-    blur_px : float
-        The blur's standard deviation, px: ``2.4 blur`` (the half-maximum width) is
-        added to both extents.
-
-    Returns
-    -------
-    (k,) float64 in (0, 1]
-    """
-    d = np.clip(np.asarray(offset, np.float64), -np.asarray(radius), np.asarray(radius))
-    r = np.asarray(radius, np.float64)
-    along = r + d
-    across = np.where(d >= 0, 2 * r, 2 * np.sqrt(np.maximum(r * r - d * d, 0.0)))
-    a, b = along + 2.4 * blur_px, across + 2.4 * blur_px
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.minimum(a, b) / np.maximum(a, b)
-
-
-def hidden_fraction(offset: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """Share of a uniform disc beyond a straight line at ``offset`` from its centre.
-
-    Parameters
-    ----------
-    offset : (k,) float
-        Signed distance of the line from the centre, px, positive when the
-        centre is on the visible side.
-    radius : (k,) float
-        Disc radius, px.
-
-    Returns
-    -------
-    (k,) float64 in [0, 1]
-    """
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = np.clip(np.asarray(offset, np.float64) / np.asarray(radius, np.float64), -1.0, 1.0)
-    return (np.arccos(u) - u * np.sqrt(1.0 - u * u)) / np.pi
+    blur: np.ndarray
 
 
 class _Windows:
@@ -247,6 +235,31 @@ def _reweight(data: np.ndarray, v: np.ndarray, contrast: np.ndarray, use: np.nda
     return np.concatenate([sw, sw])
 
 
+
+def _centre_sigma(p, xs, ys, sw, scale, blur, c, n_samples) -> np.ndarray:
+    """Per-axis uncertainty of the centre of the fitted models ``p`` (m, q), px."""
+    m, q = p.shape
+    _, J = cut_disc(p, xs, ys, blur, c, True, n_samples)
+    Jw = (J * sw[:, None]).reshape(m, q, -1).astype(np.float64)
+    H = Jw @ Jw.transpose(0, 2, 1)
+    inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
+    cov = np.full((m, q, q), np.nan)
+    if inv_ok.any():
+        cov[inv_ok] = np.linalg.inv(H[inv_ok])
+    return np.sqrt(0.5 * scale * (cov[:, 0, 0] + cov[:, 1, 1]))
+
+
+def _geometry_ok(frac, p_cut, axis_ratio, rows, blur, min_hidden_fraction) -> np.ndarray:
+    """The cut's share of the disc in range, and the blob no rounder than the cut's visible part."""
+    ok = (frac >= min_hidden_fraction) & (frac <= MAX_HIDDEN_FRACTION)
+    if axis_ratio is not None:
+        vis = visible_axis_ratio(p_cut[:, 6], p_cut[:, 4], blur, p_cut[:, 5], p_cut[:, 7:9])
+        ok &= axis_ratio[rows] <= vis + SHAPE_SLACK
+    return ok
+
+
+
+
 def _check(false_alarm, min_hidden_fraction, psf_sigma_px, limb_exponent, gain_e_per_dn):
     if not (np.isscalar(false_alarm) and 0 < false_alarm < 1):
         raise DetectionInputError(f"false_alarm must be a probability in (0, 1), got {false_alarm!r}")
@@ -267,7 +280,8 @@ def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: 
                    min_radius_px: float = MIN_RADIUS_PX, psf_sigma_px: float = 0.6,
                    limb_exponent: float = 1.0, gain_e_per_dn: float | None = None,
                    radius_px: np.ndarray | None = None, axis_ratio: np.ndarray | None = None,
-                   pad: int = 2, iterations: int = 12) -> OcclusionTest:
+                   blur_start: np.ndarray | None = None, pad: int = 2,
+                   iterations: int = 12) -> OcclusionTest:
     """Test blobs for a hidden part: whole disc against a disc cut by a straight edge.
 
     Parameters
@@ -322,17 +336,18 @@ def occlusion_test(blobs: Blobs, index: np.ndarray, centre: np.ndarray, radius: 
     with np.errstate(all="ignore"):
         return _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm,
                                min_hidden_fraction, min_radius_px, psf_sigma_px, limb_exponent,
-                               gain_e_per_dn, radius_px, axis_ratio, pad, iterations)
+                               gain_e_per_dn, radius_px, axis_ratio, blur_start, pad, iterations)
 
 
 def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_hidden_fraction,
                     min_radius_px, psf_sigma_px, limb_exponent, gain_e_per_dn, radius_px,
-                    axis_ratio, pad, iterations) -> OcclusionTest:
+                    axis_ratio, blur_start, pad, iterations) -> OcclusionTest:
     index = np.asarray(index, np.int64)
     k = len(index)
     out = {name: np.full(k, np.nan) for name in
            ("statistic", "chi2_disc", "chi2_cut", "hidden_fraction", "sigma", "radius_px")}
     out["xy"], out["normal"] = np.full((k, 2), np.nan), np.full((k, 2), np.nan)
+    out["blur"] = np.zeros((k, 2))
     out["n_used"] = np.zeros(k, np.int64)
     occluded = np.zeros(k, bool)
     fitted = np.flatnonzero(blobs.area[index] <= MAX_FIT_AREA_PX)
@@ -344,6 +359,8 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
     normal, radius = np.asarray(normal, np.float64), np.asarray(radius, np.float64)
     if axis_ratio is not None:
         axis_ratio = np.broadcast_to(np.asarray(axis_ratio, np.float64), (k,))
+    if blur_start is not None:
+        blur_start = np.broadcast_to(np.asarray(blur_start, np.float64), (k, 2))
     r_known = np.full(k, np.nan) if radius_px is None else np.broadcast_to(
         np.asarray(radius_px, np.float64), (k,))
     # Size groups (as positions in ``index``): each group's fit costs tens of array
@@ -434,29 +451,53 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
         frac = hidden_fraction(pb[:, 6], pb[:, 4])  # the share beyond the edge, t > 0
         good = (np.isfinite(stat) & np.isfinite(pb).all(axis=1) & (n_used >= 12)
                 & (pd_[:, 2] > 0) & (pb[:, 2] > 0))
-        occ = (good & (stat > thr) & (frac >= min_hidden_fraction)
-               & (frac <= MAX_HIDDEN_FRACTION) & (pd_[:, 4] >= min_radius_px))
-        if axis_ratio is not None:
-            occ &= axis_ratio[g] <= visible_axis_ratio(pb[:, 6], pb[:, 4], blur) + SHAPE_SLACK
+        # The blob's whole-disc radius; where that fit collapsed (a clipped core left out,
+        # compression's ringing: a radius under half the rim's) the rim's.
+        r_rim = np.where(np.isfinite(radius[g]), radius[g], pd_[:, 4])
+        r_whole = np.where(pd_[:, 4] < 0.5 * r_rim, r_rim, pd_[:, 4])
+        sig = good & (stat > thr) & (r_whole >= min_radius_px)
+        pb = np.column_stack([pb, np.zeros((kk, 2)), np.full(kk, blur)])
+        ns = 1
+        if blur_start is not None:
+            # Motion blur: the significant blobs against the whole disc smeared by a free
+            # blur, and (where that is not plainly worse) the smeared cut disc.
+            f = np.flatnonzero(sig)
+            geo = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
+            if len(f):  # plainly asymmetric cuts are no smeared whole disc (cost only)
+                z = asymmetry(w.data[f], sw[f], w.mask[f], w.background[f], pb[f, 5], w.xs[f],
+                               w.ys[f])
+                rest = ~(geo & (np.abs(z) / np.sqrt(scale[f]) > ASYMMETRY_Z))
+                f, geo = f[rest], geo[rest]
+            if len(f):
+                ns, keep, pbl, frac_b, stat_b = smeared_test(
+                    w, f, sw, pd_[f], pb[f], chi_best[f], n_used[f], blur_start[g[f]], geo, blur,
+                    c, thr, iterations)
+                stat[f] = stat_b
+                better = np.isfinite(pbl).all(axis=1)
+                frac[f[better]] = frac_b[better]
+                pb[f[better]] = pbl[better]
+                sig[f] = keep
+        f = np.flatnonzero(sig)
+        occ = sig.copy()
+        occ[f] = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
         # The centre's uncertainty, for the flagged blobs only.
         sigma = np.full(kk, np.nan)
         f = np.flatnonzero(occ)
         if len(f):
-            _, J = cut_disc(pb[f], w.xs[f], w.ys[f], blur, c, True)
-            Jw = (J * sw[f][:, None]).reshape(len(f), 7, -1)
-            H = Jw @ Jw.transpose(0, 2, 1)
-            inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
-            cov = np.full((len(f), 7, 7), np.nan)
-            if inv_ok.any():
-                cov[inv_ok] = np.linalg.inv(H[inv_ok])
-            sigma[f] = np.sqrt(0.5 * scale[f] * (cov[:, 0, 0] + cov[:, 1, 1]))
+            smeared = np.any(pb[f, 7:9] != 0, axis=1)
+            for sel, q, n_s in ((~smeared, 7, 1), (smeared, 10, ns)):
+                if sel.any():
+                    fs = f[sel]
+                    sigma[fs] = _centre_sigma(pb[fs, :q], w.xs[fs], w.ys[fs], sw[fs], scale[fs],
+                                              blur, c, n_s)
         out["statistic"][g] = np.where(good, stat, np.nan)
         out["chi2_disc"][g], out["chi2_cut"][g] = chi0, chi_best
         out["n_used"][g] = n_used
         out["hidden_fraction"][g] = frac
         out["xy"][g] = np.where(good[:, None], pb[:, :2], np.nan)
         out["sigma"][g] = sigma
-        out["radius_px"][g] = pd_[:, 4]
+        out["radius_px"][g] = r_whole
         out["normal"][g] = np.column_stack([np.cos(pb[:, 5]), np.sin(pb[:, 5])])
+        out["blur"][g] = pb[:, 7:9]
         occluded[g] = occ
     return OcclusionTest(index=index, occluded=occluded, **out)
