@@ -97,8 +97,11 @@ def test_no_estimator_crashes_on_random_images_and_centres_stay_near_their_blob(
                                    "x_alt", "y_alt"]
     ok = np.isfinite(d.x) & ~d.occluded
     b = detect_markers(img, "binary_com")
-    # Unoccluded estimates stay within a few px of the blob's own pixel mean.
-    assert np.all(np.hypot(d.x[ok] - b.x[ok], d.y[ok] - b.y[ok]) < 3 + np.sqrt(b.area[ok]))
+    # Unoccluded estimates stay inside the blob's bounding box (+0.5 px; tested exactly in
+    # test_centres): a connected blob of area A spans at most A px a side, so its pixel mean is
+    # within sqrt(2) A + 0.5 px of any such centre. (A bound of 3 + sqrt(A) px failed on a
+    # 14 px random snake where circle_ransac's rim circle sat 7 px from the pixel mean.)
+    assert np.all(np.hypot(d.x[ok] - b.x[ok], d.y[ok] - b.y[ok]) <= np.sqrt(2) * b.area[ok] + 0.5)
 
 
 @settings(max_examples=25, deadline=None)
