@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mocap.motion_format import _C3D_CAMERA_BITS, C3D_SCALE, ExportError, _check_labels
 from mocap.motion_writers import TRC_AXES
 from mocap.trajectories import MarkerDataError, Trajectories, check_rate
 
@@ -58,15 +59,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-C3D_SCALE = -0.01
-"""POINT:SCALE of the C3D files written: negative = float format; |SCALE| is the residual step, mm."""
-_MIN_RESIDUAL_MM = abs(C3D_SCALE)
-_MAX_RESIDUAL_MM = 255 * abs(C3D_SCALE)
 _UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
-
-
-class ExportError(MarkerDataError):
-    """Data that cannot be written to a motion file, or a motion file that cannot be read back."""
 
 
 # ---------------------------------------------------------------------- helpers
@@ -79,14 +72,6 @@ def _as_trajectories(tracks: Trajectories | pd.DataFrame) -> Trajectories:
         except MarkerDataError as e:
             raise ExportError(f"cannot arrange the points table as trajectories: {e}") from None
     raise ExportError(f"expected Trajectories or a tracked points table, got {type(tracks).__name__}")
-
-
-def _check_labels(names: tuple[str, ...], what: str) -> None:
-    bad = [n for n in names if not n or any(c in n for c in "\t\n\r")]
-    if bad:
-        raise ExportError(f"{what}: labels must be non-empty without tabs or newlines, got {bad[:5]}")
-    if len(set(names)) != len(names):
-        raise ExportError(f"{what}: labels repeat: {sorted(n for n in set(names) if names.count(n) > 1)}")
 
 
 def _prepare(tracks: Trajectories | pd.DataFrame, rate_hz: float | None, what: str
@@ -108,40 +93,6 @@ def _prepare(tracks: Trajectories | pd.DataFrame, rate_hz: float | None, what: s
 
 
 # ---------------------------------------------------------------------- C3D
-_C3D_CAMERA_BITS = 7  # bits 8-14 of the fourth word: cameras 1-7
-
-
-def _point_words(res_mm: np.ndarray, filled: np.ndarray, missing: np.ndarray,
-                 camera_mask: np.ndarray | None) -> np.ndarray:
-    """The C3D fourth word of every sample, (n_frames, n_markers) int32.
-
-    ``res_mm`` (F, M) float residuals of the measured samples, mm (clipped
-    to one step .. 255 steps); ``filled``, ``missing`` (F, M) bool;
-    ``camera_mask`` (F, M, n_cams) bool or None (no camera bits).
-    """
-    steps = np.clip(np.round(res_mm / _MIN_RESIDUAL_MM), 1, 255).astype(np.int32)
-    if camera_mask is not None:
-        k = min(camera_mask.shape[2], _C3D_CAMERA_BITS)
-        bits = (camera_mask[..., :k].astype(np.int32) << np.arange(k, dtype=np.int32)).sum(axis=2)
-        steps |= bits.astype(np.int32) << 8
-    words = np.where(filled, 0, steps).astype(np.int32)
-    words[missing] = -1
-    return words
-
-
-def _check_camera_mask(camera_mask, n_frames: int, n_markers: int) -> np.ndarray | None:
-    if camera_mask is None:
-        return None
-    mask = np.asarray(camera_mask)
-    if mask.ndim != 3 or mask.shape[:2] != (n_frames, n_markers) or mask.dtype.kind != "b":
-        raise ExportError(f"camera_mask must be a ({n_frames}, {n_markers}, n_cams) bool array, "
-                          f"got {mask.shape} {mask.dtype}")
-    if mask.shape[2] > _C3D_CAMERA_BITS and mask[..., _C3D_CAMERA_BITS:].any():
-        log.warning("C3D: the camera mask has bits for %d cameras only; cameras %d.. of %d are not recorded",
-                    _C3D_CAMERA_BITS, _C3D_CAMERA_BITS + 1, mask.shape[2])
-    return mask
-
-
 def write_c3d(path: str | os.PathLike, tracks: Trajectories | pd.DataFrame, rate_hz: float | None = None,
               *, residual_mm: np.ndarray | None = None, camera_mask: np.ndarray | None = None) -> Path:
     """Write trajectories to a C3D file (points in mm, with frame rate and labels).

@@ -34,6 +34,14 @@ import numpy as np
 import pandas as pd
 
 from mocap.files import atomic_path
+from mocap.motion_format import (
+    _MIN_RESIDUAL_MM,
+    C3D_SCALE,
+    ExportError,
+    _check_camera_mask,
+    _check_labels,
+    _point_words,
+)
 from mocap.trajectories import check_rate
 
 __all__ = ["C3DWriter", "TRCWriter", "TRC_AXES"]
@@ -54,7 +62,6 @@ class _ChunkedFile:
 
     def __init__(self, path: str | os.PathLike, labels, first_frame: int, n_frames: int,
                  rate_hz: float) -> None:
-        from mocap.motion_files import ExportError, _check_labels
 
         self.path = Path(path)
         self.labels = tuple(str(s) for s in labels)
@@ -70,7 +77,6 @@ class _ChunkedFile:
         self._fh = None
 
     def _check_chunk(self, positions: np.ndarray) -> np.ndarray:
-        from mocap.motion_files import ExportError
 
         pos = np.asarray(positions, dtype=np.float64)
         if pos.ndim != 3 or pos.shape[1:] != (len(self.labels), 3):
@@ -89,8 +95,6 @@ class _ChunkedFile:
         mocap.motion_files.ExportError
             Fewer frames written than announced (the file is discarded).
         """
-        from mocap.motion_files import ExportError
-
         if self._fh is None and self.written == self.n_frames and self._tmp is None:
             return self.path
         if self.written != self.n_frames:
@@ -179,7 +183,6 @@ class C3DWriter(_ChunkedFile):
 
     def __init__(self, path: str | os.PathLike, labels, first_frame: int, n_frames: int,
                  rate_hz: float) -> None:
-        from mocap.motion_files import ExportError
 
         if int(n_frames) < 1 or not len(labels):
             raise ExportError(f"nothing to write to C3D: {len(labels)} trajectories, {int(n_frames)} frames")
@@ -196,7 +199,6 @@ class C3DWriter(_ChunkedFile):
         """The header and parameter section for this file's frames, and where the data begins."""
         import ezc3d
 
-        from mocap.motion_files import C3D_SCALE, ExportError
 
         m = len(self.labels)
         c3d = ezc3d.c3d()
@@ -254,8 +256,6 @@ class C3DWriter(_ChunkedFile):
         mocap.motion_files.ExportError
             Arrays of the wrong shape, or more frames than announced.
         """
-        from mocap.motion_files import _MIN_RESIDUAL_MM, ExportError, _check_camera_mask, _point_words
-
         pos_mm = self._check_chunk(positions) * 1e3
         n, m = pos_mm.shape[:2]
         missing = ~np.all(np.isfinite(pos_mm), axis=2)
@@ -308,7 +308,6 @@ class TRCWriter(_ChunkedFile):
 
     def __init__(self, path: str | os.PathLike, labels, first_frame: int, n_frames: int, rate_hz: float,
                  *, axes: str = "z-up", decimals: int = 4) -> None:
-        from mocap.motion_files import ExportError
 
         if axes not in TRC_AXES:
             raise ExportError(f"axes must be one of {sorted(TRC_AXES)}, got {axes!r}")
