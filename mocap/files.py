@@ -272,18 +272,21 @@ def write_table(path: str | os.PathLike, table: pd.DataFrame, row_group_rows: in
 
 
 class TableWriter:
-    """A Parquet table written a piece at a time (one row group or more a piece).
+    """A Parquet table written a piece at a time, in row groups of ``row_group_rows`` rows.
 
     The first piece fixes the columns and their types; later pieces are cast
-    to them. Write into a temporary file (:meth:`OutputSet.path`): the
+    to them. The pieces are gathered until a row group is full, so the row
+    groups (and the file's bytes) are those of :func:`write_table` on the
+    pieces put together, whatever the pieces: memory holds at most one row
+    group. Write into a temporary file (:meth:`OutputSet.path`): the
     destination appears only at the commit.
 
     Parameters
     ----------
     path : path-like
-        The file to write (created at the first piece).
+        The file to write (created at the first row group).
     row_group_rows : int
-        Largest row group, rows.
+        Rows of a row group (the last may have fewer).
     """
 
     def __init__(self, path: str | os.PathLike, row_group_rows: int = ROW_GROUP_ROWS) -> None:
@@ -292,6 +295,8 @@ class TableWriter:
         self.rows = 0
         self._writer = None
         self._schema = None
+        self._pending: list = []  # arrow tables not written yet (less than a row group)
+        self._pending_rows = 0
 
     def write(self, table: pd.DataFrame) -> None:
         """Append the rows of ``table`` (the first piece's columns).
@@ -302,27 +307,56 @@ class TableWriter:
             A piece pyarrow cannot store, or whose columns differ from the first's.
         """
         import pyarrow as pa
-        import pyarrow.parquet as pq
 
         try:
             t = pa.Table.from_pandas(table, preserve_index=False)
-            if self._writer is None:
+            if self._schema is None:
                 self._schema = t.schema
-                self._writer = pq.ParquetWriter(self.path, t.schema)
             elif t.schema.names != self._schema.names:
                 raise OutputError(f"{self.path}: a piece with columns {t.schema.names}, not the first "
                                   f"piece's {self._schema.names}")
-            else:
+            elif t.schema != self._schema:
                 t = t.cast(self._schema)
-            self._writer.write_table(t, row_group_size=self.row_group_rows)
         except (TypeError, ValueError, pa.ArrowException) as e:
             if isinstance(e, OutputError):
                 raise
             raise OutputError(f"cannot store the table as Parquet: {e}") from e
         self.rows += len(table)
+        if len(t):
+            self._pending.append(t)
+            self._pending_rows += len(t)
+        if self._pending_rows >= self.row_group_rows:
+            self._flush(whole_groups_only=True)
+
+    def _flush(self, whole_groups_only: bool = False) -> None:
+        """Write the gathered rows as row groups of ``row_group_rows`` (the rest kept, or written too)."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not self._pending:
+            return
+        t = pa.concat_tables(self._pending) if len(self._pending) > 1 else self._pending[0]
+        n = (len(t) // self.row_group_rows) * self.row_group_rows if whole_groups_only else len(t)
+        rest = t.slice(n)
+        try:
+            if self._writer is None:
+                self._writer = pq.ParquetWriter(self.path, self._schema)
+            for lo in range(0, n, self.row_group_rows):
+                # one contiguous chunk a column: the pages are those of write_table's
+                group = t.slice(lo, min(self.row_group_rows, n - lo)).combine_chunks()
+                self._writer.write_table(group, row_group_size=self.row_group_rows)
+        except (TypeError, ValueError, pa.ArrowException) as e:
+            raise OutputError(f"cannot store the table as Parquet: {e}") from e
+        self._pending = [rest] if len(rest) else []
+        self._pending_rows = len(rest)
 
     def close(self, empty: pd.DataFrame | None = None) -> Path:
-        """Finish the file; with no piece written, write ``empty`` (a table without rows) if given."""
+        """Finish the file; with no row written, write ``empty`` (a table without rows) if given."""
+        self._flush()
+        if self._writer is None and self._schema is not None:  # pieces, all without rows
+            import pyarrow.parquet as pq
+
+            self._writer = pq.ParquetWriter(self.path, self._schema)
         if self._writer is None and empty is not None:
             empty.iloc[:0].to_parquet(self.path, index=False)
         if self._writer is not None:

@@ -19,7 +19,7 @@ def threshold_value(text: str) -> str | float:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    """Detect a take (:func:`studio.runs.run_detect`); print the table's summary per camera."""
+    """Detect a take (:func:`studio.runs.run_detect`, streamed); print the per-camera summary (counted)."""
     from studio.config import load_config
     from studio.pipeline import with_overrides
     from studio.runs import run_detect
@@ -30,21 +30,20 @@ def cmd_detect(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     progress = False if args.quiet else None
     if args.scheduler is not None:
+        from studio.detect_stream import DetectionCounts
         from studio.distributed import run_detect_on_scheduler
 
         det, take, out = run_detect_on_scheduler(args.take, args.out, config, args.scheduler,
                                                  progress=progress)
+        counts = DetectionCounts()
+        counts.add(det)
     else:
-        det, take, out = run_detect(args.take, args.out, config, workers=args.workers, progress=progress)
+        counts, take, out = run_detect(args.take, args.out, config, workers=args.workers, progress=progress)
     dt = time.perf_counter() - t0
     n_img = len(take) * len(take.cameras)
-    print(f"wrote {out}: {len(det)} detections in {n_img} images ({len(take.cameras)} cameras, "
+    print(f"wrote {out}: {counts.blobs} detections in {n_img} images ({len(take.cameras)} cameras, "
           f"{len(take)} frames), estimator {config.detect.estimator}, {dt:.1f} s")
-    per_cam = det.groupby("camera", sort=False).agg(
-        blobs_per_image=("x", lambda v: len(v) / len(take)),
-        occluded_pct=("occluded", lambda v: 100 * v.mean()),
-        border_pct=("border", lambda v: 100 * v.mean()),
-        threshold_dn=("threshold", "median"))
+    per_cam = counts.table(len(take))
     if len(per_cam):
         print(markdown_table(per_cam, "{:.2f}"))
     return 0

@@ -261,9 +261,12 @@ def iter_detections(path: str | os.PathLike, cameras: Sequence[str], chunk_frame
     any_rows = False
 
     def batches() -> Iterator[pd.DataFrame]:
+        # a reader a row group: one reader over the whole file kept Arrow memory as it went
+        # (pyarrow 26: +32 MB every 1.3 M rows, ~25 B a row read): memory grew with the take
         try:
-            for b in pf.iter_batches(batch_size=batch_rows):
-                yield b.to_pandas()
+            for g in range(pf.num_row_groups):
+                for b in pf.iter_batches(batch_size=batch_rows, row_groups=[g]):
+                    yield b.to_pandas()
         except (OSError, pa.ArrowException) as e:
             raise TableError(f"{path} is not a readable Parquet table ({e})") from None
 

@@ -96,21 +96,27 @@ def read_marker_set_files(paths: Sequence[str | os.PathLike]) -> list:
 
 # ---------------------------------------------------------------------- detect
 def run_detect(take_path: str | os.PathLike, out: str | os.PathLike, config: RunConfig, *,
-               workers: int | None = None, progress: bool | None = None) -> tuple[pd.DataFrame, Any, Path]:
-    """Detect every image of a take and write the detections table.
+               workers: int | None = None, progress: bool | None = None) -> tuple[Any, Any, Path]:
+    """Detect every image of a take and write the detections table, a chunk of frames at a time.
+
+    The table is written by row groups as the chunks finish
+    (:func:`studio.detect_stream.stream_detections`: the bytes of the table
+    written whole); memory holds a chunk, never the take's blobs.
 
     Returns
     -------
-    detections : DataFrame
+    counts : studio.detect_stream.DetectionCounts
+        The per-camera summary (``counts.table(len(take))``; ``counts.blobs`` rows).
     take : Take
     path : Path
         The table written.
     """
+    from studio.detect_stream import stream_detections
+
     take = inputs.open_input(take_path)
     with Outputs({"detections": out}) as o:
-        det = detect_stage(take, config, workers=workers, progress=progress)[config.detect.estimator]
-        o.table("detections", det)
-    return det, take, Path(out)
+        done = stream_detections(take, config, o.path("detections"), workers=workers, progress=progress)
+    return done.counts, take, Path(out)
 
 
 # ---------------------------------------------------------------------- calibrate

@@ -106,3 +106,26 @@ def test_atomic_file_and_tables(tmp_path):
         read_table(tmp_path / "x.md")
     with pytest.raises(FileNotFoundError):
         read_table(tmp_path / "none.parquet")
+
+
+@pytest.mark.parametrize("cuts", [[0, 2500], [0, 1, 999, 1000, 1001, 2500],
+                                  list(range(0, 2500, 333)) + [2500]])
+def test_table_writer_writes_write_tables_bytes_whatever_the_pieces(tmp_path, cuts):
+    import numpy as np
+
+    from mocap.files import TableWriter, write_table
+
+    rng = np.random.default_rng(1)
+    n = 2500
+    df = pd.DataFrame({"frame": np.sort(rng.integers(0, 90, n)), "camera": rng.choice(["c1", "c2"], n),
+                       "x": rng.random(n), "occluded": rng.random(n) < 0.1})
+    write_table(tmp_path / "whole.parquet", df, row_group_rows=1000)
+    with TableWriter(tmp_path / "pieces.parquet", row_group_rows=1000) as w:
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            w.write(df.iloc[a:b])
+    assert w.rows == n
+    assert (tmp_path / "pieces.parquet").read_bytes() == (tmp_path / "whole.parquet").read_bytes()
+    import pyarrow.parquet as pq
+
+    assert [pq.ParquetFile(tmp_path / "pieces.parquet").metadata.row_group(g).num_rows for g in range(3)] == \
+        [1000, 1000, 500]
