@@ -106,6 +106,122 @@ def run(table: Path, cal: Path, workers: int, chunk: int, out: Path) -> dict:
             "summary": summary, "split": split}
 
 
+IMAGE_SIZE = (640, 512)
+"""Images of the image-level runs, px (small: the bench measures memory against frames, not pixels)."""
+
+
+def write_images(folder: Path, n_frames: int, n_markers: int = 50) -> Path:
+    """A folder of per-camera PNG subfolders: the bench's markers as bright spots, 8 small cameras.
+
+    :func:`datasets.rigs.default_studio` at :data:`IMAGE_SIZE`; each
+    projected marker (and stray) a Gaussian spot (sigma 1.2 px, 200 DN) on a
+    10 DN background with 1.5 DN noise (7 noise fields, reused); a ``rig.toml`` beside the cameras.
+    """
+    import cv2
+
+    from datasets.projected import ProjectionNoise, project_detections
+    from datasets.rigs import default_studio
+
+    rig = default_studio(size=IMAGE_SIZE)
+    folder.mkdir(parents=True, exist_ok=True)
+    rig.save(folder / "rig.toml")
+    w, h = IMAGE_SIZE
+    yy, xx = np.mgrid[-4:5, -4:5]
+    rng = np.random.default_rng(0)
+    backgrounds = [10.0 + rng.normal(0.0, 1.5, (h, w)) for _ in range(7)]  # reused: rendering stays cheap
+    names = list(rig.names)
+    for cam in names:
+        (folder / cam).mkdir(exist_ok=True)
+    for lo in range(0, n_frames, BLOCK):
+        frames = np.arange(lo, min(lo + BLOCK, n_frames))
+        det = project_detections(rig, moving_markers(frames, n_markers),
+                                 ProjectionNoise(seed=lo, noise_px=0.0, spurious_per_camera=1.0)).detections
+        key = det["frame"].to_numpy(np.int64) * len(names) + \
+            det["camera"].astype(str).map({c: i for i, c in enumerate(names)}).to_numpy(np.int64)
+        order = np.argsort(key, kind="stable")
+        key, xy = key[order], det[["x", "y"]].to_numpy(np.float64)[order]
+        bounds = np.searchsorted(key, np.arange(len(frames) * len(names) + 1))
+        for k in range(len(frames)):
+            for ci, cam in enumerate(names):
+                img = backgrounds[(lo + k + ci) % len(backgrounds)].copy()
+                g = k * len(names) + ci
+                for x, y in xy[bounds[g]:bounds[g + 1]]:
+                    cx, cy = int(round(x)), int(round(y))
+                    if 4 <= cx < w - 4 and 4 <= cy < h - 4:
+                        img[cy - 4:cy + 5, cx - 4:cx + 5] += 200.0 * np.exp(
+                            -((xx + cx - x) ** 2 + (yy + cy - y) ** 2) / (2 * 1.2 ** 2))
+                cv2.imwrite(str(folder / cam / f"{lo + k:06d}.png"), np.clip(img, 0, 255).astype(np.uint8))
+    return folder
+
+
+def image_take(images: Path, folder: Path, n_frames: int) -> Path:
+    """The first ``n_frames`` frames of :func:`write_images`' folder (symbolic links), as a take."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "rig.toml").write_bytes((images / "rig.toml").read_bytes())
+    for cam in sorted(p for p in images.iterdir() if p.is_dir()):
+        (folder / cam.name).mkdir(exist_ok=True)
+        for f in range(n_frames):
+            name = f"{f:06d}.png"
+            (folder / cam.name / name).symlink_to(cam / name)
+    return folder
+
+
+def run_detect(take: Path, out: Path, workers: int, code: Path = ROOT) -> dict:
+    """``mocap detect TAKE --out det.parquet`` in a subprocess (the suite at ``code``): wall, CPU, RSS."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    env = dict(os.environ, PYTHONPATH=str(code))
+    p = subprocess.run([sys.executable, "-m", "studio", "detect", str(take), "--out", str(out),
+                        "--workers", str(workers), "--quiet"],
+                       capture_output=True, text=True, env=env, cwd=code)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if p.returncode:
+        raise RuntimeError(p.stderr[-2000:])
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall": wall, "cpu": cpu, "rss_mb": after.ru_maxrss / 1024, "load": load,
+            "summary": p.stdout.strip().splitlines()[0]}
+
+
+def labelling_memory(n_frames: int, n_markers: int = 50) -> dict:
+    """Peak memory (tracemalloc: Python and numpy) of :func:`triangulate.label_tracks` on a take's tracks.
+
+    The bench's markers, one unbroken track each (2 % of samples hidden), as
+    the streamed run hands them to ``label_tracks`` between its passes
+    (frame, track, x, y, z, filled), labelled by a marker set of the grid
+    (tolerance 2 cm: the markers wobble 1 cm, so every pair is in the exact
+    percentile search, the costly case). Returns points, peak MB, bytes a
+    point, seconds and the markers labelled.
+    """
+    import tracemalloc
+
+    import pandas as pd
+
+    from triangulate.marker_sets import MarkerSet, label_tracks
+
+    frames = np.arange(n_frames)
+    pos = moving_markers(frames, n_markers)
+    seen = np.isfinite(pos[..., 0])
+    f, t = np.nonzero(seen)
+    points = pd.DataFrame({"frame": f.astype(np.int64), "track": t.astype(np.int64), "x": pos[f, t, 0],
+                           "y": pos[f, t, 1], "z": pos[f, t, 2], "filled": np.zeros(len(f), bool)})
+    del pos, seen, f, t
+    base = moving_markers(np.zeros(1, np.int64), n_markers)[0]
+    base = np.where(np.isfinite(base), base, moving_markers(np.ones(1, np.int64), n_markers)[0])
+    ms = MarkerSet.from_positions("grid", [f"m{i}" for i in range(n_markers)], base, tolerance_m=0.02)
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    t0 = time.perf_counter()
+    out = label_tracks(points, [ms])
+    seconds = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return {"frames": n_frames, "points": len(points), "peak_mb": peak / 2**20,
+            "bytes_a_point": peak / len(points), "seconds": seconds,
+            "labelled": int((out.drop_duplicates("track")["label"] != "").sum())}
+
+
 def plot(rows: list[dict], out: Path) -> None:
     """CPU ms a frame (split: reconstruct, link, fill gaps, rest) and peak RSS against take length."""
     import matplotlib
@@ -148,12 +264,45 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--chunk-frames", type=int, default=250, dest="chunk")
     ap.add_argument("--markers", type=int, default=50)
     ap.add_argument("--quick", action="store_true", help="200 and 1,000 frames")
+    ap.add_argument("--images", type=int, nargs="*", default=None, metavar="FRAMES",
+                    help="only run mocap detect on image takes of these lengths (rendered once, small)")
+    ap.add_argument("--before", default=None, metavar="CHECKOUT",
+                    help="with --images: also run the suite of this checkout (the code before)")
+    ap.add_argument("--labelling", type=int, nargs="*", default=None, metavar="FRAMES",
+                    help="only measure label_tracks' peak memory on takes of these lengths")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file (for the plot)")
     ap.add_argument("--plot", nargs=2, metavar=("JSON", "PNG"), default=None,
                     help="only plot the rows of an earlier --json run")
     a = ap.parse_args(argv)
     if a.plot:
         plot(json.loads(Path(a.plot[0]).read_text()), Path(a.plot[1]))
+        return
+    if a.images:
+        print("| frames | images | code | wall s | images/s | CPU ms/image | peak RSS MB | load (1 min) |")
+        print("|---:|---:|---|---:|---:|---:|---:|---:|")
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            images = write_images(tmp / "images", max(a.images), a.markers)
+            for n in sorted(a.images):
+                take = image_take(images, tmp / f"take_{n}", n)
+                codes = [("this", ROOT)] + ([("before", Path(a.before))] if a.before else [])
+                for name, code in codes:
+                    for w in a.workers:
+                        r = run_detect(take, tmp / f"det_{n}_{name}_{w}.parquet", w, code)
+                        n_img = 8 * n
+                        who = f"{name}, {w} worker{'s' if w > 1 else ''}"
+                        print(f"| {n} | {n_img} | {who} | {r['wall']:.1f} | {n_img / r['wall']:.0f} | "
+                              f"{1e3 * r['cpu'] / n_img:.2f} | {r['rss_mb']:.0f} | {r['load']:.2f} |",
+                              flush=True)
+                        print(f"<!-- {r['summary']} -->", flush=True)
+        return
+    if a.labelling:
+        print("| frames | points | label_tracks peak MB | bytes a point | s | markers labelled |")
+        print("|---:|---:|---:|---:|---:|---:|")
+        for n in a.labelling:
+            r = labelling_memory(n, a.markers)
+            print(f"| {n} | {r['points']} | {r['peak_mb']:.0f} | {r['bytes_a_point']:.0f} | "
+                  f"{r['seconds']:.1f} | {r['labelled']} |", flush=True)
         return
     sizes = a.frames or ([200, 1000] if a.quick else [1000, 10_000, 20_000, 100_000])
     print("| frames | workers | wall s | frames/s | CPU ms/frame | reconstruct | link | fill gaps | rest "

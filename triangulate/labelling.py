@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 
 _SEED_SIZE = 4  # markers of a seed
 _SEED_TRIES = 6  # seeds tried per segment and round
+_PAIR_BATCH_BYTES = 16 * 2**20  # an (F, pairs, 3) float64 array of pair_stats' exact percentiles
 
 def pair_stats(pos: np.ndarray, min_overlap: int, distances_m: np.ndarray, tol_m: float
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -86,8 +87,11 @@ def pair_stats(pos: np.ndarray, min_overlap: int, distances_m: np.ndarray, tol_m
     for dist in np.unique(distances_m):
         near |= ok & (np.abs(med - dist) <= 2 * tol_m)
     i, j = np.nonzero(np.triu(near))
-    for lo in range(0, len(i), 256):  # exact percentiles, 256 pairs at a time
-        ii, jj = i[lo:lo + 256], j[lo:lo + 256]
+    # exact percentiles, a batch of pairs at a time: at most 256, and (F, batch, 3) within
+    # _PAIR_BATCH_BYTES (a batch's few (F, batch, 3) arrays were 370 bytes a point of a long take)
+    batch = int(max(1, min(256, _PAIR_BATCH_BYTES // max(24 * pos.shape[0], 1))))
+    for lo in range(0, len(i), batch):
+        ii, jj = i[lo:lo + batch], j[lo:lo + batch]
         d = np.sort(np.linalg.norm(pos[:, ii] - pos[:, jj], axis=2), axis=0)  # NaN sorts last
         cnt = np.sum(np.isfinite(d), axis=0)
         pick = [np.take_along_axis(d, np.round(f * (cnt - 1)).astype(np.int64)[None], 0)[0]
