@@ -111,11 +111,12 @@ IMAGE_SIZE = (640, 512)
 
 
 def write_images(folder: Path, n_frames: int, n_markers: int = 50) -> Path:
-    """A folder of per-camera PNG subfolders: the bench's markers as bright spots, 8 small cameras.
+    """A folder of per-camera image subfolders: the bench's markers as bright spots, 8 small cameras.
 
     :func:`datasets.rigs.default_studio` at :data:`IMAGE_SIZE`; each
     projected marker (and stray) a Gaussian spot (sigma 1.2 px, 200 DN) on a
-    10 DN background with 1.5 DN noise (7 noise fields, reused); a ``rig.toml`` beside the cameras.
+    10 DN background with 1.5 DN noise (7 noise fields, reused); BMP files
+    (PNG's encoding of noise took 40-120 ms an image here, BMP 8 ms); a ``rig.toml`` beside the cameras.
     """
     import cv2
 
@@ -150,7 +151,7 @@ def write_images(folder: Path, n_frames: int, n_markers: int = 50) -> Path:
                     if 4 <= cx < w - 4 and 4 <= cy < h - 4:
                         img[cy - 4:cy + 5, cx - 4:cx + 5] += 200.0 * np.exp(
                             -((xx + cx - x) ** 2 + (yy + cy - y) ** 2) / (2 * 1.2 ** 2))
-                cv2.imwrite(str(folder / cam / f"{lo + k:06d}.png"), np.clip(img, 0, 255).astype(np.uint8))
+                cv2.imwrite(str(folder / cam / f"{lo + k:06d}.bmp"), np.clip(img, 0, 255).astype(np.uint8))
     return folder
 
 
@@ -161,7 +162,7 @@ def image_take(images: Path, folder: Path, n_frames: int) -> Path:
     for cam in sorted(p for p in images.iterdir() if p.is_dir()):
         (folder / cam.name).mkdir(exist_ok=True)
         for f in range(n_frames):
-            name = f"{f:06d}.png"
+            name = f"{f:06d}.bmp"
             (folder / cam.name / name).symlink_to(cam / name)
     return folder
 
