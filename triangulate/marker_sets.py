@@ -27,7 +27,7 @@ from triangulate.tracks import (
     trajectories,
 )
 
-__all__ = ["MarkerSet", "label_tracks", "track_points"]
+__all__ = ["MarkerSet", "label_positions", "label_tracks", "track_points"]
 
 log = logging.getLogger(__name__)
 
@@ -174,6 +174,48 @@ def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_
         set has no distance.
     """
     _check_points(points, ("frame", "track", *_XYZ))
+    measured = points[~points["filled"].to_numpy(bool)] if "filled" in points.columns else points
+    tr = trajectories(measured, by="track")
+    n_tracks = len(tr.tracks)
+    track_ids = np.array([m[0] for m in tr.tracks], dtype=np.int64)
+    label_of, set_of = label_positions(tr.positions, marker_sets, min_overlap=min_overlap,
+                                       min_markers=min_markers, min_support=min_support)
+    out = points.copy()
+    index = np.full(int(track_ids.max()) + 2 if n_tracks else 1, -1, dtype=np.int64)
+    index[track_ids] = np.arange(n_tracks)
+    trk = out["track"].to_numpy(np.int64)
+    row = np.where(trk >= 0, index[np.clip(trk, 0, len(index) - 1)], -1)
+    lab_ext, set_ext = np.append(label_of, ""), np.append(set_of, "")
+    out["label"] = lab_ext[row].astype(str)
+    out["marker_set"] = set_ext[row].astype(str)
+    return out
+
+
+def label_positions(positions: np.ndarray, marker_sets: Sequence[MarkerSet], *, min_overlap: int = 10,
+                    min_markers: int | None = None, min_support: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The labels of :func:`label_tracks` for trajectories one column a track (the search, no table).
+
+    Parameters
+    ----------
+    positions : (n_frames, n_tracks, 3) float64
+        Metres, NaN where a track is not measured; the columns are the
+        tracks in track order, the rows consecutive frames (as
+        ``trajectories(measured, by="track").positions``).
+    marker_sets, min_overlap, min_markers, min_support
+        As :func:`label_tracks`.
+
+    Returns
+    -------
+    labels : (n_tracks,) object
+        Each column's label (str, ``""`` where unlabelled).
+    marker_sets : (n_tracks,) object
+        Each column's marker set name (str, ``""`` where unlabelled).
+
+    Raises
+    ------
+    TrackingError
+        Labels repeat across sets, or a set has no distance.
+    """
     sets = list(marker_sets)
     if not all(isinstance(s, MarkerSet) for s in sets):
         raise TrackingError("marker_sets must be a sequence of MarkerSet")
@@ -184,19 +226,17 @@ def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_
         if not np.isfinite(s.distances_m[~np.eye(len(s.labels), dtype=bool)]).any():
             raise TrackingError(f"marker set {s.name!r} has no distance to label by (learn its "
                                 "segments' distances first: learn_marker_set(..., template=))")
-    measured = points[~points["filled"].to_numpy(bool)] if "filled" in points.columns else points
-    tr = trajectories(measured, by="track")
-    n_tracks = len(tr.tracks)
-    track_ids = np.array([m[0] for m in tr.tracks], dtype=np.int64)
+    n_tracks = positions.shape[1]
     label_of = np.full(n_tracks, "", dtype=object)
     set_of = np.full(n_tracks, "", dtype=object)
     if n_tracks >= 2 and sets:
-        seen = np.isfinite(tr.positions[..., 0]).astype(np.float64)  # (F, T)
+        seen = np.isfinite(positions[..., 0]).astype(np.float64)  # (F, T)
         together = (seen.T @ seen) > 0
         np.fill_diagonal(together, False)
+        del seen
         expected = np.concatenate([s.distances_m[np.isfinite(s.distances_m) & (s.distances_m > 0)]
                                    for s in sets])
-        med, spread = pair_stats(tr.positions, min_overlap, expected, max(s.tolerance_m for s in sets))
+        med, spread = pair_stats(positions, min_overlap, expected, max(s.tolerance_m for s in sets))
         for ms in sets:
             need = min(3, len(ms.labels)) if min_markers is None else int(min_markers)
             marker, unsure = label_set(ms.distances_m, ms.tolerance_m, med, spread, together,
@@ -207,15 +247,7 @@ def label_tracks(points: pd.DataFrame, marker_sets: Sequence[MarkerSet], *, min_
             log.info("marker set %s: %d of %d markers labelled on %d tracks; %d candidate tracks left "
                      "unlabelled (two markers fit them alike)", ms.name, len(set(marker[got].tolist())),
                      len(ms.labels), int(got.sum()), unsure)
-    out = points.copy()
-    index = np.full(int(track_ids.max()) + 2 if n_tracks else 1, -1, dtype=np.int64)
-    index[track_ids] = np.arange(n_tracks)
-    trk = out["track"].to_numpy(np.int64)
-    row = np.where(trk >= 0, index[np.clip(trk, 0, len(index) - 1)], -1)
-    lab_ext, set_ext = np.append(label_of, ""), np.append(set_of, "")
-    out["label"] = lab_ext[row].astype(str)
-    out["marker_set"] = set_ext[row].astype(str)
-    return out
+    return label_of, set_of
 
 
 def track_points(points: pd.DataFrame, rate_hz: float, config: TrackerConfig | None = None,

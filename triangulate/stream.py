@@ -25,11 +25,12 @@ one row group a chunk):
    the bit.
 
 Labelling with marker sets needs every track pair's distance percentiles
-over the whole take: between the passes the measured positions (frame,
-track, x, y, z: 40 bytes a point) are read back from the spool and
-:func:`triangulate.label_tracks` labels them; its label per track is then
-added to every row of the second pass. That is the one part whose memory
-grows with the take (a point's position, not its whole row).
+over the whole take: between the passes the measured positions are read
+back from the spool, a row group at a time, into the (frames, tracks, 3)
+trajectories :func:`triangulate.label_tracks` builds (24 bytes a frame and
+track) and :func:`triangulate.marker_sets.label_positions` labels them; the
+label per track is then added to every row of the second pass. That is the
+one part whose memory grows with the take (a point's position, not its row).
 """
 
 from __future__ import annotations
@@ -361,26 +362,45 @@ class ChunkTracker:
 
     # ------------------------------------------------------------------ pass 2
     def _labels(self, renum: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Label and marker set of each final track (by number), from the spooled positions."""
+        """Label and marker set of each final track (by number), from the spooled positions.
+
+        The trajectories :func:`triangulate.label_tracks` builds from the
+        points table, one column a kept track, the frames from the first to
+        the last kept point, are filled here straight from the spool a row
+        group at a time (24 bytes a frame and track, no table of the take's
+        points), and :func:`triangulate.marker_sets.label_positions` labels
+        them: ``label_tracks``' labels.
+        """
         import pyarrow.parquet as pq
 
-        from triangulate.marker_sets import label_tracks
+        from triangulate.marker_sets import label_positions
 
         if not self.marker_sets:
             return None
         self._close_spool()
-        t = pq.read_table(self.spool, columns=["frame", "track", *_XYZ]).to_pandas()
-        t["track"] = renum[t["track"].to_numpy(np.int64)]
-        n_tracks = int(renum.max(initial=-1)) + 1
-        t0 = time.process_time()
-        lab = label_tracks(t, self.marker_sets)
-        self.cpu["label"] += time.process_time() - t0
+        kept = renum >= 0
+        n_tracks = int(kept.sum())
         label = np.full(n_tracks + 1, "", dtype=object)
         mset = np.full(n_tracks + 1, "", dtype=object)
-        trk = lab["track"].to_numpy(np.int64)
-        ok = trk >= 0
-        label[trk[ok]] = lab["label"].to_numpy(object)[ok]
-        mset[trk[ok]] = lab["marker_set"].to_numpy(object)[ok]
+        if n_tracks == 0:
+            return label, mset
+        lo = int(self._first[:len(renum)][kept].min())
+        hi = int(self.linker.last_seen[kept].max())
+        pos = np.full((hi - lo + 1, n_tracks, 3), np.nan)
+        pf = pq.ParquetFile(self.spool)
+        for g in range(pf.num_row_groups):
+            b = pf.read_row_group(g, columns=["frame", "track", *_XYZ])
+            trk = renum[b.column("track").to_numpy()]
+            sel = trk >= 0
+            row = b.column("frame").to_numpy()[sel] - lo
+            for k, c in enumerate(_XYZ):
+                pos[row, trk[sel], k] = b.column(c).to_numpy()[sel]
+            del b
+        t0 = time.process_time()
+        lab, sets = label_positions(pos, self.marker_sets)
+        self.cpu["label"] += time.process_time() - t0
+        label[:n_tracks] = lab
+        mset[:n_tracks] = sets
         return label, mset
 
     def results(self) -> Iterator[pd.DataFrame]:
