@@ -217,10 +217,25 @@ def labelling_memory(n_frames: int, n_markers: int = 50) -> dict:
     out = label_tracks(points, [ms])
     seconds = time.perf_counter() - t0
     peak = tracemalloc.get_traced_memory()[1]
+    labelled = int((out.drop_duplicates("track")["label"] != "").sum())
+    del out
+    # the streamed run's way (triangulate.stream.ChunkTracker): the trajectories filled from the
+    # spool's row groups, then label_positions; its peak includes the (F, T, 3) array
+    from triangulate.marker_sets import label_positions
+
+    f, t = points["frame"].to_numpy(), points["track"].to_numpy()
+    xyz = points[["x", "y", "z"]].to_numpy()
+    base_mem = tracemalloc.get_traced_memory()[0]
+    tracemalloc.reset_peak()
+    pos = np.full((int(f.max()) - int(f.min()) + 1, int(t.max()) + 1, 3), np.nan)
+    pos[f - f.min(), t] = xyz
+    lab, _ = label_positions(pos, [ms])
+    streamed = tracemalloc.get_traced_memory()[1] - base_mem
     tracemalloc.stop()
+    assert int((lab != "").sum()) == labelled
     return {"frames": n_frames, "points": len(points), "peak_mb": peak / 2**20,
-            "bytes_a_point": peak / len(points), "seconds": seconds,
-            "labelled": int((out.drop_duplicates("track")["label"] != "").sum())}
+            "bytes_a_point": peak / len(points), "seconds": seconds, "labelled": labelled,
+            "streamed_mb": streamed / 2**20, "streamed_bytes_a_point": streamed / len(points)}
 
 
 def plot(rows: list[dict], out: Path) -> None:
@@ -298,12 +313,14 @@ def main(argv: list[str] | None = None) -> None:
                         print(f"<!-- {r['summary']} -->", flush=True)
         return
     if a.labelling:
-        print("| frames | points | label_tracks peak MB | bytes a point | s | markers labelled |")
-        print("|---:|---:|---:|---:|---:|---:|")
+        print("| frames | points | label_tracks peak MB | bytes a point | s | markers labelled "
+              "| streamed peak MB | bytes a point |")
+        print("|---:|---:|---:|---:|---:|---:|---:|---:|")
         for n in a.labelling:
             r = labelling_memory(n, a.markers)
             print(f"| {n} | {r['points']} | {r['peak_mb']:.0f} | {r['bytes_a_point']:.0f} | "
-                  f"{r['seconds']:.1f} | {r['labelled']} |", flush=True)
+                  f"{r['seconds']:.1f} | {r['labelled']} | {r['streamed_mb']:.0f} | "
+                  f"{r['streamed_bytes_a_point']:.0f} |", flush=True)
         return
     sizes = a.frames or ([200, 1000] if a.quick else [1000, 10_000, 20_000, 100_000])
     print("| frames | workers | wall s | frames/s | CPU ms/frame | reconstruct | link | fill gaps | rest "

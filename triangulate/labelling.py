@@ -48,7 +48,7 @@ log = logging.getLogger(__name__)
 
 _SEED_SIZE = 4  # markers of a seed
 _SEED_TRIES = 6  # seeds tried per segment and round
-_PAIR_BATCH_BYTES = 16 * 2**20  # an (F, pairs, 3) float64 array of pair_stats' exact percentiles
+_PAIR_BATCH_BYTES = 8 * 2**20  # an (F, pairs, 3) float64 array of pair_stats' exact percentiles
 
 def pair_stats(pos: np.ndarray, min_overlap: int, distances_m: np.ndarray, tol_m: float
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -65,7 +65,8 @@ def pair_stats(pos: np.ndarray, min_overlap: int, distances_m: np.ndarray, tol_m
     seen = np.all(np.isfinite(pos), axis=2)
     m = seen.astype(np.float64)
     centre = pos[seen].mean(axis=0) if seen.any() else np.zeros(3)
-    p = np.where(seen[..., None], pos - centre, 0.0)  # (F, T, 3), 0 where unseen
+    p = pos - centre  # (F, T, 3), 0 where unseen (in place: one (F, T, 3) array, not two)
+    p[~seen] = 0.0
     s = np.sum(p * p, axis=2)  # (F, T)
     n = m.T @ m
     q = sum(p[..., k].T @ p[..., k] for k in range(3))  # sum_t p_i . p_j
@@ -76,6 +77,7 @@ def pair_stats(pos: np.ndarray, min_overlap: int, distances_m: np.ndarray, tol_m
     q2 = sum((1 if k == j else 2) * (p[..., k] * p[..., j]).T @ (p[..., k] * p[..., j])
              for k in range(3) for j in range(k, 3))  # sum_t (p_i . p_j)^2
     sum_d4 = b + b.T + 2 * (s.T @ s) + 4 * q2 - 4 * sq - 4 * sq.T
+    del p, s, m, seen  # the (F, T) arrays: the percentiles below need only pos
     ok = n >= max(min_overlap, 1)
     np.fill_diagonal(ok, False)
     with np.errstate(invalid="ignore", divide="ignore"):
