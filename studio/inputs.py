@@ -33,7 +33,7 @@ from studio.config import RunConfig
 
 __all__ = ["CalibrationPlan", "RunInputError", "calibration_plan", "check_detections", "check_image_sizes",
            "initial_cameras", "iter_detections", "load_calibration", "open_input", "read_detections",
-           "open_take_with_rig", "rig_for_take", "table_frames", "take_config", "take_rig",
+           "open_take_with_rig", "rig_for_take", "table_cameras", "table_frames", "take_config", "take_rig",
            "UnsortedTableError"]
 
 
@@ -295,6 +295,30 @@ def iter_detections(path: str | os.PathLike, cameras: Sequence[str], chunk_frame
         yield check_detections(carry, cameras, None, f"{what} {path}")
     if not any_rows:
         raise RunInputError(f"{what} {path}: no blobs (an empty table)")
+
+
+def table_cameras(path: str | os.PathLike) -> set[str]:
+    """The cameras a detections table names, read a row group at a time (its ``camera`` column only).
+
+    Raises
+    ------
+    mocap.files.TableError
+        Not a readable Parquet file.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from mocap.files import TableError
+
+    out: set[str] = set()
+    try:
+        pf = pq.ParquetFile(path)
+        for g in range(pf.num_row_groups):
+            col = pf.read_row_group(g, columns=["camera"]).column(0)
+            out |= {str(c) for c in col.unique().to_pylist() if c is not None}
+    except (OSError, pa.ArrowException) as e:
+        raise TableError(f"{path} is not a readable Parquet table ({e})") from None
+    return out
 
 
 def table_frames(path: str | os.PathLike) -> int | None:

@@ -309,7 +309,7 @@ def _stream_triangulate(source: Path, rig, config: RunConfig, calibration, chunk
 
     chunks = inputs.iter_detections(source, rig.names, chunk_frames)
     first = next(chunks)  # the checks of the first chunk (and the chunk size) before any file
-    present = set(map(str, pd.unique(first["camera"])))
+    present = inputs.table_cameras(source)  # the whole table's: a camera may see nothing at first
     cams = [c for c in rig.names if c in present]
     rig = inputs.rig_for_take(rig, cams, f"calibration {calibration}", source)
     if not config.run.fps:

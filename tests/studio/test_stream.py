@@ -54,6 +54,7 @@ def test_streamed_files_equal_the_whole_table_run(table, chunk, tmp_path):
     assert isinstance(got, StreamRun) and got.frames == 120
     a, b = pd.read_parquet(tmp_path / "a.parquet"), pd.read_parquet(tmp_path / "b.parquet")
     pd.testing.assert_frame_equal(b, a, check_exact=True)
+    assert (tmp_path / "a.parquet").read_bytes() == (tmp_path / "b.parquet").read_bytes()  # row groups too
     assert a["filled"].any() and got.filled == int(a["filled"].sum())
     assert (tmp_path / "a.c3d").read_bytes() == (tmp_path / "b.c3d").read_bytes()
     assert (tmp_path / "a" / "t.trc").read_bytes() == (tmp_path / "b" / "t.trc").read_bytes()
@@ -61,6 +62,18 @@ def test_streamed_files_equal_the_whole_table_run(table, chunk, tmp_path):
     assert len(obs) == int(a.loc[~a["filled"], "n_cams"].sum())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "a.c3d", "a.parquet", "b", "b.c3d",
                                                           "b.parquet", "obs.parquet"]  # no spool left
+
+
+def test_a_camera_unseen_in_the_first_chunk_is_kept(table, tmp_path):
+    det = pd.read_parquet(table / "det.parquet")
+    late = det[(det["camera"] != "cam3") | (det["frame"] >= 60)]  # cam3 sees nothing before frame 60
+    write_table(tmp_path / "late.parquet", late, row_group_rows=1000)
+    for name, chunk in (("a", None), ("b", 20)):
+        run_triangulate(tmp_path / "late.parquet", tmp_path / f"{name}.parquet", _config(),
+                        calibration=table / "cal.toml", workers=1, chunk_frames=chunk)
+    a, b = pd.read_parquet(tmp_path / "a.parquet"), pd.read_parquet(tmp_path / "b.parquet")
+    pd.testing.assert_frame_equal(b, a, check_exact=True)
+    assert (a["n_cams"] == 8).any()  # cam3's views were used
 
 
 def test_two_workers_write_the_same_bytes(table, tmp_path, monkeypatch):
