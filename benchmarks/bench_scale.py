@@ -5,6 +5,8 @@ Usage::
     .venv/bin/python benchmarks/bench_scale.py                # 1,000 -> 100,000 frames, workers 1 and 2
     .venv/bin/python benchmarks/bench_scale.py --quick        # 200 and 1,000 frames
     .venv/bin/python benchmarks/bench_scale.py --frames 20000 --workers 1
+    .venv/bin/python benchmarks/bench_scale.py --labelling 20000 100000   # label_tracks' peak memory
+    .venv/bin/python benchmarks/bench_scale.py --images 100 500 2000 --workers 1 --before ../old-checkout
 
 A take of 50 markers (a grid 0.12 m apart, swaying through the volume, each
 wobbling, 2 % of the samples hidden: gaps to fill) is projected into the 8
@@ -17,6 +19,13 @@ in a subprocess: its peak resident memory is the largest ``ru_maxrss`` of it
 and its workers (``resource.getrusage(RUSAGE_CHILDREN)``), its CPU time theirs
 (user + system, start-up, reading and writing included), its wall time the
 clock's. The machine's load average (1 min) is printed with every run.
+
+``--labelling`` measures :func:`triangulate.label_tracks`' peak memory
+(``tracemalloc``) on the take's tracks, and the streamed run's way
+(:func:`triangulate.marker_sets.label_positions` on the trajectories);
+``--images`` renders small image takes once (:func:`write_images`) and runs
+``mocap detect`` on the first N frames (and, with ``--before``, another
+checkout's suite on the same takes).
 
 Prints a Markdown table.
 """
