@@ -14,7 +14,6 @@ simulator's truth it also has ``has_truth``, ``rig``, ``truth2d``, ``truth3d``.
 
 from __future__ import annotations
 
-import functools
 import logging
 import time
 from contextlib import contextmanager
@@ -28,7 +27,7 @@ import pandas as pd
 from calib import Camera, Rig
 from mocap.progress import Progress
 from studio.config import RunConfig
-from studio.inputs import CalibrationPlan, check_detections
+from studio.inputs import CalibrationPlan
 from studio.reprojection import reprojection_by_camera, reprojection_summary  # re-exported
 from triangulate import Reconstruction
 
@@ -67,25 +66,22 @@ def detect_stage(take, config: RunConfig, estimators: Sequence[str] | None = Non
     -------
     dict of str to DataFrame
         Each estimator's detections (``detect.DETECTION_COLUMNS``), sorted by
-        frame, ``blob_id`` unique in the take and the same for a blob in every table.
-    """
-    from datasets.takes import open_take
-    from detect.batch import detect_take_estimators
+        frame, ``blob_id`` unique in the take and the same for a blob in every table
+        (:func:`studio.detect_stream.iter_detect_stage`'s chunks put together).
 
-    estimators = list(dict.fromkeys(estimators or [config.detect.estimator]))
-    kw = config.detect.options().kwargs()
-    kw.pop("estimator")
-    if opener is None and getattr(take, "path", None) is not None and not hasattr(take, "scene"):
-        opener = functools.partial(open_take, take.path)
-    name = getattr(take, "path", None)
-    bar = Progress(f"detect {getattr(name, 'name', name) or 'take'}", len(take), progress)
-    try:
-        out = detect_take_estimators(take, estimators, workers=workers, opener=opener,
-                                     progress=lambda k, n: bar.update(k), **kw)
-    finally:
-        bar.close()
-    frames = list(take.frames)
-    return {e: check_detections(d, list(take.cameras), frames, f"take {take.path}") for e, d in out.items()}
+    Raises
+    ------
+    studio.inputs.RunInputError
+        No blob in the take.
+    """
+    from studio.detect_stream import iter_detect_stage
+
+    parts: dict[str, list[pd.DataFrame]] = {}
+    for chunk in iter_detect_stage(take, config, estimators, workers=workers, opener=opener,
+                                   progress=progress):
+        for e, t in chunk.items():
+            parts.setdefault(e, []).append(t)
+    return {e: pd.concat(t, ignore_index=True) if len(t) > 1 else t[0] for e, t in parts.items()}
 
 
 # ---------------------------------------------------------------------- calibrate
