@@ -19,7 +19,6 @@ log = logging.getLogger("mocap.motion_files")
 C3D_SCALE = -0.01
 """POINT:SCALE of the C3D files written: negative = float format; |SCALE| is the residual step, mm."""
 _MIN_RESIDUAL_MM = abs(C3D_SCALE)
-_MAX_RESIDUAL_MM = 255 * abs(C3D_SCALE)
 
 
 class ExportError(MarkerDataError):

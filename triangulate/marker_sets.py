@@ -261,7 +261,7 @@ def label_positions(positions: np.ndarray, marker_sets: Sequence[MarkerSet], *, 
             marker, unsure = label_set(ms.distances_m, ms.tolerance_m, med, spread, together,
                                        label_of == "", need, min_support)
             if ms.positions_m is not None:
-                marker = resolve_mirrors(marker, tr.positions, ms.positions_m, ms.distances_m, ms.tolerance_m)
+                marker = resolve_mirrors(marker, positions, ms.positions_m, ms.distances_m, ms.tolerance_m)
             got = marker >= 0
             label_of[got] = np.asarray(ms.labels, dtype=object)[marker[got]]
             set_of[got] = ms.name
