@@ -73,7 +73,7 @@ def main() -> None:
         serial = time.perf_counter() - t
         t = time.perf_counter()
         with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
-                                      dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+                                      dashboard_address=":0", silence_logs=logging.ERROR) as cluster:
             start = time.perf_counter() - t
             walls = []
             for k in range(2):

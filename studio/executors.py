@@ -124,7 +124,9 @@ class ClusterExecutor(Executor):
 def _local_cluster(n: int) -> ClusterExecutor:
     distributed = _distributed()
     cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       dashboard_address=None, silence_logs=logging.ERROR)
+                                       # a free port for the scheduler's HTTP server (None still takes
+                                       # 8787, and a second cluster on the machine then fails to start)
+                                       dashboard_address=":0", silence_logs=logging.ERROR)
     try:
         return ClusterExecutor(distributed.Client(cluster), cluster)
     except BaseException:
