@@ -9,15 +9,17 @@ two-view candidate are then solved together, for all frames at once: the
 occlusion hypotheses of every point are resolved by its other views
 (:mod:`triangulate.hypotheses`), the point is triangulated robustly and the
 2D noise measured from the residuals (:mod:`triangulate.noise`). The
-two-view points are the lone pairs among the candidates within
-``pair_tol_sigma`` of that noise (at most ``pair_tol_px``). Then optionally
-the sphere's perspective eccentricity is corrected
-(:mod:`triangulate.eccentricity`), ghosts are dropped
-(:mod:`triangulate.ghosts`: duplicated rows, ambiguous two-view points,
-two-view points hidden in more than ``pair_max_hidden`` cameras or without
-a point near them in a neighbouring frame, points outside the capture
-volume, the floor rule and the box), and the points and observations tables
-are built one block per dtype.
+two-view points are chosen among the candidates within ``pair_tol_sigma`` of
+that noise (at most ``pair_tol_px``): the mutually best pairs, ranked
+jointly by their epipolar distance (only the lone pairs where that band is
+narrower than the noise, ``rank_pairs``). Then optionally the sphere's
+perspective eccentricity is corrected (:mod:`triangulate.eccentricity`),
+ghosts are dropped (:mod:`triangulate.ghosts`: duplicated rows, ambiguous
+two-view points (another blob on an epipolar line that no point of 3+ views
+or other pair explains), two-view points hidden in more than
+``pair_max_hidden`` cameras or without a point near them in a neighbouring
+frame, points outside the capture volume, the floor rule and the box), and
+the points and observations tables are built one block per dtype.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from triangulate.ghosts import (
 )
 from triangulate.hypotheses import choose_hypotheses
 from triangulate.linear import triangulate_full
-from triangulate.matching import _changes, lone_candidates, match_frame, match_frames
+from triangulate.matching import _changes, best_candidates, lone_candidates, match_frame, match_frames
 from triangulate.noise import (
     FALLBACK_SIGMA_PX,
     NoiseEstimate,
@@ -112,7 +114,12 @@ class ReconstructOptions:
                                            config=False)
     max_rounds: int = option(20, "rounds of the greedy choice per frame", ge=1)
     unambiguous_pairs: bool = option(True, "keep a two-view point only if neither view has another blob "
-                                     "within pair_tol_px of the other view's epipolar line")
+                                     "within pair_tol_px of the other view's epipolar line (a blob "
+                                     "another point explains does not count)")
+    rank_pairs: str = option("auto", "two-view candidates competing for a blob: the mutually best pairs "
+                             "are kept (on), or only pairs without a rival (off); auto: on where "
+                             "the pairs' tolerance is at least one sigma of their epipolar distance",
+                             choices=("auto", "on", "off"))
     pair_max_hidden: int = option(99, "a point of two views is dropped when more cameras than this have "
                                   "it in their image but saw no blob of it (chance pairs of stray blobs; "
                                   "off by default: it drops markers the body hides from the others)", ge=0)
@@ -509,22 +516,31 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     pf = o_frame[bounds[pf]]
     amb_key = (o_frame, o_cam, o_row, o_nrm)
     if opts.unambiguous_pairs and not deferred:
-        S, pf = _unambiguous(cams, S, pf, amb_key, opts.pair_tol_px)
+        S, pf = _unambiguous(cams, S, pf, amb_key, opts.pair_tol_px, n_det)
     if not len(S):
         return Reconstruction(_empty_points(), _empty_observations(), frames_all, int(ok.sum()))
     views = (o_row, px1, px2, n1, n2, _detection_sigma(col, n_det, opts))
     part = _solve_rows(rig, cams, S, views, opts, opts.noise_scale)
     if deferred:
-        pair_tol = _pair_tolerance(part, opts, ~is_cand)
+        pair_tol, pair_sigma = _pair_tolerance(part, opts, ~is_cand)
         ci = np.flatnonzero(is_cand)  # the candidates' columns, in candidate order
         cand_sorted = cand[order[ci] - n_search]
-        pick = lone_candidates(cand_sorted, cand_e[order[ci] - n_search], o_row, pair_tol)
+        cand_es = cand_e[order[ci] - n_search]
+        if _rank_pairs(opts, pair_tol, pair_sigma):
+            pick = best_candidates(cand_sorted, cand_es, o_row, pair_tol)
+        else:
+            pick = lone_candidates(cand_sorted, cand_es, o_row, pair_tol)
         low = np.minimum(o_row[cand_sorted[pick, 0]], o_row[cand_sorted[pick, 1]])
         pick = pick[np.lexsort((low, pf[ci[pick]]))]  # as the search orders them: by the lower blob
         cols = np.sort(ci[pick])
         if opts.unambiguous_pairs and len(cols):
             srt = np.sort(S[cols], axis=1)[:, -2:]
-            cols = cols[~ambiguous_pairs(cams, *amb_key, srt[:, 0], srt[:, 1], pair_tol)]
+            tri0 = part["tri"]
+            verified = ~is_cand & tri0.ok & (tri0.n_views >= 3)
+            rows_x = np.concatenate([part["blob_rows"][tri0.used & verified[None, :]],
+                                     part["blob_rows"][:, cols].ravel()])
+            cols = cols[~ambiguous_pairs(cams, *amb_key, srt[:, 0], srt[:, 1], pair_tol,
+                                         _explained(o_row, n_det, rows_x))]
         keep_cols = np.flatnonzero(~is_cand)
         if len(cols):
             # each frame's search points, then its pairs by their lower blob
@@ -584,13 +600,43 @@ def reconstruct(rig: Rig, detections: pd.DataFrame, options: ReconstructOptions 
     return Reconstruction(out, obs, frames_all, unused, noise)
 
 
-def _unambiguous(cams, S, pf, key, tol_px):
-    """The rows of S (and their frames) but the two-view ones another candidate makes ambiguous."""
-    two = np.flatnonzero((S >= 0).sum(axis=1) == 2)
+def _explained(o_row, n_det, rows) -> np.ndarray:
+    """Which observations are of the detection rows ``rows`` (any shape, -1 ignored): (M,) bool."""
+    taken = np.zeros(n_det + 1, dtype=bool)
+    rows = np.asarray(rows).ravel()
+    taken[rows[rows >= 0]] = True
+    return taken[o_row]
+
+
+def _rank_pairs(opts, tol_px: float, sigma_px: float | None) -> bool:
+    """Whether the two-view candidates are ranked jointly (:func:`best_candidates`) or lone ones kept.
+
+    ``auto``: ranked where the tolerance is at least one sigma of a pair's
+    epipolar distance (``sigma_px``; None: not measured). In a narrower band
+    a true pair's distance is about as likely anywhere in it as a chance
+    pair's: the ranking would pick at random (measured on hand clusters at
+    0.5 px of noise, the band capped at 0.5 px: ghosts 0.38-0.58 % lone,
+    0.53-0.67 % ranked).
+    """
+    if opts.rank_pairs != "auto":
+        return opts.rank_pairs == "on"
+    return sigma_px is None or tol_px >= sigma_px
+
+
+def _unambiguous(cams, S, pf, key, tol_px, n_det):
+    """The rows of S (and their frames) but the two-view ones another candidate makes ambiguous.
+
+    A blob of a point of three or more views, or of another two-view point,
+    does not compete (:func:`ambiguous_pairs`' ``explained``).
+    """
+    nv = (S >= 0).sum(axis=1)
+    two = np.flatnonzero(nv == 2)
     if not len(two):
         return S, pf
     srt = np.sort(S[two], axis=1)[:, -2:]  # the two views, -1s first
-    amb = ambiguous_pairs(cams, *key, srt[:, 0], srt[:, 1], tol_px)
+    o_row = key[2]
+    amb = ambiguous_pairs(cams, *key, srt[:, 0], srt[:, 1], tol_px,
+                          _explained(o_row, n_det, np.append(o_row, -1)[S]))
     if not amb.any():
         return S, pf
     keep = np.ones(len(S), dtype=bool)
@@ -641,14 +687,15 @@ def _pair_tolerance(part: dict, opts, search: np.ndarray) -> float:
     markers 5-10 px apart in the images ambiguous (measured on hand
     clusters: the recall falls at 0.2 and 0.5 px of noise), a narrower one at
     low noise keeps fewer chance candidates (98.3 % -> 99.0 % of the
-    clusters' markers at 0.05 px).
+    clusters' markers at 0.05 px). Also returns that sigma of a pair's
+    distance, px (None where nothing was measured).
     """
     tri, est = part["tri"], part["noise"]
     use = tri.used & (search & tri.ok & (tri.n_views >= 3))[None, :]
     if (est.source in ("fixed", "fallback") and opts.sigma_px <= 0) or not use.any():
-        return float(opts.pair_tol_px)
-    sigma = float(np.median(part["sigma"][use]))
-    return float(min(max(opts.pair_tol_sigma * np.sqrt(2.0) * sigma, 0.02), opts.pair_tol_px, opts.tol_px))
+        return float(opts.pair_tol_px), None
+    sigma = np.sqrt(2.0) * float(np.median(part["sigma"][use]))
+    return float(min(max(opts.pair_tol_sigma * sigma, 0.02), opts.pair_tol_px, opts.tol_px)), sigma
 
 
 def _take(part: dict, idx: np.ndarray) -> dict:

@@ -10,7 +10,9 @@ search (:mod:`triangulate.matching`, whose semantics they leave alone):
   point of two views is kept only if neither view has another blob within
   the epipolar tolerance of the other view's ray (a second blob on the same
   epipolar line means the pair may be a chance alignment, and which blob is
-  the marker cannot be told).
+  the marker cannot be told). A blob that a point of three or more views
+  or another two-view point already uses does not count: each blob is one
+  marker's, so it leaves the pair no other reading.
 - **Two-view points only when they last** (:func:`unsupported_pairs`): a
   chance pair of stray blobs is a point of one frame, anywhere on two rays;
   a marker is there the frame before or after too. A point of two views is
@@ -90,7 +92,8 @@ def _unit_rays(cams: RigArrays, cam: np.ndarray, nrm: np.ndarray) -> np.ndarray:
 
 
 def ambiguous_pairs(cams: RigArrays, frame: np.ndarray, cam: np.ndarray, row: np.ndarray, nrm: np.ndarray,
-                    p: np.ndarray, q: np.ndarray, tol_px: float) -> np.ndarray:
+                    p: np.ndarray, q: np.ndarray, tol_px: float, explained: np.ndarray | None = None
+                    ) -> np.ndarray:
     """Which two-view points (p, q) have another candidate on an epipolar line, (k,) bool.
 
     Parameters
@@ -105,18 +108,29 @@ def ambiguous_pairs(cams: RigArrays, frame: np.ndarray, cam: np.ndarray, row: np
         The two observations of each two-view point (different cameras).
     tol_px : float
         Epipolar tolerance, px (of the camera the distance is measured in).
+    explained : (M,) bool, optional
+        Observations that do not compete: blobs another point already
+        explains (a verified point of three or more views, a better pair).
+        Such a blob cannot be this marker's view as well (each blob is one
+        marker), so it leaves the pair's blobs no other reading.
 
     Returns
     -------
     (k,) bool
-        True where another observation (not of the same detection) of
-        ``q``'s camera lies within ``tol_px`` of ``p``'s epipolar line, or one
-        of ``p``'s camera within ``tol_px`` of ``q``'s.
+        True where another observation (not of the same detection, not
+        ``explained``) of ``q``'s camera lies within ``tol_px`` of ``p``'s
+        epipolar line, or one of ``p``'s camera within ``tol_px`` of ``q``'s.
     """
     k = len(p)
     out = np.zeros(k, dtype=bool)
     if not k:
         return out
+    if explained is not None and np.any(explained):
+        keep = ~np.asarray(explained, dtype=bool)
+        keep[p] = keep[q] = True  # the pair's own views are judged, whatever the mask says
+        new = np.cumsum(keep) - 1
+        frame, cam, row, nrm = frame[keep], cam[keep], row[keep], nrm[keep]
+        p, q = new[p], new[q]
     n_cams = len(cams.names)
     key = frame * n_cams + cam  # sorted
     if _match is not None and hasattr(_match, "ambiguous"):  # (a kernel built before it: numpy)

@@ -56,7 +56,7 @@ try:
 except ImportError:  # not compiled: the numpy path
     _match = None
 
-__all__ = ["lone_candidates", "match_frame", "match_frames"]
+__all__ = ["best_candidates", "lone_candidates", "match_frame", "match_frames"]
 
 _NEAR = 1.25  # epipolar neighbours searched in verification, in tol_px (the distance is approximate)
 
@@ -494,6 +494,56 @@ def lone_candidates(pq: np.ndarray, e: np.ndarray, blob: np.ndarray, tol_px: flo
     idx, lo = idx[lone], lo[lone]
     _, first = np.unique(lo, return_index=True)
     return np.sort(idx[first])
+
+
+def best_candidates(pq: np.ndarray, e: np.ndarray, blob: np.ndarray, tol_px: float) -> np.ndarray:
+    """Which two-view candidates make points: the mutually best pairs of blobs, ranked jointly.
+
+    Rounds of a parallel choice over the candidates within ``tol_px``: a
+    candidate is taken when it has the smallest epipolar distance of every
+    candidate of both its blobs (ties to the earlier candidate; the best
+    candidate overall always is); the blobs taken leave the others, and the
+    rounds go on while one is taken. A lone pair (:func:`lone_candidates`) is
+    always its blobs' best; a blob whose partners all went to better pairs is
+    left alone.
+
+    Parameters
+    ----------
+    pq : (n, 2) int
+        The candidates' observations, as :func:`match_frames` gives them.
+    e : (n,) float, px
+        Their epipolar distances.
+    blob : (M,) int
+        Each observation's blob, unique across frames (the detection row).
+    tol_px : float
+        Candidates farther than this are not offered, px.
+
+    Returns
+    -------
+    (k,) int
+        Indices of the chosen candidates, ascending: for each chosen blob pair
+        its observation pair of the smallest distance.
+    """
+    idx = np.flatnonzero(e <= tol_px)
+    if not len(idx):
+        return idx
+    bp, bq = blob[pq[idx, 0]], blob[pq[idx, 1]]
+    rank = np.empty(len(idx), dtype=np.int64)
+    rank[np.lexsort((idx, np.asarray(e, dtype=np.float64)[idx]))] = np.arange(len(idx))
+    nb = int(max(bp.max(), bq.max())) + 1
+    alive = np.ones(len(idx), dtype=bool)
+    taken = np.zeros(nb, dtype=bool)
+    chosen = []
+    while alive.any():
+        a = np.flatnonzero(alive)
+        best = np.full(nb, len(idx))
+        np.minimum.at(best, bp[a], rank[a])
+        np.minimum.at(best, bq[a], rank[a])
+        win = a[(best[bp[a]] == rank[a]) & (best[bq[a]] == rank[a])]  # never empty: the best of all
+        chosen.append(win)
+        taken[bp[win]] = taken[bq[win]] = True
+        alive &= ~taken[bp] & ~taken[bq]
+    return np.sort(idx[np.concatenate(chosen)])
 
 
 class _Views:

@@ -274,3 +274,25 @@ def test_a_view_off_by_many_of_its_sigma_is_dropped_though_within_the_pixel_thre
     assert np.sqrt(np.mean(errs[3.0] ** 2)) < 0.5 * np.sqrt(np.mean(errs[0.0] ** 2))
     with pytest.raises(OptionError, match="robust_sigma"):
         reconstruct(RIG, det, robust_sigma=-1.0)
+
+
+def test_two_view_candidates_mutually_best_pairs_ranked_jointly():
+    from triangulate.matching import best_candidates, lone_candidates
+
+    blob = np.arange(10)
+    # blob 0 has two partners (1 better than 2), 2 also pairs with 3 (its best), 4 ties 5 and 6,
+    # 7-8 lies beyond the tolerance
+    pq = np.array([[0, 1], [0, 2], [2, 3], [4, 5], [4, 6], [7, 8]])
+    e = np.array([0.1, 0.3, 0.05, 0.2, 0.2, 0.6])
+    assert best_candidates(pq, e, blob, 0.5).tolist() == [0, 2, 3]  # ties to the earlier candidate
+    assert lone_candidates(pq, e, blob, 0.5).tolist() == []  # every blob within 0.5 px has a rival
+    assert lone_candidates(pq, e, blob, 0.7).tolist() == [5]
+    # a chain: 1-2 is the best of 1 and 2, so 0-1 and 2-3 lose their blobs
+    chain = np.array([[0, 1], [1, 2], [2, 3]])
+    assert best_candidates(chain, np.array([0.2, 0.1, 0.3]), blob, 0.5).tolist() == [1]
+    # 2-3 first; 1-2 loses blob 2, after which 0-1 is the best of blob 1 (a second round)
+    assert best_candidates(chain, np.array([0.3, 0.2, 0.1]), blob, 0.5).tolist() == [0, 2]
+    # the two centres of an occluded blob (two observations, one blob): one pair of blobs, its best
+    two = np.array([[0, 2], [1, 2]])
+    assert best_candidates(two, np.array([0.3, 0.1]), np.array([0, 0, 1]), 0.5).tolist() == [1]
+    assert best_candidates(pq[:0], e[:0], blob, 0.5).tolist() == []

@@ -70,18 +70,38 @@ def test_box_and_floor_drop_points_outside():
     assert near(boxed.points, X).tolist() == [True, False, False, True]
 
 
-def test_two_view_point_dropped_when_a_blob_of_another_point_shares_its_epipolar_line():
+def test_two_view_point_dropped_when_a_free_blob_shares_its_epipolar_line():
     rig = Rig(RIG.cameras[:3])
     c0, c1 = rig.centers()[:2]
     A = np.array([0.1, 0.2, 1.0])
     on_plane = A + 0.25 * (c1 - c0) / np.linalg.norm(c1 - c0)  # in the plane of A and the two centres
     off_plane = on_plane + np.array([0.0, 0.0, 0.2])
     for B, kept in ((on_plane, False), (off_plane, True)):
-        det = table(rig, [A, B], skip={(2, 0)})  # A seen by cameras 0 and 1 only; B by all three
+        # A seen by cameras 0 and 1 only; B only by camera 1: a blob no point explains, which on the
+        # plane lies on A's epipolar line in camera 1 (either of the two could be A's view there)
+        det = table(rig, [A, B], skip={(2, 0), (0, 1), (2, 1)})
         rec = reconstruct(rig, det)
-        assert near(rec.points, B).all()
         assert near(rec.points, A)[0] == kept
-        assert near(reconstruct(rig, det, unambiguous_pairs=False).points, A)[0]  # the old behaviour
+        assert len(rec.points) == int(kept)  # nor a point of A's ray with B's blob
+
+
+def test_two_view_point_kept_when_the_competing_blob_is_a_verified_points():
+    # B on A's epipolar plane is seen by all three cameras: its blob in camera 1 lies on A's
+    # epipolar line but is B's view (three consistent rays), and a blob is one marker's: A's two
+    # blobs have no other reading. (Before, any blob on the line made A ambiguous: the hand
+    # clusters lost 0.6-0.7 % of their markers so, 98.2 -> 98.9 % recall at 0.2 px, ghosts equal.)
+    rig = Rig(RIG.cameras[:3])
+    c0, c1 = rig.centers()[:2]
+    A = np.array([0.1, 0.2, 1.0])
+    B = A + 0.25 * (c1 - c0) / np.linalg.norm(c1 - c0)
+    det = table(rig, [A, B], skip={(2, 0)})  # A seen by cameras 0 and 1 only; B by all three
+    rec = reconstruct(rig, det)
+    assert near(rec.points, np.vstack([A, B])).all() and len(rec.points) == 2
+    assert rec.points["n_cams"].sort_values().tolist() == [2, 3]
+    # a stray blob on the same line in camera 1 competes again
+    stray = table(rig, [A + 0.5 * (c1 - c0) / np.linalg.norm(c1 - c0)], skip={(0, 0), (2, 0)})
+    rec = reconstruct(rig, pd.concat([det, stray], ignore_index=True))
+    assert near(rec.points, B).all() and not near(rec.points, A)[0]
 
 
 def walk_detections(n_frames, noise=0.2, spurious=10, merge_px=4.0, seed=0):
@@ -195,7 +215,7 @@ def test_compiled_ambiguity_is_the_numpy_test(monkeypatch):
 
 
 def test_two_view_tolerance_follows_the_measured_noise():
-    """A blob 0.3 px off a two-view point's epipolar line: ambiguous at a fixed 0.5 px, not at 0.02 px."""
+    """A stray blob 0.3 px off a two-view point's epipolar line: ambiguous at 0.5 px, not at 0.02 px."""
     rig = Rig(RIG.cameras[:3])
     cams = rig_arrays(rig)
     c0, c1 = rig.centers()[:2]
@@ -207,10 +227,12 @@ def test_two_view_tolerance_follows_the_measured_noise():
     B = on_plane + normal * 0.3 / px_per_m  # its blob in camera 1 about 0.3 px off A's epipolar line
     rng = np.random.default_rng(2)
     others = np.column_stack([rng.uniform(-0.6, 0.6, (12, 2)), rng.uniform(0.3, 1.6, 12)])
-    det = table(rig, np.vstack([A, B, others]), skip={(2, 0)})  # A seen by cameras 0 and 1 only
+    # A seen by cameras 0 and 1 only, B by camera 1 only (a blob no point explains)
+    det = table(rig, np.vstack([A, B, others]), skip={(2, 0), (0, 1), (2, 1)})
     det[["x", "y"]] += rng.normal(0, 0.02, (len(det), 2))
     rec = reconstruct(rig, det)
     assert rec.noise.source == "measured" and rec.noise.scale.max() < 0.04
-    assert near(rec.points, np.vstack([A, B, others])).all()  # A kept: nothing else within 3 sigmas
+    assert near(rec.points, np.vstack([A, others])).all()  # A kept: nothing else within 3 sigmas
+    assert len(rec.points) == 13
     fixed = reconstruct(rig, det, pair_tol_sigma=0.0)  # 0.5 px whatever the noise: B's blob competes
-    assert not near(fixed.points, A)[0] and near(fixed.points, B).all()
+    assert not near(fixed.points, A)[0] and near(fixed.points, others).all()
