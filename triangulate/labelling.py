@@ -16,6 +16,8 @@ repeat until neither labels anything:
    the most markers, then the smallest mean error, where no two tracks
    contradict and each fits one chosen before it (:func:`best_assignment`, a
    depth-first search over a few markers: it does not grow with the set);
+   of the seeds tried (up to six fours, each from one marker on in degree
+   order: all five of a 5-marker cluster), the one of the least mean error;
    when no segment gives one, a marker with free candidates and its rigid
    neighbours, the labelled ones held to their tracks (ties growth cannot
    break alone);
@@ -107,8 +109,8 @@ def pair_stats(pos: np.ndarray, min_overlap: int, distances_m: np.ndarray, tol_m
     return med, spread
 
 
-def best_assignment(err: np.ndarray, allowed: np.ndarray, min_markers: int, new: np.ndarray
-                     ) -> list[int] | None:
+def best_assignment(err: np.ndarray, allowed: np.ndarray, min_markers: int, new: np.ndarray,
+                    scored: bool = False):
     """Depth-first search of labels -> tracks.
 
     err : (n, n, T, T) float: distance error of track ``i`` as label ``a`` with
@@ -118,7 +120,8 @@ def best_assignment(err: np.ndarray, allowed: np.ndarray, min_markers: int, new:
     Every assigned pair must not contradict, and each track after the first
     must fit one chosen before it (so tracks never seen together cannot
     combine freely). Most labels win, then the least mean error.
-    Returns the track index per label (-1 = none), or None.
+    Returns the track index per label (-1 = none), or None; with ``scored``
+    a tuple (that, its count, its mean error in m).
     """
     n = allowed.shape[0]
     best: dict = {"choice": None, "k": 0, "err": np.inf}
@@ -151,7 +154,7 @@ def best_assignment(err: np.ndarray, allowed: np.ndarray, min_markers: int, new:
         search(a + 1, chosen + [-1])
 
     search(0, [])
-    return best["choice"]
+    return (best["choice"], best["k"], best["err"]) if scored else best["choice"]
 
 
 
@@ -229,6 +232,19 @@ class _Fit:
 
     def _try(self, group: list[int], allowed: np.ndarray, need: int) -> bool:
         """Depth-first search of markers ``group`` over ``allowed`` (k, C) tracks; assign the free ones."""
+        found = self._search(group, allowed, need)
+        if found is None:
+            return False
+        self._apply(group, found[0])
+        return True
+
+    def _apply(self, group: list[int], choice: list[int]) -> None:
+        for a, t in zip(group, choice):
+            if t >= 0 and self.lab[t] < 0:
+                self.assign(a, int(t))
+
+    def _search(self, group: list[int], allowed: np.ndarray, need: int):
+        """The best assignment of ``group`` to ``allowed`` (k, C) tracks: (choice, count, error), or None."""
         sub = self.e[np.ix_(group, group)]
         err = np.abs(self.M[None, None] - sub[:, :, None, None])  # (k, k, C, C)
         with np.errstate(invalid="ignore"):
@@ -237,14 +253,9 @@ class _Fit:
         err = np.where(self.rigid[np.ix_(group, group)][:, :, None, None], err, np.nan)
         allowed = allowed & np.isfinite(err).any(axis=(1, 3))
         if np.sum(allowed.any(axis=1)) < need:
-            return False
-        choice = best_assignment(err, allowed, need, self.lab < 0)
-        if choice is None:
-            return False
-        for a, t in zip(group, choice):
-            if t >= 0 and self.lab[t] < 0:
-                self.assign(a, int(t))
-        return True
+            return None
+        choice, k, mean = best_assignment(err, allowed, need, self.lab < 0, scored=True)
+        return None if choice is None else (choice, k, mean)
 
     def seed(self, need: int) -> bool:
         """Label a seed of markers by a joint search; False if none is found.
@@ -265,15 +276,28 @@ class _Fit:
             if len(members) < need:
                 continue
             by_degree = members[np.argsort(-deg[members], kind="stable")]
-            for s in by_degree[:_SEED_TRIES]:
+            # every seed's best assignment; the one of the least mean error wins (the first seed to
+            # fit may be a wrong one within the tolerance: hand clusters at 30 Hz, 0.2 px, 3 of a
+            # 5-marker cluster's tracks named wrongly by its first four markers, 21 of 566 rows;
+            # the most markers first instead: worse at 0.5 px, a set taking the other's tracks)
+            best, tried = None, set()
+            for i, s in enumerate(by_degree[:_SEED_TRIES]):
                 clique = [int(s)]
-                for b in by_degree:
+                for b in np.roll(by_degree, -i):  # from s on: a 5-marker set's seeds are its 5 fours
                     if len(clique) == _SEED_SIZE:
                         break
                     if b not in clique and self.rigid[b, clique].all():
                         clique.append(int(b))
-                if len(clique) >= need and self._try(clique, open_[clique], need):
-                    return True
+                key = tuple(sorted(clique))
+                if len(clique) < need or key in tried:
+                    continue
+                tried.add(key)
+                found = self._search(clique, open_[clique], need)
+                if found is not None and (best is None or found[2] < best[1][2]):
+                    best = (clique, found)
+            if best is not None:
+                self._apply(best[0], best[1][0])
+                return True
         labelled = np.zeros(len(self.e), dtype=bool)
         labelled[self.lab[self.lab >= 0]] = True
         for a in np.flatnonzero(open_.any(axis=1) & (self.rigid[:, labelled].any(axis=1))):

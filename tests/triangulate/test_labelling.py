@@ -84,3 +84,26 @@ def test_a_fit_follows_the_scatter_of_the_distances(noise_m, labelled):
                         "x": pos[..., 0].ravel(), "y": pos[..., 1].ravel(), "z": pos[..., 2].ravel()})
     out = label_tracks(pts, [ms])
     assert (out["label"] != "").all() == labelled and ((out["label"] != "").any() == labelled)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_seed_of_least_error_wins_over_the_first_that_fits(seed):
+    """Three of the hand's five markers (4, 1, 3) on tracks, tracks 1 and 3 seen together 9 frames only.
+
+    Known distances: 4-1 (19.4 mm) and 4-3 (21.6 mm), which markers 0-1 (18 mm) and 0-2 (22 mm)
+    fit too within the tolerance: the first four markers' seed names them 0, 1, 2; the seed of
+    markers 1, 3, 4 fits them exactly.
+    """
+    import pandas as pd
+
+    from triangulate.marker_sets import label_tracks
+
+    pos = _moving(np.random.default_rng(seed), n_frames=40, noise_m=0.0006)
+    seen = {4: np.arange(40), 1: np.r_[0:20, 31:40], 3: np.arange(11, 30)}  # 1 with 3: frames 11-19
+    rows = [pd.DataFrame({"frame": f, "track": t, "x": pos[f, m, 0], "y": pos[f, m, 1], "z": pos[f, m, 2]})
+            for t, (m, f) in enumerate(seen.items())]
+    pts = pd.concat(rows, ignore_index=True).sort_values("frame", kind="stable")
+    ms = MarkerSet.from_positions("hand", [f"m{k}" for k in range(5)], HAND, tolerance_m=0.003)
+    out = label_tracks(pts, [ms])
+    named = out.groupby("track")["label"].first().to_dict()
+    assert named == {0: "m4", 1: "m1", 2: "m3"}
