@@ -30,7 +30,7 @@ from calib.board import Charuco, Chessboard
 from calib.board_bundle import BoardCalibrationReport
 from calib.board_corners import board_object_points
 from calib.certificate import CertificateTolerances, Check, suite_version, today_utc, verdict
-from calib.report import _grid, _placeholder, _plt, _png
+from calib.report import _grid, _placeholder, _plt, _png, residual_histograms
 from calib.rig import Rig
 from mocap.files import write_atomic
 from mocap.markdown import markdown_table
@@ -184,25 +184,8 @@ def _coverage_figure(cov: dict[str, tuple[np.ndarray, float]], rig: Rig) -> byte
 
 
 def _residual_figure(report: BoardCalibrationReport, max_rms_px: float) -> bytes:
-    res = {c: np.asarray(report.residuals_px.get(c, ()), np.float64) for c in report.cameras}
-    title = "Reprojection residuals of each camera"
-    if not any(len(r) for r in res.values()):
-        return _placeholder(title, "no residuals in this report")
-    fig, axes = _grid(len(res))
-    hi = max(float(np.percentile(np.concatenate([r for r in res.values() if len(r)]), 99.5)), 1e-6)
-    for ax, (name, r) in zip(axes, res.items()):
-        ax.hist(r, bins=40, range=(0, hi), color="tab:blue")
-        rms = float(np.sqrt(np.mean(r ** 2))) if len(r) else np.nan
-        ax.axvline(rms, color="k", lw=1, label="RMS")
-        if max_rms_px <= hi:
-            ax.axvline(max_rms_px, color="tab:red", ls="--", lw=1, label="tolerance")
-        ax.set_title(f"{name}: RMS {rms:.3f} px, {len(r)} corners", fontsize=9)
-        ax.set_xlabel("residual (px)", fontsize=8)
-        ax.tick_params(labelsize=7)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    return _png(fig)
+    res = {c: report.residuals_px.get(c, ()) for c in report.cameras}
+    return residual_histograms(res, max_rms_px, "corners")
 
 
 def _spacing_figure(spacing: pd.DataFrame, tol_mm: float) -> bytes:

@@ -38,7 +38,8 @@ from mocap.files import write_atomic
 from mocap.markdown import markdown_table
 
 __all__ = ["FIGURES", "coverage_figure", "figure_names", "report_figures", "report_markdown",
-           "residual_figure", "volume_figure", "wand_length_figure", "wand_lengths_mm", "write_report"]
+           "residual_figure", "residual_histograms", "volume_figure", "wand_length_figure", "wand_lengths_mm",
+           "write_report"]
 
 FIGURES = ("coverage", "residuals", "wand_length", "volume")
 """The report's figures, in order: ``<report stem>_<name>.png``."""
@@ -116,18 +117,38 @@ def _inlier_residuals(report: CalibrationReport) -> dict[str, np.ndarray]:
 def residual_figure(report: CalibrationReport, max_rms_px: float | None = None) -> bytes:
     """PNG: a histogram of each camera's reprojection residuals (inliers, px), its RMS marked."""
     res = _inlier_residuals(report)
-    title = "Reprojection residuals of each camera"
     if not res:
-        return _placeholder(title, "no bundle-adjustment residuals in this report")
+        return _placeholder("Reprojection residuals of each camera",
+                            "no bundle-adjustment residuals in this report")
+    return residual_histograms(res, max_rms_px, "obs.")
+
+
+def residual_histograms(residuals_px: dict[str, np.ndarray], max_rms_px: float | None = None,
+                        unit: str = "obs.") -> bytes:
+    """PNG: a histogram a camera of residual norms, its RMS and the tolerance marked.
+
+    Parameters
+    ----------
+    residuals_px : dict of str to (n,) float
+        Each camera's residual norms, px (some may be empty).
+    max_rms_px : float, optional
+        The tolerance drawn where it falls inside the range.
+    unit : str
+        What a residual is, for the panels' titles (``"obs."``, ``"corners"``).
+    """
+    title = "Reprojection residuals of each camera"
+    res = {c: np.asarray(r, np.float64) for c, r in residuals_px.items()}
+    if not any(len(r) for r in res.values()):
+        return _placeholder(title, "no residuals in this report")
     fig, axes = _grid(len(res))
-    hi = max(float(np.percentile(np.concatenate(list(res.values())), 99.5)), 1e-6)
+    hi = max(float(np.percentile(np.concatenate([r for r in res.values() if len(r)]), 99.5)), 1e-6)
     for ax, (name, r) in zip(axes, res.items()):
         ax.hist(r, bins=40, range=(0, hi), color="tab:blue")
         rms = float(np.sqrt(np.mean(r ** 2))) if len(r) else np.nan
         ax.axvline(rms, color="k", lw=1, label="RMS")
         if max_rms_px is not None and max_rms_px <= hi:
             ax.axvline(max_rms_px, color="tab:red", ls="--", lw=1, label="tolerance")
-        ax.set_title(f"{name}: RMS {rms:.3f} px, {len(r)} obs.", fontsize=9)
+        ax.set_title(f"{name}: RMS {rms:.3f} px, {len(r)} {unit}", fontsize=9)
         ax.set_xlabel("residual (px)", fontsize=8)
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7)
