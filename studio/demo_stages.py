@@ -9,7 +9,6 @@ The types the demo's run (:mod:`studio.demo`) and its report
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -150,10 +149,6 @@ def bar_stage(take, detections: dict[str, pd.DataFrame], rig: Rig, config: RunCo
         using an occluded blob are also located by the taped-sphere fit, as
         :data:`SPHERE_FIT`.
     """
-    # The bar's frames are independent poses, not a motion: a two-view point has no neighbour
-    # in the frame before or after to support it, so that rule is off here.
-    independent = dataclasses.replace(config.triangulate, pair_support_m=0.0)
-    config = dataclasses.replace(config, triangulate=independent)
     truth = take.truth3d
     seg_of = {}
     for name, (a, b) in take.scene.segments.items():

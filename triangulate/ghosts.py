@@ -211,6 +211,21 @@ def outside_volume(cams: RigArrays, sizes: np.ndarray, X: np.ndarray, *, floor_m
     return out
 
 
+def _near_in_frame(frame: np.ndarray, X: np.ndarray, idx: np.ndarray, df: int, r2: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """For the points ``idx``: whether frame ``frame + df`` has points, and one within ``sqrt(r2)``."""
+    lo = np.searchsorted(frame, frame[idx] + df, side="left")
+    hi = np.searchsorted(frame, frame[idx] + df, side="right")
+    cnt = hi - lo
+    near = np.zeros(len(idx), dtype=bool)
+    if cnt.any():
+        owner = np.repeat(np.arange(len(idx)), cnt)
+        other = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)
+        e = X[other] - X[idx[owner]]
+        near = np.bincount(owner[(e * e).sum(axis=1) <= r2], minlength=len(idx)) > 0
+    return cnt > 0, near
+
+
 def unsupported_pairs(frame: np.ndarray, X: np.ndarray, n_views: np.ndarray, radius_m: float) -> np.ndarray:
     """Which two-view points have no point of a neighbouring frame within ``radius_m``, (N,) bool.
 
@@ -231,13 +246,34 @@ def unsupported_pairs(frame: np.ndarray, X: np.ndarray, n_views: np.ndarray, rad
     (N,) bool
         True for the two-view points that a neighbouring frame (``frame - 1``
         or ``frame + 1``) has points in, none of them within ``radius_m``. A
-        frame whose neighbours have no point is not judged (a single frame, a
-        take's one frame of points): nothing there says a marker would be seen.
+        neighbouring frame judges only when it continues the frame: it has
+        points, and at least half of the frame's points of 3+ views (if it has
+        any) have one within ``radius_m`` there. So a frame whose neighbours
+        have no point (a single frame) is not judged, nor are frames that are
+        independent poses (a bar placed anew each frame): nothing there says
+        the marker would be seen again.
     """
     out = np.zeros(len(frame), dtype=bool)
-    two = np.flatnonzero(np.asarray(n_views) == 2)
+    n_views = np.asarray(n_views)
+    two = np.flatnonzero(n_views == 2)
     if not len(two):
         return out
+    r2 = float(radius_m) ** 2
+    frames, slot = np.unique(frame, return_inverse=True)
+    verified = np.flatnonzero(n_views >= 3)
+    n_verified = np.bincount(slot[verified], minlength=len(frames))
+    judged = np.zeros(len(two), dtype=bool)
+    near = np.zeros(len(two), dtype=bool)
+    for df in (-1, 1):
+        _, v_near = _near_in_frame(frame, X, verified, df, r2)
+        continued = np.bincount(slot[verified[v_near]], minlength=len(frames))
+        continues = (n_verified == 0) | (2 * continued >= n_verified)  # (n_frames,) bool
+        has, hit = _near_in_frame(frame, X, two, df, r2)
+        ok = has & continues[slot[two]]
+        judged |= ok
+        near |= hit
+    out[two] = judged & ~near
+    return out
     r2 = float(radius_m) ** 2
     judged = np.zeros(len(two), dtype=bool)
     near = np.zeros(len(two), dtype=bool)

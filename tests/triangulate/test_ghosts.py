@@ -170,6 +170,22 @@ def test_two_view_point_kept_only_with_a_point_near_it_in_a_neighbouring_frame()
     assert not unsupported_pairs(t, walk, np.full(30, 2), 0.25).any()
 
 
+def test_frames_of_independent_poses_do_not_judge_each_others_pairs():
+    from triangulate.ghosts import unsupported_pairs
+
+    # a bar placed anew each frame (1 m apart): its 3-view markers have no neighbour in the next
+    # frame, so that frame says nothing of the pairs; the same pair in a continuing take is dropped
+    frame = np.repeat(np.arange(3), 3)
+    X = np.array([[0.0, 0, 1], [0.1, 0, 1], [0.2, 0, 1], [1.0, 0, 1], [1.1, 0, 1], [1.2, 0, 1],
+                  [2.0, 0, 1], [2.1, 0, 1], [2.2, 0, 1]])
+    n_views = np.array([3, 3, 2] * 3)
+    assert not unsupported_pairs(frame, X, n_views, 0.25).any()
+    still = X.copy()
+    still[:, 0] = np.tile([0.0, 0.1, 0.2], 3)
+    still[5] = [0.9, 0, 1]  # frame 1's pair lies 0.7 m from every point of frames 0 and 2
+    assert unsupported_pairs(frame, still, n_views, 0.25).tolist() == [False] * 5 + [True] + [False] * 3
+
+
 def test_pure_clutter_gives_almost_no_points():
     rng = np.random.default_rng(5)
     rows = [pd.DataFrame({"frame": f, "camera": c.name, "x": rng.uniform(0, c.size[0], 10),
