@@ -111,6 +111,8 @@ def run(table: Path, cal: Path, workers: int, chunk: int, out: Path) -> dict:
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     summary = p.stdout.strip().splitlines()[-1]
     split = {k: float(v) for k, v in re.findall(r"CPU ([a-z ]+?) ([0-9.]+) s", summary)}
+    # a pool's processes are its forkserver's children, not the command's: it reports their CPU
+    cpu += split.get("pool processes", 0.0)
     return {"wall": wall, "cpu": cpu, "rss_mb": after.ru_maxrss / 1024, "load": load,
             "summary": summary, "split": split}
 

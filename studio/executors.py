@@ -5,8 +5,12 @@ so a stage submits its tasks (a take's chunks of frames, a session's takes)
 the same way whatever runs them:
 
 - no scheduler: one worker runs every task at once in this process
-  (:class:`SerialExecutor`, nothing pickled); more, a pool of local processes
-  (``spawn``: OpenCV's threads do not survive a fork);
+  (:class:`SerialExecutor`, nothing pickled); more, a :class:`LocalPool` of
+  local processes, forked from a ``forkserver`` (a clean process that
+  imported the suite's modules once: OpenCV's threads do not survive a fork
+  of a process that used them, and a ``spawn`` worker imports the suite
+  itself, some 2 s of CPU each) and started at once, in the background, so
+  that the processes are up while the caller reads its input;
 - ``local:N``: a ``distributed.LocalCluster`` of N worker processes (one
   thread each) started here and closed with the executor;
 - ``tcp://HOST:PORT`` (or ``tls://``): the Dask scheduler at that address
@@ -24,13 +28,15 @@ from __future__ import annotations
 import logging
 import os
 import re
+import threading
+import time
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from mocap.errors import MocapError
 
-__all__ = ["CONNECT_TIMEOUT_S", "ClusterExecutor", "SchedulerError", "SerialExecutor", "check_scheduler",
-           "executor_workers", "make_executor"]
+__all__ = ["CONNECT_TIMEOUT_S", "ClusterExecutor", "LocalPool", "SchedulerError", "SerialExecutor",
+           "check_scheduler", "executor_workers", "make_executor"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +62,126 @@ class SerialExecutor(Executor):
         except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
             future.set_exception(e)
         return future
+
+
+def _started() -> int:
+    """A pool process's answer to the warm-up task: its process id."""
+    return os.getpid()
+
+
+class LocalPool(ProcessPoolExecutor):
+    """Local worker processes, started at once in the background from a ``forkserver``.
+
+    A ``ProcessPoolExecutor`` starts its processes at the first tasks, in
+    the caller's thread, and each ``spawn`` process imports the suite itself
+    (about 2 s of CPU here: pandas, scipy, pyarrow, the suite). This pool
+    forks its processes from a ``forkserver`` that imported ``preload`` once
+    (the server is the process's one: a later pool forks from it at once),
+    in a background thread started with the pool, and sends each process a
+    task that returns at once: :attr:`ready` counts the processes that
+    answered. A caller that has its own work (:func:`triangulate.stream.reconstruct_chunks`)
+    does it while the pool starts, and submits only to processes that are up.
+
+    Parameters
+    ----------
+    processes : int
+        Worker processes, >= 1.
+    preload : sequence of str
+        Modules the forkserver imports before it forks a process (those the
+        tasks need). Taken by the first pool of the process only.
+    """
+
+    def __init__(self, processes: int, preload: Sequence[str] = ()) -> None:
+        import multiprocessing as mp
+
+        if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+            raise MocapError(f"processes must be a positive integer, got {processes!r}")
+        method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+        ctx = mp.get_context(method)
+        if method == "forkserver" and preload:
+            ctx.set_forkserver_preload(list(preload))
+        super().__init__(processes, mp_context=ctx)
+        self._t0 = time.perf_counter()
+        self._warm: list[Future] = []
+        self.start_seconds: float | None = None
+        """Wall-clock seconds from the pool's creation until every process answered (None before)."""
+        self._warm_thread = threading.Thread(target=self._start_all, name="mocap-pool-start", daemon=True)
+        self._warm_thread.start()
+
+    @property
+    def processes(self) -> int:
+        """Worker processes of the pool."""
+        return int(self._max_workers)
+
+    def _start_all(self) -> None:
+        try:
+            with self._shutdown_lock:  # every process now, not one at a time as tasks come
+                if self._shutdown_thread or self._broken:
+                    return
+                for _ in range(self._max_workers):
+                    self._adjust_process_count()
+            futures = [super(LocalPool, self).submit(_started) for _ in range(self._max_workers)]
+        except (RuntimeError, AttributeError) as e:  # shut down meanwhile, or another Python's executor
+            log.debug("pool start-up: %s", e)
+            return
+        self._warm = futures
+        for f in futures:
+            f.add_done_callback(self._one_started)
+
+    def _one_started(self, _future: Future) -> None:
+        if self.ready == self._max_workers and self.start_seconds is None:
+            self.start_seconds = time.perf_counter() - self._t0
+            log.debug("pool of %d processes up in %.2f s", self._max_workers, self.start_seconds)
+
+    @property
+    def ready(self) -> int:
+        """Processes that answered the warm-up task (0 while they start)."""
+        return sum(1 for f in self._warm if f.done() and not f.cancelled() and f.exception() is None)
+
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        """Wait until every process is up (True), or ``timeout`` seconds (False)."""
+        self._warm_thread.join(timeout)
+        if self._warm_thread.is_alive():
+            return False
+        from concurrent.futures import wait
+
+        done, not_done = wait(self._warm, timeout=timeout)
+        return not not_done
+
+    def cpu_seconds(self) -> float | None:
+        """CPU seconds (user + system) of the pool's processes so far, and of the forkserver's.
+
+        They are not the caller's children (the forkserver's), so
+        ``getrusage(RUSAGE_CHILDREN)`` does not count them: read from
+        ``/proc`` (Linux; None elsewhere). The forkserver's (its imports) is
+        the process's one: counted by every pool of the process.
+        """
+        pids = list(getattr(self, "_processes", None) or {})
+        try:
+            import multiprocessing.forkserver as fs
+
+            server = getattr(fs._forkserver, "_forkserver_pid", None)
+        except (ImportError, AttributeError):
+            server = None
+        if server is not None:
+            pids.append(server)
+        tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        total = 0.0
+        for pid in pids:
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                if not os.path.isdir("/proc"):
+                    return None
+                continue
+            total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        return total
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Wait for the start-up thread (no process left half started), then shut the pool down."""
+        self._warm_thread.join()
+        super().shutdown(wait=wait, cancel_futures=cancel_futures)
 
 
 def check_scheduler(text: str) -> str:
@@ -144,7 +270,8 @@ def _remote(address: str) -> ClusterExecutor:
     return ClusterExecutor(client)
 
 
-def make_executor(workers: int | None = None, scheduler: str | None = None) -> Executor:
+def make_executor(workers: int | None = None, scheduler: str | None = None, *,
+                  preload: Sequence[str] = ()) -> Executor:
     """An executor for a command's tasks: local processes, a local Dask cluster, or a Dask scheduler.
 
     Parameters
@@ -155,6 +282,9 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> E
         workers are the cluster's).
     scheduler : str or None
         None, ``local:N`` or ``tcp://HOST:PORT`` (:func:`check_scheduler`).
+    preload : sequence of str
+        Modules a local pool's processes import before their first task
+        (:class:`LocalPool`).
 
     Returns
     -------
@@ -180,9 +310,7 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> E
             raise MocapError(f"workers must be a positive integer or None, got {workers!r}")
         if workers == 1:
             return SerialExecutor()
-        import multiprocessing as mp
-
-        return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+        return LocalPool(workers, preload)
     check_scheduler(scheduler)
     m = _LOCAL.match(scheduler)
     if m is not None:
@@ -194,4 +322,6 @@ def executor_workers(executor: Executor) -> int:
     """Tasks an executor runs at once (its processes, or its cluster's worker threads)."""
     if isinstance(executor, ClusterExecutor):
         return executor.workers
+    if isinstance(executor, LocalPool):
+        return executor.processes
     return max(1, int(getattr(executor, "_max_workers", 1)))

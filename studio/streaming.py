@@ -21,7 +21,9 @@ whatever the chunk size and the number of workers.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +38,8 @@ from mocap.progress import Progress
 from studio.config import RunConfig
 from studio.outputs import Outputs
 
-__all__ = ["CHUNK_FRAMES", "SERIAL_BELOW_FRAMES", "StreamRun", "stream_points", "workers_for"]
+__all__ = ["CHUNK_FRAMES", "POOL_PRELOAD", "POOL_WAIT", "SERIAL_BELOW_FRAMES", "StreamRun", "stream_points",
+           "workers_for"]
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +49,22 @@ CHUNK_FRAMES = 250
 SERIAL_BELOW_FRAMES = 400
 """Takes of fewer frames run in this process whatever the workers: below it, starting a pool
 costs more than it saves (measured on a 2-core machine: docs/scale.md)."""
+
+
+POOL_PRELOAD = ("triangulate.stream", "studio.config")
+"""Modules the pool's processes import once, in the forkserver they are forked from."""
+
+
+POOL_WAIT = False
+"""Wait for the pool's processes before the first block (tests: so that the pool gets blocks;
+otherwise this process reconstructs while they start)."""
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
 
 
 def workers_for(workers: int | None, n_frames: int | None) -> int | None:
@@ -85,6 +104,12 @@ class StreamRun:
         and ``CPU rest`` (everything else this function did in this process:
         reading, batching, spooling, writing).
     files : dict of str to Path
+    pool : dict of str to float
+        How the reconstruction was shared: ``workers`` (this process and the
+        pool's), ``blocks``, ``blocks here`` (reconstructed in this process),
+        ``waits`` and ``wait s`` (collections that waited for a worker, and
+        the seconds), ``start s`` (the pool's start-up, wall seconds; None
+        when no pool, or not up before the end).
     """
 
     frames: int = 0
@@ -97,6 +122,7 @@ class StreamRun:
     labels: list[str] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     files: dict[str, Path] = field(default_factory=dict)
+    pool: dict[str, float | None] = field(default_factory=dict)
 
 
 def _motion_writers(tracker, o: Outputs, fps: float, marker_sets: Sequence, c3d: bool, trc: bool,
@@ -153,7 +179,7 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
     studio.inputs.RunInputError
         No tracked point to write to C3D / TRC.
     """
-    from studio.executors import make_executor
+    from studio.executors import LocalPool
     from triangulate.stream import ChunkTracker, reconstruct_chunks
 
     run = StreamRun()
@@ -173,16 +199,21 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
                 det_w.write(chunk)
             yield chunk
 
-    import os
-
     n_workers = workers_for(workers, n_frames)
-    n_workers = (os.cpu_count() or 1) if n_workers is None else n_workers
+    n_workers = _cores() if n_workers is None else n_workers
     spool = points_path.parent
-    with make_executor(n_workers) as ex, \
+    stats: dict[str, float] = {}
+    pool_cpu = None
+    # this process is one of the workers: it reconstructs blocks between its own work (reading,
+    # tracking, writing) while the pool's n - 1 processes start and whenever they are all busy
+    ex = LocalPool(n_workers - 1, POOL_PRELOAD) if n_workers > 1 else None
+    if ex is not None and POOL_WAIT:
+        ex.wait_ready()
+    with (ex if ex is not None else contextlib.nullcontext()), \
             ChunkTracker(config.run.fps, config.tracking, marker_sets, spool_dir=spool) as tracker:
         empty_points = empty_obs = None
-        for rec in reconstruct_chunks(rig, counted(), opts, executor=ex, in_flight=2 * n_workers,
-                                      cpu=cpu):
+        for rec in reconstruct_chunks(rig, counted(), opts, executor=ex, in_flight=2 * n_workers + 2,
+                                      cpu=cpu, here=True, stats=stats):
             run.frames += len(rec.frames)
             tracker.add(rec.points)
             empty_points = rec.points.iloc[:0] if empty_points is None else empty_points
@@ -191,6 +222,9 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
                 empty_obs = rec.observations.iloc[:0]
             bar.update(run.frames)
         bar.close()
+        if ex is not None:  # its work is done: its processes' CPU, and free them for the second pass
+            pool_cpu = ex.cpu_seconds()
+            ex.shutdown()
         t_pass2 = time.perf_counter()
         writers = _motion_writers(tracker, o, config.run.fps, marker_sets, c3d, trc, trc_axes)
         try:
@@ -237,6 +271,17 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
     for k, v in kernels.items():
         run.seconds[f"CPU {k}"] = v
     run.seconds["CPU rest"] = here - cpu.get("reconstruct here", 0.0) - sum(kernels.values())
+    run.pool = {"workers": n_workers, **stats,
+                "start s": getattr(ex, "start_seconds", None) if ex is not None else None}
+    if ex is not None:
+        if run.pool["start s"] is not None:
+            run.seconds["pool start"] = run.pool["start s"]
+        run.seconds["waits for the pool"] = stats.get("wait s", 0.0)
+        if pool_cpu is not None:
+            run.seconds["CPU pool processes"] = pool_cpu
+    log.info("reconstruction: %d workers, %d of %d blocks here, %d waits (%.2f s) for the pool, "
+             "its start-up %s s", n_workers, stats.get("blocks here", 0), stats.get("blocks", 0),
+             stats.get("waits", 0), stats.get("wait s", 0.0), run.pool["start s"])
     run.files = dict(o.files)
     log.info("streamed %d frames: %d points (%d filled), %d tracks", run.frames, run.points, run.filled,
              run.tracks)

@@ -149,7 +149,8 @@ def _reconstruct_chunk(rig: Rig, detections: pd.DataFrame, options: ReconstructO
 
 def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: ReconstructOptions, *,
                        executor: concurrent.futures.Executor | None = None, in_flight: int = 4,
-                       cpu: dict[str, float] | None = None) -> Iterator[Reconstruction]:
+                       cpu: dict[str, float] | None = None, here: bool = False,
+                       stats: dict[str, float] | None = None) -> Iterator[Reconstruction]:
     """:func:`triangulate.reconstruct` of each chunk of whole frames, in order, in one noise.
 
     Parameters
@@ -165,11 +166,23 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
     executor : concurrent.futures.Executor, optional
         Where the chunks run (default here, one after the other).
     in_flight : int
-        Chunks submitted ahead of the one collected (memory: that many chunks).
+        Blocks submitted (or done here) ahead of the one collected (memory:
+        that many blocks and their results).
     cpu : dict of str to float, optional
         CPU seconds added to it: ``"reconstruct"`` (the blocks' and the noise
         sample's :func:`triangulate.reconstruct` calls, wherever they ran)
         and ``"reconstruct here"`` (those run in this process).
+    here : bool
+        This process is a worker too: a block goes to the executor only when
+        one of its processes is up (its ``ready``, when it has one) and the
+        executor holds fewer than two blocks a process (one running, one
+        queued, so no process waits for the next); otherwise this process
+        reconstructs it, between its own work on the results. The same
+        points either way (a block's result does not depend on where it ran).
+    stats : dict of str to float, optional
+        Counts added to it: ``"blocks"``, ``"blocks here"``, ``"waits"``
+        (collections that waited for a worker's block) and ``"wait s"``
+        (the seconds they waited).
 
     Yields
     ------
@@ -194,6 +207,9 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
     cpu = cpu if cpu is not None else {}
     for k in ("reconstruct", "reconstruct here"):
         cpu.setdefault(k, 0.0)
+    stats = stats if stats is not None else {}
+    for k in ("blocks", "blocks here", "waits", "wait s"):
+        stats.setdefault(k, 0)
     t_noise = time.process_time()
     opts = replace(options, noise_scale=noise_scale(rig, sample, options))
     t_noise = time.process_time() - t_noise
@@ -232,15 +248,42 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
 
     if executor is None:
         for chunk in blocks():
+            stats["blocks"] += 1
+            stats["blocks here"] += 1
             yield collect(_reconstruct_chunk(rig, chunk, opts))
         return
+    processes = max(1, int(getattr(executor, "processes", getattr(executor, "_max_workers", 1))))
+    limit = max(int(in_flight), 1)
     pending: deque[concurrent.futures.Future] = deque()
+    sent: deque[concurrent.futures.Future] = deque()  # the executor's blocks not yet done
+
+    def head() -> Reconstruction:
+        f = pending.popleft()
+        if not f.done():
+            t = time.perf_counter()
+            concurrent.futures.wait([f])
+            stats["waits"] += 1
+            stats["wait s"] += time.perf_counter() - t
+        return collect(f.result())
+
     for chunk in blocks():
-        pending.append(executor.submit(_reconstruct_chunk, rig, chunk, opts))
-        if len(pending) >= max(int(in_flight), 1):
-            yield collect(pending.popleft().result())
+        stats["blocks"] += 1
+        while sent and sent[0].done():
+            sent.popleft()
+        busy = sum(1 for f in sent if not f.done())
+        up = int(getattr(executor, "ready", processes))
+        if not here or (up > 0 and busy < 2 * up):
+            f = executor.submit(_reconstruct_chunk, rig, chunk, opts)
+            sent.append(f)
+        else:
+            f = concurrent.futures.Future()
+            f.set_result(_reconstruct_chunk(rig, chunk, opts))
+            stats["blocks here"] += 1
+        pending.append(f)
+        while pending and (pending[0].done() or len(pending) >= limit):
+            yield head()
     while pending:
-        yield collect(pending.popleft().result())
+        yield head()
 
 
 def fill_margin(config: TrackerConfig) -> int:

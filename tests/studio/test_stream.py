@@ -80,9 +80,14 @@ def test_two_workers_write_the_same_bytes(table, tmp_path, monkeypatch):
     import studio.streaming as streaming
 
     monkeypatch.setattr(streaming, "SERIAL_BELOW_FRAMES", 0)  # a pool even on this small take
+    monkeypatch.setattr(streaming, "POOL_WAIT", True)  # and its process up before the first block
+    runs = {}
     for w in (1, 2):
-        run_triangulate(table / "det.parquet", tmp_path / f"{w}.parquet", _config(),
-                        calibration=table / "cal.toml", c3d=tmp_path / f"{w}.c3d", workers=w, chunk_frames=20)
+        runs[w] = run_triangulate(table / "det.parquet", tmp_path / f"{w}.parquet", _config(),
+                                  calibration=table / "cal.toml", c3d=tmp_path / f"{w}.c3d", workers=w,
+                                  chunk_frames=20)
+    assert runs[1].pool["blocks here"] == runs[1].pool["blocks"] == 3  # 120 frames: 3 blocks of 50
+    assert runs[2].pool["blocks"] - runs[2].pool["blocks here"] >= 1  # the pool's process had some
     assert (tmp_path / "1.c3d").read_bytes() == (tmp_path / "2.c3d").read_bytes()
     assert (tmp_path / "1.parquet").read_bytes() == (tmp_path / "2.parquet").read_bytes()
 
