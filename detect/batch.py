@@ -155,12 +155,43 @@ def _runs(frames: Sequence[int], workers: int) -> list[list[int]]:
     return [list(frames[i:i + size]) for i in range(0, len(frames), size)]
 
 
-def _runs_in_pool(opener, runs, cameras, kwargs, workers) -> Iterator[dict[str, pd.DataFrame]]:
-    import multiprocessing as mp
+def _runs_shared(take, opener, runs, cameras, kwargs, workers) -> Iterator[dict[str, pd.DataFrame]]:
+    """The runs' tables in order, detected by ``workers - 1`` spawned processes and this one.
 
+    The processes start in the background (a spawned process imports the
+    suite and opens the take: some 2.5 s); this process detects a run itself
+    whenever the pool holds two runs a process (one running, one queued) or
+    has not started, so it never waits idle for the pool and a second worker
+    costs one process start, not two. A run's table does not depend on where
+    it was detected (each run read in order from its first frame).
+    """
+    import multiprocessing as mp
+    from collections import deque
+
+    def here(run: list[int]) -> dict[str, pd.DataFrame]:
+        parts: dict[str, list[_Rows]] = {e: [] for e in kwargs["estimators"]}
+        for rows in _detect_frames(take, run, cameras, kwargs):
+            for e, r in rows.items():
+                parts[e].extend(r)
+        return {e: _table(r) for e, r in parts.items()}
+
+    processes = workers - 1
     ctx = mp.get_context("spawn")  # OpenCV's threads do not survive a fork
-    with ctx.Pool(workers, initializer=_init, initargs=(opener, cameras, kwargs)) as pool:
-        yield from pool.imap(_work, runs)  # in order: the same table whatever the workers
+    limit = 2 * workers + 2  # runs held ahead of the one given out (memory)
+    with ctx.Pool(processes, initializer=_init, initargs=(opener, cameras, kwargs)) as pool:
+        pending: deque = deque()  # (AsyncResult or None, table or None)
+        for run in runs:
+            busy = sum(1 for r, _ in pending if r is not None and not r.ready())
+            if busy < 2 * processes:
+                pending.append((pool.apply_async(_work, (run,)), None))
+            else:
+                pending.append((None, here(run)))
+            while pending and (len(pending) >= limit or pending[0][0] is None or pending[0][0].ready()):
+                r, table = pending.popleft()
+                yield table if r is None else r.get()
+        while pending:
+            r, table = pending.popleft()
+            yield table if r is None else r.get()
 
 
 MIN_POOL_IMAGES = 300
@@ -359,7 +390,8 @@ pixel_noise_frames, **options
     if workers > 1 and len(frs) > 1:
         workers = min(workers, len(frs))
         runs = _runs(frs, workers)
-        chunks: Iterator[dict[str, pd.DataFrame]] = _runs_in_pool(opener, runs, cams, kwargs, workers)
+        # this process is one of the workers (it detects while the pool starts, and when it is busy)
+        chunks: Iterator[dict[str, pd.DataFrame]] = _runs_shared(take, opener, runs, cams, kwargs, workers)
     else:
         runs = [frs[i:i + int(chunk_frames)] for i in range(0, len(frs), int(chunk_frames))]
 
