@@ -7,6 +7,7 @@ Usage::
     .venv/bin/python benchmarks/bench_scale.py --frames 20000 --workers 1
     .venv/bin/python benchmarks/bench_scale.py --labelling 20000 100000   # label_tracks' peak memory
     .venv/bin/python benchmarks/bench_scale.py --images 100 500 2000 --workers 1 --before ../old-checkout
+    .venv/bin/python benchmarks/bench_scale.py --overheads    # a second worker's start-up and pickling
 
 A take of 50 markers (a grid 0.12 m apart, swaying through the volume, each
 wobbling, 2 % of the samples hidden: gaps to fill) is projected into the 8
@@ -100,7 +101,8 @@ def run(table: Path, cal: Path, workers: int, chunk: int, out: Path) -> dict:
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "studio", "triangulate", str(table), "--calibration", str(cal),
+    p = subprocess.run([sys.executable, "-m", "studio", "-v", "triangulate", str(table),
+                        "--calibration", str(cal),
                         "--out", str(out / "points.parquet"), "--c3d", str(out / "take.c3d"), "--fps", "100",
                         "--workers", str(workers), "--chunk-frames", str(chunk), "--quiet"],
                        capture_output=True, text=True, env=env, cwd=out)
@@ -113,8 +115,90 @@ def run(table: Path, cal: Path, workers: int, chunk: int, out: Path) -> dict:
     split = {k: float(v) for k, v in re.findall(r"CPU ([a-z ]+?) ([0-9.]+) s", summary)}
     # a pool's processes are its forkserver's children, not the command's: it reports their CPU
     cpu += split.get("pool processes", 0.0)
+    pool = re.findall(r"reconstruction: .*", p.stderr)
     return {"wall": wall, "cpu": cpu, "rss_mb": after.ru_maxrss / 1024, "load": load,
-            "summary": summary, "split": split}
+            "summary": summary + (f"; {pool[-1]}" if pool else ""), "split": split}
+
+
+def pool_overheads(n_frames: int = 1000, n_markers: int = 50) -> list[tuple[str, str]]:
+    """What a second worker costs, measured in this process: start-up, bytes pickled, pickling CPU.
+
+    The take of :func:`write_take`; its 50-frame blocks
+    (:data:`triangulate.stream.RECONSTRUCT_FRAMES`) as the pool's tasks
+    ``(rig, detections, options)`` and their results
+    (``(Reconstruction, seconds, pid)``), pickled as ``ProcessPoolExecutor``
+    does (protocol 5); a spawned worker's imports (a subprocess importing
+    :mod:`triangulate.stream`: its CPU); a :class:`studio.executors.LocalPool`
+    of 1 process: wall seconds until it answers, and the CPU of its
+    forkserver (its imports) and of the forked process.
+    """
+    import pickle
+    from dataclasses import replace
+
+    import pandas as pd
+
+    from calib import Rig
+    from studio.config import RunConfig
+    from studio.executors import LocalPool
+    from triangulate.stream import NOISE_FRAMES, RECONSTRUCT_FRAMES, _reconstruct_chunk, noise_scale
+
+    rows: list[tuple[str, str]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        table, cal = write_take(Path(tmp), n_frames, n_markers)
+        det = pd.read_parquet(table)
+        rig = Rig.load(cal)
+    opts = RunConfig().reconstruct_options()
+    opts = replace(opts, noise_scale=noise_scale(rig, det[det["frame"] < NOISE_FRAMES], opts))
+    f = det["frame"].to_numpy()
+    sent = got = 0
+    t_dump = t_load = t_rec = 0.0
+    n_blocks = 0
+    for lo in range(0, n_frames, RECONSTRUCT_FRAMES):
+        block = det[(f >= lo) & (f < lo + RECONSTRUCT_FRAMES)]
+        c = time.process_time()
+        task = pickle.dumps((rig, block, opts), protocol=5)
+        t_dump += time.process_time() - c
+        c = time.process_time()
+        pickle.loads(task)
+        t_load += time.process_time() - c
+        result = _reconstruct_chunk(rig, block, opts)
+        t_rec += result[1]
+        c = time.process_time()
+        back = pickle.dumps(result, protocol=5)
+        t_dump += time.process_time() - c
+        c = time.process_time()
+        pickle.loads(back)
+        t_load += time.process_time() - c
+        sent += len(task)
+        got += len(back)
+        n_blocks += 1
+    rows += [("blocks (50 frames)", f"{n_blocks}"),
+             ("bytes a block: task / result",
+              f"{sent / n_blocks / 1e6:.2f} MB / {got / n_blocks / 1e6:.2f} MB"),
+             ("reconstruct CPU a block", f"{1e3 * t_rec / n_blocks:.1f} ms"),
+             ("pickling CPU a block (both ways, dump + load)",
+              f"{1e3 * (t_dump + t_load) / n_blocks:.1f} ms ({100 * (t_dump + t_load) / t_rec:.1f} % of its "
+              "reconstruction)")]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import triangulate.stream, studio.config"], check=True,
+                   env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    rows.append(("a spawned worker's imports (triangulate.stream)",
+                 f"{(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime):.2f} s CPU, "
+                 f"{time.perf_counter() - t0:.2f} s wall"))
+    for k in (1, 2):
+        t0 = time.perf_counter()
+        pool = LocalPool(1, ("triangulate.stream", "studio.config"))
+        pool.wait_ready()
+        up = time.perf_counter() - t0
+        cpu = pool.cpu_seconds()
+        pool.shutdown()
+        which = "first: the forkserver starts" if k == 1 else "second: forked at once"
+        rows.append((f"LocalPool(1) up ({which})",
+                     f"{up:.2f} s wall; the forkserver's and its process's CPU {cpu:.2f} s"))
+    rows.append(("load (1 min)", f"{os.getloadavg()[0]:.2f}"))
+    return rows
 
 
 IMAGE_SIZE = (640, 512)
@@ -300,7 +384,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file (for the plot)")
     ap.add_argument("--plot", nargs=2, metavar=("JSON", "PNG"), default=None,
                     help="only plot the rows of an earlier --json run")
+    ap.add_argument("--overheads", action="store_true",
+                    help="only measure what a second worker costs (start-up, bytes pickled, pickling CPU)")
     a = ap.parse_args(argv)
+    if a.overheads:
+        print("| cost | measured |\n|---|---|")
+        for k, v in pool_overheads(max(a.frames or [1000]), a.markers):
+            print(f"| {k} | {v} |", flush=True)
+        return
     if a.plot:
         plot(json.loads(Path(a.plot[0]).read_text()), Path(a.plot[1]))
         return

@@ -10,7 +10,9 @@ the same way whatever runs them:
   imported the suite's modules once: OpenCV's threads do not survive a fork
   of a process that used them, and a ``spawn`` worker imports the suite
   itself, some 2 s of CPU each) and started at once, in the background, so
-  that the processes are up while the caller reads its input;
+  that the processes are up while the caller reads its input; or forked
+  from this process (``method="fork"``: up in milliseconds, for tasks that
+  use no OpenCV, as ``mocap triangulate``'s reconstruction);
 - ``local:N``: a ``distributed.LocalCluster`` of N worker processes (one
   thread each) started here and closed with the executor;
 - ``tcp://HOST:PORT`` (or ``tls://``): the Dask scheduler at that address
@@ -82,6 +84,12 @@ class LocalPool(ProcessPoolExecutor):
     answered. A caller that has its own work (:func:`triangulate.stream.reconstruct_chunks`)
     does it while the pool starts, and submits only to processes that are up.
 
+    With ``method="fork"`` the processes are forked from this process at
+    once, in the calling thread (milliseconds: they have the suite imported
+    already); only for tasks that use no OpenCV (a process that used
+    OpenCV's threads cannot be forked safely) and called when no other
+    thread of this process is working.
+
     Parameters
     ----------
     processes : int
@@ -89,24 +97,34 @@ class LocalPool(ProcessPoolExecutor):
     preload : sequence of str
         Modules the forkserver imports before it forks a process (those the
         tasks need). Taken by the first pool of the process only.
+    method : str
+        ``"forkserver"`` (default) or ``"fork"``.
     """
 
-    def __init__(self, processes: int, preload: Sequence[str] = ()) -> None:
+    def __init__(self, processes: int, preload: Sequence[str] = (), method: str = "forkserver") -> None:
         import multiprocessing as mp
 
         if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
             raise MocapError(f"processes must be a positive integer, got {processes!r}")
-        method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+        if method not in ("forkserver", "fork"):
+            raise MocapError(f"start method must be 'forkserver' or 'fork', got {method!r}")
+        if method not in mp.get_all_start_methods():
+            method = "spawn"
         ctx = mp.get_context(method)
         if method == "forkserver" and preload:
             ctx.set_forkserver_preload(list(preload))
         super().__init__(processes, mp_context=ctx)
+        self.method = method
+        """The start method used (``forkserver``, ``fork``, or ``spawn`` where neither exists)."""
         self._t0 = time.perf_counter()
         self._warm: list[Future] = []
         self.start_seconds: float | None = None
         """Wall-clock seconds from the pool's creation until every process answered (None before)."""
         self._warm_thread = threading.Thread(target=self._start_all, name="mocap-pool-start", daemon=True)
-        self._warm_thread.start()
+        if method == "fork":  # forked here and now, in this thread (a fork takes milliseconds)
+            self._start_all()
+        else:
+            self._warm_thread.start()
 
     @property
     def processes(self) -> int:
@@ -118,8 +136,11 @@ class LocalPool(ProcessPoolExecutor):
             with self._shutdown_lock:  # every process now, not one at a time as tasks come
                 if self._shutdown_thread or self._broken:
                     return
-                for _ in range(self._max_workers):
-                    self._adjust_process_count()
+                if self.method == "fork":
+                    self._launch_processes()
+                else:
+                    for _ in range(self._max_workers):
+                        self._adjust_process_count()
             futures = [super(LocalPool, self).submit(_started) for _ in range(self._max_workers)]
         except (RuntimeError, AttributeError) as e:  # shut down meanwhile, or another Python's executor
             log.debug("pool start-up: %s", e)
@@ -140,7 +161,8 @@ class LocalPool(ProcessPoolExecutor):
 
     def wait_ready(self, timeout: float | None = None) -> bool:
         """Wait until every process is up (True), or ``timeout`` seconds (False)."""
-        self._warm_thread.join(timeout)
+        if self._warm_thread.ident is not None:
+            self._warm_thread.join(timeout)
         if self._warm_thread.is_alive():
             return False
         from concurrent.futures import wait
@@ -180,7 +202,8 @@ class LocalPool(ProcessPoolExecutor):
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         """Wait for the start-up thread (no process left half started), then shut the pool down."""
-        self._warm_thread.join()
+        if self._warm_thread.ident is not None:
+            self._warm_thread.join()
         super().shutdown(wait=wait, cancel_futures=cancel_futures)
 
 

@@ -38,8 +38,8 @@ from mocap.progress import Progress
 from studio.config import RunConfig
 from studio.outputs import Outputs
 
-__all__ = ["CHUNK_FRAMES", "POOL_PRELOAD", "POOL_WAIT", "SERIAL_BELOW_FRAMES", "StreamRun", "stream_points",
-           "workers_for"]
+__all__ = ["CHUNK_FRAMES", "POOL_METHOD", "POOL_PRELOAD", "POOL_WAIT", "SERIAL_BELOW_FRAMES", "StreamRun",
+           "stream_points", "workers_for"]
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +54,10 @@ costs more than it saves (measured on a 2-core machine: docs/scale.md)."""
 POOL_PRELOAD = ("triangulate.stream", "studio.config")
 """Modules the pool's processes import once, in the forkserver they are forked from."""
 
+
+POOL_METHOD = "fork"
+"""How the pool's processes start (:class:`studio.executors.LocalPool`): forked from this process
+(reconstruction uses no OpenCV; no start-up: they have the suite imported), or ``"forkserver"``."""
 
 POOL_WAIT = False
 """Wait for the pool's processes before the first block (tests: so that the pool gets blocks;
@@ -206,7 +210,7 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
     pool_cpu = None
     # this process is one of the workers: it reconstructs blocks between its own work (reading,
     # tracking, writing) while the pool's n - 1 processes start and whenever they are all busy
-    ex = LocalPool(n_workers - 1, POOL_PRELOAD) if n_workers > 1 else None
+    ex = LocalPool(n_workers - 1, POOL_PRELOAD, POOL_METHOD) if n_workers > 1 else None
     if ex is not None and POOL_WAIT:
         ex.wait_ready()
     with (ex if ex is not None else contextlib.nullcontext()), \

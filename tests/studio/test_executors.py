@@ -94,3 +94,14 @@ def test_a_small_take_runs_in_this_process():
     assert workers_for(4, SERIAL_BELOW_FRAMES - 1) == 1
     assert workers_for(4, SERIAL_BELOW_FRAMES) == 4
     assert workers_for(None, None) is None
+
+
+def test_a_forked_pool_starts_in_the_calling_thread():
+    with LocalPool(2, method="fork") as pool:
+        assert pool.method == "fork"
+        assert not pool._warm_thread.is_alive()  # no start-up thread: the processes exist already
+        assert len(pool._processes) == 2
+        assert pool.wait_ready(60) and pool.ready == 2
+        assert {f.result() for f in [pool.submit(os.getpid) for _ in range(4)]} <= set(pool._processes)
+    with pytest.raises(MocapError, match="start method must be 'forkserver' or 'fork', got 'spawn'"):
+        LocalPool(1, method="spawn")
