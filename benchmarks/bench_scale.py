@@ -113,11 +113,18 @@ def run(table: Path, cal: Path, workers: int, chunk: int, out: Path) -> dict:
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     summary = p.stdout.strip().splitlines()[-1]
     split = {k: float(v) for k, v in re.findall(r"CPU ([a-z ]+?) ([0-9.]+) s", summary)}
-    # a pool's processes are its forkserver's children, not the command's: it reports their CPU
+    # a forkserver's processes are its children, not the command's: it reports their CPU
     cpu += split.get("pool processes", 0.0)
     pool = re.findall(r"reconstruction: .*", p.stderr)
     return {"wall": wall, "cpu": cpu, "rss_mb": after.ru_maxrss / 1024, "load": load,
             "summary": summary + (f"; {pool[-1]}" if pool else ""), "split": split}
+
+
+def _proc_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of a running process, from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def pool_overheads(n_frames: int = 1000, n_markers: int = 50) -> list[tuple[str, str]]:
@@ -148,7 +155,10 @@ def pool_overheads(n_frames: int = 1000, n_markers: int = 50) -> list[tuple[str,
         det = pd.read_parquet(table)
         rig = Rig.load(cal)
     opts = RunConfig().reconstruct_options()
+    c = time.process_time()
     opts = replace(opts, noise_scale=noise_scale(rig, det[det["frame"] < NOISE_FRAMES], opts))
+    rows.append((f"the noise sample ({NOISE_FRAMES} frames, in this process before any block)",
+                 f"{time.process_time() - c:.2f} s CPU"))
     f = det["frame"].to_numpy()
     sent = got = 0
     t_dump = t_load = t_rec = 0.0
@@ -197,6 +207,16 @@ def pool_overheads(n_frames: int = 1000, n_markers: int = 50) -> list[tuple[str,
         which = "first: the forkserver starts" if k == 1 else "second: forked at once"
         rows.append((f"LocalPool(1) up ({which})",
                      f"{up:.2f} s wall; the forkserver's and its process's CPU {cpu:.2f} s"))
+    t0 = time.perf_counter()
+    pool = LocalPool(1, method="fork")  # mocap triangulate's (studio.streaming.POOL_METHOD)
+    pool.wait_ready()
+    up = time.perf_counter() - t0
+    forked = sum(_proc_cpu(pid) for pid in pool._processes)
+    t0 = time.perf_counter()
+    pool.shutdown()
+    rows.append(("LocalPool(1, method='fork') up, and shut down",
+                 f"{up:.2f} s wall, its process's CPU {forked:.2f} s; shut down in "
+                 f"{time.perf_counter() - t0:.2f} s"))
     rows.append(("load (1 min)", f"{os.getloadavg()[0]:.2f}"))
     return rows
 

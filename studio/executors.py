@@ -173,8 +173,9 @@ class LocalPool(ProcessPoolExecutor):
     def cpu_seconds(self) -> float | None:
         """CPU seconds (user + system) of the pool's processes so far, and of the forkserver's.
 
-        They are not the caller's children (the forkserver's), so
-        ``getrusage(RUSAGE_CHILDREN)`` does not count them: read from
+        A forkserver's processes are not the caller's children (the
+        forkserver's), so ``getrusage(RUSAGE_CHILDREN)`` does not count them
+        (a forked or spawned pool's, once shut down, it does): read from
         ``/proc`` (Linux; None elsewhere). The forkserver's (its imports) is
         the process's one: counted by every pool of the process.
         """

@@ -46,13 +46,18 @@ log = logging.getLogger(__name__)
 CHUNK_FRAMES = 250
 """Frames a chunk by default (its detections, points and look-ahead are what memory holds)."""
 
-SERIAL_BELOW_FRAMES = 400
-"""Takes of fewer frames run in this process whatever the workers: below it, starting a pool
-costs more than it saves (measured on a 2-core machine: docs/scale.md)."""
+SERIAL_BELOW_FRAMES = 300
+"""Takes of fewer frames run in this process whatever the workers: below it, a pool costs more
+than it saves. A forked pool is up and shut down in some 0.12 s of wall time; a block of 50
+frames takes 80-100 ms to reconstruct, and the pool can only share the blocks after the noise
+sample (the first 200 frames, measured in this process first), half of them each: 6 blocks
+save ~0.27 s at 300 frames, 2 blocks ~0.09 s at 200 (measured on a 2-core machine:
+docs/scale.md, "Two workers")."""
 
 
 POOL_PRELOAD = ("triangulate.stream", "studio.config")
-"""Modules the pool's processes import once, in the forkserver they are forked from."""
+"""Modules a forkserver pool's processes import once, in the forkserver they are forked from
+(with :data:`POOL_METHOD` ``"forkserver"``)."""
 
 
 POOL_METHOD = "fork"
@@ -281,7 +286,7 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
         if run.pool["start s"] is not None:
             run.seconds["pool start"] = run.pool["start s"]
         run.seconds["waits for the pool"] = stats.get("wait s", 0.0)
-        if pool_cpu is not None:
+        if pool_cpu is not None and ex.method == "forkserver":  # not this process's children
             run.seconds["CPU pool processes"] = pool_cpu
     log.info("reconstruction: %d workers, %d of %d blocks here, %d waits (%.2f s) for the pool, "
              "its start-up %s s", n_workers, stats.get("blocks here", 0), stats.get("blocks", 0),
