@@ -117,7 +117,8 @@ class StreamRun:
         How the reconstruction was shared: ``workers`` (this process and the
         pool's), ``blocks``, ``blocks here`` (reconstructed in this process),
         ``waits`` and ``wait s`` (collections that waited for a worker, and
-        the seconds), ``start s`` (the pool's start-up, wall seconds; None
+        the seconds), ``windows`` and ``windows here`` (the second pass's
+        gap-filling windows, and those filled here), ``start s`` (the pool's start-up, wall seconds; None
         when no pool, or not up before the end).
     """
 
@@ -212,6 +213,7 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
     n_workers = _cores() if n_workers is None else n_workers
     spool = points_path.parent
     stats: dict[str, float] = {}
+    fill_stats: dict[str, float] = {}
     pool_cpu = None
     # this process is one of the workers: it reconstructs blocks between its own work (reading,
     # tracking, writing) while the pool's n - 1 processes start and whenever they are all busy
@@ -231,16 +233,13 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
                 empty_obs = rec.observations.iloc[:0]
             bar.update(run.frames)
         bar.close()
-        if ex is not None:  # its work is done: its processes' CPU, and free them for the second pass
-            pool_cpu = ex.cpu_seconds()
-            ex.shutdown()
         t_pass2 = time.perf_counter()
         writers = _motion_writers(tracker, o, config.run.fps, marker_sets, c3d, trc, trc_axes)
         try:
             with TableWriter(points_path) as pw:
                 labels: set[str] = set()
                 row = 0  # trajectories' rows written
-                for block in tracker.results():
+                for block in tracker.results(ex, here=True, in_flight=2 * n_workers + 2, stats=fill_stats):
                     pw.write(block)
                     filled = block["filled"].to_numpy(bool)
                     run.points += len(block)
@@ -269,6 +268,10 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
         run.tracks = int((tracker.linker.renumbering() >= 0).sum())
         run.labels = sorted(labels)
         kernels = dict(tracker.cpu)
+        kernels_elsewhere = tracker.cpu_elsewhere
+        if ex is not None:  # its work is done: its processes' CPU, then free them
+            pool_cpu = ex.cpu_seconds()
+            ex.shutdown()
     if det_w is not None:
         det_w.close()
     if obs_w is not None:
@@ -279,18 +282,21 @@ def stream_points(rig: Rig, chunks: Iterable[pd.DataFrame], config: RunConfig, o
     run.seconds["CPU reconstruct"] = cpu.get("reconstruct", 0.0)
     for k, v in kernels.items():
         run.seconds[f"CPU {k}"] = v
-    run.seconds["CPU rest"] = here - cpu.get("reconstruct here", 0.0) - sum(kernels.values())
-    run.pool = {"workers": n_workers, **stats,
+    run.seconds["CPU rest"] = (here - cpu.get("reconstruct here", 0.0)
+                               - (sum(kernels.values()) - kernels_elsewhere))
+    run.pool = {"workers": n_workers, **stats, "windows": fill_stats.get("windows", 0),
+                "windows here": fill_stats.get("windows here", 0),
                 "start s": getattr(ex, "start_seconds", None) if ex is not None else None}
     if ex is not None:
         if run.pool["start s"] is not None:
             run.seconds["pool start"] = run.pool["start s"]
-        run.seconds["waits for the pool"] = stats.get("wait s", 0.0)
+        run.seconds["waits for the pool"] = stats.get("wait s", 0.0) + fill_stats.get("wait s", 0.0)
         if pool_cpu is not None and ex.method == "forkserver":  # not this process's children
             run.seconds["CPU pool processes"] = pool_cpu
     log.info("reconstruction: %d workers, %d of %d blocks here, %d waits (%.2f s) for the pool, "
-             "its start-up %s s", n_workers, stats.get("blocks here", 0), stats.get("blocks", 0),
-             stats.get("waits", 0), stats.get("wait s", 0.0), run.pool["start s"])
+             "its start-up %s s; gap filling: %d of %d windows here", n_workers, stats.get("blocks here", 0),
+             stats.get("blocks", 0), stats.get("waits", 0), stats.get("wait s", 0.0), run.pool["start s"],
+             fill_stats.get("windows here", 0), fill_stats.get("windows", 0))
     run.files = dict(o.files)
     log.info("streamed %d frames: %d points (%d filled), %d tracks", run.frames, run.points, run.filled,
              run.tracks)

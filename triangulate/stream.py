@@ -55,7 +55,7 @@ from triangulate.tracks import _XYZ, TrackerConfig, TrackLinker
 
 __all__ = ["NOISE_FRAMES", "RECONSTRUCT_FRAMES", "SPOOL_FRAMES", "ChunkTracker", "StreamError",
            "TrajectoryLayout", "check_chunk_frames", "fill_margin", "frame_chunks", "noise_scale",
-           "reconstruct_chunks"]
+           "reconstruct_chunks", "shared_map"]
 
 log = logging.getLogger(__name__)
 
@@ -176,8 +176,9 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
         This process is a worker too: a block goes to the executor only when
         one of its processes is up (its ``ready``, when it has one) and the
         executor holds fewer than two blocks a process (one running, one
-        queued, so no process waits for the next); otherwise this process
-        reconstructs it, between its own work on the results. The same
+        queued, so no process waits for the next) and it is not the last
+        (:func:`shared_map`); otherwise this process reconstructs it, between
+        its own work on the results. The same
         points either way (a block's result does not depend on where it ran).
     stats : dict of str to float, optional
         Counts added to it: ``"blocks"``, ``"blocks here"``, ``"waits"``
@@ -207,9 +208,6 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
     cpu = cpu if cpu is not None else {}
     for k in ("reconstruct", "reconstruct here"):
         cpu.setdefault(k, 0.0)
-    stats = stats if stats is not None else {}
-    for k in ("blocks", "blocks here", "waits", "wait s"):
-        stats.setdefault(k, 0)
     t_noise = time.process_time()
     opts = replace(options, noise_scale=noise_scale(rig, sample, options))
     t_noise = time.process_time() - t_noise
@@ -246,39 +244,87 @@ def reconstruct_chunks(rig: Rig, chunks: Iterable[pd.DataFrame], options: Recons
         if buf and len(buf[0]):
             yield buf[0]
 
+    tasks = ((rig, chunk, opts) for chunk in blocks())
+    for result in shared_map(_reconstruct_chunk, tasks, executor, here=here, in_flight=in_flight,
+                             stats=stats, what="blocks"):
+        yield collect(result)
+
+
+_END = object()
+
+
+def shared_map(fn, tasks: Iterable[tuple], executor: concurrent.futures.Executor | None, *,
+               here: bool = False, in_flight: int = 4, stats: dict[str, float] | None = None,
+               what: str = "tasks") -> Iterator:
+    """``fn(*task)`` of each task, in order: on the executor, or in this process when it is busy.
+
+    Parameters
+    ----------
+    fn : callable
+        A picklable function (module level).
+    tasks : iterable of tuple
+        Its arguments, one tuple a call.
+    executor : concurrent.futures.Executor or None
+        None: every call here, one after the other.
+    here : bool
+        This process is a worker too: a task goes to the executor only when
+        one of its processes is up (its ``ready``, when it has one) and the
+        executor holds fewer than two tasks a process (one running, one
+        queued, so no process waits for the next), and it is not the last
+        task (this process would only wait for it); otherwise it runs here.
+        Without it, every task goes to the executor.
+    in_flight : int
+        Tasks submitted (or done here) ahead of the one given out (memory).
+    stats : dict of str to float, optional
+        Counts added to it: ``what``, ``what + " here"``, ``"waits"`` (results
+        that were waited for) and ``"wait s"`` (the seconds waited).
+    what : str
+        The tasks' name in ``stats``.
+
+    Yields
+    ------
+    object
+        Each call's result, in the order of ``tasks``.
+    """
+    stats = stats if stats is not None else {}
+    for k in (what, f"{what} here", "waits", "wait s"):
+        stats.setdefault(k, 0)
     if executor is None:
-        for chunk in blocks():
-            stats["blocks"] += 1
-            stats["blocks here"] += 1
-            yield collect(_reconstruct_chunk(rig, chunk, opts))
+        for task in tasks:
+            stats[what] += 1
+            stats[f"{what} here"] += 1
+            yield fn(*task)
         return
     processes = max(1, int(getattr(executor, "processes", getattr(executor, "_max_workers", 1))))
     limit = max(int(in_flight), 1)
     pending: deque[concurrent.futures.Future] = deque()
-    sent: deque[concurrent.futures.Future] = deque()  # the executor's blocks not yet done
+    sent: deque[concurrent.futures.Future] = deque()  # the executor's tasks not yet known done
 
-    def head() -> Reconstruction:
+    def head():
         f = pending.popleft()
         if not f.done():
             t = time.perf_counter()
             concurrent.futures.wait([f])
             stats["waits"] += 1
             stats["wait s"] += time.perf_counter() - t
-        return collect(f.result())
+        return f.result()
 
-    for chunk in blocks():
-        stats["blocks"] += 1
+    it = iter(tasks)
+    nxt = next(it, _END)
+    while nxt is not _END:
+        task, nxt = nxt, next(it, _END)  # one ahead: the last task is done here (else this waits for it)
+        stats[what] += 1
         while sent and sent[0].done():
             sent.popleft()
         busy = sum(1 for f in sent if not f.done())
         up = int(getattr(executor, "ready", processes))
-        if not here or (up > 0 and busy < 2 * up):
-            f = executor.submit(_reconstruct_chunk, rig, chunk, opts)
+        if not here or (nxt is not _END and up > 0 and busy < 2 * up):
+            f = executor.submit(fn, *task)
             sent.append(f)
         else:
             f = concurrent.futures.Future()
-            f.set_result(_reconstruct_chunk(rig, chunk, opts))
-            stats["blocks here"] += 1
+            f.set_result(fn(*task))
+            stats[f"{what} here"] += 1
         pending.append(f)
         while pending and (pending[0].done() or len(pending) >= limit):
             yield head()
@@ -337,6 +383,8 @@ class ChunkTracker:
         self._track_labels = None  # (label, marker set) of each final track, once labelled
         self.cpu = {"link": 0.0, "fill gaps": 0.0, "label": 0.0}
         """CPU seconds of the tracker's kernels: linking, :func:`fill_gaps`, :func:`label_tracks`."""
+        self.cpu_elsewhere = 0.0
+        """Of those, the seconds spent in other processes (gap filling on an executor)."""
         self.n_points = 0
 
     # ------------------------------------------------------------------ pass 1
@@ -446,8 +494,18 @@ class ChunkTracker:
         mset[:n_tracks] = sets
         return label, mset
 
-    def results(self) -> Iterator[pd.DataFrame]:
+    def results(self, executor: concurrent.futures.Executor | None = None, *, here: bool = True,
+                in_flight: int = 4, stats: dict[str, float] | None = None) -> Iterator[pd.DataFrame]:
         """The tracked points, chunk by chunk in frame order: :func:`triangulate.track_points`' rows.
+
+        Parameters
+        ----------
+        executor : concurrent.futures.Executor, optional
+            Where the blocks' gap filling runs (:func:`shared_map`: with
+            ``here``, this process fills a block too when the executor is
+            busy); default here. The same rows either way.
+        here, in_flight, stats
+            As :func:`shared_map` (``stats`` counts ``"windows"``).
 
         Yields
         ------
@@ -459,8 +517,6 @@ class ChunkTracker:
             together, the one-pass table row for row.
         """
         import pyarrow.parquet as pq
-
-        from triangulate.gaps import fill_gaps
 
         self._close_spool()
         if not self.n_points:
@@ -476,46 +532,47 @@ class ChunkTracker:
         pf = pq.ParquetFile(self.spool)
         blocks: deque[pd.DataFrame] = deque()  # the core block, what is after it and before it
 
-        def finish(core: pd.DataFrame, before: list[pd.DataFrame], after: list[pd.DataFrame],
-                   hi: int | None) -> pd.DataFrame:
+        def window(core: pd.DataFrame, before: list[pd.DataFrame], after: list[pd.DataFrame],
+                   hi: int | None) -> tuple:
             lo = int(core["frame"].iloc[0])
             parts = [b[b["frame"].to_numpy(np.int64) >= lo - margin] for b in before] + [core] + \
                 [b[b["frame"].to_numpy(np.int64) < (hi if hi is not None else lo) + margin] for b in after]
             win = pd.concat(parts, ignore_index=True) if len(parts) > 1 else core
-            if (win["track"].to_numpy() >= 0).any() and origin is not None:
-                t0 = time.process_time()
-                filled = fill_gaps(win, self.config, origin=origin, measured_counts=counts)
-                self.cpu["fill gaps"] += time.process_time() - t0
-            else:
-                filled = win.assign(filled=False).sort_values(["frame", "track"], kind="stable")
-            f = filled["frame"].to_numpy(np.int64)
-            out = filled[(f >= lo) & ((f < hi) if hi is not None else True)].reset_index(drop=True)
+            return win, lo, hi, self.config, origin, counts
+
+        def windows() -> Iterator[tuple]:
+            done: list[pd.DataFrame] = []  # blocks already given out, kept as context (last margin frames)
+            for g in range(pf.num_row_groups):
+                b = pf.read_row_group(g).to_pandas()
+                b["track"] = renum[b["track"].to_numpy(np.int64)]
+                blocks.append(b)
+                # give out every block whose look-ahead is loaded
+                while len(blocks) >= 2:
+                    core = blocks[0]
+                    hi = int(blocks[1]["frame"].iloc[0])
+                    if int(blocks[-1]["frame"].iloc[-1]) < hi + margin and g < pf.num_row_groups - 1:
+                        break
+                    yield window(core, done, list(blocks)[1:], hi)
+                    done.append(blocks.popleft())
+                    done = _trim(done, int(core["frame"].iloc[-1]) - margin)
+            while blocks:
+                core = blocks.popleft()
+                hi = int(blocks[0]["frame"].iloc[0]) if blocks else None
+                yield window(core, done, list(blocks), hi)
+                done = _trim(done + [core], int(core["frame"].iloc[-1]) - margin)
+
+        me = os.getpid()
+        for out, seconds, pid in shared_map(_fill_window, windows(), executor, here=here, in_flight=in_flight,
+                                            stats=stats, what="windows"):
+            self.cpu["fill gaps"] += seconds
+            if pid != me:
+                self.cpu_elsewhere += seconds
             if labels is not None:
                 trk = out["track"].to_numpy(np.int64)
                 row = np.where(trk >= 0, trk, len(labels[0]) - 1)
                 out["label"] = labels[0][row].astype(str)
                 out["marker_set"] = labels[1][row].astype(str)
-            return out
-
-        done: list[pd.DataFrame] = []  # blocks already given out, kept as context (last margin frames)
-        for g in range(pf.num_row_groups):
-            b = pf.read_row_group(g).to_pandas()
-            b["track"] = renum[b["track"].to_numpy(np.int64)]
-            blocks.append(b)
-            # give out every block whose look-ahead is loaded
-            while len(blocks) >= 2:
-                core = blocks[0]
-                hi = int(blocks[1]["frame"].iloc[0])
-                if int(blocks[-1]["frame"].iloc[-1]) < hi + margin and g < pf.num_row_groups - 1:
-                    break
-                yield finish(core, done, list(blocks)[1:], hi)
-                done.append(blocks.popleft())
-                done = _trim(done, int(core["frame"].iloc[-1]) - margin)
-        while blocks:
-            core = blocks.popleft()
-            hi = int(blocks[0]["frame"].iloc[0]) if blocks else None
-            yield finish(core, done, list(blocks), hi)
-            done = _trim(done + [core], int(core["frame"].iloc[-1]) - margin)
+            yield out
 
     def layout(self, order: Sequence[str] = ()) -> "TrajectoryLayout | None":
         """The columns and frames of the take's trajectories (:func:`triangulate.trajectories`' layout).
@@ -636,6 +693,21 @@ class TrajectoryLayout:
         if "filled" in block.columns:
             filled[row, col] = block["filled"].to_numpy(bool)[sel]
         return pos, filled
+
+
+def _fill_window(win: pd.DataFrame, lo: int, hi: int | None, config: TrackerConfig, origin: int | None,
+                 counts: np.ndarray) -> tuple[pd.DataFrame, float, int]:
+    """A block's rows (frames ``lo`` .. ``hi - 1``) of its window's gap filling, its CPU s and process."""
+    from triangulate.gaps import fill_gaps
+
+    t0 = time.process_time()
+    if (win["track"].to_numpy() >= 0).any() and origin is not None:
+        filled = fill_gaps(win, config, origin=origin, measured_counts=counts)
+    else:
+        filled = win.assign(filled=False).sort_values(["frame", "track"], kind="stable")
+    f = filled["frame"].to_numpy(np.int64)
+    out = filled[(f >= lo) & ((f < hi) if hi is not None else True)].reset_index(drop=True)
+    return out, time.process_time() - t0, os.getpid()
 
 
 def _to_arrow(table: pd.DataFrame):

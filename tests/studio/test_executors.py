@@ -19,13 +19,15 @@ from triangulate.stream import RECONSTRUCT_FRAMES, frame_chunks, reconstruct_chu
 
 
 def moving_markers(n_frames: int, n_markers: int) -> np.ndarray:
-    """(n_frames, n_markers, 3) m: a grid of markers 0.12 m apart swaying through the volume."""
+    """(n_frames, n_markers, 3) m: a grid of markers 0.12 m apart swaying through the volume, 3 % hidden."""
     side = int(np.ceil(np.sqrt(n_markers)))
     g = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n_markers] * 0.12
     base = np.column_stack([g - g.mean(axis=0), np.full(n_markers, 1.0)])
     t = np.arange(n_frames)[:, None, None] / 100.0
     sway = np.concatenate([0.4 * np.sin(0.7 * t), 0.3 * np.cos(0.5 * t), 0.1 * np.sin(t)], axis=2)
-    return base[None] + sway
+    pos = base[None] + sway
+    pos[np.random.default_rng(1).random(pos.shape[:2]) < 0.03] = np.nan  # brief occlusions: gaps to fill
+    return pos
 
 
 @pytest.fixture(scope="module")
@@ -105,3 +107,27 @@ def test_a_forked_pool_starts_in_the_calling_thread():
         assert {f.result() for f in [pool.submit(os.getpid) for _ in range(4)]} <= set(pool._processes)
     with pytest.raises(MocapError, match="start method must be 'forkserver' or 'fork', got 'spawn'"):
         LocalPool(1, method="spawn")
+
+
+def test_gap_filling_shared_with_a_pool_gives_the_serial_rows(take, tmp_path):
+    from triangulate.stream import ChunkTracker
+
+    rig, det = take
+    recs = list(reconstruct_chunks(rig, frame_chunks(det, 30), ReconstructOptions()))
+    out = {}
+    for name in ("serial", "pool"):
+        stats: dict = {}
+        with ChunkTracker(100.0, spool_dir=tmp_path, spool_frames=20) as tracker:
+            for r in recs:
+                tracker.add(r.points)
+            if name == "serial":
+                out[name] = pd.concat(list(tracker.results(stats=stats)), ignore_index=True)
+                assert stats["windows"] == stats["windows here"] > 1
+            else:
+                with LocalPool(1, method="fork") as pool:
+                    assert pool.wait_ready(60)
+                    out[name] = pd.concat(list(tracker.results(pool, stats=stats)), ignore_index=True)
+                assert stats["windows"] - stats["windows here"] >= 1  # the pool filled some
+                assert tracker.cpu_elsewhere > 0
+    assert out["serial"]["filled"].any()  # there were gaps to fill
+    pd.testing.assert_frame_equal(out["pool"], out["serial"])
