@@ -1062,6 +1062,70 @@ done:
     return res;
 }
 
+/* ------------------------------------------------------------------ a neighbouring frame's points */
+
+/* triangulate.ghosts._near_in_frame in plain loops: for each point idx[h], whether frame
+   frame[idx[h]] + df has points (has[h]) and one of them lies within sqrt(r2) (near[h]).
+   frame (N,) int64 ascending, X (N, 3) float64, idx (k,) int64; has, near (k,) uint8 written. */
+static PyObject *py_near_in_frame(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer b_frame, b_X, b_idx, b_has, b_near;
+    long long df;
+    double r2;
+    if (!PyArg_ParseTuple(args, "y*y*y*Ldw*w*", &b_frame, &b_X, &b_idx, &df, &r2, &b_has, &b_near))
+        return NULL;
+    PyObject *res = NULL;
+    Py_ssize_t N = b_frame.len / 8, k = b_idx.len / 8;
+    if (b_frame.len != 8 * N || b_X.len != 24 * N || b_idx.len != 8 * k || b_has.len != k || b_near.len != k) {
+        PyErr_SetString(PyExc_ValueError, "near_in_frame: array sizes inconsistent");
+        goto done;
+    }
+    const int64_t *frame = b_frame.buf, *idx = b_idx.buf;
+    const double *X = b_X.buf;
+    for (Py_ssize_t i = 1; i < N; i++)
+        if (frame[i] < frame[i - 1]) {
+            PyErr_SetString(PyExc_ValueError, "near_in_frame: frame must be ascending");
+            goto done;
+        }
+    for (Py_ssize_t h = 0; h < k; h++)
+        if (idx[h] < 0 || idx[h] >= N) {
+            PyErr_SetString(PyExc_ValueError, "near_in_frame: idx out of range");
+            goto done;
+        }
+    unsigned char *has = b_has.buf, *near = b_near.buf;
+    Py_BEGIN_ALLOW_THREADS
+    Py_ssize_t lo = 0, hi = 0;
+    int64_t at = INT64_MIN;
+    for (Py_ssize_t h = 0; h < k; h++) {
+        const double *p = X + 3 * idx[h];
+        int64_t want = frame[idx[h]] + (int64_t)df;
+        if (want != at) { /* idx is mostly ascending: the last frame's bounds are reused */
+            lo = lower_bound(frame, N, want);
+            hi = lo;
+            while (hi < N && frame[hi] == want) hi++;
+            at = want;
+        }
+        int hit = 0;
+        for (Py_ssize_t r = lo; r < hi && !hit; r++) {
+            const double *q = X + 3 * r;
+            double e0 = q[0] - p[0], e1 = q[1] - p[1], e2 = q[2] - p[2];
+            if (e0 * e0 + e1 * e1 + e2 * e2 <= r2) hit = 1;
+        }
+        has[h] = (unsigned char)(hi > lo);
+        near[h] = (unsigned char)hit;
+    }
+    Py_END_ALLOW_THREADS
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    PyBuffer_Release(&b_frame);
+    PyBuffer_Release(&b_X);
+    PyBuffer_Release(&b_idx);
+    PyBuffer_Release(&b_has);
+    PyBuffer_Release(&b_near);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"match", py_match, METH_VARARGS,
      "match(cam, nrm, blob, R, t, centers, focal, dlt_basis, seed_pairs, n_cams, tol_px, near_px, "
@@ -1074,6 +1138,9 @@ static PyMethodDef methods[] = {
     {"ambiguous", py_ambiguous, METH_VARARGS,
      "ambiguous(key, cam, row, nrm, R, centers, focal, p, q, n_cams, tol_px, out) -> None: "
      "triangulate.ghosts.ambiguous_pairs (writes out, (k,) uint8)"},
+    {"near_in_frame", py_near_in_frame, METH_VARARGS,
+     "near_in_frame(frame, X, idx, df, r2, has, near) -> None: triangulate.ghosts._near_in_frame "
+     "(writes has, near, (k,) uint8)"},
     {NULL, NULL, 0, NULL},
 };
 

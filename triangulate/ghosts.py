@@ -213,7 +213,18 @@ def outside_volume(cams: RigArrays, sizes: np.ndarray, X: np.ndarray, *, floor_m
 
 def _near_in_frame(frame: np.ndarray, X: np.ndarray, idx: np.ndarray, df: int, r2: float
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """For the points ``idx``: whether frame ``frame + df`` has points, and one within ``sqrt(r2)``."""
+    """For the points ``idx``: whether frame ``frame + df`` has points, and one within ``sqrt(r2)``.
+
+    ``frame`` (N,) int ascending, ``X`` (N, 3) float m, ``idx`` (k,) int;
+    returns two (k,) bool. The compiled kernel (``_match.near_in_frame``)
+    runs the same comparisons, formula for formula.
+    """
+    if _match is not None and hasattr(_match, "near_in_frame"):  # (a kernel built before it: numpy)
+        has = np.zeros(len(idx), dtype=np.uint8)
+        near = np.zeros(len(idx), dtype=np.uint8)
+        _match.near_in_frame(np.ascontiguousarray(frame, np.int64), np.ascontiguousarray(X, np.float64),
+                             np.ascontiguousarray(idx, np.int64), int(df), float(r2), has, near)
+        return has.view(bool), near.view(bool)
     lo = np.searchsorted(frame, frame[idx] + df, side="left")
     hi = np.searchsorted(frame, frame[idx] + df, side="right")
     cnt = hi - lo
@@ -272,22 +283,5 @@ def unsupported_pairs(frame: np.ndarray, X: np.ndarray, n_views: np.ndarray, rad
         ok = has & continues[slot[two]]
         judged |= ok
         near |= hit
-    out[two] = judged & ~near
-    return out
-    r2 = float(radius_m) ** 2
-    judged = np.zeros(len(two), dtype=bool)
-    near = np.zeros(len(two), dtype=bool)
-    for df in (-1, 1):
-        lo = np.searchsorted(frame, frame[two] + df, side="left")
-        hi = np.searchsorted(frame, frame[two] + df, side="right")
-        cnt = hi - lo
-        judged |= cnt > 0
-        if not cnt.any():
-            continue
-        owner = np.repeat(np.arange(len(two)), cnt)
-        other = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)
-        e = X[other] - X[two[owner]]
-        hit = (e * e).sum(axis=1) <= r2
-        near |= np.bincount(owner[hit], minlength=len(two)) > 0
     out[two] = judged & ~near
     return out

@@ -252,3 +252,37 @@ def test_two_view_tolerance_follows_the_measured_noise():
     assert len(rec.points) == 13
     fixed = reconstruct(rig, det, pair_tol_sigma=0.0)  # 0.5 px whatever the noise: B's blob competes
     assert not near(fixed.points, A)[0] and near(fixed.points, others).all()
+
+
+def test_compiled_neighbour_support_is_the_numpy_test(monkeypatch):
+    """unsupported_pairs by the kernel (_match.near_in_frame) and by numpy agree point for point."""
+    from triangulate import ghosts
+
+    if ghosts._match is None or not hasattr(ghosts._match, "near_in_frame"):
+        pytest.skip("the compiled kernel is not built")
+    rng = np.random.default_rng(9)
+    # frames of 0-40 points (some frames missing), moving 0-0.3 m a frame: every case of the rule
+    n = rng.integers(0, 40, 300)
+    n[rng.random(300) < 0.1] = 0
+    frame = np.repeat(np.arange(300), n)
+    X = rng.uniform(-1, 1, (len(frame), 3)) * 0.6 + np.array([0, 0, 1.0]) + \
+        rng.uniform(0, 0.3, (len(frame), 1)) * frame[:, None] % 2.0
+    n_views = rng.choice([2, 2, 3, 4, 8], len(frame))
+    for radius in (0.05, 0.25, 0.6):
+        fast = ghosts.unsupported_pairs(frame, X, n_views, radius)
+        for df in (-1, 1):
+            idx = np.flatnonzero(n_views == 2)
+            got = ghosts._near_in_frame(frame, X, idx, df, radius ** 2)
+            with monkeypatch.context() as mp:
+                mp.setattr(ghosts, "_match", None)
+                want = ghosts._near_in_frame(frame, X, idx, df, radius ** 2)
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_array_equal(got[1], want[1])
+        with monkeypatch.context() as mp:
+            mp.setattr(ghosts, "_match", None)
+            ref = ghosts.unsupported_pairs(frame, X, n_views, radius)
+        assert 0 < fast.sum() < (n_views == 2).sum()
+        np.testing.assert_array_equal(fast, ref)
+    with pytest.raises(ValueError, match="ascending"):
+        ghosts._match.near_in_frame(frame[::-1].copy(), X, np.zeros(1, np.int64), 1, 1.0,
+                                    np.zeros(1, np.uint8), np.zeros(1, np.uint8))
