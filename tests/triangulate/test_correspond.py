@@ -209,7 +209,7 @@ def test_the_order_of_the_blobs_does_not_matter(seed):
 @given(st.integers(0, 2**31 - 1))
 def test_the_search_helpers_against_plain_references(seed):
     """Packed-key row sorting, the greedy winners, run minima and blob numbering, by brute force."""
-    from triangulate.correspond import _blob_in_frame
+    from triangulate.detection_table import _blob_in_frame_sorted, blob_in_frame
     from triangulate.matching import _smallest_of_runs, _unique_rows, _winners
 
     rng = np.random.default_rng(seed)
@@ -240,10 +240,17 @@ def test_the_search_helpers_against_plain_references(seed):
     # Blob numbers within a frame: the rank of the row among the frame's rows.
     frame = np.sort(rng.integers(0, 4, m))
     row = rng.permutation(m)[rng.integers(0, m, m)]  # rows repeat (a blob's two centres)
-    rank = _blob_in_frame(row, frame)
-    for f in np.unique(frame):
-        sl = frame == f
-        assert np.array_equal(rank[sl], np.unique(row[sl], return_inverse=True)[1])
+    # and a table sorted by frame: each row in one frame, the frames ascending with the rows
+    # (the running count's way, without a sort)
+    row_frame = np.sort(rng.integers(0, 4, m))
+    sorted_rows = rng.integers(0, m, m)
+    order = np.argsort(row_frame[sorted_rows], kind="stable")
+    for rows, frames in ((row, frame), (sorted_rows[order], row_frame[sorted_rows[order]])):
+        rank = blob_in_frame(rows, frames)
+        assert np.array_equal(rank, _blob_in_frame_sorted(rows, frames))
+        for f in np.unique(frames):
+            sl = frames == f
+            assert np.array_equal(rank[sl], np.unique(rows[sl], return_inverse=True)[1])
 
 
 def test_a_view_off_by_many_of_its_sigma_is_dropped_though_within_the_pixel_threshold():
