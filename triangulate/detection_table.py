@@ -262,7 +262,8 @@ def read_blobs(rig: Rig, cams: RigArrays, detections: pd.DataFrame) -> Blobs:
     cam, col = _check_detections(rig, detections)
     ids = blob_ids(detections)
     frame = col["frame"]
-    frames_all = np.unique(frame)
+    sorted_frames = len(frame) < 2 or bool((frame[1:] >= frame[:-1]).all())
+    frames_all = frame[_changes(frame)] if sorted_frames else np.unique(frame)
     n_det = len(detections)
     x, y = col["x"], col["y"]
     has_alt = "x_alt" in col and "y_alt" in col

@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+import pandas as pd
 
 from triangulate.views import RigArrays, _to_cameras, project_views
 
@@ -75,9 +76,8 @@ def duplicate_rows(frame: np.ndarray, cam: np.ndarray, x: np.ndarray, y: np.ndar
     dup = np.zeros(len(frame), dtype=bool)
     if len(idx) < 2:
         return dup
-    xs = np.sort(x[idx])
-    if not (xs[1:] == xs[:-1]).any():  # no two centres share an x: nothing repeats (the usual table)
-        return dup
+    if pd.Index(x[idx]).is_unique:  # no two centres share an x: nothing repeats (the usual table; a hash
+        return dup                  # look-up, a fifth of a sort's cost; 0.0 and -0.0 count as one x)
     order = idx[np.lexsort((idx, y[idx], x[idx], cam[idx], frame[idx]))]
     same = ((frame[order][1:] == frame[order][:-1]) & (cam[order][1:] == cam[order][:-1])
             & (x[order][1:] == x[order][:-1]) & (y[order][1:] == y[order][:-1]))
