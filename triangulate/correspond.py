@@ -242,7 +242,6 @@ def _solve_rows(rig, cams, S, views, opts, scale) -> dict:
             "sigma": first.sigma, "noise": first.estimate}
 
 
-
 def _take(part: dict, idx: np.ndarray) -> dict:
     """The solved rows ``idx`` of ``part`` (its point axis indexed)."""
     out = dict(part)

@@ -303,3 +303,41 @@ def test_two_view_candidates_mutually_best_pairs_ranked_jointly():
     two = np.array([[0, 2], [1, 2]])
     assert best_candidates(two, np.array([0.3, 0.1]), np.array([0, 0, 1]), 0.5).tolist() == [1]
     assert best_candidates(pq[:0], e[:0], blob, 0.5).tolist() == []
+
+
+def test_the_observations_table_is_built_when_read_and_travels_unbuilt():
+    """The observations table is made on first access from its arrays: the same table, before or after
+    pickling (a pool's worker sends the result back unbuilt), and built once."""
+    import pickle
+
+    from triangulate.reconstruction import ObservationArrays
+
+    det, _ = _scene(np.random.default_rng(21), 25, 6, two_view=2)
+    rec = reconstruct(RIG, det)
+    assert isinstance(rec.__dict__["_observations"], ObservationArrays)
+    back = pickle.loads(pickle.dumps(rec))
+    assert isinstance(back.__dict__["_observations"], ObservationArrays)
+    obs = rec.observations
+    assert obs is rec.observations and list(obs.columns) == OBSERVATION_COLUMNS
+    pd.testing.assert_frame_equal(back.observations, obs)
+    pd.testing.assert_frame_equal(back.points, rec.points)
+    # one row per view used: as many as the points' views, blob ids of the table, residuals small
+    assert len(obs) == int(rec.points["n_cams"].sum())
+    assert set(obs["blob_id"]) <= set(range(len(det)))
+    assert obs["residual_px"].max() < 1.0
+    assert rec.unused_blobs == len(det) - len(obs)
+
+
+def test_a_long_table_of_arrow_strings_and_one_of_objects_give_the_same_points():
+    """Over 4096 rows an Arrow string column's cameras are looked up by pyarrow; object names by
+    factorisation: the same points, and the same refusal of a camera the rig does not have."""
+    det, _ = _scene(np.random.default_rng(22), 40, 14)
+    assert len(det) > 4096
+    arrow = det.assign(camera=det["camera"].astype("string[pyarrow]"))
+    objects = det.assign(camera=det["camera"].astype(object))
+    pd.testing.assert_frame_equal(reconstruct(RIG, arrow).points, reconstruct(RIG, objects).points)
+    for table in (arrow, objects):
+        bad = table.copy()
+        bad.loc[bad.index[7], "camera"] = "cam9"
+        with pytest.raises(TriangulationInputError, match=r"\['cam9'\].*rig does not have"):
+            reconstruct(RIG, bad)
