@@ -11,6 +11,7 @@ track handed to another marker across a gap is not filled). The tracks come from
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 import pandas as pd
@@ -41,6 +42,52 @@ def _fill_error(t_ok: np.ndarray, xyz_ok: np.ndarray, i0: int, a: int, b: int, c
 
     Two different markers joined across a gap, or a marker whose motion changes
     more than the fill can follow, give lines that disagree.
+
+    In Python floats, a gap's few numbers not being worth numpy's calls: numpy's
+    arithmetic step for step (its sums of fewer than 8 terms are sequential), so
+    :func:`_fill_error_numpy`'s value to the bit (compared in the tests); with 8
+    or more context frames, that function.
+    """
+    if ctx >= 8:
+        return _fill_error_numpy(t_ok, xyz_ok, i0, a, b, ctx)
+    fits = []
+    n_ok = len(t_ok)
+    for side, (lo, hi) in enumerate(((max(i0 - ctx, 0), i0), (i0, min(i0 + ctx, n_ok)))):
+        ts = [float(v) for v in t_ok[lo:hi].tolist()]
+        ps = xyz_ok[lo:hi].tolist()
+        if len(ts) < 2:  # one point: no velocity, a constant
+            fits.append((None, ps[0] if side else ps[-1], None))
+            continue
+        k = len(ts)
+        tm = _seq_sum(ts) / k
+        pm = [_seq_sum([p[j] for p in ps]) / k for j in range(3)]
+        dt = [t - tm for t in ts]
+        den = _seq_sum([d * d for d in dt])
+        v = [_seq_sum([d * (p[j] - pm[j]) for d, p in zip(dt, ps)]) / den for j in range(3)]
+        fits.append((tm, pm, v))
+    worst = -np.inf
+    for t in range(a - 1, b + 1):
+        t = float(t)
+        e2 = 0.0
+        for j in range(3):
+            d = _line(fits[0], t, j) - _line(fits[1], t, j)
+            e2 += d * d
+        e = math.sqrt(e2)
+        if e != e:  # NaN, as numpy's max
+            return math.nan
+        worst = max(worst, e)
+    return 0.5 * float(worst)
+
+
+def _fill_error_numpy(t_ok: np.ndarray, xyz_ok: np.ndarray, i0: int, a: int, b: int, ctx: int) -> float:
+    """:func:`_fill_error` in numpy (for ``ctx`` of 8 or more, where numpy's sums are pairwise).
+
+    Half the largest distance between straight lines fitted to up to ``ctx``
+    measured frames before (``t_ok[:i0]``) and after the gap, each extrapolated
+    over the gap and its two ends (frames ``a - 1`` to ``b``).
+
+    Two different markers joined across a gap, or a marker whose motion changes
+    more than the fill can follow, give lines that disagree.
     """
     t = np.arange(a - 1, b + 1, dtype=np.float64)
     lines = []
@@ -53,6 +100,20 @@ def _fill_error(t_ok: np.ndarray, xyz_ok: np.ndarray, i0: int, a: int, b: int, c
         v = ((ts - tm)[:, None] * (ps - ps.mean(axis=0))).sum(axis=0) / np.sum((ts - tm) ** 2)
         lines.append(ps.mean(axis=0) + (t - tm)[:, None] * v)
     return 0.5 * float(np.max(np.linalg.norm(lines[0] - lines[1], axis=1)))
+
+
+def _line(fit: tuple, t: float, j: int) -> float:
+    """Coordinate ``j`` of a side's fitted line at frame ``t``: ``pm + (t - tm) v``, or the constant."""
+    tm, pm, v = fit
+    return pm[j] if tm is None else pm[j] + (t - tm) * v[j]
+
+
+def _seq_sum(values: list) -> float:
+    """Left-to-right sum from 0.0 (numpy's order for fewer than 8 terms; not Python's ``sum``)."""
+    s = 0.0
+    for x in values:
+        s += x
+    return s
 
 
 def fill_gaps(points: pd.DataFrame, config: TrackerConfig | None = None, *, origin: int | None = None,
