@@ -341,3 +341,16 @@ def test_a_long_table_of_arrow_strings_and_one_of_objects_give_the_same_points()
         bad.loc[bad.index[7], "camera"] = "cam9"
         with pytest.raises(TriangulationInputError, match=r"\['cam9'\].*rig does not have"):
             reconstruct(RIG, bad)
+
+
+@pytest.mark.parametrize("span", [40, 10_000, 2**61])
+def test_the_order_by_frame_and_camera_is_lexsorts(span):
+    """One stable sort of a packed key (int16 for a block of frames, int64 beyond, the two keys'
+    lexsort where the key would overflow): lexsort's order, ties in row order."""
+    from triangulate.detection_table import _by_frame_and_camera
+
+    rng = np.random.default_rng(span % 1000)
+    frame = rng.integers(0, span, 5000) + 7
+    frame[::3] = frame[0]  # many ties
+    cam = rng.integers(0, 8, 5000)
+    assert np.array_equal(_by_frame_and_camera(frame, cam, 8), np.lexsort((cam, frame)))
