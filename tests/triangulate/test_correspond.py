@@ -209,7 +209,7 @@ def test_the_order_of_the_blobs_does_not_matter(seed):
 @given(st.integers(0, 2**31 - 1))
 def test_the_search_helpers_against_plain_references(seed):
     """Packed-key row sorting, the greedy winners, run minima and blob numbering, by brute force."""
-    from triangulate.correspond import _blob_in_frame
+    from triangulate.detection_table import _blob_in_frame_sorted, blob_in_frame
     from triangulate.matching import _smallest_of_runs, _unique_rows, _winners
 
     rng = np.random.default_rng(seed)
@@ -240,10 +240,17 @@ def test_the_search_helpers_against_plain_references(seed):
     # Blob numbers within a frame: the rank of the row among the frame's rows.
     frame = np.sort(rng.integers(0, 4, m))
     row = rng.permutation(m)[rng.integers(0, m, m)]  # rows repeat (a blob's two centres)
-    rank = _blob_in_frame(row, frame)
-    for f in np.unique(frame):
-        sl = frame == f
-        assert np.array_equal(rank[sl], np.unique(row[sl], return_inverse=True)[1])
+    # and a table sorted by frame: each row in one frame, the frames ascending with the rows
+    # (the running count's way, without a sort)
+    row_frame = np.sort(rng.integers(0, 4, m))
+    sorted_rows = rng.integers(0, m, m)
+    order = np.argsort(row_frame[sorted_rows], kind="stable")
+    for rows, frames in ((row, frame), (sorted_rows[order], row_frame[sorted_rows[order]])):
+        rank = blob_in_frame(rows, frames)
+        assert np.array_equal(rank, _blob_in_frame_sorted(rows, frames))
+        for f in np.unique(frames):
+            sl = frames == f
+            assert np.array_equal(rank[sl], np.unique(rows[sl], return_inverse=True)[1])
 
 
 def test_a_view_off_by_many_of_its_sigma_is_dropped_though_within_the_pixel_threshold():
@@ -296,3 +303,54 @@ def test_two_view_candidates_mutually_best_pairs_ranked_jointly():
     two = np.array([[0, 2], [1, 2]])
     assert best_candidates(two, np.array([0.3, 0.1]), np.array([0, 0, 1]), 0.5).tolist() == [1]
     assert best_candidates(pq[:0], e[:0], blob, 0.5).tolist() == []
+
+
+def test_the_observations_table_is_built_when_read_and_travels_unbuilt():
+    """The observations table is made on first access from its arrays: the same table, before or after
+    pickling (a pool's worker sends the result back unbuilt), and built once."""
+    import pickle
+
+    from triangulate.reconstruction import ObservationArrays
+
+    det, _ = _scene(np.random.default_rng(21), 25, 6, two_view=2)
+    rec = reconstruct(RIG, det)
+    assert isinstance(rec.__dict__["_observations"], ObservationArrays)
+    back = pickle.loads(pickle.dumps(rec))
+    assert isinstance(back.__dict__["_observations"], ObservationArrays)
+    obs = rec.observations
+    assert obs is rec.observations and list(obs.columns) == OBSERVATION_COLUMNS
+    pd.testing.assert_frame_equal(back.observations, obs)
+    pd.testing.assert_frame_equal(back.points, rec.points)
+    # one row per view used: as many as the points' views, blob ids of the table, residuals small
+    assert len(obs) == int(rec.points["n_cams"].sum())
+    assert set(obs["blob_id"]) <= set(range(len(det)))
+    assert obs["residual_px"].max() < 1.0
+    assert rec.unused_blobs == len(det) - len(obs)
+
+
+def test_a_long_table_of_arrow_strings_and_one_of_objects_give_the_same_points():
+    """Over 4096 rows an Arrow string column's cameras are looked up by pyarrow; object names by
+    factorisation: the same points, and the same refusal of a camera the rig does not have."""
+    det, _ = _scene(np.random.default_rng(22), 40, 14)
+    assert len(det) > 4096
+    arrow = det.assign(camera=det["camera"].astype("string[pyarrow]"))
+    objects = det.assign(camera=det["camera"].astype(object))
+    pd.testing.assert_frame_equal(reconstruct(RIG, arrow).points, reconstruct(RIG, objects).points)
+    for table in (arrow, objects):
+        bad = table.copy()
+        bad.loc[bad.index[7], "camera"] = "cam9"
+        with pytest.raises(TriangulationInputError, match=r"\['cam9'\].*rig does not have"):
+            reconstruct(RIG, bad)
+
+
+@pytest.mark.parametrize("span", [40, 10_000, 2**61])
+def test_the_order_by_frame_and_camera_is_lexsorts(span):
+    """One stable sort of a packed key (int16 for a block of frames, int64 beyond, the two keys'
+    lexsort where the key would overflow): lexsort's order, ties in row order."""
+    from triangulate.detection_table import _by_frame_and_camera
+
+    rng = np.random.default_rng(span % 1000)
+    frame = rng.integers(0, span, 5000) + 7
+    frame[::3] = frame[0]  # many ties
+    cam = rng.integers(0, 8, 5000)
+    assert np.array_equal(_by_frame_and_camera(frame, cam, 8), np.lexsort((cam, frame)))
