@@ -5,15 +5,24 @@ sig((R - r) / s) (1 - c r^2 / R^2)`` a blurred, limb-darkened disc and ``E(t) =
 sig(-t / s)`` a blurred half-plane (``t = (x - x0) cos(theta) + (y - y0) sin(theta) -
 d``); ``sig(z) = 1 / (1 + exp(-1.702 z))``, within 0.01 of the normal CDF and cheaper.
 Parameters ``(x0, y0, A, b, R, theta, d)``; an edge offset of 1e6 px is the whole
-disc. The fit runs in single precision in window coordinates, the normal equations in
-double precision.
+disc. The numpy fit runs in single precision in window coordinates, the normal equations in
+double precision; the compiled kernel :mod:`detect._cutdisc` (when it was built) evaluates
+the model, accumulates the normal equations and runs the same Levenberg-Marquardt steps
+window by window in double precision, without the (k, q, S, S) Jacobian arrays (the same
+fits within their tolerance: ``tests/detect/test_cutdisc_kernel.py``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["cut_disc", "fit_cut_discs", "hidden_fraction", "visible_axis_ratio"]
+try:
+    from detect import _cutdisc
+except ImportError:  # the kernel did not compile: the numpy path (same fits, slower)
+    _cutdisc = None
+
+__all__ = ["cut_disc", "fit_cut_discs", "hidden_fraction", "normal_equations",
+           "visible_axis_ratio"]
 
 _LOGISTIC = 1.702  # logistic(1.702 z) is within 0.01 of the normal CDF Phi(z) everywhere
 
@@ -175,8 +184,53 @@ def cut_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
 
     Overflow of wild trial steps is quiet: their values are not finite.
     """
+    if _cutdisc is not None and not jacobian:
+        p64, xs64, ys64 = (np.ascontiguousarray(a, np.float64) for a in (p, xs, ys))
+        k, q = p64.shape
+        S = xs64.shape[1]
+        out = np.empty((k, S, S))
+        _cutdisc.model(p64, xs64, ys64, out, k, q, S, float(s), float(c), int(n_samples))
+        return out.astype(xs.dtype, copy=False), None
     with np.errstate(over="ignore", invalid="ignore"):
         return _spot_raw(p, xs, ys, s, c, jacobian, n_samples)
+
+
+def normal_equations(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, data: np.ndarray,
+                     sw: np.ndarray, s: float, c: float, n_samples: int = 1,
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The weighted normal equations of cut discs at ``p``.
+
+    Parameters
+    ----------
+    p, xs, ys, s, c, n_samples
+        As :func:`cut_disc`.
+    data : (k, S, S) float
+        Pixel values, DN.
+    sw : (k, S, S) float
+        Weights, 1 / DN (0 leaves a pixel out).
+
+    Returns
+    -------
+    H : (k, q, q) float64
+        ``J' J`` of the weighted Jacobian ``J = sw * d mu / d p``.
+    g : (k, q) float64
+        ``J' r`` of the weighted residuals ``r = sw * (data - mu)``.
+    cost : (k,) float64
+        ``r' r``.
+    """
+    k, q = np.shape(p)
+    if _cutdisc is not None:
+        args = [np.ascontiguousarray(a, np.float64) for a in (p, xs, ys, data, sw)]
+        S = args[1].shape[1]
+        H, g, cost = np.empty((k, q, q)), np.empty((k, q)), np.empty(k)
+        _cutdisc.normal(*args, H, g, cost, k, q, S, float(s), float(c), int(n_samples))
+        return H, g, cost
+    p, xs, ys, data, sw = (np.asarray(a, np.float64) for a in (p, xs, ys, data, sw))
+    with np.errstate(over="ignore", invalid="ignore"):
+        mu, J = _spot_raw(p, xs, ys, s, c, True, n_samples)
+        r = np.where(sw > 0, sw * (data - mu), 0.0).reshape(k, -1)
+        Jw = np.where(sw[:, None] > 0, J * sw[:, None], 0.0).reshape(k, q, -1)
+    return Jw @ Jw.transpose(0, 2, 1), (Jw @ r[..., None])[..., 0], np.einsum("ki,ki->k", r, r)
 
 
 def _clip(p: np.ndarray, lower: np.ndarray, upper: np.ndarray, blur: float,
@@ -208,9 +262,38 @@ def fit_cut_discs(p: np.ndarray, data: np.ndarray, sw: np.ndarray, xs: np.ndarra
     windows still fitting (``rows``) and returns new weights ``sw`` for every window;
     the fits go on with them. Returns the parameters, the costs and the final ``sw``.
     """
+    if _cutdisc is not None:
+        return _fit_compiled(p, data, sw, xs, ys, lower, upper, blur, c, iterations, free,
+                             reweight, at, n_samples)
     with np.errstate(over="ignore", invalid="ignore"):
         return _fit(p, data, sw, xs, ys, lower, upper, blur, c, iterations, free, reweight, at,
                     n_samples)
+
+
+def _fit_compiled(p, data, sw, xs, ys, lower, upper, blur, c, iterations, free, reweight, at,
+                  n_samples):
+    """:func:`fit_cut_discs` by the compiled kernel (double precision, image coordinates)."""
+    f64 = np.float64
+    p = np.array(p, f64, order="C")
+    k, q = p.shape
+    data, sw, xs, ys, lower, upper, free = (np.ascontiguousarray(a, f64) for a in
+                                            (data, sw, xs, ys, lower, upper, free))
+    S = xs.shape[1]
+    cost, lam, active = np.empty(k), np.full(k, 1e-3), np.ones(k, np.uint8)
+    first = iterations if reweight is None else min(at, iterations)
+    common = (k, q, S, float(blur), float(c), int(n_samples))
+    _cutdisc.lm(p, data, sw, xs, ys, lower, upper, free, cost, lam, active, *common, first)
+    if reweight is not None and iterations > at:
+        act = np.flatnonzero(active)
+        mu = np.empty((len(act), S, S))
+        _cutdisc.model(np.ascontiguousarray(p[act]), np.ascontiguousarray(xs[act]),
+                       np.ascontiguousarray(ys[act]), mu, len(act), q, S, float(blur),
+                       float(c), int(n_samples))
+        resid = np.where(sw[act] > 0, data[act] - mu, 0.0)
+        sw = np.ascontiguousarray(reweight(p.copy(), act, resid), f64)
+        _cutdisc.lm(p, data, sw, xs, ys, lower, upper, free, cost, lam, active, *common,
+                    iterations - at)
+    return p, cost, sw
 
 
 def _fit(p, data, sw, xs, ys, lower, upper, blur, c, iterations, free, reweight, at, n_samples):

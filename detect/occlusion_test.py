@@ -102,7 +102,7 @@ from functools import partial
 import cv2
 import numpy as np
 
-from detect.cut_disc import cut_disc, fit_cut_discs, hidden_fraction, visible_axis_ratio
+from detect.cut_disc import cut_disc, fit_cut_discs, hidden_fraction, normal_equations, visible_axis_ratio
 from detect.errors import DetectionInputError
 from detect.motion_blur_test import ASYMMETRY_Z, asymmetry, smeared_test
 from detect.regions import MAX_FIT_AREA_PX, Blobs
@@ -239,9 +239,7 @@ def _reweight(data: np.ndarray, v: np.ndarray, contrast: np.ndarray, use: np.nda
 def _centre_sigma(p, xs, ys, sw, scale, blur, c, n_samples) -> np.ndarray:
     """Per-axis uncertainty of the centre of the fitted models ``p`` (m, q), px."""
     m, q = p.shape
-    _, J = cut_disc(p, xs, ys, blur, c, True, n_samples)
-    Jw = (J * sw[:, None]).reshape(m, q, -1).astype(np.float64)
-    H = Jw @ Jw.transpose(0, 2, 1)
+    H, _, _ = normal_equations(p, xs, ys, np.zeros_like(sw), sw, blur, c, n_samples)
     inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
     cov = np.full((m, q, q), np.nan)
     if inv_ok.any():

@@ -1,0 +1,421 @@
+/*
+ * detect._cutdisc: the cut-disc model of detect.cut_disc, its normal equations and the
+ * batched Levenberg-Marquardt fit, one window at a time in double precision.
+ *
+ *   model(p, xs, ys, blur, c, n_samples, out) -> None
+ *       mu (k, S, S) of the k windows' models p (k, q), q = 7, 9 or 10.
+ *
+ *   normal(p, xs, ys, data, sw, blur, c, n_samples, H, g, cost) -> None
+ *       The weighted normal matrix H (k, q, q) = J' J, the gradient g (k, q) = J' r and
+ *       the cost r' r of the weighted residuals r = sw * (data - mu).
+ *
+ *   lm(p, data, sw, xs, ys, lower, upper, free, blur, c, n_samples, iterations,
+ *      cost, lam, active) -> None
+ *       Up to `iterations` Levenberg-Marquardt steps of every window still `active`,
+ *       in place on p (k, q), cost (k,), lam (k,) and active (k,) uint8: the same
+ *       steps, bounds and stopping rules as the numpy path of detect.cut_disc
+ *       (fit_cut_discs). The parameters are clipped to their bounds and the cost of
+ *       every window (active or not) is computed at entry, so that the fit can be
+ *       resumed with new weights.
+ *
+ * The model: mu = b + A P(r) E(t), P = sig((R - r) / s) (1 - c r^2 / R^2), E = sig(-t / s),
+ * t = (x - x0) cos(theta) + (y - y0) sin(theta) - d, sig(z) = 1 / (1 + exp(-1.702 z));
+ * with 9 or 10 parameters and n_samples > 1 (or 10 parameters) the mean of n_samples cut
+ * discs spread evenly along the blur vector (lx, ly), the tenth parameter the blur s.
+ * Every array is C-contiguous float64 (active: uint8), allocated by the caller.
+ * Pixels of zero weight are skipped.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define QMAX 10
+#define LOGISTIC 1.702
+
+typedef struct {
+    int q, ns;
+    double blur, c;
+    double ct, st; /* cos and sin of the window's edge direction (set per window) */
+} Model;
+
+static inline double sigm(double z) { return 1.0 / (1.0 + exp(-LOGISTIC * z)); }
+
+/* The model and (with jac != NULL) its q derivatives at one pixel (dx, dy from the centre). */
+static inline double pixel(const double *p, const Model *m, double dx, double dy, double *jac) {
+    const int q = m->q;
+    const double A = p[2], b = p[3], R = p[4], ct = m->ct, st = m->st, d = p[6];
+    const double R2 = R * R, c = m->c;
+    if (q >= 9 && (m->ns > 1 || q == 10)) {
+        const int n = m->ns;
+        const double lx = p[7], ly = p[8];
+        const double s = q == 10 ? p[9] : m->blur;
+        const double k = LOGISTIC / s;
+        const int whole = d >= 1e6;
+        double M = 0, S0 = 0, S1 = 0, SR = 0, SA0 = 0, SA1 = 0, St = 0, Sd = 0, Ss = 0;
+        for (int j = 0; j < n; j++) {
+            const double a = (j + 0.5) / n - 0.5;
+            const double dxj = dx - a * lx, dyj = dy - a * ly;
+            const double r2 = dxj * dxj + dyj * dyj, r = sqrt(r2);
+            const double F = sigm((R - r) / s), L = 1.0 - (c / R2) * r2, P = F * L;
+            double E = 1.0, t = 0.0;
+            if (!whole) {
+                t = dxj * ct + dyj * st - d;
+                E = sigm(-t / s);
+            }
+            M += P * E;
+            if (jac) {
+                const double g = k * F * (1.0 - F);
+                const double dPdr_r = -g * L / (r > 1e-9 ? r : 1e-9) - F * (2.0 * c / R2);
+                const double u = E * dPdr_r;
+                double jx = -u * dxj, jy = -u * dyj, APd = 0.0;
+                if (!whole) {
+                    APd = -k * P * E * (1.0 - E);
+                    jx -= APd * ct;
+                    jy -= APd * st;
+                    St += APd * (dyj * ct - dxj * st);
+                    Sd -= APd;
+                }
+                S0 += jx;
+                S1 += jy;
+                SA0 += a * jx;
+                SA1 += a * jy;
+                SR += E * (g * L + F * (2.0 * c / (R2 * R)) * r2);
+                if (q == 10) {
+                    double ds = -E * L * g * (R - r) / s;
+                    if (!whole) ds += APd * (-t / s);
+                    Ss += ds;
+                }
+            }
+        }
+        M /= n;
+        if (jac) {
+            const double w = A / n;
+            jac[0] = w * S0;
+            jac[1] = w * S1;
+            jac[2] = M;
+            jac[3] = 1.0;
+            jac[4] = w * SR;
+            jac[5] = w * St;
+            jac[6] = w * Sd;
+            jac[7] = w * SA0;
+            jac[8] = w * SA1;
+            if (q == 10) jac[9] = w * Ss;
+        }
+        return b + A * M;
+    }
+    const double s = m->blur, k = LOGISTIC / s;
+    /* the whole disc (an edge 1e6 px away): E = 1 exactly, as the logistic gives it */
+    const double t = dx * ct + dy * st - d;
+    const double E = d >= 1e6 ? 1.0 : sigm(-t / s), AE = A * E;
+    const double r2 = dx * dx + dy * dy, r = sqrt(r2);
+    const double F = sigm((R - r) / s), L = 1.0 - (c / R2) * r2, P = F * L;
+    if (jac) {
+        const double g = k * F * (1.0 - F);
+        const double dPdr_r = -g * L / (r > 1e-9 ? r : 1e-9) - F * (2.0 * c / R2);
+        const double APd = -k * A * P * E * (1.0 - E);
+        const double u = AE * dPdr_r;
+        jac[0] = -u * dx - APd * ct;
+        jac[1] = -u * dy - APd * st;
+        jac[2] = E * P;
+        jac[3] = 1.0;
+        jac[4] = AE * (g * L + F * (2.0 * c / (R2 * R)) * r2);
+        jac[5] = APd * (dy * ct - dx * st);
+        jac[6] = -APd;
+        for (int i = 7; i < q; i++) jac[i] = 0.0;
+    }
+    return b + AE * P;
+}
+
+/* Cost, and with H != NULL the normal matrix (upper triangle filled, then mirrored) and
+ * gradient, of one window. */
+static double window_normal(const double *p, const Model *m0, const double *xs, const double *ys,
+                            const double *data, const double *sw, Py_ssize_t S, double *H,
+                            double *g) {
+    Model mm = *m0;
+    const Model *m = &mm;
+    mm.ct = cos(p[5]);
+    mm.st = sin(p[5]);
+    const int q = m->q;
+    double jac[QMAX];
+    double cost = 0.0;
+    if (H) {
+        memset(H, 0, sizeof(double) * q * q);
+        memset(g, 0, sizeof(double) * q);
+    }
+    for (Py_ssize_t i = 0; i < S; i++) {
+        const double dy = ys[i] - p[1];
+        for (Py_ssize_t j = 0; j < S; j++) {
+            const double w = sw[i * S + j];
+            if (w == 0.0) continue;
+            const double dx = xs[j] - p[0];
+            const double mu = pixel(p, m, dx, dy, H ? jac : NULL);
+            const double r = w * (data[i * S + j] - mu);
+            cost += r * r;
+            if (H) {
+                for (int a = 0; a < q; a++) {
+                    const double ja = w * jac[a];
+                    g[a] += ja * r;
+                    double *row = H + a * q;
+                    for (int b = a; b < q; b++) row[b] += ja * w * jac[b];
+                }
+            }
+        }
+    }
+    if (H)
+        for (int a = 0; a < q; a++)
+            for (int b = 0; b < a; b++) H[a * q + b] = H[b * q + a];
+    return cost;
+}
+
+static inline double clip1(double v, double lo, double hi) {
+    /* np.clip: NaN stays NaN */
+    if (v < lo) return lo;
+    if (v > hi) return hi;
+    return v;
+}
+
+static void clip_params(double *p, const double *lo, const double *hi, int q, int cut, double blur) {
+    for (int i = 0; i < q; i++) p[i] = clip1(p[i], lo[i], hi[i]);
+    if (cut) p[6] = clip1(p[6], -0.9 * p[4], p[4] + 3.0 * blur);
+}
+
+/* Solve A x = b (n x n, A overwritten) by Gaussian elimination with partial pivoting;
+ * returns 0 when singular. */
+static int solve(double *A, double *b, int n) {
+    for (int col = 0; col < n; col++) {
+        int piv = col;
+        double best = fabs(A[col * n + col]);
+        for (int r = col + 1; r < n; r++)
+            if (fabs(A[r * n + col]) > best) {
+                best = fabs(A[r * n + col]);
+                piv = r;
+            }
+        if (!(best > 0.0)) return 0;
+        if (piv != col) {
+            for (int j = 0; j < n; j++) {
+                double t = A[col * n + j];
+                A[col * n + j] = A[piv * n + j];
+                A[piv * n + j] = t;
+            }
+            double t = b[col];
+            b[col] = b[piv];
+            b[piv] = t;
+        }
+        for (int r = col + 1; r < n; r++) {
+            double f = A[r * n + col] / A[col * n + col];
+            if (f == 0.0) continue;
+            for (int j = col; j < n; j++) A[r * n + j] -= f * A[col * n + j];
+            b[r] -= f * b[col];
+        }
+    }
+    for (int r = n - 1; r >= 0; r--) {
+        double v = b[r];
+        for (int j = r + 1; j < n; j++) v -= A[r * n + j] * b[j];
+        b[r] = v / A[r * n + r];
+    }
+    return 1;
+}
+
+static int get(PyObject *o, Py_buffer *b, Py_ssize_t bytes, int writable, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(o, b, flags) < 0) return 0;
+    if (b->len != bytes) {
+        PyErr_Format(PyExc_ValueError, "_cutdisc: %s has %zd bytes, expected %zd", name, b->len, bytes);
+        PyBuffer_Release(b);
+        return 0;
+    }
+    return 1;
+}
+
+static int check_model(Py_ssize_t k, int q, Py_ssize_t S, int ns) {
+    if (k < 0 || S < 1 || (q != 7 && q != 9 && q != 10) || ns < 1) {
+        PyErr_SetString(PyExc_ValueError, "_cutdisc: bad shape (q must be 7, 9 or 10)");
+        return 0;
+    }
+    return 1;
+}
+
+static PyObject *py_model(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *op, *oxs, *oys, *oout;
+    Py_ssize_t k, S;
+    int q, ns;
+    double blur, c;
+    if (!PyArg_ParseTuple(args, "OOOOninddi", &op, &oxs, &oys, &oout, &k, &q, &S, &blur, &c, &ns))
+        return NULL;
+    if (!check_model(k, q, S, ns)) return NULL;
+    Py_buffer bp, bx, by, bo;
+    if (!get(op, &bp, k * q * 8, 0, "p")) return NULL;
+    if (!get(oxs, &bx, k * S * 8, 0, "xs")) goto e1;
+    if (!get(oys, &by, k * S * 8, 0, "ys")) goto e2;
+    if (!get(oout, &bo, k * S * S * 8, 1, "out")) goto e3;
+    Model m = {q, ns, blur, c, 1.0, 0.0};
+    const double *P = bp.buf, *X = bx.buf, *Y = by.buf;
+    double *out = bo.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t w = 0; w < k; w++) {
+        const double *p = P + w * q, *xs = X + w * S, *ys = Y + w * S;
+        m.ct = cos(p[5]);
+        m.st = sin(p[5]);
+        double *o = out + w * S * S;
+        for (Py_ssize_t i = 0; i < S; i++) {
+            const double dy = ys[i] - p[1];
+            for (Py_ssize_t j = 0; j < S; j++) o[i * S + j] = pixel(p, &m, xs[j] - p[0], dy, NULL);
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&bo);
+    PyBuffer_Release(&by);
+    PyBuffer_Release(&bx);
+    PyBuffer_Release(&bp);
+    Py_RETURN_NONE;
+e3:
+    PyBuffer_Release(&by);
+e2:
+    PyBuffer_Release(&bx);
+e1:
+    PyBuffer_Release(&bp);
+    return NULL;
+}
+
+static PyObject *py_normal(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[8];
+    Py_ssize_t k, S;
+    int q, ns;
+    double blur, c;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOninddi", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
+                          &o[7], &k, &q, &S, &blur, &c, &ns))
+        return NULL;
+    if (!check_model(k, q, S, ns)) return NULL;
+    /* p, xs, ys, data, sw, H, g, cost */
+    const Py_ssize_t bytes[8] = {k * q * 8, k * S * 8, k * S * 8, k * S * S * 8, k * S * S * 8,
+                                 k * q * q * 8, k * q * 8, k * 8};
+    const char *names[8] = {"p", "xs", "ys", "data", "sw", "H", "g", "cost"};
+    Py_buffer b[8];
+    int got = 0;
+    for (; got < 8; got++)
+        if (!get(o[got], &b[got], bytes[got], got >= 5, names[got])) break;
+    if (got == 8) {
+        Model m = {q, ns, blur, c, 1.0, 0.0};
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t w = 0; w < k; w++) {
+            ((double *)b[7].buf)[w] = window_normal(
+                (double *)b[0].buf + w * q, &m, (double *)b[1].buf + w * S, (double *)b[2].buf + w * S,
+                (double *)b[3].buf + w * S * S, (double *)b[4].buf + w * S * S,
+                S, (double *)b[5].buf + w * q * q, (double *)b[6].buf + w * q);
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    if (got < 8) return NULL;
+    Py_RETURN_NONE;
+}
+
+/* LM steps of one window (see the module comment). */
+static void window_lm(double *p, const Model *m, const double *xs, const double *ys,
+                      const double *data, const double *sw, Py_ssize_t S, const double *lo,
+                      const double *hi, const double *free, int iterations, double *cost,
+                      double *lam, uint8_t *active) {
+    const int q = m->q, cut = free[6] > 0;
+    double H[QMAX * QMAX], g[QMAX], Ht[QMAX * QMAX], gt[QMAX], A[QMAX * QMAX], delta[QMAX];
+    double pt[QMAX];
+    clip_params(p, lo, hi, q, cut, m->blur);
+    if (!*active) {
+        *cost = window_normal(p, m, xs, ys, data, sw, S, NULL, NULL);
+        return;
+    }
+    *cost = window_normal(p, m, xs, ys, data, sw, S, H, g);
+    for (int it = 0; it < iterations; it++) {
+        double dmax = 0.0, dg[QMAX];
+        for (int a = 0; a < q; a++) {
+            for (int b = 0; b < q; b++) A[a * q + b] = H[a * q + b] * free[a] * free[b];
+            A[a * q + a] += 1.0 - free[a];
+            dg[a] = A[a * q + a];
+            if (dg[a] > dmax) dmax = dg[a];
+            delta[a] = g[a] * free[a];
+        }
+        for (int a = 0; a < q; a++) {
+            double d = dg[a] > 1e-9 * dmax ? dg[a] : 1e-9 * dmax;
+            A[a * q + a] += *lam * d;
+        }
+        int ok = solve(A, delta, q);
+        double cost_t = INFINITY;
+        if (ok) {
+            for (int a = 0; a < q; a++) pt[a] = p[a] + delta[a];
+            clip_params(pt, lo, hi, q, cut, m->blur);
+            cost_t = window_normal(pt, m, xs, ys, data, sw, S, Ht, gt);
+        }
+        const int acc = ok && isfinite(cost_t) && cost_t <= *cost;
+        const int conv = acc && ((*cost - cost_t <= 0.1 + 3e-4 * cost_t)
+                                 || (fabs(delta[0]) < 3e-3 && fabs(delta[1]) < 3e-3));
+        if (acc) {
+            memcpy(p, pt, sizeof(double) * q);
+            memcpy(H, Ht, sizeof(double) * q * q);
+            memcpy(g, gt, sizeof(double) * q);
+            *cost = cost_t;
+            *lam = *lam / 4.0 > 1e-7 ? *lam / 4.0 : 1e-7;
+        } else {
+            *lam *= 8.0;
+        }
+        if (conv || *lam >= 1e6) {
+            *active = 0;
+            return;
+        }
+    }
+}
+
+static PyObject *py_lm(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[11];
+    Py_ssize_t k, S;
+    int q, ns, iterations;
+    double blur, c;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOninddii", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &o[6], &o[7], &o[8], &o[9], &o[10], &k, &q, &S, &blur, &c, &ns,
+                          &iterations))
+        return NULL;
+    if (!check_model(k, q, S, ns)) return NULL;
+    /* p, data, sw, xs, ys, lower, upper, free, cost, lam, active */
+    const Py_ssize_t bytes[11] = {k * q * 8, k * S * S * 8, k * S * S * 8, k * S * 8, k * S * 8,
+                                  k * q * 8, k * q * 8, k * q * 8, k * 8, k * 8, k};
+    const char *names[11] = {"p", "data", "sw", "xs", "ys", "lower", "upper", "free", "cost",
+                             "lam", "active"};
+    const int writable[11] = {1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1};
+    Py_buffer b[11];
+    int got = 0;
+    for (; got < 11; got++)
+        if (!get(o[got], &b[got], bytes[got], writable[got], names[got])) break;
+    if (got == 11) {
+        Model m = {q, ns, blur, c, 1.0, 0.0};
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t w = 0; w < k; w++) {
+            window_lm((double *)b[0].buf + w * q, &m, (double *)b[3].buf + w * S,
+                      (double *)b[4].buf + w * S, (double *)b[1].buf + w * S * S,
+                      (double *)b[2].buf + w * S * S, S, (double *)b[5].buf + w * q,
+                      (double *)b[6].buf + w * q, (double *)b[7].buf + w * q, iterations,
+                      (double *)b[8].buf + w, (double *)b[9].buf + w, (uint8_t *)b[10].buf + w);
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    if (got < 11) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"model", py_model, METH_VARARGS, "model(p, xs, ys, out, k, q, S, blur, c, n_samples): the cut discs"},
+    {"normal", py_normal, METH_VARARGS,
+     "normal(p, xs, ys, data, sw, H, g, cost, k, q, S, blur, c, n_samples): normal equations"},
+    {"lm", py_lm, METH_VARARGS,
+     "lm(p, data, sw, xs, ys, lower, upper, free, cost, lam, active, k, q, S, blur, c, n_samples, "
+     "iterations): Levenberg-Marquardt steps in place"},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_cutdisc",
+                                    "The cut-disc model and its batched fit (see detect.cut_disc).",
+                                    -1, methods};
+
+PyMODINIT_FUNC PyInit__cutdisc(void) { return PyModule_Create(&module); }

@@ -1,0 +1,140 @@
+"""The compiled cut-disc kernel (detect._cutdisc) gives what the numpy path of detect.cut_disc gives."""
+
+import numpy as np
+import pytest
+
+import detect.cut_disc as cut_disc_module
+from detect.cut_disc import cut_disc, fit_cut_discs, normal_equations
+
+_cutdisc = pytest.importorskip("detect._cutdisc", reason="compiled kernel not built")
+
+S = 17
+
+
+@pytest.fixture
+def numpy_only(monkeypatch):
+    """Run with the kernel switched off, as on an install where it did not compile."""
+    monkeypatch.setattr(cut_disc_module, "_cutdisc", None)
+
+
+def _both(fn, *args):
+    """``fn(*args)`` with the kernel and with the numpy path."""
+    a = fn(*args)
+    saved = cut_disc_module._cutdisc
+    cut_disc_module._cutdisc = None
+    try:
+        b = fn(*args)
+    finally:
+        cut_disc_module._cutdisc = saved
+    return a, b
+
+
+def _windows(k, seed, smear=False):
+    """``k`` noisy windows of cut (and whole) discs, the truth and the fits' inputs."""
+    rng = np.random.default_rng(seed)
+    x0 = rng.integers(0, 1000, k).astype(float)
+    y0 = rng.integers(0, 800, k).astype(float)
+    xs = x0[:, None] + np.arange(S)
+    ys = y0[:, None] + np.arange(S)
+    R = rng.uniform(2.5, 5.0, k)
+    truth = np.column_stack([x0 + 8 + rng.uniform(-1, 1, k), y0 + 8 + rng.uniform(-1, 1, k),
+                             rng.uniform(80, 200, k), rng.uniform(3, 10, k), R,
+                             rng.uniform(-np.pi, np.pi, k), rng.uniform(-0.3, 0.3, k) * R])
+    truth[::3, 6] = 1e6  # every third a whole disc
+    q = truth
+    ns = 1
+    if smear:
+        q = np.column_stack([truth, rng.uniform(-3, 3, (k, 2))])
+        ns = 4
+    mu, _ = cut_disc(q, xs, ys, 0.68, 0.5, False, ns)
+    data = mu + rng.normal(0, 1.5, mu.shape)
+    sw = np.full(mu.shape, 1 / 1.5)
+    sw[:, :2, :3] = 0.0  # some pixels left out
+    return q, data, sw, xs, ys, ns
+
+
+def test_the_model_and_its_normal_equations_match_the_numpy_path():
+    for smear in (False, True):
+        q, data, sw, xs, ys, ns = _windows(12, 3, smear)
+        for p in (q, np.column_stack([q, np.full(len(q), 0.9)]) if smear else q):
+            (mu_c, _), (mu_n, _) = _both(cut_disc, p, xs, ys, 0.68, 0.5, False, ns)
+            assert np.abs(mu_c - mu_n).max() < 1e-9
+            (Hc, gc, cc), (Hn, gn, cn) = _both(normal_equations, p, xs, ys, data, sw, 0.68, 0.5, ns)
+            np.testing.assert_allclose(Hc, Hn, rtol=1e-9, atol=1e-9 * np.abs(Hn).max())
+            np.testing.assert_allclose(gc, gn, rtol=1e-8, atol=1e-8 * np.abs(gn).max())
+            np.testing.assert_allclose(cc, cn, rtol=1e-9)
+
+
+def _fit(q, data, sw, xs, ys, ns, reweight=None):
+    k, n = q.shape
+    rng = np.random.default_rng(1)
+    p0 = q.copy()
+    p0[:, :2] += rng.uniform(-0.4, 0.4, (k, 2))
+    p0[:, 4] *= 1.1
+    p0[:, 5] += 0.2
+    cut = p0[:, 6] < 1e6
+    p0[cut, 6] = 0.0
+    lower = np.column_stack([xs[:, 0] - 0.5, ys[:, 0] - 0.5, np.full(k, 1e-6), np.full(k, -np.inf),
+                             np.full(k, 0.5), np.full((k, n - 5), -np.inf)])
+    upper = np.column_stack([xs[:, -1] + 0.5, ys[:, -1] + 0.5, np.full(k, np.inf),
+                             np.full(k, np.inf), np.full(k, float(S)), np.full((k, n - 5), np.inf)])
+    free = np.ones((k, n))
+    free[~cut, 5:7] = 0.0
+    return _both(fit_cut_discs, p0, data, sw, xs, ys, lower, upper, 0.68, 0.5, 12, free,
+                 reweight, 1, ns)
+
+
+def test_the_compiled_fit_finds_the_numpy_fits_minimum():
+    """Same starts, steps and stopping rules: the same centres within the fit's tolerance."""
+    for smear in (False, True):
+        q, data, sw, xs, ys, ns = _windows(30, 7, smear)
+        (pc, cc, _), (pn, cn, _) = _fit(q, data, sw, xs, ys, ns)
+        # within a small share of the centre's own uncertainty (about 0.03 px here)
+        assert np.abs(pc[:, :2] - pn[:, :2]).max() < 5e-3
+        # the same minimum: costs within the stopping rule's slack (0.1 + 3e-4 cost)
+        assert np.all(np.abs(cc - cn) <= 0.2 + 1e-3 * cn)
+        # and near the truth
+        assert np.median(np.hypot(*(pc[:, :2] - q[:, :2]).T)) < 0.1
+
+
+def test_the_compiled_fit_calls_the_reweighting_as_the_numpy_one():
+    q, data, sw, xs, ys, ns = _windows(20, 11)
+    seen = []
+
+    def reweight(p, rows, resid):
+        seen.append((p.copy(), rows.copy(), np.asarray(resid, np.float64).copy()))
+        return sw * 0.5
+
+    (pc, cc, swc), (pn, cn, swn) = _fit(q, data, sw, xs, ys, ns, reweight)
+    (p1, r1, e1), (p2, r2, e2) = seen
+    np.testing.assert_array_equal(r1, r2)
+    assert np.abs(p1[:, :2] - p2[:, :2]).max() < 1e-3
+    assert np.abs(e1 - e2).max() < 1e-2 * np.abs(e2).max()
+    np.testing.assert_allclose(swc, swn, rtol=1e-6)
+    assert np.all(np.abs(cc - cn) <= 0.2 + 1e-3 * cn)
+    # the cost is that under the new weights: a quarter of chi-square (about one a pixel)
+    n_px = (sw > 0).sum(axis=(1, 2))
+    assert 0.15 < np.median(cc / n_px) < 0.35
+
+
+def test_occlusion_flags_and_centres_are_the_same_without_the_kernel(numpy_only):
+    """The numpy path on a studio frame: the same blobs flagged, centres within 0.01 px."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    import bench_detect
+
+    from detect import compute_threshold
+    from detect.core import detect_blobs
+    from detect.occlusion import two_hypothesis
+
+    img = bench_detect.occluded_studio_frame()
+    blobs = detect_blobs(img, compute_threshold(img, "iterative").value)
+    slow = two_hypothesis(blobs)
+    cut_disc_module._cutdisc = _cutdisc
+    fast = two_hypothesis(blobs)
+    np.testing.assert_array_equal(fast.occluded, slow.occluded)
+    assert fast.occluded.sum() == 5
+    assert np.abs(fast.x - slow.x).max() < 0.01 and np.abs(fast.y - slow.y).max() < 0.01
+    np.testing.assert_allclose(fast.sigma, slow.sigma, rtol=0.02)
