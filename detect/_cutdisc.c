@@ -9,6 +9,13 @@
  *       The weighted normal matrix H (k, q, q) = J' J, the gradient g (k, q) = J' r and
  *       the cost r' r of the weighted residuals r = sw * (data - mu).
  *
+ *   cost(p, xs, ys, data, sw, blur, c, n_samples, out) -> None
+ *       The cost r' r alone (k,).
+ *
+ *   asymmetry(data, sw, mask, background, theta, xs, ys, out) -> None
+ *       The third moment of each window's light along theta in standard deviations, as
+ *       detect.motion_blur_test.asymmetry (mask uint8).
+ *
  *   lm(p, data, sw, xs, ys, lower, upper, free, blur, c, n_samples, iterations,
  *      cost, lam, active) -> None
  *       Up to `iterations` Levenberg-Marquardt steps of every window still `active`,
@@ -405,7 +412,106 @@ static PyObject *py_lm(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+static PyObject *py_cost(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[6];
+    Py_ssize_t k, S;
+    int q, ns;
+    double blur, c;
+    if (!PyArg_ParseTuple(args, "OOOOOOninddi", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &k, &q,
+                          &S, &blur, &c, &ns))
+        return NULL;
+    if (!check_model(k, q, S, ns)) return NULL;
+    const Py_ssize_t bytes[6] = {k * q * 8, k * S * 8, k * S * 8, k * S * S * 8, k * S * S * 8, k * 8};
+    const char *names[6] = {"p", "xs", "ys", "data", "sw", "out"};
+    Py_buffer b[6];
+    int got = 0;
+    for (; got < 6; got++)
+        if (!get(o[got], &b[got], bytes[got], got == 5, names[got])) break;
+    if (got == 6) {
+        Model m = {q, ns, blur, c, 1.0, 0.0};
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t w = 0; w < k; w++)
+            ((double *)b[5].buf)[w] = window_normal(
+                (double *)b[0].buf + w * q, &m, (double *)b[1].buf + w * S, (double *)b[2].buf + w * S,
+                (double *)b[3].buf + w * S * S, (double *)b[4].buf + w * S * S, S, NULL, NULL);
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    if (got < 6) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_asymmetry(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[8];
+    Py_ssize_t k, S;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOnn", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &o[7],
+                          &k, &S))
+        return NULL;
+    if (k < 0 || S < 1) {
+        PyErr_SetString(PyExc_ValueError, "_cutdisc: bad shape");
+        return NULL;
+    }
+    /* data, sw, mask, background, theta, xs, ys, out */
+    const Py_ssize_t bytes[8] = {k * S * S * 8, k * S * S * 8, k * S * S, k * 8, k * 8, k * S * 8,
+                                 k * S * 8, k * 8};
+    const char *names[8] = {"data", "sw", "mask", "background", "theta", "xs", "ys", "out"};
+    Py_buffer b[8];
+    int got = 0;
+    for (; got < 8; got++)
+        if (!get(o[got], &b[got], bytes[got], got == 7, names[got])) break;
+    if (got == 8) {
+        for (Py_ssize_t w = 0; w < k; w++) {
+            const double *data = (double *)b[0].buf + w * S * S, *sw = (double *)b[1].buf + w * S * S;
+            const uint8_t *mask = (uint8_t *)b[2].buf + w * S * S;
+            const double bg = ((double *)b[3].buf)[w], th = ((double *)b[4].buf)[w];
+            const double *xs = (double *)b[5].buf + w * S, *ys = (double *)b[6].buf + w * S;
+            const double ct = cos(th), st = sin(th);
+            double W = 0, Wt = 0;
+            for (Py_ssize_t i = 0; i < S * S; i++) {
+                if (!(sw[i] > 0 && mask[i])) continue;
+                const double img = data[i] - bg;
+                if (img > 0) {
+                    W += img;
+                    Wt += img * (xs[i % S] * ct + ys[i / S] * st);
+                }
+            }
+            if (!(W > 1e-9)) W = 1e-9;
+            const double tc = Wt / W;
+            double m2 = 0, m3 = 0;
+            for (Py_ssize_t i = 0; i < S * S; i++) {
+                if (!(sw[i] > 0 && mask[i])) continue;
+                const double img = data[i] - bg;
+                if (img > 0) {
+                    const double d = xs[i % S] * ct + ys[i / S] * st - tc;
+                    m2 += img * d * d;
+                    m3 += img * d * d * d;
+                }
+            }
+            m2 /= W;
+            m3 /= W;
+            double var = 0;
+            for (Py_ssize_t i = 0; i < S * S; i++) {
+                if (!(sw[i] > 0 && mask[i])) continue;
+                if (data[i] - bg > 0) {
+                    const double d = xs[i % S] * ct + ys[i / S] * st - tc;
+                    const double infl = (d * d * d - m3 - 3.0 * m2 * d) / W;
+                    var += infl * infl / (sw[i] * sw[i]);
+                }
+            }
+            ((double *)b[7].buf)[w] = m3 / sqrt(var);
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    if (got < 8) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"cost", py_cost, METH_VARARGS, "cost(p, xs, ys, data, sw, out, k, q, S, blur, c, n_samples): the costs"},
+    {"asymmetry", py_asymmetry, METH_VARARGS,
+     "asymmetry(data, sw, mask, background, theta, xs, ys, out, k, S): third moments in sigmas"},
     {"model", py_model, METH_VARARGS, "model(p, xs, ys, out, k, q, S, blur, c, n_samples): the cut discs"},
     {"normal", py_normal, METH_VARARGS,
      "normal(p, xs, ys, data, sw, H, g, cost, k, q, S, blur, c, n_samples): normal equations"},

@@ -21,7 +21,7 @@ try:
 except ImportError:  # the kernel did not compile: the numpy path (same fits, slower)
     _cutdisc = None
 
-__all__ = ["cut_disc", "fit_cut_discs", "hidden_fraction", "normal_equations",
+__all__ = ["cut_disc", "fit_cut_discs", "fit_costs", "hidden_fraction", "normal_equations",
            "visible_axis_ratio"]
 
 _LOGISTIC = 1.702  # logistic(1.702 z) is within 0.01 of the normal CDF Phi(z) everywhere
@@ -193,6 +193,23 @@ def cut_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, s: float, c: float,
         return out.astype(xs.dtype, copy=False), None
     with np.errstate(over="ignore", invalid="ignore"):
         return _spot_raw(p, xs, ys, s, c, jacobian, n_samples)
+
+
+def fit_costs(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, data: np.ndarray, sw: np.ndarray,
+              s: float, c: float, n_samples: int = 1) -> np.ndarray:
+    """Weighted residual sums ``sum (sw * (data - mu))^2`` of cut discs ``p`` (k,), DN^2 sw^2.
+
+    Arguments as :func:`normal_equations`; pixels of zero weight are left out.
+    """
+    k, q = np.shape(p)
+    if _cutdisc is not None:
+        args = [np.ascontiguousarray(a, np.float64) for a in (p, xs, ys, data, sw)]
+        out = np.empty(k)
+        _cutdisc.cost(*args, out, k, q, args[1].shape[1], float(s), float(c), int(n_samples))
+        return out
+    mu, _ = cut_disc(p, xs, ys, s, c, False, n_samples)
+    e = np.where(sw > 0, sw * (data - mu), 0.0)
+    return np.sum(e * e, axis=(1, 2))
 
 
 def normal_equations(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, data: np.ndarray,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from detect import cut_disc as _cut_disc_module
 from detect.cut_disc import cut_disc, fit_cut_discs, hidden_fraction
 
 __all__ = ["ASYMMETRY_Z", "asymmetry", "smeared_test"]
@@ -31,7 +32,18 @@ def asymmetry(data, sw, mask, background, theta, xs, ys) -> np.ndarray:
 
     Under the pixel noise ``1 / sw``, over the blob's own pixels: about 0 for any blob
     symmetric about its centre (a disc, a disc smeared by motion), large for a cut disc.
+    By the compiled kernel :mod:`detect._cutdisc` where it was built (the same sums).
     """
+    kernel = _cut_disc_module._cutdisc
+    if kernel is not None:
+        m, S = data.shape[0], data.shape[-1]
+        out = np.empty(m)
+        f64 = np.float64
+        kernel.asymmetry(np.ascontiguousarray(data, f64), np.ascontiguousarray(sw, f64),
+                         np.ascontiguousarray(mask, np.uint8), np.ascontiguousarray(background, f64),
+                         np.ascontiguousarray(theta, f64), np.ascontiguousarray(xs, f64),
+                         np.ascontiguousarray(ys, f64), out, m, S)
+        return out
     use = (sw > 0) & mask
     img = np.where(use, data - background[:, None, None], 0.0)
     wgt = np.maximum(img, 0.0)

@@ -102,10 +102,10 @@ from functools import partial
 import cv2
 import numpy as np
 
-from detect.cut_disc import cut_disc, fit_cut_discs, hidden_fraction, normal_equations, visible_axis_ratio
+from detect.cut_disc import fit_costs, fit_cut_discs, hidden_fraction, normal_equations, visible_axis_ratio
 from detect.errors import DetectionInputError
 from detect.motion_blur_test import ASYMMETRY_Z, asymmetry, smeared_test
-from detect.regions import MAX_FIT_AREA_PX, Blobs
+from detect.regions import MAX_FIT_AREA_PX, MAX_GROUP_WINDOW_PX, Blobs
 
 __all__ = ["ASYMMETRY_Z", "FALSE_ALARM", "MAX_HIDDEN_FRACTION", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX",
            "SHAPE_SLACK", "OcclusionTest", "hidden_fraction", "occlusion_test",
@@ -258,6 +258,25 @@ def _geometry_ok(frac, p_cut, axis_ratio, rows, blur, min_hidden_fraction) -> np
 
 
 
+def _size_groups(blobs: Blobs, index: np.ndarray, fitted: np.ndarray, pad: int) -> list[np.ndarray]:
+    """Size groups of the blobs ``index[fitted]``, as positions in ``index``.
+
+    Each group's fit costs tens of array passes, so groups are split off only for much
+    wasted window area (or memory): :meth:`~detect.regions.Blobs.window_groups`. When no
+    split could save its overhead (the windows' areas differ by less than it in all), the
+    one group it would give, without the search.
+    """
+    sel = index[fitted]
+    ext = (blobs.bbox[sel, 2:] - blobs.bbox[sel, :2] + 1).max(axis=1) + 2 * pad
+    side2 = ext.astype(np.float64) ** 2
+    if (len(sel) * (side2.max() - side2.min()) <= _GROUP_OVERHEAD_PX
+            and len(sel) * side2.max() <= MAX_GROUP_WINDOW_PX):
+        return [fitted[np.argsort(sel, kind="stable")]]
+    order = np.argsort(index, kind="stable")
+    return [order[np.searchsorted(index[order], g)]
+            for g in blobs.window_groups(pad=pad, index=sel, overhead_px=_GROUP_OVERHEAD_PX)]
+
+
 def _check(false_alarm, min_hidden_fraction, psf_sigma_px, limb_exponent, gain_e_per_dn):
     if not (np.isscalar(false_alarm) and 0 < false_alarm < 1):
         raise DetectionInputError(f"false_alarm must be a probability in (0, 1), got {false_alarm!r}")
@@ -363,9 +382,7 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
         np.asarray(radius_px, np.float64), (k,))
     # Size groups (as positions in ``index``): each group's fit costs tens of array
     # passes, so groups are split off only for much wasted window area (or memory).
-    order = np.argsort(index, kind="stable")
-    groups = [order[np.searchsorted(index[order], g)]
-              for g in blobs.window_groups(pad=pad, index=index[fitted], overhead_px=_GROUP_OVERHEAD_PX)]
+    groups = _size_groups(blobs, index, fitted, pad)
     wins = [_Windows(blobs, index[g], pad) for g in groups]
     ring = [w.ring_variance() for w in wins]
     v_pool = 1.0
@@ -409,10 +426,9 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
             xy = com[g] + (4.0 / (3.0 * np.pi)) * r1[:, None] * n_
             sides.append(np.column_stack([xy, amp, w.background, r1,
                                           np.arctan2(n_[:, 1], n_[:, 0]), np.zeros(kk)]))
-        both = np.concatenate(sides)
-        mu, _ = cut_disc(both, np.tile(w.xs, (2, 1)), np.tile(w.ys, (2, 1)), blur, c, False)
-        e = np.where(np.tile(use, (2, 1, 1)), np.tile(w.data, (2, 1, 1)) - mu, 0.0)
-        cost = np.sum(e * e, axis=(1, 2)).reshape(2, kk)
+        two = np.tile(np.arange(kk), 2)
+        cost = fit_costs(np.concatenate(sides), w.xs[two], w.ys[two], w.data[two],
+                         use[two].astype(np.float64), blur, c).reshape(2, kk)
         cut0 = np.where((cost[1] < cost[0])[:, None], sides[1], sides[0])
         starts = [np.column_stack([xy0, amp, w.background, r0, np.zeros(kk), np.full(kk, far)]),
                   cut0]
@@ -461,12 +477,15 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
             # blur, and (where that is not plainly worse) the smeared cut disc.
             f = np.flatnonzero(sig)
             geo = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
+            geo_all = np.zeros(kk, bool)
+            geo_all[f] = geo
             if len(f):  # plainly asymmetric cuts are no smeared whole disc (cost only)
                 z = asymmetry(w.data[f], sw[f], w.mask[f], w.background[f], pb[f, 5], w.xs[f],
                                w.ys[f])
                 rest = ~(geo & (np.abs(z) / np.sqrt(scale[f]) > ASYMMETRY_Z))
                 f, geo = f[rest], geo[rest]
             if len(f):
+                geo_all = None  # the smeared cuts change some blobs' geometry
                 ns, keep, pbl, frac_b, stat_b = smeared_test(
                     w, f, sw, pd_[f], pb[f], chi_best[f], n_used[f], blur_start[g[f]], geo, blur,
                     c, thr, iterations)
@@ -475,9 +494,12 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
                 frac[f[better]] = frac_b[better]
                 pb[f[better]] = pbl[better]
                 sig[f] = keep
-        f = np.flatnonzero(sig)
-        occ = sig.copy()
-        occ[f] = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
+        if blur_start is not None and geo_all is not None:
+            occ = sig & geo_all  # the unsmeared cuts' geometry, judged above
+        else:
+            f = np.flatnonzero(sig)
+            occ = sig.copy()
+            occ[f] = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
         # The centre's uncertainty, for the flagged blobs only.
         sigma = np.full(kk, np.nan)
         f = np.flatnonzero(occ)

@@ -138,3 +138,19 @@ def test_occlusion_flags_and_centres_are_the_same_without_the_kernel(numpy_only)
     assert fast.occluded.sum() == 5
     assert np.abs(fast.x - slow.x).max() < 0.01 and np.abs(fast.y - slow.y).max() < 0.01
     np.testing.assert_allclose(fast.sigma, slow.sigma, rtol=0.02)
+
+
+def test_costs_and_asymmetry_match_the_numpy_path():
+    from detect.cut_disc import fit_costs
+    from detect.motion_blur_test import asymmetry
+
+    q, data, sw, xs, ys, ns = _windows(12, 5)
+    cc, cn = _both(fit_costs, q, xs, ys, data, sw, 0.68, 0.5, ns)
+    np.testing.assert_allclose(cc, cn, rtol=1e-9)
+    assert np.all(cc > 0)
+    mask = data - q[:, 3, None, None] > 20.0
+    za, zn = _both(asymmetry, data, sw, mask, q[:, 3], q[:, 5], xs, ys)
+    np.testing.assert_allclose(za, zn, rtol=1e-9, atol=1e-9)
+    # cut discs are asymmetric about their centre along the edge's normal, whole ones are not
+    cut = q[:, 6] < 1e6
+    assert np.median(np.abs(za[cut])) > 3 * np.median(np.abs(za[~cut]))
