@@ -9,9 +9,9 @@ pixel x=6 has 10 and x=7 has 40, so the crossing is at x = 6.33), and an
 ellipse is fitted to them by direct least squares (Fitzgibbon, Pilu and
 Fisher 1999) in the numerically stable form of Halir and Flusser (1998).
 
-Everything is vectorised over blobs (the per-point passes compiled in
-:mod:`detect._ellipse` where it was built): the crossings of all blobs of one size
-group at once (``numpy.flatnonzero`` on the stacked windows and their
+Everything is vectorised over blobs (the fit itself compiled, group by group, in
+:mod:`detect._ellipse` where it was built: the same fits within 1e-12 px): the
+crossings of all blobs of one size group at once (``numpy.flatnonzero`` on the stacked windows and their
 transposes), the per-blob scatter matrices by segment sums
 (``numpy.add.reduceat``) and the 3x3 generalised eigen problems batched (a
 closed-form cubic over ``(n, 3, 3)``, checked against ``numpy.linalg.eig``).
@@ -269,29 +269,29 @@ def _fit_ellipses(x: np.ndarray, y: np.ndarray, group: np.ndarray, n: int,
     """:func:`fit_ellipses` without the input checks (for the estimators' hot path)."""
     compiled = _ellipse is not None and n > 0 and bool((group[1:] >= group[:-1]).all())
     if compiled:
-        # The compiled per-point passes (groups laid out in order, as the rim points are).
+        # The compiled fit, group by group (laid out in order, as the rim points are).
         cnt = np.bincount(group, minlength=n)
         starts = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
-        x, y = np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64)
-        mx, my, s, sums = np.empty(n), np.empty(n), np.empty(n), np.empty((n, 15))
-        _ellipse.scatter(x, y, starts, mx, my, s, sums)
-        S = sums[:, _SCATTER]
-    else:
-        u, v, cnt, mx, my, s = centred_points(x, y, group, n)
-        if n == 0:
-            e = np.zeros(0)
-            return EllipseFit(e, e, e, e, e, e, cnt, np.zeros(0, bool))
-        # The 15 distinct monomials u^i v^j of D'D (degree <= 4), D = [uu, uv, vv, u, v, 1],
-        # from the powers of u and v, as rows; then the (n, 6, 6) matrices.
-        m = len(u)
-        up, vp = np.empty((5, m)), np.empty((5, m))
-        up[0] = vp[0] = 1.0
-        up[1], vp[1] = u, v
-        for k in range(2, 5):
-            np.multiply(up[k - 1], u, out=up[k])
-            np.multiply(vp[k - 1], v, out=vp[k])
-        mono = up[_MONO_U] * vp[_MONO_V]  # (15, m)
-        S = _segment_sums_rows(group, mono, n)[:, _SCATTER]
+        res = np.empty((n, 7))
+        _ellipse.fit(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64),
+                     starts, int(min_points), float(MAX_RADIUS_SPREAD), res)
+        return EllipseFit(*(np.ascontiguousarray(res[:, j]) for j in range(6)), n_points=cnt,
+                          ok=res[:, 6] > 0)
+    u, v, cnt, mx, my, s = centred_points(x, y, group, n)
+    if n == 0:
+        e = np.zeros(0)
+        return EllipseFit(e, e, e, e, e, e, cnt, np.zeros(0, bool))
+    # The 15 distinct monomials u^i v^j of D'D (degree <= 4), D = [uu, uv, vv, u, v, 1],
+    # from the powers of u and v, as rows; then the (n, 6, 6) matrices.
+    m = len(u)
+    up, vp = np.empty((5, m)), np.empty((5, m))
+    up[0] = vp[0] = 1.0
+    up[1], vp[1] = u, v
+    for k in range(2, 5):
+        np.multiply(up[k - 1], u, out=up[k])
+        np.multiply(vp[k - 1], v, out=vp[k])
+    mono = up[_MONO_U] * vp[_MONO_V]  # (15, m)
+    S = _segment_sums_rows(group, mono, n)[:, _SCATTER]
     S1, S2, S3 = S[:, :3, :3], S[:, :3, 3:], S[:, 3:, 3:]
     # Collinear or too few points make S3 singular: keep them out of the solve.
     good = (cnt >= max(int(min_points), 5)) & (np.linalg.det(S3) > 1e-10 * np.maximum(cnt, 1) ** 3)
@@ -316,17 +316,12 @@ def _fit_ellipses(x: np.ndarray, y: np.ndarray, group: np.ndarray, n: int,
         angle = 0.5 * np.arctan2(B, A - C) + np.pi / 2  # the larger eigenvalue's axis + 90 deg
         angle = np.where(angle > np.pi / 2, angle - np.pi, angle)
         # Sampson distance of each point: |Q(p)| / |grad Q(p)|.
-        if compiled:
-            d2 = np.empty(n)
-            _ellipse.sampson(x, y, starts, mx, my, s, np.ascontiguousarray(conic), d2)
-        else:
-            cg = conic[group]
-            q = (cg[:, 0] * mono[9] + cg[:, 1] * mono[10] + cg[:, 2] * mono[11]  # the conic at p
-                 + cg[:, 3] * mono[12] + cg[:, 4] * mono[13] + cg[:, 5])
-            gx = 2 * cg[:, 0] * u + cg[:, 1] * v + cg[:, 3]
-            gy = cg[:, 1] * u + 2 * cg[:, 2] * v + cg[:, 4]
-            d2 = np.bincount(group, q * q / (gx * gx + gy * gy), n)
-        rms = s * np.sqrt(d2 / np.maximum(cnt, 1))
+        cg = conic[group]
+        q = (cg[:, 0] * mono[9] + cg[:, 1] * mono[10] + cg[:, 2] * mono[11]  # the conic at p
+             + cg[:, 3] * mono[12] + cg[:, 4] * mono[13] + cg[:, 5])
+        gx = 2 * cg[:, 0] * u + cg[:, 1] * v + cg[:, 3]
+        gy = cg[:, 1] * u + 2 * cg[:, 2] * v + cg[:, 4]
+        rms = s * np.sqrt(np.bincount(group, q * q / (gx * gx + gy * gy), n) / np.maximum(cnt, 1))
         cx = mx + s * u0
         cy = my + s * v0
         good &= (den > 0) & (F0 < 0) & (lam_small > 0) & np.isfinite(cx + cy + rms)
