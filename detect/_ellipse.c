@@ -1,5 +1,15 @@
 /*
- * detect._ellipse: the batched direct ellipse fit of detect.ellipse, group by group.
+ * detect._ellipse: the rim points of detect.rim and the batched direct ellipse fit of
+ * detect.ellipse, window by window and group by group.
+ *
+ *   crossings(values, mask_ok, near, level, x0, y0, x, y, group, delta) -> int
+ *       The level crossings of detect.rim.level_crossings of the k windows (values
+ *       (k, s, s) float64, NaN outside the image; ok (k, s, s) uint8: a pixel neither in
+ *       another blob nor outside; near (k, s, s) uint8: the blob's mask dilated; level (k,)
+ *       DN; x0, y0 (k,) int64 the windows' corners), in its order (window by window, the
+ *       crossings along rows first, row by row, then along columns, column by column),
+ *       into x, y, delta (float64) and group (int64) of at least 2 k s (s - 1) entries;
+ *       returns their number.
  *
  *   fit(x, y, starts, min_points, max_spread, out) -> None
  *       The whole fit of each group (Halir and Flusser's reduction, the closed-form
@@ -242,7 +252,71 @@ done:
     return NULL;
 }
 
+static PyObject *py_crossings(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[10];
+    Py_ssize_t k, s;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOnn", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
+                          &o[7], &o[8], &o[9], &k, &s))
+        return NULL;
+    if (k < 0 || s < 1) {
+        PyErr_SetString(PyExc_ValueError, "_ellipse: bad window shape");
+        return NULL;
+    }
+    const Py_ssize_t cap = 2 * k * s * (s - 1);
+    const Py_ssize_t bytes[10] = {k * s * s * 8, k * s * s, k * s * s, k * 8, k * 8, k * 8,
+                                  -1, -1, -1, -1};
+    const char *names[10] = {"values", "ok", "near", "level", "x0", "y0", "x", "y", "group", "delta"};
+    Py_buffer b[10];
+    int got = 0;
+    for (; got < 10; got++) {
+        if (!get(o[got], &b[got], bytes[got], got >= 6, names[got])) break;
+        if (got >= 6 && b[got].len < cap * 8) {
+            PyErr_SetString(PyExc_ValueError, "_ellipse: crossings' outputs too short");
+            PyBuffer_Release(&b[got]);
+            break;
+        }
+    }
+    Py_ssize_t m = 0;
+    if (got == 10) {
+        const double *V = b[0].buf, *L = b[3].buf;
+        const uint8_t *OK = b[1].buf, *NR = b[2].buf;
+        const int64_t *X0 = b[4].buf, *Y0 = b[5].buf;
+        double *X = b[6].buf, *Y = b[7].buf, *D = b[9].buf;
+        int64_t *G = b[8].buf;
+        for (Py_ssize_t w = 0; w < k; w++) {
+            const double *v = V + w * s * s, lv = L[w];
+            const uint8_t *ok = OK + w * s * s, *nr = NR + w * s * s;
+            const double x0 = (double)X0[w], y0 = (double)Y0[w];
+            for (int dir = 0; dir < 2; dir++) {
+                /* dir 0: along rows (pairs (i, j), (i, j + 1)); 1: along columns (i: the column) */
+                const Py_ssize_t si = dir == 0 ? s : 1, sj = dir == 0 ? 1 : s;
+                for (Py_ssize_t i = 0; i < s; i++)
+                    for (Py_ssize_t j = 0; j + 1 < s; j++) {
+                        const Py_ssize_t a = i * si + j * sj, c = a + sj;
+                        const double v1 = v[a], v2 = v[c];
+                        /* NaN (outside the image) is never "above", and never ok */
+                        if (!(ok[a] && ok[c] && isfinite(v1) && isfinite(v2))) continue;
+                        if ((v1 >= lv) == (v2 >= lv)) continue;
+                        if (!(nr[a] || nr[c])) continue;
+                        const double along = j + (lv - v1) / (v2 - v1);
+                        X[m] = x0 + (dir == 0 ? along : (double)i);
+                        Y[m] = y0 + (dir == 0 ? (double)i : along);
+                        G[m] = w;
+                        D[m] = fabs(v2 - v1);
+                        m++;
+                    }
+            }
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    if (got < 10) return NULL;
+    return PyLong_FromSsize_t(m);
+}
+
 static PyMethodDef methods[] = {
+    {"crossings", py_crossings, METH_VARARGS,
+     "crossings(values, ok, near, level, x0, y0, x, y, group, delta, k, s): level crossings"},
     {"fit", py_fit, METH_VARARGS,
      "fit(x, y, starts, min_points, max_spread, out): each group's ellipse, out (n, 7)"},
     {NULL, NULL, 0, NULL}};

@@ -7,9 +7,10 @@ column of the blob's window by linear interpolation between the two adjacent
 pixels that straddle the level (the study's example: level 20, pixel x=6 has
 10 and x=7 has 40, so the crossing is at x = 6.33), vectorised over the
 blobs of one size group (``numpy.flatnonzero`` on the stacked windows and
-their transposes). The ``ellipse``, ``ellipse_occlusion_filter``,
-``circle_ransac`` and ``two_hypothesis`` estimators all start from
-:func:`rim_points`.
+their transposes; window by window in the compiled kernel :mod:`detect._ellipse`
+where it was built, the same crossings in the same order). The ``ellipse``,
+``ellipse_occlusion_filter``, ``circle_ransac`` and ``two_hypothesis`` estimators
+all start from :func:`rim_points`.
 """
 
 from __future__ import annotations
@@ -20,6 +21,11 @@ import numpy as np
 
 from detect.errors import DetectionInputError
 from detect.regions import Blobs, Patches
+
+try:
+    from detect import _ellipse
+except ImportError:  # the kernel did not compile: the numpy path (the same crossings)
+    _ellipse = None
 
 __all__ = ["MAX_RADIUS_SPREAD", "OCCLUDED_RIM_RATIO", "RIM_RATIO", "RimPoints", "check_level",
            "crossing_level", "dilate3", "level_crossings", "rim_points"]
@@ -156,10 +162,21 @@ def level_crossings(patches: Patches, level: float = 0.5, relative_to: str = "ba
         lv = np.asarray(level_dn, np.float64)
         if lv.shape != (k,):
             raise DetectionInputError(f"level_dn must have shape ({k},), got {lv.shape}")
+    near = dilate3(patches.mask) if near is None else near
+    if _ellipse is not None:
+        s = v.shape[1]
+        cap = max(2 * k * s * (s - 1), 1)
+        x, y, d = np.empty(cap), np.empty(cap), np.empty(cap)
+        g = np.empty(cap, np.int64)
+        m = _ellipse.crossings(np.ascontiguousarray(v, np.float64),
+                               np.ascontiguousarray(~patches.others, np.uint8),
+                               np.ascontiguousarray(near, np.uint8), np.ascontiguousarray(lv),
+                               np.ascontiguousarray(patches.x0, np.int64),
+                               np.ascontiguousarray(patches.y0, np.int64), x, y, g, d, k, s)
+        return x[:m].copy(), y[:m].copy(), g[:m].copy(), d[:m].copy()
     # Rows and columns at once: stack each window with its transpose, (k, 2, s, s),
     # so that every pair is two neighbours along the last axis.
     both = np.stack([v, v.swapaxes(1, 2)], axis=1)
-    near = dilate3(patches.mask) if near is None else near
     ok = ~patches.others
     ok = np.stack([ok, ok.swapaxes(1, 2)], axis=1)
     near = np.stack([near, near.swapaxes(1, 2)], axis=1)

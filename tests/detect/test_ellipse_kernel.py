@@ -40,3 +40,27 @@ def test_compiled_ellipse_fits_equal_the_numpy_ones(monkeypatch):
         order = np.random.default_rng(seed).permutation(len(x))
         shuffled = fit_ellipses(x[order], y[order], g[order], n)
         np.testing.assert_allclose(shuffled.x, fast.x, rtol=1e-9, atol=1e-9, equal_nan=True)
+
+
+def test_compiled_level_crossings_equal_the_numpy_ones(monkeypatch):
+    import detect.rim as rim
+    from detect.regions import Patches
+
+    rng = np.random.default_rng(3)
+    k, s = 7, 11
+    yy, xx = np.mgrid[:s, :s]
+    r = np.hypot(xx - rng.uniform(3, 7, (k, 1, 1)), yy - rng.uniform(3, 7, (k, 1, 1)))
+    v = 10 + 100 * np.exp(-0.5 * (r / 2.0) ** 2) + rng.normal(0, 2, (k, s, s))
+    v[0, :, :2] = np.nan  # outside the image
+    others = np.zeros((k, s, s), bool)
+    others[1, 7:, 7:] = True
+    p = Patches(index=np.arange(k), x0=rng.integers(0, 500, k), y0=rng.integers(0, 500, k),
+                values=v, mask=v > 50, others=others, background=np.full(k, 10.0))
+    level = np.full(k, 60.0)
+    fast = rim.level_crossings(p, level_dn=level)
+    with monkeypatch.context() as m:
+        m.setattr(rim, "_ellipse", None)
+        slow = rim.level_crossings(p, level_dn=level)
+    assert len(fast[0]) > 10 * k
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a, b)
