@@ -520,9 +520,27 @@ def occlusion_speed_table(repeat: int) -> str:
         "12-bit, read 30 e, background 2000 e": Sensor(bit_depth=12, read_noise_e=30.0,
                                                          background_e=2000.0),
     }
+    import detect.cut_disc as cut_disc_module
+    import detect.ellipse as ellipse_module
+    import detect.rim as rim_module
+
+    kernels = [(m, name, getattr(m, name)) for m, name in
+               ((cut_disc_module, "_cutdisc"), (ellipse_module, "_ellipse"), (rim_module, "_ellipse"))]
+
+    def numpy_path(fn):
+        """``fn()`` with the occlusion and ellipse kernels switched off."""
+        for m, name, _ in kernels:
+            setattr(m, name, None)
+        try:
+            return fn()
+        finally:
+            for m, name, k in kernels:
+                setattr(m, name, k)
+
     lines = ["| frame | blobs | flagged (5 taped) | `ellipse` ms | `two_hypothesis` ms "
-             "| `two_hypothesis`, iterative threshold ms | test ms a flagged blob |",
-             "|---|---|---|---|---|---|---|"]
+             "| `two_hypothesis`, iterative threshold ms | test ms a flagged blob "
+             "| `two_hypothesis` ms, numpy path (kernels `_cutdisc`, `_ellipse` off) |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, sensor in sensors.items():
         img = occluded_studio_frame(sensor=sensor)
         thr = compute_threshold(img, "iterative").value
@@ -535,8 +553,10 @@ def occlusion_speed_table(repeat: int) -> str:
         t_open = cpu_best(lambda b=blobs: two_hypothesis(b), repeat)
         t_shut = cpu_best(lambda b=blobs: two_hypothesis(b, **closed), repeat)
         per = (t_open - t_shut) / max(int(c.occluded.sum()), 1)
+        t_np = numpy_path(lambda i=img, t=thr: cpu_best(
+            lambda: detect_markers(i, "two_hypothesis", threshold=t), repeat))
         lines.append(f"| {name} | {blobs.n} | {int(c.occluded.sum())} | {t_e * 1e3:.2f} "
-                     f"| {t_2 * 1e3:.2f} | {t_i * 1e3:.2f} | {per * 1e3:.2f} |")
+                     f"| {t_2 * 1e3:.2f} | {t_i * 1e3:.2f} | {per * 1e3:.2f} | {t_np * 1e3:.2f} |")
     here = os.path.dirname(os.path.abspath(__file__))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(here), here,
                                                         os.environ.get("PYTHONPATH", "")]))

@@ -406,12 +406,13 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
         plateau = (w.mask & (w.data >= (top - tol)[:, None, None])).sum(axis=(1, 2)) >= 3
         clip = np.minimum(np.where(plateau, top - tol, sat), sat)
         use = w.use & (w.data < clip[:, None, None])
-        lower = np.column_stack([w.xs[:, 0] - 0.5, w.ys[:, 0] - 0.5, np.full(kk, 1e-6),
-                                 np.full(kk, -np.inf), np.full(kk, 0.5),
-                                 np.full((kk, 2), -np.inf)])
-        upper = np.column_stack([w.xs[:, -1] + 0.5, w.ys[:, -1] + 0.5, np.full(kk, np.inf),
-                                 np.full(kk, np.inf), np.full(kk, float(w.s)),
-                                 np.full((kk, 2), np.inf)])
+        # bounds of both problems of each window (rows: the whole discs, then the cut ones)
+        lower = np.empty((2, kk, 7))
+        lower[..., 0], lower[..., 1] = w.xs[:, 0] - 0.5, w.ys[:, 0] - 0.5
+        lower[..., 2:] = (1e-6, -np.inf, 0.5, -np.inf, -np.inf)
+        upper = np.empty((2, kk, 7))
+        upper[..., 0], upper[..., 1] = w.xs[:, -1] + 0.5, w.ys[:, -1] + 0.5
+        upper[..., 2:] = (np.inf, np.inf, float(w.s), np.inf, np.inf)
         amp = np.maximum(top - w.background, 1.0)
         r0 = np.clip(np.where(np.isfinite(radius[g]), radius[g], 2.0), 0.6, 0.9 * w.s)
         xy0 = np.where(np.isfinite(centre[g]), centre[g], com[g])
@@ -426,7 +427,7 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
             xy = com[g] + (4.0 / (3.0 * np.pi)) * r1[:, None] * n_
             sides.append(np.column_stack([xy, amp, w.background, r1,
                                           np.arctan2(n_[:, 1], n_[:, 0]), np.zeros(kk)]))
-        two = np.tile(np.arange(kk), 2)
+        two = np.concatenate([np.arange(kk), np.arange(kk)])
         cost = fit_costs(np.concatenate(sides), w.xs[two], w.ys[two], w.data[two],
                          use[two].astype(np.float64), blur, c).reshape(2, kk)
         cut0 = np.where((cost[1] < cost[0])[:, None], sides[1], sides[0])
@@ -434,15 +435,15 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
                   cut0]
         free = np.ones((2 * kk, 7))
         free[:kk, 5:] = 0.0
-        fits.append((g, w, v, contrast, use, np.concatenate(starts), np.tile(lower, (2, 1)),
-                     np.tile(upper, (2, 1)), free))
+        fits.append((g, w, v, contrast, use, np.concatenate(starts), lower.reshape(2 * kk, 7),
+                     upper.reshape(2 * kk, 7), free))
     # Both models fitted at once, weighted by the ring variance and, after one
     # iteration, by the shot noise estimated from the cut discs' residuals (unless the
     # gain is given).
     solved = []
     for g, w, v, contrast, use, p0, lower, upper, free in fits:
         kk = len(g)
-        rep = np.tile(np.arange(kk), 2)
+        rep = np.concatenate([np.arange(kk), np.arange(kk)])
         if gain_e_per_dn is not None:
             sw = np.where(use, 1.0 / np.sqrt(v[:, None, None] + contrast / gain_e_per_dn), 0.0)
             p, cost, sw = fit_cut_discs(p0, w.data[rep], sw[rep], w.xs[rep], w.ys[rep], lower, upper, blur,
