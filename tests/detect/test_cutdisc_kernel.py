@@ -154,3 +154,30 @@ def test_costs_and_asymmetry_match_the_numpy_path():
     # cut discs are asymmetric about their centre along the edge's normal, whole ones are not
     cut = q[:, 6] < 1e6
     assert np.median(np.abs(za[cut])) > 3 * np.median(np.abs(za[~cut]))
+
+
+def test_size_groups_without_the_search_are_window_groups_own():
+    """The one-group shortcut gives what Blobs.window_groups gives, and defers to it otherwise."""
+    from detect import compute_threshold
+    from detect.core import detect_blobs
+    from detect.occlusion_test import _GROUP_OVERHEAD_PX, _size_groups
+
+    rng = np.random.default_rng(2)
+    img = np.full((200, 400), 5, np.uint8)
+    for i in range(30):  # spots of 1-9 px and one lit patch of 120 px
+        r = int(rng.integers(1, 10))
+        x, y = 12 + 12 * (i % 10) + rng.integers(0, 2), 20 + 60 * (i // 10)
+        img[y - r // 2:y + r // 2 + 1, x - r // 2:x + r // 2 + 1] = 200
+    img[70:190, 260:380] = 250
+    blobs = detect_blobs(img, compute_threshold(img, "iterative").value)
+    for index in (np.arange(blobs.n)[::-1], rng.permutation(blobs.n)[:8],
+                  np.flatnonzero(blobs.area < 100)):
+        fitted = np.arange(len(index))
+        order = np.argsort(index, kind="stable")
+        ref = [order[np.searchsorted(index[order], g)]
+               for g in blobs.window_groups(pad=2, index=index, overhead_px=_GROUP_OVERHEAD_PX)]
+        got = _size_groups(blobs, index, fitted, 2)
+        assert len(got) == len(ref)
+        for a, b in zip(got, ref):
+            np.testing.assert_array_equal(index[a], index[b])
+    assert len(_size_groups(blobs, np.arange(blobs.n), np.arange(blobs.n), 2)) == 2  # the patch alone
