@@ -16,6 +16,13 @@
  *       The third moment of each window's light along theta in standard deviations, as
  *       detect.motion_blur_test.asymmetry (mask uint8).
  *
+ *   prepare(data, ring, mask, use, background, v_pool, sat, v, top, contrast) -> None
+ *       Each window's noise and the pixels the fits use (detect.occlusion_test): the
+ *       ring's MAD variance (at least 1/12; v_pool where the ring has fewer than 16
+ *       pixels), the blob's brightest pixel, the clipped core left out of `use` (in place:
+ *       the dtype's maximum `sat`, or a plateau of 3 pixels or more within max(1, 2 sigma,
+ *       2 % of the contrast) of the top) and the contrast max(data - background, 0).
+ *
  *   lm(p, data, sw, xs, ys, lower, upper, free, blur, c, n_samples, iterations,
  *      cost, lam, active) -> None
  *       Up to `iterations` Levenberg-Marquardt steps of every window still `active`,
@@ -36,6 +43,7 @@
 #include <Python.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define QMAX 10
@@ -508,7 +516,84 @@ static PyObject *py_asymmetry(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+static int cmp_double(const void *a, const void *b) {
+    const double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+static PyObject *py_prepare(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[9];
+    Py_ssize_t k, S;
+    double v_pool, sat;
+    if (!PyArg_ParseTuple(args, "OOOOOddOOOnn", &o[0], &o[1], &o[2], &o[3], &o[4], &v_pool, &sat,
+                          &o[5], &o[6], &o[7], &k, &S))
+        return NULL;
+    if (k < 0 || S < 1) {
+        PyErr_SetString(PyExc_ValueError, "_cutdisc: bad shape");
+        return NULL;
+    }
+    /* data, ring, mask, use (in place), background, v, top, contrast */
+    const Py_ssize_t ss = S * S;
+    const Py_ssize_t bytes[8] = {k * ss * 8, k * ss, k * ss, k * ss, k * 8, k * 8, k * 8, k * ss * 8};
+    const char *names[8] = {"data", "ring", "mask", "use", "background", "v", "top", "contrast"};
+    const int writable[8] = {0, 0, 0, 1, 0, 1, 1, 1};
+    Py_buffer b[8];
+    int got = 0;
+    for (; got < 8; got++)
+        if (!get(o[got], &b[got], bytes[got], writable[got], names[got])) break;
+    double *buf = got == 8 ? (double *)malloc(sizeof(double) * (size_t)(ss > 0 ? ss : 1)) : NULL;
+    if (got == 8 && !buf) PyErr_NoMemory();
+    if (buf) {
+        for (Py_ssize_t w = 0; w < k; w++) {
+            const double *data = (double *)b[0].buf + w * ss;
+            const uint8_t *ring = (uint8_t *)b[1].buf + w * ss, *mask = (uint8_t *)b[2].buf + w * ss;
+            uint8_t *use = (uint8_t *)b[3].buf + w * ss;
+            const double bg = ((double *)b[4].buf)[w];
+            double *contrast = (double *)b[7].buf + w * ss;
+            Py_ssize_t n = 0;
+            for (Py_ssize_t i = 0; i < ss; i++)
+                if (ring[i]) buf[n++] = data[i] - bg;
+            double v = v_pool;
+            if (n >= 16) {
+                qsort(buf, (size_t)n, sizeof(double), cmp_double);
+                const Py_ssize_t half = (n - 1) / 2;
+                const double med = buf[half];
+                for (Py_ssize_t i = 0; i < n; i++) buf[i] = fabs(buf[i] - med);
+                qsort(buf, (size_t)n, sizeof(double), cmp_double);
+                const double sd = 1.4826 * buf[half];
+                v = sd * sd > 1.0 / 12.0 ? sd * sd : 1.0 / 12.0;
+            }
+            double top = -INFINITY;
+            for (Py_ssize_t i = 0; i < ss; i++) {
+                if (mask[i] && data[i] > top) top = data[i];
+                const double cn = data[i] - bg;
+                contrast[i] = cn > 0.0 ? cn : 0.0;
+            }
+            double tol = 2.0 * sqrt(v);
+            const double rel = 0.02 * (top - bg > 0.0 ? top - bg : 0.0);
+            if (rel > tol) tol = rel;
+            if (1.0 > tol) tol = 1.0;
+            Py_ssize_t flat = 0;
+            for (Py_ssize_t i = 0; i < ss; i++)
+                if (mask[i] && data[i] >= top - tol) flat++;
+            double clip = flat >= 3 ? top - tol : sat;
+            if (clip > sat) clip = sat;
+            for (Py_ssize_t i = 0; i < ss; i++)
+                if (!(data[i] < clip)) use[i] = 0;
+            ((double *)b[5].buf)[w] = v;
+            ((double *)b[6].buf)[w] = top;
+        }
+        free(buf);
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    if (got < 8 || !buf) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"prepare", py_prepare, METH_VARARGS,
+     "prepare(data, ring, mask, use, background, v_pool, sat, v, top, contrast, k, S): noise and pixels"},
     {"cost", py_cost, METH_VARARGS, "cost(p, xs, ys, data, sw, out, k, q, S, blur, c, n_samples): the costs"},
     {"asymmetry", py_asymmetry, METH_VARARGS,
      "asymmetry(data, sw, mask, background, theta, xs, ys, out, k, S): third moments in sigmas"},

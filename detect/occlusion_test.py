@@ -102,6 +102,7 @@ from functools import partial
 import cv2
 import numpy as np
 
+from detect import cut_disc as _cut_disc_module
 from detect.cut_disc import fit_costs, fit_cut_discs, hidden_fraction, normal_equations, visible_axis_ratio
 from detect.errors import DetectionInputError
 from detect.motion_blur_test import ASYMMETRY_Z, asymmetry, smeared_test
@@ -384,9 +385,13 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
     # passes, so groups are split off only for much wasted window area (or memory).
     groups = _size_groups(blobs, index, fitted, pad)
     wins = [_Windows(blobs, index[g], pad) for g in groups]
-    ring = [w.ring_variance() for w in wins]
+    kernel = _cut_disc_module._cutdisc
+    small_ring = any((w.ring.sum(axis=(1, 2)) < _MIN_RING_PX).any() for w in wins)
+    # the rings' variances in numpy only without the kernel or to pool the small rings'
+    ring = ([w.ring_variance() for w in wins] if kernel is None or small_ring
+            else [(None, None)] * len(wins))
     v_pool = 1.0
-    if any(not np.isfinite(v).all() for v, _ in ring):
+    if small_ring:
         dev = np.concatenate([d for _, d in ring])
         if len(dev) >= 8:
             mad = np.median(np.abs(dev - np.median(dev)))
@@ -397,15 +402,23 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
     fits = []
     for g, w, (v_ring, _) in zip(groups, wins, ring):
         kk = len(g)
-        v = np.where(np.isfinite(v_ring), v_ring, v_pool)
-        contrast = np.maximum(w.data - w.background[:, None, None], 0.0)
-        top = np.max(np.where(w.mask, w.data, -np.inf), axis=(1, 2))
-        # Clipped cores: the dtype's maximum, or a plateau at the blob's top below it.
-        tol = np.maximum.reduce([np.ones(kk), 2.0 * np.sqrt(v),
-                                 0.02 * np.maximum(top - w.background, 0.0)])
-        plateau = (w.mask & (w.data >= (top - tol)[:, None, None])).sum(axis=(1, 2)) >= 3
-        clip = np.minimum(np.where(plateau, top - tol, sat), sat)
-        use = w.use & (w.data < clip[:, None, None])
+        if kernel is not None:  # the same in one pass a window
+            v, top = np.empty(kk), np.empty(kk)
+            contrast, use = np.empty(w.data.shape), w.use.astype(np.uint8)
+            kernel.prepare(np.ascontiguousarray(w.data), w.ring.astype(np.uint8),
+                           w.mask.astype(np.uint8), use, np.ascontiguousarray(w.background),
+                           float(v_pool), sat, v, top, contrast, kk, w.s)
+            use = use.view(bool)
+        else:
+            v = np.where(np.isfinite(v_ring), v_ring, v_pool)
+            contrast = np.maximum(w.data - w.background[:, None, None], 0.0)
+            top = np.max(np.where(w.mask, w.data, -np.inf), axis=(1, 2))
+            # Clipped cores: the dtype's maximum, or a plateau at the blob's top below it.
+            tol = np.maximum.reduce([np.ones(kk), 2.0 * np.sqrt(v),
+                                     0.02 * np.maximum(top - w.background, 0.0)])
+            plateau = (w.mask & (w.data >= (top - tol)[:, None, None])).sum(axis=(1, 2)) >= 3
+            clip = np.minimum(np.where(plateau, top - tol, sat), sat)
+            use = w.use & (w.data < clip[:, None, None])
         # bounds of both problems of each window (rows: the whole discs, then the cut ones)
         lower = np.empty((2, kk, 7))
         lower[..., 0], lower[..., 1] = w.xs[:, 0] - 0.5, w.ys[:, 0] - 0.5

@@ -181,3 +181,38 @@ def test_size_groups_without_the_search_are_window_groups_own():
         for a, b in zip(got, ref):
             np.testing.assert_array_equal(index[a], index[b])
     assert len(_size_groups(blobs, np.arange(blobs.n), np.arange(blobs.n), 2)) == 2  # the patch alone
+
+
+def test_the_windows_noise_and_clipped_cores_match_the_numpy_formulas():
+    rng = np.random.default_rng(4)
+    k, s = 6, 13
+    data = rng.normal(20, 3, (k, s, s))
+    mask = np.zeros((k, s, s), bool)
+    mask[:, 4:9, 4:9] = True
+    data[mask] += 150
+    data[1, 5:8, 5:8] = 240.0  # a clipped core below full scale
+    data[2, 6, 6] = 255.0      # one pixel at full scale
+    ring = ~np.pad(np.ones((k, 9, 9), bool), ((0, 0), (2, 2), (2, 2)))
+    ring[3] = False
+    ring[3, 0, :10] = True     # a ring of 10 pixels: the pooled variance
+    bg = np.nanmedian(np.where(ring, data, np.nan).reshape(k, -1), axis=1)
+    bg[3] = 20.0
+    use0 = rng.random((k, s, s)) > 0.05
+    v, top, contrast, use = np.empty(k), np.empty(k), np.empty((k, s, s)), use0.astype(np.uint8)
+    _cutdisc.prepare(data, ring.astype(np.uint8), mask.astype(np.uint8), use, bg, 7.5, 255.0,
+                     v, top, contrast, k, s)
+    for w in range(k):
+        dev = (data[w] - bg[w])[ring[w]]
+        half = (len(dev) - 1) // 2
+        med = np.sort(dev)[half]
+        mad = np.sort(np.abs(dev - med))[half]
+        want = max((1.4826 * mad) ** 2, 1 / 12) if len(dev) >= 16 else 7.5
+        assert v[w] == pytest.approx(want, rel=1e-12)
+        t = data[w][mask[w]].max()
+        tol = max(1.0, 2 * np.sqrt(want), 0.02 * max(t - bg[w], 0.0))
+        plateau = (mask[w] & (data[w] >= t - tol)).sum() >= 3
+        clip = min(t - tol if plateau else 255.0, 255.0)
+        np.testing.assert_array_equal(use[w].astype(bool), use0[w] & (data[w] < clip))
+        assert top[w] == t
+    np.testing.assert_allclose(contrast, np.maximum(data - bg[:, None, None], 0.0))
+    assert not use[1].astype(bool)[5:8, 5:8].any() and use[2].astype(bool)[5, 5]
