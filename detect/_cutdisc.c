@@ -16,12 +16,23 @@
  *       The third moment of each window's light along theta in standard deviations, as
  *       detect.motion_blur_test.asymmetry (mask uint8).
  *
+ *   windows(values, mask, others, data, ring, use, k, S) -> None
+ *       The pixels of detect.occlusion_test's windows: data (values, 0 where not finite),
+ *       ring (finite, 2 px or more from the blob and from other blobs, not another's) and
+ *       use (finite, not within 2 px of another blob unless the blob's own), the 2 px
+ *       dilations taken over the windows stacked as one image (k S rows), as OpenCV's
+ *       dilate of that stack gives them (uint8 masks in and out).
+ *
  *   prepare(data, ring, mask, use, background, v_pool, sat, v, top, contrast) -> None
  *       Each window's noise and the pixels the fits use (detect.occlusion_test): the
  *       ring's MAD variance (at least 1/12; v_pool where the ring has fewer than 16
  *       pixels), the blob's brightest pixel, the clipped core left out of `use` (in place:
  *       the dtype's maximum `sat`, or a plateau of 3 pixels or more within max(1, 2 sigma,
  *       2 % of the contrast) of the top) and the contrast max(data - background, 0).
+ *
+ *   centre_sigma(p, xs, ys, sw, scale, blur, c, n_samples, out) -> None
+ *       sqrt(scale / 2 (C_00 + C_11)) of the covariance C = (J' J)^-1 of each fit (NaN where
+ *       J' J is not finite or its determinant not positive): the centre's sigma per axis.
  *
  *   lm(p, data, sw, xs, ys, lower, upper, free, blur, c, n_samples, iterations,
  *      cost, lam, active) -> None
@@ -591,7 +602,136 @@ static PyObject *py_prepare(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* numpy's det(H) > 0: the sign of the product of an LU elimination's pivots and swaps. */
+static int det_positive(const double *H, int n) {
+    double A[QMAX * QMAX];
+    memcpy(A, H, sizeof(double) * n * n);
+    double det = 1.0;
+    for (int col = 0; col < n; col++) {
+        int piv = col;
+        for (int r = col + 1; r < n; r++)
+            if (fabs(A[r * n + col]) > fabs(A[piv * n + col])) piv = r;
+        if (A[piv * n + col] == 0.0) return 0;
+        if (piv != col) {
+            for (int j = 0; j < n; j++) {
+                double t = A[col * n + j];
+                A[col * n + j] = A[piv * n + j];
+                A[piv * n + j] = t;
+            }
+            det = -det;
+        }
+        det *= A[col * n + col] > 0 ? 1.0 : -1.0;
+        for (int r = col + 1; r < n; r++) {
+            const double f = A[r * n + col] / A[col * n + col];
+            for (int j = col; j < n; j++) A[r * n + j] -= f * A[col * n + j];
+        }
+    }
+    return det > 0;
+}
+
+static PyObject *py_centre_sigma(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[6];
+    Py_ssize_t k, S;
+    int q, ns;
+    double blur, c;
+    if (!PyArg_ParseTuple(args, "OOOOOOninddi", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &k, &q,
+                          &S, &blur, &c, &ns))
+        return NULL;
+    if (!check_model(k, q, S, ns)) return NULL;
+    /* p, xs, ys, sw, scale, out */
+    const Py_ssize_t bytes[6] = {k * q * 8, k * S * 8, k * S * 8, k * S * S * 8, k * 8, k * 8};
+    const char *names[6] = {"p", "xs", "ys", "sw", "scale", "out"};
+    Py_buffer b[6];
+    int got = 0;
+    for (; got < 6; got++)
+        if (!get(o[got], &b[got], bytes[got], got == 5, names[got])) break;
+    if (got == 6) {
+        Model m = {q, ns, blur, c, 1.0, 0.0};
+        double *zeros = (double *)calloc((size_t)(S * S), sizeof(double));
+        if (!zeros) {
+            PyErr_NoMemory();
+            got = -got;
+        } else {
+            for (Py_ssize_t w = 0; w < k; w++) {
+                double H[QMAX * QMAX], g[QMAX], A[QMAX * QMAX], e[QMAX];
+                window_normal((double *)b[0].buf + w * q, &m, (double *)b[1].buf + w * S,
+                              (double *)b[2].buf + w * S, zeros, (double *)b[3].buf + w * S * S, S,
+                              H, g);
+                double out = NAN;
+                int finite = 1;
+                for (int i = 0; i < q * q; i++) finite &= isfinite(H[i]) != 0;
+                if (finite && det_positive(H, q)) {
+                    double var = 0.0;
+                    int ok = 1;
+                    for (int col = 0; col < 2 && ok; col++) {
+                        memcpy(A, H, sizeof(double) * q * q);
+                        for (int i = 0; i < q; i++) e[i] = i == col ? 1.0 : 0.0;
+                        ok = solve(A, e, q);
+                        if (ok) var += e[col];
+                    }
+                    if (ok) out = sqrt(0.5 * ((double *)b[4].buf)[w] * var);
+                }
+                ((double *)b[5].buf)[w] = out;
+            }
+            free(zeros);
+        }
+    }
+    for (int i = 0; i < (got < 0 ? -got : got); i++) PyBuffer_Release(&b[i]);
+    if (got != 6) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_windows(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[6];
+    Py_ssize_t k, S;
+    if (!PyArg_ParseTuple(args, "OOOOOOnn", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &k, &S))
+        return NULL;
+    if (k < 0 || S < 1) {
+        PyErr_SetString(PyExc_ValueError, "_cutdisc: bad shape");
+        return NULL;
+    }
+    const Py_ssize_t ss = S * S, rows = k * S;
+    const Py_ssize_t bytes[6] = {k * ss * 8, k * ss, k * ss, k * ss * 8, k * ss, k * ss};
+    const char *names[6] = {"values", "mask", "others", "data", "ring", "use"};
+    Py_buffer b[6];
+    int got = 0;
+    for (; got < 6; got++)
+        if (!get(o[got], &b[got], bytes[got], got >= 3, names[got])) break;
+    if (got == 6) {
+        const double *V = b[0].buf;
+        const uint8_t *M = b[1].buf, *O = b[2].buf;
+        double *D = b[3].buf;
+        uint8_t *RG = b[4].buf, *U = b[5].buf;
+        for (Py_ssize_t r = 0; r < rows; r++) {
+            const Py_ssize_t r0 = r - 2 > 0 ? r - 2 : 0, r1 = r + 2 < rows - 1 ? r + 2 : rows - 1;
+            for (Py_ssize_t j = 0; j < S; j++) {
+                const Py_ssize_t j0 = j - 2 > 0 ? j - 2 : 0, j1 = j + 2 < S - 1 ? j + 2 : S - 1;
+                int near = 0, near_o = 0;
+                for (Py_ssize_t rr = r0; rr <= r1 && !(near && near_o); rr++)
+                    for (Py_ssize_t jj = j0; jj <= j1; jj++) {
+                        near |= M[rr * S + jj] != 0;
+                        near_o |= O[rr * S + jj] != 0;
+                    }
+                const Py_ssize_t i = r * S + j;
+                const int fin = isfinite(V[i]) != 0;
+                D[i] = fin ? V[i] : 0.0;
+                RG[i] = (uint8_t)(fin && !near && !near_o && !O[i]);
+                U[i] = (uint8_t)(fin && !(near_o && !M[i]));
+            }
+        }
+    }
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    if (got < 6) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"windows", py_windows, METH_VARARGS,
+     "windows(values, mask, others, data, ring, use, k, S): the windows' pixels"},
+    {"centre_sigma", py_centre_sigma, METH_VARARGS,
+     "centre_sigma(p, xs, ys, sw, scale, out, k, q, S, blur, c, n_samples): the centres' sigma"},
     {"prepare", py_prepare, METH_VARARGS,
      "prepare(data, ring, mask, use, background, v_pool, sat, v, top, contrast, k, S): noise and pixels"},
     {"cost", py_cost, METH_VARARGS, "cost(p, xs, ys, data, sw, out, k, q, S, blur, c, n_samples): the costs"},

@@ -183,6 +183,19 @@ class _Windows:
         p = blobs.patches(pad=pad, index=idx)
         k, s, _ = p.mask.shape
         self.k, self.s = k, s
+        self.background = p.background
+        self.xs = (p.x0[:, None] + np.arange(s)).astype(np.float64)
+        self.ys = (p.y0[:, None] + np.arange(s)).astype(np.float64)
+        self.mask = p.mask
+        kernel = _cut_disc_module._cutdisc
+        if kernel is not None:  # the same masks in one pass
+            self.data = np.empty((k, s, s))
+            ring, use = np.empty((k, s, s), np.uint8), np.empty((k, s, s), np.uint8)
+            kernel.windows(np.ascontiguousarray(p.values, np.float64),
+                           np.ascontiguousarray(p.mask, np.uint8),
+                           np.ascontiguousarray(p.others, np.uint8), self.data, ring, use, k, s)
+            self.ring, self.use = ring.view(bool), use.view(bool)
+            return
         finite = np.isfinite(p.values)
         u8 = p.others.astype(np.uint8).reshape(-1, s)
         near_others = cv2.dilate(u8, np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
@@ -190,11 +203,7 @@ class _Windows:
                           np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
         self.data = np.where(finite, p.values, 0.0)
         self.ring = finite & ~near & ~near_others & ~p.others
-        self.background = p.background
         self.use = finite & ~(near_others & ~p.mask)
-        self.xs = (p.x0[:, None] + np.arange(s)).astype(np.float64)
-        self.ys = (p.y0[:, None] + np.arange(s)).astype(np.float64)
-        self.mask = p.mask
 
     def ring_variance(self) -> tuple[np.ndarray, np.ndarray]:
         """MAD variance of each window's ring (NaN with too few pixels), and the deviations."""
@@ -240,6 +249,13 @@ def _reweight(data: np.ndarray, v: np.ndarray, contrast: np.ndarray, use: np.nda
 def _centre_sigma(p, xs, ys, sw, scale, blur, c, n_samples) -> np.ndarray:
     """Per-axis uncertainty of the centre of the fitted models ``p`` (m, q), px."""
     m, q = p.shape
+    kernel = _cut_disc_module._cutdisc
+    if kernel is not None:
+        out = np.empty(m)
+        f64 = np.float64
+        kernel.centre_sigma(*(np.ascontiguousarray(a, f64) for a in (p, xs, ys, sw, scale)), out,
+                            m, q, xs.shape[1], float(blur), float(c), int(n_samples))
+        return out
     H, _, _ = normal_equations(p, xs, ys, np.zeros_like(sw), sw, blur, c, n_samples)
     inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
     cov = np.full((m, q, q), np.nan)

@@ -216,3 +216,41 @@ def test_the_windows_noise_and_clipped_cores_match_the_numpy_formulas():
         assert top[w] == t
     np.testing.assert_allclose(contrast, np.maximum(data - bg[:, None, None], 0.0))
     assert not use[1].astype(bool)[5:8, 5:8].any() and use[2].astype(bool)[5, 5]
+
+
+def test_the_centres_sigma_matches_the_numpy_covariance():
+    from detect.occlusion_test import _centre_sigma
+
+    for smear in (False, True):
+        q, data, sw, xs, ys, ns = _windows(10, 8, smear)
+        scale = np.linspace(1.0, 3.0, len(q))
+        fast, slow = _both(_centre_sigma, q, xs, ys, sw, scale, 0.68, 0.5, ns)
+        np.testing.assert_allclose(fast, slow, rtol=1e-6)
+        cut = q[:, 6] < 1e6  # a whole disc's edge parameters are not defined: no covariance
+        assert np.all((fast[cut] > 0.005) & (fast[cut] < 0.5)) and np.isnan(fast[~cut]).all()
+    # a window without pixels: no covariance
+    fast, slow = _both(_centre_sigma, q[:1], xs[:1], ys[:1], 0 * sw[:1], scale[:1], 0.68, 0.5, ns)
+    assert np.isnan(fast[0]) and np.isnan(slow[0])
+
+
+def test_the_windows_masks_match_the_opencv_dilations():
+    from detect import compute_threshold
+    from detect.core import detect_blobs
+    from detect.occlusion_test import _Windows
+
+    rng = np.random.default_rng(6)
+    img = rng.integers(0, 12, (120, 160)).astype(np.uint8)
+    for _ in range(40):  # crowded spots: other blobs in most windows, some at the border
+        x, y, r = rng.integers(0, 160), rng.integers(0, 120), rng.integers(1, 4)
+        img[max(y - r, 0):y + r + 1, max(x - r, 0):x + r + 1] = 200
+    blobs = detect_blobs(img, compute_threshold(img, "iterative").value)
+    idx = np.arange(blobs.n)
+    fast = _Windows(blobs, idx, 2)
+    cut_disc_module._cutdisc = None
+    try:
+        slow = _Windows(blobs, idx, 2)
+    finally:
+        cut_disc_module._cutdisc = _cutdisc
+    for name in ("data", "ring", "use"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+    assert (~fast.use).any() and fast.ring.any()
