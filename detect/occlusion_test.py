@@ -2,7 +2,9 @@
 
 For each blob tested, two models are fitted to the pixels of its window by
 weighted least squares (Levenberg-Marquardt, batched over the windows of a
-size group, both models in one batch):
+size group, both models in one batch; the fits, the windows' masks and noise and the
+centres' covariance run in the compiled kernel :mod:`detect._cutdisc` where it was built,
+the numpy path otherwise, with the same results within the fits' tolerance):
 
 - H0, the whole disc: ``mu = b + A P(r)`` with ``P(r) = sig((R - r) / s) (1 -
   c r^2 / R^2)``, a disc of radius ``R`` blurred by ``s = sqrt(psf^2 + 1/12)``
