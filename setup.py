@@ -3,9 +3,10 @@
 Six small C kernels, no dependency but the Python headers: ``detect._scan``
 (the two whole-image passes of detection), ``detect._cutdisc`` (the occlusion test's
 cut-disc model and its Levenberg-Marquardt fit, window by window), ``detect._ellipse``
-(the batched direct ellipse fit, group by group), ``triangulate._match`` (one frame's
-correspondence search), ``triangulate._solve`` (labelled triangulation and
-undistortion, one point at a time: a frame's few points or millions) and
+(the rim points' level crossings and the batched direct ellipse fit),
+``triangulate._match`` (one frame's correspondence search), ``triangulate._solve``
+(labelled triangulation and undistortion, one point at a time: a frame's few points or
+millions) and
 ``triangulate._track`` (the tracker's frame loop: gates and assignments). Each is
 optional: if it cannot be compiled the install goes on and its numpy path runs
 (same results, slower).
