@@ -8,8 +8,8 @@
  *       another blob nor outside; near (k, s, s) uint8: the blob's mask dilated; level (k,)
  *       DN; x0, y0 (k,) int64 the windows' corners), in its order (window by window, the
  *       crossings along rows first, row by row, then along columns, column by column),
- *       into x, y, delta (float64) and group (int64) of at least 2 k s (s - 1) entries;
- *       returns their number.
+ *       into x, y, delta (float64) and group (int64); returns their number (ValueError
+ *       when they hold fewer: 4 per pixel of `near` is enough).
  *
  *   fit(x, y, starts, min_points, max_spread, out) -> None
  *       The whole fit of each group (Halir and Flusser's reduction, the closed-form
@@ -263,7 +263,6 @@ static PyObject *py_crossings(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "_ellipse: bad window shape");
         return NULL;
     }
-    const Py_ssize_t cap = 2 * k * s * (s - 1);
     const Py_ssize_t bytes[10] = {k * s * s * 8, k * s * s, k * s * s, k * 8, k * 8, k * 8,
                                   -1, -1, -1, -1};
     const char *names[10] = {"values", "ok", "near", "level", "x0", "y0", "x", "y", "group", "delta"};
@@ -271,13 +270,13 @@ static PyObject *py_crossings(PyObject *self, PyObject *args) {
     int got = 0;
     for (; got < 10; got++) {
         if (!get(o[got], &b[got], bytes[got], got >= 6, names[got])) break;
-        if (got >= 6 && b[got].len < cap * 8) {
-            PyErr_SetString(PyExc_ValueError, "_ellipse: crossings' outputs too short");
-            PyBuffer_Release(&b[got]);
-            break;
-        }
     }
-    Py_ssize_t m = 0;
+    Py_ssize_t m = 0, cap = 0;
+    if (got == 10) {
+        cap = b[6].len / 8;
+        for (int i = 7; i < 10; i++)
+            if (b[i].len / 8 < cap) cap = b[i].len / 8;
+    }
     if (got == 10) {
         const double *V = b[0].buf, *L = b[3].buf;
         const uint8_t *OK = b[1].buf, *NR = b[2].buf;
@@ -299,6 +298,7 @@ static PyObject *py_crossings(PyObject *self, PyObject *args) {
                         if (!(ok[a] && ok[c] && isfinite(v1) && isfinite(v2))) continue;
                         if ((v1 >= lv) == (v2 >= lv)) continue;
                         if (!(nr[a] || nr[c])) continue;
+                        if (m >= cap) goto full;
                         const double along = j + (lv - v1) / (v2 - v1);
                         X[m] = x0 + (dir == 0 ? along : (double)i);
                         Y[m] = y0 + (dir == 0 ? (double)i : along);
@@ -312,6 +312,10 @@ static PyObject *py_crossings(PyObject *self, PyObject *args) {
     for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
     if (got < 10) return NULL;
     return PyLong_FromSsize_t(m);
+full:
+    for (int i = 0; i < got; i++) PyBuffer_Release(&b[i]);
+    PyErr_SetString(PyExc_ValueError, "_ellipse: more crossings than the outputs hold");
+    return NULL;
 }
 
 static PyMethodDef methods[] = {

@@ -165,7 +165,8 @@ def level_crossings(patches: Patches, level: float = 0.5, relative_to: str = "ba
     near = dilate3(patches.mask) if near is None else near
     if _ellipse is not None:
         s = v.shape[1]
-        cap = max(2 * k * s * (s - 1), 1)
+        # every crossing has a pixel near the blob, each pixel is in at most 4 pairs
+        cap = max(min(2 * k * s * (s - 1), 4 * int(np.count_nonzero(near))), 1)
         x, y, d = np.empty(cap), np.empty(cap), np.empty(cap)
         g = np.empty(cap, np.int64)
         m = _ellipse.crossings(np.ascontiguousarray(v, np.float64),
