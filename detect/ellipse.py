@@ -9,8 +9,9 @@ pixel x=6 has 10 and x=7 has 40, so the crossing is at x = 6.33), and an
 ellipse is fitted to them by direct least squares (Fitzgibbon, Pilu and
 Fisher 1999) in the numerically stable form of Halir and Flusser (1998).
 
-Everything is vectorised over blobs: the crossings of all blobs of one size
-group at once (``numpy.flatnonzero`` on the stacked windows and their
+Everything is vectorised over blobs (the fit itself compiled, group by group, in
+:mod:`detect._ellipse` where it was built: the same fits within 1e-12 px): the
+crossings of all blobs of one size group at once (``numpy.flatnonzero`` on the stacked windows and their
 transposes), the per-blob scatter matrices by segment sums
 (``numpy.add.reduceat``) and the 3x3 generalised eigen problems batched (a
 closed-form cubic over ``(n, 3, 3)``, checked against ``numpy.linalg.eig``).
@@ -38,6 +39,11 @@ from detect.rim import (  # noqa: F401  (level_crossings, rim_points: re-exporte
     level_crossings,
     rim_points,
 )
+
+try:
+    from detect import _ellipse
+except ImportError:  # the kernel did not compile: the numpy path (same fits, slower)
+    _ellipse = None
 
 __all__ = ["EllipseFit", "ellipse", "fit_ellipses", "level_crossings", "rim_points", "rim_sigma"]
 
@@ -261,6 +267,16 @@ def fit_ellipses(x: np.ndarray, y: np.ndarray, group: np.ndarray, n_groups: int,
 def _fit_ellipses(x: np.ndarray, y: np.ndarray, group: np.ndarray, n: int,
                   min_points: int = 6) -> EllipseFit:
     """:func:`fit_ellipses` without the input checks (for the estimators' hot path)."""
+    compiled = _ellipse is not None and n > 0 and bool((group[1:] >= group[:-1]).all())
+    if compiled:
+        # The compiled fit, group by group (laid out in order, as the rim points are).
+        cnt = np.bincount(group, minlength=n)
+        starts = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+        res = np.empty((n, 7))
+        _ellipse.fit(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64),
+                     starts, int(min_points), float(MAX_RADIUS_SPREAD), res)
+        return EllipseFit(*(np.ascontiguousarray(res[:, j]) for j in range(6)), n_points=cnt,
+                          ok=res[:, 6] > 0)
     u, v, cnt, mx, my, s = centred_points(x, y, group, n)
     if n == 0:
         e = np.zeros(0)

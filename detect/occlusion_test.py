@@ -2,7 +2,9 @@
 
 For each blob tested, two models are fitted to the pixels of its window by
 weighted least squares (Levenberg-Marquardt, batched over the windows of a
-size group, both models in one batch):
+size group, both models in one batch; the fits, the windows' masks and noise and the
+centres' covariance run in the compiled kernel :mod:`detect._cutdisc` where it was built,
+the numpy path otherwise, with the same results within the fits' tolerance):
 
 - H0, the whole disc: ``mu = b + A P(r)`` with ``P(r) = sig((R - r) / s) (1 -
   c r^2 / R^2)``, a disc of radius ``R`` blurred by ``s = sqrt(psf^2 + 1/12)``
@@ -102,10 +104,11 @@ from functools import partial
 import cv2
 import numpy as np
 
-from detect.cut_disc import cut_disc, fit_cut_discs, hidden_fraction, visible_axis_ratio
+from detect import cut_disc as _cut_disc_module
+from detect.cut_disc import fit_costs, fit_cut_discs, hidden_fraction, normal_equations, visible_axis_ratio
 from detect.errors import DetectionInputError
 from detect.motion_blur_test import ASYMMETRY_Z, asymmetry, smeared_test
-from detect.regions import MAX_FIT_AREA_PX, Blobs
+from detect.regions import MAX_FIT_AREA_PX, MAX_GROUP_WINDOW_PX, Blobs
 
 __all__ = ["ASYMMETRY_Z", "FALSE_ALARM", "MAX_HIDDEN_FRACTION", "MIN_HIDDEN_FRACTION", "MIN_RADIUS_PX",
            "SHAPE_SLACK", "OcclusionTest", "hidden_fraction", "occlusion_test",
@@ -182,6 +185,19 @@ class _Windows:
         p = blobs.patches(pad=pad, index=idx)
         k, s, _ = p.mask.shape
         self.k, self.s = k, s
+        self.background = p.background
+        self.xs = (p.x0[:, None] + np.arange(s)).astype(np.float64)
+        self.ys = (p.y0[:, None] + np.arange(s)).astype(np.float64)
+        self.mask = p.mask
+        kernel = _cut_disc_module._cutdisc
+        if kernel is not None:  # the same masks in one pass
+            self.data = np.empty((k, s, s))
+            ring, use = np.empty((k, s, s), np.uint8), np.empty((k, s, s), np.uint8)
+            kernel.windows(np.ascontiguousarray(p.values, np.float64),
+                           np.ascontiguousarray(p.mask, np.uint8),
+                           np.ascontiguousarray(p.others, np.uint8), self.data, ring, use, k, s)
+            self.ring, self.use = ring.view(bool), use.view(bool)
+            return
         finite = np.isfinite(p.values)
         u8 = p.others.astype(np.uint8).reshape(-1, s)
         near_others = cv2.dilate(u8, np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
@@ -189,11 +205,7 @@ class _Windows:
                           np.ones((5, 5), np.uint8)).reshape(k, s, s).astype(bool)
         self.data = np.where(finite, p.values, 0.0)
         self.ring = finite & ~near & ~near_others & ~p.others
-        self.background = p.background
         self.use = finite & ~(near_others & ~p.mask)
-        self.xs = (p.x0[:, None] + np.arange(s)).astype(np.float64)
-        self.ys = (p.y0[:, None] + np.arange(s)).astype(np.float64)
-        self.mask = p.mask
 
     def ring_variance(self) -> tuple[np.ndarray, np.ndarray]:
         """MAD variance of each window's ring (NaN with too few pixels), and the deviations."""
@@ -239,9 +251,14 @@ def _reweight(data: np.ndarray, v: np.ndarray, contrast: np.ndarray, use: np.nda
 def _centre_sigma(p, xs, ys, sw, scale, blur, c, n_samples) -> np.ndarray:
     """Per-axis uncertainty of the centre of the fitted models ``p`` (m, q), px."""
     m, q = p.shape
-    _, J = cut_disc(p, xs, ys, blur, c, True, n_samples)
-    Jw = (J * sw[:, None]).reshape(m, q, -1).astype(np.float64)
-    H = Jw @ Jw.transpose(0, 2, 1)
+    kernel = _cut_disc_module._cutdisc
+    if kernel is not None:
+        out = np.empty(m)
+        f64 = np.float64
+        kernel.centre_sigma(*(np.ascontiguousarray(a, f64) for a in (p, xs, ys, sw, scale)), out,
+                            m, q, xs.shape[1], float(blur), float(c), int(n_samples))
+        return out
+    H, _, _ = normal_equations(p, xs, ys, np.zeros_like(sw), sw, blur, c, n_samples)
     inv_ok = np.isfinite(H).all(axis=(1, 2)) & (np.linalg.det(H) > 0)
     cov = np.full((m, q, q), np.nan)
     if inv_ok.any():
@@ -258,6 +275,25 @@ def _geometry_ok(frac, p_cut, axis_ratio, rows, blur, min_hidden_fraction) -> np
     return ok
 
 
+
+
+def _size_groups(blobs: Blobs, index: np.ndarray, fitted: np.ndarray, pad: int) -> list[np.ndarray]:
+    """Size groups of the blobs ``index[fitted]``, as positions in ``index``.
+
+    Each group's fit costs tens of array passes, so groups are split off only for much
+    wasted window area (or memory): :meth:`~detect.regions.Blobs.window_groups`. When no
+    split could save its overhead (the windows' areas differ by less than it in all), the
+    one group it would give, without the search.
+    """
+    sel = index[fitted]
+    ext = (blobs.bbox[sel, 2:] - blobs.bbox[sel, :2] + 1).max(axis=1) + 2 * pad
+    side2 = ext.astype(np.float64) ** 2
+    if (len(sel) * (side2.max() - side2.min()) <= _GROUP_OVERHEAD_PX
+            and len(sel) * side2.max() <= MAX_GROUP_WINDOW_PX):
+        return [fitted[np.argsort(sel, kind="stable")]]
+    order = np.argsort(index, kind="stable")
+    return [order[np.searchsorted(index[order], g)]
+            for g in blobs.window_groups(pad=pad, index=sel, overhead_px=_GROUP_OVERHEAD_PX)]
 
 
 def _check(false_alarm, min_hidden_fraction, psf_sigma_px, limb_exponent, gain_e_per_dn):
@@ -365,13 +401,15 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
         np.asarray(radius_px, np.float64), (k,))
     # Size groups (as positions in ``index``): each group's fit costs tens of array
     # passes, so groups are split off only for much wasted window area (or memory).
-    order = np.argsort(index, kind="stable")
-    groups = [order[np.searchsorted(index[order], g)]
-              for g in blobs.window_groups(pad=pad, index=index[fitted], overhead_px=_GROUP_OVERHEAD_PX)]
+    groups = _size_groups(blobs, index, fitted, pad)
     wins = [_Windows(blobs, index[g], pad) for g in groups]
-    ring = [w.ring_variance() for w in wins]
+    kernel = _cut_disc_module._cutdisc
+    small_ring = any((w.ring.sum(axis=(1, 2)) < _MIN_RING_PX).any() for w in wins)
+    # the rings' variances in numpy only without the kernel or to pool the small rings'
+    ring = ([w.ring_variance() for w in wins] if kernel is None or small_ring
+            else [(None, None)] * len(wins))
     v_pool = 1.0
-    if any(not np.isfinite(v).all() for v, _ in ring):
+    if small_ring:
         dev = np.concatenate([d for _, d in ring])
         if len(dev) >= 8:
             mad = np.median(np.abs(dev - np.median(dev)))
@@ -382,21 +420,30 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
     fits = []
     for g, w, (v_ring, _) in zip(groups, wins, ring):
         kk = len(g)
-        v = np.where(np.isfinite(v_ring), v_ring, v_pool)
-        contrast = np.maximum(w.data - w.background[:, None, None], 0.0)
-        top = np.max(np.where(w.mask, w.data, -np.inf), axis=(1, 2))
-        # Clipped cores: the dtype's maximum, or a plateau at the blob's top below it.
-        tol = np.maximum.reduce([np.ones(kk), 2.0 * np.sqrt(v),
-                                 0.02 * np.maximum(top - w.background, 0.0)])
-        plateau = (w.mask & (w.data >= (top - tol)[:, None, None])).sum(axis=(1, 2)) >= 3
-        clip = np.minimum(np.where(plateau, top - tol, sat), sat)
-        use = w.use & (w.data < clip[:, None, None])
-        lower = np.column_stack([w.xs[:, 0] - 0.5, w.ys[:, 0] - 0.5, np.full(kk, 1e-6),
-                                 np.full(kk, -np.inf), np.full(kk, 0.5),
-                                 np.full((kk, 2), -np.inf)])
-        upper = np.column_stack([w.xs[:, -1] + 0.5, w.ys[:, -1] + 0.5, np.full(kk, np.inf),
-                                 np.full(kk, np.inf), np.full(kk, float(w.s)),
-                                 np.full((kk, 2), np.inf)])
+        if kernel is not None:  # the same in one pass a window
+            v, top = np.empty(kk), np.empty(kk)
+            contrast, use = np.empty(w.data.shape), w.use.astype(np.uint8)
+            kernel.prepare(np.ascontiguousarray(w.data), w.ring.astype(np.uint8),
+                           w.mask.astype(np.uint8), use, np.ascontiguousarray(w.background),
+                           float(v_pool), sat, v, top, contrast, kk, w.s)
+            use = use.view(bool)
+        else:
+            v = np.where(np.isfinite(v_ring), v_ring, v_pool)
+            contrast = np.maximum(w.data - w.background[:, None, None], 0.0)
+            top = np.max(np.where(w.mask, w.data, -np.inf), axis=(1, 2))
+            # Clipped cores: the dtype's maximum, or a plateau at the blob's top below it.
+            tol = np.maximum.reduce([np.ones(kk), 2.0 * np.sqrt(v),
+                                     0.02 * np.maximum(top - w.background, 0.0)])
+            plateau = (w.mask & (w.data >= (top - tol)[:, None, None])).sum(axis=(1, 2)) >= 3
+            clip = np.minimum(np.where(plateau, top - tol, sat), sat)
+            use = w.use & (w.data < clip[:, None, None])
+        # bounds of both problems of each window (rows: the whole discs, then the cut ones)
+        lower = np.empty((2, kk, 7))
+        lower[..., 0], lower[..., 1] = w.xs[:, 0] - 0.5, w.ys[:, 0] - 0.5
+        lower[..., 2:] = (1e-6, -np.inf, 0.5, -np.inf, -np.inf)
+        upper = np.empty((2, kk, 7))
+        upper[..., 0], upper[..., 1] = w.xs[:, -1] + 0.5, w.ys[:, -1] + 0.5
+        upper[..., 2:] = (np.inf, np.inf, float(w.s), np.inf, np.inf)
         amp = np.maximum(top - w.background, 1.0)
         r0 = np.clip(np.where(np.isfinite(radius[g]), radius[g], 2.0), 0.6, 0.9 * w.s)
         xy0 = np.where(np.isfinite(centre[g]), centre[g], com[g])
@@ -411,24 +458,23 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
             xy = com[g] + (4.0 / (3.0 * np.pi)) * r1[:, None] * n_
             sides.append(np.column_stack([xy, amp, w.background, r1,
                                           np.arctan2(n_[:, 1], n_[:, 0]), np.zeros(kk)]))
-        both = np.concatenate(sides)
-        mu, _ = cut_disc(both, np.tile(w.xs, (2, 1)), np.tile(w.ys, (2, 1)), blur, c, False)
-        e = np.where(np.tile(use, (2, 1, 1)), np.tile(w.data, (2, 1, 1)) - mu, 0.0)
-        cost = np.sum(e * e, axis=(1, 2)).reshape(2, kk)
+        two = np.concatenate([np.arange(kk), np.arange(kk)])
+        cost = fit_costs(np.concatenate(sides), w.xs[two], w.ys[two], w.data[two],
+                         use[two].astype(np.float64), blur, c).reshape(2, kk)
         cut0 = np.where((cost[1] < cost[0])[:, None], sides[1], sides[0])
         starts = [np.column_stack([xy0, amp, w.background, r0, np.zeros(kk), np.full(kk, far)]),
                   cut0]
         free = np.ones((2 * kk, 7))
         free[:kk, 5:] = 0.0
-        fits.append((g, w, v, contrast, use, np.concatenate(starts), np.tile(lower, (2, 1)),
-                     np.tile(upper, (2, 1)), free))
+        fits.append((g, w, v, contrast, use, np.concatenate(starts), lower.reshape(2 * kk, 7),
+                     upper.reshape(2 * kk, 7), free))
     # Both models fitted at once, weighted by the ring variance and, after one
     # iteration, by the shot noise estimated from the cut discs' residuals (unless the
     # gain is given).
     solved = []
     for g, w, v, contrast, use, p0, lower, upper, free in fits:
         kk = len(g)
-        rep = np.tile(np.arange(kk), 2)
+        rep = np.concatenate([np.arange(kk), np.arange(kk)])
         if gain_e_per_dn is not None:
             sw = np.where(use, 1.0 / np.sqrt(v[:, None, None] + contrast / gain_e_per_dn), 0.0)
             p, cost, sw = fit_cut_discs(p0, w.data[rep], sw[rep], w.xs[rep], w.ys[rep], lower, upper, blur,
@@ -463,12 +509,15 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
             # blur, and (where that is not plainly worse) the smeared cut disc.
             f = np.flatnonzero(sig)
             geo = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
+            geo_all = np.zeros(kk, bool)
+            geo_all[f] = geo
             if len(f):  # plainly asymmetric cuts are no smeared whole disc (cost only)
                 z = asymmetry(w.data[f], sw[f], w.mask[f], w.background[f], pb[f, 5], w.xs[f],
                                w.ys[f])
                 rest = ~(geo & (np.abs(z) / np.sqrt(scale[f]) > ASYMMETRY_Z))
                 f, geo = f[rest], geo[rest]
             if len(f):
+                geo_all = None  # the smeared cuts change some blobs' geometry
                 ns, keep, pbl, frac_b, stat_b = smeared_test(
                     w, f, sw, pd_[f], pb[f], chi_best[f], n_used[f], blur_start[g[f]], geo, blur,
                     c, thr, iterations)
@@ -477,9 +526,12 @@ def _occlusion_test(blobs, index, centre, radius, com, normal, false_alarm, min_
                 frac[f[better]] = frac_b[better]
                 pb[f[better]] = pbl[better]
                 sig[f] = keep
-        f = np.flatnonzero(sig)
-        occ = sig.copy()
-        occ[f] = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
+        if blur_start is not None and geo_all is not None:
+            occ = sig & geo_all  # the unsmeared cuts' geometry, judged above
+        else:
+            f = np.flatnonzero(sig)
+            occ = sig.copy()
+            occ[f] = _geometry_ok(frac[f], pb[f], axis_ratio, g[f], blur, min_hidden_fraction)
         # The centre's uncertainty, for the flagged blobs only.
         sigma = np.full(kk, np.nan)
         f = np.flatnonzero(occ)
