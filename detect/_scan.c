@@ -1127,6 +1127,261 @@ done:
     return res;
 }
 
+/* frame_sums: everything grey_com and grey_com_bg need of one image's blobs, in one call.
+ *
+ * The windows of detect.regions.Blobs.window_groups and detect.window_stats._window_frames
+ * are made here (the same groups: blobs sorted by size (stable), the largest split off
+ * while that saves more than `overhead` window pixels, each group cut into pieces of at
+ * most `max_pixels` window pixels; a window's side is its piece's largest bounding-box
+ * extent + 2 pad, pad = grow + 2), and then the window sums of window_sums for grow1 (with
+ * the deviations: window_stats's pass) and, when grow2 >= 0, for grow2 (the background
+ * subtracted: grey_com_bg's pass at its own grow), sharing one map of the regions' pixels.
+ * With out_blob, also each blob's own pixels (grey_com's sums, in pixel order as numpy's
+ * bincount adds them): sum(I), sum(I x) / sum(I), sum(I y) / sum(I), and with
+ * d2 = ((x_i - x)^2 + (y_i - y)^2) / 2, sig_i = max(I_i - bg, 0) (bg: blob_bg[i], or the
+ * blob's dimmest pixel less one where that is NaN): sum(d2), sum(d2 sig).
+ * Returns (count, median, MAD) of the deviations, and the number of grow1's window groups. */
+#define FB_COLS 5
+
+typedef struct {
+    int64_t ext;
+    Py_ssize_t at;
+} ExtAt;
+
+static int ext_order(const void *a, const void *b) {
+    const ExtAt *p = (const ExtAt *)a, *q = (const ExtAt *)b;
+    if (p->ext != q->ext) return p->ext < q->ext ? -1 : 1;
+    return p->at < q->at ? -1 : (p->at > q->at);       /* ties in index order: a stable sort */
+}
+
+/* Window frames of window_groups(pad) for blobs 0..n-1 (bbox (n, 4) int64): x0, y0, side
+ * per blob, and the number of groups returned. ord (n), side2 (n) scratch. */
+static Py_ssize_t group_frames(const int64_t *bbox, Py_ssize_t n, int64_t pad, double overhead,
+                               int64_t max_pixels, ExtAt *ord, double *side2,
+                               int64_t *x0, int64_t *y0, int64_t *side) {
+    if (n == 0) return 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const int64_t *b = bbox + 4 * i;
+        int64_t ex = b[2] - b[0] + 1, ey = b[3] - b[1] + 1;
+        ord[i].ext = ex > ey ? ex : ey;
+        ord[i].at = i;
+    }
+    qsort(ord, (size_t)n, sizeof(ExtAt), ext_order);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double s = (double)(ord[i].ext + 2 * pad);
+        side2[i] = s * s;
+    }
+    Py_ssize_t n_groups = 0, end = n;
+    for (;;) {                                 /* groups [lo, end) from the largest down */
+        Py_ssize_t lo = 0;
+        if (end > 1) {
+            Py_ssize_t best = 1;
+            double best_v = 0.0;
+            for (Py_ssize_t i = 1; i < end; i++) {
+                double v = (double)i * side2[i - 1] + (double)(end - i) * side2[end - 1] + overhead;
+                if (i == 1 || v < best_v) {
+                    best_v = v;
+                    best = i;
+                }
+            }
+            if (!(best_v >= (double)end * side2[end - 1])) lo = best;
+        }
+        /* group [lo, end): pieces of at most `per` blobs, each window the piece's largest */
+        int64_t big = ord[end - 1].ext + 2 * pad;
+        int64_t per = max_pixels / (big * big);
+        if (per < 1) per = 1;
+        for (Py_ssize_t j = lo; j < end; j += per) {
+            Py_ssize_t stop = j + per < end ? j + per : end;
+            int64_t ext = ord[stop - 1].ext;
+            int64_t s = (ext > 1 ? ext : 1) + 2 * pad;
+            for (Py_ssize_t q = j; q < stop; q++) side[ord[q].at] = s;
+            n_groups++;
+        }
+        if (lo == 0) break;
+        end = lo;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const int64_t *b = bbox + 4 * i;
+        x0[i] = (b[0] + b[2]) / 2 - (side[i] - 1) / 2;
+        y0[i] = (b[1] + b[3]) / 2 - (side[i] - 1) / 2;
+    }
+    return n_groups;
+}
+
+static void blob_sums(const WinCtx *cx, Py_ssize_t n, const double *blob_bg, double *o) {
+    for (Py_ssize_t i = 0; i < n; i++, o += FB_COLS) {
+        double sw = 0.0, swx = 0.0, swy = 0.0, lo = INFINITY;
+        for (int64_t p = cx->starts[i]; p < cx->starts[i + 1]; p++) {
+            double v = pixel_at(cx, cx->px[p], cx->py[p]);
+            sw += v;
+            swx += v * (double)cx->px[p];
+            swy += v * (double)cx->py[p];
+            if (v < lo) lo = v;
+        }
+        double x = swx / sw, y = swy / sw;
+        double bg = blob_bg && !isnan(blob_bg[i]) ? blob_bg[i] : lo - 1.0;
+        double a = 0.0, b = 0.0;
+        for (int64_t p = cx->starts[i]; p < cx->starts[i + 1]; p++) {
+            double v = pixel_at(cx, cx->px[p], cx->py[p]);
+            double dx = (double)cx->px[p] - x, dy = (double)cx->py[p] - y;
+            double q = 0.5 * (dx * dx + dy * dy), sg = v - bg;
+            a += q;
+            b += q * (sg > 0.0 ? sg : 0.0);
+        }
+        o[0] = sw;
+        o[1] = x;
+        o[2] = y;
+        o[3] = a;
+        o[4] = b;
+    }
+}
+
+static PyObject *py_frame_sums(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_img, *o_starts, *o_px, *o_py, *o_sx, *o_sy, *o_bbox, *o_out1, *o_out2, *o_bbg, *o_ob;
+    Py_ssize_t h, w;
+    int itemsize, grow1, grow2;
+    double fallback, overhead;
+    long long max_pixels;
+    if (!PyArg_ParseTuple(args, "OnniOOOOOOddLiOiOOO", &o_img, &h, &w, &itemsize, &o_starts, &o_px,
+                          &o_py, &o_sx, &o_sy, &o_bbox, &fallback, &overhead, &max_pixels, &grow1,
+                          &o_out1, &grow2, &o_out2, &o_bbg, &o_ob))
+        return NULL;
+    enum { NB = 11 };
+    Py_buffer bufs[NB];
+    PyObject *objs[NB] = {o_img, o_starts, o_px, o_py, o_sx, o_sy, o_bbox, o_out1, o_out2, o_bbg, o_ob};
+    int held[NB] = {0};
+    PyObject *res = NULL;
+    uint8_t *taken = NULL;
+    double *work = NULL, *dev = NULL, *side2 = NULL;
+    unsigned char *flags = NULL;
+    int64_t *frames = NULL;
+    ExtAt *ord = NULL;
+    for (int q = 0; q < NB; q++) {
+        if (objs[q] == Py_None) {
+            if (q < 8) {
+                PyErr_SetString(PyExc_ValueError, "frame_sums: a required array is None");
+                goto done;
+            }
+            continue;
+        }
+        int fl = (q == 7 || q == 8 || q == 10) ? PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE : PyBUF_C_CONTIGUOUS;
+        if (PyObject_GetBuffer(objs[q], &bufs[q], fl) < 0) goto done;
+        held[q] = 1;
+    }
+    if (h < 0 || w < 0 || (itemsize != 1 && itemsize != 2) || bufs[0].len != h * w * itemsize) {
+        PyErr_SetString(PyExc_ValueError, "image buffer does not match its shape and item size");
+        goto done;
+    }
+    Py_ssize_t n = bufs[1].len / 8 - 1, n_px = bufs[2].len / 8, n_small = bufs[4].len / 8;
+    if (n < 0 || bufs[3].len != bufs[2].len || bufs[5].len != bufs[4].len || bufs[6].len != n * 32
+        || bufs[7].len != n * WS_COLS * 8 || grow1 < 0 || max_pixels < 1
+        || (grow2 >= 0 && (!held[8] || bufs[8].len != n * WS_COLS * 8))
+        || (held[9] && bufs[9].len != n * 8) || (held[10] && bufs[10].len != n * FB_COLS * 8)) {
+        PyErr_SetString(PyExc_ValueError, "frame_sums: inconsistent arrays");
+        goto done;
+    }
+    const int64_t *starts = (const int64_t *)bufs[1].buf, *px = (const int64_t *)bufs[2].buf;
+    const int64_t *py = (const int64_t *)bufs[3].buf, *sx = (const int64_t *)bufs[4].buf;
+    const int64_t *sy = (const int64_t *)bufs[5].buf, *bbox = (const int64_t *)bufs[6].buf;
+    if (starts[0] != 0 || starts[n] != n_px) {
+        PyErr_SetString(PyExc_ValueError, "frame_sums: starts do not match the pixels");
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (starts[i + 1] < starts[i] || bbox[4 * i] < 0 || bbox[4 * i + 1] < 0
+            || bbox[4 * i + 2] < bbox[4 * i] || bbox[4 * i + 3] < bbox[4 * i + 1]) {
+            PyErr_SetString(PyExc_ValueError, "frame_sums: bad starts or bounding box");
+            goto done;
+        }
+    for (Py_ssize_t p = 0; p < n_px; p++)
+        if (px[p] < 0 || px[p] >= w || py[p] < 0 || py[p] >= h) {
+            PyErr_SetString(PyExc_ValueError, "frame_sums: a blob pixel outside the image");
+            goto done;
+        }
+    for (Py_ssize_t p = 0; p < n_small; p++)
+        if (sx[p] < 0 || sx[p] >= w || sy[p] < 0 || sy[p] >= h) {
+            PyErr_SetString(PyExc_ValueError, "frame_sums: a small-region pixel outside the image");
+            goto done;
+        }
+    Py_ssize_t nn = n ? n : 1;
+    frames = (int64_t *)malloc((size_t)nn * 6 * sizeof(int64_t));
+    ord = (ExtAt *)malloc((size_t)nn * sizeof(ExtAt));
+    side2 = (double *)malloc((size_t)nn * sizeof(double));
+    taken = (uint8_t *)calloc((size_t)((h * w + 7) / 8 + 16), 1);
+    if (!frames || !ord || !side2 || !taken) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    int64_t *x1 = frames, *y1 = frames + nn, *s1 = frames + 2 * nn;
+    int64_t *x2 = frames + 3 * nn, *y2 = frames + 4 * nn, *s2 = frames + 5 * nn;
+    Py_ssize_t n_groups = group_frames(bbox, n, grow1 + 2, overhead, (int64_t)max_pixels, ord, side2,
+                                       x1, y1, s1);
+    if (grow2 >= 0)
+        group_frames(bbox, n, grow2 + 2, overhead, (int64_t)max_pixels, ord, side2, x2, y2, s2);
+    Py_ssize_t s_max = 1, win_px = 0, n_dev = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (s1[i] > s_max) s_max = s1[i];
+        if (grow2 >= 0 && s2[i] > s_max) s_max = s2[i];
+        win_px += s1[i] * s1[i];
+    }
+    Py_ssize_t ss_max = s_max * s_max;
+    work = (double *)malloc((size_t)ss_max * 5 * sizeof(double));
+    flags = (unsigned char *)malloc((size_t)ss_max * 7);
+    dev = (double *)malloc((size_t)(win_px ? win_px : 1) * sizeof(double));
+    if (!work || !flags || !dev) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double med = NAN, mad = NAN;
+    const double *bbg = held[9] ? (const double *)bufs[9].buf : NULL;
+    double *out1 = (double *)bufs[7].buf, *out2 = held[8] ? (double *)bufs[8].buf : NULL;
+    double *ob = held[10] ? (double *)bufs[10].buf : NULL;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t p = 0; p < n_px; p++) {
+        Py_ssize_t q = py[p] * w + px[p];
+        taken[q >> 3] |= (uint8_t)(1u << (q & 7));
+    }
+    for (Py_ssize_t p = 0; p < n_small; p++) {
+        Py_ssize_t q = sy[p] * w + sx[p];
+        taken[q >> 3] |= (uint8_t)(1u << (q & 7));
+    }
+    WinCtx cx = {bufs[0].buf, h, w, itemsize, taken, starts, px, py, grow1, fallback};
+    Used u = {work + ss_max, work + 2 * ss_max, work + 3 * ss_max, work + 4 * ss_max, flags + 6 * ss_max, 0};
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double bg = s1[i] <= 64 ? gather_bits(&cx, i, x1[i], y1[i], s1[i], NAN, work, dev, &n_dev, &u)
+                                : gather_bytes(&cx, i, x1[i], y1[i], s1[i], NAN, work, dev, &n_dev, &u, flags);
+        window_columns_of(&u, bg, out1 + i * WS_COLS);
+    }
+    if (grow2 >= 0) {
+        cx.grow = grow2;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double bg = s2[i] <= 64 ? gather_bits(&cx, i, x2[i], y2[i], s2[i], NAN, work, NULL, NULL, &u)
+                                    : gather_bytes(&cx, i, x2[i], y2[i], s2[i], NAN, work, NULL, NULL, &u, flags);
+            window_columns_of(&u, bg, out2 + i * WS_COLS);
+        }
+    }
+    if (ob) blob_sums(&cx, n, bbg, ob);
+    if (n_dev > 0) {
+        med = median(dev, n_dev);
+        for (Py_ssize_t j = 0; j < n_dev; j++) dev[j] = fabs(dev[j] - med);
+        mad = median(dev, n_dev);
+    }
+    Py_END_ALLOW_THREADS
+    res = Py_BuildValue("nddn", n_dev, med, mad, n_groups);
+done:
+    free(taken);
+    free(work);
+    free(flags);
+    free(dev);
+    free(frames);
+    free(ord);
+    free(side2);
+    for (int q = 0; q < NB; q++)
+        if (held[q]) PyBuffer_Release(&bufs[q]);
+    return res;
+}
+
 static PyObject *py_tail_histogram(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *obj;
@@ -1622,6 +1877,12 @@ static PyMethodDef methods[] = {
      "window_sums(image, h, w, itemsize, starts, px, py, small_x, small_y, x0, y0, side, grow, fallback_bg, "
      "base, out, deviations) -> (count, median, MAD) of the background pixels' deviations: per blob's "
      "window (int64 (n,) x0, y0, side) the sums of detect.window_stats into out (float64 (n, 15))"},
+    {"frame_sums", py_frame_sums, METH_VARARGS,
+     "frame_sums(image, h, w, itemsize, starts, px, py, small_x, small_y, bbox, fallback_bg, overhead_px, "
+     "max_pixels, grow1, out1, grow2, out2, blob_bg, out_blob) -> (count, median, MAD, groups): the "
+     "windows of window_groups made here, window_sums for grow1 (with the deviations) into out1 "
+     "(float64 (n, 15)) and for grow2 >= 0 into out2, and grey_com's sums of each blob's own pixels "
+     "into out_blob (float64 (n, 5): sum I, x, y, sum d2, sum d2 sig; blob_bg (n,) or None)"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

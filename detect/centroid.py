@@ -25,7 +25,7 @@ from detect.model_error import window_terms
 from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.reduce import nan_to_zero
 from detect.regions import Blobs
-from detect.window_stats import GATE_SIGMA, GROW_PX, MIN_CORE_PX, window_columns, window_stats
+from detect.window_stats import GATE_SIGMA, GROW_PX, MIN_CORE_PX, frame_pass, window_columns, window_stats
 
 __all__ = ["binary_com", "grey_com", "grey_com_bg"]
 
@@ -92,6 +92,8 @@ def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
     """
     if blobs.n == 0:
         return Centres.empty()
+    if _kernel() is not None:
+        return _grey_com_compiled(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
     w = blobs.value
     sw = blobs.sums(w)
     x = blobs.sums(w * blobs.px) / sw
@@ -107,6 +109,32 @@ def grey_com(blobs: Blobs, gain_e_per_dn: float | None = None, read_noise_dn: fl
     with np.errstate(invalid="ignore"):
         bias = nan_to_zero(0.5 * ((win.x - x) ** 2 + (win.y - y) ** 2))
     return Centres.simple(x, y, np.sqrt(0.5 * (var_x + var_y) + bias + win.excess))
+
+
+def _kernel():
+    """The compiled kernel ``detect._scan`` when in use (looked up each call: tests switch it off)."""
+    import detect.regions as regions
+
+    return regions._scan
+
+
+def _grey_com_compiled(blobs: Blobs, gain_e_per_dn: float | None, read_noise_dn: float | None,
+                       pixel_noise: PixelNoise | None) -> Centres:
+    """:func:`grey_com` from :func:`detect.window_stats.frame_pass`'s one kernel call.
+
+    The same centres, bit for bit; ``sigma`` the same terms, the propagated variance summed as
+    ``(v0 sum(d2) + slope sum(d2 sig)) / sum(I)^2`` (the last digits may differ).
+    """
+    tiles = blobs.threshold.background is not None and blobs.threshold.levels is not None
+    st, _, bs = frame_pass(blobs, blob_background=_blob_background(blobs) if tiles else None,
+                           blob_sums=True)
+    noise = _noise_model(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
+    sw, x, y = bs[:, 0], bs[:, 1], bs[:, 2]
+    v0, slope = noise.v0, noise.slope
+    with np.errstate(invalid="ignore"):
+        var = (bs[:, 3] * v0 + bs[:, 4] * slope) / (sw * sw)
+        bias = nan_to_zero(0.5 * ((st.x - x) ** 2 + (st.y - y) ** 2))
+    return Centres.simple(x.copy(), y.copy(), np.sqrt(var + bias + st.excess(noise)))
 
 
 def _blob_background(blobs: Blobs) -> np.ndarray:
@@ -163,6 +191,11 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = N
     if not (int(grow) == grow and grow >= 0):
         raise DetectionInputError(f"grow must be a whole number of pixels >= 0, got {grow!r}")
     grow = int(grow)
+    if (_kernel() is not None and subtract == "background" and grow != GROW_PX
+            and gain_e_per_dn is None and read_noise_dn is None and pixel_noise is None):
+        # the noise measured and the centroid at its own grow from one kernel call
+        cols = frame_pass(blobs, grow=grow)[1]
+        return Centres.simple(*_windowed_centroid(cols, pixel_noise_of(blobs)))
     noise = _noise_model(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
     if grow == GROW_PX and subtract == "background":  # the sums the noise was measured from
         st = window_stats(blobs)

@@ -23,8 +23,8 @@ import numpy as np
 
 from detect.reduce import nan_to_zero
 
-__all__ = ["CORE_LEVEL", "GATE_SIGMA", "GROW_PX", "MIN_CORE_PX", "N_COLUMNS", "WindowStats",
-           "window_columns", "window_stats"]
+__all__ = ["BLOB_COLUMNS", "CORE_LEVEL", "GATE_SIGMA", "GROW_PX", "MIN_CORE_PX", "N_COLUMNS",
+           "WindowStats", "frame_pass", "window_columns", "window_stats"]
 
 CORE_LEVEL = 0.2
 """The core's weights: the whole window's less this share of the blob's peak (above the background)."""
@@ -104,18 +104,116 @@ def window_stats(blobs) -> WindowStats:
     hit = _CACHE.get(blobs)
     if hit is not None:
         return hit
+    import detect.regions as regions
+
+    if regions._scan is not None and blobs.n:
+        return frame_pass(blobs)[0]
     groups = blobs.window_groups(pad=GROW_PX + 2)
     cols, (n_dev, _, mad) = window_columns(blobs, GROW_PX, deviations=True, groups=groups)
+    return _keep(blobs, _stats_of(blobs, cols, n_dev, mad, len(groups)))
+
+
+def _stats_of(blobs, cols: np.ndarray, n_dev: int, mad: float, n_groups: int) -> WindowStats:
     ring_var = float((1.4826 * mad) ** 2) if n_dev >= 16 else float("nan")
     c = cols.T
-    out = WindowStats(x=c[0], y=c[1], a=c[2], b=c[3], ac=c[4], bc=c[5], p=c[6], s_peak=c[7],
-                      d2=c[8], split=c[9], big=c[10] >= MIN_CORE_PX, area=np.asarray(blobs.area),
-                      ring_var=ring_var, ring_n=len(groups))
+    return WindowStats(x=c[0], y=c[1], a=c[2], b=c[3], ac=c[4], bc=c[5], p=c[6], s_peak=c[7],
+                       d2=c[8], split=c[9], big=c[10] >= MIN_CORE_PX, area=np.asarray(blobs.area),
+                       ring_var=ring_var, ring_n=n_groups)
+
+
+def _keep(blobs, out):
     try:
         _CACHE[blobs] = out
     except TypeError:  # pragma: no cover - an object without weak references
         pass
     return out
+
+
+BLOB_COLUMNS = 5
+"""Columns of :func:`frame_pass`'s sums over each blob's own pixels: ``sum(I)``, the grey
+centroid ``x, y`` (px), ``sum(d2)`` and ``sum(d2 sig)`` (px^2, px^2 DN) with ``d2 = ((x_i -
+x)^2 + (y_i - y)^2) / 2`` and ``sig_i = max(I_i - bg, 0)``."""
+
+
+def frame_pass(blobs, grow: int | None = None, blob_background: np.ndarray | None = None,
+               blob_sums: bool = False) -> tuple[WindowStats, np.ndarray | None, np.ndarray | None]:
+    """Everything ``grey_com`` and ``grey_com_bg`` need, from one call of the compiled kernel.
+
+    ``detect._scan.frame_sums`` makes the windows of :meth:`~detect.regions.Blobs.window_groups`
+    itself and adds, sharing one map of the regions' pixels: the sums of :func:`window_stats`
+    (the blob and its 1-px surroundings, with the ring deviations), those of
+    :func:`window_columns` at ``grow`` (background subtracted: ``grey_com_bg``'s own pass), and
+    with ``blob_sums`` each blob's own pixels' sums of ``grey_com``. Each part is kept with the
+    blobs (weakly), so a later call asks the kernel only for what is missing.
+
+    Parameters
+    ----------
+    blobs : Blobs
+        The blobs of one image (the compiled kernel must be in use).
+    grow : int, optional
+        Also :func:`window_columns` ``(blobs, grow)`` (background subtracted).
+    blob_background : (n,) float64, optional
+        The background each blob's signal ``sig_i`` is taken over, DN (default, or NaN
+        entries: the blob's dimmest pixel less one).
+    blob_sums : bool
+        Also the sums over each blob's own pixels (:data:`BLOB_COLUMNS`).
+
+    Returns
+    -------
+    stats : WindowStats
+    grown : (n, N_COLUMNS) float64 or None
+        The columns at ``grow`` (None without ``grow``).
+    blob : (n, BLOB_COLUMNS) float64 or None
+        The blob sums (None without ``blob_sums``).
+    """
+    import detect.regions as regions
+    from detect.regions import MAX_GROUP_WINDOW_PX
+
+    extra = _EXTRA.get(blobs)
+    if extra is None:
+        extra = {}
+    stats = _CACHE.get(blobs)
+    want_grow = grow is not None and ("grow", grow) not in extra
+    want_blob = blob_sums and "blob" not in extra
+    if stats is None or want_grow or want_blob:
+        n = blobs.n
+        out1 = np.empty((n, N_COLUMNS))
+        out2 = np.empty((n, N_COLUMNS)) if want_grow and grow != GROW_PX else None
+        ob = np.empty((n, BLOB_COLUMNS)) if want_blob else None
+        bbg = None if blob_background is None else np.ascontiguousarray(blob_background, np.float64)
+        small = blobs.small_px if blobs.small_px is not None else _NO_SMALL
+        image = blobs.image if blobs.image.flags.c_contiguous else np.ascontiguousarray(blobs.image)
+        h, w = image.shape
+        n_dev, _, mad, n_groups = regions._scan.frame_sums(
+            image, h, w, image.itemsize, _i64(blobs.starts), _i64(blobs.px), _i64(blobs.py),
+            _i64(small[0]), _i64(small[1]), _i64(blobs.bbox), float(blobs.threshold.value),
+            _GROUP_OVERHEAD_PX, MAX_GROUP_WINDOW_PX, GROW_PX, out1,
+            -1 if out2 is None else int(grow), out2, bbg, ob)
+        if stats is None:
+            stats = _keep(blobs, _stats_of(blobs, out1, n_dev, mad, n_groups))
+        if want_grow:
+            extra[("grow", grow)] = out1 if grow == GROW_PX else out2
+        if want_blob:
+            extra["blob"] = ob
+        try:
+            _EXTRA[blobs] = extra
+        except TypeError:  # pragma: no cover - an object without weak references
+            pass
+    return (stats, None if grow is None else extra[("grow", grow)],
+            extra.get("blob") if blob_sums else None)
+
+
+_EXTRA: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_NO_SMALL = np.zeros((2, 0), np.int64)
+_GROUP_OVERHEAD_PX = 20_000.0
+"""The window groups' overhead of :meth:`~detect.regions.Blobs.window_groups` (its default)."""
+
+
+def _i64(a: np.ndarray) -> np.ndarray:
+    """``a`` as a C-contiguous int64 array (itself when it is one)."""
+    if a.dtype == np.int64 and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(a, np.int64)
 
 
 N_COLUMNS = 15

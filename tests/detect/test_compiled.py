@@ -354,3 +354,104 @@ def test_median3x3_equals_numpy_with_nans_and_edges():
         finally:
             noise_threshold._scan = saved
         np.testing.assert_array_equal(fast, slow)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), wide=st.booleans(), n_spots=st.integers(1, 12),
+       hot=st.integers(0, 20), grow=st.integers(0, 3), method=st.sampled_from(["fixed", "noise"]),
+       min_area=st.integers(1, 3), max_pixels=st.sampled_from([None, 300]))
+def test_frame_sums_equal_the_window_groups_and_numpy_sums(seed, wide, n_spots, hot, grow, method,
+                                                           min_area, max_pixels):
+    """frame_sums makes window_groups' windows itself (sorted by size, split, cut at max_pixels)
+    and gives, in one call, numpy's window columns at grow 1 (with the ring deviations) and at
+    ``grow``, bit for bit, and grey_com's sums over each blob's own pixels."""
+    rng = np.random.default_rng(seed)
+    img = _spots_image(rng, (int(rng.integers(8, 90)), int(rng.integers(8, 90))), n_spots, wide, hot)
+    thr = (compute_threshold(img, "noise", tile_px=16) if method == "noise"
+           else Threshold(float(np.percentile(img, 90)), "fixed"))
+    blobs = regions.find_blobs(img, thr, min_area=min_area)
+    if blobs.n == 0:
+        return
+    saved = regions.MAX_GROUP_WINDOW_PX
+    if max_pixels is not None:   # small groups: the cut into pieces of at most max_pixels
+        regions.MAX_GROUP_WINDOW_PX = max_pixels
+    try:
+        _check_frame_sums(rng, blobs, grow)
+    finally:
+        regions.MAX_GROUP_WINDOW_PX = saved
+
+
+def _check_frame_sums(rng, blobs, grow):
+    from detect.window_stats import GROW_PX, frame_pass, window_stats
+
+    bg = None if rng.random() < 0.5 else rng.uniform(0, 50, blobs.n)
+    st_, grown, bs = frame_pass(blobs, grow=grow, blob_background=bg, blob_sums=True)
+    groups = blobs.window_groups(pad=GROW_PX + 2, max_pixels=regions.MAX_GROUP_WINDOW_PX)
+    assert st_.ring_n == len(groups)
+    (c1, r1), _ = _columns_both_ways(blobs, GROW_PX, None, groups)
+    np.testing.assert_array_equal(np.column_stack([st_.x, st_.y, st_.a, st_.b, st_.ac, st_.bc, st_.p,
+                                                   st_.s_peak, st_.d2, st_.split]), c1[:, :10])
+    (c2, _), (c2_numpy, _) = _columns_both_ways(
+        blobs, grow, None, blobs.window_groups(pad=grow + 2, max_pixels=regions.MAX_GROUP_WINDOW_PX))
+    np.testing.assert_array_equal(grown, c2)
+    np.testing.assert_array_equal(grown, c2_numpy)
+    ring = float((1.4826 * r1[2]) ** 2) if r1[0] >= 16 else float("nan")
+    np.testing.assert_array_equal(st_.ring_var, ring)
+    w, lab = blobs.value, blobs.blob_of
+    sw = blobs.sums(w)
+    x, y = blobs.sums(w * blobs.px) / sw, blobs.sums(w * blobs.py) / sw
+    np.testing.assert_array_equal(bs[:, 0], sw)
+    np.testing.assert_array_equal(bs[:, 1], x)       # the same sums in the same order
+    np.testing.assert_array_equal(bs[:, 2], y)
+    lo = np.full(blobs.n, np.inf)
+    np.minimum.at(lo, lab, w)
+    b0 = lo - 1.0 if bg is None else bg
+    d2 = 0.5 * ((blobs.px - x[lab]) ** 2 + (blobs.py - y[lab]) ** 2)
+    np.testing.assert_allclose(bs[:, 3], blobs.sums(d2), rtol=1e-12)
+    np.testing.assert_allclose(bs[:, 4], blobs.sums(d2 * np.maximum(w - b0[lab], 0.0)), rtol=1e-12)
+    assert window_stats(blobs) is st_                 # kept with the blobs: no second pass
+
+
+def test_grey_com_and_grey_com_bg_from_one_kernel_call_equal_numpy():
+    """grey_com's and grey_com_bg's centres by frame_sums are the numpy path's, bit for bit; their
+    sigma to the last digits (the propagated variance summed in another order)."""
+    rng = np.random.default_rng(12)
+    img = _spots_image(rng, (120, 150), 14, False, 6)
+    for thr in ("iterative", "noise", 30.0):
+        for est, opts in (("grey_com", {}), ("grey_com_bg", {}), ("grey_com_bg", {"grow": 3}),
+                          ("grey_com", {"gain_e_per_dn": 2.0})):
+            fast = detect_markers(img, est, threshold=thr, **opts)
+            saved = regions._scan, threshold._scan, noise_threshold._scan
+            regions._scan = threshold._scan = noise_threshold._scan = None
+            try:
+                slow = detect_markers(img, est, threshold=thr, **opts)
+            finally:
+                regions._scan, threshold._scan, noise_threshold._scan = saved
+            assert len(fast) > 3
+            for c in fast.columns:
+                if c == "sigma_px":
+                    np.testing.assert_allclose(fast[c], slow[c], rtol=1e-12, err_msg=f"{est} {thr}")
+                else:
+                    assert fast[c].equals(slow[c]), (est, thr, c)
+
+
+def test_frame_sums_refuse_inconsistent_arrays():
+    img = np.zeros((6, 6), np.uint8)
+    one = np.zeros(1, np.int64)
+    none = np.zeros(0, np.int64)
+    box = np.array([[0, 0, 0, 0]], np.int64)
+    out = np.zeros((1, 15))
+    with pytest.raises(ValueError, match="inconsistent"):
+        _scan.frame_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one, none, none, box, 0.0,
+                         20000.0, 1 << 20, 1, np.zeros((1, 14)), -1, None, None, None)
+    with pytest.raises(ValueError, match="inconsistent"):     # grow2 without its output
+        _scan.frame_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one, none, none, box, 0.0,
+                         20000.0, 1 << 20, 1, out, 2, None, None, None)
+    with pytest.raises(ValueError, match="bounding box"):
+        _scan.frame_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one, none, none,
+                         np.array([[0, 0, -1, 0]], np.int64), 0.0, 20000.0, 1 << 20, 1, out, -1,
+                         None, None, None)
+    n_dev, med, mad, groups = _scan.frame_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one,
+                                               none, none, box, 0.0, 20000.0, 1 << 20, 1, out, -1,
+                                               None, None, None)
+    assert groups == 1 and n_dev > 0 and med == 0.0
