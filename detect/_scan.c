@@ -485,6 +485,186 @@ static PyObject *py_components(PyObject *self, PyObject *args) {
     return res;
 }
 
+/* blob_arrays: components() with the per-blob arrays of detect.regions.Blobs made here.
+ *
+ *   blob_arrays(image, h, w, itemsize, level, connectivity, levels or None, tile, min_area,
+ *               max_area, max_blobs) -> (kept, n, P, m, bytearray or None)
+ *
+ * The components of area in [min_area, max_area] (max_area < 0: no upper limit) are kept;
+ * with more than max_blobs of them (max_blobs >= 0) nothing more is made (None). Otherwise
+ * the bytearray holds, 8 bytes an item: x (P int64), y (P int64), value (P float64) of the
+ * kept blobs' pixels (grouped by blob in order of their first pixel, raster order within),
+ * starts (n + 1 int64), area (n int64), bbox (n x 4 int64: x0, y0, x1, y1), peak (n float64),
+ * border (n int64, 0 or 1), cov (n x 2 x 2 float64: the pixel positions' second central
+ * moments + 1/12 on the diagonal, as detect.regions computes them from components()'s sums),
+ * and the columns and rows (m int64 each) of the pixels of the components below min_area. */
+static PyObject *py_blob_arrays(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_ssize_t na = PyTuple_Size(args);
+    if (na != 11) {
+        PyErr_SetString(PyExc_TypeError, "blob_arrays takes 11 arguments");
+        return NULL;
+    }
+    Py_ssize_t min_area, max_area, max_blobs;
+    PyObject *tail = PyTuple_GetSlice(args, 8, 11);
+    if (!tail) return NULL;
+    int ok = PyArg_ParseTuple(tail, "nnn", &min_area, &max_area, &max_blobs);
+    Py_DECREF(tail);
+    if (!ok) return NULL;
+    PyObject *head = PyTuple_GetSlice(args, 0, 8);
+    if (!head) return NULL;
+    Py_ssize_t h, w;
+    int itemsize, connectivity;
+    Levels lv;
+    Py_buffer buf, mapbuf;
+    int bad = labelling_args(head, &buf, &mapbuf, &h, &w, &itemsize, &lv, &connectivity);
+    Py_DECREF(head);
+    if (bad < 0) return NULL;
+    RunVec runs = {NULL, 0, 0};
+    Run *grouped = NULL;
+    double *stats = NULL;
+    Py_ssize_t *first = NULL, *ckeep = NULL;
+    Py_ssize_t n_comp = 0, kept = 0, n = 0, P = 0, m = 0;
+    int err;
+    Py_BEGIN_ALLOW_THREADS
+    err = label_runs(buf.buf, h, w, itemsize, &lv, connectivity, &runs);
+    if (!err) {
+        for (Py_ssize_t k = 0; k < runs.n; k++)
+            if (runs.v[k].lab + 1 > n_comp) n_comp = runs.v[k].lab + 1;
+        first = (Py_ssize_t *)calloc((size_t)n_comp + 1, sizeof(Py_ssize_t));
+        grouped = (Run *)malloc((size_t)(runs.n ? runs.n : 1) * sizeof(Run));
+        stats = (double *)calloc((size_t)(n_comp ? n_comp : 1) * N_STATS, sizeof(double));
+        ckeep = (Py_ssize_t *)malloc((size_t)(n_comp ? n_comp : 1) * sizeof(Py_ssize_t));
+        if (!first || !grouped || !stats || !ckeep) {
+            err = -1;
+        } else {
+            for (Py_ssize_t k = 0; k < runs.n; k++) first[runs.v[k].lab + 1]++;   /* counting sort */
+            for (Py_ssize_t c = 0; c < n_comp; c++) first[c + 1] += first[c];
+            for (Py_ssize_t k = 0; k < runs.n; k++) grouped[first[runs.v[k].lab]++] = runs.v[k];
+            for (Py_ssize_t c = 0; c < n_comp; c++) {
+                double *st = stats + c * N_STATS;
+                st[1] = st[2] = 1e300;
+                st[3] = st[4] = st[5] = -1e300;
+            }
+            for (Py_ssize_t k = 0; k < runs.n; k++) {
+                const Run *r = &grouped[k];
+                double *st = stats + (Py_ssize_t)r->lab * N_STATS;
+                double nr = r->x1 - r->x0, y = r->y, x0 = r->x0, x1 = r->x1 - 1.0;
+                double sx = nr * (x0 + x1) / 2.0;
+                st[0] += nr;
+                if (x0 < st[1]) st[1] = x0;
+                if (y < st[2]) st[2] = y;
+                if (x1 > st[3]) st[3] = x1;
+                if (y > st[4]) st[4] = y;
+                double peak = st[5];
+                if (itemsize == 1) {
+                    const uint8_t *row = (const uint8_t *)buf.buf + (Py_ssize_t)r->y * w;
+                    for (int32_t x = r->x0; x < r->x1; x++) if (row[x] > peak) peak = row[x];
+                } else {
+                    const uint16_t *row = (const uint16_t *)buf.buf + (Py_ssize_t)r->y * w;
+                    for (int32_t x = r->x0; x < r->x1; x++) if (row[x] > peak) peak = row[x];
+                }
+                st[5] = peak;
+                st[6] += sx;
+                st[7] += nr * y;
+                st[8] += sum_squares_to(x1) - sum_squares_to(x0 - 1.0);
+                st[9] += nr * y * y;
+                st[10] += y * sx;
+            }
+            for (Py_ssize_t c = 0; c < n_comp; c++) {   /* -1 dropped, -2 below min_area, else index */
+                double a = stats[c * N_STATS];
+                if (a < (double)min_area) {
+                    ckeep[c] = -2;
+                    m += (Py_ssize_t)a;
+                } else if (max_area >= 0 && a > (double)max_area) {
+                    ckeep[c] = -1;
+                } else {
+                    ckeep[c] = kept++;
+                    P += (Py_ssize_t)a;
+                }
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release_map(&mapbuf);
+    free(runs.v);
+    runs.v = NULL;
+    PyObject *res = NULL, *out = NULL;
+    if (err) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    if (max_blobs >= 0 && kept > max_blobs) {
+        res = Py_BuildValue("nnnnO", kept, (Py_ssize_t)0, (Py_ssize_t)0, (Py_ssize_t)0, Py_None);
+        goto done;
+    }
+    n = kept;
+    Py_ssize_t items = 3 * P + (n + 1) + n + 4 * n + n + n + 4 * n + 2 * m;
+    out = PyByteArray_FromStringAndSize(NULL, items * 8);
+    if (!out) goto done;
+    {
+        char *base = PyByteArray_AS_STRING(out);
+        int64_t *X = (int64_t *)base, *Y = X + P;
+        double *V = (double *)(Y + P);
+        int64_t *S = (int64_t *)(V + P), *A = S + n + 1, *BB = A + n;
+        double *PK = (double *)(BB + 4 * n);
+        int64_t *BD = (int64_t *)(PK + n);
+        double *CV = (double *)(BD + n);
+        int64_t *SX = (int64_t *)(CV + 4 * n), *SY = SX + m;
+        const void *img = buf.buf;
+        Py_ssize_t p = 0, q = 0;
+        for (Py_ssize_t k = 0; k < runs.n; k++) {
+            const Run *r = &grouped[k];
+            Py_ssize_t c = ckeep[r->lab];
+            if (c == -1) continue;
+            if (c == -2) {
+                for (int32_t x = r->x0; x < r->x1; x++, q++) {
+                    SX[q] = x;
+                    SY[q] = r->y;
+                }
+                continue;
+            }
+            for (int32_t x = r->x0; x < r->x1; x++, p++) {
+                X[p] = x;
+                Y[p] = r->y;
+                Py_ssize_t at = (Py_ssize_t)r->y * w + x;
+                V[p] = itemsize == 1 ? ((const uint8_t *)img)[at] : ((const uint16_t *)img)[at];
+            }
+        }
+        S[0] = 0;
+        for (Py_ssize_t c = 0; c < n_comp; c++) {
+            Py_ssize_t i = ckeep[c];
+            if (i < 0) continue;
+            const double *st = stats + c * N_STATS;
+            int64_t area = (int64_t)st[0];
+            A[i] = area;
+            S[i + 1] = S[i] + area;
+            int64_t bx0 = (int64_t)st[1], by0 = (int64_t)st[2], bx1 = (int64_t)st[3], by1 = (int64_t)st[4];
+            BB[4 * i] = bx0;
+            BB[4 * i + 1] = by0;
+            BB[4 * i + 2] = bx1;
+            BB[4 * i + 3] = by1;
+            PK[i] = st[5];
+            BD[i] = bx0 == 0 || by0 == 0 || bx1 == w - 1 || by1 == h - 1;
+            double a = (double)(area > 1 ? area : 1);
+            double mx = st[6] / a, my = st[7] / a;
+            CV[4 * i] = st[8] / a - mx * mx + 1.0 / 12.0;
+            CV[4 * i + 3] = st[9] / a - my * my + 1.0 / 12.0;
+            CV[4 * i + 1] = CV[4 * i + 2] = st[10] / a - mx * my;
+        }
+    }
+    res = Py_BuildValue("nnnnN", kept, n, P, m, out);
+    out = NULL;
+done:
+    PyBuffer_Release(&buf);
+    Py_XDECREF(out);
+    free(first);
+    free(grouped);
+    free(stats);
+    free(ckeep);
+    return res;
+}
+
 /* Windows around blobs (see detect.regions.Blobs.patches): for each of k windows of side
  * s with top-left (x0, y0): the pixel values (float64, NaN outside the image), the blob's
  * own pixels, other blobs' pixels, and the local background: the median of the window's
@@ -522,6 +702,60 @@ static double median(double *a, Py_ssize_t n) {
     double up = a[hi];                      /* the smallest of the upper part */
     for (Py_ssize_t q = hi + 1; q < n; q++) if (a[q] < up) up = a[q];
     return 0.5 * (m + up);
+}
+
+/* Medians of small integers by counting (the values median() gives, exactly: the middle
+ * value, or 0.5 (a + b) of the two middle ones). */
+static double hist_rank(const int32_t *hist, Py_ssize_t nb, Py_ssize_t k) {   /* bin of rank k */
+    Py_ssize_t cum = 0;
+    for (Py_ssize_t b = 0; b < nb; b++) {
+        cum += hist[b];
+        if (cum > k) return (double)b;
+    }
+    return (double)(nb - 1);
+}
+
+static double hist_median(const int32_t *hist, Py_ssize_t nb, Py_ssize_t n) {
+    double a = hist_rank(hist, nb, (n - 1) / 2);
+    if (n % 2) return a;
+    return 0.5 * (a + hist_rank(hist, nb, n / 2));
+}
+
+/* median() of n >= 1 pixel values of a uint8 image (held as doubles). */
+static double median_u8(const double *a, Py_ssize_t n) {
+    int32_t hist[256];
+    memset(hist, 0, sizeof hist);
+    for (Py_ssize_t j = 0; j < n; j++) hist[(int)a[j]]++;
+    return hist_median(hist, 256, n);
+}
+
+/* The median of the deviations dev[0..n-1] and their median absolute deviation about it, as
+ * median() gives them, for deviations of uint8 pixels from a median of such pixels (multiples
+ * of 1/2 within 255): by counting. Returns 0, or -1 (nothing done) for other values. */
+static int dev_median_mad_u8(const double *dev, Py_ssize_t n, double *med, double *mad) {
+    enum { NB = 1021, NB2 = 2041 };   /* 2 dev + 510; 4 |dev - med| */
+    int32_t *hist = (int32_t *)calloc(NB + NB2, sizeof(int32_t));
+    if (!hist) return -1;
+    int32_t *hist2 = hist + NB;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        double v = 2.0 * dev[j] + 510.0;
+        if (!(v >= 0.0 && v <= NB - 1) || v != (double)(int)v) {
+            free(hist);
+            return -1;
+        }
+        hist[(int)v]++;
+    }
+    double m2 = hist_median(hist, NB, n);          /* the median of 2 dev + 510 */
+    double m = (m2 - 510.0) * 0.5;                   /* exact: a multiple of 1/4 */
+    for (Py_ssize_t b = 0; b < NB; b++) {
+        if (!hist[b]) continue;
+        double d4 = fabs((double)b - m2) * 2.0;     /* 4 |dev - med|, an integer */
+        hist2[(int)d4] += hist[b];
+    }
+    *med = m;
+    *mad = hist_median(hist2, NB2, n) * 0.25;
+    free(hist);
+    return 0;
 }
 
 static PyObject *py_patches(PyObject *self, PyObject *args) {
@@ -881,7 +1115,7 @@ static double gather_bits(const WinCtx *cx, Py_ssize_t i, int64_t X0, int64_t Y0
     for (Py_ssize_t r = 0; r < s; r++)
         for (uint64_t b = in[r] & ~oth[r] & ~near[r]; b; b &= b - 1)
             ring[cnt++] = pixel_at(cx, X0 + lowest_bit(b), Y0 + r);
-    double bg = cnt ? median(ring, cnt) : cx->fallback;
+    double bg = cnt ? (cx->itemsize == 1 ? median_u8(ring, cnt) : median(ring, cnt)) : cx->fallback;
     if (isnan(bg)) bg = cx->fallback;
     if (dev) {
         for (Py_ssize_t r = 0; r < s; r++) tmp[r] = mine[r] | oth[r];
@@ -930,7 +1164,7 @@ static double gather_bytes(const WinCtx *cx, Py_ssize_t i, int64_t X0, int64_t Y
             Py_ssize_t q = r * s + c;
             if (in[q] && !oth[q] && !near[q]) ring[cnt++] = pixel_at(cx, X0 + c, Y0 + r);
         }
-    double bg = cnt ? median(ring, cnt) : cx->fallback;
+    double bg = cnt ? (cx->itemsize == 1 ? median_u8(ring, cnt) : median(ring, cnt)) : cx->fallback;
     if (isnan(bg)) bg = cx->fallback;
     if (dev) {
         for (Py_ssize_t q = 0; q < ss; q++) both[q] = mine[q] | oth[q];
@@ -1111,7 +1345,7 @@ static PyObject *py_window_sums(PyObject *self, PyObject *args) {
                         : gather_bytes(&cx, i, x0[i], y0[i], side[i], base[i], work, dev, &n_dev, &u, flags);
         window_columns_of(&u, bg, out + i * WS_COLS);
     }
-    if (n_dev > 0) {
+    if (n_dev > 0 && (itemsize != 1 || dev_median_mad_u8(dev, n_dev, &med, &mad) < 0)) {
         med = median(dev, n_dev);
         for (Py_ssize_t j = 0; j < n_dev; j++) dev[j] = fabs(dev[j] - med);
         mad = median(dev, n_dev);
@@ -1362,7 +1596,7 @@ static PyObject *py_frame_sums(PyObject *self, PyObject *args) {
         }
     }
     if (ob) blob_sums(&cx, n, bbg, ob);
-    if (n_dev > 0) {
+    if (n_dev > 0 && (itemsize != 1 || dev_median_mad_u8(dev, n_dev, &med, &mad) < 0)) {
         med = median(dev, n_dev);
         for (Py_ssize_t j = 0; j < n_dev; j++) dev[j] = fabs(dev[j] - med);
         mad = median(dev, n_dev);
@@ -1883,6 +2117,10 @@ static PyMethodDef methods[] = {
      "windows of window_groups made here, window_sums for grow1 (with the deviations) into out1 "
      "(float64 (n, 15)) and for grow2 >= 0 into out2, and grey_com's sums of each blob's own pixels "
      "into out_blob (float64 (n, 5): sum I, x, y, sum d2, sum d2 sig; blob_bg (n,) or None)"},
+    {"blob_arrays", py_blob_arrays, METH_VARARGS,
+     "blob_arrays(image, h, w, itemsize, level, connectivity, levels or None, tile, min_area, max_area, "
+     "max_blobs) -> (kept, n, P, m, bytearray or None): components() with detect.regions.Blobs' arrays "
+     "made here (x, y, value, starts, area, bbox, peak, border, cov; the pixels below min_area)"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

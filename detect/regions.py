@@ -598,6 +598,8 @@ def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: 
     """:func:`find_blobs` by the compiled kernel: labelling and per-blob sums in one pass."""
     image = np.ascontiguousarray(image)
     h, w = image.shape
+    if hasattr(_scan, "blob_arrays"):
+        return _blobs_from_kernel(image, threshold, connectivity, min_area, max_area, max_blobs, where)
     level = 0 if threshold.levels is not None else int(np.floor(threshold.value))
     run_bytes, stat_bytes = _scan.components(image, h, w, image.itemsize, level, connectivity,
                                              *map_args(threshold))
@@ -636,3 +638,34 @@ def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: 
     return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y,
                  value=image[y, x].astype(np.float64), area=area, bbox=bbox, peak=stats[:, 5].copy(),
                  border=border, merged=merged, cov=cov, small_px=small)
+
+
+def _blobs_from_kernel(image: np.ndarray, threshold: Threshold, connectivity: int, min_area: int,
+                       max_area: int | None, max_blobs: int | None, where: str) -> Blobs:
+    """:func:`_find_blobs_compiled` with every per-blob array made by ``_scan.blob_arrays``.
+
+    The same arrays, bit for bit (the kernel does what the numpy lines after
+    ``_scan.components`` do, in the same order), as views of one buffer.
+    """
+    h, w = image.shape
+    level = 0 if threshold.levels is not None else int(np.floor(threshold.value))
+    levels = (np.ascontiguousarray(threshold.levels, np.int64), int(threshold.tile_px)) \
+        if threshold.levels is not None else (None, 0)
+    kept, n, p, m, buf = _scan.blob_arrays(image, h, w, image.itemsize, level, connectivity, *levels,
+                                           int(min_area), -1 if max_area is None else int(max_area),
+                                           -1 if max_blobs is None else int(max_blobs))
+    if buf is None:
+        _too_many(kept, max_blobs, threshold, where)
+        return _no_blobs(image, threshold, kept)
+    ints = np.frombuffer(buf, np.int64)
+    floats = ints.view(np.float64)
+    at = np.cumsum([0, p, p, p, n + 1, n, 4 * n, n, n, 4 * n, m, m])
+    x, y, value = ints[at[0]:at[1]], ints[at[1]:at[2]], floats[at[2]:at[3]]
+    starts, area = ints[at[3]:at[4]], ints[at[4]:at[5]]
+    bbox = ints[at[5]:at[6]].reshape(n, 4)
+    peak, border = floats[at[6]:at[7]], ints[at[7]:at[8]].astype(bool)
+    cov = floats[at[8]:at[9]].reshape(n, 2, 2)
+    small = np.stack([ints[at[9]:at[10]], ints[at[10]:at[11]]]) if m else None
+    merged = looks_merged(x, y, starts, cov)
+    return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y, value=value, area=area,
+                 bbox=bbox, peak=peak, border=border, merged=merged, cov=cov, small_px=small)

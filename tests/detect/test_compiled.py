@@ -455,3 +455,57 @@ def test_frame_sums_refuse_inconsistent_arrays():
                                                none, none, box, 0.0, 20000.0, 1 << 20, 1, out, -1,
                                                None, None, None)
     assert groups == 1 and n_dev > 0 and med == 0.0
+
+
+class _WithoutBlobArrays:
+    """The kernel as it was before ``blob_arrays``: components() and numpy after it."""
+
+    def __getattr__(self, name):
+        if name == "blob_arrays":
+            raise AttributeError(name)
+        return getattr(_scan, name)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), wide=st.booleans(), n_spots=st.integers(0, 12),
+       hot=st.integers(0, 30), method=st.sampled_from(["fixed", "noise"]),
+       min_area=st.integers(1, 4), max_area=st.sampled_from([None, 30]),
+       max_blobs=st.sampled_from([None, 3, 5000]))
+def test_blob_arrays_equal_the_components_path(seed, wide, n_spots, hot, method, min_area, max_area,
+                                               max_blobs):
+    """Blobs whose arrays the kernel makes (blob_arrays) are those numpy made from components():
+    every array bit for bit, with the same dtypes, writable; the pixels below min_area; the
+    max_blobs refusal."""
+    rng = np.random.default_rng(seed)
+    img = _spots_image(rng, (int(rng.integers(1, 90)), int(rng.integers(1, 90))), n_spots, wide, hot)
+    thr = (compute_threshold(img, "noise", tile_px=16) if method == "noise"
+           else Threshold(float(np.percentile(img, 90)), "fixed"))
+    args = (img, thr, 8, min_area, max_area, max_blobs)
+    a = regions._find_blobs_compiled(*args)
+    saved = regions._scan
+    regions._scan = _WithoutBlobArrays()
+    try:
+        b = regions._find_blobs_compiled(*args)
+    finally:
+        regions._scan = saved
+    assert a.n == b.n and a.dropped == b.dropped
+    for name in ("starts", "px", "py", "value", "area", "bbox", "peak", "border", "merged", "cov"):
+        u, v = getattr(a, name), getattr(b, name)
+        assert u.dtype == v.dtype and u.shape == v.shape, name
+        np.testing.assert_array_equal(u, v, err_msg=name)
+        assert u.flags.writeable, name
+    if b.small_px is None:
+        assert a.small_px is None
+    else:
+        np.testing.assert_array_equal(a.small_px, b.small_px)
+        assert a.small_px.dtype == np.int64
+
+
+def test_blob_arrays_refuse_a_bad_image_and_release_it():
+    bad_img = bytearray(19)
+    with pytest.raises(ValueError, match="image buffer"):
+        _scan.blob_arrays(bad_img, 4, 5, 1, 0, 8, None, 0, 1, -1, -1)
+    bad_img.extend(b"x")                                     # not exported any more
+    kept, n, p, m, buf = _scan.blob_arrays(np.eye(4, 5, dtype=np.uint8), 4, 5, 1, 0, 8, None, 0, 1,
+                                           -1, 0)
+    assert (kept, buf) == (1, None)                          # one diagonal blob, max_blobs 0
