@@ -488,7 +488,8 @@ static PyObject *py_components(PyObject *self, PyObject *args) {
 /* blob_arrays: components() with the per-blob arrays of detect.regions.Blobs made here.
  *
  *   blob_arrays(image, h, w, itemsize, level, connectivity, levels or None, tile, min_area,
- *               max_area, max_blobs) -> (kept, n, P, m, bytearray or None)
+ *               max_area, max_blobs, elong2, elong_area) -> (kept, n, P, m, bytearray or None,
+ *                                                             elongated)
  *
  * The components of area in [min_area, max_area] (max_area < 0: no upper limit) are kept;
  * with more than max_blobs of them (max_blobs >= 0) nothing more is made (None). Otherwise
@@ -497,18 +498,22 @@ static PyObject *py_components(PyObject *self, PyObject *args) {
  * starts (n + 1 int64), area (n int64), bbox (n x 4 int64: x0, y0, x1, y1), peak (n float64),
  * border (n int64, 0 or 1), cov (n x 2 x 2 float64: the pixel positions' second central
  * moments + 1/12 on the diagonal, as detect.regions computes them from components()'s sums),
- * and the columns and rows (m int64 each) of the pixels of the components below min_area. */
+ * and the columns and rows (m int64 each) of the pixels of the components below min_area.
+ * `elongated` counts the kept blobs of at least elong_area pixels whose moments' larger
+ * eigenvalue exceeds elong2 times the smaller (elong2 < 0: none counted): with none, no blob
+ * can pass detect.deblend.looks_merged's test when elong2 is below its elongation^2. */
 static PyObject *py_blob_arrays(PyObject *self, PyObject *args) {
     (void)self;
     Py_ssize_t na = PyTuple_Size(args);
-    if (na != 11) {
-        PyErr_SetString(PyExc_TypeError, "blob_arrays takes 11 arguments");
+    if (na != 13) {
+        PyErr_SetString(PyExc_TypeError, "blob_arrays takes 13 arguments");
         return NULL;
     }
-    Py_ssize_t min_area, max_area, max_blobs;
-    PyObject *tail = PyTuple_GetSlice(args, 8, 11);
+    Py_ssize_t min_area, max_area, max_blobs, elong_area;
+    double elong2;
+    PyObject *tail = PyTuple_GetSlice(args, 8, 13);
     if (!tail) return NULL;
-    int ok = PyArg_ParseTuple(tail, "nnn", &min_area, &max_area, &max_blobs);
+    int ok = PyArg_ParseTuple(tail, "nnndn", &min_area, &max_area, &max_blobs, &elong2, &elong_area);
     Py_DECREF(tail);
     if (!ok) return NULL;
     PyObject *head = PyTuple_GetSlice(args, 0, 8);
@@ -524,7 +529,7 @@ static PyObject *py_blob_arrays(PyObject *self, PyObject *args) {
     Run *grouped = NULL;
     double *stats = NULL;
     Py_ssize_t *first = NULL, *ckeep = NULL;
-    Py_ssize_t n_comp = 0, kept = 0, n = 0, P = 0, m = 0;
+    Py_ssize_t n_comp = 0, kept = 0, n = 0, P = 0, m = 0, n_elong = 0;
     int err;
     Py_BEGIN_ALLOW_THREADS
     err = label_runs(buf.buf, h, w, itemsize, &lv, connectivity, &runs);
@@ -595,7 +600,8 @@ static PyObject *py_blob_arrays(PyObject *self, PyObject *args) {
         goto done;
     }
     if (max_blobs >= 0 && kept > max_blobs) {
-        res = Py_BuildValue("nnnnO", kept, (Py_ssize_t)0, (Py_ssize_t)0, (Py_ssize_t)0, Py_None);
+        res = Py_BuildValue("nnnnOn", kept, (Py_ssize_t)0, (Py_ssize_t)0, (Py_ssize_t)0, Py_None,
+                            (Py_ssize_t)0);
         goto done;
     }
     n = kept;
@@ -651,9 +657,14 @@ static PyObject *py_blob_arrays(PyObject *self, PyObject *args) {
             CV[4 * i] = st[8] / a - mx * mx + 1.0 / 12.0;
             CV[4 * i + 3] = st[9] / a - my * my + 1.0 / 12.0;
             CV[4 * i + 1] = CV[4 * i + 2] = st[10] / a - mx * my;
+            if (elong2 >= 0.0 && area >= elong_area) {   /* looks_merged's first test, loosened */
+                double c00 = CV[4 * i], c11 = CV[4 * i + 3], c01 = CV[4 * i + 1];
+                double tr = c00 + c11, half = sqrt(0.25 * (c00 - c11) * (c00 - c11) + c01 * c01);
+                if (0.5 * tr + half > elong2 * (0.5 * tr - half)) n_elong++;
+            }
         }
     }
-    res = Py_BuildValue("nnnnN", kept, n, P, m, out);
+    res = Py_BuildValue("nnnnNn", kept, n, P, m, out, n_elong);
     out = NULL;
 done:
     PyBuffer_Release(&buf);
@@ -2119,8 +2130,9 @@ static PyMethodDef methods[] = {
      "into out_blob (float64 (n, 5): sum I, x, y, sum d2, sum d2 sig; blob_bg (n,) or None)"},
     {"blob_arrays", py_blob_arrays, METH_VARARGS,
      "blob_arrays(image, h, w, itemsize, level, connectivity, levels or None, tile, min_area, max_area, "
-     "max_blobs) -> (kept, n, P, m, bytearray or None): components() with detect.regions.Blobs' arrays "
-     "made here (x, y, value, starts, area, bbox, peak, border, cov; the pixels below min_area)"},
+     "max_blobs, elong2, elong_area) -> (kept, n, P, m, bytearray or None, elongated): components() "
+     "with detect.regions.Blobs' arrays made here (x, y, value, starts, area, bbox, peak, border, cov; "
+     "the pixels below min_area) and the count of elongated blobs"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

@@ -204,15 +204,26 @@ def pool_pixel_noise(many: list) -> PixelNoise:
         v0 = float(np.median(tiles)) if tiles else 1.0
     v0 = max(v0, _ROUNDING)
     if len(stats) == 1:
-        keep = stats[0].area >= MIN_SPLIT_AREA_PX
-        split, ab = stats[0].split[keep], np.column_stack([stats[0].a[keep], stats[0].b[keep]])
-    else:
-        split = np.concatenate([st.split[st.area >= MIN_SPLIT_AREA_PX] for st in stats]
-                               or [np.zeros(0)])
-        ab = np.concatenate([np.column_stack([st.a, st.b])[st.area >= MIN_SPLIT_AREA_PX]
-                             for st in stats] or [np.zeros((0, 2))])
+        return _one_image(stats[0], v0)
+    split = np.concatenate([st.split[st.area >= MIN_SPLIT_AREA_PX] for st in stats]
+                           or [np.zeros(0)])
+    ab = np.concatenate([np.column_stack([st.a, st.b])[st.area >= MIN_SPLIT_AREA_PX]
+                         for st in stats] or [np.zeros((0, 2))])
     slope, used = solve_slope(split, ab, v0)
     return PixelNoise(v0, slope, used)
+
+
+def _one_image(st, v0: float) -> PixelNoise:
+    """:func:`solve_slope` over one image's window stats, in fewer array operations (same bits)."""
+    a, b, split = st.a, st.b, st.split
+    ok = (st.area >= MIN_SPLIT_AREA_PX) & (b > 0) & np.isfinite(split) & np.isfinite(a) & np.isfinite(b)
+    if not ok.any():
+        return PixelNoise(v0, 0.0, 0)
+    if ok.all():
+        slope_i = (split / _LN2 - a * v0) / b
+    else:
+        slope_i = (split[ok] / _LN2 - a[ok] * v0) / b[ok]
+    return PixelNoise(v0, max(median(slope_i), 0.0), len(slope_i))
 
 
 def pixel_noise_of(blobs, noise: PixelNoise | None = None) -> PixelNoise:

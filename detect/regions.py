@@ -640,6 +640,15 @@ def _find_blobs_compiled(image: np.ndarray, threshold: Threshold, connectivity: 
                  border=border, merged=merged, cov=cov, small_px=small)
 
 
+_MERGED_ELONGATION = looks_merged.__defaults__[0]
+"""The elongation of :func:`detect.deblend.looks_merged`'s first test (its default)."""
+_ELONGATION_SCREEN = 0.97 * _MERGED_ELONGATION**2
+"""The kernel's count of elongated blobs uses this eigenvalue ratio, a little below
+``looks_merged``'s, so that rounding can never hide one it would test."""
+_MERGED_MIN_AREA_PX = 6
+"""The fewest pixels of a blob ``looks_merged`` tests."""
+
+
 def _blobs_from_kernel(image: np.ndarray, threshold: Threshold, connectivity: int, min_area: int,
                        max_area: int | None, max_blobs: int | None, where: str) -> Blobs:
     """:func:`_find_blobs_compiled` with every per-blob array made by ``_scan.blob_arrays``.
@@ -651,21 +660,26 @@ def _blobs_from_kernel(image: np.ndarray, threshold: Threshold, connectivity: in
     level = 0 if threshold.levels is not None else int(np.floor(threshold.value))
     levels = (np.ascontiguousarray(threshold.levels, np.int64), int(threshold.tile_px)) \
         if threshold.levels is not None else (None, 0)
-    kept, n, p, m, buf = _scan.blob_arrays(image, h, w, image.itemsize, level, connectivity, *levels,
-                                           int(min_area), -1 if max_area is None else int(max_area),
-                                           -1 if max_blobs is None else int(max_blobs))
+    kept, n, p, m, buf, elongated = _scan.blob_arrays(
+        image, h, w, image.itemsize, level, connectivity, *levels, int(min_area),
+        -1 if max_area is None else int(max_area), -1 if max_blobs is None else int(max_blobs),
+        _ELONGATION_SCREEN, _MERGED_MIN_AREA_PX)
     if buf is None:
         _too_many(kept, max_blobs, threshold, where)
         return _no_blobs(image, threshold, kept)
     ints = np.frombuffer(buf, np.int64)
     floats = ints.view(np.float64)
-    at = np.cumsum([0, p, p, p, n + 1, n, 4 * n, n, n, 4 * n, m, m])
-    x, y, value = ints[at[0]:at[1]], ints[at[1]:at[2]], floats[at[2]:at[3]]
-    starts, area = ints[at[3]:at[4]], ints[at[4]:at[5]]
-    bbox = ints[at[5]:at[6]].reshape(n, 4)
-    peak, border = floats[at[6]:at[7]], ints[at[7]:at[8]].astype(bool)
-    cov = floats[at[8]:at[9]].reshape(n, 2, 2)
-    small = np.stack([ints[at[9]:at[10]], ints[at[10]:at[11]]]) if m else None
-    merged = looks_merged(x, y, starts, cov)
+    a1, a2, a3 = p, 2 * p, 3 * p
+    a4 = a3 + n + 1
+    a5, a6 = a4 + n, a4 + 5 * n
+    a7, a8, a9 = a6 + n, a6 + 2 * n, a6 + 6 * n
+    x, y, value = ints[:a1], ints[a1:a2], floats[a2:a3]
+    starts, area = ints[a3:a4], ints[a4:a5]
+    bbox = ints[a5:a6].reshape(n, 4)
+    peak, border = floats[a6:a7], ints[a7:a8].astype(bool)
+    cov = floats[a8:a9].reshape(n, 2, 2)
+    small = ints[a9:a9 + 2 * m].reshape(2, m) if m else None
+    # No elongated blob (the kernel's count, on a looser test): none can look merged.
+    merged = looks_merged(x, y, starts, cov) if elongated else np.zeros(n, bool)
     return Blobs(image=image, threshold=threshold, starts=starts, px=x, py=y, value=value, area=area,
                  bbox=bbox, peak=peak, border=border, merged=merged, cov=cov, small_px=small)

@@ -504,8 +504,33 @@ def test_blob_arrays_equal_the_components_path(seed, wide, n_spots, hot, method,
 def test_blob_arrays_refuse_a_bad_image_and_release_it():
     bad_img = bytearray(19)
     with pytest.raises(ValueError, match="image buffer"):
-        _scan.blob_arrays(bad_img, 4, 5, 1, 0, 8, None, 0, 1, -1, -1)
+        _scan.blob_arrays(bad_img, 4, 5, 1, 0, 8, None, 0, 1, -1, -1, 3.9, 6)
     bad_img.extend(b"x")                                     # not exported any more
-    kept, n, p, m, buf = _scan.blob_arrays(np.eye(4, 5, dtype=np.uint8), 4, 5, 1, 0, 8, None, 0, 1,
-                                           -1, 0)
+    kept, n, p, m, buf, _ = _scan.blob_arrays(np.eye(4, 5, dtype=np.uint8), 4, 5, 1, 0, 8, None, 0,
+                                              1, -1, 0, 3.9, 6)
     assert (kept, buf) == (1, None)                          # one diagonal blob, max_blobs 0
+    kept, n, p, m, buf, elongated = _scan.blob_arrays(np.eye(8, 8, dtype=np.uint8), 8, 8, 1, 0, 8,
+                                                      None, 0, 1, -1, -1, 3.9, 6)
+    assert (kept, n, p, m, elongated) == (1, 1, 8, 0, 1)     # a diagonal line: elongated
+
+
+def test_blob_arrays_keep_looks_merged_on_touching_and_elongated_blobs():
+    """Two touching discs look merged, a straight bar does not: the kernel's screen of elongated
+    blobs leaves looks_merged's verdict as it was."""
+    yy, xx = np.mgrid[:60, :80]
+    img = np.zeros((60, 80), np.uint8)
+    img[(np.hypot(xx - 15, yy - 15) < 5.6) | (np.hypot(xx - 26, yy - 15) < 5.6)] = 200   # touching
+    img[40:43, 10:40] = 150                                                            # a bar
+    img[30:35, 60:65] = 180                                                            # a square
+    thr = Threshold(50.0, "fixed")
+    a = regions._find_blobs_compiled(img, thr, 8, 2, None, None)
+    saved = regions._scan
+    regions._scan = _WithoutBlobArrays()
+    try:
+        b = regions._find_blobs_compiled(img, thr, 8, 2, None, None)
+    finally:
+        regions._scan = saved
+    assert a.merged.tolist() == b.merged.tolist() == [True, False, False]
+    only_square = img.copy()
+    only_square[:45, :45] = 0
+    assert not regions._find_blobs_compiled(only_square, thr, 8, 2, None, None).merged.any()
