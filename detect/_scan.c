@@ -56,6 +56,7 @@
 #endif
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -1627,6 +1628,68 @@ done:
     return res;
 }
 
+/* centroid_sigma(cols, v0, slope, gate2, min_core, mode, out): the centre and sigma of each
+ * blob from its window_sums columns (float64 (n, 15)) under the pixel noise v0 + slope s,
+ * into out (float64 (n, 3): x, y, sigma), as detect.centroid computes them in numpy, bit
+ * for bit:
+ *   mode 1 (_windowed_centroid): var = c2 v0 + c3 slope; vd = max((c4 v0 + c5 slope) -
+ *     (c13 v0 + c14 slope), 0) + c6 (v0 + slope c12);
+ *   mode 0 (WindowStats.var + WindowStats.excess): var as mode 1; vd = max((c4 - c2) v0 +
+ *     (c5 - c3) slope, 0) + c6 (v0 + slope c7);
+ * excess = d2 - vd where c10 >= min_core and d2 > gate2 vd, else 0 (d2 = c8; NaN -> 0, an
+ * infinity -> the largest double, as numpy.nan_to_num); sigma = sqrt(var + excess); a blob
+ * whose x or y is not finite gets a NaN sigma (mode 1: NaN for all three). */
+static PyObject *py_centroid_sigma(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_cols, *o_out;
+    double v0, slope, gate2, min_core;
+    int mode;
+    if (!PyArg_ParseTuple(args, "OddddiO", &o_cols, &v0, &slope, &gate2, &min_core, &mode, &o_out))
+        return NULL;
+    Py_buffer bc, bo;
+    if (PyObject_GetBuffer(o_cols, &bc, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (PyObject_GetBuffer(o_out, &bo, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&bc);
+        return NULL;
+    }
+    Py_ssize_t n = bc.len / (WS_COLS * 8);
+    if (bc.len != n * WS_COLS * 8 || bo.len != n * 3 * 8) {
+        PyBuffer_Release(&bc);
+        PyBuffer_Release(&bo);
+        PyErr_SetString(PyExc_ValueError, "centroid_sigma: inconsistent arrays");
+        return NULL;
+    }
+    const double *c = (const double *)bc.buf;
+    double *o = (double *)bo.buf;
+    for (Py_ssize_t i = 0; i < n; i++, c += WS_COLS, o += 3) {
+        double x = c[0], y = c[1];
+        double var = c[2] * v0 + c[3] * slope, vd;
+        if (mode == 1) {
+            double var_w = c[13] * v0 + c[14] * slope, var_c = c[4] * v0 + c[5] * slope;
+            double dv = var_c - var_w;
+            vd = (dv >= 0.0 || isnan(dv) ? dv : 0.0) + c[6] * (v0 + slope * c[12]);
+        } else {
+            double dv = (c[4] - c[2]) * v0 + (c[5] - c[3]) * slope;
+            vd = (dv >= 0.0 || isnan(dv) ? dv : 0.0) + c[6] * (v0 + slope * c[7]);
+        }
+        double d2 = c[8];
+        double ex = c[10] >= min_core && d2 > gate2 * vd ? d2 - vd : 0.0;
+        if (isnan(ex)) ex = 0.0;
+        else if (isinf(ex)) ex = ex > 0 ? DBL_MAX : -DBL_MAX;
+        double sg = sqrt(var + ex);
+        if (!isfinite(x) || !isfinite(y)) {
+            sg = NAN;
+            if (mode == 1) x = y = NAN;
+        }
+        o[0] = x;
+        o[1] = y;
+        o[2] = sg;
+    }
+    PyBuffer_Release(&bc);
+    PyBuffer_Release(&bo);
+    Py_RETURN_NONE;
+}
+
 static PyObject *py_tail_histogram(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *obj;
@@ -2133,6 +2196,10 @@ static PyMethodDef methods[] = {
      "max_blobs, elong2, elong_area) -> (kept, n, P, m, bytearray or None, elongated): components() "
      "with detect.regions.Blobs' arrays made here (x, y, value, starts, area, bbox, peak, border, cov; "
      "the pixels below min_area) and the count of elongated blobs"},
+    {"centroid_sigma", py_centroid_sigma, METH_VARARGS,
+     "centroid_sigma(cols, v0, slope, gate2, min_core, mode, out) -> None: x, y, sigma of each blob "
+     "from its window_sums columns under the pixel noise (mode 1: grey_com_bg's windowed centroid, "
+     "0: WindowStats.var + excess) into out (float64 (n, 3))"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

@@ -195,16 +195,33 @@ def grey_com_bg(blobs: Blobs, subtract: str = "background", grow: int | None = N
             and gain_e_per_dn is None and read_noise_dn is None and pixel_noise is None):
         # the noise measured and the centroid at its own grow from one kernel call
         cols = frame_pass(blobs, grow=grow)[1]
-        return Centres.simple(*_windowed_centroid(cols, pixel_noise_of(blobs)))
+        return Centres.simple(*_sigma_compiled(cols, pixel_noise_of(blobs), 1))
     noise = _noise_model(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
     if grow == GROW_PX and subtract == "background":  # the sums the noise was measured from
+        if _kernel() is not None:
+            return Centres.simple(*_sigma_compiled(frame_pass(blobs, grow=GROW_PX)[1], noise, 0))
         st = window_stats(blobs)
         bad = ~np.isfinite(st.x) | ~np.isfinite(st.y)
         sigma = np.sqrt(st.var(noise) + st.excess(noise))
         sigma[bad] = np.nan
         return Centres.simple(st.x, st.y, sigma)
     base = None if subtract == "background" else np.asarray(blobs.level, np.float64)
-    return Centres.simple(*_windowed_centroid(window_columns(blobs, grow, base)[0], noise))
+    cols = window_columns(blobs, grow, base)[0]
+    if _kernel() is not None:
+        return Centres.simple(*_sigma_compiled(cols, noise, 1))
+    return Centres.simple(*_windowed_centroid(cols, noise))
+
+
+def _sigma_compiled(cols: np.ndarray, noise: PixelNoise, mode: int):
+    """x, y, sigma from window columns by the kernel's ``centroid_sigma`` (numpy's bits).
+
+    ``mode`` 1: :func:`_windowed_centroid`; 0: ``WindowStats.var + WindowStats.excess`` with
+    a NaN sigma where the centre is not finite (the ``grow == GROW_PX`` path).
+    """
+    out = np.empty((len(cols), 3))
+    _kernel().centroid_sigma(cols, float(noise.v0), float(noise.slope), GATE_SIGMA**2,
+                             float(MIN_CORE_PX), mode, out)
+    return out[:, 0], out[:, 1], out[:, 2]
 
 
 def _windowed_centroid(cols: np.ndarray, noise: PixelNoise):

@@ -191,6 +191,7 @@ def frame_pass(blobs, grow: int | None = None, blob_background: np.ndarray | Non
             -1 if out2 is None else int(grow), out2, bbg, ob)
         if stats is None:
             stats = _keep(blobs, _stats_of(blobs, out1, n_dev, mad, n_groups))
+        extra[("grow", GROW_PX)] = out1
         if want_grow:
             extra[("grow", grow)] = out1 if grow == GROW_PX else out2
         if want_blob:

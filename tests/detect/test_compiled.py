@@ -534,3 +534,35 @@ def test_blob_arrays_keep_looks_merged_on_touching_and_elongated_blobs():
     only_square = img.copy()
     only_square[:45, :45] = 0
     assert not regions._find_blobs_compiled(only_square, thr, 8, 2, None, None).merged.any()
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 40), v0=st.floats(1 / 12, 50.0),
+       slope=st.sampled_from([0.0, 0.01, 0.3, 2.0]), odd=st.floats(0.0, 0.3))
+def test_centroid_sigma_equals_the_numpy_formulas_to_the_bit(seed, n, v0, slope, odd):
+    """centroid_sigma gives _windowed_centroid's x, y, sigma (mode 1) and WindowStats' var +
+    excess (mode 0), bit for bit, NaN and infinite columns included."""
+    from detect.centroid import _sigma_compiled, _windowed_centroid
+    from detect.pixel_noise import PixelNoise
+    from detect.window_stats import MIN_CORE_PX, N_COLUMNS, WindowStats
+
+    rng = np.random.default_rng(seed)
+    cols = rng.uniform(0, 1, (n, N_COLUMNS)) * rng.choice([1e-4, 1e-2, 1.0, 30.0], (n, N_COLUMNS))
+    cols[:, 10] = rng.integers(0, 40, n)
+    cols[:, 8] = rng.choice([0.0, 1e-3, 0.5], n) * rng.uniform(0, 1, n)
+    cols[rng.uniform(0, 1, cols.shape) < odd] = np.nan
+    cols[rng.uniform(0, 1, cols.shape) < odd / 4] = np.inf
+    noise = PixelNoise(v0, slope)
+    for a, b in zip(_sigma_compiled(cols, noise, 1), _windowed_centroid(cols, noise)):
+        np.testing.assert_array_equal(a, b)
+    c = cols.T
+    st_ = WindowStats(x=c[0], y=c[1], a=c[2], b=c[3], ac=c[4], bc=c[5], p=c[6], s_peak=c[7],
+                      d2=c[8], split=c[9], big=c[10] >= MIN_CORE_PX, area=np.ones(n, np.int64),
+                      ring_var=1.0, ring_n=1)
+    with np.errstate(invalid="ignore"):
+        sigma = np.sqrt(st_.var(noise) + st_.excess(noise))
+    sigma[~np.isfinite(st_.x) | ~np.isfinite(st_.y)] = np.nan
+    x, y, s = _sigma_compiled(cols, noise, 0)
+    np.testing.assert_array_equal(x, st_.x)
+    np.testing.assert_array_equal(y, st_.y)
+    np.testing.assert_array_equal(s, sigma)
