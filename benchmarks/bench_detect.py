@@ -1,6 +1,6 @@
 """Marker detection: speed on a studio frame and accuracy against rendered truth, beside peers.
 
-    python benchmarks/bench_detect.py [--repeat 50] [--images 40] [--quick]
+    python benchmarks/bench_detect.py [--repeat 50] [--images 40] [--quick] [--ab CHECKOUT]
 
 Prints Markdown tables. One core (OpenCV and BLAS threads limited to one).
 
@@ -23,6 +23,7 @@ the same images: RMS error and bias against the silhouette-ellipse centre
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 import warnings
@@ -270,6 +271,98 @@ def speed_table(repeat: int) -> str:
         out += [""] + _ratio_lines(rows)
     out += ["", "(load average at the end: " + "/".join(f"{v:.1f}" for v in os.getloadavg()) + ")"]
     return "\n".join(out)
+
+
+class _Checkout:
+    """Another checkout's ``detect`` loaded beside this one (A/B in one process).
+
+    Its modules are imported under their own names with the checkout first on the path, and
+    kept aside; :meth:`call` puts them in ``sys.modules`` for the call (the package imports
+    some modules inside functions) and this checkout's back after it.
+    """
+
+    def __init__(self, root: str) -> None:
+        import importlib
+        import sys
+
+        mine = self._take()
+        sys.path.insert(0, root)
+        try:
+            self.detect = importlib.import_module("detect")
+            importlib.import_module("detect.core")
+        finally:
+            sys.path.remove(root)
+        self.modules = self._take()
+        sys.modules.update(mine)
+        self.mine = mine
+        if self.detect.__file__ == __import__("detect").__file__:
+            raise SystemExit(f"--ab {root}: that is this checkout's detect")
+
+    @staticmethod
+    def _take() -> dict:
+        import sys
+
+        out = {k: v for k, v in sys.modules.items() if k == "detect" or k.startswith("detect.")}
+        for k in out:
+            del sys.modules[k]
+        return out
+
+    def call(self, fn):
+        """``fn()`` with this checkout's modules swapped for the other's."""
+        import sys
+
+        sys.modules.update(self.modules)
+        try:
+            return fn()
+        finally:
+            sys.modules.update(self.mine)
+
+
+def _ab_call(package, img: np.ndarray, what: str, threshold):
+    """One timed call of ``package`` (a ``detect``): its threshold alone, or an estimator."""
+    if what == "threshold only":
+        return functools.partial(package.compute_threshold, img, threshold)
+    return functools.partial(package.detect_markers, img, what, threshold=threshold)
+
+
+def ab_table(other_root: str, repeat: int) -> str:
+    """This checkout against another's ``detect``, calls interleaved in one process (best CPU ms)."""
+    import sys
+
+    other = _Checkout(other_root)
+    frames = {"quiet": studio_frame(), "noisy": studio_frame(sensor=Sensor(**NOISY_SENSOR))}
+    lines = [f"(this checkout against {other_root}: the two packages loaded side by side, the calls "
+             f"alternated, {repeat} each; CPU time `time.process_time`, best; load average "
+             + "/".join(f"{v:.1f}" for v in os.getloadavg()) + " at the start)", "",
+             "| frame | detector | threshold | this checkout, ms | the other, ms | ratio |",
+             "|---|---|---|---|---|---|"]
+    for name, img in frames.items():
+        thr = compute_threshold(img, "iterative").value
+        rows = [("threshold only", m) for m in ("iterative", "noise")]
+        rows += [(f"`{e}`", t) for e in ("grey_com", "grey_com_bg") for t in ("fixed", "iterative", "noise")]
+        for label, t in rows:
+            tt = thr if t == "fixed" else t
+            mine, theirs = (_ab_call(package, img, label.strip("`"), tt)
+                            for package in (sys.modules["detect"], other.detect))
+            same = mine()
+            alt = other.call(theirs)
+            if label != "threshold only" and len(same) != len(alt):
+                print(f"warning: {name} {label} {t}: {len(same)} blobs here, {len(alt)} there",
+                      file=sys.stderr)
+            best = [np.inf, np.inf]
+            for _ in range(repeat):
+                c0 = time.process_time()
+                mine()
+                best[0] = min(best[0], time.process_time() - c0)
+                sys.modules.update(other.modules)
+                c0 = time.process_time()
+                theirs()
+                best[1] = min(best[1], time.process_time() - c0)
+                sys.modules.update(other.mine)
+            lines.append(f"| {name} | {label} | {t} | {best[0] * 1e3:.2f} | {best[1] * 1e3:.2f} "
+                         f"| {best[0] / best[1]:.2f} |")
+    lines += ["", "(load average at the end: " + "/".join(f"{v:.1f}" for v in os.getloadavg()) + ")"]
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------- accuracy
@@ -558,7 +651,14 @@ def main() -> None:
     ap.add_argument("--no-speed", action="store_true", help="accuracy table only")
     ap.add_argument("--occlusion", action="store_true",
                     help="only the occlusion tables (two_hypothesis: confusion per condition, speed)")
+    ap.add_argument("--ab", metavar="CHECKOUT", default=None,
+                    help="only an A/B of the speed against another checkout's detect (e.g. the "
+                         "main branch's), the two loaded side by side and their calls alternated")
     args = ap.parse_args()
+    if args.ab:
+        print("## Detection speed: this checkout against another, one 1280x1024 frame, 50 markers\n")
+        print(ab_table(args.ab, args.repeat))
+        return
     if args.occlusion:
         print("## `two_hypothesis`: CPU time (time.process_time, one core, best of "
               f"{args.repeat}) on 1280x1024 frames, 50 markers, 5 half taped\n")
