@@ -30,6 +30,20 @@
  *       and every sum its uncertainty needs (detect.window_stats, detect.centroid), and
  *       the deviations of the windows' background pixels (the pixel-noise model's v0).
  *
+ *   blob_arrays(image, level, connectivity, ..., min_area, max_area, max_blobs, ...)
+ *       components() with every per-blob array of detect.regions.Blobs made here (pixels,
+ *       values, starts, boxes, peaks, border flags, second moments, the specks below
+ *       min_area), bit for bit what numpy made from components()'s output.
+ *
+ *   frame_sums(image, blobs..., bbox, ..., grow1, out1, grow2, out2, blob_bg, out_blob)
+ *       window_groups' windows made here, window_sums for grow1 (with the deviations) and
+ *       grow2, and grey_com's sums of each blob's own pixels, in one call: everything
+ *       grey_com and grey_com_bg need of an image's blobs.
+ *
+ *   centroid_sigma(cols, v0, slope, ...) -> None
+ *       x, y and sigma of each blob from its window sums under a pixel-noise model
+ *       (detect.centroid's numpy formulas, bit for bit).
+ *
  *   tail_sums(image, level) -> (count, sum)
  *       Count and sum of the pixel values strictly above `level` (every pixel
  *       for a negative level), in one vectorised pass.

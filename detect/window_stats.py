@@ -11,7 +11,10 @@ pass over the windows. :func:`window_columns` makes that pass: in the compiled
 kernel (``detect._scan.window_sums``, one blob's window at a time, its masks as
 rows of bits) or, without it, in numpy over the stacked windows of
 :meth:`~detect.regions.Blobs.patches`; both add the same terms in the same order
-and give the same bits (``tests/detect/test_compiled.py``).
+and give the same bits (``tests/detect/test_compiled.py``). With the kernel,
+:func:`frame_pass` makes that pass and ``grey_com_bg``'s own (at its ``grow``) and
+``grey_com``'s sums over each blob's pixels in one call (``_scan.frame_sums``, which
+also makes the window groups), so that a frame costs one call.
 """
 
 from __future__ import annotations
