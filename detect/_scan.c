@@ -1652,30 +1652,60 @@ done:
  *     (c5 - c3) slope, 0) + c6 (v0 + slope c7);
  * excess = d2 - vd where c10 >= min_core and d2 > gate2 vd, else 0 (d2 = c8; NaN -> 0, an
  * infinity -> the largest double, as numpy.nan_to_num); sigma = sqrt(var + excess); a blob
- * whose x or y is not finite gets a NaN sigma (mode 1: NaN for all three). */
+ * whose x or y is not finite gets a NaN sigma (mode 1: NaN for all three).
+ * mode 2 (grey_com, with blob: frame_sums's out_blob (n, 5)): x, y the blob sums' centre,
+ * sigma = sqrt((b3 v0 + b4 slope) / b0^2 + bias + excess), bias = ((c0 - x)^2 + (c1 - y)^2)
+ * / 2 (NaN -> 0), excess as mode 0. */
 static PyObject *py_centroid_sigma(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *o_cols, *o_out;
+    PyObject *o_cols, *o_out, *o_blob = Py_None;
     double v0, slope, gate2, min_core;
     int mode;
-    if (!PyArg_ParseTuple(args, "OddddiO", &o_cols, &v0, &slope, &gate2, &min_core, &mode, &o_out))
+    if (!PyArg_ParseTuple(args, "OddddiO|O", &o_cols, &v0, &slope, &gate2, &min_core, &mode, &o_out,
+                          &o_blob))
         return NULL;
-    Py_buffer bc, bo;
+    Py_buffer bc, bo, bb;
+    bb.obj = NULL;
     if (PyObject_GetBuffer(o_cols, &bc, PyBUF_C_CONTIGUOUS) < 0) return NULL;
     if (PyObject_GetBuffer(o_out, &bo, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
         PyBuffer_Release(&bc);
         return NULL;
     }
-    Py_ssize_t n = bc.len / (WS_COLS * 8);
-    if (bc.len != n * WS_COLS * 8 || bo.len != n * 3 * 8) {
+    if (o_blob != Py_None && PyObject_GetBuffer(o_blob, &bb, PyBUF_C_CONTIGUOUS) < 0) {
         PyBuffer_Release(&bc);
         PyBuffer_Release(&bo);
+        return NULL;
+    }
+    Py_ssize_t n = bc.len / (WS_COLS * 8);
+    if (bc.len != n * WS_COLS * 8 || bo.len != n * 3 * 8 || (mode == 2) != (bb.obj != NULL)
+        || (bb.obj && bb.len != n * FB_COLS * 8)) {
+        PyBuffer_Release(&bc);
+        PyBuffer_Release(&bo);
+        if (bb.obj) PyBuffer_Release(&bb);
         PyErr_SetString(PyExc_ValueError, "centroid_sigma: inconsistent arrays");
         return NULL;
     }
     const double *c = (const double *)bc.buf;
     double *o = (double *)bo.buf;
+    const double *bs = bb.obj ? (const double *)bb.buf : NULL;
     for (Py_ssize_t i = 0; i < n; i++, c += WS_COLS, o += 3) {
+        if (mode == 2) {   /* grey_com: its blob sums, the window's centre and excess */
+            const double *q = bs + i * FB_COLS;
+            double sw = q[0], gx = q[1], gy = q[2];
+            double var = (q[3] * v0 + q[4] * slope) / (sw * sw);
+            double bias = 0.5 * ((c[0] - gx) * (c[0] - gx) + (c[1] - gy) * (c[1] - gy));
+            if (isnan(bias)) bias = 0.0;
+            else if (isinf(bias)) bias = bias > 0 ? DBL_MAX : -DBL_MAX;
+            double dv = (c[4] - c[2]) * v0 + (c[5] - c[3]) * slope;
+            double vd = (dv >= 0.0 || isnan(dv) ? dv : 0.0) + c[6] * (v0 + slope * c[7]);
+            double ex = c[10] >= min_core && c[8] > gate2 * vd ? c[8] - vd : 0.0;
+            if (isnan(ex)) ex = 0.0;
+            else if (isinf(ex)) ex = ex > 0 ? DBL_MAX : -DBL_MAX;
+            o[0] = gx;
+            o[1] = gy;
+            o[2] = sqrt(var + bias + ex);
+            continue;
+        }
         double x = c[0], y = c[1];
         double var = c[2] * v0 + c[3] * slope, vd;
         if (mode == 1) {
@@ -1701,6 +1731,7 @@ static PyObject *py_centroid_sigma(PyObject *self, PyObject *args) {
     }
     PyBuffer_Release(&bc);
     PyBuffer_Release(&bo);
+    if (bb.obj) PyBuffer_Release(&bb);
     Py_RETURN_NONE;
 }
 
@@ -2211,9 +2242,9 @@ static PyMethodDef methods[] = {
      "with detect.regions.Blobs' arrays made here (x, y, value, starts, area, bbox, peak, border, cov; "
      "the pixels below min_area) and the count of elongated blobs"},
     {"centroid_sigma", py_centroid_sigma, METH_VARARGS,
-     "centroid_sigma(cols, v0, slope, gate2, min_core, mode, out) -> None: x, y, sigma of each blob "
-     "from its window_sums columns under the pixel noise (mode 1: grey_com_bg's windowed centroid, "
-     "0: WindowStats.var + excess) into out (float64 (n, 3))"},
+     "centroid_sigma(cols, v0, slope, gate2, min_core, mode, out[, blob]) -> None: x, y, sigma of each "
+     "blob from its window_sums columns under the pixel noise (mode 1: grey_com_bg's windowed centroid, "
+     "0: WindowStats.var + excess, 2: grey_com from frame_sums's blob sums) into out (float64 (n, 3))"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

@@ -126,15 +126,23 @@ def _grey_com_compiled(blobs: Blobs, gain_e_per_dn: float | None, read_noise_dn:
     ``(v0 sum(d2) + slope sum(d2 sig)) / sum(I)^2`` (the last digits may differ).
     """
     tiles = blobs.threshold.background is not None and blobs.threshold.levels is not None
-    st, _, bs = frame_pass(blobs, blob_background=_blob_background(blobs) if tiles else None,
+    _, _, bs = frame_pass(blobs, blob_background=_blob_background(blobs) if tiles else None,
                            blob_sums=True)
     noise = _noise_model(blobs, gain_e_per_dn, read_noise_dn, pixel_noise)
+    out = np.empty((blobs.n, 3))
+    _kernel().centroid_sigma(frame_pass(blobs, grow=GROW_PX)[1], float(noise.v0),
+                             float(noise.slope), GATE_SIGMA**2, float(MIN_CORE_PX), 2, out, bs)
+    return Centres.simple(out[:, 0], out[:, 1], out[:, 2])
+
+
+def _grey_com_sigma_numpy(st, bs: np.ndarray, noise: PixelNoise) -> np.ndarray:
+    """The sigma of :func:`_grey_com_compiled` in numpy (the kernel's, bit for bit; for the tests)."""
     sw, x, y = bs[:, 0], bs[:, 1], bs[:, 2]
     v0, slope = noise.v0, noise.slope
     with np.errstate(invalid="ignore"):
         var = (bs[:, 3] * v0 + bs[:, 4] * slope) / (sw * sw)
         bias = nan_to_zero(0.5 * ((st.x - x) ** 2 + (st.y - y) ** 2))
-    return Centres.simple(x.copy(), y.copy(), np.sqrt(var + bias + st.excess(noise)))
+    return np.sqrt(var + bias + st.excess(noise))
 
 
 def _blob_background(blobs: Blobs) -> np.ndarray:

@@ -566,3 +566,36 @@ def test_centroid_sigma_equals_the_numpy_formulas_to_the_bit(seed, n, v0, slope,
     np.testing.assert_array_equal(x, st_.x)
     np.testing.assert_array_equal(y, st_.y)
     np.testing.assert_array_equal(s, sigma)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 40), v0=st.floats(1 / 12, 50.0),
+       slope=st.sampled_from([0.0, 0.01, 0.3, 2.0]), odd=st.floats(0.0, 0.3))
+def test_grey_com_sigma_in_the_kernel_equals_its_numpy_formula(seed, n, v0, slope, odd):
+    """centroid_sigma's mode 2 (grey_com from frame_sums's blob sums and the window columns) is
+    _grey_com_sigma_numpy's, bit for bit, NaN and infinite entries included."""
+    from detect.centroid import GATE_SIGMA, MIN_CORE_PX, _grey_com_sigma_numpy
+    from detect.pixel_noise import PixelNoise
+    from detect.window_stats import BLOB_COLUMNS, N_COLUMNS, WindowStats
+
+    rng = np.random.default_rng(seed)
+    cols = rng.uniform(0, 1, (n, N_COLUMNS)) * rng.choice([1e-4, 1e-2, 1.0, 30.0], (n, N_COLUMNS))
+    cols[:, 10] = rng.integers(0, 40, n)
+    bs = rng.uniform(0.1, 50, (n, BLOB_COLUMNS))
+    for a in (cols, bs):
+        a[rng.uniform(0, 1, a.shape) < odd] = np.nan
+        a[rng.uniform(0, 1, a.shape) < odd / 4] = np.inf
+    noise = PixelNoise(v0, slope)
+    out = np.empty((n, 3))
+    _scan.centroid_sigma(cols, v0, slope, GATE_SIGMA**2, float(MIN_CORE_PX), 2, out, bs)
+    c = cols.T
+    st_ = WindowStats(x=c[0], y=c[1], a=c[2], b=c[3], ac=c[4], bc=c[5], p=c[6], s_peak=c[7],
+                      d2=c[8], split=c[9], big=c[10] >= MIN_CORE_PX, area=np.ones(n, np.int64),
+                      ring_var=1.0, ring_n=1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        ref = _grey_com_sigma_numpy(st_, bs, noise)
+    np.testing.assert_array_equal(out[:, 0], bs[:, 1])
+    np.testing.assert_array_equal(out[:, 1], bs[:, 2])
+    np.testing.assert_array_equal(out[:, 2], ref)
+    with pytest.raises(ValueError, match="inconsistent"):       # mode 2 needs the blob sums
+        _scan.centroid_sigma(cols, v0, slope, 16.0, 16.0, 2, out)
