@@ -30,6 +30,20 @@
  *       and every sum its uncertainty needs (detect.window_stats, detect.centroid), and
  *       the deviations of the windows' background pixels (the pixel-noise model's v0).
  *
+ *   blob_arrays(image, level, connectivity, ..., min_area, max_area, max_blobs, ...)
+ *       components() with every per-blob array of detect.regions.Blobs made here (pixels,
+ *       values, starts, boxes, peaks, border flags, second moments, the specks below
+ *       min_area), bit for bit what numpy made from components()'s output.
+ *
+ *   frame_sums(image, blobs..., bbox, ..., grow1, out1, grow2, out2, blob_bg, out_blob)
+ *       window_groups' windows made here, window_sums for grow1 (with the deviations) and
+ *       grow2, and grey_com's sums of each blob's own pixels, in one call: everything
+ *       grey_com and grey_com_bg need of an image's blobs.
+ *
+ *   centroid_sigma(cols, v0, slope, ...) -> None
+ *       x, y and sigma of each blob from its window sums under a pixel-noise model
+ *       (detect.centroid's numpy formulas, bit for bit).
+ *
  *   tail_sums(image, level) -> (count, sum)
  *       Count and sum of the pixel values strictly above `level` (every pixel
  *       for a negative level), in one vectorised pass.
@@ -56,6 +70,7 @@
 #endif
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -485,6 +500,197 @@ static PyObject *py_components(PyObject *self, PyObject *args) {
     return res;
 }
 
+/* blob_arrays: components() with the per-blob arrays of detect.regions.Blobs made here.
+ *
+ *   blob_arrays(image, h, w, itemsize, level, connectivity, levels or None, tile, min_area,
+ *               max_area, max_blobs, elong2, elong_area) -> (kept, n, P, m, bytearray or None,
+ *                                                             elongated)
+ *
+ * The components of area in [min_area, max_area] (max_area < 0: no upper limit) are kept;
+ * with more than max_blobs of them (max_blobs >= 0) nothing more is made (None). Otherwise
+ * the bytearray holds, 8 bytes an item: x (P int64), y (P int64), value (P float64) of the
+ * kept blobs' pixels (grouped by blob in order of their first pixel, raster order within),
+ * starts (n + 1 int64), area (n int64), bbox (n x 4 int64: x0, y0, x1, y1), peak (n float64),
+ * border (n int64, 0 or 1), cov (n x 2 x 2 float64: the pixel positions' second central
+ * moments + 1/12 on the diagonal, as detect.regions computes them from components()'s sums),
+ * and the columns and rows (m int64 each) of the pixels of the components below min_area.
+ * `elongated` counts the kept blobs of at least elong_area pixels whose moments' larger
+ * eigenvalue exceeds elong2 times the smaller (elong2 < 0: none counted): with none, no blob
+ * can pass detect.deblend.looks_merged's test when elong2 is below its elongation^2. */
+static PyObject *py_blob_arrays(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_ssize_t na = PyTuple_Size(args);
+    if (na != 13) {
+        PyErr_SetString(PyExc_TypeError, "blob_arrays takes 13 arguments");
+        return NULL;
+    }
+    Py_ssize_t min_area, max_area, max_blobs, elong_area;
+    double elong2;
+    PyObject *tail = PyTuple_GetSlice(args, 8, 13);
+    if (!tail) return NULL;
+    int ok = PyArg_ParseTuple(tail, "nnndn", &min_area, &max_area, &max_blobs, &elong2, &elong_area);
+    Py_DECREF(tail);
+    if (!ok) return NULL;
+    PyObject *head = PyTuple_GetSlice(args, 0, 8);
+    if (!head) return NULL;
+    Py_ssize_t h, w;
+    int itemsize, connectivity;
+    Levels lv;
+    Py_buffer buf, mapbuf;
+    int bad = labelling_args(head, &buf, &mapbuf, &h, &w, &itemsize, &lv, &connectivity);
+    Py_DECREF(head);
+    if (bad < 0) return NULL;
+    RunVec runs = {NULL, 0, 0};
+    Run *grouped = NULL;
+    double *stats = NULL;
+    Py_ssize_t *first = NULL, *ckeep = NULL;
+    Py_ssize_t n_comp = 0, kept = 0, n = 0, P = 0, m = 0, n_elong = 0;
+    int err;
+    Py_BEGIN_ALLOW_THREADS
+    err = label_runs(buf.buf, h, w, itemsize, &lv, connectivity, &runs);
+    if (!err) {
+        for (Py_ssize_t k = 0; k < runs.n; k++)
+            if (runs.v[k].lab + 1 > n_comp) n_comp = runs.v[k].lab + 1;
+        first = (Py_ssize_t *)calloc((size_t)n_comp + 1, sizeof(Py_ssize_t));
+        grouped = (Run *)malloc((size_t)(runs.n ? runs.n : 1) * sizeof(Run));
+        stats = (double *)calloc((size_t)(n_comp ? n_comp : 1) * N_STATS, sizeof(double));
+        ckeep = (Py_ssize_t *)malloc((size_t)(n_comp ? n_comp : 1) * sizeof(Py_ssize_t));
+        if (!first || !grouped || !stats || !ckeep) {
+            err = -1;
+        } else {
+            for (Py_ssize_t k = 0; k < runs.n; k++) first[runs.v[k].lab + 1]++;   /* counting sort */
+            for (Py_ssize_t c = 0; c < n_comp; c++) first[c + 1] += first[c];
+            for (Py_ssize_t k = 0; k < runs.n; k++) grouped[first[runs.v[k].lab]++] = runs.v[k];
+            for (Py_ssize_t c = 0; c < n_comp; c++) {
+                double *st = stats + c * N_STATS;
+                st[1] = st[2] = 1e300;
+                st[3] = st[4] = st[5] = -1e300;
+            }
+            for (Py_ssize_t k = 0; k < runs.n; k++) {
+                const Run *r = &grouped[k];
+                double *st = stats + (Py_ssize_t)r->lab * N_STATS;
+                double nr = r->x1 - r->x0, y = r->y, x0 = r->x0, x1 = r->x1 - 1.0;
+                double sx = nr * (x0 + x1) / 2.0;
+                st[0] += nr;
+                if (x0 < st[1]) st[1] = x0;
+                if (y < st[2]) st[2] = y;
+                if (x1 > st[3]) st[3] = x1;
+                if (y > st[4]) st[4] = y;
+                double peak = st[5];
+                if (itemsize == 1) {
+                    const uint8_t *row = (const uint8_t *)buf.buf + (Py_ssize_t)r->y * w;
+                    for (int32_t x = r->x0; x < r->x1; x++) if (row[x] > peak) peak = row[x];
+                } else {
+                    const uint16_t *row = (const uint16_t *)buf.buf + (Py_ssize_t)r->y * w;
+                    for (int32_t x = r->x0; x < r->x1; x++) if (row[x] > peak) peak = row[x];
+                }
+                st[5] = peak;
+                st[6] += sx;
+                st[7] += nr * y;
+                st[8] += sum_squares_to(x1) - sum_squares_to(x0 - 1.0);
+                st[9] += nr * y * y;
+                st[10] += y * sx;
+            }
+            for (Py_ssize_t c = 0; c < n_comp; c++) {   /* -1 dropped, -2 below min_area, else index */
+                double a = stats[c * N_STATS];
+                if (a < (double)min_area) {
+                    ckeep[c] = -2;
+                    m += (Py_ssize_t)a;
+                } else if (max_area >= 0 && a > (double)max_area) {
+                    ckeep[c] = -1;
+                } else {
+                    ckeep[c] = kept++;
+                    P += (Py_ssize_t)a;
+                }
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    release_map(&mapbuf);
+    free(runs.v);
+    runs.v = NULL;
+    PyObject *res = NULL, *out = NULL;
+    if (err) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    if (max_blobs >= 0 && kept > max_blobs) {
+        res = Py_BuildValue("nnnnOn", kept, (Py_ssize_t)0, (Py_ssize_t)0, (Py_ssize_t)0, Py_None,
+                            (Py_ssize_t)0);
+        goto done;
+    }
+    n = kept;
+    Py_ssize_t items = 3 * P + (n + 1) + n + 4 * n + n + n + 4 * n + 2 * m;
+    out = PyByteArray_FromStringAndSize(NULL, items * 8);
+    if (!out) goto done;
+    {
+        char *base = PyByteArray_AS_STRING(out);
+        int64_t *X = (int64_t *)base, *Y = X + P;
+        double *V = (double *)(Y + P);
+        int64_t *S = (int64_t *)(V + P), *A = S + n + 1, *BB = A + n;
+        double *PK = (double *)(BB + 4 * n);
+        int64_t *BD = (int64_t *)(PK + n);
+        double *CV = (double *)(BD + n);
+        int64_t *SX = (int64_t *)(CV + 4 * n), *SY = SX + m;
+        const void *img = buf.buf;
+        Py_ssize_t p = 0, q = 0;
+        for (Py_ssize_t k = 0; k < runs.n; k++) {
+            const Run *r = &grouped[k];
+            Py_ssize_t c = ckeep[r->lab];
+            if (c == -1) continue;
+            if (c == -2) {
+                for (int32_t x = r->x0; x < r->x1; x++, q++) {
+                    SX[q] = x;
+                    SY[q] = r->y;
+                }
+                continue;
+            }
+            for (int32_t x = r->x0; x < r->x1; x++, p++) {
+                X[p] = x;
+                Y[p] = r->y;
+                Py_ssize_t at = (Py_ssize_t)r->y * w + x;
+                V[p] = itemsize == 1 ? ((const uint8_t *)img)[at] : ((const uint16_t *)img)[at];
+            }
+        }
+        S[0] = 0;
+        for (Py_ssize_t c = 0; c < n_comp; c++) {
+            Py_ssize_t i = ckeep[c];
+            if (i < 0) continue;
+            const double *st = stats + c * N_STATS;
+            int64_t area = (int64_t)st[0];
+            A[i] = area;
+            S[i + 1] = S[i] + area;
+            int64_t bx0 = (int64_t)st[1], by0 = (int64_t)st[2], bx1 = (int64_t)st[3], by1 = (int64_t)st[4];
+            BB[4 * i] = bx0;
+            BB[4 * i + 1] = by0;
+            BB[4 * i + 2] = bx1;
+            BB[4 * i + 3] = by1;
+            PK[i] = st[5];
+            BD[i] = bx0 == 0 || by0 == 0 || bx1 == w - 1 || by1 == h - 1;
+            double a = (double)(area > 1 ? area : 1);
+            double mx = st[6] / a, my = st[7] / a;
+            CV[4 * i] = st[8] / a - mx * mx + 1.0 / 12.0;
+            CV[4 * i + 3] = st[9] / a - my * my + 1.0 / 12.0;
+            CV[4 * i + 1] = CV[4 * i + 2] = st[10] / a - mx * my;
+            if (elong2 >= 0.0 && area >= elong_area) {   /* looks_merged's first test, loosened */
+                double c00 = CV[4 * i], c11 = CV[4 * i + 3], c01 = CV[4 * i + 1];
+                double tr = c00 + c11, half = sqrt(0.25 * (c00 - c11) * (c00 - c11) + c01 * c01);
+                if (0.5 * tr + half > elong2 * (0.5 * tr - half)) n_elong++;
+            }
+        }
+    }
+    res = Py_BuildValue("nnnnNn", kept, n, P, m, out, n_elong);
+    out = NULL;
+done:
+    PyBuffer_Release(&buf);
+    Py_XDECREF(out);
+    free(first);
+    free(grouped);
+    free(stats);
+    free(ckeep);
+    return res;
+}
+
 /* Windows around blobs (see detect.regions.Blobs.patches): for each of k windows of side
  * s with top-left (x0, y0): the pixel values (float64, NaN outside the image), the blob's
  * own pixels, other blobs' pixels, and the local background: the median of the window's
@@ -522,6 +728,60 @@ static double median(double *a, Py_ssize_t n) {
     double up = a[hi];                      /* the smallest of the upper part */
     for (Py_ssize_t q = hi + 1; q < n; q++) if (a[q] < up) up = a[q];
     return 0.5 * (m + up);
+}
+
+/* Medians of small integers by counting (the values median() gives, exactly: the middle
+ * value, or 0.5 (a + b) of the two middle ones). */
+static double hist_rank(const int32_t *hist, Py_ssize_t nb, Py_ssize_t k) {   /* bin of rank k */
+    Py_ssize_t cum = 0;
+    for (Py_ssize_t b = 0; b < nb; b++) {
+        cum += hist[b];
+        if (cum > k) return (double)b;
+    }
+    return (double)(nb - 1);
+}
+
+static double hist_median(const int32_t *hist, Py_ssize_t nb, Py_ssize_t n) {
+    double a = hist_rank(hist, nb, (n - 1) / 2);
+    if (n % 2) return a;
+    return 0.5 * (a + hist_rank(hist, nb, n / 2));
+}
+
+/* median() of n >= 1 pixel values of a uint8 image (held as doubles). */
+static double median_u8(const double *a, Py_ssize_t n) {
+    int32_t hist[256];
+    memset(hist, 0, sizeof hist);
+    for (Py_ssize_t j = 0; j < n; j++) hist[(int)a[j]]++;
+    return hist_median(hist, 256, n);
+}
+
+/* The median of the deviations dev[0..n-1] and their median absolute deviation about it, as
+ * median() gives them, for deviations of uint8 pixels from a median of such pixels (multiples
+ * of 1/2 within 255): by counting. Returns 0, or -1 (nothing done) for other values. */
+static int dev_median_mad_u8(const double *dev, Py_ssize_t n, double *med, double *mad) {
+    enum { NB = 1021, NB2 = 2041 };   /* 2 dev + 510; 4 |dev - med| */
+    int32_t *hist = (int32_t *)calloc(NB + NB2, sizeof(int32_t));
+    if (!hist) return -1;
+    int32_t *hist2 = hist + NB;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        double v = 2.0 * dev[j] + 510.0;
+        if (!(v >= 0.0 && v <= NB - 1) || v != (double)(int)v) {
+            free(hist);
+            return -1;
+        }
+        hist[(int)v]++;
+    }
+    double m2 = hist_median(hist, NB, n);          /* the median of 2 dev + 510 */
+    double m = (m2 - 510.0) * 0.5;                   /* exact: a multiple of 1/4 */
+    for (Py_ssize_t b = 0; b < NB; b++) {
+        if (!hist[b]) continue;
+        double d4 = fabs((double)b - m2) * 2.0;     /* 4 |dev - med|, an integer */
+        hist2[(int)d4] += hist[b];
+    }
+    *med = m;
+    *mad = hist_median(hist2, NB2, n) * 0.25;
+    free(hist);
+    return 0;
 }
 
 static PyObject *py_patches(PyObject *self, PyObject *args) {
@@ -881,7 +1141,7 @@ static double gather_bits(const WinCtx *cx, Py_ssize_t i, int64_t X0, int64_t Y0
     for (Py_ssize_t r = 0; r < s; r++)
         for (uint64_t b = in[r] & ~oth[r] & ~near[r]; b; b &= b - 1)
             ring[cnt++] = pixel_at(cx, X0 + lowest_bit(b), Y0 + r);
-    double bg = cnt ? median(ring, cnt) : cx->fallback;
+    double bg = cnt ? (cx->itemsize == 1 ? median_u8(ring, cnt) : median(ring, cnt)) : cx->fallback;
     if (isnan(bg)) bg = cx->fallback;
     if (dev) {
         for (Py_ssize_t r = 0; r < s; r++) tmp[r] = mine[r] | oth[r];
@@ -930,7 +1190,7 @@ static double gather_bytes(const WinCtx *cx, Py_ssize_t i, int64_t X0, int64_t Y
             Py_ssize_t q = r * s + c;
             if (in[q] && !oth[q] && !near[q]) ring[cnt++] = pixel_at(cx, X0 + c, Y0 + r);
         }
-    double bg = cnt ? median(ring, cnt) : cx->fallback;
+    double bg = cnt ? (cx->itemsize == 1 ? median_u8(ring, cnt) : median(ring, cnt)) : cx->fallback;
     if (isnan(bg)) bg = cx->fallback;
     if (dev) {
         for (Py_ssize_t q = 0; q < ss; q++) both[q] = mine[q] | oth[q];
@@ -1111,7 +1371,7 @@ static PyObject *py_window_sums(PyObject *self, PyObject *args) {
                         : gather_bytes(&cx, i, x0[i], y0[i], side[i], base[i], work, dev, &n_dev, &u, flags);
         window_columns_of(&u, bg, out + i * WS_COLS);
     }
-    if (n_dev > 0) {
+    if (n_dev > 0 && (itemsize != 1 || dev_median_mad_u8(dev, n_dev, &med, &mad) < 0)) {
         med = median(dev, n_dev);
         for (Py_ssize_t j = 0; j < n_dev; j++) dev[j] = fabs(dev[j] - med);
         mad = median(dev, n_dev);
@@ -1125,6 +1385,354 @@ done:
     free(dev);
     for (int q = 0; q < got; q++) PyBuffer_Release(bufs[q]);
     return res;
+}
+
+/* frame_sums: everything grey_com and grey_com_bg need of one image's blobs, in one call.
+ *
+ * The windows of detect.regions.Blobs.window_groups and detect.window_stats._window_frames
+ * are made here (the same groups: blobs sorted by size (stable), the largest split off
+ * while that saves more than `overhead` window pixels, each group cut into pieces of at
+ * most `max_pixels` window pixels; a window's side is its piece's largest bounding-box
+ * extent + 2 pad, pad = grow + 2), and then the window sums of window_sums for grow1 (with
+ * the deviations: window_stats's pass) and, when grow2 >= 0, for grow2 (the background
+ * subtracted: grey_com_bg's pass at its own grow), sharing one map of the regions' pixels.
+ * With out_blob, also each blob's own pixels (grey_com's sums, in pixel order as numpy's
+ * bincount adds them): sum(I), sum(I x) / sum(I), sum(I y) / sum(I), and with
+ * d2 = ((x_i - x)^2 + (y_i - y)^2) / 2, sig_i = max(I_i - bg, 0) (bg: blob_bg[i], or the
+ * blob's dimmest pixel less one where that is NaN): sum(d2), sum(d2 sig).
+ * Returns (count, median, MAD) of the deviations, and the number of grow1's window groups. */
+#define FB_COLS 5
+
+typedef struct {
+    int64_t ext;
+    Py_ssize_t at;
+} ExtAt;
+
+static int ext_order(const void *a, const void *b) {
+    const ExtAt *p = (const ExtAt *)a, *q = (const ExtAt *)b;
+    if (p->ext != q->ext) return p->ext < q->ext ? -1 : 1;
+    return p->at < q->at ? -1 : (p->at > q->at);       /* ties in index order: a stable sort */
+}
+
+/* Window frames of window_groups(pad) for blobs 0..n-1 (bbox (n, 4) int64): x0, y0, side
+ * per blob, and the number of groups returned. ord (n), side2 (n) scratch. */
+static Py_ssize_t group_frames(const int64_t *bbox, Py_ssize_t n, int64_t pad, double overhead,
+                               int64_t max_pixels, ExtAt *ord, double *side2,
+                               int64_t *x0, int64_t *y0, int64_t *side) {
+    if (n == 0) return 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const int64_t *b = bbox + 4 * i;
+        int64_t ex = b[2] - b[0] + 1, ey = b[3] - b[1] + 1;
+        ord[i].ext = ex > ey ? ex : ey;
+        ord[i].at = i;
+    }
+    qsort(ord, (size_t)n, sizeof(ExtAt), ext_order);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double s = (double)(ord[i].ext + 2 * pad);
+        side2[i] = s * s;
+    }
+    Py_ssize_t n_groups = 0, end = n;
+    for (;;) {                                 /* groups [lo, end) from the largest down */
+        Py_ssize_t lo = 0;
+        if (end > 1) {
+            Py_ssize_t best = 1;
+            double best_v = 0.0;
+            for (Py_ssize_t i = 1; i < end; i++) {
+                double v = (double)i * side2[i - 1] + (double)(end - i) * side2[end - 1] + overhead;
+                if (i == 1 || v < best_v) {
+                    best_v = v;
+                    best = i;
+                }
+            }
+            if (!(best_v >= (double)end * side2[end - 1])) lo = best;
+        }
+        /* group [lo, end): pieces of at most `per` blobs, each window the piece's largest */
+        int64_t big = ord[end - 1].ext + 2 * pad;
+        int64_t per = max_pixels / (big * big);
+        if (per < 1) per = 1;
+        for (Py_ssize_t j = lo; j < end; j += per) {
+            Py_ssize_t stop = j + per < end ? j + per : end;
+            int64_t ext = ord[stop - 1].ext;
+            int64_t s = (ext > 1 ? ext : 1) + 2 * pad;
+            for (Py_ssize_t q = j; q < stop; q++) side[ord[q].at] = s;
+            n_groups++;
+        }
+        if (lo == 0) break;
+        end = lo;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const int64_t *b = bbox + 4 * i;
+        x0[i] = (b[0] + b[2]) / 2 - (side[i] - 1) / 2;
+        y0[i] = (b[1] + b[3]) / 2 - (side[i] - 1) / 2;
+    }
+    return n_groups;
+}
+
+static void blob_sums(const WinCtx *cx, Py_ssize_t n, const double *blob_bg, double *o) {
+    for (Py_ssize_t i = 0; i < n; i++, o += FB_COLS) {
+        double sw = 0.0, swx = 0.0, swy = 0.0, lo = INFINITY;
+        for (int64_t p = cx->starts[i]; p < cx->starts[i + 1]; p++) {
+            double v = pixel_at(cx, cx->px[p], cx->py[p]);
+            sw += v;
+            swx += v * (double)cx->px[p];
+            swy += v * (double)cx->py[p];
+            if (v < lo) lo = v;
+        }
+        double x = swx / sw, y = swy / sw;
+        double bg = blob_bg && !isnan(blob_bg[i]) ? blob_bg[i] : lo - 1.0;
+        double a = 0.0, b = 0.0;
+        for (int64_t p = cx->starts[i]; p < cx->starts[i + 1]; p++) {
+            double v = pixel_at(cx, cx->px[p], cx->py[p]);
+            double dx = (double)cx->px[p] - x, dy = (double)cx->py[p] - y;
+            double q = 0.5 * (dx * dx + dy * dy), sg = v - bg;
+            a += q;
+            b += q * (sg > 0.0 ? sg : 0.0);
+        }
+        o[0] = sw;
+        o[1] = x;
+        o[2] = y;
+        o[3] = a;
+        o[4] = b;
+    }
+}
+
+static PyObject *py_frame_sums(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_img, *o_starts, *o_px, *o_py, *o_sx, *o_sy, *o_bbox, *o_out1, *o_out2, *o_bbg, *o_ob;
+    Py_ssize_t h, w;
+    int itemsize, grow1, grow2;
+    double fallback, overhead;
+    long long max_pixels;
+    if (!PyArg_ParseTuple(args, "OnniOOOOOOddLiOiOOO", &o_img, &h, &w, &itemsize, &o_starts, &o_px,
+                          &o_py, &o_sx, &o_sy, &o_bbox, &fallback, &overhead, &max_pixels, &grow1,
+                          &o_out1, &grow2, &o_out2, &o_bbg, &o_ob))
+        return NULL;
+    enum { NB = 11 };
+    Py_buffer bufs[NB];
+    PyObject *objs[NB] = {o_img, o_starts, o_px, o_py, o_sx, o_sy, o_bbox, o_out1, o_out2, o_bbg, o_ob};
+    int held[NB] = {0};
+    PyObject *res = NULL;
+    uint8_t *taken = NULL;
+    double *work = NULL, *dev = NULL, *side2 = NULL;
+    unsigned char *flags = NULL;
+    int64_t *frames = NULL;
+    ExtAt *ord = NULL;
+    for (int q = 0; q < NB; q++) {
+        if (objs[q] == Py_None) {
+            if (q < 8) {
+                PyErr_SetString(PyExc_ValueError, "frame_sums: a required array is None");
+                goto done;
+            }
+            continue;
+        }
+        int fl = (q == 7 || q == 8 || q == 10) ? PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE : PyBUF_C_CONTIGUOUS;
+        if (PyObject_GetBuffer(objs[q], &bufs[q], fl) < 0) goto done;
+        held[q] = 1;
+    }
+    if (h < 0 || w < 0 || (itemsize != 1 && itemsize != 2) || bufs[0].len != h * w * itemsize) {
+        PyErr_SetString(PyExc_ValueError, "image buffer does not match its shape and item size");
+        goto done;
+    }
+    Py_ssize_t n = bufs[1].len / 8 - 1, n_px = bufs[2].len / 8, n_small = bufs[4].len / 8;
+    if (n < 0 || bufs[3].len != bufs[2].len || bufs[5].len != bufs[4].len || bufs[6].len != n * 32
+        || bufs[7].len != n * WS_COLS * 8 || grow1 < 0 || max_pixels < 1
+        || (grow2 >= 0 && (!held[8] || bufs[8].len != n * WS_COLS * 8))
+        || (held[9] && bufs[9].len != n * 8) || (held[10] && bufs[10].len != n * FB_COLS * 8)) {
+        PyErr_SetString(PyExc_ValueError, "frame_sums: inconsistent arrays");
+        goto done;
+    }
+    const int64_t *starts = (const int64_t *)bufs[1].buf, *px = (const int64_t *)bufs[2].buf;
+    const int64_t *py = (const int64_t *)bufs[3].buf, *sx = (const int64_t *)bufs[4].buf;
+    const int64_t *sy = (const int64_t *)bufs[5].buf, *bbox = (const int64_t *)bufs[6].buf;
+    if (starts[0] != 0 || starts[n] != n_px) {
+        PyErr_SetString(PyExc_ValueError, "frame_sums: starts do not match the pixels");
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (starts[i + 1] < starts[i] || bbox[4 * i] < 0 || bbox[4 * i + 1] < 0
+            || bbox[4 * i + 2] < bbox[4 * i] || bbox[4 * i + 3] < bbox[4 * i + 1]) {
+            PyErr_SetString(PyExc_ValueError, "frame_sums: bad starts or bounding box");
+            goto done;
+        }
+    for (Py_ssize_t p = 0; p < n_px; p++)
+        if (px[p] < 0 || px[p] >= w || py[p] < 0 || py[p] >= h) {
+            PyErr_SetString(PyExc_ValueError, "frame_sums: a blob pixel outside the image");
+            goto done;
+        }
+    for (Py_ssize_t p = 0; p < n_small; p++)
+        if (sx[p] < 0 || sx[p] >= w || sy[p] < 0 || sy[p] >= h) {
+            PyErr_SetString(PyExc_ValueError, "frame_sums: a small-region pixel outside the image");
+            goto done;
+        }
+    Py_ssize_t nn = n ? n : 1;
+    frames = (int64_t *)malloc((size_t)nn * 6 * sizeof(int64_t));
+    ord = (ExtAt *)malloc((size_t)nn * sizeof(ExtAt));
+    side2 = (double *)malloc((size_t)nn * sizeof(double));
+    taken = (uint8_t *)calloc((size_t)((h * w + 7) / 8 + 16), 1);
+    if (!frames || !ord || !side2 || !taken) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    int64_t *x1 = frames, *y1 = frames + nn, *s1 = frames + 2 * nn;
+    int64_t *x2 = frames + 3 * nn, *y2 = frames + 4 * nn, *s2 = frames + 5 * nn;
+    Py_ssize_t n_groups = group_frames(bbox, n, grow1 + 2, overhead, (int64_t)max_pixels, ord, side2,
+                                       x1, y1, s1);
+    if (grow2 >= 0)
+        group_frames(bbox, n, grow2 + 2, overhead, (int64_t)max_pixels, ord, side2, x2, y2, s2);
+    Py_ssize_t s_max = 1, win_px = 0, n_dev = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (s1[i] > s_max) s_max = s1[i];
+        if (grow2 >= 0 && s2[i] > s_max) s_max = s2[i];
+        win_px += s1[i] * s1[i];
+    }
+    Py_ssize_t ss_max = s_max * s_max;
+    work = (double *)malloc((size_t)ss_max * 5 * sizeof(double));
+    flags = (unsigned char *)malloc((size_t)ss_max * 7);
+    dev = (double *)malloc((size_t)(win_px ? win_px : 1) * sizeof(double));
+    if (!work || !flags || !dev) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double med = NAN, mad = NAN;
+    const double *bbg = held[9] ? (const double *)bufs[9].buf : NULL;
+    double *out1 = (double *)bufs[7].buf, *out2 = held[8] ? (double *)bufs[8].buf : NULL;
+    double *ob = held[10] ? (double *)bufs[10].buf : NULL;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t p = 0; p < n_px; p++) {
+        Py_ssize_t q = py[p] * w + px[p];
+        taken[q >> 3] |= (uint8_t)(1u << (q & 7));
+    }
+    for (Py_ssize_t p = 0; p < n_small; p++) {
+        Py_ssize_t q = sy[p] * w + sx[p];
+        taken[q >> 3] |= (uint8_t)(1u << (q & 7));
+    }
+    WinCtx cx = {bufs[0].buf, h, w, itemsize, taken, starts, px, py, grow1, fallback};
+    Used u = {work + ss_max, work + 2 * ss_max, work + 3 * ss_max, work + 4 * ss_max, flags + 6 * ss_max, 0};
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double bg = s1[i] <= 64 ? gather_bits(&cx, i, x1[i], y1[i], s1[i], NAN, work, dev, &n_dev, &u)
+                                : gather_bytes(&cx, i, x1[i], y1[i], s1[i], NAN, work, dev, &n_dev, &u, flags);
+        window_columns_of(&u, bg, out1 + i * WS_COLS);
+    }
+    if (grow2 >= 0) {
+        cx.grow = grow2;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double bg = s2[i] <= 64 ? gather_bits(&cx, i, x2[i], y2[i], s2[i], NAN, work, NULL, NULL, &u)
+                                    : gather_bytes(&cx, i, x2[i], y2[i], s2[i], NAN, work, NULL, NULL, &u, flags);
+            window_columns_of(&u, bg, out2 + i * WS_COLS);
+        }
+    }
+    if (ob) blob_sums(&cx, n, bbg, ob);
+    if (n_dev > 0 && (itemsize != 1 || dev_median_mad_u8(dev, n_dev, &med, &mad) < 0)) {
+        med = median(dev, n_dev);
+        for (Py_ssize_t j = 0; j < n_dev; j++) dev[j] = fabs(dev[j] - med);
+        mad = median(dev, n_dev);
+    }
+    Py_END_ALLOW_THREADS
+    res = Py_BuildValue("nddn", n_dev, med, mad, n_groups);
+done:
+    free(taken);
+    free(work);
+    free(flags);
+    free(dev);
+    free(frames);
+    free(ord);
+    free(side2);
+    for (int q = 0; q < NB; q++)
+        if (held[q]) PyBuffer_Release(&bufs[q]);
+    return res;
+}
+
+/* centroid_sigma(cols, v0, slope, gate2, min_core, mode, out): the centre and sigma of each
+ * blob from its window_sums columns (float64 (n, 15)) under the pixel noise v0 + slope s,
+ * into out (float64 (n, 3): x, y, sigma), as detect.centroid computes them in numpy, bit
+ * for bit:
+ *   mode 1 (_windowed_centroid): var = c2 v0 + c3 slope; vd = max((c4 v0 + c5 slope) -
+ *     (c13 v0 + c14 slope), 0) + c6 (v0 + slope c12);
+ *   mode 0 (WindowStats.var + WindowStats.excess): var as mode 1; vd = max((c4 - c2) v0 +
+ *     (c5 - c3) slope, 0) + c6 (v0 + slope c7);
+ * excess = d2 - vd where c10 >= min_core and d2 > gate2 vd, else 0 (d2 = c8; NaN -> 0, an
+ * infinity -> the largest double, as numpy.nan_to_num); sigma = sqrt(var + excess); a blob
+ * whose x or y is not finite gets a NaN sigma (mode 1: NaN for all three).
+ * mode 2 (grey_com, with blob: frame_sums's out_blob (n, 5)): x, y the blob sums' centre,
+ * sigma = sqrt((b3 v0 + b4 slope) / b0^2 + bias + excess), bias = ((c0 - x)^2 + (c1 - y)^2)
+ * / 2 (NaN -> 0), excess as mode 0. */
+static PyObject *py_centroid_sigma(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_cols, *o_out, *o_blob = Py_None;
+    double v0, slope, gate2, min_core;
+    int mode;
+    if (!PyArg_ParseTuple(args, "OddddiO|O", &o_cols, &v0, &slope, &gate2, &min_core, &mode, &o_out,
+                          &o_blob))
+        return NULL;
+    Py_buffer bc, bo, bb;
+    bb.obj = NULL;
+    if (PyObject_GetBuffer(o_cols, &bc, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (PyObject_GetBuffer(o_out, &bo, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&bc);
+        return NULL;
+    }
+    if (o_blob != Py_None && PyObject_GetBuffer(o_blob, &bb, PyBUF_C_CONTIGUOUS) < 0) {
+        PyBuffer_Release(&bc);
+        PyBuffer_Release(&bo);
+        return NULL;
+    }
+    Py_ssize_t n = bc.len / (WS_COLS * 8);
+    if (bc.len != n * WS_COLS * 8 || bo.len != n * 3 * 8 || (mode == 2) != (bb.obj != NULL)
+        || (bb.obj && bb.len != n * FB_COLS * 8)) {
+        PyBuffer_Release(&bc);
+        PyBuffer_Release(&bo);
+        if (bb.obj) PyBuffer_Release(&bb);
+        PyErr_SetString(PyExc_ValueError, "centroid_sigma: inconsistent arrays");
+        return NULL;
+    }
+    const double *c = (const double *)bc.buf;
+    double *o = (double *)bo.buf;
+    const double *bs = bb.obj ? (const double *)bb.buf : NULL;
+    for (Py_ssize_t i = 0; i < n; i++, c += WS_COLS, o += 3) {
+        if (mode == 2) {   /* grey_com: its blob sums, the window's centre and excess */
+            const double *q = bs + i * FB_COLS;
+            double sw = q[0], gx = q[1], gy = q[2];
+            double var = (q[3] * v0 + q[4] * slope) / (sw * sw);
+            double bias = 0.5 * ((c[0] - gx) * (c[0] - gx) + (c[1] - gy) * (c[1] - gy));
+            if (isnan(bias)) bias = 0.0;
+            else if (isinf(bias)) bias = bias > 0 ? DBL_MAX : -DBL_MAX;
+            double dv = (c[4] - c[2]) * v0 + (c[5] - c[3]) * slope;
+            double vd = (dv >= 0.0 || isnan(dv) ? dv : 0.0) + c[6] * (v0 + slope * c[7]);
+            double ex = c[10] >= min_core && c[8] > gate2 * vd ? c[8] - vd : 0.0;
+            if (isnan(ex)) ex = 0.0;
+            else if (isinf(ex)) ex = ex > 0 ? DBL_MAX : -DBL_MAX;
+            o[0] = gx;
+            o[1] = gy;
+            o[2] = sqrt(var + bias + ex);
+            continue;
+        }
+        double x = c[0], y = c[1];
+        double var = c[2] * v0 + c[3] * slope, vd;
+        if (mode == 1) {
+            double var_w = c[13] * v0 + c[14] * slope, var_c = c[4] * v0 + c[5] * slope;
+            double dv = var_c - var_w;
+            vd = (dv >= 0.0 || isnan(dv) ? dv : 0.0) + c[6] * (v0 + slope * c[12]);
+        } else {
+            double dv = (c[4] - c[2]) * v0 + (c[5] - c[3]) * slope;
+            vd = (dv >= 0.0 || isnan(dv) ? dv : 0.0) + c[6] * (v0 + slope * c[7]);
+        }
+        double d2 = c[8];
+        double ex = c[10] >= min_core && d2 > gate2 * vd ? d2 - vd : 0.0;
+        if (isnan(ex)) ex = 0.0;
+        else if (isinf(ex)) ex = ex > 0 ? DBL_MAX : -DBL_MAX;
+        double sg = sqrt(var + ex);
+        if (!isfinite(x) || !isfinite(y)) {
+            sg = NAN;
+            if (mode == 1) x = y = NAN;
+        }
+        o[0] = x;
+        o[1] = y;
+        o[2] = sg;
+    }
+    PyBuffer_Release(&bc);
+    PyBuffer_Release(&bo);
+    if (bb.obj) PyBuffer_Release(&bb);
+    Py_RETURN_NONE;
 }
 
 static PyObject *py_tail_histogram(PyObject *self, PyObject *args) {
@@ -1622,6 +2230,21 @@ static PyMethodDef methods[] = {
      "window_sums(image, h, w, itemsize, starts, px, py, small_x, small_y, x0, y0, side, grow, fallback_bg, "
      "base, out, deviations) -> (count, median, MAD) of the background pixels' deviations: per blob's "
      "window (int64 (n,) x0, y0, side) the sums of detect.window_stats into out (float64 (n, 15))"},
+    {"frame_sums", py_frame_sums, METH_VARARGS,
+     "frame_sums(image, h, w, itemsize, starts, px, py, small_x, small_y, bbox, fallback_bg, overhead_px, "
+     "max_pixels, grow1, out1, grow2, out2, blob_bg, out_blob) -> (count, median, MAD, groups): the "
+     "windows of window_groups made here, window_sums for grow1 (with the deviations) into out1 "
+     "(float64 (n, 15)) and for grow2 >= 0 into out2, and grey_com's sums of each blob's own pixels "
+     "into out_blob (float64 (n, 5): sum I, x, y, sum d2, sum d2 sig; blob_bg (n,) or None)"},
+    {"blob_arrays", py_blob_arrays, METH_VARARGS,
+     "blob_arrays(image, h, w, itemsize, level, connectivity, levels or None, tile, min_area, max_area, "
+     "max_blobs, elong2, elong_area) -> (kept, n, P, m, bytearray or None, elongated): components() "
+     "with detect.regions.Blobs' arrays made here (x, y, value, starts, area, bbox, peak, border, cov; "
+     "the pixels below min_area) and the count of elongated blobs"},
+    {"centroid_sigma", py_centroid_sigma, METH_VARARGS,
+     "centroid_sigma(cols, v0, slope, gate2, min_core, mode, out[, blob]) -> None: x, y, sigma of each "
+     "blob from its window_sums columns under the pixel noise (mode 1: grey_com_bg's windowed centroid, "
+     "0: WindowStats.var + excess, 2: grey_com from frame_sums's blob sums) into out (float64 (n, 3))"},
     {"components", py_components, METH_VARARGS,
      "components(image, h, w, itemsize, level, connectivity[, levels, tile]) -> (runs grouped by component, "
      "float64 stats (n, 11): area, x0, y0, x1, y1, peak, sum x, sum y, sum xx, sum yy, sum xy)"},

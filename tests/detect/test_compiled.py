@@ -354,3 +354,248 @@ def test_median3x3_equals_numpy_with_nans_and_edges():
         finally:
             noise_threshold._scan = saved
         np.testing.assert_array_equal(fast, slow)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), wide=st.booleans(), n_spots=st.integers(1, 12),
+       hot=st.integers(0, 20), grow=st.integers(0, 3), method=st.sampled_from(["fixed", "noise"]),
+       min_area=st.integers(1, 3), max_pixels=st.sampled_from([None, 300]))
+def test_frame_sums_equal_the_window_groups_and_numpy_sums(seed, wide, n_spots, hot, grow, method,
+                                                           min_area, max_pixels):
+    """frame_sums makes window_groups' windows itself (sorted by size, split, cut at max_pixels)
+    and gives, in one call, numpy's window columns at grow 1 (with the ring deviations) and at
+    ``grow``, bit for bit, and grey_com's sums over each blob's own pixels."""
+    rng = np.random.default_rng(seed)
+    img = _spots_image(rng, (int(rng.integers(8, 90)), int(rng.integers(8, 90))), n_spots, wide, hot)
+    thr = (compute_threshold(img, "noise", tile_px=16) if method == "noise"
+           else Threshold(float(np.percentile(img, 90)), "fixed"))
+    blobs = regions.find_blobs(img, thr, min_area=min_area)
+    if blobs.n == 0:
+        return
+    saved = regions.MAX_GROUP_WINDOW_PX
+    if max_pixels is not None:   # small groups: the cut into pieces of at most max_pixels
+        regions.MAX_GROUP_WINDOW_PX = max_pixels
+    try:
+        _check_frame_sums(rng, blobs, grow)
+    finally:
+        regions.MAX_GROUP_WINDOW_PX = saved
+
+
+def _check_frame_sums(rng, blobs, grow):
+    from detect.window_stats import GROW_PX, frame_pass, window_stats
+
+    bg = None if rng.random() < 0.5 else rng.uniform(0, 50, blobs.n)
+    st_, grown, bs = frame_pass(blobs, grow=grow, blob_background=bg, blob_sums=True)
+    groups = blobs.window_groups(pad=GROW_PX + 2, max_pixels=regions.MAX_GROUP_WINDOW_PX)
+    assert st_.ring_n == len(groups)
+    (c1, r1), _ = _columns_both_ways(blobs, GROW_PX, None, groups)
+    np.testing.assert_array_equal(np.column_stack([st_.x, st_.y, st_.a, st_.b, st_.ac, st_.bc, st_.p,
+                                                   st_.s_peak, st_.d2, st_.split]), c1[:, :10])
+    (c2, _), (c2_numpy, _) = _columns_both_ways(
+        blobs, grow, None, blobs.window_groups(pad=grow + 2, max_pixels=regions.MAX_GROUP_WINDOW_PX))
+    np.testing.assert_array_equal(grown, c2)
+    np.testing.assert_array_equal(grown, c2_numpy)
+    ring = float((1.4826 * r1[2]) ** 2) if r1[0] >= 16 else float("nan")
+    np.testing.assert_array_equal(st_.ring_var, ring)
+    w, lab = blobs.value, blobs.blob_of
+    sw = blobs.sums(w)
+    x, y = blobs.sums(w * blobs.px) / sw, blobs.sums(w * blobs.py) / sw
+    np.testing.assert_array_equal(bs[:, 0], sw)
+    np.testing.assert_array_equal(bs[:, 1], x)       # the same sums in the same order
+    np.testing.assert_array_equal(bs[:, 2], y)
+    lo = np.full(blobs.n, np.inf)
+    np.minimum.at(lo, lab, w)
+    b0 = lo - 1.0 if bg is None else bg
+    d2 = 0.5 * ((blobs.px - x[lab]) ** 2 + (blobs.py - y[lab]) ** 2)
+    np.testing.assert_allclose(bs[:, 3], blobs.sums(d2), rtol=1e-12)
+    np.testing.assert_allclose(bs[:, 4], blobs.sums(d2 * np.maximum(w - b0[lab], 0.0)), rtol=1e-12)
+    assert window_stats(blobs) is st_                 # kept with the blobs: no second pass
+
+
+def test_grey_com_and_grey_com_bg_from_one_kernel_call_equal_numpy():
+    """grey_com's and grey_com_bg's centres by frame_sums are the numpy path's, bit for bit; their
+    sigma to the last digits (the propagated variance summed in another order)."""
+    rng = np.random.default_rng(12)
+    img = _spots_image(rng, (120, 150), 14, False, 6)
+    for thr in ("iterative", "noise", 30.0):
+        for est, opts in (("grey_com", {}), ("grey_com_bg", {}), ("grey_com_bg", {"grow": 3}),
+                          ("grey_com", {"gain_e_per_dn": 2.0})):
+            fast = detect_markers(img, est, threshold=thr, **opts)
+            saved = regions._scan, threshold._scan, noise_threshold._scan
+            regions._scan = threshold._scan = noise_threshold._scan = None
+            try:
+                slow = detect_markers(img, est, threshold=thr, **opts)
+            finally:
+                regions._scan, threshold._scan, noise_threshold._scan = saved
+            assert len(fast) > 3
+            for c in fast.columns:
+                if c == "sigma_px":
+                    np.testing.assert_allclose(fast[c], slow[c], rtol=1e-12, err_msg=f"{est} {thr}")
+                else:
+                    assert fast[c].equals(slow[c]), (est, thr, c)
+
+
+def test_frame_sums_refuse_inconsistent_arrays():
+    img = np.zeros((6, 6), np.uint8)
+    one = np.zeros(1, np.int64)
+    none = np.zeros(0, np.int64)
+    box = np.array([[0, 0, 0, 0]], np.int64)
+    out = np.zeros((1, 15))
+    with pytest.raises(ValueError, match="inconsistent"):
+        _scan.frame_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one, none, none, box, 0.0,
+                         20000.0, 1 << 20, 1, np.zeros((1, 14)), -1, None, None, None)
+    with pytest.raises(ValueError, match="inconsistent"):     # grow2 without its output
+        _scan.frame_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one, none, none, box, 0.0,
+                         20000.0, 1 << 20, 1, out, 2, None, None, None)
+    with pytest.raises(ValueError, match="bounding box"):
+        _scan.frame_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one, none, none,
+                         np.array([[0, 0, -1, 0]], np.int64), 0.0, 20000.0, 1 << 20, 1, out, -1,
+                         None, None, None)
+    n_dev, med, mad, groups = _scan.frame_sums(img, 6, 6, 1, np.array([0, 1], np.int64), one, one,
+                                               none, none, box, 0.0, 20000.0, 1 << 20, 1, out, -1,
+                                               None, None, None)
+    assert groups == 1 and n_dev > 0 and med == 0.0
+
+
+class _WithoutBlobArrays:
+    """The kernel as it was before ``blob_arrays``: components() and numpy after it."""
+
+    def __getattr__(self, name):
+        if name == "blob_arrays":
+            raise AttributeError(name)
+        return getattr(_scan, name)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), wide=st.booleans(), n_spots=st.integers(0, 12),
+       hot=st.integers(0, 30), method=st.sampled_from(["fixed", "noise"]),
+       min_area=st.integers(1, 4), max_area=st.sampled_from([None, 30]),
+       max_blobs=st.sampled_from([None, 3, 5000]))
+def test_blob_arrays_equal_the_components_path(seed, wide, n_spots, hot, method, min_area, max_area,
+                                               max_blobs):
+    """Blobs whose arrays the kernel makes (blob_arrays) are those numpy made from components():
+    every array bit for bit, with the same dtypes, writable; the pixels below min_area; the
+    max_blobs refusal."""
+    rng = np.random.default_rng(seed)
+    img = _spots_image(rng, (int(rng.integers(1, 90)), int(rng.integers(1, 90))), n_spots, wide, hot)
+    thr = (compute_threshold(img, "noise", tile_px=16) if method == "noise"
+           else Threshold(float(np.percentile(img, 90)), "fixed"))
+    args = (img, thr, 8, min_area, max_area, max_blobs)
+    a = regions._find_blobs_compiled(*args)
+    saved = regions._scan
+    regions._scan = _WithoutBlobArrays()
+    try:
+        b = regions._find_blobs_compiled(*args)
+    finally:
+        regions._scan = saved
+    assert a.n == b.n and a.dropped == b.dropped
+    for name in ("starts", "px", "py", "value", "area", "bbox", "peak", "border", "merged", "cov"):
+        u, v = getattr(a, name), getattr(b, name)
+        assert u.dtype == v.dtype and u.shape == v.shape, name
+        np.testing.assert_array_equal(u, v, err_msg=name)
+        assert u.flags.writeable, name
+    if b.small_px is None:
+        assert a.small_px is None
+    else:
+        np.testing.assert_array_equal(a.small_px, b.small_px)
+        assert a.small_px.dtype == np.int64
+
+
+def test_blob_arrays_refuse_a_bad_image_and_release_it():
+    bad_img = bytearray(19)
+    with pytest.raises(ValueError, match="image buffer"):
+        _scan.blob_arrays(bad_img, 4, 5, 1, 0, 8, None, 0, 1, -1, -1, 3.9, 6)
+    bad_img.extend(b"x")                                     # not exported any more
+    kept, n, p, m, buf, _ = _scan.blob_arrays(np.eye(4, 5, dtype=np.uint8), 4, 5, 1, 0, 8, None, 0,
+                                              1, -1, 0, 3.9, 6)
+    assert (kept, buf) == (1, None)                          # one diagonal blob, max_blobs 0
+    kept, n, p, m, buf, elongated = _scan.blob_arrays(np.eye(8, 8, dtype=np.uint8), 8, 8, 1, 0, 8,
+                                                      None, 0, 1, -1, -1, 3.9, 6)
+    assert (kept, n, p, m, elongated) == (1, 1, 8, 0, 1)     # a diagonal line: elongated
+
+
+def test_blob_arrays_keep_looks_merged_on_touching_and_elongated_blobs():
+    """Two touching discs look merged, a straight bar does not: the kernel's screen of elongated
+    blobs leaves looks_merged's verdict as it was."""
+    yy, xx = np.mgrid[:60, :80]
+    img = np.zeros((60, 80), np.uint8)
+    img[(np.hypot(xx - 15, yy - 15) < 5.6) | (np.hypot(xx - 26, yy - 15) < 5.6)] = 200   # touching
+    img[40:43, 10:40] = 150                                                            # a bar
+    img[30:35, 60:65] = 180                                                            # a square
+    thr = Threshold(50.0, "fixed")
+    a = regions._find_blobs_compiled(img, thr, 8, 2, None, None)
+    saved = regions._scan
+    regions._scan = _WithoutBlobArrays()
+    try:
+        b = regions._find_blobs_compiled(img, thr, 8, 2, None, None)
+    finally:
+        regions._scan = saved
+    assert a.merged.tolist() == b.merged.tolist() == [True, False, False]
+    only_square = img.copy()
+    only_square[:45, :45] = 0
+    assert not regions._find_blobs_compiled(only_square, thr, 8, 2, None, None).merged.any()
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 40), v0=st.floats(1 / 12, 50.0),
+       slope=st.sampled_from([0.0, 0.01, 0.3, 2.0]), odd=st.floats(0.0, 0.3))
+def test_centroid_sigma_equals_the_numpy_formulas_to_the_bit(seed, n, v0, slope, odd):
+    """centroid_sigma gives _windowed_centroid's x, y, sigma (mode 1) and WindowStats' var +
+    excess (mode 0), bit for bit, NaN and infinite columns included."""
+    from detect.centroid import _sigma_compiled, _windowed_centroid
+    from detect.pixel_noise import PixelNoise
+    from detect.window_stats import MIN_CORE_PX, N_COLUMNS, WindowStats
+
+    rng = np.random.default_rng(seed)
+    cols = rng.uniform(0, 1, (n, N_COLUMNS)) * rng.choice([1e-4, 1e-2, 1.0, 30.0], (n, N_COLUMNS))
+    cols[:, 10] = rng.integers(0, 40, n)
+    cols[:, 8] = rng.choice([0.0, 1e-3, 0.5], n) * rng.uniform(0, 1, n)
+    cols[rng.uniform(0, 1, cols.shape) < odd] = np.nan
+    cols[rng.uniform(0, 1, cols.shape) < odd / 4] = np.inf
+    noise = PixelNoise(v0, slope)
+    for a, b in zip(_sigma_compiled(cols, noise, 1), _windowed_centroid(cols, noise)):
+        np.testing.assert_array_equal(a, b)
+    c = cols.T
+    st_ = WindowStats(x=c[0], y=c[1], a=c[2], b=c[3], ac=c[4], bc=c[5], p=c[6], s_peak=c[7],
+                      d2=c[8], split=c[9], big=c[10] >= MIN_CORE_PX, area=np.ones(n, np.int64),
+                      ring_var=1.0, ring_n=1)
+    with np.errstate(invalid="ignore"):
+        sigma = np.sqrt(st_.var(noise) + st_.excess(noise))
+    sigma[~np.isfinite(st_.x) | ~np.isfinite(st_.y)] = np.nan
+    x, y, s = _sigma_compiled(cols, noise, 0)
+    np.testing.assert_array_equal(x, st_.x)
+    np.testing.assert_array_equal(y, st_.y)
+    np.testing.assert_array_equal(s, sigma)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(0, 40), v0=st.floats(1 / 12, 50.0),
+       slope=st.sampled_from([0.0, 0.01, 0.3, 2.0]), odd=st.floats(0.0, 0.3))
+def test_grey_com_sigma_in_the_kernel_equals_its_numpy_formula(seed, n, v0, slope, odd):
+    """centroid_sigma's mode 2 (grey_com from frame_sums's blob sums and the window columns) is
+    _grey_com_sigma_numpy's, bit for bit, NaN and infinite entries included."""
+    from detect.centroid import GATE_SIGMA, MIN_CORE_PX, _grey_com_sigma_numpy
+    from detect.pixel_noise import PixelNoise
+    from detect.window_stats import BLOB_COLUMNS, N_COLUMNS, WindowStats
+
+    rng = np.random.default_rng(seed)
+    cols = rng.uniform(0, 1, (n, N_COLUMNS)) * rng.choice([1e-4, 1e-2, 1.0, 30.0], (n, N_COLUMNS))
+    cols[:, 10] = rng.integers(0, 40, n)
+    bs = rng.uniform(0.1, 50, (n, BLOB_COLUMNS))
+    for a in (cols, bs):
+        a[rng.uniform(0, 1, a.shape) < odd] = np.nan
+        a[rng.uniform(0, 1, a.shape) < odd / 4] = np.inf
+    noise = PixelNoise(v0, slope)
+    out = np.empty((n, 3))
+    _scan.centroid_sigma(cols, v0, slope, GATE_SIGMA**2, float(MIN_CORE_PX), 2, out, bs)
+    c = cols.T
+    st_ = WindowStats(x=c[0], y=c[1], a=c[2], b=c[3], ac=c[4], bc=c[5], p=c[6], s_peak=c[7],
+                      d2=c[8], split=c[9], big=c[10] >= MIN_CORE_PX, area=np.ones(n, np.int64),
+                      ring_var=1.0, ring_n=1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        ref = _grey_com_sigma_numpy(st_, bs, noise)
+    np.testing.assert_array_equal(out[:, 0], bs[:, 1])
+    np.testing.assert_array_equal(out[:, 1], bs[:, 2])
+    np.testing.assert_array_equal(out[:, 2], ref)
+    with pytest.raises(ValueError, match="inconsistent"):       # mode 2 needs the blob sums
+        _scan.centroid_sigma(cols, v0, slope, 16.0, 16.0, 2, out)
