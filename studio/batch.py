@@ -47,7 +47,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import numpy as np
 import pandas as pd
 
 from mocap.errors import MocapError
@@ -211,20 +210,17 @@ def _cpu_s() -> float:
 
 
 def _row(run) -> dict[str, Any]:
-    from studio.tables import track_statistics
-
+    fig = run.figures  # the report's numbers: a streamed run holds no table
     n_frames = max(len(run.take.frames), 1)
-    pts = run.measured
-    det = run.detections[run.estimator]
     summary = run.summary
     return {"frames": len(run.take.frames), "cameras": len(run.rig),
-            "blobs_per_image": len(det) / (n_frames * max(len(run.rig), 1)),
-            "points_per_frame": len(pts) / n_frames,
+            "blobs_per_image": fig.blobs / (n_frames * max(len(run.rig), 1)),
+            "points_per_frame": fig.measured / n_frames,
             "markers_per_frame": summary.markers / n_frames if summary is not None else math.nan,
-            "tracks": int(track_statistics(run.points)["tracks"]),
+            "tracks": int(fig.tracks["tracks"]),
             "recall": float(summary.reconstructed) if summary is not None else math.nan,
             "ghosts": float(summary.ghosts) if summary is not None else math.nan,
-            "reprojection_rms_px": float(np.sqrt(np.mean(pts["rms_px"] ** 2))) if len(pts) else math.nan}
+            "reprojection_rms_px": fig.point_rms_px}
 
 
 def run_take_task(task: TakeTask) -> dict[str, Any]:

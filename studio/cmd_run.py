@@ -18,7 +18,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from mocap.files import write_table
     from studio.config import load_config
     from studio.runs import run_take
-    from studio.tables import track_statistics
 
     config = load_config(args.config)
 
@@ -47,11 +46,11 @@ def cmd_run(args: argparse.Namespace) -> int:
                        calibration_detections=args.calibration_detections, workers=args.workers,
                        marker_sets=args.label or (), marker_set_files=args.marker_set or (),
                        progress=False if args.quiet else None, say=say)
-    pts = run.measured
-    t = track_statistics(run.points)
-    print(f"{len(run.take.frames)} frames, {len(run.rig)} cameras: "
-          f"{len(run.detections[run.estimator])} blobs -> {len(pts)} points "
-          f"({len(pts) / max(len(run.take.frames), 1):.1f} a frame) -> {t['tracks']} tracks "
+    fig = run.figures  # the report's numbers (a streamed run holds no table)
+    t = fig.tracks
+    print(f"{fig.n_frames} frames, {len(run.rig)} cameras: "
+          f"{fig.blobs} blobs -> {fig.measured} points "
+          f"({fig.measured / max(fig.n_frames, 1):.1f} a frame) -> {t['tracks']} tracks "
           f"({t['filled']} points filled)")
     if run.summary is not None:
         s = run.summary

@@ -428,6 +428,18 @@ class TakeRun:
         return self.stage3d.observations
 
     @property
+    def figures(self) -> Any:
+        """The report's numbers (:class:`studio.run_figures.TakeFigures`) of the tables (made once)."""
+        got = self.__dict__.get("_figures")
+        if got is None:
+            from studio.run_figures import figures_of_tables
+
+            got = figures_of_tables(self.rig, list(self.take.cameras), list(self.take.frames),
+                                    self.detections, self.estimator, self.points, self.observations)
+            self.__dict__["_figures"] = got
+        return got
+
+    @property
     def summary(self) -> Any:
         """The 3D points against the truth (``eval.points3d.PointErrors``), or None."""
         return self.evaluation.summary if self.evaluation is not None else None

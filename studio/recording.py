@@ -282,7 +282,18 @@ class RecordingWriter:
             positions=chosen, colors=np.tile(rrd.CHOSEN, (n, 1)),
             radii=np.full(n, 2.5 * radius)).partition(counts))
 
-    def log_points(self, points: pd.DataFrame, frames: Sequence[int] | None = None) -> None:
+    def expect_occlusions(self, estimator: str, cameras: Sequence[str]) -> None:
+        """Say which cameras have an occluded blob of two hypotheses somewhere in the take.
+
+        When a take is logged in pieces (:meth:`log_detections` a block of
+        frames at a time), their occlusion entities then get their empty rows
+        from the first piece on, as when the whole table is logged at once.
+        """
+        for cam in cameras:
+            self._occlusion_paths.add(f"world/cams/{rrd.entity_name(cam)}/occlusion/{rrd.entity_name(estimator)}")
+
+    def log_points(self, points: pd.DataFrame, frames: Sequence[int] | None = None,
+                   before: tuple[Sequence[int], pd.DataFrame] | None = None) -> None:
         """Log 3D points (coloured by track) and each track's recent positions as a line strip.
 
         Parameters
@@ -303,8 +314,12 @@ class RecordingWriter:
 
         Notes
         -----
-        Give the whole table in one call: a track's line strip is drawn from the rows of
-        this call only.
+        A track's line strip is drawn from the rows of this call only, and
+        ``before``: ``(frames, points)``, the take's frames just before this
+        call's (at least ``track_history_frames - 1`` of them) and their points,
+        so that a take logged in blocks of frames draws the strips of one call
+        (give it, empty at first, only for a take with tracks: each block then
+        logs its frames' rows of ``world/tracks``, empty or not).
         """
         _require(points, ["frame", "point", "x", "y", "z"], "points")
         rr = self._rr
@@ -320,23 +335,36 @@ class RecordingWriter:
             positions=xyz, colors=rrd.track_colours(track), radii=np.full(len(xyz), self.marker_radius_m),
             labels=labels, show_labels=np.zeros(len(xyz), bool)).partition(_counts(fr, frames_all)))
         tracked = track >= 0
-        if not tracked.any():
+        if not tracked.any() and before is None:
             return
-        ids, tk = np.unique(track[tracked], return_inverse=True)
-        fk = np.searchsorted(frames_all, fr[tracked])
-        grid = np.full((len(frames_all), len(ids), 3), np.nan)
-        grid[fk, tk] = xyz[tracked]
+        grid_frames, first, fr_t, xyz_t, track_t = frames_all, 0, fr[tracked], xyz[tracked], track[tracked]
+        if before is not None:
+            bf = _frame_numbers(before[0], "before frames")
+            bp = before[1]
+            if len(bp):
+                bxyz = bp[["x", "y", "z"]].to_numpy(np.float64)
+                btr = bp["track"].to_numpy(np.float64) if "track" in bp.columns else np.full(len(bp), -1.0)
+                ok = np.isfinite(bxyz).all(axis=1) & np.isfinite(btr) & (btr >= 0)
+                fr_t = np.concatenate([bp["frame"].to_numpy(np.int64)[ok], fr_t])
+                xyz_t = np.concatenate([bxyz[ok], xyz_t])
+                track_t = np.concatenate([btr[ok].astype(np.int64), track_t])
+            grid_frames, first = np.concatenate([bf, frames_all]), len(bf)
+        ids, tk = np.unique(track_t, return_inverse=True)
+        fk = np.searchsorted(grid_frames, fr_t) if before is None else \
+            pd.Index(grid_frames).get_indexer(fr_t)
+        grid = np.full((len(grid_frames), len(ids), 3), np.nan)
+        grid[fk, tk] = xyz_t
         h = self.options.track_history_frames
         strips, colours, counts = [], [], []
         track_rgb = rrd.track_colours(ids)
-        for i in range(len(frames_all)):
+        for i in range(first, len(grid_frames)):
             window = grid[max(0, i - h + 1):i + 1]
             seen = np.isfinite(window[..., 0])
             keep = np.flatnonzero(seen.sum(axis=0) >= 2)
             strips.extend(window[seen[:, k], k] for k in keep)
             colours.append(track_rgb[keep])
             counts.append(len(keep))
-        if sum(counts):
+        if sum(counts) or (before is not None and len(frames_all)):  # a block: its frames' empty rows too
             self._send("world/tracks", frames_all, rr.LineStrips3D.columns(
                 strips=strips, colors=np.concatenate(colours)).partition(counts))
 

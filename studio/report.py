@@ -18,8 +18,7 @@ import numpy as np
 import pandas as pd
 
 from mocap import __version__
-from studio.pipeline import TakeRun, reprojection_summary
-from studio.tables import detection_statistics, markdown_table, measure_table, track_statistics
+from studio.tables import markdown_table, measure_table
 
 __all__ = ["SECTIONS", "report_markdown", "summary_table"]
 
@@ -28,7 +27,7 @@ SECTIONS = ("## Summary", "## 1. Calibration", "## 2. Marker detections in the i
 """The report's section headings, in order."""
 
 
-def _calibration_section(run: TakeRun) -> list[str]:
+def _calibration_section(run) -> list[str]:
     parts = [SECTIONS[1], ""]
     cal = run.calibration
     if cal is not None:
@@ -74,30 +73,27 @@ def _calibration_section(run: TakeRun) -> list[str]:
     return parts
 
 
-def _points_section(run: TakeRun) -> list[str]:
-    pts = run.measured
-    n_frames = len(run.take.frames)
-    per_frame = pts.groupby("frame").size().reindex(run.take.frames, fill_value=0) if len(pts) \
-        else pd.Series(np.zeros(n_frames, np.int64))
+def _points_section(run) -> list[str]:
+    fig = run.figures
+    mean, least, most = fig.per_frame
     parts = [SECTIONS[3], "",
              f"The {run.estimator} centres reconstructed with the calibration (unlabelled "
              "correspondence across views; an occluded blob's two hypotheses decided by the other "
-             f"cameras). {len(pts)} points measured in {n_frames} frames: "
-             f"{per_frame.mean():.1f} a frame on average (min {int(per_frame.min())}, "
-             f"max {int(per_frame.max())}).", ""]
-    if len(pts):
-        nc = pts["n_cams"].value_counts().sort_index()
+             f"cameras). {fig.measured} points measured in {fig.n_frames} frames: "
+             f"{mean:.1f} a frame on average (min {least}, max {most}).", ""]
+    if fig.measured:
+        nc = fig.n_cams
         df = pd.DataFrame({"points": nc, "pct": 100.0 * nc / nc.sum()})
         df.index.name = "n_cams"
         parts += ["Cameras per point:", "", markdown_table(df, "{:.1f}"), "",
                   "Reprojection residual of each camera's used blobs against the 3D points "
-                  "(per axis):", "", markdown_table(reprojection_summary(run.rig, pts, run.observations)),
-                  "", f"Median point RMS {float(np.median(pts['rms_px'])):.3f} px.", ""]
+                  "(per axis):", "", markdown_table(fig.reprojection),
+                  "", f"Median point RMS {fig.median_rms_px:.3f} px.", ""]
     return parts
 
 
-def _tracks_section(run: TakeRun) -> list[str]:
-    s = track_statistics(run.points)
+def _tracks_section(run) -> list[str]:
+    s = run.figures.tracks
     parts = [SECTIONS[4], ""]
     if not s["tracks"]:
         return parts + [f"No tracks ({s['untracked']} points in none): `take.c3d` not written.", ""]
@@ -108,7 +104,7 @@ def _tracks_section(run: TakeRun) -> list[str]:
         f"by interpolation ({s['filled']} points).", ""]
 
 
-def _truth_section(run: TakeRun) -> list[str]:
+def _truth_section(run) -> list[str]:
     parts = [SECTIONS[5], ""]
     if not run.take.has_truth:
         return parts + ["The take has no ground truth (not simulated).", ""]
@@ -128,19 +124,18 @@ def _truth_section(run: TakeRun) -> list[str]:
     return parts
 
 
-def summary_table(run: TakeRun) -> str:
+def summary_table(run) -> str:
     """The report's opening table (measure, value), also fit to print."""
-    pts = run.measured
-    n_frames = len(run.take.frames)
-    rows = [("blobs per image (mean)",
-             f"{len(run.detections[run.estimator]) / max(n_frames * len(run.take.cameras), 1):.1f}"),
-            ("3D points per frame (mean)", f"{len(pts) / max(n_frames, 1):.1f}")]
-    if len(pts):
-        rep = reprojection_summary(run.rig, pts, run.observations)["rms_px"]
+    fig = run.figures
+    n_frames = fig.n_frames
+    rows = [("blobs per image (mean)", f"{fig.blobs / max(n_frames * len(fig.cameras), 1):.1f}"),
+            ("3D points per frame (mean)", f"{fig.measured / max(n_frames, 1):.1f}")]
+    if fig.measured:
+        rep = fig.reprojection["rms_px"]
         if rep.notna().any():
             rows.append(("reprojection RMS, worst camera", f"{rep.max():.3f} px ({rep.idxmax()})"))
-        rows.append(("cameras per point (mean)", f"{pts['n_cams'].mean():.2f}"))
-    t = track_statistics(run.points)
+        rows.append(("cameras per point (mean)", f"{fig.n_cams_mean:.2f}"))
+    t = fig.tracks
     rows.append(("tracks / points filled", f"{t['tracks']} / {t['filled']}"))
     s = run.summary
     if s is not None:
@@ -150,7 +145,7 @@ def summary_table(run: TakeRun) -> str:
     return measure_table(rows)
 
 
-def report_markdown(run: TakeRun) -> str:
+def report_markdown(run) -> str:
     """The text of the run's ``report.md``."""
     take = run.take
     name = Path(take.path).name
@@ -161,13 +156,12 @@ def report_markdown(run: TakeRun) -> str:
              f"{len(take.frames)} frames at {run.fps:g} Hz; estimator `{run.estimator}`.", "",
              "## Summary", "", summary_table(run), ""]
     parts += _calibration_section(run)
-    det = run.detections[run.estimator]
-    judge = "two_hypothesis" if "two_hypothesis" in run.detections else run.estimator
-    stats = detection_statistics(det, list(take.cameras), len(take.frames), run.detections[judge])
+    fig = run.figures
+    judge = fig.judge
     parts += [SECTIONS[2], "",
-              f"{len(det)} blobs in {len(take.frames) * len(take.cameras)} images (`{run.estimator}`; "
+              f"{fig.blobs} blobs in {len(take.frames) * len(take.cameras)} images (`{run.estimator}`; "
               f"`occluded_pct`: blobs `{judge}` judged partly hidden).", "",
-              markdown_table(stats, "{:.2f}"), ""]
+              markdown_table(fig.detections, "{:.2f}"), ""]
     parts += _points_section(run) + _tracks_section(run) + _truth_section(run)
     parts += [SECTIONS[6], "", "| stage | s |", "|---|---|"]
     parts += [f"| {k} | {v:.1f} |" for k, v in run.timer.seconds.items()]

@@ -37,10 +37,11 @@ from studio.pipeline import (
     rig_errors,
     track_stage,
 )
-from studio.streaming import StreamRun
+from studio.run_stream import StreamedTakeRun, given_detections, stream_take
+from studio.streaming import CHUNK_FRAMES, StreamRun
 
 __all__ = ["MARKER_SETS", "calibrate_from_take", "marker_set", "read_marker_set_files", "run_calibrate",
-           "run_detect", "run_take", "run_triangulate"]
+           "RUN_CHUNK_FRAMES", "run_detect", "run_take", "run_triangulate"]
 
 log = logging.getLogger(__name__)
 
@@ -332,6 +333,9 @@ def _stream_triangulate(source: Path, rig, config: RunConfig, calibration, chunk
 
 
 # ---------------------------------------------------------------------- run
+RUN_CHUNK_FRAMES = CHUNK_FRAMES
+"""Frames a chunk of ``mocap run``'s streamed triangulation (that of ``mocap triangulate``)."""
+
 _RUN_FILES = ("detections.parquet", "points.parquet", "observations.parquet", "take.c3d", "report.md",
               "recording.rrd")
 
@@ -342,8 +346,14 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunCo
              detections: str | os.PathLike | None = None,
              calibration_detections: str | os.PathLike | None = None, workers: int | None = 1,
              marker_sets: Sequence[str] = (), marker_set_files: Sequence[str | os.PathLike] = (),
-             progress: bool | None = None, say: Say = _quiet) -> TakeRun:
+             progress: bool | None = None, say: Say = _quiet,
+             chunk_frames: int | None = RUN_CHUNK_FRAMES) -> TakeRun | StreamedTakeRun:
     """Run every stage on a take on disk and write the outputs into the folder ``out``.
+
+    By default the take is streamed (:func:`studio.run_stream.stream_take`):
+    detected, reconstructed, tracked, reported and recorded a chunk of frames
+    at a time, in memory that does not grow with the take, giving the files
+    and the report's numbers of the whole-table run (``chunk_frames=None``).
 
     Parameters
     ----------
@@ -371,10 +381,16 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunCo
         Progress bars (None: on a terminal; log lines otherwise).
     say : callable
         Called with a line as each stage starts.
+    chunk_frames : int or None
+        Frames a chunk of the streamed triangulation (default
+        :data:`RUN_CHUNK_FRAMES`); None: the whole-table run (every table in
+        memory, :class:`TakeRun`).
 
     Returns
     -------
-    TakeRun
+    StreamedTakeRun or TakeRun
+        Streamed: the report's numbers and the files (the tables read back on
+        demand); whole-table: the tables.
 
     Raises
     ------
@@ -397,8 +413,12 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunCo
         rig = inputs.load_calibration(calibration, list(take.cameras), take.path)
         inputs.check_image_sizes(take, rig, f"calibration {calibration}")
         check_for_rig(config, len(rig))
+    det_chunks = None
     if detections is not None:  # checked before the long calibration
-        det_table = inputs.read_detections(detections, list(take.cameras), list(take.frames))
+        if chunk_frames is None:
+            det_table = inputs.read_detections(detections, list(take.cameras), list(take.frames))
+        else:
+            det_chunks = given_detections(detections, take, chunk_frames)
     names = {n.split(".")[0]: out / n for n in _RUN_FILES}
     if calibration_take is not None:
         names.update(calibration_files(out / "calibration.toml"))
@@ -416,35 +436,58 @@ def run_take(take_path: str | os.PathLike, out: str | os.PathLike, config: RunCo
             rig = inputs.rig_for_take(cal_run.rig, list(take.cameras), what, take.path)
             inputs.check_image_sizes(take, rig, what)
             check_for_rig(config, len(rig))
-        est = config.detect.estimator
-        if det_table is not None:
-            say(f"{next(step)}/{n_steps} detections read from {detections}")
-            dets = {est: det_table}
+        source = str(calibration if calibration is not None else calibration_take)
+
+        def stage(text: str | None) -> None:
+            n = next(step)
+            if text is not None:
+                say(f"{n}/{n_steps} {text}")
+
+        if chunk_frames is not None:
+            if cal_run is not None:
+                with timer.stage("write"):
+                    o.calibration(cal_run.rig, cal_run.report, tolerances=config.certificate)
+                    o.table("calibration_detections", cal_run.detections)
+            run = stream_take(o, take, rig, config, sets, timer=timer, chunk_frames=chunk_frames,
+                              detections=det_chunks, workers=workers, progress=progress, step=stage,
+                              calibration_source=source, calibration=cal_run,
+                              detections_source=None if detections is None else str(detections))
         else:
-            ests = list(dict.fromkeys([est, *config.detect.compare] if take.has_truth else [est]))
-            say(f"{next(step)}/{n_steps} detecting {len(take)} frames x {len(take.cameras)} cameras "
-                f"({', '.join(ests)})")
-            with timer.stage("detect"):
-                dets = detect_stage(take, config, ests, workers=workers, progress=progress)
-        say(f"{next(step)}/{n_steps} reconstructing and tracking ({len(take)} frames, {len(rig)} cameras)")
-        with timer.stage("reconstruct + track"):
-            s3 = reconstruct_stage(rig, dets[est], config, progress=progress)
-            tracked = track_stage(s3.points, config, sets)
-        run = TakeRun(out=out, take=take, rig=rig,
-                      calibration_source=str(calibration if calibration is not None else calibration_take),
-                      calibration=cal_run, estimator=est, detections=dets, stage3d=s3, points=tracked,
-                      fps=config.run.fps, timer=timer)
-        if take.has_truth:
-            say(f"{next(step)}/{n_steps} against the simulator's truth")
-            with timer.stage("against the truth"):
-                run.evaluation = evaluate_stage(take, dets, tracked, est)
-                if take.rig is not None and all(c in take.rig for c in rig.names):
-                    run.calibration_errors = rig_errors(rig, take.rig)
-        else:
-            next(step)
-        say(f"{next(step)}/{n_steps} writing {out}")
-        _write_take(o, run, config)
+            run = _whole_take(o, take, rig, config, sets, det_table, detections, workers, progress, stage,
+                              timer, source, cal_run)
     run.files = o.files
+    return run
+
+
+def _whole_take(o: Outputs, take, rig, config: RunConfig, sets, det_table, detections, workers, progress,
+                stage: Callable[[str | None], None], timer: Timer, source: str, cal_run) -> TakeRun:
+    """:func:`run_take`'s stages on whole tables (``chunk_frames=None``)."""
+    est = config.detect.estimator
+    if det_table is not None:
+        stage(f"detections read from {detections}")
+        dets = {est: det_table}
+    else:
+        ests = list(dict.fromkeys([est, *config.detect.compare] if take.has_truth else [est]))
+        stage(f"detecting {len(take)} frames x {len(take.cameras)} cameras ({', '.join(ests)})")
+        with timer.stage("detect"):
+            dets = detect_stage(take, config, ests, workers=workers, progress=progress)
+    stage(f"reconstructing and tracking ({len(take)} frames, {len(rig)} cameras)")
+    with timer.stage("reconstruct + track"):
+        s3 = reconstruct_stage(rig, dets[est], config, progress=progress)
+        tracked = track_stage(s3.points, config, sets)
+    run = TakeRun(out=Path(o.destinations["report"]).parent, take=take, rig=rig, calibration_source=source,
+                  calibration=cal_run, estimator=est, detections=dets, stage3d=s3, points=tracked,
+                  fps=config.run.fps, timer=timer)
+    if take.has_truth:
+        stage("against the simulator's truth")
+        with timer.stage("against the truth"):
+            run.evaluation = evaluate_stage(take, dets, tracked, est)
+            if take.rig is not None and all(c in take.rig for c in rig.names):
+                run.calibration_errors = rig_errors(rig, take.rig)
+    else:
+        stage(None)
+    stage(f"writing {run.out}")
+    _write_take(o, run, config)
     return run
 
 
