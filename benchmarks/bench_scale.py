@@ -7,6 +7,7 @@ Usage::
     .venv/bin/python benchmarks/bench_scale.py --frames 20000 --workers 1
     .venv/bin/python benchmarks/bench_scale.py --labelling 20000 100000   # label_tracks' peak memory
     .venv/bin/python benchmarks/bench_scale.py --images 100 500 2000 --workers 1 --before ../old-checkout
+    .venv/bin/python benchmarks/bench_scale.py --run-images 100 500 2000 --before ../old-checkout
 
 A take of 50 markers (a grid 0.12 m apart, swaying through the volume, each
 wobbling, 2 % of the samples hidden: gaps to fill) is projected into the 8
@@ -25,7 +26,9 @@ clock's. The machine's load average (1 min) is printed with every run.
 (:func:`triangulate.marker_sets.label_positions` on the trajectories);
 ``--images`` renders small image takes once (:func:`write_images`) and runs
 ``mocap detect`` on the first N frames (and, with ``--before``, another
-checkout's suite on the same takes).
+checkout's suite on the same takes); ``--run-images`` runs ``mocap run`` (every
+stage, the report and the recording with its images) on those takes, each run's
+peak memory its own (:func:`measured`: a launcher process that waits for it alone).
 
 Prints a Markdown table.
 """
@@ -194,6 +197,45 @@ def run_detect(take: Path, out: Path, workers: int, code: Path = ROOT) -> dict:
             "summary": p.stdout.strip().splitlines()[0]}
 
 
+_LAUNCHER = """
+import json, resource, subprocess, sys
+p = subprocess.run(sys.argv[1:], capture_output=True, text=True)
+u = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(json.dumps({"rc": p.returncode, "out": p.stdout, "err": p.stderr[-2000:], "rss_kb": u.ru_maxrss,
+                  "cpu": u.ru_utime + u.ru_stime}))
+"""
+
+
+def measured(cmd: list[str], env: dict, cwd: Path) -> dict:
+    """``cmd`` run by a launcher process of its own: wall s, CPU s and peak RSS MB of it alone.
+
+    ``RUSAGE_CHILDREN``'s ``ru_maxrss`` is the largest of every child waited
+    for, so in the bench's own process a run would report an earlier, larger
+    one's peak; the launcher waits for this command only.
+    """
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", _LAUNCHER, *cmd], capture_output=True, text=True, env=env,
+                       cwd=cwd)
+    wall = time.perf_counter() - t0
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    if r["rc"]:
+        raise RuntimeError(r["err"])
+    return {"wall": wall, "cpu": r["cpu"], "rss_mb": r["rss_kb"] / 1024, "load": load, "stdout": r["out"]}
+
+
+def run_mocap_run(take: Path, out: Path, code: Path = ROOT, workers: int = 1) -> dict:
+    """``mocap run TAKE --calibration TAKE/rig.toml --out-dir OUT`` (the suite at ``code``), measured."""
+    config = out.parent / f"{out.name}.toml"
+    config.write_text("[run]\nfps = 100.0\n")
+    env = dict(os.environ, PYTHONPATH=str(code))
+    r = measured([sys.executable, "-m", "studio", "run", str(take), "--calibration", str(take / "rig.toml"),
+                  "--out-dir", str(out), "--config", str(config), "--workers", str(workers), "--quiet"],
+                 env, code)
+    r["summary"] = r["stdout"].strip().splitlines()[0]
+    return r
+
+
 def labelling_memory(n_frames: int, n_markers: int = 50) -> dict:
     """Peak memory (tracemalloc: Python and numpy) of :func:`triangulate.label_tracks` on a take's tracks.
 
@@ -291,8 +333,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="200 and 1,000 frames")
     ap.add_argument("--images", type=int, nargs="*", default=None, metavar="FRAMES",
                     help="only run mocap detect on image takes of these lengths (rendered once, small)")
+    ap.add_argument("--run-images", type=int, nargs="*", default=None, metavar="FRAMES", dest="run_images",
+                    help="only run mocap run (every stage, report, recording) on image takes of these"
+                    " lengths")
     ap.add_argument("--before", default=None, metavar="CHECKOUT",
-                    help="with --images: also run the suite of this checkout (the code before)")
+                    help="with --images / --run-images: also run the suite of this checkout (the code "
+                    "before)")
     ap.add_argument("--labelling", type=int, nargs="*", default=None, metavar="FRAMES",
                     help="only measure label_tracks' peak memory on takes of these lengths")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file (for the plot)")
@@ -320,6 +366,21 @@ def main(argv: list[str] | None = None) -> None:
                               f"{1e3 * r['cpu'] / n_img:.2f} | {r['rss_mb']:.0f} | {r['load']:.2f} |",
                               flush=True)
                         print(f"<!-- {r['summary']} -->", flush=True)
+        return
+    if a.run_images:
+        print("| frames | images | code | wall s | frames/s | CPU ms/frame | peak RSS MB | load (1 min) |")
+        print("|---:|---:|---|---:|---:|---:|---:|---:|")
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            images = write_images(tmp / "images", max(a.run_images), a.markers)
+            for n in sorted(a.run_images):
+                take = image_take(images, tmp / f"take_{n}", n)
+                codes = [("this", ROOT)] + ([("before", Path(a.before).resolve())] if a.before else [])
+                for name, code in codes:
+                    r = run_mocap_run(take, tmp / f"run_{n}_{name}", code)
+                    print(f"| {n} | {8 * n} | {name} | {r['wall']:.1f} | {n / r['wall']:.1f} | "
+                          f"{1e3 * r['cpu'] / n:.1f} | {r['rss_mb']:.0f} | {r['load']:.2f} |", flush=True)
+                    print(f"<!-- {r['summary']} -->", flush=True)
         return
     if a.labelling:
         print("| frames | points | label_tracks peak MB | bytes a point | s | markers labelled "
