@@ -54,7 +54,8 @@ import logging
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-__all__ = ["best_assignment", "label_set", "near_symmetries", "pair_stats", "resolve_mirrors"]
+__all__ = ["best_assignment", "label_set", "near_symmetries", "pair_stats", "pair_stats_blocks",
+           "resolve_mirrors", "resolve_mirrors_blocks"]
 
 log = logging.getLogger(__name__)
 
@@ -573,3 +574,241 @@ def resolve_mirrors(marker: np.ndarray, positions: np.ndarray, model_m: np.ndarr
         log.info("marker set: %d track(s) relabelled or unlabelled by the rigid fit of the positions "
                  "(a near-mirror relabelling fits the distances)", changed)
     return out
+
+
+# ---------------------------------------------------------------------- in blocks of frames
+_KEY_SHIFT = 40  # a bin of a pair's distances: exponent and 12 mantissa bits of a float64 (0.02 % wide)
+_KEY_BITS = 23  # bits of a non-negative float64 above _KEY_SHIFT
+
+
+def _block_moments(pos: np.ndarray):
+    """(n, sum d^2, sum d^4, together) of a block's track pairs (pair_stats' sums, the block's own centre)."""
+    seen = np.all(np.isfinite(pos), axis=2)
+    m = seen.astype(np.float64)
+    centre = pos[seen].mean(axis=0) if seen.any() else np.zeros(3)
+    p = pos - centre
+    p[~seen] = 0.0
+    s = np.sum(p * p, axis=2)
+    n = m.T @ m
+    q = sum(p[..., k].T @ p[..., k] for k in range(3))
+    a = s.T @ m
+    sum_d2 = a + a.T - 2 * q
+    b = (s * s).T @ m
+    sq = sum((s * p[..., k]).T @ p[..., k] for k in range(3))
+    q2 = sum((1 if k == j else 2) * (p[..., k] * p[..., j]).T @ (p[..., k] * p[..., j])
+             for k in range(3) for j in range(k, 3))
+    sum_d4 = b + b.T + 2 * (s.T @ s) + 4 * q2 - 4 * sq - 4 * sq.T
+    return n, sum_d2, sum_d4
+
+
+def _pair_keys(d: np.ndarray, pair: np.ndarray) -> np.ndarray:
+    """(B, P) distances -> int64 keys ordered as (pair, distance), NaN left out (flattened, kept order)."""
+    bits = np.ascontiguousarray(d + 0.0).view(np.int64) >> _KEY_SHIFT
+    return (pair[None, :].astype(np.int64) << _KEY_BITS) | bits
+
+
+def pair_stats_blocks(blocks, n_tracks: int, min_overlap: int, distances_m: np.ndarray, tol_m: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pair_stats` (and the pairs seen together) over blocks of frames, in bounded memory.
+
+    Parameters
+    ----------
+    blocks : callable
+        ``blocks()`` gives a new iterator over the take's (B, T, 3) float64
+        position blocks (m, NaN = missing), consecutive frames in order; it is
+        called three times (moments; the percentiles' bins; their values).
+    n_tracks : int
+        T.
+    min_overlap, distances_m, tol_m
+        As :func:`pair_stats`.
+
+    Returns
+    -------
+    med, spread : (T, T) float64
+        As :func:`pair_stats`: the exact percentiles of the pairs near an
+        expected distance are the same values (each pair's distances counted
+        in bins of 0.02 %, then only those of the bins of its 10th, 50th and
+        90th percentile kept); the moment estimates of the others agree to
+        rounding (the sums are gathered block by block).
+    together : (T, T) bool
+        Seen in a common frame (diagonal False).
+
+    Notes
+    -----
+    Memory holds a block, a few (T, T) arrays, the bins' counts (a pair's
+    distances span a few hundred bins, whatever the take's length) and the
+    values of three bins a pair (about 1 % of a pair's frames).
+    """
+    t = int(n_tracks)
+    n = np.zeros((t, t))
+    sum_d2 = np.zeros((t, t))
+    sum_d4 = np.zeros((t, t))
+    for pos in blocks():
+        bn, b2, b4 = _block_moments(pos)
+        n += bn
+        sum_d2 += b2
+        sum_d4 += b4
+    together = n > 0
+    np.fill_diagonal(together, False)
+    ok = n >= max(min_overlap, 1)
+    np.fill_diagonal(ok, False)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_d2 = np.where(ok, sum_d2 / n, np.nan)
+        var_d2 = np.maximum(np.where(ok, sum_d4 / n, np.nan) - mean_d2 ** 2, 0.0)
+        med = np.sqrt(np.maximum(mean_d2, 0.0))
+        spread = 2.56 * np.sqrt(var_d2) / np.maximum(2 * med, 1e-9)
+    del sum_d2, sum_d4, mean_d2, var_d2
+    near = np.zeros_like(ok)
+    for dist in np.unique(distances_m):
+        near |= ok & (np.abs(med - dist) <= 2 * tol_m)
+    i, j = np.nonzero(np.triu(near))
+    if not len(i):
+        return med, spread, together
+    pair = np.arange(len(i))
+    # pass 2: each pair's distances counted in bins
+    keys = np.zeros(0, np.int64)
+    counts = np.zeros(0, np.int64)
+    for pos in blocks():
+        d = np.linalg.norm(pos[:, i] - pos[:, j], axis=2)
+        k = _pair_keys(d, pair)[np.isfinite(d)]
+        bk, bc = np.unique(k, return_counts=True)
+        allk = np.concatenate([keys, bk])
+        u, inv = np.unique(allk, return_inverse=True)
+        counts = np.bincount(inv, weights=np.concatenate([counts, bc]).astype(np.float64),
+                             minlength=len(u)).astype(np.int64)
+        keys = u
+    cum = np.cumsum(counts)
+    first = np.searchsorted(keys, pair.astype(np.int64) << _KEY_BITS)  # each pair's first bin
+    before = np.where(first > 0, cum[np.maximum(first - 1, 0)], 0)
+    cnt = n[i, j].astype(np.int64)
+    ranks = np.stack([np.round(f * (cnt - 1)).astype(np.int64) for f in (0.1, 0.5, 0.9)])  # (3, P)
+    want = np.searchsorted(cum, before[None, :] + ranks, side="right")  # (3, P): the bins
+    below = np.where(want > 0, cum[np.maximum(want - 1, 0)], 0) - before[None, :]  # the pair's, below
+    targets = np.unique(keys[want])
+    # pass 3: the values of those bins
+    kept_k, kept_v = [], []
+    for pos in blocks():
+        d = np.linalg.norm(pos[:, i] - pos[:, j], axis=2)
+        fin = np.isfinite(d)
+        k = _pair_keys(d, pair)[fin]
+        sel = np.isin(k, targets)
+        kept_k.append(k[sel])
+        kept_v.append(d[fin][sel])
+    kk = np.concatenate(kept_k)
+    kv = np.concatenate(kept_v)
+    order = np.lexsort((kv, kk))
+    kk, kv = kk[order], kv[order]
+    start = np.searchsorted(kk, keys[want])  # (3, P)
+    pick = kv[start + (ranks - below)]
+    med[i, j] = med[j, i] = pick[1]
+    spread[i, j] = spread[j, i] = pick[2] - pick[0]
+    return med, spread, together
+
+
+def resolve_mirrors_blocks(marker: np.ndarray, blocks, model_m: np.ndarray, distances_m: np.ndarray,
+                           tol_m: float, margin: float = 0.5) -> np.ndarray:
+    """:func:`resolve_mirrors` over blocks of frames (``blocks()``: as :func:`pair_stats_blocks`').
+
+    The runs of frames are carried across block borders (a run's fit costs
+    summed in frame order, as in one pass), each run's votes counted when
+    it ends. The tracks no run judged are decided as :func:`_by_distances`
+    does, from their own frames (gathered in a second pass).
+    """
+    marker = np.asarray(marker, dtype=np.int64)
+    idx = np.flatnonzero(marker >= 0)
+    if len(idx) < 4:
+        return marker
+    perms = near_symmetries(distances_m, 2 * tol_m)
+    if not perms:
+        return marker
+    cand = [np.arange(len(model_m))] + perms
+    a = marker[idx]
+    n_model = len(model_m)
+    votes = np.zeros((len(idx), n_model))
+    maps = np.stack([c[a] for c in cand])  # (P, k): each track's marker under each relabelling
+    state = {"pattern": None, "cost": None, "last": -2, "len": 0}
+    offset = 0
+    any_kept = False
+
+    def close_run() -> None:
+        if state["pattern"] is None:
+            return
+        per = state["cost"]
+        c = int(np.argmin(per))
+        c = c if per[c] < margin * per[0] else 0
+        on = state["pattern"]
+        votes[np.flatnonzero(on), maps[c][on]] += state["len"]
+        state["pattern"] = None
+
+    for pos in blocks():
+        obs = pos[:, idx]
+        seen = np.isfinite(obs[..., 0])
+        keep = seen.sum(axis=1) >= 4
+        frames = np.flatnonzero(keep)
+        if len(frames):
+            any_kept = True
+            pattern = seen[frames]
+            g = frames + offset
+            new_run = np.r_[True, (pattern[1:] != pattern[:-1]).any(axis=1) | (np.diff(g) > 1)]
+            cont = (state["pattern"] is not None and g[0] == state["last"] + 1
+                    and np.array_equal(pattern[0], state["pattern"]))
+            if not cont:
+                close_run()
+            new_run[0] = not cont
+            run = np.cumsum(new_run) - (0 if cont else 1)  # run 0: the carried one when it goes on
+            cost = np.stack([np.nan_to_num(_proper_fit_sq(np.broadcast_to(model_m[p[a]], obs[frames].shape),
+                                                          obs[frames])) for p in cand])  # (P, n)
+            n_runs = int(run[-1]) + 1
+            if cont:  # the carried run's sums go on in frame order: its partial sum first
+                w_run = np.r_[0, run]
+                per_run = np.stack([np.bincount(w_run, weights=np.r_[state["cost"][q], c], minlength=n_runs)
+                                    for q, c in enumerate(cost)])
+                length0 = state["len"]
+            else:
+                per_run = np.stack([np.bincount(run, weights=c, minlength=n_runs) for c in cost])
+                length0 = 0
+            lengths = np.bincount(run, minlength=n_runs)
+            lengths[0] += length0
+            starts = np.flatnonzero(np.r_[True, np.diff(run) > 0])
+            for r in range(n_runs - 1):  # the runs that end in this block
+                state.update(pattern=pattern[starts[r]], cost=per_run[:, r], len=int(lengths[r]))
+                close_run()
+            state.update(pattern=pattern[-1], cost=per_run[:, -1], len=int(lengths[-1]), last=int(g[-1]))
+        offset += len(pos)
+    close_run()
+    if not any_kept:
+        return marker
+    out = marker.copy()
+    judged = votes.max(axis=1) > 0
+    out[idx] = np.where(judged, np.argmax(votes, axis=1), a)
+    if (~judged).any():
+        out[idx[~judged]] = _by_distances_blocks(idx[~judged], out, blocks, distances_m, perms, margin)
+    # two tracks of one marker seen in one frame: neither keeps it
+    clash = np.zeros(len(idx), bool)
+    lab_idx = out[idx]
+    for pos in blocks():
+        seen = np.isfinite(pos[:, idx, 0])
+        lab_seen = np.where(seen, lab_idx[None, :], -1)
+        for m in np.unique(lab_idx):
+            both = (lab_seen == m).sum(axis=1) > 1
+            if both.any():
+                clash |= (lab_seen[both] == m).any(axis=0)
+    out[idx[clash]] = -1
+    changed = int(np.sum(out[idx] != a))
+    if changed:
+        log.info("marker set: %d track(s) relabelled or unlabelled by the rigid fit of the positions "
+                 "(a near-mirror relabelling fits the distances)", changed)
+    return out
+
+
+def _by_distances_blocks(which: np.ndarray, marker: np.ndarray, blocks, distances_m: np.ndarray,
+                         perms: list[np.ndarray], margin: float) -> np.ndarray:
+    """:func:`_by_distances` of tracks ``which`` from the frames they are seen in (read from the blocks)."""
+    sub = []
+    for pos in blocks():
+        here = np.isfinite(pos[:, which, 0]).any(axis=1)
+        if here.any():
+            sub.append(pos[here])
+    if not sub:
+        return marker[which].copy()
+    return _by_distances(which, marker, np.concatenate(sub), distances_m, perms, margin)

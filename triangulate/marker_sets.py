@@ -17,7 +17,13 @@ import numpy as np
 import pandas as pd
 
 from triangulate.gaps import fill_gaps
-from triangulate.labelling import label_set, pair_stats, resolve_mirrors
+from triangulate.labelling import (
+    label_set,
+    pair_stats,
+    pair_stats_blocks,
+    resolve_mirrors,
+    resolve_mirrors_blocks,
+)
 from triangulate.tracks import (
     _XYZ,
     TrackerConfig,
@@ -27,7 +33,7 @@ from triangulate.tracks import (
     trajectories,
 )
 
-__all__ = ["MarkerSet", "label_positions", "label_tracks", "track_points"]
+__all__ = ["MarkerSet", "label_position_blocks", "label_positions", "label_tracks", "track_points"]
 
 log = logging.getLogger(__name__)
 
@@ -268,6 +274,73 @@ def label_positions(positions: np.ndarray, marker_sets: Sequence[MarkerSet], *, 
             log.info("marker set %s: %d of %d markers labelled on %d tracks; %d candidate tracks left "
                      "unlabelled (two markers fit them alike)", ms.name, len(set(marker[got].tolist())),
                      len(ms.labels), int(got.sum()), unsure)
+    return label_of, set_of
+
+
+def _check_sets(marker_sets: Sequence[MarkerSet]) -> list[MarkerSet]:
+    sets = list(marker_sets)
+    if not all(isinstance(s, MarkerSet) for s in sets):
+        raise TrackingError("marker_sets must be a sequence of MarkerSet")
+    all_labels = [lab for s in sets for lab in s.labels]
+    if len(set(all_labels)) != len(all_labels):
+        raise TrackingError(f"labels repeat across the marker sets: {all_labels}")
+    for s in sets:
+        if not np.isfinite(s.distances_m[~np.eye(len(s.labels), dtype=bool)]).any():
+            raise TrackingError(f"marker set {s.name!r} has no distance to label by (learn its "
+                                "segments' distances first: learn_marker_set(..., template=))")
+    return sets
+
+
+def label_position_blocks(blocks, n_tracks: int, marker_sets: Sequence[MarkerSet], *, min_overlap: int = 10,
+                          min_markers: int | None = None, min_support: int = 2
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`label_positions` of trajectories given in blocks of frames: memory flat with the take.
+
+    Parameters
+    ----------
+    blocks : callable
+        ``blocks()`` gives a new iterator over the trajectories' blocks,
+        (B, n_tracks, 3) float64 m (NaN where unseen), consecutive frames in
+        order (put together: ``label_positions``' ``positions``); called a few
+        times (the pair statistics' three passes, the mirror fit's two or three).
+    n_tracks : int
+    marker_sets, min_overlap, min_markers, min_support
+        As :func:`label_tracks`.
+
+    Returns
+    -------
+    labels, marker_sets : (n_tracks,) object
+        As :func:`label_positions` (the same labels: the pairs' exact
+        percentiles found again in two passes,
+        :func:`triangulate.labelling.pair_stats_blocks`; the mirror fits' runs
+        carried across blocks, :func:`triangulate.labelling.resolve_mirrors_blocks`).
+
+    Raises
+    ------
+    TrackingError
+        Labels repeat across sets, or a set has no distance.
+    """
+    sets = _check_sets(marker_sets)
+    label_of = np.full(n_tracks, "", dtype=object)
+    set_of = np.full(n_tracks, "", dtype=object)
+    if n_tracks >= 2 and sets:
+        expected = np.concatenate([s.distances_m[np.isfinite(s.distances_m) & (s.distances_m > 0)]
+                                   for s in sets])
+        med, spread, together = pair_stats_blocks(blocks, n_tracks, min_overlap, expected,
+                                                  max(s.tolerance_m for s in sets))
+        for ms in sets:
+            need = min(3, len(ms.labels)) if min_markers is None else int(min_markers)
+            marker, unsure = label_set(ms.distances_m, ms.tolerance_m, med, spread, together,
+                                       label_of == "", need, min_support)
+            if ms.positions_m is not None:
+                marker = resolve_mirrors_blocks(marker, blocks, ms.positions_m, ms.distances_m,
+                                                ms.tolerance_m)
+            got = marker >= 0
+            label_of[got] = np.asarray(ms.labels, dtype=object)[marker[got]]
+            set_of[got] = ms.name
+            log.info("marker set %s: %d of %d markers labelled on %d tracks (in blocks); %d candidate "
+                     "tracks left unlabelled", ms.name, len(set(marker[got].tolist())), len(ms.labels),
+                     int(got.sum()), unsure)
     return label_of, set_of
 
 
