@@ -26,11 +26,11 @@ one row group a chunk):
 
 Labelling with marker sets needs every track pair's distance percentiles
 over the whole take: between the passes the measured positions are read
-back from the spool, a row group at a time, into the (frames, tracks, 3)
-trajectories :func:`triangulate.label_tracks` builds (24 bytes a frame and
-track) and :func:`triangulate.marker_sets.label_positions` labels them; the
-label per track is then added to every row of the second pass. That is the
-one part whose memory grows with the take (a point's position, not its row).
+back from the spool, a row group at a time, as blocks of the (frames,
+tracks, 3) trajectories :func:`triangulate.label_tracks` builds, and
+:func:`triangulate.marker_sets.label_position_blocks` labels them block by
+block (a few passes; the same labels); the label per track is then added
+to every row of the second pass. Memory holds a block, not the take.
 """
 
 from __future__ import annotations
@@ -367,13 +367,13 @@ class ChunkTracker:
         The trajectories :func:`triangulate.label_tracks` builds from the
         points table, one column a kept track, the frames from the first to
         the last kept point, are filled here straight from the spool a row
-        group at a time (24 bytes a frame and track, no table of the take's
-        points), and :func:`triangulate.marker_sets.label_positions` labels
-        them: ``label_tracks``' labels.
+        group at a time, one block a row group (never the whole take's), and
+        :func:`triangulate.marker_sets.label_position_blocks` labels them
+        block by block: ``label_tracks``' labels, in memory flat with the take.
         """
         import pyarrow.parquet as pq
 
-        from triangulate.marker_sets import label_positions
+        from triangulate.marker_sets import label_position_blocks
 
         if not self.marker_sets:
             return None
@@ -386,18 +386,28 @@ class ChunkTracker:
             return label, mset
         lo = int(self._first[:len(renum)][kept].min())
         hi = int(self.linker.last_seen[kept].max())
-        pos = np.full((hi - lo + 1, n_tracks, 3), np.nan)
         pf = pq.ParquetFile(self.spool)
-        for g in range(pf.num_row_groups):
-            b = pf.read_row_group(g, columns=["frame", "track", *_XYZ])
-            trk = renum[b.column("track").to_numpy()]
-            sel = trk >= 0
-            row = b.column("frame").to_numpy()[sel] - lo
-            for k, c in enumerate(_XYZ):
-                pos[row, trk[sel], k] = b.column(c).to_numpy()[sel]
-            del b
+
+        def blocks() -> Iterator[np.ndarray]:
+            """The trajectories a spool row group at a time: (frames, tracks, 3), frames lo..hi in order."""
+            start = lo
+            for g in range(pf.num_row_groups):
+                b = pf.read_row_group(g, columns=["frame", "track", *_XYZ])
+                f = b.column("frame").to_numpy()
+                end = min(int(f.max()), hi) if len(f) else start - 1
+                if end < start:
+                    continue
+                trk = renum[b.column("track").to_numpy()]
+                sel = (trk >= 0) & (f >= start) & (f <= end)
+                pos = np.full((end - start + 1, n_tracks, 3), np.nan)
+                for k, c in enumerate(_XYZ):
+                    pos[f[sel] - start, trk[sel], k] = b.column(c).to_numpy()[sel]
+                del b
+                yield pos
+                start = end + 1
+
         t0 = time.process_time()
-        lab, sets = label_positions(pos, self.marker_sets)
+        lab, sets = label_position_blocks(blocks, n_tracks, self.marker_sets)
         self.cpu["label"] += time.process_time() - t0
         label[:n_tracks] = lab
         mset[:n_tracks] = sets
