@@ -289,6 +289,57 @@ def labelling_memory(n_frames: int, n_markers: int = 50) -> dict:
             "streamed_mb": streamed / 2**20, "streamed_bytes_a_point": streamed / len(points)}
 
 
+def labelling_blocks_memory(n_frames: int, n_markers: int = 50, check_below: int = 20_001) -> dict:
+    """Peak memory (tracemalloc) of :func:`triangulate.marker_sets.label_position_blocks` on the tracks.
+
+    The take, tracks and marker set of :func:`labelling_memory`; the
+    trajectories handed over a block of :data:`BLOCK` frames at a time, each
+    block built from the points (as the streamed run builds them from its
+    spool's row groups), so the peak is the labelling's working memory above
+    the points. Below ``check_below`` frames the labels are checked against
+    :func:`~triangulate.marker_sets.label_positions` on the whole trajectories.
+    """
+    import tracemalloc
+
+    from triangulate.marker_sets import MarkerSet, label_position_blocks, label_positions
+
+    frames = np.arange(n_frames)
+    pos = moving_markers(frames, n_markers)
+    seen = np.isfinite(pos[..., 0])
+    f, t = np.nonzero(seen)
+    xyz = pos[f, t]
+    del pos, seen
+    base = moving_markers(np.zeros(1, np.int64), n_markers)[0]
+    base = np.where(np.isfinite(base), base, moving_markers(np.ones(1, np.int64), n_markers)[0])
+    ms = MarkerSet.from_positions("grid", [f"m{i}" for i in range(n_markers)], base, tolerance_m=0.02)
+    starts = np.searchsorted(f, np.arange(0, n_frames + BLOCK, BLOCK))
+
+    def blocks():
+        for k in range(len(starts) - 1):
+            lo, hi = starts[k], starts[k + 1]
+            if k * BLOCK >= n_frames:
+                return
+            b = np.full((min(BLOCK, n_frames - k * BLOCK), n_markers, 3), np.nan)
+            b[f[lo:hi] - k * BLOCK, t[lo:hi]] = xyz[lo:hi]
+            yield b
+
+    tracemalloc.start()
+    base_mem = tracemalloc.get_traced_memory()[0]
+    tracemalloc.reset_peak()
+    t0 = time.perf_counter()
+    lab, _ = label_position_blocks(blocks, n_markers, [ms])
+    seconds = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1] - base_mem
+    tracemalloc.stop()
+    same = None
+    if n_frames < check_below:
+        whole = np.full((n_frames, n_markers, 3), np.nan)
+        whole[f, t] = xyz
+        same = label_positions(whole, [ms])[0].tolist() == lab.tolist()
+    return {"frames": n_frames, "points": len(f), "peak_mb": peak / 2**20, "bytes_a_point": peak / len(f),
+            "seconds": seconds, "labelled": int((lab != "").sum()), "same": same}
+
+
 def plot(rows: list[dict], out: Path) -> None:
     """CPU ms a frame (split: reconstruct, link, fill gaps, rest) and peak RSS against take length."""
     import matplotlib
@@ -341,6 +392,8 @@ def main(argv: list[str] | None = None) -> None:
                     "before)")
     ap.add_argument("--labelling", type=int, nargs="*", default=None, metavar="FRAMES",
                     help="only measure label_tracks' peak memory on takes of these lengths")
+    ap.add_argument("--blocks-only", action="store_true", dest="blocks_only",
+                    help="with --labelling: only the labelling in blocks (label_position_blocks)")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file (for the plot)")
     ap.add_argument("--plot", nargs=2, metavar=("JSON", "PNG"), default=None,
                     help="only plot the rows of an earlier --json run")
@@ -381,6 +434,16 @@ def main(argv: list[str] | None = None) -> None:
                     print(f"| {n} | {8 * n} | {name} | {r['wall']:.1f} | {n / r['wall']:.1f} | "
                           f"{1e3 * r['cpu'] / n:.1f} | {r['rss_mb']:.0f} | {r['load']:.2f} |", flush=True)
                     print(f"<!-- {r['summary']} -->", flush=True)
+        return
+    if a.labelling and a.blocks_only:
+        print("| frames | points | label_position_blocks peak MB | bytes a point | s | markers labelled "
+              "| labels = label_positions' |")
+        print("|---:|---:|---:|---:|---:|---:|---|")
+        for n in a.labelling:
+            r = labelling_blocks_memory(n, a.markers)
+            same = "not checked" if r["same"] is None else ("yes" if r["same"] else "NO")
+            print(f"| {n} | {r['points']} | {r['peak_mb']:.0f} | {r['bytes_a_point']:.1f} | "
+                  f"{r['seconds']:.1f} | {r['labelled']} | {same} |", flush=True)
         return
     if a.labelling:
         print("| frames | points | label_tracks peak MB | bytes a point | s | markers labelled "

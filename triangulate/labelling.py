@@ -665,18 +665,36 @@ def pair_stats_blocks(blocks, n_tracks: int, min_overlap: int, distances_m: np.n
     if not len(i):
         return med, spread, together
     pair = np.arange(len(i))
-    # pass 2: each pair's distances counted in bins
+
+    def distances():
+        """(keys, distances) of the near pairs' finite distances: a block and a batch of pairs at a time."""
+        for pos in blocks():
+            batch = int(max(1, _PAIR_BATCH_BYTES // max(24 * len(pos), 1)))
+            for lo in range(0, len(i), batch):
+                sl = slice(lo, lo + batch)
+                d = np.linalg.norm(pos[:, i[sl]] - pos[:, j[sl]], axis=2)
+                fin = np.isfinite(d)
+                yield _pair_keys(d, pair[sl])[fin], d[fin]
+
+    # pass 2: each pair's distances counted in bins (the blocks' bins merged now and then)
     keys = np.zeros(0, np.int64)
     counts = np.zeros(0, np.int64)
-    for pos in blocks():
-        d = np.linalg.norm(pos[:, i] - pos[:, j], axis=2)
-        k = _pair_keys(d, pair)[np.isfinite(d)]
-        bk, bc = np.unique(k, return_counts=True)
-        allk = np.concatenate([keys, bk])
+    pending: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def merge() -> None:
+        nonlocal keys, counts
+        allk = np.concatenate([keys, *(k for k, _ in pending)])
+        allc = np.concatenate([counts, *(c for _, c in pending)])
         u, inv = np.unique(allk, return_inverse=True)
-        counts = np.bincount(inv, weights=np.concatenate([counts, bc]).astype(np.float64),
-                             minlength=len(u)).astype(np.int64)
+        counts = np.bincount(inv, weights=allc.astype(np.float64), minlength=len(u)).astype(np.int64)
         keys = u
+        pending.clear()
+
+    for k, _ in distances():
+        pending.append(np.unique(k, return_counts=True))
+        if sum(len(p[0]) for p in pending) > max(len(keys), 1 << 20):
+            merge()
+    merge()
     cum = np.cumsum(counts)
     first = np.searchsorted(keys, pair.astype(np.int64) << _KEY_BITS)  # each pair's first bin
     before = np.where(first > 0, cum[np.maximum(first - 1, 0)], 0)
@@ -687,13 +705,10 @@ def pair_stats_blocks(blocks, n_tracks: int, min_overlap: int, distances_m: np.n
     targets = np.unique(keys[want])
     # pass 3: the values of those bins
     kept_k, kept_v = [], []
-    for pos in blocks():
-        d = np.linalg.norm(pos[:, i] - pos[:, j], axis=2)
-        fin = np.isfinite(d)
-        k = _pair_keys(d, pair)[fin]
+    for k, d in distances():
         sel = np.isin(k, targets)
         kept_k.append(k[sel])
-        kept_v.append(d[fin][sel])
+        kept_v.append(d[sel])
     kk = np.concatenate(kept_k)
     kv = np.concatenate(kept_v)
     order = np.lexsort((kv, kk))
