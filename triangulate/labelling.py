@@ -577,8 +577,8 @@ def resolve_mirrors(marker: np.ndarray, positions: np.ndarray, model_m: np.ndarr
 
 
 # ---------------------------------------------------------------------- in blocks of frames
-_KEY_SHIFT = 40  # a bin of a pair's distances: exponent and 12 mantissa bits of a float64 (0.02 % wide)
-_KEY_BITS = 23  # bits of a non-negative float64 above _KEY_SHIFT
+_BINS = 1024  # a pair's bins across 16 standard deviations of its distance (and one below, one above)
+_SUB_BINS = 256  # sub-bins of the bin a percentile falls in
 
 
 def _block_moments(pos: np.ndarray):
@@ -601,12 +601,6 @@ def _block_moments(pos: np.ndarray):
     return n, sum_d2, sum_d4
 
 
-def _pair_keys(d: np.ndarray, pair: np.ndarray) -> np.ndarray:
-    """(B, P) distances -> int64 keys ordered as (pair, distance), NaN left out (flattened, kept order)."""
-    bits = np.ascontiguousarray(d + 0.0).view(np.int64) >> _KEY_SHIFT
-    return (pair[None, :].astype(np.int64) << _KEY_BITS) | bits
-
-
 def pair_stats_blocks(blocks, n_tracks: int, min_overlap: int, distances_m: np.ndarray, tol_m: float
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`pair_stats` (and the pairs seen together) over blocks of frames, in bounded memory.
@@ -616,7 +610,7 @@ def pair_stats_blocks(blocks, n_tracks: int, min_overlap: int, distances_m: np.n
     blocks : callable
         ``blocks()`` gives a new iterator over the take's (B, T, 3) float64
         position blocks (m, NaN = missing), consecutive frames in order; it is
-        called three times (moments; the percentiles' bins; their values).
+        called four times (moments; the percentiles' bins, sub-bins and values).
     n_tracks : int
         T.
     min_overlap, distances_m, tol_m
@@ -627,17 +621,19 @@ def pair_stats_blocks(blocks, n_tracks: int, min_overlap: int, distances_m: np.n
     med, spread : (T, T) float64
         As :func:`pair_stats`: the exact percentiles of the pairs near an
         expected distance are the same values (each pair's distances counted
-        in bins of 0.02 %, then only those of the bins of its 10th, 50th and
-        90th percentile kept); the moment estimates of the others agree to
-        rounding (the sums are gathered block by block).
+        in 1,024 bins across 16 of its moment standard deviations, then in 256
+        sub-bins of the bins its 10th, 50th and 90th percentiles fall in, then
+        only the values of those sub-bins kept); the moment estimates of the
+        others agree to rounding (the sums are gathered block by block).
     together : (T, T) bool
         Seen in a common frame (diagonal False).
 
     Notes
     -----
-    Memory holds a block, a few (T, T) arrays, the bins' counts (a pair's
-    distances span a few hundred bins, whatever the take's length) and the
-    values of three bins a pair (about 1 % of a pair's frames).
+    Memory holds a block (a batch of pairs of it at a time), a few (T, T)
+    arrays, the counts (1,026 + 3 x 256 a near pair, whatever the take's
+    length) and the values of three sub-bins a pair (some 1 / 40,000 of a
+    pair's frames for a bell-shaped spread: a few at 100,000 frames).
     """
     t = int(n_tracks)
     n = np.zeros((t, t))
@@ -664,57 +660,84 @@ def pair_stats_blocks(blocks, n_tracks: int, min_overlap: int, distances_m: np.n
     i, j = np.nonzero(np.triu(near))
     if not len(i):
         return med, spread, together
-    pair = np.arange(len(i))
+    n_pairs = len(i)
+    cnt = n[i, j].astype(np.int64)
+    ranks = np.stack([np.round(f * (cnt - 1)).astype(np.int64) for f in (0.1, 0.5, 0.9)])  # (3, P)
+    # each pair's bins: _BINS across 8 (moment) standard deviations either side of its moment
+    # median, one bin below and one above; then _SUB_BINS inside each bin a percentile falls in
+    std = np.maximum(spread[i, j] / 2.56, 1e-7)
+    low = med[i, j] - 8 * std
+    width = 16 * std / _BINS
 
     def distances():
-        """(keys, distances) of the near pairs' finite distances: a block and a batch of pairs at a time."""
+        """(pair, distance) of the near pairs' finite distances: a block and a batch of pairs at a time."""
         for pos in blocks():
             batch = int(max(1, _PAIR_BATCH_BYTES // max(24 * len(pos), 1)))
-            for lo in range(0, len(i), batch):
+            for lo in range(0, n_pairs, batch):
                 sl = slice(lo, lo + batch)
                 d = np.linalg.norm(pos[:, i[sl]] - pos[:, j[sl]], axis=2)
                 fin = np.isfinite(d)
-                yield _pair_keys(d, pair[sl])[fin], d[fin]
+                yield np.broadcast_to(np.arange(lo, min(lo + batch, n_pairs)), d.shape)[fin], d[fin]
 
-    # pass 2: each pair's distances counted in bins (the blocks' bins merged now and then)
-    keys = np.zeros(0, np.int64)
-    counts = np.zeros(0, np.int64)
-    pending: list[tuple[np.ndarray, np.ndarray]] = []
+    def bin_of(p: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """0 below the range, 1.._BINS inside, _BINS + 1 above."""
+        with np.errstate(invalid="ignore"):
+            k = np.floor((d - low[p]) / width[p])
+        return (np.clip(k, -1, _BINS) + 1).astype(np.int64)
 
-    def merge() -> None:
-        nonlocal keys, counts
-        allk = np.concatenate([keys, *(k for k, _ in pending)])
-        allc = np.concatenate([counts, *(c for _, c in pending)])
-        u, inv = np.unique(allk, return_inverse=True)
-        counts = np.bincount(inv, weights=allc.astype(np.float64), minlength=len(u)).astype(np.int64)
-        keys = u
-        pending.clear()
+    def sub_of(p: np.ndarray, d: np.ndarray, b: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            k = np.floor((d - (low[p] + (b - 1) * width[p])) / width[p] * _SUB_BINS)
+        return np.clip(k, 0, _SUB_BINS - 1).astype(np.int64)
 
-    for k, _ in distances():
-        pending.append(np.unique(k, return_counts=True))
-        if sum(len(p[0]) for p in pending) > max(len(keys), 1 << 20):
-            merge()
-    merge()
-    cum = np.cumsum(counts)
-    first = np.searchsorted(keys, pair.astype(np.int64) << _KEY_BITS)  # each pair's first bin
-    before = np.where(first > 0, cum[np.maximum(first - 1, 0)], 0)
-    cnt = n[i, j].astype(np.int64)
-    ranks = np.stack([np.round(f * (cnt - 1)).astype(np.int64) for f in (0.1, 0.5, 0.9)])  # (3, P)
-    want = np.searchsorted(cum, before[None, :] + ranks, side="right")  # (3, P): the bins
-    below = np.where(want > 0, cum[np.maximum(want - 1, 0)], 0) - before[None, :]  # the pair's, below
-    targets = np.unique(keys[want])
-    # pass 3: the values of those bins
-    kept_k, kept_v = [], []
-    for k, d in distances():
-        sel = np.isin(k, targets)
-        kept_k.append(k[sel])
-        kept_v.append(d[sel])
-    kk = np.concatenate(kept_k)
-    kv = np.concatenate(kept_v)
-    order = np.lexsort((kv, kk))
-    kk, kv = kk[order], kv[order]
-    start = np.searchsorted(kk, keys[want])  # (3, P)
-    pick = kv[start + (ranks - below)]
+    nb = _BINS + 2
+    # pass 2: the bins' counts
+    counts = np.zeros(n_pairs * nb, np.int64)
+    for p, d in distances():
+        counts += np.bincount(p * nb + bin_of(p, d), minlength=n_pairs * nb)
+    cum = np.cumsum(counts.reshape(n_pairs, nb), axis=1)  # (P, nb)
+    del counts
+    target = np.stack([np.argmax(cum > r[:, None], axis=1) for r in ranks])  # (3, P): the bins
+    below = np.where(target > 0, np.take_along_axis(cum, np.maximum(target - 1, 0).T, axis=1).T, 0)
+    del cum
+    inner = (target > 0) & (target < nb - 1)
+    # pass 3: the sub-bins' counts in the target bins (an open-ended bin: all its values kept)
+    sub = np.zeros((3, n_pairs * _SUB_BINS), np.int64)
+    for p, d in distances():
+        b = bin_of(p, d)
+        for q in range(3):
+            sel = (b == target[q, p]) & inner[q, p]
+            if sel.any():
+                sub[q] += np.bincount(p[sel] * _SUB_BINS + sub_of(p[sel], d[sel], b[sel]),
+                                      minlength=n_pairs * _SUB_BINS)
+    scum = np.cumsum(sub.reshape(3, n_pairs, _SUB_BINS), axis=2)
+    del sub
+    rel = ranks - below  # the rank within the target bin
+    starget = np.argmax(scum > rel[..., None], axis=2)  # (3, P)
+    sbelow = np.where(starget > 0, np.take_along_axis(scum, np.maximum(starget - 1, 0)[..., None],
+                                                       axis=2)[..., 0], 0)
+    del scum
+    starget = np.where(inner, starget, -1)
+    sbelow = np.where(inner, sbelow, 0)
+    # pass 4: the values of the target sub-bins (or open-ended bins)
+    kept: list[list[tuple[np.ndarray, np.ndarray]]] = [[], [], []]
+    for p, d in distances():
+        b = bin_of(p, d)
+        for q in range(3):
+            sel = b == target[q, p]
+            if not sel.any():
+                continue
+            ps, ds = p[sel], d[sel]
+            keep = ~inner[q, ps] | (sub_of(ps, ds, b[sel]) == starget[q, ps])
+            kept[q].append((ps[keep], ds[keep]))
+    pick = np.zeros((3, n_pairs))
+    for q in range(3):
+        ps = np.concatenate([k for k, _ in kept[q]])
+        ds = np.concatenate([v for _, v in kept[q]])
+        order = np.lexsort((ds, ps))
+        ps, ds = ps[order], ds[order]
+        start = np.searchsorted(ps, np.arange(n_pairs))
+        pick[q] = ds[start + rel[q] - sbelow[q]]
     med[i, j] = med[j, i] = pick[1]
     spread[i, j] = spread[j, i] = pick[2] - pick[0]
     return med, spread, together
