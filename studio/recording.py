@@ -42,9 +42,14 @@ from studio.rrd import (  # re-exported: callers import them from here
     recording_blueprint,
 )
 
-__all__ = ["APPLICATION_ID", "DEFAULT_METRIC_GROUPS", "PIXEL_OFFSET", "RecordingError", "RecordingOptions",
+__all__ = ["APPLICATION_ID", "DEFAULT_METRIC_GROUPS", "FLUSH_FRAMES", "PIXEL_OFFSET", "RecordingError",
+           "RecordingOptions",
            "RecordingWriter",
            "chosen_hypotheses", "read_recording", "recording_blueprint", "write_recording"]
+
+FLUSH_FRAMES = 50
+"""Frames of images logged between two flushes of the stream (memory flat with the take)."""
+
 
 class RecordingWriter:
     """Write a take to a Rerun ``.rrd`` file, part by part; the file appears on :meth:`close`.
@@ -187,13 +192,24 @@ class RecordingWriter:
                      self._rr.EncodedImage(contents=buf.tobytes(), media_type=media), strict=True)
 
     def log_images(self, frames: Iterable[tuple[int, Mapping[str, np.ndarray]]]) -> int:
-        """Log ``(frame, {camera: image})`` pairs, as ``take.iter_frames()`` yields; returns the count."""
+        """Log ``(frame, {camera: image})`` pairs, as ``take.iter_frames()`` yields; returns the count.
+
+        The stream is flushed every :data:`FLUSH_FRAMES` frames: rerun's
+        stream otherwise holds what the file has not taken yet, and its memory
+        grew with the take (0.3 MB a frame of 8 JPEG images at 640 x 512 px).
+        """
         n = 0
-        for frame, images in frames:
+        for k, (frame, images) in enumerate(frames):
             for camera, image in images.items():
                 self.log_image(frame, camera, image)
                 n += 1
+            if k % FLUSH_FRAMES == FLUSH_FRAMES - 1:
+                self.flush()
         return n
+
+    def flush(self) -> None:
+        """Write what is logged so far to the file (its chunks end here: the count of frames decides)."""
+        self.rec.flush()
 
     def _send(self, path: str, frames: np.ndarray, columns) -> None:
         """Send one batch of ``columns`` per frame of ``frames`` (already partitioned)."""

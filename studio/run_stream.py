@@ -423,6 +423,7 @@ class _StreamRecording:
             ms = pd.Series(r2[sel]).groupby(f[sel]).mean()
             metrics[f"reprojection_rms_px/{name}"] = np.sqrt(ms.reindex(pf).to_numpy())
         w.log_metrics(metrics)
+        w.flush()  # the block's rows to the file: the stream holds no more than a block
 
     def close(self, report: str) -> None:
         """Log the report, move the file into place (in the output set's temporary folder)."""
