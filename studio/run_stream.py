@@ -44,7 +44,7 @@ __all__ = ["BLOCK_FRAMES", "FrameReader", "StreamedTakeRun", "stream_take"]
 
 log = logging.getLogger(__name__)
 
-BLOCK_FRAMES = 1000
+BLOCK_FRAMES = 250
 """Frames of a block of the read-back passes (report, recording)."""
 
 

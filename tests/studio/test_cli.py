@@ -205,12 +205,12 @@ def test_min_views_beyond_the_rig_is_refused_by_triangulate_too(sim, tmp_path, m
 
 def test_a_bug_shows_its_traceback(sim, tmp_path, monkeypatch):
     """Not an input error: the exception leaves main (the console script prints its traceback)."""
-    import studio.runs
+    import studio.streaming
 
     def broken(*a, **k):
         return 1 / 0
 
-    monkeypatch.setattr(studio.runs, "reconstruct_stage", broken)
+    monkeypatch.setattr(studio.streaming, "stream_points", broken)  # mocap run's triangulation
     root, _, cal = sim
     det = tmp_path / "det.parquet"
     assert main(["detect", str(root / "walk"), "--out", str(det), "--quiet", "--workers", "1"]) == 0
