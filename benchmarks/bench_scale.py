@@ -8,6 +8,7 @@ Usage::
     .venv/bin/python benchmarks/bench_scale.py --labelling 20000 100000   # label_tracks' peak memory
     .venv/bin/python benchmarks/bench_scale.py --images 100 500 2000 --workers 1 --before ../old-checkout
     .venv/bin/python benchmarks/bench_scale.py --overheads    # a second worker's start-up and pickling
+    .venv/bin/python benchmarks/bench_scale.py --run-images 100 500 2000 --before ../old-checkout
 
 A take of 50 markers (a grid 0.12 m apart, swaying through the volume, each
 wobbling, 2 % of the samples hidden: gaps to fill) is projected into the 8
@@ -26,7 +27,9 @@ clock's. The machine's load average (1 min) is printed with every run.
 (:func:`triangulate.marker_sets.label_positions` on the trajectories);
 ``--images`` renders small image takes once (:func:`write_images`) and runs
 ``mocap detect`` on the first N frames (and, with ``--before``, another
-checkout's suite on the same takes).
+checkout's suite on the same takes); ``--run-images`` runs ``mocap run`` (every
+stage, the report and the recording with its images) on those takes, each run's
+peak memory its own (:func:`measured`: a launcher process that waits for it alone).
 
 Prints a Markdown table.
 """
@@ -300,6 +303,45 @@ def run_detect(take: Path, out: Path, workers: int, code: Path = ROOT) -> dict:
             "summary": p.stdout.strip().splitlines()[0]}
 
 
+_LAUNCHER = """
+import json, resource, subprocess, sys
+p = subprocess.run(sys.argv[1:], capture_output=True, text=True)
+u = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(json.dumps({"rc": p.returncode, "out": p.stdout, "err": p.stderr[-2000:], "rss_kb": u.ru_maxrss,
+                  "cpu": u.ru_utime + u.ru_stime}))
+"""
+
+
+def measured(cmd: list[str], env: dict, cwd: Path) -> dict:
+    """``cmd`` run by a launcher process of its own: wall s, CPU s and peak RSS MB of it alone.
+
+    ``RUSAGE_CHILDREN``'s ``ru_maxrss`` is the largest of every child waited
+    for, so in the bench's own process a run would report an earlier, larger
+    one's peak; the launcher waits for this command only.
+    """
+    load = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-c", _LAUNCHER, *cmd], capture_output=True, text=True, env=env,
+                       cwd=cwd)
+    wall = time.perf_counter() - t0
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    if r["rc"]:
+        raise RuntimeError(r["err"])
+    return {"wall": wall, "cpu": r["cpu"], "rss_mb": r["rss_kb"] / 1024, "load": load, "stdout": r["out"]}
+
+
+def run_mocap_run(take: Path, out: Path, code: Path = ROOT, workers: int = 1) -> dict:
+    """``mocap run TAKE --calibration TAKE/rig.toml --out-dir OUT`` (the suite at ``code``), measured."""
+    config = out.parent / f"{out.name}.toml"
+    config.write_text("[run]\nfps = 100.0\n")
+    env = dict(os.environ, PYTHONPATH=str(code))
+    r = measured([sys.executable, "-m", "studio", "run", str(take), "--calibration", str(take / "rig.toml"),
+                  "--out-dir", str(out), "--config", str(config), "--workers", str(workers), "--quiet"],
+                 env, code)
+    r["summary"] = r["stdout"].strip().splitlines()[0]
+    return r
+
+
 def labelling_memory(n_frames: int, n_markers: int = 50) -> dict:
     """Peak memory (tracemalloc: Python and numpy) of :func:`triangulate.label_tracks` on a take's tracks.
 
@@ -353,6 +395,57 @@ def labelling_memory(n_frames: int, n_markers: int = 50) -> dict:
             "streamed_mb": streamed / 2**20, "streamed_bytes_a_point": streamed / len(points)}
 
 
+def labelling_blocks_memory(n_frames: int, n_markers: int = 50, check_below: int = 20_001) -> dict:
+    """Peak memory (tracemalloc) of :func:`triangulate.marker_sets.label_position_blocks` on the tracks.
+
+    The take, tracks and marker set of :func:`labelling_memory`; the
+    trajectories handed over a block of :data:`BLOCK` frames at a time, each
+    block built from the points (as the streamed run builds them from its
+    spool's row groups), so the peak is the labelling's working memory above
+    the points. Below ``check_below`` frames the labels are checked against
+    :func:`~triangulate.marker_sets.label_positions` on the whole trajectories.
+    """
+    import tracemalloc
+
+    from triangulate.marker_sets import MarkerSet, label_position_blocks, label_positions
+
+    frames = np.arange(n_frames)
+    pos = moving_markers(frames, n_markers)
+    seen = np.isfinite(pos[..., 0])
+    f, t = np.nonzero(seen)
+    xyz = pos[f, t]
+    del pos, seen
+    base = moving_markers(np.zeros(1, np.int64), n_markers)[0]
+    base = np.where(np.isfinite(base), base, moving_markers(np.ones(1, np.int64), n_markers)[0])
+    ms = MarkerSet.from_positions("grid", [f"m{i}" for i in range(n_markers)], base, tolerance_m=0.02)
+    starts = np.searchsorted(f, np.arange(0, n_frames + BLOCK, BLOCK))
+
+    def blocks():
+        for k in range(len(starts) - 1):
+            lo, hi = starts[k], starts[k + 1]
+            if k * BLOCK >= n_frames:
+                return
+            b = np.full((min(BLOCK, n_frames - k * BLOCK), n_markers, 3), np.nan)
+            b[f[lo:hi] - k * BLOCK, t[lo:hi]] = xyz[lo:hi]
+            yield b
+
+    tracemalloc.start()
+    base_mem = tracemalloc.get_traced_memory()[0]
+    tracemalloc.reset_peak()
+    t0 = time.perf_counter()
+    lab, _ = label_position_blocks(blocks, n_markers, [ms])
+    seconds = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1] - base_mem
+    tracemalloc.stop()
+    same = None
+    if n_frames < check_below:
+        whole = np.full((n_frames, n_markers, 3), np.nan)
+        whole[f, t] = xyz
+        same = label_positions(whole, [ms])[0].tolist() == lab.tolist()
+    return {"frames": n_frames, "points": len(f), "peak_mb": peak / 2**20, "bytes_a_point": peak / len(f),
+            "seconds": seconds, "labelled": int((lab != "").sum()), "same": same}
+
+
 def plot(rows: list[dict], out: Path) -> None:
     """CPU ms a frame (split: reconstruct, link, fill gaps, rest) and peak RSS against take length."""
     import matplotlib
@@ -397,10 +490,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="200 and 1,000 frames")
     ap.add_argument("--images", type=int, nargs="*", default=None, metavar="FRAMES",
                     help="only run mocap detect on image takes of these lengths (rendered once, small)")
+    ap.add_argument("--run-images", type=int, nargs="*", default=None, metavar="FRAMES", dest="run_images",
+                    help="only run mocap run (every stage, report, recording) on image takes of these"
+                    " lengths")
     ap.add_argument("--before", default=None, metavar="CHECKOUT",
-                    help="with --images: also run the suite of this checkout (the code before)")
+                    help="with --images / --run-images: also run the suite of this checkout (the code "
+                    "before)")
     ap.add_argument("--labelling", type=int, nargs="*", default=None, metavar="FRAMES",
                     help="only measure label_tracks' peak memory on takes of these lengths")
+    ap.add_argument("--blocks-only", action="store_true", dest="blocks_only",
+                    help="with --labelling: only the labelling in blocks (label_position_blocks)")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file (for the plot)")
     ap.add_argument("--plot", nargs=2, metavar=("JSON", "PNG"), default=None,
                     help="only plot the rows of an earlier --json run")
@@ -433,6 +532,31 @@ def main(argv: list[str] | None = None) -> None:
                               f"{1e3 * r['cpu'] / n_img:.2f} | {r['rss_mb']:.0f} | {r['load']:.2f} |",
                               flush=True)
                         print(f"<!-- {r['summary']} -->", flush=True)
+        return
+    if a.run_images:
+        print("| frames | images | code | wall s | frames/s | CPU ms/frame | peak RSS MB | load (1 min) |")
+        print("|---:|---:|---|---:|---:|---:|---:|---:|")
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            images = write_images(tmp / "images", max(a.run_images), a.markers)
+            for n in sorted(a.run_images):
+                take = image_take(images, tmp / f"take_{n}", n)
+                codes = [("this", ROOT)] + ([("before", Path(a.before).resolve())] if a.before else [])
+                for name, code in codes:
+                    r = run_mocap_run(take, tmp / f"run_{n}_{name}", code)
+                    print(f"| {n} | {8 * n} | {name} | {r['wall']:.1f} | {n / r['wall']:.1f} | "
+                          f"{1e3 * r['cpu'] / n:.1f} | {r['rss_mb']:.0f} | {r['load']:.2f} |", flush=True)
+                    print(f"<!-- {r['summary']} -->", flush=True)
+        return
+    if a.labelling and a.blocks_only:
+        print("| frames | points | label_position_blocks peak MB | bytes a point | s | markers labelled "
+              "| labels = label_positions' |")
+        print("|---:|---:|---:|---:|---:|---:|---|")
+        for n in a.labelling:
+            r = labelling_blocks_memory(n, a.markers)
+            same = "not checked" if r["same"] is None else ("yes" if r["same"] else "NO")
+            print(f"| {n} | {r['points']} | {r['peak_mb']:.0f} | {r['bytes_a_point']:.1f} | "
+                  f"{r['seconds']:.1f} | {r['labelled']} | {same} |", flush=True)
         return
     if a.labelling:
         print("| frames | points | label_tracks peak MB | bytes a point | s | markers labelled "

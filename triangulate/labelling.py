@@ -54,7 +54,8 @@ import logging
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-__all__ = ["best_assignment", "label_set", "near_symmetries", "pair_stats", "resolve_mirrors"]
+__all__ = ["best_assignment", "label_set", "near_symmetries", "pair_stats", "pair_stats_blocks",
+           "resolve_mirrors", "resolve_mirrors_blocks"]
 
 log = logging.getLogger(__name__)
 
@@ -573,3 +574,279 @@ def resolve_mirrors(marker: np.ndarray, positions: np.ndarray, model_m: np.ndarr
         log.info("marker set: %d track(s) relabelled or unlabelled by the rigid fit of the positions "
                  "(a near-mirror relabelling fits the distances)", changed)
     return out
+
+
+# ---------------------------------------------------------------------- in blocks of frames
+_BINS = 1024  # a pair's bins across 16 standard deviations of its distance (and one below, one above)
+_SUB_BINS = 256  # sub-bins of the bin a percentile falls in
+
+
+def _block_moments(pos: np.ndarray):
+    """(n, sum d^2, sum d^4, together) of a block's track pairs (pair_stats' sums, the block's own centre)."""
+    seen = np.all(np.isfinite(pos), axis=2)
+    m = seen.astype(np.float64)
+    centre = pos[seen].mean(axis=0) if seen.any() else np.zeros(3)
+    p = pos - centre
+    p[~seen] = 0.0
+    s = np.sum(p * p, axis=2)
+    n = m.T @ m
+    q = sum(p[..., k].T @ p[..., k] for k in range(3))
+    a = s.T @ m
+    sum_d2 = a + a.T - 2 * q
+    b = (s * s).T @ m
+    sq = sum((s * p[..., k]).T @ p[..., k] for k in range(3))
+    q2 = sum((1 if k == j else 2) * (p[..., k] * p[..., j]).T @ (p[..., k] * p[..., j])
+             for k in range(3) for j in range(k, 3))
+    sum_d4 = b + b.T + 2 * (s.T @ s) + 4 * q2 - 4 * sq - 4 * sq.T
+    return n, sum_d2, sum_d4
+
+
+def pair_stats_blocks(blocks, n_tracks: int, min_overlap: int, distances_m: np.ndarray, tol_m: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pair_stats` (and the pairs seen together) over blocks of frames, in bounded memory.
+
+    Parameters
+    ----------
+    blocks : callable
+        ``blocks()`` gives a new iterator over the take's (B, T, 3) float64
+        position blocks (m, NaN = missing), consecutive frames in order; it is
+        called four times (moments; the percentiles' bins, sub-bins and values).
+    n_tracks : int
+        T.
+    min_overlap, distances_m, tol_m
+        As :func:`pair_stats`.
+
+    Returns
+    -------
+    med, spread : (T, T) float64
+        As :func:`pair_stats`: the exact percentiles of the pairs near an
+        expected distance are the same values (each pair's distances counted
+        in 1,024 bins across 16 of its moment standard deviations, then in 256
+        sub-bins of the bins its 10th, 50th and 90th percentiles fall in, then
+        only the values of those sub-bins kept); the moment estimates of the
+        others agree to rounding (the sums are gathered block by block).
+    together : (T, T) bool
+        Seen in a common frame (diagonal False).
+
+    Notes
+    -----
+    Memory holds a block (a batch of pairs of it at a time), a few (T, T)
+    arrays, the counts (1,026 + 3 x 256 a near pair, whatever the take's
+    length) and the values of three sub-bins a pair (some 1 / 40,000 of a
+    pair's frames for a bell-shaped spread: a few at 100,000 frames).
+    """
+    t = int(n_tracks)
+    n = np.zeros((t, t))
+    sum_d2 = np.zeros((t, t))
+    sum_d4 = np.zeros((t, t))
+    for pos in blocks():
+        bn, b2, b4 = _block_moments(pos)
+        n += bn
+        sum_d2 += b2
+        sum_d4 += b4
+    together = n > 0
+    np.fill_diagonal(together, False)
+    ok = n >= max(min_overlap, 1)
+    np.fill_diagonal(ok, False)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_d2 = np.where(ok, sum_d2 / n, np.nan)
+        var_d2 = np.maximum(np.where(ok, sum_d4 / n, np.nan) - mean_d2 ** 2, 0.0)
+        med = np.sqrt(np.maximum(mean_d2, 0.0))
+        spread = 2.56 * np.sqrt(var_d2) / np.maximum(2 * med, 1e-9)
+    del sum_d2, sum_d4, mean_d2, var_d2
+    near = np.zeros_like(ok)
+    for dist in np.unique(distances_m):
+        near |= ok & (np.abs(med - dist) <= 2 * tol_m)
+    i, j = np.nonzero(np.triu(near))
+    if not len(i):
+        return med, spread, together
+    n_pairs = len(i)
+    cnt = n[i, j].astype(np.int64)
+    ranks = np.stack([np.round(f * (cnt - 1)).astype(np.int64) for f in (0.1, 0.5, 0.9)])  # (3, P)
+    # each pair's bins: _BINS across 8 (moment) standard deviations either side of its moment
+    # median, one bin below and one above; then _SUB_BINS inside each bin a percentile falls in
+    std = np.maximum(spread[i, j] / 2.56, 1e-7)
+    low = med[i, j] - 8 * std
+    width = 16 * std / _BINS
+
+    def distances():
+        """(pair, distance) of the near pairs' finite distances: a block and a batch of pairs at a time."""
+        for pos in blocks():
+            batch = int(max(1, _PAIR_BATCH_BYTES // max(24 * len(pos), 1)))
+            for lo in range(0, n_pairs, batch):
+                sl = slice(lo, lo + batch)
+                d = np.linalg.norm(pos[:, i[sl]] - pos[:, j[sl]], axis=2)
+                fin = np.isfinite(d)
+                yield np.broadcast_to(np.arange(lo, min(lo + batch, n_pairs)), d.shape)[fin], d[fin]
+
+    def bin_of(p: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """0 below the range, 1.._BINS inside, _BINS + 1 above."""
+        with np.errstate(invalid="ignore"):
+            k = np.floor((d - low[p]) / width[p])
+        return (np.clip(k, -1, _BINS) + 1).astype(np.int64)
+
+    def sub_of(p: np.ndarray, d: np.ndarray, b: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            k = np.floor((d - (low[p] + (b - 1) * width[p])) / width[p] * _SUB_BINS)
+        return np.clip(k, 0, _SUB_BINS - 1).astype(np.int64)
+
+    nb = _BINS + 2
+    # pass 2: the bins' counts
+    counts = np.zeros(n_pairs * nb, np.int64)
+    for p, d in distances():
+        counts += np.bincount(p * nb + bin_of(p, d), minlength=n_pairs * nb)
+    cum = np.cumsum(counts.reshape(n_pairs, nb), axis=1)  # (P, nb)
+    del counts
+    target = np.stack([np.argmax(cum > r[:, None], axis=1) for r in ranks])  # (3, P): the bins
+    below = np.where(target > 0, np.take_along_axis(cum, np.maximum(target - 1, 0).T, axis=1).T, 0)
+    del cum
+    inner = (target > 0) & (target < nb - 1)
+    # pass 3: the sub-bins' counts in the target bins (an open-ended bin: all its values kept)
+    sub = np.zeros((3, n_pairs * _SUB_BINS), np.int64)
+    for p, d in distances():
+        b = bin_of(p, d)
+        for q in range(3):
+            sel = (b == target[q, p]) & inner[q, p]
+            if sel.any():
+                sub[q] += np.bincount(p[sel] * _SUB_BINS + sub_of(p[sel], d[sel], b[sel]),
+                                      minlength=n_pairs * _SUB_BINS)
+    scum = np.cumsum(sub.reshape(3, n_pairs, _SUB_BINS), axis=2)
+    del sub
+    rel = ranks - below  # the rank within the target bin
+    starget = np.argmax(scum > rel[..., None], axis=2)  # (3, P)
+    sbelow = np.where(starget > 0, np.take_along_axis(scum, np.maximum(starget - 1, 0)[..., None],
+                                                       axis=2)[..., 0], 0)
+    del scum
+    starget = np.where(inner, starget, -1)
+    sbelow = np.where(inner, sbelow, 0)
+    # pass 4: the values of the target sub-bins (or open-ended bins)
+    kept: list[list[tuple[np.ndarray, np.ndarray]]] = [[], [], []]
+    for p, d in distances():
+        b = bin_of(p, d)
+        for q in range(3):
+            sel = b == target[q, p]
+            if not sel.any():
+                continue
+            ps, ds = p[sel], d[sel]
+            keep = ~inner[q, ps] | (sub_of(ps, ds, b[sel]) == starget[q, ps])
+            kept[q].append((ps[keep], ds[keep]))
+    pick = np.zeros((3, n_pairs))
+    for q in range(3):
+        ps = np.concatenate([k for k, _ in kept[q]])
+        ds = np.concatenate([v for _, v in kept[q]])
+        order = np.lexsort((ds, ps))
+        ps, ds = ps[order], ds[order]
+        start = np.searchsorted(ps, np.arange(n_pairs))
+        pick[q] = ds[start + rel[q] - sbelow[q]]
+    med[i, j] = med[j, i] = pick[1]
+    spread[i, j] = spread[j, i] = pick[2] - pick[0]
+    return med, spread, together
+
+
+def resolve_mirrors_blocks(marker: np.ndarray, blocks, model_m: np.ndarray, distances_m: np.ndarray,
+                           tol_m: float, margin: float = 0.5) -> np.ndarray:
+    """:func:`resolve_mirrors` over blocks of frames (``blocks()``: as :func:`pair_stats_blocks`').
+
+    The runs of frames are carried across block borders (a run's fit costs
+    summed in frame order, as in one pass), each run's votes counted when
+    it ends. The tracks no run judged are decided as :func:`_by_distances`
+    does, from their own frames (gathered in a second pass).
+    """
+    marker = np.asarray(marker, dtype=np.int64)
+    idx = np.flatnonzero(marker >= 0)
+    if len(idx) < 4:
+        return marker
+    perms = near_symmetries(distances_m, 2 * tol_m)
+    if not perms:
+        return marker
+    cand = [np.arange(len(model_m))] + perms
+    a = marker[idx]
+    n_model = len(model_m)
+    votes = np.zeros((len(idx), n_model))
+    maps = np.stack([c[a] for c in cand])  # (P, k): each track's marker under each relabelling
+    state = {"pattern": None, "cost": None, "last": -2, "len": 0}
+    offset = 0
+    any_kept = False
+
+    def close_run() -> None:
+        if state["pattern"] is None:
+            return
+        per = state["cost"]
+        c = int(np.argmin(per))
+        c = c if per[c] < margin * per[0] else 0
+        on = state["pattern"]
+        votes[np.flatnonzero(on), maps[c][on]] += state["len"]
+        state["pattern"] = None
+
+    for pos in blocks():
+        obs = pos[:, idx]
+        seen = np.isfinite(obs[..., 0])
+        keep = seen.sum(axis=1) >= 4
+        frames = np.flatnonzero(keep)
+        if len(frames):
+            any_kept = True
+            pattern = seen[frames]
+            g = frames + offset
+            new_run = np.r_[True, (pattern[1:] != pattern[:-1]).any(axis=1) | (np.diff(g) > 1)]
+            cont = (state["pattern"] is not None and g[0] == state["last"] + 1
+                    and np.array_equal(pattern[0], state["pattern"]))
+            if not cont:
+                close_run()
+            new_run[0] = not cont
+            run = np.cumsum(new_run) - (0 if cont else 1)  # run 0: the carried one when it goes on
+            cost = np.stack([np.nan_to_num(_proper_fit_sq(np.broadcast_to(model_m[p[a]], obs[frames].shape),
+                                                          obs[frames])) for p in cand])  # (P, n)
+            n_runs = int(run[-1]) + 1
+            if cont:  # the carried run's sums go on in frame order: its partial sum first
+                w_run = np.r_[0, run]
+                per_run = np.stack([np.bincount(w_run, weights=np.r_[state["cost"][q], c], minlength=n_runs)
+                                    for q, c in enumerate(cost)])
+                length0 = state["len"]
+            else:
+                per_run = np.stack([np.bincount(run, weights=c, minlength=n_runs) for c in cost])
+                length0 = 0
+            lengths = np.bincount(run, minlength=n_runs)
+            lengths[0] += length0
+            starts = np.flatnonzero(np.r_[True, np.diff(run) > 0])
+            for r in range(n_runs - 1):  # the runs that end in this block
+                state.update(pattern=pattern[starts[r]], cost=per_run[:, r], len=int(lengths[r]))
+                close_run()
+            state.update(pattern=pattern[-1], cost=per_run[:, -1], len=int(lengths[-1]), last=int(g[-1]))
+        offset += len(pos)
+    close_run()
+    if not any_kept:
+        return marker
+    out = marker.copy()
+    judged = votes.max(axis=1) > 0
+    out[idx] = np.where(judged, np.argmax(votes, axis=1), a)
+    if (~judged).any():
+        out[idx[~judged]] = _by_distances_blocks(idx[~judged], out, blocks, distances_m, perms, margin)
+    # two tracks of one marker seen in one frame: neither keeps it
+    clash = np.zeros(len(idx), bool)
+    lab_idx = out[idx]
+    for pos in blocks():
+        seen = np.isfinite(pos[:, idx, 0])
+        lab_seen = np.where(seen, lab_idx[None, :], -1)
+        for m in np.unique(lab_idx):
+            both = (lab_seen == m).sum(axis=1) > 1
+            if both.any():
+                clash |= (lab_seen[both] == m).any(axis=0)
+    out[idx[clash]] = -1
+    changed = int(np.sum(out[idx] != a))
+    if changed:
+        log.info("marker set: %d track(s) relabelled or unlabelled by the rigid fit of the positions "
+                 "(a near-mirror relabelling fits the distances)", changed)
+    return out
+
+
+def _by_distances_blocks(which: np.ndarray, marker: np.ndarray, blocks, distances_m: np.ndarray,
+                         perms: list[np.ndarray], margin: float) -> np.ndarray:
+    """:func:`_by_distances` of tracks ``which`` from the frames they are seen in (read from the blocks)."""
+    sub = []
+    for pos in blocks():
+        here = np.isfinite(pos[:, which, 0]).any(axis=1)
+        if here.any():
+            sub.append(pos[here])
+    if not sub:
+        return marker[which].copy()
+    return _by_distances(which, marker, np.concatenate(sub), distances_m, perms, margin)
