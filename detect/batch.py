@@ -30,10 +30,11 @@ from detect.centres import Centres, get_estimator
 from detect.core import DEFAULT_THRESHOLD, detect_blobs, detections_table, empty_detections
 from detect.errors import DetectionInputError
 from detect.pixel_noise import PixelNoise, pool_pixel_noise
+from detect.psf_estimate import pool_psf
 from detect.regions import Blobs
 
 __all__ = ["TAKE_NOISE_FRAMES", "detect_take", "detect_take_estimators", "iter_detect_take_estimators",
-           "take_pixel_noise"]
+           "take_pixel_noise", "take_psf"]
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +93,7 @@ def _detect_images(images: dict[str, np.ndarray], frame: int, cameras: Sequence[
     estimators = kw.pop("estimators")
     blob_kw = {k: kw.pop(k) for k in _BLOB_OPTIONS if k in kw}
     take_noise = kw.pop("take_noise", None) or {}
+    psf = kw.pop("take_psf", None) or {}
     fns = {e: get_estimator(e) for e in estimators}
     parts: dict[str, list[_Rows]] = {e: [] for e in estimators}
     for cam in cameras:
@@ -99,7 +101,8 @@ def _detect_images(images: dict[str, np.ndarray], frame: int, cameras: Sequence[
             blobs = detect_blobs(images[cam], **blob_kw, where=f"frame {frame}, camera {cam!r}")
             ckw = dict(kw, pixel_noise=take_noise[cam]) if cam in take_noise else kw
             for e, fn in fns.items():
-                centres = fn(blobs, **ckw) if blobs.n else Centres.empty()
+                ekw = dict(ckw, psf_sigma_px=psf[cam]) if e == "two_hypothesis" and cam in psf else ckw
+                centres = fn(blobs, **ekw) if blobs.n else Centres.empty()
                 parts[e].append(_rows(blobs, centres, frame, cam))
         except DetectionInputError as err:
             raise DetectionInputError(f"frame {frame}, camera {cam!r}: {err}") from None
@@ -172,15 +175,9 @@ pay for their start only past about ``2 * 2.5 s / 15 ms`` = 330 images. Below,
 the images are detected in this process (the same table)."""
 
 
-def take_pixel_noise(take: Any, cameras: Sequence[str], frames: Sequence[int], kwargs: dict,
-                     n_frames: int = TAKE_NOISE_FRAMES) -> dict[str, PixelNoise]:
-    """Each camera's pixel-noise model, pooled over ``n_frames`` frames spread over ``frames``.
-
-    The noise beyond shot and read noise (compression, pixel-gain spread) is a
-    property of the camera and its settings, so it is measured once per take
-    (:func:`detect.pixel_noise.pool_pixel_noise` over the sampled frames'
-    blobs) rather than on the few markers of each frame.
-    """
+def _sample_blobs(take: Any, cameras: Sequence[str], frames: Sequence[int], kwargs: dict,
+                  n_frames: int) -> dict[str, list[Blobs]]:
+    """Each camera's blobs of ``n_frames`` frames spread evenly over ``frames``."""
     frames = list(frames)
     if not frames or n_frames < 1:
         return {}
@@ -194,10 +191,40 @@ def take_pixel_noise(take: Any, cameras: Sequence[str], frames: Sequence[int], k
                     many[c].append(detect_blobs(images[c], **blob_kw, where=f"frame {f_read}, camera {c!r}"))
                 except DetectionInputError as err:
                     raise DetectionInputError(f"frame {f_read}, camera {c!r}: {err}") from None
+    return many
+
+
+def take_pixel_noise(take: Any, cameras: Sequence[str], frames: Sequence[int], kwargs: dict,
+                     n_frames: int = TAKE_NOISE_FRAMES,
+                     blobs: dict[str, list[Blobs]] | None = None) -> dict[str, PixelNoise]:
+    """Each camera's pixel-noise model, pooled over ``n_frames`` frames spread over ``frames``.
+
+    The noise beyond shot and read noise (compression, pixel-gain spread) is a
+    property of the camera and its settings, so it is measured once per take
+    (:func:`detect.pixel_noise.pool_pixel_noise` over the sampled frames'
+    blobs) rather than on the few markers of each frame. ``blobs``: the
+    sampled frames' blobs per camera when the caller has them.
+    """
+    many = _sample_blobs(take, cameras, frames, kwargs, n_frames) if blobs is None else blobs
     out = {c: pool_pixel_noise(b) for c, b in many.items() if b}
     for c, n in out.items():
         log.debug("camera %s: pixel noise v0 %.3g DN^2, slope %.3g DN^2/DN over %d blobs", c, n.v0,
                   n.slope, n.n_blobs)
+    return out
+
+
+def take_psf(blobs: dict[str, list[Blobs]], noise: dict[str, PixelNoise] | None = None,
+             limb_exponent: float = 1.0) -> dict[str, float]:
+    """Each camera's lens blur (px), pooled over its sampled frames' blobs (``pool_psf``).
+
+    A camera whose blobs measure nothing is left out (its frames then measure their own).
+    """
+    out = {}
+    for c, many in blobs.items():
+        est = pool_psf(many, (noise or {}).get(c), limb_exponent)
+        if est.n_blobs:
+            out[c] = est.sigma_px
+            log.debug("camera %s: lens blur %.2f px over %d blobs", c, est.sigma_px, est.n_blobs)
     return out
 
 
@@ -270,6 +297,9 @@ def detect_take_estimators(take: Any, estimators: Sequence[str],
         pixel-noise model (:func:`take_pixel_noise`) that every frame's
         ``sigma_px`` then uses; 0 measures it per image. Not used when the
         options give ``pixel_noise``, ``gain_e_per_dn`` or ``read_noise_dn``.
+        With ``two_hypothesis`` among the estimators and no number given as
+        ``psf_sigma_px``, the same frames' blobs also give each camera's lens
+        blur (:func:`take_psf`), which its occlusion test then judges with.
 
     Returns
     -------
@@ -340,8 +370,15 @@ pixel_noise_frames, **options
         raise DetectionInputError(f"frame(s) {missing[:5]} not in the take")
     kwargs = dict(options, estimators=estimators, threshold=threshold)
     given = {"pixel_noise", "gain_e_per_dn", "read_noise_dn", "take_noise"} & set(options)
+    want_psf = ("two_hypothesis" in estimators and options.get("psf_sigma_px", "auto") in ("auto", None)
+                and "take_psf" not in options)
+    sample = (_sample_blobs(take, cams, frs, kwargs, pixel_noise_frames)
+              if pixel_noise_frames and (want_psf or not given) else {})
     if pixel_noise_frames and not given:
-        kwargs["take_noise"] = take_pixel_noise(take, cams, frs, kwargs, pixel_noise_frames)
+        kwargs["take_noise"] = take_pixel_noise(take, cams, frs, kwargs, pixel_noise_frames, blobs=sample)
+    if want_psf and sample:
+        kwargs["take_psf"] = take_psf(sample, kwargs.get("take_noise"),
+                                      float(options.get("limb_exponent", 1.0)))
     if workers is None:
         try:
             workers = len(os.sched_getaffinity(0))

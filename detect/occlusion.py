@@ -28,6 +28,7 @@ from detect.ellipse import EllipseFit, _fit_ellipses
 from detect.errors import DetectionInputError
 from detect.occlusion_test import FALSE_ALARM, MIN_HIDDEN_FRACTION, occlusion_test
 from detect.pixel_noise import PixelNoise, pixel_noise_of
+from detect.psf_estimate import resolve_psf_sigma
 from detect.regions import Blobs
 from detect.rim import OCCLUDED_RIM_RATIO, RIM_RATIO, RimPoints, check_level, rim_points
 
@@ -136,7 +137,7 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
                    min_size_ratio: float = 0.75, neighbour_size_ratio: float = 0.6,
                    rim_ratio: float = RIM_RATIO, occluded_rim_ratio: float = OCCLUDED_RIM_RATIO,
                    prior_weight: float = 0.1, min_radius_px: float = 1.5, min_points: int = 6,
-                   refine: bool = True, psf_sigma_px: float = 0.6, limb_exponent: float = 1.0,
+                   refine: bool = True, psf_sigma_px: float | str | None = "auto", limb_exponent: float = 1.0,
                    false_alarm: float = FALSE_ALARM,
                    min_hidden_fraction: float = MIN_HIDDEN_FRACTION,
                    gain_e_per_dn: float | None = None, motion_blur: bool = True,
@@ -220,8 +221,11 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
     refine : bool
         Centres of occluded blobs from the cut-disc fit (step 4) rather than
         from the rim's halves (step 5).
-    psf_sigma_px, limb_exponent : float
-        Lens blur (px) and limb darkening of the test's disc model.
+    psf_sigma_px : float or "auto"
+        Lens blur (px) of the test's disc model; "auto" (or None, default): measured
+        on the image's blobs (:mod:`detect.psf_estimate`; ``detect_take`` pools it per camera).
+    limb_exponent : float
+        Limb darkening of the test's disc model.
     false_alarm : float
         Nominal false-alarm probability of the test per blob.
     min_hidden_fraction : float
@@ -291,6 +295,7 @@ def two_hypothesis(blobs: Blobs, level: float = 0.5, relative_to: str = "backgro
     normal = np.stack([cue["squash_x"][cand], cue["squash_y"][cand]], axis=1)
     if gain_e_per_dn is None:
         gain_e_per_dn = pixel_noise_of(blobs, pixel_noise).gain_e_per_dn
+    psf_sigma_px = resolve_psf_sigma(psf_sigma_px, blobs, pixel_noise, limb_exponent)
     test = occlusion_test(blobs, cand, np.column_stack([fit.x[cand], fit.y[cand]]),
                           cue["rim_radius"][cand] / rim_ratio, rim.com[cand], normal,
                           false_alarm=false_alarm, min_hidden_fraction=min_hidden_fraction,
