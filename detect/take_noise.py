@@ -1,0 +1,183 @@
+"""Centre errors no single spot shows, measured across the image: the relative illumination's gradient.
+
+A lens passes less light to the edge of the field than to its middle
+(vignetting, ``cos^4`` falloff, a filter's angle dependence). Within one
+marker's image the light is then multiplied by a ramp ``1 + g . (x - x0)``,
+``g`` the gradient of the log of the relative illumination, px^-1. For a
+spot symmetric about ``x0`` every estimator that weighs the light (centroids
+and spot fits) moves by ``g * M2``, ``M2`` the spot's second moment per axis
+(px^2; for a Gaussian spot the ramped spot *is* the shifted spot, to first
+order); a rim estimator's half-level crossings move by about as much (a
+blurred disc of radius ``R`` and edge blur ``s``: ``1.25 s R g`` against the
+centroid's ``R^2 g / 4``, the same within 30 % for the markers' sizes). No
+test on one spot sees it: a shifted spot and a ramped one differ by a
+second-order term. The simulator's ``vignetted`` preset moves its markers by
+0.01-0.03 px this way, 2-3 times their pixel-noise sigma.
+
+What is measured is ``g``: from the markers' own peaks across the image.
+Their log peaks (background subtracted, from
+:func:`detect.window_stats.window_stats`; saturated, clipped, small and
+border blobs left out) are fitted by a quadratic in the image coordinates
+(6 terms, robustly: refitted once without the residuals beyond 3 MADs). The
+fit is used only when it is significant, its 5 non-constant terms' F
+statistic beyond the 0.1 % point (markers of unequal brightness that leave
+no smooth trend give 0); ``g`` at a blob is the fit's gradient there. The blob's
+share, ``(g M2)^2 / 2`` per axis (``M2`` from the blob's pixel moments,
+``trace(cov) / 2 + 1/12``), is what :func:`with_image_terms` adds to an
+estimator's variance.
+
+Measured on the simulator's ``vignetted`` frames (``tests/detect/
+test_take_noise.py``): against the true vignetting map, the errors of
+``grey_com_bg``, ``gaussian`` and ``ellipse`` regress on ``g_true M2`` with
+slopes of 0.83-0.92 (the shift model holds); the fitted ``g`` follows the
+true one (correlation 1.0) but is 1.35 times larger, and the errors regress
+on ``g M2`` with slopes of 0.61-0.68.
+
+Why it is not applied by default: ``g`` is not observable in one image. The
+peaks' trend mixes the lens's relative illumination (which multiplies each
+pixel and shifts centres) with the markers' own brightness varying over the
+field (farther from the camera towards the edge of the field: it dims the
+whole marker and shifts nothing), and the background cannot separate them
+(it carries the sensor's black level, here 4 of its 4.3 DN). On the clean
+frames the distance alone makes the fit significant (0.0003 px^-1), and the
+term lowers the clean and reflections cells' measured/reported ratio from
+0.93-1.06 to 0.6-0.73 while bringing the vignetted ones to 0.70. A take
+whose camera has been flat-fielded (a known relative-illumination map) gives
+``g`` directly; that is the way to remove this error, and to correct the
+centres rather than widen their sigma.
+
+It needs at least :data:`MIN_BLOBS` measurable blobs in the image.
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+
+__all__ = ["F_LEVEL", "MIN_BLOBS", "illumination_gradient", "illumination_variance", "with_image_terms"]
+
+MIN_BLOBS = 10
+"""Fewest usable blobs (not saturated, not at the border, 12 px or more) for a gradient fit."""
+F_LEVEL = 1e-3
+"""The fit's non-constant terms count only beyond this point of their F distribution."""
+_MIN_AREA = 12
+_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _design(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
+    u, v = (x - 0.5 * (w - 1)) / (0.5 * w), (y - 0.5 * (h - 1)) / (0.5 * w)
+    return np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
+
+
+def illumination_gradient(blobs) -> np.ndarray:
+    """The gradient of the log relative illumination at each blob, (n, 2) px^-1 (0: not significant).
+
+    Parameters
+    ----------
+    blobs : Blobs
+        The blobs of one image.
+
+    Returns
+    -------
+    (n, 2) float64
+        ``d ln(V) / dx, d ln(V) / dy`` at each blob's centroid; zeros where the fit has too
+        few blobs or is not significant (see the module).
+    """
+    from scipy.stats import f as f_dist
+
+    from detect.window_stats import window_stats
+
+    n = blobs.n
+    out = np.zeros((n, 2))
+    if n < MIN_BLOBS:
+        return out
+    st = window_stats(blobs)
+    h, w = blobs.image.shape
+    top = float(np.iinfo(blobs.image.dtype).max) if blobs.image.dtype.kind in "ui" else np.inf
+    x, y, sp = np.asarray(st.x), np.asarray(st.y), np.asarray(st.s_peak)
+    # a clipped core (a plateau at the top) says nothing of the light: several pixels at the peak
+    area = np.asarray(blobs.area)
+    ok = (np.isfinite(x) & np.isfinite(y) & (sp > 0) & (np.asarray(blobs.peak) < top - 0.5)
+          & (area >= _MIN_AREA) & ~np.asarray(blobs.border, bool) & ~_plateau(blobs))
+    if ok.sum() < MIN_BLOBS:
+        return out
+    A = _design(x[ok], y[ok], w, h)
+    z = np.log(sp[ok])
+    keep = np.ones(len(z), bool)
+    for _ in range(2):
+        coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+        res = z - A @ coef
+        mad = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep])))
+        new = np.abs(res) <= 3.0 * max(mad, 1e-6)
+        if new.sum() < MIN_BLOBS or (new == keep).all():
+            break
+        keep = new
+    m = int(keep.sum())
+    if m <= A.shape[1] + 2:
+        return out
+    coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+    rss1 = float(np.sum((z[keep] - A[keep] @ coef) ** 2))
+    rss0 = float(np.sum((z[keep] - z[keep].mean()) ** 2))
+    dof = m - A.shape[1]
+    if rss1 <= 0:
+        return out
+    stat = ((rss0 - rss1) / (A.shape[1] - 1)) / (rss1 / dof)
+    if stat <= f_dist.isf(F_LEVEL, A.shape[1] - 1, dof):
+        return out
+    xs, ys = np.where(np.isfinite(x), x, 0.5 * w), np.where(np.isfinite(y), y, 0.5 * h)
+    u, v = (xs - 0.5 * (w - 1)) / (0.5 * w), (ys - 0.5 * (h - 1)) / (0.5 * w)
+    du = coef[1] + 2 * coef[3] * u + coef[5] * v
+    dv = coef[2] + 2 * coef[4] * v + coef[5] * u
+    out[:, 0], out[:, 1] = du / (0.5 * w), dv / (0.5 * w)
+    return out
+
+
+def _plateau(blobs) -> np.ndarray:
+    """Blobs with at least three pixels within 2 DN of their peak and at 240 DN (8-bit scale) or more."""
+    vals = np.asarray(blobs.value)
+    starts = np.asarray(blobs.starts)
+    peak = np.repeat(np.asarray(blobs.peak, np.float64), np.diff(starts))
+    near = np.add.reduceat((vals >= peak - 2.0).astype(np.int64), starts[:-1]) if len(vals) else np.zeros(0)
+    top = float(np.iinfo(blobs.image.dtype).max) if blobs.image.dtype.kind in "ui" else np.inf
+    return (near >= 3) & (np.asarray(blobs.peak) >= 240.0 / 255.0 * top)
+
+
+def illumination_variance(blobs) -> np.ndarray:
+    """Per blob, the variance the illumination's gradient adds to any centre, px^2 per axis, (n,).
+
+    ``(|g| M2)^2 / 2`` with ``g`` of :func:`illumination_gradient` and ``M2 = trace(cov) / 2
+    + 1/12`` px^2 (the blob's pixel moments and the pixel's own). Computed once per
+    :class:`~detect.regions.Blobs`.
+    """
+    hit = _CACHE.get(blobs)
+    if hit is not None:
+        return hit
+    g = illumination_gradient(blobs)
+    if not g.any():
+        out = np.zeros(blobs.n)
+    else:
+        cov = np.asarray(blobs.cov, np.float64)
+        m2 = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1]) + 1.0 / 12.0
+        out = 0.5 * (g[:, 0] ** 2 + g[:, 1] ** 2) * m2**2
+    try:
+        _CACHE[blobs] = out
+    except TypeError:  # pragma: no cover - an object without weak references
+        pass
+    return out
+
+
+def with_image_terms(centres, blobs):
+    """``centres`` with :func:`illumination_variance` added to ``sigma`` in quadrature (a new Centres).
+
+    Estimators that report no sigma (all NaN) and images where the term is 0 are returned as they are.
+    """
+    from dataclasses import replace
+
+    sig = np.asarray(centres.sigma, np.float64)
+    if len(sig) == 0 or len(sig) != blobs.n or not np.isfinite(sig).any() or blobs.n < MIN_BLOBS:
+        return centres
+    extra = illumination_variance(blobs)
+    if not extra.any():
+        return centres
+    return replace(centres, sigma=np.sqrt(sig**2 + extra))
