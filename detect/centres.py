@@ -122,7 +122,8 @@ def register(name: str) -> Callable[[Callable], Callable]:
     """Decorator: register a centre estimator under ``name``.
 
     The function registered (and returned) is the estimator with its result
-    passed through :func:`confine`.
+    passed through :func:`confine` and its ``sigma`` widened by the illumination
+    gradient's share (:func:`detect.take_noise.with_image_terms`).
     """
 
     def wrap(fn: Callable) -> Callable:
@@ -131,7 +132,9 @@ def register(name: str) -> Callable[[Callable], Callable]:
 
         @functools.wraps(fn)
         def confined(blobs, **options) -> Centres:
-            return confine(fn(blobs, **options), blobs)
+            from detect.take_noise import with_image_terms  # the light's gradient (its notes)
+
+            return with_image_terms(confine(fn(blobs, **options), blobs), blobs)
 
         _REGISTRY[name] = confined
         ESTIMATORS.append(name)

@@ -26,31 +26,37 @@ share, ``(g M2)^2 / 2`` per axis (``M2`` from the blob's pixel moments,
 ``trace(cov) / 2 + 1/12``), is what :func:`with_image_terms` adds to an
 estimator's variance.
 
-Measured on the simulator's ``vignetted`` frames (``tests/detect/
-test_take_noise.py``): against the true vignetting map, the errors of
-``grey_com_bg``, ``gaussian`` and ``ellipse`` regress on ``g_true M2`` with
-slopes of 0.83-0.92 (the shift model holds); the fitted ``g`` follows the
-true one (correlation 1.0) but is 1.35 times larger, and the errors regress
-on ``g M2`` with slopes of 0.61-0.68.
+Every registered estimator's ``sigma`` gets it (:func:`detect.centres.register`).
 
-Why it is not applied by default: ``g`` is not observable in one image. The
-peaks' trend mixes the lens's relative illumination (which multiplies each
-pixel and shifts centres) with the markers' own brightness varying over the
-field (farther from the camera towards the edge of the field: it dims the
-whole marker and shifts nothing), and the background cannot separate them
-(it carries the sensor's black level, here 4 of its 4.3 DN). On the clean
-frames the distance alone makes the fit significant (0.0003 px^-1), and the
-term lowers the clean and reflections cells' measured/reported ratio from
-0.93-1.06 to 0.6-0.73 while bringing the vignetted ones to 0.70. A take
-whose camera has been flat-fielded (a known relative-illumination map) gives
-``g`` directly; that is the way to remove this error, and to correct the
-centres rather than widen their sigma.
+Measured on the simulator's ``vignetted`` frames: against the true
+vignetting map, the errors of ``grey_com_bg``, ``gaussian`` and ``ellipse``
+regress on ``g_true M2`` with slopes of 0.83-0.92 (the shift model holds);
+the fitted ``g`` follows the true one (correlation 1.0) but is 1.35 times
+larger, and the errors regress on ``g M2`` with slopes of 0.61-0.68. On a
+second source (OpenCV-drawn equal discs under a known linear gain ramp,
+``tests/detect/test_take_noise.py``) the ramp's gradient is found and the
+centres move by ``g M2`` (slope 0.6-1.4).
+
+What it cannot tell: ``g`` is not fully observable in one image. The peaks'
+trend mixes the lens's relative illumination (which multiplies each pixel
+and shifts centres) with the markers' own brightness varying over the field
+(farther from the camera towards the edge of the field: it dims the whole
+marker and shifts nothing), and the background cannot separate them (it
+carries the sensor's black level, here 4 of its 4.3 DN). That is the 1.35:
+on the clean frames the distance alone makes the fit significant (0.0003
+px^-1) and widens the sigma of light-weighted estimators by up to a fifth
+(the measured/reported ratio 0.93-0.99 becomes 0.78-0.80 for ``grey_com_bg``,
+``gaussian`` and ``disc_psf``), on the safe side. A camera whose relative
+illumination is known (flat-fielded) gives ``g`` directly; that is the way
+to remove this error, and to correct the centres rather than widen their
+sigma.
 
 It needs at least :data:`MIN_BLOBS` measurable blobs in the image.
 """
 
 from __future__ import annotations
 
+import math
 import weakref
 
 import numpy as np
@@ -84,8 +90,6 @@ def illumination_gradient(blobs) -> np.ndarray:
         ``d ln(V) / dx, d ln(V) / dy`` at each blob's centroid; zeros where the fit has too
         few blobs or is not significant (see the module).
     """
-    from scipy.stats import f as f_dist
-
     from detect.window_stats import window_stats
 
     n = blobs.n
@@ -123,7 +127,7 @@ def illumination_gradient(blobs) -> np.ndarray:
     if rss1 <= 0:
         return out
     stat = ((rss0 - rss1) / (A.shape[1] - 1)) / (rss1 / dof)
-    if stat <= f_dist.isf(F_LEVEL, A.shape[1] - 1, dof):
+    if _f_survival(stat, A.shape[1] - 1, dof) >= F_LEVEL:
         return out
     xs, ys = np.where(np.isfinite(x), x, 0.5 * w), np.where(np.isfinite(y), y, 0.5 * h)
     u, v = (xs - 0.5 * (w - 1)) / (0.5 * w), (ys - 0.5 * (h - 1)) / (0.5 * w)
@@ -131,6 +135,19 @@ def illumination_gradient(blobs) -> np.ndarray:
     dv = coef[2] + 2 * coef[4] * v + coef[5] * u
     out[:, 0], out[:, 1] = du / (0.5 * w), dv / (0.5 * w)
     return out
+
+
+def _f_survival(x: float, d1: int, d2: int) -> float:
+    """``P(F > x)`` for an F distribution of ``d1, d2`` degrees of freedom (the Beta tail, numerically)."""
+    if not x > 0:
+        return 1.0
+    t0 = d1 * x / (d1 * x + d2)
+    a, b = 0.5 * d1, 0.5 * d2
+    log_beta = math.lgamma(a) + math.lgamma(b) - math.lgamma(a + b)
+    n = 4000
+    t = t0 + (1.0 - t0) * (np.arange(n) + 0.5) / n  # midpoints of [t0, 1]
+    dens = np.exp((a - 1) * np.log(t) + (b - 1) * np.log1p(-t) - log_beta)
+    return float(min(dens.sum() * (1.0 - t0) / n, 1.0))
 
 
 def _plateau(blobs) -> np.ndarray:
