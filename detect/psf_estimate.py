@@ -61,17 +61,19 @@ from detect.errors import DetectionInputError
 from detect.pixel_noise import PixelNoise, pixel_noise_of
 from detect.regions import MAX_FIT_AREA_PX, Blobs
 
-__all__ = ["DEFAULT_PSF_SIGMA_PX", "MAX_BLOBS", "MIN_AREA_PX", "PSF_GRID", "PsfEstimate",
+__all__ = ["DEFAULT_PSF_SIGMA_PX", "MAX_BLOBS", "MIN_AREA_PX", "POOL_BLOBS", "PSF_GRID", "PsfEstimate",
            "blob_blur", "estimate_psf", "pool_psf", "resolve_psf_sigma"]
 
 log = logging.getLogger(__name__)
 
 PSF_GRID = (0.3, 0.6, 0.9, 1.2, 1.5, 1.9, 2.4)
 """Lens blurs (Gaussian sigma, px) at which each blob's models are fitted."""
-MAX_BLOBS = 8
+MAX_BLOBS = 5
 """The brightest blobs of fitting size that take part, per image."""
 MIN_AREA_PX = 12
 """Smaller blobs do not take part (their edge is a pixel or two: blur and radius trade off)."""
+POOL_BLOBS = 15
+"""A take's blur: the sampled frames are measured in turn until this many blobs have measured it."""
 DEFAULT_PSF_SIGMA_PX = 0.6
 """The blur used where no blob can measure it (the simulator's lens), px."""
 _PAD = 6
@@ -134,10 +136,10 @@ def _limb_table(limb_exponent: float) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
     Returns ``(sigmas, rho, table)``: blur sigmas (in disc radii, geometric from 0.03 to 1.2),
     radii (in disc radii, 0 to 5.5) and the profile ``table[sigma, rho]`` (1 at the centre of
-    the unblurred disc), from a 2-D FFT of the disc sampled 32 per radius (4 x 4 within each
+    the unblurred disc), from a 2-D FFT of the disc sampled 16 per radius (4 x 4 within each
     sample at the rim).
     """
-    n, half = 384, 6.0
+    n, half = 192, 6.0
     h = 2 * half / n
     x = (np.arange(n) - n // 2) * h
     acc = np.zeros((n, n))
@@ -148,7 +150,7 @@ def _limb_table(limb_exponent: float) -> tuple[np.ndarray, np.ndarray, np.ndarra
             acc += np.where(rr < 1.0, np.maximum(1.0 - rr, 0.0) ** (0.5 * limb_exponent), 0.0)
     f = np.fft.rfft2(np.fft.ifftshift(acc / 16.0))
     k2 = np.fft.fftfreq(n, h)[:, None] ** 2 + np.fft.rfftfreq(n, h)[None, :] ** 2
-    sigmas = np.geomspace(0.03, 1.2, 40)
+    sigmas = np.geomspace(0.03, 1.2, 28)
     rho = x[n // 2:]
     keep = rho <= 5.5
     rows = [np.fft.fftshift(np.fft.irfft2(f * np.exp(-2 * np.pi**2 * sg**2 * k2), s=(n, n)))[n // 2, n // 2:]
@@ -162,11 +164,11 @@ def _radial_chi2(data: np.ndarray, sw: np.ndarray, xs: np.ndarray, ys: np.ndarra
     """Weighted chi-square of the exact limb-darkened disc (radius searched, A and b linear), (k,).
 
     ``data, sw`` (k, S, S), ``xs, ys`` (k, S), ``centre`` (k, 2) px held, ``radius`` (k,) px the
-    search's middle (13 radii from 0.85 to 1.15 of it), ``blur`` the total Gaussian sigma px.
+    search's middle (9 radii from 0.88 to 1.12 of it), ``blur`` the total Gaussian sigma px.
     """
     sigmas, rho, table = _limb_table(float(limb_exponent))
     k = len(data)
-    scale = np.linspace(0.85, 1.15, 13)
+    scale = np.linspace(0.88, 1.12, 9)
     R = np.maximum(radius[:, None] * scale[None, :], 0.5)                      # (k, m)
     ls = np.clip(np.log(blur / R), np.log(sigmas[0]), np.log(sigmas[-1]))
     at = np.interp(ls, np.log(sigmas), np.arange(len(sigmas)))
@@ -314,8 +316,17 @@ def blob_blur(blobs: Blobs, index: np.ndarray | None = None, noise: PixelNoise |
 
 
 def pool_psf(many: list, noise: PixelNoise | None = None, limb_exponent: float = 1.0) -> PsfEstimate:
-    """One blur from the blobs of several images of one camera (a take's): the median over their blobs."""
-    vals = [blob_blur(b, noise=noise, limb_exponent=limb_exponent) for b in many if b.n]
+    """One blur from the blobs of several images of one camera (a take's): the median over their blobs.
+
+    The images are measured in turn until :data:`POOL_BLOBS` blobs have measured the blur.
+    """
+    vals, got = [], 0
+    for b in many:  # the frames in turn, until POOL_BLOBS blobs have measured it
+        if got >= POOL_BLOBS:
+            break
+        if b.n:
+            vals.append(blob_blur(b, noise=noise, limb_exponent=limb_exponent))
+            got += int(np.isfinite(vals[-1]).sum())
     v = np.concatenate(vals) if vals else np.zeros(0)
     v = v[np.isfinite(v)]
     if len(v) == 0:

@@ -185,13 +185,9 @@ def test_the_take_table_equals_detect_markers_image_by_image(take):
     for name in ("grey_com", "two_hypothesis"):
         for per_image in (False, True):
             det = detect_take(take, name, frames=frames, pixel_noise_frames=0 if per_image else 5)
-
-            def given(c):
-                if per_image:
-                    return {}
-                return {"pixel_noise": noise[c], **({"psf_sigma_px": psf[c]} if name == "two_hypothesis" else {})}
-
-            ref = pd.concat([detect_markers(take.image(c, f), name, frame=f, camera=c, **given(c))
+            blur = {c: {"psf_sigma_px": psf[c]} if name == "two_hypothesis" else {} for c in take.cameras}
+            given = {c: {} if per_image else {"pixel_noise": noise[c], **blur[c]} for c in take.cameras}
+            ref = pd.concat([detect_markers(take.image(c, f), name, frame=f, camera=c, **given[c])
                              for f in frames for c in take.cameras], ignore_index=True)
             ref["blob_id"] = np.arange(len(ref), dtype=np.int64)
             assert len(det) > 8
