@@ -17,11 +17,14 @@ second-order term. The simulator's ``vignetted`` preset moves its markers by
 What is measured is ``g``: from the markers' own peaks across the image.
 Their log peaks (background subtracted, from
 :func:`detect.window_stats.window_stats`; saturated, clipped, small and
-border blobs left out) are fitted by a quadratic in the image coordinates
-(6 terms, robustly: refitted once without the residuals beyond 3 MADs). The
-fit is used only when it is significant, its 5 non-constant terms' F
-statistic beyond the 0.1 % point (markers of unequal brightness that leave
-no smooth trend give 0); ``g`` at a blob is the fit's gradient there. The blob's
+border blobs left out) are fitted by the form a lens's relative illumination
+has, rotationally symmetric about the image centre: ``c0 + c1 r^2 + c2 r^4``
+(``r`` over the half diagonal; robustly: refitted once without the residuals
+beyond 3 MADs). The fit is used only when it is significant, its 2
+non-constant terms' F statistic beyond the 0.1 % point (markers of unequal
+brightness that leave no radial trend give 0: a studio's markers, brighter
+or dimmer by their distance, not by their place in the image); ``g`` at a
+blob is the fit's gradient there. The blob's
 share, ``(g M2)^2 / 2`` per axis (``M2`` from the blob's pixel moments,
 ``trace(cov) / 2 + 1/12``), is what :func:`with_image_terms` adds to an
 estimator's variance.
@@ -45,7 +48,7 @@ marker and shifts nothing), and the background cannot separate them (it
 carries the sensor's black level, here 4 of its 4.3 DN). That is the 1.35:
 on the clean frames the distance alone makes the fit significant (0.0003
 px^-1) and widens the sigma of light-weighted estimators by up to a fifth
-(the measured/reported ratio 0.93-0.99 becomes 0.78-0.80 for ``grey_com_bg``,
+(the measured/reported ratio 0.93-0.99 becomes 0.78-0.79 for ``grey_com_bg``,
 ``gaussian`` and ``disc_psf``), on the safe side. A camera whose relative
 illumination is known (flat-fielded) gives ``g`` directly; that is the way
 to remove this error, and to correct the centres rather than widen their
@@ -71,9 +74,14 @@ _MIN_AREA = 12
 _CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
+def _radius2(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Squared distance from the image centre over the squared half diagonal."""
+    return ((x - 0.5 * (w - 1)) ** 2 + (y - 0.5 * (h - 1)) ** 2) / (0.25 * (w * w + h * h))
+
+
 def _design(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
-    u, v = (x - 0.5 * (w - 1)) / (0.5 * w), (y - 0.5 * (h - 1)) / (0.5 * w)
-    return np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
+    r2 = _radius2(x, y, w, h)
+    return np.column_stack([np.ones_like(r2), r2, r2 * r2])
 
 
 def illumination_gradient(blobs) -> np.ndarray:
@@ -130,10 +138,10 @@ def illumination_gradient(blobs) -> np.ndarray:
     if _f_survival(stat, A.shape[1] - 1, dof) >= F_LEVEL:
         return out
     xs, ys = np.where(np.isfinite(x), x, 0.5 * w), np.where(np.isfinite(y), y, 0.5 * h)
-    u, v = (xs - 0.5 * (w - 1)) / (0.5 * w), (ys - 0.5 * (h - 1)) / (0.5 * w)
-    du = coef[1] + 2 * coef[3] * u + coef[5] * v
-    dv = coef[2] + 2 * coef[4] * v + coef[5] * u
-    out[:, 0], out[:, 1] = du / (0.5 * w), dv / (0.5 * w)
+    r2 = _radius2(xs, ys, w, h)
+    # d(c1 r2 + c2 r2^2)/dx = (c1 + 2 c2 r2) * 2 (x - xc) / (half diagonal)^2
+    k = (coef[1] + 2.0 * coef[2] * r2) * 2.0 / (0.25 * (w * w + h * h))
+    out[:, 0], out[:, 1] = k * (xs - 0.5 * (w - 1)), k * (ys - 0.5 * (h - 1))
     return out
 
 

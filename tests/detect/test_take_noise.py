@@ -10,8 +10,11 @@ from detect.centres import Centres
 from detect.take_noise import MIN_BLOBS, illumination_gradient, illumination_variance, with_image_terms
 
 
-def _grid_of_discs(gain_ramp: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """A second source: 24 equal flat discs (OpenCV, 16x sub-pixel), blurred, times ``1 + gain_ramp x``."""
+def _grid_of_discs(falloff: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A second source: 24 equal flat discs (OpenCV, 8x sub-pixel), blurred, times ``1 - falloff r^2``.
+
+    ``r`` px from the image centre: a lens's relative illumination to first order.
+    """
     rng = np.random.default_rng(seed)
     h, w = 240, 400
     big = np.zeros((h * 8, w * 8), np.uint8)
@@ -23,29 +26,35 @@ def _grid_of_discs(gain_ramp: float, seed: int = 0) -> tuple[np.ndarray, np.ndar
             cv2.circle(big, (int(c[0]), int(c[1])), 8 * 5, 255, -1)
     img = cv2.resize(big.astype(np.float64), (w, h), interpolation=cv2.INTER_AREA) / 255.0 * 150.0
     img = cv2.GaussianBlur(img, (0, 0), 0.8)
-    x = np.arange(w)[None, :] - 0.5 * (w - 1)
-    img = img * (1.0 + gain_ramp * x) + 10.0 + rng.normal(0, 1.0, img.shape)
+    r2 = (np.arange(w)[None, :] - 0.5 * (w - 1)) ** 2 + (np.arange(h)[:, None] - 0.5 * (h - 1)) ** 2
+    img = img * (1.0 - falloff * r2) + 10.0 + rng.normal(0, 1.0, img.shape)
     return np.clip(np.round(img), 0, 255).astype(np.uint8), np.array(centres)
 
 
-def test_the_gradient_of_a_known_ramp_is_found():
-    img, _ = _grid_of_discs(1e-3)
-    g = illumination_gradient(detect_blobs(img))
+def test_the_gradient_of_a_known_falloff_is_found():
+    a = 8e-6  # 0.6 of the centre's light at the corners of 400 x 240 px
+    img, truth = _grid_of_discs(a)
+    b = detect_blobs(img)
+    g = illumination_gradient(b)
     assert len(g) == 24
-    assert np.allclose(g[:, 0], 1e-3 / (1 + 1e-3 * np.linspace(-170, 170, 6).repeat(1)).mean(), rtol=0.35)
-    assert np.abs(g[:, 1]).max() < 3e-4
+    order = [int(np.argmin(np.hypot(*(np.column_stack([b.bbox[:, 0] + b.bbox[:, 2], b.bbox[:, 1]
+                                                        + b.bbox[:, 3]]) / 2 - t).T))) for t in truth]
+    dx, dy = truth[:, 0] - 199.5, truth[:, 1] - 119.5
+    want = -2 * a * np.column_stack([dx, dy]) / (1 - a * (dx**2 + dy**2))[:, None]
+    got = g[order]
+    assert np.sqrt(np.mean((got - want) ** 2)) < 0.3 * np.sqrt(np.mean(want**2))
 
 
 def test_the_centres_move_by_the_gradient_times_the_second_moment():
-    img, truth = _grid_of_discs(2e-3, seed=1)
+    img, truth = _grid_of_discs(1.2e-5, seed=1)
     b = detect_blobs(img)
     d = detect_markers(img, "grey_com_bg")
     g = illumination_gradient(b)
     cov = np.asarray(b.cov)
     m2 = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1]) + 1 / 12
     j = [int(np.argmin(np.hypot(d.x - t[0], d.y - t[1]))) for t in truth]
-    err = d.x.to_numpy()[j] - truth[:, 0]
-    pred = (g[:, 0] * m2)[j]
+    err = np.concatenate([d.x.to_numpy()[j] - truth[:, 0], d.y.to_numpy()[j] - truth[:, 1]])
+    pred = np.concatenate([(g[:, 0] * m2)[j], (g[:, 1] * m2)[j]])
     slope = float(pred @ err / (pred @ pred))
     assert 0.6 < slope < 1.4
     assert np.sqrt(np.mean((err - pred) ** 2)) < 0.5 * np.sqrt(np.mean(err**2))
@@ -60,7 +69,7 @@ def test_equal_markers_without_a_ramp_give_no_term():
 
 
 def test_too_few_blobs_give_no_term_and_the_term_widens_sigma():
-    img, _ = _grid_of_discs(2e-3, seed=3)
+    img, _ = _grid_of_discs(1.2e-5, seed=3)
     few = img.copy()
     few[:, 120:] = 10
     assert detect_blobs(few).n < MIN_BLOBS
