@@ -29,6 +29,7 @@ from mocap.progress import Progress
 from studio.config import RunConfig
 from studio.inputs import CalibrationPlan
 from studio.reprojection import reprojection_by_camera, reprojection_summary  # re-exported
+from studio.tables import measured  # re-exported
 from triangulate import Reconstruction
 
 __all__ = ["CalibrationRun", "Evaluation", "Stage3D", "TakeRun", "Timer", "calibrate_stage", "detect_stage",
@@ -299,13 +300,6 @@ class Evaluation:
     summary: Any
     matched: pd.DataFrame
     detection_truth: pd.DataFrame | None = None
-
-
-def measured(points: pd.DataFrame) -> pd.DataFrame:
-    """The points measured (not filled in a gap), row positions reset."""
-    if "filled" in points:
-        points = points[~points["filled"].to_numpy(bool)]
-    return points.reset_index(drop=True)
 
 
 def evaluate_stage(take, detections: dict[str, pd.DataFrame], points: pd.DataFrame,

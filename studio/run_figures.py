@@ -97,9 +97,8 @@ def figures_of_tables(rig: Rig, cameras: list[str], frames: list[int], detection
     observations : DataFrame
         The views of the measured points.
     """
-    from studio.pipeline import measured
     from studio.reprojection import reprojection_summary
-    from studio.tables import detection_statistics, track_statistics
+    from studio.tables import detection_statistics, measured, track_statistics
 
     det = detections[estimator]
     judge = "two_hypothesis" if "two_hypothesis" in detections else estimator

@@ -129,7 +129,7 @@ class StreamedTakeRun:
     @property
     def measured(self) -> pd.DataFrame:
         """The points measured (not filled), row positions reset."""
-        from studio.pipeline import measured
+        from studio.tables import measured
 
         return measured(self.points)
 

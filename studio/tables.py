@@ -13,7 +13,8 @@ import pandas as pd
 
 from mocap.markdown import markdown_table, measure_table
 
-__all__ = ["detection_statistics", "markdown_table", "measure_table", "plural", "track_statistics"]
+__all__ = ["detection_statistics", "markdown_table", "measure_table", "measured", "plural",
+           "track_statistics"]
 
 
 def plural(n: int, word: str) -> str:
@@ -89,3 +90,10 @@ def track_statistics(points: pd.DataFrame) -> dict[str, Any]:
             "measured_median": float(measured.median()) if len(measured) else np.nan,
             "untracked": int((points["track"] < 0).sum()), "filled": int(filled.sum()),
             "gaps": int(fl.sum()) if len(fl) else 0}
+
+
+def measured(points: pd.DataFrame) -> pd.DataFrame:
+    """The points measured (not filled in a gap), row positions reset."""
+    if "filled" in points:
+        points = points[~points["filled"].to_numpy(bool)]
+    return points.reset_index(drop=True)

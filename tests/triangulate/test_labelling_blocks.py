@@ -26,7 +26,7 @@ def _hand(rng, n_frames=80, noise_m=0.001, at=(0.2, 0.1, 1.0)):
 
 
 def _grid(n_frames, n_markers=16, seed=0, hidden=0.05):
-    """(F, n, 3) m: a swaying, wobbling grid 0.12 m apart, ``hidden`` of the samples NaN, plus a late track."""
+    """(F, n, 3) m: a swaying, wobbling grid 0.12 m apart, ``hidden`` of the samples NaN, and a late track."""
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n_markers)))
     g = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n_markers] * 0.12
