@@ -84,6 +84,17 @@ def _design(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
     return np.column_stack([np.ones_like(r2), r2, r2 * r2])
 
 
+def _solve(A: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Least squares of ``A c = z`` by the normal equations, the SVD where they are singular.
+
+    Three columns with ``r`` scaled to the half diagonal: well conditioned.
+    """
+    try:
+        return np.linalg.solve(A.T @ A, A.T @ z)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, z, rcond=None)[0]
+
+
 def illumination_gradient(blobs) -> np.ndarray:
     """The gradient of the log relative illumination at each blob, (n, 2) px^-1 (0: not significant).
 
@@ -118,7 +129,7 @@ def illumination_gradient(blobs) -> np.ndarray:
     z = np.log(sp[ok])
     keep = np.ones(len(z), bool)
     for _ in range(2):
-        coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+        coef = _solve(A[keep], z[keep])
         res = z - A @ coef
         mad = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep])))
         new = np.abs(res) <= 3.0 * max(mad, 1e-6)
@@ -128,7 +139,7 @@ def illumination_gradient(blobs) -> np.ndarray:
     m = int(keep.sum())
     if m <= A.shape[1] + 2:
         return out
-    coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+    coef = _solve(A[keep], z[keep])
     rss1 = float(np.sum((z[keep] - A[keep] @ coef) ** 2))
     rss0 = float(np.sum((z[keep] - z[keep].mean()) ** 2))
     dof = m - A.shape[1]
@@ -146,9 +157,15 @@ def illumination_gradient(blobs) -> np.ndarray:
 
 
 def _f_survival(x: float, d1: int, d2: int) -> float:
-    """``P(F > x)`` for an F distribution of ``d1, d2`` degrees of freedom (the Beta tail, numerically)."""
+    """``P(F > x)`` for an F distribution of ``d1, d2`` degrees of freedom.
+
+    Closed form for ``d1 = 2`` (the fit's two non-constant terms): ``(1 + 2 x / d2) ** (-d2 / 2)``;
+    otherwise the Beta tail integrated numerically.
+    """
     if not x > 0:
         return 1.0
+    if d1 == 2:
+        return float(math.exp(-0.5 * d2 * math.log1p(2.0 * x / d2)))
     t0 = d1 * x / (d1 * x + d2)
     a, b = 0.5 * d1, 0.5 * d2
     log_beta = math.lgamma(a) + math.lgamma(b) - math.lgamma(a + b)
