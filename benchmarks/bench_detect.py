@@ -603,6 +603,7 @@ def occlusion_speed_table(repeat: int) -> str:
 
     from detect.core import detect_blobs
     from detect.occlusion import two_hypothesis
+    from detect.psf_estimate import estimate_psf
 
     closed = {"min_axis_ratio": 0.0, "min_fill": 0.0, "max_residual": np.inf,
               "max_elongation": np.inf, "neighbour_size_ratio": 0.0}
@@ -630,26 +631,34 @@ def occlusion_speed_table(repeat: int) -> str:
             for m, name, k in kernels:
                 setattr(m, name, k)
 
-    lines = ["| frame | blobs | flagged (5 taped) | `ellipse` ms | `two_hypothesis` ms "
-             "| `two_hypothesis`, iterative threshold ms | test ms a flagged blob "
-             "| `two_hypothesis` ms, numpy path (kernels `_cutdisc`, `_ellipse` off) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| frame | blobs | flagged (5 taped) | `ellipse` ms | `two_hypothesis` ms, a take's "
+             "frame (the blur given) | `two_hypothesis` ms, the blur measured in the frame "
+             "(`psf_sigma_px='auto'`) | `two_hypothesis`, iterative threshold, the blur given ms "
+             "| test ms a flagged blob "
+             "| `two_hypothesis` ms, numpy path (kernels `_cutdisc`, `_ellipse` off), the blur given |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, sensor in sensors.items():
         img = occluded_studio_frame(sensor=sensor)
         thr = compute_threshold(img, "iterative").value
         blobs = detect_blobs(img, thr)
-        c = two_hypothesis(blobs)
+        # A take's frames get their camera's blur, measured once (detect.batch.detect_take);
+        # a lone frame measures its own ("auto").
+        psf = estimate_psf(blobs).sigma_px
+        c = two_hypothesis(blobs, psf_sigma_px=psf)
         t_e = cpu_best(lambda i=img, t=thr: detect_markers(i, "ellipse", threshold=t), repeat)
-        t_2 = cpu_best(lambda i=img, t=thr: detect_markers(i, "two_hypothesis", threshold=t), repeat)
-        t_i = cpu_best(lambda i=img: detect_markers(i, "two_hypothesis", threshold="iterative"),
-                       repeat)
-        t_open = cpu_best(lambda b=blobs: two_hypothesis(b), repeat)
-        t_shut = cpu_best(lambda b=blobs: two_hypothesis(b, **closed), repeat)
+        t_2 = cpu_best(lambda i=img, t=thr, q=psf: detect_markers(i, "two_hypothesis", threshold=t,
+                                                                  psf_sigma_px=q), repeat)
+        t_a = cpu_best(lambda i=img, t=thr: detect_markers(i, "two_hypothesis", threshold=t), repeat)
+        t_i = cpu_best(lambda i=img, q=psf: detect_markers(i, "two_hypothesis", threshold="iterative",
+                                                           psf_sigma_px=q), repeat)
+        t_open = cpu_best(lambda b=blobs, q=psf: two_hypothesis(b, psf_sigma_px=q), repeat)
+        t_shut = cpu_best(lambda b=blobs, q=psf: two_hypothesis(b, psf_sigma_px=q, **closed), repeat)
         per = (t_open - t_shut) / max(int(c.occluded.sum()), 1)
-        t_np = numpy_path(lambda i=img, t=thr: cpu_best(
-            lambda: detect_markers(i, "two_hypothesis", threshold=t), repeat))
+        t_np = numpy_path(lambda i=img, t=thr, q=psf: cpu_best(
+            lambda: detect_markers(i, "two_hypothesis", threshold=t, psf_sigma_px=q), repeat))
         lines.append(f"| {name} | {blobs.n} | {int(c.occluded.sum())} | {t_e * 1e3:.2f} "
-                     f"| {t_2 * 1e3:.2f} | {t_i * 1e3:.2f} | {per * 1e3:.2f} | {t_np * 1e3:.2f} |")
+                     f"| {t_2 * 1e3:.2f} | {t_a * 1e3:.2f} | {t_i * 1e3:.2f} | {per * 1e3:.2f} "
+                     f"| {t_np * 1e3:.2f} |")
     here = os.path.dirname(os.path.abspath(__file__))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(here), here,
                                                         os.environ.get("PYTHONPATH", "")]))

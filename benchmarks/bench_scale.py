@@ -8,6 +8,7 @@ Usage::
     .venv/bin/python benchmarks/bench_scale.py --labelling 20000 100000   # label_tracks' peak memory
     .venv/bin/python benchmarks/bench_scale.py --images 100 500 2000 --workers 1 --before ../old-checkout
     .venv/bin/python benchmarks/bench_scale.py --overheads    # a second worker's start-up and pickling
+    .venv/bin/python benchmarks/bench_scale.py --cores        # what the machine's cores give together
     .venv/bin/python benchmarks/bench_scale.py --run-images 100 500 2000 --before ../old-checkout
 
 A take of 50 markers (a grid 0.12 m apart, swaying through the volume, each
@@ -481,6 +482,35 @@ def plot(rows: list[dict], out: Path) -> None:
     fig.savefig(out, dpi=110)
 
 
+def _spin(n: int) -> tuple[float, float]:
+    """A pure-Python loop: (CPU s, wall s)."""
+    t, w = time.process_time(), time.perf_counter()
+    x = 0
+    for i in range(n):
+        x += i * i
+    return time.process_time() - t, time.perf_counter() - w
+
+
+def core_ceiling(n: int = 20_000_000) -> list[tuple[str, str]]:
+    """What this machine's cores give: the same CPU-bound loop alone, then one a core at once.
+
+    On a machine whose cores are shared (SMT siblings, a hypervisor's time slices), two
+    processes each run slower than one alone; the pool's speed-up can be no better than this.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    alone = min(_spin(n)[1] for _ in range(2))
+    k = os.cpu_count() or 1
+    with ProcessPoolExecutor(k) as pool:
+        w = time.perf_counter()
+        walls = [r[1] for r in pool.map(_spin, [n] * k)]
+        together = time.perf_counter() - w
+    return [("cores", str(k)), ("the loop alone, wall s", f"{alone:.2f}"),
+            (f"{k} loops at once, each, wall s", " / ".join(f"{x:.2f}" for x in walls)),
+            ("throughput of all cores over one", f"{k * alone / together:.2f}"),
+            ("ceiling of a pool's speed-up, share of linear", f"{alone / together:.0%}")]
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, nargs="*", default=None)
@@ -505,7 +535,14 @@ def main(argv: list[str] | None = None) -> None:
                     help="only plot the rows of an earlier --json run")
     ap.add_argument("--overheads", action="store_true",
                     help="only measure what a second worker costs (start-up, bytes pickled, pickling CPU)")
+    ap.add_argument("--cores", action="store_true",
+                    help="only measure what the machine's cores give together (a CPU-bound loop)")
     a = ap.parse_args(argv)
+    if a.cores:
+        print("| machine | measured |\n|---|---|")
+        for k, v in core_ceiling():
+            print(f"| {k} | {v} |", flush=True)
+        return
     if a.overheads:
         print("| cost | measured |\n|---|---|")
         for k, v in pool_overheads(max(a.frames or [1000]), a.markers):
