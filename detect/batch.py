@@ -32,9 +32,10 @@ from detect.errors import DetectionInputError
 from detect.pixel_noise import PixelNoise, pool_pixel_noise
 from detect.psf_estimate import pool_psf
 from detect.regions import Blobs
+from detect.take_noise import Illumination, fit_illumination
 
 __all__ = ["TAKE_NOISE_FRAMES", "detect_take", "detect_take_estimators", "iter_detect_take_estimators",
-           "take_pixel_noise", "take_psf"]
+           "take_illumination", "take_models", "take_pixel_noise", "take_psf"]
 
 log = logging.getLogger(__name__)
 
@@ -94,12 +95,15 @@ def _detect_images(images: dict[str, np.ndarray], frame: int, cameras: Sequence[
     blob_kw = {k: kw.pop(k) for k in _BLOB_OPTIONS if k in kw}
     take_noise = kw.pop("take_noise", None) or {}
     psf = kw.pop("take_psf", None) or {}
+    light = kw.pop("take_illumination", None) or {}
     fns = {e: get_estimator(e) for e in estimators}
     parts: dict[str, list[_Rows]] = {e: [] for e in estimators}
     for cam in cameras:
         try:
             blobs = detect_blobs(images[cam], **blob_kw, where=f"frame {frame}, camera {cam!r}")
             ckw = dict(kw, pixel_noise=take_noise[cam]) if cam in take_noise else kw
+            if cam in light:
+                ckw = dict(ckw, illumination=light[cam])
             for e, fn in fns.items():
                 ekw = dict(ckw, psf_sigma_px=psf[cam]) if e == "two_hypothesis" and cam in psf else ckw
                 centres = fn(blobs, **ekw) if blobs.n else Centres.empty()
@@ -259,6 +263,51 @@ def take_psf(blobs: dict[str, list[Blobs]], noise: dict[str, PixelNoise] | None 
     return out
 
 
+def take_illumination(blobs: dict[str, list[Blobs]]) -> dict[str, Illumination]:
+    """Each camera's relative illumination (vignetting), fitted once to its sampled frames' blobs.
+
+    The lens's falloff is the camera's, so it is fitted over the take's sampled frames
+    (:func:`detect.take_noise.fit_illumination`: more markers, at more places and depths, than one
+    frame has) and every frame's ``sigma_px`` takes its share from that fit instead of fitting its
+    own. A camera whose frames give too few usable blobs is left out (its frames fit their own).
+    """
+    out = {}
+    for c, many in blobs.items():
+        fit = fit_illumination(many)
+        if fit is not None:
+            out[c] = fit
+            log.debug("camera %s: illumination %s over %d blobs", c,
+                      "fitted" if fit.significant else "flat", fit.n_blobs)
+    return out
+
+
+def take_models(take: Any, cameras: Sequence[str], frames: Sequence[int], options: dict,
+                n_frames: int = TAKE_NOISE_FRAMES) -> dict[str, dict]:
+    """The per-camera models a take's frames share, from ``n_frames`` frames spread over ``frames``.
+
+    Returns the detection options to add (none that ``options`` already sets): ``take_noise``
+    (:func:`take_pixel_noise`), ``take_psf`` (:func:`take_psf`, when ``two_hypothesis`` is among
+    ``options["estimators"]`` and its blur is left to be measured) and ``take_illumination``
+    (:func:`take_illumination`, with the pooled noise). Empty when ``n_frames`` is 0 (every
+    frame then measures its own).
+    """
+    estimators = options.get("estimators", ())
+    given = {"pixel_noise", "gain_e_per_dn", "read_noise_dn", "take_noise"} & set(options)
+    want_psf = ("two_hypothesis" in estimators and options.get("psf_sigma_px", "auto") in ("auto", None)
+                and "take_psf" not in options)
+    sample = (_sample_blobs(take, cameras, frames, options, n_frames)
+              if n_frames and (want_psf or not given) else {})
+    out: dict[str, dict] = {}
+    if n_frames and not given:
+        out["take_noise"] = take_pixel_noise(take, cameras, frames, options, n_frames, blobs=sample)
+    if want_psf and sample:
+        out["take_psf"] = take_psf(sample, out.get("take_noise", options.get("take_noise")),
+                                   float(options.get("limb_exponent", 1.0)))
+    if sample and "take_noise" in out and "illumination" not in options:
+        out["take_illumination"] = take_illumination(sample)
+    return out
+
+
 def detect_take(take: Any, estimator: str = "grey_com", threshold: str | float = DEFAULT_THRESHOLD, *,
                 cameras: Sequence[str] | None = None, frames: Sequence[int] | None = None,
                 workers: int | None = 1, opener: Callable[[], Any] | None = None,
@@ -400,16 +449,7 @@ pixel_noise_frames, **options
     if missing:
         raise DetectionInputError(f"frame(s) {missing[:5]} not in the take")
     kwargs = dict(options, estimators=estimators, threshold=threshold)
-    given = {"pixel_noise", "gain_e_per_dn", "read_noise_dn", "take_noise"} & set(options)
-    want_psf = ("two_hypothesis" in estimators and options.get("psf_sigma_px", "auto") in ("auto", None)
-                and "take_psf" not in options)
-    sample = (_sample_blobs(take, cams, frs, kwargs, pixel_noise_frames)
-              if pixel_noise_frames and (want_psf or not given) else {})
-    if pixel_noise_frames and not given:
-        kwargs["take_noise"] = take_pixel_noise(take, cams, frs, kwargs, pixel_noise_frames, blobs=sample)
-    if want_psf and sample:
-        kwargs["take_psf"] = take_psf(sample, kwargs.get("take_noise"),
-                                      float(options.get("limb_exponent", 1.0)))
+    kwargs.update(take_models(take, cams, frs, kwargs, pixel_noise_frames))
     if workers is None:
         try:
             workers = len(os.sched_getaffinity(0))

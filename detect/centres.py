@@ -123,7 +123,8 @@ def register(name: str) -> Callable[[Callable], Callable]:
 
     The function registered (and returned) is the estimator with its result
     passed through :func:`confine` and its ``sigma`` widened by the illumination
-    gradient's share (:func:`detect.take_noise.with_image_terms`).
+    gradient's share (:func:`detect.take_noise.with_image_terms`; ``illumination=``, a
+    camera's :class:`detect.take_noise.Illumination`, replaces the image's own fit).
     """
 
     def wrap(fn: Callable) -> Callable:
@@ -131,10 +132,10 @@ def register(name: str) -> Callable[[Callable], Callable]:
             raise DetectionInputError(f"estimator {name!r} is already registered")
 
         @functools.wraps(fn)
-        def confined(blobs, **options) -> Centres:
+        def confined(blobs, illumination=None, **options) -> Centres:
             from detect.take_noise import with_image_terms  # the light's gradient (its notes)
 
-            return with_image_terms(confine(fn(blobs, **options), blobs), blobs)
+            return with_image_terms(confine(fn(blobs, **options), blobs), blobs, illumination)
 
         _REGISTRY[name] = confined
         ESTIMATORS.append(name)

@@ -54,17 +54,22 @@ illumination is known (flat-fielded) gives ``g`` directly; that is the way
 to remove this error, and to correct the centres rather than widen their
 sigma.
 
-It needs at least :data:`MIN_BLOBS` measurable blobs in the image.
+It needs at least :data:`MIN_BLOBS` measurable blobs in the image. Over a take the fit is
+the camera's (:func:`fit_illumination` over the frames :func:`detect.batch.detect_take` samples
+for the pixel noise, :func:`detect.batch.take_illumination`): more markers at more places and
+depths than one frame has, and no fit a frame (0.3 ms of a 50-blob frame's detection).
 """
 
 from __future__ import annotations
 
 import math
 import weakref
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["F_LEVEL", "MIN_BLOBS", "illumination_gradient", "illumination_variance", "with_image_terms"]
+__all__ = ["F_LEVEL", "MIN_BLOBS", "Illumination", "fit_illumination", "illumination_gradient",
+           "illumination_variance", "with_image_terms"]
 
 MIN_BLOBS = 10
 """Fewest usable blobs (not saturated, not at the border, 12 px or more) for a gradient fit."""
@@ -95,38 +100,88 @@ def _solve(A: np.ndarray, z: np.ndarray) -> np.ndarray:
         return np.linalg.lstsq(A, z, rcond=None)[0]
 
 
-def illumination_gradient(blobs) -> np.ndarray:
-    """The gradient of the log relative illumination at each blob, (n, 2) px^-1 (0: not significant).
+@dataclass(frozen=True)
+class Illumination:
+    """A camera's fitted relative illumination, ``ln V = c0 + c1 r^2 + c2 r^4``.
 
-    Parameters
+    Attributes
     ----------
-    blobs : Blobs
-        The blobs of one image.
-
-    Returns
-    -------
-    (n, 2) float64
-        ``d ln(V) / dx, d ln(V) / dy`` at each blob's centroid; zeros where the fit has too
-        few blobs or is not significant (see the module).
+    coef : (3,) float64
+        ``c0, c1, c2`` (``r`` over the half diagonal of a ``width x height`` image).
+    width, height : int
+        The image size the fit belongs to, px.
+    n_blobs : int
+        Blobs the fit used.
+    significant : bool
+        Whether the F test kept the fit; when False the gradient is 0 everywhere.
     """
+
+    coef: tuple[float, float, float]
+    width: int
+    height: int
+    n_blobs: int
+    significant: bool
+
+    def gradient(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``d ln(V) / dx, d ln(V) / dy`` at ``x, y`` (n,) px: (n, 2) px^-1 (zeros if not significant)."""
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        out = np.zeros((len(x), 2))
+        if not self.significant:
+            return out
+        w, h = self.width, self.height
+        xs, ys = np.where(np.isfinite(x), x, 0.5 * w), np.where(np.isfinite(y), y, 0.5 * h)
+        r2 = _radius2(xs, ys, w, h)
+        # d(c1 r2 + c2 r2^2)/dx = (c1 + 2 c2 r2) * 2 (x - xc) / (half diagonal)^2
+        k = (self.coef[1] + 2.0 * self.coef[2] * r2) * 2.0 / (0.25 * (w * w + h * h))
+        out[:, 0], out[:, 1] = k * (xs - 0.5 * (w - 1)), k * (ys - 0.5 * (h - 1))
+        return out
+
+
+def _peaks(blobs):
+    """The usable blobs' centroids and log peaks: (x, y) (n,) px of all blobs, z (m,), ok (n,) bool."""
     from detect.window_stats import window_stats
 
-    n = blobs.n
-    out = np.zeros((n, 2))
-    if n < MIN_BLOBS:
-        return out
     st = window_stats(blobs)
-    h, w = blobs.image.shape
     top = float(np.iinfo(blobs.image.dtype).max) if blobs.image.dtype.kind in "ui" else np.inf
     x, y, sp = np.asarray(st.x), np.asarray(st.y), np.asarray(st.s_peak)
     # a clipped core (a plateau at the top) says nothing of the light: several pixels at the peak
     area = np.asarray(blobs.area)
     ok = (np.isfinite(x) & np.isfinite(y) & (sp > 0) & (np.asarray(blobs.peak) < top - 0.5)
           & (area >= _MIN_AREA) & ~np.asarray(blobs.border, bool) & ~_plateau(blobs))
-    if ok.sum() < MIN_BLOBS:
-        return out
-    A = _design(x[ok], y[ok], w, h)
-    z = np.log(sp[ok])
+    return x, y, np.log(sp[ok]), ok
+
+
+def fit_illumination(many) -> Illumination | None:
+    """The relative illumination fitted to the usable blobs of one or more images of one camera.
+
+    Parameters
+    ----------
+    many : sequence of Blobs
+        Images of the same size (one camera's frames of a take, or one image).
+
+    Returns
+    -------
+    Illumination or None
+        None with fewer than :data:`MIN_BLOBS` usable blobs in all (nothing measured);
+        ``significant=False`` when the F test does not keep the fit.
+    """
+    many = [b for b in many if b.n]
+    if not many:
+        return None
+    h, w = many[0].image.shape[:2]
+    if any(b.image.shape[:2] != (h, w) for b in many):
+        raise ValueError("fit_illumination: the images differ in size")
+    A_parts, z_parts = [], []
+    for b in many:
+        if b.n < MIN_BLOBS and len(many) == 1:
+            return None
+        x, y, z, ok = _peaks(b)
+        A_parts.append(_design(x[ok], y[ok], w, h))
+        z_parts.append(z)
+    A, z = np.concatenate(A_parts), np.concatenate(z_parts)
+    if len(z) < MIN_BLOBS:
+        return None
     keep = np.ones(len(z), bool)
     for _ in range(2):
         coef = _solve(A[keep], z[keep])
@@ -137,23 +192,51 @@ def illumination_gradient(blobs) -> np.ndarray:
             break
         keep = new
     m = int(keep.sum())
+    flat = Illumination((0.0, 0.0, 0.0), int(w), int(h), m, False)
     if m <= A.shape[1] + 2:
-        return out
+        return flat
     coef = _solve(A[keep], z[keep])
     rss1 = float(np.sum((z[keep] - A[keep] @ coef) ** 2))
     rss0 = float(np.sum((z[keep] - z[keep].mean()) ** 2))
     dof = m - A.shape[1]
     if rss1 <= 0:
-        return out
+        return flat
     stat = ((rss0 - rss1) / (A.shape[1] - 1)) / (rss1 / dof)
     if _f_survival(stat, A.shape[1] - 1, dof) >= F_LEVEL:
-        return out
-    xs, ys = np.where(np.isfinite(x), x, 0.5 * w), np.where(np.isfinite(y), y, 0.5 * h)
-    r2 = _radius2(xs, ys, w, h)
-    # d(c1 r2 + c2 r2^2)/dx = (c1 + 2 c2 r2) * 2 (x - xc) / (half diagonal)^2
-    k = (coef[1] + 2.0 * coef[2] * r2) * 2.0 / (0.25 * (w * w + h * h))
-    out[:, 0], out[:, 1] = k * (xs - 0.5 * (w - 1)), k * (ys - 0.5 * (h - 1))
-    return out
+        return flat
+    return Illumination(tuple(float(v) for v in coef), int(w), int(h), m, True)
+
+
+def illumination_gradient(blobs, illumination: Illumination | None = None) -> np.ndarray:
+    """The gradient of the log relative illumination at each blob, (n, 2) px^-1 (0: not significant).
+
+    Parameters
+    ----------
+    blobs : Blobs
+        The blobs of one image.
+    illumination : Illumination, optional
+        The camera's fit (e.g. pooled over a take by :func:`detect.batch.take_illumination`);
+        fitted to this image's blobs when not given.
+
+    Returns
+    -------
+    (n, 2) float64
+        ``d ln(V) / dx, d ln(V) / dy`` at each blob's centroid; zeros where the fit has too
+        few blobs or is not significant (see the module).
+    """
+    n = blobs.n
+    if illumination is None:
+        if n < MIN_BLOBS:
+            return np.zeros((n, 2))
+        illumination = fit_illumination([blobs])
+        if illumination is None:
+            return np.zeros((n, 2))
+    if not illumination.significant:
+        return np.zeros((n, 2))
+    from detect.window_stats import window_stats
+
+    st = window_stats(blobs)
+    return illumination.gradient(np.asarray(st.x), np.asarray(st.y))
 
 
 def _f_survival(x: float, d1: int, d2: int) -> float:
@@ -185,17 +268,18 @@ def _plateau(blobs) -> np.ndarray:
     return (near >= 3) & (np.asarray(blobs.peak) >= 240.0 / 255.0 * top)
 
 
-def illumination_variance(blobs) -> np.ndarray:
+def illumination_variance(blobs, illumination: Illumination | None = None) -> np.ndarray:
     """Per blob, the variance the illumination's gradient adds to any centre, px^2 per axis, (n,).
 
     ``(|g| M2)^2 / 2`` with ``g`` of :func:`illumination_gradient` and ``M2 = trace(cov) / 2
     + 1/12`` px^2 (the blob's pixel moments and the pixel's own). Computed once per
     :class:`~detect.regions.Blobs`.
     """
+    key = None if illumination is None else illumination
     hit = _CACHE.get(blobs)
-    if hit is not None:
-        return hit
-    g = illumination_gradient(blobs)
+    if hit is not None and hit[0] is key:
+        return hit[1]
+    g = illumination_gradient(blobs, illumination)
     if not g.any():
         out = np.zeros(blobs.n)
     else:
@@ -203,23 +287,26 @@ def illumination_variance(blobs) -> np.ndarray:
         m2 = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1]) + 1.0 / 12.0
         out = 0.5 * (g[:, 0] ** 2 + g[:, 1] ** 2) * m2**2
     try:
-        _CACHE[blobs] = out
+        _CACHE[blobs] = (key, out)
     except TypeError:  # pragma: no cover - an object without weak references
         pass
     return out
 
 
-def with_image_terms(centres, blobs):
+def with_image_terms(centres, blobs, illumination: Illumination | None = None):
     """``centres`` with :func:`illumination_variance` added to ``sigma`` in quadrature (a new Centres).
 
-    Estimators that report no sigma (all NaN) and images where the term is 0 are returned as they are.
+    Estimators that report no sigma (all NaN) and images where the term is 0 are returned as they
+    are. ``illumination``: the camera's fit (a take's, :func:`detect.batch.take_illumination`);
+    by default fitted to this image alone.
     """
     from dataclasses import replace
 
     sig = np.asarray(centres.sigma, np.float64)
-    if len(sig) == 0 or len(sig) != blobs.n or not np.isfinite(sig).any() or blobs.n < MIN_BLOBS:
+    if (len(sig) == 0 or len(sig) != blobs.n or not np.isfinite(sig).any()
+            or (illumination is None and blobs.n < MIN_BLOBS)):
         return centres
-    extra = illumination_variance(blobs)
+    extra = illumination_variance(blobs, illumination)
     if not extra.any():
         return centres
     return replace(centres, sigma=np.sqrt(sig**2 + extra))

@@ -134,12 +134,13 @@ def detect_on_executor(take, config: RunConfig, executor: Executor, estimators: 
     options.pop("estimator")
     if opener is None:
         opener = functools.partial(open_take, os.path.abspath(take.path))
-    # The take's pixel noise is measured once, over frames spread through the take, as the
-    # one-process detection does; every chunk uses it (the same sigma_px whatever the chunks).
-    from detect.batch import TAKE_NOISE_FRAMES, take_pixel_noise
+    # The take's pixel noise, lens blur and illumination are measured once, over frames spread
+    # through the take, as the one-process detection does; every chunk uses them (the same
+    # sigma_px and occlusion flags whatever the chunks).
+    from detect.batch import TAKE_NOISE_FRAMES, take_models
 
-    options["take_noise"] = take_pixel_noise(take, list(take.cameras), list(take.frames),
-                                             {**options, "estimators": estimators}, TAKE_NOISE_FRAMES)
+    options.update(take_models(take, list(take.cameras), list(take.frames),
+                               {**options, "estimators": estimators}, TAKE_NOISE_FRAMES))
     chunks = chunk_frames(list(take.frames), executor_workers(executor), chunk_size)
     futures = {executor.submit(_detect_chunk, opener, c, estimators, options): i
                for i, c in enumerate(chunks)}

@@ -172,7 +172,7 @@ def test_runs_cut_the_frames_in_order():
 
 def test_the_take_table_equals_detect_markers_image_by_image(take):
     from detect import detect_markers
-    from detect.batch import _sample_blobs, take_pixel_noise, take_psf
+    from detect.batch import _sample_blobs, take_illumination, take_pixel_noise, take_psf
 
     frames = [0, 3, 5]
     # sigma_px uses the camera's pixel noise pooled over the take (detect.batch.take_pixel_noise),
@@ -180,13 +180,17 @@ def test_the_take_table_equals_detect_markers_image_by_image(take):
     # models, or both measured per image (pixel_noise_frames=0), the tables are identical
     noise = take_pixel_noise(take, take.cameras, frames, {})
     assert set(noise) == set(take.cameras) and all(n.n_blobs > 0 for n in noise.values())
-    psf = take_psf(_sample_blobs(take, take.cameras, frames, {}, 5), noise)
+    sample = _sample_blobs(take, take.cameras, frames, {}, 5)
+    psf = take_psf(sample, noise)
     assert set(psf) == set(take.cameras)
+    light = take_illumination(sample)  # every sigma's vignetting share, fitted once a camera
     for name in ("grey_com", "two_hypothesis"):
         for per_image in (False, True):
             det = detect_take(take, name, frames=frames, pixel_noise_frames=0 if per_image else 5)
             blur = {c: {"psf_sigma_px": psf[c]} if name == "two_hypothesis" else {} for c in take.cameras}
-            given = {c: {} if per_image else {"pixel_noise": noise[c], **blur[c]} for c in take.cameras}
+            given = {c: {} if per_image else {"pixel_noise": noise[c], **blur[c],
+                                              **({"illumination": light[c]} if c in light else {})}
+                     for c in take.cameras}
             ref = pd.concat([detect_markers(take.image(c, f), name, frame=f, camera=c, **given[c])
                              for f in frames for c in take.cameras], ignore_index=True)
             ref["blob_id"] = np.arange(len(ref), dtype=np.int64)

@@ -7,7 +7,13 @@ import numpy as np
 
 from detect import detect_blobs, detect_markers
 from detect.centres import Centres
-from detect.take_noise import MIN_BLOBS, illumination_gradient, illumination_variance, with_image_terms
+from detect.take_noise import (
+    MIN_BLOBS,
+    fit_illumination,
+    illumination_gradient,
+    illumination_variance,
+    with_image_terms,
+)
 
 
 def _grid_of_discs(falloff: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -79,3 +85,35 @@ def test_too_few_blobs_give_no_term_and_the_term_widens_sigma():
     assert (v > 0).all()
     c = with_image_terms(Centres.simple(np.zeros(b.n), np.zeros(b.n), np.full(b.n, 0.01)), b)
     assert np.allclose(c.sigma, np.sqrt(1e-4 + v))
+
+
+def test_a_camera_fit_pooled_over_frames_finds_the_falloff_and_serves_a_frame_with_few_blobs():
+    # several frames of one camera (the same lens falloff, markers jittered): the pooled fit
+    # gives the gradient of the known ramp, and a frame with too few blobs for its own fit
+    # gets its share from the camera's
+    a = 8e-6
+    frames = [_grid_of_discs(a, seed=s) for s in (4, 5, 6)]
+    fit = fit_illumination([detect_blobs(img) for img, _ in frames])
+    assert fit is not None and fit.significant and fit.n_blobs >= 60
+    x, y = np.array([50.0, 350.0, 200.0]), np.array([40.0, 200.0, 120.0])
+    dx, dy = x - 199.5, y - 119.5
+    want = -2 * a * np.column_stack([dx, dy]) / (1 - a * (dx**2 + dy**2))[:, None]
+    got = fit.gradient(x, y)
+    assert np.sqrt(np.mean((got - want) ** 2)) < 0.3 * np.sqrt(np.mean(want**2))
+    few = frames[0][0].copy()
+    few[:, 120:] = 10
+    b = detect_blobs(few)
+    assert b.n < MIN_BLOBS and not illumination_gradient(b).any()
+    c = Centres.simple(np.zeros(b.n), np.zeros(b.n), np.full(b.n, 0.01))
+    wide = with_image_terms(c, b, fit)
+    assert (wide.sigma > c.sigma).all()
+    # one image through fit_illumination is the image's own fit
+    one = detect_blobs(frames[1][0])
+    assert np.array_equal(illumination_gradient(one),
+                          illumination_gradient(one, fit_illumination([one])))
+
+
+def test_a_flat_camera_fit_adds_nothing():
+    fit = fit_illumination([detect_blobs(_grid_of_discs(0.0, seed=s)[0]) for s in (7, 8)])
+    assert fit is not None and not fit.significant
+    assert not fit.gradient(np.array([10.0]), np.array([10.0])).any()
