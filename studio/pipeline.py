@@ -32,9 +32,10 @@ from studio.reprojection import reprojection_by_camera, reprojection_summary  # 
 from studio.tables import measured  # re-exported
 from triangulate import Reconstruction
 
-__all__ = ["CalibrationRun", "Evaluation", "Stage3D", "TakeRun", "Timer", "calibrate_stage", "detect_stage",
-           "evaluate_stage", "measured", "reconstruct_stage", "reprojection_by_camera",
-           "reprojection_summary", "rig_errors", "taped_sphere_stage", "track_stage", "with_overrides"]
+__all__ = ["CalibrationRun", "Evaluation", "EvaluationViews", "Stage3D", "TakeRun", "Timer",
+           "calibrate_stage", "detect_stage", "evaluate_stage", "measured", "reconstruct_stage",
+           "reprojection_by_camera", "reprojection_summary", "rig_errors", "taped_sphere_stage",
+           "track_stage", "with_overrides"]
 
 log = logging.getLogger(__name__)
 
@@ -362,8 +363,29 @@ class Timer:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
 
 
+class EvaluationViews:
+    """The truth comparison's parts of a run with an ``evaluation`` (:class:`Evaluation` or None)."""
+
+    evaluation: Any
+
+    @property
+    def summary(self) -> Any:
+        """The 3D points against the truth (``eval.points3d.PointErrors``), or None."""
+        return self.evaluation.summary if self.evaluation is not None else None
+
+    @property
+    def matched(self) -> pd.DataFrame | None:
+        """:func:`eval.points3d.match_points` of the measured points, or None."""
+        return self.evaluation.matched if self.evaluation is not None else None
+
+    @property
+    def detection_truth(self) -> pd.DataFrame | None:
+        """Each estimator's 2D errors against the truth, or None."""
+        return self.evaluation.detection_truth if self.evaluation is not None else None
+
+
 @dataclass
-class TakeRun:
+class TakeRun(EvaluationViews):
     """Everything a run on one take made, for its report, its recording and the command line.
 
     Attributes
@@ -432,18 +454,3 @@ class TakeRun:
                                     self.detections, self.estimator, self.points, self.observations)
             self.__dict__["_figures"] = got
         return got
-
-    @property
-    def summary(self) -> Any:
-        """The 3D points against the truth (``eval.points3d.PointErrors``), or None."""
-        return self.evaluation.summary if self.evaluation is not None else None
-
-    @property
-    def matched(self) -> pd.DataFrame | None:
-        """:func:`eval.points3d.match_points` of the measured points, or None."""
-        return self.evaluation.matched if self.evaluation is not None else None
-
-    @property
-    def detection_truth(self) -> pd.DataFrame | None:
-        """Each estimator's 2D errors against the truth, or None."""
-        return self.evaluation.detection_truth if self.evaluation is not None else None

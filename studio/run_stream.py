@@ -38,6 +38,7 @@ from mocap.files import TableWriter, read_table
 from studio import inputs
 from studio.config import RunConfig
 from studio.outputs import Outputs
+from studio.pipeline import EvaluationViews
 from studio.run_figures import DetectionFigures, PointFigures, ReprojectionFigures, TakeFigures
 
 __all__ = ["BLOCK_FRAMES", "FrameReader", "StreamedTakeRun", "stream_take"]
@@ -96,7 +97,7 @@ class FrameReader:
 
 
 @dataclass
-class StreamedTakeRun:
+class StreamedTakeRun(EvaluationViews):
     """What a streamed :func:`studio.runs.run_take` made: the report's numbers, the files.
 
     The tables are not held: :attr:`points`, :attr:`observations` and
@@ -143,21 +144,6 @@ class StreamedTakeRun:
         """``detections.parquet`` read back (the run's estimator) and the compared estimators' tables."""
         return {self.estimator: read_table(self.files["detections"]),
                 **{k: v for k, v in self.compared.items() if k != self.estimator}}
-
-    @property
-    def summary(self) -> Any:
-        """The 3D points against the truth (``eval.points3d.PointErrors``), or None."""
-        return self.evaluation.summary if self.evaluation is not None else None
-
-    @property
-    def matched(self) -> pd.DataFrame | None:
-        """:func:`eval.points3d.match_points` of the measured points, or None."""
-        return self.evaluation.matched if self.evaluation is not None else None
-
-    @property
-    def detection_truth(self) -> pd.DataFrame | None:
-        """Each estimator's 2D errors against the truth, or None."""
-        return self.evaluation.detection_truth if self.evaluation is not None else None
 
 
 class _Renamed:
