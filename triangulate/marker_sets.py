@@ -241,16 +241,7 @@ def label_positions(positions: np.ndarray, marker_sets: Sequence[MarkerSet], *, 
     TrackingError
         Labels repeat across sets, or a set has no distance.
     """
-    sets = list(marker_sets)
-    if not all(isinstance(s, MarkerSet) for s in sets):
-        raise TrackingError("marker_sets must be a sequence of MarkerSet")
-    all_labels = [lab for s in sets for lab in s.labels]
-    if len(set(all_labels)) != len(all_labels):
-        raise TrackingError(f"labels repeat across the marker sets: {all_labels}")
-    for s in sets:
-        if not np.isfinite(s.distances_m[~np.eye(len(s.labels), dtype=bool)]).any():
-            raise TrackingError(f"marker set {s.name!r} has no distance to label by (learn its "
-                                "segments' distances first: learn_marker_set(..., template=))")
+    sets = _check_sets(marker_sets)
     n_tracks = positions.shape[1]
     label_of = np.full(n_tracks, "", dtype=object)
     set_of = np.full(n_tracks, "", dtype=object)
